@@ -1,0 +1,69 @@
+"""The one exception hierarchy of immhil.
+
+Every error that immhil raises on purpose derives from :class:`ImmHilError`, so a caller (the
+CLI above all) can tell a user mistake or a machine fault from a programming error.
+"""
+
+from __future__ import annotations
+
+
+class ImmHilError(Exception):
+    """Base class of all errors immhil raises on purpose."""
+
+
+class ConfigError(ImmHilError, ValueError):
+    """A configuration file or value is invalid.
+
+    Parameters
+    ----------
+    message
+        What is wrong, in words a user understands.
+    file
+        The file the value came from, if any.
+    key
+        The dotted key path of the offending value (``"pump.V_th_cm3"``), if any.
+    value
+        The offending value, if any.
+    """
+
+    def __init__(
+        self,
+        message: str,
+        *,
+        file: str | None = None,
+        key: str | None = None,
+        value: object = None,
+    ) -> None:
+        self.message = message
+        self.file = file
+        self.key = key
+        self.value = value
+        parts = []
+        if file is not None:
+            parts.append(str(file))
+        if key is not None:
+            parts.append(f"key '{key}'")
+        if value is not None:
+            parts.append(f"value {value!r}")
+        where = ": ".join([", ".join(parts)]) if parts else ""
+        super().__init__(f"{where}: {message}" if where else message)
+
+
+class FrameError(ImmHilError, ValueError):
+    """A CAN frame could not be decoded (wrong id, wrong length, value out of range)."""
+
+
+class DeadlineMiss(ImmHilError):
+    """A real-time deadline of the 1 ms cycle was missed."""
+
+
+class DriveFault(ImmHilError):
+    """The drive (or another node) reported a fault, or stopped answering."""
+
+
+class BusError(ImmHilError):
+    """A bus could not be opened or used."""
+
+
+class SafeStop(ImmHilError):
+    """The gateway took the machine to a safe stop; the message says why."""
