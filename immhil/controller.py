@@ -1,0 +1,57 @@
+"""What every controller shares: the measurement it gets and the interface it offers.
+
+A controller is a plain object with ``step(measurement) -> n_p^d`` called once per cycle
+``T_s`` by the offline simulation and by the gateway alike. It holds all of its state
+explicitly (no wall clock inside): the cycle index ``k`` of the measurement is its time.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol
+
+from immhil.references import Phase
+
+
+@dataclass(frozen=True, slots=True)
+class Measurement:
+    """The signals of SYNC ``k`` as the controller receives them (SI, decoded).
+
+    Attributes
+    ----------
+    k
+        Cycle index since the start of the injection cycle (``t = k T_s``).
+    x_s
+        Screw position [m].
+    p_h
+        Hydraulic pressure [Pa], absolute.
+    n_p
+        Pump speed [rev/s].
+    tau_el
+        Motor torque [Nm] (for logging; the paper's controllers do not use it).
+    fresh
+        False when the frame of this cycle was missing and the values are held ones.
+    """
+
+    k: int
+    x_s: float
+    p_h: float
+    n_p: float
+    tau_el: float = 0.0
+    fresh: bool = True
+
+
+class Controller(Protocol):
+    """The interface of the MPC and of the industrial baseline."""
+
+    name: str
+    """``"mpc"`` or ``"soa"``."""
+
+    @property
+    def phase(self) -> Phase:
+        """The phase of the injection cycle the controller is in."""
+        ...
+
+    def step(self, m: Measurement) -> float:
+        """One cycle: return the pump speed setpoint ``n_p^d`` [rev/s] for the drive."""
+        ...

@@ -1,0 +1,872 @@
+"""Nonlinear MPC of the paper (Sec. III-C, III-D, App. B) with an iterative Riccati recursion.
+
+Per cycle ``k`` (:meth:`MPCController.step`):
+
+1. load estimator (13)-(19) with the measured ``x_s``, ``p_h``, ``n_p`` -> ``c_no_hat``
+   (:mod:`immhil.estimator`);
+2. phase logic and references: ``x_s^d(t)`` of (20), the adjusted ``xbar_s^d`` (after (25)),
+   ``p_h^d(t)`` in packing (:mod:`immhil.references`);
+3. time-delay compensation (21): ``[x_s, p_h]`` extrapolated over ``N_td`` steps of explicit
+   Euler with the setpoints already sent, ``n_p`` of the prediction ``= n_p,k-1^d``;
+4. the OCP (24) with the filling cost (25) or the packing cost (27), penalties of type (23),
+   (26), the first and last stage as in Remarks 3 and 5, in the augmented state
+   ``s = [x, y, z]`` of (28)-(29);
+5. App. B: linearisation (30) frozen at the start point of the first iteration (or exact along
+   the trajectory), eigenvalue scaling by ``r``, Riccati backward/forward recursion
+   (:mod:`immhil.riccati`), update, termination ``max |dtau| <= dtau_max`` or ``N_it``;
+   warm start from the previous sample's solution;
+6. the speed setpoint ``n_p^d`` interpolated at ``t = T_s`` from the optimal ``n_p`` trajectory.
+
+Steps 3-6 run in one numba function (:func:`mpc_core`) on preallocated arrays.
+
+Scaling. The OCP is solved in normalised variables ``x~ = [x_s / x_ref, p_h / p_ref,
+n_p / n_ref]``, ``tau~ = tau_el / tau_max``: the paper's Tab. IV gives its weights exactly in that
+normalisation (``Q_xs x_ref^2``, ``Q_ph p_ref^2``, ``R_tau tau_max^2``, ...), so the normalised
+weights are the table's numbers, and the QP is well conditioned (SI would mix 1e-14 and 1e1 in
+one Hessian). Penalty arguments are normalised alike: ``dn_p/dt`` by ``dn_ref``, ``v_s`` by
+``v_ref``. Tab. IV prints ``Gamma_ph p_ref`` where every other weight carries its reference
+squared; we read it as ``Gamma_ph p_ref^2`` (a dimensionless cost).
+
+The penalty functions (23) carry the factor 1/2 as printed; (26) for ``v_s`` carries none, as
+printed. The cost Hessian is the Gauss-Newton one (exact for the piecewise quadratic terms; the
+curvature of ``v_s^d(x_s)`` is zero inside table segments).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit
+
+from immhil.config import JacobianMode, MPCParams
+from immhil.controller import Measurement
+from immhil.estimator import LoadEstimator
+from immhil.model import (
+    I_ETA_HM,
+    I_P_0,
+    I_V_TH,
+    TWO_PI,
+    pack_machine,
+    reduced_jacobian,
+    reduced_rhs,
+)
+from immhil.references import Phase, PhaseLogic, References, interp_time
+from immhil.riccati import RICCATI_OK, riccati_solve
+
+NX = 3  # x = [x_s, p_h, n_p]
+NS = 7  # s = [x, y, z], eq. (29)
+IY = 3  # offset of y in s
+IZ = 6  # index of z in s
+
+# --- indices of the controller parameter vector W ----------------------------------------------
+W_QXS = 0  # Q_xs x_ref^2
+W_QPH = 1  # Q_ph,j p_ref^2, j < N
+W_QPHN = 2  # Q_ph,N p_ref^2 (already multiplied by N)
+W_R = 3  # R_tau tau_max^2
+W_GPH = 4  # Gamma_ph p_ref^2
+W_GNP = 5  # Gamma_np n_ref^2
+W_GTAU = 6  # Gamma_tau tau_max^2
+W_GDNP = 7  # Gamma_dnp dn_ref^2
+W_GVS = 8  # Gamma_vs,j v_ref^2
+W_VS_STAGES = 9  # Gamma_vs,j = W_GVS for 1 <= j <= this, else 0
+W_PHMAX = 10  # p_h^max / p_ref (filling)
+W_NPMIN = 11  # -n_max / n_ref
+W_NPMAX = 12  # n_max / n_ref
+W_DNPMIN = 13  # dn_min / dn_ref
+W_DNPMAX = 14  # dn_max / dn_ref
+W_XREF = 15  # [m]
+W_PREF = 16  # [Pa]
+W_NREF = 17  # [rev/s]
+W_TAUREF = 18  # tau_max [Nm]
+W_VREF = 19  # [m/s]
+W_DNREF = 20  # [rev/s^2]
+W_TS = 21  # T_s [s]
+W_NP = 22  # N_p
+W_NTD = 23  # N_td
+W_REIG = 24  # r
+W_ESMAX = 25  # e_s^max [m]
+W_NIT = 26  # N_it
+W_DTAU = 27  # delta tau_max / tau_max
+W_EXACT = 28  # 1.0: exact Jacobians, 0.0: frozen (the paper)
+N_W = 29
+
+# --- indices of the info vector -----------------------------------------------------------------
+F_ITER = 0  # iterations used
+F_CONVERGED = 1  # 1.0 if the termination rule ended the iterations, 0.0 if N_it did
+F_COST = 2  # cost of the final iterate
+F_ACTIVE = 3  # bit mask of active soft constraints at the final iterate, see ACTIVE_*
+F_STATUS = 4  # Riccati status of the last solve (0 ok)
+F_DTAU = 5  # max |dtau~| of the last iteration
+F_NPD = 6  # n_p^d [rev/s]
+F_XS0 = 7  # predicted x_s,0 = x_hat_{k+N_td} [m]
+F_PH0 = 8  # predicted p_h,0 [Pa]
+F_TAU0 = 9  # tau_el,0 [Nm]
+N_INFO = 10
+
+ACTIVE_TAU = 1
+ACTIVE_PH = 2
+ACTIVE_NP = 4
+ACTIVE_DNP = 8
+ACTIVE_VS = 16
+ACTIVE_NAMES = {
+    ACTIVE_TAU: "tau_el",
+    ACTIVE_PH: "p_h",
+    ACTIVE_NP: "n_p",
+    ACTIVE_DNP: "dn_p/dt",
+    ACTIVE_VS: "v_s",
+}
+
+PHASE_FILL = 0
+PHASE_PACK = 1
+
+
+@njit(cache=True, inline="always")
+def _penalty(u: float, lo: float, hi: float, G: float):
+    """Penalty of type (23): value, first and second derivative of ``G/2 (u - bound)^2``."""
+    if u > hi:
+        e = u - hi
+        return 0.5 * G * e * e, G * e, G
+    if u < lo:
+        e = u - lo
+        return 0.5 * G * e * e, G * e, G
+    return 0.0, 0.0, 0.0
+
+
+@njit(cache=True, inline="always")
+def _interp_slope(x: float, xk: np.ndarray, yk: np.ndarray):
+    """Value and slope of a piecewise-linear table (constant beyond its ends)."""
+    m = xk.shape[0]
+    if x <= xk[0]:
+        return yk[0], 0.0
+    if x >= xk[m - 1]:
+        return yk[m - 1], 0.0
+    i = 1
+    while xk[i] < x:
+        i += 1
+    s = (yk[i] - yk[i - 1]) / (xk[i] - xk[i - 1])
+    return yk[i - 1] + s * (x - xk[i - 1]), s
+
+
+@njit(cache=True)
+def _model_step(
+    xt: np.ndarray,
+    taut: float,
+    c_no: float,
+    P: np.ndarray,
+    W: np.ndarray,
+    h: float,
+    out: np.ndarray,
+    tmp: np.ndarray,
+    dx: np.ndarray,
+) -> None:
+    """Explicit Euler step (22) of the reduced model in normalised variables into ``out``."""
+    tmp[0] = xt[0] * W[W_XREF]
+    tmp[1] = xt[1] * W[W_PREF]
+    tmp[2] = xt[2] * W[W_NREF]
+    reduced_rhs(tmp, taut * W[W_TAUREF], c_no, P, dx)
+    out[0] = xt[0] + h * dx[0] / W[W_XREF]
+    out[1] = xt[1] + h * dx[1] / W[W_PREF]
+    out[2] = xt[2] + h * dx[2] / W[W_NREF]
+
+
+@njit(cache=True)
+def _linearise(
+    xt: np.ndarray,
+    taut: float,
+    c_no: float,
+    P: np.ndarray,
+    W: np.ndarray,
+    Phi: np.ndarray,
+    Gam: np.ndarray,
+    tmp: np.ndarray,
+    A: np.ndarray,
+    B: np.ndarray,
+) -> None:
+    """Augmented ``Phi`` (7, 7), ``Gam`` (7,) of (33) at ``(x~, tau~)``; eq. (30), (32)."""
+    tmp[0] = xt[0] * W[W_XREF]
+    tmp[1] = xt[1] * W[W_PREF]
+    tmp[2] = xt[2] * W[W_NREF]
+    reduced_jacobian(tmp, taut * W[W_TAUREF], c_no, P, A, B)
+    Tp = W[W_TS] * W[W_NP]
+    S0 = W[W_XREF]
+    S1 = W[W_PREF]
+    S2 = W[W_NREF]
+    for i in range(NS):
+        Gam[i] = 0.0
+        for j in range(NS):
+            Phi[i, j] = 0.0
+    for i in range(NX):
+        Si = S0 if i == 0 else (S1 if i == 1 else S2)
+        for j in range(NX):
+            Sj = S0 if j == 0 else (S1 if j == 1 else S2)
+            Phi[i, j] = (1.0 if i == j else 0.0) + Tp * A[i, j] * Sj / Si  # I + T_p df/dx
+        Gam[i] = Tp * B[i] * W[W_TAUREF] / Si  # T_p df/dtau
+        Phi[IY + i, i] = 1.0  # y_{j+1} = x_j, (28a)
+    Gam[IZ] = 1.0  # z_{j+1} = tau_j, (28b)
+
+
+@njit(cache=True)
+def _stage(
+    j: int,
+    N: int,
+    phase: int,
+    s: np.ndarray,
+    taut: float,
+    xdbar: float,
+    pd: float,
+    W: np.ndarray,
+    vx: np.ndarray,
+    vv: np.ndarray,
+    g: np.ndarray,
+    Om: np.ndarray,
+    b: np.ndarray,
+):
+    """Cost ``J_j`` of (25) / (27) and its derivatives (35) at ``(s_j, tau_j)``.
+
+    Writes ``g`` (7,), ``Om`` (7, 7), ``b`` (7,) and returns ``(J_j, d_j, R_j, active)``.
+    Stage 0 is Remark 3 (only the smoothness and torque terms; ``g_0 = Om_0 = 0`` by
+    Remark 5); stage N has no input (``b_N = d_N = R_N = 0``, Remark 5).
+    """
+    for i in range(NS):
+        g[i] = 0.0
+        b[i] = 0.0
+        for m in range(NS):
+            Om[i, m] = 0.0
+    J = 0.0
+    d = 0.0
+    R = 0.0
+    active = 0
+    if j < N:
+        # 1/2 R_tau (tau_j - tau_{j-1})^2, tau_{j-1} = z_j (28b); Remark 3 at j = 0
+        Rw = W[W_R]
+        e = taut - s[IZ]
+        J += 0.5 * Rw * e * e
+        d += Rw * e
+        R += Rw
+        if j > 0:
+            g[IZ] += -Rw * e
+            Om[IZ, IZ] += Rw
+            b[IZ] += -Rw
+        # P_tau(tau_j), type (23)
+        v, d1, d2 = _penalty(taut, -1.0, 1.0, W[W_GTAU])
+        if d2 > 0.0:
+            active |= ACTIVE_TAU
+        J += v
+        d += d1
+        R += d2
+    if j == 0:
+        return J, d, R, active
+
+    if phase == PHASE_FILL:
+        # 1/2 Q_xs (xbar_s^d - x_s)^2, (25)
+        e = s[0] - xdbar
+        J += 0.5 * W[W_QXS] * e * e
+        g[0] += W[W_QXS] * e
+        Om[0, 0] += W[W_QXS]
+        # P_ph(p_h), upper limit p_h^max during filling
+        v, d1, d2 = _penalty(s[1], -1e30, W[W_PHMAX], W[W_GPH])
+        if d2 > 0.0:
+            active |= ACTIVE_PH
+        J += v
+        g[1] += d1
+        Om[1, 1] += d2
+    else:
+        # 1/2 Q_ph,j (p_h^d - p_h)^2, (27)
+        Q = W[W_QPHN] if j == N else W[W_QPH]
+        e = s[1] - pd
+        J += 0.5 * Q * e * e
+        g[1] += Q * e
+        Om[1, 1] += Q
+    # P_np(n_p), (23)
+    v, d1, d2 = _penalty(s[2], W[W_NPMIN], W[W_NPMAX], W[W_GNP])
+    if d2 > 0.0:
+        active |= ACTIVE_NP
+    J += v
+    g[2] += d1
+    Om[2, 2] += d2
+    # P_dnp((n_p,j - n_p,j-1) / T_p), n_p,j-1 = y_j (28a)
+    Tp = W[W_TS] * W[W_NP]
+    a = W[W_NREF] / (Tp * W[W_DNREF])
+    u = (s[2] - s[IY + 2]) * a
+    v, d1, d2 = _penalty(u, W[W_DNPMIN], W[W_DNPMAX], W[W_GDNP])
+    if d2 > 0.0:
+        active |= ACTIVE_DNP
+    J += v
+    g[2] += d1 * a
+    g[IY + 2] -= d1 * a
+    Om[2, 2] += d2 * a * a
+    Om[2, IY + 2] -= d2 * a * a
+    Om[IY + 2, 2] -= d2 * a * a
+    Om[IY + 2, IY + 2] += d2 * a * a
+    # P_vs,j((x_s,j - x_s,j-1) / T_p), one-sided, (26); time-varying weight Gamma_vs,j
+    if j <= W[W_VS_STAGES]:
+        c = W[W_XREF] / (Tp * W[W_VREF])
+        vd, slope = _interp_slope(s[0] * W[W_XREF], vx, vv)
+        r = (s[0] - s[IY]) * c - vd / W[W_VREF]
+        if r < 0.0:
+            active |= ACTIVE_VS
+            G = W[W_GVS]
+            a0 = c - slope * W[W_XREF] / W[W_VREF]
+            a1 = -c
+            J += G * r * r
+            g[0] += 2.0 * G * r * a0
+            g[IY] += 2.0 * G * r * a1
+            Om[0, 0] += 2.0 * G * a0 * a0
+            Om[0, IY] += 2.0 * G * a0 * a1
+            Om[IY, 0] += 2.0 * G * a0 * a1
+            Om[IY, IY] += 2.0 * G * a1 * a1
+    return J, d, R, active
+
+
+@njit(cache=True)
+def _defects(
+    S: np.ndarray,
+    T: np.ndarray,
+    c_no: float,
+    P: np.ndarray,
+    W: np.ndarray,
+    C: np.ndarray,
+    xn: np.ndarray,
+    tmp: np.ndarray,
+    dx: np.ndarray,
+) -> None:
+    """``c_{j+1} = s_{j+1} - [F(x_j, tau_j), x_j, tau_j]`` of (31)-(33), into ``C``."""
+    N = T.shape[0]
+    h = W[W_TS] * W[W_NP]
+    for j in range(N):
+        _model_step(S[j, :NX], T[j], c_no, P, W, h, xn, tmp, dx)
+        for i in range(NX):
+            C[j + 1, i] = S[j + 1, i] - xn[i]
+            C[j + 1, IY + i] = S[j + 1, IY + i] - S[j, i]
+        C[j + 1, IZ] = S[j + 1, IZ] - T[j]
+
+
+@njit(cache=True)
+def ocp_solve(
+    x0: np.ndarray,
+    z0: float,
+    T: np.ndarray,
+    c_no: float,
+    phase: int,
+    XD: np.ndarray,
+    PD: np.ndarray,
+    P: np.ndarray,
+    W: np.ndarray,
+    vx: np.ndarray,
+    vv: np.ndarray,
+    S: np.ndarray,
+    Phi: np.ndarray,
+    Gam: np.ndarray,
+    Om: np.ndarray,
+    g: np.ndarray,
+    b: np.ndarray,
+    R: np.ndarray,
+    d: np.ndarray,
+    C: np.ndarray,
+    ds: np.ndarray,
+    dtau: np.ndarray,
+    Pm: np.ndarray,
+    pv: np.ndarray,
+    K: np.ndarray,
+    kv: np.ndarray,
+    tmp: np.ndarray,
+    info: np.ndarray,
+) -> None:
+    """Solve the OCP (24) from ``x0`` (normalised, (3,)) by App. B; in place on ``T``, ``S``.
+
+    Parameters
+    ----------
+    x0 : (3,)
+        ``x_{0|k} = x_hat_{k+N_td}``, normalised.
+    z0
+        ``z_{0|k} = tau~*_{0|k-N_p}`` (Remark 5).
+    T : (N,)
+        Warm start ``tau~_{j|k}``; overwritten with the solution.
+    c_no
+        ``c_no_hat_k`` [SI], constant over the horizon.
+    phase
+        ``PHASE_FILL`` or ``PHASE_PACK``.
+    XD, PD : (N+1,)
+        ``xbar_s^d`` / x_ref and ``p_h^d`` / p_ref at the stages.
+    S : (N+1, 7)
+        Output: the optimal augmented trajectory.
+    Phi, Gam, Om, g, b, R, d, C, ds, dtau, Pm, pv, K, kv
+        Riccati data and work arrays (see :func:`immhil.riccati.riccati_solve`).
+    tmp : (8, 3) scratch (row 3 is not touched); ``info`` : (N_INFO,) output.
+    """
+    N = T.shape[0]
+    h = W[W_TS] * W[W_NP]
+    r_eig = W[W_REIG]
+    xn = tmp[0]
+    t3 = tmp[1]
+    dx = tmp[2]
+    B3 = tmp[4]
+    A3 = tmp[5:8]
+    # 0) initialisation: s_0 and the frozen linearisation at (x_0, tau_0), App. B step 0
+    for i in range(NS):
+        S[0, i] = 0.0
+    for i in range(NX):
+        S[0, i] = x0[i]
+    S[0, IZ] = z0
+    exact = W[W_EXACT] > 0.5
+    _linearise(S[0, :NX], T[0], c_no, P, W, Phi[0], Gam[0], t3, A3, B3)
+    for j in range(1, N):
+        for i in range(NS):
+            Gam[j, i] = Gam[0, i]
+            for m in range(NS):
+                Phi[j, i, m] = Phi[0, i, m]
+    # 1) forward integration with the warm start: a consistent trajectory (c = 0)
+    for j in range(N):
+        _model_step(S[j, :NX], T[j], c_no, P, W, h, xn, t3, dx)
+        for i in range(NX):
+            S[j + 1, i] = xn[i]
+            S[j + 1, IY + i] = S[j, i]
+        S[j + 1, IZ] = T[j]
+    n_it = int(W[W_NIT])
+    it = 0
+    converged = 0.0
+    status = RICCATI_OK
+    max_dt = 0.0
+    while it < n_it:
+        it += 1
+        # 2) stage data (35) and defects (31)-(33)
+        for j in range(N + 1):
+            tj = T[j] if j < N else 0.0
+            _, dj, Rj, _ = _stage(
+                j, N, phase, S[j], tj, XD[j], PD[j], W, vx, vv, g[j], Om[j], b[j]
+            )
+            d[j] = dj
+            R[j] = Rj
+        for i in range(NS):
+            C[0, i] = 0.0
+        _defects(S, T, c_no, P, W, C, xn, t3, dx)
+        if exact and it > 1:
+            for j in range(N):
+                _linearise(S[j, :NX], T[j], c_no, P, W, Phi[j], Gam[j], t3, A3, B3)
+        # 3) backward and forward Riccati recursion
+        status = riccati_solve(Phi, Gam, Om, g, b, R, d, C, r_eig, ds, dtau, Pm, pv, K, kv)
+        if status != RICCATI_OK:
+            break
+        # 4) update of inputs and states
+        max_dt = 0.0
+        for j in range(N):
+            T[j] += dtau[j]
+            if abs(dtau[j]) > max_dt:
+                max_dt = abs(dtau[j])
+        for j in range(1, N + 1):
+            for i in range(NS):
+                S[j, i] += ds[j, i]
+        # 5) termination
+        if max_dt <= W[W_DTAU]:
+            converged = 1.0
+            break
+    # cost and active set at the final iterate
+    cost = 0.0
+    active = 0
+    for j in range(N + 1):
+        tj = T[j] if j < N else 0.0
+        Jj, _, _, aj = _stage(j, N, phase, S[j], tj, XD[j], PD[j], W, vx, vv, g[j], Om[j], b[j])
+        cost += Jj
+        active |= aj
+    info[F_ITER] = it
+    info[F_CONVERGED] = converged
+    info[F_COST] = cost
+    info[F_ACTIVE] = active
+    info[F_STATUS] = status
+    info[F_DTAU] = max_dt
+
+
+@njit(cache=True)
+def delay_compensation(
+    x_s: float,
+    p_h: float,
+    c_no: float,
+    NPH: np.ndarray,
+    P: np.ndarray,
+    T_s: float,
+    out: np.ndarray,
+    tmp: np.ndarray,
+    dx: np.ndarray,
+) -> None:
+    """Eq. (21): ``z = [x_s, p_h]`` over ``N_td`` Euler steps of ``T_s`` with the sent setpoints.
+
+    ``NPH`` holds ``n_p,k-N_td^d .. n_p,k-1^d`` (oldest first) [rev/s]. Writes
+    ``x_hat_{k+N_td} = [x_s, p_h, n_p,k-1^d]`` (SI) into ``out``.
+    """
+    tmp[0] = x_s
+    tmp[1] = p_h
+    n_td = NPH.shape[0]
+    for i in range(n_td):
+        tmp[2] = NPH[i]
+        reduced_rhs(tmp, 0.0, c_no, P, dx)  # tau_el does not enter dx_s, dp_h
+        tmp[0] += T_s * dx[0]
+        tmp[1] += T_s * dx[1]
+    out[0] = tmp[0]
+    out[1] = tmp[1]
+    out[2] = NPH[n_td - 1] if n_td > 0 else tmp[2]
+
+
+@njit(cache=True)
+def mpc_core(
+    x_s: float,
+    p_h: float,
+    c_no: float,
+    phase: int,
+    t_fill: float,
+    t_pack: float,
+    NPH: np.ndarray,
+    ZH: np.ndarray,
+    zi: int,
+    T: np.ndarray,
+    XDT: np.ndarray,
+    pt: np.ndarray,
+    pp: np.ndarray,
+    P: np.ndarray,
+    W: np.ndarray,
+    vx: np.ndarray,
+    vv: np.ndarray,
+    S: np.ndarray,
+    XD: np.ndarray,
+    PD: np.ndarray,
+    Phi: np.ndarray,
+    Gam: np.ndarray,
+    Om: np.ndarray,
+    g: np.ndarray,
+    b: np.ndarray,
+    R: np.ndarray,
+    d: np.ndarray,
+    C: np.ndarray,
+    ds: np.ndarray,
+    dtau: np.ndarray,
+    Pm: np.ndarray,
+    pv: np.ndarray,
+    K: np.ndarray,
+    kv: np.ndarray,
+    tmp: np.ndarray,
+    info: np.ndarray,
+) -> float:
+    """Steps 3-6 of one MPC sample: delay compensation, references, OCP, setpoint.
+
+    ``t_fill`` is the time since the start of filling at sample k, ``t_pack`` the time since
+    switch-over. ``ZH`` (N_p,) is the ring buffer of ``tau~*_0`` of the last N_p samples with
+    write index ``zi`` (Remark 5). ``NPH`` is updated with the new setpoint. Returns
+    ``n_p,k^d`` [rev/s].
+    """
+    N = T.shape[0]
+    T_s = W[W_TS]
+    n_p_ = int(W[W_NP])
+    Tp = T_s * n_p_
+    n_td = NPH.shape[0]
+    x0 = tmp[3]
+    # 3) delay compensation (21)
+    delay_compensation(x_s, p_h, c_no, NPH, P, T_s, x0, tmp[0], tmp[1])
+    x0[0] /= W[W_XREF]
+    x0[1] /= W[W_PREF]
+    x0[2] /= W[W_NREF]
+    # 2) references on the stages: t = (k + N_td) T_s + j T_p
+    for j in range(N + 1):
+        tj = n_td * T_s + j * Tp
+        xd = interp_time(t_fill + tj, T_s, XDT)
+        lo = x_s - W[W_ESMAX]  # adjusted reference after (25)
+        XD[j] = (xd if xd > lo else lo) / W[W_XREF]
+        # p_h^d(t), held beyond the profile
+        m = pt.shape[0]
+        tq = t_pack + tj
+        if tq <= pt[0]:
+            pdv = pp[0]
+        elif tq >= pt[m - 1]:
+            pdv = pp[m - 1]
+        else:
+            i = 1
+            while pt[i] < tq:
+                i += 1
+            w = (tq - pt[i - 1]) / (pt[i] - pt[i - 1])
+            pdv = pp[i - 1] + w * (pp[i] - pp[i - 1])
+        PD[j] = pdv / W[W_PREF]
+    # warm start: the previous solution shifted by T_s (1/N_p of a stage)
+    a = 1.0 / n_p_
+    for j in range(N - 1):
+        T[j] = T[j] + a * (T[j + 1] - T[j])
+    z0 = ZH[zi]  # tau~*_{0|k-N_p}
+    # 4), 5) the OCP
+    ocp_solve(
+        x0,
+        z0,
+        T,
+        c_no,
+        phase,
+        XD,
+        PD,
+        P,
+        W,
+        vx,
+        vv,
+        S,
+        Phi,
+        Gam,
+        Om,
+        g,
+        b,
+        R,
+        d,
+        C,
+        ds,
+        dtau,
+        Pm,
+        pv,
+        K,
+        kv,
+        tmp,
+        info,
+    )
+    ZH[zi] = T[0]
+    # 6) n_p^d interpolated at t = T_s from the optimal n_p trajectory
+    n_d = (S[0, 2] + (T_s / Tp) * (S[1, 2] - S[0, 2])) * W[W_NREF]
+    for i in range(n_td - 1):
+        NPH[i] = NPH[i + 1]
+    if n_td > 0:
+        NPH[n_td - 1] = n_d
+    info[F_NPD] = n_d
+    info[F_XS0] = S[0, 0] * W[W_XREF]
+    info[F_PH0] = S[0, 1] * W[W_PREF]
+    info[F_TAU0] = T[0] * W[W_TAUREF]
+    return n_d
+
+
+def controller_vector(machine: object, params: MPCParams, p_limit: float) -> np.ndarray:
+    """The parameter vector ``W`` (normalised Tab. IV weights, limits, references)."""
+    m, ref, drv = params.mpc, machine.reference, machine.drive
+    W = np.zeros(N_W)
+    W[W_QXS] = m.Q_xs_norm
+    W[W_QPH] = m.Q_ph_norm
+    W[W_QPHN] = m.Q_ph_N_norm * m.N
+    W[W_R] = m.R_tau_norm
+    W[W_GPH] = m.Gamma_ph_norm
+    W[W_GNP] = m.Gamma_np_norm
+    W[W_GTAU] = m.Gamma_tau_norm
+    W[W_GDNP] = m.Gamma_dnp_norm
+    W[W_GVS] = m.Gamma_vs_norm
+    W[W_VS_STAGES] = m.Gamma_vs_stages
+    W[W_PHMAX] = p_limit / ref.p_ref
+    W[W_NPMIN] = -drv.n_max / ref.n_ref
+    W[W_NPMAX] = drv.n_max / ref.n_ref
+    W[W_DNPMIN] = drv.dn_min / ref.dn_ref
+    W[W_DNPMAX] = drv.dn_max / ref.dn_ref
+    W[W_XREF] = ref.x_ref
+    W[W_PREF] = ref.p_ref
+    W[W_NREF] = ref.n_ref
+    W[W_TAUREF] = drv.tau_max
+    W[W_VREF] = ref.v_ref
+    W[W_DNREF] = ref.dn_ref
+    W[W_TS] = drv.T_s
+    W[W_NP] = m.N_p
+    W[W_NTD] = m.N_td
+    W[W_REIG] = m.r
+    W[W_ESMAX] = m.e_s_max_norm * machine.screw.D_s
+    W[W_NIT] = m.N_it
+    W[W_DTAU] = m.dtau_max_norm
+    W[W_EXACT] = 1.0 if m.jacobians is JacobianMode.EXACT else 0.0
+    return W
+
+
+@dataclass(frozen=True)
+class MPCStepInfo:
+    """What one controller step reports."""
+
+    k: int
+    phase: Phase
+    n_p_d: float
+    """Speed setpoint sent [rev/s]."""
+    iterations: int
+    converged: bool
+    """True if the termination rule ``max |dtau| <= dtau_max`` ended the iterations."""
+    active: tuple[str, ...]
+    """Soft constraints active at the solution (``tau_el``, ``p_h``, ``n_p``, ...)."""
+    cost: float
+    solve_us: float
+    """Wall time of the controller step [us] (measured, never used by the controller)."""
+    c_no_hat: float
+    q_no_hat: float
+    p_h_hat: float
+    riccati_status: int
+
+
+class MPCController:
+    """The paper's MPC with load estimator, one :meth:`step` per cycle ``T_s``.
+
+    Parameters
+    ----------
+    machine
+        :class:`immhil.config.MachineParams` (the controller's model: may differ from the
+        plant's, e.g. in Monte-Carlo studies).
+    scenario
+        :class:`immhil.config.ScenarioParams`.
+    params
+        :class:`immhil.config.MPCParams`.
+    """
+
+    name = "mpc"
+
+    def __init__(self, machine: object, scenario: object, params: MPCParams) -> None:
+        self.machine = machine
+        self.scenario = scenario
+        self.params = params
+        m = params.mpc
+        T_s = machine.drive.T_s
+        self.T_s = T_s
+        self.P = pack_machine(machine)
+        self.W = controller_vector(machine, params, scenario.p_limit)
+        self.refs = References(scenario, T_s)
+        self.logic = PhaseLogic(scenario, T_s)
+        self.estimator = LoadEstimator(machine, params.estimator, T_s)
+        N, Np, Ntd = m.N, m.N_p, m.N_td
+        self.N = N
+        # state of the controller, explicit
+        self.T = np.zeros(N)  # tau~_{j|k}
+        self.ZH = np.zeros(Np)  # tau~*_0 of the last N_p samples
+        self.NPH = np.zeros(Ntd)  # n_p^d sent in the last N_td samples
+        # work arrays (no allocation per step)
+        self.S = np.zeros((N + 1, NS))
+        self.XD = np.zeros(N + 1)
+        self.PD = np.zeros(N + 1)
+        self.Phi = np.zeros((N, NS, NS))
+        self.Gam = np.zeros((N, NS))
+        self.Om = np.zeros((N + 1, NS, NS))
+        self.g = np.zeros((N + 1, NS))
+        self.b = np.zeros((N + 1, NS))
+        self.R = np.zeros(N + 1)
+        self.d = np.zeros(N + 1)
+        self.C = np.zeros((N + 1, NS))
+        self.ds = np.zeros((N + 1, NS))
+        self.dtau = np.zeros(N)
+        self.Pm = np.zeros((N + 1, NS, NS))
+        self.pv = np.zeros((N + 1, NS))
+        self.K = np.zeros((N, NS))
+        self.kv = np.zeros(N)
+        self.tmp = np.zeros((8, 3))
+        self.info = np.zeros(N_INFO)
+        self.vx = self.refs.vx
+        self.vv = self.refs.vv
+        self.last: MPCStepInfo | None = None
+        self._k0: int | None = None
+        self._zi = 0
+
+    @property
+    def phase(self) -> Phase:
+        """Phase of the injection cycle."""
+        return self.logic.phase
+
+    def _start(self, m: Measurement) -> None:
+        """First sample: estimator and warm start from the machine at rest."""
+        self._k0 = m.k
+        self.estimator.reset(m.x_s, m.p_h)
+        P = self.P
+        tau_hold = P[I_V_TH] * (m.p_h - P[I_P_0]) / (TWO_PI * P[I_ETA_HM])
+        self.T[:] = tau_hold / self.machine.drive.tau_max
+        self.ZH[:] = self.T[0]
+        self.NPH[:] = m.n_p
+
+    def step(self, m: Measurement) -> float:
+        """One cycle: estimator, phase, delay compensation, OCP; returns ``n_p^d`` [rev/s]."""
+        t0 = time.perf_counter_ns()
+        if self._k0 is None:
+            self._start(m)
+        k = m.k - self._k0
+        self.estimator.update(m.x_s, m.p_h, m.n_p)
+        phase = self.logic.update(k, m.x_s, m.p_h)
+        if phase is Phase.DONE:
+            n_d = 0.0
+            self.NPH[:-1] = self.NPH[1:]
+            if self.NPH.size:
+                self.NPH[-1] = 0.0
+            self.last = MPCStepInfo(
+                k,
+                phase,
+                0.0,
+                0,
+                True,
+                (),
+                0.0,
+                (time.perf_counter_ns() - t0) / 1e3,
+                self.estimator.c_no_hat,
+                self.estimator.q_no_hat,
+                self.estimator.p_h_hat,
+                0,
+            )
+            return n_d
+        ph = PHASE_FILL if phase is Phase.FILL else PHASE_PACK
+        n_d = mpc_core(
+            m.x_s,
+            m.p_h,
+            self.estimator.c_no_hat,
+            ph,
+            k * self.T_s,
+            self.logic.t_pack(k),
+            self.NPH,
+            self.ZH,
+            self._zi,
+            self.T,
+            self.refs.xd_table,
+            self.refs.pt,
+            self.refs.pp,
+            self.P,
+            self.W,
+            self.vx,
+            self.vv,
+            self.S,
+            self.XD,
+            self.PD,
+            self.Phi,
+            self.Gam,
+            self.Om,
+            self.g,
+            self.b,
+            self.R,
+            self.d,
+            self.C,
+            self.ds,
+            self.dtau,
+            self.Pm,
+            self.pv,
+            self.K,
+            self.kv,
+            self.tmp,
+            self.info,
+        )
+        self._zi = (self._zi + 1) % self.ZH.size
+        info = self.info
+        act = int(info[F_ACTIVE])
+        self.last = MPCStepInfo(
+            k,
+            phase,
+            n_d,
+            int(info[F_ITER]),
+            bool(info[F_CONVERGED]),
+            tuple(name for bit, name in ACTIVE_NAMES.items() if act & bit),
+            float(info[F_COST]),
+            (time.perf_counter_ns() - t0) / 1e3,
+            self.estimator.c_no_hat,
+            self.estimator.q_no_hat,
+            self.estimator.p_h_hat,
+            int(info[F_STATUS]),
+        )
+        return n_d
+
+
+def mpc_cost_trajectory(ctrl: MPCController) -> tuple[np.ndarray, np.ndarray]:
+    """The last optimal trajectory in SI: ``x_{j|k}`` (N+1, 3) and ``tau_{j|k}`` (N,)."""
+    W = ctrl.W
+    X = ctrl.S[:, :NX] * np.array([W[W_XREF], W[W_PREF], W[W_NREF]])
+    return X, ctrl.T * W[W_TAUREF]
+
+
+__all__ = [
+    "MPCController",
+    "MPCStepInfo",
+    "controller_vector",
+    "delay_compensation",
+    "mpc_core",
+    "ocp_solve",
+]

@@ -1,0 +1,306 @@
+"""Tests of the MPC (Sec. III-C, III-D, App. B): OCP, solver, delay compensation, closed loop."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+from scipy.optimize import minimize
+
+from immhil import model as M
+from immhil import mpc
+from immhil.config import JacobianMode, load_controller, load_machine, load_mold, load_scenario
+from immhil.controller import Measurement
+from immhil.drive import InjectionUnit
+from immhil.references import Phase
+from immhil.units import BAR, MM, RPM
+
+
+@pytest.fixture(scope="module")
+def machine():
+    return load_machine("default")
+
+
+@pytest.fixture(scope="module")
+def params():
+    return load_controller("mpc")
+
+
+def make_ctrl(machine, params, scenario="form-injection", **mpc_overrides):
+    if mpc_overrides:
+        params = dataclasses.replace(params, mpc=dataclasses.replace(params.mpc, **mpc_overrides))
+    return mpc.MPCController(machine, load_scenario(scenario), params)
+
+
+# --- an independent statement of the OCP (24)-(27), for the reference optimizer ---------------
+
+
+def reference_cost(tau, x0, z0, c_no, phase, XD, PD, W, P, vx, vv):
+    """Single-shooting cost of (24) written out from the paper, in normalised variables."""
+    N = len(tau)
+    Tp = W[mpc.W_TS] * W[mpc.W_NP]
+    S = np.array([W[mpc.W_XREF], W[mpc.W_PREF], W[mpc.W_NREF]])
+    xs = [np.asarray(x0, dtype=float)]
+    for j in range(N):
+        f = M.reduced_rhs_py(xs[j] * S, tau[j] * W[mpc.W_TAUREF], c_no, P)
+        xs.append(xs[j] + Tp * f / S)  # (22)
+
+    def pen(u, lo, hi, G):  # (23)
+        return 0.5 * G * (max(u - hi, 0.0) ** 2 + min(u - lo, 0.0) ** 2)
+
+    J = 0.5 * W[mpc.W_R] * (tau[0] - z0) ** 2 + pen(tau[0], -1, 1, W[mpc.W_GTAU])  # Remark 3
+    for j in range(1, N + 1):
+        x, xp = xs[j], xs[j - 1]
+        if j < N:
+            J += 0.5 * W[mpc.W_R] * (tau[j] - tau[j - 1]) ** 2 + pen(tau[j], -1, 1, W[mpc.W_GTAU])
+        if phase == mpc.PHASE_FILL:  # (25)
+            J += 0.5 * W[mpc.W_QXS] * (XD[j] - x[0]) ** 2
+            J += pen(x[1], -np.inf, W[mpc.W_PHMAX], W[mpc.W_GPH])
+        else:  # (27)
+            Q = W[mpc.W_QPHN] if j == N else W[mpc.W_QPH]
+            J += 0.5 * Q * (PD[j] - x[1]) ** 2
+        J += pen(x[2], W[mpc.W_NPMIN], W[mpc.W_NPMAX], W[mpc.W_GNP])
+        dn = (x[2] - xp[2]) * W[mpc.W_NREF] / Tp / W[mpc.W_DNREF]
+        J += pen(dn, W[mpc.W_DNPMIN], W[mpc.W_DNPMAX], W[mpc.W_GDNP])
+        if j <= W[mpc.W_VS_STAGES]:  # (26), one-sided, no factor 1/2
+            v = (x[0] - xp[0]) * W[mpc.W_XREF] / Tp
+            vd = np.interp(x[0] * W[mpc.W_XREF], vx, vv)
+            if v < vd:
+                J += W[mpc.W_GVS] * ((v - vd) / W[mpc.W_VREF]) ** 2
+    return J
+
+
+def solve_ours(ctrl, x0, z0, tau0, c_no, phase, XD, PD, W):
+    T = np.array(tau0, dtype=float)
+    c = ctrl
+    mpc.ocp_solve(
+        np.asarray(x0, float),
+        z0,
+        T,
+        c_no,
+        phase,
+        np.asarray(XD, float),
+        np.asarray(PD, float),
+        c.P,
+        W,
+        c.vx,
+        c.vv,
+        c.S,
+        c.Phi,
+        c.Gam,
+        c.Om,
+        c.g,
+        c.b,
+        c.R,
+        c.d,
+        c.C,
+        c.ds,
+        c.dtau,
+        c.Pm,
+        c.pv,
+        c.K,
+        c.kv,
+        c.tmp,
+        c.info,
+    )
+    return T
+
+
+CASES = {
+    # name: (x0 SI, z0 tau~, c_no factor, phase, desired position offset / pressure SI)
+    "fill-tracking": ([0.10, 40 * BAR, -1200 * RPM], -0.2, 1.0, mpc.PHASE_FILL, -6 * MM),
+    "fill-pressure-limit": ([0.06, 54 * BAR, -1500 * RPM], -0.25, 0.6, mpc.PHASE_FILL, -15 * MM),
+    "fill-start": ([0.12, 2 * BAR, 0.0], 0.0, 1.0, mpc.PHASE_FILL, -3 * MM),
+    "pack-step": ([0.03, 30 * BAR, -50 * RPM], -0.15, 0.05, mpc.PHASE_PACK, 45 * BAR),
+    "pack-relief": ([0.03, 55 * BAR, -200 * RPM], -0.25, 0.05, mpc.PHASE_PACK, 30 * BAR),
+}
+
+
+@pytest.mark.parametrize("case", sorted(CASES))
+def test_exact_newton_type_iterations_reach_the_nlp_optimum(machine, params, case):
+    """``jacobians: exact`` iterated to convergence = an independent optimizer (scipy BFGS)."""
+    x0_si, z0, cfac, phase, ref = CASES[case]
+    ctrl = make_ctrl(machine, params)
+    W = ctrl.W.copy()
+    W[mpc.W_EXACT] = 1.0
+    W[mpc.W_REIG] = 1.0  # r < 1 modifies the Riccati gains: no longer the QP's minimiser
+    W[mpc.W_NIT] = 200
+    W[mpc.W_DTAU] = 1e-13
+    S = np.array([W[mpc.W_XREF], W[mpc.W_PREF], W[mpc.W_NREF]])
+    x0 = np.array(x0_si) / S
+    P = ctrl.P
+    _, _, c_fill = M.steady_state(P, 0.08, -0.08, p_h=45 * BAR)
+    c_no = c_fill * cfac
+    N = ctrl.N
+    Tp = W[mpc.W_TS] * W[mpc.W_NP]
+    t = np.arange(N + 1) * Tp
+    if phase == mpc.PHASE_FILL:
+        XD = (x0_si[0] + ref - 0.06 * t) / W[mpc.W_XREF]
+        PD = np.zeros(N + 1)
+    else:
+        XD = np.zeros(N + 1)
+        PD = np.full(N + 1, ref / W[mpc.W_PREF])
+    tau0 = np.full(N, z0)
+    T = solve_ours(ctrl, x0, z0, tau0, c_no, phase, XD, PD, W)
+    assert ctrl.info[mpc.F_CONVERGED] == 1.0
+    args = (x0, z0, c_no, phase, XD, PD, W, P, ctrl.vx, ctrl.vv)
+    J_ours = reference_cost(T, *args)
+    assert ctrl.info[mpc.F_COST] == pytest.approx(J_ours, rel=1e-9)  # same OCP, same value
+    best = None
+    for start in (tau0, T, np.zeros(N), np.full(N, -0.5)):
+        res = minimize(
+            reference_cost,
+            start,
+            args=args,
+            method="BFGS",
+            options={"gtol": 1e-12, "maxiter": 5000},
+        )
+        if best is None or res.fun < best.fun:
+            best = res
+    assert J_ours == pytest.approx(best.fun, rel=1e-6)
+    np.testing.assert_allclose(T, best.x, atol=1e-3)
+
+
+def test_frozen_jacobians_are_near_but_not_at_the_optimum(machine, params):
+    """The paper's scheme (frozen Phi, Gamma) lands close to the exact optimum."""
+    x0_si, z0, cfac, phase, ref = CASES["fill-pressure-limit"]
+    ctrl = make_ctrl(machine, params)
+    W = ctrl.W.copy()
+    W[mpc.W_NIT] = 200
+    W[mpc.W_DTAU] = 1e-13
+    S = np.array([W[mpc.W_XREF], W[mpc.W_PREF], W[mpc.W_NREF]])
+    x0 = np.array(x0_si) / S
+    _, _, c_fill = M.steady_state(ctrl.P, 0.08, -0.08, p_h=45 * BAR)
+    c_no = c_fill * cfac
+    t = np.arange(ctrl.N + 1) * W[mpc.W_TS] * W[mpc.W_NP]
+    XD = (x0_si[0] + ref - 0.06 * t) / W[mpc.W_XREF]
+    PD = np.zeros(ctrl.N + 1)
+    tau0 = np.full(ctrl.N, z0)
+    T_frozen = solve_ours(ctrl, x0, z0, tau0, c_no, phase, XD, PD, W)
+    W[mpc.W_EXACT] = 1.0
+    W[mpc.W_REIG] = 1.0
+    T_exact = solve_ours(ctrl, x0, z0, tau0, c_no, phase, XD, PD, W)
+    args = (x0, z0, c_no, phase, XD, PD, W, ctrl.P, ctrl.vx, ctrl.vv)
+    J_f, J_e = reference_cost(T_frozen, *args), reference_cost(T_exact, *args)
+    assert J_e <= J_f * (1 + 1e-12)
+    assert J_f < 1.05 * J_e  # within 5 % of the optimal cost
+    assert np.max(np.abs(T_frozen - T_exact)) < 0.05  # within 5 % of tau_max
+
+
+def test_first_iteration_is_consistent_and_termination_rule(machine, params):
+    """After the forward integration the defects vanish; dtau_max stops the iterations."""
+    ctrl = make_ctrl(machine, params)
+    W = ctrl.W.copy()
+    x0 = np.array([0.1 / W[mpc.W_XREF], 40 * BAR / W[mpc.W_PREF], -1200 * RPM / W[mpc.W_NREF]])
+    XD = np.full(ctrl.N + 1, x0[0])
+    W[mpc.W_NIT] = 1
+    solve_ours(
+        ctrl, x0, -0.2, np.full(ctrl.N, -0.2), 1e-26, mpc.PHASE_FILL, XD, np.zeros(ctrl.N + 1), W
+    )
+    np.testing.assert_allclose(ctrl.C[1:], 0.0, atol=1e-15)  # (31)-(33) with c = 0
+    assert ctrl.info[mpc.F_ITER] == 1
+    W[mpc.W_NIT] = 50
+    W[mpc.W_DTAU] = 0.004
+    solve_ours(
+        ctrl, x0, -0.2, np.full(ctrl.N, -0.2), 1e-26, mpc.PHASE_FILL, XD, np.zeros(ctrl.N + 1), W
+    )
+    assert ctrl.info[mpc.F_CONVERGED] == 1.0
+    assert ctrl.info[mpc.F_DTAU] <= 0.004
+    assert 1 <= ctrl.info[mpc.F_ITER] < 50
+
+
+def test_delay_compensation_is_explicit_euler_over_n_td(machine):
+    """Eq. (21) by hand: three Euler steps of (11a), (11b) with the sent setpoints."""
+    P = M.pack_machine(machine)
+    NPH = np.array([-900.0, -1000.0, -1100.0]) * RPM
+    _, _, c_no = M.steady_state(P, 0.08, -0.06, p_h=40 * BAR)
+    out = np.empty(3)
+    mpc.delay_compensation(0.08, 40 * BAR, c_no, NPH, P, 1e-3, out, np.empty(3), np.empty(3))
+    x = np.array([0.08, 40 * BAR, 0.0])
+    for n in NPH:
+        x[2] = n
+        f = M.reduced_rhs_py(x, 0.0, c_no, P)
+        x[:2] += 1e-3 * f[:2]
+    assert out[0] == pytest.approx(x[0], rel=1e-14)
+    assert out[1] == pytest.approx(x[1], rel=1e-14)
+    assert out[2] == NPH[-1]  # n_p of the prediction = n_p,k-1^d
+    assert out[0] < 0.08  # it moved
+
+
+def closed_loop(machine, scenario_name, mold_name=None, seed=1, ctrl_params=None, cycles=6000):
+    sc = load_scenario(scenario_name)
+    mold = load_mold(mold_name or sc.mold or "plate")
+    unit = InjectionUnit(machine, mold, sc.x_start, seed=seed)
+    ctrl = mpc.MPCController(machine, sc, ctrl_params or load_controller("mpc"))
+    rows = []
+    for k in range(cycles):
+        unit.advance()
+        s = unit.sample()
+        x_s, p_h = unit.noisy(s)
+        n = ctrl.step(Measurement(k, x_s, p_h, s.n_p, s.tau_el))
+        unit.latch(n)
+        li = ctrl.last
+        t_pack = ctrl.logic.t_pack(k)
+        rows.append(
+            (
+                s.x_s,
+                unit.v_s,
+                ctrl.refs.v_d(s.x_s),
+                s.p_h,
+                ctrl.refs.p_d(t_pack),
+                {Phase.FILL: 0, Phase.PACK: 1, Phase.DONE: 2}[li.phase],
+                n,
+                li.iterations,
+                t_pack,
+            )
+        )
+        if li.phase is Phase.DONE:
+            break
+    return sc, np.array(rows)
+
+
+def test_closed_loop_form_injection_smoke(machine):
+    """Filling tracks v_s^d where it can, respects p_h^max within 5 bar; packing holds p_h^d."""
+    sc, a = closed_loop(machine, "form-injection")
+    fill, pack = a[:, 5] == 0, a[:, 5] == 1
+    assert fill.any() and pack.any() and a[-1, 5] == 2  # switched over and finished
+    assert (a[fill, 3] - sc.p_limit).max() < 5 * BAR
+    assert (a[fill, 2] - a[fill, 1]).max() < 5 * MM  # never much faster than desired
+    assert np.abs(a[:, 6]).max() <= machine.drive.n_max * 1.02
+    last = pack & (a[:, 8] > a[pack, 8].max() - 0.5)
+    assert np.abs(a[last, 3] - a[last, 4]).mean() < 0.3 * BAR  # no steady-state error
+    assert a[:, 7].max() <= 10
+
+
+def test_closed_loop_melt_cushion_holds_packing_steps(machine):
+    sc, a = closed_loop(machine, "melt-cushion-stiff")
+    pack = a[:, 5] == 1
+    assert pack.any()
+    # the end of each step of the step-like profile is settled
+    t = a[:, 8]
+    for t_end in (0.79, 1.59, 2.39):
+        w = pack & (t > t_end - 0.15) & (t <= t_end)
+        assert np.abs(a[w, 3] - a[w, 4]).mean() < 0.5 * BAR, t_end
+
+
+def test_controller_is_deterministic_and_reports(machine, params):
+    _, a = closed_loop(machine, "form-injection", cycles=300)
+    _, b = closed_loop(machine, "form-injection", cycles=300)
+    np.testing.assert_array_equal(a, b)
+    ctrl = make_ctrl(machine, params)
+    ctrl.step(Measurement(0, 0.12, 1e5, 0.0))
+    info = ctrl.last
+    assert info.iterations >= 1 and info.phase is Phase.FILL and np.isfinite(info.n_p_d)
+    assert info.solve_us > 0.0
+
+
+def test_exact_mode_closed_loop_runs_like_frozen(machine, params):
+    exact = dataclasses.replace(
+        params, mpc=dataclasses.replace(params.mpc, jacobians=JacobianMode.EXACT)
+    )
+    sc, a = closed_loop(machine, "form-injection", ctrl_params=exact, cycles=1500)
+    _, b = closed_loop(machine, "form-injection", cycles=1500)
+    assert (a[:, 3] - sc.p_limit).max() < 5 * BAR
+    # same behaviour to within a few mm/s of screw velocity
+    assert np.abs(a[:, 1] - b[:, 1]).mean() < 3 * MM
