@@ -49,6 +49,12 @@ __all__ = [
     "PolymerParams",
     "PumpParams",
     "ReferenceValues",
+    "SOAMeasurementTuning",
+    "SOAPackingTuning",
+    "SOAParams",
+    "SOAPlannerTuning",
+    "SOAPressureTuning",
+    "SOAVelocityTuning",
     "ScenarioParams",
     "ScrewParams",
     "SensorParams",
@@ -860,7 +866,8 @@ class MPCTuning:
             raise _fail(self, "Gamma_vs_stages", f"must be <= N = {self.N}")
 
 
-_CONTROLLER_TYPES = ("mpc",)
+_CONTROLLER_TYPES = ("mpc", "soa")
+"""The values of the key ``type`` of a controller file (:func:`load_controller` dispatches)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -887,6 +894,156 @@ class MPCParams:
 
     def __post_init__(self) -> None:
         _validate(self)
+
+
+@dataclasses.dataclass(frozen=True)
+class SOAMeasurementTuning:
+    """Signal conditioning of the industrial baseline (first-order low-pass time constants).
+
+    A time constant of 0 disables the filter.
+
+    Attributes
+    ----------
+    T_v : float
+        Low-pass on the backward difference of ``x_s`` (the velocity estimate) [s].
+    T_a : float
+        Low-pass on the backward difference of the velocity estimate (the D-term) [s].
+    T_p : float
+        Low-pass on ``p_h`` for the pressure loops [s].
+    """
+
+    T_v: float = _num("velocity_filter_ms", _MS, rule=_NONNEG)
+    T_a: float = _num("acceleration_filter_ms", _MS, rule=_NONNEG)
+    T_p: float = _num("pressure_filter_ms", _MS, rule=_NONNEG)
+
+    def __post_init__(self) -> None:
+        _validate(self)
+
+
+@dataclasses.dataclass(frozen=True)
+class SOAPlannerTuning:
+    """Trajectory planner of the velocity reference: fractions of the drive's limits.
+
+    Attributes
+    ----------
+    accel_fraction : float
+        Planned screw acceleration / the one the drive's slew limits allow, in (0, 1] [-].
+    speed_fraction : float
+        Planned screw speed / the one ``n_max`` allows, in (0, 1] [-].
+    T_delay : float
+        Dead time of the reference model that the feedback compares the velocity estimate
+        with (setpoint symmetrisation) [s]; rounded to whole cycles.
+    T_lag : float
+        First-order lag of that reference model [s].
+    """
+
+    accel_fraction: float = _num("accel_fraction", rule=_UNIT)
+    speed_fraction: float = _num("speed_fraction", rule=_UNIT)
+    T_delay: float = _num("feedback_delay_ms", _MS, rule=_NONNEG)
+    T_lag: float = _num("feedback_lag_ms", _MS, rule=_NONNEG)
+
+    def __post_init__(self) -> None:
+        _validate(self)
+
+
+@dataclasses.dataclass(frozen=True)
+class SOAVelocityTuning:
+    """PID of the screw velocity during filling (output: pump speed).
+
+    Attributes
+    ----------
+    kp : float
+        Proportional gain [rev/s per m/s] (YAML rpm per mm/s), > 0.
+    ki : float
+        Integral gain [rev/s^2 per m/s] (YAML rpm/s per mm/s = rpm per mm), >= 0.
+    kd : float
+        Derivative gain on the measured acceleration [rev/s per m/s^2] (YAML rpm per mm/s^2),
+        >= 0.
+    """
+
+    kp: float = _num("kp_rpm_per_mm_s", RPM / MM)
+    ki: float = _num("ki_rpm_per_mm", RPM / MM, rule=_NONNEG)
+    kd: float = _num("kd_rpm_per_mm_s2", RPM / MM, rule=_NONNEG)
+
+    def __post_init__(self) -> None:
+        _validate(self)
+
+
+@dataclasses.dataclass(frozen=True)
+class SOAPressureTuning:
+    """PI of the hydraulic pressure (output: pump speed); the override pressure limiter.
+
+    Attributes
+    ----------
+    kp : float
+        Proportional gain [rev/s per Pa] (YAML rpm per bar), > 0.
+    ki : float
+        Integral gain [rev/s^2 per Pa] (YAML rpm/s per bar), >= 0.
+    """
+
+    kp: float = _num("kp_rpm_per_bar", RPM / BAR)
+    ki: float = _num("ki_rpm_per_bar_s", RPM / BAR, rule=_NONNEG)
+
+    def __post_init__(self) -> None:
+        _validate(self)
+
+
+@dataclasses.dataclass(frozen=True)
+class SOAPackingTuning:
+    """PI of the packing pressure with a pressure-rate feedforward.
+
+    Attributes
+    ----------
+    kp : float
+        Proportional gain [rev/s per Pa] (YAML rpm per bar), > 0.
+    ki : float
+        Integral gain [rev/s^2 per Pa] (YAML rpm/s per bar), >= 0.
+    ff_gain : float
+        Commissioned pressure gain ``|dp_h/dt| / |n_p|`` of the feedforward
+        ``n_ff = -(dp_h^d/dt) / ff_gain`` [Pa/rev] (YAML bar/s per rev/s = bar per rev), > 0.
+    """
+
+    kp: float = _num("kp_rpm_per_bar", RPM / BAR)
+    ki: float = _num("ki_rpm_per_bar_s", RPM / BAR, rule=_NONNEG)
+    ff_gain: float = _num("ff_gain_bar_per_rev", BAR)
+
+    def __post_init__(self) -> None:
+        _validate(self)
+
+
+@dataclasses.dataclass(frozen=True)
+class SOAParams:
+    """The industrial state-of-the-art (SOA) baseline controller file (the paper's Sec. IV-B).
+
+    Attributes
+    ----------
+    name : str
+        Controller name.
+    measurement : SOAMeasurementTuning
+    planner : SOAPlannerTuning
+    velocity : SOAVelocityTuning
+    pressure_limit : SOAPressureTuning
+    packing : SOAPackingTuning
+    type : str
+        Always ``"soa"``.
+    source : str
+        The file the parameters came from.
+    """
+
+    name: str = _str("name", _NONEMPTY)
+    measurement: SOAMeasurementTuning = _section("measurement", SOAMeasurementTuning)
+    planner: SOAPlannerTuning = _section("planner", SOAPlannerTuning)
+    velocity: SOAVelocityTuning = _section("velocity", SOAVelocityTuning)
+    pressure_limit: SOAPressureTuning = _section("pressure_limit", SOAPressureTuning)
+    packing: SOAPackingTuning = _section("packing", SOAPackingTuning)
+    type: str = _str("type", _Rule("must be 'soa'", lambda v: v == "soa"))
+    source: str = ""
+
+    def __post_init__(self) -> None:
+        _validate(self)
+
+
+_CONTROLLER_CLASSES: dict[str, type] = {"mpc": MPCParams, "soa": SOAParams}
 
 
 # --------------------------------------------------------------------------------------------
@@ -1194,16 +1351,19 @@ def load_scenario(
 
 def load_controller(
     name_or_path: str | Path, overrides: Mapping[str, Any] | None = None
-) -> MPCParams:
+) -> MPCParams | SOAParams:
     """Load a controller file (``configs/controllers/<name>.yaml``), dispatching on ``type``.
 
-    Only ``type: mpc`` exists so far; any other type is a ConfigError.
+    ``type: mpc`` (the default when the key is absent, as in older files) gives
+    :class:`MPCParams`, ``type: soa`` gives :class:`SOAParams`; any other type is a
+    ConfigError. The type belongs to the file: the sections of an MPC file mean nothing to
+    the SOA controller, so an override of ``type`` that differs from the file's is rejected
+    (load the other file instead) rather than reported as a heap of unknown keys.
     """
     path = resolve_config("controllers", name_or_path)
     raw = _read_yaml(path)
-    merged = _merge(MPCParams, raw, overrides) if isinstance(overrides, Mapping) else raw
-    ctype = merged.get("type", "mpc")
-    if ctype not in _CONTROLLER_TYPES:
+    ctype = raw.get("type", "mpc")
+    if not isinstance(ctype, str) or ctype not in _CONTROLLER_TYPES:
         raise ConfigError(
             f"unknown controller type{_suggest(ctype, _CONTROLLER_TYPES)}; known types: "
             f"{', '.join(_CONTROLLER_TYPES)}",
@@ -1211,7 +1371,23 @@ def load_controller(
             key="type",
             value=ctype,
         )
-    return _load(MPCParams, "controllers", name_or_path, overrides, raw=raw, path=path)
+    if isinstance(overrides, Mapping) and "type" in overrides and overrides["type"] != ctype:
+        wanted = overrides["type"]
+        known = isinstance(wanted, str) and wanted in _CONTROLLER_TYPES
+        why = (
+            f" for this file: it holds the sections of type '{ctype}' and an override cannot "
+            f"change the type (load a '{wanted}' file instead)"
+            if known
+            else _suggest(wanted, _CONTROLLER_TYPES)
+        )
+        raise ConfigError(
+            f"unknown controller type{why}; known types: {', '.join(_CONTROLLER_TYPES)}",
+            file=f"{path} (with overrides)",
+            key="type",
+            value=wanted,
+        )
+    cls = _CONTROLLER_CLASSES[ctype]
+    return _load(cls, "controllers", name_or_path, overrides, raw=raw, path=path)
 
 
 # --------------------------------------------------------------------------------------------

@@ -30,6 +30,10 @@ quantities x_s and p_h"), and the right-hand side within a sample is linear in
 ``[p_h_hat, q_no_hat]`` with constant coefficients. The fast eigenvalue of (37) is about
 ``-lambda_p``; RK3 is stable on the real axis down to ``h lambda = -2.51``, so
 ``lambda_p T_s`` = 1 of Tab. III leaves a margin of 2.5 (checked in :class:`LoadEstimator`).
+A consequence of the hold: on a pressure ramp ``dp_h/dt = r`` the innovation settles at
+``e_p = r (T_s / (1 - exp(-lambda_p T_s)) - 1 / lambda_p)`` (= 0.58 r T_s for
+``lambda_p T_s = 1``), while ``q_no_hat`` stays unbiased (the integral of ``e_p`` over a sample
+vanishes at that fixed point).
 
 Screw velocity: ``v_s`` is not measured (Sec. III-C). ``f(v_s)`` only schedules the gain with
 ``|v_s|`` relative to ``v_s,q1`` (25 mm/s on the default machine), so it is taken from the
@@ -67,7 +71,7 @@ N_EST_STATE = 7
 # --- indices into the estimator gain vector G ------------------------------------------------
 G_TS = 0  # sampling time T_s [s]
 G_LP = 1  # lambda_p [1/s]
-G_LQ = 2  # lambda_q [m^6/(s^2 Pa^2) scaled, see module docstring]
+G_LQ = 2  # lambda_q [m^6/(s^2 Pa^2)], so that lambda_q Phi_q^2 is in 1/s^2
 G_VSQ1 = 3  # v_s,q1 [m/s]
 G_FMIN = 4  # f_min [-]
 G_AV = 5  # low-pass coefficient a = exp(-T_s / T_v) of the velocity filter [-]
@@ -126,7 +130,7 @@ def estimator_rk3(
     T_s
         Sampling time [s].
     lambda_p, lambda_q
-        Estimator gains of (16b) [1/s] and (17) [SI].
+        Estimator gains of (16b) [1/s] and (17) [m^6/(s^2 Pa^2)].
     v_sq1, f_min
         Parameters of (18) [m/s], [-].
     P
@@ -254,7 +258,7 @@ class LoadEstimator:
     lambda_p : float
         [1/s], eq. (16b).
     lambda_q : float
-        ``lambda_q_norm (q_ref / p_ref)^2`` [SI], eq. (17).
+        ``lambda_q_norm (q_ref / p_ref)^2`` [m^6/(s^2 Pa^2)], eq. (17).
     v_sq1 : float
         ``v_sq1_norm v_ref`` [m/s], eq. (18).
     f_min : float
@@ -302,7 +306,7 @@ class LoadEstimator:
         self.S = np.zeros(N_EST_STATE)
 
     def reset(self, x_s: float, p_h: float) -> None:
-        """Start from the measurements ``x_s`` [m], ``p_h`` [Pa]: ``p_h_hat = p_h``, ``q_no_hat = 0``.
+        """Start from measured ``x_s`` [m], ``p_h`` [Pa]: ``p_h_hat = p_h``, ``q_no_hat = 0``.
 
         The velocity estimate starts at 0 and the gain factor at ``f(0) = f_min``.
         """

@@ -42,7 +42,7 @@ from numba import njit
 
 from immhil.config import JacobianMode, MPCParams
 from immhil.controller import Measurement
-from immhil.estimator import LoadEstimator
+from immhil.estimator import E_CNO, LoadEstimator, estimator_update
 from immhil.model import (
     I_ETA_HM,
     I_P_0,
@@ -95,15 +95,16 @@ N_W = 29
 # --- indices of the info vector -----------------------------------------------------------------
 F_ITER = 0  # iterations used
 F_CONVERGED = 1  # 1.0 if the termination rule ended the iterations, 0.0 if N_it did
-F_COST = 2  # cost of the final iterate
-F_ACTIVE = 3  # bit mask of active soft constraints at the final iterate, see ACTIVE_*
+F_COST = 2  # cost at the start of the last iteration (see ocp_cost for the final iterate)
+F_ACTIVE = 3  # bit mask of soft constraints active at the start of the last iteration
 F_STATUS = 4  # Riccati status of the last solve (0 ok)
 F_DTAU = 5  # max |dtau~| of the last iteration
 F_NPD = 6  # n_p^d [rev/s]
 F_XS0 = 7  # predicted x_s,0 = x_hat_{k+N_td} [m]
 F_PH0 = 8  # predicted p_h,0 [Pa]
 F_TAU0 = 9  # tau_el,0 [Nm]
-N_INFO = 10
+F_Z0 = 10  # z_{0|k} = tau~*_{0|k-N_p} used by the last solve
+N_INFO = 11
 
 ACTIVE_TAU = 1
 ACTIVE_PH = 2
@@ -425,6 +426,8 @@ def ocp_solve(
             S[j + 1, IY + i] = S[j, i]
         S[j + 1, IZ] = T[j]
     n_it = int(W[W_NIT])
+    cost = 0.0
+    active = 0
     it = 0
     converged = 0.0
     status = RICCATI_OK
@@ -462,20 +465,56 @@ def ocp_solve(
         if max_dt <= W[W_DTAU]:
             converged = 1.0
             break
-    # cost and active set at the final iterate
-    cost = 0.0
-    active = 0
-    for j in range(N + 1):
-        tj = T[j] if j < N else 0.0
-        Jj, _, _, aj = _stage(j, N, phase, S[j], tj, XD[j], PD[j], W, vx, vv, g[j], Om[j], b[j])
-        cost += Jj
-        active |= aj
     info[F_ITER] = it
     info[F_CONVERGED] = converged
     info[F_COST] = cost
     info[F_ACTIVE] = active
     info[F_STATUS] = status
     info[F_DTAU] = max_dt
+
+
+@njit(cache=True)
+def ocp_cost(
+    x0: np.ndarray,
+    z0: float,
+    T: np.ndarray,
+    c_no: float,
+    phase: int,
+    XD: np.ndarray,
+    PD: np.ndarray,
+    P: np.ndarray,
+    W: np.ndarray,
+    vx: np.ndarray,
+    vv: np.ndarray,
+    S: np.ndarray,
+    g: np.ndarray,
+    Om: np.ndarray,
+    b: np.ndarray,
+    tmp: np.ndarray,
+) -> float:
+    """Cost (24a) of the input sequence ``T`` (normalised) by forward integration of (22).
+
+    Writes the trajectory into ``S`` (N+1, 7); ``g``, ``Om``, ``b`` are scratch.
+    """
+    N = T.shape[0]
+    h = W[W_TS] * W[W_NP]
+    for i in range(NS):
+        S[0, i] = 0.0
+    for i in range(NX):
+        S[0, i] = x0[i]
+    S[0, IZ] = z0
+    for j in range(N):
+        _model_step(S[j, :NX], T[j], c_no, P, W, h, tmp[0], tmp[1], tmp[2])
+        for i in range(NX):
+            S[j + 1, i] = tmp[0, i]
+            S[j + 1, IY + i] = S[j, i]
+        S[j + 1, IZ] = T[j]
+    cost = 0.0
+    for j in range(N + 1):
+        tj = T[j] if j < N else 0.0
+        Jj, _, _, _ = _stage(j, N, phase, S[j], tj, XD[j], PD[j], W, vx, vv, g[j], Om[j], b[j])
+        cost += Jj
+    return cost
 
 
 @njit(cache=True)
@@ -508,17 +547,87 @@ def delay_compensation(
     out[2] = NPH[n_td - 1] if n_td > 0 else tmp[2]
 
 
+def work_size(N: int) -> int:
+    """Length of the flat work buffer of :func:`work_views` for ``N`` stages."""
+    n1 = N + 1
+    return (
+        n1 * NS
+        + 2 * n1
+        + N * NS * NS
+        + N * NS
+        + n1 * NS * NS
+        + 2 * n1 * NS
+        + 2 * n1
+        + 2 * n1 * NS
+        + N
+        + n1 * NS * NS
+        + n1 * NS
+        + N * NS
+        + N
+        + 24
+    )
+
+
+@njit(cache=True)
+def work_views(WB: np.ndarray, N: int):
+    """Carve the OCP's arrays out of one flat buffer (views, no copies).
+
+    Returns ``(S, XD, PD, Phi, Gam, Om, g, b, R, d, C, ds, dtau, Pm, pv, K, kv, tmp)`` with
+    the shapes of :func:`ocp_solve`. One buffer keeps the per-cycle call into numba short.
+    """
+    n1 = N + 1
+    o = 0
+    S = WB[o : o + n1 * NS].reshape((n1, NS))
+    o += n1 * NS
+    XD = WB[o : o + n1]
+    o += n1
+    PD = WB[o : o + n1]
+    o += n1
+    Phi = WB[o : o + N * NS * NS].reshape((N, NS, NS))
+    o += N * NS * NS
+    Gam = WB[o : o + N * NS].reshape((N, NS))
+    o += N * NS
+    Om = WB[o : o + n1 * NS * NS].reshape((n1, NS, NS))
+    o += n1 * NS * NS
+    g = WB[o : o + n1 * NS].reshape((n1, NS))
+    o += n1 * NS
+    b = WB[o : o + n1 * NS].reshape((n1, NS))
+    o += n1 * NS
+    R = WB[o : o + n1]
+    o += n1
+    d = WB[o : o + n1]
+    o += n1
+    C = WB[o : o + n1 * NS].reshape((n1, NS))
+    o += n1 * NS
+    ds = WB[o : o + n1 * NS].reshape((n1, NS))
+    o += n1 * NS
+    dtau = WB[o : o + N]
+    o += N
+    Pm = WB[o : o + n1 * NS * NS].reshape((n1, NS, NS))
+    o += n1 * NS * NS
+    pv = WB[o : o + n1 * NS].reshape((n1, NS))
+    o += n1 * NS
+    K = WB[o : o + N * NS].reshape((N, NS))
+    o += N * NS
+    kv = WB[o : o + N]
+    o += N
+    tmp = WB[o : o + 24].reshape((8, 3))
+    return S, XD, PD, Phi, Gam, Om, g, b, R, d, C, ds, dtau, Pm, pv, K, kv, tmp
+
+
 @njit(cache=True)
 def mpc_core(
     x_s: float,
     p_h: float,
-    c_no: float,
+    n_p: float,
     phase: int,
     t_fill: float,
     t_pack: float,
+    zi: int,
+    ES: np.ndarray,
+    EG: np.ndarray,
     NPH: np.ndarray,
     ZH: np.ndarray,
-    zi: int,
     T: np.ndarray,
     XDT: np.ndarray,
     pt: np.ndarray,
@@ -527,34 +636,24 @@ def mpc_core(
     W: np.ndarray,
     vx: np.ndarray,
     vv: np.ndarray,
-    S: np.ndarray,
-    XD: np.ndarray,
-    PD: np.ndarray,
-    Phi: np.ndarray,
-    Gam: np.ndarray,
-    Om: np.ndarray,
-    g: np.ndarray,
-    b: np.ndarray,
-    R: np.ndarray,
-    d: np.ndarray,
-    C: np.ndarray,
-    ds: np.ndarray,
-    dtau: np.ndarray,
-    Pm: np.ndarray,
-    pv: np.ndarray,
-    K: np.ndarray,
-    kv: np.ndarray,
-    tmp: np.ndarray,
+    WB: np.ndarray,
     info: np.ndarray,
 ) -> float:
-    """Steps 3-6 of one MPC sample: delay compensation, references, OCP, setpoint.
+    """Steps 1 and 3-6 of one MPC sample: estimator, delay compensation, OCP, setpoint.
 
-    ``t_fill`` is the time since the start of filling at sample k, ``t_pack`` the time since
-    switch-over. ``ZH`` (N_p,) is the ring buffer of ``tau~*_0`` of the last N_p samples with
-    write index ``zi`` (Remark 5). ``NPH`` is updated with the new setpoint. Returns
+    ``ES``, ``EG`` are the load estimator's state and gains (:mod:`immhil.estimator`), updated
+    here with the measured ``x_s``, ``p_h``, ``n_p``. ``WB`` is the work buffer of
+    :func:`work_views`. ``t_fill`` is the time since the start of filling at sample k,
+    ``t_pack`` the time since switch-over. ``ZH`` (N_p,) is the ring buffer of ``tau~*_0``
+    of the last N_p samples with write index ``zi`` (Remark 5). ``NPH`` is updated with the
+    new setpoint. Returns
     ``n_p,k^d`` [rev/s].
     """
     N = T.shape[0]
+    S, XD, PD, Phi, Gam, Om, g, b, R, d, C, ds, dtau, Pm, pv, K, kv, tmp = work_views(WB, N)
+    # 1) load estimator (13)-(19) with the measurement of this sample
+    estimator_update(ES, x_s, p_h, n_p, P, EG)
+    c_no = ES[E_CNO]
     T_s = W[W_TS]
     n_p_ = int(W[W_NP])
     Tp = T_s * n_p_
@@ -590,6 +689,7 @@ def mpc_core(
     for j in range(N - 1):
         T[j] = T[j] + a * (T[j + 1] - T[j])
     z0 = ZH[zi]  # tau~*_{0|k-N_p}
+    info[F_Z0] = z0
     # 4), 5) the OCP
     ocp_solve(
         x0,
@@ -727,94 +827,9 @@ class MPCController:
         self.T = np.zeros(N)  # tau~_{j|k}
         self.ZH = np.zeros(Np)  # tau~*_0 of the last N_p samples
         self.NPH = np.zeros(Ntd)  # n_p^d sent in the last N_td samples
-        # work arrays (no allocation per step)
-        self.S = np.zeros((N + 1, NS))
-        self.XD = np.zeros(N + 1)
-        self.PD = np.zeros(N + 1)
-        self.Phi = np.zeros((N, NS, NS))
-        self.Gam = np.zeros((N, NS))
-        self.Om = np.zeros((N + 1, NS, NS))
-        self.g = np.zeros((N + 1, NS))
-        self.b = np.zeros((N + 1, NS))
-        self.R = np.zeros(N + 1)
-        self.d = np.zeros(N + 1)
-        self.C = np.zeros((N + 1, NS))
-        self.ds = np.zeros((N + 1, NS))
-        self.dtau = np.zeros(N)
-        self.Pm = np.zeros((N + 1, NS, NS))
-        self.pv = np.zeros((N + 1, NS))
-        self.K = np.zeros((N, NS))
-        self.kv = np.zeros(N)
-        self.tmp = np.zeros((8, 3))
-        self.info = np.zeros(N_INFO)
-        self.vx = self.refs.vx
-        self.vv = self.refs.vv
-        self.last: MPCStepInfo | None = None
-        self._k0: int | None = None
-        self._zi = 0
-
-    @property
-    def phase(self) -> Phase:
-        """Phase of the injection cycle."""
-        return self.logic.phase
-
-    def _start(self, m: Measurement) -> None:
-        """First sample: estimator and warm start from the machine at rest."""
-        self._k0 = m.k
-        self.estimator.reset(m.x_s, m.p_h)
-        P = self.P
-        tau_hold = P[I_V_TH] * (m.p_h - P[I_P_0]) / (TWO_PI * P[I_ETA_HM])
-        self.T[:] = tau_hold / self.machine.drive.tau_max
-        self.ZH[:] = self.T[0]
-        self.NPH[:] = m.n_p
-
-    def step(self, m: Measurement) -> float:
-        """One cycle: estimator, phase, delay compensation, OCP; returns ``n_p^d`` [rev/s]."""
-        t0 = time.perf_counter_ns()
-        if self._k0 is None:
-            self._start(m)
-        k = m.k - self._k0
-        self.estimator.update(m.x_s, m.p_h, m.n_p)
-        phase = self.logic.update(k, m.x_s, m.p_h)
-        if phase is Phase.DONE:
-            n_d = 0.0
-            self.NPH[:-1] = self.NPH[1:]
-            if self.NPH.size:
-                self.NPH[-1] = 0.0
-            self.last = MPCStepInfo(
-                k,
-                phase,
-                0.0,
-                0,
-                True,
-                (),
-                0.0,
-                (time.perf_counter_ns() - t0) / 1e3,
-                self.estimator.c_no_hat,
-                self.estimator.q_no_hat,
-                self.estimator.p_h_hat,
-                0,
-            )
-            return n_d
-        ph = PHASE_FILL if phase is Phase.FILL else PHASE_PACK
-        n_d = mpc_core(
-            m.x_s,
-            m.p_h,
-            self.estimator.c_no_hat,
-            ph,
-            k * self.T_s,
-            self.logic.t_pack(k),
-            self.NPH,
-            self.ZH,
-            self._zi,
-            self.T,
-            self.refs.xd_table,
-            self.refs.pt,
-            self.refs.pp,
-            self.P,
-            self.W,
-            self.vx,
-            self.vv,
+        # work arrays (no allocation per step): one buffer, viewed as the OCP's arrays
+        self.WB = np.zeros(work_size(N))
+        (
             self.S,
             self.XD,
             self.PD,
@@ -833,26 +848,79 @@ class MPCController:
             self.K,
             self.kv,
             self.tmp,
-            self.info,
-        )
+        ) = work_views(self.WB, N)
+        self.info = np.zeros(N_INFO)
+        self.vx = self.refs.vx
+        self.vv = self.refs.vv
+        self._k: int | None = None
+        self._solve_us = 0.0
+        self._k0: int | None = None
+        self._zi = 0
+
+    @property
+    def phase(self) -> Phase:
+        """Phase of the injection cycle."""
+        return self.logic.phase
+
+    def warm_up(self) -> None:
+        """Compile (or load from the numba cache) the hot path once, outside any deadline.
+
+        Runs one step of a throw-away copy; the controller's own state is not touched.
+        """
+        twin = MPCController(self.machine, self.scenario, self.params)
+        twin.step(Measurement(0, float(self.scenario.x_start), self.machine.hydraulics.p_0, 0.0))
+
+    def _start(self, m: Measurement) -> None:
+        """First sample: estimator and warm start from the machine at rest."""
+        self._k0 = m.k
+        self.estimator.reset(m.x_s, m.p_h)
+        P = self.P
+        tau_hold = P[I_V_TH] * (m.p_h - P[I_P_0]) / (TWO_PI * P[I_ETA_HM])
+        self.T[:] = tau_hold / self.machine.drive.tau_max
+        self.ZH[:] = self.T[0]
+        self.NPH[:] = m.n_p
+
+    def step(self, m: Measurement) -> float:
+        """One cycle: estimator, phase, delay compensation, OCP; returns ``n_p^d`` [rev/s]."""
+        t0 = time.perf_counter_ns()
+        if self._k0 is None:
+            self._start(m)
+        k = m.k - self._k0
+        phase = self.logic.update(k, m.x_s, m.p_h)
+        self._k = k
+        if phase is Phase.DONE:
+            self.estimator.update(m.x_s, m.p_h, m.n_p)
+            self.NPH[:-1] = self.NPH[1:]
+            if self.NPH.size:
+                self.NPH[-1] = 0.0
+            self.info[:] = 0.0
+            self.info[F_CONVERGED] = 1.0
+            self._solve_us = (time.perf_counter_ns() - t0) / 1e3
+            return 0.0
+        n_d = mpc_core(
+            m.x_s, m.p_h, m.n_p, PHASE_FILL if phase is Phase.FILL else PHASE_PACK, k * self.T_s,
+            self.logic.t_pack(k), self._zi, self.estimator.S, self.estimator.G, self.NPH,
+            self.ZH, self.T, self.refs.xd_table, self.refs.pt, self.refs.pp, self.P, self.W,
+            self.vx, self.vv, self.WB, self.info,
+        )  # fmt: skip
         self._zi = (self._zi + 1) % self.ZH.size
+        self._solve_us = (time.perf_counter_ns() - t0) / 1e3
+        return n_d
+
+    @property
+    def last(self) -> MPCStepInfo | None:
+        """What the last :meth:`step` reports (built on demand, off the hot path)."""
+        if self._k is None:
+            return None
         info = self.info
         act = int(info[F_ACTIVE])
-        self.last = MPCStepInfo(
-            k,
-            phase,
-            n_d,
-            int(info[F_ITER]),
+        est = self.estimator
+        return MPCStepInfo(
+            self._k, self.logic.phase, float(info[F_NPD]), int(info[F_ITER]),
             bool(info[F_CONVERGED]),
-            tuple(name for bit, name in ACTIVE_NAMES.items() if act & bit),
-            float(info[F_COST]),
-            (time.perf_counter_ns() - t0) / 1e3,
-            self.estimator.c_no_hat,
-            self.estimator.q_no_hat,
-            self.estimator.p_h_hat,
-            int(info[F_STATUS]),
-        )
-        return n_d
+            tuple(name for bit, name in ACTIVE_NAMES.items() if act & bit), float(info[F_COST]),
+            self._solve_us, est.c_no_hat, est.q_no_hat, est.p_h_hat, int(info[F_STATUS]),
+        )  # fmt: skip
 
 
 def mpc_cost_trajectory(ctrl: MPCController) -> tuple[np.ndarray, np.ndarray]:

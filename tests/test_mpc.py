@@ -12,8 +12,8 @@ from immhil import model as M
 from immhil import mpc
 from immhil.config import JacobianMode, load_controller, load_machine, load_mold, load_scenario
 from immhil.controller import Measurement
-from immhil.drive import InjectionUnit
 from immhil.references import Phase
+from immhil.sim import simulate
 from immhil.units import BAR, MM, RPM
 
 
@@ -146,7 +146,25 @@ def test_exact_newton_type_iterations_reach_the_nlp_optimum(machine, params, cas
     assert ctrl.info[mpc.F_CONVERGED] == 1.0
     args = (x0, z0, c_no, phase, XD, PD, W, P, ctrl.vx, ctrl.vv)
     J_ours = reference_cost(T, *args)
-    assert ctrl.info[mpc.F_COST] == pytest.approx(J_ours, rel=1e-9)  # same OCP, same value
+    J_numba = mpc.ocp_cost(
+        x0,
+        z0,
+        T,
+        c_no,
+        phase,
+        XD,
+        PD,
+        P,
+        W,
+        ctrl.vx,
+        ctrl.vv,
+        np.zeros_like(ctrl.S),
+        np.zeros_like(ctrl.g),
+        np.zeros_like(ctrl.Om),
+        np.zeros_like(ctrl.b),
+        np.zeros((8, 3)),
+    )
+    assert J_numba == pytest.approx(J_ours, rel=1e-9)  # the same OCP, the same value
     best = None
     for start in (tau0, T, np.zeros(N), np.full(N, -0.5)):
         res = minimize(
@@ -228,36 +246,27 @@ def test_delay_compensation_is_explicit_euler_over_n_td(machine):
     assert out[0] < 0.08  # it moved
 
 
-def closed_loop(machine, scenario_name, mold_name=None, seed=1, ctrl_params=None, cycles=6000):
+def closed_loop(machine, scenario_name, mold_name=None, seed=1, ctrl_params=None):
+    """The offline simulation (the HIL cycle schedule through the frame codec)."""
     sc = load_scenario(scenario_name)
     mold = load_mold(mold_name or sc.mold or "plate")
-    unit = InjectionUnit(machine, mold, sc.x_start, seed=seed)
     ctrl = mpc.MPCController(machine, sc, ctrl_params or load_controller("mpc"))
-    rows = []
-    for k in range(cycles):
-        unit.advance()
-        s = unit.sample()
-        x_s, p_h = unit.noisy(s)
-        n = ctrl.step(Measurement(k, x_s, p_h, s.n_p, s.tau_el))
-        unit.latch(n)
-        li = ctrl.last
-        t_pack = ctrl.logic.t_pack(k)
-        rows.append(
-            (
-                s.x_s,
-                unit.v_s,
-                ctrl.refs.v_d(s.x_s),
-                s.p_h,
-                ctrl.refs.p_d(t_pack),
-                {Phase.FILL: 0, Phase.PACK: 1, Phase.DONE: 2}[li.phase],
-                n,
-                li.iterations,
-                t_pack,
-            )
-        )
-        if li.phase is Phase.DONE:
-            break
-    return sc, np.array(rows)
+    res = simulate(machine, mold, sc, ctrl, seed=seed)
+    c = res.columns
+    a = np.column_stack(
+        [
+            c["x_s_true"],
+            c["v_s_true"],
+            c["v_d"],
+            c["p_h_true"],
+            np.nan_to_num(c["p_d"]),
+            c["phase"],
+            c["n_p_d"],
+            c["iterations"],
+            c["t_pack"],
+        ]
+    )
+    return sc, a
 
 
 def test_closed_loop_form_injection_smoke(machine):
@@ -285,8 +294,8 @@ def test_closed_loop_melt_cushion_holds_packing_steps(machine):
 
 
 def test_controller_is_deterministic_and_reports(machine, params):
-    _, a = closed_loop(machine, "form-injection", cycles=300)
-    _, b = closed_loop(machine, "form-injection", cycles=300)
+    _, a = closed_loop(machine, "melt-cushion-stiff")
+    _, b = closed_loop(machine, "melt-cushion-stiff")
     np.testing.assert_array_equal(a, b)
     ctrl = make_ctrl(machine, params)
     ctrl.step(Measurement(0, 0.12, 1e5, 0.0))
@@ -299,8 +308,11 @@ def test_exact_mode_closed_loop_runs_like_frozen(machine, params):
     exact = dataclasses.replace(
         params, mpc=dataclasses.replace(params.mpc, jacobians=JacobianMode.EXACT)
     )
-    sc, a = closed_loop(machine, "form-injection", ctrl_params=exact, cycles=1500)
-    _, b = closed_loop(machine, "form-injection", cycles=1500)
-    assert (a[:, 3] - sc.p_limit).max() < 5 * BAR
+    sc, a = closed_loop(machine, "form-injection", ctrl_params=exact)
+    _, b = closed_loop(machine, "form-injection")
+    fill = a[:, 5] == 0
+    assert (a[fill, 3] - sc.p_limit).max() < 5 * BAR
+    n = min(len(a), len(b), 1500)
+    a, b = a[:n], b[:n]
     # same behaviour to within a few mm/s of screw velocity
     assert np.abs(a[:, 1] - b[:, 1]).mean() < 3 * MM

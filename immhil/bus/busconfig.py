@@ -1,0 +1,290 @@
+"""Bus configuration files (``configs/bus/*.yaml``) and opening a python-can bus from them.
+
+A bus file names a python-can interface and channel::
+
+    name: local
+    interface: immhil_unix      # python-can interface name (entry points included)
+    channel: immhil0
+    bitrate: 1000000            # bit/s; ignored by transports without bit timing
+    options: {}                 # optional: further python-can keyword arguments
+
+``configs/bus/local.yaml`` (the AF_UNIX socket transport, :mod:`immhil.bus.unixcan`) is the
+default; ``vcan.yaml`` is SocketCAN on ``vcan0``; ``virtual.yaml`` is python-can's in-process
+virtual bus, for unit tests only.
+"""
+
+from __future__ import annotations
+
+import errno
+import logging
+import sys
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import MappingProxyType
+from typing import Any
+
+import can
+import yaml
+
+import immhil
+from immhil.errors import BusError, ConfigError
+
+__all__ = ["BusConfig", "bus_search_dirs", "load_bus", "open_bus", "vcan_available"]
+
+logger = logging.getLogger(__name__)
+
+_REQUIRED = ("name", "interface", "channel", "bitrate")
+_OPTIONAL = ("options",)
+_RESERVED_OPTIONS = frozenset({"interface", "channel", "bitrate", "bustype"})
+
+_VCAN_HINT = (
+    "sudo modprobe vcan && sudo ip link add dev {ch} type vcan && sudo ip link set up {ch}"
+)
+
+
+@dataclass(frozen=True)
+class BusConfig:
+    """A validated bus configuration.
+
+    Attributes
+    ----------
+    name
+        Name of the configuration (``"local"``).
+    interface
+        python-can interface name (``"immhil_unix"``, ``"socketcan"``, ``"virtual"``, ...).
+    channel
+        python-can channel (``"immhil0"``, ``"vcan0"``); interfaces with numbered channels
+        may take an int.
+    bitrate
+        Nominal bit rate, bit/s.
+    options
+        Further python-can keyword arguments (read-only mapping).
+    source
+        The file the configuration came from, None if built in code.
+
+    Raises
+    ------
+    ConfigError
+        On construction, for a value of the wrong type or an impossible value.
+    """
+
+    name: str
+    interface: str
+    channel: str | int
+    bitrate: int
+    options: Mapping[str, Any] = field(default_factory=dict, hash=False)
+    source: Path | None = None
+
+    def __post_init__(self) -> None:
+        file = str(self.source) if self.source is not None else None
+        for key in ("name", "interface"):
+            value = getattr(self, key)
+            if not isinstance(value, str) or not value.strip():
+                raise ConfigError("must be a non-empty string", file=file, key=key, value=value)
+        if isinstance(self.channel, bool) or not isinstance(self.channel, (str, int)):
+            raise ConfigError(
+                "must be a string or an int", file=file, key="channel", value=self.channel
+            )
+        if isinstance(self.channel, str) and not self.channel:
+            raise ConfigError("must not be empty", file=file, key="channel", value=self.channel)
+        if isinstance(self.bitrate, bool) or not isinstance(self.bitrate, int):
+            raise ConfigError(
+                "must be an integer (bit/s)", file=file, key="bitrate", value=self.bitrate
+            )
+        if not 1_000 <= self.bitrate <= 10_000_000:
+            raise ConfigError(
+                "must be between 1000 and 10000000 bit/s",
+                file=file,
+                key="bitrate",
+                value=self.bitrate,
+            )
+        if not isinstance(self.options, Mapping):
+            raise ConfigError("must be a mapping", file=file, key="options", value=self.options)
+        for key in self.options:
+            if not isinstance(key, str):
+                raise ConfigError(
+                    "option names must be strings", file=file, key="options", value=key
+                )
+            if key in _RESERVED_OPTIONS:
+                raise ConfigError(
+                    f"set {key!r} at the top level, not under options",
+                    file=file,
+                    key=f"options.{key}",
+                    value=self.options[key],
+                )
+        from can.interfaces import VALID_INTERFACES
+
+        if self.interface not in VALID_INTERFACES:
+            raise ConfigError(
+                f"unknown python-can interface; known: {', '.join(sorted(VALID_INTERFACES))}",
+                file=file,
+                key="interface",
+                value=self.interface,
+            )
+        object.__setattr__(self, "options", MappingProxyType(dict(self.options)))
+
+    def bus_kwargs(self, **overrides: Any) -> dict[str, Any]:
+        """The keyword arguments for :func:`can.Bus`, with ``overrides`` applied last."""
+        kwargs: dict[str, Any] = {
+            "interface": self.interface,
+            "channel": self.channel,
+            "bitrate": self.bitrate,
+            **self.options,
+        }
+        kwargs.update(overrides)
+        return kwargs
+
+
+def bus_search_dirs() -> tuple[Path, ...]:
+    """Directories searched for a bus name: ``./configs/bus``, then the checkout's."""
+    package_dir = Path(immhil.__file__).resolve().parent.parent / "configs" / "bus"
+    return (Path.cwd() / "configs" / "bus", package_dir)
+
+
+def _resolve(name_or_path: str | Path) -> Path:
+    text = str(name_or_path)
+    as_path = Path(text)
+    looks_like_path = (
+        isinstance(name_or_path, Path) or "/" in text or as_path.suffix in (".yaml", ".yml")
+    )
+    if looks_like_path:
+        if not as_path.is_file():
+            raise ConfigError("bus config file not found", file=text)
+        return as_path
+    for directory in bus_search_dirs():
+        for suffix in (".yaml", ".yml"):
+            candidate = directory / f"{text}{suffix}"
+            if candidate.is_file():
+                return candidate
+    raise ConfigError(
+        f"no bus config of that name in {', '.join(str(d) for d in bus_search_dirs())}",
+        key="bus",
+        value=text,
+    )
+
+
+def load_bus(name_or_path: str | Path) -> BusConfig:
+    """Load a bus configuration by file path or by name.
+
+    Parameters
+    ----------
+    name_or_path
+        A YAML file, or a name looked up as ``<name>.yaml`` in :func:`bus_search_dirs`.
+
+    Returns
+    -------
+    BusConfig
+
+    Raises
+    ------
+    ConfigError
+        If the file is not found or not valid YAML, or on an unknown key, a missing key or a
+        wrong value (the error names file, key and value).
+    """
+    path = _resolve(name_or_path)
+    file = str(path)
+    try:
+        raw = yaml.safe_load(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError) as err:
+        raise ConfigError(f"cannot read: {err}", file=file) from err
+    except yaml.YAMLError as err:
+        raise ConfigError(f"invalid YAML: {err}", file=file) from err
+    if not isinstance(raw, dict):
+        raise ConfigError("a bus config must be a mapping", file=file, value=raw)
+    for key in raw:
+        if key not in _REQUIRED and key not in _OPTIONAL:
+            raise ConfigError(
+                f"unknown key (allowed: {', '.join(_REQUIRED + _OPTIONAL)})",
+                file=file,
+                key=str(key),
+                value=raw[key],
+            )
+    for key in _REQUIRED:
+        if key not in raw:
+            raise ConfigError("missing key", file=file, key=key)
+    options = raw.get("options")
+    if options is None:
+        options = {}
+    return BusConfig(
+        name=raw["name"],
+        interface=raw["interface"],
+        channel=raw["channel"],
+        bitrate=raw["bitrate"],
+        options=options,
+        source=path,
+    )
+
+
+def _hint(cfg: BusConfig, err: BaseException) -> str:
+    """A sentence telling the user how to fix a failed bus open."""
+    code = getattr(err, "errno", None)
+    if code is None and isinstance(err.__cause__, OSError):
+        code = err.__cause__.errno
+    if cfg.interface == "socketcan":
+        ch = cfg.channel
+        if code == errno.ENODEV:
+            return f"{ch} does not exist: " + _VCAN_HINT.format(ch=ch)
+        if code == errno.ENETDOWN:
+            return f"{ch} is down: sudo ip link set up {ch}"
+        if code == errno.EAFNOSUPPORT:
+            return (
+                "this kernel has no SocketCAN (AF_CAN): sudo modprobe can_raw vcan, or use the "
+                "socket transport (--bus local)"
+            )
+        if not sys.platform.startswith("linux"):
+            return "SocketCAN exists on Linux only: use the socket transport (--bus local)"
+    if isinstance(err, can.CanInterfaceNotImplementedError):
+        return f"python-can cannot load interface {cfg.interface!r} here"
+    return "check the bus config"
+
+
+def open_bus(cfg: BusConfig, **overrides: Any) -> can.BusABC:
+    """Open the python-can bus a configuration describes.
+
+    Parameters
+    ----------
+    cfg
+        The configuration.
+    **overrides
+        python-can keyword arguments that replace the configured ones (``channel=...``,
+        ``receive_own_messages=True``, ...).
+
+    Returns
+    -------
+    can.BusABC
+        The open bus; the caller shuts it down.
+
+    Raises
+    ------
+    BusError
+        If python-can cannot open the bus; the message says what to do.
+    """
+    kwargs = cfg.bus_kwargs(**overrides)
+    try:
+        bus = can.Bus(ignore_config=True, **kwargs)
+    except BusError:
+        raise
+    except (can.CanError, OSError, ValueError, TypeError, NotImplementedError) as err:
+        where = f"{kwargs['interface']} channel {kwargs.get('channel')!r}"
+        source = f" ({cfg.source})" if cfg.source is not None else ""
+        raise BusError(f"cannot open {where}{source}: {err}. {_hint(cfg, err)}") from err
+    logger.debug("opened %s", bus.channel_info)
+    return bus
+
+
+def vcan_available(channel: str = "vcan0") -> bool:
+    """True if SocketCAN and the interface ``channel`` exist and a bus on it can be opened.
+
+    For test skips: ``pytest.mark.skipif(not vcan_available(), reason=...)``.
+    """
+    if not sys.platform.startswith("linux"):
+        return False
+    if not Path("/sys/class/net", channel).exists():
+        return False
+    try:
+        bus = can.Bus(interface="socketcan", channel=channel, ignore_config=True)
+    except (can.CanError, OSError, ValueError, ImportError, NotImplementedError):
+        return False
+    bus.shutdown()
+    return True

@@ -1,0 +1,129 @@
+"""Metrics of a run, as in the paper's Tab. I/II, plus what commissioning engineers look at.
+
+All metrics come from the signals as the gateway receives them, computed the same way in every
+harness (DESIGN.md section 5), so a run against a real machine reports the same figures and a
+lockstep HIL run reports exactly those of the offline simulation. The screw velocity is not
+measured: it is the central difference of the measured position over +-2 cycles (4 ms at
+1 kHz), which keeps the noise of a 2 um position sensor at about 0.7 mm/s while resolving the
+paper's velocity transients (tens of ms).
+
+Edge units in the keys: mm/s, bar, rpm, s.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from immhil.units import BAR, MM, RPM
+
+PHASE_CODES = {"fill": 0, "pack": 1, "done": 2}
+
+
+def screw_velocity(x_s: np.ndarray, T_s: float, half_width: int = 2) -> np.ndarray:
+    """Central difference of ``x_s`` over ``+-half_width`` samples [m/s] (one-sided at ends)."""
+    x = np.asarray(x_s, dtype=float)
+    n = x.size
+    v = np.zeros(n)
+    if n < 2:
+        return v
+    i = np.arange(n)
+    lo = np.clip(i - half_width, 0, n - 1)
+    hi = np.clip(i + half_width, 0, n - 1)
+    span = (hi - lo) * T_s
+    ok = span > 0
+    v[ok] = (x[hi[ok]] - x[lo[ok]]) / span[ok]
+    return v
+
+
+def _pos(a: np.ndarray) -> float:
+    return float(np.max(np.maximum(a, 0.0))) if a.size else 0.0
+
+
+def compute_metrics(
+    *,
+    T_s: float,
+    phase: np.ndarray,
+    x_s: np.ndarray,
+    p_h: np.ndarray,
+    v_d: np.ndarray,
+    p_d: np.ndarray,
+    p_limit: float,
+    n_p: np.ndarray | None = None,
+    tau_el: np.ndarray | None = None,
+    t_pack: np.ndarray | None = None,
+    v_s: np.ndarray | None = None,
+    machine: object | None = None,
+) -> dict:
+    """The ``fill`` / ``pack`` metrics and the engineer's extras of one run.
+
+    Parameters
+    ----------
+    T_s
+        Cycle time [s].
+    phase : (n,) int
+        Phase code per cycle (0 fill, 1 pack, 2 done).
+    x_s, p_h : (n,)
+        Screw position [m] and hydraulic pressure [Pa] (as received, or true).
+    v_d : (n,)
+        ``v_s^d(x_s)`` at each cycle [m/s].
+    p_d : (n,)
+        ``p_h^d(t)`` at each cycle [Pa] (meaningful in packing).
+    p_limit
+        ``p_h^max`` during filling [Pa].
+    n_p, tau_el : (n,), optional
+        Pump speed [rev/s] and torque [Nm] for the limit checks (needs ``machine``).
+    t_pack : (n,), optional
+        Time since switch-over [s].
+    v_s : (n,), optional
+        The screw velocity to use instead of differentiating ``x_s`` (true velocity).
+    """
+    phase = np.asarray(phase)
+    v = screw_velocity(x_s, T_s) if v_s is None else np.asarray(v_s)
+    fill = phase == 0
+    pack = phase == 1
+    out: dict = {}
+    ev = v - v_d
+    out["fill"] = {
+        "mean_abs_v_error_mm_s": float(np.mean(np.abs(ev[fill])) / MM) if fill.any() else 0.0,
+        "max_v_violation_mm_s": _pos(v_d[fill] - v[fill]) / MM,
+        "max_p_overshoot_bar": _pos(p_h[fill] - p_limit) / BAR,
+        "duration_s": float(fill.sum() * T_s),
+    }
+    out["pack"] = {
+        "mean_abs_p_error_bar": float(np.mean(np.abs(p_h[pack] - p_d[pack])) / BAR)
+        if pack.any()
+        else 0.0,
+        "max_v_violation_mm_s": _pos(v_d[pack] - v[pack]) / MM,
+        "duration_s": float(pack.sum() * T_s),
+    }
+    extra: dict = {}
+    if pack.any():
+        i = int(np.argmax(pack))
+        extra["switchover_time_s"] = float(i * T_s)
+        extra["switchover_position_mm"] = float(x_s[i] / MM)
+        w = pack & (np.arange(phase.size) < i + int(0.3 / T_s))
+        extra["pack_p_overshoot_bar"] = _pos(p_h[w] - p_d[w]) / BAR
+        # settling: first time after switch-over from which |p_h - p_h^d| stays within 1 bar
+        # until the packing profile next changes its value (or packing ends)
+        seg_end = i
+        while seg_end + 1 < phase.size and pack[seg_end + 1] and abs(
+            p_d[seg_end + 1] - p_d[i]
+        ) < 0.5 * BAR:
+            seg_end += 1
+        err = np.abs(p_h[i : seg_end + 1] - p_d[i : seg_end + 1])
+        outside = np.nonzero(err > 1.0 * BAR)[0]
+        if outside.size == 0:
+            extra["pack_settling_time_s"] = 0.0
+        elif outside[-1] < err.size - 1:
+            extra["pack_settling_time_s"] = float((outside[-1] + 1) * T_s)
+        else:
+            extra["pack_settling_time_s"] = None  # never settled in this segment
+    if machine is not None and n_p is not None:
+        d = machine.drive
+        dn = np.diff(n_p) / T_s
+        extra["n_p_limit_violation_rpm"] = _pos(np.abs(n_p) - d.n_max) / RPM
+        extra["dn_p_limit_violation_rpm_s"] = max(_pos(dn - d.dn_max), _pos(d.dn_min - dn)) / RPM
+        if tau_el is not None:
+            extra["tau_el_limit_violation_Nm"] = _pos(np.abs(tau_el) - d.tau_max)
+    out["extra"] = extra
+    return out

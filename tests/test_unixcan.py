@@ -1,0 +1,559 @@
+"""Tests of the AF_UNIX datagram python-can interface (immhil.bus.unixcan)."""
+
+from __future__ import annotations
+
+import os
+import select
+import signal
+import socket
+import subprocess
+import sys
+import textwrap
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import can
+import pytest
+
+from immhil.bus.busconfig import load_bus, open_bus, vcan_available
+from immhil.bus.unixcan import (
+    WIRE_FORMAT,
+    UnixCanBus,
+    UnixCanError,
+    UnixCanInitializationError,
+    UnixCanOperationError,
+    channel_directory,
+)
+from immhil.errors import BusError, ConfigError
+
+Factory = Callable[..., UnixCanBus]
+RECV_TIMEOUT = 5.0  # generous upper bound for a frame that is already on its way
+
+
+def _msg(arbitration_id: int = 0x123, data: bytes = b"\x01\x02", **kw: object) -> can.Message:
+    kw.setdefault("is_extended_id", arbitration_id > 0x7FF)
+    return can.Message(arbitration_id=arbitration_id, data=data, **kw)
+
+
+def _drain(bus: UnixCanBus) -> list[can.Message]:
+    out = []
+    while (msg := bus.recv(0)) is not None:
+        out.append(msg)
+    return out
+
+
+def test_two_buses_exchange_frames(unix_bus_factory: Factory) -> None:
+    a, b = unix_bus_factory(), unix_bus_factory()
+    a.send(_msg(0x181, b"\xaa\xbb\xcc"))
+    got = b.recv(RECV_TIMEOUT)
+    assert got is not None
+    assert (got.arbitration_id, bytes(got.data), got.dlc) == (0x181, b"\xaa\xbb\xcc", 3)
+    assert got.is_rx and got.channel == a.channel
+    assert got.timestamp > 0
+    assert a.recv(0) is None, "the sender must not receive its own frame"
+    b.send(_msg(0x201, b"\x07"))
+    back = a.recv(RECV_TIMEOUT)
+    assert back is not None and back.arbitration_id == 0x201
+    assert (a.tx_frames, b.rx_frames, a.rx_frames) == (1, 1, 1)
+
+
+def test_three_buses_each_frame_exactly_once(unix_bus_factory: Factory) -> None:
+    buses = [unix_bus_factory() for _ in range(3)]
+    for i, bus in enumerate(buses):
+        bus.send(_msg(0x100 + i, bytes([i])))
+    for i, bus in enumerate(buses):
+        received = []
+        for _ in range(2):
+            msg = bus.recv(RECV_TIMEOUT)
+            assert msg is not None
+            received.append(msg.arbitration_id)
+        assert bus.recv(0) is None
+        assert sorted(received) == [0x100 + j for j in range(3) if j != i]
+
+
+def test_peer_that_joins_after_a_send_receives_later_frames(unix_bus_factory: Factory) -> None:
+    a, b = unix_bus_factory(), unix_bus_factory()
+    a.send(_msg(0x1))
+    c = unix_bus_factory()  # joins within the same timestamp tick, most likely
+    a.send(_msg(0x2))
+    assert [m.arbitration_id for m in _drain(b)] == [0x1, 0x2]
+    assert [m.arbitration_id for m in _drain(c)] == [0x2]
+
+
+@pytest.mark.parametrize(
+    "msg",
+    [
+        pytest.param(_msg(0x000, b""), id="std-id0-dlc0"),
+        pytest.param(_msg(0x7FF, bytes(range(8))), id="std-max-id"),
+        pytest.param(_msg(0x1FFFFFFF, b"\x11\x22", is_extended_id=True), id="ext-max-id"),
+        pytest.param(_msg(0x10, b"\x01", is_extended_id=True), id="ext-small-id"),
+        *[pytest.param(_msg(0x700 + n, bytes(range(n))), id=f"dlc{n}") for n in range(9)],
+        *[
+            pytest.param(
+                can.Message(
+                    arbitration_id=0x601, is_remote_frame=True, dlc=n, is_extended_id=False
+                ),
+                id=f"rtr-dlc{n}",
+            )
+            for n in (0, 1, 8)
+        ],
+        pytest.param(_msg(0x05, b"", is_error_frame=True), id="error-frame"),
+    ],
+)
+def test_frame_kinds_round_trip(unix_bus_factory: Factory, msg: can.Message) -> None:
+    a, b = unix_bus_factory(), unix_bus_factory()
+    a.send(msg)
+    got = b.recv(RECV_TIMEOUT)
+    assert got is not None
+    assert got.arbitration_id == msg.arbitration_id
+    assert got.is_extended_id == msg.is_extended_id
+    assert got.is_remote_frame == msg.is_remote_frame
+    assert got.is_error_frame == msg.is_error_frame
+    assert got.dlc == msg.dlc
+    assert bytes(got.data) == (b"" if msg.is_remote_frame else bytes(msg.data))
+    assert not got.is_fd
+
+
+def test_fd_frame_with_64_bytes(unix_bus_factory: Factory) -> None:
+    a, b = unix_bus_factory(fd=True), unix_bus_factory(fd=True)
+    payload = bytes(range(64))
+    a.send(
+        can.Message(
+            arbitration_id=0x18FF1234,
+            data=payload,
+            is_fd=True,
+            bitrate_switch=True,
+            error_state_indicator=True,
+            is_extended_id=True,
+        )
+    )
+    got = b.recv(RECV_TIMEOUT)
+    assert got is not None
+    assert got.is_fd and got.bitrate_switch and got.error_state_indicator
+    assert bytes(got.data) == payload and got.dlc == 64
+    assert a.protocol is can.CanProtocol.CAN_FD
+
+
+def test_fd_frame_is_padded_to_a_valid_fd_length(unix_bus_factory: Factory) -> None:
+    a, b = unix_bus_factory(fd=True), unix_bus_factory()
+    a.send(
+        can.Message(arbitration_id=0x10, data=bytes(range(9)), is_fd=True, is_extended_id=False)
+    )
+    got = b.recv(RECV_TIMEOUT)
+    assert got is not None and got.dlc == 12 and bytes(got.data) == bytes(range(9)) + b"\0\0\0"
+
+
+def test_invalid_frames_are_refused_on_send(unix_bus_factory: Factory) -> None:
+    a = unix_bus_factory()
+    with pytest.raises(UnixCanOperationError, match="fd=True"):
+        a.send(can.Message(arbitration_id=1, data=bytes(16), is_fd=True, is_extended_id=False))
+    with pytest.raises(UnixCanOperationError, match="> 8"):
+        a.send(can.Message(arbitration_id=1, data=bytes(9), is_extended_id=False))
+    with pytest.raises(UnixCanOperationError, match="out of range"):
+        a.send(can.Message(arbitration_id=0x800, data=b"", is_extended_id=False))
+    assert a.tx_frames == 0
+
+
+def test_receive_timeouts(unix_bus_factory: Factory) -> None:
+    a, b = unix_bus_factory(), unix_bus_factory()
+    assert b.recv(0) is None
+    assert b.recv(0.001) is None
+    assert b.recv(0.02) is None
+    a.send(_msg())
+    # a unix datagram is in the receiver's queue when sendto returns: polling finds it
+    got = b.recv(0)
+    assert got is not None and got.arbitration_id == 0x123
+    assert b.recv(0) is None
+
+
+def test_fileno_works_with_select(unix_bus_factory: Factory) -> None:
+    a, b = unix_bus_factory(), unix_bus_factory()
+    assert isinstance(b.fileno(), int)
+    assert select.select([b], [], [], 0)[0] == []
+    a.send(_msg())
+    readable, _, _ = select.select([b.fileno()], [], [], RECV_TIMEOUT)
+    assert readable == [b.fileno()]
+    assert b.recv(0) is not None
+    assert select.select([b], [], [], 0)[0] == []
+
+
+def test_notifier_delivers_frames(unix_bus_factory: Factory) -> None:
+    a, b = unix_bus_factory(), unix_bus_factory()
+    reader = can.BufferedReader()
+    notifier = can.Notifier(b, [reader], timeout=0.05)
+    try:
+        a.send(_msg(0x42))
+        got = reader.get_message(RECV_TIMEOUT)
+    finally:
+        notifier.stop()
+    assert got is not None and got.arbitration_id == 0x42
+
+
+def test_full_receiver_counts_drops_without_blocking(unix_bus_factory: Factory) -> None:
+    sender, stuck, reader = unix_bus_factory(), unix_bus_factory(), unix_bus_factory()
+    read = 0
+    for _ in range(20_000):  # bound: the kernel queue limit is far lower
+        sender.send(_msg(0x181))
+        read += len(_drain(reader))
+        if sender.tx_dropped >= 10:
+            break
+    assert sender.tx_dropped >= 10, "a receiver that never reads must overrun"
+    queued = len(_drain(stuck))
+    # every frame was either queued at the stuck receiver or counted as dropped for it ...
+    assert queued + sender.tx_dropped == sender.tx_frames
+    # ... and the stalled receiver did not starve the one that reads
+    assert read == sender.tx_frames
+    # once drained, the stuck receiver gets frames again
+    sender.send(_msg(0x182))
+    assert [m.arbitration_id for m in _drain(stuck)] == [0x182]
+
+
+def test_peer_that_shut_down_is_dropped(unix_bus_factory: Factory) -> None:
+    a, b, c = unix_bus_factory(), unix_bus_factory(), unix_bus_factory()
+    a.send(_msg(0x1))  # caches b and c
+    b.shutdown()
+    assert not Path(b._own_path).exists()
+    a.send(_msg(0x2))
+    assert [m.arbitration_id for m in _drain(c)] == [0x1, 0x2]
+    assert all(p != b._own_path for p in a.peers)
+    b.shutdown()  # idempotent
+
+
+def test_stale_socket_file_of_a_dead_process_is_unlinked(
+    unix_bus_factory: Factory, unix_channel: str
+) -> None:
+    a, b = unix_bus_factory(), unix_bus_factory()
+    stale = os.path.join(unix_channel, "999999-deadbeef.sock")
+    ghost = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    ghost.bind(stale)
+    ghost.close()  # the file stays, as after a crash: nobody is bound to it
+    a.send(_msg(0x3))
+    assert a.peers_lost == 1
+    assert not os.path.exists(stale)
+    assert [m.arbitration_id for m in _drain(b)] == [0x3]
+    a.send(_msg(0x4))
+    assert a.peers_lost == 1
+
+
+def test_malformed_datagrams_are_counted_and_skipped(unix_bus_factory: Factory) -> None:
+    a, b = unix_bus_factory(), unix_bus_factory()
+    raw = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    try:
+        raw.sendto(b"short", b._own_path)
+        raw.sendto(bytes(WIRE_FORMAT.size + 5), b._own_path)
+        raw.sendto(WIRE_FORMAT.pack(9, 0, 0, 0, 0x10, b""), b._own_path)  # bad version
+        raw.sendto(WIRE_FORMAT.pack(1, 0, 9, 0, 0x10, b""), b._own_path)  # classic DLC 9
+        raw.sendto(WIRE_FORMAT.pack(1, 0, 0, 0, 0x800, b""), b._own_path)  # 11-bit overflow
+    finally:
+        raw.close()
+    a.send(_msg(0x55))
+    got = b.recv(RECV_TIMEOUT)
+    assert got is not None and got.arbitration_id == 0x55
+    assert b.rx_malformed == 5 and b.rx_frames == 1
+    assert b.recv(0) is None
+
+
+def test_receive_own_messages(unix_bus_factory: Factory) -> None:
+    a, b = unix_bus_factory(receive_own_messages=True), unix_bus_factory()
+    a.send(_msg(0x77))
+    own = a.recv(RECV_TIMEOUT)
+    assert own is not None and own.arbitration_id == 0x77 and not own.is_rx
+    other = b.recv(RECV_TIMEOUT)
+    assert other is not None and other.is_rx
+
+
+def test_filters_are_applied(unix_bus_factory: Factory) -> None:
+    a = unix_bus_factory()
+    b = unix_bus_factory(can_filters=[{"can_id": 0x180, "can_mask": 0x780}])
+    for arbitration_id in (0x080, 0x181, 0x201, 0x182):
+        a.send(_msg(arbitration_id))
+    assert [m.arbitration_id for m in _drain(b)] == [0x181, 0x182]
+
+
+def test_passive_bus_refuses_to_send(unix_bus_factory: Factory) -> None:
+    a = unix_bus_factory()
+    a.state = can.BusState.PASSIVE
+    with pytest.raises(UnixCanOperationError, match="passive"):
+        a.send(_msg())
+    a.state = can.BusState.ACTIVE
+    a.send(_msg())
+
+
+def test_operations_after_shutdown_raise(unix_bus_factory: Factory) -> None:
+    a = unix_bus_factory()
+    a.shutdown()
+    with pytest.raises(UnixCanOperationError, match="shut down"):
+        a.send(_msg())
+    with pytest.raises(UnixCanOperationError):
+        a.recv(0)
+
+
+def test_unusable_channel_paths(tmp_path: Path) -> None:
+    not_a_dir = tmp_path / "file"
+    not_a_dir.write_text("x")
+    with pytest.raises(UnixCanInitializationError, match="not a directory") as info:
+        UnixCanBus(str(not_a_dir))
+    assert isinstance(info.value, BusError) and isinstance(info.value, can.CanInitializationError)
+    long_dir = tmp_path / ("d" * 120)
+    with pytest.raises(UnixCanInitializationError, match="107 bytes"):
+        UnixCanBus(str(long_dir))
+    with pytest.raises(UnixCanError):
+        channel_directory("..")
+    with pytest.raises(UnixCanInitializationError, match="name or a directory"):
+        UnixCanBus(3)  # type: ignore[arg-type]
+    with pytest.raises(UnixCanInitializationError, match="needs a channel"):
+        can.Bus(interface="immhil_unix", ignore_config=True)
+
+
+def test_channel_names_map_to_the_temp_directory() -> None:
+    import tempfile
+
+    assert channel_directory("immhil0") == Path(tempfile.gettempdir()) / "immhil-can" / "immhil0"
+    assert channel_directory("/x/y") == Path("/x/y")
+
+
+def test_entry_point_opens_the_bus(unix_channel: str) -> None:
+    with (
+        can.Bus(interface="immhil_unix", channel=unix_channel) as a,
+        can.Bus(interface="immhil_unix", channel=unix_channel, bitrate=1_000_000) as b,
+    ):
+        assert isinstance(a, UnixCanBus)
+        a.send(_msg(0x99))
+        got = b.recv(RECV_TIMEOUT)
+        assert got is not None and got.arbitration_id == 0x99
+    assert os.listdir(unix_channel) == []
+
+
+def test_detect_available_configs_lists_named_channels(tmp_path: Path, monkeypatch) -> None:
+    import tempfile
+
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
+    bus = UnixCanBus("chanx")
+    try:
+        configs = can.detect_available_configs(interfaces=["immhil_unix"])
+    finally:
+        bus.shutdown()
+    assert {"interface": "immhil_unix", "channel": "chanx"} in configs
+
+
+CHILD = textwrap.dedent(
+    """
+    import sys
+    import can
+    from immhil.bus.unixcan import UnixCanBus
+
+    bus = UnixCanBus(sys.argv[1])
+    try:
+        bus.send(can.Message(arbitration_id=0x100, data=b"ready", is_extended_id=False))
+        msg = bus.recv(timeout=60)
+        if msg is None:
+            sys.exit(3)
+        reply = can.Message(
+            arbitration_id=msg.arbitration_id + 1,
+            data=bytes(reversed(msg.data)),
+            is_extended_id=False,
+        )
+        bus.send(reply)
+    finally:
+        bus.shutdown()
+    """
+)
+
+
+def test_second_process_exchanges_frames(unix_bus_factory: Factory, unix_channel: str) -> None:
+    bus = unix_bus_factory()
+    child = subprocess.Popen([sys.executable, "-c", CHILD, unix_channel])
+    try:
+        ready = bus.recv(60)
+        assert ready is not None and bytes(ready.data) == b"ready"
+        bus.send(_msg(0x200, b"\x01\x02\x03"))
+        reply = bus.recv(60)
+        assert reply is not None
+        assert (reply.arbitration_id, bytes(reply.data)) == (0x201, b"\x03\x02\x01")
+        assert child.wait(60) == 0
+    finally:
+        if child.poll() is None:
+            child.kill()
+            child.wait()
+
+
+def test_can_logger_records_frames(
+    unix_bus_factory: Factory, unix_channel: str, tmp_path: Path
+) -> None:
+    log = tmp_path / "frames.log"
+    logger = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "can.logger",
+            "-i",
+            "immhil_unix",
+            "-c",
+            unix_channel,
+            "-f",
+            str(log),
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        assert logger.stdout is not None
+        line = logger.stdout.readline()  # printed once the bus is open
+        assert "UnixCanBus" in line, line + logger.stderr.read() if logger.stderr else line
+        bus = unix_bus_factory()
+        sent = [_msg(0x180 + i, bytes([i, 2 * i])) for i in range(20)]
+        for msg in sent:  # spread over about a second, as a slow cyclic sender
+            bus.send(msg)
+            time.sleep(0.05)
+        time.sleep(0.5)  # let the logger read the last frames before it is interrupted
+        logger.send_signal(signal.SIGINT)
+        logger.wait(30)
+    finally:
+        if logger.poll() is None:
+            logger.kill()
+            logger.wait()
+    assert bus.tx_dropped == 0
+    logged = list(can.LogReader(str(log)))
+    assert [(m.arbitration_id, bytes(m.data)) for m in logged] == [
+        (m.arbitration_id, bytes(m.data)) for m in sent
+    ]
+
+
+# -- bus configs (immhil.bus.busconfig): the YAML files that select this transport -------------
+
+
+@pytest.mark.parametrize(
+    ("name", "interface", "channel"),
+    [
+        ("local", "immhil_unix", "immhil0"),
+        ("vcan", "socketcan", "vcan0"),
+        ("virtual", "virtual", "immhil-virtual"),
+    ],
+)
+def test_shipped_bus_configs_load(name: str, interface: str, channel: str) -> None:
+    cfg = load_bus(name)
+    assert (cfg.name, cfg.interface, cfg.channel, cfg.bitrate) == (
+        name,
+        interface,
+        channel,
+        1_000_000,
+    )
+    assert cfg.source is not None and cfg.source.name == f"{name}.yaml"
+    assert load_bus(cfg.source) == cfg
+
+
+def test_open_bus_local_with_channel_override(unix_channel: str) -> None:
+    cfg = load_bus("local")
+    a = open_bus(cfg, channel=unix_channel)
+    b = open_bus(cfg, channel=unix_channel)
+    try:
+        assert isinstance(a, UnixCanBus) and a.directory == Path(unix_channel)
+        a.send(_msg(0x80, b"\x01"))
+        got = b.recv(RECV_TIMEOUT)
+        assert got is not None and bytes(got.data) == b"\x01"
+    finally:
+        a.shutdown()
+        b.shutdown()
+
+
+def test_open_bus_virtual() -> None:
+    bus = open_bus(load_bus("virtual"), channel="immhil-test-virtual")
+    try:
+        assert "Virtual" in type(bus).__name__
+    finally:
+        bus.shutdown()
+
+
+def _write(tmp_path: Path, text: str) -> Path:
+    path = tmp_path / "bus.yaml"
+    path.write_text(textwrap.dedent(text))
+    return path
+
+
+BASE = "name: x\ninterface: virtual\nchannel: c\n"
+
+
+@pytest.mark.parametrize(
+    ("text", "key", "message"),
+    [
+        (BASE + "bitrate: 1000000\nspeed: 3\n", "speed", "unknown"),
+        ("name: x\ninterface: virtual\nchannel: c\n", "bitrate", "missing"),
+        ("name: x\ninterface: virtual\nchannel: c\nbitrate: fast\n", "bitrate", "integer"),
+        ("name: x\ninterface: virtual\nchannel: c\nbitrate: true\n", "bitrate", "integer"),
+        ("name: x\ninterface: virtual\nchannel: c\nbitrate: 10\n", "bitrate", "between"),
+        ("name: x\ninterface: nope\nchannel: c\nbitrate: 1000000\n", "interface", "unknown"),
+        ("name: x\ninterface: virtual\nchannel: [1]\nbitrate: 1000000\n", "channel", "string"),
+        (
+            "name: x\ninterface: virtual\nchannel: c\nbitrate: 1000000\noptions: {channel: d}\n",
+            "options.channel",
+            "top level",
+        ),
+        (BASE + "bitrate: 1000000\noptions: 3\n", "options", "mapping"),
+    ],
+)  # fmt: skip
+def test_bad_bus_configs_name_file_key_value(
+    tmp_path: Path, text: str, key: str, message: str
+) -> None:
+    path = _write(tmp_path, text)
+    with pytest.raises(ConfigError, match=message) as info:
+        load_bus(path)
+    assert info.value.key == key and info.value.file == str(path)
+
+
+def test_unknown_bus_name_and_bad_yaml(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match="no bus config") as info:
+        load_bus("no-such-bus")
+    assert info.value.value == "no-such-bus"
+    with pytest.raises(ConfigError, match="invalid YAML"):
+        load_bus(_write(tmp_path, "name: [unclosed\n"))
+    with pytest.raises(ConfigError, match="mapping"):
+        load_bus(_write(tmp_path, "- 1\n- 2\n"))
+
+
+def test_options_are_passed_to_python_can(unix_channel: str, tmp_path: Path) -> None:
+    path = _write(
+        tmp_path,
+        f"""
+        name: own
+        interface: immhil_unix
+        channel: {unix_channel}
+        bitrate: 500000
+        options: {{receive_own_messages: true}}
+        """,
+    )
+    cfg = load_bus(path)
+    assert cfg.bus_kwargs(bitrate=250000)["bitrate"] == 250000
+    bus = open_bus(cfg)
+    try:
+        bus.send(_msg(0x11))
+        own = bus.recv(RECV_TIMEOUT)
+        assert own is not None and not own.is_rx
+    finally:
+        bus.shutdown()
+
+
+def test_open_bus_wraps_python_can_errors_with_a_hint(tmp_path: Path) -> None:
+    not_a_dir = tmp_path / "file"
+    not_a_dir.write_text("")
+    with pytest.raises(BusError, match="not a directory"):
+        open_bus(load_bus("local"), channel=str(not_a_dir))
+    if not vcan_available():
+        with pytest.raises(BusError, match="vcan0|SocketCAN|Linux") as info:
+            open_bus(load_bus("vcan"))
+        assert "sudo" in str(info.value) or "local" in str(info.value)
+
+
+@pytest.mark.vcan
+@pytest.mark.skipif(not vcan_available(), reason="no SocketCAN vcan0 interface on this host")
+def test_vcan_exchanges_frames() -> None:
+    cfg = load_bus("vcan")
+    a, b = open_bus(cfg), open_bus(cfg)
+    try:
+        a.send(_msg(0x181, b"\x01\x02"))
+        got = b.recv(RECV_TIMEOUT)
+        assert got is not None and got.arbitration_id == 0x181
+    finally:
+        a.shutdown()
+        b.shutdown()
