@@ -117,6 +117,61 @@ def cmd_params_check(args: argparse.Namespace, out: Out) -> int:
     return EXIT_OK
 
 
+# --- sim -----------------------------------------------------------------------------------
+
+
+def _print_metrics(out: Out, m: dict) -> None:
+    f, p, s = m["fill"], m["pack"], m["solver"]
+    out.text(f"  filling  {f['duration_s']:.3f} s: mean |v_s - v_s^d| "
+             f"{f['mean_abs_v_error_mm_s']:.2f} mm/s, max v_s < v_s^d "
+             f"{f['max_v_violation_mm_s']:.2f} mm/s, max p_h over p_h^max "
+             f"{f['max_p_overshoot_bar']:.2f} bar")
+    out.text(f"  packing  {p['duration_s']:.3f} s: mean |p_h - p_h^d| "
+             f"{p['mean_abs_p_error_bar']:.3f} bar, max v_s < v_s^d "
+             f"{p['max_v_violation_mm_s']:.2f} mm/s")
+    if s.get("median_us") is not None:
+        out.text(f"  controller step: median {s['median_us']:.1f} us, p99 {s['p99_us']:.1f} us, "
+                 f"max {s['max_us']:.1f} us, max iterations {s['max_iterations']}")
+    ex = m.get("extra", {})
+    if "switchover_time_s" in ex:
+        settle = ex.get("pack_settling_time_s")
+        out.text(f"  switch-over at {ex['switchover_time_s']:.3f} s, x_s "
+                 f"{ex['switchover_position_mm']:.1f} mm; packing overshoot "
+                 f"{ex['pack_p_overshoot_bar']:.2f} bar, settling "
+                 + ("not settled" if settle is None else f"{settle:.3f} s"))
+    if not m.get("completed", True):
+        out.text("  note: the cycle did not complete (filling timed out)")
+
+
+def cmd_sim(args: argparse.Namespace, out: Out) -> int:
+    """Offline simulation of one scenario with one controller."""
+    from pathlib import Path
+
+    from immhil.config import load_machine, load_mold, load_scenario
+    from immhil.sim import build_controller, simulate, write_run
+
+    machine = load_machine(args.machine)
+    scenario = load_scenario(args.scenario)
+    mold_name = args.mold or scenario.mold
+    if not mold_name:
+        from immhil.errors import ConfigError
+
+        raise ConfigError("the scenario names no mold: give --mold", key="mold")
+    mold = load_mold(mold_name)
+    ctrl = build_controller(args.controller, machine, scenario)
+    seed = None if args.no_noise else args.seed
+    out.text(f"simulating '{scenario.name}' into mold '{mold.name}' with {args.controller} "
+             f"(machine '{machine.name}', noise {'off' if seed is None else f'seed {seed}'})")
+    res = simulate(machine, mold, scenario, ctrl, seed=seed)
+    _print_metrics(out, res.metrics)
+    if args.out:
+        title = f"{args.controller}: {scenario.name} / {mold.name}"
+        for f in write_run(res, Path(args.out), machine, title):
+            out.text(f"  wrote {f}")
+    out.result(res.metrics)
+    return EXIT_OK
+
+
 # --- demo ----------------------------------------------------------------------------------
 
 
@@ -223,6 +278,28 @@ def build_parser() -> argparse.ArgumentParser:
     p_check.add_argument("--mold", default=None, help="mold name or YAML path (optional)")
     _add_common(p_check)
     p_check.set_defaults(func=cmd_params_check)
+
+    p_sim = sub.add_parser(
+        "sim",
+        help="offline simulation of a scenario with a controller",
+        description="Run one injection cycle (filling and packing) of a scenario with the MPC "
+        "or the industrial baseline against the complete plant model and the drive, on the "
+        "cycle schedule of the HIL loop and through the frame codec. Prints the metrics of "
+        "the paper's Tab. I/II; with --out writes cycles.csv, metrics.json and run.png.",
+        epilog="Examples:\n  immhil sim --scenario form-injection --controller mpc --out runs/s1"
+        "\n  immhil sim --scenario melt-cushion-soft --controller soa --json",
+        formatter_class=_Formatter,
+    )
+    p_sim.add_argument("--machine", default="default", help="machine name or YAML path")
+    p_sim.add_argument("--mold", default=None,
+                       help="mold name or YAML path (default: the scenario's mold)")
+    p_sim.add_argument("--scenario", default="form-injection", help="scenario name or path")
+    p_sim.add_argument("--controller", choices=("mpc", "soa"), default="mpc")
+    p_sim.add_argument("--out", default=None, help="directory for CSV, metrics and plots")
+    p_sim.add_argument("--seed", type=int, default=0, help="seed of the sensor noise")
+    p_sim.add_argument("--no-noise", action="store_true", help="noise-free sensors")
+    _add_common(p_sim)
+    p_sim.set_defaults(func=cmd_sim)
 
     p_demo = sub.add_parser(
         "demo",

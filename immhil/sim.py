@@ -212,3 +212,19 @@ def run_metrics(cols: dict[str, np.ndarray], machine: object, scenario: object,
         "max_iterations": int(it.max()) if it.size else None,
     }
     return out
+
+
+def write_run(res: SimResult, out_dir: Path, machine: object, title: str) -> list[Path]:
+    """Write ``cycles.csv``, ``metrics.json`` and ``run.png`` of a run into ``out_dir``."""
+    import json
+
+    from immhil.plots import plot_run
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    files = [res.write_csv(out_dir / "cycles.csv")]
+    mpath = out_dir / "metrics.json"
+    mpath.write_text(json.dumps(res.metrics, indent=2) + "\n")
+    files.append(mpath)
+    files.append(plot_run(res.columns, machine, title, out_dir / "run.png"))
+    return files

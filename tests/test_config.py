@@ -150,8 +150,8 @@ def test_molds() -> None:
     plate = load_mold("plate")
     assert isinstance(plate, MoldParams)
     assert plate.p_ref == 450e5 and plate.q_ref == 76e-6
-    assert plate.x_tab == (0.0, 0.02, 0.035, 0.045, 0.15)  # stored ascending
-    assert plate.k_tab == (0.01, 0.01, 0.15, 1.0, 1.0)
+    assert plate.x_tab == (0.0, 0.024, 0.032, 0.08, 0.085, 0.15)  # stored ascending
+    assert plate.k_tab == (0.05, 0.05, 1.4, 1.4, 2.0, 2.0)
     assert not plate.closed
     assert load_mold("melt-cushion").closed
     # 48 mm/s at p_ac - p0 = p_ref and k = 1 (reference doc's fit point)
@@ -162,7 +162,7 @@ def test_scenarios() -> None:
     s = load_scenario("form-injection")
     assert isinstance(s, ScenarioParams)
     assert s.x_start == 0.12
-    assert s.v_x == (0.0, 0.069, 0.07, 0.12)
+    assert s.v_x == (0.0, 0.065, 0.075, 0.12)
     assert s.v_v == (-0.06, -0.06, -0.11, -0.11)
     assert s.p_limit == 55e5
     assert s.switchover.kind is SwitchoverKind.POSITION and s.switchover.value == 0.025

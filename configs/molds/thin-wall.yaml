@@ -1,12 +1,11 @@
-# Thin-walled part: higher flow resistance throughout, falling gradually as the flow path grows,
-# then full near 25 mm. q_no = q_ref * k(x_s) * ((p_ac - p0) / p_ref) ** (1/n), eq. (3).
+# Thin wall: a thin-walled part, high flow resistance throughout that grows slowly as the flow
+# path gets longer; at 110 mm/s it fills close to a 55 bar limit from the start.
 name: thin-wall
 p_ref_bar: 450.0
 q_ref_cm3_s: 76.0
 conductance:              # screw position (mm) -> k, linear in between
-  - [150.0, 0.70]
-  - [100.0, 0.65]
-  - [60.0, 0.60]
-  - [35.0, 0.55]
-  - [25.0, 0.01]
-  - [0.0, 0.01]
+  - [150.0, 1.55]
+  - [100.0, 1.45]
+  - [40.0, 1.2]
+  - [25.0, 0.05]          # full
+  - [0.0, 0.05]

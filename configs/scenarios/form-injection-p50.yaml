@@ -6,8 +6,8 @@ mold: plate               # default mold of this scenario
 x_start_mm: 120.0
 velocity_profile:         # desired screw velocity v_s^d(x_s), mm -> mm/s, negative = injecting
   - [120.0, -110.0]       # fast start, near the maximum speed
-  - [70.0, -110.0]
-  - [69.0, -60.0]         # then slower
+  - [75.0, -110.0]
+  - [65.0, -60.0]         # then slower (a 10 mm ramp, as a profile editor makes it)
   - [0.0, -60.0]
 pressure_limit_bar: 50.0  # p_h^max during filling
 switchover: {position_mm: 25.0}
