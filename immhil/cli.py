@@ -122,23 +122,32 @@ def cmd_params_check(args: argparse.Namespace, out: Out) -> int:
 
 def _print_metrics(out: Out, m: dict) -> None:
     f, p, s = m["fill"], m["pack"], m["solver"]
-    out.text(f"  filling  {f['duration_s']:.3f} s: mean |v_s - v_s^d| "
-             f"{f['mean_abs_v_error_mm_s']:.2f} mm/s, max v_s < v_s^d "
-             f"{f['max_v_violation_mm_s']:.2f} mm/s, max p_h over p_h^max "
-             f"{f['max_p_overshoot_bar']:.2f} bar")
-    out.text(f"  packing  {p['duration_s']:.3f} s: mean |p_h - p_h^d| "
-             f"{p['mean_abs_p_error_bar']:.3f} bar, max v_s < v_s^d "
-             f"{p['max_v_violation_mm_s']:.2f} mm/s")
+    out.text(
+        f"  filling  {f['duration_s']:.3f} s: mean |v_s - v_s^d| "
+        f"{f['mean_abs_v_error_mm_s']:.2f} mm/s, max v_s < v_s^d "
+        f"{f['max_v_violation_mm_s']:.2f} mm/s, max p_h over p_h^max "
+        f"{f['max_p_overshoot_bar']:.2f} bar"
+    )
+    out.text(
+        f"  packing  {p['duration_s']:.3f} s: mean |p_h - p_h^d| "
+        f"{p['mean_abs_p_error_bar']:.3f} bar, max v_s < v_s^d "
+        f"{p['max_v_violation_mm_s']:.2f} mm/s"
+    )
     if s.get("median_us") is not None:
-        out.text(f"  controller step: median {s['median_us']:.1f} us, p99 {s['p99_us']:.1f} us, "
-                 f"max {s['max_us']:.1f} us, max iterations {s['max_iterations']}")
+        out.text(
+            f"  controller step: median {s['median_us']:.1f} us, p99 {s['p99_us']:.1f} us, "
+            f"max {s['max_us']:.1f} us, max iterations {s['max_iterations']}"
+        )
     ex = m.get("extra", {})
     if "switchover_time_s" in ex:
         settle = ex.get("pack_settling_time_s")
-        out.text(f"  switch-over at {ex['switchover_time_s']:.3f} s, x_s "
-                 f"{ex['switchover_position_mm']:.1f} mm; packing overshoot "
-                 f"{ex['pack_p_overshoot_bar']:.2f} bar, settling "
-                 + ("not settled" if settle is None else f"{settle:.3f} s"))
+        out.text(
+            f"  switch-over at {ex['switchover_time_s']:.3f} s, x_s "
+            f"{ex['switchover_position_mm']:.1f} mm; pressure rise after it "
+            f"{ex['pack_p_rise_after_switchover_bar']:.2f} bar, overshoot beyond p_h^d "
+            f"{ex['pack_p_overshoot_bar']:.2f} bar, settling "
+            + ("not settled" if settle is None else f"{settle:.3f} s")
+        )
     if not m.get("completed", True):
         out.text("  note: the cycle did not complete (filling timed out)")
 
@@ -160,8 +169,10 @@ def cmd_sim(args: argparse.Namespace, out: Out) -> int:
     mold = load_mold(mold_name)
     ctrl = build_controller(args.controller, machine, scenario)
     seed = None if args.no_noise else args.seed
-    out.text(f"simulating '{scenario.name}' into mold '{mold.name}' with {args.controller} "
-             f"(machine '{machine.name}', noise {'off' if seed is None else f'seed {seed}'})")
+    out.text(
+        f"simulating '{scenario.name}' into mold '{mold.name}' with {args.controller} "
+        f"(machine '{machine.name}', noise {'off' if seed is None else f'seed {seed}'})"
+    )
     res = simulate(machine, mold, scenario, ctrl, seed=seed)
     _print_metrics(out, res.metrics)
     if args.out:
@@ -291,8 +302,9 @@ def build_parser() -> argparse.ArgumentParser:
         formatter_class=_Formatter,
     )
     p_sim.add_argument("--machine", default="default", help="machine name or YAML path")
-    p_sim.add_argument("--mold", default=None,
-                       help="mold name or YAML path (default: the scenario's mold)")
+    p_sim.add_argument(
+        "--mold", default=None, help="mold name or YAML path (default: the scenario's mold)"
+    )
     p_sim.add_argument("--scenario", default="form-injection", help="scenario name or path")
     p_sim.add_argument("--controller", choices=("mpc", "soa"), default="mpc")
     p_sim.add_argument("--out", default=None, help="directory for CSV, metrics and plots")

@@ -102,13 +102,21 @@ def compute_metrics(
         extra["switchover_time_s"] = float(i * T_s)
         extra["switchover_position_mm"] = float(x_s[i] / MM)
         w = pack & (np.arange(phase.size) < i + int(0.3 / T_s))
-        extra["pack_p_overshoot_bar"] = _pos(p_h[w] - p_d[w]) / BAR
+        # the pressure peak after switch-over (mold full, drive still moving) ...
+        extra["pack_p_rise_after_switchover_bar"] = _pos(p_h[w] - p_h[i]) / BAR
+        # ... and the overshoot beyond p_h^d in the direction the pressure had to go
+        if p_h[i] > p_d[i]:
+            extra["pack_p_overshoot_bar"] = _pos(p_d[w] - p_h[w]) / BAR
+        else:
+            extra["pack_p_overshoot_bar"] = _pos(p_h[w] - p_d[w]) / BAR
         # settling: first time after switch-over from which |p_h - p_h^d| stays within 1 bar
         # until the packing profile next changes its value (or packing ends)
         seg_end = i
-        while seg_end + 1 < phase.size and pack[seg_end + 1] and abs(
-            p_d[seg_end + 1] - p_d[i]
-        ) < 0.5 * BAR:
+        while (
+            seg_end + 1 < phase.size
+            and pack[seg_end + 1]
+            and abs(p_d[seg_end + 1] - p_d[i]) < 0.5 * BAR
+        ):
             seg_end += 1
         err = np.abs(p_h[i : seg_end + 1] - p_d[i : seg_end + 1])
         outside = np.nonzero(err > 1.0 * BAR)[0]

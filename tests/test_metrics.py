@@ -1,0 +1,68 @@
+"""Tests of the run metrics (Tab. I/II and the engineer's extras)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from immhil.metrics import compute_metrics, screw_velocity
+from immhil.units import BAR, MM
+
+T_s = 1e-3
+
+
+def test_screw_velocity_of_a_ramp_is_its_slope():
+    x = 0.1 - 0.08 * np.arange(200) * T_s
+    np.testing.assert_allclose(screw_velocity(x, T_s), -0.08, rtol=1e-9)
+
+
+def test_screw_velocity_attenuates_position_noise():
+    rng = np.random.default_rng(0)
+    x = 0.1 + 2e-6 * rng.standard_normal(20000)
+    v = screw_velocity(x, T_s)
+    assert 0.4 * MM < v.std() < 1.0 * MM  # 2 um noise -> ~0.7 mm/s over +-2 ms
+    raw = np.diff(x) / T_s
+    assert v.std() < 0.3 * raw.std()
+
+
+def test_metrics_of_synthetic_signals():
+    n_fill, n_pack = 400, 300
+    phase = np.r_[np.zeros(n_fill), np.ones(n_pack)].astype(int)
+    t = np.arange(n_fill + n_pack) * T_s
+    v = np.where(phase == 0, -0.095, 0.0)  # 5 mm/s faster than desired in filling
+    x = 0.12 + np.cumsum(v) * T_s
+    v_d = np.full(t.size, -0.09)
+    p_h = np.where(phase == 0, 57 * BAR, 30.5 * BAR)  # 2 bar over 55 bar; 0.5 bar off 30
+    p_h[n_fill + 10] = 28.8 * BAR  # one undershoot sample in packing
+    p_d = np.where(phase == 1, 30 * BAR, 0.0)
+    m = compute_metrics(
+        T_s=T_s, phase=phase, x_s=x, p_h=p_h, v_d=v_d, p_d=p_d, p_limit=55 * BAR, v_s=v
+    )
+    assert m["fill"]["mean_abs_v_error_mm_s"] == pytest.approx(5.0)
+    assert m["fill"]["max_v_violation_mm_s"] == pytest.approx(5.0)
+    assert m["fill"]["max_p_overshoot_bar"] == pytest.approx(2.0)
+    assert m["fill"]["duration_s"] == pytest.approx(0.4)
+    assert m["pack"]["mean_abs_p_error_bar"] == pytest.approx((299 * 0.5 + 1.2) / 300)
+    assert m["pack"]["max_v_violation_mm_s"] == pytest.approx(0.0)
+    ex = m["extra"]
+    assert ex["switchover_time_s"] == pytest.approx(0.4)
+    assert ex["pack_p_overshoot_bar"] == pytest.approx(1.2)  # 57 -> below 30 by 1.2 bar
+    assert ex["pack_settling_time_s"] == pytest.approx(0.011)
+
+
+def test_no_violation_when_slower_than_desired():
+    phase = np.zeros(100, dtype=int)
+    v = np.full(100, -0.05)
+    m = compute_metrics(
+        T_s=T_s,
+        phase=phase,
+        x_s=np.cumsum(v) * T_s,
+        p_h=np.full(100, 40e5),
+        v_d=np.full(100, -0.06),
+        p_d=np.zeros(100),
+        p_limit=55e5,
+        v_s=v,
+    )
+    assert m["fill"]["max_v_violation_mm_s"] == 0.0
+    assert m["fill"]["mean_abs_v_error_mm_s"] == pytest.approx(10.0)
+    assert m["fill"]["max_p_overshoot_bar"] == 0.0

@@ -1,0 +1,119 @@
+"""Tests of the offline simulation harness (the HIL cycle schedule through the codec)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from immhil.config import load_machine, load_mold, load_scenario
+from immhil.sim import build_controller, simulate, write_run
+from immhil.units import RPM, UM
+
+
+class StepSetpoints:
+    """A scripted controller: setpoint k * 1 rpm, so each latch is traceable."""
+
+    name = "scripted"
+
+    def __init__(self, n: int) -> None:
+        from immhil.references import Phase
+
+        self._n = n
+        self._k = -1
+        self._phase = Phase.FILL
+        self.seen = []
+
+    @property
+    def phase(self):
+        from immhil.references import Phase
+
+        return Phase.DONE if self._k >= self._n else self._phase
+
+    def step(self, m):
+        self._k = m.k
+        self.seen.append(m)
+        return -m.k * RPM
+
+
+@pytest.fixture(scope="module")
+def setup():
+    machine = load_machine("default")
+    sc = load_scenario("form-injection")
+    return machine, load_mold("plate"), sc
+
+
+def test_setpoint_of_cycle_k_is_latched_at_sync_k_plus_1(setup):
+    machine, mold, sc = setup
+    ctrl = StepSetpoints(50)
+    res = simulate(machine, mold, sc, ctrl)
+    # SYNC numbers start at 1 for cycle 0; the setpoint of cycle k is latched at SYNC k + 2
+    assert res.latched_cycles[:5] == [2, 3, 4, 5, 6]
+    assert res.columns["n_p_d"][10] == pytest.approx(-10 * RPM)
+
+
+def test_drive_emulation_total_delay_is_one_plus_D(setup):
+    """A setpoint computed from the samples of SYNC k governs the plant from t_{k+1+D}."""
+    from immhil.bus.codec import FrameCodec
+    from immhil.emulation import DriveEmulation, GatewayCodec
+
+    machine, mold, sc = setup
+    codec = FrameCodec.from_devices(rated_torque_Nm=machine.drive.tau_max)
+    drive = DriveEmulation(machine, mold, codec, sc.x_start)
+    gw = GatewayCodec(codec)
+    D = machine.drive.delay_cycles
+    active = []
+    for k in range(12):
+        drive.sync(k + 1)
+        active.append(drive.unit.active_setpoint)  # governs [t_k, t_{k+1}] at the next SYNC
+        drive.receive_setpoint(gw.setpoint(-(k + 1) * RPM, k + 1))
+    # the setpoint of cycle k is active after SYNC k + 1 + D
+    for k in range(12 - 1 - D):
+        assert active[k + 1 + D] == pytest.approx(-(k + 1) * RPM)
+    assert all(a == 0.0 for a in active[: 1 + D])
+
+
+def test_measurements_pass_through_the_codec_quantisation(setup):
+    machine, mold, sc = setup
+    ctrl = StepSetpoints(200)
+    simulate(machine, mold, sc, ctrl, seed=3)
+    x = np.array([m.x_s for m in ctrl.seen])
+    p = np.array([m.p_h for m in ctrl.seen])
+    np.testing.assert_allclose(x / UM, np.round(x / UM), atol=1e-6)  # 1 um grid
+    np.testing.assert_allclose(p / 1e3, np.round(p / 1e3), atol=1e-6)  # 0.01 bar grid
+
+
+def test_same_seed_same_hash_other_seed_other_hash(setup):
+    machine, mold, sc = setup
+    runs = [
+        simulate(machine, mold, sc, build_controller("mpc", machine, sc), seed=s)
+        for s in (5, 5, 6)
+    ]
+    h = [r.metrics["setpoints_sha256"] for r in runs]
+    assert h[0] == h[1] and h[0] != h[2]
+    assert runs[0].metrics == runs[1].metrics | {"solver": runs[0].metrics["solver"]}
+
+
+def test_write_run_files(setup, tmp_path):
+    machine, mold, sc = setup
+    res = simulate(machine, mold, sc, StepSetpoints(100))
+    files = write_run(res, tmp_path, machine, "test")
+    names = sorted(f.name for f in files)
+    assert names == ["cycles.csv", "metrics.json", "run.png"]
+    m = json.loads((tmp_path / "metrics.json").read_text())
+    for key in (
+        "controller",
+        "scenario",
+        "mold",
+        "fill",
+        "pack",
+        "solver",
+        "cycles",
+        "deadline_misses",
+        "setpoints_sha256",
+    ):
+        assert key in m
+    rows = (tmp_path / "cycles.csv").read_text().splitlines()
+    assert len(rows) == res.metrics["cycles"] + 1
+    assert rows[0].startswith("k,t_s,phase,x_s_mm,p_h_bar")
