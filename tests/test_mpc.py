@@ -316,3 +316,31 @@ def test_exact_mode_closed_loop_runs_like_frozen(machine, params):
     a, b = a[:n], b[:n]
     # same behaviour to within a few mm/s of screw velocity
     assert np.abs(a[:, 1] - b[:, 1]).mean() < 3 * MM
+
+
+def test_controller_step_allocates_no_arrays(tmp_path):
+    """Per step, numba allocates nothing but the 14 meminfo wrappers of the array arguments."""
+    import os
+    import subprocess
+    import sys
+
+    script = tmp_path / "alloc.py"
+    script.write_text(
+        "from numba.core.runtime import rtsys\n"
+        "from immhil import mpc\n"
+        "from immhil.config import load_controller, load_machine, load_scenario\n"
+        "from immhil.controller import Measurement\n"
+        "m = load_machine('default'); sc = load_scenario('form-injection')\n"
+        "c = mpc.MPCController(m, sc, load_controller('mpc'))\n"
+        "for k in range(5): c.step(Measurement(k, 0.12, 5e5, -1.0))\n"
+        "s0 = rtsys.get_allocation_stats()\n"
+        "for k in range(5, 505): c.step(Measurement(k, 0.12 - k * 5e-5, 5e5 + k * 1e3, -10.0))\n"
+        "s1 = rtsys.get_allocation_stats()\n"
+        "print((s1.alloc - s0.alloc) / 500, (s1.free - s0.free) / 500)\n"
+    )
+    env = dict(os.environ, NUMBA_NRT_STATS="1")
+    out = subprocess.run([sys.executable, str(script)], env=env, capture_output=True,
+                         text=True, check=True, timeout=300)
+    alloc, free = map(float, out.stdout.split())
+    assert alloc == 14.0  # one per array argument of mpc_core, nothing inside
+    assert free == alloc  # and all released
