@@ -64,7 +64,8 @@ S_INT = 0  # integrator of the PI [Nm]
 S_NREF = 1  # ramped speed reference n_r [rev/s]
 S_TAU = 2  # torque applied in the last substep [Nm]
 S_NACT = 3  # active (latched, delayed) setpoint n_p^d [rev/s]
-N_DRIVE_STATE = 4
+S_ENABLED = 4  # 1.0: power stage enabled (speed control); 0.0: torque off, the pump coasts
+N_DRIVE_STATE = 5
 
 
 def pack_drive(machine: object) -> np.ndarray:
@@ -102,6 +103,13 @@ def drive_pi(DS: np.ndarray, n_p: float, h: float, DP: np.ndarray) -> float:
     DP : shape (8,)
         Drive parameters.
     """
+    if DS[S_ENABLED] < 0.5:
+        # torque off: no torque, integrator cleared, reference follows the speed so that
+        # enabling again is bumpless
+        DS[S_INT] = 0.0
+        DS[S_NREF] = n_p
+        DS[S_TAU] = 0.0
+        return 0.0
     n_max = DP[D_N_MAX]
     target = _clip(DS[S_NACT], -n_max, n_max)
     # slew-rate limited reference (asymmetric limits)
@@ -168,8 +176,8 @@ class InjectionUnit:
     mold
         :class:`immhil.config.MoldParams`.
     x_start
-        Screw position at the start [m]; the unit starts at rest at ambient pressure... plus
-        ``p_h0`` and ``p_ac0`` if given (a pre-pressurised unit).
+        Screw position at the start [m]; the unit starts at rest, at ambient pressure unless
+        ``p_h0`` is given (a pre-pressurised unit).
     delay_cycles
         Override of the machine's ``drive.delay_cycles``.
     seed
@@ -215,6 +223,7 @@ class InjectionUnit:
         A_ac, A_ci = self.P[0], self.P[1]
         self.X[:] = (x_start, 0.0, p_0 + 2.0 * A_ci * (p_h - p_0) / A_ac, p_h, 0.0)
         self.DS[:] = 0.0
+        self.DS[S_ENABLED] = 1.0
         self._line = deque([0.0] * self.delay_cycles)
         self.k = 0
 
@@ -253,6 +262,28 @@ class InjectionUnit:
             return
         self._line.append(float(n_p_d))
         self.DS[S_NACT] = self._line.popleft()
+
+    def set_enabled(self, enabled: bool) -> None:
+        """Enable the power stage (speed control) or switch the torque off (the pump coasts).
+
+        Switching off clears the delay line: a drive that is not in 'operation enabled'
+        discards setpoints.
+        """
+        self.DS[S_ENABLED] = 1.0 if enabled else 0.0
+        if not enabled:
+            self.DS[S_NACT] = 0.0
+            self._line = deque([0.0] * self.delay_cycles)
+
+    @property
+    def enabled(self) -> bool:
+        """True while the power stage is enabled."""
+        return bool(self.DS[S_ENABLED] > 0.5)
+
+    def quick_stop(self) -> None:
+        """CiA 402 quick stop: speed reference 0 at once (the ramp limits still apply),
+        the delay line is discarded."""
+        self.DS[S_NACT] = 0.0
+        self._line = deque([0.0] * self.delay_cycles)
 
     @property
     def active_setpoint(self) -> float:

@@ -8,6 +8,7 @@ import pytest
 from immhil.config import load_machine, load_mold
 from immhil.drive import (
     N_DRIVE_STATE,
+    S_ENABLED,
     S_INT,
     S_NACT,
     S_NREF,
@@ -93,6 +94,7 @@ def test_anti_windup_stops_integrating_in_saturation(machine):
     """Locked rotor, large speed error: the torque saturates and the integrator stays put."""
     DP = pack_drive(machine)
     DS = np.zeros(N_DRIVE_STATE)
+    DS[S_ENABLED] = 1.0
     n_d = -1000 * RPM
     DS[S_NACT] = n_d
     DS[S_NREF] = n_d  # reference already at the target
@@ -126,3 +128,29 @@ def test_noise_is_seeded_and_reproducible(machine):
 def test_ramp_state_starts_at_rest(machine):
     u = unit(machine)
     assert u.DS[S_NREF] == 0.0 and u.sample().p_h == pytest.approx(machine.hydraulics.p_0)
+
+
+def test_torque_off_coasts_and_enabling_again_is_bumpless(machine):
+    u = unit(machine, delay_cycles=0)
+    run(u, [-1000 * RPM] * 300)
+    u.set_enabled(False)
+    assert not u.enabled
+    out = run(u, [-1000 * RPM] * 200)  # setpoints are ignored while disabled
+    assert np.all(out[:, 3] == 0.0)  # no torque
+    assert abs(out[-1, 2]) < abs(out[0, 2])  # the pump coasts down against the pressure
+    u.set_enabled(True)
+    out = run(u, [out[-1, 2]] * 3)  # re-enable at the current speed
+    assert abs(out[0, 3]) < 0.2 * machine.drive.tau_max  # no torque jump
+
+
+def test_quick_stop_ramps_to_zero_and_discards_the_delay_line(machine):
+    d = machine.drive
+    u = unit(machine, delay_cycles=2)
+    run(u, [-1500 * RPM] * 300)
+    u.latch(-2000 * RPM)  # still in the delay line
+    u.quick_stop()
+    out = run(u, [0.0] * 200)
+    n_ref = out[:, 4]
+    assert np.all(np.diff(n_ref) / d.T_s <= d.dn_max * (1 + 1e-9))  # ramped, not stepped
+    assert n_ref.min() > -1500 * RPM - 1e-9  # the -2000 rpm setpoint never became active
+    assert abs(out[-1, 2]) < 10 * RPM
