@@ -17,55 +17,71 @@ Signal conditioning
     position noise of the default machine gives ~2.8 mm/s on the raw difference and ~1 mm/s
     after a 2 ms filter, at the price of ~2 ms extra phase lag). The D-term acts on the
     acceleration ``a_hat``, the backward difference of ``v_hat`` through a second low-pass
-    ``T_a``. The pressure loops see ``p_hat``, ``p_h`` through a low-pass ``T_p``: without it
-    the lightly damped mechanical resonance of screw mass against oil and melt springs
-    (~650-700 rad/s, damping ~0.05) leaves only ~4.7 dB of gain margin in the pressure limiter.
+    ``T_a``; the pressure rate ``dp_hat`` likewise from ``p_hat``. The pressure loops see
+    ``p_hat``, ``p_h`` through a low-pass ``T_p``: without it the lightly damped mechanical
+    resonance (see Tuning) leaves the pressure limiter less than 1 dB of gain margin.
     A frame marked stale (``fresh=False``) does not update the estimates; the next fresh one is
     differenced over the true time elapsed.
 
 Filling, velocity loop (Sec. III-A (i))
     Trajectory planner: the reference ``v_ref`` follows the operator's ``v_s^d(x_s)``
     (evaluated at the measured position) through a rate limiter whose limits are the screw
-    accelerations the drive allows, ``a = g dn/dt`` with ``g = V_th eta_vol / (2 A_ci)``,
-    ``accel_fraction`` of ``dn_min`` (faster injection) and of ``dn_max`` (slower), and whose
-    magnitude is limited to ``speed_fraction g n_max``. The fractions leave the PID headroom:
-    a reference planned at 100 % of the drive's ramp would make every correction run into the
-    drive's ramp limiter. The planner is causal in time: it cannot see a step of the profile
-    ahead, so at a step to a slower velocity (the form-injection profile at 70 -> 69 mm) the
-    screw stays faster than ``v_s^d`` for a few mm. That, and the PID acting only on errors it
-    has already seen (3 ms late), is the structural weakness the paper reports as velocity
-    violations; the MPC plans through the profile and the delay.
+    accelerations the drive allows, ``dv/dt = g dn/dt`` with ``g = V_th eta_vol / (2 A_ci)``:
+    ``accel_fraction`` of ``dn_min`` towards faster injection and of ``dn_max`` towards slower;
+    its magnitude is limited to ``speed_fraction g n_max``. The fractions leave the PID
+    headroom: a reference planned at 100 % of the drive's ramp would make every correction run
+    into the drive's own ramp limiter. The planner is causal in time: it does not look ahead
+    along the profile, so where ``v_s^d`` falls faster (per unit time) than the planned
+    deceleration, the screw is faster than ``v_s^d`` for a while. That, and the PID acting on
+    errors only once it sees them (3 ms late), are the structural sources of the velocity
+    violations the paper reports for the SOA; the MPC predicts through the profile and the
+    delay.
 
-    PID: ``n_v = n_ff + K_p e + I + D`` with ``e = v_ref - v_hat``, feedforward
-    ``n_ff = v_ref / g = 2 A_ci v_ref / (V_th eta_vol(p_hat))`` (the stationary flow balance
-    of the pump into the cylinders), ``I += K_i T_s e`` and ``D = -K_d a_hat`` (on the
-    measurement, so a reference step does not kick the output).
+    PID: ``n_v = n_ff + K_p e + I + D`` with feedforward ``n_ff = v_ref / g =
+    2 A_ci v_ref / (V_th eta_vol(p_hat))`` (the stationary flow balance of pump and
+    cylinders), ``I += K_i T_s e`` and ``D = -K_d a_hat`` (on the measurement, so a reference
+    change does not kick the output). The error ``e = v_sym - v_hat`` compares the estimate
+    with ``v_sym``, the planned reference through a model of the feedforward path (dead time
+    ``feedback_delay_ms``, first-order lag ``feedback_lag_ms``: the 3 ms delay, the drive's
+    speed loop and the velocity filter). This setpoint symmetrisation, standard in servo
+    drives with feedforward, keeps the PID from integrating the feedforward's own lag during
+    the acceleration ramp (without it: 29 mm/s velocity overshoot at the end of the ramp).
 
 Filling, pressure limiter (the "heuristic method to meet the pressure limits")
     An override PI on ``e_l = p_h^max - p_hat``: ``n_l = I_l - K_pl e_l``. The applied
     setpoint is whichever of ``n_v``, ``n_l`` asks for less injection speed: the larger one
-    (``n < 0`` injects), so ``max(n_v, n_l)``. The inactive controller tracks the applied
-    setpoint by external reset: its integrator is set so that without its P (and D) part it
-    would output the applied setpoint (``I_l = n``, ``I_v = n - n_ff``). Its P-part then is the
-    selection margin: the limiter takes over when ``p_hat`` reaches the limit (earlier if the
-    velocity loop is just asking for more injection), and hands back when the pressure has
+    (``n < 0`` injects), ``max(n_v, n_l)``. The inactive controller tracks the applied setpoint
+    by external reset: its integrator is set so that without its P (and D) part it would output
+    the applied setpoint (``I_l = n``, ``I_v = n - n_ff``); its P-part is then the selection
+    margin. So the limiter takes over when ``p_hat`` reaches the limit (a little earlier if
+    the velocity loop is just asking for more injection), and hands back once the pressure has
     fallen so far below the limit that the limiter would ask for more injection than the
-    velocity loop. Both transitions are continuous in ``n`` (``max`` of two continuous signals):
-    bumpless. Because the limiter reacts only once the limit is reached, and 3 ms late, the
-    pressure overshoots the limit by an amount that grows with the pressure rise rate: the
-    structural weakness of the paper's Fig. 9.
+    velocity loop. Both transitions are continuous in ``n`` (``max`` of two continuous
+    signals): bumpless. Because the limiter acts only when the limit is reached, 3 ms late,
+    and the drive can slow the pump only at ``dn_max``, the pressure overshoots the limit by an
+    amount that grows with the pressure rise rate: the structural weakness of the paper's
+    Fig. 9.
 
 Packing (Sec. III-A (ii))
-    PI on ``e = p_h^d(t) - p_hat`` with a pressure-rate feedforward:
-    ``n_k = n_ff - K_p e - I``, ``I += K_i T_s e``, ``n_ff = -(dp_h^d/dt) / ff_gain`` where
-    ``ff_gain`` is the commissioned ``|dp_h/dt| / |n_p|`` of one operating point (the true
-    ``|Phi_p|`` of eq. (13a) ranges ~12-42 bar/rev over stroke and pressure; the SOA does not
-    schedule it, which is why it does worse than the MPC on the soft melt cushion, Fig. 13).
-    ``dp_h^d/dt`` is the forward difference of the tabulated profile (exact on its linear
-    pieces). Switch-over is bumpless: on the first packing cycle the integrator is set so that
-    the PI outputs the last filling setpoint. The velocity limit ``v_s >= v_s^d(x_s)`` holds in
-    packing as well, as a clamp of the setpoint at ``v_s^d(x_s) / g`` (the setpoint that would
-    give that velocity at stationary flow).
+    PI on the pressure with a feedforward: ``n_k = n_ff - K_p e - I``, ``I += K_i T_s e``,
+    ``e = p_sym - p_hat``. Trajectory planning again: ``p_h^d(t)`` (steps with 10 ms ramps on
+    the melt-cushion profiles) goes through a rate- and acceleration-limited planner
+    (:class:`_PressurePlanner`) whose bounds are the drive's speed and slew limits translated
+    with the commissioned gain ``ff_gain ~ |dp_h/dt| / |n_p|`` (and, for rising pressure, by
+    the velocity limit below). The feedforward is the planned rate through that gain,
+    ``n_ff = -w / ff_gain``; ``p_sym`` is the planned pressure through the same reference model
+    as in filling. ``ff_gain`` is one commissioned value; the true ``|Phi_p|`` of eq. (13a)
+    ranges ~12-42 bar/rev over stroke and pressure and the SOA does not schedule it (neither
+    gains nor feedforward), which is why it loses to the MPC on the soft melt cushion (Fig. 13).
+
+    Switch-over is bumpless: on the first packing cycle the planner starts at ``p_hat`` with
+    the rate the last filling setpoint produces through ``ff_gain``, and the integrator is set
+    so that the PI outputs the last filling setpoint. The velocity limit ``v_s >= v_s^d(x_s)``
+    holds in packing as well, as a lower clamp of the setpoint at ``v_s^d(x_s) / g`` (the
+    setpoint of that velocity at stationary flow); at switch-over the clamp starts from the
+    last filling setpoint and moves to that value at the planned slew rate, so that it does not
+    cut the setpoint in one step (the filling loop needed more than ``v_s^d / g`` while the oil
+    was being compressed).
 
 Output and anti-windup
     The setpoint is always clamped to ``+-n_max``. The active integrator uses conditional
@@ -73,33 +89,39 @@ Output and anti-windup
     velocity limit) and the error pushes further into the clamp. After DONE the setpoint is 0.
 
 Tuning (``configs/controllers/soa.yaml``), for the default machine
-    A commissioning engineer's loop shaping on the linearised complete plant (eqs. (1)-(6))
-    with the drive's speed PI, discretised with zero-order hold at ``T_s = 1 ms`` and the
-    total delay of 3 cycles (the drive's 2-cycle delay line plus one cycle of computation: a
-    measurement of SYNC k acts from SYNC k+2 on, i.e. on the plant from t_{k+2}), at operating
-    points over every scenario in ``configs/scenarios`` and the molds plate, thin-wall and
-    late-rise. Worst margins over those points:
+    Loop shaping as a commissioning engineer would do it from a plant model: the complete
+    plant (eqs. (1)-(6)) with the drive's speed PI, linearised at stationary operating points,
+    discretised with zero-order hold at ``T_s = 1 ms``, with the total delay of 3 cycles (the
+    drive's 2-cycle delay line plus one cycle of computation: a measurement of SYNC k acts on
+    the plant from t_{k+2} on), filters and estimators included. Operating points: the
+    form-injection profiles on the molds plate, thin-wall and late-rise (filling at 10-110 mm/s,
+    up to the nearly full cavity) and both melt cushions at 30 and 60 bar. Worst margins over
+    those points:
 
     * velocity PID, ``K_p = 11 rpm per mm/s`` (0.6 of the inverse plant gain
       ``2 A_ci / V_th = 19.1 rpm per mm/s``), ``K_i = 1900 rpm per mm`` (``T_n = 5.8 ms``),
       ``K_d = 0.01 rpm per mm/s^2``, ``T_v = T_a = 2 ms``: the plant ``n_p -> v_s`` is nearly
-      static (the drive's speed loop and the oil compression add ~5 ms of lag) so the loop is
-      integral-dominated; crossover 80-110 rad/s, phase margin >= 63 deg, gain margin >= 9 dB.
-      The D-term is small on purpose: with more of it the mechanical resonance (~675 rad/s)
-      crosses 0 dB (``K_d = 0.04`` gives 6 dB gain margin and three crossings);
+      static (the drive's speed loop and the oil compression add ~5 ms of lag), so the loop is
+      integral-dominated; crossover 83-111 rad/s, phase margin >= 62 deg, gain margin >= 9.4 dB
+      (58 deg, 9.2 dB without the D-term). The D-term stays small: the lightly damped
+      mechanical resonance of screw mass against oil and melt (~650-700 rad/s, damping ~0.05)
+      is right there, and ``K_d = 0.04`` already lifts it through 0 dB;
     * pressure limiter, ``K_p = 100 rpm/bar``, ``K_i = 2000 rpm/(bar s)`` (``T_n = 50 ms``,
-      near the pressure pole of the open mold, 25-35 rad/s), ``T_p = 2 ms``: phase margin
-      >= 72 deg while the mold fills (crossover 30-55 rad/s), 41 deg at the end of the fill
-      where the mold is nearly full (the plant turns into an underdamped integrator), gain
-      margin 8.6 dB (at the mechanical resonance);
+      near the pressure pole of the filling mold, 25-35 rad/s), ``T_p = 2 ms``: phase margin
+      >= 84 deg while the mold fills (crossover 22-52 rad/s), 43 deg at the end of the fill
+      where the cavity is full and the plant turns into an underdamped integrator; gain margin
+      >= 8.3 dB, set by the mechanical resonance (0.9 dB without the 2 ms pressure filter);
     * packing PI, ``K_p = 90 rpm/bar``, ``K_i = 1200 rpm/(bar s)`` (``T_n = 75 ms``),
-      ``T_p = 2 ms``: the plant is an integrator ``Phi_p / s`` (``dp_h/dn_p ~ -2.6e6 Pa/rev``
-      at a filling point, -2.1e6 to -4.2e6 Pa/rev on the melt cushions); crossover 80-90
-      rad/s, phase margin >= 54 deg, gain margin >= 9 dB over both melt cushions (stiff and
-      soft) and the nearly full plate mold. A higher ``K_p`` is limited by the 3 ms delay plus
-      the drive's ~5 ms lag: ``K_p = 200 rpm/bar`` leaves 31 deg and 4 dB.
+      ``T_p = 2 ms``: the plant is close to the integrator ``Phi_p / s`` (``dp_h/dn_p`` from
+      ``estimator_phi``: ~-2.6e6 Pa/rev at a filling point, -3.6e6 to -4.2e6 Pa/rev on the stiff
+      and -2.1e6 to -2.5e6 Pa/rev on the soft melt cushion, but the mechanical resonance lifts
+      the soft cushion's gain near crossover); crossover 61-89 rad/s, phase margin >= 58 deg,
+      gain margin >= 9 dB. ``K_p`` is bounded by the 3 ms delay plus the drive's ~5 ms lag:
+      ``K_p = 200 rpm/bar`` leaves 19 deg and 2.3 dB.
 
-    The gains are fixed over the stroke (no scheduling on ``Phi_p``), as on the machine.
+    The gains are fixed over the stroke (no scheduling on ``Phi_p``), as on the machine. The
+    controller is plain Python (a few dozen float operations per cycle, ~20 us): nothing to
+    gain from numba here.
 """
 
 from __future__ import annotations
@@ -270,6 +292,10 @@ class SOAController:
 
     Attributes
     ----------
+    refs : References
+        The scenario's references (``v_s^d(x_s)``, ``p_h^d(t)``).
+    logic : PhaseLogic
+        The phase machine (switch-over, ``t_pack``), as on the MPC.
     last : SOAStepInfo or None
         Report of the latest :meth:`step` (None before the first).
     """
@@ -307,7 +333,7 @@ class SOAController:
     # -- state ---------------------------------------------------------------------------------
     def reset(self) -> None:
         """Forget everything: a new injection cycle starts (screw at rest)."""
-        self._logic = PhaseLogic(self.scenario, self.T_s)
+        self.logic = PhaseLogic(self.scenario, self.T_s)
         self._k_last: int | None = None  # cycle of the last fresh measurement
         self._x_last = 0.0
         self._v_hat = 0.0  # screw velocity estimate [m/s]
@@ -329,12 +355,12 @@ class SOAController:
     @property
     def phase(self) -> Phase:
         """The phase of the injection cycle."""
-        return self._logic.phase
+        return self.logic.phase
 
     @property
     def switchover(self) -> object:
         """:class:`immhil.references.Switchover` once it happened, else None."""
-        return self._logic.switchover
+        return self.logic.switchover
 
     # -- helpers -------------------------------------------------------------------------------
     def _estimate(self, m: Measurement) -> None:
@@ -364,7 +390,7 @@ class SOAController:
     def step(self, m: Measurement) -> float:
         """One cycle: return the pump speed setpoint ``n_p^d`` [rev/s]."""
         self._estimate(m)
-        phase = self._logic.update(m.k, m.x_s, m.p_h)
+        phase = self.logic.update(m.k, m.x_s, m.p_h)
         if phase is Phase.FILL:
             u = self._fill(m)
         elif phase is Phase.PACK:
@@ -461,7 +487,7 @@ class SOAController:
         lo = self._lo
         # pressure planner: rate bounded by the drive's speed (and, rising, by the velocity
         # limit), its change by the drive's slew limits, all through ff_gain ~ |Phi_p|
-        t = self._logic.t_pack(m.k)
+        t = self.logic.t_pack(m.k)
         p_d = self.refs.p_d(t)
         G = kt.ff_gain
         p_ref, w = self._p_plan.update(

@@ -34,6 +34,7 @@ curvature of ``v_s^d(x_s)`` is zero inside table segments).
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass
 
@@ -105,6 +106,11 @@ F_PH0 = 8  # predicted p_h,0 [Pa]
 F_TAU0 = 9  # tau_el,0 [Nm]
 F_Z0 = 10  # z_{0|k} = tau~*_{0|k-N_p} used by the last solve
 N_INFO = 11
+
+STATUS_FALLBACK = 9
+"""``info[F_STATUS]`` when the solve failed (non-finite or diverged): last setpoint held."""
+TAU_DIVERGED = 10.0
+"""|tau~| beyond this (10 tau_max) counts as a diverged iteration."""
 
 ACTIVE_TAU = 1
 ACTIVE_PH = 2
@@ -653,7 +659,11 @@ def mpc_core(
     S, XD, PD, Phi, Gam, Om, g, b, R, d, C, ds, dtau, Pm, pv, K, kv, tmp = work_views(WB, N)
     # 1) load estimator (13)-(19) with the measurement of this sample
     estimator_update(ES, x_s, p_h, n_p, P, EG)
-    c_no = ES[E_CNO]
+    # A negative conductance is unphysical and makes the prediction model unstable (melt
+    # would flow back into the antechamber faster the higher the pressure, a positive
+    # feedback that explicit Euler over T_p turns into divergence). The estimate keeps its
+    # sign (it reports leakage); the prediction uses c_no >= 0.
+    c_no = ES[E_CNO] if ES[E_CNO] > 0.0 else 0.0
     T_s = W[W_TS]
     n_p_ = int(W[W_NP])
     Tp = T_s * n_p_
@@ -721,9 +731,21 @@ def mpc_core(
         tmp,
         info,
     )
-    ZH[zi] = T[0]
     # 6) n_p^d interpolated at t = T_s from the optimal n_p trajectory
     n_d = (S[0, 2] + (T_s / Tp) * (S[1, 2] - S[0, 2])) * W[W_NREF]
+    ok = math.isfinite(n_d) and info[F_STATUS] == RICCATI_OK
+    for j in range(N):
+        if not (math.isfinite(T[j]) and abs(T[j]) < TAU_DIVERGED):
+            ok = False
+    if not ok:
+        # never send garbage: hold the last setpoint and restart the warm start from the
+        # torque that holds the measured pressure
+        n_d = NPH[n_td - 1] if n_td > 0 else 0.0
+        tau_hold = P[I_V_TH] * (p_h - P[I_P_0]) / (TWO_PI * P[I_ETA_HM]) / W[W_TAUREF]
+        for j in range(N):
+            T[j] = tau_hold
+        info[F_STATUS] = STATUS_FALLBACK
+    ZH[zi] = T[0]
     for i in range(n_td - 1):
         NPH[i] = NPH[i + 1]
     if n_td > 0:

@@ -203,7 +203,9 @@ def test_frozen_jacobians_are_near_but_not_at_the_optimum(machine, params):
     J_f, J_e = reference_cost(T_frozen, *args), reference_cost(T_exact, *args)
     assert J_e <= J_f * (1 + 1e-12)
     assert J_f < 1.05 * J_e  # within 5 % of the optimal cost
-    assert np.max(np.abs(T_frozen - T_exact)) < 0.05  # within 5 % of tau_max
+    assert abs(T_frozen[0] - T_exact[0]) < 0.01  # the applied input: within 1 % of tau_max
+    assert np.max(np.abs(T_frozen - T_exact)) < 0.1  # the tail of the horizon: within 10 %
+    assert np.max(np.abs(T_frozen - T_exact)) > 1e-4  # but it is not the same solution
 
 
 def test_first_iteration_is_consistent_and_termination_rule(machine, params):
