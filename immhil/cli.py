@@ -183,6 +183,140 @@ def cmd_sim(args: argparse.Namespace, out: Out) -> int:
     return EXIT_OK
 
 
+# --- HIL: run, fake-inverter, log -----------------------------------------------------------
+
+
+def cmd_run(args: argparse.Namespace, out: Out) -> int:
+    """The gateway: bring-up, one injection cycle over the bus, shut-down."""
+    import signal
+    import threading
+    from pathlib import Path
+
+    from immhil.bus.busconfig import load_bus
+    from immhil.config import load_machine, load_scenario
+    from immhil.hil import run_hil, write_metrics
+    from immhil.sim import build_controller
+
+    cfg = load_bus(args.bus)
+    machine = load_machine(args.machine)
+    scenario = load_scenario(args.scenario)
+    ctrl = build_controller(args.controller, machine, scenario)
+    stop = threading.Event()
+
+    def _stop(signum, frame):  # noqa: ARG001 - signal handler signature
+        stop.set()
+
+    old = {s: signal.signal(s, _stop) for s in (signal.SIGINT, signal.SIGTERM)}
+    out_dir = Path(args.out) if args.out else None
+    mode = "lockstep" if args.lockstep else "real-time"
+    out.text(
+        f"gateway: bus '{cfg.name}' ({cfg.interface}:{args.channel or cfg.channel}), "
+        f"{mode}, scenario '{scenario.name}', controller {args.controller}"
+    )
+    try:
+        m = run_hil(
+            cfg,
+            machine,
+            scenario,
+            ctrl,
+            lockstep=args.lockstep,
+            out_dir=out_dir,
+            channel=args.channel,
+            stop=stop,
+            realtime=not args.no_realtime,
+            node_timeout=args.node_timeout,
+        )
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+    _print_metrics(out, m)
+    out.text(
+        f"  cycles {m['cycles']}, deadline misses {m['deadline_misses']}, "
+        f"setpoints_sha256 {m['setpoints_sha256'][:16]}..."
+    )
+    if out_dir is not None:
+        out.text(f"  wrote {write_metrics(m, out_dir)}")
+        out.text(f"  wrote {out_dir / 'frames.log'} and {out_dir / 'cycles.csv'}")
+    out.result(m)
+    return EXIT_OK if m.get("completed") or stop.is_set() else EXIT_FAILED
+
+
+def cmd_fake_inverter(args: argparse.Namespace, out: Out) -> int:
+    """The fake inverter process (delegates to :mod:`immhil.fake_inverter`)."""
+    from immhil.fake_inverter import main as fake_main
+
+    argv = [
+        "--bus",
+        args.bus,
+        "--machine",
+        args.machine,
+        "--mold",
+        args.mold,
+        "--delay-cycles",
+        str(args.delay_cycles),
+        "--seed",
+        str(args.seed),
+    ]
+    if args.channel:
+        argv += ["--channel", args.channel]
+    if args.record:
+        argv += ["--record", args.record]
+    if args.faults:
+        argv += ["--faults", args.faults]
+    return int(fake_main(argv) or 0)
+
+
+def cmd_log(args: argparse.Namespace, out: Out) -> int:
+    """Record a bus like candump into a python-can log file, optionally printing decoded."""
+    import signal
+    import time as _time
+
+    import can
+
+    from immhil.bus.busconfig import load_bus, open_bus
+
+    cfg = load_bus(args.bus)
+    kw = {"channel": args.channel} if args.channel else {}
+    bus = open_bus(cfg, **kw)
+    db = None
+    if args.decode:
+        import cantools
+
+        from immhil.bus.codec import default_devices_dir
+
+        db = cantools.database.load_file(str(default_devices_dir() / "immhil.dbc"))
+    stopped = []
+    old = {
+        s: signal.signal(s, lambda *a: stopped.append(1)) for s in (signal.SIGINT, signal.SIGTERM)
+    }
+    writer = can.Logger(args.file)
+    n = 0
+    t_end = _time.monotonic() + args.duration if args.duration else None
+    try:
+        while not stopped and (t_end is None or _time.monotonic() < t_end):
+            msg = bus.recv(0.1)
+            if msg is None:
+                continue
+            writer.on_message_received(msg)
+            n += 1
+            if db is not None:
+                try:
+                    dec = db.decode_message(msg.arbitration_id, msg.data)
+                    out.text(f"{msg.timestamp:.6f} 0x{msg.arbitration_id:03X} {dec}")
+                except (KeyError, ValueError):
+                    out.text(
+                        f"{msg.timestamp:.6f} 0x{msg.arbitration_id:03X} {bytes(msg.data).hex()}"
+                    )
+    finally:
+        writer.stop()
+        bus.shutdown()
+        for s, h in old.items():
+            signal.signal(s, h)
+    out.text(f"logged {n} frames to {args.file}")
+    out.result({"frames": n, "file": args.file})
+    return EXIT_OK
+
+
 # --- demo ----------------------------------------------------------------------------------
 
 
@@ -312,6 +446,74 @@ def build_parser() -> argparse.ArgumentParser:
     p_sim.add_argument("--no-noise", action="store_true", help="noise-free sensors")
     _add_common(p_sim)
     p_sim.set_defaults(func=cmd_sim)
+
+    p_run = sub.add_parser(
+        "run",
+        help="the gateway: bring the drive up and run a scenario over the bus",
+        description="Bring-up over CANopen (boot-up/heartbeat, identity, limits and cycle "
+        "time by SDO with read-back, cyclic synchronous velocity mode, CiA 402 to operation "
+        "enabled), then one injection cycle at 1 kHz with SYNC, TPDOs and RPDO, then ramp "
+        "down and disable. Logs every frame and every cycle with --out.",
+        epilog="Example (fake inverter in another terminal):\n"
+        "  immhil fake-inverter --bus local --machine default --mold plate\n"
+        "  immhil run --bus local --machine default --scenario form-injection "
+        "--controller mpc --out runs/hil1",
+        formatter_class=_Formatter,
+    )
+    p_run.add_argument("--bus", default="local", help="bus config name or YAML path")
+    p_run.add_argument("--channel", default=None, help="override the bus channel")
+    p_run.add_argument("--machine", default="default", help="machine name or YAML path")
+    p_run.add_argument("--scenario", default="form-injection", help="scenario name or path")
+    p_run.add_argument("--controller", choices=("mpc", "soa"), default="mpc")
+    p_run.add_argument(
+        "--lockstep",
+        action="store_true",
+        help="next SYNC as soon as the setpoint is sent (virtual time)",
+    )
+    p_run.add_argument("--out", default=None, help="directory for logs and metrics")
+    p_run.add_argument(
+        "--no-realtime", action="store_true", help="do not ask for SCHED_FIFO and CPU affinity"
+    )
+    p_run.add_argument(
+        "--node-timeout", type=float, default=10.0, help="seconds to wait for the nodes' heartbeat"
+    )
+    _add_common(p_run)
+    p_run.set_defaults(func=cmd_run)
+
+    p_fi = sub.add_parser(
+        "fake-inverter",
+        help="emulate the servo drive, sensor interface and injection unit on a bus",
+        description="A CANopen slave process (drive node 1, sensor node 2): NMT, heartbeat, "
+        "SDO, CiA 402, synchronous PDOs, the setpoint delay line, plant + drive + mold. "
+        "Runs until SIGINT/SIGTERM.",
+        epilog="Example:\n  immhil fake-inverter --bus local --machine default --mold plate",
+        formatter_class=_Formatter,
+    )
+    p_fi.add_argument("--bus", default="local", help="bus config name or YAML path")
+    p_fi.add_argument("--channel", default=None, help="override the bus channel")
+    p_fi.add_argument("--machine", default="default", help="machine name or YAML path")
+    p_fi.add_argument("--mold", default="plate", help="mold name or YAML path")
+    p_fi.add_argument("--delay-cycles", type=int, default=2, help="setpoint delay line D")
+    p_fi.add_argument("--seed", type=int, default=0, help="seed of the sensor noise")
+    p_fi.add_argument("--record", default=None, help="CSV file for the true plant states")
+    p_fi.add_argument("--faults", default=None, help="fault injection YAML")
+    p_fi.set_defaults(func=cmd_fake_inverter)
+
+    p_log = sub.add_parser(
+        "log",
+        help="record a bus like candump (optionally decoded with the DBC)",
+        description="Record every frame on a bus into a python-can log file (.log candump "
+        "format, .asc or .blf by extension) until Ctrl-C or --duration.",
+        epilog="Example:\n  immhil log --bus local --decode --duration 5 bus.log",
+        formatter_class=_Formatter,
+    )
+    p_log.add_argument("file", help="output log file (.log, .asc, .blf)")
+    p_log.add_argument("--bus", default="local", help="bus config name or YAML path")
+    p_log.add_argument("--channel", default=None, help="override the bus channel")
+    p_log.add_argument("--decode", action="store_true", help="print frames decoded by the DBC")
+    p_log.add_argument("--duration", type=float, default=None, help="stop after seconds")
+    _add_common(p_log)
+    p_log.set_defaults(func=cmd_log)
 
     p_demo = sub.add_parser(
         "demo",

@@ -40,7 +40,8 @@ def plot_run(cols: dict[str, np.ndarray], machine: object, title: str, path: Pat
     T_s = machine.drive.T_s
     v_meas = screw_velocity(cols["x_s"], T_s)
     fig, ax = plt.subplots(5, 1, figsize=(9, 12), sharex=True)
-    ax[0].plot(t, cols["v_s_true"] / MM, label="v_s (plant)", lw=1.2)
+    if "v_s_true" in cols:
+        ax[0].plot(t, cols["v_s_true"] / MM, label="v_s (plant)", lw=1.2)
     ax[0].plot(t, v_meas / MM, label="v_s (from measured x_s)", lw=0.6, alpha=0.7)
     ax[0].plot(t, cols["v_d"] / MM, "--", color="k", label="v_s^d(x_s)", lw=1.0)
     ax[0].set_ylabel("screw velocity [mm/s]")
@@ -65,7 +66,8 @@ def plot_run(cols: dict[str, np.ndarray], machine: object, title: str, path: Pat
     ax[3].axhline(d.tau_max, color="r", ls=":", lw=0.8)
     ax[3].axhline(-d.tau_max, color="r", ls=":", lw=0.8, label="torque limit")
     ax[3].set_ylabel("motor torque [Nm]")
-    ax[4].plot(t, cols["q_no_true"] / CM3, label="q_no (plant)", lw=1.0)
+    if "q_no_true" in cols:
+        ax[4].plot(t, cols["q_no_true"] / CM3, label="q_no (plant)", lw=1.0)
     if np.isfinite(cols["q_no_hat"]).any():
         ax[4].plot(t, cols["q_no_hat"] / CM3, label="q_no estimate", lw=1.0)
     ax[4].set_ylabel("melt flow [cm^3/s]")
@@ -93,7 +95,8 @@ def plot_compare(runs: Sequence[tuple[str, dict[str, np.ndarray]]], machine: obj
     for i, (label, c) in enumerate(runs):
         color = f"C{i}"
         t = c["t"]
-        ax[0].plot(t, c["v_s_true"] / MM, color=color, label=label, lw=1.1)
+        v = c["v_s_true"] if "v_s_true" in c else screw_velocity(c["x_s"], machine.drive.T_s)
+        ax[0].plot(t, v / MM, color=color, label=label, lw=1.1)
         ax[0].plot(t, c["v_d"] / MM, "--", color=color, lw=0.7, alpha=0.8)
         ax[1].plot(t, c["p_h"] / BAR, color=color, label=label, lw=1.1)
         fill = c["phase"] == 0

@@ -1,0 +1,575 @@
+"""The gateway: bring-up of the drive over CANopen and the 1 kHz control loop on the bus.
+
+Two python-can bus instances are opened on the same channel (DESIGN.md sections 1-3):
+
+* the service bus, owned by a :class:`canopen.Network` (its notifier thread): boot-up and
+  heartbeat, NMT, SDO for identity, limits, cycle time, mode of operation, the CiA 402 state
+  machine and the emulated screw start position;
+* the cyclic bus, owned by the loop thread alone: SYNC out, TPDOs in, RPDO out. No notifier
+  thread sits between a TPDO and the controller, and every frame the loop sees or sends goes
+  to the frame log.
+
+The loop only orchestrates: on cycle ``k`` it sends SYNC, receives the three TPDOs of cycle
+``k`` (the SYNC counter they echo tells fresh from stale), decodes them
+(:class:`~immhil.emulation.GatewayCodec`), runs the controller, encodes and sends the RPDO,
+and accounts deadline slack and receive latency. It gets its bus and its clock from the
+caller: with ``lockstep=True`` the next SYNC goes out as soon as the setpoint is sent (virtual
+time, deterministic on a loaded machine), otherwise SYNC goes out on absolute deadlines
+``t0 + k T_s`` (sleep to shortly before, then spin).
+
+Logging runs in a writer thread off the hot path (:class:`RunLogger`): every frame to a
+python-can log (candump ``.log`` by default, ``.asc``/``.blf`` by extension) and one record
+per cycle to ``cycles.csv``, both flushed in bounded intervals and closed on exit.
+"""
+
+from __future__ import annotations
+
+import csv
+import gc
+import logging
+import math
+import os
+import queue
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import can
+import numpy as np
+
+from immhil.bus.codec import FrameCodec, default_devices_dir
+from immhil.emulation import CONTROLWORD_ENABLE_OPERATION, DriveFrames, GatewayCodec
+from immhil.errors import DriveFault, ImmHilError
+from immhil.references import Phase, References
+from immhil.sim import COLUMNS, CSV_UNITS, PHASE_CODE, run_metrics
+from immhil.units import RPM, UM
+
+log = logging.getLogger(__name__)
+
+CW_SHUTDOWN = 0x0006  # CiA 402 transitions 2, 6, 8
+CW_SWITCH_ON = 0x0007  # transition 3 (and 5: disable operation)
+CW_ENABLE_OPERATION = CONTROLWORD_ENABLE_OPERATION  # transition 4
+CW_FAULT_RESET = 0x0080  # transition 15 (rising edge of bit 7)
+SW_MASK = 0x006F
+SW_READY_TO_SWITCH_ON = 0x0021
+SW_SWITCHED_ON = 0x0023
+SW_OPERATION_ENABLED = 0x0027
+SW_FAULT_BIT = 0x0008
+
+# gateway-only columns of cycles.csv (beyond those the simulation has)
+GW_COLUMNS = ("slack_us", "rx_latency_us", "fresh")
+GW_UNITS = {
+    "slack_us": ("slack_us", 1.0),
+    "rx_latency_us": ("rx_latency_us", 1.0),
+    "fresh": ("fresh", 1.0),
+}
+REC_COLUMNS = tuple(c for c in COLUMNS if not c.endswith("_true")) + GW_COLUMNS
+
+
+class RealClock:
+    """Wall clock of the real-time loop: monotonic seconds, sleep-then-spin waiting."""
+
+    spin_s = 300e-6
+    """Sleep until this long before a deadline, then spin (time.sleep overshoots ~100 us)."""
+
+    def now(self) -> float:
+        """Monotonic time [s]."""
+        return time.perf_counter()
+
+    def wait_until(self, t: float) -> None:
+        """Return at (just after) ``t``."""
+        d = t - time.perf_counter() - self.spin_s
+        if d > 0:
+            time.sleep(d)
+        while time.perf_counter() < t:
+            pass
+
+
+class RunLogger:
+    """Frame log and per-cycle CSV written by a thread; the loop only enqueues.
+
+    Parameters
+    ----------
+    out_dir
+        Directory for ``frames.<ext>`` and ``cycles.csv``.
+    frame_log
+        File name of the frame log; its extension picks the format (``.log`` candump,
+        ``.asc``, ``.blf``).
+    flush_s
+        Both files are flushed at least this often: a crash loses at most this interval.
+    """
+
+    def __init__(self, out_dir: Path, frame_log: str = "frames.log", flush_s: float = 0.2) -> None:
+        self.out_dir = Path(out_dir)
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        self.frames_path = self.out_dir / frame_log
+        self.csv_path = self.out_dir / "cycles.csv"
+        self.flush_s = flush_s
+        self._q: queue.SimpleQueue = queue.SimpleQueue()
+        self._writer = can.Logger(str(self.frames_path))
+        self._csv = self.csv_path.open("w", newline="")
+        self._rows = csv.writer(self._csv)
+        names = [CSV_UNITS[c][0] if c in CSV_UNITS else GW_UNITS[c][0] for c in REC_COLUMNS]
+        self._scale = [CSV_UNITS[c][1] if c in CSV_UNITS else GW_UNITS[c][1] for c in REC_COLUMNS]
+        self._rows.writerow(names)
+        self.frames_logged = 0
+        self.rows_logged = 0
+        self._thread = threading.Thread(target=self._run, name="immhil-log", daemon=True)
+        self._closed = False
+        self._thread.start()
+
+    def frame(self, msg: can.Message) -> None:
+        """Enqueue a frame (sent or received) for the frame log."""
+        self._q.put(msg)
+
+    def row(self, values: tuple) -> None:
+        """Enqueue one cycle record (SI values in :data:`REC_COLUMNS` order)."""
+        self._q.put(values)
+
+    def _run(self) -> None:
+        last = time.monotonic()
+        while True:
+            try:
+                item = self._q.get(timeout=self.flush_s)
+            except queue.Empty:
+                item = None
+            if item is _STOP:
+                break
+            if isinstance(item, can.Message):
+                self._writer.on_message_received(item)
+                self.frames_logged += 1
+            elif item is not None:
+                self._rows.writerow(
+                    [f"{v / s:.6g}" for v, s in zip(item, self._scale, strict=True)]
+                )
+                self.rows_logged += 1
+            now = time.monotonic()
+            if now - last >= self.flush_s:
+                self._flush()
+                last = now
+
+    def _flush(self) -> None:
+        self._csv.flush()
+        f = getattr(self._writer, "file", None)
+        if f is not None and hasattr(f, "flush"):
+            f.flush()
+
+    def close(self) -> None:
+        """Write what is queued, flush and close both files (idempotent)."""
+        if self._closed:
+            return
+        self._closed = True
+        self._q.put(_STOP)
+        self._thread.join(timeout=10.0)
+        self._writer.stop()
+        self._csv.close()
+
+
+_STOP = object()
+
+
+@dataclass
+class CycleStats:
+    """Accounting of one injection cycle on the bus."""
+
+    cycles: int = 0
+    deadline_misses: int = 0
+    """Cycles whose RPDO went out after the next SYNC was due, or whose TPDOs were late."""
+    rx_timeouts: int = 0
+    """Cycles in which not all three TPDOs of the cycle arrived before the receive deadline."""
+    frames_sent: int = 0
+    frames_received: int = 0
+    slack_us: list[float] = field(default_factory=list)
+    latency_us: list[float] = field(default_factory=list)
+
+
+class Gateway:
+    """The master side: bring-up, cyclic control, shut-down.
+
+    Parameters
+    ----------
+    service_bus, cyclic_bus
+        Two python-can buses on the same channel (see the module docstring).
+    machine
+        Machine parameters (limits written to the drive, controller model).
+    codec
+        Frame codec.
+    drive_node, sensor_node
+        CANopen node ids.
+    devices_dir
+        Directory of the EDS files (object dictionaries of the remote nodes).
+    """
+
+    def __init__(
+        self,
+        service_bus: can.BusABC,
+        cyclic_bus: can.BusABC,
+        machine: object,
+        codec: FrameCodec | None = None,
+        *,
+        drive_node: int = 1,
+        sensor_node: int = 2,
+        devices_dir: Path | None = None,
+        sdo_timeout: float = 1.0,
+    ) -> None:
+        import canopen
+
+        self.machine = machine
+        self.codec = codec or FrameCodec.from_devices(
+            devices_dir, rated_torque_Nm=machine.drive.tau_max
+        )
+        self.cyclic = cyclic_bus
+        self.network = canopen.Network(service_bus)
+        self.network.connect()
+        ddir = Path(devices_dir) if devices_dir else default_devices_dir()
+        self.drive = canopen.RemoteNode(drive_node, str(ddir / "drive.eds"))
+        self.sensor = canopen.RemoteNode(sensor_node, str(ddir / "sensor.eds"))
+        for node in (self.drive, self.sensor):
+            self.network.add_node(node)
+            node.sdo.RESPONSE_TIMEOUT = sdo_timeout
+        self.identity: dict[str, dict[str, int | str]] = {}
+        self._tpdo_ids = (
+            self.codec.drive_tpdo1_id,
+            self.codec.drive_tpdo2_id,
+            self.codec.sensor_tpdo_id,
+        )
+
+    # -- bring-up ------------------------------------------------------------------------------
+    def _sdo_read(self, node, index: int, sub: int = 0) -> int:
+        try:
+            raw = node.sdo.upload(index, sub)
+        except Exception as err:  # canopen raises SdoAbortedError, SdoCommunicationError
+            raise DriveFault(
+                f"node {node.id}: SDO read 0x{index:04X}:{sub} failed: {err}"
+            ) from err
+        return int.from_bytes(raw, "little", signed=False)
+
+    def _sdo_write(
+        self, node, index: int, sub: int, value: int, size: int, signed: bool = False
+    ) -> None:
+        data = int(value).to_bytes(size, "little", signed=signed)
+        try:
+            node.sdo.download(index, sub, data)
+        except Exception as err:
+            raise DriveFault(
+                f"node {node.id}: SDO write 0x{index:04X}:{sub} = {value} failed: {err}"
+            ) from err
+
+    def _write_verify(
+        self, node, index: int, sub: int, value: int, size: int, signed: bool = False
+    ) -> None:
+        self._sdo_write(node, index, sub, value, size, signed)
+        raw = node.sdo.upload(index, sub)
+        back = int.from_bytes(raw, "little", signed=signed)
+        if back != value:
+            raise DriveFault(
+                f"node {node.id}: 0x{index:04X}:{sub} reads back {back}, wrote {value}"
+            )
+
+    def statusword(self) -> int:
+        """The drive's statusword 0x6041 by SDO."""
+        return self._sdo_read(self.drive, 0x6041)
+
+    def _expect_state(self, mask_value: int, what: str, timeout: float = 1.0) -> None:
+        t_end = time.monotonic() + timeout
+        sw = self.statusword()
+        while (sw & SW_MASK) != mask_value:
+            if time.monotonic() > t_end:
+                raise DriveFault(f"drive did not reach '{what}' (statusword 0x{sw:04X})")
+            time.sleep(0.005)
+            sw = self.statusword()
+
+    def wait_for_nodes(self, timeout: float = 5.0) -> None:
+        """Wait for a boot-up message or heartbeat of both nodes."""
+        for node in (self.drive, self.sensor):
+            try:
+                node.nmt.wait_for_heartbeat(timeout)
+            except Exception as err:
+                raise DriveFault(
+                    f"node {node.id} does not answer (no boot-up or heartbeat "
+                    f"within {timeout:g} s)"
+                ) from err
+
+    def bring_up(self, timeout: float = 5.0) -> dict:
+        """Nodes up, identity read, limits and cycle time written and verified, CSV mode,
+        NMT operational, CiA 402 stepped to 'operation enabled'. Returns what was read."""
+        d = self.machine.drive
+        self.wait_for_nodes(timeout)
+        for name, node in (("drive", self.drive), ("sensor", self.sensor)):
+            self.identity[name] = {
+                "device_type": self._sdo_read(node, 0x1000),
+                "vendor_id": self._sdo_read(node, 0x1018, 1),
+                "product_code": self._sdo_read(node, 0x1018, 2),
+                "revision": self._sdo_read(node, 0x1018, 3),
+                "serial": self._sdo_read(node, 0x1018, 4),
+            }
+        rated_mNm = self._sdo_read(self.drive, 0x6076)
+        self._write_verify(self.drive, 0x6080, 0, int(round(d.n_max / RPM)), 4)
+        max_torque = int(round(1000.0 * d.tau_max / (rated_mNm / 1000.0))) if rated_mNm else 1000
+        self._write_verify(self.drive, 0x6072, 0, max_torque, 2)
+        self._write_verify(self.drive, 0x60C2, 1, int(round(d.T_s * 1000)), 1)
+        self._write_verify(self.drive, 0x60C2, 2, (-3) & 0xFF, 1)
+        self._write_verify(self.drive, 0x2201, 1, int(round(d.dn_min / RPM)), 4, signed=True)
+        self._write_verify(self.drive, 0x2201, 2, int(round(d.dn_max / RPM)), 4, signed=True)
+        self._sdo_write(self.drive, 0x6060, 0, 9, 1, signed=True)  # cyclic synchronous velocity
+        if self._sdo_read(self.drive, 0x6061) != 9:
+            raise DriveFault("drive does not report cyclic synchronous velocity mode (0x6061)")
+        for node in (self.drive, self.sensor):
+            node.nmt.state = "OPERATIONAL"
+        self.enable()
+        return {"identity": self.identity, "rated_torque_mNm": rated_mNm}
+
+    def enable(self) -> None:
+        """CiA 402: fault reset if needed, then shutdown, switch on, enable operation."""
+        sw = self.statusword()
+        if sw & SW_FAULT_BIT:
+            self._sdo_write(self.drive, 0x6040, 0, 0x0000, 2)
+            self._sdo_write(self.drive, 0x6040, 0, CW_FAULT_RESET, 2)  # transition 15
+        self._sdo_write(self.drive, 0x6040, 0, CW_SHUTDOWN, 2)  # transition 2
+        self._expect_state(SW_READY_TO_SWITCH_ON, "ready to switch on")
+        self._sdo_write(self.drive, 0x6040, 0, CW_SWITCH_ON, 2)  # transition 3
+        self._expect_state(SW_SWITCHED_ON, "switched on")
+        self._sdo_write(self.drive, 0x6040, 0, CW_ENABLE_OPERATION, 2)  # transition 4
+        self._expect_state(SW_OPERATION_ENABLED, "operation enabled")
+
+    def disable(self) -> None:
+        """CiA 402: disable operation (5), then shutdown (8): power stage off, a safe state."""
+        self._sdo_write(self.drive, 0x6040, 0, CW_SWITCH_ON, 2)
+        self._sdo_write(self.drive, 0x6040, 0, CW_SHUTDOWN, 2)
+
+    def set_start_position(self, x_start: float) -> None:
+        """Emulated dosing stroke: 0x2200 (um) on the fake inverter starts a new cycle."""
+        self._write_verify(self.drive, 0x2200, 0, int(round(x_start / UM)), 4, signed=True)
+
+    def close(self) -> None:
+        """Disconnect the service network (the caller owns and shuts down the buses)."""
+        try:
+            self.network.disconnect()
+        except Exception:  # pragma: no cover - best effort on the way out
+            log.debug("network disconnect failed", exc_info=True)
+
+    # -- the cyclic phase ----------------------------------------------------------------------
+    def run_cycle(
+        self,
+        scenario: object,
+        controller: object,
+        *,
+        lockstep: bool = False,
+        clock: RealClock | None = None,
+        logger: RunLogger | None = None,
+        rx_deadline_s: float = 0.6e-3,
+        lockstep_timeout_s: float = 2.0,
+        fill_timeout: float = 10.0,
+        ramp_down_cycles: int = 20,
+        stop: threading.Event | None = None,
+        progress: Callable[[int, int], None] | None = None,
+    ) -> dict:
+        """Run one injection cycle (filling and packing) of ``scenario`` with ``controller``.
+
+        Returns the metrics object (DESIGN.md section 5) computed from the received signals.
+        """
+        self.set_start_position(scenario.x_start)
+        d = self.machine.drive
+        T_s = d.T_s
+        codec = self.codec
+        gw = GatewayCodec(codec)
+        refs = References(scenario, T_s)
+        dur = scenario.pack_duration if scenario.pack_duration is not None else scenario.pack_t[-1]
+        k_max = int(math.ceil((fill_timeout + dur) / T_s)) + 2
+        names = REC_COLUMNS
+        cols = {c: np.full(k_max, np.nan) for c in names}
+        stats = CycleStats()
+        clock = clock or RealClock()
+        warm_up = getattr(controller, "warm_up", None)
+        if warm_up is not None:
+            warm_up()
+        gc.collect()
+        gc.freeze()
+        ids = self._tpdo_ids
+        sync_id, rpdo_id = codec.sync_id, codec.rpdo_id
+        bus = self.cyclic
+        while bus.recv(0) is not None:  # drop what is queued from before the cycle
+            pass
+        counter = 0
+        last = [None, None, None]
+        t0 = clock.now() + 2e-3
+        k = 0
+        try:
+            for k in range(k_max):
+                if stop is not None and stop.is_set():
+                    break
+                counter = codec.next_sync_counter(counter)
+                t_sync = clock.now() if lockstep else t0 + k * T_s
+                if not lockstep:
+                    clock.wait_until(t_sync)
+                msg = can.Message(
+                    arbitration_id=sync_id,
+                    data=codec.encode_sync(counter),
+                    is_extended_id=False,
+                    timestamp=time.time(),
+                )
+                t_sent = clock.now()
+                bus.send(msg)
+                stats.frames_sent += 1
+                if logger:
+                    logger.frame(msg)
+                got = [None, None, None]
+                n_got = 0
+                deadline = t_sent + (lockstep_timeout_s if lockstep else rx_deadline_s)
+                t_rx = t_sent
+                while n_got < 3:
+                    rem = deadline - clock.now()
+                    if rem <= 0:
+                        break
+                    rx = bus.recv(rem)
+                    if rx is None:
+                        break
+                    stats.frames_received += 1
+                    if logger:
+                        logger.frame(rx)
+                    aid = rx.arbitration_id
+                    for i in range(3):
+                        if aid == ids[i]:
+                            if rx.data[-1] == counter and got[i] is None:
+                                got[i] = bytes(rx.data)
+                                n_got += 1
+                                t_rx = clock.now()
+                            break
+                fresh = n_got == 3
+                if not fresh:
+                    stats.rx_timeouts += 1
+                    if lockstep:
+                        raise DriveFault(
+                            f"no TPDOs for SYNC {counter} within "
+                            f"{lockstep_timeout_s:g} s (cycle {k})"
+                        )
+                    stats.deadline_misses += 1
+                    got = [g if g is not None else last[i] for i, g in enumerate(got)]
+                    if any(g is None for g in got):
+                        raise DriveFault(f"no TPDOs in the first cycle {k}")
+                last = got
+                m = gw.measurement(k, DriveFrames(*got))
+                n_d = controller.step(m)
+                data = gw.setpoint(n_d, counter)
+                out = can.Message(
+                    arbitration_id=rpdo_id, data=data, is_extended_id=False, timestamp=time.time()
+                )
+                bus.send(out)
+                t_done = clock.now()
+                stats.frames_sent += 1
+                slack = (t_sync + T_s - t_done) if not lockstep else 0.0
+                if not lockstep and slack < 0:
+                    stats.deadline_misses += 1
+                ph = controller.phase
+                ctl = getattr(controller, "last", None)
+                logic = getattr(controller, "logic", None)
+                t_pack = logic.t_pack(k) if logic is not None else 0.0
+                row = (
+                    k, k * T_s, PHASE_CODE[ph], m.x_s, m.p_h, m.n_p, m.tau_el,
+                    refs.x_d(k * T_s), refs.v_d(m.x_s),
+                    refs.p_d(t_pack) if ph is not Phase.FILL else np.nan, scenario.p_limit,
+                    getattr(ctl, "p_h_hat", np.nan), getattr(ctl, "q_no_hat", np.nan),
+                    getattr(ctl, "c_no_hat", np.nan), n_d, getattr(ctl, "iterations", np.nan),
+                    getattr(ctl, "solve_us", np.nan), t_pack,
+                    slack * 1e6, (t_rx - t_sent) * 1e6, 1.0 if fresh else 0.0,
+                )  # fmt: skip
+                for name, v in zip(names, row, strict=True):
+                    cols[name][k] = v
+                if logger:
+                    logger.frame(out)
+                    logger.row(row)
+                stats.slack_us.append(slack * 1e6)
+                stats.latency_us.append((t_rx - t_sent) * 1e6)
+                if progress is not None and k % 100 == 0:
+                    progress(k, k_max)
+                if ph is Phase.DONE or (ph is Phase.FILL and k * T_s >= fill_timeout):
+                    break
+        finally:
+            gc.unfreeze()
+        n = k + 1
+        stats.cycles = n
+        self._ramp_down(counter, gw, ramp_down_cycles, logger, lockstep, clock)
+        cols = {c: a[:n] for c, a in cols.items()}
+        metrics = run_metrics(cols, self.machine, scenario, T_s)
+        metrics.update({
+            "controller": getattr(controller, "name", "?"), "scenario": scenario.name,
+            "mold": None, "cycles": n, "deadline_misses": stats.deadline_misses,
+            "rx_timeouts": stats.rx_timeouts, "setpoints_sha256": gw.setpoints_sha256,
+            "completed": bool(cols["phase"][-1] == PHASE_CODE[Phase.DONE]),
+            "frames_sent": stats.frames_sent, "frames_received": stats.frames_received,
+            "mode": "lockstep" if lockstep else "real-time",
+        })  # fmt: skip
+        if stats.slack_us and not lockstep:
+            s = np.array(stats.slack_us)
+            lat = np.array(stats.latency_us)
+            metrics["timing"] = {
+                "slack_median_us": float(np.median(s)), "slack_min_us": float(s.min()),
+                "rx_latency_median_us": float(np.median(lat)),
+                "rx_latency_p99_us": float(np.percentile(lat, 99)),
+            }  # fmt: skip
+        self.last_columns = cols
+        self.last_stats = stats
+        return metrics
+
+    def _ramp_down(
+        self,
+        counter: int,
+        gw: GatewayCodec,
+        cycles: int,
+        logger: RunLogger | None,
+        lockstep: bool,
+        clock: RealClock,
+    ) -> None:
+        """A few more SYNCs with setpoint 0 so the drive ramps the pump down under control."""
+        codec = self.codec
+        bus = self.cyclic
+        for _ in range(cycles):
+            counter = codec.next_sync_counter(counter)
+            sync = can.Message(
+                arbitration_id=codec.sync_id,
+                data=codec.encode_sync(counter),
+                is_extended_id=False,
+                timestamp=time.time(),
+            )
+            bus.send(sync)
+            rp = can.Message(
+                arbitration_id=codec.rpdo_id,
+                data=codec.encode_setpoint(0.0, CW_ENABLE_OPERATION, counter),
+                is_extended_id=False,
+                timestamp=time.time(),
+            )
+            bus.send(rp)
+            if logger:
+                logger.frame(sync)
+                logger.frame(rp)
+            if not lockstep:
+                time.sleep(self.machine.drive.T_s)
+            while True:
+                rx = bus.recv(0.002 if lockstep else 0)
+                if rx is None:
+                    break
+                if logger:
+                    logger.frame(rx)
+
+
+def try_realtime(cpu: int | None = 1) -> list[str]:
+    """SCHED_FIFO and CPU affinity when permitted; returns what could not be done."""
+    notes = []
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(50))
+    except (PermissionError, OSError, AttributeError) as err:
+        notes.append(f"SCHED_FIFO not permitted ({err}); running with the default scheduler")
+    if cpu is not None:
+        try:
+            if cpu in os.sched_getaffinity(0):
+                os.sched_setaffinity(0, {cpu})
+            else:
+                notes.append(f"CPU {cpu} not available for affinity")
+        except (PermissionError, OSError, AttributeError) as err:
+            notes.append(f"CPU affinity not permitted ({err})")
+    return notes
+
+
+__all__ = ["Gateway", "RealClock", "RunLogger", "CycleStats", "try_realtime", "ImmHilError"]

@@ -1,0 +1,191 @@
+"""HIL orchestration: the fake-inverter child process and one gateway run against a drive.
+
+Used by ``immhil run``, ``immhil demo`` and the HIL tests. The fake inverter always runs as a
+separate process (as a real drive is a separate device); :class:`FakeInverterProcess` starts
+it and makes sure it ends on every exit path.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+from immhil.bus.busconfig import BusConfig, open_bus
+from immhil.errors import BusError, DriveFault
+from immhil.gateway import Gateway, RunLogger, try_realtime
+
+log = logging.getLogger(__name__)
+
+
+class FakeInverterProcess:
+    """``python -m immhil.fake_inverter`` as a child process (context manager).
+
+    Parameters
+    ----------
+    bus
+        Bus config name or path.
+    machine, mold
+        Names or paths of the emulated machine and mold.
+    channel
+        Override of the bus channel (tests use a private directory).
+    seed, delay_cycles, record
+        Passed through to the fake inverter.
+    """
+
+    def __init__(
+        self,
+        bus: str,
+        machine: str,
+        mold: str,
+        *,
+        channel: str | None = None,
+        seed: int | None = 0,
+        delay_cycles: int | None = None,
+        record: Path | None = None,
+        extra: list[str] | None = None,
+    ) -> None:
+        cmd = [
+            sys.executable,
+            "-m",
+            "immhil.fake_inverter",
+            "--bus",
+            str(bus),
+            "--machine",
+            str(machine),
+            "--mold",
+            str(mold),
+        ]
+        if channel is not None:
+            cmd += ["--channel", str(channel)]
+        if seed is not None:
+            cmd += ["--seed", str(seed)]
+        if delay_cycles is not None:
+            cmd += ["--delay-cycles", str(delay_cycles)]
+        if record is not None:
+            cmd += ["--record", str(record)]
+        self.cmd = cmd + list(extra or [])
+        self.proc: subprocess.Popen | None = None
+
+    def __enter__(self) -> FakeInverterProcess:
+        self.proc = subprocess.Popen(
+            self.cmd,
+            stdin=subprocess.DEVNULL,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        return self
+
+    def check_alive(self) -> None:
+        """Raise :class:`DriveFault` with the child's stderr if it has exited."""
+        if self.proc is not None and self.proc.poll() is not None:
+            err = self.proc.stderr.read() if self.proc.stderr else ""
+            raise DriveFault(
+                f"the fake inverter exited with status {self.proc.returncode}: "
+                f"{err.strip()[-2000:]}"
+            )
+
+    def stop(self, timeout: float = 10.0) -> int | None:
+        """SIGTERM, wait, SIGKILL if needed; returns the exit status."""
+        p = self.proc
+        if p is None:
+            return None
+        if p.poll() is None:
+            p.send_signal(signal.SIGTERM)
+            try:
+                p.wait(timeout)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait(timeout)
+        for f in (p.stdout, p.stderr):
+            if f is not None:
+                f.close()
+        return p.returncode
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+
+def open_gateway_buses(cfg: BusConfig, channel: str | None = None):
+    """The service and the cyclic bus of the gateway on the same channel."""
+    kw = {} if channel is None else {"channel": channel}
+    service = open_bus(cfg, **kw)
+    try:
+        cyclic = open_bus(cfg, **kw)
+    except BusError:
+        service.shutdown()
+        raise
+    return service, cyclic
+
+
+def run_hil(
+    cfg: BusConfig,
+    machine: object,
+    scenario: object,
+    controller: object,
+    *,
+    lockstep: bool,
+    out_dir: Path | None,
+    channel: str | None = None,
+    frame_log: str = "frames.log",
+    stop: threading.Event | None = None,
+    node_timeout: float = 10.0,
+    realtime: bool = True,
+    progress=None,
+    fake: FakeInverterProcess | None = None,
+) -> dict:
+    """Bring the drive up, run one injection cycle, shut the drive down; returns metrics.
+
+    Logs go to ``out_dir`` (frame log, ``cycles.csv``, ``metrics.json``); the drive is left
+    with its power stage off ('ready to switch on') on every exit path that can reach it.
+    """
+    service, cyclic = open_gateway_buses(cfg, channel)
+    logger = RunLogger(out_dir, frame_log) if out_dir is not None else None
+    gw = None
+    try:
+        gw = Gateway(service, cyclic, machine)
+        t_end = time.monotonic() + node_timeout
+        while True:
+            try:
+                gw.wait_for_nodes(timeout=0.5)
+                break
+            except DriveFault:
+                if fake is not None:
+                    fake.check_alive()
+                if time.monotonic() > t_end:
+                    raise
+        info = gw.bring_up()
+        if realtime and not lockstep:
+            for note in try_realtime():
+                log.warning(note)
+        metrics = gw.run_cycle(
+            scenario, controller, lockstep=lockstep, logger=logger, stop=stop, progress=progress
+        )
+        metrics["bring_up"] = info
+        return metrics
+    finally:
+        if gw is not None:
+            try:
+                gw.disable()
+            except Exception:  # the drive may be gone; the logs must still close
+                log.warning("could not disable the drive", exc_info=True)
+            gw.close()
+        if logger is not None:
+            logger.close()
+        for b in (cyclic, service):
+            b.shutdown()
+
+
+def write_metrics(metrics: dict, out_dir: Path) -> Path:
+    """``metrics.json`` into ``out_dir``."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    p = out_dir / "metrics.json"
+    p.write_text(json.dumps(metrics, indent=2, default=str) + "\n")
+    return p
