@@ -61,7 +61,7 @@ sensors:                       # not in the reference doc: typical encoder / tra
 reference:                     # typical values used to normalise the paper's Tab. III/IV
   p_ref_bar: 100.0             # as default.yaml
   n_ref_rpm: 3000.0            # n_max
-  x_ref_mm: 20.0               # as default.yaml (a controller normalisation, not a plant value)
+  x_ref_mm: 12.0               # as default.yaml (a controller normalisation, not a plant value)
   v_ref_mm_s: 125.0            # the reference doc's "about 125 mm/s" at n_max (the ideal
                                # V_th n_max / (2 A_ci) is 157 mm/s)
   dn_ref_rpm_s: 50000.0        # |dn_min|

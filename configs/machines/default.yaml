@@ -62,9 +62,9 @@ reference:                     # typical values used to normalise the paper's Ta
   p_ref_bar: 100.0             # a typical filling/packing pressure (not published; 200 bar
                                # made the load estimator slow, lambda_q ~ 1/p_ref^2)
   n_ref_rpm: 3000.0            # n_max
-  x_ref_mm: 20.0              # not published; with Q_xs x_ref^2 = 0.1 (Tab. IV) 20 mm lets
+  x_ref_mm: 12.0              # not published; with Q_xs x_ref^2 = 0.1 (Tab. IV) 12 mm lets
                                # the MPC use the drive's acceleration to track v_s^d (100 mm
-                               # made tracking sluggish: 18 vs 7 mm/s mean error)
+                               # made tracking sluggish: 18 vs 5.8 mm/s mean error)
   v_ref_mm_s: 125.0            # the reference doc's "about 125 mm/s" at n_max (the ideal
                                # V_th n_max / (2 A_ci) is 157 mm/s)
   dn_ref_rpm_s: 50000.0        # |dn_min|
