@@ -183,6 +183,67 @@ def cmd_sim(args: argparse.Namespace, out: Out) -> int:
     return EXIT_OK
 
 
+# --- compare, experiments -------------------------------------------------------------------
+
+
+def cmd_compare(args: argparse.Namespace, out: Out) -> int:
+    """The same scenario with the MPC and the industrial baseline: a table and a figure."""
+    from pathlib import Path
+
+    from immhil.config import load_machine
+    from immhil.experiments import compare, format_table, metrics_rows
+    from immhil.plots import plot_compare
+
+    seed = None if args.no_noise else args.seed
+    runs = compare(args.machine, args.scenario, mold=args.mold, seed=seed)
+    out.text(format_table(runs))
+    files = []
+    if args.out:
+        out_dir = Path(args.out)
+        machine = load_machine(args.machine)
+        files.append(
+            plot_compare(
+                [(r.controller.upper(), r.result.columns) for r in runs],
+                machine,
+                f"MPC vs SOA: {runs[0].scenario} / {runs[0].mold}",
+                out_dir / "compare.png",
+            )
+        )
+        for r in runs:
+            files.append(r.result.write_csv(out_dir / f"cycles-{r.controller}.csv"))
+        for f in files:
+            out.text(f"wrote {f}")
+    out.result({"runs": metrics_rows(runs), "files": [str(f) for f in files]})
+    return EXIT_OK
+
+
+def cmd_experiments(args: argparse.Namespace, out: Out) -> int:
+    """The paper's validation families with both controllers: plots and results.md."""
+    from pathlib import Path
+
+    from tqdm import tqdm
+
+    from immhil.experiments import FAMILIES, validation_suite
+
+    n = sum(len(c) for _, c, _ in FAMILIES.values()) * 2
+    bar = tqdm(total=n, desc="experiments", unit="run", disable=args.quiet > 0, file=out.stderr)
+
+    def step(label: str) -> None:
+        bar.set_postfix_str(label[-40:])
+        bar.update(1)
+
+    seed = None if args.no_noise else args.seed
+    try:
+        res = validation_suite(Path(args.out), machine_name=args.machine, seed=seed, progress=step)
+    finally:
+        bar.close()
+    out.text((Path(args.out) / "results.md").read_text())
+    for f in res["files"]:
+        out.text(f"wrote {f}")
+    out.result(res)
+    return EXIT_OK
+
+
 # --- HIL: run, fake-inverter, log -----------------------------------------------------------
 
 
@@ -446,6 +507,39 @@ def build_parser() -> argparse.ArgumentParser:
     p_sim.add_argument("--no-noise", action="store_true", help="noise-free sensors")
     _add_common(p_sim)
     p_sim.set_defaults(func=cmd_sim)
+
+    p_cmp = sub.add_parser(
+        "compare",
+        help="one scenario with the MPC and the industrial baseline",
+        description="Simulate a scenario with the MPC and with the state-of-the-art (SOA) "
+        "baseline and print one table; with --out also one figure (the paper's Fig. 8).",
+        epilog="Example:\n  immhil compare --scenario form-injection-p40 --out runs/cmp",
+        formatter_class=_Formatter,
+    )
+    p_cmp.add_argument("--machine", default="default", help="machine name or YAML path")
+    p_cmp.add_argument("--scenario", default="form-injection", help="scenario name or path")
+    p_cmp.add_argument("--mold", default=None, help="mold (default: the scenario's)")
+    p_cmp.add_argument("--out", default=None, help="directory for the figure and CSVs")
+    p_cmp.add_argument("--seed", type=int, default=0, help="seed of the sensor noise")
+    p_cmp.add_argument("--no-noise", action="store_true", help="noise-free sensors")
+    _add_common(p_cmp)
+    p_cmp.set_defaults(func=cmd_compare)
+
+    p_exp = sub.add_parser(
+        "experiments",
+        help="the paper's validation families (Figs. 7-13) with both controllers",
+        description="Run form injection at four pressure limits, into three molds, and the "
+        "two melt cushion tests, with the MPC and the SOA baseline; write the figures and a "
+        "Markdown table (results.md) against the paper's Tab. I / II.",
+        epilog="Example:\n  immhil experiments --out docs/results",
+        formatter_class=_Formatter,
+    )
+    p_exp.add_argument("--machine", default="default", help="machine name or YAML path")
+    p_exp.add_argument("--out", default="runs/experiments", help="output directory")
+    p_exp.add_argument("--seed", type=int, default=0, help="seed of the sensor noise")
+    p_exp.add_argument("--no-noise", action="store_true", help="noise-free sensors")
+    _add_common(p_exp)
+    p_exp.set_defaults(func=cmd_experiments)
 
     p_run = sub.add_parser(
         "run",

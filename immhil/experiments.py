@@ -1,0 +1,218 @@
+"""The paper's validation (Sec. IV) in simulation: comparisons, families, tables.
+
+* :func:`compare`: one scenario with several controllers, one table and one figure (Fig. 8).
+* :func:`validation_suite`: the families of Figs. 9-13 (pressure limits, molds, melt cushions)
+  with both controllers, their plots and a Markdown table against the paper's Tab. I / II.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+from immhil.config import load_machine, load_mold, load_scenario
+from immhil.plots import plot_compare, plot_run
+from immhil.sim import SimResult, build_controller, simulate
+
+FILL_KEYS = (
+    ("mean_abs_v_error_mm_s", "mean abs(v_s - v_s^d) [mm/s]"),
+    ("max_v_violation_mm_s", "max v_s < v_s^d [mm/s]"),
+    ("max_p_overshoot_bar", "max p_h > p_h^max [bar]"),
+)
+PACK_KEYS = (
+    ("mean_abs_p_error_bar", "mean abs(p_h - p_h^d) [bar]"),
+    ("max_v_violation_mm_s", "max v_s < v_s^d [mm/s]"),
+)
+
+PAPER_TAB1_NOMINAL = {
+    "mean_abs_v_error_mm_s": 6.2,
+    "max_v_violation_mm_s": 8.4,
+    "max_p_overshoot_bar": 3.4,
+}
+PAPER_TAB2_NOMINAL = {"mean_abs_p_error_bar": 0.4, "max_v_violation_mm_s": 6.5}
+
+
+@dataclass(frozen=True)
+class Run:
+    """One simulated cycle of an experiment."""
+
+    label: str
+    controller: str
+    scenario: str
+    mold: str
+    result: SimResult
+
+
+def run_one(
+    machine_name: str,
+    scenario_name: str,
+    controller: str,
+    *,
+    mold: str | None = None,
+    seed: int | None = 0,
+) -> Run:
+    """Simulate one scenario with one controller (configs by name)."""
+    machine = load_machine(machine_name)
+    sc = load_scenario(scenario_name)
+    mold_name = mold or sc.mold
+    res = simulate(
+        machine, load_mold(mold_name), sc, build_controller(controller, machine, sc), seed=seed
+    )
+    return Run(f"{controller}: {sc.name} / {mold_name}", controller, sc.name, mold_name, res)
+
+
+def compare(
+    machine_name: str,
+    scenario_name: str,
+    *,
+    mold: str | None = None,
+    controllers: Sequence[str] = ("mpc", "soa"),
+    seed: int | None = 0,
+) -> list[Run]:
+    """The same scenario with each controller."""
+    return [run_one(machine_name, scenario_name, c, mold=mold, seed=seed) for c in controllers]
+
+
+def metrics_rows(runs: Sequence[Run]) -> list[dict]:
+    """One flat row per run: filling and packing metrics plus the engineer's extras."""
+    rows = []
+    for r in runs:
+        m = r.result.metrics
+        row = {"controller": r.controller, "scenario": r.scenario, "mold": r.mold}
+        row.update({f"fill.{k}": m["fill"][k] for k, _ in FILL_KEYS})
+        row["fill.duration_s"] = m["fill"]["duration_s"]
+        row.update({f"pack.{k}": m["pack"][k] for k, _ in PACK_KEYS})
+        ex = m.get("extra", {})
+        for k in ("switchover_time_s", "pack_p_overshoot_bar", "pack_settling_time_s"):
+            row[f"extra.{k}"] = ex.get(k)
+        rows.append(row)
+    return rows
+
+
+def format_table(runs: Sequence[Run]) -> str:
+    """A plain-text table of the runs' metrics."""
+    head = (
+        f"{'controller':<10} {'scenario':<22} {'mold':<12} {'mean|dv|':>9} {'max dv':>7} "
+        f"{'p over':>7} {'fill s':>7} {'mean|dp|':>9} {'pack dv':>8}"
+    )
+    lines = [head, "-" * len(head)]
+    for row in metrics_rows(runs):
+        lines.append(
+            f"{row['controller']:<10} {row['scenario']:<22} {row['mold']:<12} "
+            f"{row['fill.mean_abs_v_error_mm_s']:>9.2f} {row['fill.max_v_violation_mm_s']:>7.2f} "
+            f"{row['fill.max_p_overshoot_bar']:>7.2f} {row['fill.duration_s']:>7.3f} "
+            f"{row['pack.mean_abs_p_error_bar']:>9.3f} {row['pack.max_v_violation_mm_s']:>8.2f}"
+        )
+    lines.append("units: mm/s, mm/s, bar, s, bar, mm/s (Tab. I / II of the paper)")
+    return "\n".join(lines)
+
+
+FAMILIES = {
+    # name: (figure of the paper, [(scenario, mold)], title)
+    "pressure-limits": (
+        "Figs. 9/10",
+        [
+            ("form-injection", None),
+            ("form-injection-p50", None),
+            ("form-injection-p45", None),
+            ("form-injection-p40", None),
+        ],
+        "form injection at pressure limits 55 ... 40 bar",
+    ),
+    "molds": (
+        "Fig. 11",
+        [
+            ("form-injection", "plate"),
+            ("form-injection", "late-rise"),
+            ("form-injection", "thin-wall"),
+        ],
+        "form injection into different molds",
+    ),
+    "melt-cushion": (
+        "Figs. 12/13",
+        [("melt-cushion-stiff", None), ("melt-cushion-soft", None)],
+        "melt cushion, stroke D_s/2 and 2 D_s",
+    ),
+}
+
+
+def validation_suite(
+    out_dir: Path,
+    *,
+    machine_name: str = "default",
+    seed: int | None = 0,
+    progress: Callable[[str], None] | None = None,
+) -> dict:
+    """Run the families of Figs. 8-13 with both controllers; write plots and ``results.md``.
+
+    Returns ``{"runs": [...rows...], "files": [...]}``.
+    """
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    machine = load_machine(machine_name)
+    all_runs: list[Run] = []
+    files: list[Path] = []
+    for fam, (fig, cases, title) in FAMILIES.items():
+        fam_runs = {c: [] for c in ("mpc", "soa")}
+        for sc, mold in cases:
+            for c in ("mpc", "soa"):
+                if progress:
+                    progress(f"{fam}: {c} {sc} {mold or ''}")
+                r = run_one(machine_name, sc, c, mold=mold, seed=seed)
+                fam_runs[c].append(r)
+                all_runs.append(r)
+        for c, runs in fam_runs.items():
+            p = out_dir / f"{fam}-{c}.png"
+            plot_compare(
+                [(f"{r.scenario} / {r.mold}", r.result.columns) for r in runs],
+                machine,
+                f"{c.upper()}: {title} ({fig} of the paper)",
+                p,
+            )
+            files.append(p)
+    # Fig. 7 and Fig. 8: the form-injection run of each controller, and the two compared
+    fi = [r for r in all_runs if r.scenario == "form-injection" and r.mold == "plate"]
+    for r in fi:
+        files.append(
+            plot_run(
+                r.result.columns,
+                machine,
+                r.label + " (Fig. 7)",
+                out_dir / f"form-injection-{r.controller}.png",
+            )
+        )
+    files.append(
+        plot_compare(
+            [(r.controller.upper(), r.result.columns) for r in fi],
+            machine,
+            "MPC vs SOA, form injection, p_h^max = 55 bar (Fig. 8)",
+            out_dir / "compare-form-injection.png",
+        )
+    )
+    md = out_dir / "results.md"
+    md.write_text(results_markdown(all_runs))
+    files.append(md)
+    return {"runs": metrics_rows(all_runs), "files": [str(f) for f in files]}
+
+
+def results_markdown(runs: Sequence[Run]) -> str:
+    """Markdown tables of the runs, with the paper's nominal figures for reference."""
+    lines = [
+        "| controller | scenario | mold | mean abs(v_s - v_s^d) mm/s | max v_s < v_s^d mm/s "
+        "| max p_h > p_h^max bar | mean abs(p_h - p_h^d) bar | fill s |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for row in metrics_rows(runs):
+        lines.append(
+            f"| {row['controller']} | {row['scenario']} | {row['mold']} | "
+            f"{row['fill.mean_abs_v_error_mm_s']:.2f} | {row['fill.max_v_violation_mm_s']:.2f} | "
+            f"{row['fill.max_p_overshoot_bar']:.2f} | {row['pack.mean_abs_p_error_bar']:.3f} | "
+            f"{row['fill.duration_s']:.3f} |"
+        )
+    lines.append("")
+    lines.append(
+        "Paper, nominal (Tab. I, form injection): 6.2 mm/s, 8.4 mm/s, 3.4 bar; "
+        "(Tab. II, melt cushion): 0.4 bar, 6.5 mm/s."
+    )
+    return "\n".join(lines) + "\n"
