@@ -152,6 +152,7 @@ def validation_suite(
     out_dir.mkdir(parents=True, exist_ok=True)
     machine = load_machine(machine_name)
     all_runs: list[Run] = []
+    done: dict[tuple[str, str, str], Run] = {}
     files: list[Path] = []
     for fam, (fig, cases, title) in FAMILIES.items():
         fam_runs = {c: [] for c in ("mpc", "soa")}
@@ -159,9 +160,11 @@ def validation_suite(
             for c in ("mpc", "soa"):
                 if progress:
                     progress(f"{fam}: {c} {sc} {mold or ''}")
-                r = run_one(machine_name, sc, c, mold=mold, seed=seed)
-                fam_runs[c].append(r)
-                all_runs.append(r)
+                key = (sc, mold or load_scenario(sc).mold, c)
+                if key not in done:  # a case that two families share runs once
+                    done[key] = run_one(machine_name, sc, c, mold=mold, seed=seed)
+                    all_runs.append(done[key])
+                fam_runs[c].append(done[key])
         for c, runs in fam_runs.items():
             p = out_dir / f"{fam}-{c}.png"
             plot_compare(
@@ -208,7 +211,7 @@ def results_markdown(runs: Sequence[Run]) -> str:
             f"| {row['controller']} | {row['scenario']} | {row['mold']} | "
             f"{row['fill.mean_abs_v_error_mm_s']:.2f} | {row['fill.max_v_violation_mm_s']:.2f} | "
             f"{row['fill.max_p_overshoot_bar']:.2f} | {row['pack.mean_abs_p_error_bar']:.3f} | "
-            f"{row['fill.duration_s']:.3f} |"
+            f"{row['pack.max_v_violation_mm_s']:.2f} | {row['fill.duration_s']:.3f} |"
         )
     lines.append("")
     lines.append(
