@@ -541,6 +541,10 @@ def build_parser() -> argparse.ArgumentParser:
     _add_common(p_exp)
     p_exp.set_defaults(func=cmd_experiments)
 
+    from immhil.montecarlo import register as register_montecarlo
+
+    register_montecarlo(sub, _Formatter)
+
     p_run = sub.add_parser(
         "run",
         help="the gateway: bring the drive up and run a scenario over the bus",
