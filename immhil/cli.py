@@ -303,28 +303,10 @@ def cmd_run(args: argparse.Namespace, out: Out) -> int:
 
 
 def cmd_fake_inverter(args: argparse.Namespace, out: Out) -> int:
-    """The fake inverter process (delegates to :mod:`immhil.fake_inverter`)."""
-    from immhil.fake_inverter import main as fake_main
+    """The fake inverter process (:mod:`immhil.fake_inverter`)."""
+    from immhil.fake_inverter import run_fake_inverter
 
-    argv = [
-        "--bus",
-        args.bus,
-        "--machine",
-        args.machine,
-        "--mold",
-        args.mold,
-        "--delay-cycles",
-        str(args.delay_cycles),
-        "--seed",
-        str(args.seed),
-    ]
-    if args.channel:
-        argv += ["--channel", args.channel]
-    if args.record:
-        argv += ["--record", args.record]
-    if args.faults:
-        argv += ["--faults", args.faults]
-    return int(fake_main(argv) or 0)
+    return int(run_fake_inverter(args, out) or 0)
 
 
 def cmd_log(args: argparse.Namespace, out: Out) -> int:
@@ -587,14 +569,9 @@ def build_parser() -> argparse.ArgumentParser:
         epilog="Example:\n  immhil fake-inverter --bus local --machine default --mold plate",
         formatter_class=_Formatter,
     )
-    p_fi.add_argument("--bus", default="local", help="bus config name or YAML path")
-    p_fi.add_argument("--channel", default=None, help="override the bus channel")
-    p_fi.add_argument("--machine", default="default", help="machine name or YAML path")
-    p_fi.add_argument("--mold", default="plate", help="mold name or YAML path")
-    p_fi.add_argument("--delay-cycles", type=int, default=2, help="setpoint delay line D")
-    p_fi.add_argument("--seed", type=int, default=0, help="seed of the sensor noise")
-    p_fi.add_argument("--record", default=None, help="CSV file for the true plant states")
-    p_fi.add_argument("--faults", default=None, help="fault injection YAML")
+    from immhil.fake_inverter import add_arguments as fake_inverter_arguments
+
+    fake_inverter_arguments(p_fi)
     p_fi.set_defaults(func=cmd_fake_inverter)
 
     p_log = sub.add_parser(

@@ -203,8 +203,9 @@ def results_markdown(runs: Sequence[Run]) -> str:
     """Markdown tables of the runs, with the paper's nominal figures for reference."""
     lines = [
         "| controller | scenario | mold | mean abs(v_s - v_s^d) mm/s | max v_s < v_s^d mm/s "
-        "| max p_h > p_h^max bar | mean abs(p_h - p_h^d) bar | fill s |",
-        "|---|---|---|---|---|---|---|---|",
+        "| max p_h > p_h^max bar | mean abs(p_h - p_h^d) bar | max v_s < v_s^d in packing mm/s "
+        "| fill s |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for row in metrics_rows(runs):
         lines.append(

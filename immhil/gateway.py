@@ -370,6 +370,9 @@ class Gateway:
 
         Returns the metrics object (DESIGN.md section 5) computed from the received signals.
         """
+        warm_up = getattr(controller, "warm_up", None)
+        if warm_up is not None:
+            warm_up()  # cheap once the numba cache is loaded
         self.set_start_position(scenario.x_start)
         d = self.machine.drive
         T_s = d.T_s
@@ -382,9 +385,6 @@ class Gateway:
         cols = {c: np.full(k_max, np.nan) for c in names}
         stats = CycleStats()
         clock = clock or RealClock()
-        warm_up = getattr(controller, "warm_up", None)
-        if warm_up is not None:
-            warm_up()
         gc.collect()
         gc.freeze()
         ids = self._tpdo_ids
@@ -417,7 +417,9 @@ class Gateway:
                     logger.frame(msg)
                 got = [None, None, None]
                 n_got = 0
-                deadline = t_sent + (lockstep_timeout_s if lockstep else rx_deadline_s)
+                # the first cycle waits like lockstep: there is no measurement to hold yet
+                wait = lockstep_timeout_s if (lockstep or k == 0) else rx_deadline_s
+                deadline = t_sent + wait
                 t_rx = t_sent
                 while n_got < 3:
                     rem = deadline - clock.now()
@@ -480,6 +482,8 @@ class Gateway:
                 if logger:
                     logger.frame(out)
                     logger.row(row)
+                if k == 0 and not lockstep:
+                    t0 = clock.now() + 0.5e-3 - T_s  # SYNC 1 half a millisecond from now
                 stats.slack_us.append(slack * 1e6)
                 stats.latency_us.append((t_rx - t_sent) * 1e6)
                 if progress is not None and k % 100 == 0:

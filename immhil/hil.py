@@ -36,6 +36,9 @@ class FakeInverterProcess:
         Override of the bus channel (tests use a private directory).
     seed, delay_cycles, record
         Passed through to the fake inverter.
+    sync_timeout_ms
+        The drive's SYNC watchdog. Lockstep runs have no wall-clock guarantee between two
+        SYNCs (virtual time), so they pass a generous value; real time keeps the default.
     """
 
     def __init__(
@@ -48,6 +51,7 @@ class FakeInverterProcess:
         seed: int | None = 0,
         delay_cycles: int | None = None,
         record: Path | None = None,
+        sync_timeout_ms: float | None = None,
         extra: list[str] | None = None,
     ) -> None:
         cmd = [
@@ -69,6 +73,8 @@ class FakeInverterProcess:
             cmd += ["--delay-cycles", str(delay_cycles)]
         if record is not None:
             cmd += ["--record", str(record)]
+        if sync_timeout_ms is not None:
+            cmd += ["--sync-timeout-ms", str(sync_timeout_ms)]
         self.cmd = cmd + list(extra or [])
         self.proc: subprocess.Popen | None = None
 
@@ -160,6 +166,9 @@ def run_hil(
                     fake.check_alive()
                 if time.monotonic() > t_end:
                     raise
+        warm_up = getattr(controller, "warm_up", None)
+        if warm_up is not None:
+            warm_up()  # JIT / cache load before the drive is enabled and SYNC supervised
         info = gw.bring_up()
         if realtime and not lockstep:
             for note in try_realtime():

@@ -1,0 +1,664 @@
+"""CiA 402 power drive state machine and CiA 301 NMT slave state machine: pure logic, no I/O.
+
+Both are Enums plus transition tables that cite the standards' transition numbers (DESIGN.md
+section 6). The fake inverter (:mod:`immhil.fake_inverter`) drives them from the bus; the
+gateway can use the same tables to command a drive and to read its statusword.
+
+CiA 402 (IEC 61800-7-201) power drive system states
+---------------------------------------------------
+
+========  ========================  ======================  ===================================
+number    from                      to                      event
+========  ========================  ======================  ===================================
+0         (power on / reset)        NOT_READY_TO_SWITCH_ON  automatic
+1         NOT_READY_TO_SWITCH_ON    SWITCH_ON_DISABLED      automatic (initialisation done)
+2         SWITCH_ON_DISABLED        READY_TO_SWITCH_ON      shutdown
+3         READY_TO_SWITCH_ON        SWITCHED_ON             switch on
+4         SWITCHED_ON               OPERATION_ENABLED       enable operation
+5         OPERATION_ENABLED         SWITCHED_ON             disable operation
+6         SWITCHED_ON               READY_TO_SWITCH_ON      shutdown
+7         READY_TO_SWITCH_ON        SWITCH_ON_DISABLED      disable voltage or quick stop
+8         OPERATION_ENABLED         READY_TO_SWITCH_ON      shutdown
+9         OPERATION_ENABLED         SWITCH_ON_DISABLED      disable voltage
+10        SWITCHED_ON               SWITCH_ON_DISABLED      disable voltage or quick stop
+11        OPERATION_ENABLED         QUICK_STOP_ACTIVE       quick stop
+12        QUICK_STOP_ACTIVE         SWITCH_ON_DISABLED      quick stop completed (option code
+                                                            0..4) or disable voltage
+13        any but FAULT_REACTION_   FAULT_REACTION_ACTIVE   fault
+          ACTIVE and FAULT
+14        FAULT_REACTION_ACTIVE     FAULT                   fault reaction completed
+15        FAULT                     SWITCH_ON_DISABLED      fault reset (rising edge of bit 7)
+16        QUICK_STOP_ACTIVE         OPERATION_ENABLED       enable operation (option code 5..8)
+========  ========================  ======================  ===================================
+
+"Switch on + enable operation" (``0bxxxx 1111``) in READY_TO_SWITCH_ON performs 3 then 4, as
+CiA 402 allows. The controlword commands (bits 7, 3, 2, 1, 0; ``x`` = don't care):
+
+==================  ===============  ====================================================
+command             bits 7..0        note
+==================  ===============  ====================================================
+shutdown            ``0xxx x110``
+switch on           ``0xxx 0111``    the same pattern is "disable operation" in
+                                     OPERATION_ENABLED (transition 5)
+enable operation    ``0xxx 1111``    "switch on + enable operation" in READY_TO_SWITCH_ON
+disable voltage     ``0xxx xx0x``    has priority over every other pattern
+quick stop          ``0xxx x01x``
+fault reset         ``0 -> 1`` of 7  only a rising edge counts; while bit 7 is set no other
+                                     command is decoded (every other command has bit 7 = 0)
+==================  ===============  ====================================================
+
+A command that has no transition in the current state is ignored (the state does not change),
+as a drive does. The statusword bits 0-6 encode the state (:data:`STATUSWORD_STATE_BITS`); the
+fake inverter adds bit 4 (voltage enabled: the emulated DC link is always charged), bit 9
+(remote: the drive is commanded over the bus) and, in OPERATION_ENABLED, bit 12 (cyclic
+synchronous velocity: the drive follows the target velocity).
+
+CiA 301 NMT slave
+-----------------
+
+=====================  =============================  =============================  =======
+command (byte 0)       from                           to                             CiA 301
+=====================  =============================  =============================  =======
+(power on)             --                             INITIALISING                   (1)
+(boot-up sent)         INITIALISING                   PRE_OPERATIONAL                (2)
+0x01 start             PRE_OPERATIONAL, STOPPED       OPERATIONAL                    (3),(6)
+0x80 enter pre-op      OPERATIONAL, STOPPED           PRE_OPERATIONAL                (4),(7)
+0x02 stop              PRE_OPERATIONAL, OPERATIONAL   STOPPED                        (5),(8)
+0x81 reset node        any                            INITIALISING (reset appl.)     (9)-(11)
+0x82 reset comm.       any                            INITIALISING (reset comm.)     (12)-(14)
+=====================  =============================  =============================  =======
+
+The standard numbers the arrows of its Fig. "NMT state diagram" in pairs and triples per
+service; the table cites the numbers of the service, not of the single arrow. Services per
+state (:data:`NMT_SERVICES`): SDO in PRE_OPERATIONAL and OPERATIONAL, PDO only in OPERATIONAL,
+SYNC and EMCY in PRE_OPERATIONAL and OPERATIONAL, NMT and heartbeat always.
+
+python-canopen's :class:`canopen.nmt.NmtSlave` (used by :class:`canopen.LocalNode`) keeps a
+state and produces the heartbeat, which the fake inverter reuses. It lacks what this module
+adds: it accepts command codes that CiA 301 does not define for NMT (0x50, 0x60), after a reset
+command from the bus it stays in INITIALISING (no boot-up, no return to PRE_OPERATIONAL), it
+does not distinguish the two resets, and it does not gate the services per state.
+"""
+
+from __future__ import annotations
+
+import enum
+from collections.abc import Mapping
+from dataclasses import dataclass
+from types import MappingProxyType
+
+__all__ = [
+    "CONTROLWORD_FAULT_RESET",
+    "NMT_SERVICES",
+    "NMT_TRANSITIONS",
+    "STATUSWORD_FOLLOWS_COMMAND",
+    "STATUSWORD_REMOTE",
+    "STATUSWORD_STATE_BITS",
+    "STATUSWORD_VOLTAGE_ENABLED",
+    "STATUSWORD_WARNING",
+    "TRANSITIONS",
+    "Cia402StateMachine",
+    "Command",
+    "DriveState",
+    "NmtCommand",
+    "NmtReset",
+    "NmtService",
+    "NmtState",
+    "NmtStateMachine",
+    "NmtTransition",
+    "Transition",
+    "controlword",
+    "decode_controlword",
+    "encode_statusword",
+    "nmt_transition",
+    "state_from_statusword",
+]
+
+
+# -- CiA 402 -----------------------------------------------------------------------------------
+
+
+class DriveState(enum.Enum):
+    """The states of the CiA 402 power drive system (PDS) finite state automaton."""
+
+    NOT_READY_TO_SWITCH_ON = "not ready to switch on"
+    SWITCH_ON_DISABLED = "switch on disabled"
+    READY_TO_SWITCH_ON = "ready to switch on"
+    SWITCHED_ON = "switched on"
+    OPERATION_ENABLED = "operation enabled"
+    QUICK_STOP_ACTIVE = "quick stop active"
+    FAULT_REACTION_ACTIVE = "fault reaction active"
+    FAULT = "fault"
+
+
+class Command(enum.Enum):
+    """A controlword command, decoded from bits 0-3 and 7 (see :func:`decode_controlword`).
+
+    ``SWITCH_ON`` is also "disable operation" and ``ENABLE_OPERATION`` also "switch on +
+    enable operation": the bit pattern is the same, the state gives the meaning.
+    """
+
+    SHUTDOWN = "shutdown"
+    SWITCH_ON = "switch on"
+    ENABLE_OPERATION = "enable operation"
+    DISABLE_VOLTAGE = "disable voltage"
+    QUICK_STOP = "quick stop"
+    FAULT_RESET = "fault reset"
+
+
+CONTROLWORD_FAULT_RESET = 0x0080
+"""Controlword bit 7: fault reset (acts on the rising edge)."""
+
+_CW_SWITCH_ON = 0x0001
+_CW_ENABLE_VOLTAGE = 0x0002
+_CW_QUICK_STOP = 0x0004  # active low: 0 = quick stop
+_CW_ENABLE_OPERATION = 0x0008
+
+_COMMAND_WORDS: Mapping[Command, int] = MappingProxyType(
+    {
+        Command.SHUTDOWN: 0x0006,
+        Command.SWITCH_ON: 0x0007,
+        Command.ENABLE_OPERATION: 0x000F,
+        Command.DISABLE_VOLTAGE: 0x0000,
+        Command.QUICK_STOP: 0x0002,
+        Command.FAULT_RESET: CONTROLWORD_FAULT_RESET,
+    }
+)
+
+
+def controlword(command: Command) -> int:
+    """The canonical controlword of a command (all don't-care bits 0).
+
+    Parameters
+    ----------
+    command
+        The command.
+
+    Returns
+    -------
+    int
+        ``0x0006`` shutdown, ``0x0007`` switch on / disable operation, ``0x000F`` enable
+        operation, ``0x0000`` disable voltage, ``0x0002`` quick stop, ``0x0080`` fault reset
+        (send a word with bit 7 = 0 before it: only the rising edge resets).
+    """
+    return _COMMAND_WORDS[command]
+
+
+def decode_controlword(word: int) -> Command | None:
+    """Decode the command bit pattern of a controlword (without edge detection).
+
+    Parameters
+    ----------
+    word
+        Controlword 0x6040, 0..0xFFFF. Bits 4-6 and 8-15 (operation mode specific, halt,
+        manufacturer specific) are don't care.
+
+    Returns
+    -------
+    Command or None
+        :attr:`Command.FAULT_RESET` whenever bit 7 is set (whether it is a rising edge is for
+        :class:`Cia402StateMachine` to decide); None for no pattern (cannot happen for
+        bits 0-3, every combination is a command).
+
+    Raises
+    ------
+    ValueError
+        If ``word`` is not a 16-bit unsigned integer.
+    """
+    if not 0 <= word <= 0xFFFF:
+        raise ValueError(f"controlword must be 0..0xFFFF, got {word!r}")
+    if word & CONTROLWORD_FAULT_RESET:
+        return Command.FAULT_RESET
+    if not word & _CW_ENABLE_VOLTAGE:
+        return Command.DISABLE_VOLTAGE  # 0xxx xx0x
+    if not word & _CW_QUICK_STOP:
+        return Command.QUICK_STOP  # 0xxx x01x
+    if not word & _CW_SWITCH_ON:
+        return Command.SHUTDOWN  # 0xxx x110
+    if word & _CW_ENABLE_OPERATION:
+        return Command.ENABLE_OPERATION  # 0xxx 1111
+    return Command.SWITCH_ON  # 0xxx 0111
+
+
+@dataclass(frozen=True)
+class Transition:
+    """One transition of the CiA 402 state automaton.
+
+    Attributes
+    ----------
+    number
+        The standard's transition number, 0..16.
+    source
+        The state left (None for transition 0, power on).
+    target
+        The state entered.
+    event
+        What triggers it, in the standard's words.
+    """
+
+    number: int
+    source: DriveState | None
+    target: DriveState
+    event: str
+
+
+_S = DriveState
+
+TRANSITIONS: Mapping[int, Transition] = MappingProxyType(
+    {
+        t.number: t
+        for t in (
+            Transition(0, None, _S.NOT_READY_TO_SWITCH_ON, "power on or reset"),
+            Transition(1, _S.NOT_READY_TO_SWITCH_ON, _S.SWITCH_ON_DISABLED, "initialised"),
+            Transition(2, _S.SWITCH_ON_DISABLED, _S.READY_TO_SWITCH_ON, "shutdown"),
+            Transition(3, _S.READY_TO_SWITCH_ON, _S.SWITCHED_ON, "switch on"),
+            Transition(4, _S.SWITCHED_ON, _S.OPERATION_ENABLED, "enable operation"),
+            Transition(5, _S.OPERATION_ENABLED, _S.SWITCHED_ON, "disable operation"),
+            Transition(6, _S.SWITCHED_ON, _S.READY_TO_SWITCH_ON, "shutdown"),
+            Transition(
+                7, _S.READY_TO_SWITCH_ON, _S.SWITCH_ON_DISABLED, "disable voltage or quick stop"
+            ),
+            Transition(8, _S.OPERATION_ENABLED, _S.READY_TO_SWITCH_ON, "shutdown"),
+            Transition(9, _S.OPERATION_ENABLED, _S.SWITCH_ON_DISABLED, "disable voltage"),
+            Transition(10, _S.SWITCHED_ON, _S.SWITCH_ON_DISABLED, "disable voltage or quick stop"),
+            Transition(11, _S.OPERATION_ENABLED, _S.QUICK_STOP_ACTIVE, "quick stop"),
+            Transition(
+                12,
+                _S.QUICK_STOP_ACTIVE,
+                _S.SWITCH_ON_DISABLED,
+                "quick stop completed or disable voltage",
+            ),
+            Transition(13, None, _S.FAULT_REACTION_ACTIVE, "fault"),
+            Transition(14, _S.FAULT_REACTION_ACTIVE, _S.FAULT, "fault reaction completed"),
+            Transition(15, _S.FAULT, _S.SWITCH_ON_DISABLED, "fault reset"),
+            Transition(16, _S.QUICK_STOP_ACTIVE, _S.OPERATION_ENABLED, "enable operation"),
+        )
+    }
+)
+"""The transitions by number. Transition 13 has ``source`` None: it leaves any state but
+FAULT_REACTION_ACTIVE and FAULT."""
+
+# (state, command) -> transition numbers, in order. Missing pairs: the command is ignored.
+_COMMAND_TABLE: Mapping[tuple[DriveState, Command], tuple[int, ...]] = MappingProxyType(
+    {
+        (_S.SWITCH_ON_DISABLED, Command.SHUTDOWN): (2,),
+        (_S.READY_TO_SWITCH_ON, Command.SWITCH_ON): (3,),
+        (_S.READY_TO_SWITCH_ON, Command.ENABLE_OPERATION): (3, 4),
+        (_S.READY_TO_SWITCH_ON, Command.DISABLE_VOLTAGE): (7,),
+        (_S.READY_TO_SWITCH_ON, Command.QUICK_STOP): (7,),
+        (_S.SWITCHED_ON, Command.ENABLE_OPERATION): (4,),
+        (_S.SWITCHED_ON, Command.SHUTDOWN): (6,),
+        (_S.SWITCHED_ON, Command.DISABLE_VOLTAGE): (10,),
+        (_S.SWITCHED_ON, Command.QUICK_STOP): (10,),
+        (_S.OPERATION_ENABLED, Command.SWITCH_ON): (5,),  # "disable operation"
+        (_S.OPERATION_ENABLED, Command.SHUTDOWN): (8,),
+        (_S.OPERATION_ENABLED, Command.DISABLE_VOLTAGE): (9,),
+        (_S.OPERATION_ENABLED, Command.QUICK_STOP): (11,),
+        (_S.QUICK_STOP_ACTIVE, Command.DISABLE_VOLTAGE): (12,),
+        (_S.QUICK_STOP_ACTIVE, Command.ENABLE_OPERATION): (16,),  # option code 5..8 only
+        (_S.FAULT, Command.FAULT_RESET): (15,),  # rising edge only
+    }
+)
+
+STATUSWORD_STATE_BITS: Mapping[DriveState, tuple[int, int]] = MappingProxyType(
+    {
+        _S.NOT_READY_TO_SWITCH_ON: (0x4F, 0x00),  # xxxx xxxx x0xx 0000
+        _S.SWITCH_ON_DISABLED: (0x4F, 0x40),  # x1xx 0000
+        _S.READY_TO_SWITCH_ON: (0x6F, 0x21),  # x01x 0001
+        _S.SWITCHED_ON: (0x6F, 0x23),  # x01x 0011
+        _S.OPERATION_ENABLED: (0x6F, 0x27),  # x01x 0111
+        _S.QUICK_STOP_ACTIVE: (0x6F, 0x07),  # x00x 0111
+        _S.FAULT_REACTION_ACTIVE: (0x4F, 0x0F),  # x0xx 1111
+        _S.FAULT: (0x4F, 0x08),  # x0xx 1000
+    }
+)
+"""Per state ``(mask, value)`` of statusword bits 0-3, 5, 6: ``sw & mask == value``."""
+
+STATUSWORD_VOLTAGE_ENABLED = 0x0010
+"""Statusword bit 4: high voltage (DC link) applied."""
+STATUSWORD_WARNING = 0x0080
+"""Statusword bit 7: warning."""
+STATUSWORD_REMOTE = 0x0200
+"""Statusword bit 9: remote, the drive follows the controlword from the bus."""
+STATUSWORD_FOLLOWS_COMMAND = 0x1000
+"""Statusword bit 12 in cyclic synchronous velocity mode: the target velocity is followed."""
+
+
+def encode_statusword(
+    state: DriveState,
+    *,
+    voltage_enabled: bool = True,
+    remote: bool = True,
+    warning: bool = False,
+    follows_command: bool | None = None,
+) -> int:
+    """The statusword 0x6041 of a state.
+
+    Parameters
+    ----------
+    state
+        The CiA 402 state (bits 0-3, 5, 6 as in :data:`STATUSWORD_STATE_BITS`; bit 5
+        "quick stop" is 1 where the pattern leaves it open and no quick stop is active).
+    voltage_enabled
+        Bit 4: the DC link is charged. Never set in NOT_READY_TO_SWITCH_ON.
+    remote
+        Bit 9.
+    warning
+        Bit 7.
+    follows_command
+        Bit 12 (cyclic synchronous modes: the drive follows the cyclic target). Default: set
+        exactly in OPERATION_ENABLED.
+
+    Returns
+    -------
+    int
+        The 16-bit statusword.
+    """
+    word = STATUSWORD_STATE_BITS[state][1]
+    if voltage_enabled and state is not DriveState.NOT_READY_TO_SWITCH_ON:
+        word |= STATUSWORD_VOLTAGE_ENABLED
+    if remote:
+        word |= STATUSWORD_REMOTE
+    if warning:
+        word |= STATUSWORD_WARNING
+    if follows_command is None:
+        follows_command = state is DriveState.OPERATION_ENABLED
+    if follows_command:
+        word |= STATUSWORD_FOLLOWS_COMMAND
+    return word
+
+
+def state_from_statusword(word: int) -> DriveState:
+    """Decode the CiA 402 state from a statusword (bits 0-3, 5, 6; other bits ignored).
+
+    Raises
+    ------
+    ValueError
+        If bits 0-3, 5, 6 match no state (e.g. ``0x0001`` with bit 5 clear).
+    """
+    for state, (mask, value) in STATUSWORD_STATE_BITS.items():
+        if word & mask == value:
+            return state
+    raise ValueError(f"statusword 0x{word:04X} encodes no CiA 402 state")
+
+
+class Cia402StateMachine:
+    """The CiA 402 PDS state automaton of one drive (pure logic).
+
+    Parameters
+    ----------
+    quick_stop_option_code
+        0x605A. 0..4: after the quick stop the drive goes to SWITCH_ON_DISABLED (transition 12
+        on :meth:`quick_stop_complete`); 5..8: it stays in QUICK_STOP_ACTIVE and "enable
+        operation" returns to OPERATION_ENABLED (transition 16). The fake inverter uses 2
+        (slow down on the quick stop ramp, then switch on disabled).
+
+    Notes
+    -----
+    The automaton starts in NOT_READY_TO_SWITCH_ON (transition 0); :meth:`initialised` does
+    transition 1. Each method returns the transitions it took, in order (empty: nothing
+    changed). The fault reset edge detector remembers bit 7 of the last controlword given to
+    :meth:`controlword`, whatever its source (PDO or SDO).
+    """
+
+    def __init__(self, quick_stop_option_code: int = 2) -> None:
+        if not 0 <= quick_stop_option_code <= 8:
+            raise ValueError(
+                f"quick stop option code must be 0..8, got {quick_stop_option_code!r}"
+            )
+        self.quick_stop_option_code = quick_stop_option_code
+        self.state = DriveState.NOT_READY_TO_SWITCH_ON
+        self._bit7 = False
+
+    @property
+    def power_enabled(self) -> bool:
+        """True in the states in which the power stage produces torque (OPERATION_ENABLED,
+        QUICK_STOP_ACTIVE, FAULT_REACTION_ACTIVE)."""
+        return self.state in (
+            DriveState.OPERATION_ENABLED,
+            DriveState.QUICK_STOP_ACTIVE,
+            DriveState.FAULT_REACTION_ACTIVE,
+        )
+
+    def _take(self, *numbers: int) -> tuple[Transition, ...]:
+        taken = tuple(TRANSITIONS[n] for n in numbers)
+        if taken:
+            self.state = taken[-1].target
+        return taken
+
+    def reset(self) -> tuple[Transition, ...]:
+        """Transition 0: power on or reset of the application (edge memory cleared)."""
+        self._bit7 = False
+        return self._take(0)
+
+    def initialised(self) -> tuple[Transition, ...]:
+        """Transition 1 (only from NOT_READY_TO_SWITCH_ON)."""
+        if self.state is DriveState.NOT_READY_TO_SWITCH_ON:
+            return self._take(1)
+        return ()
+
+    def controlword(self, word: int) -> tuple[Transition, ...]:
+        """Apply a controlword (0x6040) and return the transitions taken.
+
+        Raises
+        ------
+        ValueError
+            If ``word`` is not 0..0xFFFF.
+        """
+        command = decode_controlword(word)
+        rising = bool(word & CONTROLWORD_FAULT_RESET) and not self._bit7
+        self._bit7 = bool(word & CONTROLWORD_FAULT_RESET)
+        if command is Command.FAULT_RESET and not rising:
+            return ()
+        return self.command(command)
+
+    def command(self, command: Command | None) -> tuple[Transition, ...]:
+        """Apply an already decoded command (a FAULT_RESET here counts as a rising edge)."""
+        if command is None:
+            return ()
+        numbers = _COMMAND_TABLE.get((self.state, command), ())
+        if numbers == (16,) and self.quick_stop_option_code < 5:
+            return ()
+        return self._take(*numbers)
+
+    def fault(self) -> tuple[Transition, ...]:
+        """Transition 13: a fault occurred (ignored in FAULT_REACTION_ACTIVE and FAULT)."""
+        if self.state in (DriveState.FAULT_REACTION_ACTIVE, DriveState.FAULT):
+            return ()
+        return self._take(13)
+
+    def fault_reaction_complete(self) -> tuple[Transition, ...]:
+        """Transition 14 (only from FAULT_REACTION_ACTIVE)."""
+        if self.state is DriveState.FAULT_REACTION_ACTIVE:
+            return self._take(14)
+        return ()
+
+    def quick_stop_complete(self) -> tuple[Transition, ...]:
+        """Transition 12 when the quick stop has stopped the motor (option codes 0..4)."""
+        if self.state is DriveState.QUICK_STOP_ACTIVE and self.quick_stop_option_code <= 4:
+            return self._take(12)
+        return ()
+
+    def statusword(self, **bits: bool) -> int:
+        """The statusword of the current state (keywords as :func:`encode_statusword`)."""
+        return encode_statusword(self.state, **bits)
+
+
+# -- CiA 301 NMT slave -------------------------------------------------------------------------
+
+
+class NmtState(enum.IntEnum):
+    """NMT slave states; the value is the state code of the heartbeat (CiA 301)."""
+
+    INITIALISING = 0x00
+    STOPPED = 0x04
+    OPERATIONAL = 0x05
+    PRE_OPERATIONAL = 0x7F
+
+
+class NmtCommand(enum.IntEnum):
+    """NMT command specifiers (byte 0 of the NMT frame 0x000, CiA 301)."""
+
+    START_REMOTE_NODE = 0x01
+    STOP_REMOTE_NODE = 0x02
+    ENTER_PRE_OPERATIONAL = 0x80
+    RESET_NODE = 0x81
+    RESET_COMMUNICATION = 0x82
+
+
+class NmtReset(enum.Enum):
+    """What a reset command resets before the node boots again."""
+
+    APPLICATION = "application"
+    """Reset node: manufacturer and profile area (0x2000-0x9FFF) and communication area."""
+    COMMUNICATION = "communication"
+    """Reset communication: communication area 0x1000-0x1FFF only."""
+
+
+class NmtService(enum.Enum):
+    """CiA 301 services whose availability depends on the NMT state."""
+
+    SDO = "sdo"
+    PDO = "pdo"
+    SYNC = "sync"
+    EMCY = "emcy"
+
+
+NMT_SERVICES: Mapping[NmtState, frozenset[NmtService]] = MappingProxyType(
+    {
+        NmtState.INITIALISING: frozenset(),
+        NmtState.PRE_OPERATIONAL: frozenset({NmtService.SDO, NmtService.SYNC, NmtService.EMCY}),
+        NmtState.OPERATIONAL: frozenset(NmtService),
+        NmtState.STOPPED: frozenset(),
+    }
+)
+"""Services available per NMT state (NMT and heartbeat are always available)."""
+
+
+@dataclass(frozen=True)
+class NmtTransition:
+    """The effect of an NMT command.
+
+    Attributes
+    ----------
+    command
+        The command.
+    source, target
+        States before and after (``target`` INITIALISING for the resets: the node then
+        boots and enters PRE_OPERATIONAL, transition (2)).
+    numbers
+        The CiA 301 numbers of this service's arrows.
+    reset
+        What a reset command resets, None for the other commands.
+    """
+
+    command: NmtCommand
+    source: NmtState
+    target: NmtState
+    numbers: tuple[int, ...]
+    reset: NmtReset | None = None
+
+    @property
+    def changes_state(self) -> bool:
+        """False for a command that leaves the state as it is (start while operational)."""
+        return self.source is not self.target or self.reset is not None
+
+
+_N = NmtState
+_C = NmtCommand
+
+# (source, command) -> (target, CiA 301 numbers, reset). Pairs not listed: no state change.
+_NMT_TABLE: Mapping[tuple[NmtState, NmtCommand], tuple[NmtState, tuple[int, ...]]] = (
+    MappingProxyType(
+        {
+            (_N.PRE_OPERATIONAL, _C.START_REMOTE_NODE): (_N.OPERATIONAL, (3, 6)),
+            (_N.STOPPED, _C.START_REMOTE_NODE): (_N.OPERATIONAL, (3, 6)),
+            (_N.OPERATIONAL, _C.ENTER_PRE_OPERATIONAL): (_N.PRE_OPERATIONAL, (4, 7)),
+            (_N.STOPPED, _C.ENTER_PRE_OPERATIONAL): (_N.PRE_OPERATIONAL, (4, 7)),
+            (_N.PRE_OPERATIONAL, _C.STOP_REMOTE_NODE): (_N.STOPPED, (5, 8)),
+            (_N.OPERATIONAL, _C.STOP_REMOTE_NODE): (_N.STOPPED, (5, 8)),
+        }
+    )
+)
+_RESETS: Mapping[NmtCommand, tuple[NmtReset, tuple[int, ...]]] = MappingProxyType(
+    {
+        _C.RESET_NODE: (NmtReset.APPLICATION, (9, 10, 11)),
+        _C.RESET_COMMUNICATION: (NmtReset.COMMUNICATION, (12, 13, 14)),
+    }
+)
+
+NMT_TRANSITIONS: Mapping[tuple[NmtState, NmtCommand], NmtTransition] = MappingProxyType(
+    {
+        **{
+            (source, command): NmtTransition(command, source, target, numbers)
+            for (source, command), (target, numbers) in _NMT_TABLE.items()
+        },
+        **{
+            (source, command): NmtTransition(
+                command, source, NmtState.INITIALISING, numbers, reset
+            )
+            for source in (_N.PRE_OPERATIONAL, _N.OPERATIONAL, _N.STOPPED)
+            for command, (reset, numbers) in _RESETS.items()
+        },
+    }
+)
+"""Every state-changing NMT command by ``(state, command)``."""
+
+
+def nmt_transition(state: NmtState, command: int) -> NmtTransition | None:
+    """What an NMT command does in a state.
+
+    Parameters
+    ----------
+    state
+        The current NMT state.
+    command
+        The command specifier (byte 0 of the NMT frame).
+
+    Returns
+    -------
+    NmtTransition or None
+        The transition; for a valid command that does not change the state (start while
+        OPERATIONAL) a transition with ``source is target``; None for a code that is not a
+        CiA 301 NMT command (the node ignores it) and for any command while INITIALISING.
+    """
+    try:
+        cmd = NmtCommand(command)
+    except ValueError:
+        return None
+    if state is NmtState.INITIALISING:
+        return None
+    found = NMT_TRANSITIONS.get((state, cmd))
+    if found is not None:
+        return found
+    return NmtTransition(cmd, state, state, ())
+
+
+class NmtStateMachine:
+    """The NMT slave state of one node (pure logic).
+
+    Starts in INITIALISING (transition (1), power on); :meth:`boot` enters PRE_OPERATIONAL
+    (transition (2)) when the node has sent its boot-up message.
+    """
+
+    def __init__(self) -> None:
+        self.state = NmtState.INITIALISING
+
+    def boot(self) -> None:
+        """Initialisation finished: enter PRE_OPERATIONAL (transition (2))."""
+        self.state = NmtState.PRE_OPERATIONAL
+
+    def command(self, command: int) -> NmtTransition | None:
+        """Apply an NMT command; see :func:`nmt_transition`.
+
+        After a reset the state is INITIALISING: the caller performs the reset, sends the
+        boot-up message and calls :meth:`boot`.
+        """
+        transition = nmt_transition(self.state, command)
+        if transition is not None:
+            self.state = transition.target
+        return transition
+
+    def allows(self, service: NmtService) -> bool:
+        """True if ``service`` is available in the current state."""
+        return service in NMT_SERVICES[self.state]

@@ -1,0 +1,773 @@
+"""The fake inverter as a CANopen master sees it, over the real immhil_unix socket transport.
+
+The master side is python-canopen (RemoteNode: SDO client, NMT master, EMCY consumer,
+heartbeat consumer) on its own bus in the same channel directory; the fake inverter runs in a
+thread (and, once, as a real ``python -m immhil.fake_inverter`` subprocess). Waiting is done
+with timeouts and polling; an SDO round trip serves as a barrier ("every frame the inverter
+sent before this response has been received"). No test asserts wall-clock precision.
+"""
+
+from __future__ import annotations
+
+import csv
+import os
+import queue
+import signal
+import struct
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import can
+import canopen
+import pytest
+from canopen.sdo import SdoAbortedError, SdoCommunicationError
+
+from immhil.bus.busconfig import load_bus, open_bus
+from immhil.bus.codec import FrameCodec, default_devices_dir
+from immhil.cia402 import DriveState, state_from_statusword
+from immhil.config import load_machine, load_mold
+from immhil.drive import D_N_MAX, D_T_S, D_TAU_MAX
+from immhil.emulation import DriveEmulation
+from immhil.fake_inverter import (
+    EMCY_PDO_LENGTH,
+    EMCY_SYNC_LENGTH,
+    EMCY_SYNC_LOST,
+    RECORD_COLUMNS,
+    FakeInverter,
+    main,
+)
+from immhil.units import RPM
+
+S = DriveState
+DEVICES = default_devices_dir()
+WAIT = 3.0  # s: generous upper bound for any single frame to arrive
+TPDOS = (0x181, 0x281, 0x182)
+
+
+@pytest.fixture(scope="module")
+def machine() -> Any:
+    return load_machine("default")
+
+
+@pytest.fixture(scope="module")
+def mold() -> Any:
+    return load_mold("plate")
+
+
+@pytest.fixture(scope="module")
+def codec(machine: Any) -> FrameCodec:
+    return FrameCodec.from_devices(rated_torque_Nm=machine.drive.tau_max)
+
+
+def wait_until(predicate: Callable[[], bool], timeout: float = WAIT) -> bool:
+    """Poll ``predicate`` until it is true or ``timeout`` passes; return its last value."""
+    end = time.monotonic() + timeout
+    while not predicate():
+        if time.monotonic() > end:
+            return predicate()
+        time.sleep(0.002)
+    return True
+
+
+class Master:
+    """The CANopen master's view: python-canopen network on its own immhil_unix bus."""
+
+    WATCHED = (*TPDOS, 0x701, 0x702, 0x081, 0x082)
+
+    def __init__(self, channel: str, codec: FrameCodec) -> None:
+        self.codec = codec
+        self.bus = open_bus(load_bus("local"), channel=channel)
+        self.network = canopen.Network(self.bus)
+        self.network.NOTIFIER_CYCLE = 0.05  # quick disconnect
+        self.drive = self.network.add_node(1, str(DEVICES / "drive.eds"))
+        self.sensor = self.network.add_node(2, str(DEVICES / "sensor.eds"))
+        for node in (self.drive, self.sensor):
+            node.sdo.RESPONSE_TIMEOUT = 2.0
+        self.frames: dict[int, queue.Queue[tuple[float, bytes]]] = {}
+        for cob in self.WATCHED:
+            q: queue.Queue[tuple[float, bytes]] = queue.Queue()
+            self.frames[cob] = q
+            self.network.subscribe(cob, self._collector(q))
+        self.network.connect()
+        self.counter = 0
+
+    @staticmethod
+    def _collector(q: queue.Queue) -> Callable[[int, bytearray, float], None]:
+        def collect(can_id: int, data: bytearray, timestamp: float) -> None:
+            q.put((time.monotonic(), bytes(data)))
+
+        return collect
+
+    def close(self) -> None:
+        self.network.disconnect()
+
+    def get(self, cob: int, timeout: float = WAIT) -> bytes:
+        return self.frames[cob].get(timeout=timeout)[1]
+
+    def wait_for(self, cob: int, data: bytes, timeout: float = WAIT) -> None:
+        """Read frames of ``cob`` until one with ``data`` arrives."""
+        end = time.monotonic() + timeout
+        while self.get(cob, max(0.0, end - time.monotonic())) != data:
+            pass
+
+    def drain(self, cob: int) -> list[bytes]:
+        out = []
+        q = self.frames[cob]
+        while True:
+            try:
+                out.append(q.get_nowait()[1])
+            except queue.Empty:
+                return out
+
+    def drain_all(self) -> None:
+        for cob in self.WATCHED:
+            self.drain(cob)
+
+    def barrier(self) -> None:
+        """An SDO round trip to the drive: frames sent before its response have arrived."""
+        self.drive.sdo[0x1000].raw  # noqa: B018
+
+    def send(self, cob: int, data: bytes) -> None:
+        self.network.send_message(cob, data)
+
+    def sync(self, counter: int | None = None) -> int:
+        if counter is None:
+            counter = self.codec.next_sync_counter(self.counter)
+        self.counter = counter
+        self.send(0x080, bytes([counter]))
+        return counter
+
+    def sync_frames(self, cobs: tuple[int, ...] = TPDOS) -> tuple[int, dict[int, bytes]]:
+        """One SYNC and the TPDOs ``cobs`` it produces."""
+        counter = self.sync()
+        return counter, {cob: self.get(cob) for cob in cobs}
+
+    def setpoint(self, n_p_d: float, word: int = 0x0F, counter: int = 0) -> None:
+        self.send(0x201, self.codec.encode_setpoint(n_p_d, word, counter))
+
+    def nmt(self, command: int, node: int = 0) -> None:
+        self.send(0x000, bytes([command, node]))
+
+    @property
+    def statusword(self) -> int:
+        return self.drive.sdo[0x6041].raw
+
+    @property
+    def state(self) -> DriveState:
+        return state_from_statusword(self.statusword)
+
+    def controlword(self, *words: int) -> DriveState:
+        for word in words:
+            self.drive.sdo[0x6040].raw = word
+        return self.state
+
+    def enable(self) -> None:
+        assert self.controlword(0x06, 0x07, 0x0F) is S.OPERATION_ENABLED
+
+
+@pytest.fixture
+def master(unix_channel: str, codec: FrameCodec) -> Iterator[Master]:
+    m = Master(unix_channel, codec)
+    yield m
+    m.close()
+
+
+@pytest.fixture
+def start_inverter(
+    unix_channel: str, master: Master, machine: Any, mold: Any, codec: FrameCodec
+) -> Iterator[Callable[..., FakeInverter]]:
+    """Start a fake inverter in a thread on the master's channel (after the master exists)."""
+    made: list[tuple[FakeInverter, can.BusABC]] = []
+
+    def start(**kwargs: Any) -> FakeInverter:
+        kwargs.setdefault("sync_timeout_ms", 10_000.0)
+        kwargs.setdefault("codec", codec)
+        bus = open_bus(load_bus("local"), channel=unix_channel)
+        inverter = FakeInverter(bus, machine, mold, **kwargs)
+        made.append((inverter, bus))
+        return inverter.start()
+
+    yield start
+    for inverter, bus in made:
+        inverter.close()
+        bus.shutdown()
+        assert inverter.exception is None
+
+
+@pytest.fixture
+def inverter(start_inverter: Callable[..., FakeInverter]) -> FakeInverter:
+    return start_inverter()
+
+
+def operational(master: Master) -> None:
+    master.nmt(0x01)
+    assert wait_until(lambda: master.drive.nmt.state == "OPERATIONAL")
+    assert wait_until(lambda: master.sensor.nmt.state == "OPERATIONAL")
+
+
+# -- NMT, heartbeat, boot-up --------------------------------------------------------------------
+
+
+def test_boot_up_then_heartbeat(master: Master, inverter: FakeInverter) -> None:
+    for cob in (0x701, 0x702):
+        assert master.get(cob) == b"\x00"  # boot-up first
+        assert master.get(cob) == b"\x7f"  # then heartbeats in PRE-OPERATIONAL
+    # default 0x1017 = 100 ms: about 10 heartbeats a second
+    assert master.drive.sdo[0x1017].raw == 100
+    master.drain(0x701)
+    t0 = time.monotonic()
+    time.sleep(1.0)
+    n = len(master.drain(0x701))
+    assert 4 <= n <= 20, (n, time.monotonic() - t0)
+
+
+def test_heartbeat_period_is_writable(master: Master, inverter: FakeInverter) -> None:
+    master.drive.sdo[0x1017].raw = 20
+    assert master.drive.sdo[0x1017].raw == 20
+    master.drain(0x701)
+    time.sleep(0.5)
+    n = len(master.drain(0x701))
+    assert 10 <= n <= 60, n
+    master.drive.sdo[0x1017].raw = 0  # 0 stops the heartbeat
+    master.barrier()
+    time.sleep(0.05)
+    master.drain(0x701)
+    time.sleep(0.3)
+    assert master.drain(0x701) == []
+    assert len(master.drain(0x702)) >= 1  # the sensor node is not affected
+
+
+def test_nmt_pdos_only_when_operational(master: Master, inverter: FakeInverter) -> None:
+    master.sync()  # PRE-OPERATIONAL: the plant advances, no TPDOs
+    master.barrier()
+    assert all(master.drain(cob) == [] for cob in TPDOS)
+    assert inverter.counters.syncs == 1
+
+    master.nmt(0x01, 1)  # start the drive only
+    assert wait_until(lambda: master.drive.nmt.state == "OPERATIONAL")
+    counter = master.sync()
+    assert master.get(0x181)[-1] == counter
+    assert master.get(0x281)[-1] == counter
+    master.barrier()
+    assert master.drain(0x182) == []
+
+    master.nmt(0x01)  # start all
+    counter, frames = master.sync_frames()
+    assert all(frames[cob][-1] == counter for cob in TPDOS)
+
+    master.nmt(0x02, 1)  # stop the drive: the sensor TPDO (sent last) proves none came
+    assert wait_until(lambda: master.drive.nmt.state == "STOPPED")
+    master.drain_all()
+    counter = master.sync()
+    assert master.get(0x182)[-1] == counter
+    assert master.drain(0x181) == [] and master.drain(0x281) == []
+    # no SDO in STOPPED
+    master.drive.sdo.RESPONSE_TIMEOUT = 0.2
+    with pytest.raises(SdoCommunicationError):
+        master.drive.sdo[0x1000].raw  # noqa: B018
+    master.drive.sdo.RESPONSE_TIMEOUT = 2.0
+    assert inverter.counters.sdo_dropped >= 1
+
+    master.nmt(0x80, 1)  # pre-operational: SDO again, still no PDOs
+    assert wait_until(lambda: master.drive.nmt.state == "PRE-OPERATIONAL")
+    master.barrier()
+    master.nmt(0x01, 1)
+    counter, frames = master.sync_frames()
+    assert frames[0x181][-1] == counter
+
+
+def test_nmt_reset_node_and_communication(master: Master, inverter: FakeInverter) -> None:
+    drive = master.drive
+    assert master.get(0x701) == b"\x00"
+    drive.sdo[0x6072].raw = 700
+    drive.sdo[0x1017].raw = 50
+    master.nmt(0x01, 1)
+    assert wait_until(lambda: drive.nmt.state == "OPERATIONAL")
+
+    master.drain(0x701)
+    master.nmt(0x82, 1)  # reset communication: communication area only
+    master.wait_for(0x701, b"\x00")  # boot-up again
+    assert wait_until(lambda: drive.nmt.state == "PRE-OPERATIONAL")
+    assert drive.sdo[0x1017].raw == 100
+    assert drive.sdo[0x6072].raw == 700
+
+    drive.sdo[0x1017].raw = 50
+    master.controlword(0x06)
+    master.drain(0x701)
+    master.nmt(0x81, 1)  # reset node: everything, CiA 402 back to switch on disabled
+    master.wait_for(0x701, b"\x00")
+    assert drive.sdo[0x1017].raw == 100
+    assert drive.sdo[0x6072].raw == 1000
+    assert master.state is S.SWITCH_ON_DISABLED
+    master.nmt(0x50, 1)  # not a CiA 301 NMT command: ignored
+    master.barrier()
+    assert drive.nmt.state == "PRE-OPERATIONAL"
+
+
+# -- SDO ----------------------------------------------------------------------------------------
+
+
+def test_sdo_identity_and_device_objects(master: Master, inverter: FakeInverter) -> None:
+    drive, sensor = master.drive, master.sensor
+    assert drive.sdo[0x1000].raw == 0x00020192
+    assert [drive.sdo[0x1018][i].raw for i in range(1, 5)] == [0, 0x402, 0x00010000, 1]
+    assert [sensor.sdo[0x1018][i].raw for i in range(1, 5)] == [0, 0x2, 0x00010000, 1]
+    assert drive.sdo[0x1008].raw == "immhil servo-pump drive"  # segmented upload
+    assert sensor.sdo[0x1008].raw == "immhil sensor interface"
+    assert drive.sdo[0x6502].raw == 0x100
+    assert drive.sdo[0x1001].raw == 0
+    with pytest.raises(SdoAbortedError) as err:
+        drive.sdo[0x6041].raw = 0
+    assert err.value.code == 0x06010002  # read only
+    with pytest.raises(SdoAbortedError) as err:
+        drive.sdo.upload(0x5000, 0)
+    assert err.value.code == 0x06020000  # no such object
+
+
+def test_sdo_limits_read_back_and_apply(master: Master, inverter: FakeInverter) -> None:
+    drive = master.drive
+    dp = inverter.drive.unit.DP
+    assert drive.sdo[0x6076].raw == 220_000  # mNm = machine tau_max
+    assert drive.sdo[0x6072].raw == 1000  # per mille of 0x6076
+    assert drive.sdo[0x6080].raw == 3000
+    assert drive.sdo[0x2201][1].raw == -50_000
+    assert drive.sdo[0x2201][2].raw == 30_000
+    assert drive.sdo[0x2202].raw == 2
+    assert (drive.sdo[0x60C2][1].raw, drive.sdo[0x60C2][2].raw) == (1, -3)
+
+    drive.sdo[0x6072].raw = 800
+    assert drive.sdo[0x6072].raw == 800
+    assert dp[D_TAU_MAX] == pytest.approx(0.8 * 220.0)
+    drive.sdo.download(0x6072, 0, struct.pack("<H", 900), force_segment=True)  # segmented
+    assert drive.sdo[0x6072].raw == 900
+    drive.sdo[0x6076].raw = 200_000
+    assert drive.sdo[0x6076].raw == 200_000
+    assert inverter.codec.rated_torque_Nm == pytest.approx(200.0)
+    assert dp[D_TAU_MAX] == pytest.approx(0.9 * 200.0)
+    drive.sdo[0x6080].raw = 2500
+    assert drive.sdo[0x6080].raw == 2500
+    assert dp[D_N_MAX] == pytest.approx(2500 * RPM)
+    drive.sdo[0x60C2][1].raw = 2
+    assert drive.sdo[0x60C2][1].raw == 2
+    assert dp[D_T_S] == pytest.approx(2e-3)
+    drive.sdo[0x60C2][1].raw = 1
+    assert dp[D_T_S] == pytest.approx(1e-3)
+    with pytest.raises(SdoAbortedError):
+        drive.sdo[0x6072].raw = 0
+    with pytest.raises(SdoAbortedError):
+        drive.sdo[0x6080].raw = 0
+    with pytest.raises(SdoAbortedError):
+        drive.sdo[0x2201][1].raw = 10  # dn_min must be negative
+    with pytest.raises(SdoAbortedError):
+        drive.sdo[0x60C2][1].raw = 0  # period 0
+    assert drive.sdo[0x6072].raw == 900
+
+
+def test_sdo_modes_of_operation(master: Master, inverter: FakeInverter) -> None:
+    drive = master.drive
+    assert drive.sdo[0x6060].raw == 9
+    drive.sdo[0x6060].raw = 9
+    assert drive.sdo[0x6061].raw == 9
+    with pytest.raises(SdoAbortedError) as err:
+        drive.sdo[0x6060].raw = 3  # profile velocity: not supported
+    assert err.value.code == 0x06090030
+    assert drive.sdo[0x6060].raw == 9
+    assert drive.sdo[0x6061].raw == 9
+
+
+def test_sdo_pdo_configuration_keeps_the_eds_layout(
+    master: Master, inverter: FakeInverter
+) -> None:
+    drive = master.drive
+    operational(master)
+    drive.sdo[0x1800][1].raw = 0x40000181 | 0x80000000  # TPDO1 invalid
+    counter = master.sync()
+    assert master.get(0x281)[-1] == counter
+    master.barrier()
+    assert master.drain(0x181) == []
+    drive.sdo[0x1A00][0].raw = 0  # the usual remapping sequence with the same mapping
+    drive.sdo[0x1A00][1].raw = 0x60410010
+    drive.sdo[0x1A00][0].raw = 3
+    drive.sdo[0x1800][1].raw = 0x40000181
+    counter = master.sync()
+    assert master.get(0x181)[-1] == counter
+    with pytest.raises(SdoAbortedError) as err:
+        drive.sdo[0x1A00][1].raw = 0x60640020  # another object: the codec cannot follow
+    assert err.value.code == 0x06090030
+    with pytest.raises(SdoAbortedError):
+        drive.sdo[0x1800][1].raw = 0x40000191
+    with pytest.raises(SdoAbortedError):
+        drive.sdo[0x1019].raw = 100
+
+
+def test_2200_starts_a_cycle(master: Master, inverter: FakeInverter) -> None:
+    drive = master.drive
+    assert drive.sdo[0x2200].raw == 120_000
+    assert inverter.cycle == -1
+    drive.sdo[0x2200].raw = 100_000
+    assert drive.sdo[0x2200].raw == 100_000
+    assert inverter.cycle == 0 and inverter.counters.cycles == 1
+    assert inverter.drive.unit.X[0] == pytest.approx(0.1)
+    drive.sdo[0x2200].raw = 110_000
+    assert inverter.cycle == 1
+    with pytest.raises(SdoAbortedError) as err:
+        drive.sdo[0x2200].raw = 200_000  # beyond the stroke end x_max = 150 mm
+    assert err.value.code == 0x06090030
+    assert drive.sdo[0x2200].raw == 110_000
+    operational(master)
+    _, frames = master.sync_frames()
+    x_s, _, _, _ = master.codec.decode_sensor(frames[0x182])
+    assert x_s == pytest.approx(0.110, abs=20e-6)
+
+
+# -- CiA 402 ------------------------------------------------------------------------------------
+
+
+def test_every_cia402_transition_by_sdo(master: Master, inverter: FakeInverter) -> None:
+    m = master
+    assert m.statusword == 0x0250
+    steps = [
+        (0x06, S.READY_TO_SWITCH_ON, 0x0231),  # 2
+        (0x07, S.SWITCHED_ON, 0x0233),  # 3
+        (0x0F, S.OPERATION_ENABLED, 0x1237),  # 4
+        (0x07, S.SWITCHED_ON, None),  # 5
+        (0x06, S.READY_TO_SWITCH_ON, None),  # 6
+        (0x00, S.SWITCH_ON_DISABLED, 0x0250),  # 7 (disable voltage)
+        (0x06, S.READY_TO_SWITCH_ON, None),
+        (0x02, S.SWITCH_ON_DISABLED, None),  # 7 (quick stop)
+        (0x06, S.READY_TO_SWITCH_ON, None),
+        (0x0F, S.OPERATION_ENABLED, None),  # 3 + 4
+        (0x06, S.READY_TO_SWITCH_ON, None),  # 8
+        (0x0F, S.OPERATION_ENABLED, None),
+        (0x00, S.SWITCH_ON_DISABLED, None),  # 9
+        (0x06, S.READY_TO_SWITCH_ON, None),
+        (0x07, S.SWITCHED_ON, None),
+        (0x00, S.SWITCH_ON_DISABLED, None),  # 10 (disable voltage)
+        (0x06, S.READY_TO_SWITCH_ON, None),
+        (0x07, S.SWITCHED_ON, None),
+        (0x02, S.SWITCH_ON_DISABLED, None),  # 10 (quick stop)
+        (0x06, S.READY_TO_SWITCH_ON, None),
+        (0x07, S.SWITCHED_ON, None),
+        (0x0F, S.OPERATION_ENABLED, None),
+        (0x02, S.QUICK_STOP_ACTIVE, 0x0217),  # 11
+        (0x0F, S.QUICK_STOP_ACTIVE, None),  # 16 needs quick stop option code 5..8
+        (0x00, S.SWITCH_ON_DISABLED, None),  # 12 (disable voltage)
+        (0x0F, S.SWITCH_ON_DISABLED, None),  # illegal here: ignored
+    ]
+    for word, state, status in steps:
+        assert m.controlword(word) is state, hex(word)
+        assert inverter.drive.unit.enabled is (state in (S.OPERATION_ENABLED, S.QUICK_STOP_ACTIVE))
+        if status is not None:
+            assert m.statusword == status
+        assert m.drive.sdo[0x6040].raw == word
+
+    # 12 (quick stop completed): the drive stops the pump on SYNCs, then switch on disabled
+    operational(master)
+    m.controlword(0x06, 0x07, 0x0F, 0x02)
+    for _ in range(200):
+        _, frames = m.sync_frames()
+        if state_from_statusword(m.codec.decode_drive_tpdo1(frames[0x181])[0]) is not (
+            S.QUICK_STOP_ACTIVE
+        ):
+            break
+    assert m.state is S.SWITCH_ON_DISABLED
+
+    # 13 + 14: a fault (the drive node leaves OPERATIONAL while enabled), 15: fault reset
+    m.controlword(0x06, 0x07, 0x0F)
+    m.nmt(0x80, 1)
+    assert wait_until(lambda: any(e.code == 0x8100 for e in m.drive.emcy.log))
+    assert wait_until(lambda: m.state is S.FAULT)  # fault reaction: no SYNC, own clock
+    assert m.statusword == 0x0218
+    assert m.controlword(0x0F, 0x06) is S.FAULT  # only a fault reset leaves FAULT
+    assert m.controlword(0x80) is S.SWITCH_ON_DISABLED  # rising edge of bit 7
+    assert m.controlword(0x80, 0x06) is S.READY_TO_SWITCH_ON
+
+
+def test_cia402_by_rpdo_and_statusword_in_tpdo1(master: Master, inverter: FakeInverter) -> None:
+    operational(master)
+    seen = []
+    for word in (0x00, 0x06, 0x07, 0x0F, 0x07, 0x0F, 0x02):
+        master.setpoint(0.0, word)
+        _, frames = master.sync_frames()
+        status, _, _ = master.codec.decode_drive_tpdo1(frames[0x181])
+        seen.append(state_from_statusword(status))
+    assert seen == [
+        S.SWITCH_ON_DISABLED,
+        S.READY_TO_SWITCH_ON,
+        S.SWITCHED_ON,
+        S.OPERATION_ENABLED,
+        S.SWITCHED_ON,
+        S.OPERATION_ENABLED,
+        S.QUICK_STOP_ACTIVE,  # the pump was at rest: switch on disabled at this SYNC
+    ]
+    assert master.state is S.SWITCH_ON_DISABLED
+
+
+# -- SYNC and setpoints -------------------------------------------------------------------------
+
+
+def test_sync_gives_three_tpdos_with_the_counter(master: Master, inverter: FakeInverter) -> None:
+    operational(master)
+    master.enable()
+    c = master.codec
+    for counter in (1, 2, 3, 239, 240, 1):
+        master.sync(counter)
+        status, n_p, echo1 = c.decode_drive_tpdo1(master.get(0x181))
+        tau, n_demand, echo2 = c.decode_drive_tpdo2(master.get(0x281))
+        x_s, p_h, sensor_status, echo3 = c.decode_sensor(master.get(0x182))
+        assert echo1 == echo2 == echo3 == counter
+        assert status == 0x1237
+        assert x_s == pytest.approx(0.120, abs=20e-6)
+        assert p_h == pytest.approx(1.0e5, abs=0.5e5)
+        assert sensor_status == 0
+    assert inverter.counters.syncs == 6
+    assert master.drive.sdo[0x2010].raw == 1
+
+
+def test_setpoints_latched_only_when_enabled(master: Master, inverter: FakeInverter) -> None:
+    operational(master)
+    assert master.controlword(0x06, 0x07) is S.SWITCHED_ON
+    c = master.codec
+    target = -1500.0 * RPM
+    for k in range(5):
+        master.setpoint(target, 0x07, k)
+        _, frames = master.sync_frames()
+        assert c.decode_drive_tpdo2(frames[0x281])[1] == 0.0  # no speed demand
+    assert inverter.drive.latched_cycles == []
+    assert inverter.counters.rpdos_ignored == 5
+
+    master.setpoint(target, 0x0F, 5)  # this RPDO enables, and its target is taken
+    demands = []
+    for k in range(6, 12):
+        _, frames = master.sync_frames()
+        demands.append(c.decode_drive_tpdo2(frames[0x281])[1])
+        master.setpoint(target, 0x0F, k)
+    assert len(inverter.drive.latched_cycles) == 6
+    # latched at SYNC k, active from SYNC k + D (D = 2), seen in the sample after it
+    assert demands[:3] == [0.0, 0.0, 0.0]
+    assert demands[3] < 0.0 and demands[-1] < demands[3]  # then the ramp toward the target
+    assert master.drive.sdo[0x60FF].raw == round(target / RPM * 100)
+    assert master.drive.sdo[0x2011].raw == 11
+
+
+def test_sync_loss_quick_stop_emcy_fault_and_reset(
+    master: Master, start_inverter: Callable[..., FakeInverter]
+) -> None:
+    inverter = start_inverter(sync_timeout_ms=100.0)
+    operational(master)
+    master.enable()
+    for k in range(60):  # pump running at ~ -1000 rpm
+        master.setpoint(-1000.0 * RPM, 0x0F, k)
+        master.sync_frames()
+    assert inverter.drive.unit.sample().n_p < -500.0 * RPM
+    # stop sending SYNC: the watchdog fires without any frame arriving
+    assert wait_until(lambda: any(e.code == EMCY_SYNC_LOST for e in master.drive.emcy.log))
+    emcy = next(e for e in master.drive.emcy.log if e.code == EMCY_SYNC_LOST)
+    assert emcy.register == 0x11  # generic + communication
+    cause, ms, last_counter, _ = struct.unpack("<BHBB", emcy.data)
+    assert cause == 0x01 and ms >= 100 and last_counter == master.counter
+    assert master.state is S.FAULT
+    assert master.drive.sdo[0x1001].raw == 0x11
+    assert master.drive.sdo[0x603F].raw == EMCY_SYNC_LOST
+    assert abs(master.drive.sdo[0x606C].raw) <= 1000  # quick stop ramp: |n_p| <= 10 rpm
+    assert not inverter.drive.unit.enabled
+    assert inverter.counters.fault_reaction_steps > 10
+
+    master.setpoint(-1000.0 * RPM, 0x0F)  # ignored in FAULT
+    assert master.controlword(0x00) is S.FAULT
+    assert master.controlword(0x80) is S.SWITCH_ON_DISABLED
+    assert wait_until(lambda: master.drive.emcy.log[-1].code == 0x0000)  # error reset
+    assert master.drive.sdo[0x1001].raw == 0
+    assert master.drive.sdo[0x603F].raw == 0
+    master.controlword(0x00)
+    master.enable()  # and the drive runs again
+    counter, frames = master.sync_frames()
+    assert frames[0x181][-1] == counter
+
+
+def test_malformed_frames_give_emcy_and_warning(master: Master, inverter: FakeInverter) -> None:
+    operational(master)
+    master.send(0x201, b"\x0f\x00\x00")
+    master.send(0x201, b"\x0f\x00\x00")
+    assert wait_until(lambda: any(e.code == EMCY_PDO_LENGTH for e in master.drive.emcy.log))
+    assert master.statusword & 0x0080  # warning
+    master.setpoint(0.0, 0x00)
+    master.barrier()
+    assert not master.statusword & 0x0080
+    master.send(0x080, b"")
+    assert wait_until(lambda: any(e.code == EMCY_SYNC_LENGTH for e in master.drive.emcy.log))
+    assert [e.code for e in master.drive.emcy.log].count(EMCY_PDO_LENGTH) == 1
+    assert inverter.counters.bad_rpdos == 2 and inverter.counters.bad_syncs == 1
+    assert master.state is S.SWITCH_ON_DISABLED  # events, not faults
+
+
+# -- cycles, seeds, record ----------------------------------------------------------------------
+
+
+def test_hil_cycles_reproduce_the_offline_emulation(
+    master: Master,
+    start_inverter: Callable[..., FakeInverter],
+    machine: Any,
+    mold: Any,
+    codec: FrameCodec,
+) -> None:
+    """Cycle i over the bus gives the frames of a fresh DriveEmulation(seed=S + i)."""
+    start_inverter(seed=7)
+    operational(master)
+    master.enable()
+
+    def profile(k: int) -> float:
+        return -2500.0 * RPM if k < 40 else -800.0 * RPM
+
+    for cycle in range(2):
+        master.drive.sdo[0x2200].raw = 120_000
+        offline = DriveEmulation(machine, mold, codec, 0.120, seed=7 + cycle)
+        for k in range(80):
+            counter = codec.next_sync_counter(k)
+            _, frames = master.sync_frames()
+            expected = offline.sync(counter)
+            assert frames[0x182] == expected.sensor, (cycle, k)
+            assert frames[0x281] == expected.drive2, (cycle, k)
+            assert frames[0x181][2:] == expected.drive1[2:], (cycle, k)  # after statusword
+            setpoint = codec.encode_setpoint(profile(k), 0x0F, counter)
+            master.send(0x201, setpoint)
+            offline.receive_setpoint(setpoint)
+        master.counter = 0
+        x_s, _, _, _ = codec.decode_sensor(frames[0x182])
+        assert x_s < 0.119  # the screw moved
+
+
+def test_record_csv(
+    master: Master, start_inverter: Callable[..., FakeInverter], tmp_path: Path
+) -> None:
+    path = tmp_path / "truth.csv"
+    inverter = start_inverter(record_path=path)
+    operational(master)
+    master.drive.sdo[0x2200].raw = 120_000
+    master.enable()
+    for k in range(10):
+        master.sync_frames()
+        if k % 2 == 0:
+            master.setpoint(-600.0 * RPM, 0x0F, k)
+    master.barrier()
+    inverter.close()
+    with path.open() as f:
+        rows = list(csv.reader(f))
+    assert tuple(rows[0]) == RECORD_COLUMNS
+    body = [dict(zip(RECORD_COLUMNS, r, strict=True)) for r in rows[1:]]
+    assert len(body) == 10
+    assert [int(r["k"]) for r in body] == list(range(1, 11))
+    assert [int(r["sync_counter"]) for r in body] == list(range(1, 11))
+    assert float(body[-1]["t_s"]) == pytest.approx(10e-3)
+    latched = [int(r["k"]) for r in body if r["latched"] == "1"]
+    assert latched == [2, 4, 6, 8, 10]
+    assert latched == inverter.drive.latched_cycles
+    assert float(body[1]["n_latched_rpm"]) == pytest.approx(-600.0)
+    assert all(r["cycle"] == "0" for r in body)
+    assert float(body[0]["x_s_mm"]) == pytest.approx(120.0, abs=1e-3)
+
+
+# -- deterministic watchdog with an injected clock (virtual bus, no threads) --------------------
+
+
+def test_watchdog_with_injected_clock(machine: Any, mold: Any, codec: FrameCodec) -> None:
+    channel = f"fi-{os.getpid()}-{time.monotonic_ns()}"
+    bus = can.Bus(interface="virtual", channel=channel, ignore_config=True)
+    probe = can.Bus(interface="virtual", channel=channel, ignore_config=True)
+    now = [100.0]
+    inv = FakeInverter(bus, machine, mold, codec=codec, sync_timeout_ms=50.0, clock=lambda: now[0])
+    try:
+        inv.boot()
+
+        def frame(cob: int, data: bytes) -> None:
+            inv.handle(can.Message(arbitration_id=cob, is_extended_id=False, data=data), now[0])
+
+        frame(0x000, bytes([0x01, 0x00]))
+        for word in (0x06, 0x07, 0x0F):
+            frame(0x201, codec.encode_setpoint(-20.0, word, 0))
+        assert inv.state is S.OPERATION_ENABLED
+        now[0] += 10.0
+        inv.check()
+        assert inv.state is S.OPERATION_ENABLED  # armed by the first SYNC, not the enable
+        for k in range(1, 40):
+            now[0] += 0.001
+            frame(0x080, bytes([k]))
+            frame(0x201, codec.encode_setpoint(-20.0, 0x0F, k))
+            inv.check()
+        assert inv.state is S.OPERATION_ENABLED
+        now[0] += 0.0495
+        inv.check()
+        assert inv.state is S.OPERATION_ENABLED
+        now[0] += 0.001
+        inv.check()  # 50.5 ms after the last SYNC, no frame in between
+        assert inv.state is S.FAULT
+        assert inv.error_code == EMCY_SYNC_LOST and inv.error_register == 0x11
+        emcy = [m for m in iter(lambda: probe.recv(0.0), None) if m.arbitration_id == 0x081]
+        assert len(emcy) == 1 and emcy[0].data[:3] == bytes([0x00, 0x87, 0x11])
+        assert abs(inv.drive.unit.sample().n_p) <= 10.0 * RPM
+    finally:
+        inv.close()
+        bus.shutdown()
+        probe.shutdown()
+
+
+# -- the real process ---------------------------------------------------------------------------
+
+
+def test_subprocess_runs_and_exits_cleanly_on_sigterm(master: Master, unix_channel: str) -> None:
+    cmd = [
+        sys.executable, "-m", "immhil.fake_inverter", "--bus", "local", "--channel",
+        unix_channel, "--machine", "default", "--mold", "plate", "--delay-cycles", "2",
+        "--seed", "3",
+    ]  # fmt: skip
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert master.get(0x701, timeout=60.0) == b"\x00", "no boot-up from the subprocess"
+        assert master.drive.sdo[0x1018][2].raw == 0x402
+        operational(master)
+        counter, frames = master.sync_frames()
+        assert all(frames[cob][-1] == counter for cob in TPDOS)
+        proc.send_signal(signal.SIGTERM)
+        rc = proc.wait(timeout=20)
+        _, err = proc.communicate()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert rc == 0, err
+    assert "stopped after 1 SYNCs" in err
+    leftovers = [p for p in Path(unix_channel).iterdir() if p.name.startswith(f"{proc.pid}-")]
+    assert leftovers == []  # the bus was shut down (socket file removed)
+
+
+def test_main_reports_config_errors(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["--machine", "no-such-machine", "--channel", "/nonexistent/x"]) == 2
+    assert "no-such-machine" in capsys.readouterr().err
+
+
+def test_heartbeat_follows_the_injected_clock(machine: Any, mold: Any, codec: FrameCodec) -> None:
+    channel = f"fi-hb-{os.getpid()}-{time.monotonic_ns()}"
+    bus = can.Bus(interface="virtual", channel=channel, ignore_config=True)
+    probe = can.Bus(interface="virtual", channel=channel, ignore_config=True)
+    now = [0.0]
+    inv = FakeInverter(bus, machine, mold, codec=codec, clock=lambda: now[0])
+    try:
+        inv.boot()  # boot-up, then the first heartbeat at once
+        for _ in range(100):  # 1 s of fake time in 10 ms steps: 10 more heartbeats
+            now[0] += 0.010
+            inv.check()
+        now[0] += 0.005  # clear of the last due time whatever the rounding
+        inv.check()
+        frames = [(m.arbitration_id, bytes(m.data)) for m in iter(lambda: probe.recv(0.0), None)]
+        node1 = [d for cob, d in frames if cob == 0x701]
+        assert node1[0] == b"\x00"
+        assert node1[1:] == [b"\x7f"] * 11
+        assert [d for cob, d in frames if cob == 0x702] == node1
+    finally:
+        inv.close()
+        bus.shutdown()
+        probe.shutdown()

@@ -1,0 +1,113 @@
+"""HIL over the bus: the gateway against the fake-inverter process.
+
+The identity test is the contract of DESIGN.md section 1: a lockstep HIL run over the socket
+transport gives the same setpoint frames (``setpoints_sha256``) and the same metrics as the
+offline simulation of the same scenario. The same over vcan0 where the kernel has it.
+"""
+
+from __future__ import annotations
+
+import can
+import cantools
+import pytest
+
+from immhil.bus.busconfig import load_bus, vcan_available
+from immhil.bus.codec import default_devices_dir
+from immhil.config import load_machine, load_mold, load_scenario
+from immhil.hil import FakeInverterProcess, run_hil
+from immhil.sim import build_controller, simulate
+
+SCENARIO = "melt-cushion-stiff"  # short (2.5 s of cycle time); uses filling and packing
+
+
+def _sim_metrics(seed: int) -> dict:
+    machine = load_machine("default")
+    sc = load_scenario(SCENARIO)
+    return simulate(
+        machine, load_mold(sc.mold), sc, build_controller("mpc", machine, sc), seed=seed
+    ).metrics
+
+
+def _hil(bus_name: str, channel: str | None, out_dir, seed: int, lockstep: bool = True):
+    machine = load_machine("default")
+    sc = load_scenario(SCENARIO)
+    cfg = load_bus(bus_name)
+    # lockstep is virtual time: a loaded CI machine may pause longer than the drive's default
+    # SYNC watchdog (100 ms) between two SYNCs, so lockstep runs relax it
+    wd = 10000.0 if lockstep else None
+    with FakeInverterProcess(
+        bus_name, "default", sc.mold, channel=channel, seed=seed, sync_timeout_ms=wd
+    ) as fake:
+        return run_hil(
+            cfg,
+            machine,
+            sc,
+            build_controller("mpc", machine, sc),
+            lockstep=lockstep,
+            out_dir=out_dir,
+            channel=channel,
+            fake=fake,
+            realtime=False,
+        )
+
+
+def _same_metrics(hil: dict, sim: dict) -> None:
+    assert hil["setpoints_sha256"] == sim["setpoints_sha256"]
+    assert hil["cycles"] == sim["cycles"]
+    for part in ("fill", "pack", "extra"):
+        assert hil[part] == sim[part], part
+
+
+@pytest.fixture(scope="module")
+def lockstep_run(tmp_path_factory):
+    chan = str(tmp_path_factory.mktemp("can"))
+    out = tmp_path_factory.mktemp("hil")
+    return _hil("local", chan, out, seed=3), out
+
+
+def test_lockstep_hil_equals_offline_simulation(lockstep_run):
+    hil, _ = lockstep_run
+    assert hil["completed"]
+    assert hil["deadline_misses"] == 0
+    _same_metrics(hil, _sim_metrics(seed=3))
+
+
+def test_frame_log_counts_and_decodes(lockstep_run):
+    hil, out = lockstep_run
+    frames = list(can.LogReader(str(out / "frames.log")))
+    db = cantools.database.load_file(str(default_devices_dir() / "immhil.dbc"))
+    by_id: dict[int, int] = {}
+    for f in frames:
+        by_id[f.arbitration_id] = by_id.get(f.arbitration_id, 0) + 1
+    n = hil["cycles"]
+    assert by_id[0x080] >= n and by_id[0x201] >= n  # SYNC and RPDO of every cycle (+ ramp)
+    assert by_id[0x181] >= n and by_id[0x281] >= n and by_id[0x182] >= n
+    assert len(frames) >= hil["frames_sent"] + hil["frames_received"]
+    for f in frames[:200]:
+        if f.arbitration_id in (0x181, 0x281, 0x182, 0x201):
+            db.decode_message(f.arbitration_id, f.data)  # decodable with the DBC
+    rows = (out / "cycles.csv").read_text().splitlines()
+    assert len(rows) == n + 1
+
+
+@pytest.mark.skipif(
+    not vcan_available(),
+    reason="no SocketCAN vcan0 interface on this host "
+    "(the same test runs over the socket transport above)",
+)
+def test_lockstep_hil_over_vcan_equals_offline_simulation(tmp_path):
+    hil = _hil("vcan", None, tmp_path, seed=4)
+    _same_metrics(hil, _sim_metrics(seed=4))
+
+
+def test_short_realtime_run_completes_and_shuts_down(tmp_path_factory):
+    """Real-time mode: bring-up, cycles, logs, drive disabled; checks behaviour, not timing."""
+    chan = str(tmp_path_factory.mktemp("can"))
+    out = tmp_path_factory.mktemp("rt")
+    hil = _hil("local", chan, out, seed=5, lockstep=False)
+    assert hil["completed"]
+    assert hil["mode"] == "real-time"
+    assert hil["cycles"] > 2000
+    assert (out / "frames.log").stat().st_size > 0
+    assert len((out / "cycles.csv").read_text().splitlines()) == hil["cycles"] + 1
+    assert hil["fill"]["max_p_overshoot_bar"] < 5.0  # it controlled the machine
