@@ -30,6 +30,7 @@ import logging
 import math
 import os
 import queue
+import sys
 import threading
 import time
 from collections.abc import Callable
@@ -135,6 +136,11 @@ class RunLogger:
                 item = self._q.get(timeout=self.flush_s)
             except queue.Empty:
                 item = None
+            if item is None:
+                pass
+            elif self._q.qsize() < 50 and item is not _STOP:
+                # let a batch build up: fewer wake-ups competing with the loop thread
+                time.sleep(0.02)
             if item is _STOP:
                 break
             if isinstance(item, can.Message):
@@ -359,16 +365,19 @@ class Gateway:
         lockstep: bool = False,
         clock: RealClock | None = None,
         logger: RunLogger | None = None,
-        rx_deadline_s: float = 0.6e-3,
+        rx_deadline_s: float = 0.8e-3,
         lockstep_timeout_s: float = 2.0,
         fill_timeout: float = 10.0,
         ramp_down_cycles: int = 20,
+        spin_rx_s: float = 2e-3,
         stop: threading.Event | None = None,
         progress: Callable[[int, int], None] | None = None,
     ) -> dict:
         """Run one injection cycle (filling and packing) of ``scenario`` with ``controller``.
 
         Returns the metrics object (DESIGN.md section 5) computed from the received signals.
+        The TPDOs are polled for ``spin_rx_s`` after SYNC before the loop blocks: waking a
+        blocked thread costs 0.2-0.4 ms on a virtual machine.
         """
         warm_up = getattr(controller, "warm_up", None)
         if warm_up is not None:
@@ -387,6 +396,10 @@ class Gateway:
         clock = clock or RealClock()
         gc.collect()
         gc.freeze()
+        # hand the GIL to the loop thread within 0.1 ms when a frame arrives (the default
+        # 5 ms switch interval lets the log writer thread hold it across whole cycles)
+        switch = sys.getswitchinterval()
+        sys.setswitchinterval(1e-4)
         ids = self._tpdo_ids
         sync_id, rpdo_id = codec.sync_id, codec.rpdo_id
         bus = self.cyclic
@@ -403,6 +416,12 @@ class Gateway:
                 counter = codec.next_sync_counter(counter)
                 t_sync = clock.now() if lockstep else t0 + k * T_s
                 if not lockstep:
+                    now = clock.now()
+                    if now > t_sync + T_s:
+                        # more than a period late: skip the missed slots instead of sending
+                        # a burst of SYNCs (the late cycle counted its deadline miss already)
+                        t0 = now - k * T_s
+                        t_sync = now
                     clock.wait_until(t_sync)
                 msg = can.Message(
                     arbitration_id=sync_id,
@@ -421,12 +440,18 @@ class Gateway:
                 wait = lockstep_timeout_s if (lockstep or k == 0) else rx_deadline_s
                 deadline = t_sent + wait
                 t_rx = t_sent
+                spin_end = t_sent + spin_rx_s
                 while n_got < 3:
-                    rem = deadline - clock.now()
+                    now = clock.now()
+                    rem = deadline - now
                     if rem <= 0:
                         break
-                    rx = bus.recv(rem)
+                    # poll first: a thread blocked in select() takes ~0.2-0.4 ms to wake on
+                    # a virtual machine, more than the whole receive budget
+                    rx = bus.recv(0.0 if now < spin_end else rem)
                     if rx is None:
+                        if now < spin_end:
+                            continue
                         break
                     stats.frames_received += 1
                     if logger:
@@ -492,6 +517,7 @@ class Gateway:
                     break
         finally:
             gc.unfreeze()
+            sys.setswitchinterval(switch)
         n = k + 1
         stats.cycles = n
         self._ramp_down(counter, gw, ramp_down_cycles, logger, lockstep, clock)

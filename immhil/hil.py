@@ -118,10 +118,22 @@ class FakeInverterProcess:
         self.stop()
 
 
+def service_filters(drive_node: int = 1, sensor_node: int = 2) -> list[dict]:
+    """CAN filters of the service bus: SDO responses, heartbeats, EMCY and boot-up only.
+
+    The canopen notifier thread then never wakes for the 5 cyclic frames per millisecond,
+    which would compete with the loop thread for the GIL.
+    """
+    ids = []
+    for node in (drive_node, sensor_node):
+        ids += [0x580 + node, 0x700 + node, 0x080 + node]
+    return [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in ids]
+
+
 def open_gateway_buses(cfg: BusConfig, channel: str | None = None):
     """The service and the cyclic bus of the gateway on the same channel."""
     kw = {} if channel is None else {"channel": channel}
-    service = open_bus(cfg, **kw)
+    service = open_bus(cfg, can_filters=service_filters(), **kw)
     try:
         cyclic = open_bus(cfg, **kw)
     except BusError:
