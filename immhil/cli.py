@@ -364,51 +364,37 @@ def cmd_log(args: argparse.Namespace, out: Out) -> int:
 
 
 def cmd_demo(args: argparse.Namespace, out: Out) -> int:
-    """Interim demo: machine check and an open-loop feedforward injection with plots."""
+    """The demo: fake inverter process, MPC over the bus, logs, metrics, plots, report."""
     import datetime as _dt
+    import signal
+    import threading
     from pathlib import Path
 
-    from immhil.config import load_machine, load_mold, load_scenario
-    from immhil.openloop import run_open_loop, write_open_loop
-    from immhil.units import BAR, MM
+    from immhil.demo import run_demo
 
     out_dir = (
         Path(args.out)
         if args.out
         else Path("runs") / ("demo-" + _dt.datetime.now().strftime("%Y%m%d-%H%M%S"))
     )
-    check = argparse.Namespace(machine="default", mold="plate", json=False)
-    cmd_params_check(check, Out(False, stdout=out.stderr if out.as_json else out.stdout))
-    machine = load_machine("default")
-    scenario = load_scenario("form-injection")
-    mold = load_mold(scenario.mold or "plate")
-    out.text("")
+    stop = threading.Event()
+    old = {s: signal.signal(s, lambda *a: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        res = run_demo(out_dir, realtime=args.realtime, seed=args.seed, say=out.text, stop=stop)
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+    for name, m in res["tests"].items():
+        out.text(f"{name}:")
+        _print_metrics(out, m)
     out.text(
-        f"open-loop feedforward fill: scenario '{scenario.name}', mold '{mold.name}' "
-        "(no feedback controller yet)"
+        f"results in {out_dir}/ (report.md, and per test frames.log, cycles.csv, "
+        "metrics.json, run.png, plant.csv)"
     )
-    res = run_open_loop(machine, mold, scenario)
-    files = write_open_loop(res, out_dir, f"open-loop feedforward: {scenario.name} / {mold.name}")
-    fill_err = float(abs(res.v_s - res.v_d).mean() / MM)
-    p_over = float(max(0.0, (res.p_h - scenario.p_limit).max()) / BAR)
-    out.text(
-        f"  fill time {res.t[-1]:.3f} s, mean |v_s - v_s^d| {fill_err:.1f} mm/s, "
-        f"max p_h {res.p_h.max() / BAR:.1f} bar (limit {scenario.p_limit / BAR:.0f} bar, "
-        f"over by {p_over:.1f} bar)"
-    )
-    for f in files:
-        out.text(f"  wrote {f}")
-    out.result(
-        {
-            "out": str(out_dir),
-            "fill": {
-                "duration_s": float(res.t[-1]),
-                "mean_abs_v_error_mm_s": fill_err,
-                "max_p_overshoot_bar": p_over,
-            },
-        }
-    )
-    return EXIT_OK
+    out.result(res)
+    if stop.is_set():
+        return 130
+    return EXIT_OK if all(m.get("completed") for m in res["tests"].values()) else EXIT_FAILED
 
 
 # --- parser ----------------------------------------------------------------------------------
@@ -592,16 +578,24 @@ def build_parser() -> argparse.ArgumentParser:
 
     p_demo = sub.add_parser(
         "demo",
-        help="run the demo (interim: machine check and an open-loop injection)",
-        description="Check the default machine and run an open-loop feedforward injection "
-        "into the plate mold; writes a CSV and a plot. (The full HIL demo with the MPC over "
-        "the bus replaces this once the controller and the bus exist.)",
+        help="the whole HIL loop: fake inverter process, MPC over the bus, logs and plots",
+        description="Start the fake inverter as a separate process on the socket transport "
+        "(no kernel modules needed), bring the drive up over CANopen, run a form-injection "
+        "cycle and a melt-cushion test with the MPC over the bus, stop everything and leave "
+        "the frame logs, cycle CSVs, metrics, plots and a short report in --out. Runs in "
+        "lockstep (virtual time, deterministic) unless --realtime.",
         epilog="Example:\n  immhil demo --out runs/first",
         formatter_class=_Formatter,
     )
     p_demo.add_argument(
         "--out", default=None, help="output directory (default: runs/demo-<timestamp>)"
     )
+    p_demo.add_argument(
+        "--realtime",
+        action="store_true",
+        help="pace SYNC by the wall clock at 1 kHz instead of lockstep",
+    )
+    p_demo.add_argument("--seed", type=int, default=0, help="seed of the sensor noise")
     _add_common(p_demo)
     p_demo.set_defaults(func=cmd_demo)
     return parser

@@ -1,0 +1,154 @@
+"""``immhil demo``: the whole HIL loop on one PC, with no kernel modules.
+
+For each of two tests, a form-injection cycle into the plate mold and a melt-cushion test with
+a closed nozzle, it starts the fake inverter as a separate process on a private channel of the
+socket transport, brings the drive up over CANopen, runs the cycle with the MPC over the bus,
+shuts the drive down and stops the child process (on every exit path). It leaves the frame
+log, the cycle CSV, ``metrics.json`` and the plots of each test, and a short ``report.md``.
+
+By default the bus runs in lockstep (virtual time): the result is deterministic, identical to
+the offline simulation, on any machine. ``realtime=True`` paces SYNC by the wall clock.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import tempfile
+import threading
+from collections.abc import Callable
+from pathlib import Path
+
+from immhil.bus.busconfig import load_bus
+from immhil.config import load_machine, load_mold, load_scenario
+from immhil.hil import FakeInverterProcess, run_hil, write_metrics
+from immhil.plots import plot_run
+from immhil.sim import build_controller
+
+__all__ = ["DEMO_TESTS", "run_demo", "summary_json"]
+
+DEMO_TESTS = (("form-injection", "plate"), ("melt-cushion-stiff", "melt-cushion"))
+
+
+def run_demo(
+    out_dir: Path,
+    *,
+    realtime: bool = False,
+    seed: int = 0,
+    say: Callable[[str], None] = print,
+    stop: threading.Event | None = None,
+) -> dict:
+    """Run the demo tests; returns ``{"tests": {name: metrics}, "files": [...]}``."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    machine = load_machine("default")
+    cfg = load_bus("local")
+    chan_root = Path(tempfile.mkdtemp(prefix="immhil-demo-"))
+    results: dict[str, dict] = {}
+    files: list[Path] = []
+    try:
+        for i, (scenario_name, mold_name) in enumerate(DEMO_TESTS):
+            if stop is not None and stop.is_set():
+                break
+            sc = load_scenario(scenario_name)
+            load_mold(mold_name)  # fail early with a clear error
+            test_dir = out_dir / scenario_name
+            test_dir.mkdir(parents=True, exist_ok=True)
+            channel = str(chan_root / f"bus{i}")
+            say(
+                f"[{i + 1}/{len(DEMO_TESTS)}] {scenario_name}: fake inverter ({mold_name}) on "
+                f"{channel}, MPC over the bus ({'real time' if realtime else 'lockstep'})"
+            )
+            with FakeInverterProcess(
+                "local",
+                "default",
+                mold_name,
+                channel=channel,
+                seed=seed,
+                sync_timeout_ms=None if realtime else 10000.0,
+                record=test_dir / "plant.csv",
+            ) as fake:
+                ctrl = build_controller("mpc", machine, sc)
+                m = run_hil(
+                    cfg,
+                    machine,
+                    sc,
+                    ctrl,
+                    lockstep=not realtime,
+                    out_dir=test_dir,
+                    channel=channel,
+                    stop=stop,
+                    realtime=realtime,
+                    fake=fake,
+                )
+            m["mold"] = mold_name
+            results[scenario_name] = m
+            files.append(write_metrics(m, test_dir))
+            files.append(test_dir / "frames.log")
+            files.append(test_dir / "cycles.csv")
+            cols = _read_cycles(test_dir / "cycles.csv")
+            files.append(
+                plot_run(
+                    cols,
+                    machine,
+                    f"MPC over the bus: {scenario_name} / {mold_name}",
+                    test_dir / "run.png",
+                )
+            )
+        report = out_dir / "report.md"
+        report.write_text(_report(results, realtime))
+        files.append(report)
+    finally:
+        shutil.rmtree(chan_root, ignore_errors=True)
+    return {"tests": results, "files": [str(f) for f in files]}
+
+
+def _read_cycles(path: Path) -> dict:
+    """``cycles.csv`` of a gateway run back into SI columns (for the plots)."""
+    import numpy as np
+
+    from immhil.gateway import GW_UNITS
+    from immhil.sim import CSV_UNITS
+
+    inverse = {v[0]: (k, v[1]) for k, v in {**CSV_UNITS, **GW_UNITS}.items()}
+    data = np.genfromtxt(path, delimiter=",", names=True)
+    cols = {}
+    for name in data.dtype.names:
+        key, scale = inverse.get(name, (name, 1.0))
+        cols[key] = np.atleast_1d(data[name]) * scale
+    return cols
+
+
+def _report(results: dict[str, dict], realtime: bool) -> str:
+    lines = [
+        "# immhil demo",
+        "",
+        f"MPC over the CANopen bus against the fake inverter "
+        f"({'real time' if realtime else 'lockstep, virtual time'}).",
+        "",
+    ]
+    for name, m in results.items():
+        f, p, s = m["fill"], m["pack"], m["solver"]
+        lines += [
+            f"## {name} (mold {m.get('mold')})",
+            "",
+            f"- cycles: {m['cycles']}, completed: {m['completed']}, deadline misses: "
+            f"{m['deadline_misses']}",
+            f"- filling {f['duration_s']:.3f} s: mean |v_s - v_s^d| "
+            f"{f['mean_abs_v_error_mm_s']:.2f} mm/s, max v_s < v_s^d "
+            f"{f['max_v_violation_mm_s']:.2f} mm/s, max p_h over p_h^max "
+            f"{f['max_p_overshoot_bar']:.2f} bar",
+            f"- packing {p['duration_s']:.3f} s: mean |p_h - p_h^d| "
+            f"{p['mean_abs_p_error_bar']:.3f} bar",
+            f"- controller step: median {s['median_us']:.1f} us, p99 {s['p99_us']:.1f} us",
+            f"- setpoints_sha256: `{m['setpoints_sha256']}`",
+            "",
+            f"![{name}]({name}/run.png)",
+            "",
+        ]
+    return "\n".join(lines)
+
+
+def summary_json(result: dict) -> str:
+    """The demo's result as JSON text."""
+    return json.dumps(result, indent=2, default=str)
