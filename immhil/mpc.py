@@ -91,7 +91,8 @@ W_ESMAX = 25  # e_s^max [m]
 W_NIT = 26  # N_it
 W_DTAU = 27  # delta tau_max / tau_max
 W_EXACT = 28  # 1.0: exact Jacobians, 0.0: frozen (the paper)
-N_W = 29
+W_N = 29  # N
+N_W = 30
 
 # --- indices of the info vector -----------------------------------------------------------------
 F_ITER = 0  # iterations used
@@ -239,8 +240,18 @@ def _stage(
     for i in range(NS):
         g[i] = 0.0
         b[i] = 0.0
-        for m in range(NS):
-            Om[i, m] = 0.0
+    # Om has a fixed sparsity pattern (below); entries outside it stay zero from the
+    # buffer's initialisation, so only the pattern is reset
+    Om[0, 0] = 0.0
+    Om[1, 1] = 0.0
+    Om[2, 2] = 0.0
+    Om[2, IY + 2] = 0.0
+    Om[IY + 2, 2] = 0.0
+    Om[IY + 2, IY + 2] = 0.0
+    Om[0, IY] = 0.0
+    Om[IY, 0] = 0.0
+    Om[IY, IY] = 0.0
+    Om[IZ, IZ] = 0.0
     J = 0.0
     d = 0.0
     R = 0.0
@@ -622,6 +633,36 @@ def work_views(WB: np.ndarray, N: int):
 
 
 @njit(cache=True)
+def state_views(SB: np.ndarray, N: int, Np: int, Ntd: int):
+    """``(T (N,), ZH (Np,), NPH (Ntd,))`` as views of the controller state buffer."""
+    return SB[:N], SB[N : N + Np], SB[N + Np : N + Np + Ntd]
+
+
+def refs_buffer(refs: References) -> np.ndarray:
+    """One flat buffer of the references: sizes, ``v_s^d`` table, ``p_h^d`` table, x_s^d(t)."""
+    head = np.array([refs.vx.size, refs.pt.size, refs.xd_table.size], dtype=np.float64)
+    return np.concatenate([head, refs.vx, refs.vv, refs.pt, refs.pp, refs.xd_table])
+
+
+@njit(cache=True)
+def refs_views(RB: np.ndarray):
+    """``(vx, vv, pt, pp, XDT)`` as views of :func:`refs_buffer`."""
+    nv = int(RB[0])
+    npk = int(RB[1])
+    nx = int(RB[2])
+    o = 3
+    vx = RB[o : o + nv]
+    o += nv
+    vv = RB[o : o + nv]
+    o += nv
+    pt = RB[o : o + npk]
+    o += npk
+    pp = RB[o : o + npk]
+    o += npk
+    return vx, vv, pt, pp, RB[o : o + nx]
+
+
+@njit(cache=True)
 def mpc_core(
     x_s: float,
     p_h: float,
@@ -632,29 +673,26 @@ def mpc_core(
     zi: int,
     ES: np.ndarray,
     EG: np.ndarray,
-    NPH: np.ndarray,
-    ZH: np.ndarray,
-    T: np.ndarray,
-    XDT: np.ndarray,
-    pt: np.ndarray,
-    pp: np.ndarray,
+    SB: np.ndarray,
+    RB: np.ndarray,
     P: np.ndarray,
     W: np.ndarray,
-    vx: np.ndarray,
-    vv: np.ndarray,
     WB: np.ndarray,
     info: np.ndarray,
 ) -> float:
     """Steps 1 and 3-6 of one MPC sample: estimator, delay compensation, OCP, setpoint.
 
     ``ES``, ``EG`` are the load estimator's state and gains (:mod:`immhil.estimator`), updated
-    here with the measured ``x_s``, ``p_h``, ``n_p``. ``WB`` is the work buffer of
-    :func:`work_views`. ``t_fill`` is the time since the start of filling at sample k,
-    ``t_pack`` the time since switch-over. ``ZH`` (N_p,) is the ring buffer of ``tau~*_0``
-    of the last N_p samples with write index ``zi`` (Remark 5). ``NPH`` is updated with the
-    new setpoint. Returns
-    ``n_p,k^d`` [rev/s].
+    here with the measured ``x_s``, ``p_h``, ``n_p``. ``SB`` is the controller state of
+    :func:`state_views` (warm start ``T``, the ring buffer ``ZH`` of ``tau~*_0`` of the last
+    N_p samples with write index ``zi`` (Remark 5), the setpoints ``NPH`` sent in the last
+    N_td samples, updated here), ``RB`` the references of :func:`refs_views`, ``WB`` the work
+    buffer of :func:`work_views`. ``t_fill`` is the time since the start of filling at sample
+    k, ``t_pack`` the time since switch-over. Few, flat arrays keep the call from Python
+    short. Returns ``n_p,k^d`` [rev/s].
     """
+    T, ZH, NPH = state_views(SB, int(W[W_N]), int(W[W_NP]), int(W[W_NTD]))
+    vx, vv, pt, pp, XDT = refs_views(RB)
     N = T.shape[0]
     S, XD, PD, Phi, Gam, Om, g, b, R, d, C, ds, dtau, Pm, pv, K, kv, tmp = work_views(WB, N)
     # 1) load estimator (13)-(19) with the measurement of this sample
@@ -790,6 +828,7 @@ def controller_vector(machine: object, params: MPCParams, p_limit: float) -> np.
     W[W_NIT] = m.N_it
     W[W_DTAU] = m.dtau_max_norm
     W[W_EXACT] = 1.0 if m.jacobians is JacobianMode.EXACT else 0.0
+    W[W_N] = m.N
     return W
 
 
@@ -846,9 +885,10 @@ class MPCController:
         N, Np, Ntd = m.N, m.N_p, m.N_td
         self.N = N
         # state of the controller, explicit
-        self.T = np.zeros(N)  # tau~_{j|k}
-        self.ZH = np.zeros(Np)  # tau~*_0 of the last N_p samples
-        self.NPH = np.zeros(Ntd)  # n_p^d sent in the last N_td samples
+        self.SB = np.zeros(N + Np + Ntd)
+        # tau~_{j|k}; tau~*_0 of the last N_p samples; n_p^d sent in the last N_td samples
+        self.T, self.ZH, self.NPH = state_views(self.SB, N, Np, Ntd)
+        self.RB = refs_buffer(self.refs)
         # work arrays (no allocation per step): one buffer, viewed as the OCP's arrays
         self.WB = np.zeros(work_size(N))
         (
@@ -921,9 +961,8 @@ class MPCController:
             return 0.0
         n_d = mpc_core(
             m.x_s, m.p_h, m.n_p, PHASE_FILL if phase is Phase.FILL else PHASE_PACK, k * self.T_s,
-            self.logic.t_pack(k), self._zi, self.estimator.S, self.estimator.G, self.NPH,
-            self.ZH, self.T, self.refs.xd_table, self.refs.pt, self.refs.pp, self.P, self.W,
-            self.vx, self.vv, self.WB, self.info,
+            self.logic.t_pack(k), self._zi, self.estimator.S, self.estimator.G, self.SB,
+            self.RB, self.P, self.W, self.WB, self.info,
         )  # fmt: skip
         self._zi = (self._zi + 1) % self.ZH.size
         self._solve_us = (time.perf_counter_ns() - t0) / 1e3

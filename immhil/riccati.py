@@ -152,6 +152,14 @@ def _recursion(
         PG = p[j]
         w = ds[j + 1]
         h = K[j]
+        # columns of Phi_j that are not all zero (bit mask): the augmented state of (29) has
+        # zero columns for y and z, whose products below vanish and are skipped
+        nz = 0
+        for e in range(ns):
+            for m in range(ns):
+                if Phi[j, m, e] != 0.0:
+                    nz |= 1 << e
+                    break
 
         # PG = P_{j+1} Gam_j  (unscaled; the factors 1/r are applied below)
         for a in range(ns):
@@ -177,8 +185,9 @@ def _recursion(
         # h = b_j + Phi_bar^T P_{j+1} Gam_bar
         for a in range(ns):
             acc = 0.0
-            for m in range(ns):
-                acc += Phi[j, m, a] * PG[m]
+            if (nz >> a) & 1:
+                for m in range(ns):
+                    acc += Phi[j, m, a] * PG[m]
             h[a] = b[j, a] + ri2 * acc
 
         # w = p_{j+1} - P_{j+1} c_{j+1}
@@ -198,22 +207,26 @@ def _recursion(
         # p_j = g_j + Phi_bar^T (p_{j+1} - P_{j+1} c_{j+1}) - g q h   (overwrites PG)
         for a in range(ns):
             acc = 0.0
-            for m in range(ns):
-                acc += Phi[j, m, a] * w[m]
+            if (nz >> a) & 1:
+                for m in range(ns):
+                    acc += Phi[j, m, a] * w[m]
             p[j, a] = g[j, a] + ri * acc - gq * h[a]
 
         # P_j = Omega_j + Phi_bar^T P_{j+1} Phi_bar - g h h^T, one column e at a time:
         # w = P_{j+1} Phi_j[:, e], then the lower triangle a >= e, mirrored (P_j symmetric).
         for e in range(ns):
-            for m in range(ns):
-                acc = 0.0
-                for n in range(ns):
-                    acc += P[j + 1, m, n] * Phi[j, n, e]
-                w[m] = acc
+            col = (nz >> e) & 1
+            if col:
+                for m in range(ns):
+                    acc = 0.0
+                    for n in range(ns):
+                        acc += P[j + 1, m, n] * Phi[j, n, e]
+                    w[m] = acc
             for a in range(e, ns):
                 acc = 0.0
-                for m in range(ns):
-                    acc += Phi[j, m, a] * w[m]
+                if col and (nz >> a) & 1:
+                    for m in range(ns):
+                        acc += Phi[j, m, a] * w[m]
                 val = 0.5 * (Omega[j, a, e] + Omega[j, e, a]) + ri2 * acc - gj * h[a] * h[e]
                 P[j, a, e] = val
                 P[j, e, a] = val

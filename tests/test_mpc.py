@@ -321,7 +321,7 @@ def test_exact_mode_closed_loop_runs_like_frozen(machine, params):
 
 
 def test_controller_step_allocates_no_arrays(tmp_path):
-    """Per step, numba allocates nothing but the 14 meminfo wrappers of the array arguments."""
+    """Per step, numba allocates nothing but the 8 meminfo wrappers of the array arguments."""
     import os
     import subprocess
     import sys
@@ -344,5 +344,5 @@ def test_controller_step_allocates_no_arrays(tmp_path):
     out = subprocess.run([sys.executable, str(script)], env=env, capture_output=True,
                          text=True, check=True, timeout=300)
     alloc, free = map(float, out.stdout.split())
-    assert alloc == 14.0  # one per array argument of mpc_core, nothing inside
+    assert alloc == 8.0  # one per array argument of mpc_core, nothing inside
     assert free == alloc  # and all released

@@ -65,15 +65,29 @@ def _gap(ctrl: mpc.MPCController) -> tuple[float, float, float, float]:
     info = np.zeros(mpc.N_INFO)
     mpc.ocp_solve(x0, z0, T, c_no, phase, XD, PD, ctrl.P, W, ctrl.vx, ctrl.vv, *work,
                   np.zeros((8, 3)), info)
+    def cost(tt: np.ndarray) -> float:
+        return mpc.ocp_cost(x0, z0, np.ascontiguousarray(tt), c_no, phase, XD, PD, ctrl.P, W,
+                            ctrl.vx, ctrl.vv, S, g, Om, b, tmp)
+
+    J_opt = cost(T)
+    ok = info[mpc.F_CONVERGED] == 1.0 and np.all(np.isfinite(T)) and J_opt <= J_paper
+    if not ok:
+        # full Newton-type steps without globalisation can diverge far from the warm start;
+        # then the reference is a quasi-Newton minimisation of the same OCP cost instead
+        from scipy.optimize import minimize
+
+        res = minimize(cost, T_paper, method="BFGS", options={"gtol": 1e-10, "maxiter": 2000})
+        T = np.ascontiguousarray(res.x)
+        J_opt = cost(T)
+    mpc.ocp_cost(x0, z0, T, c_no, phase, XD, PD, ctrl.P, W, ctrl.vx, ctrl.vv, work[0], g, Om,
+                 b, tmp)
     S_opt = work[0]
-    J_opt = mpc.ocp_cost(x0, z0, T, c_no, phase, XD, PD, ctrl.P, W, ctrl.vx, ctrl.vv, S, g,
-                         Om, b, tmp)
     Tp_ratio = W[mpc.W_TS] / (W[mpc.W_TS] * W[mpc.W_NP])
     nd_p = S_paper[0, 2] + Tp_ratio * (S_paper[1, 2] - S_paper[0, 2])
     nd_o = S_opt[0, 2] + Tp_ratio * (S_opt[1, 2] - S_opt[0, 2])
     rel = (J_paper - J_opt) / max(abs(J_opt), 1e-300)
     return (rel, float(np.max(np.abs(T_paper - T))) * W[mpc.W_TAUREF],
-            abs(nd_p - nd_o) * W[mpc.W_NREF] / RPM, J_paper)
+            abs(nd_p - nd_o) * W[mpc.W_NREF] / RPM, J_paper - J_opt)
 
 
 def main() -> None:
@@ -131,7 +145,10 @@ def main() -> None:
               f"N_it = {ctrl.params.mpc.N_it}) vs exact Jacobians, r = 1, converged; "
               f"{len(g)} samples:")
         print(f"  relative cost gap: median {np.median(g[:, 0]):.3g}, p99 "
-              f"{np.percentile(g[:, 0], 99):.3g}, max {g[:, 0].max():.3g}")
+              f"{np.percentile(g[:, 0], 99):.3g}, max {g[:, 0].max():.3g} (large where the "
+              "optimal cost is ~0)")
+        print(f"  absolute cost gap: median {np.median(g[:, 3]):.3g}, p99 "
+              f"{np.percentile(g[:, 3], 99):.3g}, max {g[:, 3].max():.3g}")
         print(f"  max_j |tau_j - tau_j*|: median {np.median(g[:, 1]):.3g} Nm, p99 "
               f"{np.percentile(g[:, 1], 99):.3g} Nm, max {g[:, 1].max():.3g} Nm")
         print(f"  |n_p^d - n_p^d*|: median {np.median(g[:, 2]):.3g} rpm, p99 "
