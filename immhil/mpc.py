@@ -452,13 +452,17 @@ def ocp_solve(
     while it < n_it:
         it += 1
         # 2) stage data (35) and defects (31)-(33)
+        cost = 0.0
+        active = 0
         for j in range(N + 1):
             tj = T[j] if j < N else 0.0
-            _, dj, Rj, _ = _stage(
+            Jj, dj, Rj, aj = _stage(
                 j, N, phase, S[j], tj, XD[j], PD[j], W, vx, vv, g[j], Om[j], b[j]
             )
             d[j] = dj
             R[j] = Rj
+            cost += Jj
+            active |= aj
         for i in range(NS):
             C[0, i] = 0.0
         _defects(S, T, c_no, P, W, C, xn, t3, dx)

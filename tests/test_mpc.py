@@ -341,8 +341,45 @@ def test_controller_step_allocates_no_arrays(tmp_path):
         "print((s1.alloc - s0.alloc) / 500, (s1.free - s0.free) / 500)\n"
     )
     env = dict(os.environ, NUMBA_NRT_STATS="1")
-    out = subprocess.run([sys.executable, str(script)], env=env, capture_output=True,
-                         text=True, check=True, timeout=300)
+    out = subprocess.run(
+        [sys.executable, str(script)],
+        env=env,
+        capture_output=True,
+        text=True,
+        check=True,
+        timeout=300,
+    )
     alloc, free = map(float, out.stdout.split())
     assert alloc == 8.0  # one per array argument of mpc_core, nothing inside
     assert free == alloc  # and all released
+
+
+def test_reports_cost_and_active_soft_constraints(machine, params):
+    """Near the pressure limit the p_h penalty is active and reported; far from it, not."""
+    ctrl = make_ctrl(machine, params, "form-injection-p40")
+    W = ctrl.W
+    S = np.array([W[mpc.W_XREF], W[mpc.W_PREF], W[mpc.W_NREF]])
+    _, _, c_fill = M.steady_state(ctrl.P, 0.08, -0.08, p_h=45 * BAR)
+    t = np.arange(ctrl.N + 1) * W[mpc.W_TS] * W[mpc.W_NP]
+    reports = {}
+    for name, p_h, n_p, v, cf in (
+        ("at-limit", 41 * BAR, -1500 * RPM, 0.1, 0.5),
+        ("far", 5 * BAR, -300 * RPM, 0.02, 1.0),
+    ):
+        x0 = np.array([0.08, p_h, n_p]) / S
+        XD = (0.08 - 0.005 - v * t) / W[mpc.W_XREF]  # the reference asks for more speed
+        solve_ours(
+            ctrl,
+            x0,
+            -0.05,
+            np.full(ctrl.N, -0.05),
+            c_fill * cf,
+            mpc.PHASE_FILL,
+            XD,
+            np.zeros(ctrl.N + 1),
+            W,
+        )
+        reports[name] = (int(ctrl.info[mpc.F_ACTIVE]), ctrl.info[mpc.F_COST])
+    assert reports["at-limit"][0] & mpc.ACTIVE_PH
+    assert not reports["far"][0] & mpc.ACTIVE_PH
+    assert reports["at-limit"][1] > 0.0 and reports["far"][1] > 0.0
