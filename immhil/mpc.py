@@ -339,6 +339,35 @@ def _stage(
 
 
 @njit(cache=True)
+def _rollout(
+    x0: np.ndarray,
+    z0: float,
+    T: np.ndarray,
+    c_no: float,
+    P: np.ndarray,
+    W: np.ndarray,
+    S: np.ndarray,
+    xn: np.ndarray,
+    tmp: np.ndarray,
+    dx: np.ndarray,
+) -> None:
+    """``s_0 = [x0, 0, z0]``, ``s_{j+1} = [F(x_j, tau_j), x_j, tau_j]`` of (22), (28) into S."""
+    N = T.shape[0]
+    h = W[W_TS] * W[W_NP]
+    for i in range(NS):
+        S[0, i] = 0.0
+    for i in range(NX):
+        S[0, i] = x0[i]
+    S[0, IZ] = z0
+    for j in range(N):
+        _model_step(S[j, :NX], T[j], c_no, P, W, h, xn, tmp, dx)
+        for i in range(NX):
+            S[j + 1, i] = xn[i]
+            S[j + 1, IY + i] = S[j, i]
+        S[j + 1, IZ] = T[j]
+
+
+@njit(cache=True)
 def _defects(
     S: np.ndarray,
     T: np.ndarray,
@@ -415,33 +444,22 @@ def ocp_solve(
     tmp : (8, 3) scratch (row 3 is not touched); ``info`` : (N_INFO,) output.
     """
     N = T.shape[0]
-    h = W[W_TS] * W[W_NP]
     r_eig = W[W_REIG]
     xn = tmp[0]
     t3 = tmp[1]
     dx = tmp[2]
     B3 = tmp[4]
     A3 = tmp[5:8]
-    # 0) initialisation: s_0 and the frozen linearisation at (x_0, tau_0), App. B step 0
-    for i in range(NS):
-        S[0, i] = 0.0
-    for i in range(NX):
-        S[0, i] = x0[i]
-    S[0, IZ] = z0
+    # 0) initialisation: the frozen linearisation at (x_0, tau_0), App. B step 0
     exact = W[W_EXACT] > 0.5
-    _linearise(S[0, :NX], T[0], c_no, P, W, Phi[0], Gam[0], t3, A3, B3)
+    _linearise(x0, T[0], c_no, P, W, Phi[0], Gam[0], t3, A3, B3)
     for j in range(1, N):
         for i in range(NS):
             Gam[j, i] = Gam[0, i]
             for m in range(NS):
                 Phi[j, i, m] = Phi[0, i, m]
     # 1) forward integration with the warm start: a consistent trajectory (c = 0)
-    for j in range(N):
-        _model_step(S[j, :NX], T[j], c_no, P, W, h, xn, t3, dx)
-        for i in range(NX):
-            S[j + 1, i] = xn[i]
-            S[j + 1, IY + i] = S[j, i]
-        S[j + 1, IZ] = T[j]
+    _rollout(x0, z0, T, c_no, P, W, S, xn, t3, dx)
     n_it = int(W[W_NIT])
     cost = 0.0
     active = 0
@@ -518,18 +536,7 @@ def ocp_cost(
     Writes the trajectory into ``S`` (N+1, 7); ``g``, ``Om``, ``b`` are scratch.
     """
     N = T.shape[0]
-    h = W[W_TS] * W[W_NP]
-    for i in range(NS):
-        S[0, i] = 0.0
-    for i in range(NX):
-        S[0, i] = x0[i]
-    S[0, IZ] = z0
-    for j in range(N):
-        _model_step(S[j, :NX], T[j], c_no, P, W, h, tmp[0], tmp[1], tmp[2])
-        for i in range(NX):
-            S[j + 1, i] = tmp[0, i]
-            S[j + 1, IY + i] = S[j, i]
-        S[j + 1, IZ] = T[j]
+    _rollout(x0, z0, T, c_no, P, W, S, tmp[0], tmp[1], tmp[2])
     cost = 0.0
     for j in range(N + 1):
         tj = T[j] if j < N else 0.0
