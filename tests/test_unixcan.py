@@ -557,3 +557,29 @@ def test_vcan_exchanges_frames() -> None:
     finally:
         a.shutdown()
         b.shutdown()
+
+
+def test_sender_side_filtering_skips_peers_that_would_drop(tmp_path_factory):
+    """A bus with receive filters publishes them; senders do not even send it other frames."""
+    chan = str(tmp_path_factory.mktemp("flt"))
+    a = UnixCanBus(chan)
+    b = UnixCanBus(chan, can_filters=[{"can_id": 0x181, "can_mask": 0x7FF, "extended": False}])
+    c = UnixCanBus(chan)
+    try:
+        assert Path(b._own_path + ".flt").exists()
+        for aid in (0x080, 0x181, 0x201):
+            a.send(can.Message(arbitration_id=aid, data=[1], is_extended_id=False))
+        got_b = [m.arbitration_id for m in iter(lambda: b.recv(0.05), None)]
+        got_c = [m.arbitration_id for m in iter(lambda: c.recv(0.05), None)]
+        assert got_b == [0x181]
+        assert got_c == [0x080, 0x181, 0x201]
+        # only one datagram reached b's socket: the other two were never sent to it
+        assert b.rx_frames == 1
+        b.set_filters(None)  # filters removed: b receives everything again
+        assert not Path(b._own_path + ".flt").exists()
+        a.send(can.Message(arbitration_id=0x080, data=[1], is_extended_id=False))
+        assert b.recv(0.5).arbitration_id == 0x080
+    finally:
+        for bus in (a, b, c):
+            bus.shutdown()
+    assert not list(Path(chan).glob("*.flt"))

@@ -48,7 +48,9 @@ and skipped.
 
 from __future__ import annotations
 
+import contextlib
 import errno
+import json
 import logging
 import os
 import secrets
@@ -165,6 +167,19 @@ def _read_max_dgram_qlen() -> int | None:
         return None
 
 
+_FILTER_SUFFIX = ".flt"
+
+
+def _read_filters(path: str) -> tuple[tuple[int, int, bool | None], ...] | None:
+    """A peer's published receive filters, or None (receives everything / unreadable)."""
+    try:
+        with open(path) as fh:
+            rows = json.load(fh)
+        return tuple((int(i), int(m), None if e is None else bool(e)) for i, m, e in rows)
+    except (OSError, ValueError, TypeError):
+        return None
+
+
 class UnixCanBus(can.BusABC):
     """python-can bus over AF_UNIX datagram sockets in one directory (see the module docs).
 
@@ -234,6 +249,7 @@ class UnixCanBus(can.BusABC):
         self.peers_lost = 0
         self.rx_queue_limit = _read_max_dgram_qlen()
         self._peers: tuple[str, ...] = ()
+        self._peer_filters: tuple[tuple[tuple[int, int, bool | None], ...] | None, ...] = ()
         self._dir_mtime_ns: int | None = None
         self._peers_racy = True
         self._rxbuf = bytearray(WIRE_FORMAT.size + 1)
@@ -375,13 +391,16 @@ class UnixCanBus(can.BusABC):
         if self.receive_own_messages and own:
             peers.append(own)
         self._peers = tuple(sorted(peers))
+        self._peer_filters = tuple(_read_filters(p + _FILTER_SUFFIX) for p in self._peers)
         self._dir_mtime_ns = mtime_ns
         # A change in the same timestamp tick as the one we saw would not move the mtime.
         self._peers_racy = time.time_ns() - mtime_ns < _RACY_WINDOW_NS
 
     def _drop_peer(self, path: str, err: OSError) -> None:
         """Remove a dead peer from the cache and unlink its stale socket file."""
-        self._peers = tuple(p for p in self._peers if p != path)
+        keep = [i for i, p in enumerate(self._peers) if p != path]
+        self._peers = tuple(self._peers[i] for i in keep)
+        self._peer_filters = tuple(self._peer_filters[i] for i in keep)
         self._peers_racy = True
         self.peers_lost += 1
         if err.errno == errno.ECONNREFUSED and path != self._own_path:
@@ -470,8 +489,16 @@ class UnixCanBus(can.BusABC):
             raise UnixCanOperationError("bus is passive (listen only): cannot send")
         datagram = self._pack(msg)
         peers = self._current_peers()
+        pfilters = self._peer_filters
         sendto = sock.sendto
-        for path in peers:
+        aid = msg.arbitration_id
+        ext = msg.is_extended_id
+        for path, flt in zip(peers, pfilters, strict=True):
+            if flt is not None and not any(
+                ((aid ^ fid) & mask) == 0 and (fext is None or fext == ext)
+                for fid, mask, fext in flt
+            ):
+                continue  # sender-side filtering: do not wake a peer that would drop it
             try:
                 sendto(datagram, socket.MSG_DONTWAIT, path)
             except OSError as err:
@@ -581,10 +608,40 @@ class UnixCanBus(can.BusABC):
     def flush_tx_buffer(self) -> None:
         """Nothing to flush: frames are handed to the receivers at once."""
 
+    def _apply_filters(self, filters: CanFilters | None) -> None:
+        """Publish the receive filters next to the socket, so senders can skip this bus.
+
+        The filters live in ``<socket>.flt`` (JSON ``[[can_id, can_mask, extended|null],
+        ...]``, written atomically); a sender that reads them does not send a frame this bus
+        would drop, so a blocked receiver is not woken for nothing (waking a thread costs
+        0.1-0.4 ms on a virtual machine). Receive-side filtering stays as the backstop.
+        """
+        path = self._own_path + _FILTER_SUFFIX if self._own_path else ""
+        if not path:
+            return
+        if not filters:
+            with contextlib.suppress(FileNotFoundError):
+                os.unlink(path)
+            return
+        rows = [
+            [
+                int(f["can_id"]),
+                int(f["can_mask"]),
+                None if f.get("extended") is None else bool(f["extended"]),
+            ]
+            for f in filters
+        ]
+        tmp = path + ".tmp"
+        with open(tmp, "w") as fh:
+            json.dump(rows, fh)
+        os.replace(tmp, path)
+
     def shutdown(self) -> None:
         """Close the socket and unlink its file; safe to call more than once."""
         sock, self._sock = self._sock, None
         if sock is not None:
+            with contextlib.suppress(OSError):
+                os.unlink(self._own_path + _FILTER_SUFFIX)
             sock.close()
             try:
                 os.unlink(self._own_path)
