@@ -157,7 +157,7 @@ def _interp_slope(x: float, xk: np.ndarray, yk: np.ndarray):
     return yk[i - 1] + s * (x - xk[i - 1]), s
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _model_step(
     xt: np.ndarray,
     taut: float,
@@ -215,7 +215,7 @@ def _linearise(
     Gam[IZ] = 1.0  # z_{j+1} = tau_j, (28b)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _stage(
     j: int,
     N: int,
@@ -338,7 +338,7 @@ def _stage(
     return J, d, R, active
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _rollout(
     x0: np.ndarray,
     z0: float,
@@ -367,7 +367,7 @@ def _rollout(
         S[j + 1, IZ] = T[j]
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _defects(
     S: np.ndarray,
     T: np.ndarray,
@@ -596,7 +596,7 @@ def work_size(N: int) -> int:
     )
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def work_views(WB: np.ndarray, N: int):
     """Carve the OCP's arrays out of one flat buffer (views, no copies).
 
@@ -643,7 +643,7 @@ def work_views(WB: np.ndarray, N: int):
     return S, XD, PD, Phi, Gam, Om, g, b, R, d, C, ds, dtau, Pm, pv, K, kv, tmp
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def state_views(SB: np.ndarray, N: int, Np: int, Ntd: int):
     """``(T (N,), ZH (Np,), NPH (Ntd,))`` as views of the controller state buffer."""
     return SB[:N], SB[N : N + Np], SB[N + Np : N + Np + Ntd]
@@ -655,7 +655,7 @@ def refs_buffer(refs: References) -> np.ndarray:
     return np.concatenate([head, refs.vx, refs.vv, refs.pt, refs.pp, refs.xd_table])
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def refs_views(RB: np.ndarray):
     """``(vx, vv, pt, pp, XDT)`` as views of :func:`refs_buffer`."""
     nv = int(RB[0])

@@ -70,12 +70,17 @@ def _gap(ctrl: mpc.MPCController) -> tuple[float, float, float, float]:
                             ctrl.vx, ctrl.vv, S, g, Om, b, tmp)
 
     J_opt = cost(T)
+    # the reference optimizer on the same OCP, timed: scipy BFGS (single shooting) from the
+    # same warm start as the MPC (CasADi/IPOPT would go here where installed)
+    from scipy.optimize import minimize
+
+    t0 = time.perf_counter()
+    minimize(cost, T_paper, method="BFGS", options={"gtol": 1e-8, "maxiter": 2000})
+    t_ref = time.perf_counter() - t0
     ok = info[mpc.F_CONVERGED] == 1.0 and np.all(np.isfinite(T)) and J_opt <= J_paper
     if not ok:
         # full Newton-type steps without globalisation can diverge far from the warm start;
         # then the reference is a quasi-Newton minimisation of the same OCP cost instead
-        from scipy.optimize import minimize
-
         res = minimize(cost, T_paper, method="BFGS", options={"gtol": 1e-10, "maxiter": 2000})
         T = np.ascontiguousarray(res.x)
         J_opt = cost(T)
@@ -87,7 +92,7 @@ def _gap(ctrl: mpc.MPCController) -> tuple[float, float, float, float]:
     nd_o = S_opt[0, 2] + Tp_ratio * (S_opt[1, 2] - S_opt[0, 2])
     rel = (J_paper - J_opt) / max(abs(J_opt), 1e-300)
     return (rel, float(np.max(np.abs(T_paper - T))) * W[mpc.W_TAUREF],
-            abs(nd_p - nd_o) * W[mpc.W_NREF] / RPM, J_paper - J_opt)
+            abs(nd_p - nd_o) * W[mpc.W_NREF] / RPM, J_paper - J_opt, t_ref * 1e6)
 
 
 def main() -> None:
@@ -102,32 +107,40 @@ def main() -> None:
     machine = load_machine("default")
     sc = load_scenario(args.scenario)
     mold = load_mold(args.mold or sc.mold or "plate")
-    ctrl = mpc.MPCController(machine, sc, load_controller("mpc"))
-    ctrl.warm_up()
-    # as the real-time gateway does after start-up: no cyclic GC pauses in the timed loop
-    gc.collect()
-    gc.freeze()
-    codec = FrameCodec.from_devices(rated_torque_Nm=machine.drive.tau_max)
-    drive = DriveEmulation(machine, mold, codec, sc.x_start, seed=args.seed)
-    gw = GatewayCodec(codec)
-    times, iters, gaps = [], [], []
-    counter = 0
-    clock = time.perf_counter_ns
-    k = 0
-    while True:
-        counter = codec.next_sync_counter(counter)
-        m = gw.measurement(k, drive.sync(counter))
-        t0 = clock()
-        n_d = ctrl.step(m)
-        t1 = clock()
-        if ctrl.phase is Phase.DONE:
-            break
-        times.append((t1 - t0) / 1e3)
-        iters.append(ctrl.last.iterations)
-        if not args.no_gap and k % args.gap_every == 0:
-            gaps.append(_gap(ctrl))
-        drive.receive_setpoint(gw.setpoint(n_d, counter))
-        k += 1
+    def closed_loop(with_gap: bool):
+        """One closed cycle; the optimality samples in a separate pass, so that the heavy
+        reference solves do not disturb the timed steps (caches, CPU frequency)."""
+        ctrl = mpc.MPCController(machine, sc, load_controller("mpc"))
+        ctrl.warm_up()
+        # as the real-time gateway does after start-up: no cyclic GC pauses in the timed loop
+        gc.collect()
+        gc.freeze()
+        codec = FrameCodec.from_devices(rated_torque_Nm=machine.drive.tau_max)
+        drive = DriveEmulation(machine, mold, codec, sc.x_start, seed=args.seed)
+        gw = GatewayCodec(codec)
+        times, iters, gaps = [], [], []
+        counter = 0
+        clock = time.perf_counter_ns
+        k = 0
+        while True:
+            counter = codec.next_sync_counter(counter)
+            m = gw.measurement(k, drive.sync(counter))
+            t0 = clock()
+            n_d = ctrl.step(m)
+            t1 = clock()
+            if ctrl.phase is Phase.DONE:
+                break
+            times.append((t1 - t0) / 1e3)
+            iters.append(ctrl.last.iterations)
+            if with_gap and k % args.gap_every == 0:
+                gaps.append(_gap(ctrl))
+            drive.receive_setpoint(gw.setpoint(n_d, counter))
+            k += 1
+        gc.unfreeze()
+        return ctrl, times, iters, gaps
+
+    ctrl, times, iters, _ = closed_loop(False)
+    gaps = [] if args.no_gap else closed_loop(True)[3]
     t = np.array(times)
     it = np.array(iters)
     print(f"MPC controller step, scenario {sc.name}, mold {mold.name}: {t.size} cycles "
@@ -151,6 +164,9 @@ def main() -> None:
               f"{np.percentile(g[:, 3], 99):.3g}, max {g[:, 3].max():.3g}")
         print(f"  max_j |tau_j - tau_j*|: median {np.median(g[:, 1]):.3g} Nm, p99 "
               f"{np.percentile(g[:, 1], 99):.3g} Nm, max {g[:, 1].max():.3g} Nm")
+        print(f"  reference optimizer (scipy BFGS on the same OCP): median "
+              f"{np.median(g[:, 4]):.0f} us per solve, {np.median(g[:, 4]) / np.median(t):.0f}x "
+              "the median MPC step")
         print(f"  |n_p^d - n_p^d*|: median {np.median(g[:, 2]):.3g} rpm, p99 "
               f"{np.percentile(g[:, 2], 99):.3g} rpm, max {g[:, 2].max():.3g} rpm")
 
