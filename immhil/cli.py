@@ -284,7 +284,7 @@ def cmd_run(args: argparse.Namespace, out: Out) -> int:
             out_dir=out_dir,
             channel=args.channel,
             stop=stop,
-            realtime=not args.no_realtime,
+            realtime_sched=not args.no_realtime,
             node_timeout=args.node_timeout,
         )
     finally:

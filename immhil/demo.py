@@ -78,7 +78,7 @@ def run_demo(
                     out_dir=test_dir,
                     channel=channel,
                     stop=stop,
-                    realtime=realtime,
+                    realtime_sched=realtime,
                     fake=fake,
                 )
             m["mold"] = mold_name

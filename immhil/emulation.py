@@ -56,8 +56,16 @@ class DriveEmulation:
         Override of the machine's delay line length ``D``.
     """
 
-    def __init__(self, machine: object, mold: object, codec: FrameCodec, x_start: float, *,
-                 seed: int | None = None, delay_cycles: int | None = None) -> None:
+    def __init__(
+        self,
+        machine: object,
+        mold: object,
+        codec: FrameCodec,
+        x_start: float,
+        *,
+        seed: int | None = None,
+        delay_cycles: int | None = None,
+    ) -> None:
         self.codec = codec
         self.unit = InjectionUnit(machine, mold, x_start, seed=seed, delay_cycles=delay_cycles)
         self.statusword = STATUSWORD_OPERATION_ENABLED
@@ -123,8 +131,9 @@ class GatewayCodec:
         x_s, p_h, _, _ = c.decode_sensor(frames.sensor)
         return Measurement(k, x_s, p_h, n_p, tau)
 
-    def setpoint(self, n_p_d: float, counter: int,
-                 controlword: int = CONTROLWORD_ENABLE_OPERATION) -> bytes:
+    def setpoint(
+        self, n_p_d: float, counter: int, controlword: int = CONTROLWORD_ENABLE_OPERATION
+    ) -> bytes:
         """The RPDO payload for ``n_p_d`` [rev/s]; it enters ``setpoints_sha256``."""
         data = self.codec.encode_setpoint(n_p_d, controlword, counter)
         self._hash.update(data)

@@ -24,6 +24,7 @@ per cycle to ``cycles.csv``, both flushed in bounded intervals and closed on exi
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import gc
 import logging
@@ -188,7 +189,13 @@ class CycleStats:
     frames_sent: int = 0
     frames_received: int = 0
     slack_us: list[float] = field(default_factory=list)
+    """Time left to the next SYNC when the RPDO was sent [us] (negative: late)."""
     latency_us: list[float] = field(default_factory=list)
+    """SYNC sent -> last TPDO of the cycle received [us]."""
+    sync_s: list[float] = field(default_factory=list)
+    """Clock time of every SYNC sent [s] (for the SYNC period jitter)."""
+    rpdo_us: list[float] = field(default_factory=list)
+    """SYNC sent -> RPDO sent [us]."""
 
 
 class Gateway:
@@ -511,6 +518,8 @@ class Gateway:
                     t0 = clock.now() + 0.5e-3 - T_s  # SYNC 1 half a millisecond from now
                 stats.slack_us.append(slack * 1e6)
                 stats.latency_us.append((t_rx - t_sent) * 1e6)
+                stats.sync_s.append(t_sent)
+                stats.rpdo_us.append((t_done - t_sent) * 1e6)
                 if progress is not None and k % 100 == 0:
                     progress(k, k_max)
                 if ph is Phase.DONE or (ph is Phase.FILL and k * T_s >= fill_timeout):
@@ -585,7 +594,11 @@ class Gateway:
 
 
 def try_realtime(cpu: int | None = 1) -> list[str]:
-    """SCHED_FIFO and CPU affinity when permitted; returns what could not be done."""
+    """SCHED_FIFO and CPU affinity when permitted; returns what could not be done.
+
+    Prefer :func:`realtime`, which restores the previous settings afterwards (child
+    processes started meanwhile would inherit them).
+    """
     notes = []
     try:
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(50))
@@ -602,4 +615,40 @@ def try_realtime(cpu: int | None = 1) -> list[str]:
     return notes
 
 
-__all__ = ["Gateway", "RealClock", "RunLogger", "CycleStats", "try_realtime", "ImmHilError"]
+@contextlib.contextmanager
+def realtime(cpu: int | None = 1):
+    """Real-time scheduling for the duration of a ``with`` block; yields the notes."""
+    try:
+        policy = os.sched_getscheduler(0)
+        param = os.sched_getparam(0)
+        affinity = os.sched_getaffinity(0)
+    except (OSError, AttributeError):  # pragma: no cover - not Linux
+        yield ["real-time scheduling is not available on this platform"]
+        return
+    try:
+        yield try_realtime(cpu)
+    finally:
+        with contextlib.suppress(OSError):
+            os.sched_setscheduler(0, policy, param)
+        with contextlib.suppress(OSError):
+            os.sched_setaffinity(0, affinity)
+
+
+def normal_scheduling() -> None:
+    """For child processes (``preexec_fn``): default policy on every CPU of the machine."""
+    with contextlib.suppress(OSError, AttributeError):
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    with contextlib.suppress(OSError, AttributeError):
+        os.sched_setaffinity(0, range(os.cpu_count() or 1))
+
+
+__all__ = [
+    "CycleStats",
+    "Gateway",
+    "ImmHilError",
+    "RealClock",
+    "RunLogger",
+    "normal_scheduling",
+    "realtime",
+    "try_realtime",
+]

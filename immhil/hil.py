@@ -7,6 +7,7 @@ it and makes sure it ends on every exit path.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import signal
@@ -18,7 +19,7 @@ from pathlib import Path
 
 from immhil.bus.busconfig import BusConfig, open_bus
 from immhil.errors import BusError, DriveFault
-from immhil.gateway import Gateway, RunLogger, try_realtime
+from immhil.gateway import Gateway, RunLogger, normal_scheduling, realtime
 
 log = logging.getLogger(__name__)
 
@@ -81,6 +82,7 @@ class FakeInverterProcess:
     def __enter__(self) -> FakeInverterProcess:
         self.proc = subprocess.Popen(
             self.cmd,
+            preexec_fn=normal_scheduling,  # not the parent's SCHED_FIFO / CPU pinning
             stdin=subprocess.DEVNULL,
             stdout=subprocess.PIPE,
             stderr=subprocess.PIPE,
@@ -154,7 +156,7 @@ def run_hil(
     frame_log: str = "frames.log",
     stop: threading.Event | None = None,
     node_timeout: float = 10.0,
-    realtime: bool = True,
+    realtime_sched: bool = True,
     progress=None,
     fake: FakeInverterProcess | None = None,
 ) -> dict:
@@ -182,12 +184,18 @@ def run_hil(
         if warm_up is not None:
             warm_up()  # JIT / cache load before the drive is enabled and SYNC supervised
         info = gw.bring_up()
-        if realtime and not lockstep:
-            for note in try_realtime():
+        rt = realtime() if (realtime_sched and not lockstep) else contextlib.nullcontext([])
+        with rt as notes:
+            for note in notes:
                 log.warning(note)
-        metrics = gw.run_cycle(
-            scenario, controller, lockstep=lockstep, logger=logger, stop=stop, progress=progress
-        )
+            metrics = gw.run_cycle(
+                scenario,
+                controller,
+                lockstep=lockstep,
+                logger=logger,
+                stop=stop,
+                progress=progress,
+            )
         metrics["bring_up"] = info
         return metrics
     finally:

@@ -54,13 +54,21 @@ def plot_run(cols: dict[str, np.ndarray], machine: object, title: str, path: Pat
     ax[2].plot(t, cols["n_p_d"] / RPM, label="n_p^d (setpoint)", lw=1.0)
     ax[2].plot(t, cols["n_p"] / RPM, label="n_p (measured)", lw=1.0)
     ax[2].axhspan(d.n_max / RPM, 1.15 * d.n_max / RPM, color="r", alpha=0.12)
-    ax[2].axhspan(-1.15 * d.n_max / RPM, -d.n_max / RPM, color="r", alpha=0.12,
-                  label="speed limit")
+    ax[2].axhspan(
+        -1.15 * d.n_max / RPM, -d.n_max / RPM, color="r", alpha=0.12, label="speed limit"
+    )
     dn = np.gradient(cols["n_p"], T_s)
     at_acc = (dn <= 0.95 * d.dn_min) | (dn >= 0.95 * d.dn_max)
     if at_acc.any():
-        ax[2].fill_between(t, -1.15 * d.n_max / RPM, 1.15 * d.n_max / RPM, where=at_acc,
-                           color="orange", alpha=0.2, label="at acceleration limit")
+        ax[2].fill_between(
+            t,
+            -1.15 * d.n_max / RPM,
+            1.15 * d.n_max / RPM,
+            where=at_acc,
+            color="orange",
+            alpha=0.2,
+            label="at acceleration limit",
+        )
     ax[2].set_ylabel("pump speed [rpm]")
     ax[3].plot(t, cols["tau_el"], label="tau_el (measured)", lw=1.0)
     ax[3].axhline(d.tau_max, color="r", ls=":", lw=0.8)
@@ -87,8 +95,9 @@ def plot_run(cols: dict[str, np.ndarray], machine: object, title: str, path: Pat
     return path
 
 
-def plot_compare(runs: Sequence[tuple[str, dict[str, np.ndarray]]], machine: object,
-                 title: str, path: Path) -> Path:
+def plot_compare(
+    runs: Sequence[tuple[str, dict[str, np.ndarray]]], machine: object, title: str, path: Path
+) -> Path:
     """Several runs on one figure: velocity, pressure, pump speed (Figs. 8-13)."""
     plt = _plt()
     fig, ax = plt.subplots(3, 1, figsize=(9, 9), sharex=True)

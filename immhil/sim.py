@@ -51,8 +51,9 @@ CSV_UNITS = {
 }  # fmt: skip
 
 
-def build_controller(name: str, machine: object, scenario: object,
-                     params: object | None = None) -> object:
+def build_controller(
+    name: str, machine: object, scenario: object, params: object | None = None
+) -> object:
     """A controller by name: ``"mpc"`` (the paper) or ``"soa"`` (the industrial baseline)."""
     from immhil.config import load_controller
 
@@ -184,8 +185,9 @@ def simulate(
     return SimResult(cols, metrics, list(drive.latched_cycles))
 
 
-def run_metrics(cols: dict[str, np.ndarray], machine: object, scenario: object,
-                T_s: float) -> dict:
+def run_metrics(
+    cols: dict[str, np.ndarray], machine: object, scenario: object, T_s: float
+) -> dict:
     """Metrics from the received signals, the solver statistics and the ``truth`` block."""
     vx = np.asarray(scenario.v_x)
     vv = np.asarray(scenario.v_v)

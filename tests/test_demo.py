@@ -11,8 +11,12 @@ import can
 
 def test_demo_end_to_end(tmp_path):
     out = tmp_path / "demo"
-    proc = subprocess.run([sys.executable, "-m", "immhil.cli", "--quiet", "demo", "--out",
-                           str(out), "--json"], capture_output=True, text=True, timeout=600)
+    proc = subprocess.run(
+        [sys.executable, "-m", "immhil.cli", "--quiet", "demo", "--out", str(out), "--json"],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     res = json.loads(proc.stdout)
     assert set(res["tests"]) == {"form-injection", "melt-cushion-stiff"}
@@ -21,13 +25,17 @@ def test_demo_end_to_end(tmp_path):
         d = out / name
         for f in ("frames.log", "cycles.csv", "metrics.json", "run.png", "plant.csv"):
             assert (d / f).stat().st_size > 0, (name, f)
-        assert json.loads((d / "metrics.json").read_text())["setpoints_sha256"] == m[
-            "setpoints_sha256"]
+        assert (
+            json.loads((d / "metrics.json").read_text())["setpoints_sha256"]
+            == m["setpoints_sha256"]
+        )
         n_sync = sum(1 for f in can.LogReader(str(d / "frames.log")) if f.arbitration_id == 0x80)
         assert n_sync >= m["cycles"]
     fi = res["tests"]["form-injection"]
     assert fi["fill"]["max_p_overshoot_bar"] < 5.0
     assert (out / "report.md").read_text().count("setpoints_sha256") == 2
     # the child processes are gone: nothing left listening on the demo's channels
-    assert "immhil.fake_inverter" not in subprocess.run(
-        ["ps", "-eo", "args"], capture_output=True, text=True).stdout
+    assert (
+        "immhil.fake_inverter"
+        not in subprocess.run(["ps", "-eo", "args"], capture_output=True, text=True).stdout
+    )

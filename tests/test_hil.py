@@ -47,7 +47,7 @@ def _hil(bus_name: str, channel: str | None, out_dir, seed: int, lockstep: bool 
             out_dir=out_dir,
             channel=channel,
             fake=fake,
-            realtime=False,
+            realtime_sched=False,
         )
 
 

@@ -53,21 +53,60 @@ def _gap(ctrl: mpc.MPCController) -> tuple[float, float, float, float]:
     S_paper = ctrl.S.copy()
     N = ctrl.N
     S = np.zeros((N + 1, mpc.NS))
-    g, Om, b = np.zeros((N + 1, mpc.NS)), np.zeros((N + 1, mpc.NS, mpc.NS)), np.zeros(
-        (N + 1, mpc.NS))
+    g, Om, b = (
+        np.zeros((N + 1, mpc.NS)),
+        np.zeros((N + 1, mpc.NS, mpc.NS)),
+        np.zeros((N + 1, mpc.NS)),
+    )
     tmp = np.zeros((8, 3))
-    J_paper = mpc.ocp_cost(x0, z0, T_paper, c_no, phase, XD, PD, ctrl.P, W, ctrl.vx, ctrl.vv,
-                           S, g, Om, b, tmp)
+    J_paper = mpc.ocp_cost(
+        x0, z0, T_paper, c_no, phase, XD, PD, ctrl.P, W, ctrl.vx, ctrl.vv, S, g, Om, b, tmp
+    )
     T = T_paper.copy()
-    work = [np.zeros_like(a) for a in (ctrl.S, ctrl.Phi, ctrl.Gam, ctrl.Om, ctrl.g, ctrl.b,
-                                       ctrl.R, ctrl.d, ctrl.C, ctrl.ds, ctrl.dtau, ctrl.Pm,
-                                       ctrl.pv, ctrl.K, ctrl.kv)]
+    work = [
+        np.zeros_like(a)
+        for a in (
+            ctrl.S,
+            ctrl.Phi,
+            ctrl.Gam,
+            ctrl.Om,
+            ctrl.g,
+            ctrl.b,
+            ctrl.R,
+            ctrl.d,
+            ctrl.C,
+            ctrl.ds,
+            ctrl.dtau,
+            ctrl.Pm,
+            ctrl.pv,
+            ctrl.K,
+            ctrl.kv,
+        )
+    ]
     info = np.zeros(mpc.N_INFO)
-    mpc.ocp_solve(x0, z0, T, c_no, phase, XD, PD, ctrl.P, W, ctrl.vx, ctrl.vv, *work,
-                  np.zeros((8, 3)), info)
+    mpc.ocp_solve(
+        x0, z0, T, c_no, phase, XD, PD, ctrl.P, W, ctrl.vx, ctrl.vv, *work, np.zeros((8, 3)), info
+    )
+
     def cost(tt: np.ndarray) -> float:
-        return mpc.ocp_cost(x0, z0, np.ascontiguousarray(tt), c_no, phase, XD, PD, ctrl.P, W,
-                            ctrl.vx, ctrl.vv, S, g, Om, b, tmp)
+        return mpc.ocp_cost(
+            x0,
+            z0,
+            np.ascontiguousarray(tt),
+            c_no,
+            phase,
+            XD,
+            PD,
+            ctrl.P,
+            W,
+            ctrl.vx,
+            ctrl.vv,
+            S,
+            g,
+            Om,
+            b,
+            tmp,
+        )
 
     J_opt = cost(T)
     # the reference optimizer on the same OCP, timed: scipy BFGS (single shooting) from the
@@ -84,20 +123,27 @@ def _gap(ctrl: mpc.MPCController) -> tuple[float, float, float, float]:
         res = minimize(cost, T_paper, method="BFGS", options={"gtol": 1e-10, "maxiter": 2000})
         T = np.ascontiguousarray(res.x)
         J_opt = cost(T)
-    mpc.ocp_cost(x0, z0, T, c_no, phase, XD, PD, ctrl.P, W, ctrl.vx, ctrl.vv, work[0], g, Om,
-                 b, tmp)
+    mpc.ocp_cost(
+        x0, z0, T, c_no, phase, XD, PD, ctrl.P, W, ctrl.vx, ctrl.vv, work[0], g, Om, b, tmp
+    )
     S_opt = work[0]
     Tp_ratio = W[mpc.W_TS] / (W[mpc.W_TS] * W[mpc.W_NP])
     nd_p = S_paper[0, 2] + Tp_ratio * (S_paper[1, 2] - S_paper[0, 2])
     nd_o = S_opt[0, 2] + Tp_ratio * (S_opt[1, 2] - S_opt[0, 2])
     rel = (J_paper - J_opt) / max(abs(J_opt), 1e-300)
-    return (rel, float(np.max(np.abs(T_paper - T))) * W[mpc.W_TAUREF],
-            abs(nd_p - nd_o) * W[mpc.W_NREF] / RPM, J_paper - J_opt, t_ref * 1e6)
+    return (
+        rel,
+        float(np.max(np.abs(T_paper - T))) * W[mpc.W_TAUREF],
+        abs(nd_p - nd_o) * W[mpc.W_NREF] / RPM,
+        J_paper - J_opt,
+        t_ref * 1e6,
+    )
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__,
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("--scenario", default="form-injection")
     ap.add_argument("--mold", default=None)
     ap.add_argument("--seed", type=int, default=1)
@@ -107,6 +153,7 @@ def main() -> None:
     machine = load_machine("default")
     sc = load_scenario(args.scenario)
     mold = load_mold(args.mold or sc.mold or "plate")
+
     def closed_loop(with_gap: bool):
         """One closed cycle; the optimality samples in a separate pass, so that the heavy
         reference solves do not disturb the timed steps (caches, CPU frequency)."""
@@ -143,32 +190,49 @@ def main() -> None:
     gaps = [] if args.no_gap else closed_loop(True)[3]
     t = np.array(times)
     it = np.array(iters)
-    print(f"MPC controller step, scenario {sc.name}, mold {mold.name}: {t.size} cycles "
-          f"(fill + pack) after warm-up")
-    print(f"  median {np.median(t):7.2f} us   p99 {np.percentile(t, 99):7.2f} us   "
-          f"max {t.max():8.2f} us")
+    print(
+        f"MPC controller step, scenario {sc.name}, mold {mold.name}: {t.size} cycles "
+        f"(fill + pack) after warm-up"
+    )
+    print(
+        f"  median {np.median(t):7.2f} us   p99 {np.percentile(t, 99):7.2f} us   "
+        f"max {t.max():8.2f} us"
+    )
     hist = np.bincount(it)
-    print("  iterations histogram: " + ", ".join(
-        f"{i}: {c}" for i, c in enumerate(hist) if c))
-    print(f"  termination rule ended {np.mean(it < ctrl.params.mpc.N_it) * 100:.1f} % of the "
-          f"steps (the rest used N_it = {ctrl.params.mpc.N_it})")
+    print("  iterations histogram: " + ", ".join(f"{i}: {c}" for i, c in enumerate(hist) if c))
+    print(
+        f"  termination rule ended {np.mean(it < ctrl.params.mpc.N_it) * 100:.1f} % of the "
+        f"steps (the rest used N_it = {ctrl.params.mpc.N_it})"
+    )
     if gaps:
         g = np.array(gaps)
-        print(f"optimality of the paper's scheme (frozen Jacobians, r = {ctrl.params.mpc.r}, "
-              f"N_it = {ctrl.params.mpc.N_it}) vs exact Jacobians, r = 1, converged; "
-              f"{len(g)} samples:")
-        print(f"  relative cost gap: median {np.median(g[:, 0]):.3g}, p99 "
-              f"{np.percentile(g[:, 0], 99):.3g}, max {g[:, 0].max():.3g} (large where the "
-              "optimal cost is ~0)")
-        print(f"  absolute cost gap: median {np.median(g[:, 3]):.3g}, p99 "
-              f"{np.percentile(g[:, 3], 99):.3g}, max {g[:, 3].max():.3g}")
-        print(f"  max_j |tau_j - tau_j*|: median {np.median(g[:, 1]):.3g} Nm, p99 "
-              f"{np.percentile(g[:, 1], 99):.3g} Nm, max {g[:, 1].max():.3g} Nm")
-        print(f"  reference optimizer (scipy BFGS on the same OCP): median "
-              f"{np.median(g[:, 4]):.0f} us per solve, {np.median(g[:, 4]) / np.median(t):.0f}x "
-              "the median MPC step")
-        print(f"  |n_p^d - n_p^d*|: median {np.median(g[:, 2]):.3g} rpm, p99 "
-              f"{np.percentile(g[:, 2], 99):.3g} rpm, max {g[:, 2].max():.3g} rpm")
+        print(
+            f"optimality of the paper's scheme (frozen Jacobians, r = {ctrl.params.mpc.r}, "
+            f"N_it = {ctrl.params.mpc.N_it}) vs exact Jacobians, r = 1, converged; "
+            f"{len(g)} samples:"
+        )
+        print(
+            f"  relative cost gap: median {np.median(g[:, 0]):.3g}, p99 "
+            f"{np.percentile(g[:, 0], 99):.3g}, max {g[:, 0].max():.3g} (large where the "
+            "optimal cost is ~0)"
+        )
+        print(
+            f"  absolute cost gap: median {np.median(g[:, 3]):.3g}, p99 "
+            f"{np.percentile(g[:, 3], 99):.3g}, max {g[:, 3].max():.3g}"
+        )
+        print(
+            f"  max_j |tau_j - tau_j*|: median {np.median(g[:, 1]):.3g} Nm, p99 "
+            f"{np.percentile(g[:, 1], 99):.3g} Nm, max {g[:, 1].max():.3g} Nm"
+        )
+        print(
+            f"  reference optimizer (scipy BFGS on the same OCP): median "
+            f"{np.median(g[:, 4]):.0f} us per solve, {np.median(g[:, 4]) / np.median(t):.0f}x "
+            "the median MPC step"
+        )
+        print(
+            f"  |n_p^d - n_p^d*|: median {np.median(g[:, 2]):.3g} rpm, p99 "
+            f"{np.percentile(g[:, 2], 99):.3g} rpm, max {g[:, 2].max():.3g} rpm"
+        )
 
 
 if __name__ == "__main__":
