@@ -419,6 +419,7 @@ class Gateway:
         try:
             for k in range(k_max):
                 if stop is not None and stop.is_set():
+                    k -= 1  # cycle k did not run
                     break
                 counter = codec.next_sync_counter(counter)
                 t_sync = clock.now() if lockstep else t0 + k * T_s
@@ -529,6 +530,16 @@ class Gateway:
             sys.setswitchinterval(switch)
         n = k + 1
         stats.cycles = n
+        if n <= 0:  # stopped before the first cycle
+            self.last_columns, self.last_stats = {}, stats
+            return {
+                "controller": getattr(controller, "name", "?"),
+                "scenario": scenario.name,
+                "cycles": 0,
+                "completed": False,
+                "deadline_misses": 0,
+                "setpoints_sha256": gw.setpoints_sha256,
+            }
         self._ramp_down(counter, gw, ramp_down_cycles, logger, lockstep, clock)
         cols = {c: a[:n] for c, a in cols.items()}
         metrics = run_metrics(cols, self.machine, scenario, T_s)

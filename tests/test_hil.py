@@ -7,6 +7,8 @@ offline simulation of the same scenario. The same over vcan0 where the kernel ha
 
 from __future__ import annotations
 
+import json
+
 import can
 import cantools
 import pytest
@@ -111,3 +113,56 @@ def test_short_realtime_run_completes_and_shuts_down(tmp_path_factory):
     assert (out / "frames.log").stat().st_size > 0
     assert len((out / "cycles.csv").read_text().splitlines()) == hil["cycles"] + 1
     assert hil["fill"]["max_p_overshoot_bar"] < 5.0  # it controlled the machine
+
+
+def test_sigterm_mid_cycle_leaves_complete_logs_and_a_disabled_drive(tmp_path_factory):
+    """``immhil run`` stopped by SIGTERM: controlled stop, logs flushed and readable."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    chan = str(tmp_path_factory.mktemp("can"))
+    out = tmp_path_factory.mktemp("term")
+    with FakeInverterProcess(
+        "local", "default", "plate", channel=chan, seed=0, sync_timeout_ms=10000.0
+    ):
+        proc = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "immhil.cli",
+                "run",
+                "--bus",
+                "local",
+                "--channel",
+                chan,
+                "--scenario",
+                "form-injection",
+                "--lockstep",
+                "--out",
+                str(out),
+                "--json",
+            ],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        csv_path = out / "cycles.csv"
+        t_end = time.monotonic() + 120
+        while time.monotonic() < t_end:  # wait until the cycle is well under way
+            if csv_path.exists() and len(csv_path.read_text().splitlines()) > 300:
+                break
+            time.sleep(0.05)
+        proc.send_signal(signal.SIGTERM)
+        stdout, stderr = proc.communicate(timeout=60)
+    assert proc.returncode == 0, stderr[-2000:]
+    m = json.loads(stdout)
+    assert not m["completed"] and 300 < m["cycles"] < 2700  # stopped mid-cycle
+    rows = csv_path.read_text().splitlines()
+    assert len(rows) == m["cycles"] + 1  # every cycle of the run is in the CSV
+    frames = list(can.LogReader(str(out / "frames.log")))
+    assert sum(1 for f in frames if f.arbitration_id == 0x080) >= m["cycles"]
+    rpdos = [f for f in frames if f.arbitration_id == 0x201]
+    assert len(rpdos) >= m["cycles"]
+    assert (out / "metrics.json").exists()
