@@ -121,6 +121,9 @@ def cmd_params_check(args: argparse.Namespace, out: Out) -> int:
 
 
 def _print_metrics(out: Out, m: dict) -> None:
+    if "fill" not in m:
+        out.text("  no cycles ran")
+        return
     f, p, s = m["fill"], m["pack"], m["solver"]
     out.text(
         f"  filling  {f['duration_s']:.3f} s: mean |v_s - v_s^d| "
