@@ -161,21 +161,31 @@ def _recursion(
                     nz |= 1 << e
                     break
 
+        # nonzero entries of Gam_j (bit mask): in (29) only x and z are driven by tau
+        gz = 0
+        for m in range(ns):
+            if Gam[j, m] != 0.0:
+                gz |= 1 << m
+
         # PG = P_{j+1} Gam_j  (unscaled; the factors 1/r are applied below)
         for a in range(ns):
             acc = 0.0
             for m in range(ns):
-                acc += P[j + 1, a, m] * Gam[j, m]
+                if (gz >> m) & 1:
+                    acc += P[j + 1, a, m] * Gam[j, m]
             PG[a] = acc
 
         # 1/g = R_j + Gam_bar^T P_{j+1} Gam_bar, guarded relative to its rounding error bound
         quad = 0.0
         mag = 0.0
         for a in range(ns):
+            if not (gz >> a) & 1:
+                continue
             quad += Gam[j, a] * PG[a]
             row = 0.0
             for m in range(ns):
-                row += abs(P[j + 1, a, m] * Gam[j, m])
+                if (gz >> m) & 1:
+                    row += abs(P[j + 1, a, m] * Gam[j, m])
             mag += abs(Gam[j, a]) * row
         den = R[j] + ri2 * quad
         if not (den > CURVATURE_RTOL * (abs(R[j]) + ri2 * mag)):
