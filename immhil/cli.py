@@ -363,6 +363,30 @@ def cmd_log(args: argparse.Namespace, out: Out) -> int:
     return EXIT_OK
 
 
+# --- report ----------------------------------------------------------------------------------
+
+
+def cmd_report(args: argparse.Namespace, out: Out) -> int:
+    """Regenerate the plot and report.md of a run directory or a frame log."""
+    from pathlib import Path
+
+    from immhil.config import load_machine, load_scenario
+    from immhil.report import build_report
+
+    machine = load_machine(args.machine)
+    scenario = load_scenario(args.scenario) if args.scenario else None
+    res = build_report(
+        Path(args.run), Path(args.out) if args.out else None, machine=machine, scenario=scenario
+    )
+    if res["metrics"] is not None:
+        _print_metrics(out, res["metrics"] | {"solver": {}})
+    out.text(f"{res['cycles']} cycles from {res['source']}")
+    for f in res["files"]:
+        out.text(f"wrote {f}")
+    out.result(res)
+    return EXIT_OK
+
+
 # --- demo ----------------------------------------------------------------------------------
 
 
@@ -578,6 +602,24 @@ def build_parser() -> argparse.ArgumentParser:
     p_log.add_argument("--duration", type=float, default=None, help="stop after seconds")
     _add_common(p_log)
     p_log.set_defaults(func=cmd_log)
+
+    p_rep = sub.add_parser(
+        "report",
+        help="regenerate plots and a report from a run's logs (or a plain frame log)",
+        description="Rebuild report.png and report.md from a run directory (cycles.csv of "
+        "immhil sim / run / demo) or from a python-can frame log (.log, .asc, .blf) decoded "
+        "with the frame codec. With --scenario the metrics of the paper are recomputed for a "
+        "frame log too (the phase logic is replayed on the measurements).",
+        epilog="Examples:\n  immhil report runs/first/form-injection\n"
+        "  immhil report bus.log --scenario form-injection --out runs/review",
+        formatter_class=_Formatter,
+    )
+    p_rep.add_argument("run", help="run directory or frame log file")
+    p_rep.add_argument("--out", default=None, help="output directory (default: next to it)")
+    p_rep.add_argument("--machine", default="default", help="machine name or YAML path")
+    p_rep.add_argument("--scenario", default=None, help="scenario (needed for a frame log)")
+    _add_common(p_rep)
+    p_rep.set_defaults(func=cmd_report)
 
     p_demo = sub.add_parser(
         "demo",

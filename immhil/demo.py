@@ -43,6 +43,20 @@ def run_demo(
     out_dir.mkdir(parents=True, exist_ok=True)
     machine = load_machine("default")
     cfg = load_bus("local")
+    # compile (or load from the numba cache) the plant and the controller once, here, so
+    # that on a fresh install the child processes find a warm cache instead of compiling
+    # concurrently with the gateway
+    say("preparing the compiled plant and controller code (the first run compiles them)")
+    from immhil.bus.codec import FrameCodec
+    from immhil.emulation import DriveEmulation
+
+    codec = FrameCodec.from_devices(rated_torque_Nm=machine.drive.tau_max)
+    warm = DriveEmulation(machine, load_mold(DEMO_TESTS[0][1]), codec, 0.1, seed=0)
+    warm.sync(1)
+    warm.receive_setpoint(codec.encode_setpoint(-1.0, 0x0F, 1))
+    warm.sync(2)
+    _ = warm.unit.q_no
+    build_controller("mpc", machine, load_scenario(DEMO_TESTS[0][0])).warm_up()
     chan_root = Path(tempfile.mkdtemp(prefix="immhil-demo-"))
     results: dict[str, dict] = {}
     files: list[Path] = []

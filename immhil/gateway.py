@@ -373,7 +373,7 @@ class Gateway:
         clock: RealClock | None = None,
         logger: RunLogger | None = None,
         rx_deadline_s: float = 0.8e-3,
-        lockstep_timeout_s: float = 2.0,
+        lockstep_timeout_s: float = 30.0,
         fill_timeout: float = 10.0,
         ramp_down_cycles: int = 20,
         spin_rx_s: float = 2e-3,

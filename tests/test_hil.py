@@ -8,6 +8,7 @@ offline simulation of the same scenario. The same over vcan0 where the kernel ha
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import can
 import cantools
@@ -166,3 +167,24 @@ def test_sigterm_mid_cycle_leaves_complete_logs_and_a_disabled_drive(tmp_path_fa
     rpdos = [f for f in frames if f.arbitration_id == 0x201]
     assert len(rpdos) >= m["cycles"]
     assert (out / "metrics.json").exists()
+
+
+def test_report_regenerates_from_the_run_and_from_the_plain_frame_log(lockstep_run, tmp_path):
+    from immhil.report import build_report
+
+    hil, out = lockstep_run
+    machine = load_machine("default")
+    sc = load_scenario(SCENARIO)
+    a = build_report(out, tmp_path / "a", machine=machine)
+    b = build_report(out / "frames.log", tmp_path / "b", machine=machine, scenario=sc)
+    for r in (a, b):
+        assert (tmp_path / Path(r["files"][0]).parent.name / "report.png").exists()
+        for part in ("fill", "pack"):
+            assert r["metrics"][part] == pytest.approx(hil[part], rel=1e-9, abs=1e-9), part
+    # a crash cuts the CSV mid-line: the report reads what is there
+    cut = tmp_path / "cut"
+    cut.mkdir()
+    text = (out / "cycles.csv").read_text()
+    (cut / "cycles.csv").write_text(text[: len(text) // 2])
+    c = build_report(cut, machine=machine)
+    assert 0 < c["cycles"] < hil["cycles"]
