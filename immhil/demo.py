@@ -95,6 +95,7 @@ def run_demo(
                     realtime_sched=realtime,
                     fake=fake,
                 )
+            m["fake_inverter_exit"] = fake.proc.returncode if fake.proc else None
             m["mold"] = mold_name
             results[scenario_name] = m
             files.append(write_metrics(m, test_dir))

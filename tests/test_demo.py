@@ -34,8 +34,5 @@ def test_demo_end_to_end(tmp_path):
     fi = res["tests"]["form-injection"]
     assert fi["fill"]["max_p_overshoot_bar"] < 5.0
     assert (out / "report.md").read_text().count("setpoints_sha256") == 2
-    # the child processes are gone: nothing left listening on the demo's channels
-    assert (
-        "immhil.fake_inverter"
-        not in subprocess.run(["ps", "-eo", "args"], capture_output=True, text=True).stdout
-    )
+    # the fake-inverter child of each test was stopped and exited cleanly
+    assert all(m["fake_inverter_exit"] == 0 for m in res["tests"].values())
