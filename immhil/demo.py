@@ -12,7 +12,6 @@ the offline simulation, on any machine. ``realtime=True`` paces SYNC by the wall
 
 from __future__ import annotations
 
-import json
 import shutil
 import tempfile
 import threading
@@ -25,7 +24,7 @@ from immhil.hil import FakeInverterProcess, run_hil, write_metrics
 from immhil.plots import plot_run
 from immhil.sim import build_controller
 
-__all__ = ["DEMO_TESTS", "run_demo", "summary_json"]
+__all__ = ["DEMO_TESTS", "run_demo"]
 
 DEMO_TESTS = (("form-injection", "plate"), ("melt-cushion-stiff", "melt-cushion"))
 
@@ -162,8 +161,3 @@ def _report(results: dict[str, dict], realtime: bool) -> str:
             "",
         ]
     return "\n".join(lines)
-
-
-def summary_json(result: dict) -> str:
-    """The demo's result as JSON text."""
-    return json.dumps(result, indent=2, default=str)

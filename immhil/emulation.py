@@ -79,12 +79,6 @@ class DriveEmulation:
         """SYNCs at which no new setpoint had arrived (the last one was held)."""
         self.last_sample = None
 
-    def reset(self, x_start: float) -> None:
-        """A new injection cycle: the dosing stroke put the screw at ``x_start`` [m]."""
-        self.unit.reset(x_start)
-        self._pending = None
-        self._last = 0.0
-
     def sync(self, counter: int) -> DriveFrames:
         """SYNC ``k``: advance, sample and encode, then latch the pending setpoint."""
         u = self.unit

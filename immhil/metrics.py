@@ -16,8 +16,6 @@ import numpy as np
 
 from immhil.units import BAR, MM, RPM
 
-PHASE_CODES = {"fill": 0, "pack": 1, "done": 2}
-
 
 def screw_velocity(x_s: np.ndarray, T_s: float, half_width: int = 2) -> np.ndarray:
     """Central difference of ``x_s`` over ``+-half_width`` samples [m/s] (one-sided at ends)."""

@@ -995,13 +995,6 @@ class MPCController:
         )  # fmt: skip
 
 
-def mpc_cost_trajectory(ctrl: MPCController) -> tuple[np.ndarray, np.ndarray]:
-    """The last optimal trajectory in SI: ``x_{j|k}`` (N+1, 3) and ``tau_{j|k}`` (N,)."""
-    W = ctrl.W
-    X = ctrl.S[:, :NX] * np.array([W[W_XREF], W[W_PREF], W[W_NREF]])
-    return X, ctrl.T * W[W_TAUREF]
-
-
 __all__ = [
     "MPCController",
     "MPCStepInfo",
