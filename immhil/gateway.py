@@ -131,31 +131,35 @@ class RunLogger:
         self._q.put(values)
 
     def _run(self) -> None:
-        last = time.monotonic()
+        last_flush = time.monotonic()
         while True:
             try:
-                item = self._q.get(timeout=self.flush_s)
+                batch = [self._q.get(timeout=self.flush_s)]
             except queue.Empty:
-                item = None
-            if item is None:
-                pass
-            elif self._q.qsize() < 50 and item is not _STOP:
-                # let a batch build up: fewer wake-ups competing with the loop thread
-                time.sleep(0.02)
-            if item is _STOP:
-                break
-            if isinstance(item, can.Message):
-                self._writer.on_message_received(item)
-                self.frames_logged += 1
-            elif item is not None:
-                self._rows.writerow(
-                    [f"{v / s:.6g}" for v, s in zip(item, self._scale, strict=True)]
-                )
-                self.rows_logged += 1
+                batch = []
+            while True:  # take what has queued up: one wake-up per batch, not per frame
+                try:
+                    batch.append(self._q.get_nowait())
+                except queue.Empty:
+                    break
+            for item in batch:
+                if item is _STOP:
+                    self._flush()
+                    return
+                if isinstance(item, can.Message):
+                    self._writer.on_message_received(item)
+                    self.frames_logged += 1
+                else:
+                    self._rows.writerow(
+                        [f"{v / s:.6g}" for v, s in zip(item, self._scale, strict=True)]
+                    )
+                    self.rows_logged += 1
             now = time.monotonic()
-            if now - last >= self.flush_s:
+            if now - last_flush >= self.flush_s or not batch:
                 self._flush()
-                last = now
+                last_flush = now
+            if batch:
+                time.sleep(0.01)  # let the next batch build up (fewer GIL hand-overs)
 
     def _flush(self) -> None:
         self._csv.flush()
