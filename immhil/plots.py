@@ -83,7 +83,8 @@ def plot_run(cols: dict[str, np.ndarray], machine: object, title: str, path: Pat
     ts = _switch_time(cols)
     for a in ax:
         a.grid(alpha=0.3)
-        a.legend(loc="best", fontsize=8)
+        if a.get_legend_handles_labels()[0]:
+            a.legend(loc="best", fontsize=8)
         if ts is not None:
             a.axvline(ts, color="grey", lw=0.8, ls="-.")
     fig.suptitle(title)
