@@ -363,6 +363,26 @@ def cmd_log(args: argparse.Namespace, out: Out) -> int:
     return EXIT_OK
 
 
+# --- commissioning ----------------------------------------------------------------------------
+
+
+def cmd_bus_check(args: argparse.Namespace, out: Out) -> int:
+    """Which nodes answer, who they are, errors, PDO mapping against the EDS, bus load."""
+    from immhil.bus.busconfig import load_bus
+    from immhil.commissioning import FAIL, bus_check
+
+    cfg = load_bus(args.bus)
+    nodes = {"drive": args.drive_node, "sensor": args.sensor_node}
+    items = bus_check(cfg, channel=args.channel, nodes=nodes, timeout=args.timeout)
+    out.text(f"bus '{cfg.name}' ({cfg.interface}:{args.channel or cfg.channel})")
+    for it in items:
+        out.text(f"  [{it.verdict.upper():>4}] {it.node:<7} {it.item:<15} {it.detail}")
+    failed = [it for it in items if it.verdict == FAIL]
+    out.text("verdict: " + ("FAIL" if failed else "OK"))
+    out.result({"items": [it.__dict__ for it in items], "ok": not failed})
+    return EXIT_FAILED if failed else EXIT_OK
+
+
 # --- report ----------------------------------------------------------------------------------
 
 
@@ -602,6 +622,32 @@ def build_parser() -> argparse.ArgumentParser:
     p_log.add_argument("--duration", type=float, default=None, help="stop after seconds")
     _add_common(p_log)
     p_log.set_defaults(func=cmd_log)
+
+    p_bus = sub.add_parser(
+        "bus",
+        help="commissioning checks of the nodes on a bus",
+        description="Check the drive and the sensor interface on a bus.",
+        formatter_class=_Formatter,
+    )
+    bsub = p_bus.add_subparsers(dest="bus_command", metavar="ACTION")
+    bsub.required = True
+    p_bc = bsub.add_parser(
+        "check",
+        help="which nodes answer, identity, errors, PDO mapping vs EDS, bus load",
+        description="Wait for each node's boot-up or heartbeat, read identity (0x1018), "
+        "device type (0x1000) and error register (0x1001) by SDO, compare the PDO mapping "
+        "with the EDS, and compute the bus load of the 1 kHz cyclic frames. Exit status 1 if "
+        "any item fails.",
+        epilog="Example:\n  immhil bus check --bus local",
+        formatter_class=_Formatter,
+    )
+    p_bc.add_argument("--bus", default="local", help="bus config name or YAML path")
+    p_bc.add_argument("--channel", default=None, help="override the bus channel")
+    p_bc.add_argument("--drive-node", type=int, default=1, help="CANopen node id of the drive")
+    p_bc.add_argument("--sensor-node", type=int, default=2, help="node id of the sensor interface")
+    p_bc.add_argument("--timeout", type=float, default=2.0, help="seconds to wait per node")
+    _add_common(p_bc)
+    p_bc.set_defaults(func=cmd_bus_check)
 
     p_rep = sub.add_parser(
         "report",
