@@ -383,6 +383,31 @@ def cmd_bus_check(args: argparse.Namespace, out: Out) -> int:
     return EXIT_FAILED if failed else EXIT_OK
 
 
+def cmd_drive(args: argparse.Namespace, out: Out) -> int:
+    """Read or step the drive's CiA 402 state machine."""
+    from immhil.bus.busconfig import load_bus
+    from immhil.commissioning import drive_command
+    from immhil.errors import DriveFault
+
+    try:
+        res = drive_command(
+            load_bus(args.bus), args.action, channel=args.channel, timeout=args.timeout
+        )
+    except Exception as err:
+        if isinstance(err, DriveFault | ImmHilError):
+            raise
+        raise DriveFault(f"the drive does not answer: {err}") from err
+    if args.action == "state":
+        out.text(f"drive: {res['state']} (statusword 0x{res['statusword']:04X})")
+    else:
+        out.text(
+            f"drive: {res['state_before']} -> {res['state']} (statusword "
+            f"0x{res['statusword']:04X})"
+        )
+    out.result(res)
+    return EXIT_OK
+
+
 # --- report ----------------------------------------------------------------------------------
 
 
@@ -648,6 +673,22 @@ def build_parser() -> argparse.ArgumentParser:
     p_bc.add_argument("--timeout", type=float, default=2.0, help="seconds to wait per node")
     _add_common(p_bc)
     p_bc.set_defaults(func=cmd_bus_check)
+
+    p_drv = sub.add_parser(
+        "drive",
+        help="read or step the drive's CiA 402 state machine (enable, disable, fault reset)",
+        description="Read the drive's state (statusword 0x6041) or step its CiA 402 state "
+        "machine by SDO: enable (fault reset if needed, shutdown, switch on, enable "
+        "operation), disable (disable operation, shutdown: power stage off), fault-reset.",
+        epilog="Examples:\n  immhil drive state --bus local\n  immhil drive enable --bus local",
+        formatter_class=_Formatter,
+    )
+    p_drv.add_argument("action", choices=("state", "enable", "disable", "fault-reset"))
+    p_drv.add_argument("--bus", default="local", help="bus config name or YAML path")
+    p_drv.add_argument("--channel", default=None, help="override the bus channel")
+    p_drv.add_argument("--timeout", type=float, default=5.0, help="seconds to wait for the drive")
+    _add_common(p_drv)
+    p_drv.set_defaults(func=cmd_drive)
 
     p_rep = sub.add_parser(
         "report",

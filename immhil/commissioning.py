@@ -152,3 +152,61 @@ def bus_check(
         net.disconnect()
         bus.shutdown()
     return items
+
+
+DRIVE_ACTIONS = ("state", "enable", "disable", "fault-reset")
+
+
+def drive_command(
+    cfg: BusConfig,
+    action: str,
+    *,
+    channel: str | None = None,
+    machine: object | None = None,
+    timeout: float = 5.0,
+) -> dict:
+    """Step the drive's CiA 402 state machine by SDO (controlword 0x6040, statusword 0x6041).
+
+    ``enable`` does fault reset (if needed), shutdown, switch on, enable operation (CiA 402
+    transitions 15, 2, 3, 4); ``disable`` does disable operation and shutdown (5, 8), which
+    leaves the power stage off; ``fault-reset`` is the rising edge of controlword bit 7 (15).
+    Returns the statusword and the state before and after.
+    """
+    from immhil.cia402 import state_from_statusword
+    from immhil.config import load_machine
+    from immhil.errors import ConfigError
+    from immhil.gateway import CW_FAULT_RESET, Gateway
+    from immhil.hil import open_gateway_buses
+
+    if action not in DRIVE_ACTIONS:
+        raise ConfigError(
+            f"unknown drive action; choose one of {', '.join(DRIVE_ACTIONS)}",
+            key="action",
+            value=action,
+        )
+    service, cyclic = open_gateway_buses(cfg, channel)
+    gw = None
+    try:
+        gw = Gateway(service, cyclic, machine or load_machine("default"))
+        gw.drive.nmt.wait_for_heartbeat(timeout)
+        before = gw.statusword()
+        if action == "enable":
+            gw.enable()
+        elif action == "disable":
+            gw.disable()
+        elif action == "fault-reset":
+            gw._sdo_write(gw.drive, 0x6040, 0, 0x0000, 2)
+            gw._sdo_write(gw.drive, 0x6040, 0, CW_FAULT_RESET, 2)
+        after = gw.statusword()
+        return {
+            "action": action,
+            "statusword_before": before,
+            "statusword": after,
+            "state_before": state_from_statusword(before).value,
+            "state": state_from_statusword(after).value,
+        }
+    finally:
+        if gw is not None:
+            gw.close()
+        for b in (cyclic, service):
+            b.shutdown()

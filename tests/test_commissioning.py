@@ -29,9 +29,24 @@ def test_cyclic_bus_load_of_the_default_layout():
 
 
 def _bus_check(chan, *extra):
-    return subprocess.run([sys.executable, "-m", "immhil.cli", "bus", "check", "--bus", "local",
-                           "--channel", chan, "--json", *extra], capture_output=True, text=True,
-                          timeout=120)
+    return subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "immhil.cli",
+            "bus",
+            "check",
+            "--bus",
+            "local",
+            "--channel",
+            chan,
+            "--json",
+            *extra,
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
 
 
 def test_bus_check_finds_both_nodes_and_flags_a_missing_one(tmp_path_factory):
@@ -56,3 +71,65 @@ def test_bus_check_finds_both_nodes_and_flags_a_missing_one(tmp_path_factory):
     got = {(i["node"], i["item"]): i for i in res["items"]}
     assert got[("sensor", "answers")]["verdict"] == "fail"
     assert got[("drive", "answers")]["verdict"] == "ok"
+
+
+def _drive(chan, action):
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "immhil.cli",
+            "drive",
+            action,
+            "--bus",
+            "local",
+            "--channel",
+            chan,
+            "--json",
+            "--timeout",
+            "10",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert r.returncode == 0, r.stderr[-2000:]
+    return json.loads(r.stdout)
+
+
+def test_drive_state_transitions_from_the_cli(tmp_path_factory):
+    chan = str(tmp_path_factory.mktemp("can"))
+    with FakeInverterProcess("local", "default", "plate", channel=chan, seed=0):
+        first = _drive(chan, "state")
+        enabled = _drive(chan, "enable")
+        again = _drive(chan, "state")
+        disabled = _drive(chan, "disable")
+    assert first["state"] == "switch on disabled"
+    assert enabled["state"] == "operation enabled"
+    assert again["state"] == "operation enabled"
+    assert disabled["state"] == "ready to switch on"  # power stage off: a safe state
+    assert disabled["statusword"] & 0x6F == 0x21
+
+
+def test_drive_not_answering_is_a_clear_error(tmp_path_factory):
+    chan = str(tmp_path_factory.mktemp("can"))
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "immhil.cli",
+            "drive",
+            "state",
+            "--bus",
+            "local",
+            "--channel",
+            chan,
+            "--timeout",
+            "0.5",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert r.returncode == 2
+    assert "immhil: error:" in r.stderr and "Traceback" not in r.stderr
