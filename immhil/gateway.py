@@ -28,7 +28,6 @@ import contextlib
 import csv
 import gc
 import logging
-import math
 import os
 import queue
 import sys
@@ -44,7 +43,7 @@ import numpy as np
 from immhil.bus.codec import FrameCodec, default_devices_dir
 from immhil.emulation import CONTROLWORD_ENABLE_OPERATION, DriveFrames, GatewayCodec
 from immhil.errors import DriveFault, ImmHilError
-from immhil.references import Phase, References
+from immhil.references import Phase, References, max_cycles
 from immhil.sim import COLUMNS, CSV_UNITS, PHASE_CODE, run_metrics
 from immhil.units import RPM, UM
 
@@ -399,8 +398,7 @@ class Gateway:
         codec = self.codec
         gw = GatewayCodec(codec)
         refs = References(scenario, T_s)
-        dur = scenario.pack_duration if scenario.pack_duration is not None else scenario.pack_t[-1]
-        k_max = int(math.ceil((fill_timeout + dur) / T_s)) + 2
+        k_max = max_cycles(scenario, T_s, fill_timeout)
         names = REC_COLUMNS
         cols = {c: np.full(k_max, np.nan) for c in names}
         stats = CycleStats()

@@ -12,6 +12,7 @@
 from __future__ import annotations
 
 import enum
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -114,6 +115,17 @@ class Switchover:
     """Measured hydraulic pressure [Pa]."""
 
 
+def packing_duration(scenario: object) -> float:
+    """How long packing lasts [s]: the scenario's, or the end of its packing profile."""
+    dur = scenario.pack_duration
+    return float(scenario.pack_t[-1] if dur is None else dur)
+
+
+def max_cycles(scenario: object, T_s: float, fill_timeout: float) -> int:
+    """Upper bound of the cycles of one injection cycle: filling timeout plus packing."""
+    return int(math.ceil((fill_timeout + packing_duration(scenario)) / T_s)) + 2
+
+
 class PhaseLogic:
     """The phase machine: FILL -> PACK at switch-over (once), PACK -> DONE after packing.
 
@@ -124,8 +136,7 @@ class PhaseLogic:
     def __init__(self, scenario: object, T_s: float) -> None:
         self.kind = scenario.switchover.kind
         self.value = float(scenario.switchover.value)
-        dur = scenario.pack_duration
-        self.pack_duration = float(scenario.pack_t[-1] if dur is None else dur)
+        self.pack_duration = packing_duration(scenario)
         self.T_s = float(T_s)
         self.phase = Phase.FILL
         self.switchover: Switchover | None = None

@@ -11,7 +11,6 @@ setpoint frames bit for bit (``setpoints_sha256``).
 from __future__ import annotations
 
 import csv
-import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -21,7 +20,7 @@ import numpy as np
 from immhil.bus.codec import FrameCodec
 from immhil.emulation import DriveEmulation, GatewayCodec
 from immhil.metrics import compute_metrics
-from immhil.references import Phase, References
+from immhil.references import Phase, References, max_cycles
 from immhil.units import BAR, CM3, MM, RPM
 
 PHASE_CODE = {Phase.FILL: 0, Phase.PACK: 1, Phase.DONE: 2}
@@ -130,8 +129,7 @@ def simulate(
     drive = DriveEmulation(plant, mold, codec, scenario.x_start, seed=seed)
     gw = GatewayCodec(codec)
     refs = References(scenario, T_s)
-    dur = scenario.pack_duration if scenario.pack_duration is not None else scenario.pack_t[-1]
-    k_max = int(math.ceil((fill_timeout + dur) / T_s)) + 2
+    k_max = max_cycles(scenario, T_s, fill_timeout)
     cols = {c: np.full(k_max, np.nan) for c in COLUMNS}
     unit = drive.unit
     counter = 0
