@@ -33,6 +33,23 @@ def _switch_time(cols: dict[str, np.ndarray]) -> float | None:
     return float(cols["t"][pack[0]]) if pack.size else None
 
 
+def _finish(plt, fig, ax, title: str, path: Path, t_switch: float | None) -> Path:
+    """Grid, legends, the switch-over line, title; save the PNG and close the figure."""
+    for a in ax:
+        a.grid(alpha=0.3)
+        if a.get_legend_handles_labels()[0]:
+            a.legend(loc="best", fontsize=8)
+        if t_switch is not None:
+            a.axvline(t_switch, color="grey", lw=0.8, ls="-.")
+    fig.suptitle(title)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
 def plot_run(cols: dict[str, np.ndarray], machine: object, title: str, path: Path) -> Path:
     """Fig. 7-style overview of one run; returns the PNG path."""
     plt = _plt()
@@ -80,20 +97,7 @@ def plot_run(cols: dict[str, np.ndarray], machine: object, title: str, path: Pat
         ax[4].plot(t, cols["q_no_hat"] / CM3, label="q_no estimate", lw=1.0)
     ax[4].set_ylabel("melt flow [cm^3/s]")
     ax[4].set_xlabel("t [s]")
-    ts = _switch_time(cols)
-    for a in ax:
-        a.grid(alpha=0.3)
-        if a.get_legend_handles_labels()[0]:
-            a.legend(loc="best", fontsize=8)
-        if ts is not None:
-            a.axvline(ts, color="grey", lw=0.8, ls="-.")
-    fig.suptitle(title)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return path
+    return _finish(plt, fig, ax, title, path, _switch_time(cols))
 
 
 def plot_compare(
@@ -117,13 +121,4 @@ def plot_compare(
     ax[1].set_ylabel("p_h [bar] (dotted: p_h^max, dashed: p_h^d)")
     ax[2].set_ylabel("n_p [rpm]")
     ax[2].set_xlabel("t [s]")
-    for a in ax:
-        a.grid(alpha=0.3)
-        a.legend(loc="best", fontsize=8)
-    fig.suptitle(title)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return path
+    return _finish(plt, fig, ax, title, path, None)
