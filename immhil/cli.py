@@ -22,6 +22,7 @@ log = logging.getLogger("immhil")
 EXIT_OK = 0
 EXIT_FAILED = 1  # the command ran, but its verdict is negative (e.g. a check failed)
 EXIT_USAGE = 2  # user mistake: bad arguments, bad config, missing file
+EXIT_SAFE_STOP = 3  # the gateway stopped the machine (a fault: metrics "safety.stop_reason")
 
 
 class Out:
@@ -257,13 +258,14 @@ def cmd_run(args: argparse.Namespace, out: Out) -> int:
     from pathlib import Path
 
     from immhil.bus.busconfig import load_bus
-    from immhil.config import load_machine, load_scenario
+    from immhil.config import load_machine, load_safety, load_scenario
     from immhil.hil import run_hil, write_metrics
     from immhil.sim import build_controller
 
     cfg = load_bus(args.bus)
     machine = load_machine(args.machine)
     scenario = load_scenario(args.scenario)
+    safety = load_safety(args.safety)
     ctrl = build_controller(args.controller, machine, scenario)
     stop = threading.Event()
 
@@ -289,6 +291,7 @@ def cmd_run(args: argparse.Namespace, out: Out) -> int:
             stop=stop,
             realtime_sched=not args.no_realtime,
             node_timeout=args.node_timeout,
+            safety=safety,
         )
     finally:
         for s, h in old.items():
@@ -301,7 +304,18 @@ def cmd_run(args: argparse.Namespace, out: Out) -> int:
     if out_dir is not None:
         out.text(f"  wrote {write_metrics(m, out_dir)}")
         out.text(f"  wrote {out_dir / 'frames.log'} and {out_dir / 'cycles.csv'}")
+    sv = m.get("safety") or {}
+    if sv.get("stop_reason"):
+        out.text(
+            f"  SAFE STOP in cycle {sv['stop_cycle']}: {sv['stop_reason']} ({sv['stop_detail']})"
+        )
+    held = sv.get("held_cycles", 0)
+    rejected = {k: v for k, v in (sv.get("rejected") or {}).items() if v}
+    if held or rejected:
+        out.text(f"  held cycles {held}, rejected {rejected or 'nothing'}")
     out.result(m)
+    if sv.get("stop_reason"):
+        return EXIT_SAFE_STOP
     return EXIT_OK if m.get("completed") or stop.is_set() else EXIT_FAILED
 
 
@@ -591,11 +605,16 @@ def build_parser() -> argparse.ArgumentParser:
         description="Bring-up over CANopen (boot-up/heartbeat, identity, limits and cycle "
         "time by SDO with read-back, cyclic synchronous velocity mode, CiA 402 to operation "
         "enabled), then one injection cycle at 1 kHz with SYNC, TPDOs and RPDO, then ramp "
-        "down and disable. Logs every frame and every cycle with --out.",
+        "down and disable. Logs every frame and every cycle with --out. Every cycle is "
+        "supervised (--safety): missing, stale or malformed TPDOs are rejected and the last "
+        "measurement held; too many in a row, a pressure trip, a position outside the stroke, "
+        "an EMCY, a drive fault, a lost heartbeat or a misbehaving controller stop the machine "
+        "(quick stop) with exit status 3; events.csv says what happened in which cycle.",
         epilog="Example (fake inverter in another terminal):\n"
         "  immhil fake-inverter --bus local --machine default --mold plate\n"
         "  immhil run --bus local --machine default --scenario form-injection "
-        "--controller mpc --out runs/hil1",
+        "--controller mpc --out runs/hil1\n"
+        "Exit status: 0 done, 1 cycle not completed, 2 usage/config error, 3 safe stop.",
         formatter_class=_Formatter,
     )
     p_run.add_argument("--bus", default="local", help="bus config name or YAML path")
@@ -615,6 +634,11 @@ def build_parser() -> argparse.ArgumentParser:
     p_run.add_argument(
         "--node-timeout", type=float, default=10.0, help="seconds to wait for the nodes' heartbeat"
     )
+    p_run.add_argument(
+        "--safety",
+        default="default",
+        help="safety supervision: name under configs/safety/ or YAML path",
+    )
     _add_common(p_run)
     p_run.set_defaults(func=cmd_run)
 
@@ -623,8 +647,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="emulate the servo drive, sensor interface and injection unit on a bus",
         description="A CANopen slave process (drive node 1, sensor node 2): NMT, heartbeat, "
         "SDO, CiA 402, synchronous PDOs, the setpoint delay line, plant + drive + mold. "
-        "Runs until SIGINT/SIGTERM.",
-        epilog="Example:\n  immhil fake-inverter --bus local --machine default --mold plate",
+        "Runs until SIGINT/SIGTERM. --faults injects the seeded faults of a plan "
+        "(configs/faults/): lost, late, duplicated, stale, corrupted or cut TPDOs, stuck, "
+        "out-of-range or failing sensors, an inverter fault with EMCY, heartbeat loss, or the "
+        "process's own death (SIGKILL).",
+        epilog="Examples:\n  immhil fake-inverter --bus local --machine default --mold plate"
+        "\n  immhil fake-inverter --bus local --faults tpdo-loss --fault-log faults.csv",
         formatter_class=_Formatter,
     )
     from immhil.fake_inverter import add_arguments as fake_inverter_arguments

@@ -40,6 +40,11 @@ __all__ = [
     "KINDS",
     "DriveParams",
     "EstimatorTuning",
+    "FaultFrames",
+    "FaultKind",
+    "FaultPlan",
+    "FaultSignal",
+    "FaultSpec",
     "HydraulicParams",
     "JacobianMode",
     "MPCParams",
@@ -55,6 +60,7 @@ __all__ = [
     "SOAPlannerTuning",
     "SOAPressureTuning",
     "SOAVelocityTuning",
+    "SafetyParams",
     "ScenarioParams",
     "ScrewParams",
     "SensorParams",
@@ -63,12 +69,22 @@ __all__ = [
     "available_configs",
     "load_controller",
     "load_machine",
+    "load_faults",
     "load_mold",
+    "load_safety",
     "load_scenario",
     "resolve_config",
 ]
 
-KINDS: tuple[str, ...] = ("machines", "molds", "scenarios", "controllers", "bus")
+KINDS: tuple[str, ...] = (
+    "machines",
+    "molds",
+    "scenarios",
+    "controllers",
+    "bus",
+    "safety",
+    "faults",
+)
 """The kinds of configuration files, one directory each under ``configs/``."""
 
 _MS = 1.0e-3
@@ -228,8 +244,11 @@ def _validate(obj: object) -> None:
         With the YAML key relative to ``obj`` and the value in YAML units.
     """
     tables: dict[str, list[tuple[str, _Spec]]] = {}
+    nullable = {f.name for f in dataclasses.fields(obj) if f.default is None}  # type: ignore[arg-type]
     for name, spec in _specs(type(obj)):
         value = getattr(obj, name)
+        if value is None and name in nullable:
+            continue  # an optional field whose default None means "derive it"
         if spec.kind == "column":
             tables.setdefault(spec.key, []).append((name, spec))
             continue
@@ -1047,6 +1066,200 @@ _CONTROLLER_CLASSES: dict[str, type] = {"mpc": MPCParams, "soa": SOAParams}
 
 
 # --------------------------------------------------------------------------------------------
+# Gateway safety supervision (configs/safety/) and fault injection plans (configs/faults/)
+# --------------------------------------------------------------------------------------------
+
+_FRACTION = _Rule("must be in [0, 1]", lambda v: 0 <= v <= 1)
+
+
+@dataclasses.dataclass(frozen=True)
+class SafetyParams:
+    """What the gateway supervises every cycle and when it stops the machine.
+
+    The defaults are the safe choice for the default machine; every threshold can be set per
+    machine in a ``configs/safety/<name>.yaml`` file (``immhil run --safety``). Detection
+    times below are in cycles of ``T_s``.
+
+    Attributes
+    ----------
+    name : str
+    max_missing : int
+        Safe stop after more than this many consecutive cycles without a valid set of TPDOs
+        (missing, stale, malformed or an error status); the cycles in between hold the last
+        measurement and the controller predicts. 10 cycles at the fastest injection speed
+        (0.2 m/s) are 2 mm of screw travel without feedback.
+    missing_window : int
+        Window of the rate check [cycles].
+    max_missing_rate : float
+        Safe stop when more than this fraction of the last ``missing_window`` cycles had no
+        valid measurement (a bus that loses every other frame never trips ``max_missing``).
+    p_trip : float or None
+        Hard trip limit of the hydraulic pressure [Pa] (YAML ``p_trip_bar``); None: the
+        machine's ``p_h_max``. Independent of the controller and its pressure limit.
+    stroke_margin : float
+        A position more than this outside ``0..x_max`` of the machine is a trip [m].
+    p_sensor_min, p_sensor_max : float
+        Measuring range of the pressure transducer [Pa]; a value outside is a defective
+        reading (rejected, counted, never given to the controller), not a trip.
+    x_sensor_margin : float
+        The position encoder measures ``-margin .. x_max + margin`` [m]; outside is defective.
+    max_dx : float
+        Largest plausible change of the position between two cycles [m]; more is a defective
+        reading (1 mm per ms is five times the fastest injection speed).
+    max_dp : float
+        Largest plausible change of the pressure between two cycles [Pa].
+    stuck_cycles : int
+        A position or pressure reading that keeps the same raw value for this many cycles
+        while the pump turns faster than ``stuck_speed`` is stuck: safe stop. 0: off.
+    stuck_speed : float
+        [rev/s] (YAML rpm).
+    max_overruns : int
+        Safe stop after this many consecutive controller steps that miss the cycle deadline
+        (real time only).
+    max_invalid_setpoints : int
+        Safe stop after this many consecutive non-finite or out-of-range setpoints; each one is
+        replaced by the safe setpoint (the last valid one, ramped toward 0) before it is sent.
+    heartbeat_timeout : float
+        A node whose heartbeat is older than this is lost [s]: safe stop.
+    stop_cycles : int
+        Cycles the safe stop keeps SYNC running so the drive can finish its quick stop.
+    """
+
+    name: str = _str("name", _NONEMPTY, default="default")
+    max_missing: int = _int("max_missing", _AT_LEAST_1, default=10)
+    missing_window: int = _int("missing_window", _AT_LEAST_1, default=100)
+    max_missing_rate: float = _num("max_missing_rate", rule=_FRACTION, default=0.3)
+    p_trip: float | None = dataclasses.field(
+        default=None, metadata={_META: _Spec("p_trip_bar", "float", BAR, _POSITIVE, True)}
+    )
+    stroke_margin: float = _num("stroke_margin_mm", MM, rule=_NONNEG, default=1.0e-3)
+    p_sensor_min: float = _num("p_sensor_min_bar", BAR, rule=None, default=0.0)
+    p_sensor_max: float = _num("p_sensor_max_bar", BAR, default=400.0 * BAR)
+    x_sensor_margin: float = _num("x_sensor_margin_mm", MM, rule=_NONNEG, default=5.0e-3)
+    max_dx: float = _num("max_dx_mm", MM, default=1.0e-3)
+    max_dp: float = _num("max_dp_bar", BAR, default=50.0 * BAR)
+    stuck_cycles: int = _int("stuck_cycles", default=50)
+    stuck_speed: float = _num("stuck_speed_rpm", RPM, default=300.0 * RPM)
+    max_overruns: int = _int("max_overruns", _AT_LEAST_1, default=20)
+    max_invalid_setpoints: int = _int("max_invalid_setpoints", _AT_LEAST_1, default=3)
+    heartbeat_timeout: float = _num("heartbeat_timeout_ms", _MS, default=0.35)
+    stop_cycles: int = _int("stop_cycles", _AT_LEAST_1, default=200)
+    source: str = ""
+
+    def __post_init__(self) -> None:
+        _validate(self)
+        if not self.p_sensor_max > self.p_sensor_min:
+            raise ConfigError(
+                "must be above p_sensor_min_bar",
+                key="p_sensor_max_bar",
+                value=_yaml_value(self.p_sensor_max, BAR),
+            )
+
+
+class FaultKind(enum.Enum):
+    """The faults the fake inverter can inject (``configs/faults/*.yaml``)."""
+
+    TPDO_LOSS = "tpdo_loss"  # frames not sent
+    TPDO_LATE = "tpdo_late"  # frames sent late_cycles SYNCs later (then stale)
+    DUPLICATE = "duplicate"  # frames sent twice
+    STALE = "stale"  # the previous cycle's frame instead of this one
+    CORRUPT = "corrupt"  # payload bytes XORed with random non-zero bytes
+    WRONG_DLC = "wrong_dlc"  # payload cut (or padded) to dlc bytes
+    SENSOR_STUCK = "sensor_stuck"  # the signal keeps the value it had at start_s
+    SENSOR_OUT_OF_RANGE = "sensor_out_of_range"  # the signal reports a value outside its range
+    SENSOR_ERROR = "sensor_error"  # the sensor status byte reports an error
+    INVERTER_FAULT = "inverter_fault"  # the drive faults (EMCY) at start_s
+    DIE = "die"  # the fake-inverter process SIGKILLs itself at start_s
+    HEARTBEAT_LOSS = "heartbeat_loss"  # both nodes stop their heartbeat at start_s
+
+
+class FaultFrames(enum.Enum):
+    """Which cyclic frames a frame fault hits."""
+
+    ALL = "all"
+    SENSOR = "sensor"
+    DRIVE1 = "drive1"
+    DRIVE2 = "drive2"
+
+
+class FaultSignal(enum.Enum):
+    """The sensor signal of a sensor fault."""
+
+    POSITION = "position"
+    PRESSURE = "pressure"
+
+
+@dataclasses.dataclass(frozen=True)
+class FaultSpec:
+    """One fault of a plan. Times are cycle time (since the 0x2200 start of the cycle).
+
+    Attributes
+    ----------
+    kind : FaultKind
+    start_s, end_s : float
+        Active from ``start_s`` until ``end_s`` [s]; one-shot faults happen at ``start_s``.
+    rate : float
+        Probability per cycle that a frame fault starts (seeded), 1 = every cycle.
+    burst : int
+        Cycles a frame fault lasts once started.
+    frames : FaultFrames
+    late_cycles : int
+        ``tpdo_late``: SYNCs the frames are held back.
+    dlc : int
+        ``wrong_dlc``: the length sent.
+    signal : FaultSignal
+        Sensor faults: position or pressure.
+    value : float or None
+        ``sensor_out_of_range``: the reported value (YAML in mm or bar, depending on
+        ``signal``); default 600 bar or x_max + 50 mm.
+    emcy_code : int
+        ``inverter_fault``: the EMCY error code (default 0x2310, continuous over-current).
+    """
+
+    kind: FaultKind = _enum("kind", FaultKind)
+    start_s: float = _num("start_s", rule=_NONNEG, default=0.0)
+    end_s: float = _num("end_s", rule=_NONNEG, default=1.0e9)
+    rate: float = _num("rate", rule=_FRACTION, default=1.0)
+    burst: int = _int("burst", _AT_LEAST_1, default=1)
+    frames: FaultFrames = _enum("frames", FaultFrames, default=FaultFrames.ALL)
+    late_cycles: int = _int("late_cycles", _AT_LEAST_1, default=1)
+    dlc: int = _int("dlc", _Rule("must be in 0..8", lambda v: 0 <= v <= 8), default=4)
+    signal: FaultSignal = _enum("signal", FaultSignal, default=FaultSignal.POSITION)
+    value: float | None = dataclasses.field(
+        default=None, metadata={_META: _Spec("value", "float", 1.0, None, True)}
+    )
+    emcy_code: int = _int(
+        "emcy_code",
+        _Rule("must be in 0x1000..0xFFFF", lambda v: 0x1000 <= v <= 0xFFFF),
+        default=0x2310,
+    )
+
+    def __post_init__(self) -> None:
+        _validate(self)
+        if not self.end_s >= self.start_s:
+            raise ConfigError("must be >= start_s", key="end_s", value=self.end_s)
+
+
+@dataclasses.dataclass(frozen=True)
+class FaultPlan:
+    """A seeded list of faults (``immhil fake-inverter --faults F``).
+
+    Attributes
+    ----------
+    name : str
+    seed : int
+        Seed of the random decisions (cycle ``i`` of injection cycle ``c`` draws from
+        ``(seed, c, i)``), so a plan replays exactly.
+    faults : tuple of FaultSpec
+    """
+
+    name: str
+    seed: int
+    faults: tuple[FaultSpec, ...]
+    source: str = ""
+
+
+# --------------------------------------------------------------------------------------------
 # Loader
 # --------------------------------------------------------------------------------------------
 
@@ -1388,6 +1601,42 @@ def load_controller(
         )
     cls = _CONTROLLER_CLASSES[ctype]
     return _load(cls, "controllers", name_or_path, overrides, raw=raw, path=path)
+
+
+def load_safety(
+    name_or_path: str | Path = "default", overrides: Mapping[str, Any] | None = None
+) -> SafetyParams:
+    """Load a safety supervision file (``configs/safety/<name>.yaml``)."""
+    return _load(SafetyParams, "safety", name_or_path, overrides)
+
+
+def load_faults(name_or_path: str | Path) -> FaultPlan:
+    """Load a fault injection plan (``configs/faults/<name>.yaml``).
+
+    The file holds ``name``, ``seed`` and ``faults``, a list of mappings with the keys of
+    :class:`FaultSpec`.
+    """
+    path = resolve_config("faults", name_or_path)
+    raw = _read_yaml(path)
+    ctx = _Ctx(str(path))
+    allowed = ("name", "seed", "faults")
+    for key in raw:
+        if key not in allowed:
+            raise ctx.at(str(key)).error(
+                f"unknown key '{key}'{_suggest(key, allowed)}; allowed keys: {', '.join(allowed)}",
+                raw[key],
+            )
+    name = raw.get("name", path.stem)
+    if not isinstance(name, str) or not name:
+        raise ctx.at("name").error("must be a non-empty string", name)
+    seed = raw.get("seed", 0)
+    if not _is_int(seed) or seed < 0:
+        raise ctx.at("seed").error("must be an integer >= 0", seed)
+    items = raw.get("faults")
+    if not isinstance(items, list) or not items:
+        raise ctx.at("faults").error("must be a non-empty list of faults", items)
+    faults = tuple(_build(FaultSpec, item, ctx.at("faults").at(i)) for i, item in enumerate(items))
+    return FaultPlan(name=name, seed=int(seed), faults=faults, source=str(path))
 
 
 # --------------------------------------------------------------------------------------------

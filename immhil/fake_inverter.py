@@ -145,6 +145,7 @@ import csv
 import enum
 import logging
 import math
+import os
 import signal
 import struct
 import sys
@@ -176,6 +177,7 @@ from immhil.cia402 import (
 from immhil.drive import D_DN_MAX, D_DN_MIN, D_N_MAX, D_T_S, D_TAU_MAX
 from immhil.emulation import DriveEmulation, DriveFrames
 from immhil.errors import BusError, ConfigError, FrameError, ImmHilError
+from immhil.faults import Event, FaultInjector
 from immhil.units import BAR, CM3, MM, RPM, UM
 
 __all__ = [
@@ -241,6 +243,7 @@ class EmcyCause(enum.IntEnum):
     LEFT_OPERATIONAL = 0x02
     RPDO_LENGTH = 0x03
     SYNC_LENGTH = 0x04
+    INJECTED = 0x05  # a fault of the --faults plan
 
 
 _CAUSE_CODES = {
@@ -248,6 +251,7 @@ _CAUSE_CODES = {
     EmcyCause.LEFT_OPERATIONAL: EMCY_COMMUNICATION,
     EmcyCause.RPDO_LENGTH: EMCY_PDO_LENGTH,
     EmcyCause.SYNC_LENGTH: EMCY_SYNC_LENGTH,
+    EmcyCause.INJECTED: 0x2310,  # replaced by the plan's emcy_code
 }
 
 
@@ -297,6 +301,9 @@ class _Recorder:
         self._rows += 1
         if self._rows % _FLUSH_ROWS == 0:
             self._file.flush()
+
+    def flush(self) -> None:
+        self._file.flush()
 
     def close(self) -> None:
         if not self._file.closed:
@@ -551,6 +558,8 @@ class FakeInverter:
         standstill_rpm: float = 10.0,
         fault_reaction_max_s: float = 2.0,
         poll_s: float = 0.005,
+        faults: Any = None,
+        fault_log: str | Path | None = None,
     ) -> None:
         if drive_node == sensor_node:
             raise ConfigError(
@@ -651,6 +660,12 @@ class FakeInverter:
         self._populate(self.drive_slave)
 
         self._recorder = _Recorder(Path(record_path)) if record_path is not None else None
+        self.injector: FaultInjector | None = None
+        if faults is not None:
+            self.injector = FaultInjector(
+                faults, codec, machine.screw.x_max, self._T_s, log_path=fault_log
+            )
+        self._injected_code = 0
         self._booted = False
         self._closed = False
         self._stop = threading.Event()
@@ -809,6 +824,8 @@ class FakeInverter:
                 slave.stop()
             if self._recorder is not None:
                 self._recorder.close()
+            if self.injector is not None:
+                self.injector.close()
             logger.info("fake inverter closed: %s", self.counters)
 
     def __enter__(self) -> FakeInverter:
@@ -920,18 +937,45 @@ class FakeInverter:
         self._sync_counter = counter
         self._t += self._T_s
         self.counters.syncs += 1
-        if self._tx_drive1:
-            self._send(self._tpdo1_id, frames.drive1)
-        if self._tx_drive2:
-            self._send(self._tpdo2_id, frames.drive2)
-        if self._tx_sensor:
-            self._send(self._sensor_id, frames.sensor)
+        if self.injector is not None and self._cycle >= 0:
+            self._send_injected(frames, now)
+        else:
+            if self._tx_drive1:
+                self._send(self._tpdo1_id, frames.drive1)
+            if self._tx_drive2:
+                self._send(self._tpdo2_id, frames.drive2)
+            if self._tx_sensor:
+                self._send(self._sensor_id, frames.sensor)
         state = self.sm.state
         if state is DriveState.QUICK_STOP_ACTIVE or state is DriveState.FAULT_REACTION_ACTIVE:
             self._ramp_down(state)
         if recorder is not None:
             latched = len(drive.latched_cycles) > latches
             self._record(counter, n_active, latched)
+
+    def _send_injected(self, frames: DriveFrames, now: float) -> None:
+        """The TPDOs of this SYNC through the fault plan, then its one-shot events."""
+        res = self.injector.on_sync(frames.drive1, frames.drive2, frames.sensor)  # type: ignore[union-attr]
+        allowed = {
+            self._tpdo1_id: self._tx_drive1,
+            self._tpdo2_id: self._tx_drive2,
+            self._sensor_id: self._tx_sensor,
+        }
+        for cob, data in res.frames:
+            if allowed[cob]:
+                self._send(cob, data)
+        for event, spec in res.events:
+            logger.warning("injected fault: %s at sync %d", event.value, self.drive.k)
+            if event is Event.INVERTER_FAULT:
+                self._injected_code = spec.emcy_code
+                self._fault(EmcyCause.INJECTED, now)
+            elif event is Event.HEARTBEAT_LOSS:
+                for slave in self._slaves:
+                    slave.stop()
+            else:  # Event.DIE: what a crash looks like, no clean-up at all
+                if self._recorder is not None:
+                    self._recorder.flush()
+                os.kill(os.getpid(), signal.SIGKILL)
 
     def _ramp_down(self, state: DriveState) -> None:
         """After a SYNC in QUICK_STOP_ACTIVE / FAULT_REACTION_ACTIVE: keep the reference at 0
@@ -1092,7 +1136,7 @@ class FakeInverter:
             return
         self.counters.faults += 1
         self._watch_since = now
-        code = _CAUSE_CODES[cause]
+        code = self._injected_code if cause is EmcyCause.INJECTED else _CAUSE_CODES[cause]
         self._error_code = code
         register = ERROR_REGISTER_GENERIC | ERROR_REGISTER_COMMUNICATION
         self.drive_slave.error_register = register
@@ -1175,6 +1219,8 @@ class FakeInverter:
         seed = None if self.seed is None else self.seed + self._cycle
         self.counters.cycles += 1
         self._new_emulation(x_start, seed)
+        if self.injector is not None:
+            self.injector.start_cycle(self._cycle)
         logger.info("cycle %d: x_start %.3f mm, noise seed %s", self._cycle, x_start / MM, seed)
 
     def _set_codec(self, rated_torque_Nm: float) -> None:
@@ -1376,6 +1422,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
         help="SYNC watchdog while the power stage is on; 0 disables it",
     )
     parser.add_argument("--record", default=None, help="CSV file for the true plant states")
+    parser.add_argument(
+        "--faults",
+        default=None,
+        metavar="F",
+        help="fault injection plan: name under configs/faults/ or YAML path (seeded)",
+    )
+    parser.add_argument(
+        "--fault-log", default=None, metavar="CSV", help="write every injected fault to CSV"
+    )
     parser.add_argument("--devices", default=None, help="directory of drive.eds and sensor.eds")
     return parser
 
@@ -1402,7 +1457,7 @@ def run_fake_inverter(args: argparse.Namespace, out: Any = None) -> int:
         (``BusError``).
     """
     from immhil.bus.busconfig import load_bus, open_bus
-    from immhil.config import load_machine, load_mold
+    from immhil.config import load_faults, load_machine, load_mold
 
     def say(line: str) -> None:
         if out is not None:
@@ -1414,6 +1469,7 @@ def run_fake_inverter(args: argparse.Namespace, out: Any = None) -> int:
     machine = load_machine(args.machine)
     mold = load_mold(args.mold)
     cfg = load_bus(args.bus)
+    plan = load_faults(args.faults) if getattr(args, "faults", None) else None
     timeout = None if not args.sync_timeout_ms else args.sync_timeout_ms
     overrides = {} if args.channel is None else {"channel": args.channel}
     stop = threading.Event()
@@ -1439,6 +1495,8 @@ def run_fake_inverter(args: argparse.Namespace, out: Any = None) -> int:
                 sync_timeout_ms=timeout,
                 record_path=args.record,
                 devices_dir=args.devices,
+                faults=plan,
+                fault_log=getattr(args, "fault_log", None),
             ) as inverter:
                 say(
                     f"fake inverter: drive node {args.drive_node}, sensor node "

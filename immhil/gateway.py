@@ -41,9 +41,10 @@ import can
 import numpy as np
 
 from immhil.bus.codec import FrameCodec, default_devices_dir
-from immhil.emulation import CONTROLWORD_ENABLE_OPERATION, DriveFrames, GatewayCodec
+from immhil.emulation import CONTROLWORD_ENABLE_OPERATION, GatewayCodec
 from immhil.errors import DriveFault, ImmHilError
 from immhil.references import Phase, References, max_cycles
+from immhil.safety import SafetyEvent, SafetyMonitor, StopReason, safe_stop
 from immhil.sim import COLUMNS, CSV_UNITS, PHASE_CODE, run_metrics
 from immhil.units import RPM, UM
 
@@ -115,6 +116,11 @@ class RunLogger:
         names = [CSV_UNITS[c][0] if c in CSV_UNITS else GW_UNITS[c][0] for c in REC_COLUMNS]
         self._scale = [CSV_UNITS[c][1] if c in CSV_UNITS else GW_UNITS[c][1] for c in REC_COLUMNS]
         self._rows.writerow(names)
+        self.events_path = self.out_dir / "events.csv"
+        self._events_file = self.events_path.open("w", newline="")
+        self._events = csv.writer(self._events_file)
+        self._events.writerow(["cycle", "kind", "detail"])
+        self.events_logged = 0
         self.frames_logged = 0
         self.rows_logged = 0
         self._thread = threading.Thread(target=self._run, name="immhil-log", daemon=True)
@@ -128,6 +134,10 @@ class RunLogger:
     def row(self, values: tuple) -> None:
         """Enqueue one cycle record (SI values in :data:`REC_COLUMNS` order)."""
         self._q.put(values)
+
+    def event(self, ev: SafetyEvent) -> None:
+        """Enqueue a safety event for ``events.csv`` (a rejected frame, a trip, a stop)."""
+        self._q.put(ev)
 
     def _run(self) -> None:
         last_flush = time.monotonic()
@@ -148,6 +158,9 @@ class RunLogger:
                 if isinstance(item, can.Message):
                     self._writer.on_message_received(item)
                     self.frames_logged += 1
+                elif isinstance(item, SafetyEvent):
+                    self._events.writerow([item.k, item.kind, item.detail])
+                    self.events_logged += 1
                 else:
                     self._rows.writerow(
                         [f"{v / s:.6g}" for v, s in zip(item, self._scale, strict=True)]
@@ -162,6 +175,7 @@ class RunLogger:
 
     def _flush(self) -> None:
         self._csv.flush()
+        self._events_file.flush()
         f = getattr(self._writer, "file", None)
         if f is not None and hasattr(f, "flush"):
             f.flush()
@@ -175,6 +189,7 @@ class RunLogger:
         self._thread.join(timeout=10.0)
         self._writer.stop()
         self._csv.close()
+        self._events_file.close()
 
 
 _STOP = object()
@@ -375,8 +390,9 @@ class Gateway:
         lockstep: bool = False,
         clock: RealClock | None = None,
         logger: RunLogger | None = None,
+        safety: object | None = None,
         rx_deadline_s: float = 0.8e-3,
-        lockstep_timeout_s: float = 30.0,
+        lockstep_timeout_s: float = 2.0,
         fill_timeout: float = 10.0,
         ramp_down_cycles: int = 20,
         spin_rx_s: float = 2e-3,
@@ -385,10 +401,19 @@ class Gateway:
     ) -> dict:
         """Run one injection cycle (filling and packing) of ``scenario`` with ``controller``.
 
-        Returns the metrics object (DESIGN.md section 5) computed from the received signals.
-        The TPDOs are polled for ``spin_rx_s`` after SYNC before the loop blocks: waking a
-        blocked thread costs 0.2-0.4 ms on a virtual machine.
+        Returns the metrics object (DESIGN.md section 5) computed from the received signals,
+        with ``"safety"``: the :class:`~immhil.safety.SafetyMonitor` summary. Every cycle goes
+        through the monitor (``safety``: :class:`~immhil.config.SafetyParams`, default the
+        built-in defaults): frames are validated before they reach the controller, a cycle
+        without a valid set of TPDOs holds the last measurement (``fresh=False``), and a trip
+        ends the cycle with :func:`~immhil.safety.safe_stop` (quick stop) instead of the
+        normal ramp-down. The TPDOs are polled for ``spin_rx_s`` after SYNC before the loop
+        blocks: waking a blocked thread costs 0.2-0.4 ms on a virtual machine. In lockstep
+        the receive deadline is ``lockstep_timeout_s`` (virtual time; long enough never to
+        expire on a loaded machine unless frames are really lost).
         """
+        from immhil.config import SafetyParams
+
         warm_up = getattr(controller, "warm_up", None)
         if warm_up is not None:
             warm_up()  # cheap once the numba cache is loaded
@@ -403,25 +428,37 @@ class Gateway:
         cols = {c: np.full(k_max, np.nan) for c in names}
         stats = CycleStats()
         clock = clock or RealClock()
+        mon = SafetyMonitor(
+            safety if safety is not None else SafetyParams(),
+            self.machine,
+            codec,
+            drive_node=self.drive.id,
+            sensor_node=self.sensor.id,
+            now=clock.now(),
+        )
+        self.monitor = mon
+        if logger:
+            mon.on_event = logger.event
         gc.collect()
         gc.freeze()
         # hand the GIL to the loop thread within 0.1 ms when a frame arrives (the default
         # 5 ms switch interval lets the log writer thread hold it across whole cycles)
         switch = sys.getswitchinterval()
         sys.setswitchinterval(1e-4)
-        ids = self._tpdo_ids
         sync_id, rpdo_id = codec.sync_id, codec.rpdo_id
         bus = self.cyclic
         while bus.recv(0) is not None:  # drop what is queued from before the cycle
             pass
         counter = 0
-        last = [None, None, None]
         t0 = clock.now() + 2e-3
+        budget = None if lockstep else 0.9 * T_s
         k = 0
+        signalled = False
         try:
             for k in range(k_max):
                 if stop is not None and stop.is_set():
                     k -= 1  # cycle k did not run
+                    signalled = True
                     break
                 counter = codec.next_sync_counter(counter)
                 t_sync = clock.now() if lockstep else t0 + k * T_s
@@ -444,14 +481,13 @@ class Gateway:
                 stats.frames_sent += 1
                 if logger:
                     logger.frame(msg)
-                got = [None, None, None]
-                n_got = 0
+                mon.begin_cycle(k, counter)
                 # the first cycle waits like lockstep: there is no measurement to hold yet
                 wait = lockstep_timeout_s if (lockstep or k == 0) else rx_deadline_s
                 deadline = t_sent + wait
                 t_rx = t_sent
                 spin_end = t_sent + spin_rx_s
-                while n_got < 3:
+                while True:
                     now = clock.now()
                     rem = deadline - now
                     if rem <= 0:
@@ -466,29 +502,24 @@ class Gateway:
                     stats.frames_received += 1
                     if logger:
                         logger.frame(rx)
-                    aid = rx.arbitration_id
-                    for i in range(3):
-                        if aid == ids[i]:
-                            if rx.data[-1] == counter and got[i] is None:
-                                got[i] = bytes(rx.data)
-                                n_got += 1
-                                t_rx = clock.now()
-                            break
-                fresh = n_got == 3
+                    if mon.frame(rx.arbitration_id, rx.data, now):
+                        t_rx = clock.now()
+                        break
+                mon.check_heartbeats(clock.now())
+                m, _ = mon.measurement(k)
+                fresh = m is not None and m.fresh
                 if not fresh:
                     stats.rx_timeouts += 1
-                    if lockstep:
-                        raise DriveFault(
-                            f"no TPDOs for SYNC {counter} within "
-                            f"{lockstep_timeout_s:g} s (cycle {k})"
-                        )
-                    stats.deadline_misses += 1
-                    got = [g if g is not None else last[i] for i, g in enumerate(got)]
-                    if any(g is None for g in got):
-                        raise DriveFault(f"no TPDOs in the first cycle {k}")
-                last = got
-                m = gw.measurement(k, DriveFrames(*got))
-                n_d = controller.step(m)
+                    if not lockstep:
+                        stats.deadline_misses += 1
+                if mon.trip is not None or m is None:
+                    if m is None and mon.trip is None:
+                        mon._trip(StopReason.TPDO_LOSS, f"no valid TPDOs in the first cycle {k}")
+                    k -= 1  # cycle k sent no setpoint
+                    break
+                t_step = time.perf_counter()
+                n_c = controller.step(m)
+                n_d = mon.setpoint(n_c, time.perf_counter() - t_step, budget)
                 data = gw.setpoint(n_d, counter)
                 out = can.Message(
                     arbitration_id=rpdo_id, data=data, is_extended_id=False, timestamp=time.time()
@@ -525,6 +556,8 @@ class Gateway:
                 stats.rpdo_us.append((t_done - t_sent) * 1e6)
                 if progress is not None and k % 100 == 0:
                     progress(k, k_max)
+                if mon.trip is not None:
+                    break
                 if ph is Phase.DONE or (ph is Phase.FILL and k * T_s >= fill_timeout):
                     break
         finally:
@@ -532,8 +565,23 @@ class Gateway:
             sys.setswitchinterval(switch)
         n = k + 1
         stats.cycles = n
-        if n <= 0:  # stopped before the first cycle
-            self.last_columns, self.last_stats = {}, stats
+        trip = mon.trip
+        on_frame = logger.frame if logger else None
+        if trip is not None:
+            safe_stop(
+                bus, codec, counter, cycles=mon.p.stop_cycles, T_s=T_s, quick_stop=True,
+                lockstep=lockstep, on_frame=on_frame,
+            )  # fmt: skip
+        elif n > 0:
+            if signalled:
+                mon._event(f"stop:{StopReason.SIGNAL.value}", "SIGINT/SIGTERM: ramp-down")
+            safe_stop(
+                bus, codec, counter, cycles=ramp_down_cycles, T_s=T_s, quick_stop=False,
+                lockstep=lockstep, on_frame=on_frame,
+            )  # fmt: skip
+        self.last_stats = stats
+        if n <= 0:  # stopped before the first cycle sent a setpoint
+            self.last_columns = {}
             return {
                 "controller": getattr(controller, "name", "?"),
                 "scenario": scenario.name,
@@ -541,17 +589,17 @@ class Gateway:
                 "completed": False,
                 "deadline_misses": 0,
                 "setpoints_sha256": gw.setpoints_sha256,
+                "safety": mon.summary(),
             }
-        self._ramp_down(counter, gw, ramp_down_cycles, logger, lockstep, clock)
         cols = {c: a[:n] for c, a in cols.items()}
         metrics = run_metrics(cols, self.machine, scenario, T_s)
         metrics.update({
             "controller": getattr(controller, "name", "?"), "scenario": scenario.name,
             "mold": None, "cycles": n, "deadline_misses": stats.deadline_misses,
             "rx_timeouts": stats.rx_timeouts, "setpoints_sha256": gw.setpoints_sha256,
-            "completed": bool(cols["phase"][-1] == PHASE_CODE[Phase.DONE]),
+            "completed": bool(cols["phase"][-1] == PHASE_CODE[Phase.DONE]) and trip is None,
             "frames_sent": stats.frames_sent, "frames_received": stats.frames_received,
-            "mode": "lockstep" if lockstep else "real-time",
+            "mode": "lockstep" if lockstep else "real-time", "safety": mon.summary(),
         })  # fmt: skip
         if stats.slack_us and not lockstep:
             s = np.array(stats.slack_us)
@@ -562,48 +610,7 @@ class Gateway:
                 "rx_latency_p99_us": float(np.percentile(lat, 99)),
             }  # fmt: skip
         self.last_columns = cols
-        self.last_stats = stats
         return metrics
-
-    def _ramp_down(
-        self,
-        counter: int,
-        gw: GatewayCodec,
-        cycles: int,
-        logger: RunLogger | None,
-        lockstep: bool,
-        clock: RealClock,
-    ) -> None:
-        """A few more SYNCs with setpoint 0 so the drive ramps the pump down under control."""
-        codec = self.codec
-        bus = self.cyclic
-        for _ in range(cycles):
-            counter = codec.next_sync_counter(counter)
-            sync = can.Message(
-                arbitration_id=codec.sync_id,
-                data=codec.encode_sync(counter),
-                is_extended_id=False,
-                timestamp=time.time(),
-            )
-            bus.send(sync)
-            rp = can.Message(
-                arbitration_id=codec.rpdo_id,
-                data=codec.encode_setpoint(0.0, CW_ENABLE_OPERATION, counter),
-                is_extended_id=False,
-                timestamp=time.time(),
-            )
-            bus.send(rp)
-            if logger:
-                logger.frame(sync)
-                logger.frame(rp)
-            if not lockstep:
-                time.sleep(self.machine.drive.T_s)
-            while True:
-                rx = bus.recv(0.002 if lockstep else 0)
-                if rx is None:
-                    break
-                if logger:
-                    logger.frame(rx)
 
 
 def try_realtime(cpu: int | None = 1) -> list[str]:

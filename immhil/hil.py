@@ -159,11 +159,16 @@ def run_hil(
     realtime_sched: bool = True,
     progress=None,
     fake: FakeInverterProcess | None = None,
+    safety: object | None = None,
+    lockstep_timeout_s: float = 2.0,
 ) -> dict:
     """Bring the drive up, run one injection cycle, shut the drive down; returns metrics.
 
-    Logs go to ``out_dir`` (frame log, ``cycles.csv``, ``metrics.json``); the drive is left
-    with its power stage off ('ready to switch on') on every exit path that can reach it.
+    Logs go to ``out_dir`` (frame log, ``cycles.csv``, ``events.csv``, ``metrics.json``); the
+    drive is left with its power stage off ('ready to switch on') on every exit path that can
+    reach it. ``safety`` is the :class:`~immhil.config.SafetyParams` of the supervision
+    (default: the built-in defaults); ``metrics["safety"]["stop_reason"]`` says whether and
+    why the gateway stopped the machine.
     """
     service, cyclic = open_gateway_buses(cfg, channel)
     logger = RunLogger(out_dir, frame_log) if out_dir is not None else None
@@ -195,6 +200,8 @@ def run_hil(
                 logger=logger,
                 stop=stop,
                 progress=progress,
+                safety=safety,
+                lockstep_timeout_s=lockstep_timeout_s,
             )
         metrics["bring_up"] = info
         return metrics

@@ -43,7 +43,7 @@ from numba import njit
 
 from immhil.config import JacobianMode, MPCParams
 from immhil.controller import Measurement
-from immhil.estimator import E_CNO, LoadEstimator, estimator_update
+from immhil.estimator import E_CNO, E_PH, E_VS, E_XPREV, LoadEstimator, estimator_update
 from immhil.model import (
     I_ETA_HM,
     I_P_0,
@@ -953,11 +953,28 @@ class MPCController:
         self.ZH[:] = self.T[0]
         self.NPH[:] = m.n_p
 
+    def _predicted(self, m: Measurement) -> Measurement:
+        """A held measurement (``fresh=False``, the gateway got no valid TPDOs this cycle)
+        replaced by the prediction: ``x_s`` one step further with the estimator's filtered
+        velocity, ``p_h`` the estimator's one-step prediction ``p_h_hat`` (so the innovation is
+        0 and (13) runs open loop), ``n_p`` the speed reference the drive follows now (the
+        setpoint sent ``N_td`` samples ago; the speed loop's lag is neglected for the few
+        cycles a hold lasts). The delay compensation (21) then predicts from these."""
+        S = self.estimator.S
+        n_p = float(self.NPH[0]) if self.NPH.size else m.n_p
+        x_s = float(S[E_XPREV] + S[E_VS] * self.T_s)
+        return Measurement(m.k, x_s, float(S[E_PH]), n_p, m.tau_el, fresh=False)
+
     def step(self, m: Measurement) -> float:
-        """One cycle: estimator, phase, delay compensation, OCP; returns ``n_p^d`` [rev/s]."""
+        """One cycle: estimator, phase, delay compensation, OCP; returns ``n_p^d`` [rev/s].
+
+        A measurement with ``fresh=False`` is replaced by the prediction (:meth:`_predicted`).
+        """
         t0 = time.perf_counter_ns()
         if self._k0 is None:
             self._start(m)
+        elif not m.fresh:
+            m = self._predicted(m)
         k = m.k - self._k0
         phase = self.logic.update(k, m.x_s, m.p_h)
         self._k = k

@@ -16,10 +16,11 @@ import pytest
 
 from immhil.bus.busconfig import load_bus, vcan_available
 from immhil.bus.codec import default_devices_dir
-from immhil.config import load_machine, load_mold, load_scenario
+from immhil.config import SafetyParams, load_machine, load_mold, load_scenario
 from immhil.hil import FakeInverterProcess, run_hil
 from immhil.sim import build_controller, simulate
 
+RELAXED = SafetyParams(max_missing=100_000, max_missing_rate=1.0, max_overruns=100_000)
 SCENARIO = "melt-cushion-stiff"  # short (2.5 s of cycle time); uses filling and packing
 
 
@@ -32,6 +33,10 @@ def _sim_metrics(seed: int) -> dict:
 
 
 def _hil(bus_name: str, channel: str | None, out_dir, seed: int, lockstep: bool = True):
+    """One HIL cycle. Real time runs with the TPDO supervision relaxed: they check the
+    behaviour of the real-time path, and a shared 2-core CI box can starve the fake inverter
+    for more than the 10 cycles after which the default supervision stops the machine
+    (tests/test_faults.py tests that stop)."""
     machine = load_machine("default")
     sc = load_scenario(SCENARIO)
     cfg = load_bus(bus_name)
@@ -51,6 +56,7 @@ def _hil(bus_name: str, channel: str | None, out_dir, seed: int, lockstep: bool 
             channel=channel,
             fake=fake,
             realtime_sched=False,
+            safety=None if lockstep else RELAXED,
         )
 
 

@@ -1,0 +1,531 @@
+"""Safety supervision of the gateway loop and the safe stop.
+
+Two small pieces that depend on nothing but the frame codec and the CiA 402 words, never on
+the MPC or the estimator:
+
+* :class:`SafetyMonitor` looks at every frame the loop receives and at every setpoint it is
+  about to send. It accepts a cycle's three TPDOs only if they have the right length and echo
+  this SYNC; it rejects (and counts) everything else: stale and duplicated frames, wrong DLC,
+  unknown ids, a sensor status with an error bit, values outside the sensors' measuring range
+  and jumps no screw can make. A cycle without a valid set holds the last valid measurement
+  (``fresh=False``: the controller predicts). It trips, and so asks for a safe stop, on
+
+  ======================  ==================================================  ============
+  reason                  condition                                           detection
+  ======================  ==================================================  ============
+  ``tpdo_loss``           more than ``max_missing`` invalid cycles in a row   max_missing+1
+  ``tpdo_rate``           more than ``max_missing_rate`` of the window        window
+  ``pressure_trip``       valid ``p_h > p_trip``                              same cycle
+  ``stroke``              valid ``x_s`` outside ``0..x_max`` (+ margin)       same cycle
+  ``stuck_sensor``        same reading ``stuck_cycles`` while the pump turns  stuck_cycles
+  ``emcy``                an EMCY with a non-zero error code                  same cycle
+  ``drive_fault``         statusword: fault or not 'operation enabled'        same cycle
+  ``heartbeat_loss``      no heartbeat of a node for ``heartbeat_timeout``    timeout
+  ``node_state``          a heartbeat reports a node not OPERATIONAL          same cycle
+  ``controller_overrun``  ``max_overruns`` steps in a row past the deadline   max_overruns
+  ``controller_invalid``  ``max_invalid_setpoints`` bad setpoints in a row    that many
+  ======================  ==================================================  ============
+
+  A non-finite or out-of-range setpoint (beyond twice the drive's speed limit: the drive
+  clamps anything up to its limit itself, more than that is garbage) is never sent: it is
+  replaced by the safe setpoint, the last valid one ramped toward 0 with the drive's
+  deceleration limit.
+
+* :func:`safe_stop` sends, for ``cycles`` SYNCs, the RPDO with target speed 0 and the
+  controlword 'quick stop' (CiA 402 transition 11): the drive ramps the pump down with its
+  quick stop ramp and, with quick stop option code 2, ends in 'switch on disabled' (power
+  stage off). The same function with ``quick_stop=False`` (controlword 'enable operation' and
+  target 0) is the controlled ramp-down at the end of a normal cycle and after SIGINT/SIGTERM.
+  SYNC keeps running during the stop because the drive (and the fake inverter's plant) is
+  synchronous to it; a drive that is gone simply does not answer, which costs nothing.
+"""
+
+from __future__ import annotations
+
+import enum
+import logging
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import can
+import numpy as np
+
+from immhil.bus.codec import (
+    SENSOR_POSITION_ERROR,
+    SENSOR_POSITION_OVERRANGE,
+    SENSOR_PRESSURE_ERROR,
+    SENSOR_PRESSURE_OVERRANGE,
+    FrameCodec,
+)
+from immhil.cia402 import Command, controlword
+from immhil.controller import Measurement
+
+log = logging.getLogger(__name__)
+
+SENSOR_ERROR_BITS = (
+    SENSOR_POSITION_ERROR
+    | SENSOR_PRESSURE_ERROR
+    | SENSOR_POSITION_OVERRANGE
+    | SENSOR_PRESSURE_OVERRANGE
+)
+"""Status bits of the sensor frame that make its values unusable."""
+CW_QUICK_STOP = controlword(Command.QUICK_STOP)
+CW_ENABLE_OPERATION = controlword(Command.ENABLE_OPERATION)
+_SW_STATE_MASK = 0x006F
+_SW_OPERATION_ENABLED = 0x0027
+_SW_FAULT = 0x0008
+_HB_OPERATIONAL = 0x05
+
+
+class StopReason(enum.Enum):
+    """Why the gateway stopped the cycle early (see the module docstring)."""
+
+    TPDO_LOSS = "tpdo_loss"
+    TPDO_RATE = "tpdo_rate"
+    PRESSURE_TRIP = "pressure_trip"
+    STROKE = "stroke"
+    STUCK_SENSOR = "stuck_sensor"
+    EMCY = "emcy"
+    DRIVE_FAULT = "drive_fault"
+    HEARTBEAT_LOSS = "heartbeat_loss"
+    NODE_STATE = "node_state"
+    CONTROLLER_OVERRUN = "controller_overrun"
+    CONTROLLER_INVALID = "controller_invalid"
+    SIGNAL = "signal"  # SIGINT / SIGTERM: controlled ramp-down, not a quick stop
+
+
+class Reject(enum.Enum):
+    """Why a received frame or a cycle's measurement was not given to the controller."""
+
+    MISSING = "missing"  # no TPDO of this SYNC before the receive deadline
+    STALE = "stale"  # echo of another SYNC (late or repeated frame)
+    DUPLICATE = "duplicate"  # a second frame for this SYNC
+    WRONG_DLC = "wrong_dlc"
+    UNKNOWN_ID = "unknown_id"
+    SENSOR_ERROR = "sensor_error"  # error / overrange bit in the sensor status
+    OUT_OF_RANGE = "out_of_range"  # outside the sensor's measuring range
+    IMPLAUSIBLE = "implausible"  # a jump no screw or pressure can make in one cycle
+    BAD_SETPOINT = "bad_setpoint"  # non-finite or out-of-range controller output
+
+
+@dataclass(frozen=True)
+class SafetyEvent:
+    """One logged event: the cycle, what, and the detail a user reads."""
+
+    k: int
+    kind: str
+    detail: str
+
+
+@dataclass
+class Trip:
+    """A request for a safe stop."""
+
+    reason: StopReason
+    k: int
+    detail: str
+
+
+@dataclass
+class SafetyCounters:
+    """Rejections by class and held cycles."""
+
+    rejected: dict[str, int] = field(default_factory=lambda: {r.value: 0 for r in Reject})
+    held_cycles: int = 0
+    overruns: int = 0
+
+
+class SafetyMonitor:
+    """Per-cycle supervision (see the module docstring).
+
+    Parameters
+    ----------
+    params
+        :class:`immhil.config.SafetyParams`.
+    machine
+        :class:`immhil.config.MachineParams` (stroke, p_h_max, drive limits).
+    codec
+        The frame codec (ids, lengths, decoding).
+    drive_node, sensor_node
+        CANopen node ids (EMCY and heartbeat ids).
+    now
+        Time of the start of supervision [s] (the heartbeat clocks start here).
+    """
+
+    def __init__(
+        self,
+        params: object,
+        machine: object,
+        codec: FrameCodec,
+        *,
+        drive_node: int = 1,
+        sensor_node: int = 2,
+        now: float = 0.0,
+    ) -> None:
+        self.p = params
+        self.codec = codec
+        scr, d = machine.screw, machine.drive
+        self.x_max = scr.x_max
+        self.p_trip = params.p_trip if params.p_trip is not None else machine.hydraulics.p_h_max
+        self.n_max = d.n_max
+        self.dn_stop = abs(d.dn_min) * d.T_s  # safe setpoint ramp per cycle [rev/s]
+        self.T_s = d.T_s
+        self.tpdo_ids = (codec.drive_tpdo1_id, codec.drive_tpdo2_id, codec.sensor_tpdo_id)
+        self.lengths = tuple(codec.frames[i].length for i in self.tpdo_ids)
+        self.emcy_ids = {0x80 + drive_node: "drive", 0x80 + sensor_node: "sensor"}
+        self.hb_ids = {0x700 + drive_node: "drive", 0x700 + sensor_node: "sensor"}
+        self.known_ids = {
+            codec.sync_id, codec.rpdo_id, 0x000, *self.tpdo_ids, *self.emcy_ids, *self.hb_ids,
+            *(0x580 + n for n in (drive_node, sensor_node)),
+            *(0x600 + n for n in (drive_node, sensor_node)),
+        }  # fmt: skip
+        self.hb_seen = {name: now for name in self.hb_ids.values()}
+        self.counters = SafetyCounters()
+        self.events: list[SafetyEvent] = []
+        self.trip: Trip | None = None
+        self.on_event: Callable[[SafetyEvent], None] | None = None
+        self._window = np.zeros(params.missing_window, dtype=bool)
+        self._wi = 0
+        self._filled = 0
+        self._bad_run = 0
+        self._overrun_run = 0
+        self._invalid_run = 0
+        self._last: Measurement | None = None
+        self._last_n = 0.0
+        self._stuck = [0, 0]  # cycles the position / pressure reading has not changed
+        self._k = 0
+        self._counter = 0
+        self.got: list[bytes | None] = [None, None, None]
+        self.n_got = 0
+
+    # -- events ---------------------------------------------------------------------------------
+
+    def _event(self, kind: str, detail: str) -> None:
+        ev = SafetyEvent(self._k, kind, detail)
+        self.events.append(ev)
+        if self.on_event is not None:
+            self.on_event(ev)
+
+    def _reject(self, why: Reject, detail: str) -> None:
+        self.counters.rejected[why.value] += 1
+        self._event(why.value, detail)
+
+    def _trip(self, reason: StopReason, detail: str) -> None:
+        if self.trip is None:
+            self.trip = Trip(reason, self._k, detail)
+            self._event(f"trip:{reason.value}", detail)
+            log.error("cycle %d: safe stop: %s (%s)", self._k, reason.value, detail)
+
+    # -- frames ---------------------------------------------------------------------------------
+
+    def begin_cycle(self, k: int, counter: int) -> None:
+        """A SYNC with ``counter`` went out for cycle ``k``."""
+        self._k = k
+        self._counter = counter
+        self.got = [None, None, None]
+        self.n_got = 0
+
+    def frame(self, aid: int, data: bytes | bytearray, now: float) -> bool:
+        """Classify one received frame; True if it completed this cycle's set of TPDOs."""
+        ids = self.tpdo_ids
+        for i in range(3):
+            if aid == ids[i]:
+                if len(data) != self.lengths[i]:
+                    self._reject(Reject.WRONG_DLC, f"0x{aid:03X} with {len(data)} bytes")
+                    return False
+                if data[-1] != self._counter:
+                    self._reject(
+                        Reject.STALE, f"0x{aid:03X} echoes SYNC {data[-1]}, not {self._counter}"
+                    )
+                    return False
+                if self.got[i] is not None:
+                    self._reject(Reject.DUPLICATE, f"0x{aid:03X} twice for SYNC {self._counter}")
+                    return False
+                self.got[i] = bytes(data)
+                self.n_got += 1
+                return self.n_got == 3
+        name = self.emcy_ids.get(aid)
+        if name is not None:
+            if len(data) >= 2:
+                code = data[0] | data[1] << 8
+                if code:
+                    reg = data[2] if len(data) > 2 else 0
+                    self._trip(
+                        StopReason.EMCY, f"EMCY 0x{code:04X} from the {name}, register 0x{reg:02X}"
+                    )
+            return False
+        name = self.hb_ids.get(aid)
+        if name is not None:
+            self.hb_seen[name] = now
+            state = data[0] & 0x7F if len(data) >= 1 else -1
+            if state != _HB_OPERATIONAL:
+                self._trip(StopReason.NODE_STATE, f"the {name} reports NMT state 0x{state:02X}")
+            return False
+        if aid not in self.known_ids:
+            self._reject(Reject.UNKNOWN_ID, f"0x{aid:03X}")
+        return False
+
+    def check_heartbeats(self, now: float) -> None:
+        """Trip if a node's heartbeat is older than ``heartbeat_timeout``."""
+        timeout = self.p.heartbeat_timeout
+        for name, seen in self.hb_seen.items():
+            if now - seen > timeout:
+                self._trip(
+                    StopReason.HEARTBEAT_LOSS,
+                    f"no heartbeat of the {name} for {(now - seen) * 1e3:.0f} ms",
+                )
+
+    # -- the cycle's measurement ----------------------------------------------------------------
+
+    def measurement(self, k: int) -> tuple[Measurement | None, int]:
+        """The measurement for the controller after the receive phase of cycle ``k``.
+
+        Returns the valid measurement of this cycle (``fresh=True``), or the last valid one
+        held (``fresh=False``), or None if there has never been a valid one; and the drive's
+        statusword (-1 if its TPDO1 is missing).
+        """
+        c = self.codec
+        got = self.got
+        sw = -1
+        m = None
+        why: tuple[Reject, str] | None = None
+        if got[0] is not None:
+            sw, _, _ = c.decode_drive_tpdo1(got[0])
+            if sw & _SW_FAULT:
+                self._trip(StopReason.DRIVE_FAULT, f"statusword 0x{sw:04X}: fault")
+            elif sw & _SW_STATE_MASK != _SW_OPERATION_ENABLED:
+                self._trip(
+                    StopReason.DRIVE_FAULT, f"statusword 0x{sw:04X}: not 'operation enabled'"
+                )
+        if self.n_got < 3:
+            why = (Reject.MISSING, "no " + ", ".join(
+                f"0x{self.tpdo_ids[i]:03X}" for i in range(3) if got[i] is None
+            ))  # fmt: skip
+        else:
+            _, n_p, _ = c.decode_drive_tpdo1(got[0])
+            tau, _, _ = c.decode_drive_tpdo2(got[1])
+            x_s, p_h, status, _ = c.decode_sensor(got[2])
+            why = self._check_values(x_s, p_h, status)
+            if why is None:
+                m = Measurement(k, x_s, p_h, n_p, tau)
+        self._window[self._wi] = m is None
+        self._wi = (self._wi + 1) % self._window.size
+        self._filled = min(self._filled + 1, self._window.size)
+        if m is not None:
+            self._bad_run = 0
+            self._check_trips(m)
+            self._last = m
+            return m, sw
+        self._reject(*why)
+        self._bad_run += 1
+        self.counters.held_cycles += 1
+        p = self.p
+        if self._bad_run > p.max_missing:
+            self._trip(
+                StopReason.TPDO_LOSS,
+                f"no valid measurement for {self._bad_run} cycles (last: {why[0].value})",
+            )
+        elif self._filled == self._window.size:
+            rate = float(self._window.mean())
+            if rate > p.max_missing_rate:
+                self._trip(
+                    StopReason.TPDO_RATE,
+                    f"{rate:.0%} of the last {self._window.size} cycles without a valid "
+                    "measurement",
+                )
+        last = self._last
+        if last is None:
+            return None, sw
+        return Measurement(k, last.x_s, last.p_h, last.n_p, last.tau_el, fresh=False), sw
+
+    def _check_values(self, x_s: float, p_h: float, status: int) -> tuple[Reject, str] | None:
+        p = self.p
+        if status & SENSOR_ERROR_BITS:
+            return Reject.SENSOR_ERROR, f"sensor status 0x{status:02X}"
+        if not -p.x_sensor_margin <= x_s <= self.x_max + p.x_sensor_margin:
+            return Reject.OUT_OF_RANGE, f"x_s {x_s * 1e3:.3f} mm outside the encoder range"
+        if not p.p_sensor_min <= p_h <= p.p_sensor_max:
+            return Reject.OUT_OF_RANGE, f"p_h {p_h / 1e5:.2f} bar outside the transducer range"
+        last = self._last
+        if last is not None:
+            held = self._bad_run + 1  # cycles since the last valid measurement
+            if abs(x_s - last.x_s) > p.max_dx * held:
+                return Reject.IMPLAUSIBLE, (
+                    f"x_s jumps {(x_s - last.x_s) * 1e3:+.3f} mm in {held} cycle(s)"
+                )
+            if abs(p_h - last.p_h) > p.max_dp * held:
+                return Reject.IMPLAUSIBLE, (
+                    f"p_h jumps {(p_h - last.p_h) / 1e5:+.2f} bar in {held} cycle(s)"
+                )
+        return None
+
+    def _check_trips(self, m: Measurement) -> None:
+        p = self.p
+        if m.p_h > self.p_trip:
+            self._trip(
+                StopReason.PRESSURE_TRIP,
+                f"p_h {m.p_h / 1e5:.2f} bar above the trip limit {self.p_trip / 1e5:.1f} bar",
+            )
+        if not -p.stroke_margin <= m.x_s <= self.x_max + p.stroke_margin:
+            self._trip(
+                StopReason.STROKE,
+                f"x_s {m.x_s * 1e3:.3f} mm outside the stroke 0..{self.x_max * 1e3:.1f} mm",
+            )
+        last = self._last
+        if p.stuck_cycles and last is not None:
+            turning = abs(m.n_p) > p.stuck_speed
+            for j, (a, b) in enumerate(((m.x_s, last.x_s), (m.p_h, last.p_h))):
+                self._stuck[j] = self._stuck[j] + 1 if (turning and a == b) else 0
+                if self._stuck[j] >= p.stuck_cycles:
+                    what = ("position", "pressure")[j]
+                    self._trip(
+                        StopReason.STUCK_SENSOR,
+                        f"{what} reading unchanged for {self._stuck[j]} cycles at "
+                        f"{abs(m.n_p) * 60:.0f} rpm",
+                    )
+
+    # -- the controller's output ----------------------------------------------------------------
+
+    def setpoint(self, n_d: float, step_s: float, budget_s: float | None) -> float:
+        """The setpoint to send for the controller's ``n_d`` [rev/s].
+
+        ``step_s`` is how long the controller step took; ``budget_s`` the time it had (None in
+        lockstep: no deadline).
+        """
+        p = self.p
+        if budget_s is not None and step_s > budget_s:
+            self.counters.overruns += 1
+            self._overrun_run += 1
+            if self._overrun_run >= p.max_overruns:
+                self._trip(
+                    StopReason.CONTROLLER_OVERRUN,
+                    f"{self._overrun_run} controller steps in a row over "
+                    f"{budget_s * 1e6:.0f} us (last {step_s * 1e6:.0f} us)",
+                )
+        else:
+            self._overrun_run = 0
+        if math.isfinite(n_d) and abs(n_d) <= 2.0 * self.n_max:
+            self._invalid_run = 0
+            self._last_n = n_d
+            return n_d
+        self._invalid_run += 1
+        self._reject(Reject.BAD_SETPOINT, f"controller returned {n_d!r} rev/s")
+        if self._invalid_run >= p.max_invalid_setpoints:
+            self._trip(
+                StopReason.CONTROLLER_INVALID,
+                f"{self._invalid_run} invalid setpoints in a row (last {n_d!r})",
+            )
+        return self.safe_setpoint()
+
+    def safe_setpoint(self) -> float:
+        """The last valid setpoint, one deceleration step closer to 0 [rev/s]."""
+        n = self._last_n
+        step = self.dn_stop
+        n = n - step if n > step else n + step if n < -step else 0.0
+        self._last_n = n
+        return n
+
+    def summary(self) -> dict:
+        """For ``metrics.json``: trip, rejections, held cycles, overruns."""
+        t = self.trip
+        return {
+            "stop_reason": t.reason.value if t else None,
+            "stop_cycle": t.k if t else None,
+            "stop_detail": t.detail if t else None,
+            "held_cycles": self.counters.held_cycles,
+            "overruns": self.counters.overruns,
+            "rejected": dict(self.counters.rejected),
+            "events": len(self.events),
+        }
+
+
+def safe_stop(
+    bus: can.BusABC,
+    codec: FrameCodec,
+    counter: int,
+    *,
+    cycles: int,
+    T_s: float,
+    quick_stop: bool = True,
+    lockstep: bool = False,
+    on_frame: Callable[[can.Message], None] | None = None,
+) -> int:
+    """Stop the drive: ``cycles`` SYNCs, each followed by the RPDO with target speed 0.
+
+    Parameters
+    ----------
+    bus
+        The cyclic bus.
+    codec
+        The frame codec.
+    counter
+        SYNC counter of the last cycle sent.
+    cycles
+        SYNCs to send.
+    T_s
+        Cycle time [s]; the SYNCs are paced by it unless ``lockstep``.
+    quick_stop
+        Controlword 'quick stop' (transition 11) instead of 'enable operation'.
+    lockstep
+        Wait up to 2 ms for the drive's frames instead of pacing by the wall clock.
+    on_frame
+        Called with every frame sent and received (the frame log).
+
+    Returns
+    -------
+    int
+        The last SYNC counter sent. Send errors are counted in the log, never raised: the stop
+        must go on when the bus is in trouble.
+    """
+    word = CW_QUICK_STOP if quick_stop else CW_ENABLE_OPERATION
+    failed = 0
+    for _ in range(cycles):
+        counter = codec.next_sync_counter(counter)
+        for aid, data in (
+            (codec.sync_id, codec.encode_sync(counter)),
+            (codec.rpdo_id, codec.encode_setpoint(0.0, word, counter)),
+        ):
+            msg = can.Message(
+                arbitration_id=aid, data=data, is_extended_id=False, timestamp=time.time()
+            )
+            try:
+                bus.send(msg)
+            except can.CanError:
+                failed += 1
+                continue
+            if on_frame is not None:
+                on_frame(msg)
+        t_next = time.monotonic() + T_s
+        while True:
+            wait = 0.002 if lockstep else t_next - time.monotonic()
+            try:
+                rx = bus.recv(max(wait, 0.0))
+            except can.CanError:
+                rx = None
+            if rx is None:
+                break
+            if on_frame is not None:
+                on_frame(rx)
+        if not lockstep:
+            rest = t_next - time.monotonic()
+            if rest > 0:
+                time.sleep(rest)
+    if failed:
+        log.warning("stop: %d frames could not be sent", failed)
+    return counter
+
+
+__all__ = [
+    "CW_ENABLE_OPERATION",
+    "CW_QUICK_STOP",
+    "SENSOR_ERROR_BITS",
+    "Reject",
+    "SafetyCounters",
+    "SafetyEvent",
+    "SafetyMonitor",
+    "StopReason",
+    "Trip",
+    "safe_stop",
+]
