@@ -53,7 +53,8 @@ log = logging.getLogger(__name__)
 CW_SHUTDOWN = 0x0006  # CiA 402 transitions 2, 6, 8
 CW_SWITCH_ON = 0x0007  # transition 3 (and 5: disable operation)
 CW_ENABLE_OPERATION = CONTROLWORD_ENABLE_OPERATION  # transition 4
-CW_FAULT_RESET = 0x0080  # transition 15 (rising edge of bit 7)
+CW_FAULT_RESET = 0x0080  # transition 15
+CW_DISABLE_VOLTAGE = 0x0000  # transitions 7, 9, 10, 12 (rising edge of bit 7)
 SW_MASK = 0x006F
 SW_READY_TO_SWITCH_ON = 0x0021
 SW_SWITCHED_ON = 0x0023
@@ -370,6 +371,16 @@ class Gateway:
         self._sdo_write(self.drive, 0x6040, 0, CW_SWITCH_ON, 2)
         self._sdo_write(self.drive, 0x6040, 0, CW_SHUTDOWN, 2)
 
+    def secure(self) -> None:
+        """After a safe stop: make sure the power stage is off without stepping toward
+        'switched on'. A drive in 'fault' or 'switch on disabled' is left alone (a fault needs
+        the operator's fault reset); any other state gets 'disable voltage' (CiA 402
+        transitions 7, 9, 10 or 12), which ends in 'switch on disabled'."""
+        sw = self.statusword()
+        if sw & SW_FAULT_BIT or sw & 0x004F == 0x0040:
+            return
+        self._sdo_write(self.drive, 0x6040, 0, CW_DISABLE_VOLTAGE, 2)
+
     def set_start_position(self, x_start: float) -> None:
         """Emulated dosing stroke: 0x2200 (um) on the fake inverter starts a new cycle."""
         self._write_verify(self.drive, 0x2200, 0, int(round(x_start / UM)), 4, signed=True)
@@ -428,13 +439,17 @@ class Gateway:
         cols = {c: np.full(k_max, np.nan) for c in names}
         stats = CycleStats()
         clock = clock or RealClock()
+        sp = safety if safety is not None else SafetyParams()
         mon = SafetyMonitor(
-            safety if safety is not None else SafetyParams(),
+            sp,
             self.machine,
             codec,
             drive_node=self.drive.id,
             sensor_node=self.sensor.id,
             now=clock.now(),
+            # virtual time: a loaded machine may pause the fake inverter (and its heartbeat)
+            # far longer than a real drive would, like the relaxed SYNC watchdog of lockstep
+            heartbeat_timeout=max(sp.heartbeat_timeout, 1.0) if lockstep else None,
         )
         self.monitor = mon
         if logger:
@@ -449,6 +464,7 @@ class Gateway:
         bus = self.cyclic
         while bus.recv(0) is not None:  # drop what is queued from before the cycle
             pass
+        mon.start(clock.now())
         counter = 0
         t0 = clock.now() + 2e-3
         budget = None if lockstep else 0.9 * T_s

@@ -207,8 +207,12 @@ def run_hil(
         return metrics
     finally:
         if gw is not None:
+            tripped = getattr(gw, "monitor", None) is not None and gw.monitor.trip is not None
             try:
-                gw.disable()
+                if tripped:
+                    gw.secure()  # leave it where the quick stop put it, power stage off
+                else:
+                    gw.disable()
             except Exception:  # the drive may be gone; the logs must still close
                 log.warning("could not disable the drive", exc_info=True)
             gw.close()

@@ -151,7 +151,10 @@ class SafetyMonitor:
     drive_node, sensor_node
         CANopen node ids (EMCY and heartbeat ids).
     now
-        Time of the start of supervision [s] (the heartbeat clocks start here).
+        Time of the start of supervision [s] (the heartbeat clocks start here; see
+        :meth:`start`).
+    heartbeat_timeout
+        Override of ``params.heartbeat_timeout`` [s] (lockstep runs use a longer one).
     """
 
     def __init__(
@@ -163,8 +166,12 @@ class SafetyMonitor:
         drive_node: int = 1,
         sensor_node: int = 2,
         now: float = 0.0,
+        heartbeat_timeout: float | None = None,
     ) -> None:
         self.p = params
+        self.heartbeat_timeout = (
+            params.heartbeat_timeout if heartbeat_timeout is None else heartbeat_timeout
+        )
         self.codec = codec
         scr, d = machine.screw, machine.drive
         self.x_max = scr.x_max
@@ -267,9 +274,15 @@ class SafetyMonitor:
             self._reject(Reject.UNKNOWN_ID, f"0x{aid:03X}")
         return False
 
+    def start(self, now: float) -> None:
+        """Supervision starts now: the heartbeat clocks restart (frames queued before the
+        first SYNC are dropped unread)."""
+        for name in self.hb_seen:
+            self.hb_seen[name] = now
+
     def check_heartbeats(self, now: float) -> None:
-        """Trip if a node's heartbeat is older than ``heartbeat_timeout``."""
-        timeout = self.p.heartbeat_timeout
+        """Trip if a node's heartbeat is older than the heartbeat timeout."""
+        timeout = self.heartbeat_timeout
         for name, seen in self.hb_seen.items():
             if now - seen > timeout:
                 self._trip(

@@ -1,0 +1,356 @@
+"""Fault injection end to end: one test per fault class over the socket transport.
+
+Each test starts the fake-inverter process with a seeded fault plan (``--faults``), runs the
+gateway as a user does (``immhil run --lockstep``, a subprocess), and checks the injected
+fault (the fake inverter's fault log), the gateway's reaction and the cycle it came in, the
+exit status, the final CiA 402 state of the drive (read by SDO afterwards) and what the logs
+(``events.csv``, ``cycles.csv``, ``metrics.json``) record. Lockstep makes the cycle numbers
+deterministic; the fault windows are in cycle time (cycle k starts at k ms).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import can
+import canopen
+import pytest
+import yaml
+
+from immhil.bus.busconfig import load_bus, open_bus
+from immhil.bus.codec import FrameCodec, default_devices_dir
+from immhil.cia402 import DriveState, state_from_statusword
+from immhil.config import SafetyParams, load_machine, load_mold, load_scenario
+from immhil.hil import FakeInverterProcess, run_hil
+from immhil.sim import build_controller, simulate
+
+SCENARIO = "form-injection"  # fill (~0.7 s, pump at up to 2000 rpm) and 1.5 s of packing
+EXIT_SAFE_STOP = 3
+
+
+def _drive_state(chan: str) -> DriveState:
+    """The drive's CiA 402 state by SDO, as a commissioning engineer would check it."""
+    bus = open_bus(load_bus("local"), channel=chan)
+    net = canopen.Network(bus)
+    net.connect()
+    try:
+        node = canopen.RemoteNode(1, str(default_devices_dir() / "drive.eds"))
+        net.add_node(node)
+        node.sdo.RESPONSE_TIMEOUT = 2.0
+        sw = int.from_bytes(node.sdo.upload(0x6041, 0), "little")
+        return state_from_statusword(sw)
+    finally:
+        net.disconnect()
+        bus.shutdown()
+
+
+def _run(tmp: Path, faults: list[dict] | None, *, safety: dict | None = None):
+    """Fake inverter with ``faults``, then ``immhil run --lockstep``; returns a result dict."""
+    chan = str(tmp / "can")
+    Path(chan).mkdir(parents=True)
+    out = tmp / "run"
+    extra = []
+    fault_log = tmp / "faults.csv"
+    if faults is not None:
+        plan = tmp / "plan.yaml"
+        plan.write_text(yaml.safe_dump({"name": "test", "seed": 3, "faults": faults}))
+        extra = ["--faults", str(plan), "--fault-log", str(fault_log)]
+    cmd = [
+        sys.executable, "-m", "immhil.cli", "--quiet", "run", "--bus", "local",
+        "--channel", chan, "--scenario", SCENARIO, "--lockstep", "--out", str(out), "--json",
+    ]  # fmt: skip
+    if safety is not None:
+        sp = tmp / "safety.yaml"
+        sp.write_text(yaml.safe_dump({"name": "test", **safety}))
+        cmd += ["--safety", str(sp)]
+    with FakeInverterProcess(
+        "local", "default", "plate", channel=chan, seed=0, sync_timeout_ms=10000.0, extra=extra
+    ) as fake:
+        r = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+        alive = fake.proc.poll() is None
+        state = _drive_state(chan) if alive else None
+        fake_status = fake.stop()
+    assert r.stdout, r.stderr[-3000:]
+    m = json.loads(r.stdout)
+    events = list(csv.DictReader((out / "events.csv").open()))
+    injected = list(csv.DictReader(fault_log.open())) if fault_log.exists() else []
+    rows = list(csv.DictReader((out / "cycles.csv").open()))
+    return {
+        "status": r.returncode, "stderr": r.stderr, "metrics": m, "safety": m["safety"],
+        "events": events, "injected": injected, "rows": rows, "state": state,
+        "fake_status": fake_status, "out": out,
+    }  # fmt: skip
+
+
+def _trip(res: dict, reason: str, start_cycle: int, within: int) -> int:
+    """The run ended with a safe stop for ``reason`` within ``within`` cycles of the fault."""
+    sv = res["safety"]
+    assert sv["stop_reason"] == reason, (sv, res["stderr"][-2000:])
+    assert res["status"] == EXIT_SAFE_STOP
+    assert not res["metrics"]["completed"]
+    k = sv["stop_cycle"]
+    assert start_cycle <= k <= start_cycle + within, k
+    trips = [e for e in res["events"] if e["kind"] == f"trip:{reason}"]
+    assert len(trips) == 1 and int(trips[0]["cycle"]) == k
+    assert f"SAFE STOP in cycle {k}: {reason}" in res["stderr"]
+    # the quick stop went out: RPDOs with controlword 'quick stop' (0x0002) and target 0
+    codec = FrameCodec.from_devices()
+    frames = list(can.LogReader(str(res["out"] / "frames.log")))
+    stops = [
+        codec.decode_setpoint(bytes(f.data)) for f in frames if f.arbitration_id == codec.rpdo_id
+    ]
+    quick = [s for s in stops if s[1] == 0x0002]
+    assert len(quick) >= 100 and all(s[0] == 0.0 for s in quick)
+    return k
+
+
+def _rode_through(res: dict, held: int) -> None:
+    """The run completed despite the fault, holding the measurement ``held`` cycles."""
+    sv = res["safety"]
+    assert sv["stop_reason"] is None, sv
+    assert res["status"] == 0, res["stderr"][-2000:]
+    assert res["metrics"]["completed"]
+    assert sv["held_cycles"] == held
+    assert sum(1 for r in res["rows"] if float(r["fresh"]) == 0.0) == held
+    assert res["state"] is DriveState.READY_TO_SWITCH_ON  # disabled after the cycle
+
+
+def _clean_sha() -> str:
+    machine = load_machine("default")
+    sc = load_scenario(SCENARIO)
+    ctrl = build_controller("mpc", machine, sc)
+    return simulate(machine, load_mold("plate"), sc, ctrl, seed=0).metrics["setpoints_sha256"]
+
+
+# -- frames lost, late, repeated, damaged ------------------------------------------------------
+
+
+def test_a_burst_of_lost_sensor_frames_stops_the_machine(tmp_path):
+    res = _run(tmp_path, [{"kind": "tpdo_loss", "frames": "sensor", "start_s": 0.2}])
+    assert res["injected"] and int(res["injected"][0]["sync"]) == 200
+    # cycles 200..209 are held (max_missing = 10), the 11th trips
+    k = _trip(res, "tpdo_loss", 200, 10)
+    assert k == 210
+    assert res["safety"]["held_cycles"] == 11
+    assert res["safety"]["rejected"]["missing"] == 11
+    assert res["state"] is DriveState.SWITCH_ON_DISABLED  # quick stop completed (option 2)
+
+
+def test_a_high_loss_rate_stops_the_machine(tmp_path):
+    # the sensor frames only: with all three lost a lockstep cycle waits the full 2 s timeout
+    res = _run(tmp_path, [{"kind": "tpdo_loss", "frames": "sensor", "rate": 0.45, "start_s": 0.1}])
+    k = _trip(res, "tpdo_rate", 100, 100)
+    lost = sum(1 for r in res["rows"] if float(r["fresh"]) == 0.0)
+    assert lost / 100 > 0.3 or lost > 30  # the window held more than the allowed rate
+    assert k > 130
+    assert res["state"] is DriveState.SWITCH_ON_DISABLED
+
+
+def test_single_lost_frames_are_held_and_predicted_over(tmp_path):
+    res = _run(tmp_path, [{"kind": "tpdo_loss", "frames": "drive2", "rate": 0.05, "start_s": 0.1}])
+    n = len([i for i in res["injected"] if i["kind"] == "tpdo_loss"])
+    assert n > 20
+    _rode_through(res, held=n)
+    assert res["metrics"]["fill"]["max_p_overshoot_bar"] < 5.0  # it still controlled
+
+
+def test_late_frames_are_rejected_as_stale(tmp_path):
+    res = _run(tmp_path, [{"kind": "tpdo_late", "start_s": 0.2, "end_s": 0.2045}])
+    assert len(res["injected"]) == 5  # cycles 200..204, all three frames each
+    _rode_through(res, held=5)
+    assert res["safety"]["rejected"]["stale"] == 15
+    held = [int(r["k"]) for r in res["rows"] if float(r["fresh"]) == 0.0]
+    assert held == [200, 201, 202, 203, 204]
+
+
+def test_duplicated_frames_are_rejected_and_change_nothing(tmp_path):
+    res = _run(tmp_path, [{"kind": "duplicate", "start_s": 0.2, "end_s": 0.2095}])
+    _rode_through(res, held=0)
+    rej = res["safety"]["rejected"]
+    # a copy that arrives before the set is complete is a duplicate, one after it is stale
+    # in the next cycle: 10 cycles x 3 copies either way
+    assert rej["duplicate"] + rej["stale"] == 30 and rej["duplicate"] >= 10
+    assert res["metrics"]["setpoints_sha256"] == _clean_sha()  # no effect on the control
+
+
+def test_stale_frames_are_held(tmp_path):
+    res = _run(tmp_path, [{"kind": "stale", "frames": "sensor", "start_s": 0.3, "end_s": 0.3035}])
+    _rode_through(res, held=4)
+    assert res["safety"]["rejected"]["stale"] == 4
+
+
+def test_corrupted_frames_never_reach_the_controller(tmp_path):
+    res = _run(tmp_path, [{"kind": "corrupt", "start_s": 0.25, "end_s": 0.2525}])
+    _rode_through(res, held=3)
+    assert res["safety"]["rejected"]["stale"] == 9  # the XORed echo matches no SYNC
+
+
+def test_wrong_dlc_is_rejected(tmp_path):
+    res = _run(
+        tmp_path,
+        [{"kind": "wrong_dlc", "frames": "sensor", "dlc": 5, "start_s": 0.2, "end_s": 0.2015}],
+    )
+    _rode_through(res, held=2)
+    assert res["safety"]["rejected"]["wrong_dlc"] == 2
+    assert [e["kind"] for e in res["events"]].count("wrong_dlc") == 2
+
+
+# -- sensor values -------------------------------------------------------------------------------
+
+
+def test_a_stuck_position_sensor_stops_the_machine(tmp_path):
+    res = _run(tmp_path, [{"kind": "sensor_stuck", "signal": "position", "start_s": 0.1}])
+    _trip(res, "stuck_sensor", 100, 60)  # 50 cycles unchanged while the pump turns
+    assert res["state"] is DriveState.SWITCH_ON_DISABLED
+
+
+def test_out_of_range_pressure_is_rejected_then_stops(tmp_path):
+    short = _run(
+        tmp_path / "a",
+        [{"kind": "sensor_out_of_range", "signal": "pressure", "start_s": 0.2, "end_s": 0.2025}],
+    )
+    _rode_through(short, held=3)
+    assert short["safety"]["rejected"]["out_of_range"] == 3
+    long = _run(
+        tmp_path / "b", [{"kind": "sensor_out_of_range", "signal": "pressure", "start_s": 0.2}]
+    )
+    _trip(long, "tpdo_loss", 200, 10)
+    assert "out_of_range" in long["safety"]["stop_detail"]
+
+
+def test_a_sensor_error_status_stops_the_machine(tmp_path):
+    res = _run(tmp_path, [{"kind": "sensor_error", "signal": "pressure", "start_s": 0.15}])
+    _trip(res, "tpdo_loss", 150, 10)
+    assert "sensor_error" in res["safety"]["stop_detail"]
+    assert res["safety"]["rejected"]["sensor_error"] == 11
+
+
+def test_pressure_above_the_trip_limit_stops_the_machine(tmp_path):
+    # no fault injected: the form-injection cycle reaches its 55 bar limit, the trip is at 40
+    res = _run(tmp_path, None, safety={"p_trip_bar": 40.0})
+    k = _trip(res, "pressure_trip", 1, 2000)
+    p = [float(r["p_h_bar"]) for r in res["rows"]]
+    assert p[k] > 40.0 and max(p[:k]) <= 40.0  # the first cycle above the limit
+    assert res["state"] is DriveState.SWITCH_ON_DISABLED
+
+
+def test_a_position_outside_the_stroke_stops_the_machine(tmp_path):
+    res = _run(
+        tmp_path,
+        [{"kind": "sensor_out_of_range", "signal": "position", "value": 152.0, "start_s": 0.2}],
+        safety={"max_dx_mm": 100.0},  # let the jump through to the stroke check
+    )
+    assert _trip(res, "stroke", 200, 0) == 200
+
+
+# -- the drive and the fake-inverter process -----------------------------------------------------
+
+
+def test_an_inverter_fault_with_emcy_stops_the_gateway(tmp_path):
+    res = _run(tmp_path, [{"kind": "inverter_fault", "emcy_code": 0x2310, "start_s": 0.3}])
+    k = _trip(res, "emcy", 300, 1)
+    assert "0x2310" in res["safety"]["stop_detail"]
+    assert k == 301  # the EMCY follows the TPDOs of SYNC 300
+    assert res["state"] is DriveState.FAULT
+
+
+def test_the_fake_inverter_dying_mid_cycle_stops_the_gateway(tmp_path):
+    res = _run(tmp_path, [{"kind": "die", "start_s": 0.4}])
+    assert res["fake_status"] == -9  # SIGKILL
+    _trip(res, "heartbeat_loss", 400, 1)  # the first cycle without TPDOs waits 2 s, then
+    assert res["injected"][0]["kind"] == "die"  # the fault log survived the SIGKILL
+
+
+def test_heartbeat_loss_stops_the_gateway(tmp_path):
+    res = _run(tmp_path, [{"kind": "heartbeat_loss", "start_s": 0.3}])
+    _trip(res, "heartbeat_loss", 300, 2000)  # 350 ms of wall time in lockstep
+    assert res["state"] is DriveState.SWITCH_ON_DISABLED
+
+
+# -- the controller ------------------------------------------------------------------------------
+
+
+class _Faulty:
+    """Wraps the MPC: from cycle ``k_bad`` it returns ``value`` or sleeps ``sleep_s``."""
+
+    def __init__(self, inner, k_bad: int, value: float | None = None, sleep_s: float = 0.0):
+        self.inner = inner
+        self.k_bad = k_bad
+        self.value = value
+        self.sleep_s = sleep_s
+        self.name = "faulty"
+        self.k = 0
+
+    @property
+    def phase(self):
+        return self.inner.phase
+
+    def warm_up(self) -> None:
+        self.inner.warm_up()
+
+    def step(self, m) -> float:
+        import time
+
+        n = self.inner.step(m)
+        self.k = m.k
+        if m.k < self.k_bad:
+            return n
+        if self.sleep_s:
+            time.sleep(self.sleep_s)
+            return n
+        return self.value
+
+
+def _run_inproc(tmp_path, controller, *, lockstep: bool, safety=None):
+    chan = str(tmp_path / "can")
+    Path(chan).mkdir()
+    machine = load_machine("default")
+    sc = load_scenario(SCENARIO)
+    with FakeInverterProcess(
+        "local", "default", "plate", channel=chan, seed=0, sync_timeout_ms=10000.0
+    ):
+        m = run_hil(
+            load_bus("local"), machine, sc, controller, lockstep=lockstep,
+            out_dir=tmp_path / "run", channel=chan, realtime_sched=False, safety=safety,
+        )  # fmt: skip
+        state = _drive_state(chan)
+    return m, state
+
+
+def test_non_finite_setpoints_are_never_sent(tmp_path):
+    machine = load_machine("default")
+    sc = load_scenario(SCENARIO)
+    ctrl = _Faulty(build_controller("mpc", machine, sc), k_bad=300, value=math.nan)
+    m, state = _run_inproc(tmp_path, ctrl, lockstep=True)
+    sv = m["safety"]
+    assert sv["stop_reason"] == "controller_invalid" and sv["stop_cycle"] == 302
+    assert sv["rejected"]["bad_setpoint"] == 3
+    codec = FrameCodec.from_devices()
+    frames = list(can.LogReader(str(tmp_path / "run" / "frames.log")))
+    sp = [codec.decode_setpoint(bytes(f.data)) for f in frames if f.arbitration_id == 0x201]
+    assert all(math.isfinite(n) for n, _, _ in sp)
+    # cycles 300..302: the last valid setpoint ramped toward 0 by the deceleration limit
+    n299, n300, n301 = sp[299][0], sp[300][0], sp[301][0]
+    step = abs(machine.drive.dn_min) * machine.drive.T_s
+    assert abs(n300) == pytest.approx(max(abs(n299) - step, 0.0), abs=1e-3)
+    assert abs(n301) == pytest.approx(max(abs(n300) - step, 0.0), abs=1e-3)
+    assert state is DriveState.SWITCH_ON_DISABLED
+
+
+def test_a_controller_that_overruns_its_deadline_is_stopped(tmp_path):
+    machine = load_machine("default")
+    sc = load_scenario(SCENARIO)
+    ctrl = _Faulty(build_controller("mpc", machine, sc), k_bad=200, sleep_s=2e-3)
+    # real time (overruns need a deadline); the TPDO supervision is relaxed so that a loaded
+    # CI machine cannot trip it first
+    safety = SafetyParams(max_missing=100_000, max_missing_rate=1.0)
+    m, state = _run_inproc(tmp_path, ctrl, lockstep=False, safety=safety)
+    sv = m["safety"]
+    assert sv["stop_reason"] == "controller_overrun"
+    assert 200 + 19 <= sv["stop_cycle"] <= 200 + 19 + 5
+    assert state is DriveState.SWITCH_ON_DISABLED
