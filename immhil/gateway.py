@@ -44,7 +44,14 @@ from immhil.bus.codec import FrameCodec, default_devices_dir
 from immhil.emulation import CONTROLWORD_ENABLE_OPERATION, GatewayCodec
 from immhil.errors import DriveFault, ImmHilError
 from immhil.references import Phase, References, max_cycles
-from immhil.safety import SafetyEvent, SafetyMonitor, StopReason, safe_stop
+from immhil.safety import (
+    RX_COMPLETE,
+    RX_TPDO,
+    SafetyEvent,
+    SafetyMonitor,
+    StopReason,
+    safe_stop,
+)
 from immhil.sim import COLUMNS, CSV_UNITS, PHASE_CODE, run_metrics
 from immhil.units import RPM, UM
 
@@ -404,6 +411,7 @@ class Gateway:
         safety: object | None = None,
         rx_deadline_s: float = 0.8e-3,
         lockstep_timeout_s: float = 2.0,
+        lockstep_settle_s: float = 0.05,
         fill_timeout: float = 10.0,
         ramp_down_cycles: int = 20,
         spin_rx_s: float = 2e-3,
@@ -421,7 +429,8 @@ class Gateway:
         normal ramp-down. The TPDOs are polled for ``spin_rx_s`` after SYNC before the loop
         blocks: waking a blocked thread costs 0.2-0.4 ms on a virtual machine. In lockstep
         the receive deadline is ``lockstep_timeout_s`` (virtual time; long enough never to
-        expire on a loaded machine unless frames are really lost).
+        expire on a loaded machine unless frames are really lost), shortened to
+        ``lockstep_settle_s`` once a frame of the drive's answer has arrived.
         """
         from immhil.config import SafetyParams
 
@@ -518,9 +527,14 @@ class Gateway:
                     stats.frames_received += 1
                     if logger:
                         logger.frame(rx)
-                    if mon.frame(rx.arbitration_id, rx.data, now):
+                    got = mon.frame(rx.arbitration_id, rx.data, now)
+                    if got == RX_COMPLETE:
                         t_rx = clock.now()
                         break
+                    if got == RX_TPDO and lockstep and k > 0:
+                        # the drive answers this SYNC: the rest of its burst follows within
+                        # microseconds, so a frame still missing after the settle time is lost
+                        deadline = min(deadline, now + lockstep_settle_s)
                 mon.check_heartbeats(clock.now())
                 m, _ = mon.measurement(k)
                 fresh = m is not None and m.fresh

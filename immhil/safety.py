@@ -77,6 +77,8 @@ _SW_STATE_MASK = 0x006F
 _SW_OPERATION_ENABLED = 0x0027
 _SW_FAULT = 0x0008
 _HB_OPERATIONAL = 0x05
+RX_OTHER, RX_TPDO, RX_COMPLETE = 0, 1, 2
+"""Results of :meth:`SafetyMonitor.frame`."""
 
 
 class StopReason(enum.Enum):
@@ -234,25 +236,31 @@ class SafetyMonitor:
         self.got = [None, None, None]
         self.n_got = 0
 
-    def frame(self, aid: int, data: bytes | bytearray, now: float) -> bool:
-        """Classify one received frame; True if it completed this cycle's set of TPDOs."""
+    def frame(self, aid: int, data: bytes | bytearray, now: float) -> int:
+        """Classify one received frame.
+
+        Returns :data:`RX_COMPLETE` if it completed this cycle's set of TPDOs,
+        :data:`RX_TPDO` if it is a TPDO of this SYNC but the set is not complete yet (the
+        drive is answering this SYNC), :data:`RX_OTHER` otherwise (rejected frames included:
+        a stale frame says nothing about this SYNC).
+        """
         ids = self.tpdo_ids
         for i in range(3):
             if aid == ids[i]:
                 if len(data) != self.lengths[i]:
                     self._reject(Reject.WRONG_DLC, f"0x{aid:03X} with {len(data)} bytes")
-                    return False
+                    return RX_OTHER
                 if data[-1] != self._counter:
                     self._reject(
                         Reject.STALE, f"0x{aid:03X} echoes SYNC {data[-1]}, not {self._counter}"
                     )
-                    return False
+                    return RX_OTHER
                 if self.got[i] is not None:
                     self._reject(Reject.DUPLICATE, f"0x{aid:03X} twice for SYNC {self._counter}")
-                    return False
+                    return RX_OTHER
                 self.got[i] = bytes(data)
                 self.n_got += 1
-                return self.n_got == 3
+                return RX_COMPLETE if self.n_got == 3 else RX_TPDO
         name = self.emcy_ids.get(aid)
         if name is not None:
             if len(data) >= 2:
@@ -262,17 +270,17 @@ class SafetyMonitor:
                     self._trip(
                         StopReason.EMCY, f"EMCY 0x{code:04X} from the {name}, register 0x{reg:02X}"
                     )
-            return False
+            return RX_OTHER
         name = self.hb_ids.get(aid)
         if name is not None:
             self.hb_seen[name] = now
             state = data[0] & 0x7F if len(data) >= 1 else -1
             if state != _HB_OPERATIONAL:
                 self._trip(StopReason.NODE_STATE, f"the {name} reports NMT state 0x{state:02X}")
-            return False
+            return RX_OTHER
         if aid not in self.known_ids:
             self._reject(Reject.UNKNOWN_ID, f"0x{aid:03X}")
-        return False
+        return RX_OTHER
 
     def start(self, now: float) -> None:
         """Supervision starts now: the heartbeat clocks restart (frames queued before the
@@ -533,6 +541,9 @@ def safe_stop(
 __all__ = [
     "CW_ENABLE_OPERATION",
     "CW_QUICK_STOP",
+    "RX_COMPLETE",
+    "RX_OTHER",
+    "RX_TPDO",
     "SENSOR_ERROR_BITS",
     "Reject",
     "SafetyCounters",

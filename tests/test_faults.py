@@ -145,15 +145,18 @@ def test_a_high_loss_rate_stops_the_machine(tmp_path):
     # the sensor frames only: with all three lost a lockstep cycle waits the full 2 s timeout
     res = _run(tmp_path, [{"kind": "tpdo_loss", "frames": "sensor", "rate": 0.45, "start_s": 0.1}])
     k = _trip(res, "tpdo_rate", 100, 100)
-    lost = sum(1 for r in res["rows"] if float(r["fresh"]) == 0.0)
-    assert lost / 100 > 0.3 or lost > 30  # the window held more than the allowed rate
+    held = res["safety"]["held_cycles"]
+    assert held > 30  # more than 30 % of the 100-cycle window, the trip cycle included
+    # every held cycle but the tripping one is in cycles.csv (the trip sends no setpoint)
+    assert sum(1 for r in res["rows"] if float(r["fresh"]) == 0.0) == held - 1
     assert k > 130
     assert res["state"] is DriveState.SWITCH_ON_DISABLED
 
 
 def test_single_lost_frames_are_held_and_predicted_over(tmp_path):
     res = _run(tmp_path, [{"kind": "tpdo_loss", "frames": "drive2", "rate": 0.05, "start_s": 0.1}])
-    n = len([i for i in res["injected"] if i["kind"] == "tpdo_loss"])
+    cycles = res["metrics"]["cycles"]  # the plan goes on during the ramp-down SYNCs
+    n = len([i for i in res["injected"] if int(i["sync"]) < cycles])
     assert n > 20
     _rode_through(res, held=n)
     assert res["metrics"]["fill"]["max_p_overshoot_bar"] < 5.0  # it still controlled
@@ -209,17 +212,21 @@ def test_a_stuck_position_sensor_stops_the_machine(tmp_path):
     assert res["state"] is DriveState.SWITCH_ON_DISABLED
 
 
-def test_out_of_range_pressure_is_rejected_then_stops(tmp_path):
+def test_out_of_range_values_are_rejected_then_stop(tmp_path):
+    # 600 bar: the transducer saturates at 400 bar and sets its overrange bit
     short = _run(
         tmp_path / "a",
         [{"kind": "sensor_out_of_range", "signal": "pressure", "start_s": 0.2, "end_s": 0.2025}],
     )
     _rode_through(short, held=3)
-    assert short["safety"]["rejected"]["out_of_range"] == 3
+    assert short["safety"]["rejected"]["sensor_error"] == 3
+    # 200 mm: inside what the frame can carry, outside the encoder's -5..155 mm, no status bit
     long = _run(
-        tmp_path / "b", [{"kind": "sensor_out_of_range", "signal": "pressure", "start_s": 0.2}]
+        tmp_path / "b",
+        [{"kind": "sensor_out_of_range", "signal": "position", "value": 200.0, "start_s": 0.2}],
     )
     _trip(long, "tpdo_loss", 200, 10)
+    assert long["safety"]["rejected"]["out_of_range"] == 11
     assert "out_of_range" in long["safety"]["stop_detail"]
 
 
@@ -235,7 +242,9 @@ def test_pressure_above_the_trip_limit_stops_the_machine(tmp_path):
     res = _run(tmp_path, None, safety={"p_trip_bar": 40.0})
     k = _trip(res, "pressure_trip", 1, 2000)
     p = [float(r["p_h_bar"]) for r in res["rows"]]
-    assert p[k] > 40.0 and max(p[:k]) <= 40.0  # the first cycle above the limit
+    assert len(p) == k and max(p) <= 40.0  # the first cycle above the limit trips
+    p_trip = float(res["safety"]["stop_detail"].split()[1])
+    assert 40.0 < p_trip < 45.0
     assert res["state"] is DriveState.SWITCH_ON_DISABLED
 
 
