@@ -584,6 +584,9 @@ def build_parser() -> argparse.ArgumentParser:
     from immhil.montecarlo import register as register_montecarlo
 
     register_montecarlo(sub, _Formatter)
+    from immhil.identify import register as register_identify
+
+    register_identify(sub, _Formatter)
 
     p_run = sub.add_parser(
         "run",
