@@ -576,6 +576,7 @@ def run_experiments(
 
     service, cyclic = open_gateway_buses(cfg, channel)
     gw = None
+    brought_up = False
     records: list[Record] = []
     bar = _tqdm(len(experiments), progress, "experiments")
     try:
@@ -585,9 +586,13 @@ def run_experiments(
             try:
                 gw.wait_for_nodes(timeout=min(0.5, node_timeout))
                 break
-            except DriveFault:
+            except DriveFault as err:
                 if time.monotonic() > t_end:
-                    raise
+                    raise DriveFault(
+                        f"the drive does not answer within {node_timeout:g} s ({err}); is it "
+                        "powered, on this bus and channel?"
+                    ) from err
+        brought_up = True  # from here on the drive may be enabled
         gw.bring_up()
         for e in experiments:
             if (gw.statusword() & SW_MASK) != SW_OPERATION_ENABLED:
@@ -619,10 +624,11 @@ def run_experiments(
     finally:
         bar.close()
         if gw is not None:
-            try:
-                gw.disable()
-            except Exception:  # the drive may be gone
-                log.warning("could not disable the drive", exc_info=True)
+            if brought_up:
+                try:
+                    gw.disable()
+                except Exception as err:  # the drive may be gone
+                    log.warning("could not disable the drive: %s", err)
             gw.close()
         for b in (cyclic, service):
             b.shutdown()
@@ -681,8 +687,9 @@ def write_machine_yaml(machine: object, fit: FitResult, path: Path) -> Path:
     )
     header = (
         f"# Written by 'immhil identify' from {src.name} on "
-        f"{time.strftime('%Y-%m-%d %H:%M:%S')}: {', '.join(PARAMETER_NAMES)} identified on the\n"
-        "# machine (closed-nozzle compressions and speed steps); see identify.md.\n"
+        f"{time.strftime('%Y-%m-%d %H:%M:%S')}:\n# {', '.join(e.name for e in fit.estimates)} "
+        "identified on the machine (closed-nozzle compressions and speed steps); see "
+        "identify.md.\n"
     )
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
