@@ -23,8 +23,15 @@ lockstep by default) as a scripted "controller":
   linear. The pump volume minus the cylinder displacement gives the oil compliance
   ``V_p / beta_p + 2 (V_ci0 - A_ci x_s) / beta_ci`` of (4); the two positions separate
   ``beta_p`` (independent of ``x_s``) from ``beta_ci`` (oil volume falls with ``x_s``). The
-  leakage ``1 - eta_vol = c_vol p_h`` scales the pump flow with ``p_h``; compressing at two
-  speeds and decompressing at two pressure levels decorrelates it from the compliances.
+  leakage ``1 - eta_vol = c_vol p_h`` scales the pump flow with ``p_h`` (only while the pump
+  turns: in this model there is no leakage at standstill, so holding a pressure shows none);
+  compressing at two speeds and decompressing at two levels gives it a signature of its own,
+  but it stays correlated with the oil moduli, which act on the same volume balance. On the
+  fake inverter (``default``, sensor noise seed 0) the correlations are
+  ``beta_p``/``c_vol`` +0.95, ``beta_p``/``beta_ci`` -0.92, ``beta_ci``/``c_vol`` -0.79, all
+  others below 0.11; the standard errors are 0.4 % for ``c_vol``, 0.03 % for ``beta_p`` and
+  ``beta_ci``, 0.001 % for ``beta_0`` and ``J_p``. With one screw position only,
+  ``beta_p`` and ``beta_ci`` are much less certain (tested).
 * ``speed-step``: steps of ``n_p^d`` to -1500 rpm and back at low pressure. The motor torque
   while the drive accelerates the pump at its slew limit is dominated by
   ``2 pi J_p dn_p/dt`` of (6) (about 140 Nm at 50000 rpm/s, the pump torque is a few Nm).
@@ -48,6 +55,8 @@ covariance ``s^2 (J^T J)^-1`` of the weighted problem at the optimum (``s^2`` th
 variance), reported as standard errors, 95 % intervals and the correlation matrix. These
 intervals assume white measurement noise and a correct model structure; against the fake
 inverter both hold, on a real machine model errors dominate and the intervals are optimistic.
+The replay starts each experiment at rest at ambient pressure, as the fake inverter does on
+0x2200; a real machine must be depressurised before each experiment.
 
 All other machine parameters (areas, volumes, masses, friction, ``eta_hm``, ``beta_1``,
 ``beta_2``) are taken from the machine file as known; an error in them biases the fit.
@@ -56,6 +65,7 @@ All other machine parameters (areas, volumes, masses, friction, ``eta_hm``, ``be
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import enum
 import json
@@ -594,9 +604,9 @@ def run_experiments(
                     ) from err
         brought_up = True  # from here on the drive may be enabled
         gw.bring_up()
-        for e in experiments:
-            if (gw.statusword() & SW_MASK) != SW_OPERATION_ENABLED:
-                gw.enable()
+        for i, e in enumerate(experiments):
+            if i > 0 or (gw.statusword() & SW_MASK) != SW_OPERATION_ENABLED:
+                gw.enable()  # the power stage is off between experiments
             bar.set_postfix_str(e.name)
             ctrl = ScriptedExperiment(e, machine.drive.T_s)
             logger = RunLogger(Path(out_dir) / e.name) if out_dir is not None else None
@@ -609,6 +619,8 @@ def run_experiments(
                     fill_timeout=min(e.t_max, 60.0),
                 )
             finally:
+                with contextlib.suppress(DriveFault):  # a lost drive: the error that matters
+                    gw.disable()  # is the one already raised, or the next enable's
                 if logger is not None:
                     logger.close()
             if ctrl.aborted:

@@ -187,6 +187,7 @@ def test_identify_against_the_fake_inverter_recovers_the_plant(tmp_path_factory)
         assert abs(d["start"] / true - 1) > 0.29, name
         assert abs(d["identified"] / true - 1) < TOL[name], (name, d)
         assert d["ci95"][0] < d["identified"] < d["ci95"][1]
+        assert abs(d["identified"] - true) < 4 * d["std"], (name, d)  # honest confidence
         assert abs(d["rel_error"]) < TOL[name]
     assert all(e["p_h_max_bar"] < 80 for e in res["experiments"])
     back = load_machine(out / "machine-identified.yaml")
