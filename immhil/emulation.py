@@ -70,6 +70,8 @@ class DriveEmulation:
         self.unit = InjectionUnit(machine, mold, x_start, seed=seed, delay_cycles=delay_cycles)
         self.statusword = STATUSWORD_OPERATION_ENABLED
         self.sensor_status = 0
+        self.p_offset = 0.0
+        """Added to the measured pressure [Pa] (sensor zero calibration, object 0x2104)."""
         self._pending: float | None = None
         self._last = 0.0
         self.k = 0
@@ -91,7 +93,7 @@ class DriveEmulation:
         frames = DriveFrames(
             c.encode_drive_tpdo1(self.statusword, s.n_p, counter),
             c.encode_drive_tpdo2(s.tau_el, s.n_demand, counter),
-            c.encode_sensor(x_m, p_m, self.sensor_status, counter),
+            c.encode_sensor(x_m, p_m + self.p_offset, self.sensor_status, counter),
         )
         if self._pending is None:
             self.missed_latches += 1

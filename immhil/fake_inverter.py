@@ -174,6 +174,7 @@ from immhil.cia402 import (
     encode_statusword,
 )
 from immhil.drive import D_DN_MAX, D_DN_MIN, D_N_MAX, D_T_S, D_TAU_MAX
+from immhil.driveparams import period_to_60c2 as _period_to_60c2
 from immhil.emulation import DriveEmulation, DriveFrames
 from immhil.errors import BusError, ConfigError, FrameError, ImmHilError
 from immhil.units import BAR, CM3, MM, RPM, UM
@@ -695,6 +696,7 @@ class FakeInverter:
             delay_cycles=self._delay_cycles,
         )
         self.drive = drive
+        drive.p_offset = self._pressure_offset()  # a sensor calibration outlives the cycle
         self._apply_limits()
         self._frames = None
         self._pending_sp = None
@@ -1023,6 +1025,7 @@ class FakeInverter:
 
     def _reset(self, slave: _Slave, kind: NmtReset) -> None:
         slave.reset(kind)
+        self.drive.p_offset = self._pressure_offset()
         if kind is NmtReset.APPLICATION:
             slave.error_register = 0
         if slave is self.drive_slave and kind is NmtReset.APPLICATION:
@@ -1197,7 +1200,7 @@ class FakeInverter:
         return DriveFrames(
             c.encode_drive_tpdo1(self._statusword, s.n_p, 0),
             c.encode_drive_tpdo2(s.tau_el, s.n_demand, 0),
-            c.encode_sensor(s.x_s, s.p_h, self.drive.sensor_status, 0),
+            c.encode_sensor(s.x_s, s.p_h + self.drive.p_offset, self.drive.sensor_status, 0),
         )
 
     def _drive_read(self, *, index: int, subindex: int, od: Any) -> int | None:
@@ -1333,20 +1336,22 @@ class FakeInverter:
             self._apply_limits()
 
     def _sensor_write(self, *, index: int, subindex: int, od: Any, data: bytes) -> None:
-        self._check_comm(self.sensor_slave, index, subindex, od.decode_raw(bytes(data)))
+        value = od.decode_raw(bytes(data))
+        if self._check_comm(self.sensor_slave, index, subindex, value):
+            return
+        if index == 0x2104:  # pressure offset, 0.01 bar: added to every pressure sample
+            self.drive.p_offset = value * 0.01 * BAR
+
+    def _pressure_offset(self) -> float:
+        """The sensor node's pressure offset 0x2104 [Pa] (EDS default after a reset)."""
+        local = self.sensor_slave.local
+        if 0x2104 not in local.object_dictionary:
+            return 0.0
+        return local.object_dictionary[0x2104].decode_raw(local.get_data(0x2104, 0)) * 0.01 * BAR
 
 
 def _clamp_i32(value: int) -> int:
     return max(-0x80000000, min(0x7FFFFFFF, value))
-
-
-def _period_to_60c2(period: float) -> tuple[int, int]:
-    """A period [s] as 0x60C2 (value u8, index i8): ``period = value * 10**index``."""
-    for index in (-3, -4, -5, -6, -2, -1, 0):
-        value = period / 10.0**index
-        if abs(value - round(value)) < 1e-6 * max(1.0, value) and 1 <= round(value) <= 255:
-            return round(value), index
-    raise ConfigError("interpolation period not representable in 0x60C2", value=period)
 
 
 # -- command line -------------------------------------------------------------------------------

@@ -45,7 +45,7 @@ from immhil.emulation import CONTROLWORD_ENABLE_OPERATION, DriveFrames, GatewayC
 from immhil.errors import DriveFault, ImmHilError
 from immhil.references import Phase, References, max_cycles
 from immhil.sim import COLUMNS, CSV_UNITS, PHASE_CODE, run_metrics
-from immhil.units import RPM, UM
+from immhil.units import UM
 
 log = logging.getLogger(__name__)
 
@@ -311,7 +311,6 @@ class Gateway:
     def bring_up(self, timeout: float = 5.0) -> dict:
         """Nodes up, identity read, limits and cycle time written and verified, CSV mode,
         NMT operational, CiA 402 stepped to 'operation enabled'. Returns what was read."""
-        d = self.machine.drive
         self.wait_for_nodes(timeout)
         for name, node in (("drive", self.drive), ("sensor", self.sensor)):
             self.identity[name] = {
@@ -321,14 +320,10 @@ class Gateway:
                 "revision": self._sdo_read(node, 0x1018, 3),
                 "serial": self._sdo_read(node, 0x1018, 4),
             }
-        rated_mNm = self._sdo_read(self.drive, 0x6076)
-        self._write_verify(self.drive, 0x6080, 0, int(round(d.n_max / RPM)), 4)
-        max_torque = int(round(1000.0 * d.tau_max / (rated_mNm / 1000.0))) if rated_mNm else 1000
-        self._write_verify(self.drive, 0x6072, 0, max_torque, 2)
-        self._write_verify(self.drive, 0x60C2, 1, int(round(d.T_s * 1000)), 1)
-        self._write_verify(self.drive, 0x60C2, 2, (-3) & 0xFF, 1)
-        self._write_verify(self.drive, 0x2201, 1, int(round(d.dn_min / RPM)), 4, signed=True)
-        self._write_verify(self.drive, 0x2201, 2, int(round(d.dn_max / RPM)), 4, signed=True)
+        from immhil import driveparams
+
+        # limits and cycle time from the machine YAML, written and read back (one table)
+        rated_mNm = round(driveparams.download(self.drive, self.machine).rated_torque_Nm * 1e3)
         self._sdo_write(self.drive, 0x6060, 0, 9, 1, signed=True)  # cyclic synchronous velocity
         if self._sdo_read(self.drive, 0x6061) != 9:
             raise DriveFault("drive does not report cyclic synchronous velocity mode (0x6061)")
