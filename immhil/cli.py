@@ -117,6 +117,111 @@ def cmd_params_check(args: argparse.Namespace, out: Out) -> int:
     return EXIT_OK
 
 
+def _drive_params_table(out: Out, res: dict, compare: bool) -> None:
+    out.text(f"  {'parameter':<20} {'objects':<20} {'drive':>12} {'machine YAML':>14}  verdict")
+    for r in res["params"]:
+        drive = "absent" if r.drive_value is None else f"{r.drive_value:.6g}"
+        yaml_v = "" if r.yaml_value is None else f"{r.yaml_value:.6g}"
+        verdict = r.verdict.value if (compare and r.verdict is not None) else ""
+        note = " (HIL emulation)" if r.emulation else ""
+        out.text(
+            f"  {r.key:<20} {r.objects:<20} {drive:>12} {yaml_v:>14}  {verdict}{note}  [{r.unit}]"
+        )
+
+
+def cmd_params_drive(args: argparse.Namespace, out: Out) -> int:
+    """upload / download / verify the drive parameters of the machine YAML by SDO."""
+    import datetime as _dt
+    from pathlib import Path
+
+    from immhil import driveparams
+    from immhil.bus.busconfig import load_bus
+    from immhil.commissioning import params_command
+    from immhil.config import load_machine
+
+    action = args.params_command
+    cfg = load_bus(args.bus)
+    machine = load_machine(args.machine) if (args.machine or action != "upload") else None
+    res = params_command(
+        cfg,
+        action,
+        machine,
+        channel=args.channel,
+        drive_node=args.drive_node,
+        timeout=args.timeout,
+    )
+    where = f"drive node {args.drive_node} on bus '{cfg.name}' ({args.channel or cfg.channel})"
+    what = {
+        "upload": "read from",
+        "download": "written to and read back from",
+        "verify": "compared on",
+    }[action]
+    against = f" against machine '{machine.name}' ({machine.source})" if machine else ""
+    out.text(f"drive parameters {what} {where}{against}")
+    out.text(f"  rated torque 0x6076: {res['rated_torque_Nm']:g} Nm")
+    _drive_params_table(out, res, machine is not None)
+    mismatches = [r for r in res["params"] if r.verdict is driveparams.Verdict.MISMATCH]
+    if machine is not None:
+        out.text("verdict: " + ("OK" if not mismatches else f"{len(mismatches)} MISMATCH"))
+    files = []
+    if action == "upload" and args.out:
+        header = (
+            f"drive parameters uploaded from {where}\n"
+            f"at {_dt.datetime.now().isoformat(timespec='seconds')} by immhil params upload;\n"
+            "merge over a machine file (the drive section) or compare with it"
+        )
+        path = Path(args.out)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(driveparams.yaml_fragment(res["params"], header))
+        files.append(str(path))
+        out.text(f"wrote {path}")
+    out.result(
+        {
+            "action": action,
+            "machine": machine.name if machine else None,
+            "rated_torque_Nm": res["rated_torque_Nm"],
+            "params": [r.as_dict() for r in res["params"]],
+            "ok": res["ok"],
+            "files": files,
+        }
+    )
+    if action == "upload":
+        return EXIT_OK
+    return EXIT_OK if res["ok"] else EXIT_FAILED
+
+
+def cmd_sensors_check(args: argparse.Namespace, out: Out) -> int:
+    """Sample the sensors at rest and grade them against the machine YAML."""
+    from immhil.bus.busconfig import load_bus
+    from immhil.commissioning import FAIL, sensor_check
+    from immhil.config import load_machine
+    from immhil.units import MM
+
+    cfg = load_bus(args.bus)
+    machine = load_machine(args.machine)
+    res = sensor_check(
+        cfg,
+        machine,
+        channel=args.channel,
+        nodes={"drive": args.drive_node, "sensor": args.sensor_node},
+        duration=args.duration,
+        x_expected=None if args.x_expected_mm is None else args.x_expected_mm * MM,
+        timeout=args.timeout,
+    )
+    out.text(
+        f"sensors at rest on bus '{cfg.name}' ({args.channel or cfg.channel}), machine "
+        f"'{machine.name}', {res['stats'].get('syncs', 0)} SYNCs"
+    )
+    for it in res["items"]:
+        out.text(f"  [{it.verdict.upper():>4}] {it.node:<7} {it.item:<17} {it.detail}")
+    failed = [it for it in res["items"] if it.verdict == FAIL]
+    out.text("verdict: " + ("FAIL" if failed else "OK"))
+    out.result(
+        {"items": [it.__dict__ for it in res["items"]], "stats": res["stats"], "ok": not failed}
+    )
+    return EXIT_FAILED if failed else EXIT_OK
+
+
 # --- sim -----------------------------------------------------------------------------------
 
 
@@ -505,8 +610,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     p_params = sub.add_parser(
         "params",
-        help="check machine parameters",
-        description="Validate machine and mold files and show what follows from them.",
+        help="check machine parameters; upload, download, verify them on the drive",
+        description="Validate machine and mold files and show what follows from them; "
+        "write the drive limits they define to the drive, read them back, compare them.",
+        epilog="Examples:\n  immhil params check --machine default\n"
+        "  immhil params verify --bus local --machine default",
         formatter_class=_Formatter,
     )
     psub = p_params.add_subparsers(dest="params_command", metavar="ACTION")
@@ -524,6 +632,56 @@ def build_parser() -> argparse.ArgumentParser:
     p_check.add_argument("--mold", default=None, help="mold name or YAML path (optional)")
     _add_common(p_check)
     p_check.set_defaults(func=cmd_params_check)
+
+    for action, hlp, desc, example in (
+        (
+            "download",
+            "write the machine YAML's drive limits to the drive by SDO and read them back",
+            "Write the drive parameters the machine YAML defines (max motor speed 0x6080, max "
+            "torque 0x6072 in per mille of the rated torque 0x6076, interpolation period "
+            "0x60C2, slew limits 0x2201) by SDO, read each back, then compare all of them "
+            "(0x2202, the emulated delay, is compared but never written). Exit status 1 on a "
+            "mismatch.",
+            "immhil params download --bus local --machine default",
+        ),
+        (
+            "upload",
+            "read the drive's limits by SDO and print them in machine YAML units",
+            "Read the drive parameters the machine YAML defines from the drive and print them "
+            "in the YAML's units (next to the machine YAML's values with --machine); --out "
+            "writes them as a machine YAML fragment (the drive section).",
+            "immhil params upload --bus local --machine default --out drive-upload.yaml",
+        ),
+        (
+            "verify",
+            "compare the drive's limits with the machine YAML (exit 1 on a mismatch)",
+            "Read the drive parameters from the drive and compare each with the machine YAML "
+            "(as the raw values a download would write): ok, or mismatch with both values. "
+            "0x2202 (the emulated delay) is compared if the drive has it. Exit status 1 on a "
+            "mismatch.",
+            "immhil params verify --bus local --machine default --json",
+        ),
+    ):
+        p_a = psub.add_parser(
+            action,
+            help=hlp,
+            description=desc,
+            epilog=f"Example:\n  {example}",
+            formatter_class=_Formatter,
+        )
+        p_a.add_argument(
+            "--machine",
+            default=None if action == "upload" else "default",
+            help="machine name or YAML path" + (" (optional)" if action == "upload" else ""),
+        )
+        p_a.add_argument("--bus", default="local", help="bus config name or YAML path")
+        p_a.add_argument("--channel", default=None, help="override the bus channel")
+        p_a.add_argument("--drive-node", type=int, default=1, help="node id of the drive")
+        p_a.add_argument("--timeout", type=float, default=5.0, help="seconds to wait for it")
+        if action == "upload":
+            p_a.add_argument("--out", default=None, help="write a machine YAML fragment here")
+        _add_common(p_a)
+        p_a.set_defaults(func=cmd_params_drive)
 
     p_sim = sub.add_parser(
         "sim",
@@ -673,6 +831,41 @@ def build_parser() -> argparse.ArgumentParser:
     p_bc.add_argument("--timeout", type=float, default=2.0, help="seconds to wait per node")
     _add_common(p_bc)
     p_bc.set_defaults(func=cmd_bus_check)
+
+    p_sen = sub.add_parser(
+        "sensors",
+        help="commissioning checks of the sensors at rest",
+        description="Check the sensor interface's signals with the machine at rest.",
+        epilog="Example:\n  immhil sensors check --bus local --machine default",
+        formatter_class=_Formatter,
+    )
+    ssub = p_sen.add_subparsers(dest="sensors_command", metavar="ACTION")
+    ssub.required = True
+    p_sc = ssub.add_parser(
+        "check",
+        help="position, pressure, pump speed, offset and noise at rest vs the machine YAML",
+        description="With the drive not enabled: put the nodes OPERATIONAL, send SYNC at "
+        "1/T_s for --duration, decode the sensor and drive TPDOs and grade them: frames "
+        "fresh, sensor status, x_s inside 0..x_max (and against --x-expected-mm), p_h near "
+        "the ambient p_0 (the offset) and below p_h_max, n_p at rest, and the noise (std "
+        "around a fitted line) against sensors.x_noise_um / p_noise_bar. Exit status 1 if "
+        "any item fails.",
+        epilog="Examples:\n  immhil sensors check --bus local --machine default\n"
+        "  immhil sensors check --bus local --x-expected-mm 120 --json",
+        formatter_class=_Formatter,
+    )
+    p_sc.add_argument("--bus", default="local", help="bus config name or YAML path")
+    p_sc.add_argument("--channel", default=None, help="override the bus channel")
+    p_sc.add_argument("--machine", default="default", help="machine name or YAML path")
+    p_sc.add_argument("--drive-node", type=int, default=1, help="CANopen node id of the drive")
+    p_sc.add_argument("--sensor-node", type=int, default=2, help="node id of the sensor interface")
+    p_sc.add_argument("--duration", type=float, default=1.0, help="seconds of SYNC")
+    p_sc.add_argument(
+        "--x-expected-mm", type=float, default=None, help="where the screw is known to be"
+    )
+    p_sc.add_argument("--timeout", type=float, default=5.0, help="seconds to wait per node")
+    _add_common(p_sc)
+    p_sc.set_defaults(func=cmd_sensors_check)
 
     p_drv = sub.add_parser(
         "drive",

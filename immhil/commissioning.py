@@ -9,13 +9,22 @@ the configured bit rate. Every item gets a verdict: ``ok``, ``warn`` or ``fail``
 
 from __future__ import annotations
 
+import contextlib
+import logging
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
+import can
 import canopen
+import numpy as np
 
 from immhil.bus.busconfig import BusConfig, open_bus
 from immhil.bus.codec import FrameCodec, default_devices_dir
+from immhil.bus.sdo import sdo_read, sdo_write
+from immhil.errors import ConfigError, DriveFault, FrameError
+
+log = logging.getLogger(__name__)
 
 OK, WARN, FAIL = "ok", "warn", "fail"
 
@@ -53,10 +62,6 @@ def cyclic_bus_load(codec: FrameCodec, bitrate: int, period_s: float) -> float:
         for i in (codec.rpdo_id, codec.drive_tpdo1_id, codec.drive_tpdo2_id, codec.sensor_tpdo_id)
     ]
     return sum(frame_bits(d) for d in dlcs) / period_s / bitrate
-
-
-def _u32(node, index: int, sub: int = 0) -> int:
-    return int.from_bytes(node.sdo.upload(index, sub), "little")
 
 
 def bus_check(
@@ -97,8 +102,8 @@ def bus_check(
                 CheckItem(name, "answers", OK, f"node {node_id}: heartbeat, NMT {node.nmt.state}")
             )
             try:
-                ident = [_u32(node, 0x1018, s) for s in (1, 2, 3, 4)]
-                dtype = _u32(node, 0x1000)
+                ident = [sdo_read(node, 0x1018, s) for s in (1, 2, 3, 4)]
+                dtype = sdo_read(node, 0x1000)
                 items.append(
                     CheckItem(
                         name,
@@ -108,7 +113,7 @@ def bus_check(
                         f"0x{ident[2]:08X}, serial {ident[3]}, device type 0x{dtype:08X}",
                     )
                 )
-                err = _u32(node, 0x1001)
+                err = sdo_read(node, 0x1001)
                 items.append(
                     CheckItem(
                         name, "error register", OK if err == 0 else FAIL, f"0x1001 = 0x{err:02X}"
@@ -116,13 +121,13 @@ def bus_check(
                 )
                 for pdo, index in _PDOS.get(name, ()):
                     od = node.object_dictionary[index]
-                    count = _u32(node, index, 0)
+                    count = sdo_read(node, index, 0)
                     want_count = int(od[0].default)
                     diffs = []
                     if count != want_count:
                         diffs.append(f"{count} entries, EDS {want_count}")
                     for sub in range(1, min(count, want_count) + 1):
-                        got = _u32(node, index, sub)
+                        got = sdo_read(node, index, sub)
                         want = int(od[sub].default)
                         if got != want:
                             diffs.append(f"sub {sub}: 0x{got:08X}, EDS 0x{want:08X}")
@@ -135,7 +140,7 @@ def bus_check(
                         )
                     )
             except Exception as err:  # SDO abort or timeout
-                items.append(CheckItem(name, "SDO", FAIL, f"node {node_id}: {err}"))
+                items.append(CheckItem(name, "SDO", FAIL, str(err)))
         codec = FrameCodec.from_devices(ddir)
         load = cyclic_bus_load(codec, cfg.bitrate, period_s)
         verdict = OK if load < 0.6 else (WARN if load < 0.8 else FAIL)
@@ -174,7 +179,6 @@ def drive_command(
     """
     from immhil.cia402 import state_from_statusword
     from immhil.config import load_machine
-    from immhil.errors import ConfigError
     from immhil.gateway import CW_FAULT_RESET, Gateway
     from immhil.hil import open_gateway_buses
 
@@ -195,8 +199,8 @@ def drive_command(
         elif action == "disable":
             gw.disable()
         elif action == "fault-reset":
-            gw._sdo_write(gw.drive, 0x6040, 0, 0x0000, 2)
-            gw._sdo_write(gw.drive, 0x6040, 0, CW_FAULT_RESET, 2)
+            sdo_write(gw.drive, 0x6040, 0, 0x0000, 2)
+            sdo_write(gw.drive, 0x6040, 0, CW_FAULT_RESET, 2)
         after = gw.statusword()
         return {
             "action": action,
@@ -210,3 +214,417 @@ def drive_command(
             gw.close()
         for b in (cyclic, service):
             b.shutdown()
+
+
+# --- shared connection of the commands below -----------------------------------------------
+
+
+@contextlib.contextmanager
+def connected(
+    cfg: BusConfig,
+    *,
+    channel: str | None = None,
+    nodes: dict[str, int] | None = None,
+    timeout: float = 5.0,
+    devices_dir: Path | None = None,
+    sdo_timeout: float = 1.0,
+) -> Iterator[tuple[dict[str, canopen.RemoteNode], can.BusABC]]:
+    """Open the service bus (a :class:`canopen.Network`) and the cyclic bus of the gateway,
+    wait for every node's boot-up or heartbeat; yields ``({name: RemoteNode}, cyclic bus)``.
+
+    Raises
+    ------
+    DriveFault
+        If a node does not answer within ``timeout``.
+    """
+    from immhil.hil import open_gateway_buses
+
+    nodes = nodes or {"drive": 1, "sensor": 2}
+    ddir = Path(devices_dir) if devices_dir else default_devices_dir()
+    service, cyclic = open_gateway_buses(cfg, channel)
+    net = canopen.Network(service)
+    try:
+        net.connect()
+        remote = {}
+        for name, node_id in nodes.items():
+            node = canopen.RemoteNode(node_id, str(ddir / f"{name}.eds"))
+            net.add_node(node)
+            node.sdo.RESPONSE_TIMEOUT = sdo_timeout
+            remote[name] = node
+        for name, node in remote.items():
+            try:
+                node.nmt.wait_for_heartbeat(timeout)
+            except Exception as err:  # canopen raises NmtError on timeout
+                raise DriveFault(
+                    f"{name} node {node.id} does not answer on bus '{cfg.name}' "
+                    f"(channel {channel or cfg.channel}): no boot-up or heartbeat within "
+                    f"{timeout:g} s"
+                ) from err
+        yield remote, cyclic
+    finally:
+        with contextlib.suppress(Exception):
+            net.disconnect()
+        for b in (cyclic, service):
+            b.shutdown()
+
+
+# --- params upload | download | verify -----------------------------------------------------
+
+PARAMS_ACTIONS = ("upload", "download", "verify")
+
+
+def params_command(
+    cfg: BusConfig,
+    action: str,
+    machine: object | None,
+    *,
+    channel: str | None = None,
+    drive_node: int = 1,
+    timeout: float = 5.0,
+) -> dict:
+    """The drive parameters of the machine YAML on the drive (:mod:`immhil.driveparams`).
+
+    ``download`` writes the machine's values and reads each back, then compares all;
+    ``upload`` reads them (and compares with ``machine`` if given); ``verify`` compares.
+    Returns ``{"action", "rated_torque_Nm", "params": [ParamValue...], "ok"}``; ``ok`` is
+    False if any parameter is a mismatch.
+    """
+    from immhil import driveparams
+
+    if action not in PARAMS_ACTIONS:
+        raise ConfigError(
+            f"unknown params action; choose one of {', '.join(PARAMS_ACTIONS)}",
+            key="action",
+            value=action,
+        )
+    if action != "upload" and machine is None:
+        raise ConfigError(f"params {action} needs a machine", key="machine")
+    with connected(cfg, channel=channel, nodes={"drive": drive_node}, timeout=timeout) as (
+        remote,
+        _,
+    ):
+        drive = remote["drive"]
+        ctx = driveparams.read_context(drive)
+        if action == "download":
+            driveparams.download(drive, machine, ctx)
+        rows = driveparams.compare(drive, machine, ctx)
+    ok = all(r.verdict is not driveparams.Verdict.MISMATCH for r in rows)
+    return {"action": action, "rated_torque_Nm": ctx.rated_torque_Nm, "params": rows, "ok": ok}
+
+
+# --- sensors check -------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class SensorTolerances:
+    """Limits of the sensor check at rest (SI)."""
+
+    p_offset: float = 0.5e5
+    """|mean p_h - p_0| up to this is ok, up to 4x a warning, beyond a failure [Pa]."""
+    x_offset: float = 0.1e-3
+    """|mean x_s - expected| (only with an expected position), same grading [m]."""
+    noise_ratio: float = 2.0
+    """Measured noise std over the machine YAML's (with quantisation) above this: warning."""
+    n_rest: float = 10.0 / 60.0
+    """|n_p| above this at rest is a warning [rev/s]."""
+    min_fraction: float = 0.95
+    """Fraction of SYNCs that must get a fresh TPDO."""
+
+
+def _grade(dev: float, tol: float) -> str:
+    return OK if dev <= tol else (WARN if dev <= 4.0 * tol else FAIL)
+
+
+def _noise_item(
+    node: str, what: str, std: float, sigma: float, q: float, unit: float, uname: str, ratio: float
+) -> CheckItem:
+    expected = (sigma**2 + q**2 / 12.0) ** 0.5  # sensor noise plus the frame's quantisation
+    r = std / expected if expected > 0 else float("inf")
+    verdict = OK if r <= ratio else WARN
+    detail = (
+        f"std {std / unit:.3g} {uname} (detrended), machine YAML {sigma / unit:.3g} {uname} "
+        f"+ quantisation {q / unit:.3g} {uname}: {r:.2f}x"
+    )
+    if verdict is WARN:
+        detail += f" (above {ratio:g}x: the model's noise is too optimistic)"
+    return CheckItem(node, what, verdict, detail)
+
+
+def _detrend(t: np.ndarray, y: np.ndarray) -> tuple[float, float, float]:
+    """Mean, slope [1/s] and std of the residual of a straight line through ``y(t)``."""
+    if len(y) < 3:
+        return float(np.mean(y)), 0.0, 0.0
+    slope, icpt = np.polyfit(t, y, 1)
+    res = y - (slope * t + icpt)
+    return float(np.mean(y)), float(slope), float(np.std(res, ddof=2))
+
+
+def sensor_check(
+    cfg: BusConfig,
+    machine: object,
+    *,
+    channel: str | None = None,
+    nodes: dict[str, int] | None = None,
+    duration: float = 1.0,
+    x_expected: float | None = None,
+    tol: SensorTolerances | None = None,
+    timeout: float = 5.0,
+    clock: object | None = None,
+) -> dict:
+    """Sample the sensors at rest: nodes OPERATIONAL, SYNC at 1/T_s for ``duration`` [s].
+
+    The drive must not be enabled (its power stage stays off); the nodes go back to
+    PRE-OPERATIONAL afterwards if they were. Every TPDO of the cycle is collected and decoded
+    with the frame codec; the items: frames received and fresh, sensor status, position in
+    0..x_max (and against ``x_expected`` [m] if given), pressure against the ambient p_0 and
+    below p_h_max, pump speed at rest, and the noise (std around a fitted straight line, so a
+    slow drift does not count as noise) against ``sensors.x_noise_um`` / ``p_noise_bar``.
+    Returns ``{"items": [CheckItem...], "ok", "stats"}``.
+    """
+    from immhil.cia402 import DriveState, state_from_statusword
+    from immhil.gateway import RealClock
+    from immhil.units import BAR, MM, RPM, UM
+
+    tol = tol or SensorTolerances()
+    nodes = nodes or {"drive": 1, "sensor": 2}
+    clock = clock or RealClock()
+    m = machine
+    T_s = m.drive.T_s
+    items: list[CheckItem] = []
+    with connected(cfg, channel=channel, nodes=nodes, timeout=timeout) as (remote, bus):
+        drive = remote["drive"]
+        ctx_rated = sdo_read(drive, 0x6076) / 1000.0
+        codec = FrameCodec.from_devices(
+            None, nodes["drive"], nodes["sensor"], rated_torque_Nm=ctx_rated or m.drive.tau_max
+        )
+        sw = sdo_read(drive, 0x6041)
+        state = state_from_statusword(sw)
+        on = state in (
+            DriveState.SWITCHED_ON,
+            DriveState.OPERATION_ENABLED,
+            DriveState.QUICK_STOP_ACTIVE,
+            DriveState.FAULT_REACTION_ACTIVE,
+        )
+        items.append(
+            CheckItem(
+                "drive",
+                "at rest",
+                FAIL if on else OK,
+                f"{state.value} (statusword 0x{sw:04X})"
+                + ("; disable it first (immhil drive disable)" if on else ": power stage off"),
+            )
+        )
+        if on:
+            return {"items": items, "ok": False, "stats": {}}
+        before = {name: node.nmt.state for name, node in remote.items()}
+        for node in remote.values():
+            node.nmt.state = "OPERATIONAL"
+        try:
+            rx = _sample(bus, codec, clock, T_s, max(1, round(duration / T_s)))
+        finally:
+            for name, node in remote.items():
+                if before[name] == "PRE-OPERATIONAL":
+                    node.nmt.state = "PRE-OPERATIONAL"
+    n_sync = rx["syncs"]
+    t_sensor = np.asarray(rx["sensor_k"], float) * T_s
+    x = np.asarray(rx["x_s"])
+    p = np.asarray(rx["p_h"])
+    n = np.asarray(rx["n_p"])
+    status = rx["status"]
+    stats: dict[str, float | int | None] = {
+        "syncs": n_sync,
+        "late_syncs": rx["late"],
+        "sync_rate_hz": rx["sync_rate_hz"],
+    }
+    for name, got, fresh in (
+        ("sensor", len(x), rx["sensor_fresh"]),
+        ("drive", len(n), rx["drive_fresh"]),
+    ):
+        frac = fresh / n_sync if n_sync else 0.0
+        items.append(
+            CheckItem(
+                name,
+                "TPDO",
+                OK if frac >= tol.min_fraction else (WARN if fresh else FAIL),
+                f"{got} TPDOs for {n_sync} SYNCs, {fresh} fresh (SYNC counter echoed); "
+                f"SYNC at {rx['sync_rate_hz']:.0f} Hz, {rx['late']} waited for late TPDOs",
+            )
+        )
+    if len(x) == 0:
+        items.append(CheckItem("sensor", "samples", FAIL, "no sensor TPDO: nothing to check"))
+        return {"items": items, "ok": False, "stats": stats}
+    bad = sorted({s for s in status if s})
+    names = ("position error", "pressure error", "position overrange", "pressure overrange")
+    items.append(
+        CheckItem(
+            "sensor",
+            "status",
+            OK if not bad else FAIL,
+            "0x00 in every sample"
+            if not bad
+            else "; ".join(
+                f"0x{b:02X} ({', '.join(nm for i, nm in enumerate(names) if b >> i & 1)})"
+                for b in bad
+            ),
+        )
+    )
+    x_mean, x_slope, x_std = _detrend(t_sensor, x)
+    p_mean, p_slope, p_std = _detrend(t_sensor, p)
+    stats |= {
+        "samples": len(x),
+        "x_mean_mm": x_mean / MM,
+        "x_std_um": x_std / UM,
+        "x_drift_mm_s": x_slope / MM,
+        "p_mean_bar": p_mean / BAR,
+        "p_std_bar": p_std / BAR,
+        "p_drift_bar_s": p_slope / BAR,
+        "p_offset_bar": (p_mean - m.hydraulics.p_0) / BAR,
+        "x_offset_mm": None if x_expected is None else (x_mean - x_expected) / MM,
+        "n_p_mean_rpm": float(np.mean(n)) / RPM if len(n) else None,
+        "n_p_max_abs_rpm": float(np.max(np.abs(n))) / RPM if len(n) else None,
+    }
+    x_max = m.screw.x_max
+    inside = 0.0 <= x.min() and x.max() <= x_max
+    items.append(
+        CheckItem(
+            "sensor",
+            "position range",
+            OK if inside else FAIL,
+            f"x_s {x.min() / MM:.3f}..{x.max() / MM:.3f} mm, machine 0..{x_max / MM:g} mm",
+        )
+    )
+    if x_expected is not None:
+        dev = abs(x_mean - x_expected)
+        items.append(
+            CheckItem(
+                "sensor",
+                "position offset",
+                _grade(dev, tol.x_offset),
+                f"mean {x_mean / MM:.4f} mm, expected {x_expected / MM:.4f} mm: offset "
+                f"{(x_mean - x_expected) / UM:+.1f} um (tolerance {tol.x_offset / UM:g} um)",
+            )
+        )
+    items.append(
+        _noise_item(
+            "sensor", "position noise", x_std, m.sensors.x_noise, UM, UM, "um", tol.noise_ratio
+        )
+    )
+    p_0, p_h_max = m.hydraulics.p_0, m.hydraulics.p_h_max
+    dev = abs(p_mean - p_0)
+    verdict = FAIL if p.max() >= p_h_max else _grade(dev, tol.p_offset)
+    items.append(
+        CheckItem(
+            "sensor",
+            "pressure at rest",
+            verdict,
+            f"mean {p_mean / BAR:.3f} bar, ambient p_0 {p_0 / BAR:g} bar: offset "
+            f"{(p_mean - p_0) / BAR:+.3f} bar (tolerance {tol.p_offset / BAR:g} bar, "
+            f"max {p.max() / BAR:.2f} of p_h_max {p_h_max / BAR:g} bar)",
+        )
+    )
+    items.append(
+        _noise_item(
+            "sensor",
+            "pressure noise",
+            p_std,
+            m.sensors.p_noise,
+            0.01 * BAR,
+            BAR,
+            "bar",
+            tol.noise_ratio,
+        )
+    )
+    if len(n):
+        n_abs = float(np.max(np.abs(n)))
+        items.append(
+            CheckItem(
+                "drive",
+                "pump at rest",
+                OK if n_abs <= tol.n_rest else WARN,
+                f"|n_p| at most {n_abs / RPM:.2f} rpm (limit {tol.n_rest / RPM:g} rpm)",
+            )
+        )
+    ok = all(it.verdict != FAIL for it in items)
+    return {"items": items, "ok": ok, "stats": stats}
+
+
+def _sample(
+    bus: can.BusABC, codec: FrameCodec, clock, T_s: float, n_sync: int, max_wait: float = 0.02
+) -> dict:
+    """Send ``n_sync`` SYNCs every ``T_s`` (or as soon as both TPDOs of the previous one are
+    in, if that takes longer, at most ``max_wait`` [s] more) and decode the TPDOs."""
+    while bus.recv(0) is not None:  # drop what is queued from before
+        pass
+    out: dict[str, list] = {k: [] for k in ("x_s", "p_h", "status", "sensor_k", "n_p")}
+    fresh = {"sensor": 0, "drive": 0}
+    sync_id = codec.sync_id
+    ids = {codec.sensor_tpdo_id: "sensor", codec.drive_tpdo1_id: "drive"}
+    counter = 0
+    recent: dict[int, int] = {}  # SYNC counter -> k, of the last 20 SYNCs sent
+    last_echo = {"sensor": None, "drive": None}
+    t0 = clock.now()
+    k = 0
+
+    def is_fresh(name: str, echo: int) -> bool:
+        # a new sample that answers one of the recent SYNCs (not a repeat of the last one)
+        new = echo != last_echo[name] and echo in recent
+        last_echo[name] = echo
+        return new
+
+    def take(msg: can.Message | None) -> None:
+        if msg is None or msg.arbitration_id not in ids:
+            return
+        data = bytes(msg.data)
+        try:
+            if ids[msg.arbitration_id] == "sensor":
+                x_s, p_h, status, echo = codec.decode_sensor(data)
+                out["x_s"].append(x_s)
+                out["p_h"].append(p_h)
+                out["status"].append(status)
+                out["sensor_k"].append(recent.get(echo, k))
+                fresh["sensor"] += is_fresh("sensor", echo)
+            else:
+                _, n_p, echo = codec.decode_drive_tpdo1(data)
+                out["n_p"].append(n_p)
+                fresh["drive"] += is_fresh("drive", echo)
+        except FrameError:
+            log.warning("undecodable frame 0x%03X: %s", msg.arbitration_id, data.hex())
+
+    deadline = t0
+    late = silent = 0
+    for k in range(n_sync):
+        counter = codec.next_sync_counter(counter)
+        recent.pop(next((c for c, kc in recent.items() if kc <= k - 20), -1), None)
+        recent[counter] = k
+        bus.send(
+            can.Message(
+                arbitration_id=sync_id, data=codec.encode_sync(counter), is_extended_id=False
+            )
+        )
+        # the next SYNC after T_s, later if the TPDOs of this one have not all arrived
+        # (up to max_wait): the check is about the signals, not the nodes' timing
+        deadline += T_s
+        give_up = deadline + max_wait
+        while True:
+            now = clock.now()
+            answered = last_echo["sensor"] == counter and last_echo["drive"] == counter
+            if (answered and now >= deadline) or now >= give_up:
+                break
+            take(bus.recv(max((deadline if answered else give_up) - now, 0.0)))
+        if now > deadline:
+            late += 1
+            deadline = now
+        silent = 0 if answered else silent + 1
+        if silent > 20:  # a node does not answer at all: stop waiting for it
+            max_wait = 0.0
+    t_end = clock.now() + 0.05
+    while clock.now() < t_end:
+        take(bus.recv(0.01))
+    rate = n_sync / (clock.now() - 0.05 - t0) if n_sync else 0.0
+    return out | {
+        "syncs": n_sync,
+        "sensor_fresh": fresh["sensor"],
+        "drive_fresh": fresh["drive"],
+        "late": late,
+        "sync_rate_hz": rate,
+    }

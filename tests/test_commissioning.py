@@ -133,3 +133,179 @@ def test_drive_not_answering_is_a_clear_error(tmp_path_factory):
     )
     assert r.returncode == 2
     assert "immhil: error:" in r.stderr and "Traceback" not in r.stderr
+
+
+def _cli(*args, timeout=120):
+    return subprocess.run(
+        [sys.executable, "-m", "immhil.cli", *args],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
+
+
+def _params(action, chan, *extra):
+    return _cli("params", action, "--bus", "local", "--channel", chan, "--json", *extra)
+
+
+def _verdicts(res):
+    return {p["key"]: p["verdict"] for p in res["params"]}
+
+
+def _modified_machine(tmp_path):
+    """configs/machines/default.yaml with other drive limits and cycle time."""
+    import yaml
+
+    from immhil.config import resolve_config
+
+    raw = yaml.safe_load(resolve_config("machines", "default").read_text())
+    raw["name"] = "modified"
+    raw["drive"] |= {
+        "n_max_rpm": 2500.0,
+        "tau_max_Nm": 200.0,
+        "dn_min_rpm_s": -40000.0,
+        "dn_max_rpm_s": 25000.0,
+        "T_s_ms": 0.5,
+    }
+    path = tmp_path / "modified.yaml"
+    path.write_text(yaml.safe_dump(raw))
+    return path
+
+
+def test_params_download_verify_upload_round_trip(tmp_path, tmp_path_factory):
+    import yaml
+
+    from immhil.config import load_machine
+
+    chan = str(tmp_path_factory.mktemp("can"))
+    modified = _modified_machine(tmp_path)
+    fragment = tmp_path / "upload.yaml"
+    with FakeInverterProcess("local", "default", "plate", channel=chan, seed=0):
+        fresh = _params("verify", chan, "--machine", "default", "--timeout", "10")
+        down = _params("download", chan, "--machine", str(modified))
+        same = _params("verify", chan, "--machine", str(modified))
+        other = _params("verify", chan, "--machine", "default")
+        up = _params("upload", chan, "--out", str(fragment))
+    for r in (fresh, down, same, up):
+        assert r.returncode == 0, r.stderr[-2000:]
+    # a fresh fake inverter holds the default machine's limits
+    assert set(_verdicts(json.loads(fresh.stdout)).values()) == {"ok"}
+    res = json.loads(down.stdout)
+    assert res["ok"] and set(_verdicts(res).values()) == {"ok"}
+    assert set(_verdicts(json.loads(same.stdout)).values()) == {"ok"}
+    # against the default the changed limits are mismatches with both values, exit 1
+    assert other.returncode == 1
+    res = json.loads(other.stdout)
+    assert not res["ok"]
+    got = {p["key"]: p for p in res["params"]}
+    for key in ("n_max_rpm", "tau_max_Nm", "dn_min_rpm_s", "dn_max_rpm_s", "T_s_ms"):
+        assert got[f"drive.{key}"]["verdict"] == "mismatch", key
+    assert got["drive.n_max_rpm"]["drive"] == 2500.0
+    assert got["drive.n_max_rpm"]["yaml"] == 3000.0
+    assert got["drive.T_s_ms"]["drive_raw"] == [5, -4]  # 0x60C2: 5 * 10^-4 s
+    assert got["drive.delay_cycles"]["verdict"] == "ok"  # emulation object, not written
+    # upload shows the downloaded values (torque in per mille of the 220 Nm rated torque)
+    res = json.loads(up.stdout)
+    vals = {p["key"]: p["drive"] for p in res["params"]}
+    assert vals["drive.n_max_rpm"] == 2500.0
+    assert vals["drive.dn_min_rpm_s"] == -40000.0
+    assert vals["drive.dn_max_rpm_s"] == 25000.0
+    assert vals["drive.T_s_ms"] == pytest.approx(0.5)
+    assert vals["drive.tau_max_Nm"] == pytest.approx(200.0, abs=0.22)
+    # the fragment merges over the default machine into the modified drive limits
+    merged = load_machine("default", overrides=yaml.safe_load(fragment.read_text()))
+    want = load_machine(modified)
+    assert merged.drive.n_max == pytest.approx(want.drive.n_max)
+    assert merged.drive.T_s == pytest.approx(want.drive.T_s)
+    assert merged.drive.dn_min == pytest.approx(want.drive.dn_min)
+    assert merged.drive.tau_max == pytest.approx(want.drive.tau_max, abs=0.22)
+
+
+def _sensors(chan, *extra):
+    return _cli(
+        "sensors",
+        "check",
+        "--bus",
+        "local",
+        "--channel",
+        chan,
+        "--json",
+        "--x-expected-mm",
+        "120",
+        *extra,
+    )
+
+
+def _write_pressure_offset(chan, offset_bar):
+    import canopen
+
+    from immhil.bus.busconfig import load_bus, open_bus
+    from immhil.bus.codec import default_devices_dir
+
+    bus = open_bus(load_bus("local"), channel=chan)
+    net = canopen.Network(bus)
+    net.connect()
+    try:
+        node = canopen.RemoteNode(2, str(default_devices_dir() / "sensor.eds"))
+        net.add_node(node)
+        raw = round(offset_bar * 100)  # 0x2104 in 0.01 bar, INTEGER16
+        node.sdo.download(0x2104, 0, raw.to_bytes(2, "little", signed=True))
+        assert int.from_bytes(node.sdo.upload(0x2104, 0), "little", signed=True) == raw
+    finally:
+        net.disconnect()
+        bus.shutdown()
+
+
+def _items(res):
+    return {(i["node"], i["item"]): i for i in res["items"]}
+
+
+def test_sensor_check_at_rest_detects_a_pressure_offset(tmp_path_factory):
+    chan = str(tmp_path_factory.mktemp("can"))
+    with FakeInverterProcess("local", "default", "plate", channel=chan, seed=0):
+        clean = _sensors(chan, "--timeout", "10")
+        _write_pressure_offset(chan, 1.0)
+        small = _sensors(chan, "--duration", "0.3")
+        _write_pressure_offset(chan, 3.0)
+        large = _sensors(chan, "--duration", "0.3")
+        _write_pressure_offset(chan, 0.0)
+        _drive(chan, "enable")
+        enabled = _sensors(chan)
+        _drive(chan, "disable")
+    assert clean.returncode == 0, clean.stderr[-2000:]
+    res = json.loads(clean.stdout)
+    got = _items(res)
+    for key in (
+        ("drive", "at rest"),
+        ("sensor", "TPDO"),
+        ("drive", "TPDO"),
+        ("sensor", "status"),
+        ("sensor", "position range"),
+        ("sensor", "position offset"),
+        ("sensor", "position noise"),
+        ("sensor", "pressure at rest"),
+        ("sensor", "pressure noise"),
+        ("drive", "pump at rest"),
+    ):
+        assert got[key]["verdict"] == "ok", (key, got[key])
+    st = res["stats"]
+    assert st["syncs"] == 1000
+    assert abs(st["p_offset_bar"]) < 0.05
+    # the noise the fake inverter adds is the machine YAML's (2 um, 0.05 bar) within 20 %
+    assert st["x_std_um"] == pytest.approx(2.0, rel=0.2)
+    assert st["p_std_bar"] == pytest.approx(0.05, rel=0.2)
+    # an offset written by SDO shows up: 1 bar is a warning, 3 bar a failure (exit 1)
+    assert small.returncode == 0, small.stderr[-2000:]
+    res = json.loads(small.stdout)
+    assert _items(res)[("sensor", "pressure at rest")]["verdict"] == "warn"
+    assert res["stats"]["p_offset_bar"] == pytest.approx(1.0, abs=0.05)
+    assert large.returncode == 1
+    res = json.loads(large.stdout)
+    assert _items(res)[("sensor", "pressure at rest")]["verdict"] == "fail"
+    assert res["stats"]["p_offset_bar"] == pytest.approx(3.0, abs=0.05)
+    assert _items(res)[("sensor", "position offset")]["verdict"] == "ok"
+    # with the power stage on the check refuses to sample
+    assert enabled.returncode == 1
+    got = _items(json.loads(enabled.stdout))
+    assert got[("drive", "at rest")]["verdict"] == "fail"
+    assert "disable it first" in got[("drive", "at rest")]["detail"]
