@@ -281,7 +281,10 @@ def cmd_sim(args: argparse.Namespace, out: Out) -> int:
         f"simulating '{scenario.name}' into mold '{mold.name}' with {args.controller} "
         f"(machine '{machine.name}', noise {'off' if seed is None else f'seed {seed}'})"
     )
-    res = simulate(machine, mold, scenario, ctrl, seed=seed)
+    from immhil.progress import cycles_bar
+
+    with cycles_bar(args.controller, enabled=args.quiet == 0, file=out.stderr) as progress:
+        res = simulate(machine, mold, scenario, ctrl, seed=seed, progress=progress)
     _print_metrics(out, res.metrics)
     if args.out:
         title = f"{args.controller}: {scenario.name} / {mold.name}"
@@ -301,9 +304,11 @@ def cmd_compare(args: argparse.Namespace, out: Out) -> int:
     from immhil.config import load_machine
     from immhil.experiments import compare, format_table, metrics_rows
     from immhil.plots import plot_compare
+    from immhil.progress import bar_factory
 
     seed = None if args.no_noise else args.seed
-    runs = compare(args.machine, args.scenario, mold=args.mold, seed=seed)
+    bars = bar_factory(args.quiet == 0, out.stderr)
+    runs = compare(args.machine, args.scenario, mold=args.mold, seed=seed, bars=bars)
     out.text(format_table(runs))
     files = []
     if args.out:
@@ -329,12 +334,11 @@ def cmd_experiments(args: argparse.Namespace, out: Out) -> int:
     """The paper's validation families with both controllers: plots and results.md."""
     from pathlib import Path
 
-    from tqdm import tqdm
-
     from immhil.experiments import FAMILIES, validation_suite
+    from immhil.progress import progress_bar
 
     n = sum(len(c) for _, c, _ in FAMILIES.values()) * 2
-    bar = tqdm(total=n, desc="experiments", unit="run", disable=args.quiet > 0, file=out.stderr)
+    bar = progress_bar(n, "experiments", "run", enabled=args.quiet == 0, file=out.stderr)
 
     def step(label: str) -> None:
         bar.set_postfix_str(label[-40:])
@@ -382,19 +386,23 @@ def cmd_run(args: argparse.Namespace, out: Out) -> int:
         f"gateway: bus '{cfg.name}' ({cfg.interface}:{args.channel or cfg.channel}), "
         f"{mode}, scenario '{scenario.name}', controller {args.controller}"
     )
+    from immhil.progress import cycles_bar
+
     try:
-        m = run_hil(
-            cfg,
-            machine,
-            scenario,
-            ctrl,
-            lockstep=args.lockstep,
-            out_dir=out_dir,
-            channel=args.channel,
-            stop=stop,
-            realtime_sched=not args.no_realtime,
-            node_timeout=args.node_timeout,
-        )
+        with cycles_bar(scenario.name, enabled=args.quiet == 0, file=out.stderr) as progress:
+            m = run_hil(
+                cfg,
+                machine,
+                scenario,
+                ctrl,
+                lockstep=args.lockstep,
+                out_dir=out_dir,
+                channel=args.channel,
+                stop=stop,
+                realtime_sched=not args.no_realtime,
+                node_timeout=args.node_timeout,
+                progress=progress,
+            )
     finally:
         for s, h in old.items():
             signal.signal(s, h)
@@ -548,6 +556,7 @@ def cmd_demo(args: argparse.Namespace, out: Out) -> int:
     from pathlib import Path
 
     from immhil.demo import run_demo
+    from immhil.progress import bar_factory
 
     out_dir = (
         Path(args.out)
@@ -557,7 +566,14 @@ def cmd_demo(args: argparse.Namespace, out: Out) -> int:
     stop = threading.Event()
     old = {s: signal.signal(s, lambda *a: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
-        res = run_demo(out_dir, realtime=args.realtime, seed=args.seed, say=out.text, stop=stop)
+        res = run_demo(
+            out_dir,
+            realtime=args.realtime,
+            seed=args.seed,
+            say=out.text,
+            stop=stop,
+            bars=bar_factory(args.quiet == 0, out.stderr),
+        )
     finally:
         for s, h in old.items():
             signal.signal(s, h)

@@ -16,6 +16,7 @@ import shutil
 import tempfile
 import threading
 from collections.abc import Callable
+from contextlib import AbstractContextManager, nullcontext
 from pathlib import Path
 
 from immhil.bus.busconfig import load_bus
@@ -36,8 +37,13 @@ def run_demo(
     seed: int = 0,
     say: Callable[[str], None] = print,
     stop: threading.Event | None = None,
+    bars: Callable[[str], AbstractContextManager[Callable[[int, int], None]]] | None = None,
 ) -> dict:
-    """Run the demo tests; returns ``{"tests": {name: metrics}, "files": [...]}``."""
+    """Run the demo tests; returns ``{"tests": {name: metrics}, "files": [...]}``.
+
+    ``bars(desc)`` gives a context manager yielding a ``progress(k, k_max)`` callback per
+    test (:func:`immhil.progress.bar_factory`); None: no progress bars.
+    """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     machine = load_machine("default")
@@ -82,18 +88,20 @@ def run_demo(
                 record=test_dir / "plant.csv",
             ) as fake:
                 ctrl = build_controller("mpc", machine, sc)
-                m = run_hil(
-                    cfg,
-                    machine,
-                    sc,
-                    ctrl,
-                    lockstep=not realtime,
-                    out_dir=test_dir,
-                    channel=channel,
-                    stop=stop,
-                    realtime_sched=realtime,
-                    fake=fake,
-                )
+                with bars(scenario_name) if bars else nullcontext(None) as progress:
+                    m = run_hil(
+                        cfg,
+                        machine,
+                        sc,
+                        ctrl,
+                        lockstep=not realtime,
+                        out_dir=test_dir,
+                        channel=channel,
+                        stop=stop,
+                        realtime_sched=realtime,
+                        fake=fake,
+                        progress=progress,
+                    )
             m["fake_inverter_exit"] = fake.proc.returncode if fake.proc else None
             m["mold"] = mold_name
             results[scenario_name] = m

@@ -8,6 +8,7 @@
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
+from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -51,13 +52,19 @@ def run_one(
     *,
     mold: str | None = None,
     seed: int | None = 0,
+    progress: Callable[[int, int], None] | None = None,
 ) -> Run:
     """Simulate one scenario with one controller (configs by name)."""
     machine = load_machine(machine_name)
     sc = load_scenario(scenario_name)
     mold_name = mold or sc.mold
     res = simulate(
-        machine, load_mold(mold_name), sc, build_controller(controller, machine, sc), seed=seed
+        machine,
+        load_mold(mold_name),
+        sc,
+        build_controller(controller, machine, sc),
+        seed=seed,
+        progress=progress,
     )
     return Run(f"{controller}: {sc.name} / {mold_name}", controller, sc.name, mold_name, res)
 
@@ -69,9 +76,17 @@ def compare(
     mold: str | None = None,
     controllers: Sequence[str] = ("mpc", "soa"),
     seed: int | None = 0,
+    bars: Callable[[str], AbstractContextManager[Callable[[int, int], None]]] | None = None,
 ) -> list[Run]:
-    """The same scenario with each controller."""
-    return [run_one(machine_name, scenario_name, c, mold=mold, seed=seed) for c in controllers]
+    """The same scenario with each controller; ``bars(desc)`` as in
+    :func:`immhil.progress.bar_factory` shows one progress bar per run."""
+    runs = []
+    for c in controllers:
+        with bars(c) if bars else nullcontext(None) as progress:
+            runs.append(
+                run_one(machine_name, scenario_name, c, mold=mold, seed=seed, progress=progress)
+            )
+    return runs
 
 
 def metrics_rows(runs: Sequence[Run]) -> list[dict]:

@@ -47,7 +47,6 @@ import logging
 import math
 import multiprocessing
 import os
-import sys
 import time
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
@@ -56,6 +55,7 @@ from typing import Any
 import numpy as np
 
 from immhil.errors import ConfigError, ImmHilError
+from immhil.progress import progress_bar
 from immhil.units import BAR
 
 log = logging.getLogger(__name__)
@@ -441,12 +441,6 @@ def _portable(name: str | Path) -> str:
     return str(p.resolve()) if p.is_file() else str(name)
 
 
-def _progress_bar(total: int, enabled: bool, desc: str) -> Any:
-    from tqdm import tqdm
-
-    return tqdm(total=total, file=sys.stderr, disable=not enabled, desc=desc, unit="run")
-
-
 def _run_local(
     specs: Sequence[RunSpec],
     workers: int,
@@ -605,7 +599,7 @@ def run_montecarlo(
         backend = "in-process" if n_workers == 1 else "processes"
     t0 = time.perf_counter()
     desc = f"montecarlo {Path(str(scenario_name)).stem}"
-    with _progress_bar(len(specs), progress, desc) as bar:
+    with progress_bar(len(specs), desc, "run", enabled=progress) as bar:
         if scheduler:
             outs = _run_dask(specs, scheduler, bar)
         else:
@@ -794,7 +788,7 @@ def cmd_montecarlo(args: argparse.Namespace, out: Any) -> int:
         spread=args.spread,
         workers=args.workers,
         scheduler=args.scheduler,
-        progress=not args.no_progress,
+        progress=not args.no_progress and not getattr(args, "quiet", 0),
         table=args.table,
         metrics_source=args.metrics,
     )
