@@ -826,6 +826,7 @@ def build_parser() -> argparse.ArgumentParser:
         "bus",
         help="commissioning checks of the nodes on a bus",
         description="Check the drive and the sensor interface on a bus.",
+        epilog="Example:\n  immhil bus check --bus local --timeout 5",
         formatter_class=_Formatter,
     )
     bsub = p_bus.add_subparsers(dest="bus_command", metavar="ACTION")

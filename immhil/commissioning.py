@@ -192,7 +192,13 @@ def drive_command(
     gw = None
     try:
         gw = Gateway(service, cyclic, machine or load_machine("default"))
-        gw.drive.nmt.wait_for_heartbeat(timeout)
+        try:
+            gw.drive.nmt.wait_for_heartbeat(timeout)
+        except Exception as err:  # canopen raises NmtError on timeout
+            raise DriveFault(
+                f"drive node {gw.drive.id} does not answer on bus '{cfg.name}' (channel "
+                f"{channel or cfg.channel}): no boot-up or heartbeat within {timeout:g} s"
+            ) from err
         before = gw.statusword()
         if action == "enable":
             gw.enable()

@@ -1470,6 +1470,6 @@ def resolve_config(kind: str, name_or_path: str | Path) -> Path:
     names = available_configs(kind)
     raise ConfigError(
         f"no {kind} config found; searched: {', '.join(searched)}; available {kind}: "
-        f"{', '.join(names) if names else '(none)'}",
+        f"{', '.join(names) if names else '(none)'}{_suggest(path.stem, names)}",
         value=str(name_or_path),
     )

@@ -168,6 +168,7 @@ def run_hil(
     service, cyclic = open_gateway_buses(cfg, channel)
     logger = RunLogger(out_dir, frame_log) if out_dir is not None else None
     gw = None
+    reached = False  # the nodes answered: the drive is there to be disabled on the way out
     try:
         gw = Gateway(service, cyclic, machine)
         t_end = time.monotonic() + node_timeout
@@ -175,11 +176,16 @@ def run_hil(
             try:
                 gw.wait_for_nodes(timeout=0.5)
                 break
-            except DriveFault:
+            except DriveFault as err:
                 if fake is not None:
                     fake.check_alive()
                 if time.monotonic() > t_end:
-                    raise
+                    raise DriveFault(
+                        f"{err} and not within --node-timeout {node_timeout:g} s: is the fake "
+                        f"inverter or the drive on bus '{cfg.name}' (channel "
+                        f"{channel or cfg.channel}) running?"
+                    ) from err
+        reached = True
         warm_up = getattr(controller, "warm_up", None)
         if warm_up is not None:
             warm_up()  # JIT / cache load before the drive is enabled and SYNC supervised
@@ -199,7 +205,7 @@ def run_hil(
         metrics["bring_up"] = info
         return metrics
     finally:
-        if gw is not None:
+        if gw is not None and reached:
             try:
                 gw.disable()
             except Exception:  # the drive may be gone; the logs must still close

@@ -54,10 +54,13 @@ def cycles_bar(
 
     try:
         yield update
-    finally:
-        bar.total = bar.n  # done: the bound was not reached
-        bar.refresh()
+    except BaseException:
+        bar.leave = False  # an error message follows: no half bar above it
         bar.close()
+        raise
+    bar.total = bar.n  # done: the bound was not reached
+    bar.refresh()
+    bar.close()
 
 
 def bar_factory(

@@ -15,6 +15,7 @@ virtual bus, for unit tests only.
 
 from __future__ import annotations
 
+import difflib
 import errno
 import logging
 import sys
@@ -157,8 +158,12 @@ def _resolve(name_or_path: str | Path) -> Path:
             candidate = directory / f"{text}{suffix}"
             if candidate.is_file():
                 return candidate
+    names = sorted({f.stem for d in bus_search_dirs() if d.is_dir() for f in d.glob("*.y*ml")})
+    close = difflib.get_close_matches(text, names, n=1)
     raise ConfigError(
-        f"no bus config of that name in {', '.join(str(d) for d in bus_search_dirs())}",
+        f"no bus config of that name in {', '.join(str(d) for d in bus_search_dirs())}; "
+        f"available: {', '.join(names) or '(none)'}"
+        + (f"; did you mean '{close[0]}'?" if close else ""),
         key="bus",
         value=text,
     )
