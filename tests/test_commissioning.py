@@ -309,3 +309,37 @@ def test_sensor_check_at_rest_detects_a_pressure_offset(tmp_path_factory):
     got = _items(json.loads(enabled.stdout))
     assert got[("drive", "at rest")]["verdict"] == "fail"
     assert "disable it first" in got[("drive", "at rest")]["detail"]
+
+
+def test_drive_parameter_table_converts_both_ways():
+    from immhil import driveparams as dp
+    from immhil.config import load_machine
+
+    m = load_machine("default")
+    ctx = dp.DriveContext(rated_torque_Nm=250.0)
+    by_key = {p.key: p for p in dp.DRIVE_PARAMETERS}
+    assert by_key["tau_max_Nm"].to_raw(m, ctx) == (880,)  # 220 Nm of 250 Nm, per mille
+    assert by_key["T_s_ms"].to_raw(m, ctx) == (1, -3)
+    assert by_key["dn_min_rpm_s"].to_raw(m, ctx) == (-50000,)
+    assert [p.key for p in dp.DRIVE_PARAMETERS if p.emulation] == ["delay_cycles"]
+    for p in dp.DRIVE_PARAMETERS:
+        yaml_value = p.to_yaml(p.to_raw(m, ctx), ctx)
+        assert yaml_value == pytest.approx(_yaml_of(m, p.key)), p.key
+    assert dp.period_to_60c2(0.5e-3) == (5, -4)
+    # the same period in other digits is the same value on the drive
+    assert dp.raws_equal(by_key["T_s_ms"], (10, -4), (1, -3))
+    assert not dp.raws_equal(by_key["n_max_rpm"], (2999,), (3000,))
+
+
+def _yaml_of(m, key):
+    from immhil.units import RPM
+
+    d = m.drive
+    return {
+        "n_max_rpm": d.n_max / RPM,
+        "tau_max_Nm": d.tau_max,
+        "T_s_ms": d.T_s * 1e3,
+        "dn_min_rpm_s": d.dn_min / RPM,
+        "dn_max_rpm_s": d.dn_max / RPM,
+        "delay_cycles": d.delay_cycles,
+    }[key]
