@@ -283,7 +283,9 @@ class Gateway:
         return sdo_read(node, index, sub)
 
     @staticmethod
-    def _sdo_write(node, index: int, sub: int, value: int, size: int, signed: bool = False) -> None:
+    def _sdo_write(
+        node, index: int, sub: int, value: int, size: int, signed: bool = False
+    ) -> None:
         sdo_write(node, index, sub, value, size, signed=signed)
 
     @staticmethod
