@@ -1,0 +1,239 @@
+"""The safety supervision and the safe stop on their own: no MPC, no estimator, no processes."""
+
+from __future__ import annotations
+
+import math
+
+import can
+import pytest
+
+from immhil.bus.codec import SENSOR_PRESSURE_ERROR, FrameCodec
+from immhil.config import SafetyParams, load_machine, load_safety
+from immhil.errors import ConfigError
+from immhil.safety import (
+    CW_QUICK_STOP,
+    RX_COMPLETE,
+    RX_OTHER,
+    RX_TPDO,
+    SafetyMonitor,
+    StopReason,
+    safe_stop,
+)
+from immhil.units import BAR, MM, RPM
+
+CODEC = FrameCodec.from_devices()
+MACHINE = load_machine("default")
+SW_OP = 0x0027
+
+
+def _monitor(**kw) -> SafetyMonitor:
+    return SafetyMonitor(SafetyParams(**kw), MACHINE, CODEC, now=0.0)
+
+
+def _frames(counter, x=0.1, p=30 * BAR, n=0.0, sw=SW_OP, status=0):
+    return [
+        (CODEC.drive_tpdo1_id, CODEC.encode_drive_tpdo1(sw, n, counter)),
+        (CODEC.drive_tpdo2_id, CODEC.encode_drive_tpdo2(10.0, n, counter)),
+        (CODEC.sensor_tpdo_id, CODEC.encode_sensor(x, p, status, counter)),
+    ]
+
+
+def _cycle(mon, k, frames, now=None):
+    counter = CODEC.next_sync_counter(k)  # any counter in 1..sync_overflow
+    mon.begin_cycle(k, counter)
+    res = [mon.frame(aid, data, k * 1e-3 if now is None else now) for aid, data in frames(counter)]
+    mon.check_heartbeats(k * 1e-3 if now is None else now)
+    return res, mon.measurement(k)[0]
+
+
+def _hb(mon, t):
+    for node in (1, 2):
+        mon.frame(0x700 + node, b"\x05", t)
+
+
+def test_a_complete_set_is_accepted_and_decoded():
+    mon = _monitor()
+    res, m = _cycle(mon, 0, lambda c: _frames(c, x=50 * MM, p=42 * BAR))
+    assert res == [RX_TPDO, RX_TPDO, RX_COMPLETE]
+    assert m.fresh and m.x_s == pytest.approx(50 * MM, abs=1e-6)
+    assert m.p_h == pytest.approx(42 * BAR, abs=0.01 * BAR)
+    assert mon.trip is None and mon.counters.held_cycles == 0
+
+
+def test_stale_duplicate_and_wrong_dlc_frames_are_rejected_and_counted():
+    mon = _monitor()
+    _cycle(mon, 0, _frames)
+    mon.begin_cycle(1, 7)
+    old = _frames(6)
+    good = _frames(7)
+    assert mon.frame(*old[2], 0.0) == RX_OTHER  # echo of SYNC 6: stale
+    assert mon.frame(*good[0], 0.0) == RX_TPDO
+    assert mon.frame(*good[0], 0.0) == RX_OTHER  # duplicate
+    assert mon.frame(good[1][0], good[1][1][:5], 0.0) == RX_OTHER  # cut
+    assert mon.frame(0x555, b"\x01", 0.0) == RX_OTHER  # unknown id
+    m, _ = mon.measurement(1)
+    assert not m.fresh  # no valid sensor/TPDO2 frame this cycle: held
+    r = mon.counters.rejected
+    assert (r["stale"], r["duplicate"], r["wrong_dlc"], r["unknown_id"], r["missing"]) == (
+        1, 1, 1, 1, 1,
+    )  # fmt: skip
+
+
+def test_invalid_cycles_hold_the_last_measurement_then_trip_after_max_missing():
+    mon = _monitor(max_missing=3)
+    _, m0 = _cycle(mon, 0, lambda c: _frames(c, x=60 * MM))
+    for k in (1, 2, 3):
+        _, m = _cycle(mon, k, lambda c: _frames(c)[:2])  # the sensor frame is lost
+        assert not m.fresh and m.x_s == m0.x_s and mon.trip is None
+    _cycle(mon, 4, lambda c: _frames(c)[:2])
+    assert mon.trip.reason is StopReason.TPDO_LOSS and mon.trip.k == 4
+    assert mon.counters.held_cycles == 4
+
+
+def test_a_good_cycle_resets_the_count_but_the_rate_check_still_trips():
+    mon = _monitor(max_missing=3, missing_window=10, max_missing_rate=0.3)
+    pattern = [True, False, True, False, True, False, True, False, True, False]
+    for k, ok in enumerate(pattern):
+        _cycle(mon, k, _frames if ok else (lambda c: _frames(c)[:2]))
+        if mon.trip:
+            break
+    assert mon.trip.reason is StopReason.TPDO_RATE and mon.trip.k == 9
+
+
+@pytest.mark.parametrize(
+    ("kw", "why"),
+    [
+        ({"status": SENSOR_PRESSURE_ERROR}, "sensor_error"),
+        ({"p": 450 * BAR}, "sensor_error"),  # saturates at 400 bar: overrange bit
+        ({"x": 180 * MM}, "out_of_range"),  # encoder -5..155 mm
+        ({"x": 70 * MM}, "implausible"),  # 10 mm in one cycle
+        ({"p": 100 * BAR}, "implausible"),  # 70 bar in one cycle
+    ],
+)
+def test_bad_values_never_reach_the_controller(kw, why):
+    mon = _monitor()
+    _, m0 = _cycle(mon, 0, lambda c: _frames(c, x=60 * MM, p=30 * BAR))
+    _, m = _cycle(mon, 1, lambda c: _frames(c, **{"x": 60 * MM, "p": 30 * BAR, **kw}))
+    assert not m.fresh and (m.x_s, m.p_h) == (m0.x_s, m0.p_h)
+    assert mon.counters.rejected[why] == 1
+    assert mon.trip is None
+
+
+def test_pressure_and_stroke_trips_are_immediate():
+    mon = _monitor()
+    _cycle(mon, 0, lambda c: _frames(c, p=205 * BAR))
+    assert mon.trip is None
+    _cycle(mon, 1, lambda c: _frames(c, p=211 * BAR))  # p_h_max of the default machine: 210
+    assert mon.trip.reason is StopReason.PRESSURE_TRIP and mon.trip.k == 1
+    mon = SafetyMonitor(SafetyParams(max_dx=0.1), MACHINE, CODEC)
+    _cycle(mon, 0, lambda c: _frames(c, x=100 * MM))
+    _cycle(mon, 1, lambda c: _frames(c, x=MACHINE.screw.x_max + 2 * MM))
+    assert mon.trip.reason is StopReason.STROKE and mon.trip.k == 1
+
+
+def test_stuck_reading_trips_only_while_the_pump_turns():
+    mon = _monitor(stuck_cycles=5)
+    for k in range(10):  # at rest: the same reading is normal
+        _cycle(mon, k, lambda c: _frames(c, n=0.0))
+    assert mon.trip is None
+    for k in range(10, 20):
+        _cycle(mon, k, lambda c: _frames(c, n=-1000 * RPM))
+        if mon.trip:
+            break
+    assert mon.trip.reason is StopReason.STUCK_SENSOR and mon.trip.k == 14
+
+
+def test_emcy_fault_statusword_and_node_state_trip():
+    mon = _monitor()
+    _cycle(mon, 0, _frames)
+    mon.frame(0x081, bytes([0x00, 0x00, 0, 0, 0, 0, 0, 0]), 0.0)  # error reset: no trip
+    assert mon.trip is None
+    mon.frame(0x081, bytes([0x10, 0x23, 0x01, 0, 0, 0, 0, 0]), 0.0)
+    assert mon.trip.reason is StopReason.EMCY and "0x2310" in mon.trip.detail
+    mon = _monitor()
+    _cycle(mon, 0, lambda c: _frames(c, sw=0x0008))
+    assert mon.trip.reason is StopReason.DRIVE_FAULT
+    mon = _monitor()
+    _cycle(mon, 0, lambda c: _frames(c, sw=0x0007))  # quick stop active
+    assert mon.trip.reason is StopReason.DRIVE_FAULT
+    mon = _monitor()
+    mon.frame(0x702, b"\x7f", 0.0)  # sensor interface back in PRE-OPERATIONAL
+    assert mon.trip.reason is StopReason.NODE_STATE
+
+
+def test_heartbeat_loss_trips_after_the_timeout():
+    mon = _monitor(heartbeat_timeout=0.35)
+    mon.start(0.0)
+    for k in range(300):
+        t = k * 1e-3
+        if k % 100 == 0:
+            _hb(mon, t)
+        _cycle(mon, k, _frames, now=t)
+    assert mon.trip is None
+    mon.frame(0x701, b"\x05", 0.31)  # only the drive goes on
+    _cycle(mon, 400, _frames, now=0.40)
+    assert mon.trip is None
+    _cycle(mon, 501, _frames, now=0.501)
+    assert mon.trip.reason is StopReason.HEARTBEAT_LOSS and "sensor" in mon.trip.detail
+
+
+def test_bad_setpoints_are_replaced_by_a_ramp_to_zero_and_then_trip():
+    mon = _monitor(max_invalid_setpoints=3)
+    step = abs(MACHINE.drive.dn_min) * MACHINE.drive.T_s
+    assert mon.setpoint(-20.0, 1e-5, None) == -20.0
+    sent = [mon.setpoint(v, 1e-5, None) for v in (math.nan, math.inf, 1e9)]
+    assert all(math.isfinite(v) for v in sent)
+    assert sent == pytest.approx([-20.0 + step, -20.0 + 2 * step, -20.0 + 3 * step])
+    assert (
+        mon.trip.reason is StopReason.CONTROLLER_INVALID
+        and mon.counters.rejected["bad_setpoint"] == 3
+    )
+    # a value the drive clamps itself is passed on
+    assert _monitor().setpoint(1.5 * MACHINE.drive.n_max, 1e-5, None) == 1.5 * MACHINE.drive.n_max
+
+
+def test_repeated_overruns_trip_a_single_one_does_not():
+    mon = _monitor(max_overruns=5)
+    for _ in range(4):
+        mon.setpoint(-1.0, 2e-3, 0.9e-3)
+    mon.setpoint(-1.0, 1e-4, 0.9e-3)  # one in time resets the run
+    assert mon.trip is None and mon.counters.overruns == 4
+    for _ in range(5):
+        mon.setpoint(-1.0, 2e-3, 0.9e-3)
+    assert mon.trip.reason is StopReason.CONTROLLER_OVERRUN
+    lock = _monitor(max_overruns=1)
+    lock.setpoint(-1.0, 1.0, None)  # lockstep: no deadline
+    assert lock.trip is None
+
+
+def test_safe_stop_sends_sync_and_quick_stop_with_target_zero():
+    a = can.Bus(interface="virtual", channel="safe-stop-test", receive_own_messages=False)
+    b = can.Bus(interface="virtual", channel="safe-stop-test", receive_own_messages=False)
+    try:
+        logged = []
+        last = safe_stop(a, CODEC, 250, cycles=5, T_s=1e-3, lockstep=True, on_frame=logged.append)
+        got = [b.recv(0.1) for _ in range(10)]
+    finally:
+        a.shutdown()
+        b.shutdown()
+    assert [m.arbitration_id for m in got] == [CODEC.sync_id, CODEC.rpdo_id] * 5
+    counters = [CODEC.decode_sync(bytes(m.data)) for m in got[::2]]
+    assert counters == [CODEC.next_sync_counter(c) for c in [250, *counters[:-1]]]
+    assert last == counters[-1]
+    for m in got[1::2]:
+        n_d, word, _ = CODEC.decode_setpoint(bytes(m.data))
+        assert n_d == 0.0 and word == CW_QUICK_STOP == 0x0002
+    assert len(logged) == 10
+
+
+def test_safety_file_loads_and_rejects_bad_values(tmp_path):
+    p = load_safety("default")
+    assert p == SafetyParams(name="default", source=p.source)
+    assert p.p_trip is None  # derived from the machine
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("name: x\nmax_missing: 0\n")
+    with pytest.raises(ConfigError, match="max_missing"):
+        load_safety(bad)
+    bad.write_text("name: x\np_sensor_max_bar: -1\n")
+    with pytest.raises(ConfigError, match="p_sensor_max_bar"):
+        load_safety(bad)
