@@ -171,9 +171,9 @@ def test_heartbeat_loss_trips_after_the_timeout():
         _cycle(mon, k, _frames, now=t)
     assert mon.trip is None
     mon.frame(0x701, b"\x05", 0.31)  # only the drive goes on
-    _cycle(mon, 400, _frames, now=0.40)
+    _cycle(mon, 500, _frames, now=0.54)  # sensor heartbeat 340 ms old
     assert mon.trip is None
-    _cycle(mon, 501, _frames, now=0.501)
+    _cycle(mon, 560, _frames, now=0.56)  # 360 ms
     assert mon.trip.reason is StopReason.HEARTBEAT_LOSS and "sensor" in mon.trip.detail
 
 
