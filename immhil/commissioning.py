@@ -175,7 +175,8 @@ def drive_command(
     ``enable`` does fault reset (if needed), shutdown, switch on, enable operation (CiA 402
     transitions 15, 2, 3, 4); ``disable`` does disable operation and shutdown (5, 8), which
     leaves the power stage off; ``fault-reset`` is the rising edge of controlword bit 7 (15).
-    Returns the statusword and the state before and after.
+    Returns the statusword and the state before and after, and whether the drive's heartbeat
+    was seen: ``state`` also answers from a drive whose heartbeat is lost (by SDO).
     """
     from immhil.cia402 import state_from_statusword
     from immhil.config import load_machine
@@ -192,14 +193,23 @@ def drive_command(
     gw = None
     try:
         gw = Gateway(service, cyclic, machine or load_machine("default"))
+        heartbeat = True
         try:
             gw.drive.nmt.wait_for_heartbeat(timeout)
         except Exception as err:  # canopen raises NmtError on timeout
-            raise DriveFault(
+            missing = DriveFault(
                 f"drive node {gw.drive.id} does not answer on bus '{cfg.name}' (channel "
                 f"{channel or cfg.channel}): no boot-up or heartbeat within {timeout:g} s"
-            ) from err
-        before = gw.statusword()
+            )
+            if action != "state":
+                raise missing from err
+            heartbeat = False  # a drive that lost its heartbeat may still answer SDO
+        try:
+            before = gw.statusword()
+        except DriveFault as err:
+            if heartbeat:
+                raise
+            raise missing from err
         if action == "enable":
             gw.enable()
         elif action == "disable":
@@ -214,6 +224,7 @@ def drive_command(
             "statusword": after,
             "state_before": state_from_statusword(before).value,
             "state": state_from_statusword(after).value,
+            "heartbeat": heartbeat,
         }
     finally:
         if gw is not None:

@@ -11,6 +11,8 @@ the scenario for the references when they are not in the log.
 from __future__ import annotations
 
 import json
+import logging
+from collections.abc import Iterator
 from pathlib import Path
 
 import can
@@ -22,6 +24,8 @@ from immhil.gateway import GW_UNITS
 from immhil.metrics import compute_metrics
 from immhil.plots import plot_run
 from immhil.sim import CSV_UNITS
+
+log = logging.getLogger(__name__)
 
 
 def read_cycles(path: Path) -> dict[str, np.ndarray]:
@@ -48,6 +52,28 @@ def read_cycles(path: Path) -> dict[str, np.ndarray]:
     return cols
 
 
+def read_frames(path: Path) -> Iterator[can.Message]:
+    """The frames of a python-can log, up to the first unreadable record.
+
+    A log cut by a crash ends in a partial line (candump ``.log``, ``.asc``) or a partial
+    object (``.blf``); what comes before it is read, the rest is reported once in the log.
+    """
+    it = iter(can.LogReader(str(path)))
+    n = 0
+    while True:
+        try:
+            msg = next(it)
+        except StopIteration:
+            return
+        except Exception as err:  # python-can raises ValueError, struct.error, ...
+            log.warning(
+                "%s: unreadable after frame %d (%s): a cut log, reading stops", path, n, err
+            )
+            return
+        n += 1
+        yield msg
+
+
 def cycles_from_frames(path: Path, codec: FrameCodec, T_s: float) -> dict[str, np.ndarray]:
     """Per-SYNC records from a python-can frame log decoded with the frame codec.
 
@@ -59,7 +85,7 @@ def cycles_from_frames(path: Path, codec: FrameCodec, T_s: float) -> dict[str, n
     seq = -1
     current: dict[int, int] = {}
     rejected = 0
-    for msg in can.LogReader(str(path)):
+    for msg in read_frames(path):
         aid = msg.arbitration_id
         data = bytes(msg.data)
         try:

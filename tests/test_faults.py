@@ -18,13 +18,13 @@ import sys
 from pathlib import Path
 
 import can
-import canopen
 import pytest
 import yaml
 
-from immhil.bus.busconfig import load_bus, open_bus
-from immhil.bus.codec import FrameCodec, default_devices_dir
-from immhil.cia402 import DriveState, state_from_statusword
+from immhil.bus.busconfig import load_bus
+from immhil.bus.codec import FrameCodec
+from immhil.cia402 import DriveState
+from immhil.commissioning import drive_command
 from immhil.config import SafetyParams, load_machine, load_mold, load_scenario
 from immhil.hil import FakeInverterProcess, run_hil
 from immhil.sim import build_controller, simulate
@@ -34,19 +34,9 @@ EXIT_SAFE_STOP = 3
 
 
 def _drive_state(chan: str) -> DriveState:
-    """The drive's CiA 402 state by SDO, as a commissioning engineer would check it."""
-    bus = open_bus(load_bus("local"), channel=chan)
-    net = canopen.Network(bus)
-    net.connect()
-    try:
-        node = canopen.RemoteNode(1, str(default_devices_dir() / "drive.eds"))
-        net.add_node(node)
-        node.sdo.RESPONSE_TIMEOUT = 2.0
-        sw = int.from_bytes(node.sdo.upload(0x6041, 0), "little")
-        return state_from_statusword(sw)
-    finally:
-        net.disconnect()
-        bus.shutdown()
+    """The drive's CiA 402 state by SDO, as ``immhil drive state`` reads it after a run."""
+    res = drive_command(load_bus("local"), "state", channel=chan, timeout=0.3)
+    return DriveState(res["state"])
 
 
 def _run(tmp: Path, faults: list[dict] | None, *, safety: dict | None = None):

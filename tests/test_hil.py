@@ -16,6 +16,7 @@ import pytest
 
 from immhil.bus.busconfig import load_bus, vcan_available
 from immhil.bus.codec import default_devices_dir
+from immhil.commissioning import drive_command
 from immhil.config import SafetyParams, load_machine, load_mold, load_scenario
 from immhil.hil import FakeInverterProcess, run_hil
 from immhil.sim import build_controller, simulate
@@ -163,7 +164,11 @@ def test_sigterm_mid_cycle_leaves_complete_logs_and_a_disabled_drive(tmp_path_fa
             time.sleep(0.05)
         proc.send_signal(signal.SIGTERM)
         stdout, stderr = proc.communicate(timeout=60)
+        state = drive_command(load_bus("local"), "state", channel=chan)["state"]
     assert proc.returncode == 0, stderr[-2000:]
+    assert state == "ready to switch on"  # ramped down, then disabled: power stage off
+    events = (out / "events.csv").read_text()
+    assert "stop:signal" in events
     m = json.loads(stdout)
     assert not m["completed"] and 300 < m["cycles"] < 2700  # stopped mid-cycle
     rows = csv_path.read_text().splitlines()
