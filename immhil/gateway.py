@@ -453,8 +453,9 @@ class Gateway:
         sys.setswitchinterval(1e-4)
         sync_id, rpdo_id = codec.sync_id, codec.rpdo_id
         bus = self.cyclic
-        while bus.recv(0) is not None:  # drop what is queued from before the cycle
-            pass
+        while (old := bus.recv(0)) is not None:  # what is queued from before the cycle:
+            if logger:  # logged (every frame on the bus is), never given to the monitor
+                logger.frame(old)
         mon.start(clock.now())
         counter = 0
         t0 = clock.now() + 2e-3

@@ -1,0 +1,233 @@
+"""Soak test: a long real-time HIL run with random faults at a low rate.
+
+Usage::
+
+    python tools/soak.py [--minutes 10] [--faults soak] [--out DIR]
+
+The fake inverter runs as a separate process with the seeded fault plan ``--faults`` (default
+``configs/faults/soak.yaml``: single lost, late, duplicated, stale, corrupted and cut TPDOs at
+0.1-0.2 % per cycle each) and a fault log; the gateway (this process) brings the drive up once
+and runs form-injection cycles with the MPC in real time, back to back, with the default safety
+supervision, until the time is up. A safe stop is counted by its reason and the drive is
+enabled again for the next cycle.
+
+Prints:
+
+* cycles run, deadline misses, held cycles, safe stops by reason;
+* faults injected (from the fake inverter's fault log, within the cycles the gateway ran)
+  against detected: every injected fault that damages a cycle's set of TPDOs (lost, late,
+  stale, corrupted, cut) must show up as a held cycle of that cycle in the gateway's record;
+  duplicates must be rejected; held cycles without an injected fault are the real-time loop's
+  own receive deadline misses;
+* frames logged against frames the cyclic bus sent and received (nothing lost);
+* resident memory of both processes (median, p99, max of the samples, and the growth from the
+  first tenth of the run to the end: flat means no leak).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import resource
+import sys
+import tempfile
+import threading
+import time
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+
+from immhil.bus.busconfig import load_bus
+from immhil.config import load_faults, load_machine, load_safety, load_scenario
+from immhil.gateway import Gateway, RunLogger, realtime
+from immhil.hil import FakeInverterProcess, open_gateway_buses
+from immhil.sim import build_controller
+
+DAMAGING = {"tpdo_loss", "tpdo_late", "stale", "corrupt", "wrong_dlc"}
+
+
+def _rss_kb(pid: int | str = "self") -> int:
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1])
+    except OSError:
+        pass
+    return 0
+
+
+class _MemorySampler(threading.Thread):
+    """RSS of this process and of the fake inverter every ``period`` seconds."""
+
+    def __init__(self, pid: int, period: float = 1.0) -> None:
+        super().__init__(daemon=True, name="soak-memory")
+        self.pid = pid
+        self.period = period
+        self.samples: list[tuple[float, int, int]] = []
+        self.stop = threading.Event()
+
+    def run(self) -> None:
+        while not self.stop.wait(self.period):
+            self.samples.append((time.monotonic(), _rss_kb(), _rss_kb(self.pid)))
+
+
+def _mem_line(label: str, t: np.ndarray, kb: np.ndarray) -> str:
+    if kb.size < 2:
+        return f"  {label:<22} (too few samples)"
+    tenth = t[0] + 0.1 * (t[-1] - t[0])
+    early = float(np.median(kb[t <= tenth]))
+    late = float(np.median(kb[-max(1, kb.size // 10) :]))
+    mb = kb / 1024.0
+    return (
+        f"  {label:<22} median {np.median(mb):7.1f} MB   p99 {np.percentile(mb, 99):7.1f} MB   "
+        f"max {mb.max():7.1f} MB   growth {(late - early) / 1024.0:+.1f} MB "
+        f"(first tenth -> last tenth)"
+    )
+
+
+def _re_enable(gw: Gateway, attempts: int = 5) -> None:
+    """Enable the drive again after a safe stop (an SDO may time out on a starved machine)."""
+    for i in range(attempts):
+        try:
+            gw.enable()
+            return
+        except Exception as err:  # noqa: BLE001 - DriveFault from SDO; retried, then raised
+            print(f"  re-enable after the safe stop failed ({err}); retry {i + 1}", flush=True)
+            time.sleep(0.5)
+    gw.enable()
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    ap.add_argument("--minutes", type=float, default=10.0, help="length of the soak")
+    ap.add_argument("--faults", default="soak", help="fault plan name or YAML path")
+    ap.add_argument("--safety", default="default", help="safety supervision name or YAML path")
+    ap.add_argument("--out", default=None, help="directory for the logs (default: a temp dir)")
+    args = ap.parse_args(argv)
+
+    out = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="immhil-soak-"))
+    out.mkdir(parents=True, exist_ok=True)
+    chan = tempfile.mkdtemp(prefix="soak-can-")
+    plan = load_faults(args.faults)
+    safety = load_safety(args.safety)
+    machine = load_machine("default")
+    sc = load_scenario("form-injection")
+    cfg = load_bus("local")
+    fault_log = out / "faults.csv"
+    print(f"soak: {args.minutes:g} min real time, faults '{plan.name}', logs in {out}")
+    held: set[tuple[int, int]] = set()
+    ran: dict[int, int] = {}  # injection cycle -> cycles the gateway ran
+    stops: Counter[str] = Counter()
+    rejected: Counter[str] = Counter()
+    cycles = misses = 0
+    t_start = time.monotonic()
+    with FakeInverterProcess(
+        "local", "default", "plate", channel=chan, seed=0,
+        extra=["--faults", str(plan.source), "--fault-log", str(fault_log)],
+    ) as fake:  # fmt: skip
+        mem = _MemorySampler(fake.proc.pid)
+        service, cyclic = open_gateway_buses(cfg, chan)
+        logger = RunLogger(out)
+        gw = Gateway(service, cyclic, machine)
+        try:
+            for _ in range(60):
+                try:
+                    gw.wait_for_nodes(0.5)
+                    break
+                except Exception:  # noqa: BLE001 - the child is still starting
+                    fake.check_alive()
+            ctrl = build_controller("mpc", machine, sc)
+            ctrl.warm_up()
+            gw.bring_up()
+            mem.start()
+            t_end = time.monotonic() + 60.0 * args.minutes
+            c = 0
+            last_print = 0.0
+            with realtime() as notes:
+                for note in notes:
+                    print(f"  note: {note}")
+                while time.monotonic() < t_end:
+                    ctrl = build_controller("mpc", machine, sc)
+                    m = gw.run_cycle(sc, ctrl, lockstep=False, logger=logger, safety=safety)
+                    sv = m["safety"]
+                    cols = gw.last_columns
+                    n = int(m["cycles"])
+                    ran[c] = n + (1 if sv["stop_reason"] else 0)  # the tripping cycle too
+                    if cols:
+                        held.update((c, int(k)) for k in np.flatnonzero(cols["fresh"] == 0.0))
+                    if sv["stop_reason"]:
+                        stops[sv["stop_reason"]] += 1
+                        held.add((c, int(sv["stop_cycle"])))
+                        _re_enable(gw)
+                    rejected.update({k: v for k, v in sv["rejected"].items() if v})
+                    cycles += n
+                    misses += int(m["deadline_misses"])
+                    c += 1
+                    now = time.monotonic()
+                    if now - last_print > 30.0:
+                        last_print = now
+                        print(
+                            f"  {now - t_start:6.0f} s: {c} injection cycles, {cycles} cycles, "
+                            f"{sum(stops.values())} safe stops",
+                            flush=True,
+                        )
+            gw.disable()
+        finally:
+            mem.stop.set()
+            gw.close()
+            logger.close()
+            sent, received = cyclic.tx_frames, cyclic.rx_frames
+            for b in (cyclic, service):
+                b.shutdown()
+    wall = time.monotonic() - t_start
+    # -- faults injected vs detected ------------------------------------------------------------
+    injected: Counter[str] = Counter()
+    expected_held: set[tuple[int, int]] = set()
+    dups = 0
+    with fault_log.open() as f:
+        for row in csv.DictReader(f):
+            c, i, kind = int(row["cycle"]), int(row["sync"]), row["kind"]
+            if i >= ran.get(c, 0):
+                continue  # during the ramp-down or the stop, after the gateway's last cycle
+            injected[kind] += 1
+            if kind in DAMAGING:
+                expected_held.add((c, i))
+            elif kind == "duplicate":
+                dups += 1
+    detected = expected_held & held
+    own = held - expected_held
+    print(f"\nran {wall / 60:.1f} min: {len(ran)} injection cycles, {cycles} control cycles")
+    print(
+        f"  deadline misses {misses} ({misses / max(cycles, 1) * 1e4:.0f} per 10^4 cycles), "
+        f"held cycles {len(held)}, safe stops {dict(stops) or 0}"
+    )
+    print(f"  faults injected: {dict(injected)}")
+    print(
+        f"  cycles damaged by an injected fault: {len(expected_held)}, held by the gateway: "
+        f"{len(detected)} ({len(detected) / max(len(expected_held), 1):.1%}); held without an "
+        f"injected fault (receive deadline misses of the loop): {len(own)}"
+    )
+    print(
+        f"  duplicates injected {dups} (frames: x3 for 'all'), rejected as duplicate/stale: "
+        f"{rejected.get('duplicate', 0)} / {rejected.get('stale', 0)}; rejected: {dict(rejected)}"
+    )
+    print(
+        f"  frames: cyclic bus sent {sent} + received {received} = {sent + received}, "
+        f"logged {logger.frames_logged} "
+        f"({'nothing lost' if logger.frames_logged == sent + received else 'MISMATCH'})"
+    )
+    if mem.samples:
+        s = np.array(mem.samples, dtype=float)
+        print(_mem_line("gateway RSS", s[:, 0], s[:, 1]))
+        print(_mem_line("fake inverter RSS", s[:, 0], s[:, 2]))
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    print(f"  gateway peak RSS (getrusage) {peak:.1f} MB")
+    ok = logger.frames_logged == sent + received and detected == expected_held
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
