@@ -9,7 +9,8 @@ fault is counted and, with a fault log, written as one CSV line (flushed per lin
 survives the SIGKILL of a ``die`` fault).
 
 Frame faults (``tpdo_loss``, ``tpdo_late``, ``duplicate``, ``stale``, ``corrupt``,
-``wrong_dlc``) start in a cycle with probability ``rate`` and then last ``burst`` cycles.
+``wrong_dlc``) start in a cycle of their window with probability ``rate`` and then last
+``burst`` cycles (also beyond the end of the window).
 Random decisions of fault ``j`` in injection cycle ``c`` come from the generator seeded with
 ``(seed, c, j)``, so a plan replays exactly whatever the timing of the bus.
 
@@ -173,17 +174,17 @@ class FaultInjector:
                     out.events.append((Event(kind.value), spec))
                     self._count(spec, i, t, f"emcy 0x{spec.emcy_code:04X}")
                 continue
-            if not active:
-                continue
             if kind in SENSOR_FAULTS:
-                if frames[2] is not None:
+                if active and frames[2] is not None:
                     frames[2] = self._sensor_fault(spec, st, frames[2])
                     self._count(spec, i, t, "")
                 continue
-            # frame faults: start with probability rate, then last burst cycles
-            draw = st.rng.random()  # drawn every active cycle: replays exactly
-            if st.remaining == 0 and draw < spec.rate:
-                st.remaining = spec.burst
+            # frame faults: start with probability rate inside the window, then last burst
+            # cycles (a burst that starts inside the window runs to its end)
+            if active:
+                draw = st.rng.random()  # drawn every active cycle: replays exactly
+                if st.remaining == 0 and draw < spec.rate:
+                    st.remaining = spec.burst
             if st.remaining == 0:
                 continue
             st.remaining -= 1
