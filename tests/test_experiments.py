@@ -50,11 +50,60 @@ def test_mpc_beats_the_baseline_on_the_constraints():
     assert np.all(p_mpc <= p_soa + 0.5)  # never clearly worse
     assert v_mpc.max() < v_soa.max()
     assert np.all(v_mpc <= v_soa + 0.5)
-    # mean velocity error: within 20 % of the SOA's, which buys its speed with the pressure
-    # overshoot above (see the closing note of issue 4)
+    # mean velocity error: never more than 20 % above the SOA's in any run (the strict
+    # comparison per run is test_mpc_beats_the_baseline_on_velocity_and_pressure below)
     e_mpc = np.array([a["mean_abs_v_error_mm_s"] for a, _ in pairs])
     e_soa = np.array([b["mean_abs_v_error_mm_s"] for _, b in pairs])
     assert np.all(e_mpc < 1.2 * e_soa)
+
+
+# Runs in which the MPC does NOT (yet) beat the SOA, measured (seed 0, default machine):
+# (scenario, mold): (mean |v_s - v_s^d| MPC, SOA [mm/s], max p_h > p_h^max MPC, SOA [bar]).
+# Cause (issue 4 investigation): the MPC loses in the start-up (t < 0.1 s: the stage-0 torque
+# is smoothed by R_tau against z_0 = tau*_{0|k-N_p} and n_p^d moves by only 1/N_p of the
+# planned stage-0 change per sample, so it reaches the drive's dn_min only after ~15 ms) and at
+# constant velocity, where it runs 0.5-0.9 mm/s slower than v_s^d: the position lag behind
+# x_s^d(t) of (20) left by the start-up (~4 mm) is never recovered (P_vs forbids catching up
+# in stages j <= 3), and every plan defers the catch-up to the unpenalised stages j > 3, which
+# the receding horizon never reaches. It wins while riding the pressure limit. Not fixed:
+# re-anchoring x_s^d(t) at the predicted position removes the offset but loses more in the
+# start-up and at the pressure limit (the lag is what keeps the MPC pressing on the limit).
+V_LOSS = {
+    ("form-injection", "plate"): (5.82, 4.95, 3.14, 4.94),
+    ("form-injection", "late-rise"): (19.56, 19.28, 1.92, 2.69),
+    ("form-injection", "thin-wall"): (15.07, 14.63, 1.66, 2.45),
+    ("form-injection-p50", "plate"): (9.11, 7.70, 2.59, 3.17),
+    ("form-injection-p50", "late-rise"): (23.90, 23.66, 1.53, 2.10),
+    ("form-injection-p50", "thin-wall"): (24.18, 24.01, 1.72, 2.42),
+    ("form-injection-p45", "plate"): (19.02, 18.61, 2.62, 2.54),
+    ("form-injection-p45", "thin-wall"): (35.26, 35.05, 1.52, 5.32),
+    ("form-injection-p40", "plate"): (35.13, 34.77, 1.95, 5.31),
+    ("form-injection-p40", "thin-wall"): (46.74, 46.53, 1.18, 8.20),
+}
+# and the one run in which its pressure overshoot is (slightly) above the SOA's
+P_LOSS = {("form-injection-p45", "plate")}
+
+
+def _known(scenario, mold):
+    marks = []
+    if (scenario, mold) in V_LOSS or (scenario, mold) in P_LOSS:
+        marks.append(
+            pytest.mark.xfail(
+                strict=True,
+                reason="MPC does not beat the SOA here yet: see V_LOSS / P_LOSS (issue 4)",
+            )
+        )
+    return pytest.param(scenario, mold, marks=marks)
+
+
+@pytest.mark.parametrize(("scenario", "mold"), [_known(s, m) for s in FORM for m in MOLDS])
+def test_mpc_beats_the_baseline_on_velocity_and_pressure(scenario, mold):
+    """Issue 4: in the same run, a strictly lower mean velocity error and no more pressure
+    overshoot than the SOA. Known losses are strict xfails (an XPASS fails: update V_LOSS)."""
+    a = run(scenario, "mpc", mold).result.metrics["fill"]
+    b = run(scenario, "soa", mold).result.metrics["fill"]
+    assert a["mean_abs_v_error_mm_s"] < b["mean_abs_v_error_mm_s"]
+    assert a["max_p_overshoot_bar"] <= b["max_p_overshoot_bar"]
 
 
 @pytest.mark.parametrize("scenario", ["melt-cushion-stiff", "melt-cushion-soft"])
