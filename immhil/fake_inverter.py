@@ -533,7 +533,8 @@ class FakeInverter:
     fault_reaction_max_s
         Longest fault reaction on the drive's own clock (plant time) [s].
     poll_s
-        Receive timeout of :meth:`serve`, the period of the watchdog check without traffic [s].
+        Receive timeout of :meth:`serve`, the period of the watchdog check without traffic [s];
+        0 polls without blocking (a busy loop: only with a CPU of its own, ``--spin``).
 
     Raises
     ------
@@ -582,9 +583,9 @@ class FakeInverter:
                 key="delay_cycles",
                 value=delay_cycles,
             )
-        if not standstill_rpm > 0 or not fault_reaction_max_s > 0 or not poll_s > 0:
+        if not standstill_rpm > 0 or not fault_reaction_max_s > 0 or not poll_s >= 0:
             raise ConfigError(
-                "standstill_rpm, fault_reaction_max_s and poll_s must be positive",
+                "standstill_rpm and fault_reaction_max_s must be positive, poll_s >= 0",
                 value=(standstill_rpm, fault_reaction_max_s, poll_s),
             )
         self.bus = bus
@@ -1428,6 +1429,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     )
     parser.add_argument("--record", default=None, help="CSV file for the true plant states")
     parser.add_argument(
+        "--realtime",
+        action="store_true",
+        help="SCHED_FIFO on CPU 0 when permitted, as a drive's firmware has its own processor "
+        "(the gateway's loop takes CPU 1)",
+    )
+    parser.add_argument(
+        "--spin",
+        action="store_true",
+        help="poll the bus without blocking (saves the ~0.3 ms wake-up of a blocked process on "
+        "a virtual machine; burns its CPU: use with --realtime)",
+    )
+    parser.add_argument(
         "--faults",
         default=None,
         metavar="F",
@@ -1486,6 +1499,11 @@ def run_fake_inverter(args: argparse.Namespace, out: Any = None) -> int:
 
         for signum in (signal.SIGINT, signal.SIGTERM):
             previous[signum] = signal.signal(signum, on_signal)
+    if getattr(args, "realtime", False):
+        from immhil.rt import DRIVE_CPU, try_realtime
+
+        for note in try_realtime(DRIVE_CPU, priority=49):
+            say(f"fake inverter: {note}")
     try:
         bus = open_bus(cfg, **overrides)
         try:
@@ -1502,6 +1520,7 @@ def run_fake_inverter(args: argparse.Namespace, out: Any = None) -> int:
                 devices_dir=args.devices,
                 faults=plan,
                 fault_log=getattr(args, "fault_log", None),
+                poll_s=0.0 if getattr(args, "spin", False) else 0.005,
             ) as inverter:
                 say(
                     f"fake inverter: drive node {args.drive_node}, sensor node "

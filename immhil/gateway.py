@@ -24,11 +24,9 @@ per cycle to ``cycles.csv``, both flushed in bounded intervals and closed on exi
 
 from __future__ import annotations
 
-import contextlib
 import csv
 import gc
 import logging
-import os
 import queue
 import sys
 import threading
@@ -45,6 +43,7 @@ from immhil.bus.sdo import sdo_read, sdo_write, sdo_write_verify
 from immhil.emulation import CONTROLWORD_ENABLE_OPERATION, GatewayCodec
 from immhil.errors import DriveFault, ImmHilError
 from immhil.references import Phase, References, max_cycles
+from immhil.rt import normal_scheduling, realtime, try_realtime
 from immhil.safety import (
     RX_COMPLETE,
     RX_TPDO,
@@ -624,55 +623,6 @@ class Gateway:
             }  # fmt: skip
         self.last_columns = cols
         return metrics
-
-
-def try_realtime(cpu: int | None = 1) -> list[str]:
-    """SCHED_FIFO and CPU affinity when permitted; returns what could not be done.
-
-    Prefer :func:`realtime`, which restores the previous settings afterwards (child
-    processes started meanwhile would inherit them).
-    """
-    notes = []
-    try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(50))
-    except (PermissionError, OSError, AttributeError) as err:
-        notes.append(f"SCHED_FIFO not permitted ({err}); running with the default scheduler")
-    if cpu is not None:
-        try:
-            if cpu in os.sched_getaffinity(0):
-                os.sched_setaffinity(0, {cpu})
-            else:
-                notes.append(f"CPU {cpu} not available for affinity")
-        except (PermissionError, OSError, AttributeError) as err:
-            notes.append(f"CPU affinity not permitted ({err})")
-    return notes
-
-
-@contextlib.contextmanager
-def realtime(cpu: int | None = 1):
-    """Real-time scheduling for the duration of a ``with`` block; yields the notes."""
-    try:
-        policy = os.sched_getscheduler(0)
-        param = os.sched_getparam(0)
-        affinity = os.sched_getaffinity(0)
-    except (OSError, AttributeError):  # pragma: no cover - not Linux
-        yield ["real-time scheduling is not available on this platform"]
-        return
-    try:
-        yield try_realtime(cpu)
-    finally:
-        with contextlib.suppress(OSError):
-            os.sched_setscheduler(0, policy, param)
-        with contextlib.suppress(OSError):
-            os.sched_setaffinity(0, affinity)
-
-
-def normal_scheduling() -> None:
-    """For child processes (``preexec_fn``): default policy on every CPU of the machine."""
-    with contextlib.suppress(OSError, AttributeError):
-        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
-    with contextlib.suppress(OSError, AttributeError):
-        os.sched_setaffinity(0, range(os.cpu_count() or 1))
 
 
 __all__ = [

@@ -19,7 +19,8 @@ from pathlib import Path
 
 from immhil.bus.busconfig import BusConfig, open_bus
 from immhil.errors import BusError, DriveFault
-from immhil.gateway import Gateway, RunLogger, normal_scheduling, realtime
+from immhil.gateway import Gateway, RunLogger
+from immhil.rt import normal_scheduling, realtime
 
 log = logging.getLogger(__name__)
 
@@ -40,6 +41,8 @@ class FakeInverterProcess:
     sync_timeout_ms
         The drive's SYNC watchdog. Lockstep runs have no wall-clock guarantee between two
         SYNCs (virtual time), so they pass a generous value; real time keeps the default.
+    realtime, spin
+        ``--realtime`` (SCHED_FIFO on CPU 0 when permitted) and ``--spin`` (busy receive).
     """
 
     def __init__(
@@ -53,6 +56,8 @@ class FakeInverterProcess:
         delay_cycles: int | None = None,
         record: Path | None = None,
         sync_timeout_ms: float | None = None,
+        realtime: bool = False,
+        spin: bool = False,
         extra: list[str] | None = None,
     ) -> None:
         cmd = [
@@ -76,6 +81,10 @@ class FakeInverterProcess:
             cmd += ["--record", str(record)]
         if sync_timeout_ms is not None:
             cmd += ["--sync-timeout-ms", str(sync_timeout_ms)]
+        if realtime:
+            cmd += ["--realtime"]
+        if spin:
+            cmd += ["--spin"]
         self.cmd = cmd + list(extra or [])
         self.proc: subprocess.Popen | None = None
 

@@ -29,8 +29,9 @@ import numpy as np
 
 from immhil.bus.busconfig import load_bus, open_bus, vcan_available
 from immhil.config import load_machine, load_scenario
-from immhil.gateway import Gateway, realtime
+from immhil.gateway import Gateway
 from immhil.hil import FakeInverterProcess, open_gateway_buses
+from immhil.rt import realtime
 from immhil.sim import build_controller
 
 
