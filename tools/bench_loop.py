@@ -28,7 +28,7 @@ import can
 import numpy as np
 
 from immhil.bus.busconfig import load_bus, open_bus, vcan_available
-from immhil.config import load_machine, load_scenario
+from immhil.config import SafetyParams, load_machine, load_scenario
 from immhil.gateway import Gateway
 from immhil.hil import FakeInverterProcess, open_gateway_buses
 from immhil.rt import realtime
@@ -98,24 +98,36 @@ def _gateway(cfg_name: str, channel: str | None):
     return gw, s, c
 
 
-def realtime_run(cfg_name: str, channel: str | None, seconds: float) -> dict:
+# timing only: the TPDO supervision would cut cycles short on a starved machine (the fault
+# reactions are tested in tests/test_faults.py and soaked by tools/soak.py)
+TIMING_ONLY = SafetyParams(max_missing=10**9, max_missing_rate=1.0, max_overruns=10**9)
+
+
+def realtime_run(
+    cfg_name: str, channel: str | None, seconds: float, fake_rt: bool = False, spin: bool = False
+) -> dict:
     """Repeated real-time form-injection cycles for ``seconds``; the loop's timing figures."""
     machine = load_machine("default")
     sc = load_scenario("form-injection")
-    with FakeInverterProcess(cfg_name, "default", "plate", channel=channel, seed=0):
+    with FakeInverterProcess(
+        cfg_name, "default", "plate", channel=channel, seed=0, realtime=fake_rt, spin=spin
+    ):
         gw, s, c = _gateway(cfg_name, channel)
         try:
             ctrl = build_controller("mpc", machine, sc)
             ctrl.warm_up()
             gw.bring_up()
-            sync, lat, rpdo, cycles, misses = [], [], [], 0, 0
+            sync, lat, rpdo, cycles, misses, trips = [], [], [], 0, 0, []
             t_end = time.monotonic() + seconds
             with realtime() as notes:
                 for note in notes:
                     print(f"  note: {note}")
                 while time.monotonic() < t_end:
                     ctrl = build_controller("mpc", machine, sc)
-                    gw.run_cycle(sc, ctrl, lockstep=False)
+                    m = gw.run_cycle(sc, ctrl, lockstep=False, safety=TIMING_ONLY)
+                    if m["safety"]["stop_reason"]:  # e.g. the drive's SYNC watchdog fired
+                        trips.append(m["safety"]["stop_detail"])
+                        gw.enable()
                     st = gw.last_stats
                     periods = np.diff(np.array(st.sync_s)) * 1e6
                     sync.append(periods[1:])  # the first period follows the long first cycle
@@ -134,6 +146,7 @@ def realtime_run(cfg_name: str, channel: str | None, seconds: float) -> dict:
         "rpdo_us": np.array(rpdo),
         "cycles": cycles,
         "misses": misses,
+        "trips": trips,
     }
 
 
@@ -166,6 +179,10 @@ def main() -> None:
     )
     ap.add_argument("--seconds", type=float, default=60.0, help="length of the real-time run")
     ap.add_argument("--skip-realtime", action="store_true")
+    ap.add_argument(
+        "--fake-realtime", action="store_true", help="fake inverter with SCHED_FIFO on CPU 0"
+    )
+    ap.add_argument("--spin", action="store_true", help="fake inverter polls without blocking")
     args = ap.parse_args()
     buses = [("local", None)]
     if vcan_available():
@@ -175,7 +192,7 @@ def main() -> None:
         print(f"bus '{name}'")
         _stats("one-way frame latency", transport_latency(name, channel))
         if not args.skip_realtime:
-            r = realtime_run(name, channel, args.seconds)
+            r = realtime_run(name, channel, args.seconds, args.fake_realtime, args.spin)
             _stats("SYNC period jitter |T - 1 ms|", np.abs(r["sync_period_us"] - 1000.0))
             _stats("SYNC -> last TPDO received", r["latency_us"])
             _stats("SYNC -> RPDO sent", r["rpdo_us"])
@@ -183,6 +200,8 @@ def main() -> None:
                 f"  deadline misses: {r['misses']} in {r['cycles']} cycles = "
                 f"{r['misses'] / max(r['cycles'], 1) * 1e4:.0f} per 10^4 cycles"
             )
+            if r["trips"]:
+                print(f"  drive stops during the run: {len(r['trips'])} ({r['trips'][0]})")
         n, dt = lockstep_rate(name, channel)
         print(f"  lockstep: {n} cycles in {dt:.2f} s = {n / dt:.0f} cycles/s")
 

@@ -107,6 +107,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--faults", default="soak", help="fault plan name or YAML path")
     ap.add_argument("--safety", default="default", help="safety supervision name or YAML path")
     ap.add_argument("--out", default=None, help="directory for the logs (default: a temp dir)")
+    ap.add_argument(
+        "--fake-realtime", action="store_true", help="fake inverter with SCHED_FIFO on CPU 0"
+    )
     args = ap.parse_args(argv)
 
     out = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="immhil-soak-"))
@@ -126,7 +129,7 @@ def main(argv: list[str] | None = None) -> int:
     cycles = misses = 0
     t_start = time.monotonic()
     with FakeInverterProcess(
-        "local", "default", "plate", channel=chan, seed=0,
+        "local", "default", "plate", channel=chan, seed=0, realtime=args.fake_realtime,
         extra=["--faults", str(plan.source), "--fault-log", str(fault_log)],
     ) as fake:  # fmt: skip
         mem = _MemorySampler(fake.proc.pid)
