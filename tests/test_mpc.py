@@ -383,3 +383,52 @@ def test_reports_cost_and_active_soft_constraints(machine, params):
     assert reports["at-limit"][0] & mpc.ACTIVE_PH
     assert not reports["far"][0] & mpc.ACTIVE_PH
     assert reports["at-limit"][1] > 0.0 and reports["far"][1] > 0.0
+
+
+class _Dropping:
+    """Feeds the MPC the last measurement again in bursts of ``n`` cycles every ``every``
+    cycles, marked held (``fresh=False``) or, for comparison, passed off as fresh."""
+
+    def __init__(self, inner, every: int, n: int, mark: bool) -> None:
+        self.inner, self.every, self.n, self.mark = inner, every, n, mark
+        self.name = inner.name
+        self.last = None
+
+    @property
+    def phase(self):
+        return self.inner.phase
+
+    def step(self, m):
+        from immhil.controller import Measurement
+
+        if self.last is not None and m.k % self.every >= self.every - self.n:
+            h = self.last
+            m = Measurement(m.k, h.x_s, h.p_h, h.n_p, h.tau_el, fresh=not self.mark)
+        else:
+            self.last = m
+        return self.inner.step(m)
+
+
+def test_held_measurements_are_predicted_over():
+    """A held measurement (``fresh=False``) is replaced by the prediction: with 5 of every 25
+    cycles held the MPC tracks nearly as without losses, and clearly better than if it took
+    the held values for fresh ones."""
+    from immhil.config import load_mold
+    from immhil.sim import build_controller, simulate
+
+    machine = load_machine("default")
+    sc = load_scenario("form-injection")
+    mold = load_mold(sc.mold)
+
+    def run(wrap):
+        ctrl = build_controller("mpc", machine, sc)
+        return simulate(machine, mold, sc, wrap(ctrl), seed=0).metrics["truth"]["fill"]
+
+    clean = run(lambda c: c)
+    predicted = run(lambda c: _Dropping(c, 25, 5, mark=True))
+    naive = run(lambda c: _Dropping(c, 25, 5, mark=False))
+    e0, e1, e2 = (r["mean_abs_v_error_mm_s"] for r in (clean, predicted, naive))
+    # measured (seed 0): clean 5.72, predicted 5.77, naive 5.99 mm/s
+    assert e1 < 1.05 * e0
+    assert e1 < e2 - 0.1
+    assert predicted["max_p_overshoot_bar"] < 5.0
