@@ -392,7 +392,7 @@ class Gateway:
         safety: object | None = None,
         rx_deadline_s: float = 0.8e-3,
         lockstep_timeout_s: float = 2.0,
-        lockstep_settle_s: float = 0.05,
+        lockstep_settle_s: float = 0.5,
         fill_timeout: float = 10.0,
         ramp_down_cycles: int = 20,
         spin_rx_s: float = 2e-3,

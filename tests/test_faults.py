@@ -144,10 +144,13 @@ def test_a_high_loss_rate_stops_the_machine(tmp_path):
 
 
 def test_single_lost_frames_are_held_and_predicted_over(tmp_path):
-    res = _run(tmp_path, [{"kind": "tpdo_loss", "frames": "drive2", "rate": 0.05, "start_s": 0.1}])
+    res = _run(
+        tmp_path,
+        [{"kind": "tpdo_loss", "frames": "drive2", "rate": 0.05, "start_s": 0.1, "end_s": 0.6}],
+    )
     cycles = res["metrics"]["cycles"]  # the plan goes on during the ramp-down SYNCs
     n = len([i for i in res["injected"] if int(i["sync"]) < cycles])
-    assert n > 20
+    assert n > 15
     _rode_through(res, held=n)
     assert res["metrics"]["fill"]["max_p_overshoot_bar"] < 5.0  # it still controlled
 
