@@ -78,6 +78,25 @@ GW_UNITS = {
 REC_COLUMNS = tuple(c for c in COLUMNS if not c.endswith("_true")) + GW_COLUMNS
 
 
+def interpolate_held(cols: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """The received signals with every held cycle (``fresh == 0``) interpolated linearly
+    between the valid cycles around it, for the metrics: a held position repeated in the
+    record would show as a stop and a jump of the screw (a velocity spike of tens of mm/s in
+    the +-2 ms difference of :func:`immhil.metrics.screw_velocity`) that did not happen.
+    ``cycles.csv`` keeps the values the controller was given."""
+    fresh = cols.get("fresh")
+    if fresh is None or fresh.size == 0:
+        return cols
+    ok = fresh > 0
+    if ok.all() or not ok.any():
+        return cols
+    k = np.arange(fresh.size, dtype=float)
+    out = dict(cols)
+    for c in ("x_s", "p_h", "n_p", "tau_el"):
+        out[c] = np.interp(k, k[ok], cols[c][ok])
+    return out
+
+
 class RealClock:
     """Wall clock of the real-time loop: monotonic seconds, sleep-then-spin waiting."""
 
@@ -604,7 +623,7 @@ class Gateway:
                 "safety": mon.summary(),
             }
         cols = {c: a[:n] for c, a in cols.items()}
-        metrics = run_metrics(cols, self.machine, scenario, T_s)
+        metrics = run_metrics(interpolate_held(cols), self.machine, scenario, T_s)
         metrics.update({
             "controller": getattr(controller, "name", "?"), "scenario": scenario.name,
             "mold": None, "cycles": n, "deadline_misses": stats.deadline_misses,
@@ -631,6 +650,7 @@ __all__ = [
     "ImmHilError",
     "RealClock",
     "RunLogger",
+    "interpolate_held",
     "normal_scheduling",
     "realtime",
     "try_realtime",

@@ -20,7 +20,7 @@ import numpy as np
 
 from immhil.bus.codec import FrameCodec
 from immhil.errors import ConfigError, FrameError
-from immhil.gateway import GW_UNITS
+from immhil.gateway import GW_UNITS, interpolate_held
 from immhil.metrics import compute_metrics
 from immhil.plots import plot_run
 from immhil.sim import CSV_UNITS
@@ -186,6 +186,7 @@ def build_report(
     for name in ("phase", "v_d", "p_d", "p_limit", "q_no_hat"):
         cols.setdefault(name, np.full(n, np.nan))
     metrics = None
+    cols = interpolate_held(cols)  # as the gateway computed them (held cycles interpolated)
     if np.isfinite(cols["phase"]).all() and np.isfinite(cols["v_d"]).all():
         metrics = compute_metrics(
             T_s=T_s,

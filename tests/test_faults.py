@@ -153,6 +153,8 @@ def test_single_lost_frames_are_held_and_predicted_over(tmp_path):
     assert n > 15
     _rode_through(res, held=n)
     assert res["metrics"]["fill"]["max_p_overshoot_bar"] < 5.0  # it still controlled
+    # held cycles are interpolated for the metrics: no phantom velocity spikes (clean: 3 mm/s)
+    assert res["metrics"]["fill"]["max_v_violation_mm_s"] < 6.0
 
 
 def test_late_frames_are_rejected_as_stale(tmp_path):

@@ -237,3 +237,20 @@ def test_safety_file_loads_and_rejects_bad_values(tmp_path):
     bad.write_text("name: x\np_sensor_max_bar: -1\n")
     with pytest.raises(ConfigError, match="p_sensor_max_bar"):
         load_safety(bad)
+
+
+def test_held_cycles_are_interpolated_for_the_metrics():
+    import numpy as np
+
+    from immhil.gateway import interpolate_held
+
+    k = np.arange(10.0)
+    x = 0.1 - 1e-4 * k  # the screw moves at 0.1 m/s
+    held = x.copy()
+    held[4:7] = held[3]  # three cycles hold the measurement of cycle 3
+    fresh = np.ones(10)
+    fresh[4:7] = 0.0
+    cols = {"x_s": held, "p_h": np.full(10, 3e6), "n_p": np.zeros(10), "tau_el": np.zeros(10)}
+    out = interpolate_held({**cols, "fresh": fresh})
+    assert np.allclose(out["x_s"], x)
+    assert np.array_equal(cols["x_s"], held)  # the record itself is not changed
