@@ -1435,6 +1435,11 @@ def _build(cls: type[_T], raw: object, ctx: _Ctx, **extra: Any) -> _T:
             raise
         key = err.key if not ctx.path else f"{ctx.path}.{err.key}" if err.key else ctx.path
         raise ConfigError(err.message, file=ctx.file, key=key, value=err.value) from err
+    except ArithmeticError as err:  # a cross-field check of absurd values: D_s_mm: 1e300
+        raise ctx.error(
+            f"the values are outside any usable range: a quantity derived from them "
+            f"cannot be computed ({type(err).__name__}: {err})"
+        ) from err
 
 
 class _StrictLoader(yaml.SafeLoader):
@@ -1461,6 +1466,17 @@ class _StrictLoader(yaml.SafeLoader):
         return super().construct_mapping(node, deep=deep)
 
 
+def yaml_problem(err: yaml.YAMLError) -> str:
+    """A PyYAML error as one line: what is wrong and where (PyYAML's own text spans lines)."""
+    if isinstance(err, yaml.MarkedYAMLError):
+        parts = [p for p in (err.context, err.problem) if p]
+        mark = err.problem_mark or err.context_mark
+        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
+        text = ": ".join(parts) or type(err).__name__
+        return " ".join(f"{text}{where}".split())
+    return " ".join(str(err).split()) or type(err).__name__
+
+
 def _read_yaml(path: Path) -> dict[str, Any]:
     """Read a YAML file whose top level must be a mapping."""
     try:
@@ -1470,7 +1486,9 @@ def _read_yaml(path: Path) -> dict[str, Any]:
     try:
         data = yaml.load(text, Loader=_StrictLoader)  # a SafeLoader subclass
     except yaml.YAMLError as err:
-        raise ConfigError(f"YAML syntax error: {err}", file=str(path)) from err
+        raise ConfigError(f"YAML syntax error: {yaml_problem(err)}", file=str(path)) from err
+    except ValueError as err:  # PyYAML's timestamp constructor: "2020-13-45" is no date
+        raise ConfigError(f"invalid YAML value: {err}", file=str(path)) from err
     if not isinstance(data, dict):
         raise ConfigError(
             f"the file must hold a mapping of keys to values, got {_type_name(data)}",

@@ -40,6 +40,7 @@ from immhil.bus.codec import (
     FrameCodec,
 )
 from immhil.config import FaultFrames, FaultKind, FaultPlan, FaultSignal, FaultSpec
+from immhil.errors import FrameError
 from immhil.units import BAR, MM
 
 FRAME_FAULTS = frozenset(
@@ -233,7 +234,10 @@ class FaultInjector:
 
     def _sensor_fault(self, spec: FaultSpec, st: _State, data: bytes) -> bytes:
         c = self.codec
-        x_s, p_h, status, counter = c.decode_sensor(data)
+        try:
+            x_s, p_h, status, counter = c.decode_sensor(data)
+        except FrameError:  # cut or padded by an earlier wrong_dlc fault: leave it so
+            return data
         position = spec.signal is FaultSignal.POSITION
         if spec.kind is FaultKind.SENSOR_STUCK:
             if st.stuck is None:

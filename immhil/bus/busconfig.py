@@ -29,6 +29,7 @@ import can
 import yaml
 
 import immhil
+from immhil.config import yaml_problem
 from immhil.errors import BusError, ConfigError
 
 __all__ = ["BusConfig", "bus_search_dirs", "load_bus", "open_bus", "vcan_available"]
@@ -194,7 +195,9 @@ def load_bus(name_or_path: str | Path) -> BusConfig:
     except (OSError, UnicodeDecodeError) as err:
         raise ConfigError(f"cannot read: {err}", file=file) from err
     except yaml.YAMLError as err:
-        raise ConfigError(f"invalid YAML: {err}", file=file) from err
+        raise ConfigError(f"invalid YAML: {yaml_problem(err)}", file=file) from err
+    except ValueError as err:  # PyYAML's timestamp constructor: "2020-13-45" is no date
+        raise ConfigError(f"invalid YAML value: {err}", file=file) from err
     if not isinstance(raw, dict):
         raise ConfigError("a bus config must be a mapping", file=file, value=raw)
     for key in raw:
