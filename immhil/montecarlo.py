@@ -33,8 +33,10 @@ Here:
   per-run metrics.
 
 Runs go to local processes (:class:`concurrent.futures.ProcessPoolExecutor`, ``spawn``) or to
-an existing ``dask.distributed`` cluster (``scheduler="tcp://host:port"``). Workers receive only
-config names (or absolute paths), factors and seeds, and load the configs themselves.
+an existing ``dask.distributed`` cluster (``scheduler="tcp://host:port"``; a loopback address
+unless ``allow_remote`` / ``--allow-remote``). Workers receive only config names (or absolute
+paths), factors and seeds, and load the configs themselves. This module never starts a
+cluster itself (tests start a ``LocalCluster`` bound to 127.0.0.1).
 """
 
 from __future__ import annotations
@@ -54,6 +56,7 @@ from typing import Any
 
 import numpy as np
 
+from immhil.endpoints import address_host, is_loopback_host
 from immhil.errors import ConfigError, ImmHilError
 from immhil.progress import progress_bar
 from immhil.units import BAR
@@ -476,6 +479,32 @@ def _run_local(
             ex.shutdown(wait=True, cancel_futures=True)
 
 
+def check_scheduler_address(address: str, allow_remote: bool = False) -> str:
+    """Refuse a dask scheduler that is not on this host unless ``allow_remote``.
+
+    Local: ``inproc://`` and a loopback host (``localhost``, ``127.0.0.0/8``, ``[::1]``); host
+    names are not resolved. Returns the address.
+
+    Raises
+    ------
+    ConfigError
+        For an empty address, or a non-loopback one without ``allow_remote``.
+    """
+    if not isinstance(address, str) or not address.strip():
+        raise ConfigError(
+            "the dask scheduler address must be a non-empty string", key="scheduler", value=address
+        )
+    scheme, host = address_host(address)
+    if scheme == "inproc" or allow_remote or is_loopback_host(host):
+        return address
+    raise ConfigError(
+        f"the dask scheduler {address!r} is not on this host (only loopback addresses such as "
+        "tcp://127.0.0.1:8786 are accepted by default); pass --allow-remote "
+        "(allow_remote=True) to send the runs to a remote cluster",
+        key="scheduler",
+    )
+
+
 def _run_dask(specs: Sequence[RunSpec], address: str, bar: Any) -> list[dict[str, Any]]:
     try:
         from dask.distributed import Client, as_completed
@@ -511,6 +540,7 @@ def run_montecarlo(
     table: str | None = None,
     metrics_source: str = "received",
     executor: cf.Executor | None = None,
+    allow_remote: bool = False,
 ) -> MonteCarloResult:
     """Run the Monte-Carlo sensitivity study of paper Sec. IV-C.
 
@@ -529,7 +559,8 @@ def run_montecarlo(
     workers
         Local worker processes (default ``os.cpu_count()``); 1 runs in this process.
     scheduler
-        Address of an existing ``dask.distributed`` scheduler; the runs go there instead.
+        Address of an existing ``dask.distributed`` scheduler; the runs go there instead. Only
+        a loopback address unless ``allow_remote`` (see :func:`check_scheduler_address`).
     progress
         Show a tqdm progress bar on stderr.
     table
@@ -539,6 +570,8 @@ def run_montecarlo(
     executor
         An existing :class:`concurrent.futures.Executor` to use instead of a new process pool
         (e.g. a warmed-up pool in a benchmark); ignored with ``scheduler``.
+    allow_remote
+        Accept a ``scheduler`` on another host.
 
     Returns
     -------
@@ -554,6 +587,8 @@ def run_montecarlo(
     from immhil.config import load_machine, load_mold, load_scenario
     from immhil.sim import build_controller
 
+    if scheduler is not None:
+        check_scheduler_address(scheduler, allow_remote)
     if isinstance(runs, bool) or not isinstance(runs, int) or runs < 1:
         raise ConfigError("the number of runs must be an integer >= 1", key="runs", value=runs)
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
@@ -788,6 +823,7 @@ def cmd_montecarlo(args: argparse.Namespace, out: Any) -> int:
         spread=args.spread,
         workers=args.workers,
         scheduler=args.scheduler,
+        allow_remote=getattr(args, "allow_remote", False),
         progress=not args.no_progress and not getattr(args, "quiet", 0),
         table=args.table,
         metrics_source=args.metrics,
@@ -814,7 +850,8 @@ def register(subparsers: Any, formatter_class: type[argparse.HelpFormatter]) -> 
         "(pip install 'immhil[dask]').",
         epilog="Examples:\n  immhil montecarlo --scenario form-injection --runs 40 --out runs/mc"
         "\n  immhil montecarlo --scenario melt-cushion-soft --runs 50 --json"
-        "\n  immhil montecarlo --runs 200 --scheduler tcp://10.0.0.5:8786",
+        "\n  immhil montecarlo --runs 200 --scheduler tcp://127.0.0.1:8786"
+        "\n  immhil montecarlo --runs 200 --scheduler tcp://10.0.0.5:8786 --allow-remote",
         formatter_class=formatter_class,
     )
     p.add_argument("--machine", default="default", help="machine name or YAML path")
@@ -832,7 +869,15 @@ def register(subparsers: Any, formatter_class: type[argparse.HelpFormatter]) -> 
         "--workers", type=int, default=None, help="local worker processes (None: the CPU count)"
     )
     p.add_argument(
-        "--scheduler", default=None, metavar="ADDRESS", help="dask.distributed scheduler address"
+        "--scheduler",
+        default=None,
+        metavar="ADDRESS",
+        help="dask.distributed scheduler address (loopback only unless --allow-remote)",
+    )
+    p.add_argument(
+        "--allow-remote",
+        action="store_true",
+        help="accept a --scheduler on another host (the runs and configs go over the network)",
     )
     p.add_argument(
         "--table",
@@ -865,6 +910,7 @@ __all__ = [
     "MonteCarloResult",
     "RunRecord",
     "RunSpec",
+    "check_scheduler_address",
     "cmd_montecarlo",
     "draw_run",
     "format_table",

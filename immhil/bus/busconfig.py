@@ -7,10 +7,18 @@ A bus file names a python-can interface and channel::
     channel: immhil0
     bitrate: 1000000            # bit/s; ignored by transports without bit timing
     options: {}                 # optional: further python-can keyword arguments
+    allow_remote: false         # optional: accept a network endpoint that is not loopback
 
 ``configs/bus/local.yaml`` (the AF_UNIX socket transport, :mod:`immhil.bus.unixcan`) is the
 default; ``vcan.yaml`` is SocketCAN on ``vcan0``; ``virtual.yaml`` is python-can's in-process
 virtual bus, for unit tests only.
+
+Network endpoints are local by default: an interface or option that opens IP sockets
+(``udp_multicast``; ``socketcand`` and any ``host``/``address``/``url`` option; a pyserial
+``socket://`` or ``rfc2217://`` URL, or a ``tcp://``/``ws://`` URL as the channel) must name a
+loopback host (``localhost``, ``127.0.0.1``, ``::1``) unless the file says
+``allow_remote: true``. ``udp_multicast`` always reaches the network and so always needs it.
+Host names are not resolved (:mod:`immhil.endpoints`).
 """
 
 from __future__ import annotations
@@ -30,6 +38,7 @@ import yaml
 
 import immhil
 from immhil.config import yaml_problem
+from immhil.endpoints import address_host, is_loopback_host
 from immhil.errors import BusError, ConfigError
 
 __all__ = ["BusConfig", "bus_search_dirs", "load_bus", "open_bus", "vcan_available"]
@@ -37,7 +46,10 @@ __all__ = ["BusConfig", "bus_search_dirs", "load_bus", "open_bus", "vcan_availab
 logger = logging.getLogger(__name__)
 
 _REQUIRED = ("name", "interface", "channel", "bitrate")
-_OPTIONAL = ("options",)
+_OPTIONAL = ("options", "allow_remote")
+_ALWAYS_REMOTE = frozenset({"udp_multicast"})  # IP multicast: leaves the host by design
+_HOST_OPTIONS = ("host", "address", "ip", "url", "server")
+_NET_SCHEMES = frozenset({"socket", "rfc2217", "tcp", "udp", "ws", "wss", "http", "https"})
 _RESERVED_OPTIONS = frozenset({"interface", "channel", "bitrate", "bustype"})
 
 _VCAN_HINT = (
@@ -64,6 +76,8 @@ class BusConfig:
         Further python-can keyword arguments (read-only mapping).
     source
         The file the configuration came from, None if built in code.
+    allow_remote
+        Accept network endpoints that are not loopback (see the module docstring).
 
     Raises
     ------
@@ -77,6 +91,7 @@ class BusConfig:
     bitrate: int
     options: Mapping[str, Any] = field(default_factory=dict, hash=False)
     source: Path | None = None
+    allow_remote: bool = False
 
     def __post_init__(self) -> None:
         file = str(self.source) if self.source is not None else None
@@ -124,7 +139,42 @@ class BusConfig:
                 key="interface",
                 value=self.interface,
             )
+        if not isinstance(self.allow_remote, bool):
+            raise ConfigError(
+                "must be true or false", file=file, key="allow_remote", value=self.allow_remote
+            )
+        if not self.allow_remote:
+            for key, endpoint in self.remote_endpoints():
+                raise ConfigError(
+                    f"{endpoint} is not a local endpoint; only loopback hosts (localhost, "
+                    "127.0.0.1, ::1) are accepted unless the bus file says 'allow_remote: true'",
+                    file=file,
+                    key=key,
+                )
         object.__setattr__(self, "options", MappingProxyType(dict(self.options)))
+
+    def remote_endpoints(self) -> list[tuple[str, str]]:
+        """The network endpoints of this configuration that are not loopback.
+
+        Returns ``(key, description)`` pairs; empty for a local bus.
+        """
+        found: list[tuple[str, str]] = []
+        if self.interface in _ALWAYS_REMOTE:
+            found.append(
+                ("interface", f"interface {self.interface!r} (IP multicast on the network)")
+            )
+        if isinstance(self.channel, str) and "://" in self.channel:
+            scheme, host = address_host(self.channel)
+            if scheme in _NET_SCHEMES and not is_loopback_host(host):
+                found.append(("channel", f"channel {self.channel!r}"))
+        for key in _HOST_OPTIONS:
+            value = self.options.get(key)
+            if value is None:
+                continue
+            host = address_host(value)[1] if isinstance(value, str) else ""
+            if not is_loopback_host(host):
+                found.append((f"options.{key}", f"{key} {value!r}"))
+        return found
 
     def bus_kwargs(self, **overrides: Any) -> dict[str, Any]:
         """The keyword arguments for :func:`can.Bus`, with ``overrides`` applied last."""
@@ -221,6 +271,7 @@ def load_bus(name_or_path: str | Path) -> BusConfig:
         bitrate=raw["bitrate"],
         options=options,
         source=path,
+        allow_remote=raw.get("allow_remote", False),
     )
 
 
@@ -267,7 +318,20 @@ def open_bus(cfg: BusConfig, **overrides: Any) -> can.BusABC:
     ------
     BusError
         If python-can cannot open the bus; the message says what to do.
+    ConfigError
+        If an override names a network endpoint that is not loopback and the configuration
+        does not say ``allow_remote``.
     """
+    if "channel" in overrides or any(k in overrides for k in _HOST_OPTIONS):
+        BusConfig(  # the same endpoint check as the file's (raises ConfigError)
+            name=cfg.name,
+            interface=cfg.interface,
+            channel=overrides.get("channel", cfg.channel),
+            bitrate=cfg.bitrate,
+            options={**cfg.options, **{k: overrides[k] for k in _HOST_OPTIONS if k in overrides}},
+            source=cfg.source,
+            allow_remote=cfg.allow_remote,
+        )
     kwargs = cfg.bus_kwargs(**overrides)
     try:
         bus = can.Bus(ignore_config=True, **kwargs)
