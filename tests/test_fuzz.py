@@ -283,6 +283,7 @@ FRAME_DATA = st.one_of(st.binary(max_size=8), st.binary(min_size=9, max_size=64)
 FLOATS = st.one_of(
     st.floats(allow_nan=True, allow_infinity=True),
     st.sampled_from([math.nan, math.inf, -math.inf, 1e308, -1e308, 0.0, -0.0]),
+    st.sampled_from([0, 1, -1, 10**400, -(10**400), 2**1024]),  # ints are numbers too
 )
 FINITE = st.floats(allow_nan=False, allow_infinity=True)
 INTS = st.one_of(st.integers(-(2**70), 2**70), st.integers(-2, 0x1_0001))
@@ -350,7 +351,9 @@ def test_encoders_saturate_or_raise(name: str, data: st.DataObject) -> None:
         if f.si_per_raw is None
     ]
     pairs = list(zip(fields, args, strict=True))
-    nan = any(f.si_per_raw is not None and math.isnan(a) for f, a in pairs)
+    nan = any(
+        f.si_per_raw is not None and isinstance(a, float) and math.isnan(a) for f, a in pairs
+    )
     try:
         raw = encode(*args)
     except FrameError as err:
@@ -372,12 +375,12 @@ def test_encoders_saturate_or_raise(name: str, data: st.DataObject) -> None:
 
 
 @FUZZ
-@given(counter=INTS)
+@given(counter=INTS | st.floats())
 def test_encode_sync(counter: int) -> None:
     try:
         raw = CODEC.encode_sync(counter)
     except FrameError:
-        assert not 1 <= counter <= CODEC.sync_overflow
+        assert not (isinstance(counter, int) and 1 <= counter <= CODEC.sync_overflow)
         return
     assert CODEC.decode_sync(raw) == counter
 
@@ -489,6 +492,17 @@ def test_fault_injector_never_raises(faults: list[FaultSpec], seed: int, data: A
         for event, spec in out.events:
             assert spec in faults and event.value == spec.kind.value
     assert inj.injected >= 0
+
+
+@pytest.mark.parametrize("value", [10**400, -(10**400)])
+def test_huge_int_saturates(value: int) -> None:
+    """Found by the fuzzer: an int too large for a float raised OverflowError."""
+    n, _, _ = CODEC.decode_setpoint(CODEC.encode_setpoint(value, 0, 0))
+    fld = CODEC.frames[CODEC.rpdo_id].fields[0]
+    limit = fld.entry.raw_max if value > 0 else fld.entry.raw_min
+    assert n == pytest.approx(limit * fld.si_per_raw)
+    with pytest.raises(FrameError, match="not an integer"):
+        CODEC.encode_sync(1.5)
 
 
 def test_sensor_fault_after_wrong_dlc_keeps_the_cut_frame() -> None:

@@ -560,9 +560,17 @@ def _compile(
     return layout, to_frame, to_args
 
 
+_INF = float("inf")
+
+
 def _raw(value: float, raw_per_si: float, lo: int, hi: int, field: str) -> int:
     """SI value -> raw count, rounded half to even and saturated to ``[lo, hi]``."""
-    r = value * raw_per_si
+    try:
+        r = value * raw_per_si
+    except OverflowError:  # an int too large for a float saturates like an infinity
+        r = _INF if value > 0 else -_INF
+    except TypeError as err:
+        raise FrameError(f"{field}: {value!r} is not a number") from err
     if r >= hi:
         return hi
     if r <= lo:
@@ -574,7 +582,12 @@ def _raw(value: float, raw_per_si: float, lo: int, hi: int, field: str) -> int:
 
 def _raw_flag(value: float, raw_per_si: float, lo: int, hi: int, field: str) -> tuple[int, bool]:
     """Like :func:`_raw`, and whether the value was outside ``[lo, hi]`` (saturated)."""
-    r = value * raw_per_si
+    try:
+        r = value * raw_per_si
+    except OverflowError:  # an int too large for a float saturates like an infinity
+        r = _INF if value > 0 else -_INF
+    except TypeError as err:
+        raise FrameError(f"{field}: {value!r} is not a number") from err
     if r >= hi:
         return hi, r > hi
     if r <= lo:
@@ -773,7 +786,10 @@ class FrameCodec:
         """
         if not 1 <= counter <= self.sync_overflow:
             raise FrameError(f"SYNC counter {counter!r} outside 1..{self.sync_overflow}")
-        return self._sync.pack(counter)
+        try:
+            return self._sync.pack(counter)
+        except struct.error as err:  # 1.5: in range but no integer
+            raise FrameError(f"SYNC counter {counter!r} is not an integer") from err
 
     def decode_sync(self, data: bytes) -> int:
         """SYNC frame data -> counter.
