@@ -46,7 +46,17 @@ class ConfigError(ImmHilError, ValueError):
         if value is not None:
             parts.append(f"value {value!r}")
         where = ": ".join([", ".join(parts)]) if parts else ""
-        super().__init__(f"{where}: {message}" if where else message)
+        super().__init__(_one_line(f"{where}: {message}" if where else message))
+
+
+def _one_line(text: str) -> str:
+    """``text`` with line breaks and other unprintable characters escaped (``\\n``).
+
+    A key or a name from a file may hold any character; the error stays one line.
+    """
+    if text.isprintable():
+        return text
+    return "".join(c if c.isprintable() else repr(c)[1:-1] for c in text)
 
 
 class FrameError(ImmHilError, ValueError):

@@ -220,6 +220,42 @@ def test_overflow_is_a_config_error(workdir: Path) -> None:
     assert "(with overrides)" in str(info.value)
 
 
+NAMES = st.one_of(
+    st.text(max_size=30),
+    st.sampled_from(["", " ", ".", "..", "/", "a\nb", "x\x00y", "default\n", "../machines"]),
+)
+
+
+@pytest.mark.parametrize("kind", sorted(LOADERS))
+@FUZZ_FILE
+@given(name=NAMES)
+def test_fuzzed_names(kind: str, name: str) -> None:
+    """A config name or path from the command line: a config, or a one-line ConfigError."""
+    try:
+        LOADERS[kind][0](name)
+    except ConfigError as err:
+        assert err.message and "\n" not in str(err) and "\r" not in str(err), str(err)
+
+
+def test_keys_with_line_breaks_stay_one_line(workdir: Path) -> None:
+    """Found by the fuzzer: a key "a<newline>b" made a two-line error message."""
+    path = workdir / "newline-key.yaml"
+    path.write_text(yaml.safe_dump({"a\nb": 1}))
+    for kind in LOADERS:
+        with pytest.raises(ConfigError) as info:
+            LOADERS[kind][0](path)
+        _check_error(info.value, path)
+        assert "a\\nb" in str(info.value)
+
+
+def test_a_bus_file_that_is_no_mapping_is_not_echoed(workdir: Path) -> None:
+    path = workdir / "text-bus.yaml"
+    path.write_text("secret-looking text of some other file\n")
+    with pytest.raises(ConfigError, match="got str") as info:
+        load_bus(path)
+    assert "secret" not in str(info.value)
+
+
 YAML_SNIPPETS = [
     b"\xff\xfe\x00",  # invalid UTF-8
     b"a: [1, 2\n",  # unclosed flow sequence

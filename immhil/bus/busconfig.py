@@ -212,7 +212,7 @@ def _resolve(name_or_path: str | Path) -> Path:
     names = sorted({f.stem for d in bus_search_dirs() if d.is_dir() for f in d.glob("*.y*ml")})
     close = difflib.get_close_matches(text, names, n=1)
     raise ConfigError(
-        f"no bus config of that name in {', '.join(str(d) for d in bus_search_dirs())}; "
+        f"no bus config of that name in {', '.join(dict.fromkeys(map(str, bus_search_dirs())))}; "
         f"available: {', '.join(names) or '(none)'}"
         + (f"; did you mean '{close[0]}'?" if close else ""),
         key="bus",
@@ -249,7 +249,10 @@ def load_bus(name_or_path: str | Path) -> BusConfig:
     except ValueError as err:  # PyYAML's timestamp constructor: "2020-13-45" is no date
         raise ConfigError(f"invalid YAML value: {err}", file=file) from err
     if not isinstance(raw, dict):
-        raise ConfigError("a bus config must be a mapping", file=file, value=raw)
+        kind = "null (empty file)" if raw is None else type(raw).__name__
+        raise ConfigError(
+            f"a bus config must be a mapping of keys to values, got {kind}", file=file
+        )
     for key in raw:
         if key not in _REQUIRED and key not in _OPTIONAL:
             raise ConfigError(
