@@ -1089,7 +1089,7 @@ class SafetyParams:
         measurement and the controller predicts. 10 cycles at the fastest injection speed
         (0.2 m/s) are 2 mm of screw travel without feedback.
     missing_window : int
-        Window of the rate check [cycles].
+        Window of the rate check [cycles], at most 10^6 (1000 s at 1 ms).
     max_missing_rate : float
         Safe stop when more than this fraction of the last ``missing_window`` cycles had no
         valid measurement (a bus that loses every other frame never trips ``max_missing``).
@@ -1127,7 +1127,11 @@ class SafetyParams:
 
     name: str = _str("name", _NONEMPTY, default="default")
     max_missing: int = _int("max_missing", _AT_LEAST_1, default=10)
-    missing_window: int = _int("missing_window", _AT_LEAST_1, default=100)
+    missing_window: int = _int(
+        "missing_window",
+        _Rule("must be in 1..1000000 (the window is kept in memory)", lambda v: 1 <= v <= 10**6),
+        default=100,
+    )
     max_missing_rate: float = _num("max_missing_rate", rule=_FRACTION, default=0.3)
     p_trip: float | None = dataclasses.field(
         default=None, metadata={_META: _Spec("p_trip_bar", "float", BAR, _POSITIVE, True)}

@@ -79,6 +79,11 @@ SCALARS = st.one_of(
     st.text(max_size=20),
     st.sampled_from(["", "1e5", "0.8e9", "-1e400", "nan", ".inf", "mpc", "soa", "all", "\n"]),
 )
+EXTREME = st.one_of(
+    st.sampled_from([1e300, -1e300, 1e-300, -1e-300, 5e-324, 10**30, -(10**30), 2**63, 0, -1]),
+    st.sampled_from([math.nan, math.inf, -math.inf, 1e-9, 1e9, 10**12]),
+    st.floats(allow_nan=False),
+)
 YAML_VALUES = st.recursive(
     SCALARS,
     lambda inner: st.one_of(
@@ -113,9 +118,17 @@ def _mutate(data: st.DataObject, tree: Any) -> Any:
     """Apply 1..3 random mutations (delete, add unknown key, replace value) to a YAML tree."""
     for _ in range(data.draw(st.integers(1, 3), label="mutations")):
         paths = _paths(tree)
-        op = data.draw(st.sampled_from(["delete", "add", "replace", "top"]), label="op")
+        op = data.draw(
+            st.sampled_from(["delete", "add", "replace", "number", "number", "top"]), label="op"
+        )
         if op == "top" or not paths:
             tree = data.draw(YAML_VALUES, label="top level")
+            continue
+        if op == "number":  # a numeric leaf gets an extreme number
+            leaves = [p for p in paths if type(_parent(tree, p)[p[-1]]) in (int, float)]
+            if leaves:
+                path = data.draw(st.sampled_from(leaves), label="numeric path")
+                _parent(tree, path)[path[-1]] = data.draw(EXTREME, label="extreme")
             continue
         path = data.draw(st.sampled_from(paths), label="path")
         parent = _parent(tree, path)
@@ -475,7 +488,7 @@ def test_safety_monitor_never_raises(data: st.DataObject) -> None:
             assert x_lo <= m.x_s <= x_hi
             assert params.p_sensor_min <= m.p_h <= params.p_sensor_max
     mon.check_heartbeats(1.0)
-    assert mon.setpoint(data.draw(FLOATS, label="n_d"), 0.0, None) is not None
+    assert math.isfinite(mon.setpoint(data.draw(st.floats(), label="n_d"), 0.0, None))
     assert isinstance(mon.summary(), dict)
 
 
@@ -539,6 +552,14 @@ def test_huge_int_saturates(value: int) -> None:
     assert n == pytest.approx(limit * fld.si_per_raw)
     with pytest.raises(FrameError, match="not an integer"):
         CODEC.encode_sync(1.5)
+
+
+def test_safety_window_is_bounded() -> None:
+    """A window of 10^12 cycles passed the loader and made the monitor allocate 1 TB."""
+    with pytest.raises(ConfigError, match="missing_window.*1..1000000"):
+        cfg.load_safety("default", overrides={"missing_window": 10**12})
+    params = cfg.load_safety("default", overrides={"missing_window": 10**6})
+    assert SafetyMonitor(params, MACHINE, CODEC)._window.size == 10**6
 
 
 def test_sensor_fault_after_wrong_dlc_keeps_the_cut_frame() -> None:
