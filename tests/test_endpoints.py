@@ -183,3 +183,21 @@ def test_open_bus_checks_a_channel_override() -> None:
     cfg = BusConfig("t", "socketcand", "can0", 1_000_000, options={"host": "127.0.0.1"})
     with pytest.raises(ConfigError, match="host '10.0.0.9'"):
         open_bus(cfg, host="10.0.0.9")
+
+
+# --- the socket transport --------------------------------------------------------------------
+
+
+def test_unix_channels_are_local_files() -> None:
+    """AF_UNIX never leaves the host: a name is a directory under the temp dir, anything with
+    "/" is the directory the user names (it must be theirs: checked when the bus opens)."""
+    import tempfile
+
+    from immhil.bus.unixcan import UnixCanInitializationError, channel_directory
+
+    base = Path(tempfile.gettempdir()) / "immhil-can"
+    assert channel_directory(load_bus("local").channel) == base / "immhil0"
+    assert channel_directory("./here") == Path("./here")
+    for bad in ("..", ".", "", "a\0b"):
+        with pytest.raises(UnixCanInitializationError):
+            channel_directory(bad)
