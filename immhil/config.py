@@ -1089,7 +1089,7 @@ class SafetyParams:
         measurement and the controller predicts. 10 cycles at the fastest injection speed
         (0.2 m/s) are 2 mm of screw travel without feedback.
     missing_window : int
-        Window of the rate check [cycles].
+        Window of the rate check [cycles], at most 10^6 (1000 s at 1 ms).
     max_missing_rate : float
         Safe stop when more than this fraction of the last ``missing_window`` cycles had no
         valid measurement (a bus that loses every other frame never trips ``max_missing``).
@@ -1127,7 +1127,11 @@ class SafetyParams:
 
     name: str = _str("name", _NONEMPTY, default="default")
     max_missing: int = _int("max_missing", _AT_LEAST_1, default=10)
-    missing_window: int = _int("missing_window", _AT_LEAST_1, default=100)
+    missing_window: int = _int(
+        "missing_window",
+        _Rule("must be in 1..1000000 (the window is kept in memory)", lambda v: 1 <= v <= 10**6),
+        default=100,
+    )
     max_missing_rate: float = _num("max_missing_rate", rule=_FRACTION, default=0.3)
     p_trip: float | None = dataclasses.field(
         default=None, metadata={_META: _Spec("p_trip_bar", "float", BAR, _POSITIVE, True)}
@@ -1435,6 +1439,11 @@ def _build(cls: type[_T], raw: object, ctx: _Ctx, **extra: Any) -> _T:
             raise
         key = err.key if not ctx.path else f"{ctx.path}.{err.key}" if err.key else ctx.path
         raise ConfigError(err.message, file=ctx.file, key=key, value=err.value) from err
+    except ArithmeticError as err:  # a cross-field check of absurd values: D_s_mm: 1e300
+        raise ctx.error(
+            f"the values are outside any usable range: a quantity derived from them "
+            f"cannot be computed ({type(err).__name__}: {err})"
+        ) from err
 
 
 class _StrictLoader(yaml.SafeLoader):
@@ -1461,6 +1470,17 @@ class _StrictLoader(yaml.SafeLoader):
         return super().construct_mapping(node, deep=deep)
 
 
+def yaml_problem(err: yaml.YAMLError) -> str:
+    """A PyYAML error as one line: what is wrong and where (PyYAML's own text spans lines)."""
+    if isinstance(err, yaml.MarkedYAMLError):
+        parts = [p for p in (err.context, err.problem) if p]
+        mark = err.problem_mark or err.context_mark
+        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
+        text = ": ".join(parts) or type(err).__name__
+        return " ".join(f"{text}{where}".split())
+    return " ".join(str(err).split()) or type(err).__name__
+
+
 def _read_yaml(path: Path) -> dict[str, Any]:
     """Read a YAML file whose top level must be a mapping."""
     try:
@@ -1470,7 +1490,9 @@ def _read_yaml(path: Path) -> dict[str, Any]:
     try:
         data = yaml.load(text, Loader=_StrictLoader)  # a SafeLoader subclass
     except yaml.YAMLError as err:
-        raise ConfigError(f"YAML syntax error: {err}", file=str(path)) from err
+        raise ConfigError(f"YAML syntax error: {yaml_problem(err)}", file=str(path)) from err
+    except ValueError as err:  # PyYAML's timestamp constructor: "2020-13-45" is no date
+        raise ConfigError(f"invalid YAML value: {err}", file=str(path)) from err
     if not isinstance(data, dict):
         raise ConfigError(
             f"the file must hold a mapping of keys to values, got {_type_name(data)}",
