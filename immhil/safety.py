@@ -427,7 +427,11 @@ class SafetyMonitor:
                 )
         else:
             self._overrun_run = 0
-        if math.isfinite(n_d) and abs(n_d) <= 2.0 * self.n_max:
+        try:
+            valid = math.isfinite(n_d) and abs(n_d) <= 2.0 * self.n_max
+        except (OverflowError, TypeError):  # an int beyond any float, or not a number at all
+            valid = False
+        if valid:
             self._invalid_run = 0
             self._last_n = n_d
             return n_d

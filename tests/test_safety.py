@@ -181,7 +181,7 @@ def test_bad_setpoints_are_replaced_by_a_ramp_to_zero_and_then_trip():
     mon = _monitor(max_invalid_setpoints=3)
     step = abs(MACHINE.drive.dn_min) * MACHINE.drive.T_s
     assert mon.setpoint(-20.0, 1e-5, None) == -20.0
-    sent = [mon.setpoint(v, 1e-5, None) for v in (math.nan, math.inf, 1e9)]
+    sent = [mon.setpoint(v, 1e-5, None) for v in (math.nan, 10**400, "x")]
     assert all(math.isfinite(v) for v in sent)
     assert sent == pytest.approx([-20.0 + step, -20.0 + 2 * step, -20.0 + 3 * step])
     assert (
