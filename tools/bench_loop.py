@@ -124,10 +124,12 @@ def realtime_run(
                     print(f"  note: {note}")
                 while time.monotonic() < t_end:
                     ctrl = build_controller("mpc", machine, sc)
+                    ctrl.warm_up()
+                    gw.enable()  # power stage off between shots: no SYNC runs meanwhile
                     m = gw.run_cycle(sc, ctrl, lockstep=False, safety=TIMING_ONLY)
+                    gw.disable()
                     if m["safety"]["stop_reason"]:  # e.g. the drive's SYNC watchdog fired
                         trips.append(m["safety"]["stop_detail"])
-                        gw.enable()
                     st = gw.last_stats
                     periods = np.diff(np.array(st.sync_s)) * 1e6
                     sync.append(periods[1:])  # the first period follows the long first cycle

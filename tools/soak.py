@@ -8,8 +8,8 @@ The fake inverter runs as a separate process with the seeded fault plan ``--faul
 ``configs/faults/soak.yaml``: single lost, late, duplicated, stale, corrupted and cut TPDOs at
 0.1-0.2 % per cycle each) and a fault log; the gateway (this process) brings the drive up once
 and runs form-injection cycles with the MPC in real time, back to back, with the default safety
-supervision, until the time is up. A safe stop is counted by its reason and the drive is
-enabled again for the next cycle.
+supervision, until the time is up. The power stage is off between two shots (no SYNC runs
+while the next one is set up). A safe stop is counted by its reason.
 
 Prints:
 
@@ -87,14 +87,14 @@ def _mem_line(label: str, t: np.ndarray, kb: np.ndarray) -> str:
     )
 
 
-def _re_enable(gw: Gateway, attempts: int = 5) -> None:
-    """Enable the drive again after a safe stop (an SDO may time out on a starved machine)."""
+def _enable(gw: Gateway, attempts: int = 5) -> None:
+    """Enable the drive for the next shot (an SDO may time out on a starved machine)."""
     for i in range(attempts):
         try:
             gw.enable()
             return
         except Exception as err:  # noqa: BLE001 - DriveFault from SDO; retried, then raised
-            print(f"  re-enable after the safe stop failed ({err}); retry {i + 1}", flush=True)
+            print(f"  enabling the drive failed ({err}); retry {i + 1}", flush=True)
             time.sleep(0.5)
     gw.enable()
 
@@ -155,7 +155,13 @@ def main(argv: list[str] | None = None) -> int:
                     print(f"  note: {note}")
                 while time.monotonic() < t_end:
                     ctrl = build_controller("mpc", machine, sc)
+                    ctrl.warm_up()
+                    # between two shots no SYNC runs (controller set-up, metrics, the 0x2200
+                    # write): the power stage is off then, else the drive's SYNC watchdog
+                    # (100 ms) would fault it, as on a real machine
+                    _enable(gw)
                     m = gw.run_cycle(sc, ctrl, lockstep=False, logger=logger, safety=safety)
+                    gw.disable()
                     sv = m["safety"]
                     cols = gw.last_columns
                     n = int(m["cycles"])
@@ -165,7 +171,6 @@ def main(argv: list[str] | None = None) -> int:
                     if sv["stop_reason"]:
                         stops[sv["stop_reason"]] += 1
                         held.add((c, int(sv["stop_cycle"])))
-                        _re_enable(gw)
                     rejected.update({k: v for k, v in sv["rejected"].items() if v})
                     cycles += n
                     misses += int(m["deadline_misses"])
@@ -178,7 +183,6 @@ def main(argv: list[str] | None = None) -> int:
                             f"{sum(stops.values())} safe stops",
                             flush=True,
                         )
-            gw.disable()
         finally:
             mem.stop.set()
             gw.close()
