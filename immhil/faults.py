@@ -102,7 +102,9 @@ class FaultInjector:
     T_s
         Cycle time [s].
     log_path
-        CSV of injected faults (``cycle, sync, t_s, kind, frames, detail``), or None.
+        CSV of injected faults (``cycle, sync, counter, t_s, kind, frames, detail``; ``sync``
+        counts the SYNCs the fake inverter received in the injection cycle, ``counter`` is the
+        SYNC counter they carried), or None.
     """
 
     def __init__(
@@ -121,6 +123,7 @@ class FaultInjector:
         self.counts: dict[str, int] = {k.value: 0 for k in FaultKind}
         self._cycle = -1
         self._i = 0
+        self._echo = 0
         self._states: list[_State] = []
         self._late: list[tuple[int, int, bytes]] = []  # (due SYNC index, cob id, data)
         self._prev: list[bytes | None] = [None, None, None]
@@ -129,7 +132,7 @@ class FaultInjector:
         if log_path is not None:
             self._log = Path(log_path).open("w", newline="")  # noqa: SIM115 - closed in close()
             self._writer = csv.writer(self._log)
-            self._writer.writerow(["cycle", "sync", "t_s", "kind", "frames", "detail"])
+            self._writer.writerow(["cycle", "sync", "counter", "t_s", "kind", "frames", "detail"])
             self._log.flush()
         self.start_cycle(0)
 
@@ -156,6 +159,7 @@ class FaultInjector:
         """The frames to send for this SYNC instead of ``drive1, drive2, sensor``."""
         i = self._i
         self._i += 1
+        self._echo = drive1[-1] if drive1 else 0  # the SYNC counter these frames answer
         t = i * self.T_s
         out = SyncResult()
         if self._late:
@@ -260,7 +264,15 @@ class FaultInjector:
         self.counts[spec.kind.value] += 1
         if self._writer is not None:
             self._writer.writerow(
-                [self._cycle, i, f"{t:.4f}", spec.kind.value, spec.frames.value, detail]
+                [
+                    self._cycle,
+                    i,
+                    self._echo,
+                    f"{t:.4f}",
+                    spec.kind.value,
+                    spec.frames.value,
+                    detail,
+                ]
             )
             self._log.flush()  # type: ignore[union-attr]
 

@@ -20,6 +20,8 @@ the MPC or the estimator:
   ``stuck_sensor``        same reading ``stuck_cycles`` while the pump turns  stuck_cycles
   ``emcy``                an EMCY with a non-zero error code                  same cycle
   ``drive_fault``         statusword: fault or not 'operation enabled'        same cycle
+                          (a statusword that encodes no CiA 402 state is a
+                          damaged frame: rejected, not a trip)
   ``heartbeat_loss``      no heartbeat of a node for ``heartbeat_timeout``    timeout
   ``node_state``          a heartbeat reports a node not OPERATIONAL          same cycle
   ``controller_overrun``  ``max_overruns`` steps in a row past the deadline   max_overruns
@@ -59,7 +61,7 @@ from immhil.bus.codec import (
     SENSOR_PRESSURE_OVERRANGE,
     FrameCodec,
 )
-from immhil.cia402 import Command, controlword
+from immhil.cia402 import Command, DriveState, controlword, state_from_statusword
 from immhil.controller import Measurement
 
 log = logging.getLogger(__name__)
@@ -73,9 +75,6 @@ SENSOR_ERROR_BITS = (
 """Status bits of the sensor frame that make its values unusable."""
 CW_QUICK_STOP = controlword(Command.QUICK_STOP)
 CW_ENABLE_OPERATION = controlword(Command.ENABLE_OPERATION)
-_SW_STATE_MASK = 0x006F
-_SW_OPERATION_ENABLED = 0x0027
-_SW_FAULT = 0x0008
 _HB_OPERATIONAL = 0x05
 RX_OTHER, RX_TPDO, RX_COMPLETE = 0, 1, 2
 """Results of :meth:`SafetyMonitor.frame`."""
@@ -314,13 +313,24 @@ class SafetyMonitor:
         why: tuple[Reject, str] | None = None
         if got[0] is not None:
             sw, _, _ = c.decode_drive_tpdo1(got[0])
-            if sw & _SW_FAULT:
-                self._trip(StopReason.DRIVE_FAULT, f"statusword 0x{sw:04X}: fault")
-            elif sw & _SW_STATE_MASK != _SW_OPERATION_ENABLED:
+            try:
+                state = state_from_statusword(sw)
+            except ValueError:  # no CiA 402 state: a damaged frame, not a drive report
+                state = None
+                why = (Reject.IMPLAUSIBLE, f"statusword 0x{sw:04X} encodes no CiA 402 state")
+                got[0] = None
+                self.n_got -= 1
+                sw = -1
+            if state is DriveState.FAULT or state is DriveState.FAULT_REACTION_ACTIVE:
+                self._trip(StopReason.DRIVE_FAULT, f"statusword 0x{sw:04X}: {state.value}")
+            elif state is not None and state is not DriveState.OPERATION_ENABLED:
                 self._trip(
-                    StopReason.DRIVE_FAULT, f"statusword 0x{sw:04X}: not 'operation enabled'"
-                )
-        if self.n_got < 3:
+                    StopReason.DRIVE_FAULT, f"statusword 0x{sw:04X}: {state.value}, not "
+                    "'operation enabled'"
+                )  # fmt: skip
+        if why is not None:
+            pass
+        elif self.n_got < 3:
             why = (Reject.MISSING, "no " + ", ".join(
                 f"0x{self.tpdo_ids[i]:03X}" for i in range(3) if got[i] is None
             ))  # fmt: skip

@@ -254,3 +254,11 @@ def test_held_cycles_are_interpolated_for_the_metrics():
     out = interpolate_held({**cols, "fresh": fresh})
     assert np.allclose(out["x_s"], x)
     assert np.array_equal(cols["x_s"], held)  # the record itself is not changed
+
+
+def test_a_statusword_that_encodes_no_state_is_rejected_not_a_trip():
+    mon = _monitor()
+    _cycle(mon, 0, _frames)
+    _, m = _cycle(mon, 1, lambda c: _frames(c, sw=0x65C2))  # a damaged frame's statusword
+    assert mon.trip is None and not m.fresh
+    assert mon.counters.rejected["implausible"] == 1

@@ -87,6 +87,12 @@ def _mem_line(label: str, t: np.ndarray, kb: np.ndarray) -> str:
     )
 
 
+def _gateway_cycle(sync: int, counter: int, overflow: int) -> int:
+    """The gateway cycle ``k >= sync`` whose SYNC carried ``counter`` (the gateway's cycle
+    ``k`` sends counter ``k % overflow + 1``)."""
+    return sync + (counter - 1 - sync) % overflow
+
+
 def _enable(gw: Gateway, attempts: int = 5) -> None:
     """Enable the drive for the next shot (an SDO may time out on a starved machine)."""
     for i in range(attempts):
@@ -188,16 +194,22 @@ def main(argv: list[str] | None = None) -> int:
             gw.close()
             logger.close()
             sent, received = cyclic.tx_frames, cyclic.rx_frames
+            tx_dropped = getattr(cyclic, "tx_dropped", 0)
             for b in (cyclic, service):
                 b.shutdown()
     wall = time.monotonic() - t_start
+    overflow = gw.codec.sync_overflow
     # -- faults injected vs detected ------------------------------------------------------------
     injected: Counter[str] = Counter()
     expected_held: set[tuple[int, int]] = set()
     dups = 0
     with fault_log.open() as f:
         for row in csv.DictReader(f):
-            c, i, kind = int(row["cycle"]), int(row["sync"]), row["kind"]
+            c, kind = int(row["cycle"]), row["kind"]
+            # the fake inverter counts the SYNCs it got: a SYNC lost on the way (a receiver
+            # queue overflow, counted in tx_dropped) shifts its count against the gateway's
+            # cycle k; the SYNC counter it echoes tells which k it was
+            i = _gateway_cycle(int(row["sync"]), int(row["counter"]), overflow)
             if i >= ran.get(c, 0):
                 continue  # during the ramp-down or the stop, after the gateway's last cycle
             injected[kind] += 1
@@ -233,6 +245,7 @@ def main(argv: list[str] | None = None) -> int:
         print(_mem_line("fake inverter RSS", s[:, 0], s[:, 2]))
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
     print(f"  gateway peak RSS (getrusage) {peak:.1f} MB")
+    print(f"  frames the cyclic bus could not deliver (receiver queue full): {tx_dropped}")
     ok = logger.frames_logged == sent + received and detected == expected_held
     return 0 if ok else 1
 
