@@ -20,8 +20,9 @@ Prints:
   duplicates must be rejected; held cycles without an injected fault are the real-time loop's
   own receive deadline misses;
 * frames logged against frames the cyclic bus sent and received (nothing lost);
-* resident memory of both processes (median, p99, max of the samples, and the growth from the
-  first tenth of the run to the end: flat means no leak).
+* resident memory of both processes (median, p99, max of the samples, and the growth in the
+  first and in the second half of the run: a leak grows in both, a heap that settles only in
+  the first).
 """
 
 from __future__ import annotations
@@ -76,14 +77,18 @@ class _MemorySampler(threading.Thread):
 def _mem_line(label: str, t: np.ndarray, kb: np.ndarray) -> str:
     if kb.size < 2:
         return f"  {label:<22} (too few samples)"
-    tenth = t[0] + 0.1 * (t[-1] - t[0])
-    early = float(np.median(kb[t <= tenth]))
-    late = float(np.median(kb[-max(1, kb.size // 10) :]))
+    span = t[-1] - t[0]
+
+    def at(frac: float) -> float:  # median RSS of the tenth of the run around ``frac``
+        sel = np.abs(t - (t[0] + frac * span)) <= 0.05 * span
+        return float(np.median(kb[sel])) if sel.any() else float(kb[-1])
+
+    early, mid, late = at(0.05), at(0.5), at(0.95)
     mb = kb / 1024.0
     return (
         f"  {label:<22} median {np.median(mb):7.1f} MB   p99 {np.percentile(mb, 99):7.1f} MB   "
-        f"max {mb.max():7.1f} MB   growth {(late - early) / 1024.0:+.1f} MB "
-        f"(first tenth -> last tenth)"
+        f"max {mb.max():7.1f} MB   growth {(mid - early) / 1024.0:+.1f} MB in the first half, "
+        f"{(late - mid) / 1024.0:+.1f} MB in the second"
     )
 
 
