@@ -565,19 +565,7 @@ _INF = float("inf")
 
 def _raw(value: float, raw_per_si: float, lo: int, hi: int, field: str) -> int:
     """SI value -> raw count, rounded half to even and saturated to ``[lo, hi]``."""
-    try:
-        r = value * raw_per_si
-    except OverflowError:  # an int too large for a float saturates like an infinity
-        r = _INF if value > 0 else -_INF
-    except TypeError as err:
-        raise FrameError(f"{field}: {value!r} is not a number") from err
-    if r >= hi:
-        return hi
-    if r <= lo:
-        return lo
-    if r != r:
-        raise FrameError(f"{field}: NaN cannot be encoded")
-    return round(r)
+    return _raw_flag(value, raw_per_si, lo, hi, field)[0]
 
 
 def _raw_flag(value: float, raw_per_si: float, lo: int, hi: int, field: str) -> tuple[int, bool]:
