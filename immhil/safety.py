@@ -272,8 +272,11 @@ class SafetyMonitor:
             return RX_OTHER
         name = self.hb_ids.get(aid)
         if name is not None:
+            if len(data) != 1:
+                self._reject(Reject.WRONG_DLC, f"0x{aid:03X} (heartbeat) with {len(data)} bytes")
+                return RX_OTHER
             self.hb_seen[name] = now
-            state = data[0] & 0x7F if len(data) >= 1 else -1
+            state = data[0] & 0x7F
             if state != _HB_OPERATIONAL:
                 self._trip(StopReason.NODE_STATE, f"the {name} reports NMT state 0x{state:02X}")
             return RX_OTHER
