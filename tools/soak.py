@@ -133,7 +133,9 @@ def main(argv: list[str] | None = None) -> int:
     cfg = load_bus("local")
     fault_log = out / "faults.csv"
     print(f"soak: {args.minutes:g} min real time, faults '{plan.name}', logs in {out}")
-    held: set[tuple[int, int]] = set()
+    # held cycles per injection cycle, as compact arrays: the soak's own bookkeeping must not
+    # grow the process whose memory it measures (a set of tuples costs ~100 bytes a cycle)
+    held_by_shot: dict[int, np.ndarray] = {}
     ran: dict[int, int] = {}  # injection cycle -> cycles the gateway ran
     stops: Counter[str] = Counter()
     rejected: Counter[str] = Counter()
@@ -178,10 +180,12 @@ def main(argv: list[str] | None = None) -> int:
                     n = int(m["cycles"])
                     ran[c] = n + (1 if sv["stop_reason"] else 0)  # the tripping cycle too
                     if cols:
-                        held.update((c, int(k)) for k in np.flatnonzero(cols["fresh"] == 0.0))
+                        held_by_shot[c] = np.flatnonzero(cols["fresh"] == 0.0).astype(np.int32)
                     if sv["stop_reason"]:
                         stops[sv["stop_reason"]] += 1
-                        held.add((c, int(sv["stop_cycle"])))
+                        held_by_shot[c] = np.append(
+                            held_by_shot.get(c, np.zeros(0, np.int32)), int(sv["stop_cycle"])
+                        ).astype(np.int32)
                     rejected.update({k: v for k, v in sv["rejected"].items() if v})
                     cycles += n
                     misses += int(m["deadline_misses"])
@@ -203,6 +207,7 @@ def main(argv: list[str] | None = None) -> int:
             for b in (cyclic, service):
                 b.shutdown()
     wall = time.monotonic() - t_start
+    held = {(c, int(k)) for c, ks in held_by_shot.items() for k in ks}
     overflow = gw.codec.sync_overflow
     # -- faults injected vs detected ------------------------------------------------------------
     injected: Counter[str] = Counter()
