@@ -111,6 +111,20 @@ class DriveEmulation:
         self._pending = n_d
 
 
+def decode_cycle(codec: FrameCodec, k: int, frames: DriveFrames) -> tuple[Measurement, int]:
+    """The measurement of cycle ``k`` from its three TPDOs, and the sensor status byte.
+
+    Raises
+    ------
+    FrameError
+        If a payload has the wrong length.
+    """
+    _, n_p, _ = codec.decode_drive_tpdo1(frames.drive1)
+    tau, _, _ = codec.decode_drive_tpdo2(frames.drive2)
+    x_s, p_h, status, _ = codec.decode_sensor(frames.sensor)
+    return Measurement(k, x_s, p_h, n_p, tau), status
+
+
 class GatewayCodec:
     """Decode a cycle's frames into a measurement; encode setpoints and hash them."""
 
@@ -121,11 +135,7 @@ class GatewayCodec:
 
     def measurement(self, k: int, frames: DriveFrames) -> Measurement:
         """The :class:`~immhil.controller.Measurement` of cycle ``k`` from its three TPDOs."""
-        c = self.codec
-        _, n_p, _ = c.decode_drive_tpdo1(frames.drive1)
-        tau, _, _ = c.decode_drive_tpdo2(frames.drive2)
-        x_s, p_h, _, _ = c.decode_sensor(frames.sensor)
-        return Measurement(k, x_s, p_h, n_p, tau)
+        return decode_cycle(self.codec, k, frames)[0]
 
     def setpoint(
         self, n_p_d: float, counter: int, controlword: int = CONTROLWORD_ENABLE_OPERATION

@@ -959,13 +959,14 @@ class FakeInverter:
     def _send_injected(self, frames: DriveFrames, now: float) -> None:
         """The TPDOs of this SYNC through the fault plan, then its one-shot events."""
         res = self.injector.on_sync(frames.drive1, frames.drive2, frames.sensor)  # type: ignore[union-attr]
-        allowed = {
-            self._tpdo1_id: self._tx_drive1,
-            self._tpdo2_id: self._tx_drive2,
-            self._sensor_id: self._tx_sensor,
-        }
         for cob, data in res.frames:
-            if allowed[cob]:
+            if (
+                self._tx_drive1
+                if cob == self._tpdo1_id
+                else self._tx_drive2
+                if cob == self._tpdo2_id
+                else self._tx_sensor
+            ):
                 self._send(cob, data)
         for event, spec in res.events:
             logger.warning("injected fault: %s at sync %d", event.value, self.drive.k)

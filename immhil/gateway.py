@@ -40,6 +40,7 @@ import numpy as np
 
 from immhil.bus.codec import FrameCodec, default_devices_dir
 from immhil.bus.sdo import sdo_read, sdo_write, sdo_write_verify
+from immhil.cia402 import DriveState, state_from_statusword
 from immhil.emulation import CONTROLWORD_ENABLE_OPERATION, GatewayCodec
 from immhil.errors import DriveFault, ImmHilError
 from immhil.references import Phase, References, max_cycles
@@ -288,11 +289,8 @@ class Gateway:
             self.network.add_node(node)
             node.sdo.RESPONSE_TIMEOUT = sdo_timeout
         self.identity: dict[str, dict[str, int | str]] = {}
-        self._tpdo_ids = (
-            self.codec.drive_tpdo1_id,
-            self.codec.drive_tpdo2_id,
-            self.codec.sensor_tpdo_id,
-        )
+        self.monitor: SafetyMonitor | None = None
+        """The supervision of the last :meth:`run_cycle` (its trip, counters, events)."""
 
     # -- bring-up ------------------------------------------------------------------------------
     # the SDO helpers of immhil.bus.sdo, kept as methods for the callers that have a gateway
@@ -383,8 +381,8 @@ class Gateway:
         'switched on'. A drive in 'fault' or 'switch on disabled' is left alone (a fault needs
         the operator's fault reset); any other state gets 'disable voltage' (CiA 402
         transitions 7, 9, 10 or 12), which ends in 'switch on disabled'."""
-        sw = self.statusword()
-        if sw & SW_FAULT_BIT or sw & 0x004F == 0x0040:
+        state = state_from_statusword(self.statusword())
+        if state in (DriveState.FAULT, DriveState.SWITCH_ON_DISABLED):
             return
         self._sdo_write(self.drive, 0x6040, 0, CW_DISABLE_VOLTAGE, 2)
 
@@ -545,7 +543,9 @@ class Gateway:
                         stats.deadline_misses += 1
                 if mon.trip is not None or m is None:
                     if m is None and mon.trip is None:
-                        mon._trip(StopReason.TPDO_LOSS, f"no valid TPDOs in the first cycle {k}")
+                        mon.request_stop(
+                            StopReason.TPDO_LOSS, f"no valid TPDOs in the first cycle {k}"
+                        )
                     k -= 1  # cycle k sent no setpoint
                     break
                 t_step = time.perf_counter()
@@ -605,7 +605,7 @@ class Gateway:
             )  # fmt: skip
         elif n > 0:
             if signalled:
-                mon._event(f"stop:{StopReason.SIGNAL.value}", "SIGINT/SIGTERM: ramp-down")
+                mon.note(f"stop:{StopReason.SIGNAL.value}", "SIGINT/SIGTERM: ramp-down")
             safe_stop(
                 bus, codec, counter, cycles=ramp_down_cycles, T_s=T_s, quick_stop=False,
                 lockstep=lockstep, on_frame=on_frame,

@@ -222,7 +222,7 @@ def run_hil(
         return metrics
     finally:
         if gw is not None:
-            tripped = getattr(gw, "monitor", None) is not None and gw.monitor.trip is not None
+            tripped = gw.monitor is not None and gw.monitor.trip is not None
             if reached:
                 try:
                     if tripped:

@@ -63,6 +63,7 @@ from immhil.bus.codec import (
 )
 from immhil.cia402 import Command, DriveState, controlword, state_from_statusword
 from immhil.controller import Measurement
+from immhil.emulation import DriveFrames, decode_cycle
 
 log = logging.getLogger(__name__)
 
@@ -210,7 +211,8 @@ class SafetyMonitor:
 
     # -- events ---------------------------------------------------------------------------------
 
-    def _event(self, kind: str, detail: str) -> None:
+    def note(self, kind: str, detail: str) -> None:
+        """Record an event of cycle ``k`` (``events.csv``)."""
         ev = SafetyEvent(self._k, kind, detail)
         self.events.append(ev)
         if self.on_event is not None:
@@ -218,12 +220,13 @@ class SafetyMonitor:
 
     def _reject(self, why: Reject, detail: str) -> None:
         self.counters.rejected[why.value] += 1
-        self._event(why.value, detail)
+        self.note(why.value, detail)
 
-    def _trip(self, reason: StopReason, detail: str) -> None:
+    def request_stop(self, reason: StopReason, detail: str) -> None:
+        """Ask for a safe stop (the first request counts); logged as ``trip:<reason>``."""
         if self.trip is None:
             self.trip = Trip(reason, self._k, detail)
-            self._event(f"trip:{reason.value}", detail)
+            self.note(f"trip:{reason.value}", detail)
             log.error("cycle %d: safe stop: %s (%s)", self._k, reason.value, detail)
 
     # -- frames ---------------------------------------------------------------------------------
@@ -266,7 +269,7 @@ class SafetyMonitor:
                 code = data[0] | data[1] << 8
                 if code:
                     reg = data[2] if len(data) > 2 else 0
-                    self._trip(
+                    self.request_stop(
                         StopReason.EMCY, f"EMCY 0x{code:04X} from the {name}, register 0x{reg:02X}"
                     )
             return RX_OTHER
@@ -278,7 +281,9 @@ class SafetyMonitor:
             self.hb_seen[name] = now
             state = data[0] & 0x7F
             if state != _HB_OPERATIONAL:
-                self._trip(StopReason.NODE_STATE, f"the {name} reports NMT state 0x{state:02X}")
+                self.request_stop(
+                    StopReason.NODE_STATE, f"the {name} reports NMT state 0x{state:02X}"
+                )
             return RX_OTHER
         if aid not in self.known_ids:
             self._reject(Reject.UNKNOWN_ID, f"0x{aid:03X}")
@@ -295,7 +300,7 @@ class SafetyMonitor:
         timeout = self.heartbeat_timeout
         for name, seen in self.hb_seen.items():
             if now - seen > timeout:
-                self._trip(
+                self.request_stop(
                     StopReason.HEARTBEAT_LOSS,
                     f"no heartbeat of the {name} for {(now - seen) * 1e3:.0f} ms",
                 )
@@ -325,25 +330,21 @@ class SafetyMonitor:
                 self.n_got -= 1
                 sw = -1
             if state is DriveState.FAULT or state is DriveState.FAULT_REACTION_ACTIVE:
-                self._trip(StopReason.DRIVE_FAULT, f"statusword 0x{sw:04X}: {state.value}")
+                self.request_stop(StopReason.DRIVE_FAULT, f"statusword 0x{sw:04X}: {state.value}")
             elif state is not None and state is not DriveState.OPERATION_ENABLED:
-                self._trip(
+                self.request_stop(
                     StopReason.DRIVE_FAULT, f"statusword 0x{sw:04X}: {state.value}, not "
                     "'operation enabled'"
                 )  # fmt: skip
-        if why is not None:
-            pass
-        elif self.n_got < 3:
+        if why is None and self.n_got < 3:
             why = (Reject.MISSING, "no " + ", ".join(
                 f"0x{self.tpdo_ids[i]:03X}" for i in range(3) if got[i] is None
             ))  # fmt: skip
-        else:
-            _, n_p, _ = c.decode_drive_tpdo1(got[0])
-            tau, _, _ = c.decode_drive_tpdo2(got[1])
-            x_s, p_h, status, _ = c.decode_sensor(got[2])
-            why = self._check_values(x_s, p_h, status)
+        elif why is None:
+            cand, status = decode_cycle(c, k, DriveFrames(*got))
+            why = self._check_values(cand.x_s, cand.p_h, status)
             if why is None:
-                m = Measurement(k, x_s, p_h, n_p, tau)
+                m = cand
         self._window[self._wi] = m is None
         self._wi = (self._wi + 1) % self._window.size
         self._filled = min(self._filled + 1, self._window.size)
@@ -357,14 +358,14 @@ class SafetyMonitor:
         self.counters.held_cycles += 1
         p = self.p
         if self._bad_run > p.max_missing:
-            self._trip(
+            self.request_stop(
                 StopReason.TPDO_LOSS,
                 f"no valid measurement for {self._bad_run} cycles (last: {why[0].value})",
             )
         elif self._filled == self._window.size:
             rate = float(self._window.mean())
             if rate > p.max_missing_rate:
-                self._trip(
+                self.request_stop(
                     StopReason.TPDO_RATE,
                     f"{rate:.0%} of the last {self._window.size} cycles without a valid "
                     "measurement",
@@ -398,12 +399,12 @@ class SafetyMonitor:
     def _check_trips(self, m: Measurement) -> None:
         p = self.p
         if m.p_h > self.p_trip:
-            self._trip(
+            self.request_stop(
                 StopReason.PRESSURE_TRIP,
                 f"p_h {m.p_h / 1e5:.2f} bar above the trip limit {self.p_trip / 1e5:.1f} bar",
             )
         if not -p.stroke_margin <= m.x_s <= self.x_max + p.stroke_margin:
-            self._trip(
+            self.request_stop(
                 StopReason.STROKE,
                 f"x_s {m.x_s * 1e3:.3f} mm outside the stroke 0..{self.x_max * 1e3:.1f} mm",
             )
@@ -414,7 +415,7 @@ class SafetyMonitor:
                 self._stuck[j] = self._stuck[j] + 1 if (turning and a == b) else 0
                 if self._stuck[j] >= p.stuck_cycles:
                     what = ("position", "pressure")[j]
-                    self._trip(
+                    self.request_stop(
                         StopReason.STUCK_SENSOR,
                         f"{what} reading unchanged for {self._stuck[j]} cycles at "
                         f"{abs(m.n_p) * 60:.0f} rpm",
@@ -433,7 +434,7 @@ class SafetyMonitor:
             self.counters.overruns += 1
             self._overrun_run += 1
             if self._overrun_run >= p.max_overruns:
-                self._trip(
+                self.request_stop(
                     StopReason.CONTROLLER_OVERRUN,
                     f"{self._overrun_run} controller steps in a row over "
                     f"{budget_s * 1e6:.0f} us (last {step_s * 1e6:.0f} us)",
@@ -451,7 +452,7 @@ class SafetyMonitor:
         self._invalid_run += 1
         self._reject(Reject.BAD_SETPOINT, f"controller returned {n_d!r} rev/s")
         if self._invalid_run >= p.max_invalid_setpoints:
-            self._trip(
+            self.request_stop(
                 StopReason.CONTROLLER_INVALID,
                 f"{self._invalid_run} invalid setpoints in a row (last {n_d!r})",
             )
