@@ -622,6 +622,8 @@ def _add_common(p: argparse.ArgumentParser, json_flag: bool = True) -> None:
 
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of every subcommand."""
+    from immhil.config import CONTROLLER_HELP
+
     parser = argparse.ArgumentParser(
         prog="immhil",
         description="Fieldbus HIL gateway and model-predictive control for servo-pump driven "
@@ -729,7 +731,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--mold", default=None, help="mold name or YAML path (default: the scenario's mold)"
     )
     p_sim.add_argument("--scenario", default="form-injection", help="scenario name or path")
-    p_sim.add_argument("--controller", choices=("mpc", "soa"), default="mpc")
+    p_sim.add_argument("--controller", default="mpc", help=CONTROLLER_HELP)
     p_sim.add_argument("--out", default=None, help="directory for CSV, metrics and plots")
     p_sim.add_argument("--seed", type=int, default=0, help="seed of the sensor noise")
     p_sim.add_argument("--no-noise", action="store_true", help="noise-free sensors")
@@ -798,7 +800,7 @@ def build_parser() -> argparse.ArgumentParser:
     p_run.add_argument("--channel", default=None, help="override the bus channel")
     p_run.add_argument("--machine", default="default", help="machine name or YAML path")
     p_run.add_argument("--scenario", default="form-injection", help="scenario name or path")
-    p_run.add_argument("--controller", choices=("mpc", "soa"), default="mpc")
+    p_run.add_argument("--controller", default="mpc", help=CONTROLLER_HELP)
     p_run.add_argument(
         "--lockstep",
         action="store_true",

@@ -37,6 +37,7 @@ from immhil.errors import ConfigError
 from immhil.units import BAR, CM3, MM, RPM, UM
 
 __all__ = [
+    "CONTROLLER_HELP",
     "KINDS",
     "DriveParams",
     "EstimatorTuning",
@@ -48,6 +49,7 @@ __all__ = [
     "HydraulicParams",
     "JacobianMode",
     "MPCParams",
+    "VelocityBoundPoint",
     "MPCTuning",
     "MachineParams",
     "MoldParams",
@@ -804,6 +806,24 @@ class JacobianMode(enum.Enum):
     """Derivatives along the predicted trajectory in every iteration."""
 
 
+class VelocityBoundPoint(enum.Enum):
+    """Where the MPC evaluates the velocity profile ``v_s^d`` in the penalty (26).
+
+    ``v_s,j = (x_s,j - x_s,j-1) / T_p`` is, with the explicit Euler step (22), the model's
+    velocity at the start of stage j, ``x_s,j-1``. (26) as printed compares it with
+    ``v_s^d(x_s,j)``, the profile one stage further on. Where the profile falls with
+    position, that bound is stricter than the profile by ``|dv_s^d/dx_s| |v_s| T_p``, and the
+    screw runs that much below ``v_s^d``: 4 mm/s in the 110 -> 60 mm/s ramp of
+    ``form-injection`` (slope 5 1/s, 80 mm/s, T_p = 10 ms), measured in
+    ``tests/test_mpc.py::test_velocity_bound_at_the_stage_start_removes_the_ramp_lag``.
+    """
+
+    STAGE_START = "stage_start"
+    """``v_s^d(x_s,j-1)``: where the Euler step evaluates the velocity (immhil's choice)."""
+    STAGE_END = "stage_end"
+    """``v_s^d(x_s,j)``: (26) as printed."""
+
+
 @dataclasses.dataclass(frozen=True)
 class EstimatorTuning:
     """Load estimator tuning, Tab. III (normalised as in the paper).
@@ -858,6 +878,8 @@ class MPCTuning:
         delta tau_max / tau_max (0.004 = 0.4 %).
     jacobians : JacobianMode
         Linearisation mode.
+    vs_bound_at : VelocityBoundPoint
+        Where (26) evaluates ``v_s^d``; default ``stage_end``, the paper as printed.
     """
 
     N_p: int = _int("N_p", _AT_LEAST_1)
@@ -878,6 +900,9 @@ class MPCTuning:
     N_it: int = _int("N_it", _AT_LEAST_1)
     dtau_max_norm: float = _num("dtau_max_norm")
     jacobians: JacobianMode = _enum("jacobians", JacobianMode)
+    vs_bound_at: VelocityBoundPoint = _enum(
+        "vs_bound_at", VelocityBoundPoint, default=VelocityBoundPoint.STAGE_END
+    )
 
     def __post_init__(self) -> None:
         _validate(self)
@@ -1582,6 +1607,12 @@ def load_scenario(
 ) -> ScenarioParams:
     """Load a scenario file (``configs/scenarios/<name>.yaml``); see :func:`load_machine`."""
     return _load(ScenarioParams, "scenarios", name_or_path, overrides)
+
+
+CONTROLLER_HELP = (  # the --controller option of the CLI
+    "controller file in configs/controllers or a YAML path: mpc (immhil's tuning of the "
+    "paper's MPC), mpc-paper (Tab. III/IV as printed), soa (industrial baseline)"
+)
 
 
 def load_controller(

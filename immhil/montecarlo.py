@@ -56,6 +56,7 @@ from typing import Any
 
 import numpy as np
 
+from immhil.config import CONTROLLER_HELP
 from immhil.endpoints import address_host, is_loopback_host
 from immhil.errors import ConfigError, ImmHilError
 from immhil.progress import progress_bar
@@ -859,7 +860,7 @@ def register(subparsers: Any, formatter_class: type[argparse.HelpFormatter]) -> 
     p.add_argument(
         "--mold", default=None, help="mold name or YAML path (default: the scenario's mold)"
     )
-    p.add_argument("--controller", choices=("mpc", "soa"), default="mpc")
+    p.add_argument("--controller", default="mpc", help=CONTROLLER_HELP)
     p.add_argument("--runs", type=int, default=50, help="number of perturbed runs")
     p.add_argument("--seed", type=int, default=0, help="seed of the study")
     p.add_argument(

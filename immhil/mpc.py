@@ -41,7 +41,7 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
-from immhil.config import JacobianMode, MPCParams
+from immhil.config import JacobianMode, MPCParams, VelocityBoundPoint
 from immhil.controller import Measurement
 from immhil.estimator import E_CNO, E_PH, E_VS, E_XPREV, LoadEstimator, estimator_update
 from immhil.model import (
@@ -92,7 +92,8 @@ W_NIT = 26  # N_it
 W_DTAU = 27  # delta tau_max / tau_max
 W_EXACT = 28  # 1.0: exact Jacobians, 0.0: frozen (the paper)
 W_N = 29  # N
-N_W = 30
+W_VS_START = 30  # 1.0: (26) evaluates v_s^d at x_s,j-1 (stage start), 0.0: at x_s,j (printed)
+N_W = 31
 
 # --- indices of the info vector -----------------------------------------------------------------
 F_ITER = 0  # iterations used
@@ -321,13 +322,17 @@ def _stage(
     # P_vs,j((x_s,j - x_s,j-1) / T_p), one-sided, (26); time-varying weight Gamma_vs,j
     if j <= W[W_VS_STAGES]:
         c = W[W_XREF] / (Tp * W[W_VREF])
-        vd, slope = _interp_slope(s[0] * W[W_XREF], vx, vv)
+        # v_s^d at the stage start x_s,j-1 (= y_j, where the Euler step (22) evaluates the
+        # velocity) or at x_s,j as printed; see config.VelocityBoundPoint
+        start = W[W_VS_START] > 0.5
+        vd, slope = _interp_slope((s[IY] if start else s[0]) * W[W_XREF], vx, vv)
         r = (s[0] - s[IY]) * c - vd / W[W_VREF]
         if r < 0.0:
             active |= ACTIVE_VS
             G = W[W_GVS]
-            a0 = c - slope * W[W_XREF] / W[W_VREF]
-            a1 = -c
+            sl = slope * W[W_XREF] / W[W_VREF]  # d(v_s^d / v_ref) / d(x~)
+            a0 = c if start else c - sl  # dr / dx~_j
+            a1 = -c - sl if start else -c  # dr / dy~_j
             J += G * r * r
             g[0] += 2.0 * G * r * a0
             g[IY] += 2.0 * G * r * a1
@@ -840,6 +845,7 @@ def controller_vector(machine: object, params: MPCParams, p_limit: float) -> np.
     W[W_DTAU] = m.dtau_max_norm
     W[W_EXACT] = 1.0 if m.jacobians is JacobianMode.EXACT else 0.0
     W[W_N] = m.N
+    W[W_VS_START] = 1.0 if m.vs_bound_at is VelocityBoundPoint.STAGE_START else 0.0
     return W
 
 
@@ -882,6 +888,7 @@ class MPCController:
     name = "mpc"
 
     def __init__(self, machine: object, scenario: object, params: MPCParams) -> None:
+        self.name = params.name  # "mpc", "mpc-paper", ...: the file's name, in metrics/plots
         self.machine = machine
         self.scenario = scenario
         self.params = params
@@ -929,6 +936,7 @@ class MPCController:
         self._solve_us = 0.0
         self._k0: int | None = None
         self._zi = 0
+        self._solves = 0
 
     @property
     def phase(self) -> Phase:
@@ -992,7 +1000,11 @@ class MPCController:
             self.logic.t_pack(k), self._zi, self.estimator.S, self.estimator.G, self.SB,
             self.RB, self.P, self.W, self.WB, self.info,
         )  # fmt: skip
-        self._zi = (self._zi + 1) % self.ZH.size
+        zi = self._zi
+        self._zi = (zi + 1) % self.ZH.size
+        if self._solves < self.ZH.size:
+            self.ZH[zi + 1 :] = self.T[0]
+        self._solves += 1
         self._solve_us = (time.perf_counter_ns() - t0) / 1e3
         return n_d
 

@@ -53,20 +53,20 @@ CSV_UNITS = {
 def build_controller(
     name: str, machine: object, scenario: object, params: object | None = None
 ) -> object:
-    """A controller by name: ``"mpc"`` (the paper) or ``"soa"`` (the industrial baseline)."""
-    from immhil.config import load_controller
+    """A controller from its file in ``configs/controllers`` (by name or path): ``"mpc"``
+    (immhil's tuning of the paper's MPC), ``"mpc-paper"`` (Tab. III/IV as printed) or
+    ``"soa"`` (the industrial baseline). The file's ``type`` picks the class; ``params``
+    (already loaded) replaces the file."""
+    from immhil.config import MPCParams, load_controller
 
-    if name == "mpc":
+    params = params if params is not None else load_controller(name)
+    if isinstance(params, MPCParams):
         from immhil.mpc import MPCController
 
-        return MPCController(machine, scenario, params or load_controller("mpc"))
-    if name == "soa":
-        from immhil.baseline import SOAController
+        return MPCController(machine, scenario, params)
+    from immhil.baseline import SOAController
 
-        return SOAController(machine, scenario, params or load_controller("soa"))
-    from immhil.errors import ConfigError
-
-    raise ConfigError("unknown controller; choose mpc or soa", key="controller", value=name)
+    return SOAController(machine, scenario, params)
 
 
 @dataclass

@@ -19,6 +19,7 @@ from immhil.config import (
     MPCParams,
     ScenarioParams,
     SwitchoverKind,
+    VelocityBoundPoint,
     available_configs,
     load_controller,
     load_machine,
@@ -180,13 +181,29 @@ def test_scenarios() -> None:
 
 
 def test_controller() -> None:
-    c = load_controller("mpc")
+    c = load_controller("mpc-paper")  # Tab. III / Tab. IV as printed
     assert isinstance(c, MPCParams)
-    assert c.type == "mpc"
+    assert c.type == "mpc" and c.name == "mpc-paper"
     assert c.estimator.lambda_p == 1000.0 and c.estimator.lambda_q_norm == 1400.0
     assert (c.mpc.N_p, c.mpc.N, c.mpc.N_td, c.mpc.N_it, c.mpc.Gamma_vs_stages) == (10, 6, 3, 10, 3)
+    assert (c.mpc.Q_xs_norm, c.mpc.R_tau_norm, c.mpc.Gamma_ph_norm) == (0.1, 0.15, 20.0)
+    assert c.mpc.e_s_max_norm == 0.3
     assert c.mpc.Gamma_tau_norm == 1e5 and c.mpc.dtau_max_norm == 0.004
     assert c.mpc.jacobians is JacobianMode.FROZEN
+    assert c.mpc.vs_bound_at is VelocityBoundPoint.STAGE_END
+    # immhil's default tuning: the same structure, its departures written in the file
+    d = load_controller("mpc")
+    assert d.name == "mpc" and d.estimator == c.estimator
+    assert d.mpc.vs_bound_at is VelocityBoundPoint.STAGE_START
+    assert (d.mpc.N_p, d.mpc.N, d.mpc.N_td) == (c.mpc.N_p, c.mpc.N, c.mpc.N_td)
+
+
+def test_vs_bound_at_defaults_to_the_paper_and_rejects_unknown_points(tmp_path: Path) -> None:
+    """A controller file without ``vs_bound_at`` (older files) means (26) as printed."""
+    path = _write(tmp_path, _variant(_raw("controllers", "mpc"), "mpc.vs_bound_at", _DELETE))
+    assert load_controller(path).mpc.vs_bound_at is VelocityBoundPoint.STAGE_END
+    err = _bad(tmp_path, "controllers", "mpc", "mpc.vs_bound_at", "stage_middle")
+    assert err.key == "mpc.vs_bound_at" and "'stage_middle'" in str(err)
 
 
 # --------------------------------------------------------------------------------------------

@@ -65,7 +65,8 @@ def reference_cost(tau, x0, z0, c_no, phase, XD, PD, W, P, vx, vv):
         J += pen(dn, W[mpc.W_DNPMIN], W[mpc.W_DNPMAX], W[mpc.W_GDNP])
         if j <= W[mpc.W_VS_STAGES]:  # (26), one-sided, no factor 1/2
             v = (x[0] - xp[0]) * W[mpc.W_XREF] / Tp
-            vd = np.interp(x[0] * W[mpc.W_XREF], vx, vv)
+            at = xp[0] if W[mpc.W_VS_START] > 0.5 else x[0]  # config.VelocityBoundPoint
+            vd = np.interp(at * W[mpc.W_XREF], vx, vv)
             if v < vd:
                 J += W[mpc.W_GVS] * ((v - vd) / W[mpc.W_VREF]) ** 2
     return J
@@ -112,17 +113,23 @@ CASES = {
     "fill-tracking": ([0.10, 40 * BAR, -1200 * RPM], -0.2, 1.0, mpc.PHASE_FILL, -6 * MM),
     "fill-pressure-limit": ([0.06, 54 * BAR, -1500 * RPM], -0.25, 0.6, mpc.PHASE_FILL, -15 * MM),
     "fill-start": ([0.12, 2 * BAR, 0.0], 0.0, 1.0, mpc.PHASE_FILL, -3 * MM),
+    # in the 110 -> 60 mm/s ramp of v_s^d (75 -> 65 mm), faster than the profile: P_vs (26)
+    # active on a sloped segment
+    "fill-ramp": ([0.072, 45 * BAR, -2000 * RPM], -0.2, 1.0, mpc.PHASE_FILL, -8 * MM),
     "pack-step": ([0.03, 30 * BAR, -50 * RPM], -0.15, 0.05, mpc.PHASE_PACK, 45 * BAR),
     "pack-relief": ([0.03, 55 * BAR, -200 * RPM], -0.25, 0.05, mpc.PHASE_PACK, 30 * BAR),
 }
 
 
+@pytest.mark.parametrize("vs_start", [1.0, 0.0], ids=["vs-at-stage-start", "vs-at-stage-end"])
 @pytest.mark.parametrize("case", sorted(CASES))
-def test_exact_newton_type_iterations_reach_the_nlp_optimum(machine, params, case):
-    """``jacobians: exact`` iterated to convergence = an independent optimizer (scipy BFGS)."""
+def test_exact_newton_type_iterations_reach_the_nlp_optimum(machine, params, case, vs_start):
+    """``jacobians: exact`` iterated to convergence = an independent optimizer (scipy BFGS),
+    with (26) evaluating v_s^d at either end of the stage (config.VelocityBoundPoint)."""
     x0_si, z0, cfac, phase, ref = CASES[case]
     ctrl = make_ctrl(machine, params)
     W = ctrl.W.copy()
+    W[mpc.W_VS_START] = vs_start
     W[mpc.W_EXACT] = 1.0
     W[mpc.W_REIG] = 1.0  # r < 1 modifies the Riccati gains: no longer the QP's minimiser
     W[mpc.W_NIT] = 200
@@ -290,8 +297,11 @@ def test_closed_loop_melt_cushion_holds_packing_steps(machine):
     assert pack.any()
     # the end of each step of the step-like profile is settled
     t = a[:, 8]
-    for t_end in (0.79, 1.59, 2.39):
-        w = pack & (t > t_end - 0.15) & (t <= t_end)
+    # the MPC previews p_h^d over its horizon N T_p + N_td T_s = 63 ms and starts each step
+    # early (as a preview controller should), so "settled" is judged before the preview
+    preview = 0.063
+    for t_end in (0.8, 1.6, 2.4):
+        w = pack & (t > t_end - preview - 0.15) & (t <= t_end - preview)
         assert np.abs(a[w, 3] - a[w, 4]).mean() < 0.5 * BAR, t_end
 
 
@@ -411,8 +421,8 @@ class _Dropping:
 
 def test_held_measurements_are_predicted_over():
     """A held measurement (``fresh=False``) is replaced by the prediction: with 5 of every 25
-    cycles held the MPC tracks nearly as without losses, and clearly better than if it took
-    the held values for fresh ones."""
+    cycles held the MPC runs nearly as without losses, and much closer to that lossless run
+    than if it took the held values for fresh ones."""
     from immhil.config import load_mold
     from immhil.sim import build_controller, simulate
 
@@ -422,13 +432,22 @@ def test_held_measurements_are_predicted_over():
 
     def run(wrap):
         ctrl = build_controller("mpc", machine, sc)
-        return simulate(machine, mold, sc, wrap(ctrl), seed=0).metrics["truth"]["fill"]
+        return simulate(machine, mold, sc, wrap(ctrl), seed=0)
 
     clean = run(lambda c: c)
     predicted = run(lambda c: _Dropping(c, 25, 5, mark=True))
     naive = run(lambda c: _Dropping(c, 25, 5, mark=False))
-    e0, e1, e2 = (r["mean_abs_v_error_mm_s"] for r in (clean, predicted, naive))
-    # measured (seed 0): clean 5.72, predicted 5.77, naive 5.99 mm/s
+
+    def deviation(res):
+        """RMS of the true screw velocity against the lossless run's, over the filling."""
+        n = min(int((r.columns["phase"] == 0).sum()) for r in (res, clean))
+        d = res.columns["v_s_true"][:n] - clean.columns["v_s_true"][:n]
+        return float(np.sqrt(np.mean(d * d)))
+
+    # measured (seed 0): RMS 0.14 mm/s predicted, 0.71 mm/s naive; mean |v_s - v_s^d| 4.54
+    # clean, 4.55 predicted (the naive run's 4.45 is lower only because stale positions make
+    # it push harder, with more pressure overshoot: 2.42 against 2.19 bar)
+    assert deviation(predicted) < 0.4 * deviation(naive)
+    e0, e1 = (r.metrics["truth"]["fill"]["mean_abs_v_error_mm_s"] for r in (clean, predicted))
     assert e1 < 1.05 * e0
-    assert e1 < e2 - 0.1
-    assert predicted["max_p_overshoot_bar"] < 5.0
+    assert predicted.metrics["truth"]["fill"]["max_p_overshoot_bar"] < 5.0

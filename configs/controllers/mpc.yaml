@@ -1,29 +1,50 @@
-# The paper's MPC: estimator (Tab. III) and MPC (Tab. IV) tuning, normalised with the machine's
-# reference values (p_ref, n_ref, x_ref, v_ref, dn_ref) and limits (tau_max) exactly as printed
-# in the paper, so the same file fits any machine. T_s comes from the machine (drive.T_s_ms).
+# immhil's MPC for the default machine: the paper's estimator (Tab. III) and OCP (Tab. IV
+# structure, (20)-(29)), normalised with the machine's reference values (p_ref, n_ref, x_ref,
+# v_ref, dn_ref) and limits (tau_max), retuned where the paper's numbers left the velocity
+# tracking behind the industrial baseline on this machine (issue 4). The paper's numbers as
+# printed are in mpc-paper.yaml; docs/results compares both. T_s comes from the machine.
+#
+# Departures from Tab. IV, each measured over the 12 form-injection runs (4 pressure limits x
+# 3 molds, seed 0) and both melt cushions against the SOA baseline:
+# - vs_bound_at: stage_start. (26) compares the Euler velocity of stage j, which is the
+#   velocity at x_s,j-1, with v_s^d one stage further on (x_s,j): on the 110 -> 60 mm/s ramp
+#   the screw ran ~4 mm/s slow. Plate mold: 5.82 -> 5.45 mm/s with Tab. IV unchanged.
+# - Gamma_vs_stages 3 -> 4: with P_vs only on j <= 3, every plan deferred the catch-up of the
+#   start-up position lag to j > 3, which the receding horizon never reaches; the screw ran
+#   0.9 mm/s slow at constant v_s^d for the whole fill.
+# - R_tau 0.15 -> 0.03 and Q_xs 0.1 -> 0.3: the tracking term had too little authority
+#   against the torque smoothing to hold v_s^d when the mold's resistance rises (the velocity
+#   sagged 3-4 mm/s at the end of the plate mold's fill, where the SOA's PID holds it).
+# - Gamma_ph 20 -> 30 and e_s^max/D_s 0.3 -> 0.2: the stronger tracking pulls harder against
+#   the soft pressure limit while it is active; these two keep the overshoot below the
+#   SOA's in every run (a bounded lag of 9 mm bounds the pull).
+# Result (tools/results.py): plate 4.90 mm/s (Tab. IV: 5.82; SOA 4.95), pressure overshoot
+# at most 2.5 bar in every run.
 name: mpc
 type: mpc
-estimator:                # Tab. III
+estimator:                # Tab. III, unchanged
   lambda_p: 1000.0        # 1/s
   lambda_q_norm: 1400.0   # lambda_q / (q_ref/p_ref)^2
   v_sq1_norm: 0.2         # v_s,q1 / v_ref
   f_min: 0.1
-mpc:                      # Tab. IV
+mpc:                      # Tab. IV structure
   N_p: 10                 # T_p = N_p T_s = 10 ms
   N: 6                    # prediction steps, horizon N T_p = 60 ms
   N_td: 3                 # total delay T_td = N_td T_s (drive 2 ms + solver 1 ms)
-  Q_xs_norm: 0.1          # Q_xs x_ref^2
+  Q_xs_norm: 0.3          # Q_xs x_ref^2 (Tab. IV: 0.1)
   Q_ph_norm: 20.0         # Q_ph,j p_ref^2, j < N
   Q_ph_N_norm: 20.0       # Q_ph,N p_ref^2 / N
-  R_tau_norm: 0.15        # R_tau tau_max^2
-  Gamma_ph_norm: 20.0     # Gamma_ph p_ref^2 (Tab. IV prints p_ref; squared for a dimensionless cost)
+  R_tau_norm: 0.03        # R_tau tau_max^2 (Tab. IV: 0.15)
+  Gamma_ph_norm: 30.0     # Gamma_ph p_ref^2 (Tab. IV: 20, printed as Gamma_ph p_ref; squared
+                          # for a dimensionless cost)
   Gamma_np_norm: 100.0    # Gamma_np n_ref^2
   Gamma_tau_norm: 1.0e+5  # Gamma_tau tau_max^2
   Gamma_dnp_norm: 20.0    # Gamma_dnp dn_ref^2
   Gamma_vs_norm: 100.0    # Gamma_vs,j v_ref^2 for j <= Gamma_vs_stages, 0 after
-  Gamma_vs_stages: 3
+  Gamma_vs_stages: 4      # (Tab. IV: 3)
   r: 0.95
-  e_s_max_norm: 0.3       # e_s^max / D_s
+  e_s_max_norm: 0.2       # e_s^max / D_s (Tab. IV: 0.3)
   N_it: 10
   dtau_max_norm: 0.004    # delta tau_max / tau_max (0.4 %)
   jacobians: frozen       # frozen (paper) | exact
+  vs_bound_at: stage_start  # (26) at x_s,j-1, where the Euler step evaluates v_s (paper: stage_end)
