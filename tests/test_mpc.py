@@ -451,3 +451,50 @@ def test_held_measurements_are_predicted_over():
     e0, e1 = (r.metrics["truth"]["fill"]["mean_abs_v_error_mm_s"] for r in (clean, predicted))
     assert e1 < 1.05 * e0
     assert predicted.metrics["truth"]["fill"]["max_p_overshoot_bar"] < 5.0
+
+
+@pytest.mark.parametrize("name", ["mpc-paper", "mpc"])
+def test_velocity_bound_at_the_stage_start_removes_the_ramp_lag(machine, name):
+    """(26) as printed bounds the Euler velocity of stage j (the velocity at x_s,j-1) by
+    ``v_s^d(x_s,j)``, one stage further down a falling profile: the screw runs about
+    ``|dv_s^d/dx_s| |v_s| T_p`` (5 1/s * 80 mm/s * 10 ms = 4 mm/s) slower than the profile on
+    the 110 -> 60 mm/s ramp. Evaluated at the stage start, the lag is gone. The pressure limit
+    is lifted to 100 bar so that only the velocity penalty shapes the ramp."""
+    from immhil.config import VelocityBoundPoint
+
+    sc = load_scenario("form-injection", overrides={"pressure_limit_bar": 100.0})
+    mold = load_mold(sc.mold)
+    lag = {}
+    for point in VelocityBoundPoint:
+        p = load_controller(name)
+        p = dataclasses.replace(p, mpc=dataclasses.replace(p.mpc, vs_bound_at=point))
+        c = simulate(machine, mold, sc, mpc.MPCController(machine, sc, p), seed=0).columns
+        x = c["x_s_true"]
+        ramp = (c["phase"] == 0) & (x > 66 * MM) & (x < 74 * MM)  # v_s^d falls 110 -> 60
+        assert c["p_h_true"][ramp].max() < 90 * BAR  # the pressure limit plays no part
+        lag[point] = (c["v_s_true"][ramp] - c["v_d"][ramp]).mean()  # > 0: slower than v_s^d
+    # measured (seed 0): mpc-paper 4.6 -> 0.7 mm/s, mpc 4.0 -> 0.1 mm/s
+    assert lag[VelocityBoundPoint.STAGE_END] > 3.0 * MM
+    assert abs(lag[VelocityBoundPoint.STAGE_START]) < 1.5 * MM
+    assert lag[VelocityBoundPoint.STAGE_END] - lag[VelocityBoundPoint.STAGE_START] > 2.5 * MM
+
+
+def test_z0_is_the_latest_tau0_until_n_p_solves_exist(machine, params):
+    """Remark 5: ``z_0|k = tau*_0|k-N_p``. In the first N_p samples of a cycle no such solution
+    exists; the smoothness reference is then the latest one, ``tau*_0|k-1`` (Remark 3's
+    "last MPC step"), not the torque at rest, so the torque can build up sample by sample."""
+    ctrl = make_ctrl(machine, params)
+    Np = params.mpc.N_p
+    sc = ctrl.scenario
+    tau0, z0 = [], []
+    for k in range(3 * Np):
+        x_s = sc.x_start - 1e-4 * k * k / 2  # the screw starts to move
+        ctrl.step(Measurement(k, x_s, machine.hydraulics.p_0 + 1e4 * k, -5.0 * k / Np))
+        tau0.append(ctrl.info[mpc.F_TAU0] / machine.drive.tau_max)
+        z0.append(ctrl.info[mpc.F_Z0])
+    assert z0[0] == pytest.approx(0.0, abs=0.02)  # at rest: the torque that holds p_0
+    for k in range(1, Np):
+        assert z0[k] == pytest.approx(tau0[k - 1], rel=1e-12)
+    for k in range(Np, 3 * Np):
+        assert z0[k] == pytest.approx(tau0[k - Np], rel=1e-12)
+    assert len({round(t, 6) for t in tau0[:Np]}) == Np  # it did move every sample

@@ -15,13 +15,59 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from immhil.experiments import validation_suite
+from immhil.config import available_configs
+from immhil.experiments import run_one, validation_suite
 from immhil.montecarlo import TABLES, run_montecarlo, write_result
 
 PAPER = {
     "I": {"nominal": (6.2, 8.4, 3.4), "worst-case": (26.5, 28.4, 4.4)},
     "II": {"nominal": (0.4, 6.5), "worst-case": (1.5, 7.1)},
 }
+
+
+def run_by_run(seed: int) -> list[str]:
+    """Issue 4's question, every form-injection scenario x mold: does the MPC beat the SOA
+    on mean velocity error AND pressure overshoot in the same run? With immhil's tuning
+    (``mpc``) and with the paper's Tab. IV as printed (``mpc-paper``)."""
+    scenarios = sorted(s for s in available_configs("scenarios") if s.startswith("form-inj"))
+    molds = sorted(m for m in available_configs("molds") if m != "melt-cushion")
+    lines = [
+        "## MPC against the SOA baseline, run by run",
+        "",
+        "Mean abs(v_s - v_s^d) [mm/s] / max p_h > p_h^max [bar] of each form-injection run; "
+        "*wins*: the MPC is strictly better on velocity and no worse on pressure in the same "
+        "run. `mpc` is immhil's tuning (configs/controllers/mpc.yaml, its departures from "
+        "Tab. IV written in the file), `mpc-paper` the paper's Tab. IV as printed.",
+        "",
+        "| scenario | mold | soa | mpc | wins | mpc-paper | wins |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    wins = {"mpc": 0, "mpc-paper": 0}
+    for sc in scenarios:
+        for mold in molds:
+            fill = {
+                c: run_one("default", sc, c, mold=mold, seed=seed).result.metrics["fill"]
+                for c in ("soa", "mpc", "mpc-paper")
+            }
+            cells = []
+            for c in ("soa", "mpc", "mpc-paper"):
+                m = fill[c]
+                e, p = m["mean_abs_v_error_mm_s"], m["max_p_overshoot_bar"]
+                cells.append(f"{e:.2f} / {p:.2f}")
+                if c != "soa":
+                    b = fill["soa"]
+                    won = e < b["mean_abs_v_error_mm_s"] and p <= b["max_p_overshoot_bar"]
+                    wins[c] += won
+                    cells.append("yes" if won else "**no**")
+            lines.append(f"| {sc} | {mold} | " + " | ".join(cells) + " |")
+    n = len(scenarios) * len(molds)
+    lines += [
+        "",
+        f"The MPC wins {wins['mpc']} of {n} runs with immhil's tuning and "
+        f"{wins['mpc-paper']} of {n} with Tab. IV as printed.",
+        "",
+    ]
+    return lines
 
 
 def main() -> None:
@@ -77,6 +123,7 @@ def main() -> None:
         lines.append("")
         lines.append(f"![spread](montecarlo-{scenario}/montecarlo.png)")
         lines.append("")
+    lines.extend(run_by_run(args.seed))
     lines.append("## Validation runs, MPC and SOA baseline (paper Figs. 7-13)")
     lines.append("")
     lines.append((out / "results.md").read_text())
