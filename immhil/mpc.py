@@ -28,7 +28,14 @@ one Hessian). Penalty arguments are normalised alike: ``dn_p/dt`` by ``dn_ref``,
 squared; we read it as ``Gamma_ph p_ref^2`` (a dimensionless cost).
 
 The penalty functions (23) carry the factor 1/2 as printed; (26) for ``v_s`` carries none, as
-printed. The cost Hessian is the Gauss-Newton one (exact for the piecewise quadratic terms; the
+printed. (26) evaluates ``v_s^d`` at ``x_s,j`` as printed or, with ``vs_bound_at:
+stage_start`` (immhil's tuning), at ``x_s,j-1``, where the Euler step (22) evaluates the
+velocity ``v_s,j = (x_s,j - x_s,j-1) / T_p`` (:class:`immhil.config.VelocityBoundPoint`).
+
+``z_0|k = tau*_0|k-N_p`` (Remark 5) needs N_p earlier solutions. In the first N_p samples of a
+cycle, which have none, the latest ``tau*_0|k-1`` serves (the "last MPC step" of Remark 3):
+filling the missing ones with the torque at rest would tie the first N_p samples' torque to 0
+through R_tau, and the start-up torque would rise in steps of N_p samples. The cost Hessian is the Gauss-Newton one (exact for the piecewise quadratic terms; the
 curvature of ``v_s^d(x_s)`` is zero inside table segments).
 """
 
@@ -1002,7 +1009,7 @@ class MPCController:
         )  # fmt: skip
         zi = self._zi
         self._zi = (zi + 1) % self.ZH.size
-        if self._solves < self.ZH.size:
+        if self._solves < self.ZH.size:  # no tau*_0|k-N_p yet: the latest (module docstring)
             self.ZH[zi + 1 :] = self.T[0]
         self._solves += 1
         self._solve_us = (time.perf_counter_ns() - t0) / 1e3

@@ -48,6 +48,8 @@ def test_unknown_config_name_suggests_the_close_one(tmp_path):
     assert "did you mean 'default'?" in line
     line = _error_line(_cli("sim", "--scenario", "form-injektion", cwd=tmp_path))
     assert "did you mean 'form-injection'?" in line
+    line = _error_line(_cli("sim", "--controller", "mpc-papr", cwd=tmp_path))
+    assert "did you mean 'mpc-paper'?" in line and "mpc, mpc-paper, soa" in line
 
 
 def test_invalid_yaml_value_names_file_key_and_value(tmp_path):
@@ -81,7 +83,7 @@ def test_wrong_bus_name_lists_the_buses(tmp_path):
     [
         (("frobnicate",), "invalid choice: 'frobnicate'"),
         (("sim", "--bogus"), "unrecognized arguments: --bogus"),
-        (("sim", "--controller", "pid"), "invalid choice: 'pid'"),
+        (("sim", "--seed", "one"), "invalid int value: 'one'"),
         (("params",), "the following arguments are required"),
     ],
 )
