@@ -35,7 +35,9 @@ velocity ``v_s,j = (x_s,j - x_s,j-1) / T_p`` (:class:`immhil.config.VelocityBoun
 ``z_0|k = tau*_0|k-N_p`` (Remark 5) needs N_p earlier solutions. In the first N_p samples of a
 cycle, which have none, the latest ``tau*_0|k-1`` serves (the "last MPC step" of Remark 3):
 filling the missing ones with the torque at rest would tie the first N_p samples' torque to 0
-through R_tau, and the start-up torque would rise in steps of N_p samples. The cost Hessian is the Gauss-Newton one (exact for the piecewise quadratic terms; the
+through R_tau, and the start-up torque would rise in steps of N_p samples.
+
+The cost Hessian is the Gauss-Newton one (exact for the piecewise quadratic terms; the
 curvature of ``v_s^d(x_s)`` is zero inside table segments).
 """
 
