@@ -473,7 +473,7 @@ def test_velocity_bound_at_the_stage_start_removes_the_ramp_lag(machine, name):
         ramp = (c["phase"] == 0) & (x > 66 * MM) & (x < 74 * MM)  # v_s^d falls 110 -> 60
         assert c["p_h_true"][ramp].max() < 90 * BAR  # the pressure limit plays no part
         lag[point] = (c["v_s_true"][ramp] - c["v_d"][ramp]).mean()  # > 0: slower than v_s^d
-    # measured (seed 0): mpc-paper 4.6 -> 0.7 mm/s, mpc 4.0 -> 0.1 mm/s
+    # measured (seed 0): mpc-paper 4.79 -> 0.76 mm/s, mpc 4.30 -> 0.21 mm/s
     assert lag[VelocityBoundPoint.STAGE_END] > 3.0 * MM
     assert abs(lag[VelocityBoundPoint.STAGE_START]) < 1.5 * MM
     assert lag[VelocityBoundPoint.STAGE_END] - lag[VelocityBoundPoint.STAGE_START] > 2.5 * MM

@@ -8,7 +8,8 @@
 # 3 molds, seed 0) and both melt cushions against the SOA baseline:
 # - vs_bound_at: stage_start. (26) compares the Euler velocity of stage j, which is the
 #   velocity at x_s,j-1, with v_s^d one stage further on (x_s,j): on the 110 -> 60 mm/s ramp
-#   the screw ran ~4 mm/s slow. Plate mold: 5.82 -> 5.45 mm/s with Tab. IV unchanged.
+#   the screw ran 4.3-4.8 mm/s slow (tests/test_mpc.py, ramp_lag). Plate mold with the
+#   weights of Tab. IV: 5.35 -> 4.99 mm/s.
 # - Gamma_vs_stages 3 -> 4: with P_vs only on j <= 3, every plan deferred the catch-up of the
 #   start-up position lag to j > 3, which the receding horizon never reaches; the screw ran
 #   0.9 mm/s slow at constant v_s^d for the whole fill.
@@ -18,8 +19,9 @@
 # - Gamma_ph 20 -> 30 and e_s^max/D_s 0.3 -> 0.2: the stronger tracking pulls harder against
 #   the soft pressure limit while it is active; these two keep the overshoot below the
 #   SOA's in every run (a bounded lag of 9 mm bounds the pull).
-# Result (tools/results.py): plate 4.90 mm/s (Tab. IV: 5.82; SOA 4.95), pressure overshoot
-# at most 2.5 bar in every run.
+# Result (tools/results.py, docs/results): plate 4.90 mm/s (mpc-paper 5.35, SOA 4.95), less
+# pressure overshoot than the SOA in every run (at most 2.51 bar), the lower mean velocity
+# error in 11 of 12 runs (mpc-paper: 5 of 12).
 name: mpc
 type: mpc
 estimator:                # Tab. III, unchanged
