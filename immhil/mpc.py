@@ -963,6 +963,7 @@ class MPCController:
     def _start(self, m: Measurement) -> None:
         """First sample: estimator and warm start from the machine at rest."""
         self._k0 = m.k
+        self._solves = 0  # z_0 of the first N_p samples: see the module docstring
         self.estimator.reset(m.x_s, m.p_h)
         P = self.P
         tau_hold = P[I_V_TH] * (m.p_h - P[I_P_0]) / (TWO_PI * P[I_ETA_HM])
