@@ -108,7 +108,9 @@ def compute_metrics(
         else:
             extra["pack_p_overshoot_bar"] = _pos(p_h[w] - p_d[w]) / BAR
         # settling: first time after switch-over from which |p_h - p_h^d| stays within 1 bar
-        # until the packing profile next changes its value (or packing ends)
+        # until the packing profile next changes its value (or packing ends). A controller
+        # with preview (the MPC sees p_h^d over its horizon) leaves the band early, toward the
+        # next value: that trailing excursion is anticipation, not a failure to settle.
         seg_end = i
         while (
             seg_end + 1 < phase.size
@@ -116,7 +118,15 @@ def compute_metrics(
             and abs(p_d[seg_end + 1] - p_d[i]) < 0.5 * BAR
         ):
             seg_end += 1
-        err = np.abs(p_h[i : seg_end + 1] - p_d[i : seg_end + 1])
+        dev = p_h[i : seg_end + 1] - p_d[i : seg_end + 1]
+        err = np.abs(dev)
+        nxt = seg_end + 1
+        if nxt < phase.size and pack[nxt]:
+            ahead = np.sign(p_d[nxt] - p_d[i])  # where the profile goes next
+            n = err.size
+            while n > 0 and err[n - 1] > 1.0 * BAR and np.sign(dev[n - 1]) == ahead:
+                n -= 1
+            err = err[:n]
         outside = np.nonzero(err > 1.0 * BAR)[0]
         if outside.size == 0:
             extra["pack_settling_time_s"] = 0.0

@@ -50,6 +50,36 @@ def test_metrics_of_synthetic_signals():
     assert ex["pack_settling_time_s"] == pytest.approx(0.011)
 
 
+def _settling_of(p_h: np.ndarray, p_d: np.ndarray) -> float | None:
+    n = p_h.size
+    phase = np.r_[np.zeros(10), np.ones(n - 10)].astype(int)
+    m = compute_metrics(
+        T_s=T_s, phase=phase, x_s=np.zeros(n), p_h=p_h, v_d=np.zeros(n), p_d=p_d,
+        p_limit=1e9, v_s=np.zeros(n),
+    )  # fmt: skip
+    return m["extra"]["pack_settling_time_s"]
+
+
+def test_settling_tolerates_anticipating_the_next_step_but_not_leaving_the_band():
+    """Packing at 30 bar (cycles 10-209), then 60 bar: settled after 20 cycles. Rising toward
+    60 bar in the last 30 cycles before the step is anticipation (still settled at 0.020 s);
+    falling away from it there, or rising while the profile's next value is lower, is not."""
+    n = 400
+    p_d = np.r_[np.zeros(10), np.full(200, 30.0), np.full(n - 210, 60.0)] * BAR
+    base = np.where(np.arange(n) < 30, 35.0 * BAR, p_d)  # 5 bar off for the first 20 cycles
+    base[:10] = 35.0 * BAR
+    assert _settling_of(base, p_d) == pytest.approx(0.020)
+    early = base.copy()
+    early[180:210] = np.linspace(31.0, 45.0, 30) * BAR  # leaves the band upward, toward 60
+    assert _settling_of(early, p_d) == pytest.approx(0.020)
+    away = base.copy()
+    away[180:210] = np.linspace(29.0, 20.0, 30) * BAR  # leaves it downward: not settled
+    assert _settling_of(away, p_d) is None
+    down = p_d.copy()
+    down[210:] = 10.0 * BAR  # the next value is lower: the same rise is no anticipation
+    assert _settling_of(early, down) is None
+
+
 def test_no_violation_when_slower_than_desired():
     phase = np.zeros(100, dtype=int)
     v = np.full(100, -0.05)
