@@ -894,8 +894,6 @@ class MPCController:
         :class:`immhil.config.MPCParams`.
     """
 
-    name = "mpc"
-
     def __init__(self, machine: object, scenario: object, params: MPCParams) -> None:
         self.name = params.name  # "mpc", "mpc-paper", ...: the file's name, in metrics/plots
         self.machine = machine
@@ -945,7 +943,6 @@ class MPCController:
         self._solve_us = 0.0
         self._k0: int | None = None
         self._zi = 0
-        self._solves = 0
 
     @property
     def phase(self) -> Phase:
@@ -963,7 +960,6 @@ class MPCController:
     def _start(self, m: Measurement) -> None:
         """First sample: estimator and warm start from the machine at rest."""
         self._k0 = m.k
-        self._solves = 0  # z_0 of the first N_p samples: see the module docstring
         self.estimator.reset(m.x_s, m.p_h)
         P = self.P
         tau_hold = P[I_V_TH] * (m.p_h - P[I_P_0]) / (TWO_PI * P[I_ETA_HM])
@@ -1012,9 +1008,8 @@ class MPCController:
         )  # fmt: skip
         zi = self._zi
         self._zi = (zi + 1) % self.ZH.size
-        if self._solves < self.ZH.size:  # no tau*_0|k-N_p yet: the latest (module docstring)
+        if k < self.ZH.size:  # no tau*_0|k-N_p yet: the latest serves (module docstring)
             self.ZH[zi + 1 :] = self.T[0]
-        self._solves += 1
         self._solve_us = (time.perf_counter_ns() - t0) / 1e3
         return n_d
 
