@@ -1,6 +1,6 @@
 """Tests of the industrial baseline (SOA) controller and its config, in closed loop.
 
-Every closed-loop test runs the complete plant with the drive (immhil.drive.InjectionUnit) in
+Every closed-loop test runs the complete plant with the drive (immhil.plant.drive.InjectionUnit) in
 the SYNC order of DESIGN.md section 2: advance, sample, controller step, latch. Velocities are
 the true plant velocities, desired values are evaluated at the true screw position. The figures
 in the comments are what these runs measured (default machine, no sensor noise unless stated).
@@ -19,7 +19,7 @@ import pytest
 import yaml
 
 import immhil
-from immhil.baseline import ActiveLoop, SOAController
+from immhil.control.baseline import ActiveLoop, SOAController
 from immhil.config import (
     MPCParams,
     SOAParams,
@@ -28,10 +28,10 @@ from immhil.config import (
     load_mold,
     load_scenario,
 )
-from immhil.controller import Measurement
-from immhil.drive import InjectionUnit
+from immhil.control.controller import Measurement
+from immhil.plant.drive import InjectionUnit
 from immhil.errors import ConfigError
-from immhil.references import Phase
+from immhil.control.references import Phase
 from immhil.units import BAR, MM, RPM
 
 SOA_YAML = Path(immhil.__file__).resolve().parent.parent / "configs" / "controllers" / "soa.yaml"

@@ -6,7 +6,7 @@ import itertools
 
 import pytest
 
-from immhil.cia402 import (
+from immhil.bus.cia402 import (
     NMT_SERVICES,
     NMT_TRANSITIONS,
     STATUSWORD_FOLLOWS_COMMAND,

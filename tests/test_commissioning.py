@@ -9,8 +9,8 @@ import sys
 import pytest
 
 from immhil.bus.codec import FrameCodec
-from immhil.commissioning import cyclic_bus_load, frame_bits
-from immhil.hil import FakeInverterProcess
+from immhil.commissioning.checks import cyclic_bus_load, frame_bits
+from immhil.gateway.hil import FakeInverterProcess
 
 
 def test_frame_bits_worst_case():
@@ -312,7 +312,7 @@ def test_sensor_check_at_rest_detects_a_pressure_offset(tmp_path_factory):
 
 
 def test_drive_parameter_table_converts_both_ways():
-    from immhil import driveparams as dp
+    from immhil.bus import driveparams as dp
     from immhil.config import load_machine
 
     m = load_machine("default")

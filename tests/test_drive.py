@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from immhil.config import load_machine, load_mold
-from immhil.drive import (
+from immhil.plant.drive import (
     N_DRIVE_STATE,
     S_ENABLED,
     S_INT,

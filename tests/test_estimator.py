@@ -11,9 +11,9 @@ from scipy.integrate import solve_ivp
 from scipy.linalg import expm
 
 from immhil.config import load_controller, load_machine, load_mold
-from immhil.drive import InjectionUnit, Sample
+from immhil.plant.drive import InjectionUnit, Sample
 from immhil.errors import ConfigError
-from immhil.estimator import (
+from immhil.control.estimator import (
     E_CNO,
     E_EP,
     E_PH,
@@ -22,7 +22,7 @@ from immhil.estimator import (
     estimator_rk3,
     gain_factor,
 )
-from immhil.model import (
+from immhil.plant.model import (
     I_A_AC,
     I_A_CI,
     I_N_FLOW,

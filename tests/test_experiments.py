@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from immhil.config import available_configs, load_scenario
-from immhil.experiments import compare, format_table, metrics_rows, run_one
+from immhil.experiments.families import compare, format_table, metrics_rows, run_one
 from immhil.units import BAR
 
 FORM = sorted(s for s in available_configs("scenarios") if s.startswith("form-injection"))

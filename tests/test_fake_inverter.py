@@ -2,7 +2,7 @@
 
 The master side is python-canopen (RemoteNode: SDO client, NMT master, EMCY consumer,
 heartbeat consumer) on its own bus in the same channel directory; the fake inverter runs in a
-thread (and, once, as a real ``python -m immhil.fake_inverter`` subprocess). Waiting is done
+thread (and, once, as a real ``python -m immhil.emulator.fake_inverter`` subprocess). Waiting is done
 with timeouts and polling; an SDO round trip serves as a barrier ("every frame the inverter
 sent before this response has been received"). No test asserts wall-clock precision.
 """
@@ -28,11 +28,11 @@ from canopen.sdo import SdoAbortedError, SdoCommunicationError
 
 from immhil.bus.busconfig import load_bus, open_bus
 from immhil.bus.codec import FrameCodec, default_devices_dir
-from immhil.cia402 import DriveState, state_from_statusword
+from immhil.bus.cia402 import DriveState, state_from_statusword
 from immhil.config import load_machine, load_mold
-from immhil.drive import D_N_MAX, D_T_S, D_TAU_MAX
-from immhil.emulation import DriveEmulation
-from immhil.fake_inverter import (
+from immhil.plant.drive import D_N_MAX, D_T_S, D_TAU_MAX
+from immhil.emulator.sync import DriveEmulation
+from immhil.emulator.fake_inverter import (
     EMCY_PDO_LENGTH,
     EMCY_SYNC_LENGTH,
     EMCY_SYNC_LOST,
@@ -720,7 +720,7 @@ def test_watchdog_with_injected_clock(machine: Any, mold: Any, codec: FrameCodec
 
 def test_subprocess_runs_and_exits_cleanly_on_sigterm(master: Master, unix_channel: str) -> None:
     cmd = [
-        sys.executable, "-m", "immhil.fake_inverter", "--bus", "local", "--channel",
+        sys.executable, "-m", "immhil.emulator.fake_inverter", "--bus", "local", "--channel",
         unix_channel, "--machine", "default", "--mold", "plate", "--delay-cycles", "2",
         "--seed", "3",
     ]  # fmt: skip

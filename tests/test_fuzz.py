@@ -30,10 +30,10 @@ from immhil.config import (
     SafetyParams,
     load_machine,
 )
-from immhil.controller import Measurement
+from immhil.control.controller import Measurement
 from immhil.errors import ConfigError, FrameError
-from immhil.faults import FaultInjector
-from immhil.safety import SafetyMonitor
+from immhil.emulator.faults import FaultInjector
+from immhil.gateway.safety import SafetyMonitor
 
 CONFIGS = Path(__file__).resolve().parent.parent / "configs"
 FUZZ = settings(

@@ -16,10 +16,10 @@ import pytest
 
 from immhil.bus.busconfig import load_bus, vcan_available
 from immhil.bus.codec import default_devices_dir
-from immhil.commissioning import drive_command
+from immhil.commissioning.checks import drive_command
 from immhil.config import SafetyParams, load_machine, load_mold, load_scenario
-from immhil.hil import FakeInverterProcess, run_hil
-from immhil.sim import build_controller, simulate
+from immhil.gateway.hil import FakeInverterProcess, run_hil
+from immhil.experiments.sim import build_controller, simulate
 
 RELAXED = SafetyParams(max_missing=100_000, max_missing_rate=1.0, max_overruns=100_000)
 SCENARIO = "melt-cushion-stiff"  # short (2.5 s of cycle time); uses filling and packing
@@ -181,7 +181,7 @@ def test_sigterm_mid_cycle_leaves_complete_logs_and_a_disabled_drive(tmp_path_fa
 
 
 def test_report_regenerates_from_the_run_and_from_the_plain_frame_log(lockstep_run, tmp_path):
-    from immhil.report import build_report
+    from immhil.experiments.report import build_report
 
     hil, out = lockstep_run
     machine = load_machine("default")

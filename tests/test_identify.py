@@ -17,13 +17,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from immhil import identify as idf
+from immhil.commissioning import identify as idf
 from immhil.config import load_machine, load_mold
-from immhil.controller import Measurement
+from immhil.control.controller import Measurement
 from immhil.errors import ConfigError
-from immhil.hil import FakeInverterProcess
-from immhil.references import Phase
-from immhil.sim import simulate
+from immhil.gateway.hil import FakeInverterProcess
+from immhil.control.references import Phase
+from immhil.experiments.sim import simulate
 from immhil.units import BAR, MM
 
 TOL = {"beta_p": 0.02, "beta_ci": 0.02, "beta_0": 0.02, "J_p": 0.02, "c_vol": 0.05}

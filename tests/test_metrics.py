@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from immhil.metrics import compute_metrics, screw_velocity
+from immhil.record.metrics import compute_metrics, screw_velocity
 from immhil.units import BAR, MM
 
 T_s = 1e-3

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from immhil import model as M
+from immhil.plant import model as M
 from immhil.config import load_machine, load_mold
 from immhil.units import BAR, MM
 

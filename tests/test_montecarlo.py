@@ -13,7 +13,7 @@ import pytest
 
 from immhil.config import load_machine, load_mold, load_scenario
 from immhil.errors import ConfigError, ImmHilError
-from immhil.montecarlo import (
+from immhil.experiments.montecarlo import (
     NOMINAL,
     PARAMETER_NAMES,
     MonteCarloResult,
@@ -23,7 +23,7 @@ from immhil.montecarlo import (
     register,
     run_montecarlo,
 )
-from immhil.sim import build_controller, simulate
+from immhil.experiments.sim import build_controller, simulate
 
 # the stiff melt cushion is the shortest full cycle (~0.4 s of wall time with the MPC)
 SCENARIO = "melt-cushion-stiff"

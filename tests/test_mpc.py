@@ -8,12 +8,12 @@ import numpy as np
 import pytest
 from scipy.optimize import minimize
 
-from immhil import model as M
-from immhil import mpc
+from immhil.plant import model as M
+from immhil.control import mpc
 from immhil.config import JacobianMode, load_controller, load_machine, load_mold, load_scenario
-from immhil.controller import Measurement
-from immhil.references import Phase
-from immhil.sim import simulate
+from immhil.control.controller import Measurement
+from immhil.control.references import Phase
+from immhil.experiments.sim import simulate
 from immhil.units import BAR, MM, RPM
 
 
@@ -339,9 +339,9 @@ def test_controller_step_allocates_no_arrays(tmp_path):
     script = tmp_path / "alloc.py"
     script.write_text(
         "from numba.core.runtime import rtsys\n"
-        "from immhil import mpc\n"
+        "from immhil.control import mpc\n"
         "from immhil.config import load_controller, load_machine, load_scenario\n"
-        "from immhil.controller import Measurement\n"
+        "from immhil.control.controller import Measurement\n"
         "m = load_machine('default'); sc = load_scenario('form-injection')\n"
         "c = mpc.MPCController(m, sc, load_controller('mpc'))\n"
         "for k in range(5): c.step(Measurement(k, 0.12, 5e5, -1.0))\n"
@@ -409,7 +409,7 @@ class _Dropping:
         return self.inner.phase
 
     def step(self, m):
-        from immhil.controller import Measurement
+        from immhil.control.controller import Measurement
 
         if self.last is not None and m.k % self.every >= self.every - self.n:
             h = self.last
@@ -424,7 +424,7 @@ def test_held_measurements_are_predicted_over():
     cycles held the MPC runs nearly as without losses, and much closer to that lossless run
     than if it took the held values for fresh ones."""
     from immhil.config import load_mold
-    from immhil.sim import build_controller, simulate
+    from immhil.experiments.sim import build_controller, simulate
 
     machine = load_machine("default")
     sc = load_scenario("form-injection")

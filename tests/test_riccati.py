@@ -11,7 +11,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from numba import njit
 
-from immhil.riccati import (
+from immhil.control.riccati import (
     RICCATI_NONFINITE,
     RICCATI_NONPOSITIVE_CURVATURE,
     RICCATI_OK,

@@ -10,7 +10,7 @@ import pytest
 from immhil.bus.codec import SENSOR_PRESSURE_ERROR, FrameCodec
 from immhil.config import SafetyParams, load_machine, load_safety
 from immhil.errors import ConfigError
-from immhil.safety import (
+from immhil.gateway.safety import (
     CW_QUICK_STOP,
     RX_COMPLETE,
     RX_OTHER,
@@ -242,7 +242,7 @@ def test_safety_file_loads_and_rejects_bad_values(tmp_path):
 def test_held_cycles_are_interpolated_for_the_metrics():
     import numpy as np
 
-    from immhil.gateway import interpolate_held
+    from immhil.gateway.bringup import interpolate_held
 
     k = np.arange(10.0)
     x = 0.1 - 1e-4 * k  # the screw moves at 0.1 m/s

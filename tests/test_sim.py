@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from immhil.config import load_machine, load_mold, load_scenario
-from immhil.sim import build_controller, simulate, write_run
+from immhil.experiments.sim import build_controller, simulate, write_run
 from immhil.units import RPM, UM
 
 
@@ -18,7 +18,7 @@ class StepSetpoints:
     name = "scripted"
 
     def __init__(self, n: int) -> None:
-        from immhil.references import Phase
+        from immhil.control.references import Phase
 
         self._n = n
         self._k = -1
@@ -27,7 +27,7 @@ class StepSetpoints:
 
     @property
     def phase(self):
-        from immhil.references import Phase
+        from immhil.control.references import Phase
 
         return Phase.DONE if self._k >= self._n else self._phase
 
@@ -56,7 +56,8 @@ def test_setpoint_of_cycle_k_is_latched_at_sync_k_plus_1(setup):
 def test_drive_emulation_total_delay_is_one_plus_D(setup):
     """A setpoint computed from the samples of SYNC k governs the plant from t_{k+1+D}."""
     from immhil.bus.codec import FrameCodec
-    from immhil.emulation import DriveEmulation, GatewayCodec
+    from immhil.emulator.sync import DriveEmulation
+    from immhil.gateway.decode import GatewayCodec
 
     machine, mold, sc = setup
     codec = FrameCodec.from_devices(rated_torque_Nm=machine.drive.tau_max)

@@ -17,7 +17,7 @@ import time
 import numpy as np
 
 from immhil.config import load_machine, load_mold
-from immhil.drive import InjectionUnit
+from immhil.plant.drive import InjectionUnit
 from immhil.units import MM, RPM
 
 

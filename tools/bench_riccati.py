@@ -1,4 +1,4 @@
-"""Benchmark :func:`immhil.riccati.riccati_solve` for the application size N = 6, ns = 7.
+"""Benchmark :func:`immhil.control.riccati.riccati_solve` for the application size N = 6, ns = 7.
 
 Times the solve after warm-up (a) inside a small njit loop, each call timed with
 ``clock_gettime(CLOCK_MONOTONIC)`` through ctypes (about 20-30 ns of the figure is the clock
@@ -20,7 +20,7 @@ import time
 import numpy as np
 from numba import njit
 
-from immhil.riccati import RiccatiWorkspace, riccati_solve
+from immhil.control.riccati import RiccatiWorkspace, riccati_solve
 
 N_STAGES = 6
 N_STATES = 7

@@ -16,8 +16,8 @@ import argparse
 from pathlib import Path
 
 from immhil.config import available_configs
-from immhil.experiments import run_one, validation_suite
-from immhil.montecarlo import TABLES, run_montecarlo, write_result
+from immhil.experiments.families import run_one, validation_suite
+from immhil.experiments.montecarlo import TABLES, run_montecarlo, write_result
 
 PAPER = {
     "I": {"nominal": (6.2, 8.4, 3.4), "worst-case": (26.5, 28.4, 4.4)},

@@ -63,6 +63,7 @@ __all__ = [
     "SENSOR_PRESSURE_ERROR",
     "SENSOR_PRESSURE_OVERRANGE",
     "DeviceDescription",
+    "DriveFrames",
     "FieldLayout",
     "FrameCodec",
     "FrameLayout",
@@ -105,6 +106,15 @@ _UNIT_TO_SI: Mapping[str, float] = MappingProxyType(
 _COB_ID_MASK = 0x7FF
 _COB_ID_INVALID = 0x80000000
 _COB_ID_EXTENDED = 0x20000000
+
+
+@dataclass(frozen=True, slots=True)
+class DriveFrames:
+    """The three TPDO payloads of one SYNC."""
+
+    drive1: bytes
+    drive2: bytes
+    sensor: bytes
 
 
 def default_devices_dir() -> Path:

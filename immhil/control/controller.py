@@ -10,7 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Protocol
 
-from immhil.references import Phase
+from immhil.control.references import Phase
 
 
 @dataclass(frozen=True, slots=True)

@@ -132,8 +132,8 @@ from collections import deque
 from dataclasses import dataclass
 
 from immhil.config import SOAParams
-from immhil.controller import Measurement
-from immhil.references import Phase, PhaseLogic, References
+from immhil.control.controller import Measurement
+from immhil.control.references import Phase, PhaseLogic, References
 
 __all__ = ["ActiveLoop", "SOAController", "SOAStepInfo"]
 
@@ -359,7 +359,7 @@ class SOAController:
 
     @property
     def switchover(self) -> object:
-        """:class:`immhil.references.Switchover` once it happened, else None."""
+        """:class:`immhil.control.references.Switchover` once it happened, else None."""
         return self.logic.switchover
 
     # -- helpers -------------------------------------------------------------------------------

@@ -11,7 +11,7 @@ Two python-can bus instances are opened on the same channel (DESIGN.md sections 
 
 The loop only orchestrates: on cycle ``k`` it sends SYNC, receives the three TPDOs of cycle
 ``k`` (the SYNC counter they echo tells fresh from stale), decodes them
-(:class:`~immhil.emulation.GatewayCodec`), runs the controller, encodes and sends the RPDO,
+(:class:`~immhil.emulator.sync.GatewayCodec`), runs the controller, encodes and sends the RPDO,
 and accounts deadline slack and receive latency. It gets its bus and its clock from the
 caller: with ``lockstep=True`` the next SYNC goes out as soon as the setpoint is sent (virtual
 time, deterministic on a loaded machine), otherwise SYNC goes out on absolute deadlines
@@ -40,12 +40,22 @@ import numpy as np
 
 from immhil.bus.codec import FrameCodec, default_devices_dir
 from immhil.bus.sdo import sdo_read, sdo_write, sdo_write_verify
-from immhil.cia402 import DriveState, state_from_statusword
-from immhil.emulation import CONTROLWORD_ENABLE_OPERATION, GatewayCodec
+from immhil.bus.cia402 import (
+    CONTROLWORD_DISABLE_VOLTAGE,
+    CONTROLWORD_ENABLE_OPERATION,
+    CONTROLWORD_FAULT_RESET,
+    CONTROLWORD_SHUTDOWN,
+    CONTROLWORD_SWITCH_ON,
+    STATUSWORD_FAULT,
+    STATUSWORD_STATE_BITS,
+    DriveState,
+    state_from_statusword,
+)
+from immhil.gateway.decode import GatewayCodec
 from immhil.errors import DriveFault, ImmHilError
-from immhil.references import Phase, References, max_cycles
+from immhil.control.references import Phase, References, max_cycles
 from immhil.rt import normal_scheduling, realtime, try_realtime
-from immhil.safety import (
+from immhil.gateway.safety import (
     RX_COMPLETE,
     RX_TPDO,
     SafetyEvent,
@@ -53,21 +63,12 @@ from immhil.safety import (
     StopReason,
     safe_stop,
 )
-from immhil.sim import COLUMNS, CSV_UNITS, PHASE_CODE, run_metrics
+from immhil.experiments.sim import COLUMNS, CSV_UNITS, PHASE_CODE, run_metrics
 from immhil.units import UM
 
 log = logging.getLogger(__name__)
 
-CW_SHUTDOWN = 0x0006  # CiA 402 transitions 2, 6, 8
-CW_SWITCH_ON = 0x0007  # transition 3 (and 5: disable operation)
-CW_ENABLE_OPERATION = CONTROLWORD_ENABLE_OPERATION  # transition 4
-CW_FAULT_RESET = 0x0080  # transition 15
-CW_DISABLE_VOLTAGE = 0x0000  # transitions 7, 9, 10, 12 (rising edge of bit 7)
-SW_MASK = 0x006F
-SW_READY_TO_SWITCH_ON = 0x0021
-SW_SWITCHED_ON = 0x0023
-SW_OPERATION_ENABLED = 0x0027
-SW_FAULT_BIT = 0x0008
+
 
 # gateway-only columns of cycles.csv (beyond those the simulation has)
 GW_COLUMNS = ("slack_us", "rx_latency_us", "fresh")
@@ -83,7 +84,7 @@ def interpolate_held(cols: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     """The received signals with every held cycle (``fresh == 0``) interpolated linearly
     between the valid cycles around it, for the metrics: a held position repeated in the
     record would show as a stop and a jump of the screw (a velocity spike of tens of mm/s in
-    the +-2 ms difference of :func:`immhil.metrics.screw_velocity`) that did not happen.
+    the +-2 ms difference of :func:`immhil.record.metrics.screw_velocity`) that did not happen.
     ``cycles.csv`` keeps the values the controller was given."""
     fresh = cols.get("fresh")
     if fresh is None or fresh.size == 0:
@@ -314,12 +315,13 @@ class Gateway:
         """The drive's statusword 0x6041 by SDO."""
         return self._sdo_read(self.drive, 0x6041)
 
-    def _expect_state(self, mask_value: int, what: str, timeout: float = 1.0) -> None:
+    def _expect_state(self, state: DriveState, timeout: float = 1.0) -> None:
+        mask, value = STATUSWORD_STATE_BITS[state]
         t_end = time.monotonic() + timeout
         sw = self.statusword()
-        while (sw & SW_MASK) != mask_value:
+        while (sw & mask) != value:
             if time.monotonic() > t_end:
-                raise DriveFault(f"drive did not reach '{what}' (statusword 0x{sw:04X})")
+                raise DriveFault(f"drive did not reach '{state.value}' (statusword 0x{sw:04X})")
             time.sleep(0.005)
             sw = self.statusword()
 
@@ -346,7 +348,7 @@ class Gateway:
                 "revision": self._sdo_read(node, 0x1018, 3),
                 "serial": self._sdo_read(node, 0x1018, 4),
             }
-        from immhil import driveparams
+        from immhil.bus import driveparams
 
         # limits and cycle time from the machine YAML, written and read back (one table)
         rated_mNm = round(driveparams.download(self.drive, self.machine).rated_torque_Nm * 1e3)
@@ -361,20 +363,20 @@ class Gateway:
     def enable(self) -> None:
         """CiA 402: fault reset if needed, then shutdown, switch on, enable operation."""
         sw = self.statusword()
-        if sw & SW_FAULT_BIT:
-            self._sdo_write(self.drive, 0x6040, 0, 0x0000, 2)
-            self._sdo_write(self.drive, 0x6040, 0, CW_FAULT_RESET, 2)  # transition 15
-        self._sdo_write(self.drive, 0x6040, 0, CW_SHUTDOWN, 2)  # transition 2
-        self._expect_state(SW_READY_TO_SWITCH_ON, "ready to switch on")
-        self._sdo_write(self.drive, 0x6040, 0, CW_SWITCH_ON, 2)  # transition 3
-        self._expect_state(SW_SWITCHED_ON, "switched on")
-        self._sdo_write(self.drive, 0x6040, 0, CW_ENABLE_OPERATION, 2)  # transition 4
-        self._expect_state(SW_OPERATION_ENABLED, "operation enabled")
+        if sw & STATUSWORD_FAULT:
+            self._sdo_write(self.drive, 0x6040, 0, CONTROLWORD_DISABLE_VOLTAGE, 2)
+            self._sdo_write(self.drive, 0x6040, 0, CONTROLWORD_FAULT_RESET, 2)  # transition 15
+        self._sdo_write(self.drive, 0x6040, 0, CONTROLWORD_SHUTDOWN, 2)  # transition 2
+        self._expect_state(DriveState.READY_TO_SWITCH_ON)
+        self._sdo_write(self.drive, 0x6040, 0, CONTROLWORD_SWITCH_ON, 2)  # transition 3
+        self._expect_state(DriveState.SWITCHED_ON)
+        self._sdo_write(self.drive, 0x6040, 0, CONTROLWORD_ENABLE_OPERATION, 2)  # transition 4
+        self._expect_state(DriveState.OPERATION_ENABLED)
 
     def disable(self) -> None:
         """CiA 402: disable operation (5), then shutdown (8): power stage off, a safe state."""
-        self._sdo_write(self.drive, 0x6040, 0, CW_SWITCH_ON, 2)
-        self._sdo_write(self.drive, 0x6040, 0, CW_SHUTDOWN, 2)
+        self._sdo_write(self.drive, 0x6040, 0, CONTROLWORD_SWITCH_ON, 2)
+        self._sdo_write(self.drive, 0x6040, 0, CONTROLWORD_SHUTDOWN, 2)
 
     def secure(self) -> None:
         """After a safe stop: make sure the power stage is off without stepping toward
@@ -384,7 +386,7 @@ class Gateway:
         state = state_from_statusword(self.statusword())
         if state in (DriveState.FAULT, DriveState.SWITCH_ON_DISABLED):
             return
-        self._sdo_write(self.drive, 0x6040, 0, CW_DISABLE_VOLTAGE, 2)
+        self._sdo_write(self.drive, 0x6040, 0, CONTROLWORD_DISABLE_VOLTAGE, 2)
 
     def set_start_position(self, x_start: float) -> None:
         """Emulated dosing stroke: 0x2200 (um) on the fake inverter starts a new cycle."""
@@ -419,11 +421,11 @@ class Gateway:
         """Run one injection cycle (filling and packing) of ``scenario`` with ``controller``.
 
         Returns the metrics object (DESIGN.md section 5) computed from the received signals,
-        with ``"safety"``: the :class:`~immhil.safety.SafetyMonitor` summary. Every cycle goes
+        with ``"safety"``: the :class:`~immhil.gateway.safety.SafetyMonitor` summary. Every cycle goes
         through the monitor (``safety``: :class:`~immhil.config.SafetyParams`, default the
         built-in defaults): frames are validated before they reach the controller, a cycle
         without a valid set of TPDOs holds the last measurement (``fresh=False``), and a trip
-        ends the cycle with :func:`~immhil.safety.safe_stop` (quick stop) instead of the
+        ends the cycle with :func:`~immhil.gateway.safety.safe_stop` (quick stop) instead of the
         normal ramp-down. The TPDOs are polled for ``spin_rx_s`` after SYNC before the loop
         blocks: waking a blocked thread costs 0.2-0.4 ms on a virtual machine. In lockstep
         the receive deadline is ``lockstep_timeout_s`` (virtual time; long enough never to

@@ -59,11 +59,23 @@ from immhil.bus.codec import (
     SENSOR_POSITION_OVERRANGE,
     SENSOR_PRESSURE_ERROR,
     SENSOR_PRESSURE_OVERRANGE,
+    DriveFrames,
     FrameCodec,
 )
-from immhil.cia402 import Command, DriveState, controlword, state_from_statusword
-from immhil.controller import Measurement
-from immhil.emulation import DriveFrames, decode_cycle
+from immhil.bus.cia402 import (
+    COB_NMT,
+    CONTROLWORD_ENABLE_OPERATION,
+    CONTROLWORD_QUICK_STOP,
+    DriveState,
+    NmtState,
+    cob_emcy,
+    cob_heartbeat,
+    cob_sdo_rx,
+    cob_sdo_tx,
+    state_from_statusword,
+)
+from immhil.control.controller import Measurement
+from immhil.gateway.decode import decode_cycle
 
 log = logging.getLogger(__name__)
 
@@ -74,9 +86,8 @@ SENSOR_ERROR_BITS = (
     | SENSOR_PRESSURE_OVERRANGE
 )
 """Status bits of the sensor frame that make its values unusable."""
-CW_QUICK_STOP = controlword(Command.QUICK_STOP)
-CW_ENABLE_OPERATION = controlword(Command.ENABLE_OPERATION)
-_HB_OPERATIONAL = 0x05
+CW_QUICK_STOP = CONTROLWORD_QUICK_STOP
+CW_ENABLE_OPERATION = CONTROLWORD_ENABLE_OPERATION
 RX_OTHER, RX_TPDO, RX_COMPLETE = 0, 1, 2
 """Results of :meth:`SafetyMonitor.frame`."""
 
@@ -183,12 +194,12 @@ class SafetyMonitor:
         self.T_s = d.T_s
         self.tpdo_ids = (codec.drive_tpdo1_id, codec.drive_tpdo2_id, codec.sensor_tpdo_id)
         self.lengths = tuple(codec.frames[i].length for i in self.tpdo_ids)
-        self.emcy_ids = {0x80 + drive_node: "drive", 0x80 + sensor_node: "sensor"}
-        self.hb_ids = {0x700 + drive_node: "drive", 0x700 + sensor_node: "sensor"}
+        self.emcy_ids = {cob_emcy(drive_node): "drive", cob_emcy(sensor_node): "sensor"}
+        self.hb_ids = {cob_heartbeat(drive_node): "drive", cob_heartbeat(sensor_node): "sensor"}
         self.known_ids = {
-            codec.sync_id, codec.rpdo_id, 0x000, *self.tpdo_ids, *self.emcy_ids, *self.hb_ids,
-            *(0x580 + n for n in (drive_node, sensor_node)),
-            *(0x600 + n for n in (drive_node, sensor_node)),
+            codec.sync_id, codec.rpdo_id, COB_NMT, *self.tpdo_ids, *self.emcy_ids,
+            *self.hb_ids, *(cob_sdo_tx(n) for n in (drive_node, sensor_node)),
+            *(cob_sdo_rx(n) for n in (drive_node, sensor_node)),
         }  # fmt: skip
         self.hb_seen = {name: now for name in self.hb_ids.values()}
         self.counters = SafetyCounters()
@@ -280,7 +291,7 @@ class SafetyMonitor:
                 return RX_OTHER
             self.hb_seen[name] = now
             state = data[0] & 0x7F
-            if state != _HB_OPERATIONAL:
+            if state != NmtState.OPERATIONAL:
                 self.request_stop(
                     StopReason.NODE_STATE, f"the {name} reports NMT state 0x{state:02X}"
                 )

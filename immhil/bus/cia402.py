@@ -1,7 +1,7 @@
 """CiA 402 power drive state machine and CiA 301 NMT slave state machine: pure logic, no I/O.
 
 Both are Enums plus transition tables that cite the standards' transition numbers (DESIGN.md
-section 6). The fake inverter (:mod:`immhil.fake_inverter`) drives them from the bus; the
+section 6). The fake inverter (:mod:`immhil.emulator.fake_inverter`) drives them from the bus; the
 gateway can use the same tables to command a drive and to read its statusword.
 
 CiA 402 (IEC 61800-7-201) power drive system states
@@ -88,6 +88,22 @@ from dataclasses import dataclass
 from types import MappingProxyType
 
 __all__ = [
+    "COB_NMT",
+    "COB_SYNC",
+    "CONTROLWORD_DISABLE_VOLTAGE",
+    "CONTROLWORD_ENABLE_OPERATION",
+    "CONTROLWORD_QUICK_STOP",
+    "CONTROLWORD_SHUTDOWN",
+    "CONTROLWORD_SWITCH_ON",
+    "STATUSWORD_FAULT",
+    "STATUSWORD_OPERATION_ENABLED",
+    "STATUSWORD_STATE_MASK",
+    "cob_emcy",
+    "cob_heartbeat",
+    "cob_rpdo",
+    "cob_sdo_rx",
+    "cob_sdo_tx",
+    "cob_tpdo",
     "CONTROLWORD_FAULT_RESET",
     "NMT_SERVICES",
     "NMT_TRANSITIONS",
@@ -164,6 +180,18 @@ _COMMAND_WORDS: Mapping[Command, int] = MappingProxyType(
         Command.FAULT_RESET: CONTROLWORD_FAULT_RESET,
     }
 )
+
+
+CONTROLWORD_SHUTDOWN = _COMMAND_WORDS[Command.SHUTDOWN]
+"""Transitions 2, 6, 8."""
+CONTROLWORD_SWITCH_ON = _COMMAND_WORDS[Command.SWITCH_ON]
+"""Transition 3 (and 5, disable operation)."""
+CONTROLWORD_ENABLE_OPERATION = _COMMAND_WORDS[Command.ENABLE_OPERATION]
+"""Transition 4: switch on, enable voltage, quick stop off, enable operation."""
+CONTROLWORD_DISABLE_VOLTAGE = _COMMAND_WORDS[Command.DISABLE_VOLTAGE]
+"""Transitions 7, 9, 10, 12 (and the low half of the fault reset edge)."""
+CONTROLWORD_QUICK_STOP = _COMMAND_WORDS[Command.QUICK_STOP]
+"""Transitions 7, 10, 11."""
 
 
 def controlword(command: Command) -> int:
@@ -314,6 +342,13 @@ STATUSWORD_STATE_BITS: Mapping[DriveState, tuple[int, int]] = MappingProxyType(
 )
 """Per state ``(mask, value)`` of statusword bits 0-3, 5, 6: ``sw & mask == value``."""
 
+STATUSWORD_STATE_MASK = 0x006F
+"""Statusword bits 0-3, 5, 6 that tell the state once the drive is switched on."""
+STATUSWORD_FAULT = 0x0008
+"""Statusword bit 3: fault (set in FAULT_REACTION_ACTIVE and FAULT)."""
+STATUSWORD_OPERATION_ENABLED = STATUSWORD_STATE_BITS[DriveState.OPERATION_ENABLED][1]
+"""The state bits of 'operation enabled' alone (0x0027): what the emulated drive's TPDO1
+reports while it runs, with the other bits clear."""
 STATUSWORD_VOLTAGE_ENABLED = 0x0010
 """Statusword bit 4: high voltage (DC link) applied."""
 STATUSWORD_WARNING = 0x0080
@@ -662,3 +697,41 @@ class NmtStateMachine:
     def allows(self, service: NmtService) -> bool:
         """True if ``service`` is available in the current state."""
         return service in NMT_SERVICES[self.state]
+
+
+# -- CiA 301 predefined connection set (COB-IDs) -----------------------------------------------
+
+COB_NMT = 0x000
+"""NMT service (master to all nodes)."""
+COB_SYNC = 0x080
+"""SYNC (the default of 0x1005)."""
+
+
+def cob_emcy(node: int) -> int:
+    """EMCY of ``node`` (the default of 0x1014)."""
+    return 0x080 + node
+
+
+def cob_tpdo(n: int, node: int) -> int:
+    """TPDO ``n`` (1..4) of ``node``: 0x180, 0x280, 0x380, 0x480 + node."""
+    return 0x080 + 0x100 * n + node
+
+
+def cob_rpdo(n: int, node: int) -> int:
+    """RPDO ``n`` (1..4) of ``node``: 0x200, 0x300, 0x400, 0x500 + node."""
+    return 0x100 + 0x100 * n + node
+
+
+def cob_sdo_tx(node: int) -> int:
+    """SDO response of ``node`` (server to client)."""
+    return 0x580 + node
+
+
+def cob_sdo_rx(node: int) -> int:
+    """SDO request to ``node`` (client to server)."""
+    return 0x600 + node
+
+
+def cob_heartbeat(node: int) -> int:
+    """Heartbeat / boot-up of ``node`` (NMT error control)."""
+    return 0x700 + node

@@ -55,7 +55,7 @@ import numpy as np
 from numba import njit
 
 from immhil.errors import ConfigError
-from immhil.model import I_A_AC, I_A_CI, I_N_FLOW, I_P_0, estimator_phi, pack_machine
+from immhil.plant.model import I_A_AC, I_A_CI, I_N_FLOW, I_P_0, estimator_phi, pack_machine
 from immhil.units import BAR
 
 # --- indices into the estimator state vector S ----------------------------------------------
@@ -134,7 +134,7 @@ def estimator_rk3(
     v_sq1, f_min
         Parameters of (18) [m/s], [-].
     P
-        Machine parameter vector of :func:`immhil.model.pack_machine`.
+        Machine parameter vector of :func:`immhil.plant.model.pack_machine`.
 
     Returns
     -------

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from immhil.metrics import screw_velocity
+from immhil.record.metrics import screw_velocity
 from immhil.units import BAR, CM3, MM, RPM
 
 

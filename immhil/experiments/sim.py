@@ -18,9 +18,10 @@ from pathlib import Path
 import numpy as np
 
 from immhil.bus.codec import FrameCodec
-from immhil.emulation import DriveEmulation, GatewayCodec
-from immhil.metrics import compute_metrics
-from immhil.references import Phase, References, max_cycles
+from immhil.emulator.sync import DriveEmulation
+from immhil.gateway.decode import GatewayCodec
+from immhil.record.metrics import compute_metrics
+from immhil.control.references import Phase, References, max_cycles
 from immhil.units import BAR, CM3, MM, RPM
 
 PHASE_CODE = {Phase.FILL: 0, Phase.PACK: 1, Phase.DONE: 2}
@@ -61,10 +62,10 @@ def build_controller(
 
     params = params if params is not None else load_controller(name)
     if isinstance(params, MPCParams):
-        from immhil.mpc import MPCController
+        from immhil.control.mpc import MPCController
 
         return MPCController(machine, scenario, params)
-    from immhil.baseline import SOAController
+    from immhil.control.baseline import SOAController
 
     return SOAController(machine, scenario, params)
 
@@ -218,7 +219,7 @@ def write_run(res: SimResult, out_dir: Path, machine: object, title: str) -> lis
     """Write ``cycles.csv``, ``metrics.json`` and ``run.png`` of a run into ``out_dir``."""
     import json
 
-    from immhil.plots import plot_run
+    from immhil.record.plots import plot_run
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)

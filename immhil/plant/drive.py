@@ -16,7 +16,7 @@ config (default: crossover ``Kp / J_p`` ~ 200 rad/s, well above the slow plant p
 that the speed loop is "rather fast and can be considered ideal" as the paper says).
 
 Plant and drive advance together over one cycle ``T_s`` with ``substeps`` fixed RK4 steps of
-the complete model (:mod:`immhil.model`); the PI and the ramp run once per substep (a drive's
+the complete model (:mod:`immhil.plant.model`); the PI and the ramp run once per substep (a drive's
 speed loop runs at several kHz) and hold ``tau_el`` constant within it.
 
 The order on SYNC ``k`` (DESIGN.md section 2) is :meth:`InjectionUnit.advance` (plant from
@@ -34,7 +34,7 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
-from immhil.model import (
+from immhil.plant.model import (
     TWO_PI,
     X_NP,
     X_PAC,

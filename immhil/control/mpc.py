@@ -3,9 +3,9 @@
 Per cycle ``k`` (:meth:`MPCController.step`):
 
 1. load estimator (13)-(19) with the measured ``x_s``, ``p_h``, ``n_p`` -> ``c_no_hat``
-   (:mod:`immhil.estimator`);
+   (:mod:`immhil.control.estimator`);
 2. phase logic and references: ``x_s^d(t)`` of (20), the adjusted ``xbar_s^d`` (after (25)),
-   ``p_h^d(t)`` in packing (:mod:`immhil.references`);
+   ``p_h^d(t)`` in packing (:mod:`immhil.control.references`);
 3. time-delay compensation (21): ``[x_s, p_h]`` extrapolated over ``N_td`` steps of explicit
    Euler with the setpoints already sent, ``n_p`` of the prediction ``= n_p,k-1^d``;
 4. the OCP (24) with the filling cost (25) or the packing cost (27), penalties of type (23),
@@ -13,7 +13,7 @@ Per cycle ``k`` (:meth:`MPCController.step`):
    ``s = [x, y, z]`` of (28)-(29);
 5. App. B: linearisation (30) frozen at the start point of the first iteration (or exact along
    the trajectory), eigenvalue scaling by ``r``, Riccati backward/forward recursion
-   (:mod:`immhil.riccati`), update, termination ``max |dtau| <= dtau_max`` or ``N_it``;
+   (:mod:`immhil.control.riccati`), update, termination ``max |dtau| <= dtau_max`` or ``N_it``;
    warm start from the previous sample's solution;
 6. the speed setpoint ``n_p^d`` interpolated at ``t = T_s`` from the optimal ``n_p`` trajectory.
 
@@ -51,9 +51,9 @@ import numpy as np
 from numba import njit
 
 from immhil.config import JacobianMode, MPCParams, VelocityBoundPoint
-from immhil.controller import Measurement
-from immhil.estimator import E_CNO, E_PH, E_VS, E_XPREV, LoadEstimator, estimator_update
-from immhil.model import (
+from immhil.control.controller import Measurement
+from immhil.control.estimator import E_CNO, E_PH, E_VS, E_XPREV, LoadEstimator, estimator_update
+from immhil.plant.model import (
     I_ETA_HM,
     I_P_0,
     I_V_TH,
@@ -62,8 +62,8 @@ from immhil.model import (
     reduced_jacobian,
     reduced_rhs,
 )
-from immhil.references import Phase, PhaseLogic, References, interp_time
-from immhil.riccati import RICCATI_OK, riccati_solve
+from immhil.control.references import Phase, PhaseLogic, References, interp_time
+from immhil.control.riccati import RICCATI_OK, riccati_solve
 
 NX = 3  # x = [x_s, p_h, n_p]
 NS = 7  # s = [x, y, z], eq. (29)
@@ -454,7 +454,7 @@ def ocp_solve(
     S : (N+1, 7)
         Output: the optimal augmented trajectory.
     Phi, Gam, Om, g, b, R, d, C, ds, dtau, Pm, pv, K, kv
-        Riccati data and work arrays (see :func:`immhil.riccati.riccati_solve`).
+        Riccati data and work arrays (see :func:`immhil.control.riccati.riccati_solve`).
     tmp : (8, 3) scratch (row 3 is not touched); ``info`` : (N_INFO,) output.
     """
     N = T.shape[0]
@@ -707,7 +707,7 @@ def mpc_core(
 ) -> float:
     """Steps 1 and 3-6 of one MPC sample: estimator, delay compensation, OCP, setpoint.
 
-    ``ES``, ``EG`` are the load estimator's state and gains (:mod:`immhil.estimator`), updated
+    ``ES``, ``EG`` are the load estimator's state and gains (:mod:`immhil.control.estimator`), updated
     here with the measured ``x_s``, ``p_h``, ``n_p``. ``SB`` is the controller state of
     :func:`state_views` (warm start ``T``, the ring buffer ``ZH`` of ``tau~*_0`` of the last
     N_p samples with write index ``zi`` (Remark 5), the setpoints ``NPH`` sent in the last

@@ -12,7 +12,7 @@ leaves the antechamber, so every pump revolution either moves the screw (compres
 melt cushion) or compresses oil, and the pressures stay where the script puts them. Each is
 an open-loop script of pump speed setpoints ``n_p^d`` whose segments end on time or on a
 measured pressure threshold (all thresholds far below ``p_h^max``, the screw moves a few mm
-at most), run through the gateway's own 1 ms loop (:meth:`immhil.gateway.Gateway.run_cycle`,
+at most), run through the gateway's own 1 ms loop (:meth:`immhil.gateway.bringup.Gateway.run_cycle`,
 lockstep by default) as a scripted "controller":
 
 * ``compression-rear`` (``x_s = 0.8 x_max``, a large cushion) and ``compression-front``
@@ -45,7 +45,7 @@ identifiable, so this module does not run one.
 Fit
 ---
 The fit re-simulates each experiment with the package's one plant implementation, the
-:class:`immhil.drive.InjectionUnit` (complete model (1)-(6), drive ramp, speed PI and delay
+:class:`immhil.plant.drive.InjectionUnit` (complete model (1)-(6), drive ramp, speed PI and delay
 line), driven by the *logged* setpoints ``n_p^d`` in the gateway's schedule (a setpoint sent in
 cycle ``k`` is latched at SYNC ``k + 1``). The residuals are the differences of ``x_s``,
 ``p_h``, ``n_p`` and ``tau_el`` between simulation and measurement, each over its noise level
@@ -81,8 +81,8 @@ from typing import Any
 import numpy as np
 
 from immhil.errors import ConfigError, DriveFault, ImmHilError
-from immhil.model import I_BETA_0, I_BETA_CI, I_BETA_P, I_C_VOL, I_J_P
-from immhil.references import Phase
+from immhil.plant.model import I_BETA_0, I_BETA_CI, I_BETA_P, I_C_VOL, I_J_P
+from immhil.control.references import Phase
 from immhil.units import BAR, MM, RPM, UM
 
 log = logging.getLogger(__name__)
@@ -107,7 +107,7 @@ class Parameter:
     unit : float
         SI value of one YAML unit.
     index : int
-        Index in the model's parameter vector (:mod:`immhil.model`).
+        Index in the model's parameter vector (:mod:`immhil.plant.model`).
     label : str
         Unit as printed.
     equation : str
@@ -366,9 +366,9 @@ def replay(
 ) -> np.ndarray:
     """Simulate ``record``'s experiment on ``machine`` with its logged setpoints.
 
-    The plant is :class:`immhil.drive.InjectionUnit` (no noise) at the experiment's start
+    The plant is :class:`immhil.plant.drive.InjectionUnit` (no noise) at the experiment's start
     position; in cycle ``k`` it advances one SYNC, is sampled, then latches the setpoint the
-    gateway sent in cycle ``k - 1`` (the schedule of :class:`immhil.emulation.DriveEmulation`).
+    gateway sent in cycle ``k - 1`` (the schedule of :class:`immhil.emulator.sync.DriveEmulation`).
 
     Parameters
     ----------
@@ -380,8 +380,8 @@ def replay(
     numpy.ndarray, shape (cycles, 4)
         ``x_s, p_h, n_p, tau_el`` at each SYNC.
     """
-    from immhil.drive import S_TAU, InjectionUnit
-    from immhil.model import X_NP, X_PH, X_XS
+    from immhil.plant.drive import S_TAU, InjectionUnit
+    from immhil.plant.model import X_NP, X_PH, X_XS
 
     unit = InjectionUnit(machine, mold, record.experiment.x_start)
     for i, v in (values or {}).items():
@@ -570,7 +570,7 @@ def run_experiments(
     """Bring the drive up, run each experiment through the gateway loop, shut the drive down.
 
     Each experiment starts a fresh emulated cycle at its ``x_start`` (0x2200, written by
-    :meth:`~immhil.gateway.Gateway.run_cycle`); frames and ``cycles.csv`` of each go to
+    :meth:`~immhil.gateway.bringup.Gateway.run_cycle`); frames and ``cycles.csv`` of each go to
     ``out_dir/<experiment>/``. The drive is left with its power stage off on every exit path
     that can reach it.
 
@@ -581,8 +581,9 @@ def run_experiments(
     IdentifyError
         An experiment did not run to its end (pressure threshold not reached, screw moved).
     """
-    from immhil.gateway import SW_MASK, SW_OPERATION_ENABLED, Gateway, RunLogger
-    from immhil.hil import open_gateway_buses
+    from immhil.bus.cia402 import STATUSWORD_OPERATION_ENABLED, STATUSWORD_STATE_MASK
+    from immhil.gateway.bringup import Gateway, RunLogger
+    from immhil.gateway.hil import open_gateway_buses
 
     service, cyclic = open_gateway_buses(cfg, channel)
     gw = None
@@ -605,7 +606,7 @@ def run_experiments(
         brought_up = True  # from here on the drive may be enabled
         gw.bring_up()
         for i, e in enumerate(experiments):
-            if i > 0 or (gw.statusword() & SW_MASK) != SW_OPERATION_ENABLED:
+            if i > 0 or (gw.statusword() & STATUSWORD_STATE_MASK) != STATUSWORD_OPERATION_ENABLED:
                 gw.enable()  # the power stage is off between experiments
             bar.set_postfix_str(e.name)
             ctrl = ScriptedExperiment(e, machine.drive.T_s)
@@ -793,7 +794,7 @@ def plot_fit(
     path: Path,
 ) -> Path:
     """Measured vs model responses (machine file and identified) of every experiment."""
-    from immhil.plots import _plt
+    from immhil.record.plots import _plt
 
     plt = _plt()
     n = len(records)
@@ -831,7 +832,7 @@ def write_report(res: dict[str, Any], path: Path, plot_name: str | None) -> Path
         f"# Parameter identification of '{res['machine']}'",
         "",
         f"Machine file: `{res['machine_file']}`. Method: the logged setpoints replayed through "
-        "the complete model (1)-(6) with the drive (immhil.drive.InjectionUnit), weighted "
+        "the complete model (1)-(6) with the drive (immhil.plant.drive.InjectionUnit), weighted "
         "least squares on x_s, p_h, n_p, tau_el (scipy.optimize.least_squares); 95 % intervals "
         "from s^2 (J^T J)^-1 (white noise, correct model structure assumed: optimistic on a "
         "real machine).",

@@ -21,7 +21,7 @@ Here:
   maximum of that metric over the nominal case and all runs (the nominal parameter set lies in
   the varied range, so worst case >= nominal by construction); different columns may come from
   different runs, and the result says which run and which factors produced each;
-* the metrics are those of :func:`immhil.sim.simulate` (DESIGN.md section 5), by default from
+* the metrics are those of :func:`immhil.experiments.sim.simulate` (DESIGN.md section 5), by default from
   the signals as the gateway receives them (``metrics_source="received"``, the figures every
   other harness reports); ``"truth"`` uses the true plant states instead;
 * Tab. I (open mold, form injection): mean ``|v_s - v_s^d|``, max ``(v_s^d - v_s)+`` and max
@@ -208,10 +208,10 @@ def run_one(spec: RunSpec) -> dict[str, Any]:
     -------
     dict
         ``{"index", "metrics", "error", "wall_s"}``; ``metrics`` is the metrics object of
-        :func:`immhil.sim.simulate` (``None`` and ``error`` set if the run raised).
+        :func:`immhil.experiments.sim.simulate` (``None`` and ``error`` set if the run raised).
     """
     from immhil.config import load_machine, load_mold, load_scenario
-    from immhil.sim import build_controller, simulate
+    from immhil.experiments.sim import build_controller, simulate
 
     t0 = time.perf_counter()
     try:
@@ -236,7 +236,7 @@ def run_one(spec: RunSpec) -> dict[str, Any]:
 def warm_worker(controller: str = "mpc") -> None:
     """Load the numba hot paths in this process (an optional pool ``initializer``)."""
     from immhil.config import load_machine, load_scenario
-    from immhil.sim import build_controller
+    from immhil.experiments.sim import build_controller
 
     machine = load_machine("default")
     ctrl = build_controller(controller, machine, load_scenario("melt-cushion-stiff"))
@@ -263,7 +263,7 @@ class RunRecord:
     noise_seed : int
         Sensor-noise seed.
     metrics : dict or None
-        Metrics object of :func:`immhil.sim.simulate` (``None`` if the run failed).
+        Metrics object of :func:`immhil.experiments.sim.simulate` (``None`` if the run failed).
     error : str or None
         Why the run failed.
     wall_s : float
@@ -586,7 +586,7 @@ def run_montecarlo(
         If dask is missing or unreachable, or every run failed.
     """
     from immhil.config import load_machine, load_mold, load_scenario
-    from immhil.sim import build_controller
+    from immhil.experiments.sim import build_controller
 
     if scheduler is not None:
         check_scheduler_address(scheduler, allow_remote)

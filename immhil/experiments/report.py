@@ -20,10 +20,10 @@ import numpy as np
 
 from immhil.bus.codec import FrameCodec
 from immhil.errors import ConfigError, FrameError
-from immhil.gateway import GW_UNITS, interpolate_held
-from immhil.metrics import compute_metrics
-from immhil.plots import plot_run
-from immhil.sim import CSV_UNITS
+from immhil.gateway.bringup import GW_UNITS, interpolate_held
+from immhil.record.metrics import compute_metrics
+from immhil.record.plots import plot_run
+from immhil.experiments.sim import CSV_UNITS
 
 log = logging.getLogger(__name__)
 
@@ -170,8 +170,8 @@ def build_report(
         cols.setdefault("v_d", np.interp(cols["x_s"], vx, vv))
         cols.setdefault("p_limit", np.full(n, scenario.p_limit))
         if "phase" not in cols:  # a frame log: replay the phase logic on the measurements
-            from immhil.references import PhaseLogic, References
-            from immhil.sim import PHASE_CODE
+            from immhil.control.references import PhaseLogic, References
+            from immhil.experiments.sim import PHASE_CODE
 
             logic = PhaseLogic(scenario, T_s)
             refs = References(scenario, T_s)

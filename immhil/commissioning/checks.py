@@ -178,10 +178,11 @@ def drive_command(
     Returns the statusword and the state before and after, and whether the drive's heartbeat
     was seen: ``state`` also answers from a drive whose heartbeat is lost (by SDO).
     """
-    from immhil.cia402 import state_from_statusword
+    from immhil.bus.cia402 import state_from_statusword
     from immhil.config import load_machine
-    from immhil.gateway import CW_FAULT_RESET, Gateway
-    from immhil.hil import open_gateway_buses
+    from immhil.bus.cia402 import CONTROLWORD_DISABLE_VOLTAGE, CONTROLWORD_FAULT_RESET
+    from immhil.gateway.bringup import Gateway
+    from immhil.gateway.hil import open_gateway_buses
 
     if action not in DRIVE_ACTIONS:
         raise ConfigError(
@@ -215,8 +216,8 @@ def drive_command(
         elif action == "disable":
             gw.disable()
         elif action == "fault-reset":
-            sdo_write(gw.drive, 0x6040, 0, 0x0000, 2)
-            sdo_write(gw.drive, 0x6040, 0, CW_FAULT_RESET, 2)
+            sdo_write(gw.drive, 0x6040, 0, CONTROLWORD_DISABLE_VOLTAGE, 2)
+            sdo_write(gw.drive, 0x6040, 0, CONTROLWORD_FAULT_RESET, 2)
         after = gw.statusword()
         return {
             "action": action,
@@ -254,7 +255,7 @@ def connected(
     DriveFault
         If a node does not answer within ``timeout``.
     """
-    from immhil.hil import open_gateway_buses
+    from immhil.gateway.hil import open_gateway_buses
 
     nodes = nodes or {"drive": 1, "sensor": 2}
     ddir = Path(devices_dir) if devices_dir else default_devices_dir()
@@ -299,14 +300,14 @@ def params_command(
     drive_node: int = 1,
     timeout: float = 5.0,
 ) -> dict:
-    """The drive parameters of the machine YAML on the drive (:mod:`immhil.driveparams`).
+    """The drive parameters of the machine YAML on the drive (:mod:`immhil.bus.driveparams`).
 
     ``download`` writes the machine's values and reads each back, then compares all;
     ``upload`` reads them (and compares with ``machine`` if given); ``verify`` compares.
     Returns ``{"action", "rated_torque_Nm", "params": [ParamValue...], "ok"}``; ``ok`` is
     False if any parameter is a mismatch.
     """
-    from immhil import driveparams
+    from immhil.bus import driveparams
 
     if action not in PARAMS_ACTIONS:
         raise ConfigError(
@@ -398,8 +399,8 @@ def sensor_check(
     slow drift does not count as noise) against ``sensors.x_noise_um`` / ``p_noise_bar``.
     Returns ``{"items": [CheckItem...], "ok", "stats"}``.
     """
-    from immhil.cia402 import DriveState, state_from_statusword
-    from immhil.gateway import RealClock
+    from immhil.bus.cia402 import DriveState, state_from_statusword
+    from immhil.gateway.bringup import RealClock
     from immhil.units import BAR, MM, RPM, UM
 
     tol = tol or SensorTolerances()

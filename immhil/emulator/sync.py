@@ -1,13 +1,14 @@
-"""The drive side of one SYNC and the gateway side of one cycle, in frames.
+"""The drive side of one SYNC, in frames (its gateway side is :mod:`immhil.gateway.decode`).
 
-These two classes are the whole per-cycle behaviour of the HIL loop (DESIGN.md section 2):
+Together with :class:`~immhil.gateway.decode.GatewayCodec` this is the whole per-cycle
+behaviour of the HIL loop (docs/design.md section 2):
 
 * :class:`DriveEmulation` is what the fake inverter does on SYNC ``k``: advance plant and
   drive from ``t_{k-1}`` to ``t_k``, sample (with the seeded sensor noise), encode the TPDOs,
   then latch the RPDO received since SYNC ``k-1`` into the delay line (a missing RPDO holds
   the last setpoint; the cycle of every latch is recorded).
 * :class:`GatewayCodec` is what the gateway does with the frames of cycle ``k``: decode them
-  into a :class:`~immhil.controller.Measurement` and encode the setpoint.
+  into a :class:`~immhil.control.controller.Measurement` and encode the setpoint.
 
 The offline simulation calls both directly (function calls through the codec); the fake
 inverter process and the gateway process call them from their bus loops. So the bus adds
@@ -17,26 +18,9 @@ the same setpoint frames.
 
 from __future__ import annotations
 
-import hashlib
-from dataclasses import dataclass
-
-from immhil.bus.codec import FrameCodec
-from immhil.controller import Measurement
-from immhil.drive import InjectionUnit
-
-CONTROLWORD_ENABLE_OPERATION = 0x000F
-"""CiA 402 controlword 'enable operation' (switch on, enable voltage, quick stop off, enable)."""
-STATUSWORD_OPERATION_ENABLED = 0x0027
-"""CiA 402 statusword 'operation enabled' (ready, switched on, op. enabled, quick stop off)."""
-
-
-@dataclass(frozen=True, slots=True)
-class DriveFrames:
-    """The three TPDO payloads of one SYNC."""
-
-    drive1: bytes
-    drive2: bytes
-    sensor: bytes
+from immhil.bus.codec import DriveFrames, FrameCodec
+from immhil.bus.cia402 import STATUSWORD_OPERATION_ENABLED
+from immhil.plant.drive import InjectionUnit
 
 
 class DriveEmulation:
@@ -109,44 +93,3 @@ class DriveEmulation:
         """An RPDO arrived: it is latched at the next SYNC (a later one replaces it)."""
         n_d, _, _ = self.codec.decode_setpoint(data)
         self._pending = n_d
-
-
-def decode_cycle(codec: FrameCodec, k: int, frames: DriveFrames) -> tuple[Measurement, int]:
-    """The measurement of cycle ``k`` from its three TPDOs, and the sensor status byte.
-
-    Raises
-    ------
-    FrameError
-        If a payload has the wrong length.
-    """
-    _, n_p, _ = codec.decode_drive_tpdo1(frames.drive1)
-    tau, _, _ = codec.decode_drive_tpdo2(frames.drive2)
-    x_s, p_h, status, _ = codec.decode_sensor(frames.sensor)
-    return Measurement(k, x_s, p_h, n_p, tau), status
-
-
-class GatewayCodec:
-    """Decode a cycle's frames into a measurement; encode setpoints and hash them."""
-
-    def __init__(self, codec: FrameCodec) -> None:
-        self.codec = codec
-        self._hash = hashlib.sha256()
-        self.setpoints = 0
-
-    def measurement(self, k: int, frames: DriveFrames) -> Measurement:
-        """The :class:`~immhil.controller.Measurement` of cycle ``k`` from its three TPDOs."""
-        return decode_cycle(self.codec, k, frames)[0]
-
-    def setpoint(
-        self, n_p_d: float, counter: int, controlword: int = CONTROLWORD_ENABLE_OPERATION
-    ) -> bytes:
-        """The RPDO payload for ``n_p_d`` [rev/s]; it enters ``setpoints_sha256``."""
-        data = self.codec.encode_setpoint(n_p_d, controlword, counter)
-        self._hash.update(data)
-        self.setpoints += 1
-        return data
-
-    @property
-    def setpoints_sha256(self) -> str:
-        """SHA-256 over every setpoint payload encoded so far, in order."""
-        return self._hash.hexdigest()

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from immhil import model as M
+from immhil.plant import model as M
 from immhil.units import BAR, CM3, MM, RPM
 
 

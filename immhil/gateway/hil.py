@@ -17,16 +17,17 @@ import threading
 import time
 from pathlib import Path
 
+from immhil.bus.cia402 import cob_emcy, cob_heartbeat, cob_sdo_tx
 from immhil.bus.busconfig import BusConfig, open_bus
 from immhil.errors import BusError, DriveFault
-from immhil.gateway import Gateway, RunLogger
+from immhil.gateway.bringup import Gateway, RunLogger
 from immhil.rt import normal_scheduling, realtime
 
 log = logging.getLogger(__name__)
 
 
 class FakeInverterProcess:
-    """``python -m immhil.fake_inverter`` as a child process (context manager).
+    """``python -m immhil.emulator.fake_inverter`` as a child process (context manager).
 
     Parameters
     ----------
@@ -63,7 +64,7 @@ class FakeInverterProcess:
         cmd = [
             sys.executable,
             "-m",
-            "immhil.fake_inverter",
+            "immhil.emulator.fake_inverter",
             "--bus",
             str(bus),
             "--machine",
@@ -137,7 +138,7 @@ def service_filters(drive_node: int = 1, sensor_node: int = 2) -> list[dict]:
     """
     ids = []
     for node in (drive_node, sensor_node):
-        ids += [0x580 + node, 0x700 + node, 0x080 + node]
+        ids += [cob_sdo_tx(node), cob_heartbeat(node), cob_emcy(node)]
     return [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in ids]
 
 

@@ -19,7 +19,7 @@ import numpy as np
 from numba import njit
 
 from immhil.config import SwitchoverKind
-from immhil.model import interp_table
+from immhil.plant.model import interp_table
 
 
 class Phase(enum.Enum):

@@ -3,7 +3,7 @@
 One process plays two CANopen nodes on one bus (DESIGN.md sections 1-3): the servo drive of
 the pump motor (CiA 402, cyclic synchronous velocity, default node 1) and the sensor interface
 of the injection unit (default node 2). Behind them runs the injection unit itself
-(:class:`~immhil.emulation.DriveEmulation`: delay line, speed PI and limits, complete plant
+(:class:`~immhil.emulator.sync.DriveEmulation`: delay line, speed PI and limits, complete plant
 model, mold, seeded sensor noise), the same object the offline simulation uses, so the bus
 adds transport, never behaviour.
 
@@ -12,8 +12,8 @@ Per node: python-canopen's :class:`canopen.LocalNode` with the EDS object dictio
 and the EMCY producer, and its NMT slave produces boot-up and heartbeat (0x1017, writable);
 the heartbeat frames are sent from the fake inverter's receive loop, not from python-can
 threads (:class:`_LoopNetwork`).
-The NMT state machine itself is :class:`immhil.cia402.NmtStateMachine` (canopen's lacks the
-resets and the service gating, see :mod:`immhil.cia402`): SDO in PRE-OPERATIONAL and
+The NMT state machine itself is :class:`immhil.bus.cia402.NmtStateMachine` (canopen's lacks the
+resets and the service gating, see :mod:`immhil.bus.cia402`): SDO in PRE-OPERATIONAL and
 OPERATIONAL, PDOs only in OPERATIONAL, EMCY not in STOPPED.
 
 One SYNC (0x080, counter 1..0x1019), in the order of DESIGN.md section 2: the plant advances
@@ -131,7 +131,7 @@ The file is flushed every 100 rows and closed by :meth:`FakeInverter.close`.
 
 Command line::
 
-    python -m immhil.fake_inverter --bus local --machine default --mold plate \\
+    python -m immhil.emulator.fake_inverter --bus local --machine default --mold plate \\
         [--channel C] [--delay-cycles 2] [--seed N | --no-noise] [--record FILE]
 
 runs until SIGINT or SIGTERM (exit status 0, bus shut down); see :func:`add_arguments` and
@@ -163,7 +163,7 @@ from canopen.objectdictionary import ODVariable
 from canopen.sdo import SdoAbortedError
 
 from immhil.bus.codec import FrameCodec, default_devices_dir
-from immhil.cia402 import (
+from immhil.bus.cia402 import (
     Cia402StateMachine,
     DriveState,
     NmtCommand,
@@ -174,11 +174,12 @@ from immhil.cia402 import (
     Transition,
     encode_statusword,
 )
-from immhil.drive import D_DN_MAX, D_DN_MIN, D_N_MAX, D_T_S, D_TAU_MAX
-from immhil.driveparams import period_to_60c2 as _period_to_60c2
-from immhil.emulation import DriveEmulation, DriveFrames
+from immhil.plant.drive import D_DN_MAX, D_DN_MIN, D_N_MAX, D_T_S, D_TAU_MAX
+from immhil.bus.driveparams import period_to_60c2 as _period_to_60c2
+from immhil.bus.codec import DriveFrames
+from immhil.emulator.sync import DriveEmulation
 from immhil.errors import BusError, ConfigError, FrameError, ImmHilError
-from immhil.faults import Event, FaultInjector
+from immhil.emulator.faults import Event, FaultInjector
 from immhil.units import BAR, CM3, MM, RPM, UM
 
 __all__ = [
@@ -436,7 +437,7 @@ class _Slave:
         except Exception as err:  # canopen raises plain exceptions for a broken EDS
             raise ConfigError(f"cannot load the object dictionary: {err}", file=str(eds)) from err
         network.add_node(self.local)
-        # NMT commands are dispatched by the fake inverter (immhil.cia402.NmtStateMachine)
+        # NMT commands are dispatched by the fake inverter (immhil.bus.cia402.NmtStateMachine)
         network.unsubscribe(0, self.local.nmt.on_command)
         self.od = self.local.object_dictionary
         self.nmt = NmtStateMachine()
@@ -1543,9 +1544,9 @@ def run_fake_inverter(args: argparse.Namespace, out: Any = None) -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m immhil.fake_inverter``: parse ``argv``, run; returns the exit status."""
+    """``python -m immhil.emulator.fake_inverter``: parse ``argv``, run; returns the exit status."""
     parser = argparse.ArgumentParser(
-        prog="python -m immhil.fake_inverter",
+        prog="python -m immhil.emulator.fake_inverter",
         description="Emulate the servo drive (CiA 402), the sensor interface and the "
         "injection unit as CANopen slaves until SIGINT or SIGTERM.",
     )

@@ -59,7 +59,7 @@ def _json_default(o: object) -> object:
 
 def cmd_params_check(args: argparse.Namespace, out: Out) -> int:
     """Validate a machine (and mold) file, print derived quantities and eigenvalues."""
-    from immhil.analysis import derived_quantities, format_eigenvalues, operating_points
+    from immhil.plant.analysis import derived_quantities, format_eigenvalues, operating_points
     from immhil.config import load_machine, load_mold
 
     machine = load_machine(args.machine)
@@ -135,9 +135,9 @@ def cmd_params_drive(args: argparse.Namespace, out: Out) -> int:
     import datetime as _dt
     from pathlib import Path
 
-    from immhil import driveparams
+    from immhil.bus import driveparams
     from immhil.bus.busconfig import load_bus
-    from immhil.commissioning import params_command
+    from immhil.commissioning.checks import params_command
     from immhil.config import load_machine
 
     action = args.params_command
@@ -194,7 +194,7 @@ def cmd_params_drive(args: argparse.Namespace, out: Out) -> int:
 def cmd_sensors_check(args: argparse.Namespace, out: Out) -> int:
     """Sample the sensors at rest and grade them against the machine YAML."""
     from immhil.bus.busconfig import load_bus
-    from immhil.commissioning import FAIL, sensor_check
+    from immhil.commissioning.checks import FAIL, sensor_check
     from immhil.config import load_machine
     from immhil.units import MM
 
@@ -266,7 +266,7 @@ def cmd_sim(args: argparse.Namespace, out: Out) -> int:
     from pathlib import Path
 
     from immhil.config import load_machine, load_mold, load_scenario
-    from immhil.sim import build_controller, simulate, write_run
+    from immhil.experiments.sim import build_controller, simulate, write_run
 
     machine = load_machine(args.machine)
     scenario = load_scenario(args.scenario)
@@ -303,8 +303,8 @@ def cmd_compare(args: argparse.Namespace, out: Out) -> int:
     from pathlib import Path
 
     from immhil.config import load_machine
-    from immhil.experiments import compare, format_table, metrics_rows
-    from immhil.plots import plot_compare
+    from immhil.experiments.families import compare, format_table, metrics_rows
+    from immhil.record.plots import plot_compare
     from immhil.progress import bar_factory
 
     seed = None if args.no_noise else args.seed
@@ -335,7 +335,7 @@ def cmd_experiments(args: argparse.Namespace, out: Out) -> int:
     """The paper's validation families with both controllers: plots and results.md."""
     from pathlib import Path
 
-    from immhil.experiments import FAMILIES, validation_suite
+    from immhil.experiments.families import FAMILIES, validation_suite
     from immhil.progress import progress_bar
 
     n = sum(len(c) for _, c, _ in FAMILIES.values()) * 2
@@ -368,8 +368,8 @@ def cmd_run(args: argparse.Namespace, out: Out) -> int:
 
     from immhil.bus.busconfig import load_bus
     from immhil.config import load_machine, load_safety, load_scenario
-    from immhil.hil import run_hil, write_metrics
-    from immhil.sim import build_controller
+    from immhil.gateway.hil import run_hil, write_metrics
+    from immhil.experiments.sim import build_controller
 
     cfg = load_bus(args.bus)
     machine = load_machine(args.machine)
@@ -433,8 +433,8 @@ def cmd_run(args: argparse.Namespace, out: Out) -> int:
 
 
 def cmd_fake_inverter(args: argparse.Namespace, out: Out) -> int:
-    """The fake inverter process (:mod:`immhil.fake_inverter`)."""
-    from immhil.fake_inverter import run_fake_inverter
+    """The fake inverter process (:mod:`immhil.emulator.fake_inverter`)."""
+    from immhil.emulator.fake_inverter import run_fake_inverter
 
     return int(run_fake_inverter(args, out) or 0)
 
@@ -496,7 +496,7 @@ def cmd_log(args: argparse.Namespace, out: Out) -> int:
 def cmd_bus_check(args: argparse.Namespace, out: Out) -> int:
     """Which nodes answer, who they are, errors, PDO mapping against the EDS, bus load."""
     from immhil.bus.busconfig import load_bus
-    from immhil.commissioning import FAIL, bus_check
+    from immhil.commissioning.checks import FAIL, bus_check
 
     cfg = load_bus(args.bus)
     nodes = {"drive": args.drive_node, "sensor": args.sensor_node}
@@ -513,7 +513,7 @@ def cmd_bus_check(args: argparse.Namespace, out: Out) -> int:
 def cmd_drive(args: argparse.Namespace, out: Out) -> int:
     """Read or step the drive's CiA 402 state machine."""
     from immhil.bus.busconfig import load_bus
-    from immhil.commissioning import drive_command
+    from immhil.commissioning.checks import drive_command
     from immhil.errors import DriveFault
 
     try:
@@ -543,7 +543,7 @@ def cmd_report(args: argparse.Namespace, out: Out) -> int:
     from pathlib import Path
 
     from immhil.config import load_machine, load_scenario
-    from immhil.report import build_report
+    from immhil.experiments.report import build_report
 
     machine = load_machine(args.machine)
     scenario = load_scenario(args.scenario) if args.scenario else None
@@ -569,7 +569,7 @@ def cmd_demo(args: argparse.Namespace, out: Out) -> int:
     import threading
     from pathlib import Path
 
-    from immhil.demo import run_demo
+    from immhil.experiments.demo import run_demo
     from immhil.progress import bar_factory
 
     out_dir = (
@@ -771,10 +771,10 @@ def build_parser() -> argparse.ArgumentParser:
     _add_common(p_exp)
     p_exp.set_defaults(func=cmd_experiments)
 
-    from immhil.montecarlo import register as register_montecarlo
+    from immhil.experiments.montecarlo import register as register_montecarlo
 
     register_montecarlo(sub, _Formatter)
-    from immhil.identify import register as register_identify
+    from immhil.commissioning.identify import register as register_identify
 
     register_identify(sub, _Formatter)
 
@@ -834,7 +834,7 @@ def build_parser() -> argparse.ArgumentParser:
         "\n  immhil fake-inverter --bus local --faults tpdo-loss --fault-log faults.csv",
         formatter_class=_Formatter,
     )
-    from immhil.fake_inverter import add_arguments as fake_inverter_arguments
+    from immhil.emulator.fake_inverter import add_arguments as fake_inverter_arguments
 
     fake_inverter_arguments(p_fi)
     p_fi.set_defaults(func=cmd_fake_inverter)
