@@ -1,8 +1,8 @@
 # The industrial state-of-the-art (SOA) baseline of the paper's Sec. IV-B: PID velocity control
 # with a trajectory planner during filling, an override PI pressure limiter, PI pressure control
-# with feedforward during packing (immhil.baseline.SOAController). Tuned for the default machine
+# with feedforward during packing (immhil.control.baseline.SOAController). Tuned for the default machine
 # with the 3 ms loop delay (2 cycles drive + 1 cycle computation); the reasoning and the margins
-# are in the docstring of immhil.baseline. Fixed gains: no gain scheduling, as on the machine.
+# are in the docstring of immhil.control.baseline. Fixed gains: no gain scheduling, as on the machine.
 name: soa
 type: soa
 measurement:                  # first-order low-pass filters (0 = off)
