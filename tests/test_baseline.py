@@ -1,7 +1,7 @@
 """Tests of the industrial baseline (SOA) controller and its config, in closed loop.
 
 Every closed-loop test runs the complete plant with the drive (immhil.plant.drive.InjectionUnit) in
-the SYNC order of DESIGN.md section 2: advance, sample, controller step, latch. Velocities are
+the SYNC order of docs/design.md section 2: advance, sample, controller step, latch. Velocities are
 the true plant velocities, desired values are evaluated at the true screw position. The figures
 in the comments are what these runs measured (default machine, no sensor noise unless stated).
 """

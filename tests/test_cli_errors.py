@@ -1,4 +1,4 @@
-"""Every user-error class gives one line on stderr and exit status 2 (DESIGN.md section 5).
+"""Every user-error class gives one line on stderr and exit status 2 (docs/design.md section 5).
 
 The real CLI runs in a subprocess, as a user runs it. Without ``--debug`` no traceback may
 reach the user; with it the traceback is the point.

@@ -1,6 +1,6 @@
 """HIL over the bus: the gateway against the fake-inverter process.
 
-The identity test is the contract of DESIGN.md section 1: a lockstep HIL run over the socket
+The identity test is the contract of docs/design.md section 1: a lockstep HIL run over the socket
 transport gives the same setpoint frames (``setpoints_sha256``) and the same metrics as the
 offline simulation of the same scenario. The same over vcan0 where the kernel has it.
 """

@@ -16,7 +16,7 @@ Usage::
    pool start-up (spawning the workers and loading the numba hot paths in each) is timed
    separately from the runs; an end-to-end figure with a fresh pool is printed too.
 
-Wall times only; the tests never assert them (DESIGN.md section 6).
+Wall times only; the tests never assert them (docs/design.md section 6).
 """
 
 from __future__ import annotations

@@ -1,5 +1,5 @@
 # Default machine: a plausible mid-size servo-pump driven injection unit (clamping force class
-# 1000-2000 kN). Started from /work/shared/reference/plant-parameters.md (the paper publishes no
+# 1000-2000 kN). Started from docs/plant-parameters.md (the paper publishes no
 # machine parameters); where a value differs from that document or is not in it, the comment
 # says why. Keys carry their unit when it is not SI; immhil.config converts to SI.
 name: default

@@ -1,6 +1,6 @@
 """CiA 402 power drive state machine and CiA 301 NMT slave state machine: pure logic, no I/O.
 
-Both are Enums plus transition tables that cite the standards' transition numbers (DESIGN.md
+Both are Enums plus transition tables that cite the standards' transition numbers (docs/design.md
 section 6). The fake inverter (:mod:`immhil.emulator.fake_inverter`) drives them from the bus; the
 gateway can use the same tables to command a drive and to read its statusword.
 

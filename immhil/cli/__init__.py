@@ -1,4 +1,4 @@
-"""The ``immhil`` command line (DESIGN.md section 5).
+"""The ``immhil`` command line (docs/design.md section 5).
 
 Every subcommand prints human text on stdout, or with ``--json`` one JSON object on stdout and
 the human text on stderr. A user mistake (missing file, bad value, unknown name) gives a

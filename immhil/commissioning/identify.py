@@ -135,7 +135,7 @@ PARAMETER_NAMES: tuple[str, ...] = tuple(p.name for p in PARAMETERS)
 
 # noise level of each residual channel: sensor noise (machine file) combined with the codec
 # resolution (uniform quantisation: step / sqrt(12)); position 1 um, pressure 0.01 bar,
-# speed 0.01 rpm, torque 0.1 % of the rated torque (DESIGN.md, immhil.bus.codec)
+# speed 0.01 rpm, torque 0.1 % of the rated torque (docs/design.md section 3, immhil.bus.codec)
 CHANNELS = ("x_s", "p_h", "n_p", "tau_el")
 
 

@@ -1,6 +1,6 @@
 """The fake inverter: a CANopen slave process that emulates drive, sensor interface and plant.
 
-One process plays two CANopen nodes on one bus (DESIGN.md sections 1-3): the servo drive of
+One process plays two CANopen nodes on one bus (docs/design.md sections 1-3): the servo drive of
 the pump motor (CiA 402, cyclic synchronous velocity, default node 1) and the sensor interface
 of the injection unit (default node 2). Behind them runs the injection unit itself
 (:class:`~immhil.emulator.sync.DriveEmulation`: delay line, speed PI and limits, complete plant
@@ -16,7 +16,7 @@ The NMT state machine itself is :class:`immhil.bus.cia402.NmtStateMachine` (cano
 resets and the service gating, see :mod:`immhil.bus.cia402`): SDO in PRE-OPERATIONAL and
 OPERATIONAL, PDOs only in OPERATIONAL, EMCY not in STOPPED.
 
-One SYNC (0x080, counter 1..0x1019), in the order of DESIGN.md section 2: the plant advances
+One SYNC (0x080, counter 1..0x1019), in the order of docs/design.md section 2: the plant advances
 on every SYNC whatever the NMT and CiA 402 states (torque off when the power stage is off), so
 physics stays continuous; :meth:`DriveEmulation.sync` advances, samples and encodes, then
 latches the pending setpoint; the three TPDOs (0x181, 0x281, 0x182) go out at once, each only

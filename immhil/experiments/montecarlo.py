@@ -21,7 +21,7 @@ Here:
   maximum of that metric over the nominal case and all runs (the nominal parameter set lies in
   the varied range, so worst case >= nominal by construction); different columns may come from
   different runs, and the result says which run and which factors produced each;
-* the metrics are those of :func:`immhil.experiments.sim.simulate` (DESIGN.md section 5), by default from
+* the metrics are those of :func:`immhil.experiments.sim.simulate` (docs/design.md section 5), by default from
   the signals as the gateway receives them (``metrics_source="received"``, the figures every
   other harness reports); ``"truth"`` uses the true plant states instead;
 * Tab. I (open mold, form injection): mean ``|v_s - v_s^d|``, max ``(v_s^d - v_s)+`` and max

@@ -4,7 +4,7 @@ A run directory of ``immhil sim``, ``immhil run`` or ``immhil demo`` holds ``cyc
 (and ``metrics.json``); a plain python-can frame log (candump ``.log``, ``.asc``, ``.blf``) of
 any bus that carries immhil's cyclic frames works too: it is decoded with the frame codec,
 one record per SYNC. Either way the report is regenerated: the Fig. 7-style plot and
-``report.md`` with the metrics recomputed from the signals (DESIGN.md section 5), which need
+``report.md`` with the metrics recomputed from the signals (docs/design.md section 5), which need
 the scenario for the references when they are not in the log.
 """
 

@@ -1,6 +1,6 @@
 """Offline simulation: a scenario with a controller against the complete plant and the drive.
 
-It runs exactly the cycle schedule of the HIL loop (DESIGN.md section 2) through the frame
+It runs exactly the cycle schedule of the HIL loop (docs/design.md section 2) through the frame
 codec: on SYNC ``k`` the drive side advances, samples and encodes (:class:`DriveEmulation`),
 the gateway side decodes, runs the controller and encodes the setpoint
 (:class:`GatewayCodec`), and the setpoint is latched at SYNC ``k+1``. The HIL harnesses call

@@ -1,6 +1,6 @@
 """The gateway: bring-up of the drive over CANopen and the 1 kHz control loop on the bus.
 
-Two python-can bus instances are opened on the same channel (DESIGN.md sections 1-3):
+Two python-can bus instances are opened on the same channel (docs/design.md sections 1-3):
 
 * the service bus, owned by a :class:`canopen.Network` (its notifier thread): boot-up and
   heartbeat, NMT, SDO for identity, limits, cycle time, mode of operation, the CiA 402 state
@@ -420,7 +420,7 @@ class Gateway:
     ) -> dict:
         """Run one injection cycle (filling and packing) of ``scenario`` with ``controller``.
 
-        Returns the metrics object (DESIGN.md section 5) computed from the received signals,
+        Returns the metrics object (docs/design.md section 5) computed from the received signals,
         with ``"safety"``: the :class:`~immhil.gateway.safety.SafetyMonitor` summary. Every cycle goes
         through the monitor (``safety``: :class:`~immhil.config.SafetyParams`, default the
         built-in defaults): frames are validated before they reach the controller, a cycle

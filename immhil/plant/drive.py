@@ -3,7 +3,7 @@
 The drive is what a servo inverter in cyclic synchronous velocity mode does with a speed
 setpoint ``n_p^d`` (the paper's Remark 1 and Sec. III-A):
 
-1. a setpoint delay line of ``D`` cycles (bus and processing delay, DESIGN.md section 2),
+1. a setpoint delay line of ``D`` cycles (bus and processing delay, docs/design.md section 2),
 2. a reference generator that limits the speed reference to ``|n| <= n_max`` and its slew rate
    to ``dn_min <= dn/dt <= dn_max`` (asymmetric limits are allowed, as on the paper's
    machine, to protect the pump when it sucks from the tank or from the cylinder),
@@ -19,7 +19,7 @@ Plant and drive advance together over one cycle ``T_s`` with ``substeps`` fixed 
 the complete model (:mod:`immhil.plant.model`); the PI and the ramp run once per substep (a drive's
 speed loop runs at several kHz) and hold ``tau_el`` constant within it.
 
-The order on SYNC ``k`` (DESIGN.md section 2) is :meth:`InjectionUnit.advance` (plant from
+The order on SYNC ``k`` (docs/design.md section 2) is :meth:`InjectionUnit.advance` (plant from
 ``t_{k-1}`` to ``t_k`` with the active reference), :meth:`InjectionUnit.sample`, then
 :meth:`InjectionUnit.latch` of the setpoint received since SYNC ``k-1``; a setpoint latched
 at SYNC ``k`` becomes the active reference at SYNC ``k + D``.

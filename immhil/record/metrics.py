@@ -1,7 +1,7 @@
 """Metrics of a run, as in the paper's Tab. I/II, plus what commissioning engineers look at.
 
 All metrics come from the signals as the gateway receives them, computed the same way in every
-harness (DESIGN.md section 5), so a run against a real machine reports the same figures and a
+harness (docs/design.md section 5), so a run against a real machine reports the same figures and a
 lockstep HIL run reports exactly those of the offline simulation. The screw velocity is not
 measured: it is the central difference of the measured position over +-2 cycles (4 ms at
 1 kHz), which keeps the noise of a 2 um position sensor at about 0.7 mm/s while resolving the
