@@ -19,7 +19,6 @@ import pytest
 import yaml
 
 import immhil
-from immhil.control.baseline import ActiveLoop, SOAController
 from immhil.config import (
     MPCParams,
     SOAParams,
@@ -28,10 +27,11 @@ from immhil.config import (
     load_mold,
     load_scenario,
 )
+from immhil.control.baseline import ActiveLoop, SOAController
 from immhil.control.controller import Measurement
-from immhil.plant.drive import InjectionUnit
-from immhil.errors import ConfigError
 from immhil.control.references import Phase
+from immhil.errors import ConfigError
+from immhil.plant.drive import InjectionUnit
 from immhil.units import BAR, MM, RPM
 
 SOA_YAML = Path(immhil.__file__).resolve().parent.parent / "configs" / "controllers" / "soa.yaml"

@@ -14,7 +14,12 @@ import pytest
 from immhil.bus.busconfig import BusConfig, load_bus, open_bus
 from immhil.endpoints import address_host, is_loopback_host
 from immhil.errors import ConfigError, ImmHilError
-from immhil.experiments.montecarlo import check_scheduler_address, cmd_montecarlo, register, run_montecarlo
+from immhil.experiments.montecarlo import (
+    check_scheduler_address,
+    cmd_montecarlo,
+    register,
+    run_montecarlo,
+)
 
 
 @pytest.mark.parametrize(

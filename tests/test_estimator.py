@@ -11,8 +11,6 @@ from scipy.integrate import solve_ivp
 from scipy.linalg import expm
 
 from immhil.config import load_controller, load_machine, load_mold
-from immhil.plant.drive import InjectionUnit, Sample
-from immhil.errors import ConfigError
 from immhil.control.estimator import (
     E_CNO,
     E_EP,
@@ -22,6 +20,8 @@ from immhil.control.estimator import (
     estimator_rk3,
     gain_factor,
 )
+from immhil.errors import ConfigError
+from immhil.plant.drive import InjectionUnit, Sample
 from immhil.plant.model import (
     I_A_AC,
     I_A_CI,

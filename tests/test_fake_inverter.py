@@ -27,11 +27,9 @@ import pytest
 from canopen.sdo import SdoAbortedError, SdoCommunicationError
 
 from immhil.bus.busconfig import load_bus, open_bus
-from immhil.bus.codec import FrameCodec, default_devices_dir
 from immhil.bus.cia402 import DriveState, state_from_statusword
+from immhil.bus.codec import FrameCodec, default_devices_dir
 from immhil.config import load_machine, load_mold
-from immhil.plant.drive import D_N_MAX, D_T_S, D_TAU_MAX
-from immhil.emulator.sync import DriveEmulation
 from immhil.emulator.fake_inverter import (
     EMCY_PDO_LENGTH,
     EMCY_SYNC_LENGTH,
@@ -40,6 +38,8 @@ from immhil.emulator.fake_inverter import (
     FakeInverter,
     main,
 )
+from immhil.emulator.sync import DriveEmulation
+from immhil.plant.drive import D_N_MAX, D_T_S, D_TAU_MAX
 from immhil.units import RPM
 
 S = DriveState

@@ -22,12 +22,12 @@ import pytest
 import yaml
 
 from immhil.bus.busconfig import load_bus
-from immhil.bus.codec import FrameCodec
 from immhil.bus.cia402 import DriveState
+from immhil.bus.codec import FrameCodec
 from immhil.commissioning.checks import drive_command
 from immhil.config import SafetyParams, load_machine, load_mold, load_scenario
-from immhil.gateway.hil import FakeInverterProcess, run_hil
 from immhil.experiments.sim import build_controller, simulate
+from immhil.gateway.hil import FakeInverterProcess, run_hil
 
 SCENARIO = "form-injection"  # fill (~0.7 s, pump at up to 2000 rpm) and 1.5 s of packing
 EXIT_SAFE_STOP = 3

@@ -31,8 +31,8 @@ from immhil.config import (
     load_machine,
 )
 from immhil.control.controller import Measurement
-from immhil.errors import ConfigError, FrameError
 from immhil.emulator.faults import FaultInjector
+from immhil.errors import ConfigError, FrameError
 from immhil.gateway.safety import SafetyMonitor
 
 CONFIGS = Path(__file__).resolve().parent.parent / "configs"

@@ -18,8 +18,8 @@ from immhil.bus.busconfig import load_bus, vcan_available
 from immhil.bus.codec import default_devices_dir
 from immhil.commissioning.checks import drive_command
 from immhil.config import SafetyParams, load_machine, load_mold, load_scenario
-from immhil.gateway.hil import FakeInverterProcess, run_hil
 from immhil.experiments.sim import build_controller, simulate
+from immhil.gateway.hil import FakeInverterProcess, run_hil
 
 RELAXED = SafetyParams(max_missing=100_000, max_missing_rate=1.0, max_overruns=100_000)
 SCENARIO = "melt-cushion-stiff"  # short (2.5 s of cycle time); uses filling and packing

@@ -20,10 +20,10 @@ import pytest
 from immhil.commissioning import identify as idf
 from immhil.config import load_machine, load_mold
 from immhil.control.controller import Measurement
-from immhil.errors import ConfigError
-from immhil.gateway.hil import FakeInverterProcess
 from immhil.control.references import Phase
+from immhil.errors import ConfigError
 from immhil.experiments.sim import simulate
+from immhil.gateway.hil import FakeInverterProcess
 from immhil.units import BAR, MM
 
 TOL = {"beta_p": 0.02, "beta_ci": 0.02, "beta_0": 0.02, "J_p": 0.02, "c_vol": 0.05}

@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from immhil.plant import model as M
 from immhil.config import load_machine, load_mold
+from immhil.plant import model as M
 from immhil.units import BAR, MM
 
 FILL = dict(x_s=50 * MM, v_s=-48 * MM, p_h=45 * BAR)  # the reference filling point

@@ -8,12 +8,12 @@ import numpy as np
 import pytest
 from scipy.optimize import minimize
 
-from immhil.plant import model as M
-from immhil.control import mpc
 from immhil.config import JacobianMode, load_controller, load_machine, load_mold, load_scenario
+from immhil.control import mpc
 from immhil.control.controller import Measurement
 from immhil.control.references import Phase
 from immhil.experiments.sim import simulate
+from immhil.plant import model as M
 from immhil.units import BAR, MM, RPM
 
 

@@ -29,10 +29,10 @@ import numpy as np
 
 from immhil.bus.busconfig import load_bus, open_bus, vcan_available
 from immhil.config import SafetyParams, load_machine, load_scenario
+from immhil.experiments.sim import build_controller
 from immhil.gateway.bringup import Gateway
 from immhil.gateway.hil import FakeInverterProcess, open_gateway_buses
 from immhil.rt import realtime
-from immhil.experiments.sim import build_controller
 
 
 def _stats(label: str, a: np.ndarray, unit: str = "us") -> None:

@@ -29,12 +29,12 @@ import time
 
 import numpy as np
 
-from immhil.control import mpc
 from immhil.bus.codec import FrameCodec
 from immhil.config import load_controller, load_machine, load_mold, load_scenario
+from immhil.control import mpc
+from immhil.control.references import Phase
 from immhil.emulator.sync import DriveEmulation
 from immhil.gateway.decode import GatewayCodec
-from immhil.control.references import Phase
 from immhil.units import RPM
 
 

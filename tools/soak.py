@@ -41,10 +41,10 @@ import numpy as np
 
 from immhil.bus.busconfig import load_bus
 from immhil.config import load_faults, load_machine, load_safety, load_scenario
+from immhil.experiments.sim import build_controller
 from immhil.gateway.bringup import Gateway, RunLogger
 from immhil.gateway.hil import FakeInverterProcess, open_gateway_buses
 from immhil.rt import realtime
-from immhil.experiments.sim import build_controller
 
 DAMAGING = {"tpdo_loss", "tpdo_late", "stale", "corrupt", "wrong_dlc"}
 

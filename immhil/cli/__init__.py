@@ -59,8 +59,8 @@ def _json_default(o: object) -> object:
 
 def cmd_params_check(args: argparse.Namespace, out: Out) -> int:
     """Validate a machine (and mold) file, print derived quantities and eigenvalues."""
-    from immhil.plant.analysis import derived_quantities, format_eigenvalues, operating_points
     from immhil.config import load_machine, load_mold
+    from immhil.plant.analysis import derived_quantities, format_eigenvalues, operating_points
 
     machine = load_machine(args.machine)
     mold = load_mold(args.mold) if args.mold else None
@@ -304,8 +304,8 @@ def cmd_compare(args: argparse.Namespace, out: Out) -> int:
 
     from immhil.config import load_machine
     from immhil.experiments.families import compare, format_table, metrics_rows
-    from immhil.record.plots import plot_compare
     from immhil.progress import bar_factory
+    from immhil.record.plots import plot_compare
 
     seed = None if args.no_noise else args.seed
     bars = bar_factory(args.quiet == 0, out.stderr)
@@ -368,8 +368,8 @@ def cmd_run(args: argparse.Namespace, out: Out) -> int:
 
     from immhil.bus.busconfig import load_bus
     from immhil.config import load_machine, load_safety, load_scenario
-    from immhil.gateway.hil import run_hil, write_metrics
     from immhil.experiments.sim import build_controller
+    from immhil.gateway.hil import run_hil, write_metrics
 
     cfg = load_bus(args.bus)
     machine = load_machine(args.machine)

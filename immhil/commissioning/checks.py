@@ -178,9 +178,12 @@ def drive_command(
     Returns the statusword and the state before and after, and whether the drive's heartbeat
     was seen: ``state`` also answers from a drive whose heartbeat is lost (by SDO).
     """
-    from immhil.bus.cia402 import state_from_statusword
+    from immhil.bus.cia402 import (
+        CONTROLWORD_DISABLE_VOLTAGE,
+        CONTROLWORD_FAULT_RESET,
+        state_from_statusword,
+    )
     from immhil.config import load_machine
-    from immhil.bus.cia402 import CONTROLWORD_DISABLE_VOLTAGE, CONTROLWORD_FAULT_RESET
     from immhil.gateway.bringup import Gateway
     from immhil.gateway.hil import open_gateway_buses
 

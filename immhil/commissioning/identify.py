@@ -80,9 +80,9 @@ from typing import Any
 
 import numpy as np
 
+from immhil.control.references import Phase
 from immhil.errors import ConfigError, DriveFault, ImmHilError
 from immhil.plant.model import I_BETA_0, I_BETA_CI, I_BETA_P, I_C_VOL, I_J_P
-from immhil.control.references import Phase
 from immhil.units import BAR, MM, RPM, UM
 
 log = logging.getLogger(__name__)

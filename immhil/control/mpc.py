@@ -53,6 +53,8 @@ from numba import njit
 from immhil.config import JacobianMode, MPCParams, VelocityBoundPoint
 from immhil.control.controller import Measurement
 from immhil.control.estimator import E_CNO, E_PH, E_VS, E_XPREV, LoadEstimator, estimator_update
+from immhil.control.references import Phase, PhaseLogic, References, interp_time
+from immhil.control.riccati import RICCATI_OK, riccati_solve
 from immhil.plant.model import (
     I_ETA_HM,
     I_P_0,
@@ -62,8 +64,6 @@ from immhil.plant.model import (
     reduced_jacobian,
     reduced_rhs,
 )
-from immhil.control.references import Phase, PhaseLogic, References, interp_time
-from immhil.control.riccati import RICCATI_OK, riccati_solve
 
 NX = 3  # x = [x_s, p_h, n_p]
 NS = 7  # s = [x, y, z], eq. (29)

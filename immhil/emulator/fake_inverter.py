@@ -162,7 +162,6 @@ from canopen import LocalNode, Network
 from canopen.objectdictionary import ODVariable
 from canopen.sdo import SdoAbortedError
 
-from immhil.bus.codec import FrameCodec, default_devices_dir
 from immhil.bus.cia402 import (
     Cia402StateMachine,
     DriveState,
@@ -174,12 +173,12 @@ from immhil.bus.cia402 import (
     Transition,
     encode_statusword,
 )
-from immhil.plant.drive import D_DN_MAX, D_DN_MIN, D_N_MAX, D_T_S, D_TAU_MAX
+from immhil.bus.codec import DriveFrames, FrameCodec, default_devices_dir
 from immhil.bus.driveparams import period_to_60c2 as _period_to_60c2
-from immhil.bus.codec import DriveFrames
+from immhil.emulator.faults import Event, FaultInjector
 from immhil.emulator.sync import DriveEmulation
 from immhil.errors import BusError, ConfigError, FrameError, ImmHilError
-from immhil.emulator.faults import Event, FaultInjector
+from immhil.plant.drive import D_DN_MAX, D_DN_MIN, D_N_MAX, D_T_S, D_TAU_MAX
 from immhil.units import BAR, CM3, MM, RPM, UM
 
 __all__ = [

@@ -18,8 +18,8 @@ the same setpoint frames.
 
 from __future__ import annotations
 
-from immhil.bus.codec import DriveFrames, FrameCodec
 from immhil.bus.cia402 import STATUSWORD_OPERATION_ENABLED
+from immhil.bus.codec import DriveFrames, FrameCodec
 from immhil.plant.drive import InjectionUnit
 
 

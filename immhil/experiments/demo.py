@@ -21,9 +21,9 @@ from pathlib import Path
 
 from immhil.bus.busconfig import load_bus
 from immhil.config import load_machine, load_mold, load_scenario
+from immhil.experiments.sim import build_controller
 from immhil.gateway.hil import FakeInverterProcess, run_hil, write_metrics
 from immhil.record.plots import plot_run
-from immhil.experiments.sim import build_controller
 
 __all__ = ["DEMO_TESTS", "run_demo"]
 
@@ -129,8 +129,8 @@ def _read_cycles(path: Path) -> dict:
     """``cycles.csv`` of a gateway run back into SI columns (for the plots)."""
     import numpy as np
 
-    from immhil.gateway.bringup import GW_UNITS
     from immhil.experiments.sim import CSV_UNITS
+    from immhil.gateway.bringup import GW_UNITS
 
     inverse = {v[0]: (k, v[1]) for k, v in {**CSV_UNITS, **GW_UNITS}.items()}
     data = np.genfromtxt(path, delimiter=",", names=True)

@@ -13,8 +13,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from immhil.config import load_machine, load_mold, load_scenario
-from immhil.record.plots import plot_compare, plot_run
 from immhil.experiments.sim import SimResult, build_controller, simulate
+from immhil.record.plots import plot_compare, plot_run
 
 FILL_KEYS = (
     ("mean_abs_v_error_mm_s", "mean abs(v_s - v_s^d) [mm/s]"),

@@ -20,10 +20,10 @@ import numpy as np
 
 from immhil.bus.codec import FrameCodec
 from immhil.errors import ConfigError, FrameError
+from immhil.experiments.sim import CSV_UNITS
 from immhil.gateway.bringup import GW_UNITS, interpolate_held
 from immhil.record.metrics import compute_metrics
 from immhil.record.plots import plot_run
-from immhil.experiments.sim import CSV_UNITS
 
 log = logging.getLogger(__name__)
 

@@ -18,10 +18,10 @@ from pathlib import Path
 import numpy as np
 
 from immhil.bus.codec import FrameCodec
+from immhil.control.references import Phase, References, max_cycles
 from immhil.emulator.sync import DriveEmulation
 from immhil.gateway.decode import GatewayCodec
 from immhil.record.metrics import compute_metrics
-from immhil.control.references import Phase, References, max_cycles
 from immhil.units import BAR, CM3, MM, RPM
 
 PHASE_CODE = {Phase.FILL: 0, Phase.PACK: 1, Phase.DONE: 2}

@@ -38,8 +38,6 @@ from pathlib import Path
 import can
 import numpy as np
 
-from immhil.bus.codec import FrameCodec, default_devices_dir
-from immhil.bus.sdo import sdo_read, sdo_write, sdo_write_verify
 from immhil.bus.cia402 import (
     CONTROLWORD_DISABLE_VOLTAGE,
     CONTROLWORD_ENABLE_OPERATION,
@@ -51,10 +49,12 @@ from immhil.bus.cia402 import (
     DriveState,
     state_from_statusword,
 )
-from immhil.gateway.decode import GatewayCodec
-from immhil.errors import DriveFault, ImmHilError
+from immhil.bus.codec import FrameCodec, default_devices_dir
+from immhil.bus.sdo import sdo_read, sdo_write, sdo_write_verify
 from immhil.control.references import Phase, References, max_cycles
-from immhil.rt import normal_scheduling, realtime, try_realtime
+from immhil.errors import DriveFault, ImmHilError
+from immhil.experiments.sim import COLUMNS, CSV_UNITS, PHASE_CODE, run_metrics
+from immhil.gateway.decode import GatewayCodec
 from immhil.gateway.safety import (
     RX_COMPLETE,
     RX_TPDO,
@@ -63,7 +63,7 @@ from immhil.gateway.safety import (
     StopReason,
     safe_stop,
 )
-from immhil.experiments.sim import COLUMNS, CSV_UNITS, PHASE_CODE, run_metrics
+from immhil.rt import normal_scheduling, realtime, try_realtime
 from immhil.units import UM
 
 log = logging.getLogger(__name__)

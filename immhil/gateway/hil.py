@@ -17,8 +17,8 @@ import threading
 import time
 from pathlib import Path
 
-from immhil.bus.cia402 import cob_emcy, cob_heartbeat, cob_sdo_tx
 from immhil.bus.busconfig import BusConfig, open_bus
+from immhil.bus.cia402 import cob_emcy, cob_heartbeat, cob_sdo_tx
 from immhil.errors import BusError, DriveFault
 from immhil.gateway.bringup import Gateway, RunLogger
 from immhil.rt import normal_scheduling, realtime

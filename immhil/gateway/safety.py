@@ -54,14 +54,6 @@ from dataclasses import dataclass, field
 import can
 import numpy as np
 
-from immhil.bus.codec import (
-    SENSOR_POSITION_ERROR,
-    SENSOR_POSITION_OVERRANGE,
-    SENSOR_PRESSURE_ERROR,
-    SENSOR_PRESSURE_OVERRANGE,
-    DriveFrames,
-    FrameCodec,
-)
 from immhil.bus.cia402 import (
     COB_NMT,
     CONTROLWORD_ENABLE_OPERATION,
@@ -73,6 +65,14 @@ from immhil.bus.cia402 import (
     cob_sdo_rx,
     cob_sdo_tx,
     state_from_statusword,
+)
+from immhil.bus.codec import (
+    SENSOR_POSITION_ERROR,
+    SENSOR_POSITION_OVERRANGE,
+    SENSOR_PRESSURE_ERROR,
+    SENSOR_PRESSURE_OVERRANGE,
+    DriveFrames,
+    FrameCodec,
 )
 from immhil.control.controller import Measurement
 from immhil.gateway.decode import decode_cycle
