@@ -402,16 +402,45 @@ def sensor_check(
     slow drift does not count as noise) against ``sensors.x_noise_um`` / ``p_noise_bar``.
     Returns ``{"items": [CheckItem...], "ok", "stats"}``.
     """
-    from immhil.bus.cia402 import DriveState, state_from_statusword
     from immhil.gateway.bringup import RealClock
-    from immhil.units import BAR, MM, RPM, UM
 
     tol = tol or SensorTolerances()
     nodes = nodes or {"drive": 1, "sensor": 2}
-    clock = clock or RealClock()
-    m = machine
-    T_s = m.drive.T_s
     items: list[CheckItem] = []
+    rx = _sample_at_rest(
+        cfg, machine, items, channel, nodes, duration, timeout, clock or RealClock()
+    )
+    if rx is None:
+        return {"items": items, "ok": False, "stats": {}}
+    stats: dict[str, float | int | None] = {
+        "syncs": rx["syncs"],
+        "late_syncs": rx["late"],
+        "sync_rate_hz": rx["sync_rate_hz"],
+    }
+    items += _tpdo_items(rx, tol)
+    if len(rx["x_s"]) == 0:
+        items.append(CheckItem("sensor", "samples", FAIL, "no sensor TPDO: nothing to check"))
+        return {"items": items, "ok": False, "stats": stats}
+    items += _value_items(rx, machine, x_expected, tol, stats)
+    ok = all(it.verdict != FAIL for it in items)
+    return {"items": items, "ok": ok, "stats": stats}
+
+
+def _sample_at_rest(
+    cfg: BusConfig,
+    m: object,
+    items: list[CheckItem],
+    channel: str | None,
+    nodes: dict[str, int],
+    duration: float,
+    timeout: float,
+    clock: object,
+) -> dict | None:
+    """Connect, check that the power stage is off (an item), put the nodes OPERATIONAL and
+    sample for ``duration``; ``None`` if the drive is not at rest (nothing is sampled)."""
+    from immhil.bus.cia402 import DriveState, state_from_statusword
+
+    T_s = m.drive.T_s
     with connected(cfg, channel=channel, nodes=nodes, timeout=timeout) as (remote, bus):
         drive = remote["drive"]
         ctx_rated = sdo_read(drive, 0x6076) / 1000.0
@@ -436,30 +465,25 @@ def sensor_check(
             )
         )
         if on:
-            return {"items": items, "ok": False, "stats": {}}
+            return None
         before = {name: node.nmt.state for name, node in remote.items()}
         for node in remote.values():
             node.nmt.state = "OPERATIONAL"
         try:
-            rx = _sample(bus, codec, clock, T_s, max(1, round(duration / T_s)))
+            return _sample(bus, codec, clock, T_s, max(1, round(duration / T_s)))
         finally:
             for name, node in remote.items():
                 if before[name] == "PRE-OPERATIONAL":
                     node.nmt.state = "PRE-OPERATIONAL"
+
+
+def _tpdo_items(rx: dict, tol: SensorTolerances) -> list[CheckItem]:
+    """One item per node: TPDOs received and fresh (SYNC counter echoed) per SYNC sent."""
     n_sync = rx["syncs"]
-    t_sensor = np.asarray(rx["sensor_k"], float) * T_s
-    x = np.asarray(rx["x_s"])
-    p = np.asarray(rx["p_h"])
-    n = np.asarray(rx["n_p"])
-    status = rx["status"]
-    stats: dict[str, float | int | None] = {
-        "syncs": n_sync,
-        "late_syncs": rx["late"],
-        "sync_rate_hz": rx["sync_rate_hz"],
-    }
+    items = []
     for name, got, fresh in (
-        ("sensor", len(x), rx["sensor_fresh"]),
-        ("drive", len(n), rx["drive_fresh"]),
+        ("sensor", len(rx["x_s"]), rx["sensor_fresh"]),
+        ("drive", len(rx["n_p"]), rx["drive_fresh"]),
     ):
         frac = fresh / n_sync if n_sync else 0.0
         items.append(
@@ -471,10 +495,21 @@ def sensor_check(
                 f"SYNC at {rx['sync_rate_hz']:.0f} Hz, {rx['late']} waited for late TPDOs",
             )
         )
-    if len(x) == 0:
-        items.append(CheckItem("sensor", "samples", FAIL, "no sensor TPDO: nothing to check"))
-        return {"items": items, "ok": False, "stats": stats}
-    bad = sorted({s for s in status if s})
+    return items
+
+
+def _value_items(
+    rx: dict, m: object, x_expected: float | None, tol: SensorTolerances, stats: dict
+) -> list[CheckItem]:
+    """Status, position, pressure, noise and pump items of the samples; fills ``stats``."""
+    from immhil.units import BAR, MM, RPM, UM
+
+    t_sensor = np.asarray(rx["sensor_k"], float) * m.drive.T_s
+    x = np.asarray(rx["x_s"])
+    p = np.asarray(rx["p_h"])
+    n = np.asarray(rx["n_p"])
+    items = []
+    bad = sorted({s for s in rx["status"] if s})
     names = ("position error", "pressure error", "position overrange", "pressure overrange")
     items.append(
         CheckItem(
@@ -565,8 +600,7 @@ def sensor_check(
                 f"|n_p| at most {n_abs / RPM:.2f} rpm (limit {tol.n_rest / RPM:g} rpm)",
             )
         )
-    ok = all(it.verdict != FAIL for it in items)
-    return {"items": items, "ok": ok, "stats": stats}
+    return items
 
 
 def _sample(

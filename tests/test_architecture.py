@@ -1,0 +1,154 @@
+"""The package layout of docs/design.md section 4, checked on the source.
+
+* Imports go one way: a subpackage imports only from its own level or below, never from a
+  level above, and the two subpackages of one level never import each other.
+* At most 12 top-level modules in ``immhil/``.
+* No function over 120 lines outside the numba kernels and the argparse tree.
+* Nothing in the repository cites a file outside it.
+"""
+
+from __future__ import annotations
+
+import ast
+import re
+import subprocess
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+PKG = ROOT / "immhil"
+
+LEAVES = ("errors", "units", "rt", "endpoints", "progress")
+LEVELS: tuple[tuple[str, ...], ...] = (
+    LEAVES,
+    ("config", "plant"),
+    ("bus", "control"),
+    ("record",),
+    ("emulator", "gateway"),
+    ("commissioning", "experiments"),
+    ("cli",),
+)
+"""Bottom to top (docs/design.md section 4)."""
+LEVEL = {name: i for i, names in enumerate(LEVELS) for name in names}
+
+
+def _modules() -> list[Path]:
+    return sorted(p for p in PKG.rglob("*.py") if "__pycache__" not in p.parts)
+
+
+def _unit(path: Path) -> str:
+    """The top-level unit of a module: its subpackage, or the leaf module's name."""
+    rel = path.relative_to(PKG)
+    return rel.parts[0] if len(rel.parts) > 1 else rel.stem
+
+
+def _imported_units(tree: ast.AST) -> set[str]:
+    """The ``immhil`` units a module imports (anywhere in it, function-local imports too)."""
+    out: set[str] = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            names = [a.name for a in node.names]
+        elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+            names = [node.module]
+            if node.module == "immhil":
+                names = [f"immhil.{a.name}" for a in node.names]
+        else:
+            continue
+        for name in names:
+            parts = name.split(".")
+            if parts[0] == "immhil" and len(parts) > 1:
+                out.add(parts[1])
+    return out
+
+
+def test_every_unit_has_a_level():
+    units = {_unit(p) for p in _modules()} - {"__init__", "__main__", "_configs", "_devices"}
+    assert units <= set(LEVEL), f"not placed in a level: {sorted(units - set(LEVEL))}"
+
+
+def test_imports_go_one_way():
+    wrong = []
+    for path in _modules():
+        unit = _unit(path)
+        if unit not in LEVEL:
+            continue
+        for target in _imported_units(ast.parse(path.read_text())):
+            if target == unit or target not in LEVEL:
+                continue
+            if LEVEL[target] >= LEVEL[unit]:
+                wrong.append(f"{path.relative_to(ROOT)} imports immhil.{target}")
+    assert not wrong, "\n".join(wrong)
+
+
+def test_the_import_check_sees_function_local_imports():
+    tree = ast.parse("def f():\n    from immhil.cli import main\n    import immhil.gateway.loop\n")
+    assert _imported_units(tree) == {"cli", "gateway"}
+    assert _imported_units(ast.parse("from immhil import units, rt\n")) == {"units", "rt"}
+
+
+def test_at_most_twelve_top_level_modules():
+    top = sorted(p.name for p in PKG.glob("*.py"))
+    assert len(top) <= 12, top
+
+
+def _is_numba_kernel(fn: ast.FunctionDef) -> bool:
+    return any("jit" in ast.unparse(d) for d in fn.decorator_list)
+
+
+def _is_argparse_tree(path: Path, fn: ast.FunctionDef) -> bool:
+    return path.relative_to(PKG).parts[0] == "cli" and (
+        fn.name.startswith("build_parser") or fn.name.startswith("add_")
+    )
+
+
+def test_no_function_over_120_lines():
+    long = []
+    for path in _modules():
+        for fn in ast.walk(ast.parse(path.read_text())):
+            if not isinstance(fn, ast.FunctionDef | ast.AsyncFunctionDef):
+                continue
+            n = fn.end_lineno - fn.lineno + 1
+            if n > 120 and not _is_numba_kernel(fn) and not _is_argparse_tree(path, fn):
+                long.append(f"{path.relative_to(ROOT)}:{fn.lineno} {fn.name} ({n} lines)")
+    assert not long, "\n".join(long)
+
+
+# the patterns are assembled so that this file does not match them itself
+_OUTSIDE = re.compile(
+    "|".join(
+        (
+            "/" + "work/",
+            r"\.\./" + "shared",
+            "DESIGN" + r"\.md",
+            "reference/" + "plant-parameters",
+        )
+    )
+)
+
+
+def _tracked_text_files() -> list[Path]:
+    try:
+        out = subprocess.run(
+            ["git", "ls-files"], cwd=ROOT, capture_output=True, text=True, check=True
+        ).stdout.split()
+    except (OSError, subprocess.CalledProcessError):
+        pytest.skip("not a git checkout: the tracked files are unknown")
+    keep = (".py", ".md", ".yaml", ".toml", ".eds", ".dbc", ".txt", ".cfg")
+    return [ROOT / f for f in out if f.endswith(keep) or "/" not in f]
+
+
+def test_nothing_cites_a_file_outside_the_repository():
+    hits = []
+    for path in _tracked_text_files():
+        if not path.is_file():
+            continue
+        for i, line in enumerate(path.read_text(errors="replace").splitlines(), 1):
+            if _OUTSIDE.search(line):
+                hits.append(f"{path.relative_to(ROOT)}:{i}: {line.strip()[:80]}")
+    assert not hits, "\n".join(hits)
+
+
+def test_the_outside_pattern_matches_what_it_should():
+    assert _OUTSIDE.search("see ../" + "shared/x") and _OUTSIDE.search("DESIGN" + ".md sec")
+    assert not _OUTSIDE.search("docs/design.md section 3")
