@@ -616,3 +616,25 @@ def test_resolve_config_errors() -> None:
     with pytest.raises(ConfigError):
         available_configs("nothing")
     assert isinstance(available_configs("bus"), list)
+
+
+def test_bus_files_go_through_the_one_lookup(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from immhil.bus.busconfig import load_bus
+
+    local = tmp_path / "configs" / "bus"
+    local.mkdir(parents=True)
+    raw = _variant(_raw("bus", "local"), "name", "mine")
+    _write(local, raw, "mine.yaml")
+    _write(local, _variant(raw, "channel", "own0"), "local.yaml")
+    monkeypatch.chdir(tmp_path)
+    assert load_bus("mine").source == resolve_config("bus", "mine") == local / "mine.yaml"
+    assert load_bus("local").channel == "own0"  # ./configs/bus/ first, as for every kind
+    assert load_bus("vcan").source == CONFIGS / "bus" / "vcan.yaml"
+    assert {"mine", "local", "vcan"} <= set(available_configs("bus"))
+    with pytest.raises(ConfigError) as info:
+        load_bus("mien")
+    msg = str(info.value)
+    assert info.value.value == "mien" and "searched" in msg and str(local / "mien.yaml") in msg
+    assert "available bus: " in msg and "did you mean 'mine'?" in msg

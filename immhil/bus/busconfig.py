@@ -23,7 +23,6 @@ Host names are not resolved (:mod:`immhil.endpoints`).
 
 from __future__ import annotations
 
-import difflib
 import errno
 import logging
 import sys
@@ -36,12 +35,11 @@ from typing import Any
 import can
 import yaml
 
-import immhil
-from immhil.config import yaml_problem
+from immhil.config import resolve_config, yaml_problem
 from immhil.endpoints import address_host, is_loopback_host
 from immhil.errors import BusError, ConfigError
 
-__all__ = ["BusConfig", "bus_search_dirs", "load_bus", "open_bus", "vcan_available"]
+__all__ = ["BusConfig", "load_bus", "open_bus", "vcan_available"]
 
 logger = logging.getLogger(__name__)
 
@@ -188,45 +186,14 @@ class BusConfig:
         return kwargs
 
 
-def bus_search_dirs() -> tuple[Path, ...]:
-    """Directories searched for a bus name: ``./configs/bus``, then the checkout's."""
-    package_dir = Path(immhil.__file__).resolve().parent.parent / "configs" / "bus"
-    return (Path.cwd() / "configs" / "bus", package_dir)
-
-
-def _resolve(name_or_path: str | Path) -> Path:
-    text = str(name_or_path)
-    as_path = Path(text)
-    looks_like_path = (
-        isinstance(name_or_path, Path) or "/" in text or as_path.suffix in (".yaml", ".yml")
-    )
-    if looks_like_path:
-        if not as_path.is_file():
-            raise ConfigError("bus config file not found", file=text)
-        return as_path
-    for directory in bus_search_dirs():
-        for suffix in (".yaml", ".yml"):
-            candidate = directory / f"{text}{suffix}"
-            if candidate.is_file():
-                return candidate
-    names = sorted({f.stem for d in bus_search_dirs() if d.is_dir() for f in d.glob("*.y*ml")})
-    close = difflib.get_close_matches(text, names, n=1)
-    raise ConfigError(
-        f"no bus config of that name in {', '.join(dict.fromkeys(map(str, bus_search_dirs())))}; "
-        f"available: {', '.join(names) or '(none)'}"
-        + (f"; did you mean '{close[0]}'?" if close else ""),
-        key="bus",
-        value=text,
-    )
-
-
 def load_bus(name_or_path: str | Path) -> BusConfig:
     """Load a bus configuration by file path or by name.
 
     Parameters
     ----------
     name_or_path
-        A YAML file, or a name looked up as ``<name>.yaml`` in :func:`bus_search_dirs`.
+        A YAML file, or a name looked up by :func:`immhil.config.resolve_config` (kind
+        ``"bus"``): ``./configs/bus/<name>.yaml``, then the bus files shipped with immhil.
 
     Returns
     -------
@@ -238,7 +205,7 @@ def load_bus(name_or_path: str | Path) -> BusConfig:
         If the file is not found or not valid YAML, or on an unknown key, a missing key or a
         wrong value (the error names file, key and value).
     """
-    path = _resolve(name_or_path)
+    path = resolve_config("bus", name_or_path)
     file = str(path)
     try:
         raw = yaml.safe_load(path.read_text(encoding="utf-8"))

@@ -53,7 +53,7 @@ from pathlib import Path
 from types import MappingProxyType
 from typing import Any
 
-import immhil
+from immhil.config.files import DEVICES_PACKAGE, shipped_dir
 from immhil.errors import ConfigError, FrameError
 from immhil.units import BAR, MM, RPM, UM
 
@@ -118,8 +118,13 @@ class DriveFrames:
 
 
 def default_devices_dir() -> Path:
-    """Return the ``devices/`` directory next to the package (source checkout layout)."""
-    return Path(immhil.__file__).resolve().parent.parent / "devices"
+    """Return the device descriptions shipped with immhil (``devices/`` of the source tree).
+
+    They are installed inside the package as ``immhil._devices``
+    (:func:`immhil.config.files.shipped_dir`), so an installed immhil finds them from any
+    directory.
+    """
+    return shipped_dir(DEVICES_PACKAGE)
 
 
 # -- device descriptions ----------------------------------------------------------------------

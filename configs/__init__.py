@@ -1,0 +1,1 @@
+"""The configuration files shipped with immhil, installed as the package immhil._configs."""

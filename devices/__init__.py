@@ -1,0 +1,1 @@
+"""The device descriptions (EDS, DBC) shipped with immhil, installed as immhil._devices."""
