@@ -12,14 +12,10 @@ from pathlib import Path
 import pytest
 
 from immhil.bus.busconfig import BusConfig, load_bus, open_bus
+from immhil.cli.montecarlo import add_subparser, cmd_montecarlo
 from immhil.endpoints import address_host, is_loopback_host
 from immhil.errors import ConfigError, ImmHilError
-from immhil.experiments.montecarlo import (
-    check_scheduler_address,
-    cmd_montecarlo,
-    register,
-    run_montecarlo,
-)
+from immhil.experiments.montecarlo import check_scheduler_address, run_montecarlo
 
 
 @pytest.mark.parametrize(
@@ -112,7 +108,7 @@ class _Out:
 
 def _args(*argv: str) -> argparse.Namespace:
     parser = argparse.ArgumentParser()
-    register(parser.add_subparsers(), argparse.HelpFormatter)
+    add_subparser(parser.add_subparsers())
     return parser.parse_args(["montecarlo", *argv])
 
 

@@ -11,6 +11,7 @@ import sys
 import numpy as np
 import pytest
 
+from immhil.cli.montecarlo import add_subparser
 from immhil.config import load_machine, load_mold, load_scenario
 from immhil.errors import ConfigError, ImmHilError
 from immhil.experiments.montecarlo import (
@@ -20,7 +21,6 @@ from immhil.experiments.montecarlo import (
     draw_run,
     format_table,
     perturbed_machine,
-    register,
     run_montecarlo,
 )
 from immhil.experiments.sim import build_controller, simulate
@@ -205,7 +205,7 @@ def test_missing_dask_is_a_clear_error(monkeypatch: pytest.MonkeyPatch) -> None:
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="immhil")
     sub = parser.add_subparsers(dest="command")
-    register(sub, argparse.ArgumentDefaultsHelpFormatter)
+    add_subparser(sub)
     return parser
 
 

@@ -41,7 +41,6 @@ cluster itself (tests start a ``LocalCluster`` bound to 127.0.0.1).
 
 from __future__ import annotations
 
-import argparse
 import concurrent.futures as cf
 import dataclasses
 import json
@@ -56,7 +55,6 @@ from typing import Any
 
 import numpy as np
 
-from immhil.config import CONTROLLER_HELP
 from immhil.endpoints import address_host, is_loopback_host
 from immhil.errors import ConfigError, ImmHilError
 from immhil.progress import progress_bar
@@ -802,107 +800,6 @@ def write_result(result: MonteCarloResult, out_dir: Path) -> list[Path]:
     return [jpath, plot_spread(result, out_dir / "montecarlo.png")]
 
 
-# --------------------------------------------------------------------------------------------
-# CLI
-# --------------------------------------------------------------------------------------------
-
-
-def cmd_montecarlo(args: argparse.Namespace, out: Any) -> int:
-    """The ``montecarlo`` subcommand: run the study, print the table, optionally write files."""
-    out.text(
-        f"Monte-Carlo: {args.runs} runs of '{args.scenario}' with {args.controller}, "
-        f"seed {args.seed}, spread +-{args.spread * 100:g} %"
-        + (f", scheduler {args.scheduler}" if args.scheduler else "")
-    )
-    result = run_montecarlo(
-        args.machine,
-        args.scenario,
-        args.mold,
-        controller=args.controller,
-        runs=args.runs,
-        seed=args.seed,
-        spread=args.spread,
-        workers=args.workers,
-        scheduler=args.scheduler,
-        allow_remote=getattr(args, "allow_remote", False),
-        progress=not args.no_progress and not getattr(args, "quiet", 0),
-        table=args.table,
-        metrics_source=args.metrics,
-    )
-    out.text(format_table(result))
-    if args.out:
-        for f in write_result(result, Path(args.out)):
-            out.text(f"  wrote {f}")
-    out.result(_nan_to_none(result.to_dict()))
-    return 0
-
-
-def register(subparsers: Any, formatter_class: type[argparse.HelpFormatter]) -> Any:
-    """Add the ``montecarlo`` subcommand to ``subparsers``; returns its parser."""
-    p = subparsers.add_parser(
-        "montecarlo",
-        help="Monte-Carlo sensitivity to unknown model parameters (paper Tab. I/II)",
-        description="Paper Sec. IV-C: the plant is the nominal machine; in each run the "
-        "controller's model has beta_0, n, beta_p and beta_ci each multiplied by a factor "
-        "drawn from U[1 - spread, 1 + spread] (run i draws from the seed pair (seed, i), so "
-        "the result does not depend on the workers). Prints the nominal case and the worst "
-        "case per column next to the paper's Tab. I (open mold) or Tab. II (closed nozzle). "
-        "Runs on local processes, or on a dask.distributed cluster with --scheduler "
-        "(pip install 'immhil[dask]').",
-        epilog="Examples:\n  immhil montecarlo --scenario form-injection --runs 40 --out runs/mc"
-        "\n  immhil montecarlo --scenario melt-cushion-soft --runs 50 --json"
-        "\n  immhil montecarlo --runs 200 --scheduler tcp://127.0.0.1:8786"
-        "\n  immhil montecarlo --runs 200 --scheduler tcp://10.0.0.5:8786 --allow-remote",
-        formatter_class=formatter_class,
-    )
-    p.add_argument("--machine", default="default", help="machine name or YAML path")
-    p.add_argument("--scenario", default="form-injection", help="scenario name or path")
-    p.add_argument(
-        "--mold", default=None, help="mold name or YAML path (default: the scenario's mold)"
-    )
-    p.add_argument("--controller", default="mpc", help=CONTROLLER_HELP)
-    p.add_argument("--runs", type=int, default=50, help="number of perturbed runs")
-    p.add_argument("--seed", type=int, default=0, help="seed of the study")
-    p.add_argument(
-        "--spread", type=float, default=0.5, help="relative half-width of the factor range"
-    )
-    p.add_argument(
-        "--workers", type=int, default=None, help="local worker processes (None: the CPU count)"
-    )
-    p.add_argument(
-        "--scheduler",
-        default=None,
-        metavar="ADDRESS",
-        help="dask.distributed scheduler address (loopback only unless --allow-remote)",
-    )
-    p.add_argument(
-        "--allow-remote",
-        action="store_true",
-        help="accept a --scheduler on another host (the runs and configs go over the network)",
-    )
-    p.add_argument(
-        "--table",
-        choices=tuple(TABLES),
-        default=None,
-        help="table of the paper (default: II for a closed mold, else I)",
-    )
-    p.add_argument(
-        "--metrics",
-        choices=METRICS_SOURCES,
-        default="received",
-        help="metrics from the gateway's signals or from the true plant states",
-    )
-    p.add_argument("--out", default=None, help="directory for montecarlo.json and .png")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.add_argument(
-        "--json",
-        action="store_true",
-        help="print one JSON object on stdout (human text goes to stderr)",
-    )
-    p.set_defaults(func=cmd_montecarlo)
-    return p
-
-
 __all__ = [
     "PARAMETERS",
     "PARAMETER_NAMES",
@@ -912,12 +809,10 @@ __all__ = [
     "RunRecord",
     "RunSpec",
     "check_scheduler_address",
-    "cmd_montecarlo",
     "draw_run",
     "format_table",
     "perturbed_machine",
     "plot_spread",
-    "register",
     "run_montecarlo",
     "run_one",
     "warm_worker",

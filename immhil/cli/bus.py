@@ -1,0 +1,124 @@
+"""``immhil log`` and ``immhil bus check``: the bus itself (docs/design.md sections 3 and 5)."""
+
+from __future__ import annotations
+
+import argparse
+from typing import Any
+
+from immhil.cli.common import (
+    EXIT_FAILED,
+    EXIT_OK,
+    Out,
+    add_actions,
+    add_bus_arguments,
+    add_command,
+    add_json_argument,
+    add_node_arguments,
+    stop_on_signals,
+)
+
+
+def _frame_line(db: Any, msg: Any) -> str:
+    """One received frame, decoded by the DBC ``db`` where it knows the id, else as hex."""
+    try:
+        dec = db.decode_message(msg.arbitration_id, msg.data)
+        return f"{msg.timestamp:.6f} 0x{msg.arbitration_id:03X} {dec}"
+    except (KeyError, ValueError):
+        return f"{msg.timestamp:.6f} 0x{msg.arbitration_id:03X} {bytes(msg.data).hex()}"
+
+
+def cmd_log(args: argparse.Namespace, out: Out) -> int:
+    """Record a bus like candump into a python-can log file, optionally printing decoded."""
+    import time as _time
+
+    import can
+
+    from immhil.bus.busconfig import load_bus, open_bus
+
+    cfg = load_bus(args.bus)
+    kw = {"channel": args.channel} if args.channel else {}
+    bus = open_bus(cfg, **kw)
+    db = None
+    if args.decode:
+        import cantools
+
+        from immhil.bus.codec import default_devices_dir
+
+        db = cantools.database.load_file(str(default_devices_dir() / "immhil.dbc"))
+    n = 0
+    with stop_on_signals() as stop:
+        writer = can.Logger(args.file)
+        t_end = _time.monotonic() + args.duration if args.duration else None
+        try:
+            while not stop.is_set() and (t_end is None or _time.monotonic() < t_end):
+                msg = bus.recv(0.1)
+                if msg is None:
+                    continue
+                writer.on_message_received(msg)
+                n += 1
+                if db is not None:
+                    out.text(_frame_line(db, msg))
+        finally:
+            writer.stop()
+            bus.shutdown()
+    out.text(f"logged {n} frames to {args.file}")
+    out.result({"frames": n, "file": args.file})
+    return EXIT_OK
+
+
+def cmd_bus_check(args: argparse.Namespace, out: Out) -> int:
+    """Which nodes answer, who they are, errors, PDO mapping against the EDS, bus load."""
+    from immhil.bus.busconfig import load_bus
+    from immhil.commissioning.checks import FAIL, bus_check
+
+    cfg = load_bus(args.bus)
+    nodes = {"drive": args.drive_node, "sensor": args.sensor_node}
+    items = bus_check(cfg, channel=args.channel, nodes=nodes, timeout=args.timeout)
+    out.text(f"bus '{cfg.name}' ({cfg.interface}:{args.channel or cfg.channel})")
+    for it in items:
+        out.text(f"  [{it.verdict.upper():>4}] {it.node:<7} {it.item:<15} {it.detail}")
+    failed = [it for it in items if it.verdict == FAIL]
+    out.text("verdict: " + ("FAIL" if failed else "OK"))
+    out.result({"items": [it.__dict__ for it in items], "ok": not failed})
+    return EXIT_FAILED if failed else EXIT_OK
+
+
+def add_subparser(subparsers: Any) -> None:
+    """Register ``immhil log`` and ``immhil bus check``."""
+    p_log = add_command(
+        subparsers,
+        "log",
+        help="record a bus like candump (optionally decoded with the DBC)",
+        description="Record every frame on a bus into a python-can log file (.log candump "
+        "format, .asc or .blf by extension) until Ctrl-C or --duration.",
+        epilog="Example:\n  immhil log --bus local --decode --duration 5 bus.log",
+    )
+    p_log.add_argument("file", help="output log file (.log, .asc, .blf)")
+    add_bus_arguments(p_log)
+    p_log.add_argument("--decode", action="store_true", help="print frames decoded by the DBC")
+    p_log.add_argument("--duration", type=float, default=None, help="stop after seconds")
+    add_json_argument(p_log)
+    p_log.set_defaults(func=cmd_log)
+
+    p_bus = add_command(
+        subparsers,
+        "bus",
+        help="commissioning checks of the nodes on a bus",
+        description="Check the drive and the sensor interface on a bus.",
+        epilog="Example:\n  immhil bus check --bus local --timeout 5",
+    )
+    p_bc = add_command(
+        add_actions(p_bus, "bus_command"),
+        "check",
+        help="which nodes answer, identity, errors, PDO mapping vs EDS, bus load",
+        description="Wait for each node's boot-up or heartbeat, read identity (0x1018), "
+        "device type (0x1000) and error register (0x1001) by SDO, compare the PDO mapping "
+        "with the EDS, and compute the bus load of the 1 kHz cyclic frames. Exit status 1 if "
+        "any item fails.",
+        epilog="Example:\n  immhil bus check --bus local",
+    )
+    add_bus_arguments(p_bc)
+    add_node_arguments(p_bc)
+    p_bc.add_argument("--timeout", type=float, default=2.0, help="seconds to wait per node")
+    add_json_argument(p_bc)
+    p_bc.set_defaults(func=cmd_bus_check)

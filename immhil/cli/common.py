@@ -1,0 +1,253 @@
+"""What the subcommands of ``immhil`` share (docs/design.md section 5).
+
+* :class:`Out`: human text on stdout, or with ``--json`` one JSON object on stdout and the
+  human text on stderr;
+* the exit statuses (:data:`EXIT_OK` ... :data:`EXIT_INTERRUPTED`);
+* :class:`Formatter` and :func:`add_command`, which every command module uses to register its
+  parser; the argument groups used by more than one command (``--json``, ``--bus`` /
+  ``--channel``, ``--machine``, ``--mold``, ``--scenario``, ``--controller``, ``--seed`` /
+  ``--no-noise``, the node ids, ``--out``), each written once;
+* :func:`print_metrics` (the metrics of one cycle, paper Tab. I/II), :func:`stop_on_signals`
+  (SIGINT/SIGTERM set an event) and :func:`default_out_dir`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import datetime as _dt
+import json
+import signal
+import sys
+import threading
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any, TextIO
+
+EXIT_OK = 0
+EXIT_FAILED = 1  # the command ran, but its verdict is negative (e.g. a check failed)
+EXIT_USAGE = 2  # user mistake: bad arguments, bad config, missing file
+EXIT_SAFE_STOP = 3  # the gateway stopped the machine (a fault: metrics "safety.stop_reason")
+EXIT_INTERRUPTED = 130  # Ctrl-C (SIGINT), as a shell reports it
+
+BUS_HELP = "bus config name or YAML path"
+CHANNEL_HELP = "override the bus channel"
+MACHINE_HELP = "machine name or YAML path"
+MOLD_HELP = "mold name or YAML path (default: the scenario's mold)"
+SCENARIO_HELP = "scenario name or path"
+JSON_HELP = "print one JSON object on stdout (human text goes to stderr)"
+
+
+class Out:
+    """Where a subcommand writes: human text, and the JSON object if ``--json``."""
+
+    def __init__(
+        self, as_json: bool, stdout: TextIO | None = None, stderr: TextIO | None = None
+    ) -> None:
+        self.as_json = as_json
+        self.stdout = stdout or sys.stdout
+        self.stderr = stderr or sys.stderr
+
+    def text(self, line: str = "") -> None:
+        """A line for the human reader (stderr when ``--json``)."""
+        print(line, file=self.stderr if self.as_json else self.stdout)
+
+    def result(self, obj: dict) -> None:
+        """The JSON result (printed only with ``--json``)."""
+        if self.as_json:
+            json.dump(obj, self.stdout, indent=2, default=_json_default)
+            self.stdout.write("\n")
+
+
+def _json_default(o: object) -> object:
+    if isinstance(o, complex):
+        return [o.real, o.imag]
+    if hasattr(o, "tolist"):
+        return o.tolist()
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+
+
+# --- parsers ---------------------------------------------------------------------------------
+
+
+class Formatter(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefaultsHelpFormatter):
+    """Help as written (examples on their own lines) with the defaults appended."""
+
+
+def add_command(
+    subparsers: Any, name: str, *, help: str, description: str, epilog: str
+) -> argparse.ArgumentParser:
+    """Add the parser of one (sub)command with the shared :class:`Formatter`."""
+    return subparsers.add_parser(
+        name, help=help, description=description, epilog=epilog, formatter_class=Formatter
+    )
+
+
+def add_actions(parser: argparse.ArgumentParser, dest: str) -> Any:
+    """The required ``ACTION`` subparsers of a command group (``params check``, ...)."""
+    sub = parser.add_subparsers(dest=dest, metavar="ACTION")
+    sub.required = True
+    return sub
+
+
+def add_json_argument(p: argparse.ArgumentParser) -> None:
+    """``--json``: the result as one JSON object on stdout (:class:`Out`)."""
+    p.add_argument("--json", action="store_true", help=JSON_HELP)
+
+
+def add_bus_arguments(
+    p: argparse.ArgumentParser, *, bus_help: str = BUS_HELP, channel_help: str = CHANNEL_HELP
+) -> None:
+    """``--bus`` (a config under configs/bus/ or a YAML path) and ``--channel``."""
+    p.add_argument("--bus", default="local", help=bus_help)
+    p.add_argument("--channel", default=None, help=channel_help)
+
+
+def add_node_arguments(p: argparse.ArgumentParser) -> None:
+    """``--drive-node`` and ``--sensor-node``: the CANopen node ids."""
+    p.add_argument("--drive-node", type=int, default=1, help="CANopen node id of the drive")
+    p.add_argument("--sensor-node", type=int, default=2, help="node id of the sensor interface")
+
+
+def add_machine_argument(
+    p: argparse.ArgumentParser, *, default: str | None = "default", help: str = MACHINE_HELP
+) -> None:
+    """``--machine``: a config under configs/machines/ or a YAML path."""
+    p.add_argument("--machine", default=default, help=help)
+
+
+def add_mold_argument(
+    p: argparse.ArgumentParser, *, default: str | None = None, help: str = MOLD_HELP
+) -> None:
+    """``--mold``: a config under configs/molds/ or a YAML path."""
+    p.add_argument("--mold", default=default, help=help)
+
+
+def add_scenario_argument(p: argparse.ArgumentParser) -> None:
+    """``--scenario``: a config under configs/scenarios/ or a YAML path."""
+    p.add_argument("--scenario", default="form-injection", help=SCENARIO_HELP)
+
+
+def add_controller_argument(p: argparse.ArgumentParser) -> None:
+    """``--controller``: ``mpc``, ``mpc-paper``, ``soa`` or a controller file."""
+    from immhil.config import CONTROLLER_HELP
+
+    p.add_argument("--controller", default="mpc", help=CONTROLLER_HELP)
+
+
+def add_seed_argument(
+    p: argparse.ArgumentParser, *, help: str = "seed of the sensor noise"
+) -> None:
+    """``--seed`` (an int, default 0)."""
+    p.add_argument("--seed", type=int, default=0, help=help)
+
+
+def add_noise_arguments(p: argparse.ArgumentParser) -> None:
+    """``--seed`` of the sensor noise and ``--no-noise``; see :func:`noise_seed`."""
+    add_seed_argument(p)
+    p.add_argument("--no-noise", action="store_true", help="noise-free sensors")
+
+
+def noise_seed(args: argparse.Namespace) -> int | None:
+    """The sensor-noise seed of :func:`add_noise_arguments` (``None``: noise-free)."""
+    return None if args.no_noise else args.seed
+
+
+def add_out_argument(p: argparse.ArgumentParser, help: str, *, default: str | None = None) -> None:
+    """``--out``: where the command writes its files."""
+    p.add_argument("--out", default=default, help=help)
+
+
+def progress_enabled(args: argparse.Namespace) -> bool:
+    """Progress bars on stderr unless ``immhil -q``."""
+    return args.quiet == 0
+
+
+# --- running ---------------------------------------------------------------------------------
+
+
+@contextlib.contextmanager
+def stop_on_signals() -> Iterator[threading.Event]:
+    """SIGINT and SIGTERM set the yielded event instead of raising; restored on exit."""
+    stop = threading.Event()
+
+    def on_signal(signum: int, frame: object) -> None:  # noqa: ARG001 - handler signature
+        stop.set()
+
+    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield stop
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+
+
+def default_out_dir(out: str | None, prefix: str) -> Path:
+    """``out``, or ``runs/<prefix>-<local time YYYYmmdd-HHMMSS>``."""
+    if out:
+        return Path(out)
+    return Path("runs") / (prefix + "-" + _dt.datetime.now().strftime("%Y%m%d-%H%M%S"))
+
+
+def print_metrics(out: Out, m: dict) -> None:
+    """The metrics of one cycle (paper Tab. I/II) as a few lines of text."""
+    if "fill" not in m:
+        out.text("  no cycles ran")
+        return
+    f, p, s = m["fill"], m["pack"], m["solver"]
+    out.text(
+        f"  filling  {f['duration_s']:.3f} s: mean |v_s - v_s^d| "
+        f"{f['mean_abs_v_error_mm_s']:.2f} mm/s, max v_s < v_s^d "
+        f"{f['max_v_violation_mm_s']:.2f} mm/s, max p_h over p_h^max "
+        f"{f['max_p_overshoot_bar']:.2f} bar"
+    )
+    out.text(
+        f"  packing  {p['duration_s']:.3f} s: mean |p_h - p_h^d| "
+        f"{p['mean_abs_p_error_bar']:.3f} bar, max v_s < v_s^d "
+        f"{p['max_v_violation_mm_s']:.2f} mm/s"
+    )
+    if s.get("median_us") is not None:
+        out.text(
+            f"  controller step: median {s['median_us']:.1f} us, p99 {s['p99_us']:.1f} us, "
+            f"max {s['max_us']:.1f} us, max iterations {s['max_iterations']}"
+        )
+    ex = m.get("extra", {})
+    if "switchover_time_s" in ex:
+        settle = ex.get("pack_settling_time_s")
+        out.text(
+            f"  switch-over at {ex['switchover_time_s']:.3f} s, x_s "
+            f"{ex['switchover_position_mm']:.1f} mm; pressure rise after it "
+            f"{ex['pack_p_rise_after_switchover_bar']:.2f} bar, overshoot beyond p_h^d "
+            f"{ex['pack_p_overshoot_bar']:.2f} bar, settling "
+            + ("not settled" if settle is None else f"{settle:.3f} s")
+        )
+    if not m.get("completed", True):
+        out.text("  note: the cycle did not complete (filling timed out)")
+
+
+__all__ = [
+    "EXIT_FAILED",
+    "EXIT_INTERRUPTED",
+    "EXIT_OK",
+    "EXIT_SAFE_STOP",
+    "EXIT_USAGE",
+    "Formatter",
+    "Out",
+    "add_actions",
+    "add_bus_arguments",
+    "add_command",
+    "add_controller_argument",
+    "add_json_argument",
+    "add_machine_argument",
+    "add_mold_argument",
+    "add_node_arguments",
+    "add_noise_arguments",
+    "add_out_argument",
+    "add_scenario_argument",
+    "add_seed_argument",
+    "default_out_dir",
+    "noise_seed",
+    "print_metrics",
+    "progress_enabled",
+    "stop_on_signals",
+]

@@ -1,0 +1,73 @@
+"""``immhil demo``: the whole HIL loop in one command (docs/design.md sections 1 and 5)."""
+
+from __future__ import annotations
+
+import argparse
+from typing import Any
+
+from immhil.cli.common import (
+    EXIT_FAILED,
+    EXIT_INTERRUPTED,
+    EXIT_OK,
+    Out,
+    add_command,
+    add_json_argument,
+    add_out_argument,
+    add_seed_argument,
+    default_out_dir,
+    print_metrics,
+    progress_enabled,
+    stop_on_signals,
+)
+
+
+def cmd_demo(args: argparse.Namespace, out: Out) -> int:
+    """The demo: fake inverter process, MPC over the bus, logs, metrics, plots, report."""
+    from immhil.experiments.demo import run_demo
+    from immhil.progress import bar_factory
+
+    out_dir = default_out_dir(args.out, "demo")
+    with stop_on_signals() as stop:
+        res = run_demo(
+            out_dir,
+            realtime=args.realtime,
+            seed=args.seed,
+            say=out.text,
+            stop=stop,
+            bars=bar_factory(progress_enabled(args), out.stderr),
+        )
+    for name, m in res["tests"].items():
+        out.text(f"{name}:")
+        print_metrics(out, m)
+    out.text(
+        f"results in {out_dir}/ (report.md, and per test frames.log, cycles.csv, "
+        "metrics.json, run.png, plant.csv)"
+    )
+    out.result(res)
+    if stop.is_set():
+        return EXIT_INTERRUPTED
+    return EXIT_OK if all(m.get("completed") for m in res["tests"].values()) else EXIT_FAILED
+
+
+def add_subparser(subparsers: Any) -> None:
+    """Register ``immhil demo``."""
+    p = add_command(
+        subparsers,
+        "demo",
+        help="the whole HIL loop: fake inverter process, MPC over the bus, logs and plots",
+        description="Start the fake inverter as a separate process on the socket transport "
+        "(no kernel modules needed), bring the drive up over CANopen, run a form-injection "
+        "cycle and a melt-cushion test with the MPC over the bus, stop everything and leave "
+        "the frame logs, cycle CSVs, metrics, plots and a short report in --out. Runs in "
+        "lockstep (virtual time, deterministic) unless --realtime.",
+        epilog="Example:\n  immhil demo --out runs/first",
+    )
+    add_out_argument(p, "output directory (default: runs/demo-<timestamp>)")
+    p.add_argument(
+        "--realtime",
+        action="store_true",
+        help="pace SYNC by the wall clock at 1 kHz instead of lockstep",
+    )
+    add_seed_argument(p)
+    add_json_argument(p)
+    p.set_defaults(func=cmd_demo)

@@ -1,0 +1,134 @@
+"""``immhil run``: the gateway over the bus (docs/design.md sections 1-3 and 5)."""
+
+from __future__ import annotations
+
+import argparse
+from typing import Any
+
+from immhil.cli.common import (
+    EXIT_FAILED,
+    EXIT_OK,
+    EXIT_SAFE_STOP,
+    Out,
+    add_bus_arguments,
+    add_command,
+    add_controller_argument,
+    add_json_argument,
+    add_machine_argument,
+    add_out_argument,
+    add_scenario_argument,
+    print_metrics,
+    progress_enabled,
+    stop_on_signals,
+)
+
+
+def _print_safety(out: Out, m: dict) -> None:
+    """The safety supervision's verdict of a run: safe stop, held cycles, rejected TPDOs."""
+    sv = m.get("safety") or {}
+    if sv.get("stop_reason"):
+        out.text(
+            f"  SAFE STOP in cycle {sv['stop_cycle']}: {sv['stop_reason']} ({sv['stop_detail']})"
+        )
+    held = sv.get("held_cycles", 0)
+    rejected = {k: v for k, v in (sv.get("rejected") or {}).items() if v}
+    if held or rejected:
+        out.text(f"  held cycles {held}, rejected {rejected or 'nothing'}")
+
+
+def cmd_run(args: argparse.Namespace, out: Out) -> int:
+    """The gateway: bring-up, one injection cycle over the bus, shut-down."""
+    from pathlib import Path
+
+    from immhil.bus.busconfig import load_bus
+    from immhil.config import load_machine, load_safety, load_scenario
+    from immhil.experiments.sim import build_controller
+    from immhil.gateway.hil import run_hil, write_metrics
+    from immhil.progress import cycles_bar
+
+    cfg = load_bus(args.bus)
+    machine = load_machine(args.machine)
+    scenario = load_scenario(args.scenario)
+    safety = load_safety(args.safety)
+    ctrl = build_controller(args.controller, machine, scenario)
+    out_dir = Path(args.out) if args.out else None
+    mode = "lockstep" if args.lockstep else "real-time"
+    with stop_on_signals() as stop:
+        out.text(
+            f"gateway: bus '{cfg.name}' ({cfg.interface}:{args.channel or cfg.channel}), "
+            f"{mode}, scenario '{scenario.name}', controller {args.controller}"
+        )
+        enabled = progress_enabled(args)
+        with cycles_bar(scenario.name, enabled=enabled, file=out.stderr) as progress:
+            m = run_hil(
+                cfg,
+                machine,
+                scenario,
+                ctrl,
+                lockstep=args.lockstep,
+                out_dir=out_dir,
+                channel=args.channel,
+                stop=stop,
+                realtime_sched=not args.no_realtime,
+                node_timeout=args.node_timeout,
+                progress=progress,
+                safety=safety,
+            )
+    print_metrics(out, m)
+    out.text(
+        f"  cycles {m['cycles']}, deadline misses {m['deadline_misses']}, "
+        f"setpoints_sha256 {m['setpoints_sha256'][:16]}..."
+    )
+    if out_dir is not None:
+        out.text(f"  wrote {write_metrics(m, out_dir)}")
+        out.text(f"  wrote {out_dir / 'frames.log'} and {out_dir / 'cycles.csv'}")
+    _print_safety(out, m)
+    out.result(m)
+    if (m.get("safety") or {}).get("stop_reason"):
+        return EXIT_SAFE_STOP
+    return EXIT_OK if m.get("completed") or stop.is_set() else EXIT_FAILED
+
+
+def add_subparser(subparsers: Any) -> None:
+    """Register ``immhil run``."""
+    p = add_command(
+        subparsers,
+        "run",
+        help="the gateway: bring the drive up and run a scenario over the bus",
+        description="Bring-up over CANopen (boot-up/heartbeat, identity, limits and cycle "
+        "time by SDO with read-back, cyclic synchronous velocity mode, CiA 402 to operation "
+        "enabled), then one injection cycle at 1 kHz with SYNC, TPDOs and RPDO, then ramp "
+        "down and disable. Logs every frame and every cycle with --out. Every cycle is "
+        "supervised (--safety): missing, stale or malformed TPDOs are rejected and the last "
+        "measurement held; too many in a row, a pressure trip, a position outside the stroke, "
+        "an EMCY, a drive fault, a lost heartbeat or a misbehaving controller stop the machine "
+        "(quick stop) with exit status 3; events.csv says what happened in which cycle.",
+        epilog="Example (fake inverter in another terminal):\n"
+        "  immhil fake-inverter --bus local --machine default --mold plate\n"
+        "  immhil run --bus local --machine default --scenario form-injection "
+        "--controller mpc --out runs/hil1\n"
+        "Exit status: 0 done, 1 cycle not completed, 2 usage/config error, 3 safe stop.",
+    )
+    add_bus_arguments(p)
+    add_machine_argument(p)
+    add_scenario_argument(p)
+    add_controller_argument(p)
+    p.add_argument(
+        "--lockstep",
+        action="store_true",
+        help="next SYNC as soon as the setpoint is sent (virtual time)",
+    )
+    add_out_argument(p, "directory for logs and metrics")
+    p.add_argument(
+        "--no-realtime", action="store_true", help="do not ask for SCHED_FIFO and CPU affinity"
+    )
+    p.add_argument(
+        "--node-timeout", type=float, default=10.0, help="seconds to wait for the nodes' heartbeat"
+    )
+    p.add_argument(
+        "--safety",
+        default="default",
+        help="safety supervision: name under configs/safety/ or YAML path",
+    )
+    add_json_argument(p)
+    p.set_defaults(func=cmd_run)
