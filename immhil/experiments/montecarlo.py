@@ -21,9 +21,9 @@ Here:
   maximum of that metric over the nominal case and all runs (the nominal parameter set lies in
   the varied range, so worst case >= nominal by construction); different columns may come from
   different runs, and the result says which run and which factors produced each;
-* the metrics are those of :func:`immhil.experiments.sim.simulate` (docs/design.md section 5), by default from
-  the signals as the gateway receives them (``metrics_source="received"``, the figures every
-  other harness reports); ``"truth"`` uses the true plant states instead;
+* the metrics are those of :func:`immhil.experiments.sim.simulate` (docs/design.md section 5),
+  by default from the signals as the gateway receives them (``metrics_source="received"``, the
+  figures every other harness reports); ``"truth"`` uses the true plant states instead;
 * Tab. I (open mold, form injection): mean ``|v_s - v_s^d|``, max ``(v_s^d - v_s)+`` and max
   ``(p_h - p_h^max)+``, all over the filling phase. Tab. II (closed nozzle, melt cushion): mean
   ``|p_h - p_h^d|`` over packing and max ``(v_s^d - v_s)+`` over the **whole cycle** (filling
@@ -524,6 +524,62 @@ def _run_dask(specs: Sequence[RunSpec], address: str, bar: Any) -> list[dict[str
         client.close()
 
 
+def _check_study_arguments(
+    runs: object,
+    seed: object,
+    spread: object,
+    workers: object,
+    scheduler: str | None,
+    metrics_source: str,
+    allow_remote: bool,
+) -> int:
+    """The checks of :func:`run_montecarlo`'s plain arguments; returns the worker count."""
+    if scheduler is not None:
+        check_scheduler_address(scheduler, allow_remote)
+    if isinstance(runs, bool) or not isinstance(runs, int) or runs < 1:
+        raise ConfigError("the number of runs must be an integer >= 1", key="runs", value=runs)
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise ConfigError("the seed must be an integer >= 0", key="seed", value=seed)
+    if not (isinstance(spread, int | float) and 0.0 <= spread < 1.0):
+        raise ConfigError("the spread must be in [0, 1)", key="spread", value=spread)
+    if workers is None:
+        workers = os.cpu_count() or 1
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+        raise ConfigError("workers must be an integer >= 1", key="workers", value=workers)
+    if metrics_source not in METRICS_SOURCES:
+        raise ConfigError(
+            f"metrics source must be one of {', '.join(METRICS_SOURCES)}",
+            key="metrics_source",
+            value=metrics_source,
+        )
+    return workers
+
+
+def _records(plan: list[tuple], outs: list[dict]) -> list[RunRecord]:
+    """The runs' records in plan order (the nominal case first).
+
+    Raises
+    ------
+    ImmHilError
+        If every run failed.
+    """
+    by_index = {o["index"]: o for o in outs}
+    records = [
+        RunRecord(
+            i,
+            dict(f),
+            s,
+            by_index[i]["metrics"],
+            by_index[i]["error"],
+            float(by_index[i]["wall_s"]),
+        )
+        for i, f, s in plan
+    ]
+    if all(r.metrics is None for r in records):
+        raise ImmHilError(f"every Monte-Carlo run failed; first error: {records[0].error}")
+    return records
+
+
 def run_montecarlo(
     machine_name: str | Path,
     scenario_name: str | Path,
@@ -586,24 +642,9 @@ def run_montecarlo(
     from immhil.config import load_machine, load_mold, load_scenario
     from immhil.experiments.sim import build_controller
 
-    if scheduler is not None:
-        check_scheduler_address(scheduler, allow_remote)
-    if isinstance(runs, bool) or not isinstance(runs, int) or runs < 1:
-        raise ConfigError("the number of runs must be an integer >= 1", key="runs", value=runs)
-    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
-        raise ConfigError("the seed must be an integer >= 0", key="seed", value=seed)
-    if not (isinstance(spread, int | float) and 0.0 <= spread < 1.0):
-        raise ConfigError("the spread must be in [0, 1)", key="spread", value=spread)
-    if workers is None:
-        workers = os.cpu_count() or 1
-    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
-        raise ConfigError("workers must be an integer >= 1", key="workers", value=workers)
-    if metrics_source not in METRICS_SOURCES:
-        raise ConfigError(
-            f"metrics source must be one of {', '.join(METRICS_SOURCES)}",
-            key="metrics_source",
-            value=metrics_source,
-        )
+    workers = _check_study_arguments(
+        runs, seed, spread, workers, scheduler, metrics_source, allow_remote
+    )
     # validate everything here, so a mistake is one error and not one per worker
     machine = load_machine(machine_name)
     scenario = load_scenario(scenario_name)
@@ -639,20 +680,7 @@ def run_montecarlo(
         else:
             outs = _run_local(specs, n_workers, executor, bar)
     elapsed = time.perf_counter() - t0
-    by_index = {o["index"]: o for o in outs}
-    records = [
-        RunRecord(
-            i,
-            dict(f),
-            s,
-            by_index[i]["metrics"],
-            by_index[i]["error"],
-            float(by_index[i]["wall_s"]),
-        )
-        for i, f, s in plan
-    ]
-    if all(r.metrics is None for r in records):
-        raise ImmHilError(f"every Monte-Carlo run failed; first error: {records[0].error}")
+    records = _records(plan, outs)
     nominal, rest = records[0], tuple(records[1:])
     return MonteCarloResult(
         machine=str(machine_name),
