@@ -4,17 +4,17 @@ Usage::
 
     python tools/bench_sim.py [--repeat 7] [--mc-runs 8] [--workers 2] [--seed 0]
 
-1. One full simulated injection cycle (filling and packing, :func:`immhil.experiments.sim.simulate`: the
-   complete plant, the drive, the frame codec and the controller on the HIL cycle schedule,
-   sensor noise on) for each controller (mpc, soa) on ``form-injection`` and
-   ``melt-cushion-soft``. After one warm-up cycle (JIT / numba cache load) the cycle is repeated
-   ``--repeat`` times; prints median, p99 (the max when fewer than 100 repeats) and max of the
-   wall time, and the real-time factor (simulated time / median wall time). Issue target: a
-   real-time factor >= 10 with the MPC.
-2. Monte-Carlo throughput (:func:`immhil.experiments.montecarlo.run_montecarlo`, form-injection, MPC):
-   ``--mc-runs`` perturbed runs (plus the nominal case) on ``--workers`` local processes. The
-   pool start-up (spawning the workers and loading the numba hot paths in each) is timed
-   separately from the runs; an end-to-end figure with a fresh pool is printed too.
+1. One full simulated injection cycle (filling and packing,
+   :func:`immhil.experiments.sim.simulate`: the complete plant, the drive, the frame codec and the
+   controller on the HIL cycle schedule, sensor noise on) for each controller (mpc, soa) on ``form-
+   injection`` and ``melt-cushion-soft``. After one warm-up cycle (JIT / numba cache load) the
+   cycle is repeated ``--repeat`` times; prints median, p99 (the max when fewer than 100 repeats)
+   and max of the wall time, and the real-time factor (simulated time / median wall time). Issue
+   target: a real-time factor >= 10 with the MPC.
+2. Monte-Carlo throughput (:func:`immhil.experiments.montecarlo.run_montecarlo`, form-injection,
+   MPC): ``--mc-runs`` perturbed runs (plus the nominal case) on ``--workers`` local processes. The
+   pool start-up (spawning the workers and loading the numba hot paths in each) is timed separately
+   from the runs; an end-to-end figure with a fresh pool is printed too.
 
 Wall times only; the tests never assert them (docs/design.md section 6).
 """

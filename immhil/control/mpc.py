@@ -707,8 +707,8 @@ def mpc_core(
 ) -> float:
     """Steps 1 and 3-6 of one MPC sample: estimator, delay compensation, OCP, setpoint.
 
-    ``ES``, ``EG`` are the load estimator's state and gains (:mod:`immhil.control.estimator`), updated
-    here with the measured ``x_s``, ``p_h``, ``n_p``. ``SB`` is the controller state of
+    ``ES``, ``EG`` are the load estimator's state and gains (:mod:`immhil.control.estimator`),
+    updated here with the measured ``x_s``, ``p_h``, ``n_p``. ``SB`` is the controller state of
     :func:`state_views` (warm start ``T``, the ring buffer ``ZH`` of ``tau~*_0`` of the last
     N_p samples with write index ``zi`` (Remark 5), the setpoints ``NPH`` sent in the last
     N_td samples, updated here), ``RB`` the references of :func:`refs_views`, ``WB`` the work

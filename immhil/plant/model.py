@@ -141,7 +141,8 @@ def pack_mold(mold: object) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         Relative conductance ``k`` at ``xk`` [-].
     mold : numpy.ndarray, shape (2,)
         ``[q_ref, p_ref]``: the flow [m^3/s] through the open mold (``k = 1``) at the melt
-        pressure difference ``p_ref`` [Pa], eq. (3) in the normalised form of docs/design.md section 4.
+        pressure difference ``p_ref`` [Pa], eq. (3) in the normalised form of docs/design.md
+        section 4.
     """
     xk = np.ascontiguousarray(mold.x_tab, dtype=np.float64)
     kk = np.ascontiguousarray(mold.k_tab, dtype=np.float64)
