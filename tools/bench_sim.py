@@ -7,7 +7,8 @@ Usage::
 1. One full simulated injection cycle (filling and packing,
    :func:`immhil.experiments.sim.simulate`: the complete plant, the drive, the frame codec and the
    controller on the HIL cycle schedule, sensor noise on) for each controller (mpc, soa) on
-   ``form-injection`` and ``melt-cushion-soft``. After one warm-up cycle (JIT / numba cache load) the
+   ``form-injection`` and ``melt-cushion-soft``. After one warm-up cycle (JIT / numba cache load)
+   the
    cycle is repeated ``--repeat`` times; prints median, p99 (the max when fewer than 100 repeats)
    and max of the wall time, and the real-time factor (simulated time / median wall time). Issue
    target: a real-time factor >= 10 with the MPC.
