@@ -8,10 +8,9 @@ Usage::
    :func:`immhil.experiments.sim.simulate`: the complete plant, the drive, the frame codec and the
    controller on the HIL cycle schedule, sensor noise on) for each controller (mpc, soa) on
    ``form-injection`` and ``melt-cushion-soft``. After one warm-up cycle (JIT / numba cache load)
-   the
-   cycle is repeated ``--repeat`` times; prints median, p99 (the max when fewer than 100 repeats)
-   and max of the wall time, and the real-time factor (simulated time / median wall time). Issue
-   target: a real-time factor >= 10 with the MPC.
+   the cycle is repeated ``--repeat`` times; prints median, p99 (the max when fewer than 100
+   repeats) and max of the wall time, and the real-time factor (simulated time / median wall
+   time). Issue target: a real-time factor >= 10 with the MPC.
 2. Monte-Carlo throughput (:func:`immhil.experiments.montecarlo.run_montecarlo`, form-injection,
    MPC): ``--mc-runs`` perturbed runs (plus the nominal case) on ``--workers`` local processes. The
    pool start-up (spawning the workers and loading the numba hot paths in each) is timed separately
