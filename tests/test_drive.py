@@ -90,6 +90,27 @@ def test_torque_limit_binds_against_a_closed_nozzle(machine):
     assert out[-1, 1] == pytest.approx(p_hold, rel=0.02)
 
 
+def test_set_limits_changes_the_limits_the_drive_applies(machine):
+    """A lower speed limit set at run time clamps the reference like the machine's own."""
+    u = unit(machine, delay_cycles=0)
+    u.set_limits(n_max=0.5 * machine.drive.n_max)
+    out = run(u, [-3.0 * machine.drive.n_max] * 300)
+    assert np.abs(out[:, 4]).max() == pytest.approx(0.5 * machine.drive.n_max)
+
+
+@pytest.mark.parametrize(
+    "bad", [{"n_max": -1.0}, {"dn_min": 1.0}, {"T_s": float("nan")}, {"delay_cycles": -1}]
+)
+def test_set_limits_rejects_a_bad_value_and_changes_nothing(machine, bad):
+    from immhil.errors import ConfigError
+
+    u = unit(machine)
+    before = (u.DP.copy(), u.T_s, u.delay_cycles)
+    with pytest.raises(ConfigError):
+        u.set_limits(tau_max=1.0, **bad)  # the valid tau_max is not applied either
+    assert np.array_equal(u.DP, before[0]) and (u.T_s, u.delay_cycles) == before[1:]
+
+
 def test_anti_windup_stops_integrating_in_saturation(machine):
     """Locked rotor, large speed error: the torque saturates and the integrator stays put."""
     DP = pack_drive(machine)

@@ -34,6 +34,7 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
+from immhil.errors import ConfigError
 from immhil.plant.model import (
     TWO_PI,
     X_NP,
@@ -273,6 +274,69 @@ class InjectionUnit:
         if not enabled:
             self.DS[S_NACT] = 0.0
             self._line = deque([0.0] * self.delay_cycles)
+
+    def set_limits(
+        self,
+        *,
+        tau_max: float | None = None,
+        n_max: float | None = None,
+        dn_min: float | None = None,
+        dn_max: float | None = None,
+        T_s: float | None = None,
+        delay_cycles: int | None = None,
+    ) -> None:
+        """Change the drive's limits (what a drive's parameter objects set); None keeps one.
+
+        All values are checked before any is changed.
+
+        Parameters
+        ----------
+        tau_max
+            Torque limit [Nm], > 0.
+        n_max
+            Speed limit [rev/s], > 0.
+        dn_min, dn_max
+            Slew limits of the speed reference [rev/s^2], ``dn_min < 0 < dn_max``.
+        T_s
+            Cycle time [s], > 0: the plant time of one :meth:`advance`.
+        delay_cycles
+            Setpoint delay line length ``D`` [-], >= 0. The line takes the new length when
+            it is next cleared (:meth:`reset`, :meth:`set_enabled` off, :meth:`quick_stop`).
+
+        Raises
+        ------
+        ConfigError
+            If a value is not finite or out of range (nothing is changed then).
+        """
+        checks = (
+            ("tau_max", D_TAU_MAX, tau_max, lambda v: v > 0.0, "must be positive"),
+            ("n_max", D_N_MAX, n_max, lambda v: v > 0.0, "must be positive"),
+            ("dn_min", D_DN_MIN, dn_min, lambda v: v < 0.0, "must be negative"),
+            ("dn_max", D_DN_MAX, dn_max, lambda v: v > 0.0, "must be positive"),
+            ("T_s", D_T_S, T_s, lambda v: v > 0.0, "must be positive"),
+        )
+        new: dict[int, float] = {}
+        for key, index, value, ok, rule in checks:
+            if value is None:
+                continue
+            v = float(value)
+            if not (math.isfinite(v) and ok(v)):
+                raise ConfigError(f"drive limit {rule} and finite", key=key, value=value)
+            new[index] = v
+        if delay_cycles is not None and (
+            isinstance(delay_cycles, bool)
+            or not isinstance(delay_cycles, (int, np.integer))
+            or delay_cycles < 0
+        ):
+            raise ConfigError(
+                "must be a non-negative integer", key="delay_cycles", value=delay_cycles
+            )
+        for index, v in new.items():
+            self.DP[index] = v
+        if T_s is not None:
+            self.T_s = new[D_T_S]
+        if delay_cycles is not None:
+            self.delay_cycles = int(delay_cycles)
 
     @property
     def enabled(self) -> bool:

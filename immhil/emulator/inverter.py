@@ -1,0 +1,442 @@
+"""The fake inverter: servo drive, sensor interface and injection unit as two CANopen slaves.
+
+:class:`FakeInverter` composes the parts of :mod:`immhil.emulator` and routes the received
+frames to them (docs/design.md sections 1-3): NMT to the nodes
+(:class:`~immhil.emulator.node.CanopenNode`), SDO to canopen's SDO servers with the handlers
+of :mod:`immhil.emulator.od`, SYNC and RPDO to :class:`~immhil.emulator.pdo.PdoExchange`, which
+runs :class:`~immhil.emulator.sync.DriveEmulation`; the SYNC watchdog
+(:mod:`immhil.emulator.watchdog`) and the heartbeats run between frames.
+"""
+
+from __future__ import annotations
+
+import functools
+import logging
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import can
+
+from immhil.bus.cia402 import DriveState, NmtService
+from immhil.bus.codec import FrameCodec, default_devices_dir
+from immhil.emulator.cycles import InjectionCycles
+from immhil.emulator.emcy import EmcyCause
+from immhil.emulator.faults import FaultInjector
+from immhil.emulator.limits import DriveLimits
+from immhil.emulator.nmt import NmtSlaves
+from immhil.emulator.node import CanopenNode, LoopNetwork
+from immhil.emulator.od import MAX_DELAY_CYCLES, DriveObjects, SensorObjects, pressure_offset
+from immhil.emulator.pdo import PdoExchange
+from immhil.emulator.recorder import InverterCounters, Recorder
+from immhil.emulator.servo import ServoDrive, StopRamp
+from immhil.emulator.sync import DriveEmulation
+from immhil.emulator.watchdog import SyncWatchdog, WatchdogAlarm
+from immhil.errors import BusError, ConfigError
+from immhil.units import MM, UM
+
+__all__ = ["FakeInverter"]
+
+logger = logging.getLogger(__name__)
+
+
+def _codec(
+    devices_dir: Path, drive_node: int, sensor_node: int, rated_torque_Nm: float
+) -> FrameCodec:
+    return FrameCodec.from_devices(
+        devices_dir, drive_node, sensor_node, rated_torque_Nm=rated_torque_Nm
+    )
+
+
+def _check_arguments(
+    drive_node: int,
+    sensor_node: int,
+    delay_cycles: int | None,
+    sync_timeout_ms: float | None,
+    standstill_rpm: float,
+    fault_reaction_max_s: float,
+    poll_s: float,
+) -> None:
+    if drive_node == sensor_node:
+        raise ConfigError("drive and sensor interface need different node ids", value=drive_node)
+    if sync_timeout_ms is not None and not sync_timeout_ms > 0:
+        raise ConfigError(
+            "must be positive (None disables the watchdog)",
+            key="sync_timeout_ms",
+            value=sync_timeout_ms,
+        )
+    if delay_cycles is not None and (
+        isinstance(delay_cycles, bool)
+        or not isinstance(delay_cycles, int)
+        or not 0 <= delay_cycles <= MAX_DELAY_CYCLES
+    ):
+        raise ConfigError(
+            f"must be an integer 0..{MAX_DELAY_CYCLES}", key="delay_cycles", value=delay_cycles
+        )
+    if not standstill_rpm > 0 or not fault_reaction_max_s > 0 or not poll_s >= 0:
+        raise ConfigError(
+            "standstill_rpm and fault_reaction_max_s must be positive, poll_s >= 0",
+            value=(standstill_rpm, fault_reaction_max_s, poll_s),
+        )
+
+
+class FakeInverter:
+    """Servo drive, sensor interface and injection unit as two CANopen slaves on one bus.
+
+    Parameters
+    ----------
+    bus
+        The open python-can bus (the caller shuts it down).
+    machine, mold
+        :class:`immhil.config.MachineParams` and :class:`immhil.config.MoldParams`.
+    codec
+        The frame codec; default compiled from the EDS files with the machine's ``tau_max``
+        as rated torque (as ``immhil sim`` does).
+    drive_node, sensor_node
+        CANopen node ids.
+    delay_cycles
+        Setpoint delay line length ``D``; default the machine's.
+    seed
+        Noise seed of cycle 0 (cycle ``i`` uses ``seed + i``); None: noise free.
+    sync_timeout_ms
+        SYNC watchdog while the power stage is on [ms]; None disables it.
+    record_path
+        CSV file for the true plant states (:mod:`immhil.emulator.recorder`), or None.
+    devices_dir
+        Directory of ``drive.eds`` and ``sensor.eds``; default ``devices/``.
+    clock
+        Monotonic clock [s] for the watchdog (injectable for tests).
+    standstill_rpm
+        Speed below which a quick stop or fault reaction has stopped the pump [rpm].
+    fault_reaction_max_s
+        Longest fault reaction on the drive's own clock (plant time) [s].
+    poll_s
+        Receive timeout of :meth:`serve`, the period of the watchdog check without traffic [s];
+        0 polls without blocking (a busy loop: only with a CPU of its own, ``--spin``).
+    faults
+        A :class:`immhil.config.FaultPlan` to inject (:mod:`immhil.emulator.faults`), or None.
+    fault_log
+        CSV file for every injected fault, or None.
+
+    Raises
+    ------
+    ConfigError
+        For invalid arguments or device descriptions.
+    """
+
+    def __init__(
+        self,
+        bus: can.BusABC,
+        machine: Any,
+        mold: Any,
+        *,
+        codec: FrameCodec | None = None,
+        drive_node: int = 1,
+        sensor_node: int = 2,
+        delay_cycles: int | None = None,
+        seed: int | None = None,
+        sync_timeout_ms: float | None = 100.0,
+        record_path: str | Path | None = None,
+        devices_dir: str | Path | None = None,
+        clock: Callable[[], float] = time.monotonic,
+        standstill_rpm: float = 10.0,
+        fault_reaction_max_s: float = 2.0,
+        poll_s: float = 0.005,
+        faults: Any = None,
+        fault_log: str | Path | None = None,
+    ) -> None:
+        _check_arguments(
+            drive_node,
+            sensor_node,
+            delay_cycles,
+            sync_timeout_ms,
+            standstill_rpm,
+            fault_reaction_max_s,
+            poll_s,
+        )
+        self.bus = bus
+        self.machine = machine
+        self.mold = mold
+        self.devices_dir = Path(devices_dir) if devices_dir is not None else default_devices_dir()
+        make_codec = functools.partial(_codec, self.devices_dir, drive_node, sensor_node)
+        if codec is None:
+            codec = make_codec(machine.drive.tau_max)
+        if codec.rpdo_id != 0x200 + drive_node or codec.sensor_tpdo_id != 0x180 + sensor_node:
+            raise ConfigError(
+                "the codec was compiled for other node ids",
+                value=(f"RPDO 0x{codec.rpdo_id:03X}", f"sensor TPDO 0x{codec.sensor_tpdo_id:03X}"),
+            )
+        self.seed = seed
+        self.poll_s = float(poll_s)
+        self.counters = InverterCounters()
+        self._clock = clock
+        self.network = LoopNetwork(bus, clock)
+        self.drive_node = CanopenNode(
+            self.network, drive_node, self.devices_dir / "drive.eds", "drive"
+        )
+        self.sensor_node = CanopenNode(
+            self.network, sensor_node, self.devices_dir / "sensor.eds", "sensor"
+        )
+        self._nodes = (self.drive_node, self.sensor_node)
+        self._sdo_nodes = {n.sdo_rx_id: n for n in self._nodes}
+        self._sync_id = codec.sync_id
+        self._rpdo_id = codec.rpdo_id
+        delay = int(machine.drive.delay_cycles) if delay_cycles is None else int(delay_cycles)
+        defaults = DriveLimits.from_machine(machine.drive, float(codec.rated_torque_Nm), delay)
+        x_start = int(self.drive_node.od[0x2200].default) * UM
+        self._cycles = cycles = InjectionCycles(
+            machine,
+            mold,
+            codec,
+            make_codec,
+            defaults,
+            seed,
+            self.counters,
+            x_start,
+            pressure_offset(self.sensor_node),
+        )
+        self.watchdog = SyncWatchdog(
+            None if sync_timeout_ms is None else float(sync_timeout_ms) / 1e3
+        )
+        self.servo = ServoDrive(self.drive_node, cycles, self.watchdog, self.counters, clock)
+        self.servo.refresh()
+        cycles.warm_up(x_start)
+        self._recorder = Recorder(record_path) if record_path is not None else None
+        self.injector: FaultInjector | None = None
+        if faults is not None:
+            self.injector = FaultInjector(
+                faults, codec, machine.screw.x_max, defaults.T_s, log_path=fault_log
+            )
+        self._connect(codec, defaults, standstill_rpm, fault_reaction_max_s)
+        self._booted = False
+        self._closed = False
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self.exception: BaseException | None = None
+        """The exception that ended :meth:`serve` in the thread of :meth:`start`, if any."""
+
+    def _connect(
+        self,
+        codec: FrameCodec,
+        defaults: DriveLimits,
+        standstill_rpm: float,
+        fault_reaction_max_s: float,
+    ) -> None:
+        """Stop ramps, cyclic exchange, object handlers and NMT slaves around the emulation."""
+        cycles = self._cycles
+        self._ramp = StopRamp(
+            self.servo,
+            cycles,
+            self.counters,
+            self._recorder,
+            standstill_rpm=standstill_rpm,
+            max_s=fault_reaction_max_s,
+        )
+        self.pdo = PdoExchange(
+            self.bus,
+            codec,
+            self.drive_node,
+            self.sensor_node,
+            self.servo,
+            self._ramp,
+            cycles,
+            self.counters,
+            self._recorder,
+            self.injector,
+        )
+        drive_objects = DriveObjects(
+            self.drive_node,
+            self.servo,
+            cycles,
+            self.machine.screw.x_max,
+            self.start_cycle,
+            self.pdo.update,
+        )
+        SensorObjects(self.sensor_node, cycles, self.pdo.update)
+        drive_objects.populate()
+        self._nmt = NmtSlaves(
+            self.drive_node,
+            self.sensor_node,
+            self.servo,
+            cycles,
+            drive_objects,
+            self.pdo,
+            defaults,
+            float(codec.rated_torque_Nm),
+            self._clock,
+        )
+
+    # -- life cycle -----------------------------------------------------------------------------
+
+    def boot(self) -> None:
+        """Power on: CiA 402 transitions 0 and 1, boot-up message and heartbeat per node."""
+        if self._booted:
+            return
+        self._booted = True
+        self.servo.power_on()
+        for node in self._nodes:
+            node.boot()
+        self.pdo.update()
+        self.network.run_periodic(self._clock())
+        logger.info(
+            "fake inverter up: drive node %d, sensor node %d on %s",
+            self.drive_node.node_id,
+            self.sensor_node.node_id,
+            getattr(self.bus, "channel_info", self.bus),
+        )
+
+    def serve(self, stop: threading.Event | None = None) -> None:
+        """Boot if needed, then receive and handle frames until ``stop`` is set.
+
+        Raises
+        ------
+        BusError
+            If the bus fails.
+        """
+        stop = self._stop if stop is None else stop
+        self.boot()
+        recv = self.bus.recv
+        clock = self._clock
+        while not stop.is_set():
+            try:
+                msg = recv(self.poll_s)
+            except can.CanError as err:
+                raise BusError(f"fake inverter: receive failed: {err}") from err
+            now = clock()
+            if msg is not None:
+                self.handle(msg, now)
+            self.check(now)
+
+    def start(self) -> FakeInverter:
+        """Run :meth:`serve` in a daemon thread (for tests and embedding); returns self."""
+        if self._thread is not None:
+            return self
+        self._stop.clear()
+        self.boot()
+
+        def run() -> None:
+            try:
+                self.serve(self._stop)
+            except BaseException as err:  # reported by stop()
+                self.exception = err
+                logger.exception("fake inverter thread failed")
+
+        self._thread = threading.Thread(target=run, name="fake-inverter", daemon=True)
+        self._thread.start()
+        return self
+
+    def stop(self, timeout: float = 5.0) -> None:
+        """Stop the thread of :meth:`start` (also stops :meth:`serve` called without ``stop``)."""
+        self._stop.set()
+        thread, self._thread = self._thread, None
+        if thread is not None:
+            thread.join(timeout)
+            if thread.is_alive():
+                raise BusError("fake inverter thread did not stop")
+
+    def close(self) -> None:
+        """Stop the thread and the heartbeats, close the record file (the bus stays open)."""
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            self.stop()
+        finally:
+            for node in self._nodes:
+                node.stop()
+            if self._recorder is not None:
+                self._recorder.close()
+            if self.injector is not None:
+                self.injector.close()
+            logger.info("fake inverter closed: %s", self.counters)
+
+    def __enter__(self) -> FakeInverter:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # -- state ----------------------------------------------------------------------------------
+
+    @property
+    def state(self) -> DriveState:
+        """The CiA 402 state of the drive."""
+        return self.servo.state
+
+    @property
+    def statusword(self) -> int:
+        """The drive's statusword 0x6041."""
+        return self.servo.statusword
+
+    @property
+    def error_register(self) -> int:
+        """The drive's error register 0x1001."""
+        return self.drive_node.error_register
+
+    @property
+    def error_code(self) -> int:
+        """The drive's error code 0x603F (0: no fault)."""
+        return self.servo.error_code
+
+    @property
+    def cycle(self) -> int:
+        """Number of the current injection cycle (-1 before the first 0x2200 write)."""
+        return self._cycles.index
+
+    @property
+    def drive(self) -> DriveEmulation:
+        """The emulation of the current injection cycle."""
+        return self._cycles.drive
+
+    @property
+    def codec(self) -> FrameCodec:
+        """The frame codec now (rebuilt by 0x6076 writes)."""
+        return self._cycles.codec
+
+    # -- frames ---------------------------------------------------------------------------------
+
+    def handle(self, msg: can.Message, now: float | None = None) -> None:
+        """Handle one received frame (SYNC, RPDO, NMT, SDO; others are ignored)."""
+        if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
+            return
+        if now is None:
+            now = self._clock()
+        cob = msg.arbitration_id
+        if cob == self._sync_id:
+            self.pdo.on_sync(msg.data, now)
+        elif cob == self._rpdo_id:
+            self.pdo.on_rpdo(msg.data)
+        elif cob == 0:
+            self._nmt.on_frame(msg.data)
+        else:
+            node = self._sdo_nodes.get(cob)
+            if node is None:
+                return
+            if not node.allows(NmtService.SDO):
+                self.counters.sdo_dropped += 1
+                return
+            node.local.sdo.on_request(cob, msg.data, msg.timestamp)
+
+    def check(self, now: float | None = None) -> None:
+        """The SYNC watchdog and the heartbeats; call it often (the receive loop calls it
+        after every frame and at least every ``poll_s``)."""
+        if now is None:
+            now = self._clock()
+        self.network.run_periodic(now)
+        alarm = self.watchdog.alarm(now, self.servo.state)
+        if alarm is WatchdogAlarm.SYNC_LOST:
+            self.servo.fault(EmcyCause.SYNC_TIMEOUT, now)
+        if alarm is not None and self.servo.state is DriveState.FAULT_REACTION_ACTIVE:
+            self._ramp.finish_without_sync()
+
+    def start_cycle(self, x_start: float) -> None:
+        """Start an injection cycle: fresh emulation at ``x_start`` [m], noise seed
+        ``seed + cycles started so far`` (what a 0x2200 write does)."""
+        seed = self._cycles.start(x_start, pressure_offset(self.sensor_node))
+        self.servo.refresh()
+        cycle = self._cycles.index
+        if self.injector is not None:
+            self.injector.start_cycle(cycle)
+        logger.info("cycle %d: x_start %.3f mm, noise seed %s", cycle, x_start / MM, seed)

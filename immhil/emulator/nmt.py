@@ -1,0 +1,101 @@
+"""NMT commands to the two emulated nodes and what they do to the drive.
+
+An NMT frame (COB-ID 0, node 0 for all) moves each addressed node's NMT state machine
+(:meth:`immhil.emulator.node.CanopenNode.nmt_command`); the PDOs follow the new states. A reset
+clears the node's data store (the communication area, or all of it with the application) and
+reboots it (boot-up message, PRE-OPERATIONAL); a reset of the drive's application also resets
+its limits, frame codec and CiA 402 state. The drive node leaving OPERATIONAL while the power
+stage is on is a fault (abort connection option code 0x6007 = 1, EMCY 0x8100).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+from immhil.bus.cia402 import DriveState, NmtReset, NmtState
+from immhil.emulator.cycles import InjectionCycles
+from immhil.emulator.emcy import EmcyCause
+from immhil.emulator.limits import DriveLimits
+from immhil.emulator.node import CanopenNode
+from immhil.emulator.od import DriveObjects, pressure_offset
+from immhil.emulator.pdo import PdoExchange
+from immhil.emulator.servo import ServoDrive
+
+__all__ = ["NmtSlaves"]
+
+
+class NmtSlaves:
+    """The NMT slave side of the drive and the sensor node.
+
+    Parameters
+    ----------
+    drive, sensor
+        The two nodes.
+    servo
+        The drive's CiA 402 device.
+    cycles
+        The emulation (the pressure offset is read back after every reset).
+    drive_objects
+        The drive's object handlers (application reset).
+    pdo
+        The cyclic exchange (which PDOs flow).
+    defaults, rated_torque_Nm
+        The drive limits and rated torque [Nm] an application reset returns to.
+    clock
+        Monotonic clock [s].
+    """
+
+    def __init__(
+        self,
+        drive: CanopenNode,
+        sensor: CanopenNode,
+        servo: ServoDrive,
+        cycles: InjectionCycles,
+        drive_objects: DriveObjects,
+        pdo: PdoExchange,
+        defaults: DriveLimits,
+        rated_torque_Nm: float,
+        clock: Callable[[], float],
+    ) -> None:
+        self._drive = drive
+        self._sensor = sensor
+        self._servo = servo
+        self._cycles = cycles
+        self._drive_objects = drive_objects
+        self._pdo = pdo
+        self._defaults = defaults
+        self._rated_torque_Nm = rated_torque_Nm
+        self._clock = clock
+
+    def on_frame(self, data: bytes | bytearray) -> None:
+        """An NMT frame: command byte, node id (0: all nodes)."""
+        if len(data) != 2:
+            return
+        command, node_id = data[0], data[1]
+        for node in (self._drive, self._sensor):
+            if node_id in (0, node.node_id):
+                self._command(node, command)
+
+    def _command(self, node: CanopenNode, command: int) -> None:
+        was_operational = node.operational
+        transition = node.nmt_command(command)
+        if transition is None:
+            return
+        if transition.reset is not None:
+            self._reset(node, transition.reset)
+        self._pdo.update()
+        if (
+            node is self._drive
+            and was_operational
+            and node.nmt.state is not NmtState.OPERATIONAL
+            and transition.reset is None
+            and self._servo.state in (DriveState.OPERATION_ENABLED, DriveState.QUICK_STOP_ACTIVE)
+        ):
+            self._servo.fault(EmcyCause.LEFT_OPERATIONAL, self._clock())
+
+    def _reset(self, node: CanopenNode, kind: NmtReset) -> None:
+        node.reset(kind)
+        self._cycles.drive.p_offset = pressure_offset(self._sensor)
+        if node is self._drive and kind is NmtReset.APPLICATION:
+            self._drive_objects.reset_application(self._defaults, self._rated_torque_Nm)
+        node.boot()

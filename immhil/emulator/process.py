@@ -1,0 +1,186 @@
+"""The fake inverter process: options, signals, bus, and ``main``.
+
+Command line::
+
+    python -m immhil.emulator.fake_inverter --bus local --machine default --mold plate \\
+        [--channel C] [--delay-cycles 2] [--seed N | --no-noise] [--record FILE]
+
+(or ``python -m immhil.emulator``, or ``immhil fake-inverter``) runs until SIGINT or SIGTERM
+(exit status 0, bus shut down); see :func:`add_arguments` and :func:`run_fake_inverter`
+(docs/design.md sections 1 and 5).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+import threading
+from collections.abc import Sequence
+from types import FrameType
+from typing import Any
+
+from immhil.emulator.inverter import FakeInverter
+from immhil.errors import ImmHilError
+
+__all__ = ["add_arguments", "main", "run_fake_inverter"]
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """Add the fake inverter's options to ``parser`` (``immhil fake-inverter`` uses this)."""
+    parser.add_argument("--bus", default="local", help="bus config name or YAML path")
+    parser.add_argument("--channel", default=None, help="override the bus config's channel")
+    parser.add_argument("--machine", default="default", help="machine name or YAML path")
+    parser.add_argument("--mold", default="plate", help="mold name or YAML path")
+    parser.add_argument("--drive-node", type=int, default=1, help="CANopen node id of the drive")
+    parser.add_argument(
+        "--sensor-node", type=int, default=2, help="CANopen node id of the sensor interface"
+    )
+    parser.add_argument(
+        "--delay-cycles", type=int, default=None, help="setpoint delay D (default: machine's)"
+    )
+    parser.add_argument(
+        "--seed", type=int, default=0, help="noise seed of cycle 0 (cycle i: seed + i)"
+    )
+    parser.add_argument("--no-noise", action="store_true", help="noise-free sensors")
+    parser.add_argument(
+        "--sync-timeout-ms",
+        type=float,
+        default=100.0,
+        help="SYNC watchdog while the power stage is on; 0 disables it",
+    )
+    parser.add_argument("--record", default=None, help="CSV file for the true plant states")
+    parser.add_argument(
+        "--realtime",
+        action="store_true",
+        help="SCHED_FIFO on CPU 0 when permitted, as a drive's firmware has its own processor "
+        "(the gateway's loop takes CPU 1)",
+    )
+    parser.add_argument(
+        "--spin",
+        action="store_true",
+        help="poll the bus without blocking (saves the ~0.3 ms wake-up of a blocked process on "
+        "a virtual machine; burns its CPU: use with --realtime)",
+    )
+    parser.add_argument(
+        "--faults",
+        default=None,
+        metavar="F",
+        help="fault injection plan: name under configs/faults/ or YAML path (seeded)",
+    )
+    parser.add_argument(
+        "--fault-log", default=None, metavar="CSV", help="write every injected fault to CSV"
+    )
+    parser.add_argument("--devices", default=None, help="directory of drive.eds and sensor.eds")
+    return parser
+
+
+def run_fake_inverter(args: argparse.Namespace, out: Any = None) -> int:
+    """Run the fake inverter from parsed arguments until SIGINT or SIGTERM.
+
+    Parameters
+    ----------
+    args
+        The options of :func:`add_arguments`.
+    out
+        Optional :class:`immhil.cli.Out` for the start and stop lines (default: stderr).
+
+    Returns
+    -------
+    int
+        0 after a clean stop.
+
+    Raises
+    ------
+    ImmHilError
+        For a bad configuration (``ConfigError``) or a bus that cannot be opened
+        (``BusError``).
+    """
+    from immhil.bus.busconfig import load_bus, open_bus
+    from immhil.config import load_faults, load_machine, load_mold
+
+    def say(line: str) -> None:
+        if out is not None:
+            out.text(line)
+        else:
+            sys.stderr.write(line + "\n")
+            sys.stderr.flush()
+
+    machine = load_machine(args.machine)
+    mold = load_mold(args.mold)
+    cfg = load_bus(args.bus)
+    plan = load_faults(args.faults) if getattr(args, "faults", None) else None
+    timeout = None if not args.sync_timeout_ms else args.sync_timeout_ms
+    overrides = {} if args.channel is None else {"channel": args.channel}
+    stop = threading.Event()
+    previous: dict[int, Any] = {}
+    if threading.current_thread() is threading.main_thread():
+
+        def on_signal(signum: int, frame: FrameType | None) -> None:
+            stop.set()
+
+        for signum in (signal.SIGINT, signal.SIGTERM):
+            previous[signum] = signal.signal(signum, on_signal)
+    if getattr(args, "realtime", False):
+        from immhil.rt import DRIVE_CPU, try_realtime
+
+        for note in try_realtime(DRIVE_CPU, priority=49):
+            say(f"fake inverter: {note}")
+    try:
+        bus = open_bus(cfg, **overrides)
+        try:
+            with FakeInverter(
+                bus,
+                machine,
+                mold,
+                drive_node=args.drive_node,
+                sensor_node=args.sensor_node,
+                delay_cycles=args.delay_cycles,
+                seed=None if args.no_noise else args.seed,
+                sync_timeout_ms=timeout,
+                record_path=args.record,
+                devices_dir=args.devices,
+                faults=plan,
+                fault_log=getattr(args, "fault_log", None),
+                poll_s=0.0 if getattr(args, "spin", False) else 0.005,
+            ) as inverter:
+                say(
+                    f"fake inverter: drive node {args.drive_node}, sensor node "
+                    f"{args.sensor_node}, machine '{machine.name}', mold '{mold.name}' on "
+                    f"{getattr(bus, 'channel_info', cfg.name)}"
+                )
+                inverter.serve(stop)
+                c = inverter.counters
+                say(
+                    f"fake inverter: stopped after {c.syncs} SYNCs, {c.rpdos} setpoints, "
+                    f"{c.cycles} cycles, {c.faults} faults"
+                )
+        finally:
+            bus.shutdown()
+    finally:
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``python -m immhil.emulator[.fake_inverter]``: parse ``argv``, run; the exit status."""
+    parser = argparse.ArgumentParser(
+        prog="python -m immhil.emulator.fake_inverter",
+        description="Emulate the servo drive (CiA 402), the sensor interface and the "
+        "injection unit as CANopen slaves until SIGINT or SIGTERM.",
+    )
+    add_arguments(parser)
+    parser.add_argument("-v", "--verbose", action="count", default=0, help="more logging")
+    args = parser.parse_args(argv)
+    logging.basicConfig(
+        level=max(logging.DEBUG, logging.WARNING - 10 * args.verbose),
+        format="%(levelname)s %(name)s: %(message)s",
+        stream=sys.stderr,
+    )
+    try:
+        return run_fake_inverter(args)
+    except ImmHilError as err:
+        sys.stderr.write(f"fake inverter: error: {err}\n")
+        return 2
