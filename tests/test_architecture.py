@@ -16,10 +16,12 @@ from pathlib import Path
 
 import pytest
 
+from immhil._compat import MOVED
+
 ROOT = Path(__file__).resolve().parent.parent
 PKG = ROOT / "immhil"
 
-LEAVES = ("errors", "units", "rt", "endpoints", "progress")
+LEAVES = ("errors", "units", "rt", "endpoints", "progress", "_compat")
 LEVELS: tuple[tuple[str, ...], ...] = (
     LEAVES,
     ("config", "plant"),
@@ -152,3 +154,29 @@ def test_nothing_cites_a_file_outside_the_repository():
 def test_the_outside_pattern_matches_what_it_should():
     assert _OUTSIDE.search("see ../" + "shared/x") and _OUTSIDE.search("DESIGN" + ".md sec")
     assert not _OUTSIDE.search("docs/design.md section 3")
+
+
+@pytest.mark.parametrize("old", sorted(MOVED))
+def test_an_old_flat_module_path_imports_the_moved_module_with_a_warning(old, monkeypatch):
+    import importlib
+    import sys
+
+    monkeypatch.delitem(sys.modules, old, raising=False)
+    with pytest.warns(DeprecationWarning, match=MOVED[old].replace(".", r"\.")):
+        module = importlib.import_module(old)
+    assert module is importlib.import_module(MOVED[old])
+
+
+def test_every_module_of_the_flat_layout_still_imports():
+    """The modules of the flat layout before the move (0.1.0): each is a moved module or a
+    subpackage of the same name that re-exports its public names."""
+    flat = {
+        "analysis", "baseline", "cia402", "cli", "commissioning", "config", "controller",
+        "demo", "drive", "driveparams", "emulation", "endpoints", "errors", "estimator",
+        "experiments", "fake_inverter", "faults", "gateway", "hil", "identify", "metrics",
+        "model", "montecarlo", "mpc", "plots", "progress", "references", "report", "riccati",
+        "rt", "safety", "sim", "units",
+    }  # fmt: skip
+    here = {_unit(p) for p in _modules()}
+    missing = {m for m in flat if f"immhil.{m}" not in MOVED and m not in here}
+    assert not missing

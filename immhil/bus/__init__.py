@@ -1,4 +1,4 @@
-"""The bus layer: transports, device descriptions and the frame codec.
+"""The fieldbus: transports, bus files, device descriptions, frame codec, CANopen words.
 
 Submodules
 ----------
@@ -11,6 +11,15 @@ codec
 busconfig
     Bus YAML files (``configs/bus/*.yaml``): :func:`~immhil.bus.busconfig.load_bus`,
     :func:`~immhil.bus.busconfig.open_bus`.
+cia402
+    CiA 402 controlwords, statuswords and the power drive state machine, the CiA 301 NMT
+    state machine and the COB-IDs of the predefined connection set: the one definition the
+    gateway, the commissioning commands, the safety monitor and the emulated drive use.
+sdo
+    SDO read/write helpers with one-line errors.
+driveparams
+    The one table of drive parameters (object, scale, machine field) for bring-up and
+    ``immhil params``.
 
 The names below are imported lazily, so that loading the ``immhil_unix`` interface through
 python-can's entry point does not import canopen or cantools.
@@ -18,8 +27,7 @@ python-can's entry point does not import canopen or cantools.
 
 from __future__ import annotations
 
-import importlib
-from typing import Any
+from immhil._compat import lazy_getattr
 
 __all__ = ["BusConfig", "FrameCodec", "UnixCanBus", "load_bus", "open_bus", "vcan_available"]
 
@@ -33,9 +41,4 @@ _LAZY = {
 }
 
 
-def __getattr__(name: str) -> Any:
-    """Import the public names of the submodules on first use (PEP 562)."""
-    module = _LAZY.get(name)
-    if module is None:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    return getattr(importlib.import_module(module), name)
+__getattr__ = lazy_getattr(__name__, _LAZY)
