@@ -242,7 +242,7 @@ def test_safety_file_loads_and_rejects_bad_values(tmp_path):
 def test_held_cycles_are_interpolated_for_the_metrics():
     import numpy as np
 
-    from immhil.gateway.bringup import interpolate_held
+    from immhil.record.metrics import interpolate_held
 
     k = np.arange(10.0)
     x = 0.1 - 1e-4 * k  # the screw moves at 0.1 m/s

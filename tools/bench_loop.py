@@ -32,6 +32,7 @@ from immhil.config import SafetyParams, load_machine, load_scenario
 from immhil.experiments.sim import build_controller
 from immhil.gateway.bringup import Gateway
 from immhil.gateway.hil import FakeInverterProcess, open_gateway_buses
+from immhil.gateway.loop import LoopOptions
 from immhil.rt import realtime
 
 
@@ -126,17 +127,17 @@ def realtime_run(
                     ctrl = build_controller("mpc", machine, sc)
                     ctrl.warm_up()
                     gw.enable()  # power stage off between shots: no SYNC runs meanwhile
-                    m = gw.run_cycle(sc, ctrl, lockstep=False, safety=TIMING_ONLY)
+                    res = gw.run(sc, ctrl, LoopOptions(safety=TIMING_ONLY))
                     gw.disable()
-                    if m["safety"]["stop_reason"]:  # e.g. the drive's SYNC watchdog fired
-                        trips.append(m["safety"]["stop_detail"])
-                    st = gw.last_stats
-                    periods = np.diff(np.array(st.sync_s)) * 1e6
+                    if res.safety["stop_reason"]:  # e.g. the drive's SYNC watchdog fired
+                        trips.append(res.safety["stop_detail"])
+                    rec = res.record
+                    periods = np.diff(rec["sync_s"]) * 1e6
                     sync.append(periods[1:])  # the first period follows the long first cycle
-                    lat += st.latency_us
-                    rpdo += st.rpdo_us
-                    cycles += st.cycles
-                    misses += st.deadline_misses
+                    lat.append(rec["rx_latency_us"])
+                    rpdo.append(rec["rpdo_us"])
+                    cycles += res.stats.cycles
+                    misses += res.stats.deadline_misses
             gw.disable()
         finally:
             gw.close()
@@ -144,8 +145,8 @@ def realtime_run(
             c.shutdown()
     return {
         "sync_period_us": np.concatenate(sync),
-        "latency_us": np.array(lat),
-        "rpdo_us": np.array(rpdo),
+        "latency_us": np.concatenate(lat),
+        "rpdo_us": np.concatenate(rpdo),
         "cycles": cycles,
         "misses": misses,
         "trips": trips,
@@ -165,7 +166,7 @@ def lockstep_rate(cfg_name: str, channel: str | None) -> tuple[int, float]:
             ctrl.warm_up()
             gw.bring_up()
             t0 = time.perf_counter()
-            m = gw.run_cycle(sc, ctrl, lockstep=True, ramp_down_cycles=0)
+            m = gw.run(sc, ctrl, LoopOptions(lockstep=True, ramp_down_cycles=0)).metrics
             dt = time.perf_counter() - t0
             gw.disable()
         finally:

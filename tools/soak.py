@@ -42,8 +42,10 @@ import numpy as np
 from immhil.bus.busconfig import load_bus
 from immhil.config import load_faults, load_machine, load_safety, load_scenario
 from immhil.experiments.sim import build_controller
-from immhil.gateway.bringup import Gateway, RunLogger
+from immhil.gateway.bringup import Gateway
 from immhil.gateway.hil import FakeInverterProcess, open_gateway_buses
+from immhil.gateway.loop import LoopOptions, LoopResult
+from immhil.gateway.runlog import RunLogger
 from immhil.rt import realtime
 
 DAMAGING = {"tpdo_loss", "tpdo_late", "stale", "corrupt", "wrong_dlc"}
@@ -110,6 +112,65 @@ def _enable(gw: Gateway, attempts: int = 5) -> None:
     gw.enable()
 
 
+class _Tally:
+    """What the soak counts, per injection cycle ``c``. The held cycles are kept as compact
+    arrays: the soak's own bookkeeping must not grow the process whose memory it measures (a
+    set of tuples costs ~100 bytes a cycle)."""
+
+    def __init__(self) -> None:
+        self.held_by_shot: dict[int, np.ndarray] = {}
+        self.ran: dict[int, int] = {}  # injection cycle -> cycles the gateway ran
+        self.stops: Counter[str] = Counter()
+        self.rejected: Counter[str] = Counter()
+        self.cycles = 0
+        self.misses = 0
+
+    def add(self, c: int, res: LoopResult) -> None:
+        """Count the gateway's run ``res`` of injection cycle ``c``."""
+        sv, cols = res.safety, res.columns
+        n = int(res.metrics["cycles"])
+        self.ran[c] = n + (1 if sv["stop_reason"] else 0)  # the tripping cycle too
+        if cols:
+            self.held_by_shot[c] = np.flatnonzero(cols["fresh"] == 0.0).astype(np.int32)
+        if sv["stop_reason"]:
+            self.stops[sv["stop_reason"]] += 1
+            self.held_by_shot[c] = np.append(
+                self.held_by_shot.get(c, np.zeros(0, np.int32)), int(sv["stop_cycle"])
+            ).astype(np.int32)
+        self.rejected.update({k: v for k, v in sv["rejected"].items() if v})
+        self.cycles += n
+        self.misses += int(res.metrics["deadline_misses"])
+
+    def held(self) -> set[tuple[int, int]]:
+        """(injection cycle, gateway cycle) of every held cycle."""
+        return {(c, int(k)) for c, ks in self.held_by_shot.items() for k in ks}
+
+
+def _injected(
+    fault_log: Path, ran: dict[int, int], overflow: int
+) -> tuple[Counter[str], set[tuple[int, int]], int]:
+    """Faults injected within the cycles the gateway ran: by kind, the (injection cycle,
+    gateway cycle) they damaged, and the duplicates."""
+    injected: Counter[str] = Counter()
+    expected_held: set[tuple[int, int]] = set()
+    dups = 0
+    with fault_log.open() as f:
+        for row in csv.DictReader(f):
+            c, kind = int(row["cycle"]), row["kind"]
+            # the fake inverter counts the SYNCs it got: a SYNC lost on the way (a receiver
+            # queue overflow, counted in tx_dropped) shifts its count against the gateway's
+            # cycle k; the SYNC counter it echoes tells which k it was
+            i = _gateway_cycle(int(row["sync"]), int(row["counter"]), overflow)
+            if i >= ran.get(c, 0):
+                continue  # during the ramp-down or the stop, after the gateway's last cycle
+            injected[kind] += 1
+            if kind in DAMAGING:
+                expected_held.add((c, i))
+            elif kind == "duplicate":
+                dups += 1
+    return injected, expected_held, dups
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -133,13 +194,7 @@ def main(argv: list[str] | None = None) -> int:
     cfg = load_bus("local")
     fault_log = out / "faults.csv"
     print(f"soak: {args.minutes:g} min real time, faults '{plan.name}', logs in {out}")
-    # held cycles per injection cycle, as compact arrays: the soak's own bookkeeping must not
-    # grow the process whose memory it measures (a set of tuples costs ~100 bytes a cycle)
-    held_by_shot: dict[int, np.ndarray] = {}
-    ran: dict[int, int] = {}  # injection cycle -> cycles the gateway ran
-    stops: Counter[str] = Counter()
-    rejected: Counter[str] = Counter()
-    cycles = misses = 0
+    tally = _Tally()
     t_start = time.monotonic()
     with FakeInverterProcess(
         "local", "default", "plate", channel=chan, seed=0, realtime=args.fake_realtime,
@@ -173,29 +228,16 @@ def main(argv: list[str] | None = None) -> int:
                     # write): the power stage is off then, else the drive's SYNC watchdog
                     # (100 ms) would fault it, as on a real machine
                     _enable(gw)
-                    m = gw.run_cycle(sc, ctrl, lockstep=False, logger=logger, safety=safety)
+                    res = gw.run(sc, ctrl, LoopOptions(safety=safety), logger=logger)
                     gw.disable()
-                    sv = m["safety"]
-                    cols = gw.last_columns
-                    n = int(m["cycles"])
-                    ran[c] = n + (1 if sv["stop_reason"] else 0)  # the tripping cycle too
-                    if cols:
-                        held_by_shot[c] = np.flatnonzero(cols["fresh"] == 0.0).astype(np.int32)
-                    if sv["stop_reason"]:
-                        stops[sv["stop_reason"]] += 1
-                        held_by_shot[c] = np.append(
-                            held_by_shot.get(c, np.zeros(0, np.int32)), int(sv["stop_cycle"])
-                        ).astype(np.int32)
-                    rejected.update({k: v for k, v in sv["rejected"].items() if v})
-                    cycles += n
-                    misses += int(m["deadline_misses"])
+                    tally.add(c, res)
                     c += 1
                     now = time.monotonic()
                     if now - last_print > 30.0:
                         last_print = now
                         print(
-                            f"  {now - t_start:6.0f} s: {c} injection cycles, {cycles} cycles, "
-                            f"{sum(stops.values())} safe stops",
+                            f"  {now - t_start:6.0f} s: {c} injection cycles, {tally.cycles} "
+                            f"cycles, {sum(tally.stops.values())} safe stops",
                             flush=True,
                         )
         finally:
@@ -207,29 +249,12 @@ def main(argv: list[str] | None = None) -> int:
             for b in (cyclic, service):
                 b.shutdown()
     wall = time.monotonic() - t_start
-    held = {(c, int(k)) for c, ks in held_by_shot.items() for k in ks}
-    overflow = gw.codec.sync_overflow
-    # -- faults injected vs detected ------------------------------------------------------------
-    injected: Counter[str] = Counter()
-    expected_held: set[tuple[int, int]] = set()
-    dups = 0
-    with fault_log.open() as f:
-        for row in csv.DictReader(f):
-            c, kind = int(row["cycle"]), row["kind"]
-            # the fake inverter counts the SYNCs it got: a SYNC lost on the way (a receiver
-            # queue overflow, counted in tx_dropped) shifts its count against the gateway's
-            # cycle k; the SYNC counter it echoes tells which k it was
-            i = _gateway_cycle(int(row["sync"]), int(row["counter"]), overflow)
-            if i >= ran.get(c, 0):
-                continue  # during the ramp-down or the stop, after the gateway's last cycle
-            injected[kind] += 1
-            if kind in DAMAGING:
-                expected_held.add((c, i))
-            elif kind == "duplicate":
-                dups += 1
+    held = tally.held()
+    cycles, misses, stops, rejected = tally.cycles, tally.misses, tally.stops, tally.rejected
+    injected, expected_held, dups = _injected(fault_log, tally.ran, gw.codec.sync_overflow)
     detected = expected_held & held
     own = held - expected_held
-    print(f"\nran {wall / 60:.1f} min: {len(ran)} injection cycles, {cycles} control cycles")
+    print(f"\nran {wall / 60:.1f} min: {len(tally.ran)} injection cycles, {cycles} control cycles")
     print(
         f"  deadline misses {misses} ({misses / max(cycles, 1) * 1e4:.0f} per 10^4 cycles), "
         f"held cycles {len(held)}, safe stops {dict(stops) or 0}"

@@ -12,7 +12,7 @@ leaves the antechamber, so every pump revolution either moves the screw (compres
 melt cushion) or compresses oil, and the pressures stay where the script puts them. Each is
 an open-loop script of pump speed setpoints ``n_p^d`` whose segments end on time or on a
 measured pressure threshold (all thresholds far below ``p_h^max``, the screw moves a few mm
-at most), run through the gateway's own 1 ms loop (:meth:`immhil.gateway.bringup.Gateway.run_cycle`,
+at most), run through the gateway's own 1 ms loop (:meth:`immhil.gateway.bringup.Gateway.run`,
 lockstep by default) as a scripted "controller":
 
 * ``compression-rear`` (``x_s = 0.8 x_max``, a large cushion) and ``compression-front``
@@ -64,11 +64,9 @@ All other machine parameters (areas, volumes, masses, friction, ``eta_hm``, ``be
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import dataclasses
 import enum
-import json
 import logging
 import math
 import re
@@ -344,7 +342,8 @@ class Record:
 
     @staticmethod
     def from_columns(experiment: Experiment, cols: dict[str, np.ndarray]) -> Record:
-        """From the per-cycle columns of a run (gateway ``last_columns`` or simulation)."""
+        """From the per-cycle columns of a run (:attr:`~immhil.gateway.loop.LoopResult.columns`
+        of the gateway, or the simulation's)."""
         return Record(
             experiment,
             *(np.asarray(cols[c], dtype=np.float64).copy() for c in CHANNELS),
@@ -570,7 +569,7 @@ def run_experiments(
     """Bring the drive up, run each experiment through the gateway loop, shut the drive down.
 
     Each experiment starts a fresh emulated cycle at its ``x_start`` (0x2200, written by
-    :meth:`~immhil.gateway.bringup.Gateway.run_cycle`); frames and ``cycles.csv`` of each go to
+    :meth:`~immhil.gateway.bringup.Gateway.run`); frames and ``cycles.csv`` of each go to
     ``out_dir/<experiment>/``. The drive is left with its power stage off on every exit path
     that can reach it.
 
@@ -582,8 +581,10 @@ def run_experiments(
         An experiment did not run to its end (pressure threshold not reached, screw moved).
     """
     from immhil.bus.cia402 import STATUSWORD_OPERATION_ENABLED, STATUSWORD_STATE_MASK
-    from immhil.gateway.bringup import Gateway, RunLogger
+    from immhil.gateway.bringup import Gateway
     from immhil.gateway.hil import open_gateway_buses
+    from immhil.gateway.loop import LoopOptions
+    from immhil.gateway.runlog import RunLogger
 
     service, cyclic = open_gateway_buses(cfg, channel)
     gw = None
@@ -611,14 +612,9 @@ def run_experiments(
             bar.set_postfix_str(e.name)
             ctrl = ScriptedExperiment(e, machine.drive.T_s)
             logger = RunLogger(Path(out_dir) / e.name) if out_dir is not None else None
+            opts = LoopOptions(lockstep=lockstep, fill_timeout=min(e.t_max, 60.0))
             try:
-                gw.run_cycle(
-                    experiment_scenario(e, machine),
-                    ctrl,
-                    lockstep=lockstep,
-                    logger=logger,
-                    fill_timeout=min(e.t_max, 60.0),
-                )
+                res = gw.run(experiment_scenario(e, machine), ctrl, opts, logger=logger)
             finally:
                 with contextlib.suppress(DriveFault):  # a lost drive: the error that matters
                     gw.disable()  # is the one already raised, or the next enable's
@@ -631,7 +627,7 @@ def run_experiments(
                     f"experiment {e.name} did not reach its pressure thresholds within "
                     f"{e.t_max:g} s: is the nozzle closed?"
                 )
-            records.append(Record.from_columns(e, gw.last_columns))
+            records.append(Record.from_columns(e, res.columns))
             bar.update(1)
         return records
     finally:
@@ -882,147 +878,6 @@ def write_report(res: dict[str, Any], path: Path, plot_name: str | None) -> Path
     return path
 
 
-# --------------------------------------------------------------------------------------------
-# CLI
-# --------------------------------------------------------------------------------------------
-
-
-def cmd_identify(args: argparse.Namespace, out: Any) -> int:
-    """The ``identify`` subcommand: experiments over the bus, fit, machine YAML and report."""
-    import datetime as _dt
-
-    from immhil.bus.busconfig import load_bus
-    from immhil.config import load_machine, load_mold
-
-    cfg = load_bus(args.bus)
-    machine = load_machine(args.machine)
-    mold = load_mold(args.mold)
-    check_closed_nozzle(mold)
-    names = tuple(n.strip() for n in args.params.split(",") if n.strip())
-    unknown = [n for n in names if n not in PARAMETER_NAMES]
-    if unknown or not names:
-        raise ConfigError(f"--params: unknown {unknown}; choose from {','.join(PARAMETER_NAMES)}")
-    out_dir = (
-        Path(args.out)
-        if args.out
-        else Path("runs") / ("identify-" + _dt.datetime.now().strftime("%Y%m%d-%H%M%S"))
-    )
-    exps = default_experiments(machine)
-    mode = "real-time" if args.realtime else "lockstep"
-    out.text(
-        f"identify: bus '{cfg.name}' ({cfg.interface}:{args.channel or cfg.channel}), {mode}, "
-        f"start values from machine '{machine.name}', mold '{mold.name}' (nozzle must be closed)"
-    )
-    out.text("experiments (the pump moves the screw a few mm against the closed nozzle):")
-    for e in exps:
-        out.text(f"  {e.name}: {e.description}")
-    t0 = time.monotonic()
-    records = run_experiments(
-        cfg,
-        machine,
-        exps,
-        channel=args.channel,
-        lockstep=not args.realtime,
-        out_dir=out_dir,
-        node_timeout=args.node_timeout,
-        progress=not args.no_progress,
-    )
-    t_exp = time.monotonic() - t0
-    out.text(f"experiments done in {t_exp:.1f} s; fitting {', '.join(names)}")
-    bar = _tqdm(None, not args.no_progress, "fit")
-    bar.unit = "eval"
-    fit = fit_parameters(machine, mold, records, names=names, progress=lambda i: bar.update(1))
-    bar.close()
-    if not fit.success:
-        raise IdentifyError(f"the fit did not converge: {fit.message}")
-    reference = load_machine(args.reference) if args.reference else None
-    res = result_dict(machine, fit, records, reference)
-    new = identified_machine(machine, fit)
-    files = [write_machine_yaml(machine, fit, out_dir / "machine-identified.yaml")]
-    by = {p.name: p for p in PARAMETERS}
-    start_vals = {by[e.name].index: e.start for e in fit.estimates}
-    fit_vals = {by[e.name].index: e.value for e in fit.estimates}
-    sims0 = [replay(machine, mold, r, start_vals) for r in records]
-    sims1 = [replay(new, mold, r, fit_vals) for r in records]
-    files.append(plot_fit(records, sims0, sims1, machine, out_dir / "identify.png"))
-    files.append(write_report(res, out_dir / "identify.md", "identify.png"))
-    res["files"] = [str(f) for f in files] + [
-        str(out_dir / r.experiment.name / "cycles.csv") for r in records
-    ]
-    res["duration_s"] = {"experiments": t_exp, "total": time.monotonic() - t0}
-    jpath = out_dir / "identify.json"
-    res["files"].append(str(jpath))
-    jpath.write_text(json.dumps(res, indent=2) + "\n")
-    out.text(format_table(res))
-    off = fit.correlation[~np.eye(len(names), dtype=bool)]
-    worst = float(np.max(np.abs(off))) if off.size else 0.0
-    if worst > 0.95:
-        out.text(f"  note: estimates correlate up to {worst:.2f}; see the report")
-    for f in res["files"]:
-        out.text(f"  wrote {f}")
-    out.result(res)
-    return 0
-
-
-def register(subparsers: Any, formatter_class: type[argparse.HelpFormatter]) -> Any:
-    """Add the ``identify`` subcommand to ``subparsers``; returns its parser."""
-    p = subparsers.add_parser(
-        "identify",
-        help="commissioning experiments and a fit of beta_p, beta_ci, beta_0, eta_vol, J_p",
-        description="Runs safe commissioning experiments with the nozzle closed (two "
-        "melt-cushion compressions at the rear and the front of the stroke up to 70 bar, and "
-        "pump speed steps below 30 bar) through the gateway loop, then fits the parameters "
-        "the paper names as uncertain -- beta_p, beta_ci (4), beta_0 (2), the leakage c_vol "
-        "of eta_vol = 1 - c_vol p_h (5) and J_p (6) -- by replaying the logged setpoints "
-        "through the complete model. Writes machine-identified.yaml, identify.json, "
-        "identify.md and identify.png (nominal vs identified with 95 % intervals) and the "
-        "logs of each experiment into --out.",
-        epilog="Example (fake inverter with a closed nozzle in another terminal):\n"
-        "  immhil fake-inverter --bus local --machine default --mold melt-cushion "
-        "--sync-timeout-ms 60000\n"
-        "  immhil identify --bus local --machine default-off30 --out runs/identify",
-        formatter_class=formatter_class,
-    )
-    p.add_argument("--bus", default="local", help="bus config name or path")
-    p.add_argument("--channel", default=None, help="override of the bus channel")
-    p.add_argument(
-        "--machine", default="default", help="machine name or YAML path (the start values)"
-    )
-    p.add_argument(
-        "--mold",
-        default="melt-cushion",
-        help="the closed nozzle as a mold (conductance 0), name or YAML path",
-    )
-    p.add_argument(
-        "--params",
-        default=",".join(PARAMETER_NAMES),
-        help="comma-separated parameters to fit (the others keep the machine file's values)",
-    )
-    p.add_argument(
-        "--reference",
-        default=None,
-        metavar="MACHINE",
-        help="a machine file to compare the identified values with (e.g. the fake inverter's)",
-    )
-    p.add_argument("--out", default=None, help="output directory (default runs/identify-<time>)")
-    p.add_argument(
-        "--realtime",
-        action="store_true",
-        help="SYNC on the wall clock (a real drive); default lockstep (virtual time)",
-    )
-    p.add_argument(
-        "--node-timeout", type=float, default=10.0, help="wait this long for the nodes [s]"
-    )
-    p.add_argument("--no-progress", action="store_true", help="no progress bars")
-    p.add_argument(
-        "--json",
-        action="store_true",
-        help="print one JSON object on stdout (human text goes to stderr)",
-    )
-    p.set_defaults(func=cmd_identify)
-    return p
-
-
 __all__ = [
     "PARAMETERS",
     "PARAMETER_NAMES",
@@ -1036,12 +891,10 @@ __all__ = [
     "ScriptedExperiment",
     "Segment",
     "check_closed_nozzle",
-    "cmd_identify",
     "default_experiments",
     "experiment_scenario",
     "fit_parameters",
     "identified_machine",
-    "register",
     "replay",
     "result_dict",
     "run_experiments",

@@ -23,6 +23,7 @@ from immhil.bus.busconfig import load_bus
 from immhil.config import load_machine, load_mold, load_scenario
 from immhil.experiments.sim import build_controller
 from immhil.gateway.hil import FakeInverterProcess, run_hil, write_metrics
+from immhil.record.cycles import read_cycles
 from immhil.record.plots import plot_run
 
 __all__ = ["DEMO_TESTS", "run_demo"]
@@ -108,37 +109,22 @@ def run_demo(
             files.append(write_metrics(m, test_dir))
             files.append(test_dir / "frames.log")
             files.append(test_dir / "cycles.csv")
-            cols = _read_cycles(test_dir / "cycles.csv")
-            files.append(
-                plot_run(
-                    cols,
-                    machine,
-                    f"MPC over the bus: {scenario_name} / {mold_name}",
-                    test_dir / "run.png",
+            cols = read_cycles(test_dir / "cycles.csv")
+            if cols.get("t") is not None and cols["t"].size > 0:  # not stopped before cycle 0
+                files.append(
+                    plot_run(
+                        cols,
+                        machine,
+                        f"MPC over the bus: {scenario_name} / {mold_name}",
+                        test_dir / "run.png",
+                    )
                 )
-            )
         report = out_dir / "report.md"
         report.write_text(_report(results, realtime))
         files.append(report)
     finally:
         shutil.rmtree(chan_root, ignore_errors=True)
     return {"tests": results, "files": [str(f) for f in files]}
-
-
-def _read_cycles(path: Path) -> dict:
-    """``cycles.csv`` of a gateway run back into SI columns (for the plots)."""
-    import numpy as np
-
-    from immhil.experiments.sim import CSV_UNITS
-    from immhil.gateway.bringup import GW_UNITS
-
-    inverse = {v[0]: (k, v[1]) for k, v in {**CSV_UNITS, **GW_UNITS}.items()}
-    data = np.genfromtxt(path, delimiter=",", names=True)
-    cols = {}
-    for name in data.dtype.names:
-        key, scale = inverse.get(name, (name, 1.0))
-        cols[key] = np.atleast_1d(data[name]) * scale
-    return cols
 
 
 def _report(results: dict[str, dict], realtime: bool) -> str:
@@ -150,6 +136,9 @@ def _report(results: dict[str, dict], realtime: bool) -> str:
         "",
     ]
     for name, m in results.items():
+        if "fill" not in m:  # stopped before its first cycle
+            lines += [f"## {name} (mold {m.get('mold')})", "", "- no cycle ran", ""]
+            continue
         f, p, s = m["fill"], m["pack"], m["solver"]
         lines += [
             f"## {name} (mold {m.get('mold')})",

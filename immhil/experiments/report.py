@@ -20,36 +20,12 @@ import numpy as np
 
 from immhil.bus.codec import FrameCodec
 from immhil.errors import ConfigError, FrameError
-from immhil.experiments.sim import CSV_UNITS
-from immhil.gateway.bringup import GW_UNITS, interpolate_held
-from immhil.record.metrics import compute_metrics
+from immhil.record.cycles import read_cycles
+from immhil.record.metrics import compute_metrics, interpolate_held
 from immhil.record.plots import plot_run
+from immhil.record.schema import PHASE_CODE
 
 log = logging.getLogger(__name__)
-
-
-def read_cycles(path: Path) -> dict[str, np.ndarray]:
-    """``cycles.csv`` (edge units) back into SI columns; tolerates a truncated last line."""
-    inverse = {v[0]: (k, v[1]) for k, v in {**CSV_UNITS, **GW_UNITS}.items()}
-    lines = Path(path).read_text().splitlines()
-    if not lines:
-        raise ConfigError("empty cycles file", file=str(path))
-    head = lines[0].split(",")
-    rows = []
-    for line in lines[1:]:
-        cells = line.split(",")
-        if len(cells) != len(head):
-            break  # a crash can cut the last line
-        try:
-            rows.append([float(c) for c in cells])
-        except ValueError:
-            break
-    data = np.array(rows, dtype=float).reshape(-1, len(head))
-    cols = {}
-    for i, name in enumerate(head):
-        key, scale = inverse.get(name, (name, 1.0))
-        cols[key] = data[:, i] * scale
-    return cols
 
 
 def read_frames(path: Path) -> Iterator[can.Message]:
@@ -58,7 +34,11 @@ def read_frames(path: Path) -> Iterator[can.Message]:
     A log cut by a crash ends in a partial line (candump ``.log``, ``.asc``) or a partial
     object (``.blf``); what comes before it is read, the rest is reported once in the log.
     """
-    it = iter(can.LogReader(str(path)))
+    try:
+        it = iter(can.LogReader(str(path)))
+    except Exception as err:  # an empty or cut .blf fails on its file header
+        log.warning("%s: unreadable (%s): no frames", path, err)
+        return
     n = 0
     while True:
         try:
@@ -132,38 +112,71 @@ def cycles_from_frames(path: Path, codec: FrameCodec, T_s: float) -> dict[str, n
     return cols
 
 
-def build_report(
-    source: Path, out_dir: Path | None = None, *, machine: object, scenario: object | None = None
-) -> dict:
-    """Regenerate plot and ``report.md`` of a run directory or a frame log."""
-    source = Path(source)
+_SIGNALS = ("t", "x_s", "p_h", "n_p", "tau_el")
+"""The columns a report needs (as received by the gateway)."""
+
+
+def _load(source: Path, machine: object) -> tuple[dict[str, np.ndarray], str, Path, dict | None]:
+    """The record of a run directory (its ``cycles.csv``, or its frame log if the CSV is
+    missing or holds no cycle) or of a frame log: columns, what they came from, the file, and
+    the stored ``metrics.json`` of the directory (None if there is none)."""
+    stored = None
     if source.is_dir():
         csv_path = source / "cycles.csv"
-        if not csv_path.exists():
-            frames = sorted(source.glob("frames.*"))
-            if not frames:
+        frames = sorted(source.glob("frames.*"))
+        cols = read_cycles(csv_path) if csv_path.exists() else {}
+        if _cycles(cols) > 0 or not frames:
+            if not csv_path.exists():
                 raise ConfigError(
                     "neither cycles.csv nor a frames.* log in the directory", file=str(source)
                 )
-            source = frames[0]
-        out_dir = out_dir or (source if source.is_dir() else source.parent)
-    else:
-        out_dir = out_dir or source.parent
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    T_s = machine.drive.T_s
-    if source.is_dir():
-        cols = read_cycles(source / "cycles.csv")
-        kind = "cycles.csv"
-        old = source / "metrics.json"
-        stored = json.loads(old.read_text()) if old.exists() else None
-    elif source.exists():
-        codec = FrameCodec.from_devices(rated_torque_Nm=machine.drive.tau_max)
-        cols = cycles_from_frames(source, codec, T_s)
-        kind = f"frame log {source.name}"
-        stored = None
-    else:
+            stored = _stored_metrics(source / "metrics.json")
+            return _checked(cols, csv_path), "cycles.csv", source, stored
+        if csv_path.exists():
+            log.warning("%s holds no complete cycle: reading %s", csv_path, frames[0].name)
+        source = frames[0]
+    if not source.exists():
         raise ConfigError("no such run directory or frame log", file=str(source))
+    codec = FrameCodec.from_devices(rated_torque_Nm=machine.drive.tau_max)
+    cols = cycles_from_frames(source, codec, machine.drive.T_s)
+    return cols, f"frame log {source.name}", source, stored
+
+
+def _cycles(cols: dict[str, np.ndarray]) -> int:
+    return int(cols["t"].size) if "t" in cols else 0
+
+
+def _checked(cols: dict[str, np.ndarray], path: Path) -> dict[str, np.ndarray]:
+    """``cols`` if it has a cycle and the signals a report needs, else a clear error."""
+    missing = [c for c in _SIGNALS if c not in cols]
+    if cols and missing:
+        raise ConfigError(
+            f"not the cycles.csv of a run: no column {', '.join(missing)}", file=str(path)
+        )
+    if _cycles(cols) == 0:
+        raise ConfigError(
+            "no complete cycle in the record (the file is empty, holds only its header or is "
+            "cut before the end of its first line): nothing to report",
+            file=str(path),
+        )
+    return cols
+
+
+def _stored_metrics(path: Path) -> dict | None:
+    """The ``metrics.json`` of the run, or None if there is none or it is cut."""
+    if not path.exists():
+        return None
+    try:
+        stored = json.loads(path.read_text())
+    except ValueError as err:
+        log.warning("%s unreadable (%s): ignored", path, err)
+        return None
+    return stored if isinstance(stored, dict) else None
+
+
+def _with_references(cols: dict[str, np.ndarray], scenario: object | None, T_s: float) -> None:
+    """Fill in ``v_d``, ``p_limit`` and (for a frame log) the phases and ``p_d`` from the
+    scenario; what cannot be known becomes NaN."""
     n = cols["t"].size
     if scenario is not None:
         vx, vv = np.asarray(scenario.v_x), np.asarray(scenario.v_v)
@@ -171,7 +184,6 @@ def build_report(
         cols.setdefault("p_limit", np.full(n, scenario.p_limit))
         if "phase" not in cols:  # a frame log: replay the phase logic on the measurements
             from immhil.control.references import PhaseLogic, References
-            from immhil.experiments.sim import PHASE_CODE
 
             logic = PhaseLogic(scenario, T_s)
             refs = References(scenario, T_s)
@@ -183,26 +195,26 @@ def build_report(
                 if ph.value != "fill":
                     p_d[k] = refs.p_d(logic.t_pack(k))
             cols["phase"], cols["p_d"] = phase, p_d
-    for name in ("phase", "v_d", "p_d", "p_limit", "q_no_hat"):
+    for name in ("phase", "v_d", "p_d", "p_limit", "q_no_hat", "n_p_d"):
         cols.setdefault(name, np.full(n, np.nan))
-    metrics = None
-    cols = interpolate_held(cols)  # as the gateway computed them (held cycles interpolated)
-    if np.isfinite(cols["phase"]).all() and np.isfinite(cols["v_d"]).all():
-        metrics = compute_metrics(
-            T_s=T_s,
-            phase=cols["phase"],
-            x_s=cols["x_s"],
-            p_h=cols["p_h"],
-            v_d=cols["v_d"],
-            p_d=np.nan_to_num(cols["p_d"]),
-            p_limit=float(np.nanmax(cols["p_limit"]))
-            if np.isfinite(cols["p_limit"]).any()
-            else np.inf,
-            n_p=cols["n_p"],
-            tau_el=cols["tau_el"],
-            machine=machine,
-        )
-    png = plot_run(cols, machine, f"report: {source.name}", out_dir / "report.png")
+
+
+def _metrics(cols: dict[str, np.ndarray], machine: object, T_s: float) -> dict | None:
+    """The paper's metrics, if the record has phases and references."""
+    if not (np.isfinite(cols["phase"]).all() and np.isfinite(cols["v_d"]).all()):
+        return None
+    p_limit = cols["p_limit"]
+    return compute_metrics(
+        T_s=T_s, phase=cols["phase"], x_s=cols["x_s"], p_h=cols["p_h"], v_d=cols["v_d"],
+        p_d=np.nan_to_num(cols["p_d"]),
+        p_limit=float(np.nanmax(p_limit)) if np.isfinite(p_limit).any() else np.inf,
+        n_p=cols["n_p"], tau_el=cols["tau_el"], machine=machine,
+    )  # fmt: skip
+
+
+def _markdown(
+    source: Path, kind: str, n: int, T_s: float, metrics: dict | None, stored: dict | None
+) -> str:
     lines = [
         f"# Run report: {source}",
         "",
@@ -230,6 +242,28 @@ def build_report(
     if stored is not None:
         lines += [f"setpoints_sha256 of the run: `{stored.get('setpoints_sha256')}`", ""]
     lines += ["![run](report.png)", ""]
+    return "\n".join(lines)
+
+
+def build_report(
+    source: Path, out_dir: Path | None = None, *, machine: object, scenario: object | None = None
+) -> dict:
+    """Regenerate plot and ``report.md`` of a run directory or a frame log.
+
+    A record cut by a crash gives the report of the cycles it holds; one without a single
+    complete cycle (an empty ``cycles.csv`` and frame log) raises a
+    :class:`~immhil.errors.ConfigError` that says so.
+    """
+    source = Path(source)
+    cols, kind, source, stored = _load(source, machine)
+    out_dir = Path(out_dir or (source if source.is_dir() else source.parent))
+    out_dir.mkdir(parents=True, exist_ok=True)
+    T_s = machine.drive.T_s
+    n = cols["t"].size
+    _with_references(cols, scenario, T_s)
+    cols = interpolate_held(cols)  # as the gateway computed them (held cycles interpolated)
+    metrics = _metrics(cols, machine, T_s)
+    png = plot_run(cols, machine, f"report: {source.name}", out_dir / "report.png")
     md = out_dir / "report.md"
-    md.write_text("\n".join(lines))
+    md.write_text(_markdown(source, kind, n, T_s, metrics, stored))
     return {"source": str(source), "cycles": n, "metrics": metrics, "files": [str(png), str(md)]}

@@ -10,7 +10,6 @@ setpoint frames bit for bit (``setpoints_sha256``).
 
 from __future__ import annotations
 
-import csv
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -18,37 +17,23 @@ from pathlib import Path
 import numpy as np
 
 from immhil.bus.codec import FrameCodec
-from immhil.control.references import Phase, References, max_cycles
+from immhil.control.references import Phase, max_cycles
 from immhil.emulator.sync import DriveEmulation
 from immhil.gateway.decode import GatewayCodec
-from immhil.record.metrics import compute_metrics
-from immhil.units import BAR, CM3, MM, RPM
+from immhil.record.cycles import write_cycles
+from immhil.record.metrics import run_metrics
+from immhil.record.run import ReferenceColumns, RunRecord
+from immhil.record.schema import CSV_UNITS, PHASE_CODE, SIM_COLUMNS
 
-PHASE_CODE = {Phase.FILL: 0, Phase.PACK: 1, Phase.DONE: 2}
+COLUMNS = SIM_COLUMNS
+"""The per-cycle columns (SI) of a simulated run, in CSV order (:mod:`immhil.record.schema`)."""
 
-# per-cycle columns (SI) of a run, in CSV order
-COLUMNS = (
-    "k", "t", "phase",
-    "x_s", "p_h", "n_p", "tau_el",  # as received by the gateway
+CYCLE_COLUMNS = (
+    "phase", "x_s", "p_h", "n_p", "tau_el",
     "x_s_true", "v_s_true", "p_ac_true", "p_h_true", "n_p_true", "q_no_true",
-    "x_d", "v_d", "p_d", "p_limit",
-    "p_h_hat", "q_no_hat", "c_no_hat",
-    "n_p_d", "iterations", "solve_us", "t_pack",
+    "p_h_hat", "q_no_hat", "c_no_hat", "n_p_d", "iterations", "solve_us", "t_pack",
 )  # fmt: skip
-
-# CSV header and scale (SI -> edge unit) per column
-CSV_UNITS = {
-    "k": ("k", 1.0), "t": ("t_s", 1.0), "phase": ("phase", 1.0),
-    "x_s": ("x_s_mm", MM), "p_h": ("p_h_bar", BAR), "n_p": ("n_p_rpm", RPM),
-    "tau_el": ("tau_el_Nm", 1.0), "x_s_true": ("x_s_true_mm", MM),
-    "v_s_true": ("v_s_true_mm_s", MM), "p_ac_true": ("p_ac_true_bar", BAR),
-    "p_h_true": ("p_h_true_bar", BAR), "n_p_true": ("n_p_true_rpm", RPM),
-    "q_no_true": ("q_no_true_cm3_s", CM3), "x_d": ("x_d_mm", MM), "v_d": ("v_d_mm_s", MM),
-    "p_d": ("p_d_bar", BAR), "p_limit": ("p_limit_bar", BAR), "p_h_hat": ("p_h_hat_bar", BAR),
-    "q_no_hat": ("q_no_hat_cm3_s", CM3), "c_no_hat": ("c_no_hat_SI", 1.0),
-    "n_p_d": ("n_p_d_rpm", RPM), "iterations": ("iterations", 1.0),
-    "solve_us": ("solve_us", 1.0), "t_pack": ("t_pack_s", 1.0),
-}  # fmt: skip
+"""The columns :func:`simulate` writes per cycle, in row order (the references are derived)."""
 
 
 def build_controller(
@@ -80,16 +65,7 @@ class SimResult:
 
     def write_csv(self, path: Path) -> Path:
         """Write ``cycles.csv`` with edge units (mm, bar, rpm, cm^3/s)."""
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        names = [c for c in COLUMNS if c in self.columns]
-        cols = [self.columns[c] / CSV_UNITS[c][1] for c in names]
-        with path.open("w", newline="") as f:
-            w = csv.writer(f)
-            w.writerow([CSV_UNITS[c][0] for c in names])
-            for row in zip(*cols, strict=True):
-                w.writerow([f"{v:.6g}" for v in row])
-        return path
+        return write_cycles(path, self.columns)
 
 
 def simulate(
@@ -129,12 +105,12 @@ def simulate(
     codec = codec or FrameCodec.from_devices(rated_torque_Nm=plant.drive.tau_max)
     drive = DriveEmulation(plant, mold, codec, scenario.x_start, seed=seed)
     gw = GatewayCodec(codec)
-    refs = References(scenario, T_s)
     k_max = max_cycles(scenario, T_s, fill_timeout)
-    cols = {c: np.full(k_max, np.nan) for c in COLUMNS}
+    rec = RunRecord(CYCLE_COLUMNS, k_max, ReferenceColumns.of(scenario, T_s))
     unit = drive.unit
+    logic = getattr(controller, "logic", None)
+    nan = np.nan
     counter = 0
-    k = 0
     warm_up = getattr(controller, "warm_up", None)
     if warm_up is not None:
         warm_up()  # JIT / cache load outside the timed cycles
@@ -146,29 +122,22 @@ def simulate(
         drive.receive_setpoint(gw.setpoint(n_d, counter))
         ph = controller.phase
         last = getattr(controller, "last", None)
-        logic = getattr(controller, "logic", None)
-        t_pack = logic.t_pack(k) if logic is not None else 0.0
         s = drive.last_sample
-        row = (
-            k, k * T_s, PHASE_CODE[ph],
-            m.x_s, m.p_h, m.n_p, m.tau_el,
+        rec.row(k, (
+            PHASE_CODE[ph], m.x_s, m.p_h, m.n_p, m.tau_el,
             s.x_s, unit.v_s, unit.p_ac, s.p_h, s.n_p, unit.q_no,
-            refs.x_d(k * T_s), refs.v_d(m.x_s),
-            refs.p_d(t_pack) if ph is not Phase.FILL else np.nan, scenario.p_limit,
-            getattr(last, "p_h_hat", np.nan), getattr(last, "q_no_hat", np.nan),
-            getattr(last, "c_no_hat", np.nan),
-            n_d, getattr(last, "iterations", np.nan), getattr(last, "solve_us", np.nan), t_pack,
-        )  # fmt: skip
-        for name, v in zip(COLUMNS, row, strict=True):
-            cols[name][k] = v
+            getattr(last, "p_h_hat", nan), getattr(last, "q_no_hat", nan),
+            getattr(last, "c_no_hat", nan), n_d, getattr(last, "iterations", nan),
+            getattr(last, "solve_us", nan), logic.t_pack(k) if logic is not None else 0.0,
+        ))  # fmt: skip
         if progress is not None and k % 100 == 0:
             progress(k, k_max)
         if ph is Phase.FILL and k * T_s >= fill_timeout:
             break
         if ph is Phase.DONE:
             break
-    n = k + 1
-    cols = {c: a[:n] for c, a in cols.items()}
+    n = rec.n
+    cols = rec.columns()
     metrics = run_metrics(cols, machine, scenario, T_s)
     metrics.update(
         {
@@ -182,37 +151,6 @@ def simulate(
         }
     )
     return SimResult(cols, metrics, list(drive.latched_cycles))
-
-
-def run_metrics(
-    cols: dict[str, np.ndarray], machine: object, scenario: object, T_s: float
-) -> dict:
-    """Metrics from the received signals, the solver statistics and the ``truth`` block."""
-    vx = np.asarray(scenario.v_x)
-    vv = np.asarray(scenario.v_v)
-    p_d = np.nan_to_num(cols["p_d"])
-    received = compute_metrics(
-        T_s=T_s, phase=cols["phase"], x_s=cols["x_s"], p_h=cols["p_h"], v_d=cols["v_d"],
-        p_d=p_d, p_limit=scenario.p_limit, n_p=cols["n_p"], tau_el=cols["tau_el"],
-        t_pack=cols["t_pack"], machine=machine,
-    )  # fmt: skip
-    out = {"fill": received["fill"], "pack": received["pack"], "extra": received["extra"]}
-    if "x_s_true" in cols and np.isfinite(cols["x_s_true"]).all():
-        truth = compute_metrics(
-            T_s=T_s, phase=cols["phase"], x_s=cols["x_s_true"], p_h=cols["p_h_true"],
-            v_d=np.interp(cols["x_s_true"], vx, vv), p_d=p_d, p_limit=scenario.p_limit,
-            v_s=cols["v_s_true"],
-        )  # fmt: skip
-        out["truth"] = {"fill": truth["fill"], "pack": truth["pack"]}
-    us = cols["solve_us"][np.isfinite(cols["solve_us"])]
-    it = cols["iterations"][np.isfinite(cols["iterations"])]
-    out["solver"] = {
-        "median_us": float(np.median(us)) if us.size else None,
-        "p99_us": float(np.percentile(us, 99)) if us.size else None,
-        "max_us": float(us.max()) if us.size else None,
-        "max_iterations": int(it.max()) if it.size else None,
-    }
-    return out
 
 
 def write_run(res: SimResult, out_dir: Path, machine: object, title: str) -> list[Path]:
@@ -229,3 +167,16 @@ def write_run(res: SimResult, out_dir: Path, machine: object, title: str) -> lis
     files.append(mpath)
     files.append(plot_run(res.columns, machine, title, out_dir / "run.png"))
     return files
+
+
+__all__ = [
+    "COLUMNS",
+    "CSV_UNITS",
+    "CYCLE_COLUMNS",
+    "PHASE_CODE",
+    "SimResult",
+    "build_controller",
+    "run_metrics",
+    "simulate",
+    "write_run",
+]

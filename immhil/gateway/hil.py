@@ -7,7 +7,6 @@ it and makes sure it ends on every exit path.
 
 from __future__ import annotations
 
-import contextlib
 import json
 import logging
 import signal
@@ -20,8 +19,10 @@ from pathlib import Path
 from immhil.bus.busconfig import BusConfig, open_bus
 from immhil.bus.cia402 import cob_emcy, cob_heartbeat, cob_sdo_tx
 from immhil.errors import BusError, DriveFault
-from immhil.gateway.bringup import Gateway, RunLogger
-from immhil.rt import normal_scheduling, realtime
+from immhil.gateway.bringup import Gateway
+from immhil.gateway.loop import LoopOptions
+from immhil.gateway.runlog import RunLogger
+from immhil.rt import normal_scheduling
 
 log = logging.getLogger(__name__)
 
@@ -205,20 +206,12 @@ def run_hil(
         if warm_up is not None:
             warm_up()  # JIT / cache load before the drive is enabled and SYNC supervised
         info = gw.bring_up()
-        rt = realtime() if (realtime_sched and not lockstep) else contextlib.nullcontext([])
-        with rt as notes:
-            for note in notes:
-                log.warning(note)
-            metrics = gw.run_cycle(
-                scenario,
-                controller,
-                lockstep=lockstep,
-                logger=logger,
-                stop=stop,
-                progress=progress,
-                safety=safety,
-                lockstep_timeout_s=lockstep_timeout_s,
-            )
+        opts = LoopOptions(
+            lockstep=lockstep, realtime_sched=realtime_sched, safety=safety,
+            lockstep_timeout_s=lockstep_timeout_s,
+        )  # fmt: skip
+        res = gw.run(scenario, controller, opts, logger=logger, stop=stop, progress=progress)
+        metrics = res.metrics
         metrics["bring_up"] = info
         return metrics
     finally:

@@ -8,6 +8,10 @@ measured: it is the central difference of the measured position over +-2 cycles 
 paper's velocity transients (tens of ms).
 
 Edge units in the keys: mm/s, bar, rpm, s.
+
+:func:`compute_metrics` works on plain signals; :func:`run_metrics` is the metrics object of a
+run record (the received signals, the ``truth`` block where the record has the plant's true
+states, the solver statistics), and :func:`interpolate_held` prepares a gateway record for it.
 """
 
 from __future__ import annotations
@@ -142,4 +146,56 @@ def compute_metrics(
         if tau_el is not None:
             extra["tau_el_limit_violation_Nm"] = _pos(np.abs(tau_el) - d.tau_max)
     out["extra"] = extra
+    return out
+
+
+def interpolate_held(cols: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """The received signals with every held cycle (``fresh == 0``) interpolated linearly
+    between the valid cycles around it, for the metrics: a held position repeated in the
+    record would show as a stop and a jump of the screw (a velocity spike of tens of mm/s in
+    the +-2 ms difference of :func:`screw_velocity`) that did not happen. ``cycles.csv`` keeps
+    the values the controller was given."""
+    fresh = cols.get("fresh")
+    if fresh is None or fresh.size == 0:
+        return cols
+    ok = fresh > 0
+    if ok.all() or not ok.any():
+        return cols
+    k = np.arange(fresh.size, dtype=float)
+    out = dict(cols)
+    for c in ("x_s", "p_h", "n_p", "tau_el"):
+        out[c] = np.interp(k, k[ok], cols[c][ok])
+    return out
+
+
+def run_metrics(
+    cols: dict[str, np.ndarray], machine: object, scenario: object, T_s: float
+) -> dict:
+    """Metrics of a run record (column -> SI array, :mod:`immhil.record.schema`): from the
+    received signals, the solver statistics and, where the record has the plant's true
+    states, the ``truth`` block."""
+    vx = np.asarray(scenario.v_x)
+    vv = np.asarray(scenario.v_v)
+    p_d = np.nan_to_num(cols["p_d"])
+    received = compute_metrics(
+        T_s=T_s, phase=cols["phase"], x_s=cols["x_s"], p_h=cols["p_h"], v_d=cols["v_d"],
+        p_d=p_d, p_limit=scenario.p_limit, n_p=cols["n_p"], tau_el=cols["tau_el"],
+        t_pack=cols["t_pack"], machine=machine,
+    )  # fmt: skip
+    out = {"fill": received["fill"], "pack": received["pack"], "extra": received["extra"]}
+    if "x_s_true" in cols and np.isfinite(cols["x_s_true"]).all():
+        truth = compute_metrics(
+            T_s=T_s, phase=cols["phase"], x_s=cols["x_s_true"], p_h=cols["p_h_true"],
+            v_d=np.interp(cols["x_s_true"], vx, vv), p_d=p_d, p_limit=scenario.p_limit,
+            v_s=cols["v_s_true"],
+        )  # fmt: skip
+        out["truth"] = {"fill": truth["fill"], "pack": truth["pack"]}
+    us = cols["solve_us"][np.isfinite(cols["solve_us"])]
+    it = cols["iterations"][np.isfinite(cols["iterations"])]
+    out["solver"] = {
+        "median_us": float(np.median(us)) if us.size else None,
+        "p99_us": float(np.percentile(us, 99)) if us.size else None,
+        "max_us": float(us.max()) if us.size else None,
+        "max_iterations": int(it.max()) if it.size else None,
+    }
     return out

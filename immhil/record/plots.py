@@ -74,7 +74,8 @@ def plot_run(cols: dict[str, np.ndarray], machine: object, title: str, path: Pat
     ax[2].axhspan(
         -1.15 * d.n_max / RPM, -d.n_max / RPM, color="r", alpha=0.12, label="speed limit"
     )
-    dn = np.gradient(cols["n_p"], T_s)
+    # np.gradient needs two samples: a record cut after its first cycle has no acceleration
+    dn = np.gradient(cols["n_p"], T_s) if t.size >= 2 else np.zeros(t.size)
     at_acc = (dn <= 0.95 * d.dn_min) | (dn >= 0.95 * d.dn_max)
     if at_acc.any():
         ax[2].fill_between(
