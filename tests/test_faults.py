@@ -13,6 +13,7 @@ from __future__ import annotations
 import csv
 import json
 import math
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -25,7 +26,7 @@ from immhil.bus.busconfig import load_bus
 from immhil.bus.cia402 import DriveState
 from immhil.bus.codec import FrameCodec
 from immhil.commissioning.checks import drive_command
-from immhil.config import SafetyParams, load_machine, load_mold, load_scenario
+from immhil.config import SafetyParams, load_machine, load_mold, load_scenario, resolve_config
 from immhil.experiments.sim import build_controller, simulate
 from immhil.gateway.hil import FakeInverterProcess, run_hil
 
@@ -39,7 +40,13 @@ def _drive_state(chan: str) -> DriveState:
     return DriveState(res["state"])
 
 
-def _run(tmp: Path, faults: list[dict] | None, *, safety: dict | None = None):
+def _run(
+    tmp: Path,
+    faults: list[dict] | None,
+    *,
+    safety: dict | None = None,
+    scenario: str | Path = SCENARIO,
+):
     """Fake inverter with ``faults``, then ``immhil run --lockstep``; returns a result dict."""
     chan = str(tmp / "can")
     Path(chan).mkdir(parents=True)
@@ -52,7 +59,7 @@ def _run(tmp: Path, faults: list[dict] | None, *, safety: dict | None = None):
         extra = ["--faults", str(plan), "--fault-log", str(fault_log)]
     cmd = [
         sys.executable, "-m", "immhil.cli", "--quiet", "run", "--bus", "local",
-        "--channel", chan, "--scenario", SCENARIO, "--lockstep", "--out", str(out), "--json",
+        "--channel", chan, "--scenario", str(scenario), "--lockstep", "--out", str(out), "--json",
     ]  # fmt: skip
     if safety is not None:
         sp = tmp / "safety.yaml"
@@ -271,8 +278,19 @@ def test_the_fake_inverter_dying_mid_cycle_stops_the_gateway(tmp_path):
 
 
 def test_heartbeat_loss_stops_the_gateway(tmp_path):
-    res = _run(tmp_path, [{"kind": "heartbeat_loss", "start_s": 0.3}])
-    _trip(res, "heartbeat_loss", 300, 2000)  # 350 ms of wall time in lockstep
+    """The heartbeat is wall-clock time, the lockstep cycle virtual time: the gateway trips
+    when the drive's heartbeat has been silent for the lockstep heartbeat timeout (1 s of
+    wall time, however many cycles that is), so the scenario packs long enough (8 s of cycle
+    time) for any lockstep speed to reach the trip, and the silence is checked, not a cycle."""
+    sc = yaml.safe_load(resolve_config("scenarios", SCENARIO).read_text())
+    sc["packing_profile"] = [[0.0, 30.0], [8.0, 30.0]]
+    long_scenario = tmp_path / "long-packing.yaml"
+    long_scenario.write_text(yaml.safe_dump(sc))
+    res = _run(tmp_path, [{"kind": "heartbeat_loss", "start_s": 0.3}], scenario=long_scenario)
+    _trip(res, "heartbeat_loss", 300, 9000)
+    (trip,) = [e for e in res["events"] if e["kind"] == "trip:heartbeat_loss"]
+    silent_ms = float(re.search(r"for (\d+) ms", trip["detail"]).group(1))
+    assert 1000 <= silent_ms < 2000, trip  # the lockstep heartbeat timeout, 1 s
     assert res["state"] is DriveState.SWITCH_ON_DISABLED
 
 
