@@ -180,3 +180,29 @@ def test_every_module_of_the_flat_layout_still_imports():
     here = {_unit(p) for p in _modules()}
     missing = {m for m in flat if f"immhil.{m}" not in MOVED and m not in here}
     assert not missing
+
+
+# the public names of the flat layout's modules whose name is now a subpackage
+_OLD_PUBLIC = {
+    "immhil.gateway": ("Gateway", "RealClock", "RunLogger", "CycleStats", "interpolate_held"),
+    "immhil.experiments": (
+        "Run", "run_one", "compare", "metrics_rows", "format_table", "validation_suite",
+        "results_markdown",
+    ),
+    "immhil.commissioning": (
+        "CheckItem", "frame_bits", "cyclic_bus_load", "bus_check", "drive_command", "connected",
+        "params_command", "SensorTolerances", "sensor_check",
+    ),
+}  # fmt: skip
+
+
+@pytest.mark.parametrize("package", sorted(_OLD_PUBLIC))
+def test_a_subpackage_keeps_the_names_of_the_module_it_replaced(package):
+    import importlib
+
+    pkg = importlib.import_module(package)
+    for name in _OLD_PUBLIC[package]:
+        assert name in pkg.__all__, name
+        assert callable(getattr(pkg, name)), name
+    with pytest.raises(AttributeError):
+        pkg.no_such_name  # noqa: B018

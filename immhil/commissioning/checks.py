@@ -402,7 +402,7 @@ def sensor_check(
     slow drift does not count as noise) against ``sensors.x_noise_um`` / ``p_noise_bar``.
     Returns ``{"items": [CheckItem...], "ok", "stats"}``.
     """
-    from immhil.gateway.bringup import RealClock
+    from immhil.gateway.loop import RealClock
 
     tol = tol or SensorTolerances()
     nodes = nodes or {"drive": 1, "sensor": 2}

@@ -37,12 +37,10 @@ from immhil.bus.cia402 import (
 )
 from immhil.bus.codec import FrameCodec, default_devices_dir
 from immhil.bus.sdo import sdo_read, sdo_write, sdo_write_verify
-from immhil.errors import DriveFault, ImmHilError
-from immhil.gateway.loop import CycleStats, CyclicLoop, LoopOptions, LoopResult, RealClock
+from immhil.errors import DriveFault
+from immhil.gateway.loop import CyclicLoop, LoopOptions, LoopResult
 from immhil.gateway.runlog import RunLogger
 from immhil.gateway.safety import SafetyMonitor
-from immhil.record.metrics import interpolate_held  # its old import path
-from immhil.rt import normal_scheduling, realtime, try_realtime
 from immhil.units import UM
 
 log = logging.getLogger(__name__)
@@ -235,36 +233,5 @@ class Gateway:
         self.monitor = loop.monitor
         return loop.run(progress)
 
-    def run_cycle(
-        self,
-        scenario: object,
-        controller: object,
-        *,
-        clock: object | None = None,
-        logger: RunLogger | None = None,
-        stop: threading.Event | None = None,
-        progress: Callable[[int, int], None] | None = None,
-        **options: object,
-    ) -> dict:
-        """:meth:`run` with the :class:`~immhil.gateway.loop.LoopOptions` as keywords
-        (``lockstep=True``, ``safety=...``, ...); returns only the metrics."""
-        res = self.run(
-            scenario, controller, LoopOptions(**options), clock=clock, logger=logger, stop=stop,
-            progress=progress,
-        )  # fmt: skip
-        return res.metrics
 
-
-__all__ = [
-    "CycleStats",
-    "Gateway",
-    "ImmHilError",
-    "LoopOptions",
-    "LoopResult",
-    "RealClock",
-    "RunLogger",
-    "interpolate_held",
-    "normal_scheduling",
-    "realtime",
-    "try_realtime",
-]
+__all__ = ["Gateway"]

@@ -38,7 +38,7 @@ class GatewayCodec:
         self.setpoints = 0
 
     def measurement(self, k: int, frames: DriveFrames) -> Measurement:
-        """The :class:`~immhil.control.controller.Measurement` of cycle ``k`` from its three TPDOs."""
+        """The :class:`~immhil.control.controller.Measurement` of cycle ``k`` from its TPDOs."""
         return decode_cycle(self.codec, k, frames)[0]
 
     def setpoint(
