@@ -53,6 +53,7 @@ from pathlib import Path
 from types import MappingProxyType
 from typing import Any
 
+from immhil.bus.cia402 import cob_emcy, cob_heartbeat
 from immhil.config.files import DEVICES_PACKAGE, shipped_dir
 from immhil.errors import ConfigError, FrameError
 from immhil.units import BAR, MM, RPM, UM
@@ -428,8 +429,8 @@ def load_device(path: str | Path, node_id: int) -> DeviceDescription:
         sync_cob_id=sync_cob_id,
         sync_overflow=_int_value(od, 0x1019, 0, path, 0),
         cycle_period_us=_int_value(od, 0x1006, 0, path, 0),
-        emcy_cob_id=_int_value(od, 0x1014, 0, path, 0x80 + node_id) & _COB_ID_MASK,
-        heartbeat_cob_id=0x700 + node_id,
+        emcy_cob_id=_int_value(od, 0x1014, 0, path, cob_emcy(node_id)) & _COB_ID_MASK,
+        heartbeat_cob_id=cob_heartbeat(node_id),
         od=od,
     )
 

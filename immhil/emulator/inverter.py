@@ -20,7 +20,7 @@ from typing import Any
 
 import can
 
-from immhil.bus.cia402 import DriveState, NmtService
+from immhil.bus.cia402 import DriveState, NmtService, cob_rpdo, cob_tpdo
 from immhil.bus.codec import FrameCodec, default_devices_dir
 from immhil.emulator.cycles import InjectionCycles
 from immhil.emulator.emcy import EmcyCause
@@ -163,7 +163,9 @@ class FakeInverter:
         make_codec = functools.partial(_codec, self.devices_dir, drive_node, sensor_node)
         if codec is None:
             codec = make_codec(machine.drive.tau_max)
-        if codec.rpdo_id != 0x200 + drive_node or codec.sensor_tpdo_id != 0x180 + sensor_node:
+        if codec.rpdo_id != cob_rpdo(1, drive_node) or codec.sensor_tpdo_id != cob_tpdo(
+            1, sensor_node
+        ):
             raise ConfigError(
                 "the codec was compiled for other node ids",
                 value=(f"RPDO 0x{codec.rpdo_id:03X}", f"sensor TPDO 0x{codec.sensor_tpdo_id:03X}"),
