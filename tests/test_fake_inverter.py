@@ -2,8 +2,8 @@
 
 The master side is python-canopen (RemoteNode: SDO client, NMT master, EMCY consumer,
 heartbeat consumer) on its own bus in the same channel directory; the fake inverter runs in a
-thread (and, once, as a real ``python -m immhil.emulator.fake_inverter`` subprocess). Waiting is done
-with timeouts and polling; an SDO round trip serves as a barrier ("every frame the inverter
+thread (and, once, as a real ``python -m immhil.emulator.fake_inverter`` subprocess). Waiting is
+done with timeouts and polling; an SDO round trip serves as a barrier ("every frame the inverter
 sent before this response has been received"). No test asserts wall-clock precision.
 """
 
