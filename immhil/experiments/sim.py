@@ -22,8 +22,8 @@ from immhil.emulator.sync import DriveEmulation
 from immhil.gateway.decode import GatewayCodec
 from immhil.record.cycles import write_cycles
 from immhil.record.metrics import run_metrics
-from immhil.record.run import ReferenceColumns, RunRecord
-from immhil.record.schema import CSV_UNITS, PHASE_CODE, SIM_COLUMNS
+from immhil.record.run import ReferenceColumns, RunRecord, controller_values
+from immhil.record.schema import CONTROLLER_COLUMNS, CSV_UNITS, PHASE_CODE, SIM_COLUMNS
 
 COLUMNS = SIM_COLUMNS
 """The per-cycle columns (SI) of a simulated run, in CSV order (:mod:`immhil.record.schema`)."""
@@ -31,7 +31,7 @@ COLUMNS = SIM_COLUMNS
 CYCLE_COLUMNS = (
     "phase", "x_s", "p_h", "n_p", "tau_el",
     "x_s_true", "v_s_true", "p_ac_true", "p_h_true", "n_p_true", "q_no_true",
-    "p_h_hat", "q_no_hat", "c_no_hat", "n_p_d", "iterations", "solve_us", "t_pack",
+    "n_p_d", *CONTROLLER_COLUMNS,
 )  # fmt: skip
 """The columns :func:`simulate` writes per cycle, in row order (the references are derived)."""
 
@@ -109,7 +109,6 @@ def simulate(
     rec = RunRecord(CYCLE_COLUMNS, k_max, ReferenceColumns.of(scenario, T_s))
     unit = drive.unit
     logic = getattr(controller, "logic", None)
-    nan = np.nan
     counter = 0
     warm_up = getattr(controller, "warm_up", None)
     if warm_up is not None:
@@ -121,14 +120,11 @@ def simulate(
         n_d = controller.step(m)
         drive.receive_setpoint(gw.setpoint(n_d, counter))
         ph = controller.phase
-        last = getattr(controller, "last", None)
         s = drive.last_sample
         rec.row(k, (
             PHASE_CODE[ph], m.x_s, m.p_h, m.n_p, m.tau_el,
             s.x_s, unit.v_s, unit.p_ac, s.p_h, s.n_p, unit.q_no,
-            getattr(last, "p_h_hat", nan), getattr(last, "q_no_hat", nan),
-            getattr(last, "c_no_hat", nan), n_d, getattr(last, "iterations", nan),
-            getattr(last, "solve_us", nan), logic.t_pack(k) if logic is not None else 0.0,
+            n_d, *controller_values(controller, logic, k),
         ))  # fmt: skip
         if progress is not None and k % 100 == 0:
             progress(k, k_max)

@@ -36,22 +36,20 @@ from immhil.control.references import Phase, max_cycles
 from immhil.gateway.decode import GatewayCodec
 from immhil.gateway.safety import RX_COMPLETE, RX_TPDO, SafetyMonitor, StopReason, safe_stop
 from immhil.record.metrics import interpolate_held, run_metrics
-from immhil.record.run import ReferenceColumns, RunRecord
-from immhil.record.schema import GATEWAY_ONLY, PHASE_CODE, TIMING_COLUMNS
+from immhil.record.run import ReferenceColumns, RunRecord, controller_values
+from immhil.record.schema import CONTROLLER_COLUMNS, GATEWAY_ONLY, PHASE_CODE, TIMING_COLUMNS
 from immhil.rt import realtime
 
 log = logging.getLogger(__name__)
 
 CYCLE_COLUMNS = (
-    "phase", "x_s", "p_h", "n_p", "tau_el",
-    "p_h_hat", "q_no_hat", "c_no_hat", "n_p_d", "iterations", "solve_us", "t_pack",
+    "phase", "x_s", "p_h", "n_p", "tau_el", "n_p_d", *CONTROLLER_COLUMNS,
     *GATEWAY_ONLY, *TIMING_COLUMNS,
 )  # fmt: skip
 """The columns the loop writes per cycle (:meth:`CyclicLoop._record`), in row order; the
 reference columns of ``cycles.csv`` are derived (:class:`~immhil.record.run.ReferenceColumns`)."""
 
 _DONE = PHASE_CODE[Phase.DONE]
-_NAN = float("nan")
 
 
 class RealClock:
@@ -408,13 +406,9 @@ class CyclicLoop:
         t_rx: float, t_done: float,
     ) -> None:  # fmt: skip
         """One row of the run record (:data:`CYCLE_COLUMNS`)."""
-        ctl = getattr(self.controller, "last", None)
-        logic = self.logic
         self.record.row(k, (
-            PHASE_CODE[ph], m.x_s, m.p_h, m.n_p, m.tau_el,
-            getattr(ctl, "p_h_hat", _NAN), getattr(ctl, "q_no_hat", _NAN),
-            getattr(ctl, "c_no_hat", _NAN), n_d, getattr(ctl, "iterations", _NAN),
-            getattr(ctl, "solve_us", _NAN), logic.t_pack(k) if logic is not None else 0.0,
+            PHASE_CODE[ph], m.x_s, m.p_h, m.n_p, m.tau_el, n_d,
+            *controller_values(self.controller, self.logic, k),
             slack * 1e6, (t_rx - t_sent) * 1e6, 1.0 if m.fresh else 0.0,
             t_sent, (t_done - t_sent) * 1e6,
         ))  # fmt: skip

@@ -20,6 +20,23 @@ from immhil.control.references import Phase, References
 from immhil.record.schema import CSV_UNITS, PHASE_CODE, REFERENCE_COLUMNS
 
 _FILL = PHASE_CODE[Phase.FILL]
+_NAN = float("nan")
+
+
+def controller_values(controller: object, logic: object | None, k: int) -> tuple:
+    """The values of :data:`~immhil.record.schema.CONTROLLER_COLUMNS` after the step of cycle
+    ``k``: from the controller's ``last`` step (NaN where a controller has no such value) and
+    ``logic.t_pack(k)`` (0 without phase logic). The simulation and the gateway loop both
+    record them with this, so the two records cannot drift apart."""
+    last = getattr(controller, "last", None)
+    return (
+        getattr(last, "p_h_hat", _NAN),
+        getattr(last, "q_no_hat", _NAN),
+        getattr(last, "c_no_hat", _NAN),
+        getattr(last, "iterations", _NAN),
+        getattr(last, "solve_us", _NAN),
+        logic.t_pack(k) if logic is not None else 0.0,
+    )
 
 
 @dataclass(frozen=True)
@@ -136,4 +153,4 @@ class RunRecord:
         return self.n
 
 
-__all__ = ["ReferenceColumns", "RunRecord"]
+__all__ = ["ReferenceColumns", "RunRecord", "controller_values"]

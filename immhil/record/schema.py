@@ -81,6 +81,11 @@ GATEWAY_COLUMNS: tuple[str, ...] = (
 )
 """The columns of a gateway run's ``cycles.csv``, in file order."""
 
+CONTROLLER_COLUMNS = ("p_h_hat", "q_no_hat", "c_no_hat", "iterations", "solve_us", "t_pack")
+"""What a harness records of the controller per cycle besides its setpoint: the estimates,
+the solver statistics of the last step and the time since switch-over
+(:func:`immhil.record.run.controller_values`)."""
+
 REFERENCE_COLUMNS = ("k", "t", "x_d", "v_d", "p_d", "p_limit")
 """Columns derived from the record and the scenario after the cycle (see the docstring)."""
 
@@ -95,6 +100,7 @@ def csv_columns(names: Iterable[str]) -> tuple[str, ...]:
 
 
 __all__ = [
+    "CONTROLLER_COLUMNS",
     "CSV_UNITS",
     "GATEWAY_COLUMNS",
     "GATEWAY_ONLY",
