@@ -18,6 +18,8 @@ import pytest
 
 from immhil.bus.busconfig import load_bus, open_bus, vcan_available
 from immhil.bus.unixcan import (
+    OVERRUN_ID,
+    SLOT_FORMAT,
     WIRE_FORMAT,
     UnixCanBus,
     UnixCanError,
@@ -49,7 +51,9 @@ def test_two_buses_exchange_frames(unix_bus_factory: Factory) -> None:
     got = b.recv(RECV_TIMEOUT)
     assert got is not None
     assert (got.arbitration_id, bytes(got.data), got.dlc) == (0x181, b"\xaa\xbb\xcc", 3)
-    assert got.is_rx and got.channel == a.channel
+    # a bus of the same process sent it: not received from another node (SocketCAN's rule
+    # for frames created on the local host, with a process in the place of a host)
+    assert not got.is_rx and got.channel == a.channel
     assert got.timestamp > 0
     assert a.recv(0) is None, "the sender must not receive its own frame"
     b.send(_msg(0x201, b"\x07"))
@@ -175,7 +179,21 @@ def test_fileno_works_with_select(unix_bus_factory: Factory) -> None:
     readable, _, _ = select.select([b.fileno()], [], [], RECV_TIMEOUT)
     assert readable == [b.fileno()]
     assert b.recv(0) is not None
+    assert b.recv(0) is None  # everything read: the wake-ups are taken
     assert select.select([b], [], [], 0)[0] == []
+
+
+def test_fileno_stays_readable_while_frames_wait(unix_bus_factory: Factory) -> None:
+    """select() on fileno() then one recv(0) per readiness (asyncio Notifier) gets them all."""
+    a, b = unix_bus_factory(), unix_bus_factory()
+    for i in range(5):
+        a.send(_msg(0x180 + i))
+    got = []
+    while select.select([b], [], [], 0.5)[0]:
+        msg = b.recv(0)
+        if msg is not None:
+            got.append(msg.arbitration_id)
+    assert got == [0x180 + i for i in range(5)]
 
 
 def test_notifier_delivers_frames(unix_bus_factory: Factory) -> None:
@@ -190,23 +208,89 @@ def test_notifier_delivers_frames(unix_bus_factory: Factory) -> None:
     assert got is not None and got.arbitration_id == 0x42
 
 
-def test_full_receiver_counts_drops_without_blocking(unix_bus_factory: Factory) -> None:
-    sender, stuck, reader = unix_bus_factory(), unix_bus_factory(), unix_bus_factory()
-    read = 0
-    for _ in range(20_000):  # bound: the kernel queue limit is far lower
-        sender.send(_msg(0x181))
-        read += len(_drain(reader))
-        if sender.tx_dropped >= 10:
-            break
-    assert sender.tx_dropped >= 10, "a receiver that never reads must overrun"
-    queued = len(_drain(stuck))
-    # every frame was either queued at the stuck receiver or counted as dropped for it ...
-    assert queued + sender.tx_dropped == sender.tx_frames
-    # ... and the stalled receiver did not starve the one that reads
-    assert read == sender.tx_frames
-    # once drained, the stuck receiver gets frames again
-    sender.send(_msg(0x182))
-    assert [m.arbitration_id for m in _drain(stuck)] == [0x182]
+def test_full_receiver_gets_an_overrun_error_frame_at_the_gap(unix_bus_factory: Factory) -> None:
+    sender = unix_bus_factory()
+    stuck = unix_bus_factory(rx_buffer_frames=16)
+    reader = unix_bus_factory()
+    read = []
+    for i in range(40):
+        sender.send(_msg(0x100 + i))
+        read += [m.arbitration_id for m in _drain(reader)]
+    assert sender.tx_dropped == 24, "a 16-frame buffer that is never read loses the rest"
+    assert read == [0x100 + i for i in range(40)], "the stalled receiver starved nobody"
+    got = _drain(stuck)
+    # the 16 oldest frames, then the gap as SocketCAN reports it
+    assert [m.arbitration_id for m in got[:16]] == [0x100 + i for i in range(16)]
+    assert len(got) == 17
+    err = got[16]
+    assert err.is_error_frame and err.arbitration_id == OVERRUN_ID == 0x004
+    assert err.dlc == 8 and err.data[1] == 0x01  # CAN_ERR_CRTL_RX_OVERFLOW
+    assert err.channel == stuck.channel
+    assert (stuck.rx_overruns, stuck.rx_lost) == (1, 24)
+    # drained, it has room again: later frames arrive in order, the gap is reported once
+    sender.send(_msg(0x1FE))
+    sender.send(_msg(0x1FF))
+    assert [m.arbitration_id for m in _drain(stuck)] == [0x1FE, 0x1FF]
+    assert stuck.rx_overruns == 1
+
+
+def test_gap_after_the_last_frame_is_reported_when_caught_up(unix_bus_factory: Factory) -> None:
+    sender = unix_bus_factory()
+    stuck = unix_bus_factory(rx_buffer_frames=16, ignore_rx_error_frames=False)
+    quiet = unix_bus_factory(rx_buffer_frames=16, ignore_rx_error_frames=True)
+    for i in range(20):
+        sender.send(_msg(0x100 + i))
+    got = _drain(stuck)
+    assert len(got) == 17 and got[-1].is_error_frame and stuck.rx_lost == 4
+    got_quiet = _drain(quiet)
+    assert len(got_quiet) == 16 and not any(m.is_error_frame for m in got_quiet)
+    assert (quiet.rx_overruns, quiet.rx_lost) == (1, 4), "ignored, but still counted"
+
+
+def test_one_order_for_every_receiver_and_the_own_echo(unix_bus_factory: Factory) -> None:
+    """Frames of several senders (threads) reach every receiver in one order, with one
+    timestamp each, non-decreasing in that order."""
+    import threading
+
+    senders = [unix_bus_factory(receive_own_messages=True) for _ in range(3)]
+    listeners = [unix_bus_factory() for _ in range(2)]
+
+    def burst(i: int) -> None:
+        for k in range(300):
+            senders[i].send(_msg(0x100 + i, k.to_bytes(2, "little")))
+
+    threads = [threading.Thread(target=burst, args=(i,)) for i in range(3)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    seqs = []
+    for bus in senders + listeners:
+        got = _drain(bus)
+        seqs.append([(m.arbitration_id, bytes(m.data), m.timestamp) for m in got])
+    assert all(len(q) == 900 for q in seqs)
+    assert all(q == seqs[0] for q in seqs), "every receiver, echo included, in one order"
+    stamps = [t for _, _, t in seqs[0]]
+    assert stamps == sorted(stamps)
+    # each sender's frames stay in its own order
+    for i in range(3):
+        mine = [int.from_bytes(d, "little") for a, d, _ in seqs[0] if a == 0x100 + i]
+        assert mine == list(range(300))
+
+
+def test_filtered_receiver_buffers_only_what_it_accepts(unix_bus_factory: Factory) -> None:
+    """Cyclic frames that a filtered bus would drop never fill its buffer (no false overrun)."""
+    a = unix_bus_factory()
+    b = unix_bus_factory(
+        rx_buffer_frames=16, can_filters=[{"can_id": 0x581, "can_mask": 0x7FF, "extended": False}]
+    )
+    for k in range(200):
+        a.send(_msg(0x181 + k % 3))
+        if k % 50 == 0:
+            a.send(_msg(0x581, bytes([k])))
+    got = _drain(b)
+    assert [bytes(m.data)[0] for m in got] == [0, 50, 100, 150]
+    assert b.rx_overruns == 0
 
 
 def test_peer_that_shut_down_is_dropped(unix_bus_factory: Factory) -> None:
@@ -224,34 +308,48 @@ def test_stale_socket_file_of_a_dead_process_is_unlinked(
     unix_bus_factory: Factory, unix_channel: str
 ) -> None:
     a, b = unix_bus_factory(), unix_bus_factory()
-    stale = os.path.join(unix_channel, "999999-deadbeef.sock")
-    ghost = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
-    ghost.bind(stale)
-    ghost.close()  # the file stays, as after a crash: nobody is bound to it
+    ghost = UnixCanBus(unix_channel)
+    stale = ghost._own_path
+    ghost._sock.close()  # a crash: the files stay, nobody is bound to the socket
+    ghost._sock = None
     a.send(_msg(0x3))
     assert a.peers_lost == 1
     assert not os.path.exists(stale)
+    assert not os.path.exists(stale[: -len(".sock")] + ".ring")
     assert [m.arbitration_id for m in _drain(b)] == [0x3]
     a.send(_msg(0x4))
     assert a.peers_lost == 1
 
 
-def test_malformed_datagrams_are_counted_and_skipped(unix_bus_factory: Factory) -> None:
+def test_datagrams_are_only_wake_ups(unix_bus_factory: Factory) -> None:
+    """Whatever arrives on the socket only wakes the bus: frames come from its buffer."""
     a, b = unix_bus_factory(), unix_bus_factory()
     raw = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
     try:
         raw.sendto(b"short", b._own_path)
-        raw.sendto(bytes(WIRE_FORMAT.size + 5), b._own_path)
-        raw.sendto(WIRE_FORMAT.pack(9, 0, 0, 0, 0x10, b""), b._own_path)  # bad version
-        raw.sendto(WIRE_FORMAT.pack(1, 0, 9, 0, 0x10, b""), b._own_path)  # classic DLC 9
-        raw.sendto(WIRE_FORMAT.pack(1, 0, 0, 0, 0x800, b""), b._own_path)  # 11-bit overflow
+        raw.sendto(WIRE_FORMAT.pack(1, 0, 1, 0, 0x10, b"x"), b._own_path)  # an old-style frame
     finally:
         raw.close()
+    assert b.recv(0.05) is None and b.rx_frames == 0
     a.send(_msg(0x55))
     got = b.recv(RECV_TIMEOUT)
     assert got is not None and got.arbitration_id == 0x55
-    assert b.rx_malformed == 5 and b.rx_frames == 1
     assert b.recv(0) is None
+
+
+def test_malformed_slots_are_counted_and_skipped(unix_bus_factory: Factory) -> None:
+    a, b = unix_bus_factory(), unix_bus_factory()
+    for aid in (0x10, 0x11, 0x12, 0x13):
+        a.send(_msg(aid))
+    mm, size = b._ring.mm, SLOT_FORMAT.size
+    base = len(mm) - b.rx_buffer_frames * size  # the slots follow the header
+    head = 24  # the frame part of a slot follows lost, timestamp, pid, bus id
+    mm[base + head] = 9  # slot 0: bad version
+    mm[base + size + head + 2] = 9  # slot 1: classic DLC 9
+    mm[base + 2 * size + head + 1] = 0x40  # slot 2: unknown flag
+    got = _drain(b)
+    assert [m.arbitration_id for m in got] == [0x13]
+    assert b.rx_malformed == 3 and b.rx_frames == 1
 
 
 def test_receive_own_messages(unix_bus_factory: Factory) -> None:
@@ -260,7 +358,8 @@ def test_receive_own_messages(unix_bus_factory: Factory) -> None:
     own = a.recv(RECV_TIMEOUT)
     assert own is not None and own.arbitration_id == 0x77 and not own.is_rx
     other = b.recv(RECV_TIMEOUT)
-    assert other is not None and other.is_rx
+    assert other is not None and other.arbitration_id == 0x77
+    assert a.recv(0) is None, "exactly one echo"
 
 
 def test_filters_are_applied(unix_bus_factory: Factory) -> None:
@@ -330,10 +429,15 @@ def test_detect_available_configs_lists_named_channels(tmp_path: Path, monkeypat
 
     monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
     bus = UnixCanBus("chanx")
+    dead = UnixCanBus("chandead")
+    dead._sock.close()  # killed: its files stay behind, nobody is bound to them
+    dead._sock = None
+    (tmp_path / "immhil-can" / "chanempty").mkdir()
     try:
         configs = can.detect_available_configs(interfaces=["immhil_unix"])
     finally:
         bus.shutdown()
+    assert [c["channel"] for c in configs] == ["chanx"], "only channels with a live bus"
     assert {"interface": "immhil_unix", "channel": "chanx"} in configs
 
 
@@ -367,6 +471,7 @@ def test_second_process_exchanges_frames(unix_bus_factory: Factory, unix_channel
     try:
         ready = bus.recv(60)
         assert ready is not None and bytes(ready.data) == b"ready"
+        assert ready.is_rx, "a frame of another process (node) is received"
         bus.send(_msg(0x200, b"\x01\x02\x03"))
         reply = bus.recv(60)
         assert reply is not None
@@ -566,17 +671,18 @@ def test_sender_side_filtering_skips_peers_that_would_drop(tmp_path_factory):
     b = UnixCanBus(chan, can_filters=[{"can_id": 0x181, "can_mask": 0x7FF, "extended": False}])
     c = UnixCanBus(chan)
     try:
-        assert Path(b._own_path + ".flt").exists()
+        flt = Path(b._own_path[: -len(".sock")] + ".flt")
+        assert flt.exists()
         for aid in (0x080, 0x181, 0x201):
             a.send(can.Message(arbitration_id=aid, data=[1], is_extended_id=False))
         got_b = [m.arbitration_id for m in iter(lambda: b.recv(0.05), None)]
         got_c = [m.arbitration_id for m in iter(lambda: c.recv(0.05), None)]
         assert got_b == [0x181]
         assert got_c == [0x080, 0x181, 0x201]
-        # only one datagram reached b's socket: the other two were never sent to it
+        # only one frame reached b's buffer: the other two were never written into it
         assert b.rx_frames == 1
         b.set_filters(None)  # filters removed: b receives everything again
-        assert not Path(b._own_path + ".flt").exists()
+        assert not flt.exists()
         a.send(can.Message(arbitration_id=0x080, data=[1], is_extended_id=False))
         assert b.recv(0.5).arbitration_id == 0x080
     finally:

@@ -19,7 +19,9 @@ Prints:
   stale, corrupted, cut) must show up as a held cycle of that cycle in the gateway's record;
   duplicates must be rejected; held cycles without an injected fault are the real-time loop's
   own receive deadline misses;
-* frames logged against frames the cyclic bus sent and received (nothing lost);
+* the frame log (every frame on the bus, read by a tap of its own opened before the
+  gateway's buses) against the frames the cyclic bus sent and received: nothing lost means no
+  error frame (receiver overrun) in it and at least every frame of the cyclic bus;
 * resident memory of both processes (median, p99, max of the samples, and the growth in the
   first and in the second half of the run: a leak grows in both, a heap that settles only in
   the first).
@@ -43,7 +45,7 @@ from immhil.bus.busconfig import load_bus
 from immhil.config import load_faults, load_machine, load_safety, load_scenario
 from immhil.experiments.sim import build_controller
 from immhil.gateway.bringup import Gateway
-from immhil.gateway.hil import FakeInverterProcess, open_gateway_buses
+from immhil.gateway.hil import FakeInverterProcess, open_frame_tap, open_gateway_buses
 from immhil.gateway.loop import LoopOptions, LoopResult
 from immhil.gateway.runlog import RunLogger
 from immhil.rt import realtime
@@ -201,8 +203,8 @@ def main(argv: list[str] | None = None) -> int:
         extra=["--faults", str(plan.source), "--fault-log", str(fault_log)],
     ) as fake:  # fmt: skip
         mem = _MemorySampler(fake.proc.pid)
+        logger = RunLogger(out, tap=open_frame_tap(cfg, chan))  # before the gateway's buses
         service, cyclic = open_gateway_buses(cfg, chan)
-        logger = RunLogger(out)
         gw = Gateway(service, cyclic, machine)
         try:
             for _ in range(60):
@@ -269,10 +271,11 @@ def main(argv: list[str] | None = None) -> int:
         f"  duplicates injected {dups} (frames: x3 for 'all'), rejected as duplicate/stale: "
         f"{rejected.get('duplicate', 0)} / {rejected.get('stale', 0)}; rejected: {dict(rejected)}"
     )
+    complete = logger.error_frames == 0 and logger.frames_logged >= sent + received
     print(
         f"  frames: cyclic bus sent {sent} + received {received} = {sent + received}, "
-        f"logged {logger.frames_logged} "
-        f"({'nothing lost' if logger.frames_logged == sent + received else 'MISMATCH'})"
+        f"logged {logger.frames_logged} (the whole bus), {logger.error_frames} error frames "
+        f"({'nothing lost' if complete else 'FRAMES LOST'})"
     )
     if mem.samples:
         s = np.array(mem.samples, dtype=float)
@@ -281,7 +284,7 @@ def main(argv: list[str] | None = None) -> int:
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
     print(f"  gateway peak RSS (getrusage) {peak:.1f} MB")
     print(f"  frames the cyclic bus could not deliver (receiver queue full): {tx_dropped}")
-    ok = logger.frames_logged == sent + received and detected == expected_held
+    ok = complete and detected == expected_held
     return 0 if ok else 1
 
 

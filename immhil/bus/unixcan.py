@@ -1,57 +1,102 @@
-"""A python-can interface over AF_UNIX datagram sockets: many processes, one host, no server.
+"""A python-can interface over shared memory and AF_UNIX sockets: one host, no server.
 
 The interface is registered as ``immhil_unix`` through the ``can.interface`` entry point, so
 ``can.Bus(interface="immhil_unix", channel="demo")``, ``python -m can.logger -i immhil_unix -c
 demo`` and ``python -m can.viewer -i immhil_unix -c demo`` work like with any other interface.
+
+What a receiver sees (the promises of a CAN bus)
+------------------------------------------------
+- **One order.** Every bus on a channel, the sender's own echo included
+  (``receive_own_messages``), receives the frames in the same order, and no frame is received
+  before a frame that caused it: a TPDO that answers a SYNC comes after that SYNC everywhere.
+- **No silent loss.** Every receiver has a buffer of ``rx_buffer_frames`` frames (default
+  16384: 3 s of a 1 kHz loop with 5 frames per cycle). A receiver that falls further behind
+  loses the newest frames, as a SocketCAN socket whose queue is full does, and is told: at the
+  place of the gap it receives an error frame in SocketCAN form (``is_error_frame``,
+  ``arbitration_id`` 0x004 = ``CAN_ERR_CRTL``, 8 data bytes, ``data[1]`` 0x01 =
+  ``CAN_ERR_CRTL_RX_OVERFLOW``), and :attr:`UnixCanBus.rx_overruns` / ``rx_lost`` count the
+  gaps and the frames. ``ignore_rx_error_frames=True`` suppresses the error frames (as with
+  python-can's socketcan interface); the counters still count.
+- **Bus timestamps.** ``msg.timestamp`` is the wall-clock time (``time.time()``) at which the
+  frame entered the bus, the same for every receiver, taken while the sender holds the bus:
+  the timestamps are non-decreasing in bus order. This is the moment the frame reached every
+  receiver's buffer (a hardware timestamp of one shared controller); a time taken when the
+  receiving process gets round to reading would mostly measure its scheduling (frames queued
+  during a bring-up were stamped 64 ms late and squeezed into 0.4 ms that way).
+- **Who sent it.** ``msg.is_rx`` is False for frames sent by any bus of the receiving process,
+  True for frames of other processes. This is SocketCAN's rule (python-can sets
+  ``is_rx = not MSG_DONTROUTE``: False for frames created on the local host) with a process in
+  the place of a host: on this transport every process is one node. A gateway's log tap thus
+  marks the gateway's SYNC, RPDO, NMT and SDO requests as sent.
+- **Sends never wait for a receiver.** A full receiver buffer drops the frame for that
+  receiver (counted in :attr:`UnixCanBus.tx_dropped`) and nobody else.
 
 How it works
 ------------
 The channel names a directory: a channel that contains ``"/"`` is that path, any other channel
 ``c`` is ``<tempfile.gettempdir()>/immhil-can/<c>``. The directory is created with mode 0700
 and must belong to the user, so only processes of the same user can take part (the shared
-``immhil-can`` base directory is sticky and world-writable, like ``/tmp``). Every bus instance
-binds its own ``SOCK_DGRAM`` socket file ``<pid>-<random>.sock`` in the directory, and
-:meth:`UnixCanBus.send` sends each frame as one datagram to every *other* socket file there: a
-broadcast medium like a CAN bus, without arbitration (the kernel keeps the order per sender).
+``immhil-can`` base directory is sticky and world-writable, like ``/tmp``).
 
-AF_UNIX sockets are local by nature: the bus never leaves the host and needs no kernel
-module, no daemon and no network configuration. That makes it the default transport of the
-tests and the demo (many kernels, CI here included, have no ``vcan``).
+Every bus instance owns two files in the directory, ``<pid>-<random>.ring`` and
+``<pid>-<random>.sock``:
 
-Sends never block (``MSG_DONTWAIT``). A receiver whose queue is full (``EAGAIN``/``ENOBUFS``)
-loses that frame, and the sender counts it in :attr:`UnixCanBus.tx_dropped`, as a real CAN
-controller would report an overrun. How far a receiver may fall behind is the kernel's
-per-socket datagram queue limit ``net.unix.max_dgram_qlen`` (the Linux default is 10 frames,
-systemd raises it to 512: ``sudo sysctl -w net.unix.max_dgram_qlen=512``). A peer whose socket
-is gone (``ECONNREFUSED``/``ENOENT``) is dropped from the peer cache and its stale socket file
-is unlinked.
+- the **ring**, its receive buffer: a memory-mapped file with a fixed-size slot per frame
+  (:data:`SLOT_FORMAT`), a write index that senders advance and a read index that the owner
+  advances (single reader; the senders write one at a time, see below);
+- the **socket**, an AF_UNIX datagram socket that only carries wake-ups: a sender sends one
+  byte to a receiver that has read everything before the new frame (and so may be asleep in
+  ``select``); the owner reads the wake-ups, then the ring. ``fileno()`` is that socket, so
+  ``select`` and python-can's ``Notifier`` work.
+
+A sender takes the channel's **bus lock** (``flock`` on the channel directory), stamps the
+time, writes the frame into the ring of every receiver whose published filters accept it
+(and its own, with ``receive_own_messages``), and releases the lock; then it sends the
+wake-ups. The lock is the arbitration of this bus: the frames enter all rings in the order in
+which the senders got the lock, which is the one order that every receiver reads. It is held
+for a few microseconds per frame; a process that dies holding it releases it (the kernel
+drops the locks of closed files).
+
+The design was chosen by measurement (docs/design.md section 3): one ring shared by all
+receivers would make receivers with filters (the gateway's SDO bus) scan every cyclic frame;
+a sequence number stamped from a shared counter still needs the receivers to re-order; a
+server process would cost a wake-up of 0.3 ms per frame on a virtual machine.
 
 Peer discovery is cheap on the hot path: the peer list is cached and re-read only when the
 directory's modification time changes (one ``os.stat`` per send), after a send error, or while
 the last change is too recent for the file system's timestamp granularity to prove that
-nothing changed since (the "racy timestamp" rule that git uses for its index).
+nothing changed since (the "racy timestamp" rule that git uses for its index). A peer whose
+socket is gone (``ECONNREFUSED``/``ENOENT``) is dropped from the cache and its stale files are
+unlinked.
 
-Wire format: one fixed-size little-endian datagram per frame, :data:`WIRE_FORMAT`::
+A bus with receive filters publishes them in ``<pid>-<random>.flt``; senders do not write
+frames that it would drop into its ring, nor wake it for them.
+
+Slot layout, :data:`SLOT_FORMAT` (96 bytes, little-endian)::
 
     offset size field
-    0      1    version (1)
-    1      1    flags: bit0 extended id, bit1 remote, bit2 error, bit3 FD, bit4 BRS, bit5 ESI
-    2      1    data length in bytes (0..8, FD 0..64; the requested DLC for remote frames)
-    3      1    reserved (0)
-    4      4    arbitration id
-    8      64   data, zero padded
+    0      8    lost: the ring's drop count when the frame was written (gaps are where it grows)
+    8      8    timestamp, seconds since the epoch (float64)
+    16     4    pid of the sending process
+    20     4    id of the sending bus (random)
+    24     1    version (1)
+    25     1    flags: bit0 extended id, bit1 remote, bit2 error, bit3 FD, bit4 BRS, bit5 ESI
+    26     1    data length in bytes (0..8, FD 0..64; the requested DLC for remote frames)
+    27     1    reserved (0)
+    28     4    arbitration id
+    32     64   data, zero padded
 
-No sender timestamp travels: the receiver stamps ``msg.timestamp = time.time()`` on receipt.
-Datagrams of another size or with invalid fields are counted in :attr:`UnixCanBus.rx_malformed`
-and skipped.
+Slots with invalid fields are counted in :attr:`UnixCanBus.rx_malformed` and skipped.
 """
 
 from __future__ import annotations
 
 import contextlib
 import errno
+import fcntl
 import json
 import logging
+import mmap
 import os
 import secrets
 import select
@@ -59,6 +104,7 @@ import socket
 import stat
 import struct
 import tempfile
+import threading
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -68,9 +114,12 @@ import can
 from can.bus import BusState, CanProtocol
 from can.typechecking import AutoDetectedConfig, CanFilters
 
+from immhil.bus.errframes import CAN_ERR_CRTL, overrun_frame
 from immhil.errors import BusError
 
 __all__ = [
+    "OVERRUN_ID",
+    "SLOT_FORMAT",
     "WIRE_FORMAT",
     "UnixCanBus",
     "UnixCanError",
@@ -82,9 +131,29 @@ __all__ = [
 logger = logging.getLogger(__name__)
 
 WIRE_VERSION = 1
-"""Version byte of the datagram layout."""
+"""Version byte of the frame layout."""
 WIRE_FORMAT = struct.Struct("<BBBBI64s")
-"""Layout of one frame datagram (72 bytes), see the module docstring."""
+"""Layout of one frame (72 bytes) inside a slot, see the module docstring."""
+_SLOT_HEAD = struct.Struct("<QdII")
+SLOT_FORMAT = struct.Struct("<QdIIBBBBI64s")
+"""Layout of one ring slot (96 bytes): :data:`_SLOT_HEAD` then :data:`WIRE_FORMAT`."""
+
+# Ring header: magic, layout version, slots, slot size, owner pid | write index, drop count
+# (written by senders, one cache line) | read index (written by the owner, another line).
+_RING_MAGIC = b"IMHRING1"
+_RING_VERSION = 1
+_RING_HEAD = struct.Struct("<8sIIII")
+_OFF_WRITE = 64
+_OFF_LOST = 72
+_OFF_READ = 128
+_RING_HEADER = 192
+_U64 = struct.Struct("<Q")
+_U64x2 = struct.Struct("<QQ")
+DEFAULT_RX_BUFFER_FRAMES = 16384
+_RX_BUFFER_LIMITS = (16, 1 << 22)
+
+OVERRUN_ID = CAN_ERR_CRTL
+"""``arbitration_id`` of the overrun error frame (:mod:`immhil.bus.errframes`)."""
 
 _FLAG_EXTENDED = 0x01
 _FLAG_REMOTE = 0x02
@@ -96,16 +165,18 @@ _FLAGS_KNOWN = 0x3F
 
 _FD_LENGTHS = (0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64)
 _SOCKET_SUFFIX = ".sock"
+_RING_SUFFIX = ".ring"
+_FILTER_SUFFIX = ".flt"
 _BASE_DIRNAME = "immhil-can"
 # AF_UNIX sun_path holds 108 bytes including the terminating NUL on Linux.
 _SUN_PATH_MAX = 107
 # Wider than any file system's timestamp granularity that /tmp lives on (ext3/HFS+: 1 s).
 _RACY_WINDOW_NS = 2_000_000_000
-# Sender buffer: unix datagrams are charged to the sender until read; a larger buffer keeps one
-# stalled receiver from exhausting it and starving the others. The kernel caps it at wmem_max.
-_SNDBUF_BYTES = 1 << 20
-_QLEN_SYSCTL = Path("/proc/sys/net/unix/max_dgram_qlen")
-_DROP_ERRNOS = frozenset({errno.EAGAIN, errno.EWOULDBLOCK, errno.ENOBUFS})
+# A blocked receive looks at its ring at least this often, wake-up or not (a sender that died
+# between writing a frame and waking the receiver cannot leave it waiting longer).
+_RESCAN_S = 0.5
+_WAKE = b"\x00"
+_FULL_ERRNOS = frozenset({errno.EAGAIN, errno.EWOULDBLOCK, errno.ENOBUFS})
 _DEAD_ERRNOS = frozenset({errno.ECONNREFUSED, errno.ENOENT, errno.ENOTSOCK})
 
 
@@ -159,17 +230,6 @@ def channel_directory(channel: str | os.PathLike[str]) -> Path:
     return Path(tempfile.gettempdir()) / _BASE_DIRNAME / text
 
 
-def _read_max_dgram_qlen() -> int | None:
-    """Return the kernel's AF_UNIX datagram queue limit, or None where it cannot be read."""
-    try:
-        return int(_QLEN_SYSCTL.read_text().strip())
-    except (OSError, ValueError):
-        return None
-
-
-_FILTER_SUFFIX = ".flt"
-
-
 def _read_filters(path: str) -> tuple[tuple[int, int, bool | None], ...] | None:
     """A peer's published receive filters, or None (receives everything / unreadable)."""
     try:
@@ -180,19 +240,118 @@ def _read_filters(path: str) -> tuple[tuple[int, int, bool | None], ...] | None:
         return None
 
 
+def _accepts(flt: tuple[tuple[int, int, bool | None], ...] | None, aid: int, ext: bool) -> bool:
+    """Whether published filters let a frame through (None: no filters, everything)."""
+    return flt is None or any(
+        ((aid ^ fid) & mask) == 0 and (fext is None or fext == ext) for fid, mask, fext in flt
+    )
+
+
+class _Ring:
+    """One receive buffer, memory-mapped (see the module docstring for the layout).
+
+    The owner creates it (:meth:`create`) and reads it; senders open it (:meth:`open`) and
+    write into it while they hold the channel's bus lock, so there is one writer at a time.
+    """
+
+    __slots__ = ("mm", "n", "path")
+
+    def __init__(self, path: str, mm: mmap.mmap, n: int) -> None:
+        self.path, self.mm, self.n = path, mm, n
+
+    @classmethod
+    def create(cls, path: str, n: int) -> _Ring:
+        """Create a new ring file of ``n`` slots (``O_EXCL``: never someone else's)."""
+        size = _RING_HEADER + n * SLOT_FORMAT.size
+        fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_EXCL, 0o600)
+        try:
+            os.ftruncate(fd, size)  # sparse: pages are allocated as frames arrive
+            mm = mmap.mmap(fd, size)
+        except BaseException:
+            os.close(fd)
+            with contextlib.suppress(OSError):
+                os.unlink(path)
+            raise
+        os.close(fd)
+        _RING_HEAD.pack_into(mm, 0, _RING_MAGIC, _RING_VERSION, n, SLOT_FORMAT.size, os.getpid())
+        return cls(path, mm, n)
+
+    @classmethod
+    def open(cls, path: str) -> _Ring | None:
+        """Map a peer's ring, or None if it is missing or of another layout."""
+        try:
+            fd = os.open(path, os.O_RDWR)
+        except OSError:
+            return None
+        try:
+            size = os.fstat(fd).st_size
+            if size < _RING_HEADER:
+                return None
+            mm = mmap.mmap(fd, size)
+        except OSError:
+            return None
+        finally:
+            os.close(fd)
+        magic, version, n, slot, _pid = _RING_HEAD.unpack_from(mm, 0)
+        if (
+            magic != _RING_MAGIC
+            or version != _RING_VERSION
+            or slot != SLOT_FORMAT.size
+            or size != _RING_HEADER + n * slot
+        ):
+            mm.close()
+            logger.debug("ring %s has another layout: not a peer", path)
+            return None
+        return cls(path, mm, n)
+
+    def put(self, wire: bytes, ts: float, pid: int, bus_id: int) -> int:
+        """Write one frame; its index, or -1 if the ring is full (the frame is dropped).
+
+        Only with the bus lock held. The slot is complete before the write index moves on.
+        """
+        mm = self.mm
+        w, lost = _U64x2.unpack_from(mm, _OFF_WRITE)
+        if w - _U64.unpack_from(mm, _OFF_READ)[0] >= self.n:
+            _U64.pack_into(mm, _OFF_LOST, lost + 1)
+            return -1
+        off = _RING_HEADER + (w % self.n) * SLOT_FORMAT.size
+        _SLOT_HEAD.pack_into(mm, off, lost, ts, pid, bus_id)
+        mm[off + _SLOT_HEAD.size : off + SLOT_FORMAT.size] = wire
+        _U64.pack_into(mm, _OFF_WRITE, w + 1)
+        return w
+
+    def read_index(self) -> int:
+        """The owner's read index (how far it has read)."""
+        return _U64.unpack_from(self.mm, _OFF_READ)[0]
+
+    def close(self) -> None:
+        with contextlib.suppress(BufferError, ValueError):
+            self.mm.close()
+
+
+_SKIP = object()  # a slot that was read but yields no message (filtered, malformed)
+
+
 class UnixCanBus(can.BusABC):
-    """python-can bus over AF_UNIX datagram sockets in one directory (see the module docs).
+    """python-can bus over shared-memory rings in one directory (see the module docs).
 
     Parameters
     ----------
     channel
         Directory path (contains ``"/"``) or channel name (see :func:`channel_directory`).
     can_filters
-        python-can acceptance filters, applied by :class:`can.BusABC`.
+        python-can acceptance filters. They are published so that senders skip this bus for
+        frames it would drop, and applied again on receipt. Error frames pass every filter
+        (as SocketCAN's error mask is apart from its filters).
     receive_own_messages
-        Also receive the frames this bus sends (``msg.is_rx`` is False for them).
+        Also receive the frames this bus sends (``msg.is_rx`` is False for them), in their
+        place in the bus order.
     fd
         Allow sending CAN FD frames. Received FD frames are always delivered.
+    rx_buffer_frames
+        Depth of this bus's receive buffer in frames (16 to 4194304, default 16384).
+    ignore_rx_error_frames
+        Do not deliver the error frames of receive overruns (they are still counted).
     **kwargs
         Other python-can arguments (``bitrate``, ``data_bitrate``, ``single_handle``, ...) are
         accepted and ignored: the socket transport has no bit timing.
@@ -202,25 +361,30 @@ class UnixCanBus(can.BusABC):
     tx_frames : int
         Frames passed to :meth:`send`.
     tx_dropped : int
-        Deliveries lost because a receiver's queue was full (one per frame and receiver).
+        Deliveries lost because a receiver's buffer was full (one per frame and receiver).
     rx_frames : int
         Frames received.
+    rx_overruns : int
+        Gaps in the received frames: receive overruns of this bus (each one error frame).
+    rx_lost : int
+        Frames lost in those gaps.
     rx_malformed : int
-        Datagrams rejected (wrong size or invalid fields).
+        Ring slots rejected (invalid fields).
     peers_lost : int
         Peers removed because their socket was gone.
-    rx_queue_limit : int or None
-        The kernel's per-receiver datagram queue limit (``net.unix.max_dgram_qlen``).
+    rx_buffer_frames : int
+        Depth of the receive buffer.
 
     Notes
     -----
     :meth:`send` may be called from several threads; receive from one thread at a time (as
-    :class:`can.Notifier` does): the receive buffer is reused.
+    :class:`can.Notifier` does).
 
     Raises
     ------
     UnixCanInitializationError
-        If the channel directory cannot be created or used, or the socket path is too long.
+        If the channel directory cannot be created or used, the socket path is too long, or
+        ``rx_buffer_frames`` is out of range.
     """
 
     def __init__(
@@ -229,42 +393,63 @@ class UnixCanBus(can.BusABC):
         can_filters: CanFilters | None = None,
         receive_own_messages: bool = False,
         fd: bool = False,
+        rx_buffer_frames: int = DEFAULT_RX_BUFFER_FRAMES,
+        ignore_rx_error_frames: bool = False,
         **kwargs: Any,
     ) -> None:
         self._sock: socket.socket | None = None
+        self._ring: _Ring | None = None
+        self._dir_fd: int | None = None
         self._own_path: str = ""
         if channel is None:
             raise UnixCanInitializationError(
                 "immhil_unix needs a channel: a name (e.g. 'immhil0') or a directory path"
             )
+        n = rx_buffer_frames
+        if (
+            isinstance(n, bool)
+            or not isinstance(n, int)
+            or not (_RX_BUFFER_LIMITS[0] <= n <= _RX_BUFFER_LIMITS[1])
+        ):
+            raise UnixCanInitializationError(
+                f"rx_buffer_frames must be an integer from {_RX_BUFFER_LIMITS[0]} to "
+                f"{_RX_BUFFER_LIMITS[1]}, got {rx_buffer_frames!r}"
+            )
         self.directory = channel_directory(channel)
         self.channel = os.fspath(channel)
         self.receive_own_messages = bool(receive_own_messages)
+        self.ignore_rx_error_frames = bool(ignore_rx_error_frames)
+        self.rx_buffer_frames = n
         self._can_protocol = CanProtocol.CAN_FD if fd else CanProtocol.CAN_20
         self._state = BusState.ACTIVE
         self.tx_frames = 0
         self.tx_dropped = 0
         self.rx_frames = 0
+        self.rx_overruns = 0
+        self.rx_lost = 0
         self.rx_malformed = 0
         self.peers_lost = 0
-        self.rx_queue_limit = _read_max_dgram_qlen()
+        self._pid = os.getpid()
+        self._bus_id = secrets.randbits(32)
+        self._tx_lock = threading.Lock()
+        self._rd = 0  # read index of the own ring (mirrors the one in the ring)
+        self._seen_lost = 0  # drop count of the own ring already reported
+        self._wbuf = bytearray(64)
         self._peers: tuple[str, ...] = ()
+        self._peer_rings: tuple[_Ring, ...] = ()
         self._peer_filters: tuple[tuple[tuple[int, int, bool | None], ...] | None, ...] = ()
         self._dir_mtime_ns: int | None = None
         self._peers_racy = True
-        self._rxbuf = bytearray(WIRE_FORMAT.size + 1)
-        self._rxview = memoryview(self._rxbuf)
         self._prepare_directory()
-        self._sock = self._bind()
-        self.channel_info = f"immhil_unix AF_UNIX datagram bus in {self.directory}"
-        if self.rx_queue_limit is not None and self.rx_queue_limit < 64:
-            logger.info(
-                "net.unix.max_dgram_qlen is %d: a receiver more than %d frames behind loses "
-                "frames (sudo sysctl -w net.unix.max_dgram_qlen=512 raises the limit)",
-                self.rx_queue_limit,
-                self.rx_queue_limit,
-            )
         try:
+            self._dir_fd = os.open(self.directory, os.O_RDONLY | getattr(os, "O_DIRECTORY", 0))
+        except OSError as err:
+            raise UnixCanInitializationError(
+                f"channel {self.channel!r}: cannot open {self.directory}: {err.strerror or err}"
+            ) from err
+        try:
+            self._sock = self._bind(n)
+            self.channel_info = f"immhil_unix shared-memory bus in {self.directory}"
             super().__init__(channel=self.channel, can_filters=can_filters, **kwargs)
         except BaseException:
             self.shutdown()
@@ -325,31 +510,42 @@ class UnixCanBus(can.BusABC):
                 f"channel {self.channel!r}: cannot create {base}: {err.strerror or err}"
             ) from err
 
-    def _bind(self) -> socket.socket:
-        """Bind this bus's own datagram socket file in the channel directory."""
+    def _bind(self, n: int) -> socket.socket:
+        """Create this bus's ring, then bind its wake-up socket next to it.
+
+        The ring exists before the socket: a sender that finds the socket finds the ring.
+        """
         sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
         try:
-            try:
-                sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, _SNDBUF_BYTES)
-            except OSError:
-                logger.debug("could not enlarge SO_SNDBUF", exc_info=True)
             for _attempt in range(8):
-                name = f"{os.getpid()}-{secrets.token_hex(4)}{_SOCKET_SUFFIX}"
-                path = os.path.join(self.directory, name)
+                stem = os.path.join(self.directory, f"{self._pid}-{secrets.token_hex(4)}")
+                path = stem + _SOCKET_SUFFIX
                 if len(os.fsencode(path)) > _SUN_PATH_MAX:
                     raise UnixCanInitializationError(
                         f"channel {self.channel!r}: socket path {path!r} is longer than the "
                         f"{_SUN_PATH_MAX} bytes AF_UNIX allows; use a shorter directory"
                     )
                 try:
+                    ring = _Ring.create(stem + _RING_SUFFIX, n)
+                except FileExistsError:
+                    continue
+                except OSError as err:
+                    raise UnixCanInitializationError(
+                        f"channel {self.channel!r}: cannot create the receive buffer "
+                        f"{stem + _RING_SUFFIX}: {err.strerror or err}"
+                    ) from err
+                try:
                     sock.bind(path)
                 except OSError as err:
+                    ring.close()
+                    with contextlib.suppress(OSError):
+                        os.unlink(ring.path)
                     if err.errno == errno.EADDRINUSE:
                         continue
                     raise UnixCanInitializationError(
                         f"channel {self.channel!r}: cannot bind {path}: {err.strerror or err}"
                     ) from err
-                self._own_path = path
+                self._ring, self._own_path = ring, path
                 return sock
             raise UnixCanInitializationError(
                 f"channel {self.channel!r}: no free socket name in {self.directory}"
@@ -373,7 +569,7 @@ class UnixCanBus(can.BusABC):
         return self._peers
 
     def _refresh_peers(self, mtime_ns: int) -> None:
-        """Re-read the socket files of the channel directory into the peer cache."""
+        """Re-read the sockets of the channel directory; map the rings of new peers."""
         try:
             names = os.listdir(self.directory)
         except OSError as err:
@@ -381,39 +577,58 @@ class UnixCanBus(can.BusABC):
                 f"cannot list channel directory {self.directory}: {err.strerror or err}"
             ) from err
         own = self._own_path
-        peers = [
-            path
-            for path in (
-                os.path.join(self.directory, n) for n in names if n.endswith(_SOCKET_SUFFIX)
-            )
-            if path != own
-        ]
+        paths = sorted(
+            p
+            for p in (os.path.join(self.directory, n) for n in names if n.endswith(_SOCKET_SUFFIX))
+            if p != own
+        )
         if self.receive_own_messages and own:
-            peers.append(own)
-        self._peers = tuple(sorted(peers))
-        self._peer_filters = tuple(_read_filters(p + _FILTER_SUFFIX) for p in self._peers)
+            paths.append(own)
+        known = dict(zip(self._peers, self._peer_rings, strict=True))
+        peers, rings = [], []
+        for path in paths:
+            if path == own:
+                ring = self._ring
+            else:
+                ring = known.pop(path, None) or _Ring.open(_stem(path) + _RING_SUFFIX)
+            if ring is not None:
+                peers.append(path)
+                rings.append(ring)
+        for path, ring in known.items():  # peers that are gone
+            if path != own:
+                ring.close()
+        self._peers, self._peer_rings = tuple(peers), tuple(rings)
+        self._peer_filters = tuple(_read_filters(_stem(p) + _FILTER_SUFFIX) for p in self._peers)
         self._dir_mtime_ns = mtime_ns
         # A change in the same timestamp tick as the one we saw would not move the mtime.
         self._peers_racy = time.time_ns() - mtime_ns < _RACY_WINDOW_NS
 
     def _drop_peer(self, path: str, err: OSError) -> None:
-        """Remove a dead peer from the cache and unlink its stale socket file."""
+        """Remove a dead peer from the cache and unlink its stale files."""
         keep = [i for i, p in enumerate(self._peers) if p != path]
+        for i, p in enumerate(self._peers):
+            if p == path and p != self._own_path:
+                self._peer_rings[i].close()
         self._peers = tuple(self._peers[i] for i in keep)
+        self._peer_rings = tuple(self._peer_rings[i] for i in keep)
         self._peer_filters = tuple(self._peer_filters[i] for i in keep)
         self._peers_racy = True
         self.peers_lost += 1
         if err.errno == errno.ECONNREFUSED and path != self._own_path:
-            # Nobody is bound to the file any more: its owner is gone.
-            try:
-                os.unlink(path)
-            except OSError:
-                logger.debug("could not unlink stale socket %s", path, exc_info=True)
+            # Nobody is bound to the socket any more: its owner is gone.
+            stem = _stem(path)
+            for stale in (path, stem + _RING_SUFFIX, stem + _FILTER_SUFFIX):
+                try:
+                    os.unlink(stale)
+                except FileNotFoundError:
+                    pass
+                except OSError:
+                    logger.debug("could not unlink stale %s", stale, exc_info=True)
         logger.debug("peer %s dropped: %s", path, err.strerror or err)
 
     @property
     def peers(self) -> tuple[str, ...]:
-        """The socket paths that the next frame will be sent to (refreshes the cache)."""
+        """The socket paths of the buses that the next frame will be sent to."""
         self._check_open()
         return self._current_peers()
 
@@ -426,7 +641,7 @@ class UnixCanBus(can.BusABC):
         return sock
 
     def _pack(self, msg: can.Message) -> bytes:
-        """Pack a python-can message into one datagram."""
+        """Pack a python-can message into the frame part of a slot."""
         data = bytes(msg.data) if msg.data is not None else b""
         flags = 0
         if msg.is_extended_id:
@@ -468,52 +683,66 @@ class UnixCanBus(can.BusABC):
         return WIRE_FORMAT.pack(WIRE_VERSION, flags, length, 0, msg.arbitration_id, data)
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
-        """Send a frame to every other bus on the channel, never blocking.
+        """Put a frame on the bus: into every receiver's buffer, in bus order, never waiting.
 
         Parameters
         ----------
         msg
             The frame.
         timeout
-            Ignored: sends never block. A receiver with a full queue loses the frame and
-            :attr:`tx_dropped` counts it.
+            Ignored: sends never wait for a receiver. A receiver with a full buffer loses
+            the frame (it gets an overrun error frame) and :attr:`tx_dropped` counts it. The
+            only wait is for the bus lock, held by another sender for microseconds.
 
         Raises
         ------
         UnixCanOperationError
-            If the bus is shut down or passive, the frame is invalid, or a send fails for a
-            reason other than a full or vanished receiver.
+            If the bus is shut down or passive, the frame is invalid, or a wake-up fails for a
+            reason other than a queued wake-up or a vanished receiver.
         """
         sock = self._check_open()
         if self._state is BusState.PASSIVE:
             raise UnixCanOperationError("bus is passive (listen only): cannot send")
-        datagram = self._pack(msg)
-        peers = self._current_peers()
-        pfilters = self._peer_filters
-        sendto = sock.sendto
-        aid = msg.arbitration_id
-        ext = msg.is_extended_id
-        for path, flt in zip(peers, pfilters, strict=True):
-            if flt is not None and not any(
-                ((aid ^ fid) & mask) == 0 and (fext is None or fext == ext)
-                for fid, mask, fext in flt
-            ):
-                continue  # sender-side filtering: do not wake a peer that would drop it
+        wire = self._pack(msg)
+        aid, ext = msg.arbitration_id, msg.is_extended_id
+        woken = []
+        with self._tx_lock:  # flock does not exclude the threads of one open file
+            peers = self._current_peers()
+            rings, filters = self._peer_rings, self._peer_filters
+            fcntl.flock(self._dir_fd, fcntl.LOCK_EX)  # the bus is ours: arbitration won
             try:
-                sendto(datagram, socket.MSG_DONTWAIT, path)
+                ts = time.time()
+                pid, bus_id = self._pid, self._bus_id
+                for path, ring, flt in zip(peers, rings, filters, strict=True):
+                    if flt is not None and not _accepts(flt, aid, ext):
+                        continue  # it would drop the frame: do not buffer it, do not wake it
+                    index = ring.put(wire, ts, pid, bus_id)
+                    if index < 0:
+                        self.tx_dropped += 1
+                    else:
+                        woken.append((path, ring, index))
+            finally:
+                fcntl.flock(self._dir_fd, fcntl.LOCK_UN)
+            self.tx_frames += 1
+        for path, ring, index in woken:
+            # A receiver that has not read up to this frame has older ones to read: it is
+            # awake or already woken. (The unlock above orders our write before this read.)
+            if ring.read_index() < index:
+                continue
+            try:
+                sock.sendto(_WAKE, socket.MSG_DONTWAIT, path)
             except OSError as err:
-                if err.errno in _DROP_ERRNOS:
-                    self.tx_dropped += 1
-                elif err.errno in _DEAD_ERRNOS:
+                if err.errno in _FULL_ERRNOS:
+                    continue  # wake-ups are queued there already
+                if err.errno in _DEAD_ERRNOS:
                     self._drop_peer(path, err)
-                else:
-                    raise UnixCanOperationError(
-                        f"send to {path} failed: {err.strerror or err}"
-                    ) from err
-        self.tx_frames += 1
+                    continue
+                raise UnixCanOperationError(
+                    f"wake-up of {path} failed: {err.strerror or err}"
+                ) from err
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
-        """Receive one frame.
+        """Receive one frame from the own ring.
 
         Parameters
         ----------
@@ -527,52 +756,89 @@ class UnixCanBus(can.BusABC):
         """
         sock = self._check_open()
         deadline = None if timeout is None else time.monotonic() + timeout
-        size = WIRE_FORMAT.size
+        while True:
+            msg = self._take()
+            if msg is _SKIP:
+                continue
+            if msg is not None:
+                return msg, True
+            # Read everything: take the wake-ups, then look again (a frame may have come
+            # between the look and the wake-ups; its wake-up is then gone, so wake ourselves
+            # to keep fileno() readable while frames wait).
+            self._drain_wakes(sock)
+            if self._pending():
+                self._wake_self(sock)
+                continue
+            if deadline is None:
+                wait = _RESCAN_S
+            else:
+                wait = deadline - time.monotonic()
+                if wait <= 0.0:
+                    return None, True
+                wait = min(wait, _RESCAN_S)
+            try:
+                select.select([sock], [], [], wait)
+            except (OSError, ValueError) as err:
+                raise UnixCanOperationError(f"select on {self.directory} failed") from err
+
+    def _pending(self) -> bool:
+        """Whether the own ring holds frames not read yet (or an unreported gap)."""
+        mm = self._ring.mm
+        return (
+            _U64.unpack_from(mm, _OFF_WRITE)[0] > self._rd
+            or _U64.unpack_from(mm, _OFF_LOST)[0] > self._seen_lost
+        )
+
+    def _drain_wakes(self, sock: socket.socket) -> None:
+        buf = self._wbuf
         while True:
             try:
-                nbytes, address = sock.recvfrom_into(self._rxbuf, size + 1, socket.MSG_DONTWAIT)
+                sock.recv_into(buf, len(buf), socket.MSG_DONTWAIT)
             except BlockingIOError:
-                if deadline is None:
-                    wait: float | None = None
-                else:
-                    wait = deadline - time.monotonic()
-                    if wait <= 0.0:
-                        return None, True
-                try:
-                    readable, _, _ = select.select([sock], [], [], wait)
-                except (OSError, ValueError) as err:
-                    raise UnixCanOperationError(f"select on {self.directory} failed") from err
-                if not readable:
-                    return None, True
-                continue
+                return
             except OSError as err:
                 raise UnixCanOperationError(
                     f"receive on {self.directory} failed: {err.strerror or err}"
                 ) from err
-            msg = self._unpack(nbytes, address)
-            # Filter here rather than in BusABC.recv, so that recv(0) skips non-matching frames
-            # that are queued before a matching one instead of returning None.
-            if msg is not None and self._matches_filters(msg):
-                return msg, True
 
-    def _unpack(self, nbytes: int, address: Any) -> can.Message | None:
-        """Decode a received datagram; count and drop it if malformed."""
-        if nbytes != WIRE_FORMAT.size:
-            return self._malformed(f"{nbytes} bytes instead of {WIRE_FORMAT.size}")
-        version, flags, length, reserved, arbitration_id, _ = WIRE_FORMAT.unpack_from(self._rxbuf)
-        if version != WIRE_VERSION or reserved or flags & ~_FLAGS_KNOWN:
-            return self._malformed(f"version {version}, flags 0x{flags:02X}")
+    def _wake_self(self, sock: socket.socket) -> None:
+        with contextlib.suppress(OSError):
+            sock.sendto(_WAKE, socket.MSG_DONTWAIT, self._own_path)
+
+    def _take(self) -> Any:
+        """The next message of the own ring: a frame, an overrun error frame, :data:`_SKIP`
+        (read but filtered or malformed) or None (nothing new)."""
+        ring = self._ring
+        mm, r = ring.mm, self._rd
+        if _U64.unpack_from(mm, _OFF_WRITE)[0] <= r:
+            lost = _U64.unpack_from(mm, _OFF_LOST)[0]
+            return self._overrun(lost) if lost > self._seen_lost else None
+        off = _RING_HEADER + (r % ring.n) * SLOT_FORMAT.size
+        lost, ts, pid, _bus, version, flags, length, reserved, aid, data = SLOT_FORMAT.unpack_from(
+            mm, off
+        )
+        if lost > self._seen_lost:
+            return self._overrun(lost)  # the gap comes before this frame
+        self._rd = r + 1
+        _U64.pack_into(mm, _OFF_READ, r + 1)
         is_fd = bool(flags & _FLAG_FD)
         is_remote = bool(flags & _FLAG_REMOTE)
         is_extended = bool(flags & _FLAG_EXTENDED)
-        if length > (64 if is_fd else 8) or (is_fd and is_remote):
-            return self._malformed(f"length {length} (fd={is_fd}, remote={is_remote})")
-        if arbitration_id > (0x1FFFFFFF if is_extended else 0x7FF):
-            return self._malformed(f"arbitration id 0x{arbitration_id:X}")
+        if (
+            version != WIRE_VERSION
+            or reserved
+            or flags & ~_FLAGS_KNOWN
+            or length > (64 if is_fd else 8)
+            or (is_fd and is_remote)
+            or aid > (0x1FFFFFFF if is_extended else 0x7FF)
+        ):
+            self.rx_malformed += 1
+            logger.debug("malformed slot %d on %s", r, self.directory)
+            return _SKIP
         self.rx_frames += 1
-        return can.Message(
-            timestamp=time.time(),
-            arbitration_id=arbitration_id,
+        msg = can.Message(
+            timestamp=ts,
+            arbitration_id=aid,
             is_extended_id=is_extended,
             is_remote_frame=is_remote,
             is_error_frame=bool(flags & _FLAG_ERROR),
@@ -580,18 +846,27 @@ class UnixCanBus(can.BusABC):
             bitrate_switch=bool(flags & _FLAG_BRS),
             error_state_indicator=bool(flags & _FLAG_ESI),
             dlc=length,
-            data=None if is_remote else bytes(self._rxview[8 : 8 + length]),
+            data=None if is_remote else data[:length],
             channel=self.channel,
-            is_rx=address != self._own_path,
+            is_rx=pid != self._pid,
         )
+        # Filtered here rather than in BusABC.recv, so that recv(0) skips non-matching frames
+        # that are queued before a matching one instead of returning None.
+        return msg if self._matches_filters(msg) else _SKIP
 
-    def _malformed(self, why: str) -> None:
-        self.rx_malformed += 1
-        logger.debug("malformed datagram on %s: %s", self.directory, why)
-        return None
+    def _overrun(self, lost: int) -> Any:
+        """Report a gap of ``lost - seen`` frames: count it, return the error frame."""
+        gap = lost - self._seen_lost
+        self._seen_lost = lost
+        self.rx_overruns += 1
+        self.rx_lost += gap
+        logger.debug("receive overrun on %s: %d frames lost", self.directory, gap)
+        if self.ignore_rx_error_frames:
+            return _SKIP
+        return overrun_frame(self.channel, time.time())
 
     def fileno(self) -> int:
-        """Return the socket's file descriptor (readable when a frame is waiting)."""
+        """Return the wake-up socket's file descriptor (readable when frames are waiting)."""
         return self._check_open().fileno()
 
     @property
@@ -606,19 +881,19 @@ class UnixCanBus(can.BusABC):
         self._state = new_state
 
     def flush_tx_buffer(self) -> None:
-        """Nothing to flush: frames are handed to the receivers at once."""
+        """Nothing to flush: frames are in the receivers' buffers when send returns."""
 
     def _apply_filters(self, filters: CanFilters | None) -> None:
         """Publish the receive filters next to the socket, so senders can skip this bus.
 
-        The filters live in ``<socket>.flt`` (JSON ``[[can_id, can_mask, extended|null],
-        ...]``, written atomically); a sender that reads them does not send a frame this bus
-        would drop, so a blocked receiver is not woken for nothing (waking a thread costs
-        0.1-0.4 ms on a virtual machine). Receive-side filtering stays as the backstop.
+        The filters live in ``<stem>.flt`` (JSON ``[[can_id, can_mask, extended|null],
+        ...]``, written atomically); a sender that reads them neither buffers a frame this bus
+        would drop nor wakes it for one (waking a thread costs 0.1-0.4 ms on a virtual
+        machine). Receive-side filtering stays as the backstop.
         """
-        path = self._own_path + _FILTER_SUFFIX if self._own_path else ""
-        if not path:
+        if not self._own_path:
             return
+        path = _stem(self._own_path) + _FILTER_SUFFIX
         if not filters:
             with contextlib.suppress(FileNotFoundError):
                 os.unlink(path)
@@ -637,23 +912,40 @@ class UnixCanBus(can.BusABC):
         os.replace(tmp, path)
 
     def shutdown(self) -> None:
-        """Close the socket and unlink its file; safe to call more than once."""
+        """Close the socket and the buffers and unlink the files; safe to call more than once."""
         sock, self._sock = self._sock, None
         if sock is not None:
-            with contextlib.suppress(OSError):
-                os.unlink(self._own_path + _FILTER_SUFFIX)
+            stem = _stem(self._own_path)
             sock.close()
-            try:
-                os.unlink(self._own_path)
-            except FileNotFoundError:
-                pass
-            except OSError:
-                logger.debug("could not unlink %s", self._own_path, exc_info=True)
+            for path in (self._own_path, stem + _FILTER_SUFFIX, stem + _RING_SUFFIX):
+                try:
+                    os.unlink(path)
+                except FileNotFoundError:
+                    pass
+                except OSError:
+                    logger.debug("could not unlink %s", path, exc_info=True)
+        for ring in self._peer_rings:
+            if ring is not self._ring:
+                ring.close()
+        self._peers, self._peer_rings, self._peer_filters = (), (), ()
+        ring, self._ring = self._ring, None
+        if ring is not None:
+            ring.close()
+            if sock is None:  # created, never bound: failed start-up
+                with contextlib.suppress(OSError):
+                    os.unlink(ring.path)
+        fd, self._dir_fd = self._dir_fd, None
+        if fd is not None:
+            os.close(fd)
         super().shutdown()
 
     @staticmethod
     def _detect_available_configs() -> Sequence[AutoDetectedConfig]:
-        """List the named channels under the default base directory that have live sockets."""
+        """List the named channels under the default base directory with a live bus on them.
+
+        A socket file counts when a process is bound to it (``connect`` succeeds); files that
+        a killed process left behind do not.
+        """
         base = Path(tempfile.gettempdir()) / _BASE_DIRNAME
         configs: list[AutoDetectedConfig] = []
         try:
@@ -662,8 +954,27 @@ class UnixCanBus(can.BusABC):
             return configs
         for entry in entries:
             try:
-                if entry.is_dir() and any(p.suffix == _SOCKET_SUFFIX for p in entry.iterdir()):
+                if entry.is_dir() and any(
+                    _is_live(p) for p in entry.iterdir() if p.suffix == _SOCKET_SUFFIX
+                ):
                     configs.append({"interface": "immhil_unix", "channel": entry.name})
             except OSError:
                 continue
         return configs
+
+
+def _stem(sock_path: str) -> str:
+    """The common stem of a bus's files: its socket path without ``.sock``."""
+    return sock_path[: -len(_SOCKET_SUFFIX)]
+
+
+def _is_live(path: Path) -> bool:
+    """Whether a process is bound to the socket file ``path`` (nothing is sent to it)."""
+    probe = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    try:
+        probe.connect(os.fspath(path))
+    except OSError:
+        return False
+    finally:
+        probe.close()
+    return True

@@ -20,11 +20,58 @@ from immhil.cli.common import (
 
 def _frame_line(db: Any, msg: Any) -> str:
     """One received frame, decoded by the DBC ``db`` where it knows the id, else as hex."""
+    if msg.is_error_frame:
+        from immhil.bus.errframes import is_rx_overrun
+
+        what = "receiver overrun" if is_rx_overrun(msg) else f"class 0x{msg.arbitration_id:03X}"
+        return f"{msg.timestamp:.6f} error frame ({what}) {bytes(msg.data or b'').hex()}"
     try:
         dec = db.decode_message(msg.arbitration_id, msg.data)
         return f"{msg.timestamp:.6f} 0x{msg.arbitration_id:03X} {dec}"
     except (KeyError, ValueError):
         return f"{msg.timestamp:.6f} 0x{msg.arbitration_id:03X} {bytes(msg.data).hex()}"
+
+
+def _list_channels(cfg: Any, out: Out) -> int:
+    """``immhil log --list``: the live channels of the configured interface."""
+    import can
+
+    found = can.detect_available_configs(interfaces=[cfg.interface])
+    channels = [c.get("channel") for c in found]
+    if channels:
+        out.text(f"live channels of {cfg.interface}:")
+        for ch in channels:
+            out.text(f"  {ch}")
+    else:
+        out.text(f"no live channels of {cfg.interface} (nobody is on any channel yet)")
+    out.result({"interface": cfg.interface, "channels": channels})
+    return EXIT_OK
+
+
+def _warn_if_alone(cfg: Any, bus: Any, channel: Any, out: Out) -> None:
+    """A one-line warning on stderr when nobody else is on an ``immhil_unix`` channel (the
+    sockets the next frame goes to; other interfaces cannot tell)."""
+    if cfg.interface != "immhil_unix":
+        return
+    peers = getattr(bus, "peers", None)
+    if peers is not None and len(peers) == 0:
+        print(
+            f"immhil log: warning: nobody is on channel {channel} yet (no other live socket); "
+            "recording anyway, frames appear when a node starts",
+            file=out.stderr,
+        )
+
+
+def _summary(n: int, errors: int, overruns: int, lost: object, file: str) -> str:
+    """``logged N frames (M error frames: receiver overrun) to FILE``."""
+    if not errors:
+        return f"logged {n} frames to {file}"
+    if overruns == errors:
+        what = "receiver overrun"
+    else:
+        what = f"{overruns} receiver overrun, {errors - overruns} other bus errors"
+    lost_txt = f", {lost} frames lost" if isinstance(lost, int) and lost > 0 else ""
+    return f"logged {n} frames ({errors} error frames: {what}{lost_txt}) to {file}"
 
 
 def cmd_log(args: argparse.Namespace, out: Out) -> int:
@@ -34,10 +81,17 @@ def cmd_log(args: argparse.Namespace, out: Out) -> int:
     import can
 
     from immhil.bus.busconfig import load_bus, open_bus
+    from immhil.bus.errframes import is_rx_overrun
+    from immhil.errors import ConfigError
 
     cfg = load_bus(args.bus)
+    if args.list:
+        return _list_channels(cfg, out)
+    if not args.file:
+        raise ConfigError("give the output log file (e.g. bus.log), or --list")
     kw = {"channel": args.channel} if args.channel else {}
     bus = open_bus(cfg, **kw)
+    _warn_if_alone(cfg, bus, args.channel or cfg.channel, out)
     db = None
     if args.decode:
         import cantools
@@ -45,7 +99,8 @@ def cmd_log(args: argparse.Namespace, out: Out) -> int:
         from immhil.bus.codec import default_devices_dir
 
         db = cantools.database.load_file(str(default_devices_dir() / "immhil.dbc"))
-    n = 0
+    n = errors = overruns = 0
+    lost = None
     with stop_on_signals() as stop:
         writer = can.Logger(args.file)
         t_end = _time.monotonic() + args.duration if args.duration else None
@@ -56,13 +111,20 @@ def cmd_log(args: argparse.Namespace, out: Out) -> int:
                     continue
                 writer.on_message_received(msg)
                 n += 1
+                if msg.is_error_frame:
+                    errors += 1
+                    overruns += is_rx_overrun(msg)
                 if db is not None:
                     out.text(_frame_line(db, msg))
         finally:
             writer.stop()
+            lost = getattr(bus, "rx_lost", None)
             bus.shutdown()
-    out.text(f"logged {n} frames to {args.file}")
-    out.result({"frames": n, "file": args.file})
+    out.text(_summary(n, errors, overruns, lost, args.file))
+    result = {"frames": n, "error_frames": errors, "overruns": overruns, "file": args.file}
+    if isinstance(lost, int):
+        result["rx_lost"] = lost
+    out.result(result)
     return EXIT_OK
 
 
@@ -90,10 +152,20 @@ def add_subparser(subparsers: Any) -> None:
         "log",
         help="record a bus like candump (optionally decoded with the DBC)",
         description="Record every frame on a bus into a python-can log file (.log candump "
-        "format, .asc or .blf by extension) until Ctrl-C or --duration.",
-        epilog="Example:\n  immhil log --bus local --decode --duration 5 bus.log",
+        "format, .asc or .blf by extension) until Ctrl-C or --duration. A receiver that "
+        "falls behind gets an error frame (controller overrun): it is logged and counted in "
+        "the summary. On the socket transport a warning says when nobody else is on the "
+        "channel yet (it records anyway: a listener may start first). --list prints the "
+        "live channels of the bus config's interface.",
+        epilog="Example:\n  immhil log --bus local --decode --duration 5 bus.log\n"
+        "  immhil log --bus local --list",
     )
-    p_log.add_argument("file", help="output log file (.log, .asc, .blf)")
+    p_log.add_argument("file", nargs="?", help="output log file (.log, .asc, .blf)")
+    p_log.add_argument(
+        "--list",
+        action="store_true",
+        help="print the live channels of the configured interface and exit",
+    )
     add_bus_arguments(p_log)
     p_log.add_argument("--decode", action="store_true", help="print frames decoded by the DBC")
     p_log.add_argument("--duration", type=float, default=None, help="stop after seconds")

@@ -19,6 +19,7 @@ from immhil.cli.common import (
     progress_enabled,
     stop_on_signals,
 )
+from immhil.cli.run import add_frame_log_argument, frame_log_of
 
 
 def cmd_demo(args: argparse.Namespace, out: Out) -> int:
@@ -26,12 +27,14 @@ def cmd_demo(args: argparse.Namespace, out: Out) -> int:
     from immhil.experiments.demo import run_demo
     from immhil.progress import bar_factory
 
+    frame_log = frame_log_of(args) or "frames.log"
     out_dir = default_out_dir(args.out, "demo")
     with stop_on_signals() as stop:
         res = run_demo(
             out_dir,
             realtime=args.realtime,
             seed=args.seed,
+            frame_log=frame_log,
             say=out.text,
             stop=stop,
             bars=bar_factory(progress_enabled(args), out.stderr),
@@ -40,7 +43,7 @@ def cmd_demo(args: argparse.Namespace, out: Out) -> int:
         out.text(f"{name}:")
         print_metrics(out, m)
     out.text(
-        f"results in {out_dir}/ (report.md, and per test frames.log, cycles.csv, "
+        f"results in {out_dir}/ (report.md, and per test {frame_log}, cycles.csv, "
         "metrics.json, run.png, plant.csv)"
     )
     out.result(res)
@@ -58,9 +61,11 @@ def add_subparser(subparsers: Any) -> None:
         description="Start the fake inverter as a separate process on the socket transport "
         "(no kernel modules needed), bring the drive up over CANopen, run a form-injection "
         "cycle and a melt-cushion test with the MPC over the bus, stop everything and leave "
-        "the frame logs, cycle CSVs, metrics, plots and a short report in --out. Runs in "
-        "lockstep (virtual time, deterministic) unless --realtime.",
-        epilog="Example:\n  immhil demo --out runs/first",
+        "the frame logs (every frame on the bus, bring-up included), cycle CSVs, metrics, "
+        "plots and a short report in --out. Runs in lockstep (virtual time, deterministic) "
+        "unless --realtime.",
+        epilog="Example:\n  immhil demo --out runs/first\n"
+        "  immhil demo --out runs/asc --frame-log frames.asc",
     )
     add_out_argument(p, "output directory (default: runs/demo-<timestamp>)")
     p.add_argument(
@@ -69,5 +74,6 @@ def add_subparser(subparsers: Any) -> None:
         help="pace SYNC by the wall clock at 1 kHz instead of lockstep",
     )
     add_seed_argument(p)
+    add_frame_log_argument(p)
     add_json_argument(p)
     p.set_defaults(func=cmd_demo)

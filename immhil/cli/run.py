@@ -36,16 +36,60 @@ def _print_safety(out: Out, m: dict) -> None:
         out.text(f"  held cycles {held}, rejected {rejected or 'nothing'}")
 
 
+FRAME_LOG_HELP = (
+    "file name of the frame log inside the output directory; its extension picks the "
+    "format: .log (candump), .asc (Vector ASC), .blf (Vector binary). It holds every frame "
+    "on the bus during the run (bring-up NMT and SDO, heartbeats, EMCY, the cycle, the "
+    "ramp-down), in bus order; 'immhil report' finds it in the run directory when it is "
+    "called frames.<ext> (default: frames.log)"
+)
+
+
+def _frame_log_arg(value: str) -> str:
+    """argparse type of ``--frame-log``: a plain file name ending in .log, .asc or .blf."""
+    from immhil.errors import ConfigError
+    from immhil.gateway.runlog import FRAME_LOG_SUFFIXES, frame_log_name
+
+    try:
+        return frame_log_name(value)
+    except ConfigError:
+        raise argparse.ArgumentTypeError(
+            f"{value!r} is not a frame log file name: give a plain file name (no directory) "
+            f"ending in {', '.join(FRAME_LOG_SUFFIXES)}, e.g. --frame-log frames.asc"
+        ) from None
+
+
+def add_frame_log_argument(p: argparse.ArgumentParser) -> None:
+    """``--frame-log NAME.ext`` (``immhil run`` and ``immhil demo``); ``args.frame_log`` is
+    only set when it is given (:func:`frame_log_of`)."""
+    p.add_argument(
+        "--frame-log",
+        type=_frame_log_arg,
+        default=argparse.SUPPRESS,
+        metavar="NAME.ext",
+        help=FRAME_LOG_HELP,
+    )
+
+
+def frame_log_of(args: argparse.Namespace) -> str | None:
+    """The ``--frame-log`` given, None if not."""
+    return getattr(args, "frame_log", None)
+
+
 def cmd_run(args: argparse.Namespace, out: Out) -> int:
     """The gateway: bring-up, one injection cycle over the bus, shut-down."""
     from pathlib import Path
 
     from immhil.bus.busconfig import load_bus
     from immhil.config import load_machine, load_safety, load_scenario
+    from immhil.errors import ConfigError
     from immhil.experiments.sim import build_controller
     from immhil.gateway.hil import run_hil, write_metrics
     from immhil.progress import cycles_bar
 
+    frame_log = frame_log_of(args)
+    if frame_log is not None and not args.out:
+        raise ConfigError("--frame-log names a file in the output directory: give --out too")
     cfg = load_bus(args.bus)
     machine = load_machine(args.machine)
     scenario = load_scenario(args.scenario)
@@ -67,6 +111,7 @@ def cmd_run(args: argparse.Namespace, out: Out) -> int:
                 ctrl,
                 lockstep=args.lockstep,
                 out_dir=out_dir,
+                frame_log=frame_log or "frames.log",
                 channel=args.channel,
                 stop=stop,
                 realtime_sched=not args.no_realtime,
@@ -81,7 +126,12 @@ def cmd_run(args: argparse.Namespace, out: Out) -> int:
     )
     if out_dir is not None:
         out.text(f"  wrote {write_metrics(m, out_dir)}")
-        out.text(f"  wrote {out_dir / 'frames.log'} and {out_dir / 'cycles.csv'}")
+        fl = m.get("frame_log") or {}
+        errors = f", {fl['error_frames']} error frames" if fl.get("error_frames") else ""
+        out.text(
+            f"  wrote {fl.get('file')} ({fl.get('frames', 0)} frames{errors}) and "
+            f"{out_dir / 'cycles.csv'}"
+        )
     _print_safety(out, m)
     out.result(m)
     if (m.get("safety") or {}).get("stop_reason"):
@@ -98,7 +148,9 @@ def add_subparser(subparsers: Any) -> None:
         description="Bring-up over CANopen (boot-up/heartbeat, identity, limits and cycle "
         "time by SDO with read-back, cyclic synchronous velocity mode, CiA 402 to operation "
         "enabled), then one injection cycle at 1 kHz with SYNC, TPDOs and RPDO, then ramp "
-        "down and disable. Logs every frame and every cycle with --out. Every cycle is "
+        "down and disable. With --out it logs every frame on the bus (a listener of its own "
+        "opened before the bring-up, so the service traffic is in it too, in bus order; "
+        "--frame-log picks name and format) and every cycle. Every cycle is "
         "supervised (--safety): missing, stale or malformed TPDOs are rejected and the last "
         "measurement held; too many in a row, a pressure trip, a position outside the stroke, "
         "an EMCY, a drive fault, a lost heartbeat or a misbehaving controller stop the machine "
@@ -107,6 +159,8 @@ def add_subparser(subparsers: Any) -> None:
         "  immhil fake-inverter --bus local --machine default --mold plate\n"
         "  immhil run --bus local --machine default --scenario form-injection "
         "--controller mpc --out runs/hil1\n"
+        "  immhil run --bus local --scenario form-injection --lockstep --out runs/hil2 "
+        "--frame-log frames.asc\n"
         "Exit status: 0 done, 1 cycle not completed, 2 usage/config error, 3 safe stop.",
     )
     add_bus_arguments(p)
@@ -119,6 +173,7 @@ def add_subparser(subparsers: Any) -> None:
         help="next SYNC as soon as the setpoint is sent (virtual time)",
     )
     add_out_argument(p, "directory for logs and metrics")
+    add_frame_log_argument(p)
     p.add_argument(
         "--no-realtime", action="store_true", help="do not ask for SCHED_FIFO and CPU affinity"
     )

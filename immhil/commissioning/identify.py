@@ -582,7 +582,7 @@ def run_experiments(
     """
     from immhil.bus.cia402 import STATUSWORD_OPERATION_ENABLED, STATUSWORD_STATE_MASK
     from immhil.gateway.bringup import Gateway
-    from immhil.gateway.hil import open_gateway_buses
+    from immhil.gateway.hil import open_frame_tap, open_gateway_buses
     from immhil.gateway.loop import LoopOptions
     from immhil.gateway.runlog import RunLogger
 
@@ -611,7 +611,9 @@ def run_experiments(
                 gw.enable()  # the power stage is off between experiments
             bar.set_postfix_str(e.name)
             ctrl = ScriptedExperiment(e, machine.drive.T_s)
-            logger = RunLogger(Path(out_dir) / e.name) if out_dir is not None else None
+            logger = None
+            if out_dir is not None:  # the experiment's frames, SDO included, from a tap
+                logger = RunLogger(Path(out_dir) / e.name, tap=open_frame_tap(cfg, channel))
             opts = LoopOptions(lockstep=lockstep, fill_timeout=min(e.t_max, 60.0))
             try:
                 res = gw.run(experiment_scenario(e, machine), ctrl, opts, logger=logger)

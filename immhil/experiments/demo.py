@@ -39,11 +39,13 @@ def run_demo(
     say: Callable[[str], None] = print,
     stop: threading.Event | None = None,
     bars: Callable[[str], AbstractContextManager[Callable[[int, int], None]]] | None = None,
+    frame_log: str = "frames.log",
 ) -> dict:
     """Run the demo tests; returns ``{"tests": {name: metrics}, "files": [...]}``.
 
     ``bars(desc)`` gives a context manager yielding a ``progress(k, k_max)`` callback per
-    test (:func:`immhil.progress.bar_factory`); None: no progress bars.
+    test (:func:`immhil.progress.bar_factory`); None: no progress bars. ``frame_log`` is the
+    file name of each test's frame log (``.log``, ``.asc`` or ``.blf``).
     """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -97,6 +99,7 @@ def run_demo(
                         ctrl,
                         lockstep=not realtime,
                         out_dir=test_dir,
+                        frame_log=frame_log,
                         channel=channel,
                         stop=stop,
                         realtime_sched=realtime,
@@ -107,7 +110,7 @@ def run_demo(
             m["mold"] = mold_name
             results[scenario_name] = m
             files.append(write_metrics(m, test_dir))
-            files.append(test_dir / "frames.log")
+            files.append(test_dir / frame_log)
             files.append(test_dir / "cycles.csv")
             cols = read_cycles(test_dir / "cycles.csv")
             if cols.get("t") is not None and cols["t"].size > 0:  # not stopped before cycle 0

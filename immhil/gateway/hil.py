@@ -155,6 +155,17 @@ def open_gateway_buses(cfg: BusConfig, channel: str | None = None):
     return service, cyclic
 
 
+def open_frame_tap(cfg: BusConfig, channel: str | None = None):
+    """The frame log's tap: a plain, unfiltered listener on the gateway's channel.
+
+    Opened before the gateway's buses, it sees every frame on the bus (the gateway's own, the
+    drive's, anyone else's) in the order the bus delivers them; the
+    :class:`~immhil.gateway.runlog.RunLogger` it is given to reads it and shuts it down.
+    """
+    kw = {} if channel is None else {"channel": channel}
+    return open_bus(cfg, **kw)
+
+
 def run_hil(
     cfg: BusConfig,
     machine: object,
@@ -175,17 +186,26 @@ def run_hil(
 ) -> dict:
     """Bring the drive up, run one injection cycle, shut the drive down; returns metrics.
 
-    Logs go to ``out_dir`` (frame log, ``cycles.csv``, ``events.csv``, ``metrics.json``); the
-    drive is left with its power stage off ('ready to switch on') on every exit path that can
-    reach it. ``safety`` is the :class:`~immhil.config.SafetyParams` of the supervision
-    (default: the built-in defaults); ``metrics["safety"]["stop_reason"]`` says whether and
-    why the gateway stopped the machine.
+    Logs go to ``out_dir`` (frame log ``frame_log``, ``cycles.csv``, ``events.csv``; the
+    caller writes ``metrics.json``): the frame log is read from a tap opened before the
+    gateway's buses and closed after the drive is disabled, so bring-up (NMT, SDO), heartbeats,
+    EMCY, the cycle, the ramp-down and the disable are all in it, in bus order;
+    ``metrics["frame_log"]`` says where it is, how many frames and how many error frames
+    (receiver overruns of the tap) it holds. The drive is left with its power stage off
+    ('ready to switch on') on every exit path that can reach it; the logs are closed and
+    flushed on every exit path. ``safety`` is the :class:`~immhil.config.SafetyParams` of
+    the supervision (default: the built-in defaults); ``metrics["safety"]["stop_reason"]``
+    says whether and why the gateway stopped the machine.
     """
-    service, cyclic = open_gateway_buses(cfg, channel)
-    logger = RunLogger(out_dir, frame_log) if out_dir is not None else None
+    logger = None
+    if out_dir is not None:  # the tap first: it sees every frame of the gateway's buses
+        logger = RunLogger(out_dir, frame_log, tap=open_frame_tap(cfg, channel))
+    buses: tuple = ()
     gw = None
     reached = False  # the nodes answered: the drive is there to be disabled on the way out
     try:
+        service, cyclic = open_gateway_buses(cfg, channel)
+        buses = (cyclic, service)
         gw = Gateway(service, cyclic, machine)
         t_end = time.monotonic() + node_timeout
         while True:
@@ -213,7 +233,6 @@ def run_hil(
         res = gw.run(scenario, controller, opts, logger=logger, stop=stop, progress=progress)
         metrics = res.metrics
         metrics["bring_up"] = info
-        return metrics
     finally:
         if gw is not None:
             tripped = gw.monitor is not None and gw.monitor.trip is not None
@@ -226,10 +245,13 @@ def run_hil(
                 except Exception:  # the drive may be gone; the logs must still close
                     log.warning("could not disable the drive", exc_info=True)
             gw.close()
-        if logger is not None:
-            logger.close()
-        for b in (cyclic, service):
+        for b in buses:
             b.shutdown()
+        if logger is not None:
+            logger.close()  # after the disable: what the tap still holds, then flushed
+    if logger is not None:
+        metrics["frame_log"] = logger.summary()
+    return metrics
 
 
 def write_metrics(metrics: dict, out_dir: Path) -> Path:

@@ -8,8 +8,16 @@ the :class:`~immhil.gateway.safety.SafetyMonitor`, runs the controller and sends
 (:meth:`~CyclicLoop._record`), and at the end ramps the drive down or stops it
 (:meth:`~CyclicLoop._stop`). Everything that the next setpoint does not need is done after
 the cycle or by another thread: the references of the record are derived from it, the log
-writer (:class:`~immhil.gateway.runlog.RunLogger`) formats frames and rows, a progress bar
-polls the record's row count.
+writer (:class:`~immhil.gateway.runlog.RunLogger`) formats the rows and events, a progress bar
+polls the record's row count. The loop does nothing for the frame log: that is a listener of
+its own on the bus (a tap, read by the log writer), which sees every frame in bus order.
+
+An error frame on the cyclic bus (python-can ``is_error_frame``; SocketCAN's controller
+overrun ``CAN_ERR_CRTL``/``CAN_ERR_CRTL_RX_OVERFLOW`` when the loop's receive buffer
+overflowed) is no CAN frame of any node: it is never decoded or supervised as one (its
+``arbitration_id`` 0x004 is the error class, not a COB-ID), only counted (``bus_errors``) and
+noted as the event ``bus:overrun`` (``bus:error`` for another error class). It is no trip:
+the TPDOs that were lost are caught by the TPDO-loss supervision.
 
 It gets its bus and its clock from the caller: with ``lockstep=True`` the next SYNC goes out as
 soon as the setpoint is sent (virtual time, deterministic on a loaded machine), otherwise SYNC
@@ -31,6 +39,7 @@ import can
 import numpy as np
 
 from immhil.bus.codec import FrameCodec
+from immhil.bus.errframes import is_rx_overrun
 from immhil.control.controller import Measurement
 from immhil.control.references import Phase, max_cycles
 from immhil.gateway.decode import GatewayCodec
@@ -115,6 +124,9 @@ class CycleStats:
     """Cycles in which not all three TPDOs of the cycle arrived before the receive deadline."""
     frames_sent: int = 0
     frames_received: int = 0
+    """Frames received (error frames not included)."""
+    bus_errors: int = 0
+    """Error frames received on the cyclic bus (a receiver overrun: frames were lost)."""
 
 
 @dataclass
@@ -270,10 +282,10 @@ class CyclicLoop:
 
     def _cycles(self) -> bool:
         """The cyclic phase; True if it ended by the ``stop`` request."""
-        bus, clock, mon, logger = self.bus, self.clock, self.monitor, self.logger
-        while (old := bus.recv(0)) is not None:  # what is queued from before the cycle:
-            if logger is not None:  # logged (every frame on the bus is), never supervised
-                logger.frame(old)
+        bus, clock, mon = self.bus, self.clock, self.monitor
+        while (old := bus.recv(0)) is not None:  # what is queued from before the cycle is
+            if old.is_error_frame:  # never supervised (the frame log has it from its tap)
+                self._bus_error(old)
         mon.start(clock.now())
         self.t0 = clock.now() + 2e-3
         T_s, stop, lockstep = self.T_s, self.stop, self.lockstep
@@ -323,15 +335,13 @@ class CyclicLoop:
         t_sent = clock.now()
         self.bus.send(msg)
         self.stats.frames_sent += 1
-        if self.logger is not None:
-            self.logger.frame(msg)
         self.monitor.begin_cycle(k, counter)
         return t_sync, t_sent
 
     def _receive(self, k: int, t_sent: float) -> float:
         """Receive until this cycle's TPDOs are complete or the deadline passes; every frame
         goes to the monitor. Returns the time the set was complete (``t_sent`` if never)."""
-        bus, clock, mon, logger, o = self.bus, self.clock, self.monitor, self.logger, self.opts
+        bus, clock, mon, o = self.bus, self.clock, self.monitor, self.opts
         lockstep = self.lockstep
         # the first cycle waits like lockstep: there is no measurement to hold yet
         deadline = t_sent + (o.lockstep_timeout_s if (lockstep or k == 0) else o.rx_deadline_s)
@@ -349,9 +359,10 @@ class CyclicLoop:
                 if now < spin_end:
                     continue
                 return t_sent
+            if rx.is_error_frame:  # no frame of a node: its id is the error class
+                self._bus_error(rx)
+                continue
             stats.frames_received += 1
-            if logger is not None:
-                logger.frame(rx)
             got = mon.frame(rx.arbitration_id, rx.data, now)
             if got == RX_COMPLETE:
                 return clock.now()
@@ -359,6 +370,20 @@ class CyclicLoop:
                 # the drive answers this SYNC: the rest of its burst follows within
                 # microseconds, so a frame still missing after the settle time is lost
                 deadline = min(deadline, now + o.lockstep_settle_s)
+
+    def _bus_error(self, msg: can.Message) -> None:
+        """An error frame on the cyclic bus: counted and noted, never supervised as a frame
+        (the TPDOs an overrun lost are caught by the TPDO-loss supervision)."""
+        self.stats.bus_errors += 1
+        data = bytes(msg.data or b"").hex()
+        if is_rx_overrun(msg):
+            self.monitor.note(
+                "bus:overrun", f"receiver overrun on the cyclic bus: frames lost (data {data})"
+            )
+        else:
+            self.monitor.note(
+                "bus:error", f"error frame 0x{msg.arbitration_id:03X} on the cyclic bus ({data})"
+            )
 
     def _measurement(self, k: int) -> Measurement | None:
         """The supervised measurement of cycle ``k`` (fresh or held); None: the cycle sends
@@ -392,8 +417,6 @@ class CyclicLoop:
         self.bus.send(out)
         t_done = clock.now()
         self.stats.frames_sent += 1
-        if self.logger is not None:
-            self.logger.frame(out)
         if self.lockstep:
             return n_d, t_done, 0.0
         slack = t_sync + self.T_s - t_done
@@ -417,18 +440,17 @@ class CyclicLoop:
     def _stop(self, signalled: bool) -> None:
         """Quick stop after a trip, else the controlled ramp-down (if a setpoint went out)."""
         mon, o = self.monitor, self.opts
-        on_frame = self.logger.frame if self.logger is not None else None
         if mon.trip is not None:
             safe_stop(
                 self.bus, self.codec, self.counter, cycles=mon.p.stop_cycles, T_s=self.T_s,
-                quick_stop=True, lockstep=self.lockstep, on_frame=on_frame,
+                quick_stop=True, lockstep=self.lockstep,
             )  # fmt: skip
         elif self.record.n > 0:
             if signalled:
                 mon.note(f"stop:{StopReason.SIGNAL.value}", "SIGINT/SIGTERM: ramp-down")
             safe_stop(
                 self.bus, self.codec, self.counter, cycles=o.ramp_down_cycles, T_s=self.T_s,
-                quick_stop=False, lockstep=self.lockstep, on_frame=on_frame,
+                quick_stop=False, lockstep=self.lockstep,
             )  # fmt: skip
 
     def _result(self) -> LoopResult:
@@ -442,7 +464,7 @@ class CyclicLoop:
             metrics = {
                 "controller": name, "scenario": sc.name, "cycles": 0, "completed": False,
                 "deadline_misses": 0, "setpoints_sha256": gw.setpoints_sha256,
-                "safety": safety,
+                "bus_errors": stats.bus_errors, "safety": safety,
             }  # fmt: skip
             return LoopResult(metrics, stats, self.record, safety)
         cols = self.record.columns()
@@ -453,6 +475,7 @@ class CyclicLoop:
             "setpoints_sha256": gw.setpoints_sha256,
             "completed": bool(cols["phase"][-1] == _DONE) and mon.trip is None,
             "frames_sent": stats.frames_sent, "frames_received": stats.frames_received,
+            "bus_errors": stats.bus_errors,
             "mode": "lockstep" if self.lockstep else "real-time", "safety": safety,
         })  # fmt: skip
         if not self.lockstep:
@@ -470,4 +493,11 @@ def _timing(cols: dict) -> dict:
     }  # fmt: skip
 
 
-__all__ = ["CYCLE_COLUMNS", "CycleStats", "CyclicLoop", "LoopOptions", "LoopResult", "RealClock"]
+__all__ = [
+    "CYCLE_COLUMNS",
+    "CycleStats",
+    "CyclicLoop",
+    "LoopOptions",
+    "LoopResult",
+    "RealClock",
+]

@@ -1,29 +1,70 @@
 """The gateway's logs, written by a thread off the loop's hot path (docs/design.md section 4).
 
-:class:`RunLogger` writes every frame to a python-can log (candump ``.log`` by default,
-``.asc``/``.blf`` by extension), the safety events to ``events.csv`` and the run record to
-``cycles.csv`` (:class:`~immhil.record.cycles.CyclesWriter`). The loop only enqueues frames and
-events; the rows it writes into its :class:`~immhil.record.run.RunRecord` are picked up by the
-writer thread from the record itself (:meth:`RunLogger.follow`). All files are flushed in
-bounded intervals and closed on exit.
+:class:`RunLogger` writes the frame log, the safety events to ``events.csv`` and the run record
+to ``cycles.csv`` (:class:`~immhil.record.cycles.CyclesWriter`).
+
+The frame log is a *tap*: a bus of its own (a plain, unfiltered listener on the gateway's
+channel, :func:`~immhil.gateway.hil.open_frame_tap`) that the writer thread reads and writes
+to a python-can log (candump ``.log`` by default, ``.asc``/``.blf`` by extension) in the order
+the bus delivers the frames, with their own timestamps, channel and direction (``is_rx``).
+It holds what a third-party logger on the bus would hold: the gateway's SYNC and RPDO, the
+TPDOs, and the service traffic (NMT, SDO, heartbeat, EMCY) of bring-up, cycle and shut-down;
+error frames of the tap's own receiver (an overrun: frames lost) are logged and counted. The
+loop never touches a frame for the log; it only enqueues events, and the rows it writes into
+its :class:`~immhil.record.run.RunRecord` are picked up by the writer thread from the record
+itself (:meth:`RunLogger.follow`). All files are flushed in bounded intervals and closed on
+exit.
 """
 
 from __future__ import annotations
 
 import csv
+import logging
 import queue
 import threading
 import time
-from pathlib import Path
+from pathlib import Path, PurePath
 
 import can
 
+from immhil.errors import ConfigError
 from immhil.gateway.safety import SafetyEvent
 from immhil.record.cycles import CyclesWriter
 from immhil.record.run import RunRecord
 from immhil.record.schema import GATEWAY_COLUMNS
 
+log = logging.getLogger(__name__)
+
+FRAME_LOG_SUFFIXES = (".log", ".asc", ".blf")
+"""The frame log formats: candump ``.log``, Vector ``.asc``, binary ``.blf``."""
+
 _STOP = object()
+_BATCH_MAX = 4096  # frames per batch: a flood of frames still lets events and rows through
+
+
+def frame_log_name(name: str) -> str:
+    """Check the file name of a frame log; returns it.
+
+    Raises
+    ------
+    ConfigError
+        Unless ``name`` is a plain file name (no directory) ending in ``.log``, ``.asc`` or
+        ``.blf``.
+    """
+    p = PurePath(name)
+    if not name or p.name != name or name in (".", ".."):
+        raise ConfigError(
+            "must be a file name inside the run directory (no directory part)",
+            key="frame log",
+            value=name,
+        )
+    if p.suffix.lower() not in FRAME_LOG_SUFFIXES or p.stem == "":
+        raise ConfigError(
+            f"must end in {', '.join(FRAME_LOG_SUFFIXES)} (candump, Vector ASC, BLF)",
+            key="frame log",
+            value=name,
+        )
+    return name
 
 
 class _Follow:
@@ -36,29 +77,64 @@ class _Follow:
 
 
 class RunLogger:
-    """Frame log, ``events.csv`` and ``cycles.csv`` written by a thread; the loop only
-    enqueues.
+    """Frame log (read from a tap bus), ``events.csv`` and ``cycles.csv`` written by a thread.
 
     Parameters
     ----------
     out_dir
-        Directory for ``frames.<ext>``, ``cycles.csv`` and ``events.csv``.
+        Directory for the frame log, ``cycles.csv`` and ``events.csv``.
     frame_log
         File name of the frame log; its extension picks the format (``.log`` candump,
-        ``.asc``, ``.blf``).
+        ``.asc``, ``.blf``; :func:`frame_log_name`).
     flush_s
         The files are flushed at least this often: a crash loses at most this interval.
+    tap
+        The bus the frame log is read from: a listener of its own on the gateway's channel,
+        opened before the gateway's buses. The logger owns it from here on: :meth:`close`
+        shuts it down (a failing constructor too). None: no frame log is written
+        (:attr:`frames_path` is None).
+    batch_s
+        After a batch of frames the thread sleeps this long, so that the next batch builds up
+        (one wake-up and one GIL hand-over per batch, not per frame); the tap's receive buffer
+        holds far more than that.
+    drain_s
+        :meth:`close` reads what is still buffered in the tap for at most this long.
+
+    Attributes
+    ----------
+    frames_logged, error_frames
+        Frames written to the frame log, and how many of them were error frames (a receiver
+        overrun of the tap: the bus went on, the log lost frames there).
     """
 
-    def __init__(self, out_dir: Path, frame_log: str = "frames.log", flush_s: float = 0.2) -> None:
-        self.out_dir = Path(out_dir)
-        self.out_dir.mkdir(parents=True, exist_ok=True)
-        self.frames_path = self.out_dir / frame_log
-        self.csv_path = self.out_dir / "cycles.csv"
-        self.events_path = self.out_dir / "events.csv"
-        self.flush_s = flush_s
+    def __init__(
+        self,
+        out_dir: Path,
+        frame_log: str = "frames.log",
+        flush_s: float = 0.2,
+        *,
+        tap: can.BusABC | None = None,
+        batch_s: float = 0.01,
+        drain_s: float = 1.0,
+    ) -> None:
+        try:
+            frame_log_name(frame_log)
+            self.out_dir = Path(out_dir)
+            self.out_dir.mkdir(parents=True, exist_ok=True)
+            self.frames_path = self.out_dir / frame_log if tap is not None else None
+            self.csv_path = self.out_dir / "cycles.csv"
+            self.events_path = self.out_dir / "events.csv"
+            self._writer = can.Logger(str(self.frames_path)) if tap is not None else None
+        except BaseException:
+            if tap is not None:
+                tap.shutdown()
+            raise
+        self.flush_s, self.batch_s, self.drain_s = flush_s, batch_s, drain_s
+        self._bus = tap  # owned: shut down in close()
+        self._tap = tap  # read by the thread; None once reading it failed
+        self.tap_counters: dict[str, int] = {}
+        self.tap_error: str | None = None
         self._q: queue.SimpleQueue = queue.SimpleQueue()
-        self._writer = can.Logger(str(self.frames_path))
         self._cycles = CyclesWriter(self.csv_path, GATEWAY_COLUMNS)
         self._events_file = self.events_path.open("w", newline="")
         self._events = csv.writer(self._events_file)
@@ -67,6 +143,7 @@ class RunLogger:
         self._written = 0  # rows of the followed record in cycles.csv
         self.events_logged = 0
         self.frames_logged = 0
+        self.error_frames = 0
         self._thread = threading.Thread(target=self._run, name="immhil-log", daemon=True)
         self._closed = False
         self._thread.start()
@@ -75,10 +152,6 @@ class RunLogger:
     def rows_logged(self) -> int:
         """Rows written to ``cycles.csv`` so far (over every followed record)."""
         return self._cycles.rows
-
-    def frame(self, msg: can.Message) -> None:
-        """Enqueue a frame (sent or received) for the frame log."""
-        self._q.put(msg)
 
     def event(self, ev: SafetyEvent) -> None:
         """Enqueue a safety event for ``events.csv`` (a rejected frame, a trip, a stop)."""
@@ -89,6 +162,23 @@ class RunLogger:
         record is complete (its remaining rows are written, then it is no longer read)."""
         self._q.put(_Follow(record))
 
+    def summary(self) -> dict | None:
+        """For ``metrics["frame_log"]``: file, frames, error frames (and the tap's receive
+        counters ``rx_overruns``/``rx_lost`` where the transport has them); None without a
+        tap."""
+        if self.frames_path is None:
+            return None
+        s = {
+            "file": str(self.frames_path),
+            "frames": self.frames_logged,
+            "error_frames": self.error_frames,
+            **self.tap_counters,
+        }
+        if self.tap_error is not None:
+            s["tap_error"] = self.tap_error
+        return s
+
+    # -- the writer thread ----------------------------------------------------------------------
     def _rows(self) -> None:
         rec = self._record
         if rec is not None:
@@ -96,39 +186,95 @@ class RunLogger:
             self._cycles.write(rec.arrays(), self._written, n)
             self._written = n
 
+    def _write_frame(self, msg: can.Message) -> None:
+        self._writer.on_message_received(msg)
+        self.frames_logged += 1
+        if msg.is_error_frame:
+            self.error_frames += 1
+
+    def _tap_failed(self, err: Exception) -> None:
+        self.tap_error = str(err) or type(err).__name__
+        log.warning("frame log: reading the bus failed (%s): the frame log ends here", err)
+        self._tap = None
+
+    def _drain(self, limit: int, until: float | None = None) -> int:
+        """Write what the tap holds (up to ``limit`` frames, or until ``until``); returns the
+        number of frames written."""
+        tap, n = self._tap, 0
+        if tap is None:
+            return 0
+        recv, write = tap.recv, self._write_frame
+        try:
+            while n < limit:
+                msg = recv(0)
+                if msg is None:
+                    break
+                write(msg)
+                n += 1
+                if until is not None and not n & 0xFF and time.monotonic() > until:
+                    break
+        except (can.CanError, OSError) as err:
+            self._tap_failed(err)
+        return n
+
+    def _wait(self) -> list:
+        """Idle: block until a frame (written here) or a queue item (returned) arrives."""
+        tap = self._tap
+        if tap is None:
+            try:
+                return [self._q.get(timeout=self.flush_s)]
+            except queue.Empty:
+                return []
+        try:
+            msg = tap.recv(min(self.flush_s, 0.05))
+        except (can.CanError, OSError) as err:
+            self._tap_failed(err)
+            return []
+        if msg is not None:
+            self._write_frame(msg)
+        return []
+
+    def _handle(self, batch: list) -> bool:
+        """Write the queued events and switch records; True if the stop item came."""
+        for item in batch:
+            if item is _STOP:
+                return True
+            if isinstance(item, SafetyEvent):
+                self._events.writerow([item.k, item.kind, item.detail])
+                self.events_logged += 1
+            else:  # _Follow: finish the current record, start the next
+                self._rows()
+                self._record, self._written = item.record, 0
+        return False
+
     def _run(self) -> None:
         last_flush = time.monotonic()
+        pending: list = []
         while True:
-            try:
-                batch = [self._q.get(timeout=self.flush_s)]
-            except queue.Empty:
-                batch = []
-            while True:  # take what has queued up: one wake-up per batch, not per frame
+            batch = pending
+            while True:  # take what has queued up: one wake-up per batch, not per item
                 try:
                     batch.append(self._q.get_nowait())
                 except queue.Empty:
                     break
-            for item in batch:
-                if item is _STOP:
-                    self._rows()
-                    self._flush()
-                    return
-                if isinstance(item, can.Message):
-                    self._writer.on_message_received(item)
-                    self.frames_logged += 1
-                elif isinstance(item, SafetyEvent):
-                    self._events.writerow([item.k, item.kind, item.detail])
-                    self.events_logged += 1
-                else:  # _Follow: finish the current record, start the next
-                    self._rows()
-                    self._record, self._written = item.record, 0
+            stop = self._handle(batch)
+            n = self._drain(_BATCH_MAX)
+            if stop:  # what the bus delivered before close() is in the tap already
+                self._drain(1 << 20, time.monotonic() + self.drain_s)
+                self._rows()
+                self._flush()
+                return
             self._rows()
+            busy = bool(batch) or n > 0
             now = time.monotonic()
-            if now - last_flush >= self.flush_s or not batch:
+            if now - last_flush >= self.flush_s or not busy:
                 self._flush()
                 last_flush = now
-            if batch:
-                time.sleep(0.01)  # let the next batch build up (fewer GIL hand-overs)
+            if busy:
+                pending = []
+                time.sleep(self.batch_s)  # let the next batch build up (fewer GIL hand-overs)
+            else:
+                pending = self._wait()
 
     def _flush(self) -> None:
         self._cycles.flush()
@@ -138,15 +284,24 @@ class RunLogger:
             f.flush()
 
     def close(self) -> None:
-        """Write what is queued, flush and close the files (idempotent)."""
+        """Write what is queued and what the tap still holds (bounded by ``drain_s``), flush
+        and close the files, shut the tap down (idempotent)."""
         if self._closed:
             return
         self._closed = True
         self._q.put(_STOP)
-        self._thread.join(timeout=10.0)
-        self._writer.stop()
+        self._thread.join(timeout=10.0 + self.drain_s)
+        tap, self._bus, self._tap = self._bus, None, None
+        if self._writer is not None:
+            self._writer.stop()
         self._cycles.close()
         self._events_file.close()
+        if tap is not None:
+            for name in ("rx_overruns", "rx_lost"):
+                value = getattr(tap, name, None)
+                if isinstance(value, int):
+                    self.tap_counters[name] = value
+            tap.shutdown()
 
 
-__all__ = ["RunLogger"]
+__all__ = ["FRAME_LOG_SUFFIXES", "RunLogger", "frame_log_name"]
