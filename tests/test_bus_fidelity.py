@@ -1,0 +1,274 @@
+"""The socket transport is one CAN bus for every listener, seen by tools nobody here wrote.
+
+During one lockstep HIL run (fake-inverter process, gateway, MPC) three ``python -m
+can.logger`` processes record the bus, as a commissioning engineer would start them, and one
+listener in this process reads it with a small buffer. They must record:
+
+- the same frames in the same order with the same timestamps (two loggers), which hold the
+  gateway's frame log (its tap) as one contiguous stretch;
+- exactly the frames the gateway sent and received (spied on its two buses) plus the drive's
+  other service traffic, in an order where every TPDO follows the SYNC it echoes and every SDO
+  response its request;
+- a logger that is stopped (SIGSTOP) for 100 ms with a 64-frame buffer: one overrun error frame
+  at the gap, the order intact on both sides of it; the listener here counts the frames it lost
+  (``rx_lost``), and the count is the size of its gap.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import can
+import pytest
+
+from immhil.bus.busconfig import load_bus
+from immhil.bus.codec import FrameCodec
+from immhil.bus.unixcan import UnixCanBus
+from immhil.config import load_machine, load_scenario
+from immhil.experiments.sim import build_controller
+from immhil.gateway import hil
+from immhil.gateway.hil import FakeInverterProcess, run_hil
+
+SCENARIO = "melt-cushion-stiff"  # short: 2.5 s of cycle time, filling and packing
+CODEC = FrameCodec.from_devices()
+TPDO_IDS = (CODEC.drive_tpdo1_id, CODEC.drive_tpdo2_id, CODEC.sensor_tpdo_id)
+SDO_REQ = {0x601: 1, 0x602: 2}
+SDO_RESP = {0x581: 1, 0x582: 2}
+PAUSE_AT_SYNC = 400  # the slow listeners stop for 100 ms after this SYNC
+SMALL_BUFFER = 64
+
+
+def _start_logger(chan: str, path, *extra: str) -> subprocess.Popen:
+    p = subprocess.Popen(
+        [sys.executable, "-m", "can.logger", "-i", "immhil_unix", "-c", chan, "-f", str(path),
+         *extra],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    line = p.stdout.readline()  # printed once its bus is open
+    if "UnixCanBus" not in line:
+        p.kill()
+        raise AssertionError(f"can.logger did not start: {line}{p.stderr.read()}")
+    return p
+
+
+class _SendSpy:
+    """Records what a bus sent and received (and optionally calls back after each send)."""
+
+    def __init__(self, bus: can.BusABC, after=None) -> None:
+        self.sent: list[tuple[int, bytes]] = []
+        self.received: list[tuple[int, bytes]] = []
+        send, recv = bus.send, bus.recv
+
+        def spy_recv(timeout: float | None = None) -> can.Message | None:
+            msg = recv(timeout)
+            if msg is not None and not msg.is_error_frame:
+                self.received.append((msg.arbitration_id, bytes(msg.data)))
+            return msg
+
+        bus.recv = spy_recv
+
+        def spy(msg: can.Message, timeout: float | None = None) -> None:
+            send(msg, timeout)
+            self.sent.append((msg.arbitration_id, bytes(msg.data)))
+            if after is not None:
+                after(msg)
+
+        bus.send = spy
+
+
+@pytest.fixture(scope="module")
+def listened(tmp_path_factory):
+    chan = str(tmp_path_factory.mktemp("can"))
+    out = tmp_path_factory.mktemp("fidelity")
+    machine, sc, cfg = load_machine("default"), load_scenario(SCENARIO), load_bus("local")
+    loggers = {
+        "a": _start_logger(chan, out / "a.log"),
+        "b": _start_logger(chan, out / "b.log"),
+        "slow": _start_logger(
+            chan, out / "slow.log", "--bus-kwargs", f"rx_buffer_frames={SMALL_BUFFER}"
+        ),
+    }
+    here = UnixCanBus(chan, rx_buffer_frames=SMALL_BUFFER)
+    paused = threading.Event()
+    here_frames: list[can.Message] = []
+    done = threading.Event()
+
+    def read_here() -> None:
+        while not done.is_set():
+            if paused.is_set():
+                time.sleep(0.1)  # stopped as long as the logger
+                paused.clear()
+            msg = here.recv(0.05)
+            if msg is not None:
+                here_frames.append(msg)
+
+    reader = threading.Thread(target=read_here, daemon=True)
+    reader.start()
+    spies: dict[str, _SendSpy] = {}
+    n_sync = [0]
+
+    def after_send(msg: can.Message) -> None:
+        if msg.arbitration_id == CODEC.sync_id:
+            n_sync[0] += 1
+            if n_sync[0] == PAUSE_AT_SYNC:
+                slow = loggers["slow"]
+                os.kill(slow.pid, signal.SIGSTOP)
+                paused.set()
+                threading.Timer(0.1, os.kill, (slow.pid, signal.SIGCONT)).start()
+
+    real_open = hil.open_gateway_buses
+
+    def spied_open(cfg_, channel=None):
+        service, cyclic = real_open(cfg_, channel)
+        spies["service"], spies["cyclic"] = _SendSpy(service), _SendSpy(cyclic, after_send)
+        return service, cyclic
+
+    try:
+        with (
+            pytest.MonkeyPatch.context() as mp,
+            FakeInverterProcess(
+                "local", "default", sc.mold, channel=chan, seed=3, sync_timeout_ms=10000.0
+            ) as fake,
+        ):
+            mp.setattr(hil, "open_gateway_buses", spied_open)
+            m = run_hil(
+                cfg, machine, sc, build_controller("mpc", machine, sc), lockstep=True,
+                out_dir=out / "run", channel=chan, fake=fake, realtime_sched=False,
+            )  # fmt: skip
+        time.sleep(0.5)  # the loggers read the last frames
+    finally:
+        for p in loggers.values():
+            os.kill(p.pid, signal.SIGCONT)
+            p.send_signal(signal.SIGINT)
+        for p in loggers.values():
+            try:
+                p.wait(30)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+        done.set()
+        reader.join(5)
+        here.shutdown()
+    logs = {k: list(can.LogReader(str(out / f"{k}.log"))) for k in loggers}
+    return {
+        "metrics": m, "logs": logs, "tap": list(can.LogReader(str(out / "run" / "frames.log"))),
+        "spies": spies, "here": here_frames, "here_bus": here, "syncs": n_sync[0],
+    }  # fmt: skip
+
+
+def _key(f: can.Message) -> tuple:
+    return (f.arbitration_id, bytes(f.data), f.is_error_frame, round(f.timestamp, 6))
+
+
+def test_two_loggers_record_the_same_sequence(listened):
+    a, b = listened["logs"]["a"], listened["logs"]["b"]
+    assert listened["metrics"]["completed"]
+    assert len(a) > 5 * listened["metrics"]["cycles"]
+    assert [_key(f) for f in a] == [_key(f) for f in b]
+    assert not any(f.is_error_frame for f in a), "a logger that keeps up loses nothing"
+
+
+def test_the_gateways_frame_log_is_a_stretch_of_what_a_third_party_logger_saw(listened):
+    a = [_key(f) for f in listened["logs"]["a"]]
+    tap = [_key(f) for f in listened["tap"]]
+    start = a.index(tap[0])
+    assert a[start : start + len(tap)] == tap
+
+
+def test_the_logger_holds_exactly_the_gateways_frames_plus_the_service_traffic(listened):
+    a = listened["logs"]["a"]
+    spies = listened["spies"]
+    sent_by_gateway = spies["cyclic"].sent + spies["service"].sent
+    gateway_ids = {aid for aid, _ in sent_by_gateway}
+    logged = [(f.arbitration_id, bytes(f.data)) for f in a if f.arbitration_id in gateway_ids]
+    # the ids the gateway sends (SYNC, RPDO, NMT, SDO requests) come from nobody else, so
+    # the logger's frames with those ids are exactly the gateway's, in the order sent per bus
+    assert sorted(logged) == sorted(sent_by_gateway)
+    for spy in spies.values():
+        ids = {aid for aid, _ in spy.sent}
+        assert [x for x in logged if x[0] in ids] == spy.sent
+    assert sum(1 for aid, _ in logged if aid == CODEC.sync_id) == listened["syncs"]
+    # every TPDO the gateway received is in the logger's log, in the same order; the ones the
+    # logger has beyond them answer the ramp-down's last SYNCs, which the gateway does not read
+    got = [x for x in spies["cyclic"].received if x[0] in TPDO_IDS]
+    seen = [(f.arbitration_id, bytes(f.data)) for f in a if f.arbitration_id in TPDO_IDS]
+    assert len(got) >= 3 * listened["metrics"]["cycles"]
+    assert seen[: len(got)] == got and len(seen) - len(got) <= 3 * 50
+    kinds = {f.arbitration_id for f in a} - gateway_ids - set(TPDO_IDS)
+    assert {0x581, 0x582, 0x701, 0x702} <= kinds  # SDO responses and heartbeats
+
+
+def test_tpdos_follow_their_sync_and_sdo_responses_their_request(listened):
+    a = listened["logs"]["a"]
+    last_sync: dict[int, int] = {}
+    n = 0
+    outstanding = {1: 0, 2: 0}
+    for f in a:
+        aid = f.arbitration_id
+        if aid == CODEC.sync_id:
+            n += 1
+            last_sync[CODEC.decode_sync(bytes(f.data))] = n
+        elif aid in TPDO_IDS:
+            echo = bytes(f.data)[-1]
+            assert echo in last_sync, f"TPDO 0x{aid:03X} before the SYNC {echo} it echoes"
+            assert n - last_sync[echo] < CODEC.sync_overflow // 2, "TPDO before its SYNC"
+        elif aid in SDO_REQ:
+            assert outstanding[SDO_REQ[aid]] == 0
+            outstanding[SDO_REQ[aid]] = 1
+        elif aid in SDO_RESP:
+            assert outstanding[SDO_RESP[aid]] == 1, "an SDO response before its request"
+            outstanding[SDO_RESP[aid]] = 0
+    ts = [f.timestamp for f in a]
+    assert all(x <= y for x, y in zip(ts, ts[1:], strict=False))
+
+
+def _pieces(seq: list[tuple], ref: list[tuple]) -> list[tuple[int, int]]:
+    """``seq`` as contiguous stretches ``ref[i:j]``: their (i, j), in order."""
+    out: list[tuple[int, int]] = []
+    pos = {k: i for i, k in enumerate(ref)}  # keys are unique: each carries a timestamp
+    for k in seq:
+        i = pos[k]
+        if out and out[-1][1] == i:
+            out[-1] = (out[-1][0], i + 1)
+        else:
+            out.append((i, i + 1))
+    return out
+
+
+def _gaps(msgs: list[can.Message], ref: list[tuple]) -> tuple[list[int], list[int]]:
+    """Where the error frames sit in ``msgs`` and the size of each gap in the bus order
+    ``ref``; asserts that between the gaps the frames are contiguous stretches of ``ref``."""
+    errors = [i for i, f in enumerate(msgs) if f.is_error_frame]
+    frames = [_key(f) for f in msgs if not f.is_error_frame]
+    pieces = _pieces(frames, ref)
+    assert len(pieces) == len(errors) + 1, "every gap has its error frame, and no other"
+    sizes = [nxt[0] - cur[1] for cur, nxt in zip(pieces, pieces[1:], strict=False)]
+    assert all(n > 0 for n in sizes), "frames lost in a gap, none repeated or reordered"
+    # each error frame sits exactly at its gap
+    ends = [cur[1] - cur[0] for cur in pieces[:-1]]
+    assert errors == [sum(ends[: g + 1]) + g for g in range(len(errors))]
+    return errors, sizes
+
+
+def test_a_paused_logger_gets_an_overrun_error_frame_and_its_order_is_intact(listened):
+    """The 100 ms stop overruns a 64-frame buffer; a busy 2-core machine may add gaps of its
+    own, which must be reported the same way."""
+    a = [_key(f) for f in listened["logs"]["a"]]
+    errors, sizes = _gaps(listened["logs"]["slow"], a)
+    assert errors, "the pause must overrun the small buffer"
+
+
+def test_a_paused_listener_counts_exactly_the_frames_it_lost(listened):
+    a = [_key(f) for f in listened["logs"]["a"]]
+    here, bus = listened["here"], listened["here_bus"]
+    errors, sizes = _gaps(here, a)
+    assert errors and all(
+        here[i].arbitration_id == 0x004 and here[i].data[1] == 0x01 for i in errors
+    )
+    assert bus.rx_overruns == len(errors)
+    assert bus.rx_lost == sum(sizes)
