@@ -25,6 +25,7 @@ from immhil.bus.unixcan import (
     UnixCanError,
     UnixCanInitializationError,
     UnixCanOperationError,
+    _unlink_files,
     channel_directory,
 )
 from immhil.errors import BusError, ConfigError
@@ -310,15 +311,41 @@ def test_stale_socket_file_of_a_dead_process_is_unlinked(
     a, b = unix_bus_factory(), unix_bus_factory()
     ghost = UnixCanBus(unix_channel)
     stale = ghost._own_path
+    memory = os.readlink(ghost._ring.path)  # the ring's memory (/dev/shm where there is one)
+    assert os.path.exists(memory)
     ghost._sock.close()  # a crash: the files stay, nobody is bound to the socket
     ghost._sock = None
     a.send(_msg(0x3))
     assert a.peers_lost == 1
     assert not os.path.exists(stale)
-    assert not os.path.exists(stale[: -len(".sock")] + ".ring")
+    ring = stale[: -len(".sock")] + ".ring"
+    assert not os.path.lexists(ring)
+    assert not os.path.exists(memory), "the ring's memory is freed too"
     assert [m.arbitration_id for m in _drain(b)] == [0x3]
     a.send(_msg(0x4))
     assert a.peers_lost == 1
+
+
+def test_rings_of_dead_processes_are_swept_from_dev_shm(unix_channel: str) -> None:
+    """A killed bus whose channel directory is gone leaves its ring's memory in /dev/shm;
+    the next bus of the user removes it (its owner pid is dead), and no live one."""
+    if not os.path.isdir("/dev/shm"):
+        pytest.skip("no /dev/shm on this host: rings live in the channel directory")
+    live = UnixCanBus(unix_channel)
+    try:
+        orphan = f"/dev/shm/immhil-ring-{os.geteuid()}-000000000000-test.ring"
+        with open(os.readlink(live._ring.path), "rb") as fh:
+            head = bytearray(fh.read(192))
+        child = subprocess.Popen([sys.executable, "-c", "pass"])
+        child.wait()
+        head[20:24] = child.pid.to_bytes(4, "little")  # owner: a process that has exited
+        with open(orphan, "wb") as fh:
+            fh.write(head)
+        UnixCanBus(unix_channel).shutdown()
+        assert not os.path.exists(orphan)
+        assert os.path.exists(os.readlink(live._ring.path))
+    finally:
+        live.shutdown()
 
 
 def test_datagrams_are_only_wake_ups(unix_bus_factory: Factory) -> None:
@@ -437,6 +464,8 @@ def test_detect_available_configs_lists_named_channels(tmp_path: Path, monkeypat
         configs = can.detect_available_configs(interfaces=["immhil_unix"])
     finally:
         bus.shutdown()
+        dead.shutdown()
+        _unlink_files(dead._own_path[: -len(".sock")])  # what the dead process left
     assert [c["channel"] for c in configs] == ["chanx"], "only channels with a live bus"
     assert {"interface": "immhil_unix", "channel": "chanx"} in configs
 

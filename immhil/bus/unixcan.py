@@ -166,6 +166,8 @@ _FLAGS_KNOWN = 0x3F
 _FD_LENGTHS = (0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64)
 _SOCKET_SUFFIX = ".sock"
 _RING_SUFFIX = ".ring"
+_SHM_DIR = "/dev/shm"
+_SHM_PREFIX = "immhil-ring-"
 _FILTER_SUFFIX = ".flt"
 _BASE_DIRNAME = "immhil-can"
 # AF_UNIX sun_path holds 108 bytes including the terminating NUL on Linux.
@@ -261,19 +263,34 @@ class _Ring:
 
     @classmethod
     def create(cls, path: str, n: int) -> _Ring:
-        """Create a new ring file of ``n`` slots (``O_EXCL``: never someone else's)."""
+        """Create a new ring of ``n`` slots at ``path`` (``O_EXCL``: never someone else's).
+
+        The memory is a file in ``/dev/shm`` (tmpfs) where there is one, and ``path`` a
+        symbolic link to it: a shared mapping of a file on a disk file system is written back
+        to the disk, and a write to a page under write-back waits for it (milliseconds). The
+        pages are touched here, so that no frame pays a page fault.
+        """
         size = _RING_HEADER + n * SLOT_FORMAT.size
-        fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_EXCL, 0o600)
+        backing = _shm_file(path)
+        target = backing or path
+        fd = os.open(target, os.O_RDWR | os.O_CREAT | os.O_EXCL, 0o600)
         try:
-            os.ftruncate(fd, size)  # sparse: pages are allocated as frames arrive
+            os.ftruncate(fd, size)
             mm = mmap.mmap(fd, size)
+            zeros = bytes(1 << 16)
+            for off in range(0, size, len(zeros)):
+                mm[off : off + len(zeros)] = zeros[: size - off]
+            _RING_HEAD.pack_into(
+                mm, 0, _RING_MAGIC, _RING_VERSION, n, SLOT_FORMAT.size, os.getpid()
+            )
+            if backing is not None:
+                os.symlink(backing, path)
         except BaseException:
             os.close(fd)
             with contextlib.suppress(OSError):
-                os.unlink(path)
+                os.unlink(target)
             raise
         os.close(fd)
-        _RING_HEAD.pack_into(mm, 0, _RING_MAGIC, _RING_VERSION, n, SLOT_FORMAT.size, os.getpid())
         return cls(path, mm, n)
 
     @classmethod
@@ -441,6 +458,7 @@ class UnixCanBus(can.BusABC):
         self._dir_mtime_ns: int | None = None
         self._peers_racy = True
         self._prepare_directory()
+        _sweep_shm()
         try:
             self._dir_fd = os.open(self.directory, os.O_RDONLY | getattr(os, "O_DIRECTORY", 0))
         except OSError as err:
@@ -538,8 +556,7 @@ class UnixCanBus(can.BusABC):
                     sock.bind(path)
                 except OSError as err:
                     ring.close()
-                    with contextlib.suppress(OSError):
-                        os.unlink(ring.path)
+                    _unlink_ring(stem)  # the socket file is not ours
                     if err.errno == errno.EADDRINUSE:
                         continue
                     raise UnixCanInitializationError(
@@ -615,15 +632,7 @@ class UnixCanBus(can.BusABC):
         self._peers_racy = True
         self.peers_lost += 1
         if err.errno == errno.ECONNREFUSED and path != self._own_path:
-            # Nobody is bound to the socket any more: its owner is gone.
-            stem = _stem(path)
-            for stale in (path, stem + _RING_SUFFIX, stem + _FILTER_SUFFIX):
-                try:
-                    os.unlink(stale)
-                except FileNotFoundError:
-                    pass
-                except OSError:
-                    logger.debug("could not unlink stale %s", stale, exc_info=True)
+            _unlink_files(_stem(path))  # nobody is bound to the socket: its owner is gone
         logger.debug("peer %s dropped: %s", path, err.strerror or err)
 
     @property
@@ -915,15 +924,8 @@ class UnixCanBus(can.BusABC):
         """Close the socket and the buffers and unlink the files; safe to call more than once."""
         sock, self._sock = self._sock, None
         if sock is not None:
-            stem = _stem(self._own_path)
             sock.close()
-            for path in (self._own_path, stem + _FILTER_SUFFIX, stem + _RING_SUFFIX):
-                try:
-                    os.unlink(path)
-                except FileNotFoundError:
-                    pass
-                except OSError:
-                    logger.debug("could not unlink %s", path, exc_info=True)
+            _unlink_files(_stem(self._own_path))
         for ring in self._peer_rings:
             if ring is not self._ring:
                 ring.close()
@@ -931,9 +933,6 @@ class UnixCanBus(can.BusABC):
         ring, self._ring = self._ring, None
         if ring is not None:
             ring.close()
-            if sock is None:  # created, never bound: failed start-up
-                with contextlib.suppress(OSError):
-                    os.unlink(ring.path)
         fd, self._dir_fd = self._dir_fd, None
         if fd is not None:
             os.close(fd)
@@ -961,6 +960,70 @@ class UnixCanBus(can.BusABC):
             except OSError:
                 continue
         return configs
+
+
+def _shm_file(ring_path: str) -> str | None:
+    """A new file name in ``/dev/shm`` for a ring, or None where there is no such directory."""
+    if not (os.path.isdir(_SHM_DIR) and os.access(_SHM_DIR, os.W_OK | os.X_OK)):
+        return None
+    uid = os.geteuid() if hasattr(os, "geteuid") else 0
+    name = f"{_SHM_PREFIX}{uid}-{secrets.token_hex(6)}-{os.path.basename(ring_path)}"
+    return os.path.join(_SHM_DIR, name)
+
+
+def _sweep_shm() -> None:
+    """Remove the rings in ``/dev/shm`` of this user whose owner process is gone.
+
+    A killed bus leaves its ring behind; its peers remove it when they find its socket dead,
+    but a channel directory that was deleted leaves nobody to do that.
+    """
+    uid = os.geteuid() if hasattr(os, "geteuid") else 0
+    try:
+        names = [n for n in os.listdir(_SHM_DIR) if n.startswith(f"{_SHM_PREFIX}{uid}-")]
+    except OSError:
+        return
+    for name in names:
+        path = os.path.join(_SHM_DIR, name)
+        try:
+            with open(path, "rb") as fh:
+                head = fh.read(_RING_HEAD.size)
+            magic, _v, _n, _slot, pid = _RING_HEAD.unpack(head)
+            if magic != _RING_MAGIC:
+                continue
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            with contextlib.suppress(OSError):
+                os.unlink(path)
+        except (OSError, struct.error):
+            continue
+
+
+def _unlink_ring(stem: str) -> None:
+    """Unlink a bus's ring and the ring's memory in /dev/shm."""
+    ring = stem + _RING_SUFFIX
+    try:
+        target = os.readlink(ring)
+    except OSError:
+        target = None
+    _unlink(ring, target)
+
+
+def _unlink_files(stem: str) -> None:
+    """Unlink a bus's socket, filter and ring files."""
+    _unlink(stem + _SOCKET_SUFFIX, stem + _FILTER_SUFFIX)
+    _unlink_ring(stem)
+
+
+def _unlink(*paths: str | None) -> None:
+    for path in paths:
+        if path is None:
+            continue
+        try:
+            os.unlink(path)
+        except FileNotFoundError:
+            pass
+        except OSError:
+            logger.debug("could not unlink %s", path, exc_info=True)
 
 
 def _stem(sock_path: str) -> str:
