@@ -44,6 +44,7 @@ def send_cost(n_receivers: int, frames: int) -> np.ndarray:
     msg = can.Message(arbitration_id=0x181, data=bytes(7), is_extended_id=False)
     out = np.empty(frames)
     try:
+        time.sleep(0.1)  # past the directory's racy window: the peer list is settled
         tx.send(msg)  # maps the rings
         for b in rx:
             while b.recv(0) is not None:
@@ -68,6 +69,7 @@ def recv_cost(frames: int) -> np.ndarray:
     msg = can.Message(arbitration_id=0x181, data=bytes(7), is_extended_id=False)
     out = np.empty(frames)
     try:
+        time.sleep(0.1)  # past the directory's racy window: the peer list is settled
         for k in range(0, frames, 1000):
             n = min(1000, frames - k)
             for _ in range(n):

@@ -3,8 +3,10 @@
 Submodules
 ----------
 unixcan
-    ``immhil_unix``: a python-can interface over AF_UNIX datagram sockets (the default
-    transport of tests and demo).
+    ``immhil_unix``: a python-can interface over shared-memory rings and AF_UNIX wake-up
+    sockets, one bus order for every listener (the default transport of tests and demo).
+errframes
+    Error frames in SocketCAN's form (the receive overrun), made and recognised.
 codec
     :class:`~immhil.bus.codec.FrameCodec`: SI values <-> CANopen PDO bytes, compiled from the
     EDS files in ``devices/``.

@@ -172,8 +172,11 @@ _FILTER_SUFFIX = ".flt"
 _BASE_DIRNAME = "immhil-can"
 # AF_UNIX sun_path holds 108 bytes including the terminating NUL on Linux.
 _SUN_PATH_MAX = 107
-# Wider than any file system's timestamp granularity that /tmp lives on (ext3/HFS+: 1 s).
+# How long after a directory change its mtime cannot prove that nothing changed since: wider
+# than the timestamp granularity. A whole-second mtime may come from a file system with 1 s
+# timestamps (ext3, HFS+); others stamp with the kernel's coarse clock (a tick, <= 10 ms).
 _RACY_WINDOW_NS = 2_000_000_000
+_RACY_WINDOW_FINE_NS = 50_000_000
 # A blocked receive looks at its ring at least this often, wake-up or not (a sender that died
 # between writing a frame and waking the receiver cannot leave it waiting longer).
 _RESCAN_S = 0.5
@@ -618,7 +621,8 @@ class UnixCanBus(can.BusABC):
         self._peer_filters = tuple(_read_filters(_stem(p) + _FILTER_SUFFIX) for p in self._peers)
         self._dir_mtime_ns = mtime_ns
         # A change in the same timestamp tick as the one we saw would not move the mtime.
-        self._peers_racy = time.time_ns() - mtime_ns < _RACY_WINDOW_NS
+        window = _RACY_WINDOW_NS if mtime_ns % 1_000_000_000 == 0 else _RACY_WINDOW_FINE_NS
+        self._peers_racy = time.time_ns() - mtime_ns < window
 
     def _drop_peer(self, path: str, err: OSError) -> None:
         """Remove a dead peer from the cache and unlink its stale files."""

@@ -607,15 +607,16 @@ def run_experiments(
         brought_up = True  # from here on the drive may be enabled
         gw.bring_up()
         for i, e in enumerate(experiments):
-            if i > 0 or (gw.statusword() & STATUSWORD_STATE_MASK) != STATUSWORD_OPERATION_ENABLED:
-                gw.enable()  # the power stage is off between experiments
             bar.set_postfix_str(e.name)
             ctrl = ScriptedExperiment(e, machine.drive.T_s)
             logger = None
-            if out_dir is not None:  # the experiment's frames, SDO included, from a tap
+            if out_dir is not None:  # the experiment's frames (enable, run, disable) from a tap
                 logger = RunLogger(Path(out_dir) / e.name, tap=open_frame_tap(cfg, channel))
             opts = LoopOptions(lockstep=lockstep, fill_timeout=min(e.t_max, 60.0))
             try:
+                state = gw.statusword() & STATUSWORD_STATE_MASK
+                if i > 0 or state != STATUSWORD_OPERATION_ENABLED:
+                    gw.enable()  # the power stage is off between experiments
                 res = gw.run(experiment_scenario(e, machine), ctrl, opts, logger=logger)
             finally:
                 with contextlib.suppress(DriveFault):  # a lost drive: the error that matters

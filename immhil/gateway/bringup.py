@@ -6,8 +6,10 @@ Two python-can bus instances are opened on the same channel (docs/design.md sect
   heartbeat, NMT, SDO for identity, limits, cycle time, mode of operation, the CiA 402 state
   machine and the emulated screw start position;
 * the cyclic bus, owned by the loop thread alone: SYNC out, TPDOs in, RPDO out. No notifier
-  thread sits between a TPDO and the controller, and every frame the loop sees or sends goes
-  to the frame log.
+  thread sits between a TPDO and the controller.
+
+The frame log is a third listener of its own (a tap, :func:`~immhil.gateway.hil.open_frame_tap`)
+that sees what both buses send and receive, in bus order.
 
 :class:`Gateway` does the bring-up and the shut-down here; the 1 kHz loop of one injection
 cycle is :class:`~immhil.gateway.loop.CyclicLoop` (:meth:`Gateway.run`), the logs its writer
