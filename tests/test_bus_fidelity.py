@@ -10,8 +10,9 @@ listener in this process reads it with a small buffer. They must record:
   other service traffic, in an order where every TPDO follows the SYNC it echoes and every SDO
   response its request;
 - a logger that is stopped (SIGSTOP) for 100 ms with a 64-frame buffer: one overrun error frame
-  at the gap, the order intact on both sides of it; the listener here counts the frames it lost
-  (``rx_lost``), and the count is the size of its gap.
+  at the gap, the order intact on both sides of it; the listener here, which stops reading for
+  600 SYNCs with a 1024-frame buffer, counts the frames it lost (``rx_lost``), and the count is
+  the size of its gap.
 """
 
 from __future__ import annotations
@@ -39,8 +40,10 @@ CODEC = FrameCodec.from_devices()
 TPDO_IDS = (CODEC.drive_tpdo1_id, CODEC.drive_tpdo2_id, CODEC.sensor_tpdo_id)
 SDO_REQ = {0x601: 1, 0x602: 2}
 SDO_RESP = {0x581: 1, 0x582: 2}
-PAUSE_AT_SYNC = 400  # the slow listeners stop for 100 ms after this SYNC
-SMALL_BUFFER = 64
+PAUSE_AT_SYNC = 400  # the slow listeners stop after this SYNC: the logger for 100 ms, ...
+PAUSE_SYNCS = 600  # ... the listener here for this many SYNCs (>= 5 frames each)
+SMALL_BUFFER = 64  # the logger's buffer
+HERE_BUFFER = 1024  # the listener's: deep enough for a busy machine, far less than the pause
 
 
 def _start_logger(chan: str, path, *extra: str) -> subprocess.Popen:
@@ -93,7 +96,7 @@ def listened(tmp_path_factory):
             chan, out / "slow.log", "--bus-kwargs", f"rx_buffer_frames={SMALL_BUFFER}"
         ),
     }
-    here = UnixCanBus(chan, rx_buffer_frames=SMALL_BUFFER)
+    here = UnixCanBus(chan, rx_buffer_frames=HERE_BUFFER)
     paused = threading.Event()
     here_frames: list[can.Message] = []
     done = threading.Event()
@@ -101,8 +104,8 @@ def listened(tmp_path_factory):
     def read_here() -> None:
         while not done.is_set():
             if paused.is_set():
-                time.sleep(0.1)  # stopped as long as the logger
-                paused.clear()
+                time.sleep(0.005)  # not reading until PAUSE_SYNCS more SYNCs went out
+                continue
             msg = here.recv(0.05)
             if msg is not None:
                 here_frames.append(msg)
@@ -120,6 +123,8 @@ def listened(tmp_path_factory):
                 os.kill(slow.pid, signal.SIGSTOP)
                 paused.set()
                 threading.Timer(0.1, os.kill, (slow.pid, signal.SIGCONT)).start()
+            elif n_sync[0] == PAUSE_AT_SYNC + PAUSE_SYNCS:
+                paused.clear()
 
     real_open = hil.open_gateway_buses
 
@@ -240,35 +245,40 @@ def _pieces(seq: list[tuple], ref: list[tuple]) -> list[tuple[int, int]]:
     return out
 
 
-def _gaps(msgs: list[can.Message], ref: list[tuple]) -> tuple[list[int], list[int]]:
-    """Where the error frames sit in ``msgs`` and the size of each gap in the bus order
-    ``ref``; asserts that between the gaps the frames are contiguous stretches of ``ref``."""
+def _gaps(msgs: list[can.Message], ref: list[tuple]) -> tuple[list[int], list[int], bool]:
+    """Where the error frames sit in ``msgs``, the size of each gap between two stretches in
+    the bus order ``ref``, and whether the last gap is at the end (frames lost after the last
+    one received, then nothing more); asserts that between the gaps the frames are contiguous
+    stretches of ``ref`` and that every gap has its error frame, exactly where it is."""
     errors = [i for i, f in enumerate(msgs) if f.is_error_frame]
     frames = [_key(f) for f in msgs if not f.is_error_frame]
     pieces = _pieces(frames, ref)
-    assert len(pieces) == len(errors) + 1, "every gap has its error frame, and no other"
+    at_end = bool(errors) and errors[-1] == len(msgs) - 1
+    assert len(pieces) == len(errors) + 1 - at_end, "every gap has its error frame, no other"
     sizes = [nxt[0] - cur[1] for cur, nxt in zip(pieces, pieces[1:], strict=False)]
     assert all(n > 0 for n in sizes), "frames lost in a gap, none repeated or reordered"
-    # each error frame sits exactly at its gap
-    ends = [cur[1] - cur[0] for cur in pieces[:-1]]
+    if at_end:
+        assert pieces[-1][1] < len(ref), "frames lost at the end"
+    ends = [cur[1] - cur[0] for cur in pieces]
     assert errors == [sum(ends[: g + 1]) + g for g in range(len(errors))]
-    return errors, sizes
+    return errors, sizes, at_end
 
 
 def test_a_paused_logger_gets_an_overrun_error_frame_and_its_order_is_intact(listened):
     """The 100 ms stop overruns a 64-frame buffer; a busy 2-core machine may add gaps of its
     own, which must be reported the same way."""
     a = [_key(f) for f in listened["logs"]["a"]]
-    errors, sizes = _gaps(listened["logs"]["slow"], a)
+    errors, _, _ = _gaps(listened["logs"]["slow"], a)
     assert errors, "the pause must overrun the small buffer"
 
 
 def test_a_paused_listener_counts_exactly_the_frames_it_lost(listened):
     a = [_key(f) for f in listened["logs"]["a"]]
     here, bus = listened["here"], listened["here_bus"]
-    errors, sizes = _gaps(here, a)
+    errors, sizes, at_end = _gaps(here, a)
     assert errors and all(
         here[i].arbitration_id == 0x004 and here[i].data[1] == 0x01 for i in errors
     )
+    assert not at_end, "it read on to the end of the run"
     assert bus.rx_overruns == len(errors)
     assert bus.rx_lost == sum(sizes)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import select
 import signal
@@ -553,6 +554,77 @@ def test_can_logger_records_frames(
     assert [(m.arbitration_id, bytes(m.data)) for m in logged] == [
         (m.arbitration_id, bytes(m.data)) for m in sent
     ]
+
+
+def test_can_player_replays_a_log_onto_the_bus(
+    unix_bus_factory: Factory, unix_channel: str, tmp_path: Path
+) -> None:
+    """python-can's player puts a recorded log on the bus, in order and paced by its times."""
+    log = tmp_path / "replay.log"
+    sent = [_msg(0x180 + i, bytes([i, 3 * i])) for i in range(20)]
+    writer = can.Logger(str(log))
+    for i, msg in enumerate(sent):
+        msg.timestamp = 1000.0 + 0.01 * i  # 10 ms apart
+        msg.channel = "can0"
+        writer.on_message_received(msg)
+    writer.stop()
+    listener = unix_bus_factory()
+    player = subprocess.run(
+        [sys.executable, "-m", "can.player", "-i", "immhil_unix", "-c", unix_channel, str(log)],
+        capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert player.returncode == 0, player.stderr
+    got = _drain(listener)
+    assert [(m.arbitration_id, bytes(m.data)) for m in got] == [
+        (m.arbitration_id, bytes(m.data)) for m in sent
+    ]
+    assert all(m.is_rx for m in got), "frames of another process"
+    span = got[-1].timestamp - got[0].timestamp
+    assert span >= 0.15, f"replayed at the log's pace (190 ms), got {span * 1e3:.0f} ms"
+
+
+def test_can_viewer_shows_the_frames_on_the_bus(unix_bus_factory: Factory, unix_channel: str):
+    """python-can's curses viewer, in a pseudo terminal, lists a frame sent on the bus."""
+    import pty
+
+    pid, fd = pty.fork()
+    if pid == 0:  # the child: the viewer on the pseudo terminal
+        os.environ["TERM"] = "xterm"
+        os.execv(
+            sys.executable,
+            [sys.executable, "-m", "can.viewer", "-i", "immhil_unix", "-c", unix_channel],
+        )
+    sender = unix_bus_factory()
+    screen = b""
+    try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and b"0x5A5" not in screen:
+            sender.send(_msg(0x5A5, b"\xde\xad"))
+            readable, _, _ = select.select([fd], [], [], 0.2)
+            if readable:
+                try:
+                    screen += os.read(fd, 65536)
+                except OSError:
+                    break
+        assert b"0x5A5" in screen, screen[-2000:]
+        assert b"DE AD" in screen
+        os.write(fd, b"q")  # the viewer's quit key
+        deadline = time.monotonic() + 30
+        status = None
+        while time.monotonic() < deadline:
+            done, status = os.waitpid(pid, os.WNOHANG)
+            if done:
+                break
+            if select.select([fd], [], [], 0.1)[0]:
+                with contextlib.suppress(OSError):
+                    os.read(fd, 65536)
+        assert status is not None and os.waitstatus_to_exitcode(status) == 0
+    finally:
+        with contextlib.suppress(ChildProcessError, ProcessLookupError):
+            if os.waitpid(pid, os.WNOHANG) == (0, 0):
+                os.kill(pid, signal.SIGKILL)
+                os.waitpid(pid, 0)
+        os.close(fd)
 
 
 # -- bus configs (immhil.bus.busconfig): the YAML files that select this transport -------------
