@@ -26,14 +26,10 @@ import time
 
 import can
 import pytest
+from hilspy import assert_causal_order, spied_lockstep_run
 
-from immhil.bus.busconfig import load_bus
 from immhil.bus.codec import FrameCodec
 from immhil.bus.unixcan import UnixCanBus
-from immhil.config import load_machine, load_scenario
-from immhil.experiments.sim import build_controller
-from immhil.gateway import hil
-from immhil.gateway.hil import FakeInverterProcess, run_hil
 
 SCENARIO = "melt-cushion-stiff"  # short: 2.5 s of cycle time, filling and packing
 CODEC = FrameCodec.from_devices()
@@ -59,36 +55,10 @@ def _start_logger(chan: str, path, *extra: str) -> subprocess.Popen:
     return p
 
 
-class _SendSpy:
-    """Records what a bus sent and received (and optionally calls back after each send)."""
-
-    def __init__(self, bus: can.BusABC, after=None) -> None:
-        self.sent: list[tuple[int, bytes]] = []
-        self.received: list[tuple[int, bytes]] = []
-        send, recv = bus.send, bus.recv
-
-        def spy_recv(timeout: float | None = None) -> can.Message | None:
-            msg = recv(timeout)
-            if msg is not None and not msg.is_error_frame:
-                self.received.append((msg.arbitration_id, bytes(msg.data)))
-            return msg
-
-        bus.recv = spy_recv
-
-        def spy(msg: can.Message, timeout: float | None = None) -> None:
-            send(msg, timeout)
-            self.sent.append((msg.arbitration_id, bytes(msg.data)))
-            if after is not None:
-                after(msg)
-
-        bus.send = spy
-
-
 @pytest.fixture(scope="module")
 def listened(tmp_path_factory):
     chan = str(tmp_path_factory.mktemp("can"))
     out = tmp_path_factory.mktemp("fidelity")
-    machine, sc, cfg = load_machine("default"), load_scenario(SCENARIO), load_bus("local")
     loggers = {
         "a": _start_logger(chan, out / "a.log"),
         "b": _start_logger(chan, out / "b.log"),
@@ -112,7 +82,6 @@ def listened(tmp_path_factory):
 
     reader = threading.Thread(target=read_here, daemon=True)
     reader.start()
-    spies: dict[str, _SendSpy] = {}
     n_sync = [0]
 
     def after_send(msg: can.Message) -> None:
@@ -126,25 +95,8 @@ def listened(tmp_path_factory):
             elif n_sync[0] == PAUSE_AT_SYNC + PAUSE_SYNCS:
                 paused.clear()
 
-    real_open = hil.open_gateway_buses
-
-    def spied_open(cfg_, channel=None):
-        service, cyclic = real_open(cfg_, channel)
-        spies["service"], spies["cyclic"] = _SendSpy(service), _SendSpy(cyclic, after_send)
-        return service, cyclic
-
     try:
-        with (
-            pytest.MonkeyPatch.context() as mp,
-            FakeInverterProcess(
-                "local", "default", sc.mold, channel=chan, seed=3, sync_timeout_ms=10000.0
-            ) as fake,
-        ):
-            mp.setattr(hil, "open_gateway_buses", spied_open)
-            m = run_hil(
-                cfg, machine, sc, build_controller("mpc", machine, sc), lockstep=True,
-                out_dir=out / "run", channel=chan, fake=fake, realtime_sched=False,
-            )  # fmt: skip
+        m, spies = spied_lockstep_run(chan, out / "run", SCENARIO, after_send)
         time.sleep(0.5)  # the loggers read the last frames
     finally:
         for p in loggers.values():
@@ -209,27 +161,7 @@ def test_the_logger_holds_exactly_the_gateways_frames_plus_the_service_traffic(l
 
 
 def test_tpdos_follow_their_sync_and_sdo_responses_their_request(listened):
-    a = listened["logs"]["a"]
-    last_sync: dict[int, int] = {}
-    n = 0
-    outstanding = {1: 0, 2: 0}
-    for f in a:
-        aid = f.arbitration_id
-        if aid == CODEC.sync_id:
-            n += 1
-            last_sync[CODEC.decode_sync(bytes(f.data))] = n
-        elif aid in TPDO_IDS:
-            echo = bytes(f.data)[-1]
-            assert echo in last_sync, f"TPDO 0x{aid:03X} before the SYNC {echo} it echoes"
-            assert n - last_sync[echo] < CODEC.sync_overflow // 2, "TPDO before its SYNC"
-        elif aid in SDO_REQ:
-            assert outstanding[SDO_REQ[aid]] == 0
-            outstanding[SDO_REQ[aid]] = 1
-        elif aid in SDO_RESP:
-            assert outstanding[SDO_RESP[aid]] == 1, "an SDO response before its request"
-            outstanding[SDO_RESP[aid]] = 0
-    ts = [f.timestamp for f in a]
-    assert all(x <= y for x, y in zip(ts, ts[1:], strict=False))
+    assert assert_causal_order(listened["logs"]["a"], CODEC) == listened["syncs"]
 
 
 def _pieces(seq: list[tuple], ref: list[tuple]) -> list[tuple[int, int]]:

@@ -24,6 +24,7 @@ from types import SimpleNamespace
 
 import can
 import pytest
+from hilspy import assert_causal_order, spied_lockstep_run
 
 from immhil.bus.busconfig import load_bus, open_bus
 from immhil.bus.codec import FrameCodec
@@ -31,9 +32,7 @@ from immhil.bus.errframes import is_rx_overrun
 from immhil.bus.unixcan import UnixCanBus, channel_directory
 from immhil.cli import main
 from immhil.config import load_machine, load_scenario
-from immhil.experiments.sim import build_controller
-from immhil.gateway import hil
-from immhil.gateway.hil import FakeInverterProcess, run_hil
+from immhil.gateway.hil import FakeInverterProcess
 from immhil.gateway.loop import CyclicLoop, LoopOptions
 from immhil.gateway.runlog import RunLogger
 
@@ -56,40 +55,13 @@ def _overrun_frame() -> can.Message:
     )
 
 
-class _Spy:
-    """Wraps a bus's ``send`` (and ``recv``): what the gateway really sent and received."""
-
-    def __init__(self, bus: can.BusABC, on_send=None) -> None:
-        self.sent: list[tuple[int, bytes]] = []
-        self.received: list[tuple[int, bytes]] = []
-        send, recv = bus.send, bus.recv
-
-        def spy_send(msg: can.Message, timeout: float | None = None) -> None:
-            send(msg, timeout)
-            self.sent.append((msg.arbitration_id, bytes(msg.data)))
-            if on_send is not None:
-                on_send(msg)
-
-        def spy_recv(timeout: float | None = None) -> can.Message | None:
-            msg = recv(timeout)
-            if msg is not None and not msg.is_error_frame:
-                self.received.append((msg.arbitration_id, bytes(msg.data)))
-            return msg
-
-        bus.send, bus.recv = spy_send, spy_recv
-
-
 @pytest.fixture(scope="module")
 def spied_run(tmp_path_factory):
     """A lockstep run with ``out_dir``; the gateway's buses spied on, an error frame injected
     on the bus right after SYNC number :data:`INJECT_AT_SYNC`."""
     chan = str(tmp_path_factory.mktemp("can"))
     out = tmp_path_factory.mktemp("framelog")
-    machine = load_machine("default")
-    sc = load_scenario(SCENARIO)
-    cfg = load_bus("local")
-    injector = open_bus(cfg, channel=chan)
-    spies: dict[str, _Spy] = {}
+    injector = open_bus(load_bus("local"), channel=chan)
     syncs = [0]
 
     def after_send(msg: can.Message) -> None:
@@ -98,25 +70,8 @@ def spied_run(tmp_path_factory):
             if syncs[0] == INJECT_AT_SYNC:
                 injector.send(_overrun_frame())
 
-    real_open = hil.open_gateway_buses
-
-    def spied_open(cfg_, channel=None):
-        service, cyclic = real_open(cfg_, channel)
-        spies["service"], spies["cyclic"] = _Spy(service), _Spy(cyclic, after_send)
-        return service, cyclic
-
     try:
-        with (
-            pytest.MonkeyPatch.context() as mp,
-            FakeInverterProcess(
-                "local", "default", sc.mold, channel=chan, seed=3, sync_timeout_ms=10000.0
-            ) as fake,
-        ):
-            mp.setattr(hil, "open_gateway_buses", spied_open)
-            m = run_hil(
-                cfg, machine, sc, build_controller("mpc", machine, sc), lockstep=True,
-                out_dir=out, channel=chan, fake=fake, realtime_sched=False,
-            )  # fmt: skip
+        m, spies = spied_lockstep_run(chan, out, SCENARIO, after_send)
     finally:
         injector.shutdown()
     frames = list(can.LogReader(str(out / "frames.log")))
@@ -172,21 +127,7 @@ def test_the_whole_service_traffic_is_logged_in_order(spied_run):
 
 
 def test_every_tpdo_follows_the_sync_it_answers_and_time_runs_forward(spied_run):
-    frames = spied_run["frames"]
-    last_sync: dict[int, int] = {}  # SYNC counter -> number of the latest SYNC with it
-    n_sync = 0
-    for f in frames:
-        aid = f.arbitration_id
-        if aid == CODEC.sync_id:
-            n_sync += 1
-            last_sync[CODEC.decode_sync(bytes(f.data))] = n_sync
-        elif aid in TPDO_IDS:
-            echo = bytes(f.data)[-1]
-            assert echo in last_sync, f"TPDO 0x{aid:03X} before the SYNC {echo} it echoes"
-            # a TPDO before its SYNC would echo the counter of the previous round
-            assert n_sync - last_sync[echo] < CODEC.sync_overflow // 2, "TPDO before its SYNC"
-    ts = [f.timestamp for f in frames]
-    assert all(a <= b for a, b in zip(ts, ts[1:], strict=False))
+    n_sync = assert_causal_order(spied_run["frames"], CODEC)
     assert n_sync == sum(1 for aid, _ in spied_run["spies"]["cyclic"].sent if aid == 0x080)
 
 

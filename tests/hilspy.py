@@ -1,0 +1,100 @@
+"""Spies on the gateway's buses during a lockstep HIL run (tests of the frame log and of the
+bus as third-party listeners see it)."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import pytest
+
+
+class BusSpy:
+    """Wraps a bus's ``send`` and ``recv``: what it really sent and received (error frames
+    apart), with an optional callback after each send."""
+
+    def __init__(self, bus: Any, after_send: Callable[[Any], None] | None = None) -> None:
+        self.sent: list[tuple[int, bytes]] = []
+        self.received: list[tuple[int, bytes]] = []
+        send, recv = bus.send, bus.recv
+
+        def spy_send(msg: Any, timeout: float | None = None) -> None:
+            send(msg, timeout)
+            self.sent.append((msg.arbitration_id, bytes(msg.data)))
+            if after_send is not None:
+                after_send(msg)
+
+        def spy_recv(timeout: float | None = None) -> Any:
+            msg = recv(timeout)
+            if msg is not None and not msg.is_error_frame:
+                self.received.append((msg.arbitration_id, bytes(msg.data)))
+            return msg
+
+        bus.send, bus.recv = spy_send, spy_recv
+
+
+def spied_lockstep_run(
+    chan: str, out_dir: Any, scenario: str, after_send: Callable[[Any], None] | None = None
+) -> tuple[dict, dict[str, BusSpy]]:
+    """One lockstep HIL run (fake-inverter process, seed 3, MPC) with ``out_dir``, the
+    gateway's service and cyclic buses spied on (``after_send`` on the cyclic one).
+
+    Returns the metrics and the spies ``{"service": ..., "cyclic": ...}``.
+    """
+    from immhil.bus.busconfig import load_bus
+    from immhil.config import load_machine, load_scenario
+    from immhil.experiments.sim import build_controller
+    from immhil.gateway import hil
+    from immhil.gateway.hil import FakeInverterProcess, run_hil
+
+    machine, sc, cfg = load_machine("default"), load_scenario(scenario), load_bus("local")
+    spies: dict[str, BusSpy] = {}
+    real_open = hil.open_gateway_buses
+
+    def spied_open(cfg_: Any, channel: str | None = None) -> tuple[Any, Any]:
+        service, cyclic = real_open(cfg_, channel)
+        spies["service"], spies["cyclic"] = BusSpy(service), BusSpy(cyclic, after_send)
+        return service, cyclic
+
+    with (
+        pytest.MonkeyPatch.context() as mp,
+        FakeInverterProcess(
+            "local", "default", sc.mold, channel=chan, seed=3, sync_timeout_ms=10000.0
+        ) as fake,
+    ):
+        mp.setattr(hil, "open_gateway_buses", spied_open)
+        m = run_hil(
+            cfg, machine, sc, build_controller("mpc", machine, sc), lockstep=True,
+            out_dir=out_dir, channel=chan, fake=fake, realtime_sched=False,
+        )  # fmt: skip
+    return m, spies
+
+
+def assert_causal_order(frames: list[Any], codec: Any) -> int:
+    """Every TPDO after the SYNC it echoes, every SDO response (0x581/0x582) after its request
+    (0x601/0x602; one outstanding per node), timestamps non-decreasing; returns the SYNCs."""
+    tpdo_ids = (codec.drive_tpdo1_id, codec.drive_tpdo2_id, codec.sensor_tpdo_id)
+    last_sync: dict[int, int] = {}  # SYNC counter -> number of the latest SYNC with it
+    n_sync = 0
+    outstanding = {1: 0, 2: 0}
+    for f in frames:
+        aid = f.arbitration_id
+        if f.is_error_frame:
+            continue
+        if aid == codec.sync_id:
+            n_sync += 1
+            last_sync[codec.decode_sync(bytes(f.data))] = n_sync
+        elif aid in tpdo_ids:
+            echo = bytes(f.data)[-1]
+            assert echo in last_sync, f"TPDO 0x{aid:03X} before the SYNC {echo} it echoes"
+            # a TPDO before its SYNC would echo the counter of the previous round
+            assert n_sync - last_sync[echo] < codec.sync_overflow // 2, "TPDO before its SYNC"
+        elif aid in (0x601, 0x602):
+            assert outstanding[aid - 0x600] == 0, "a second SDO request before the response"
+            outstanding[aid - 0x600] = 1
+        elif aid in (0x581, 0x582):
+            assert outstanding[aid - 0x580] == 1, "an SDO response before its request"
+            outstanding[aid - 0x580] = 0
+    ts = [f.timestamp for f in frames]
+    assert all(a <= b for a, b in zip(ts, ts[1:], strict=False))
+    return n_sync
