@@ -398,7 +398,8 @@ class UnixCanBus(can.BusABC):
     Notes
     -----
     :meth:`send` may be called from several threads; receive from one thread at a time (as
-    :class:`can.Notifier` does).
+    :class:`can.Notifier` does). Do not use a bus in a process forked after it was opened
+    (the bus lock is per open file, which a fork shares): open a new one there.
 
     Raises
     ------
