@@ -182,10 +182,16 @@ def test_identify_against_the_fake_inverter_recovers_the_plant(tmp_path_factory)
         "compression-front",
         "speed-step",
     ]
+    # what each experiment's run said about itself (held cycles, rejected frames, the bus), so
+    # that a failure below can be told apart from a run that went differently
+    runs = {
+        e: (out / e / "events.csv").read_text().splitlines()[1:]
+        for e in ("compression-rear", "compression-front", "speed-step")
+    }
     for name, d in res["parameters"].items():
         true = _value(truth, name) / {q.name: q for q in idf.PARAMETERS}[name].unit
         assert abs(d["start"] / true - 1) > 0.29, name
-        assert abs(d["identified"] / true - 1) < TOL[name], (name, d)
+        assert abs(d["identified"] / true - 1) < TOL[name], (name, d, res["experiments"], runs)
         assert d["ci95"][0] < d["identified"] < d["ci95"][1]
         assert abs(d["identified"] - true) < 4 * d["std"], (name, d)  # honest confidence
         assert abs(d["rel_error"]) < TOL[name]
