@@ -71,6 +71,10 @@ class DriveFault(ImmHilError):
     """The drive (or another node) reported a fault, or stopped answering."""
 
 
+class NodeUnreachable(DriveFault):
+    """A node did not answer at all (no boot-up, no heartbeat): nothing to talk to."""
+
+
 class BusError(ImmHilError):
     """A bus could not be opened or used."""
 

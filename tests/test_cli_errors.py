@@ -25,9 +25,10 @@ def _cli(*args: str, cwd: Path, timeout: float = 120) -> subprocess.CompletedPro
     )
 
 
-def _error_line(r: subprocess.CompletedProcess) -> str:
-    """The one error line: exit 2, no traceback, the message on a line of its own."""
-    assert r.returncode == 2, (r.returncode, r.stderr[-2000:])
+def _error_line(r: subprocess.CompletedProcess, status: int = 2) -> str:
+    """The one error line: exit ``status`` (2 usage or config, 4 bus or node not reachable),
+    no traceback, the message on a line of its own."""
+    assert r.returncode == status, (r.returncode, r.stderr[-2000:])
     assert "Traceback" not in r.stderr
     lines = [ln for ln in r.stderr.splitlines() if "error:" in ln]
     assert len(lines) == 1, r.stderr
@@ -103,7 +104,8 @@ def test_argparse_errors_exit_2(tmp_path, args, needle):
 def test_node_not_answering_is_a_one_line_error(tmp_path, args):
     chan = tmp_path / "can"
     chan.mkdir()
-    line = _error_line(_cli(*args, "--bus", "local", "--channel", str(chan), cwd=tmp_path))
+    r = _cli(*args, "--bus", "local", "--channel", str(chan), cwd=tmp_path)
+    line = _error_line(r, status=4)  # not reachable
     assert "drive node 1 does not answer" in line
     assert str(chan) in line and "0.3 s" in line
 
@@ -133,7 +135,7 @@ def test_run_against_a_missing_fake_inverter(tmp_path):
         "0.5",
         cwd=tmp_path,
     )
-    line = _error_line(r)
+    line = _error_line(r, status=4)
     assert "does not answer" in line and "--node-timeout 0.5 s" in line
     assert "fake inverter" in line
 

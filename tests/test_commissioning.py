@@ -131,7 +131,7 @@ def test_drive_not_answering_is_a_clear_error(tmp_path_factory):
         text=True,
         timeout=60,
     )
-    assert r.returncode == 2
+    assert r.returncode == 4  # node not reachable
     assert "immhil: error:" in r.stderr and "Traceback" not in r.stderr
 
 

@@ -165,12 +165,13 @@ def test_sigterm_mid_cycle_leaves_complete_logs_and_a_disabled_drive(tmp_path_fa
         proc.send_signal(signal.SIGTERM)
         stdout, stderr = proc.communicate(timeout=60)
         state = drive_command(load_bus("local"), "state", channel=chan)["state"]
-    assert proc.returncode == 0, stderr[-2000:]
+    assert proc.returncode == 143, stderr[-2000:]  # 128 + SIGTERM: interrupted
     assert state == "ready to switch on"  # ramped down, then disabled: power stage off
     events = (out / "events.csv").read_text()
     assert "stop:signal" in events
     m = json.loads(stdout)
     assert not m["completed"] and 300 < m["cycles"] < 2700  # stopped mid-cycle
+    assert m["stop_reason"] == "signal"
     rows = csv_path.read_text().splitlines()
     assert len(rows) == m["cycles"] + 1  # every cycle of the run is in the CSV
     frames = list(can.LogReader(str(out / "frames.log")))

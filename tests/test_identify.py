@@ -213,7 +213,7 @@ def test_identify_without_a_drive_is_a_one_line_error(tmp_path_factory):
         "identify", "--bus", "local", "--channel", channel, "--machine", "default-off30",
         "--node-timeout", "1", "--out", str(tmp_path_factory.mktemp("o")), "--no-progress",
     )  # fmt: skip
-    assert p.returncode == 2
+    assert p.returncode == 4  # node not reachable
     lines = p.stderr.strip().splitlines()
     assert lines[-1].startswith("immhil: error:") and "does not answer" in lines[-1]
     assert "Traceback" not in p.stderr

@@ -32,7 +32,14 @@ from immhil.cli import (
     sensors,
     sim,
 )
-from immhil.cli.common import EXIT_INTERRUPTED, EXIT_USAGE, Formatter, Out
+from immhil.cli.common import (
+    EXIT_INTERRUPTED,
+    EXIT_SAFE_STOP,
+    EXIT_UNREACHABLE,
+    EXIT_USAGE,
+    Formatter,
+    Out,
+)
 from immhil.errors import ImmHilError
 
 log = logging.getLogger("immhil")
@@ -86,6 +93,19 @@ def _setup_logging(verbose: int, quiet: int) -> None:
     )
 
 
+def _exit_status_of(err: ImmHilError) -> int:
+    """The exit status of an error that ended a command (the table of ``EXIT_STATUS_HELP``):
+    a bus that cannot be opened or a node that does not answer (or faults before the run) is
+    4, a safe stop 3, everything else (arguments, configuration, files) 2."""
+    from immhil.errors import BusError, DriveFault, SafeStop
+
+    if isinstance(err, SafeStop):
+        return EXIT_SAFE_STOP
+    if isinstance(err, (BusError, DriveFault)):
+        return EXIT_UNREACHABLE
+    return EXIT_USAGE
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``immhil`` console script; returns the exit status."""
     parser = build_parser()
@@ -99,7 +119,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.debug:
             raise
         print(f"immhil: error: {err}", file=sys.stderr)
-        return EXIT_USAGE
+        return _exit_status_of(err)
     except KeyboardInterrupt:
         print("immhil: interrupted", file=sys.stderr)
         return EXIT_INTERRUPTED

@@ -90,8 +90,6 @@ def cmd_log(args: argparse.Namespace, out: Out) -> int:
     if not args.file:
         raise ConfigError("give the output log file (e.g. bus.log), or --list")
     kw = {"channel": args.channel} if args.channel else {}
-    bus = open_bus(cfg, **kw)
-    _warn_if_alone(cfg, bus, args.channel or cfg.channel, out)
     db = None
     if args.decode:
         import cantools
@@ -99,10 +97,18 @@ def cmd_log(args: argparse.Namespace, out: Out) -> int:
         from immhil.bus.codec import default_devices_dir
 
         db = cantools.database.load_file(str(default_devices_dir() / "immhil.dbc"))
-    n = errors = overruns = 0
-    lost = None
+    # the handlers cover everything from the open to the summary: a signal at any point ends
+    # the recording with the file complete and the summary printed
     with stop_on_signals() as stop:
-        writer = can.Logger(args.file)
+        bus = open_bus(cfg, **kw)
+        _warn_if_alone(cfg, bus, args.channel or cfg.channel, out)
+        n = errors = overruns = 0
+        lost = None
+        try:
+            writer = can.Logger(args.file)
+        except BaseException:
+            bus.shutdown()
+            raise
         t_end = _time.monotonic() + args.duration if args.duration else None
         try:
             while not stop.is_set() and (t_end is None or _time.monotonic() < t_end):
@@ -120,12 +126,12 @@ def cmd_log(args: argparse.Namespace, out: Out) -> int:
             writer.stop()
             lost = getattr(bus, "rx_lost", None)
             bus.shutdown()
-    out.text(_summary(n, errors, overruns, lost, args.file))
-    result = {"frames": n, "error_frames": errors, "overruns": overruns, "file": args.file}
-    if isinstance(lost, int):
-        result["rx_lost"] = lost
-    out.result(result)
-    return EXIT_OK
+        out.text(_summary(n, errors, overruns, lost, args.file))
+        result = {"frames": n, "error_frames": errors, "overruns": overruns, "file": args.file}
+        if isinstance(lost, int):
+            result["rx_lost"] = lost
+        out.result(result)
+        return EXIT_OK
 
 
 def cmd_bus_check(args: argparse.Namespace, out: Out) -> int:
@@ -158,7 +164,9 @@ def add_subparser(subparsers: Any) -> None:
         "channel yet (it records anyway: a listener may start first). --list prints the "
         "live channels of the bus config's interface.",
         epilog="Example:\n  immhil log --bus local --decode --duration 5 bus.log\n"
-        "  immhil log --bus local --list",
+        "  immhil log --bus local --list\n"
+        "Exit status: 0 when --duration ends or SIGINT/SIGTERM stop the recording (it is "
+        "complete up to then), 2 usage or config error, 4 bus not reachable.",
     )
     p_log.add_argument("file", nargs="?", help="output log file (.log, .asc, .blf)")
     p_log.add_argument(

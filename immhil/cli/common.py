@@ -8,7 +8,7 @@
   ``--channel``, ``--machine``, ``--mold``, ``--scenario``, ``--controller``, ``--seed`` /
   ``--no-noise``, the node ids, ``--out``), each written once;
 * :func:`print_metrics` (the metrics of one cycle, paper Tab. I/II), :func:`stop_on_signals`
-  (SIGINT/SIGTERM set an event) and :func:`default_out_dir`.
+  (SIGINT/SIGTERM record a stop request) and :func:`default_out_dir`.
 """
 
 from __future__ import annotations
@@ -17,18 +17,27 @@ import argparse
 import contextlib
 import datetime as _dt
 import json
-import signal
 import sys
-import threading
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any, TextIO
 
+from immhil.signals import StopRequest
+from immhil.signals import stop_on_signals as _stop_on_signals
+
 EXIT_OK = 0
-EXIT_FAILED = 1  # the command ran, but its verdict is negative (e.g. a check failed)
+EXIT_FAILED = 1  # the command ran, but its verdict is negative (cycle incomplete, check failed)
 EXIT_USAGE = 2  # user mistake: bad arguments, bad config, missing file
 EXIT_SAFE_STOP = 3  # the gateway stopped the machine (a fault: metrics "safety.stop_reason")
-EXIT_INTERRUPTED = 130  # Ctrl-C (SIGINT), as a shell reports it
+EXIT_UNREACHABLE = 4  # the bus cannot be opened, or a node does not answer at all
+EXIT_INTERRUPTED = 130  # SIGINT (Ctrl-C), as a shell reports it: 128 + 2
+EXIT_TERMINATED = 143  # SIGTERM: 128 + 15
+
+EXIT_STATUS_HELP = (
+    "Exit status: 0 done, 1 cycle or check not completed, 2 usage or config error, 3 safe "
+    "stop, 4 bus or node not reachable, 130 interrupted (SIGINT), 143 terminated (SIGTERM)."
+)
+"""The one table of exit statuses, for every command's ``--help`` and the README."""
 
 BUS_HELP = "bus config name or YAML path"
 CHANNEL_HELP = "override the bus channel"
@@ -77,7 +86,10 @@ class Formatter(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefaultsH
 def add_command(
     subparsers: Any, name: str, *, help: str, description: str, epilog: str
 ) -> argparse.ArgumentParser:
-    """Add the parser of one (sub)command with the shared :class:`Formatter`."""
+    """Add the parser of one (sub)command with the shared :class:`Formatter`; its epilog ends
+    with the table of exit statuses (:data:`EXIT_STATUS_HELP`) unless it states them."""
+    if "Exit status:" not in epilog:
+        epilog = f"{epilog}\n{EXIT_STATUS_HELP}"
     return subparsers.add_parser(
         name, help=help, description=description, epilog=epilog, formatter_class=Formatter
     )
@@ -167,19 +179,13 @@ def progress_enabled(args: argparse.Namespace) -> bool:
 
 
 @contextlib.contextmanager
-def stop_on_signals() -> Iterator[threading.Event]:
-    """SIGINT and SIGTERM set the yielded event instead of raising; restored on exit."""
-    stop = threading.Event()
-
-    def on_signal(signum: int, frame: object) -> None:  # noqa: ARG001 - handler signature
-        stop.set()
-
-    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
-    try:
+def stop_on_signals() -> Iterator[StopRequest]:
+    """SIGINT and SIGTERM set the yielded :class:`~immhil.signals.StopRequest` (no lock, any
+    number of signals); the previous handlers come back on exit, unless a signal stopped the
+    command: then later ones are ignored until the process exits with the first one's
+    status (128 + its number)."""
+    with _stop_on_signals(ignore_after_stop=True) as stop:
         yield stop
-    finally:
-        for s, h in old.items():
-            signal.signal(s, h)
 
 
 def default_out_dir(out: str | None, prefix: str) -> Path:
@@ -194,18 +200,21 @@ def print_metrics(out: Out, m: dict) -> None:
     if "fill" not in m:
         out.text("  no cycles ran")
         return
-    f, p, s = m["fill"], m["pack"], m["solver"]
+    f, p, s = m["fill"], m.get("pack") or {}, m.get("solver") or {}
     out.text(
         f"  filling  {f['duration_s']:.3f} s: mean |v_s - v_s^d| "
         f"{f['mean_abs_v_error_mm_s']:.2f} mm/s, max v_s < v_s^d "
         f"{f['max_v_violation_mm_s']:.2f} mm/s, max p_h over p_h^max "
         f"{f['max_p_overshoot_bar']:.2f} bar"
     )
-    out.text(
-        f"  packing  {p['duration_s']:.3f} s: mean |p_h - p_h^d| "
-        f"{p['mean_abs_p_error_bar']:.3f} bar, max v_s < v_s^d "
-        f"{p['max_v_violation_mm_s']:.2f} mm/s"
-    )
+    if p.get("duration_s", 0.0) > 0.0:
+        out.text(
+            f"  packing  {p['duration_s']:.3f} s: mean |p_h - p_h^d| "
+            f"{p['mean_abs_p_error_bar']:.3f} bar, max v_s < v_s^d "
+            f"{p['max_v_violation_mm_s']:.2f} mm/s"
+        )
+    else:
+        out.text("  packing  never reached: no packing metrics")
     if s.get("median_us") is not None:
         out.text(
             f"  controller step: median {s['median_us']:.1f} us, p99 {s['p99_us']:.1f} us, "
@@ -222,7 +231,8 @@ def print_metrics(out: Out, m: dict) -> None:
             + ("not settled" if settle is None else f"{settle:.3f} s")
         )
     if not m.get("completed", True):
-        out.text("  note: the cycle did not complete (filling timed out)")
+        why = m.get("stop_reason")
+        out.text("  note: the cycle did not complete" + (f" ({why})" if why else ""))
 
 
 __all__ = [
@@ -230,6 +240,9 @@ __all__ = [
     "EXIT_INTERRUPTED",
     "EXIT_OK",
     "EXIT_SAFE_STOP",
+    "EXIT_STATUS_HELP",
+    "EXIT_TERMINATED",
+    "EXIT_UNREACHABLE",
     "EXIT_USAGE",
     "Formatter",
     "Out",

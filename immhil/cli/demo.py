@@ -7,7 +7,6 @@ from typing import Any
 
 from immhil.cli.common import (
     EXIT_FAILED,
-    EXIT_INTERRUPTED,
     EXIT_OK,
     Out,
     add_command,
@@ -39,17 +38,22 @@ def cmd_demo(args: argparse.Namespace, out: Out) -> int:
             stop=stop,
             bars=bar_factory(progress_enabled(args), out.stderr),
         )
-    for name, m in res["tests"].items():
-        out.text(f"{name}:")
-        print_metrics(out, m)
-    out.text(
-        f"results in {out_dir}/ (report.md, and per test {frame_log}, cycles.csv, "
-        "metrics.json, run.png, plant.csv)"
-    )
-    out.result(res)
-    if stop.is_set():
-        return EXIT_INTERRUPTED
-    return EXIT_OK if all(m.get("completed") for m in res["tests"].values()) else EXIT_FAILED
+        for name, m in res["tests"].items():
+            out.text(f"{name}:")
+            print_metrics(out, m)
+        if stop.is_set():
+            out.text(
+                f"partial results in {out_dir}/: interrupted by {stop.name} after "
+                f"{len(res['tests'])} test(s); report.md covers only those"
+            )
+            out.result(res)
+            return stop.exit_status
+        out.text(
+            f"results in {out_dir}/ (report.md, and per test {frame_log}, cycles.csv, "
+            "metrics.json, run.png, plant.csv)"
+        )
+        out.result(res)
+        return EXIT_OK if all(m.get("completed") for m in res["tests"].values()) else EXIT_FAILED
 
 
 def add_subparser(subparsers: Any) -> None:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 from typing import Any
 
 from immhil.cli.common import (
@@ -103,7 +104,10 @@ def cmd_run(args: argparse.Namespace, out: Out) -> int:
             f"{mode}, scenario '{scenario.name}', controller {args.controller}"
         )
         enabled = progress_enabled(args)
-        with cycles_bar(scenario.name, enabled=enabled, file=out.stderr) as progress:
+        with (
+            cycles_bar(scenario.name, enabled=enabled, file=out.stderr) as progress,
+            _failed_run_marked(out_dir),
+        ):
             m = run_hil(
                 cfg,
                 machine,
@@ -119,24 +123,65 @@ def cmd_run(args: argparse.Namespace, out: Out) -> int:
                 progress=progress,
                 safety=safety,
             )
-    print_metrics(out, m)
-    out.text(
-        f"  cycles {m['cycles']}, deadline misses {m['deadline_misses']}, "
-        f"setpoints_sha256 {m['setpoints_sha256'][:16]}..."
-    )
-    if out_dir is not None:
-        out.text(f"  wrote {write_metrics(m, out_dir)}")
-        fl = m.get("frame_log") or {}
-        errors = f", {fl['error_frames']} error frames" if fl.get("error_frames") else ""
+        # still under the handlers: a late signal cannot cut the metrics or the summary
+        print_metrics(out, m)
         out.text(
-            f"  wrote {fl.get('file')} ({fl.get('frames', 0)} frames{errors}) and "
-            f"{out_dir / 'cycles.csv'}"
+            f"  cycles {m['cycles']}, deadline misses {m['deadline_misses']}, "
+            f"setpoints_sha256 {m['setpoints_sha256'][:16]}..."
         )
-    _print_safety(out, m)
-    out.result(m)
-    if (m.get("safety") or {}).get("stop_reason"):
-        return EXIT_SAFE_STOP
-    return EXIT_OK if m.get("completed") or stop.is_set() else EXIT_FAILED
+        if out_dir is not None:
+            out.text(f"  wrote {write_metrics(m, out_dir)}")
+            fl = m.get("frame_log") or {}
+            errors = f", {fl['error_frames']} error frames" if fl.get("error_frames") else ""
+            out.text(
+                f"  wrote {fl.get('file')} ({fl.get('frames', 0)} frames{errors}) and "
+                f"{out_dir / 'cycles.csv'}"
+            )
+        _print_safety(out, m)
+        status, outcome = run_outcome(m, stop)
+        out.text(outcome)
+        out.result(m)
+        return status
+
+
+def run_outcome(m: dict, stop: Any) -> tuple[int, str]:
+    """The exit status of a gateway run (the table of ``EXIT_STATUS_HELP``) and its last
+    console line, which says the outcome in words."""
+    cycles = m.get("cycles", 0)
+    sv = m.get("safety") or {}
+    if sv.get("stop_reason"):
+        return EXIT_SAFE_STOP, (
+            f"outcome: SAFE STOP in cycle {sv.get('stop_cycle')} ({sv['stop_reason']}): "
+            "the cycle did not complete"
+        )
+    if stop is not None and stop.is_set() and not m.get("completed"):
+        return stop.exit_status, (
+            f"outcome: interrupted by {stop.name} after {cycles} cycles, ramped down: the "
+            "cycle did not complete"
+        )
+    if m.get("completed"):
+        return EXIT_OK, f"outcome: the cycle completed ({cycles} cycles)"
+    why = m.get("stop_reason") or "unknown"
+    return EXIT_FAILED, f"outcome: the cycle did not complete ({why}, {cycles} cycles)"
+
+
+@contextlib.contextmanager
+def _failed_run_marked(out_dir: Any):
+    """A run that failed before it could write its metrics (no drive, a bus error) leaves a
+    ``metrics.json`` that says so, so the directory never looks like a run."""
+    from immhil.errors import ImmHilError
+    from immhil.gateway.hil import write_metrics
+
+    try:
+        yield
+    except ImmHilError as err:
+        if out_dir is not None:
+            write_metrics(
+                {"completed": False, "stop_reason": type(err).__name__, "error": str(err),
+                 "cycles": 0},
+                out_dir,
+            )  # fmt: skip
+        raise
 
 
 def add_subparser(subparsers: Any) -> None:
@@ -161,7 +206,8 @@ def add_subparser(subparsers: Any) -> None:
         "--controller mpc --out runs/hil1\n"
         "  immhil run --bus local --scenario form-injection --lockstep --out runs/hil2 "
         "--frame-log frames.asc\n"
-        "Exit status: 0 done, 1 cycle not completed, 2 usage/config error, 3 safe stop.",
+        "A run that ends early says why in its last line and in metrics.json (completed, "
+        "stop_reason).",
     )
     add_bus_arguments(p)
     add_machine_argument(p)

@@ -181,6 +181,13 @@ class Gateway:
         self._sdo_write(self.drive, 0x6040, 0, CONTROLWORD_SWITCH_ON, 2)
         self._sdo_write(self.drive, 0x6040, 0, CONTROLWORD_SHUTDOWN, 2)
 
+    def heartbeat_age(self, node: str = "drive") -> float | None:
+        """Seconds since the last heartbeat (or boot-up) of ``"drive"`` or ``"sensor"``, by
+        the frames' timestamps; None if none was seen. A node silent for longer than a few
+        heartbeat periods is gone: an SDO to it would only time out."""
+        stamp = getattr(getattr(self, node).nmt, "timestamp", None)
+        return None if stamp is None else max(0.0, time.time() - stamp)
+
     def secure(self) -> None:
         """After a safe stop: make sure the power stage is off without stepping toward
         'switched on'. A drive in 'fault' or 'switch on disabled' is left alone (a fault needs

@@ -18,7 +18,7 @@ from pathlib import Path
 
 from immhil.bus.busconfig import BusConfig, open_bus
 from immhil.bus.cia402 import cob_emcy, cob_heartbeat, cob_sdo_tx
-from immhil.errors import BusError, DriveFault
+from immhil.errors import BusError, DriveFault, NodeUnreachable
 from immhil.gateway.bringup import Gateway
 from immhil.gateway.loop import LoopOptions
 from immhil.gateway.runlog import RunLogger
@@ -216,7 +216,7 @@ def run_hil(
                 if fake is not None:
                     fake.check_alive()
                 if time.monotonic() > t_end:
-                    raise DriveFault(
+                    raise NodeUnreachable(
                         f"{err} and not within --node-timeout {node_timeout:g} s: is the fake "
                         f"inverter or the drive on bus '{cfg.name}' (channel "
                         f"{channel or cfg.channel}) running?"
@@ -237,13 +237,7 @@ def run_hil(
         if gw is not None:
             tripped = gw.monitor is not None and gw.monitor.trip is not None
             if reached:
-                try:
-                    if tripped:
-                        gw.secure()  # leave it where the quick stop put it, power stage off
-                    else:
-                        gw.disable()
-                except Exception:  # the drive may be gone; the logs must still close
-                    log.warning("could not disable the drive", exc_info=True)
+                _shut_down(gw, tripped)
             gw.close()
         for b in buses:
             b.shutdown()
@@ -252,6 +246,37 @@ def run_hil(
     if logger is not None:
         metrics["frame_log"] = logger.summary()
     return metrics
+
+
+NODE_GONE_S = 1.0
+"""A node whose last heartbeat is older than this is gone (its heartbeat period is 0.1 s)."""
+
+
+_LOST_NODE = frozenset({"tpdo_loss", "heartbeat_loss", "node_state"})
+
+
+def _shut_down(gw: Gateway, tripped: bool) -> None:
+    """Power stage off at the end of a run: 'disable' after a normal end, 'secure' after a
+    safe stop; nothing if the safe stop was for a lost node and the drive is gone (no
+    heartbeat for :data:`NODE_GONE_S`): an SDO to it would only wait for its time-outs.
+    Problems are one log line each, never a traceback."""
+    trip = gw.monitor.trip if gw.monitor is not None else None
+    age = gw.heartbeat_age("drive")
+    lost = trip is not None and trip.reason.value in _LOST_NODE
+    if lost and (age is None or age > NODE_GONE_S):
+        seen = "never" if age is None else f"{age:.1f} s ago"
+        log.warning(
+            "the drive is gone (last heartbeat %s): its power stage cannot be switched off "
+            "from here; check the drive", seen,
+        )  # fmt: skip
+        return
+    try:
+        if tripped:
+            gw.secure()  # leave it where the quick stop put it, power stage off
+        else:
+            gw.disable()
+    except Exception as err:  # the drive may have died just now; the logs must still close
+        log.warning("could not switch the drive's power stage off: %s", err)
 
 
 def write_metrics(metrics: dict, out_dir: Path) -> Path:

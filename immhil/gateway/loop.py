@@ -27,6 +27,7 @@ goes out on absolute deadlines ``t0 + k T_s`` (sleep to shortly before, then spi
 from __future__ import annotations
 
 import contextlib
+import enum
 import gc
 import logging
 import sys
@@ -59,6 +60,19 @@ CYCLE_COLUMNS = (
 reference columns of ``cycles.csv`` are derived (:class:`~immhil.record.run.ReferenceColumns`)."""
 
 _DONE = PHASE_CODE[Phase.DONE]
+
+
+class EndReason(enum.Enum):
+    """How the cyclic phase ended (``metrics["stop_reason"]``: None for :attr:`DONE`; a trip
+    gives the trip's :class:`~immhil.gateway.safety.StopReason` value instead)."""
+
+    DONE = "done"  # the cycle completed (packing over)
+    SIGNAL = "signal"  # SIGINT / SIGTERM: controlled ramp-down
+    TRIP = "trip"  # the safety supervision stopped the machine
+    FILL_TIMEOUT = "fill_timeout"  # filling did not reach switch-over in fill_timeout
+    NO_MEASUREMENT = "no_measurement"  # no valid measurement to compute a setpoint from
+    MAX_CYCLES = "max_cycles"  # the record's cycle budget ran out
+    NOT_STARTED = "not_started"
 
 
 class RealClock:
@@ -254,6 +268,7 @@ class CyclicLoop:
         self.logic = getattr(controller, "logic", None)
         self.counter = 0
         self.t0 = 0.0
+        self.end = EndReason.NOT_STARTED
 
     # -- the run --------------------------------------------------------------------------------
     def run(self, progress: Callable[[int, int], None] | None = None) -> LoopResult:
@@ -290,13 +305,16 @@ class CyclicLoop:
         self.t0 = clock.now() + 2e-3
         T_s, stop, lockstep = self.T_s, self.stop, self.lockstep
         fill_timeout = self.opts.fill_timeout
+        self.end = EndReason.MAX_CYCLES
         for k in range(self.record.max_cycles):
             if stop is not None and stop.is_set():
+                self.end = EndReason.SIGNAL
                 return True  # cycle k did not run
             t_sync, t_sent = self._sync(k)
             t_rx = self._receive(k, t_sent)
             m = self._measurement(k)
             if m is None:
+                self.end = EndReason.TRIP if mon.trip is not None else EndReason.NO_MEASUREMENT
                 return False  # cycle k sent no setpoint
             n_d, t_done, slack = self._control(m, t_sync)
             ph = self.controller.phase
@@ -304,8 +322,13 @@ class CyclicLoop:
             if k == 0 and not lockstep:
                 self.t0 = clock.now() + 0.5e-3 - T_s  # SYNC 1 half a millisecond from now
             if mon.trip is not None:
+                self.end = EndReason.TRIP
                 return False
-            if ph is Phase.DONE or (ph is Phase.FILL and k * T_s >= fill_timeout):
+            if ph is Phase.DONE:
+                self.end = EndReason.DONE
+                return False
+            if ph is Phase.FILL and k * T_s >= fill_timeout:
+                self.end = EndReason.FILL_TIMEOUT
                 return False
         return False
 
@@ -460,9 +483,15 @@ class CyclicLoop:
         stats.cycles = n
         safety = mon.summary()
         name = getattr(self.controller, "name", "?")
+        end = self.end
+        if end is EndReason.TRIP or mon.trip is not None:
+            stop_reason = safety.get("stop_reason") or EndReason.TRIP.value
+        else:
+            stop_reason = None if end is EndReason.DONE else end.value
         if n <= 0:  # stopped before the first cycle sent a setpoint
             metrics = {
                 "controller": name, "scenario": sc.name, "cycles": 0, "completed": False,
+                "stop_reason": stop_reason,
                 "deadline_misses": 0, "setpoints_sha256": gw.setpoints_sha256,
                 "bus_errors": stats.bus_errors, "safety": safety,
             }  # fmt: skip
@@ -474,6 +503,7 @@ class CyclicLoop:
             "deadline_misses": stats.deadline_misses, "rx_timeouts": stats.rx_timeouts,
             "setpoints_sha256": gw.setpoints_sha256,
             "completed": bool(cols["phase"][-1] == _DONE) and mon.trip is None,
+            "stop_reason": stop_reason,
             "frames_sent": stats.frames_sent, "frames_received": stats.frames_received,
             "bus_errors": stats.bus_errors,
             "mode": "lockstep" if self.lockstep else "real-time", "safety": safety,
@@ -497,6 +527,7 @@ __all__ = [
     "CYCLE_COLUMNS",
     "CycleStats",
     "CyclicLoop",
+    "EndReason",
     "LoopOptions",
     "LoopResult",
     "RealClock",

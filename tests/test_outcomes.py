@@ -1,0 +1,176 @@
+"""Every way a run ends, as a script sees it: exit status, last line, metrics.json (issue 15).
+
+The commands run as subprocesses against the fake-inverter process over a private socket-bus
+channel, and are interrupted, starved of their drive or left alone:
+
+- SIGINT and SIGTERM of ``immhil run`` (lockstep and real time): 130 / 143, the last line says
+  "interrupted", ``metrics.json`` has ``completed: false`` and ``stop_reason: "signal"``;
+- three signals within 10 ms end the run just the same (the handlers take no lock);
+- no drive on the bus: status 4 within the node timeout, one line, a metrics.json that says
+  the run failed;
+- the drive killed mid-run: a safe stop (3) for the lost node, no traceback, and no SDO
+  waiting for the dead drive ("the drive is gone");
+- ``immhil log`` ends with 0 on signals, with its file complete.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import can
+import pytest
+
+from immhil.gateway.hil import FakeInverterProcess
+
+SCENARIO = "form-injection"  # 2.8 s of cycle time: long enough to be interrupted mid-run
+
+
+def _immhil(*args: str) -> subprocess.Popen:
+    return subprocess.Popen(
+        [sys.executable, "-m", "immhil", *args],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+
+
+def _wait_for_cycles(out: Path, proc: subprocess.Popen, rows: int = 200) -> None:
+    """Until cycles.csv has ``rows`` rows (the cycle is running)."""
+    deadline = time.monotonic() + 120
+    csv = out / "cycles.csv"
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            raise AssertionError(f"ended early: {proc.returncode} {proc.communicate()}")
+        if csv.exists() and csv.read_text().count("\n") > rows:
+            return
+        time.sleep(0.02)
+    raise AssertionError("the cycle never started")
+
+
+def _signalled_run(tmp_path: Path, sigs: list[int], *mode: str) -> tuple[int, str, str, dict]:
+    chan = str(tmp_path / "can")
+    os.mkdir(chan)
+    out = tmp_path / "run"
+    with FakeInverterProcess(
+        "local", "default", "plate", channel=chan, seed=0, sync_timeout_ms=10000.0
+    ):
+        p = _immhil(
+            "run", "--bus", "local", "--channel", chan, "--scenario", SCENARIO,
+            "--controller", "mpc", "--out", str(out), "--no-realtime", *mode,
+        )  # fmt: skip
+        _wait_for_cycles(out, p)
+        for s in sigs:
+            p.send_signal(s)
+            time.sleep(0.003)
+        stdout, stderr = p.communicate(timeout=60)
+    return p.returncode, stdout, stderr, json.loads((out / "metrics.json").read_text())
+
+
+@pytest.mark.parametrize(
+    ("sigs", "status"),
+    [
+        ([signal.SIGINT], 130),
+        ([signal.SIGTERM], 143),
+        ([signal.SIGTERM, signal.SIGINT, signal.SIGTERM], 143),  # three within 10 ms
+    ],
+    ids=["sigint", "sigterm", "three-signals"],
+)
+def test_an_interrupted_lockstep_run_says_so(tmp_path, sigs, status):
+    code, stdout, stderr, m = _signalled_run(tmp_path, sigs, "--lockstep")
+    assert code == status, stderr
+    assert "Traceback" not in stderr
+    last = stdout.strip().splitlines()[-1]
+    assert last.startswith("outcome: interrupted by SIG"), last
+    assert m["completed"] is False and m["stop_reason"] == "signal"
+    assert m["safety"]["stop_reason"] is None  # no trip: a controlled ramp-down
+    assert 200 < m["cycles"] < 2700
+
+
+TOLERANT = """\
+name: tolerant
+max_missing: 100000
+missing_window: 100
+max_missing_rate: 0.99
+max_overruns: 100000
+heartbeat_timeout_ms: 5000
+"""
+"""Safety limits that a loaded 2-core machine cannot trip in real time: the test is about the
+signal, not about the machine's timing."""
+
+
+def test_an_interrupted_real_time_run_says_so(tmp_path):
+    safety = tmp_path / "tolerant.yaml"
+    safety.write_text(TOLERANT)
+    code, stdout, stderr, m = _signalled_run(tmp_path, [signal.SIGINT], "--safety", str(safety))
+    assert code == 130, stderr
+    assert stdout.strip().splitlines()[-1].startswith("outcome: interrupted by SIGINT")
+    assert m["completed"] is False and m["stop_reason"] == "signal"
+
+
+def test_no_drive_is_unreachable_within_the_node_timeout(tmp_path):
+    chan = str(tmp_path / "can")
+    os.mkdir(chan)
+    out = tmp_path / "run"
+    p = _immhil(
+        "run", "--bus", "local", "--channel", chan, "--scenario", SCENARIO, "--lockstep",
+        "--out", str(out), "--node-timeout", "1",
+    )  # fmt: skip
+    stdout, stderr = p.communicate(timeout=60)
+    assert p.returncode == 4, stderr
+    lines = [ln for ln in stderr.splitlines() if ln.strip()]
+    assert lines[-1].startswith("immhil: error: node")
+    assert "not within --node-timeout 1 s" in lines[-1]
+    assert "Traceback" not in stderr
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["completed"] is False and m["stop_reason"] == "NodeUnreachable"
+
+
+def test_a_drive_killed_mid_run_is_a_safe_stop_without_traceback(tmp_path):
+    chan = str(tmp_path / "can")
+    os.mkdir(chan)
+    out = tmp_path / "run"
+    with FakeInverterProcess(
+        "local", "default", "plate", channel=chan, seed=0, sync_timeout_ms=10000.0
+    ) as fake:
+        p = _immhil(
+            "run", "--bus", "local", "--channel", chan, "--scenario", SCENARIO,
+            "--controller", "mpc", "--out", str(out), "--lockstep",
+        )  # fmt: skip
+        _wait_for_cycles(out, p)
+        fake.proc.kill()
+        stdout, stderr = p.communicate(timeout=60)
+    assert p.returncode == 3, stderr
+    assert "Traceback" not in stderr
+    assert "the drive is gone" in stderr
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["safety"]["stop_reason"] in ("tpdo_loss", "heartbeat_loss")
+    assert m["stop_reason"] == m["safety"]["stop_reason"] and m["completed"] is False
+    assert stdout.strip().splitlines()[-1].startswith("outcome: SAFE STOP in cycle")
+
+
+def test_log_ends_cleanly_on_repeated_signals(tmp_path):
+    chan = str(tmp_path / "can")
+    os.mkdir(chan)
+    path = tmp_path / "bus.log"
+    p = _immhil("log", "--bus", "local", "--channel", chan, str(path))
+    bus = can.Bus(interface="immhil_unix", channel=chan)
+    try:
+        deadline = time.monotonic() + 60
+        while not bus.peers and time.monotonic() < deadline:  # the logger is on the bus
+            time.sleep(0.05)
+        for i in range(50):
+            bus.send(can.Message(arbitration_id=0x181, data=[i], is_extended_id=False))
+        time.sleep(0.5)
+        for s in (signal.SIGINT, signal.SIGTERM, signal.SIGINT):
+            p.send_signal(s)
+            time.sleep(0.003)
+        stdout, stderr = p.communicate(timeout=30)
+    finally:
+        bus.shutdown()
+    assert p.returncode == 0, stderr
+    assert "logged 50 frames" in stdout + stderr
+    assert [m.data[0] for m in can.LogReader(str(path))] == list(range(50))
