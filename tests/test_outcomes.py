@@ -174,3 +174,47 @@ def test_log_ends_cleanly_on_repeated_signals(tmp_path):
     assert p.returncode == 0, stderr
     assert "logged 50 frames" in stdout + stderr
     assert [m.data[0] for m in can.LogReader(str(path))] == list(range(50))
+
+
+def test_fake_inverter_ends_on_any_number_of_signals(tmp_path):
+    """Three signals within 10 ms (the handler takes no lock: it cannot deadlock on itself)."""
+    chan = str(tmp_path / "can")
+    os.mkdir(chan)
+    for sigs in ([signal.SIGTERM] * 3, [signal.SIGINT, signal.SIGTERM, signal.SIGINT]):
+        p = _immhil(
+            "fake-inverter", "--bus", "local", "--channel", chan, "--machine", "default",
+            "--mold", "plate",
+        )  # fmt: skip
+        bus = can.Bus(interface="immhil_unix", channel=chan)
+        try:
+            deadline = time.monotonic() + 60
+            while time.monotonic() < deadline:  # its boot-up: the handlers are installed
+                msg = bus.recv(0.2)
+                if msg is not None and msg.arbitration_id in (0x701, 0x702):
+                    break
+            for s in sigs:
+                p.send_signal(s)
+                time.sleep(0.003)
+            stdout, stderr = p.communicate(timeout=30)
+        finally:
+            bus.shutdown()
+        assert p.returncode == 0, stderr
+        assert "fake inverter: stopped after" in stdout + stderr
+        assert "Traceback" not in stderr
+
+
+def test_an_interrupted_demo_says_its_results_are_partial(tmp_path):
+    out = tmp_path / "demo"
+    p = _immhil("demo", "--out", str(out))
+    deadline = time.monotonic() + 180
+    csv = out / "form-injection" / "cycles.csv"
+    while time.monotonic() < deadline and p.poll() is None:
+        if csv.exists() and csv.read_text().count("\n") > 200:
+            break
+        time.sleep(0.05)
+    p.send_signal(signal.SIGINT)
+    stdout, stderr = p.communicate(timeout=120)
+    assert p.returncode == 130, stderr
+    assert "Traceback" not in stderr
+    last = stdout.strip().splitlines()[-1]
+    assert last.startswith("partial results in") and "interrupted by SIGINT" in last

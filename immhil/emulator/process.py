@@ -13,16 +13,16 @@ Command line::
 from __future__ import annotations
 
 import argparse
+import contextlib
 import logging
-import signal
 import sys
 import threading
 from collections.abc import Sequence
-from types import FrameType
 from typing import Any
 
 from immhil.emulator.inverter import FakeInverter
 from immhil.errors import ImmHilError
+from immhil.signals import stop_on_signals
 
 __all__ = ["add_arguments", "main", "run_fake_inverter"]
 
@@ -97,7 +97,7 @@ def run_fake_inverter(args: argparse.Namespace, out: Any = None) -> int:
         For a bad configuration (``ConfigError``) or a bus that cannot be opened
         (``BusError``).
     """
-    from immhil.bus.busconfig import load_bus, open_bus
+    from immhil.bus.busconfig import load_bus
     from immhil.config import load_faults, load_machine, load_mold
 
     def say(line: str) -> None:
@@ -113,54 +113,56 @@ def run_fake_inverter(args: argparse.Namespace, out: Any = None) -> int:
     plan = load_faults(args.faults) if getattr(args, "faults", None) else None
     timeout = None if not args.sync_timeout_ms else args.sync_timeout_ms
     overrides = {} if args.channel is None else {"channel": args.channel}
-    stop = threading.Event()
-    previous: dict[int, Any] = {}
+    # In the main thread SIGINT/SIGTERM only record the stop (immhil.signals: no lock, so any
+    # number of signals in any order ends the process; an Event's lock could deadlock a
+    # handler that interrupts Event.set itself). Elsewhere (tests) a plain Event.
     if threading.current_thread() is threading.main_thread():
+        handlers: Any = stop_on_signals(ignore_after_stop=True)
+    else:
+        handlers = contextlib.nullcontext(threading.Event())
+    with handlers as stop:
+        return _serve(args, cfg, machine, mold, plan, timeout, overrides, stop, say)
 
-        def on_signal(signum: int, frame: FrameType | None) -> None:
-            stop.set()
 
-        for signum in (signal.SIGINT, signal.SIGTERM):
-            previous[signum] = signal.signal(signum, on_signal)
+def _serve(args, cfg, machine, mold, plan, timeout, overrides, stop, say) -> int:  # noqa: PLR0913
+    """Open the bus, run the fake inverter until ``stop``, close; 0."""
+    from immhil.bus.busconfig import open_bus
+
     if getattr(args, "realtime", False):
         from immhil.rt import DRIVE_CPU, try_realtime
 
         for note in try_realtime(DRIVE_CPU, priority=49):
             say(f"fake inverter: {note}")
+    bus = open_bus(cfg, **overrides)
     try:
-        bus = open_bus(cfg, **overrides)
-        try:
-            with FakeInverter(
-                bus,
-                machine,
-                mold,
-                drive_node=args.drive_node,
-                sensor_node=args.sensor_node,
-                delay_cycles=args.delay_cycles,
-                seed=None if args.no_noise else args.seed,
-                sync_timeout_ms=timeout,
-                record_path=args.record,
-                devices_dir=args.devices,
-                faults=plan,
-                fault_log=getattr(args, "fault_log", None),
-                poll_s=0.0 if getattr(args, "spin", False) else 0.005,
-            ) as inverter:
-                say(
-                    f"fake inverter: drive node {args.drive_node}, sensor node "
-                    f"{args.sensor_node}, machine '{machine.name}', mold '{mold.name}' on "
-                    f"{getattr(bus, 'channel_info', cfg.name)}"
-                )
-                inverter.serve(stop)
-                c = inverter.counters
-                say(
-                    f"fake inverter: stopped after {c.syncs} SYNCs, {c.rpdos} setpoints, "
-                    f"{c.cycles} cycles, {c.faults} faults"
-                )
-        finally:
-            bus.shutdown()
+        with FakeInverter(
+            bus,
+            machine,
+            mold,
+            drive_node=args.drive_node,
+            sensor_node=args.sensor_node,
+            delay_cycles=args.delay_cycles,
+            seed=None if args.no_noise else args.seed,
+            sync_timeout_ms=timeout,
+            record_path=args.record,
+            devices_dir=args.devices,
+            faults=plan,
+            fault_log=getattr(args, "fault_log", None),
+            poll_s=0.0 if getattr(args, "spin", False) else 0.005,
+        ) as inverter:
+            say(
+                f"fake inverter: drive node {args.drive_node}, sensor node "
+                f"{args.sensor_node}, machine '{machine.name}', mold '{mold.name}' on "
+                f"{getattr(bus, 'channel_info', cfg.name)}"
+            )
+            inverter.serve(stop)
+            c = inverter.counters
+            say(
+                f"fake inverter: stopped after {c.syncs} SYNCs, {c.rpdos} setpoints, "
+                f"{c.cycles} cycles, {c.faults} faults"
+            )
     finally:
-        for signum, handler in previous.items():
-            signal.signal(signum, handler)
+        bus.shutdown()
     return 0
 
 
