@@ -218,3 +218,26 @@ def test_an_interrupted_demo_says_its_results_are_partial(tmp_path):
     assert "Traceback" not in stderr
     last = stdout.strip().splitlines()[-1]
     assert last.startswith("partial results in") and "interrupted by SIGINT" in last
+
+
+def test_the_readmes_fault_example_gives_what_it_promises(tmp_path):
+    """README: fake inverter with --faults tpdo-loss, lockstep run -> SAFE STOP in cycle 310."""
+    readme = (Path(__file__).parents[1] / "README.md").read_text()
+    fi_line = next(ln for ln in readme.splitlines() if "--faults tpdo-loss" in ln)
+    run_line = next(ln for ln in readme.splitlines() if "runs/faulty" in ln)
+    promise = run_line.split("# -> ")[1].strip()
+    chan = str(tmp_path / "can")
+    os.mkdir(chan)
+    fi_args = fi_line.split("#")[0].split()[1:] + ["--channel", chan]
+    fi_args[fi_args.index("faults.csv")] = str(tmp_path / "faults.csv")
+    run_args = run_line.split("#")[0].split()[1:] + ["--channel", chan]
+    run_args[run_args.index("runs/faulty")] = str(tmp_path / "faulty")
+    fake = _immhil(*fi_args)
+    try:
+        p = _immhil(*run_args)
+        stdout, stderr = p.communicate(timeout=300)
+    finally:
+        fake.send_signal(signal.SIGTERM)
+        fake.communicate(timeout=30)
+    assert p.returncode == 3, stderr
+    assert promise in stdout, (promise, stdout[-1500:])
