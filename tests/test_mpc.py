@@ -498,3 +498,24 @@ def test_z0_is_the_latest_tau0_until_n_p_solves_exist(machine, params):
     for k in range(Np, 3 * Np):
         assert z0[k] == pytest.approx(tau0[k - Np], rel=1e-12)
     assert len({round(t, 6) for t in tau0[:Np]}) == Np  # it did move every sample
+
+
+def test_warm_up_loads_every_kernel_of_the_step_including_the_last_one():
+    """The step after packing runs the estimator outside the MPC kernel; warm_up must load it
+    too, or the run's last cycle pays the cache load (it showed as a 4-6 ms controller step)."""
+    code = (
+        "from immhil.config import load_machine, load_scenario\n"
+        "from immhil.control.estimator import estimator_update\n"
+        "from immhil.experiments.sim import build_controller\n"
+        "m = load_machine('default'); sc = load_scenario('form-injection')\n"
+        "c = build_controller('mpc', m, sc)\n"
+        "assert not estimator_update.signatures\n"
+        "c.warm_up()\n"
+        "print(len(estimator_update.signatures))\n"
+    )
+    import subprocess
+    import sys
+
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert int(r.stdout.strip()) >= 1

@@ -955,7 +955,11 @@ class MPCController:
         Runs one step of a throw-away copy; the controller's own state is not touched.
         """
         twin = MPCController(self.machine, self.scenario, self.params)
-        twin.step(Measurement(0, float(self.scenario.x_start), self.machine.hydraulics.p_0, 0.0))
+        m0 = Measurement(0, float(self.scenario.x_start), self.machine.hydraulics.p_0, 0.0)
+        twin.step(m0)
+        # the step after packing (Phase.DONE) runs the estimator on its own, outside the
+        # kernel: load it now too, or the run's last cycle pays the cache load (~4 ms)
+        twin.estimator.update(m0.x_s, m0.p_h, m0.n_p)
 
     def _start(self, m: Measurement) -> None:
         """First sample: estimator and warm start from the machine at rest."""
