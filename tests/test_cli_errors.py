@@ -184,3 +184,8 @@ def test_every_subcommand_help_has_an_example():
         "immhil demo",
     ):
         assert cmd in seen
+
+
+def test_a_misspelt_name_gets_a_did_you_mean_whatever_its_case(tmp_path):
+    line = _error_line(_cli("sim", "--controller", "MPC", "--json", cwd=tmp_path))
+    assert "did you mean 'mpc'?" in line

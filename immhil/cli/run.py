@@ -34,7 +34,8 @@ def _print_safety(out: Out, m: dict) -> None:
     held = sv.get("held_cycles", 0)
     rejected = {k: v for k, v in (sv.get("rejected") or {}).items() if v}
     if held or rejected:
-        out.text(f"  held cycles {held}, rejected {rejected or 'nothing'}")
+        what = ", ".join(f"{v} {k.replace('_', ' ')}" for k, v in rejected.items())
+        out.text(f"  held cycles {held}; rejected frames: {what or 'none'}")
 
 
 FRAME_LOG_HELP = (

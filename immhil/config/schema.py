@@ -313,8 +313,11 @@ def _check_rule(rule: _Rule | None, si: object, raw: object, ctx: _Ctx) -> None:
 
 
 def _suggest(key: object, allowed: Iterable[str]) -> str:
-    close = difflib.get_close_matches(str(key), list(allowed), n=1)
-    return f"; did you mean '{close[0]}'?" if close else ""
+    """``"; did you mean 'x'?"`` for the closest allowed name (case does not count), or ``""``."""
+    allowed = list(allowed)
+    by_lower = {a.lower(): a for a in allowed}
+    close = difflib.get_close_matches(str(key).lower(), list(by_lower), n=1)
+    return f"; did you mean '{by_lower[close[0]]}'?" if close else ""
 
 
 def _convert(spec: _Spec, raw: object, ctx: _Ctx) -> Any:
