@@ -16,12 +16,18 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from immhil.bus.codec import (
+    ABORT_NO_OBJECT,
+    ABORT_NOT_MAPPABLE,
+    ABORT_PDO_LENGTH,
     SENSOR_POSITION_ERROR,
     SENSOR_POSITION_OVERRANGE,
     SENSOR_PRESSURE_ERROR,
     SENSOR_PRESSURE_OVERRANGE,
     FrameCodec,
+    PdoMappingError,
+    compile_pdo,
     default_devices_dir,
+    load_device,
 )
 from immhil.errors import ConfigError, FrameError
 from immhil.units import BAR, MM, RPM, UM
@@ -408,3 +414,99 @@ def test_missing_device_file_is_a_config_error(tmp_path: Path) -> None:
     shutil.copy(DEVICES / "drive.eds", tmp_path / "drive.eds")
     with pytest.raises(ConfigError, match=re.escape("sensor.eds")):
         FrameCodec.from_devices(tmp_path)
+
+
+# -- compiled PDOs and codecs from a chosen mapping ----------------------------------------------
+
+
+def test_cyclic_frames_are_compiled_pdo_layouts() -> None:
+    for name, frame in CODEC.layouts.items():
+        assert frame.pdo is not None and frame.layout is frame.pdo.packer, name
+        assert frame.has_echo
+    drive = load_device(DEVICES / "drive.eds", 1)
+    tpdo1 = drive.pdo("TPDO1")
+    assert tpdo1.mapping == (0x60410010, 0x606C0020, 0x20100008)
+    data = tpdo1.pack(0x1237, -150000, 7)
+    assert data == CODEC.encode_drive_tpdo1(0x1237, -1500.0 * RPM, 7)
+    assert tpdo1.unpack(data) == (0x1237, -150000, 7)
+    with pytest.raises(FrameError, match="0x181"):
+        tpdo1.unpack(data[:-1])
+    with pytest.raises(FrameError):
+        tpdo1.pack(0x10000, 0, 0)
+
+
+def test_compile_pdo_refuses_with_the_cia301_abort_codes() -> None:
+    od = load_device(DEVICES / "drive.eds", 1).od
+    for mapping, code in (
+        ((0x50000008,), ABORT_NO_OBJECT),
+        ((0x60760020,), ABORT_NOT_MAPPABLE),  # PDOMapping=0
+        ((0x606C0010,), ABORT_NOT_MAPPABLE),  # 16 bits of an INTEGER32
+        ((0x60410010,), ABORT_NOT_MAPPABLE),  # read-only object in an RPDO
+        ((0x60FF0020, 0x60FF0020, 0x60FF0020), ABORT_PDO_LENGTH),  # 96 bits
+    ):
+        with pytest.raises(PdoMappingError) as info:
+            compile_pdo(od, "RPDO", 1, mapping, cob_id=0x201)
+        assert info.value.abort_code == code, mapping
+    layout = compile_pdo(od, "TPDO", 3, (0x60410010, 0x60610008), cob_id=0x381)
+    assert (layout.name, layout.length, layout.struct_format()) == ("TPDO3", 3, "<Hb")
+
+
+def test_codec_from_a_chosen_mapping_without_echo() -> None:
+    """What a gateway does for a drive without SYNC counter echo: its own mapping."""
+    codec = FrameCodec.from_devices(
+        mappings={
+            "setpoint": (0x60FF0020, 0x60400010),
+            "drive_tpdo1": (0x606C0020, 0x60410010),
+            "drive_tpdo2": (0x606B0020, 0x60770010),
+        }
+    )
+    assert not codec.layouts["setpoint"].has_echo and codec.layouts["sensor"].has_echo
+    data = codec.encode_setpoint(-1500.0 * RPM, 0x0F, 99)  # the counter has no field
+    assert data == struct.pack("<iH", -150000, 0x0F)
+    assert codec.decode_setpoint(data) == pytest.approx((-1500.0 * RPM, 0x0F, None))
+    status, n, echo = codec.decode_drive_tpdo1(struct.pack("<iH", 150000, 0x1237))
+    assert (status, echo) == (0x1237, None) and n == pytest.approx(1500.0 * RPM)
+    assert codec.decode_drive_tpdo2(codec.encode_drive_tpdo2(22.0, 0.0, 5))[2] is None
+    assert codec.frames[0x201].length == 6
+    # the same codec from compiled layouts (a mapping from anywhere)
+    drive = load_device(DEVICES / "drive.eds", 1)
+    sensor = load_device(DEVICES / "sensor.eds", 2)
+    again = FrameCodec.from_layouts(
+        {
+            "setpoint": drive.layout("RPDO1", (0x60FF0020, 0x60400010)),
+            "drive_tpdo1": drive.layout("TPDO1", (0x606C0020, 0x60410010)),
+            "drive_tpdo2": drive.layout("TPDO2", (0x606B0020, 0x60770010)),
+            "sensor": sensor.pdo("TPDO1"),
+        },
+        rated_torque_Nm=RATED,
+    )
+    assert again.encode_setpoint(-1500.0 * RPM, 0x0F, 99) == data
+
+
+def test_codec_mapping_errors() -> None:
+    with pytest.raises(ConfigError, match="must map exactly"):
+        FrameCodec.from_devices(mappings={"drive_tpdo1": (0x60410010, 0x60610008)})
+    with pytest.raises(ConfigError, match="unknown frames"):
+        FrameCodec.from_devices(mappings={"tpdo9": (0x60410010,)})
+    with pytest.raises(PdoMappingError):
+        FrameCodec.from_devices(mappings={"drive_tpdo1": (0x60410010, 0x60760020)})
+
+
+def test_sync_without_counter() -> None:
+    drive = load_device(DEVICES / "drive.eds", 1)
+    sensor = load_device(DEVICES / "sensor.eds", 2)
+    layouts = {
+        "setpoint": drive.pdo("RPDO1"),
+        "drive_tpdo1": drive.pdo("TPDO1"),
+        "drive_tpdo2": drive.pdo("TPDO2"),
+        "sensor": sensor.pdo("TPDO1"),
+    }
+    codec = FrameCodec.from_layouts(layouts, sync_overflow=0)
+    assert codec.encode_sync(17) == b"" and codec.decode_sync(b"") is None
+    assert codec.frames[0x080].length == 0
+    assert codec.next_sync_counter(240) == 1 and codec.next_sync_counter(7) == 8
+    with pytest.raises(FrameError):
+        codec.decode_sync(b"\x01")
+    for bad in (1, 241):
+        with pytest.raises(ConfigError, match="0x1019"):
+            FrameCodec.from_layouts(layouts, sync_overflow=bad)

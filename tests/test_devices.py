@@ -233,3 +233,36 @@ def test_load_device_reports_a_broken_eds(tmp_path: Path) -> None:
     assert str(broken) in str(info.value)
     with pytest.raises(ConfigError, match="node id"):
         load_device(DEVICES / "drive.eds", 0)
+
+
+# -- EDS syntax that third-party parsers rely on --------------------------------------------------
+
+
+@pytest.mark.parametrize("name", ["drive.eds", "sensor.eds"])
+def test_eds_values_contain_no_equals_sign(name: str) -> None:
+    """Some EDS parsers split a line on every ``=``: a value must not contain one."""
+    lines = (DEVICES / name).read_text().splitlines()
+    entries = [line for line in lines if line and not line.startswith(("[", ";"))]
+    assert len(entries) > 200
+    bad = [line for line in entries if line.count("=") != 1]
+    assert bad == []
+
+
+@pytest.mark.parametrize(("name", "node_id"), [("drive", 1), ("sensor", 2)])
+def test_eds_pdo_mappings_have_eight_slots(name: str, node_id: int) -> None:
+    od = canopen.import_od(str(DEVICES / f"{name}.eds"), node_id)
+    mappings = [i for i in od if 0x1600 <= i < 0x1800 or 0x1A00 <= i < 0x1C00]
+    assert mappings
+    for index in mappings:
+        assert sorted(od[index].subindices) == list(range(9)), hex(index)
+        assert (od[index][0].min, od[index][0].max) == (0, 8)
+        assert all(od[index][s].access_type == "rw" for s in range(9))
+
+
+def test_drive_eds_option_codes() -> None:
+    od = canopen.import_od(str(DEVICES / "drive.eds"), 1)
+    for index, default, high in ((0x605A, 2, 6), (0x605E, 2, 2), (0x6007, 1, 3)):
+        var = od[index]
+        assert (var.data_type, var.access_type, var.default) == (dt.INTEGER16, "rw", default)
+        assert (var.min, var.max, var.pdo_mappable) == (0, high, False)
+    assert (od[0x1019].min, od[0x1019].max) == (0, 240)

@@ -379,29 +379,61 @@ def test_sdo_modes_of_operation(master: Master, inverter: FakeInverter) -> None:
     assert drive.sdo[0x6061].raw == 9
 
 
-def test_sdo_pdo_configuration_keeps_the_eds_layout(
-    master: Master, inverter: FakeInverter
-) -> None:
+def test_sdo_pdo_remap_by_the_cia301_procedure(master: Master, inverter: FakeInverter) -> None:
     drive = master.drive
     operational(master)
-    drive.sdo[0x1800][1].raw = 0x40000181 | 0x80000000  # TPDO1 invalid
+    with pytest.raises(SdoAbortedError) as err:
+        drive.sdo[0x1A00][0].raw = 0  # the PDO exists: disable it first
+    assert err.value.code == 0x06010000
+    with pytest.raises(SdoAbortedError) as err:
+        drive.sdo[0x1800][1].raw = 0x40000191  # another CAN-ID while valid
+    assert err.value.code == 0x06090030
+    drive.sdo[0x1800][1].raw = 0xC0000181  # TPDO1 invalid
     counter = master.sync()
     assert master.get(0x281)[-1] == counter
     master.barrier()
     assert master.drain(0x181) == []
-    drive.sdo[0x1A00][0].raw = 0  # the usual remapping sequence with the same mapping
-    drive.sdo[0x1A00][1].raw = 0x60410010
-    drive.sdo[0x1A00][0].raw = 3
-    drive.sdo[0x1800][1].raw = 0x40000181
-    counter = master.sync()
-    assert master.get(0x181)[-1] == counter
     with pytest.raises(SdoAbortedError) as err:
-        drive.sdo[0x1A00][1].raw = 0x60640020  # another object: the codec cannot follow
-    assert err.value.code == 0x06090030
-    with pytest.raises(SdoAbortedError):
-        drive.sdo[0x1800][1].raw = 0x40000191
-    with pytest.raises(SdoAbortedError):
-        drive.sdo[0x1019].raw = 100
+        drive.sdo[0x1A00][1].raw = 0x60610008  # an entry while sub 0 is not 0
+    assert err.value.code == 0x06010000
+    drive.sdo[0x1A00][0].raw = 0
+    for entry, code in (
+        (0x50000008, 0x06020000),  # no such object
+        (0x60760020, 0x06040041),  # not PDO mappable
+        (0x606C0010, 0x06040041),  # another length than the data type's
+    ):
+        with pytest.raises(SdoAbortedError) as err:
+            drive.sdo[0x1A00][1].raw = entry
+        assert err.value.code == code, hex(entry)
+    entries = (0x60410010, 0x60610008, 0x606C0020, 0x20100008)
+    for sub, entry in enumerate(entries, 1):
+        drive.sdo[0x1A00][sub].raw = entry
+    drive.sdo[0x1A00][5].raw = 0x60770010  # 80 bits with it
+    with pytest.raises(SdoAbortedError) as err:
+        drive.sdo[0x1A00][0].raw = 5
+    assert err.value.code == 0x06040042
+    with pytest.raises(SdoAbortedError) as err:
+        drive.sdo[0x1A00][0].raw = 9  # more than the 8 entries
+    assert err.value.code == 0x06040042
+    drive.sdo[0x1A00][0].raw = 4
+    master.frames[0x191] = queue.Queue()
+    master.network.subscribe(0x191, master._collector(master.frames[0x191]))
+    drive.sdo[0x1800][1].raw = 0xC0000191  # a new CAN-ID while invalid, then valid
+    drive.sdo[0x1800][1].raw = 0x40000191
+    assert [drive.sdo[0x1A00][k].raw for k in range(5)] == [4, *entries]
+    counter = master.sync()
+    data = master.get(0x191)
+    status, mode, n, echo = struct.unpack("<HbiB", data)
+    assert (status, mode, echo) == (master.statusword, 9, counter)
+    assert n == drive.sdo[0x606C].raw
+    assert master.drain(0x181) == []
+    master.nmt(0x82, 1)  # reset communication: the EDS mapping again
+    master.wait_for(0x701, b"\x00")
+    assert drive.sdo[0x1800][1].raw == 0x40000181
+    assert [drive.sdo[0x1A00][k].raw for k in range(4)] == [3, 0x60410010, 0x606C0020, 0x20100008]
+    with pytest.raises(SdoAbortedError) as err:
+        drive.sdo[0x1019].raw = 100  # only while 0x1006 is 0
+    assert err.value.code == 0x08000022
 
 
 def test_2200_starts_a_cycle(master: Master, inverter: FakeInverter) -> None:
@@ -709,6 +741,90 @@ def test_watchdog_with_injected_clock(machine: Any, mold: Any, codec: FrameCodec
         emcy = [m for m in iter(lambda: probe.recv(0.0), None) if m.arbitration_id == 0x081]
         assert len(emcy) == 1 and emcy[0].data[:3] == bytes([0x00, 0x87, 0x11])
         assert abs(inv.drive.unit.sample().n_p) <= 10.0 * RPM
+    finally:
+        inv.close()
+        bus.shutdown()
+        probe.shutdown()
+
+
+def _write(node: Any, index: int, subindex: int, value: int) -> None:
+    """What an SDO download does in the node (write callbacks, then the data store)."""
+    obj = node.od[index]
+    var = obj if isinstance(obj, canopen.objectdictionary.ODVariable) else obj[subindex]
+    node.local.set_data(index, subindex, var.encode_raw(value), check_writable=True)
+
+
+def test_pdo_transmission_types_with_injected_clock(
+    machine: Any, mold: Any, codec: FrameCodec
+) -> None:
+    channel = f"fi-pdo-{os.getpid()}-{time.monotonic_ns()}"
+    bus = can.Bus(interface="virtual", channel=channel, ignore_config=True)
+    probe = can.Bus(interface="virtual", channel=channel, ignore_config=True)
+    now = [10.0]
+    inv = FakeInverter(bus, machine, mold, codec=codec, sync_timeout_ms=None, clock=lambda: now[0])
+    drive, sensor = inv.drive_node, inv.sensor_node
+
+    def frame(cob: int, data: bytes) -> None:
+        inv.handle(can.Message(arbitration_id=cob, is_extended_id=False, data=data), now[0])
+
+    def sent() -> list[tuple[int, bytes]]:
+        frames = [(m.arbitration_id, bytes(m.data)) for m in iter(lambda: probe.recv(0.0), None)]
+        return [(cob, data) for cob, data in frames if cob in (0x181, 0x281, 0x182)]
+
+    try:
+        inv.boot()
+        # TPDO1: SYNC start value 4, every 3rd SYNC; TPDO2 mapped across both default frames
+        # plus an object no frame carries; sensor TPDO1 type 0 (only changed data)
+        _write(drive, 0x1800, 1, 0xC0000181)
+        _write(drive, 0x1800, 2, 3)
+        _write(drive, 0x1800, 6, 4)
+        _write(drive, 0x1800, 1, 0x40000181)
+        _write(drive, 0x1801, 1, 0xC0000281)
+        _write(drive, 0x1A01, 0, 0)
+        for sub, entry in enumerate((0x60410010, 0x60770010, 0x10010008, 0x20100008), 1):
+            _write(drive, 0x1A01, sub, entry)
+        _write(drive, 0x1A01, 0, 4)
+        _write(drive, 0x1801, 1, 0x40000281)
+        _write(sensor, 0x1800, 2, 0)
+        frame(0x000, bytes([0x01, 0x00]))
+        sent()
+        seen = []
+        for counter in range(1, 12):
+            frame(0x080, bytes([counter]))
+            seen.append(sent())
+        tpdo1 = [data[-1] for frames in seen for cob, data in frames if cob == 0x181]
+        assert tpdo1 == [4, 7, 10]
+        tpdo2 = [data for frames in seen for cob, data in frames if cob == 0x281]
+        assert len(tpdo2) == 11
+        status, torque, register, echo = struct.unpack("<HhBB", tpdo2[-1])
+        assert (status, register, echo) == (inv.statusword, 0, 11)
+        assert torque == struct.unpack_from("<h", inv._cycles.frames.drive2)[0]
+        sensor_frames = [data for frames in seen for cob, data in frames if cob == 0x182]
+        assert len(sensor_frames) == 11  # the echo changes every SYNC
+        # event driven with the injected clock: every 10 ms, none faster than the inhibit
+        _write(drive, 0x1801, 1, 0xC0000281)
+        _write(drive, 0x1801, 2, 254)
+        _write(drive, 0x1801, 3, 150)  # 15 ms inhibit > 10 ms timer
+        _write(drive, 0x1801, 5, 10)
+        _write(drive, 0x1801, 1, 0x40000281)
+        _write(sensor, 0x1800, 1, 0xC0000182)  # sensor TPDO off
+        for _ in range(100):  # 1 s in 10 ms steps
+            now[0] += 0.010
+            inv.check()
+        events = [data for cob, data in sent() if cob == 0x281]
+        assert 45 <= len(events) <= 70  # every 15 ms (the inhibit time): about 66
+        assert all(data[-1] == 11 for data in events)  # the last SYNC's values
+        # SYNC without counter: the node's own count 1..240 in the echo
+        _write(drive, 0x1006, 0, 0)
+        _write(drive, 0x1019, 0, 0)
+        _write(drive, 0x1800, 1, 0xC0000181)
+        _write(drive, 0x1800, 2, 1)
+        _write(drive, 0x1800, 6, 0)
+        _write(drive, 0x1800, 1, 0x40000181)
+        for _ in range(3):
+            frame(0x080, b"")
+        assert [data[-1] for cob, data in sent() if cob == 0x181] == [1, 2, 3]
+        assert inv.counters.bad_syncs == 0
     finally:
         inv.close()
         bus.shutdown()

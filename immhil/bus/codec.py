@@ -1,18 +1,38 @@
 """Frame codec: SI values <-> the bytes of the cyclic CANopen frames, compiled from the EDS files.
 
-The device descriptions in ``devices/`` are the source of the bus layout. At start-up
-:meth:`FrameCodec.from_devices` reads the PDO communication and mapping objects of the drive
-and sensor EDS (through canopen's EDS parser), checks that each PDO maps exactly the objects
-the control loop needs, and compiles every frame into one precompiled :class:`struct.Struct`
-plus a permutation and a scale per field. The hot-path methods then do one ``pack``/``unpack``
-and a few multiplications; no dictionaries, no per-frame parsing.
+The device descriptions in ``devices/`` are the source of the bus layout. A PDO is compiled
+once, from its mapping entries (``index << 16 | subindex << 8 | bits``) and the object metadata
+of the EDS (data type, access, ``PDOMapping``, ``Factor``, ``Unit``, limits), into a
+:class:`PdoLayout`: one precompiled little-endian :class:`struct.Struct` with ``pack`` and
+``unpack`` of the raw values (:func:`compile_pdo`; its refusals carry the CiA 301 SDO abort
+code a device answers the same mapping with). This is the one PDO packer of immhil: the fake
+inverter compiles a PDO a master remaps with it, and the frame codec builds on it.
 
-Cyclic frames (default node ids: drive 1, sensor interface 2), all little endian:
+:class:`FrameCodec` turns four such PDOs into the cyclic frames of the control loop: it checks
+that each maps exactly the objects the loop needs (in any order, the SYNC counter echo
+optional) and adds a permutation and a scale per field. The hot-path methods then do one
+``pack``/``unpack`` and a few multiplications; no dictionaries, no per-frame parsing. It is
+built from
+
+* :meth:`FrameCodec.from_devices`: the PDOs of ``drive.eds`` and ``sensor.eds`` with their EDS
+  default mapping, or with the mappings a gateway chose and writes into the devices
+  (``mappings={"drive_tpdo1": (0x60410010, 0x606C0020)}``);
+* :meth:`FrameCodec.from_layouts`: any four compiled PDOs (e.g.
+  :meth:`DeviceDescription.layout` of another drive's EDS with the mapping to write).
+
+A frame without its SYNC counter echo (a drive without an echo object) decodes the counter
+as None and ignores it when encoding; a codec with ``sync_overflow`` 0 sends the SYNC without
+counter (CiA 301: 0x1019 = 0), and :meth:`FrameCodec.next_sync_counter` is then the caller's own
+count 1..240 (the count the fake inverter puts into its echo objects).
+
+Cyclic frames with the EDS default mappings (default node ids: drive 1, sensor interface 2),
+all little endian:
 
 ======  ==================  ====  ===========================================================
 COB-ID  frame               DLC   content (object, type, resolution)
 ======  ==================  ====  ===========================================================
-0x080   SYNC                1     SYNC counter 1..240 (0x1019 overflow value, CiA 301)
+0x080   SYNC                1     SYNC counter 1..240 (0x1019 overflow value, CiA 301);
+                            (0)   no data if 0x1019 is 0
 0x201   drive RPDO1         7     0x6040 controlword u16, 0x60FF target velocity i32
                                   0.01 rpm, 0x2011 setpoint counter u8
 0x181   drive TPDO1         7     0x6041 statusword u16, 0x606C velocity actual i32 0.01 rpm,
@@ -23,7 +43,7 @@ COB-ID  frame               DLC   content (object, type, resolution)
                                   0.01 bar absolute, 0x2102 status u8, 0x2103 SYNC echo u8
 ======  ==================  ====  ===========================================================
 
-Scaling comes from the EDS keys ``Factor`` and ``Unit`` (physical = raw * Factor in Unit; keys
+Scaling comes from the EDS keys ``Factor`` and ``Unit`` (physical: raw times Factor in Unit; keys
 that python-canopen reads and writes, see ``tools/eds2dbc.py``), the field range from
 ``LowLimit``/``HighLimit`` or else from the data type. The codec converts to SI: position m,
 pressure Pa (absolute), speed rev/s, torque Nm (the EDS gives torque in % of the rated torque,
@@ -46,8 +66,8 @@ from __future__ import annotations
 import logging
 import operator
 import struct
-from collections.abc import Callable, Mapping
-from dataclasses import dataclass
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
 from fractions import Fraction
 from pathlib import Path
 from types import MappingProxyType
@@ -59,6 +79,10 @@ from immhil.errors import ConfigError, FrameError
 from immhil.units import BAR, MM, RPM, UM
 
 __all__ = [
+    "ABORT_NOT_MAPPABLE",
+    "ABORT_NO_OBJECT",
+    "ABORT_PDO_LENGTH",
+    "FRAME_NAMES",
     "SENSOR_POSITION_ERROR",
     "SENSOR_POSITION_OVERRANGE",
     "SENSOR_PRESSURE_ERROR",
@@ -70,8 +94,11 @@ __all__ = [
     "FrameLayout",
     "PdoEntry",
     "PdoLayout",
+    "PdoMappingError",
+    "compile_pdo",
     "default_devices_dir",
     "load_device",
+    "mapped_entry",
 ]
 
 logger = logging.getLogger(__name__)
@@ -130,6 +157,28 @@ def default_devices_dir() -> Path:
 
 # -- device descriptions ----------------------------------------------------------------------
 
+ABORT_NO_OBJECT = 0x06020000
+"""CiA 301 SDO abort: object does not exist in the object dictionary."""
+ABORT_NOT_MAPPABLE = 0x06040041
+"""CiA 301 SDO abort: object cannot be mapped to the PDO."""
+ABORT_PDO_LENGTH = 0x06040042
+"""CiA 301 SDO abort: number and length of the objects to be mapped would exceed the PDO length."""
+
+
+class PdoMappingError(ConfigError):
+    """A PDO mapping that cannot be compiled.
+
+    Attributes
+    ----------
+    abort_code
+        The CiA 301 SDO abort code a device answers the mapping with:
+        :data:`ABORT_NO_OBJECT`, :data:`ABORT_NOT_MAPPABLE` or :data:`ABORT_PDO_LENGTH`.
+    """
+
+    def __init__(self, message: str, *, abort_code: int, **where: Any) -> None:
+        super().__init__(message, **where)
+        self.abort_code = abort_code
+
 
 @dataclass(frozen=True)
 class PdoEntry:
@@ -180,10 +229,21 @@ class PdoEntry:
         """The :mod:`struct` format character of the field."""
         return _STRUCT_CODES[self.data_type][0]
 
+    @property
+    def mapping(self) -> int:
+        """The CiA 301 mapping entry of the object: ``index << 16 | subindex << 8 | bits``."""
+        return self.index << 16 | self.subindex << 8 | self.bits
+
 
 @dataclass(frozen=True)
 class PdoLayout:
-    """One PDO of a device as its EDS defines it.
+    """One PDO: communication parameters and the compiled mapping (from an EDS or a mapping a
+    master wrote, see :func:`compile_pdo`).
+
+    The frame is one precompiled little-endian :class:`struct.Struct` (:attr:`packer`):
+    :meth:`pack` and :meth:`unpack` convert between the raw values of the mapped objects (in
+    mapping order) and the frame bytes. This is the one PDO packer of immhil: the frame codec's
+    cyclic frames and the fake inverter's remapped PDOs both use it.
 
     Attributes
     ----------
@@ -199,6 +259,8 @@ class PdoLayout:
         0x1400/0x1800 sub 2 (1 = synchronous, every SYNC).
     entries
         Mapped objects in frame order.
+    packer
+        The compiled frame (derived from ``entries``).
     """
 
     kind: str
@@ -207,6 +269,10 @@ class PdoLayout:
     enabled: bool
     transmission_type: int
     entries: tuple[PdoEntry, ...]
+    packer: struct.Struct = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "packer", struct.Struct(self.struct_format()))
 
     @property
     def name(self) -> str:
@@ -218,9 +284,49 @@ class PdoLayout:
         """Frame length in bytes."""
         return sum(e.bits for e in self.entries) // 8
 
+    @property
+    def mapping(self) -> tuple[int, ...]:
+        """The mapping entries (what 0x1600+/0x1A00+ sub 1..n hold)."""
+        return tuple(e.mapping for e in self.entries)
+
     def struct_format(self) -> str:
         """The little-endian :mod:`struct` format of the frame."""
         return "<" + "".join(e.struct_code for e in self.entries)
+
+    def position(self, index: int, subindex: int = 0) -> int | None:
+        """Frame position of the mapped object ``index``/``subindex`` (None if not mapped)."""
+        for k, e in enumerate(self.entries):
+            if e.index == index and e.subindex == subindex:
+                return k
+        return None
+
+    def pack(self, *raw: int) -> bytes:
+        """Frame bytes from the raw values of the mapped objects, in mapping order.
+
+        Raises
+        ------
+        FrameError
+            If a value does not fit its object's data type.
+        """
+        try:
+            return self.packer.pack(*raw)
+        except struct.error as err:
+            raise FrameError(f"{self.name} 0x{self.cob_id:03X}: {err}") from err
+
+    def unpack(self, data: bytes) -> tuple[int, ...]:
+        """Raw values of the mapped objects from the frame bytes, in mapping order.
+
+        Raises
+        ------
+        FrameError
+            If ``data`` has another length than the mapping.
+        """
+        if len(data) != self.packer.size:
+            raise FrameError(
+                f"frame 0x{self.cob_id:03X} ({self.name}): {len(data)} data bytes, "
+                f"expected {self.packer.size}"
+            )
+        return self.packer.unpack(data)
 
 
 @dataclass(frozen=True)
@@ -238,7 +344,7 @@ class DeviceDescription:
     device_name
         0x1008 manufacturer device name.
     rpdos, tpdos
-        The PDOs in number order.
+        The PDOs in number order, with the EDS default mapping.
     sync_cob_id
         0x1005 COB-ID SYNC (11 bit), or None if the device has no 0x1005.
     sync_overflow
@@ -267,11 +373,54 @@ class DeviceDescription:
     od: Any
 
     def pdo(self, name: str) -> PdoLayout:
-        """Return the PDO called ``name`` (``"TPDO1"``)."""
+        """Return the PDO called ``name`` (``"TPDO1"``) as the EDS defines it."""
         for pdo in (*self.rpdos, *self.tpdos):
             if pdo.name == name:
                 return pdo
         raise ConfigError(f"the device has no {name}", file=str(self.path), key=name)
+
+    def layout(
+        self,
+        name: str,
+        mapping: Sequence[int] | None = None,
+        *,
+        cob_id: int | None = None,
+        transmission_type: int | None = None,
+    ) -> PdoLayout:
+        """The PDO called ``name`` with another mapping and/or communication parameters.
+
+        Parameters
+        ----------
+        name
+            ``"RPDO1"``, ``"TPDO2"``, ...
+        mapping
+            Mapping entries ``index << 16 | subindex << 8 | bits`` in frame order (what a
+            master writes into 0x1600+/0x1A00+); default the EDS default mapping.
+        cob_id, transmission_type
+            Default the EDS values.
+
+        Raises
+        ------
+        PdoMappingError
+            If the mapping names an object the EDS lacks, that cannot be mapped into this
+            PDO, or that is longer than a CAN frame.
+        ConfigError
+            If the device has no such PDO.
+        """
+        pdo = self.pdo(name)
+        if mapping is None and cob_id is None and transmission_type is None:
+            return pdo
+        return compile_pdo(
+            self.od,
+            pdo.kind,
+            pdo.number,
+            pdo.mapping if mapping is None else mapping,
+            cob_id=pdo.cob_id if cob_id is None else cob_id,
+            transmission_type=(
+                pdo.transmission_type if transmission_type is None else transmission_type
+            ),
+            path=self.path,
+        )
 
 
 def _od_value(var: Any) -> Any:
@@ -312,6 +461,142 @@ def _cob_id(raw: int, where: str, path: Path) -> tuple[int, bool]:
     return raw & _COB_ID_MASK, not raw & _COB_ID_INVALID
 
 
+def mapped_entry(
+    od: Any, kind: str, value: int, offset_bits: int = 0, *, where: str = "", path: Any = None
+) -> PdoEntry:
+    """Check one mapping entry against the object dictionary and describe the object.
+
+    Parameters
+    ----------
+    od
+        The canopen object dictionary of the device.
+    kind
+        ``"RPDO"`` (the object must be writable) or ``"TPDO"`` (readable).
+    value
+        The mapping entry ``index << 16 | subindex << 8 | bits``.
+    offset_bits
+        Position of the object in the frame.
+    where, path
+        For the error message.
+
+    Raises
+    ------
+    PdoMappingError
+        :data:`ABORT_NO_OBJECT` if the object does not exist, :data:`ABORT_NOT_MAPPABLE` if
+        it is not PDO mappable, has the wrong access for the direction, or is mapped with
+        another length than its data type's (only whole byte-aligned integers are mapped).
+    """
+    index, subindex, bits = value >> 16, (value >> 8) & 0xFF, value & 0xFF
+    file = None if path is None else str(path)
+    key = f"0x{index:04X}sub{subindex}"
+    parent = od.get(index) if index else None
+    var = od.get_variable(index, subindex) if parent is not None else None
+    if var is parent and subindex != 0:
+        var = None
+    if var is None:
+        raise PdoMappingError(
+            f"{where} maps object {key}, which the EDS lacks",
+            abort_code=ABORT_NO_OBJECT,
+            file=file,
+            value=hex(value),
+        )
+    code = _STRUCT_CODES.get(var.data_type)
+    if code is None or code[1] != bits:
+        raise PdoMappingError(
+            f"{where} maps {key} with {bits} bits; its data type 0x{var.data_type:04X} is not "
+            "a byte-aligned integer of that size",
+            abort_code=ABORT_NOT_MAPPABLE,
+            file=file,
+            value=hex(value),
+        )
+    if not var.pdo_mappable:
+        raise PdoMappingError(
+            f"{where} maps {key}, which is not PDO mappable",
+            abort_code=ABORT_NOT_MAPPABLE,
+            file=file,
+            value=hex(value),
+        )
+    if not (var.writable if kind == "RPDO" else var.readable):
+        raise PdoMappingError(
+            f"{where} maps {key} ({var.access_type}), which a {kind} cannot "
+            + ("write" if kind == "RPDO" else "read"),
+            abort_code=ABORT_NOT_MAPPABLE,
+            file=file,
+            value=hex(value),
+        )
+    type_min, type_max = _type_range(var.data_type, bits)
+    return PdoEntry(
+        index=index,
+        subindex=subindex,
+        name=var.name if parent is var else f"{parent.name} {var.name}",
+        data_type=var.data_type,
+        bits=bits,
+        offset_bits=offset_bits,
+        signed=var.data_type in _SIGNED_TYPES,
+        factor=float(getattr(var, "factor", 1) or 1),
+        unit=str(getattr(var, "unit", "") or ""),
+        raw_min=type_min if var.min is None else max(type_min, int(var.min)),
+        raw_max=type_max if var.max is None else min(type_max, int(var.max)),
+        limits_given=var.min is not None or var.max is not None,
+        description=str(getattr(var, "description", "") or ""),
+    )
+
+
+def compile_pdo(
+    od: Any,
+    kind: str,
+    number: int,
+    mapping: Sequence[int],
+    *,
+    cob_id: int,
+    enabled: bool = True,
+    transmission_type: int = 1,
+    path: Any = None,
+) -> PdoLayout:
+    """Compile a PDO from its mapping entries and the object metadata of the EDS.
+
+    Parameters
+    ----------
+    od
+        The canopen object dictionary of the device.
+    kind
+        ``"RPDO"`` or ``"TPDO"``.
+    number
+        PDO number, 1 based.
+    mapping
+        Mapping entries ``index << 16 | subindex << 8 | bits`` in frame order.
+    cob_id, enabled, transmission_type
+        Communication parameters (11-bit COB-ID).
+    path
+        The EDS file, for error messages.
+
+    Returns
+    -------
+    PdoLayout
+
+    Raises
+    ------
+    PdoMappingError
+        For an entry :func:`mapped_entry` refuses, or :data:`ABORT_PDO_LENGTH` for more than
+        the 64 bits of a CAN frame.
+    """
+    comm = (0x1400 if kind == "RPDO" else 0x1800) + number - 1
+    where = f"{kind}{number} (0x{comm:04X}/0x{comm + 0x200:04X})"
+    entries = []
+    offset = 0
+    for value in mapping:
+        entry = mapped_entry(od, kind, int(value), offset, where=where, path=path)
+        entries.append(entry)
+        offset += entry.bits
+    if offset > 64:
+        raise PdoMappingError(
+            f"{where} maps {offset} bits, more than the 64 of a CAN frame",
+            abort_code=ABORT_PDO_LENGTH,
+            file=None if path is None else str(path),
+        )
+    return PdoLayout(kind, number, cob_id, enabled, transmission_type, tuple(entries))
+
+
 def _read_pdos(od: Any, kind: str, path: Path) -> tuple[PdoLayout, ...]:
     comm_base, map_base = (0x1400, 0x1600) if kind == "RPDO" else (0x1800, 0x1A00)
     pdos = []
@@ -325,64 +610,19 @@ def _read_pdos(od: Any, kind: str, path: Path) -> tuple[PdoLayout, ...]:
         cob_id, enabled = _cob_id(_int_value(od, comm_index, 1, path, None), where, path)
         transmission_type = _int_value(od, comm_index, 2, path, None)
         count = _int_value(od, map_index, 0, path, None)
-        entries = []
-        offset = 0
-        for sub in range(1, count + 1):
-            value = _int_value(od, map_index, sub, path, None)
-            index, subindex, bits = value >> 16, (value >> 8) & 0xFF, value & 0xFF
-            key = f"{map_index:04X}sub{sub}"
-            parent = od.get(index)
-            var = od.get_variable(index, subindex)
-            if var is parent and subindex != 0:
-                var = None
-            if var is None:
-                raise ConfigError(
-                    f"{where} maps object 0x{index:04X}sub{subindex}, which the EDS lacks",
-                    file=str(path),
-                    key=key,
-                    value=hex(value),
-                )
-            code = _STRUCT_CODES.get(var.data_type)
-            if code is None or code[1] != bits:
-                raise ConfigError(
-                    f"{where} maps 0x{index:04X}sub{subindex} with {bits} bits; its data type "
-                    f"0x{var.data_type:04X} is not a byte-aligned integer of that size",
-                    file=str(path),
-                    key=key,
-                    value=hex(value),
-                )
-            if not var.pdo_mappable:
-                raise ConfigError(
-                    f"{where} maps 0x{index:04X}sub{subindex}, which is not PDO mappable",
-                    file=str(path),
-                    key=key,
-                    value=hex(value),
-                )
-            type_min, type_max = _type_range(var.data_type, bits)
-            name = var.name if parent is var else f"{parent.name} {var.name}"
-            entries.append(
-                PdoEntry(
-                    index=index,
-                    subindex=subindex,
-                    name=name,
-                    data_type=var.data_type,
-                    bits=bits,
-                    offset_bits=offset,
-                    signed=var.data_type in _SIGNED_TYPES,
-                    factor=float(getattr(var, "factor", 1) or 1),
-                    unit=str(getattr(var, "unit", "") or ""),
-                    raw_min=type_min if var.min is None else max(type_min, int(var.min)),
-                    raw_max=type_max if var.max is None else min(type_max, int(var.max)),
-                    limits_given=var.min is not None or var.max is not None,
-                    description=str(getattr(var, "description", "") or ""),
-                )
+        mapping = [_int_value(od, map_index, sub, path, None) for sub in range(1, count + 1)]
+        pdos.append(
+            compile_pdo(
+                od,
+                kind,
+                n + 1,
+                mapping,
+                cob_id=cob_id,
+                enabled=enabled,
+                transmission_type=transmission_type,
+                path=path,
             )
-            offset += bits
-        if offset > 64:
-            raise ConfigError(
-                f"{where} maps {offset} bits, more than the 64 of a CAN frame", file=str(path)
-            )
-        pdos.append(PdoLayout(kind, n + 1, cob_id, enabled, transmission_type, tuple(entries)))
+        )
     return tuple(pdos)
 
 
@@ -470,9 +710,12 @@ class FrameLayout:
     length
         Data length in bytes (the DLC).
     fields
-        In the codec's argument order (not necessarily frame order).
+        The mapped fields in the codec's argument order (not necessarily frame order); the
+        SYNC counter echo only if the PDO maps it.
     layout
-        The precompiled little-endian struct (fields in frame order).
+        The precompiled little-endian struct (fields in frame order): ``pdo.packer``.
+    pdo
+        The compiled PDO the frame is (None for the SYNC).
     """
 
     name: str
@@ -480,62 +723,83 @@ class FrameLayout:
     length: int
     fields: tuple[FieldLayout, ...]
     layout: struct.Struct
+    pdo: PdoLayout | None = None
+
+    @property
+    def has_echo(self) -> bool:
+        """True if the frame carries a SYNC counter (echo) field."""
+        return any(f.name == "counter" for f in self.fields)
 
 
-# Which objects each cyclic frame must map, in the codec's argument order: (index, name, phys).
-_FRAME_SPECS: tuple[tuple[str, str, str, tuple[tuple[int, str, bool], ...]], ...] = (
+# Per cyclic frame: the objects it must map, in the codec's argument order (index, name,
+# physical), and the optional SYNC counter echo object (argument "counter", last).
+_FRAME_SPECS: tuple[tuple[str, str, str, tuple[tuple[int, str, bool], ...], int], ...] = (
     (
         "setpoint",
         "drive",
         "RPDO1",
-        ((0x60FF, "n_p_d", True), (0x6040, "controlword", False), (0x2011, "counter", False)),
+        ((0x60FF, "n_p_d", True), (0x6040, "controlword", False)),
+        0x2011,
     ),
     (
         "drive_tpdo1",
         "drive",
         "TPDO1",
-        ((0x6041, "statusword", False), (0x606C, "n_p", True), (0x2010, "counter", False)),
+        ((0x6041, "statusword", False), (0x606C, "n_p", True)),
+        0x2010,
     ),
     (
         "drive_tpdo2",
         "drive",
         "TPDO2",
-        ((0x6077, "tau_el", True), (0x606B, "n_p_demand", True), (0x2010, "counter", False)),
+        ((0x6077, "tau_el", True), (0x606B, "n_p_demand", True)),
+        0x2010,
     ),
     (
         "sensor",
         "sensor",
         "TPDO1",
-        (
-            (0x2100, "x_s", True),
-            (0x2101, "p_h", True),
-            (0x2102, "status", False),
-            (0x2103, "counter", False),
-        ),
+        ((0x2100, "x_s", True), (0x2101, "p_h", True), (0x2102, "status", False)),
+        0x2103,
     ),
 )
+
+FRAME_NAMES = tuple(spec[0] for spec in _FRAME_SPECS)
+"""The cyclic PDO frames of the codec: ``setpoint`` (drive RPDO1), ``drive_tpdo1``,
+``drive_tpdo2``, ``sensor`` (sensor TPDO1)."""
+
+_NO_ECHO = (None,)
+_OWN_SYNC_CYCLE = 240  # the count of a SYNC without counter (a device's own count)
 
 
 def _compile(
     name: str,
-    device: DeviceDescription,
     pdo: PdoLayout,
     spec: tuple[tuple[int, str, bool], ...],
+    echo: int,
     unit_to_si: Mapping[str, float],
+    where: str,
+    file: str | None,
 ) -> tuple[FrameLayout, Callable[[Any], tuple[Any, ...]], Callable[[Any], tuple[Any, ...]]]:
     """Check a PDO against the fields the codec needs and compile it.
 
-    Returns the layout, the permutation from argument order to frame order and back.
+    Returns the layout, the permutation from argument order to frame order and back (the
+    latter gives None for a counter the frame does not carry).
     """
-    where = f"{device.name} {pdo.name} (0x{pdo.cob_id:03X})"
+    where = f"{where} {pdo.name} (0x{pdo.cob_id:03X})"
     if not pdo.enabled:
-        raise ConfigError(f"{where} is disabled (COB-ID bit 31 set)", file=str(device.path))
+        raise ConfigError(f"{where} is disabled (COB-ID bit 31 set)", file=file)
     mapped = [(e.index, e.subindex) for e in pdo.entries]
     wanted = [(index, 0) for index, _, _ in spec]
+    with_echo = (echo, 0) in mapped
+    if with_echo:
+        spec = (*spec, (echo, "counter", False))
+        wanted.append((echo, 0))
     if sorted(mapped) != sorted(wanted):
         raise ConfigError(
-            f"{where} must map exactly {', '.join(f'0x{i:04X}' for i, _ in wanted)}",
-            file=str(device.path),
+            f"{where} must map exactly {', '.join(f'0x{i:04X}' for i, _ in wanted)}"
+            + ("" if with_echo else f" (and optionally the SYNC counter echo 0x{echo:04X})"),
+            file=file,
             key=pdo.name,
             value=", ".join(f"0x{i:04X}sub{s}" for i, s in mapped),
         )
@@ -549,7 +813,7 @@ def _compile(
                 raise ConfigError(
                     f"{where}: object 0x{index:04X} has unit {entry.unit!r}; known units: "
                     f"{', '.join(sorted(unit_to_si))}",
-                    file=str(device.path),
+                    file=file,
                     key=f"{index:04X}.Unit",
                     value=entry.unit,
                 )
@@ -557,7 +821,7 @@ def _compile(
         elif entry.factor != 1.0 or entry.unit:
             raise ConfigError(
                 f"{where}: integer field 0x{index:04X} must not carry Factor/Unit",
-                file=str(device.path),
+                file=file,
                 key=f"{index:04X}",
             )
         fields.append(FieldLayout(field_name, entry, si_per_raw))
@@ -568,11 +832,18 @@ def _compile(
         cob_id=pdo.cob_id,
         length=pdo.length,
         fields=tuple(fields),
-        layout=struct.Struct(pdo.struct_format()),
+        layout=pdo.packer,
+        pdo=pdo,
     )
-    # itemgetter with >= 2 items returns a tuple; every cyclic frame has >= 3 fields.
+    # itemgetter with >= 2 items returns a tuple; every cyclic frame has >= 2 fields.
     to_frame = operator.itemgetter(*inverse)
-    to_args = operator.itemgetter(*order)
+    to_args: Callable[[Any], tuple[Any, ...]] = operator.itemgetter(*order)
+    if not with_echo:  # the counter argument reads the None appended to the frame values
+        getter = operator.itemgetter(*order, len(order))
+
+        def to_args(values: Any, _get: Any = getter) -> tuple[Any, ...]:
+            return _get(values + _NO_ECHO)
+
     return layout, to_frame, to_args
 
 
@@ -609,18 +880,23 @@ def _rational(x: float) -> Fraction:
 class FrameCodec:
     """Encode and decode the cyclic frames of the bus (see the module docstring).
 
-    Build it with :meth:`from_devices`; the constructor takes the compiled layouts.
+    Build it with :meth:`from_devices` (the EDS default mappings, or mappings a gateway chose)
+    or :meth:`from_layouts` (compiled PDOs from anywhere); the constructor takes the compiled
+    frames.
 
     Attributes
     ----------
     sync_id, rpdo_id, drive_tpdo1_id, drive_tpdo2_id, sensor_tpdo_id : int
         COB-IDs of the cyclic frames.
     sync_overflow : int
-        SYNC counter overflow value (0x1019): counters run 1..sync_overflow.
+        SYNC counter overflow value (0x1019): counters run 1..sync_overflow; 0: the SYNC
+        carries no counter (:meth:`next_sync_counter` then counts 1..240 for the caller).
     rated_torque_Nm : float
         Motor rated torque that the % torque fields refer to.
     frames : Mapping[int, FrameLayout]
         The compiled layouts by COB-ID.
+    layouts : Mapping[str, FrameLayout]
+        The compiled layouts by frame name (:data:`FRAME_NAMES`).
     """
 
     def __init__(
@@ -633,10 +909,12 @@ class FrameCodec:
     ) -> None:
         self.sync_id = sync_id
         self.sync_overflow = sync_overflow
+        self._cycle = sync_overflow or _OWN_SYNC_CYCLE
         self.rated_torque_Nm = rated_torque_Nm
-        self._sync = struct.Struct("<B")
+        self._sync = struct.Struct("<B" if sync_overflow else "<")
         self._layouts = dict(frames)
-        sp, t1, t2, se = (frames[k] for k in ("setpoint", "drive_tpdo1", "drive_tpdo2", "sensor"))
+        self.layouts: Mapping[str, FrameLayout] = MappingProxyType(self._layouts)
+        sp, t1, t2, se = (frames[k] for k in FRAME_NAMES)
         self.rpdo_id = sp.cob_id
         self.drive_tpdo1_id = t1.cob_id
         self.drive_tpdo2_id = t2.cob_id
@@ -683,6 +961,8 @@ class FrameCodec:
         }
 
     def _sync_layout(self, sync_id: int) -> FrameLayout:
+        if not self.sync_overflow:
+            return FrameLayout("sync", sync_id, 0, (), self._sync)
         entry = PdoEntry(
             index=0x1005,
             subindex=0,
@@ -701,12 +981,103 @@ class FrameCodec:
         return FrameLayout("sync", sync_id, 1, (FieldLayout("counter", entry, None),), self._sync)
 
     @classmethod
+    def from_layouts(
+        cls,
+        layouts: Mapping[str, PdoLayout],
+        *,
+        sync_cob_id: int = 0x080,
+        sync_overflow: int = 240,
+        rated_torque_Nm: float = 220.0,
+        where: str = "",
+        file: str | None = None,
+    ) -> FrameCodec:
+        """Compile the codec from one PDO per cyclic frame.
+
+        This is how a gateway builds the codec for the mapping it writes into a drive (the
+        EDS default mapping or not): each :class:`PdoLayout` (from :func:`compile_pdo` or
+        :meth:`DeviceDescription.layout`) must map exactly the objects of its frame, in any
+        order, and may leave out the frame's SYNC counter echo (a drive without an echo
+        object: the decoders then return None for the counter, the encoders ignore it).
+
+        ============  ==================================  ==========================
+        frame         must map                            optional echo
+        ============  ==================================  ==========================
+        setpoint      0x6040, 0x60FF                      0x2011 setpoint counter
+        drive_tpdo1   0x6041, 0x606C                      0x2010 SYNC counter echo
+        drive_tpdo2   0x6077, 0x606B                      0x2010 SYNC counter echo
+        sensor        0x2100, 0x2101, 0x2102              0x2103 SYNC counter echo
+        ============  ==================================  ==========================
+
+        Parameters
+        ----------
+        layouts
+            The PDO of each frame name of :data:`FRAME_NAMES`.
+        sync_cob_id
+            COB-ID SYNC (0x1005).
+        sync_overflow
+            0x1019: 0 (SYNC without counter) or 2..240.
+        rated_torque_Nm
+            Motor rated torque (Nm) that the drive's torque fields (0.1 % units) refer to.
+        where, file
+            For error messages (device name, EDS file).
+
+        Raises
+        ------
+        ConfigError
+            If a frame is missing or does not map what it must, or the SYNC parameters are
+            out of range.
+        """
+        origins = {name: (where or name, file) for name in FRAME_NAMES}
+        return cls._build(layouts, origins, sync_cob_id, sync_overflow, rated_torque_Nm)
+
+    @classmethod
+    def _build(
+        cls,
+        layouts: Mapping[str, PdoLayout],
+        origins: Mapping[str, tuple[str, str | None]],
+        sync_cob_id: int,
+        sync_overflow: int,
+        rated_torque_Nm: float,
+    ) -> FrameCodec:
+        """:meth:`from_layouts` with a ``(device name, file)`` per frame for the messages."""
+        file = origins[FRAME_NAMES[0]][1]
+        if not rated_torque_Nm > 0.0:
+            raise ConfigError(
+                "rated torque must be positive", key="rated_torque_Nm", value=rated_torque_Nm
+            )
+        if sync_overflow != 0 and not 1 < sync_overflow <= 240:
+            raise ConfigError(
+                "0x1019 SYNC counter overflow must be 0 (no counter) or 2..240",
+                file=file,
+                key="1019",
+                value=sync_overflow,
+            )
+        missing = [name for name in FRAME_NAMES if name not in layouts]
+        if missing:
+            raise ConfigError(f"no PDO for the frames {', '.join(missing)}", file=file)
+        unit_to_si = {**_UNIT_TO_SI, "%": rated_torque_Nm / 100.0}
+        frames = {}
+        permutations = {}
+        for frame_name, _, _, spec, echo in _FRAME_SPECS:
+            where, frame_file = origins[frame_name]
+            layout, to_frame, to_args = _compile(
+                frame_name, layouts[frame_name], spec, echo, unit_to_si, where, frame_file
+            )
+            frames[frame_name] = layout
+            permutations[frame_name] = (to_frame, to_args)
+        return cls(
+            frames, permutations, sync_cob_id & _COB_ID_MASK, sync_overflow, rated_torque_Nm
+        )
+
+    @classmethod
     def from_devices(
         cls,
         devices_dir: Path | None = None,
         drive_node: int = 1,
         sensor_node: int = 2,
         rated_torque_Nm: float = 220.0,
+        *,
+        mappings: Mapping[str, Sequence[int]] | None = None,
     ) -> FrameCodec:
         """Compile the codec from ``drive.eds`` and ``sensor.eds``.
 
@@ -718,6 +1089,11 @@ class FrameCodec:
             CANopen node ids of drive and sensor interface.
         rated_torque_Nm
             Motor rated torque (Nm) that the drive's torque fields (0.1 % units) refer to.
+        mappings
+            Per frame name (:data:`FRAME_NAMES`) the mapping entries ``index << 16 |
+            subindex << 8 | bits`` that replace the EDS default mapping of its PDO (what a
+            gateway writes into the device by the CiA 301 procedure); see
+            :meth:`from_layouts` for what each frame must map.
 
         Returns
         -------
@@ -733,6 +1109,11 @@ class FrameCodec:
             raise ConfigError(
                 "rated torque must be positive", key="rated_torque_Nm", value=rated_torque_Nm
             )
+        unknown = sorted(set(mappings or ()) - set(FRAME_NAMES))
+        if unknown:
+            raise ConfigError(
+                f"unknown frames {', '.join(unknown)}; the frames are {', '.join(FRAME_NAMES)}"
+            )
         devices = {}
         for name, node in (("drive", drive_node), ("sensor", sensor_node)):
             path = directory / f"{name}.eds"
@@ -742,24 +1123,16 @@ class FrameCodec:
         drive = devices["drive"]
         if drive.sync_cob_id is None:
             raise ConfigError("the drive EDS has no 0x1005 COB-ID SYNC", file=str(drive.path))
-        if not 1 < drive.sync_overflow <= 240:
-            raise ConfigError(
-                "0x1019 SYNC counter overflow must be 2..240 (the frames echo the counter)",
-                file=str(drive.path),
-                key="1019",
-                value=drive.sync_overflow,
-            )
-        unit_to_si = {**_UNIT_TO_SI, "%": rated_torque_Nm / 100.0}
-        frames = {}
-        permutations = {}
-        for frame_name, device_name, pdo_name, spec in _FRAME_SPECS:
+        layouts = {}
+        origins = {}
+        for frame_name, device_name, pdo_name, _, _ in _FRAME_SPECS:
             device = devices[device_name]
-            layout, to_frame, to_args = _compile(
-                frame_name, device, device.pdo(pdo_name), spec, unit_to_si
-            )
-            frames[frame_name] = layout
-            permutations[frame_name] = (to_frame, to_args)
-        codec = cls(frames, permutations, drive.sync_cob_id, drive.sync_overflow, rated_torque_Nm)
+            mapping = None if mappings is None else mappings.get(frame_name)
+            layouts[frame_name] = device.layout(pdo_name, mapping)
+            origins[frame_name] = (device.name, str(device.path))
+        codec = cls._build(
+            layouts, origins, drive.sync_cob_id, drive.sync_overflow, rated_torque_Nm
+        )
         logger.debug(
             "frame codec from %s: %s",
             directory,
@@ -775,19 +1148,23 @@ class FrameCodec:
         )
 
     def next_sync_counter(self, counter: int) -> int:
-        """The SYNC counter after ``counter``: 1, 2, ..., sync_overflow, 1, ... (CiA 301)."""
-        return counter % self.sync_overflow + 1
+        """The SYNC counter after ``counter``: 1, 2, ..., sync_overflow, 1, ... (CiA 301); for a
+        SYNC without counter (``sync_overflow`` 0) the caller's own count 1..240."""
+        return counter % self._cycle + 1
 
     # -- SYNC ---------------------------------------------------------------------------------
 
     def encode_sync(self, counter: int) -> bytes:
-        """SYNC frame data: the 1-byte counter, 1..sync_overflow.
+        """SYNC frame data: the 1-byte counter, 1..sync_overflow (no data if ``sync_overflow``
+        is 0: the counter is then only the caller's count and is not sent).
 
         Raises
         ------
         FrameError
             If the counter is outside 1..sync_overflow.
         """
+        if not self.sync_overflow:
+            return b""
         if not 1 <= counter <= self.sync_overflow:
             raise FrameError(f"SYNC counter {counter!r} outside 1..{self.sync_overflow}")
         try:
@@ -795,16 +1172,21 @@ class FrameCodec:
         except struct.error as err:  # 1.5: in range but no integer
             raise FrameError(f"SYNC counter {counter!r} is not an integer") from err
 
-    def decode_sync(self, data: bytes) -> int:
-        """SYNC frame data -> counter.
+    def decode_sync(self, data: bytes) -> int | None:
+        """SYNC frame data -> counter (None for the SYNC without counter of ``sync_overflow``
+        0).
 
         Raises
         ------
         FrameError
-            On a length other than 1 or a counter outside 1..sync_overflow.
+            On a length other than 1 (0 without counter) or a counter outside
+            1..sync_overflow.
         """
-        if len(data) != 1:
-            raise self._wrong_length(self.sync_id, "SYNC", data, 1)
+        expected = 1 if self.sync_overflow else 0
+        if len(data) != expected:
+            raise self._wrong_length(self.sync_id, "SYNC", data, expected)
+        if not expected:
+            return None
         counter = data[0]
         if not 1 <= counter <= self.sync_overflow:
             raise FrameError(

@@ -137,6 +137,12 @@ class InjectionCycles:
         self.drive.receive_setpoint(data)
         self._pending = (n_d, counter)
 
+    def receive_target(self, n_d: float, counter: int) -> None:
+        """A target velocity ``n_d`` [rev/s] with setpoint counter ``counter`` from an RPDO of
+        another mapping (latched at the next SYNC)."""
+        self.drive.receive_target(n_d)
+        self._pending = (n_d, counter)
+
     def take_setpoint(self) -> tuple[float, int] | None:
         """The setpoint ``(n_d, counter)`` received last and not yet recorded as latched."""
         sp, self._pending = self._pending, None

@@ -7,10 +7,13 @@ EMCY code   meaning (error register 0x1001 = 0x11: generic + communication)
             synchronises to). CiA 301 has no dedicated "SYNC timeout" code; CANopenNode
             uses the generic 0x8100 for it. 0x8700 tells the gateway more.
 0x8100      communication, generic: NMT left OPERATIONAL while the power stage was on
-0x8210      PDO not processed due to length error (RPDO 0x201 of the wrong length); event
-            only, no fault, sent once until a good RPDO arrives
-0x8240      unexpected SYNC data length (no counter or counter out of 1..0x1019); event
-            only, sent once until a good SYNC arrives
+            (both a fault with abort connection option code 0x6007 = 1, else an event
+            sent once, with the statusword warning bit, until the SYNC returns or the node
+            is OPERATIONAL again)
+0x8210      PDO not processed due to length error (an RPDO of another length than its
+            mapping); event only, no fault, sent once until a good RPDO arrives
+0x8240      unexpected SYNC data length (not the one counter byte 1..0x1019, or data
+            although 0x1019 = 0); event only, sent once until a good SYNC arrives
 0x0000      error reset (after a fault reset)
 ==========  ==========================================================================
 

@@ -5,7 +5,8 @@ the pump motor (CiA 402, cyclic synchronous velocity, default node 1) and the se
 of the injection unit (default node 2). Behind them runs the injection unit itself
 (:class:`~immhil.emulator.sync.DriveEmulation`: delay line, speed PI and limits, complete plant
 model, mold, seeded sensor noise), the same object the offline simulation uses, so the bus
-adds transport, never behaviour.
+adds transport, never behaviour. What of CiA 301 and CiA 402 the two nodes implement, and what
+not, is the table of docs/canopen.md.
 
 This module is the process entry point (``python -m immhil.emulator.fake_inverter``) and keeps
 the names other modules import; the parts live in :mod:`immhil.emulator`:
@@ -14,13 +15,16 @@ the names other modules import; the parts live in :mod:`immhil.emulator`:
 :mod:`~immhil.emulator.inverter`              :class:`FakeInverter`: composes the parts, routes
                                               the frames, life cycle (boot, serve, thread)
 :mod:`~immhil.emulator.node`                  one CANopen node: SDO server, EMCY, heartbeat,
-                                              NMT state machine, fixed PDO layout
+                                              NMT state machine, SYNC and PDO parameters
+                                              (dynamic mapping, CiA 301)
 :mod:`~immhil.emulator.nmt`                   NMT commands and resets of the two nodes
 :mod:`~immhil.emulator.od`                    SDO read/write handlers (objects with behaviour)
 :mod:`~immhil.emulator.limits`                the drive limits the objects set
-:mod:`~immhil.emulator.pdo`                   SYNC -> DriveEmulation -> TPDOs, RPDO
+:mod:`~immhil.emulator.pdo`                   SYNC -> DriveEmulation -> TPDOs, RPDOs;
+                                              transmission types, event timer, RTR
 :mod:`~immhil.emulator.servo`                 CiA 402 device: state machine, power stage,
-                                              statusword, faults, quick stop / fault ramps
+                                              statusword, faults, option codes (0x605A,
+                                              0x605E, 0x6007), quick stop / fault ramps
 :mod:`~immhil.emulator.watchdog`              the SYNC watchdog
 :mod:`~immhil.emulator.emcy`                  EMCY codes, error register, EMCY payload
 :mod:`~immhil.emulator.cycles`                injection cycles, plant time, noise seeds

@@ -3,9 +3,12 @@
 :class:`FakeInverter` composes the parts of :mod:`immhil.emulator` and routes the received
 frames to them (docs/design.md sections 1-3): NMT to the nodes
 (:class:`~immhil.emulator.node.CanopenNode`), SDO to canopen's SDO servers with the handlers
-of :mod:`immhil.emulator.od`, SYNC and RPDO to :class:`~immhil.emulator.pdo.PdoExchange`, which
-runs :class:`~immhil.emulator.sync.DriveEmulation`; the SYNC watchdog
-(:mod:`immhil.emulator.watchdog`) and the heartbeats run between frames.
+of :mod:`immhil.emulator.od`, SYNC, RPDOs and remote requests to
+:class:`~immhil.emulator.pdo.PdoExchange`, which runs
+:class:`~immhil.emulator.sync.DriveEmulation`; the SYNC watchdog
+(:mod:`immhil.emulator.watchdog`), the event-driven TPDOs and the heartbeats run between
+frames. The COB-IDs of SYNC and PDOs are those the nodes' communication objects hold now
+(a master may change them, docs/canopen.md).
 """
 
 from __future__ import annotations
@@ -43,10 +46,14 @@ logger = logging.getLogger(__name__)
 
 
 def _codec(
-    devices_dir: Path, drive_node: int, sensor_node: int, rated_torque_Nm: float
+    devices_dir: Path,
+    drive_node: int,
+    sensor_node: int,
+    mappings: dict[str, tuple[int, ...]] | None,
+    rated_torque_Nm: float,
 ) -> FrameCodec:
     return FrameCodec.from_devices(
-        devices_dir, drive_node, sensor_node, rated_torque_Nm=rated_torque_Nm
+        devices_dir, drive_node, sensor_node, rated_torque_Nm=rated_torque_Nm, mappings=mappings
     )
 
 
@@ -92,8 +99,11 @@ class FakeInverter:
     machine, mold
         :class:`immhil.config.MachineParams` and :class:`immhil.config.MoldParams`.
     codec
-        The frame codec; default compiled from the EDS files with the machine's ``tau_max``
-        as rated torque (as ``immhil sim`` does).
+        The frame codec of the default frames (the emulation encodes every SYNC into them; a
+        TPDO mapped like one sends its bytes); default compiled from the EDS files with the
+        machine's ``tau_max`` as rated torque (as ``immhil sim`` does). A codec built with
+        other mappings (``FrameCodec.from_devices(mappings=...)``, e.g. for a drive EDS whose
+        default mapping is not the frames') keeps them when 0x6076 rebuilds it.
     drive_node, sensor_node
         CANopen node ids.
     delay_cycles
@@ -160,7 +170,11 @@ class FakeInverter:
         self.machine = machine
         self.mold = mold
         self.devices_dir = Path(devices_dir) if devices_dir is not None else default_devices_dir()
-        make_codec = functools.partial(_codec, self.devices_dir, drive_node, sensor_node)
+        # a 0x6076 write rebuilds the codec: with the mappings of the one given
+        mappings = None
+        if codec is not None:
+            mappings = {name: f.pdo.mapping for name, f in codec.layouts.items() if f.pdo}
+        make_codec = functools.partial(_codec, self.devices_dir, drive_node, sensor_node, mappings)
         if codec is None:
             codec = make_codec(machine.drive.tau_max)
         if codec.rpdo_id != cob_rpdo(1, drive_node) or codec.sensor_tpdo_id != cob_tpdo(
@@ -183,8 +197,6 @@ class FakeInverter:
         )
         self._nodes = (self.drive_node, self.sensor_node)
         self._sdo_nodes = {n.sdo_rx_id: n for n in self._nodes}
-        self._sync_id = codec.sync_id
-        self._rpdo_id = codec.rpdo_id
         delay = int(machine.drive.delay_cycles) if delay_cycles is None else int(delay_cycles)
         defaults = DriveLimits.from_machine(machine.drive, float(codec.rated_torque_Nm), delay)
         x_start = int(self.drive_node.od[0x2200].default) * UM
@@ -238,7 +250,6 @@ class FakeInverter:
         )
         self.pdo = PdoExchange(
             self.bus,
-            codec,
             self.drive_node,
             self.sensor_node,
             self.servo,
@@ -247,6 +258,7 @@ class FakeInverter:
             self.counters,
             self._recorder,
             self.injector,
+            self._clock,
         )
         drive_objects = DriveObjects(
             self.drive_node,
@@ -301,9 +313,15 @@ class FakeInverter:
         self.boot()
         recv = self.bus.recv
         clock = self._clock
+        pdo = self.pdo
+        poll_s = self.poll_s
+        now = clock()
         while not stop.is_set():
+            timeout = poll_s
+            if pdo.next_due < now + poll_s:  # an event-driven TPDO is due before the poll
+                timeout = max(0.0, pdo.next_due - now)
             try:
-                msg = recv(self.poll_s)
+                msg = recv(timeout)
             except can.CanError as err:
                 raise BusError(f"fake inverter: receive failed: {err}") from err
             now = clock()
@@ -400,18 +418,23 @@ class FakeInverter:
     # -- frames ---------------------------------------------------------------------------------
 
     def handle(self, msg: can.Message, now: float | None = None) -> None:
-        """Handle one received frame (SYNC, RPDO, NMT, SDO; others are ignored)."""
-        if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
+        """Handle one received frame (SYNC, RPDO, NMT, SDO, RTR; others are ignored)."""
+        if msg.is_error_frame or msg.is_extended_id:
             return
         if now is None:
             now = self._clock()
         cob = msg.arbitration_id
-        if cob == self._sync_id:
-            self.pdo.on_sync(msg.data, now)
-        elif cob == self._rpdo_id:
-            self.pdo.on_rpdo(msg.data)
+        pdo = self.pdo
+        if msg.is_remote_frame:
+            pdo.on_rtr(cob)
+        elif cob == pdo.sync_id:
+            pdo.on_sync(msg.data, now)
+        elif cob in pdo.rx:
+            pdo.on_rpdo(cob, msg.data)
         elif cob == 0:
             self._nmt.on_frame(msg.data)
+        elif cob == pdo.sensor_sync_id:
+            pdo.on_sensor_sync(msg.data, now)
         else:
             node = self._sdo_nodes.get(cob)
             if node is None:
@@ -422,15 +445,19 @@ class FakeInverter:
             node.local.sdo.on_request(cob, msg.data, msg.timestamp)
 
     def check(self, now: float | None = None) -> None:
-        """The SYNC watchdog and the heartbeats; call it often (the receive loop calls it
-        after every frame and at least every ``poll_s``)."""
+        """The SYNC watchdog, the event-driven TPDOs and the heartbeats; call it often (the
+        receive loop calls it after every frame and at least every ``poll_s``)."""
         if now is None:
             now = self._clock()
         self.network.run_periodic(now)
-        alarm = self.watchdog.alarm(now, self.servo.state)
+        self.pdo.check(now)
+        servo = self.servo
+        alarm = self.watchdog.alarm(now, servo.state)
         if alarm is WatchdogAlarm.SYNC_LOST:
-            self.servo.fault(EmcyCause.SYNC_TIMEOUT, now)
-        if alarm is not None and self.servo.state is DriveState.FAULT_REACTION_ACTIVE:
+            servo.abort_connection(EmcyCause.SYNC_TIMEOUT, now)
+            if servo.state is DriveState.QUICK_STOP_ACTIVE:
+                self._ramp.finish_without_sync()  # 0x6007 = 3: the quick stop without SYNC
+        if alarm is not None and servo.state is DriveState.FAULT_REACTION_ACTIVE:
             self._ramp.finish_without_sync()
 
     def start_cycle(self, x_start: float) -> None:

@@ -4,8 +4,10 @@ An NMT frame (COB-ID 0, node 0 for all) moves each addressed node's NMT state ma
 (:meth:`immhil.emulator.node.CanopenNode.nmt_command`); the PDOs follow the new states. A reset
 clears the node's data store (the communication area, or all of it with the application) and
 reboots it (boot-up message, PRE-OPERATIONAL); a reset of the drive's application also resets
-its limits, frame codec and CiA 402 state. The drive node leaving OPERATIONAL while the power
-stage is on is a fault (abort connection option code 0x6007 = 1, EMCY 0x8100).
+its limits, frame codec, option codes and CiA 402 state. The drive node leaving OPERATIONAL
+while the power stage is on is a loss of the connection: the drive reacts as its abort
+connection option code 0x6007 says (default 1: a fault, EMCY 0x8100). Entering OPERATIONAL
+again ends the warning of a reaction without fault.
 """
 
 from __future__ import annotations
@@ -91,7 +93,9 @@ class NmtSlaves:
             and transition.reset is None
             and self._servo.state in (DriveState.OPERATION_ENABLED, DriveState.QUICK_STOP_ACTIVE)
         ):
-            self._servo.fault(EmcyCause.LEFT_OPERATIONAL, self._clock())
+            self._servo.abort_connection(EmcyCause.LEFT_OPERATIONAL, self._clock())
+        elif node is self._drive and node.operational and self._servo.warning:
+            self._servo.clear_warning(EmcyCause.LEFT_OPERATIONAL)
 
     def _reset(self, node: CanopenNode, kind: NmtReset) -> None:
         node.reset(kind)

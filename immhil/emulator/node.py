@@ -1,4 +1,4 @@
-"""One emulated CANopen node: SDO server, EMCY, heartbeat, NMT slave and fixed PDO layout.
+"""One emulated CANopen node: SDO server, EMCY, heartbeat, NMT slave, SYNC and PDO parameters.
 
 Per node, python-canopen's :class:`canopen.LocalNode` with the EDS object dictionary
 (``devices/drive.eds``, ``devices/sensor.eds``) is the SDO server (expedited and segmented)
@@ -9,11 +9,29 @@ threads (:class:`LoopNetwork`). The NMT state machine itself is
 see :mod:`immhil.bus.cia402`): SDO in PRE-OPERATIONAL and OPERATIONAL, PDOs only in
 OPERATIONAL, EMCY not in STOPPED (docs/design.md section 3).
 
-PDO communication and mapping objects, 0x1005 and 0x1019 are fixed by the EDS (the frame
-codec is compiled from it): a write that keeps the EDS layout is accepted (so a master's usual
-PDO configuration sequence works), the COB-ID "PDO invalid" bit 31 and a mapping count of 0
-switch a PDO off and back on; any other value aborts with 0x06090030
-(:meth:`CanopenNode.write_comm`).
+Communication objects a master may write (:meth:`CanopenNode.write_comm`, CiA 301; any other
+value aborts the SDO with the code given, docs/canopen.md lists them all):
+
+==================  ==========================================================================
+0x1005              COB-ID SYNC: an 11-bit CAN-ID that is not restricted; bit 30 (the node
+                    generates the SYNC) and bit 29 (29-bit CAN-ID) abort 0x06090030
+0x1006              communication cycle period [us]: any value; only gates 0x1019
+0x1019              SYNC counter overflow: 0 (SYNC without counter) or 2..240, only while
+                    0x1006 is 0 (else 0x08000022); 1 and > 240 abort 0x06090030
+0x1400+ / 0x1800+   PDO communication: COB-ID (bits 0-10 only while bit 31 "not valid" is
+                    set, else 0x06090030; bit 30 "no RTR"), transmission type 0..240, 254, 255,
+                    inhibit time and SYNC start value only while the PDO is not valid, event
+                    timer any time (:class:`Pdo`)
+0x1600+ / 0x1A00+   PDO mapping by the CiA 301 procedure (PDO not valid, sub 0 = 0, entries,
+                    sub 0 = n, valid): a change while the PDO is valid, or of an entry while
+                    sub 0 is not 0, aborts 0x06010000; an object that does not exist
+                    0x06020000, one that cannot be mapped (not PDO mappable, wrong access for
+                    the direction, another length than its data type) 0x06040041, more than
+                    the slots or 64 bits 0x06040042. Writing the value a PDO object already
+                    has is always accepted.
+==================  ==========================================================================
+
+An NMT reset of the communication returns all of them to the EDS defaults.
 """
 
 from __future__ import annotations
@@ -35,10 +53,24 @@ from immhil.bus.cia402 import (
     NmtStateMachine,
     NmtTransition,
 )
-from immhil.emulator.aborts import ABORT_RANGE, abort
+from immhil.bus.codec import PdoLayout, PdoMappingError, compile_pdo, mapped_entry
+from immhil.emulator.aborts import (
+    ABORT_DEVICE_STATE,
+    ABORT_PDO_LENGTH,
+    ABORT_RANGE,
+    ABORT_UNSUPPORTED,
+    abort,
+)
 from immhil.errors import ConfigError
 
-__all__ = ["CanopenNode", "LoopNetwork", "PeriodicFrame", "Pdo"]
+__all__ = [
+    "TRANSMISSION_TYPES",
+    "CanopenNode",
+    "LoopNetwork",
+    "Pdo",
+    "PeriodicFrame",
+    "restricted_cob_id",
+]
 
 logger = logging.getLogger(__name__)
 
@@ -113,51 +145,188 @@ class LoopNetwork(Network):
                         logger.warning("periodic frame 0x%03X not sent", task.can_id)
 
 
-class Pdo:
-    """Communication and mapping parameters of one PDO as the EDS fixes them."""
+def restricted_cob_id(cob_id: int) -> bool:
+    """True for the CAN-IDs CiA 301 reserves (NMT, SDO, heartbeat, ...): no SYNC or PDO."""
+    return (
+        cob_id <= 0x07F
+        or 0x101 <= cob_id <= 0x180
+        or 0x581 <= cob_id <= 0x5FF
+        or 0x601 <= cob_id <= 0x67F
+        or 0x6E0 <= cob_id <= 0x6FF
+        or cob_id >= 0x701
+    )
 
-    def __init__(self, od: Any, comm_index: int, map_index: int) -> None:
-        self.comm_index = comm_index
-        self.map_index = map_index
-        comm = od[comm_index]
-        mapping = od[map_index]
+
+_COB_INVALID = 0x80000000
+_COB_NO_RTR = 0x40000000
+_COB_EXTENDED = 0x20000000
+_COB_RESERVED = 0x1FFFF800  # bits 11-28: 0 for an 11-bit CAN-ID
+TRANSMISSION_TYPES = frozenset((*range(241), 254, 255))
+"""PDO transmission types the emulated nodes take: 0 (synchronous acyclic), 1..240 (every
+n-th SYNC), 254/255 (event driven: the event timer)."""
+
+
+class Pdo:
+    """Communication and mapping parameters of one PDO, written by the CiA 301 rules.
+
+    Parameters
+    ----------
+    od
+        The node's object dictionary.
+    kind
+        ``"RPDO"`` or ``"TPDO"``.
+    number
+        PDO number, 1 based.
+    path
+        The EDS (error messages).
+
+    Raises
+    ------
+    ConfigError
+        If the EDS default mapping cannot be compiled.
+    """
+
+    def __init__(self, od: Any, kind: str, number: int, path: Path | None = None) -> None:
+        self.kind = kind
+        self.number = number
+        self.comm_index = (0x1400 if kind == "RPDO" else 0x1800) + number - 1
+        self.map_index = self.comm_index + 0x200
+        self._od = od
+        self._path = path
+        comm = od[self.comm_index]
+        mapping = od[self.map_index]
         self.comm_defaults = {sub: int(comm[sub].default) for sub in comm.subindices}
         self.map_defaults = {sub: int(mapping[sub].default) for sub in mapping.subindices}
-        self.cob_id = self.comm_defaults[1] & 0x7FF
-        self.valid = not self.comm_defaults[1] & 0x80000000
-        self.mapped = self.map_defaults[0] != 0
-
-    @property
-    def active(self) -> bool:
-        """True if the PDO is valid (COB-ID bit 31 clear) and mapped."""
-        return self.valid and self.mapped
+        self.slots = max((sub for sub in self.map_defaults if sub), default=0)
+        """Mapping entries the EDS provides (highest sub-index of 0x1600+/0x1A00+)."""
+        self.reset()
 
     def reset(self) -> None:
         """Back to the EDS defaults (NMT reset)."""
-        self.valid = not self.comm_defaults[1] & 0x80000000
-        self.mapped = self.map_defaults[0] != 0
+        d = self.comm_defaults
+        self.cob_raw = d[1]
+        """0x1400+/0x1800+ sub 1 (bit 31 not valid, bit 30 no RTR, bits 0-10 CAN-ID)."""
+        self.transmission_type = d.get(2, 255)
+        self.inhibit_100us = d.get(3, 0)
+        self.event_timer_ms = d.get(5, 0)
+        self.sync_start = d.get(6, 0)
+        self.entries = [self.map_defaults.get(sub, 0) for sub in range(1, self.slots + 1)]
+        self.count = self.map_defaults.get(0, 0)
+        self.layout = self._compile(self.count)
+        """The compiled mapping (None while sub 0 is 0)."""
 
-    def check_write(self, index: int, subindex: int, value: int) -> None:
-        """Validate a write to the PDO's objects and apply the valid/mapped flags."""
+    @property
+    def name(self) -> str:
+        """``"TPDO1"`` etc."""
+        return f"{self.kind}{self.number}"
+
+    @property
+    def cob_id(self) -> int:
+        """The 11-bit CAN-ID."""
+        return self.cob_raw & 0x7FF
+
+    @property
+    def valid(self) -> bool:
+        """COB-ID bit 31 clear: the PDO exists."""
+        return not self.cob_raw & _COB_INVALID
+
+    @property
+    def rtr_allowed(self) -> bool:
+        """COB-ID bit 30 clear: a remote request triggers the TPDO."""
+        return not self.cob_raw & _COB_NO_RTR
+
+    @property
+    def active(self) -> bool:
+        """True if the PDO is valid and mapped."""
+        return self.valid and self.layout is not None
+
+    def _compile(self, count: int) -> PdoLayout | None:
+        if count == 0:
+            return None
+        return compile_pdo(
+            self._od,
+            self.kind,
+            self.number,
+            self.entries[:count],
+            cob_id=self.cob_id,
+            enabled=self.valid,
+            transmission_type=self.transmission_type,
+            path=self._path,
+        )
+
+    def write(self, index: int, subindex: int, value: int) -> None:
+        """Validate and apply a write to the PDO's communication or mapping object.
+
+        Raises
+        ------
+        canopen.sdo.SdoAbortedError
+            With the CiA 301 abort code of the module docstring.
+        """
         if index == self.comm_index:
-            default = self.comm_defaults.get(subindex)
-            if subindex == 1:
-                # bits 0-29: COB-ID and frame format fixed; bit 30 (RTR) may differ
-                if value & 0x3FFFFFFF != default & 0x3FFFFFFF:
-                    raise abort(ABORT_RANGE, f"0x{index:04X}sub1: COB-ID is fixed by the EDS")
-                self.valid = not value & 0x80000000
+            self._write_comm(subindex, value)
+        else:
+            self._write_map(subindex, value)
+
+    def _write_comm(self, sub: int, value: int) -> None:
+        where = f"0x{self.comm_index:04X}sub{sub}"
+        if sub == 1:
+            if value & _COB_EXTENDED:
+                raise abort(ABORT_RANGE, f"{where}: 29-bit CAN-IDs are not supported")
+            if value & _COB_RESERVED:
+                raise abort(ABORT_RANGE, f"{where}: bits 11-28 must be 0 (11-bit CAN-ID)")
+            cob_id, valid = value & 0x7FF, not value & _COB_INVALID
+            if self.valid and valid and cob_id != self.cob_id:
+                raise abort(ABORT_RANGE, f"{where}: the CAN-ID changes only while bit 31 is set")
+            if valid and restricted_cob_id(cob_id):
+                raise abort(ABORT_RANGE, f"{where}: CAN-ID 0x{cob_id:03X} is restricted")
+            self.cob_raw = value
+        elif sub == 2:
+            if value not in TRANSMISSION_TYPES:
+                raise abort(ABORT_RANGE, f"{where}: transmission type {value} not supported")
+            self.transmission_type = value
+        elif sub == 3:
+            if self.valid and value != self.inhibit_100us:
+                raise abort(ABORT_RANGE, f"{where}: inhibit time only while the PDO is invalid")
+            self.inhibit_100us = value
+        elif sub == 5:
+            self.event_timer_ms = value
+        elif sub == 6:
+            if value > 240:
+                raise abort(ABORT_RANGE, f"{where}: SYNC start value {value} > 240")
+            if self.valid and value != self.sync_start:
+                raise abort(ABORT_RANGE, f"{where}: SYNC start only while the PDO is invalid")
+            self.sync_start = value
+        # sub 4 (compatibility entry): stored, no effect
+
+    def _write_map(self, sub: int, value: int) -> None:
+        where = f"0x{self.map_index:04X}sub{sub}"
+        if sub == 0:
+            if value == self.count:
                 return
-            if value != default:
-                raise abort(ABORT_RANGE, f"0x{index:04X}sub{subindex}: fixed by the EDS")
+            if self.valid:
+                raise abort(ABORT_UNSUPPORTED, f"{where}: {self.name} exists (set bit 31 first)")
+            if value > self.slots:
+                raise abort(ABORT_PDO_LENGTH, f"{where}: at most {self.slots} mapped objects")
+            try:
+                layout = self._compile(value)
+            except PdoMappingError as err:
+                raise abort(err.abort_code, f"{where}: {err.message}") from err
+            self.count = value
+            self.layout = layout
             return
-        default = self.map_defaults.get(subindex)
-        if subindex == 0:
-            if value not in (0, default):
-                raise abort(ABORT_RANGE, f"0x{index:04X}sub0: mapping is fixed by the EDS")
-            self.mapped = value != 0
+        if value == self.entries[sub - 1]:
             return
-        if value != default:
-            raise abort(ABORT_RANGE, f"0x{index:04X}sub{subindex}: mapping fixed by the EDS")
+        if self.valid or self.count:
+            raise abort(
+                ABORT_UNSUPPORTED,
+                f"{where}: change the mapping only while {self.name} is invalid and sub 0 is 0",
+            )
+        if value:
+            try:
+                mapped_entry(self._od, self.kind, value, where=self.name, path=self._path)
+            except PdoMappingError as err:
+                raise abort(err.abort_code, f"{where}: {err.message}") from err
+        self.entries[sub - 1] = value
 
 
 class CanopenNode:
@@ -200,38 +369,81 @@ class CanopenNode:
         self.error_register = 0
         """The error register 0x1001."""
         self.pdos: dict[int, Pdo] = {}
+        """The PDOs by communication index (0x1400+, 0x1800+)."""
         for comm in (*range(0x1400, 0x1600), *range(0x1800, 0x1A00)):
             if comm in self.od and comm + 0x200 in self.od:
-                self.pdos[comm] = Pdo(self.od, comm, comm + 0x200)
-        self._fixed = {
-            index: int(self.od[index].default) for index in (0x1005, 0x1019) if index in self.od
-        }
+                rpdo = comm < 0x1800
+                number = comm - (0x1400 if rpdo else 0x1800) + 1
+                self.pdos[comm] = Pdo(self.od, "RPDO" if rpdo else "TPDO", number, eds)
+        self._sync_defaults = (
+            self._default(0x1005, 0x80),
+            self._default(0x1006, 0),
+            self._default(0x1019, 0),
+        )
+        self.reset_sync()
+
+    def _default(self, index: int, fallback: int) -> int:
+        return int(self.od[index].default) if index in self.od else fallback
+
+    def reset_sync(self) -> None:
+        """SYNC parameters back to the EDS defaults."""
+        cob, period, overflow = self._sync_defaults
+        self.sync_id = cob & 0x7FF
+        """0x1005 COB-ID SYNC (11 bit)."""
+        self.cycle_period_us = period
+        """0x1006 communication cycle period [us]."""
+        self.sync_overflow = overflow
+        """0x1019: 0 (SYNC without counter) or 2..240."""
 
     @property
     def operational(self) -> bool:
         """True in NMT OPERATIONAL."""
         return self.nmt.state is NmtState.OPERATIONAL
 
+    @property
+    def rpdos(self) -> list[Pdo]:
+        """The RPDOs in number order."""
+        return [pdo for comm, pdo in sorted(self.pdos.items()) if comm < 0x1800]
+
+    @property
+    def tpdos(self) -> list[Pdo]:
+        """The TPDOs in number order."""
+        return [pdo for comm, pdo in sorted(self.pdos.items()) if comm >= 0x1800]
+
     def write_comm(self, index: int, subindex: int, value: Any) -> bool:
-        """Validate a write to the fixed communication objects; True if ``index`` is one.
+        """Validate and apply a write to a communication object; True if ``index`` is one
+        (0x1005, 0x1006, 0x1019, PDO communication and mapping objects).
 
         Raises
         ------
         canopen.sdo.SdoAbortedError
-            0x06090030 for a value that changes what the EDS fixes.
+            For a value the module docstring's table refuses.
         """
         comm = index - 0x200 if 0x1600 <= index < 0x1800 or 0x1A00 <= index < 0x1C00 else index
         pdo = self.pdos.get(comm)
         if pdo is not None:
-            pdo.check_write(index, subindex, int(value))
+            pdo.write(index, subindex, int(value))
             return True
-        if index in self._fixed:
-            fixed = self._fixed[index]
-            if index == 0x1005:
-                if value & 0x400007FF != fixed & 0x400007FF:
-                    raise abort(ABORT_RANGE, "0x1005: the SYNC COB-ID is fixed by the EDS")
-            elif value != fixed:
-                raise abort(ABORT_RANGE, f"0x{index:04X}: fixed by the EDS")
+        if index == 0x1005:
+            value = int(value)
+            if value & 0x40000000:
+                raise abort(ABORT_RANGE, "0x1005: the node cannot generate the SYNC (bit 30)")
+            if value & 0x3FFFF800:
+                raise abort(ABORT_RANGE, "0x1005: only 11-bit CAN-IDs (bits 11-29 must be 0)")
+            if restricted_cob_id(value & 0x7FF):
+                raise abort(ABORT_RANGE, f"0x1005: CAN-ID 0x{value & 0x7FF:03X} is restricted")
+            self.sync_id = value & 0x7FF
+            return True
+        if index == 0x1006:
+            self.cycle_period_us = int(value)
+            return True
+        if index == 0x1019:
+            value = int(value)
+            if self.cycle_period_us != 0:
+                raise abort(ABORT_DEVICE_STATE, "0x1019: only while 0x1006 is 0")
+            if value == 1 or value > 240:
+                raise abort(ABORT_RANGE, f"0x1019: {value} (0 or 2..240)")
+            self.sync_overflow = value
             return True
         return False
 
@@ -282,6 +494,7 @@ class CanopenNode:
                 del store[index]
         for pdo in self.pdos.values():
             pdo.reset()
+        self.reset_sync()
         if kind is NmtReset.APPLICATION:
             self.error_register = 0
 

@@ -27,13 +27,19 @@ Objects with behaviour (drive node)
 0x606B/606C/6077       read: demand speed, speed, torque of the last sample
 0x60FF target velocity  SDO write in OPERATION_ENABLED is a setpoint like an RPDO's
 0x603F / 0x1001         error code and error register of the active fault
-0x2010 / 0x2011         read: counter of the last SYNC, setpoint counter of the last RPDO
+0x605A / 0x605E         quick stop and fault reaction option codes, 0x6007 abort connection
+0x6007                  option code: select the reactions (:mod:`immhil.emulator.servo`);
+                        other values abort 0x06090030
+0x2010 / 0x2011         counter of the last SYNC (the node's own count for a SYNC
+                        without counter), setpoint counter of the last RPDO or SDO write
 ======================  ===================================================================
 
 The sensor node serves position, pressure, status and counter of the last sample (0x2100 to
 0x2103) and the pressure offset 0x2104 (0.01 bar, added to every pressure sample). The
-limits objects are :mod:`immhil.emulator.limits`; the fixed communication objects are checked
-by :meth:`immhil.emulator.node.CanopenNode.write_comm` on both nodes.
+limits objects are :mod:`immhil.emulator.limits`; the communication objects (SYNC, PDO
+parameters and mappings) are validated and applied by
+:meth:`immhil.emulator.node.CanopenNode.write_comm` on both nodes. An object that a remapped
+TPDO carries is read through the same handlers when the TPDO is built.
 """
 
 from __future__ import annotations
@@ -51,7 +57,13 @@ from immhil.emulator.aborts import ABORT_GENERAL, ABORT_RANGE, ABORT_TOO_HIGH, A
 from immhil.emulator.cycles import InjectionCycles
 from immhil.emulator.limits import DriveLimits
 from immhil.emulator.node import CanopenNode
-from immhil.emulator.servo import MODE_CSV, ServoDrive
+from immhil.emulator.servo import (
+    ABORT_CONNECTION_OPTIONS,
+    FAULT_REACTION_OPTIONS,
+    MODE_CSV,
+    QUICK_STOP_OPTIONS,
+    ServoDrive,
+)
 from immhil.errors import ImmHilError
 from immhil.units import BAR, RPM, UM
 
@@ -128,6 +140,13 @@ _LIMIT_OBJECTS: dict[int, Callable[[DriveLimits, int, int], DriveLimits]] = {
     0x60C2: _period,
     0x2201: _acceleration,
     0x2202: _delay,
+}
+
+
+_OPTIONS = {
+    0x605A: ("quick stop option code", QUICK_STOP_OPTIONS),
+    0x605E: ("fault reaction option code", FAULT_REACTION_OPTIONS),
+    0x6007: ("abort connection option code", ABORT_CONNECTION_OPTIONS),
 }
 
 
@@ -211,6 +230,12 @@ class DriveObjects:
             return servo.watchdog.counter
         if index == 0x2011:
             return servo.setpoint_counter
+        if index == 0x605A:
+            return servo.sm.quick_stop_option_code
+        if index == 0x605E:
+            return servo.fault_reaction_option
+        if index == 0x6007:
+            return servo.abort_connection_option
         if index in (0x606C, 0x606B, 0x6077):
             codec = self._cycles.codec
             frames = self._cycles.current_frames()
@@ -256,6 +281,20 @@ class DriveObjects:
             if servo.state is DriveState.OPERATION_ENABLED:
                 data = cycles.codec.encode_setpoint(servo.target_n, servo.controlword, 0)
                 cycles.receive_setpoint(data, servo.target_n, 0)
+        elif index == 0x2011:
+            servo.setpoint_counter = int(value)
+        elif index in _OPTIONS:
+            name, options = _OPTIONS[index]
+            if value not in options:
+                raise abort(
+                    ABORT_RANGE, f"0x{index:04X}: {name} {value} (takes {sorted(options)})"
+                )
+            if index == 0x605A:
+                servo.sm.quick_stop_option_code = int(value)
+            elif index == 0x605E:
+                servo.fault_reaction_option = int(value)
+            else:
+                servo.abort_connection_option = int(value)
         elif index == 0x2200:
             x_start = value * UM
             if not 0.0 < x_start <= self._x_max:

@@ -1,21 +1,34 @@
 """The drive node's CiA 402 device: state machine, power stage, statusword, faults, stop ramps.
 
-CiA 402 choices
----------------
+Option codes (CiA 402, objects of the drive node, written by SDO)
+-----------------------------------------------------------------
 
-- Quick stop option code (0x605A) 2: slow down on the quick stop ramp (the drive's slew
-  limits ``dn_min``/``dn_max``; :meth:`InjectionUnit.quick_stop
-  <immhil.plant.drive.InjectionUnit.quick_stop>`), then transition 12 to SWITCH_ON_DISABLED
-  once ``|n_p|`` and the ramped reference are below ``standstill_rpm``. Transition 16 is
-  therefore not available (it needs option codes 5..8).
-- Fault reaction option code (0x605E) 2: quick stop ramp, then torque off (transition 14).
-- Shutdown, disable operation and disable voltage (0x605B, 0x605C option code 0): torque off
-  at once, the pump coasts.
-- Abort connection option code (0x6007) 1: the drive node leaving NMT OPERATIONAL while the
-  power stage is on is a fault (EMCY 0x8100, cause 0x02). A drive that keeps running at the
-  last setpoint with nobody commanding it would be unsafe.
-- 0x60FF is held across state changes, as on a real drive: enabling again without sending a
-  new target makes the drive follow the last one (after the delay line).
+======  =======================================================================================
+0x605A  quick stop option code (default 2): 0 disable the drive function (torque off, the pump
+        coasts) and go to SWITCH_ON_DISABLED at once; 1 slow down ramp, 2 quick stop ramp,
+        then SWITCH_ON_DISABLED (transition 12) once ``|n_p|`` and the ramped reference are
+        below ``standstill_rpm``; 5 slow down ramp, 6 quick stop ramp, then stay in
+        QUICK_STOP_ACTIVE holding speed 0 ("enable operation" returns to OPERATION_ENABLED,
+        transition 16). 3, 4, 7, 8 (current and voltage limit) abort 0x06090030.
+0x605E  fault reaction option code (default 2): 0 disable the drive function (torque off at
+        once, transition 14), 1 slow down ramp, 2 quick stop ramp, then torque off
+        (transition 14). 3, 4 abort 0x06090030.
+0x6007  abort connection option code (default 1), what a loss of the connection does while the
+        power stage is on (the SYNC watchdog fires, :mod:`immhil.emulator.watchdog`, or the
+        drive node leaves NMT OPERATIONAL): 0 no action, 1 fault (EMCY 0x8700 / 0x8100, cause
+        0x01 / 0x02), 2 "disable voltage" command (SWITCH_ON_DISABLED, the pump coasts),
+        3 "quick stop" command (QUICK_STOP_ACTIVE, as 0x605A says). With 0, 2 and 3 the EMCY
+        is sent as an event (once, statusword warning bit 7) instead of a fault. The default
+        1 is what a drive should do: one that keeps running at the last setpoint with nobody
+        commanding it would be unsafe.
+======  =======================================================================================
+
+The emulated drive has one speed ramp, its acceleration limits ``dn_min``/``dn_max`` (0x2201,
+:meth:`InjectionUnit.quick_stop <immhil.plant.drive.InjectionUnit.quick_stop>`): the slow down
+ramp and the quick stop ramp are both that ramp, so 1 and 2 (and 5 and 6) behave alike.
+Shutdown, disable operation and disable voltage (0x605B, 0x605C option code 0): torque off at
+once, the pump coasts. 0x60FF is held across state changes, as on a real drive: enabling again
+without sending a new target makes the drive follow the last one (after the delay line).
 
 Faults
 ------
@@ -23,13 +36,14 @@ Faults
 A fault (SYNC lost, see :mod:`immhil.emulator.watchdog`; NMT left OPERATIONAL; a fault of the
 ``--faults`` plan) takes transition 13, sets the error code 0x603F and the error register
 0x1001, sends the EMCY (:mod:`immhil.emulator.emcy`), then runs the fault reaction. With no
-SYNC the plant cannot advance on SYNCs, so the fault reaction then runs on the drive's own
-clock (:meth:`StopRamp.finish_without_sync`): the plant is stepped by ``T_s`` with the quick
-stop reference until standstill (at most ``fault_reaction_max_s`` of plant time), then the
-torque is switched off (transition 14, FAULT). A fault reset (rising edge of controlword bit
-7) returns to SWITCH_ON_DISABLED (15), clears 0x1001/0x603F and sends the EMCY "error reset"
-(code 0x0000). A malformed SYNC or RPDO is an event, not a fault: one EMCY until a good frame
-arrives, and the statusword's warning bit 7 meanwhile.
+SYNC the plant cannot advance on SYNCs, so a ramp then runs on the drive's own clock
+(:meth:`StopRamp.finish_without_sync`; also a quick stop that the loss of the SYNC started):
+the plant is stepped by ``T_s`` with the quick stop reference until standstill (at most
+``fault_reaction_max_s`` of plant time), then the torque is switched off (transition 14,
+FAULT). A fault reset (rising edge of controlword bit 7) returns to SWITCH_ON_DISABLED (15),
+clears 0x1001/0x603F and sends the EMCY "error reset" (code 0x0000). A malformed SYNC or RPDO
+is an event, not a fault: one EMCY until a good frame arrives, and the statusword's warning
+bit 7 meanwhile.
 """
 
 from __future__ import annotations
@@ -38,7 +52,13 @@ import logging
 import math
 from collections.abc import Callable
 
-from immhil.bus.cia402 import Cia402StateMachine, DriveState, Transition, encode_statusword
+from immhil.bus.cia402 import (
+    Cia402StateMachine,
+    Command,
+    DriveState,
+    Transition,
+    encode_statusword,
+)
 from immhil.emulator.cycles import InjectionCycles
 from immhil.emulator.emcy import (
     CAUSE_CODES,
@@ -52,12 +72,34 @@ from immhil.emulator.recorder import InverterCounters, Recorder
 from immhil.emulator.watchdog import SyncWatchdog
 from immhil.units import RPM
 
-__all__ = ["MODE_CSV", "ServoDrive", "StopRamp"]
+__all__ = [
+    "ABORT_CONNECTION_OPTIONS",
+    "FAULT_REACTION_OPTIONS",
+    "MODE_CSV",
+    "QUICK_STOP_OPTIONS",
+    "ServoDrive",
+    "StopRamp",
+]
 
 logger = logging.getLogger(__name__)
 
 MODE_CSV = 9
 """Modes of operation 0x6060: cyclic synchronous velocity, the only mode."""
+
+QUICK_STOP_OPTIONS = {
+    0: "disable drive function",
+    1: "slow down ramp, then switch on disabled",
+    2: "quick stop ramp, then switch on disabled",
+    5: "slow down ramp, stay in quick stop active",
+    6: "quick stop ramp, stay in quick stop active",
+}
+"""0x605A values the emulated drive takes."""
+FAULT_REACTION_OPTIONS = {0: "disable drive function", 1: "slow down ramp", 2: "quick stop ramp"}
+"""0x605E values the emulated drive takes."""
+ABORT_CONNECTION_OPTIONS = {0: "no action", 1: "fault", 2: "disable voltage", 3: "quick stop"}
+"""0x6007 values the emulated drive takes."""
+OPTION_DEFAULTS = {0x605A: 2, 0x605E: 2, 0x6007: 1}
+"""The option codes' defaults (the EDS's): today's behaviour."""
 
 
 class ServoDrive:
@@ -90,7 +132,11 @@ class ServoDrive:
         self.watchdog = watchdog
         self._counters = counters
         self._clock = clock
-        self.sm = Cia402StateMachine(quick_stop_option_code=2)
+        self.sm = Cia402StateMachine(quick_stop_option_code=OPTION_DEFAULTS[0x605A])
+        self.fault_reaction_option = OPTION_DEFAULTS[0x605E]
+        """Fault reaction option code 0x605E."""
+        self.abort_connection_option = OPTION_DEFAULTS[0x6007]
+        """Abort connection option code 0x6007."""
         self._logged_state = self.sm.state
         self.mode = MODE_CSV
         """Modes of operation 0x6060 / 0x6061."""
@@ -144,6 +190,8 @@ class ServoDrive:
             "+".join(str(t.number) for t in transitions),
         )
         self._logged_state = state
+        if state is DriveState.QUICK_STOP_ACTIVE and not self._cycles.drive.unit.enabled:
+            self.enter(self.sm.quick_stop_complete())  # option code 0: stopped at once
 
     def refresh(self) -> None:
         """Power stage and statusword onto a new emulation (a cycle start)."""
@@ -151,14 +199,22 @@ class ServoDrive:
         self._update_statusword()
 
     def _apply_power(self) -> None:
-        """The power stage follows the CiA 402 state."""
+        """The power stage follows the CiA 402 state (and the option codes)."""
         unit = self._cycles.drive.unit
         state = self.sm.state
         if state is DriveState.OPERATION_ENABLED:
             if not unit.enabled:
                 unit.set_enabled(True)
-        elif state is DriveState.QUICK_STOP_ACTIVE or state is DriveState.FAULT_REACTION_ACTIVE:
-            unit.quick_stop()
+        elif state is DriveState.QUICK_STOP_ACTIVE:
+            if self.sm.quick_stop_option_code == 0:
+                unit.set_enabled(False)
+            else:
+                unit.quick_stop()
+        elif state is DriveState.FAULT_REACTION_ACTIVE:
+            if self.fault_reaction_option == 0:
+                unit.set_enabled(False)
+            else:
+                unit.quick_stop()
         elif unit.enabled:
             unit.set_enabled(False)
 
@@ -202,18 +258,40 @@ class ServoDrive:
         self.warning = False
         self.node.emcy(0x0000, 0, bytes(5))
 
-    def event_error(self, cause: EmcyCause) -> None:
-        """A malformed SYNC or RPDO: EMCY once until a good frame, statusword warning bit."""
+    def event_error(self, cause: EmcyCause, now: float | None = None) -> None:
+        """A malformed SYNC or RPDO, or a connection loss with 0x6007 not 1: EMCY once until
+        a good frame, statusword warning bit."""
         if cause in self._reported:
             return
         self._reported.add(cause)
         logger.warning("drive node %d: %s", self.node.node_id, cause.name)
         register = self.node.error_register | ERROR_REGISTER_COMMUNICATION
+        now = self._clock() if now is None else now
         self.node.emcy(
-            CAUSE_CODES[cause], register | ERROR_REGISTER_GENERIC, self._emcy_data(cause, 0.0)
+            CAUSE_CODES[cause], register | ERROR_REGISTER_GENERIC, self._emcy_data(cause, now)
         )
         self.warning = True
         self._update_statusword()
+
+    def abort_connection(self, cause: EmcyCause, now: float) -> None:
+        """The connection was lost while the power stage was on (SYNC lost, NMT left
+        OPERATIONAL): the reaction the abort connection option code 0x6007 selects."""
+        option = self.abort_connection_option
+        if option == 1:
+            self.fault(cause, now)
+            return
+        logger.warning(
+            "drive node %d: %s, abort connection option %d (%s)",
+            self.node.node_id,
+            cause.name,
+            option,
+            ABORT_CONNECTION_OPTIONS[option],
+        )
+        self.event_error(cause, now)
+        if option == 2:
+            self.enter(self.sm.command(Command.DISABLE_VOLTAGE))
+        elif option == 3:
+            self.enter(self.sm.command(Command.QUICK_STOP))
 
     def clear_warning(self, cause: EmcyCause) -> None:
         """A good frame of the kind ``cause`` was about: the warning ends with the last one."""
@@ -224,17 +302,21 @@ class ServoDrive:
                 self._update_statusword()
 
     def reset_application(self) -> None:
-        """NMT reset of the application: errors, controlword and mode cleared, power on."""
+        """NMT reset of the application: errors, controlword, mode and option codes back to
+        their defaults, power on."""
         self.error_code = 0
         self.warning = False
         self._reported.clear()
         self.controlword = 0
         self.mode = MODE_CSV
+        self.sm.quick_stop_option_code = OPTION_DEFAULTS[0x605A]
+        self.fault_reaction_option = OPTION_DEFAULTS[0x605E]
+        self.abort_connection_option = OPTION_DEFAULTS[0x6007]
         self.power_on()
 
 
 class StopRamp:
-    """The quick stop and fault reaction ramps (option code 2) down to standstill.
+    """The quick stop and fault reaction ramps down to standstill (option codes 1, 2, 5, 6).
 
     Parameters
     ----------
@@ -286,11 +368,16 @@ class StopRamp:
                 self._servo.enter(sm.fault_reaction_complete())
 
     def finish_without_sync(self) -> None:
-        """Finish a fault reaction without SYNC: step the plant on the drive's own clock with
-        the quick stop reference until standstill, then switch the torque off."""
+        """Finish a fault reaction or a quick stop without SYNC: step the plant on the drive's
+        own clock with the quick stop reference until standstill, then transition 14 (the
+        torque off) or, for a quick stop, 12 (option codes 1, 2; 5, 6 stay in
+        QUICK_STOP_ACTIVE at speed 0)."""
         cycles = self._cycles
         unit = cycles.drive.unit
-        unit.quick_stop()
+        servo = self._servo
+        state = servo.state
+        if unit.enabled:
+            unit.quick_stop()
         max_steps = max(1, math.ceil(self._max_s / cycles.limits.T_s))
         n_stop = self._n_stop
         recorder = self._recorder
@@ -304,5 +391,8 @@ class StopRamp:
             cycles.step_without_sync()
             self._counters.fault_reaction_steps += 1
             if recorder is not None:
-                recorder.record(cycles, self._servo.statusword, 0, n_active, False)
-        self._servo.enter(self._servo.sm.fault_reaction_complete())
+                recorder.record(cycles, servo.statusword, 0, n_active, False)
+        if state is DriveState.QUICK_STOP_ACTIVE:
+            servo.enter(servo.sm.quick_stop_complete())
+        else:
+            servo.enter(servo.sm.fault_reaction_complete())

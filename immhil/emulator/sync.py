@@ -93,3 +93,8 @@ class DriveEmulation:
         """An RPDO arrived: it is latched at the next SYNC (a later one replaces it)."""
         n_d, _, _ = self.codec.decode_setpoint(data)
         self._pending = n_d
+
+    def receive_target(self, n_d: float) -> None:
+        """A target velocity [rev/s] from an RPDO of another mapping than the codec's setpoint
+        frame: latched at the next SYNC like :meth:`receive_setpoint`."""
+        self._pending = float(n_d)

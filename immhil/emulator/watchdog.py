@@ -1,7 +1,9 @@
 """The drive's SYNC watchdog.
 
 While the power stage is on (OPERATION_ENABLED, QUICK_STOP_ACTIVE) and no SYNC arrived for
-``sync_timeout_ms`` since the last one, the drive faults (:class:`WatchdogAlarm.SYNC_LOST`).
+``sync_timeout_ms`` since the last one, the connection is lost (:class:`WatchdogAlarm.SYNC_LOST`,
+once per gap between two SYNCs): the drive reacts as its abort connection option code 0x6007
+says (default: a fault, :meth:`immhil.emulator.servo.ServoDrive.abort_connection`).
 The watchdog is armed by the first SYNC after entering OPERATION_ENABLED, not by the enable
 itself: a gateway enables the drive during bring-up by SDO and starts the SYNC only when the
 cycle starts (controller warm-up and the 0x2200 dosing stroke come in between), and a SYNC that
@@ -29,7 +31,8 @@ class WatchdogAlarm(enum.Enum):
     """What the watchdog found."""
 
     SYNC_LOST = "sync_lost"
-    """The power stage is on and the SYNC stopped: fault (EMCY 0x8700)."""
+    """The power stage is on and the SYNC stopped: the abort connection reaction (default a
+    fault, EMCY 0x8700)."""
     REACTION_STALLED = "reaction_stalled"
     """A fault reaction is waiting for SYNCs that do not come: finish it without them."""
 
@@ -53,6 +56,7 @@ class SyncWatchdog:
         """Counter of the last good SYNC (0x2010)."""
         self.armed_at = -math.inf
         """Time of the last enable or fault [s]; only a SYNC after it arms the watch."""
+        self._lost = -math.inf  # last_sync when SYNC_LOST was reported for its gap
 
     def arm(self, now: float) -> None:
         """Operation enabled or fault at ``now``: watch from the next SYNC on."""
@@ -70,7 +74,8 @@ class SyncWatchdog:
         ):
             # armed by the first SYNC after operation was enabled
             last = self.last_sync
-            if last > self.armed_at and now - last > timeout:
+            if last > self.armed_at and now - last > timeout and last != self._lost:
+                self._lost = last
                 return WatchdogAlarm.SYNC_LOST
         elif (
             state is DriveState.FAULT_REACTION_ACTIVE
