@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from immhil.record.metrics import compute_metrics, screw_velocity
+from immhil.record.metrics import compute_metrics, limit_line, phase_lines, screw_velocity
 from immhil.units import BAR, MM
 
 T_s = 1e-3
@@ -96,3 +96,33 @@ def test_no_violation_when_slower_than_desired():
     assert m["fill"]["max_v_violation_mm_s"] == 0.0
     assert m["fill"]["mean_abs_v_error_mm_s"] == pytest.approx(10.0)
     assert m["fill"]["max_p_overshoot_bar"] == 0.0
+
+
+def test_a_phase_that_never_ran_has_no_metrics_not_zeros():
+    """A run stopped in filling has no ``pack`` block and no switch-over extras; its filling
+    metrics are those of the same cycles in a run that went on into packing."""
+    n = 300
+    v = np.full(n, -0.1)
+    x = 0.12 + np.cumsum(v) * T_s
+    args = dict(T_s=T_s, x_s=x, p_h=np.full(n, 50 * BAR), v_d=np.full(n, -0.09),
+                p_d=np.zeros(n), p_limit=55 * BAR, v_s=v)  # fmt: skip
+    stopped = compute_metrics(phase=np.zeros(n, dtype=int), **args)
+    assert "pack" not in stopped and "switchover_time_s" not in stopped["extra"]
+    assert stopped["fill"]["mean_abs_v_error_mm_s"] == pytest.approx(10.0)
+    assert stopped["fill"]["duration_s"] == pytest.approx(0.3)
+    on = compute_metrics(phase=np.r_[np.zeros(200), np.ones(100)].astype(int), **args)
+    assert on["pack"]["duration_s"] == pytest.approx(0.1)
+    assert on["fill"]["mean_abs_v_error_mm_s"] == stopped["fill"]["mean_abs_v_error_mm_s"]
+    lines = phase_lines(stopped)
+    assert lines[1] == "packing  never reached: no packing metrics"
+    assert lines[0].startswith("filling  0.300 s: mean |v_s - v_s^d| 10.00 mm/s")
+    assert phase_lines(on)[1].startswith("packing  0.100 s: mean |p_h - p_h^d| ")
+    assert phase_lines({}) == []  # no cycle ran
+
+
+def test_limit_line_names_only_the_limits_that_were_exceeded():
+    assert limit_line({}) is None
+    ok = {"n_p_limit_violation_rpm": 0.0, "dn_p_limit_violation_rpm_s": 0.0}
+    assert limit_line(ok) == "drive limits: measured speed, acceleration and torque within them"
+    bad = dict(ok, dn_p_limit_violation_rpm_s=6760.0, tau_el_limit_violation_Nm=0.0)
+    assert limit_line(bad) == "drive limits (measured): dn_p/dt outside its limits by 6760 rpm/s"

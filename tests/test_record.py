@@ -4,8 +4,6 @@ log writer thread following a record, and reports of empty or cut records."""
 from __future__ import annotations
 
 import math
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -133,36 +131,26 @@ def test_run_logger_follows_records(tmp_path):
     assert back["k"].tolist() == list(range(25)) + list(range(5))
 
 
-def test_report_of_a_cut_record_and_a_clear_error_for_an_empty_one(tmp_path):
+def test_report_of_a_cut_record_and_of_an_empty_one(tmp_path):
+    """A record of one cycle, a header alone, an empty file: each gives a report with a
+    verdict (tests/test_report.py has the other kinds of run)."""
     run = tmp_path / "run"
     run.mkdir()
     write_cycles(run / "cycles.csv", _record(1).columns())  # a single cycle
     r = build_report(run, machine=MACHINE)
     assert r["cycles"] == 1 and (run / "report.png").exists()
+    assert r["partial"] and "no metrics.json" in r["verdict"]
     write_cycles(run / "cycles.csv", _record(0).columns())  # header only
     (run / "frames.log").write_text("")
-    with pytest.raises(ConfigError, match="no complete cycle"):
-        build_report(run, machine=MACHINE)
+    r = build_report(run, machine=MACHINE)
+    assert r["cycles"] == 0 and r["verdict"].startswith("NO CYCLE")
     (run / "frames.log").unlink()
     (run / "metrics.json").write_text('{"cycles": ')  # cut as well
-    with pytest.raises(ConfigError, match="no complete cycle"):
-        build_report(run, machine=MACHINE)
+    assert build_report(run, machine=MACHINE)["outcome"] == "no cycle"
     (run / "cycles.csv").write_text("")
-    with pytest.raises(ConfigError, match="no complete cycle"):
+    r = build_report(run, machine=MACHINE)
+    assert r["outcome"] == "no cycle" and "no metrics.json" in r["verdict"]
+    assert "NO CYCLE" in (run / "report.md").read_text()
+    (run / "cycles.csv").write_text("a,b\r\n1,2\r\n")  # not a run's record
+    with pytest.raises(ConfigError, match="not the cycles.csv of a run"):
         build_report(run, machine=MACHINE)
-
-
-def test_cli_report_on_an_empty_run_prints_a_message_not_a_traceback(tmp_path):
-    run = tmp_path / "run"
-    run.mkdir()
-    (run / "cycles.csv").write_text("")
-    (run / "frames.log").write_text("")
-    p = subprocess.run(
-        [sys.executable, "-m", "immhil.cli", "report", str(run)],
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
-    assert p.returncode != 0
-    assert "Traceback" not in p.stderr
-    assert "no complete cycle" in p.stderr

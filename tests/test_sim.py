@@ -108,13 +108,13 @@ def test_write_run_files(setup, tmp_path):
         "scenario",
         "mold",
         "fill",
-        "pack",
         "solver",
         "cycles",
         "deadline_misses",
         "setpoints_sha256",
     ):
         assert key in m
+    assert "pack" not in m  # the scripted controller never packs: no packing metrics, not 0
     rows = (tmp_path / "cycles.csv").read_text().splitlines()
     assert len(rows) == res.metrics["cycles"] + 1
     assert rows[0].startswith("k,t_s,phase,x_s_mm,p_h_bar")

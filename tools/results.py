@@ -70,6 +70,47 @@ def run_by_run(seed: int) -> list[str]:
     return lines
 
 
+READING = """## How to read the plots
+
+Every plot is computed from the simulation on the HIL cycle schedule (`immhil experiments`;
+the same figures come out of a lockstep HIL run over the bus). Their second title line says
+the mode (*simulation*) and, for single runs, the number of cycles.
+
+Single runs (`form-injection-mpc.png`, `form-injection-soa.png`: the paper's Fig. 7; the same
+plot as `immhil sim`, `immhil demo`'s `run.png` and `immhil report`'s `report.png`):
+
+- the strip at the top names the phases, *filling* (blue background in every panel) and
+  *packing* (green), and labels the switch-over (the dash-dot line through every panel) with
+  its time and screw position; a safe stop (red line) and the end of a cut record (grey
+  dotted line) are labelled there too;
+- black dashed lines are references and setpoints, drawn only where they apply: v_s^d(x_s)
+  during filling, p_h^d(t) during packing, and the pump speed setpoint n_p^d the gateway sent
+  (drawn in steps, over the measured pump speed n_p in blue);
+- red dotted lines and red bands are limits: p_h^max during filling; v_s^d(x_s) during packing,
+  where it is the speed the screw must not exceed (Tab. II's "max v_s < v_s^d in packing");
+  the drive's speed and torque limits; orange bands: the pump at its acceleration limit;
+- *plant* (solid) is the plant's true state, where the run has it (the simulation; the demo's
+  fake inverter records it in `plant.csv`); *received* (thin) is what the gateway got, the
+  velocity differentiated from the received position as the metrics do;
+- purple ticks at the bottom of a panel are held cycles (no valid measurement arrived, the last
+  one was held while the controller predicted); there are none in a simulation.
+
+Comparisons (`compare-form-injection.png`: Fig. 8; `pressure-limits-*.png`: Figs. 9/10;
+`molds-*.png`: Fig. 11; `melt-cushion-*.png`: Figs. 12/13): one colour per run, its
+switch-over as a dash-dot line in that colour; the references are drawn over the traces with
+a white edge, dashed where they are references (v_s^d in filling, p_h^d in packing), dotted
+where they are limits (p_h^max in filling, v_s^d in packing): in black when all runs share them
+(one scenario), else in the colour of their run. *SOA* is the paper's industrial baseline,
+"state of the art": PID velocity control with trajectory planning, an override PI pressure
+limiter and PI packing control (`configs/controllers/soa.yaml`); *MPC* the paper's
+model-predictive controller with immhil's tuning (`configs/controllers/mpc.yaml`).
+
+The Monte-Carlo plots (`montecarlo-*/montecarlo.png`) show each table metric per run, the
+nominal run (green dashed), the worst run (red) and the paper's nominal and worst-case
+figures (grey dotted).
+"""
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -124,6 +165,7 @@ def main() -> None:
         lines.append(f"![spread](montecarlo-{scenario}/montecarlo.png)")
         lines.append("")
     lines.extend(run_by_run(args.seed))
+    lines.append(READING)
     lines.append("## Validation runs, MPC and SOA baseline (paper Figs. 7-13)")
     lines.append("")
     lines.append((out / "results.md").read_text())

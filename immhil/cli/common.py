@@ -188,6 +188,29 @@ def stop_on_signals() -> Iterator[StopRequest]:
         yield stop
 
 
+def _print_quality(out: Out, m: dict) -> None:
+    """A run on the bus: mode, deadline misses and held cycles (count and per 10^4 cycles),
+    receive latency p99; a warning when more than 1 % of the cycles missed their deadline."""
+    if "mode" not in m:
+        return  # a simulation: no bus, no deadlines
+    n = max(int(m.get("cycles") or 0), 1)
+    misses = int(m.get("deadline_misses") or 0)
+    held = int((m.get("safety") or {}).get("held_cycles") or 0)
+    lat = (m.get("timing") or {}).get("rx_latency_p99_us")
+    text = (
+        f"  {m['mode']}: deadline misses {misses} ({misses / n * 1e4:.0f} per 10^4), held "
+        f"cycles {held} ({held / n * 1e4:.0f} per 10^4)"
+    )
+    if lat is not None:
+        text += f", receive latency p99 {lat:.0f} us"
+    out.text(text)
+    if m["mode"] == "real-time" and misses / n > 0.01:
+        out.text(
+            f"  warning: {misses / n:.1%} of the cycles missed their deadline: this machine "
+            "does not keep the 1 ms loop (run --lockstep, or see tools/bench_loop.py)"
+        )
+
+
 def default_out_dir(out: str | None, prefix: str) -> Path:
     """``out``, or ``runs/<prefix>-<local time YYYYmmdd-HHMMSS>``."""
     if out:
@@ -196,25 +219,17 @@ def default_out_dir(out: str | None, prefix: str) -> Path:
 
 
 def print_metrics(out: Out, m: dict) -> None:
-    """The metrics of one cycle (paper Tab. I/II) as a few lines of text."""
-    if "fill" not in m:
+    """The metrics of one cycle (paper Tab. I/II) as a few lines of text; a phase that never
+    ran says so (:func:`~immhil.record.metrics.phase_lines`, the wording of the reports)."""
+    from immhil.record.metrics import limit_line, phase_lines
+
+    lines = phase_lines(m)
+    if not lines:
         out.text("  no cycles ran")
         return
-    f, p, s = m["fill"], m.get("pack") or {}, m.get("solver") or {}
-    out.text(
-        f"  filling  {f['duration_s']:.3f} s: mean |v_s - v_s^d| "
-        f"{f['mean_abs_v_error_mm_s']:.2f} mm/s, max v_s < v_s^d "
-        f"{f['max_v_violation_mm_s']:.2f} mm/s, max p_h over p_h^max "
-        f"{f['max_p_overshoot_bar']:.2f} bar"
-    )
-    if p.get("duration_s", 0.0) > 0.0:
-        out.text(
-            f"  packing  {p['duration_s']:.3f} s: mean |p_h - p_h^d| "
-            f"{p['mean_abs_p_error_bar']:.3f} bar, max v_s < v_s^d "
-            f"{p['max_v_violation_mm_s']:.2f} mm/s"
-        )
-    else:
-        out.text("  packing  never reached: no packing metrics")
+    for line in lines:
+        out.text(f"  {line}")
+    s = m.get("solver") or {}
     if s.get("median_us") is not None:
         out.text(
             f"  controller step: median {s['median_us']:.1f} us, p99 {s['p99_us']:.1f} us, "
@@ -230,6 +245,10 @@ def print_metrics(out: Out, m: dict) -> None:
             f"{ex['pack_p_overshoot_bar']:.2f} bar, settling "
             + ("not settled" if settle is None else f"{settle:.3f} s")
         )
+    limits = limit_line(m.get("extra", {}))
+    if limits is not None:
+        out.text(f"  {limits}")
+    _print_quality(out, m)
     if not m.get("completed", True):
         why = m.get("stop_reason")
         out.text("  note: the cycle did not complete" + (f" ({why})" if why else ""))

@@ -21,35 +21,58 @@ from immhil.cli.common import (
 
 
 def cmd_compare(args: argparse.Namespace, out: Out) -> int:
-    """The same scenario with the MPC and the industrial baseline: a table and a figure."""
+    """The same scenario with the MPC and the industrial baseline: a table and, with --out, a
+    figure, the cycle CSVs and metrics.json."""
+    import json
     from pathlib import Path
 
     from immhil.config import load_machine
     from immhil.experiments.families import compare, format_table, metrics_rows
     from immhil.progress import bar_factory
-    from immhil.record.plots import plot_compare
+    from immhil.record.plots import controller_name, plot_compare
 
     bars = bar_factory(progress_enabled(args), out.stderr)
-    runs = compare(args.machine, args.scenario, mold=args.mold, seed=noise_seed(args), bars=bars)
+    seed = noise_seed(args)
+    runs = compare(args.machine, args.scenario, mold=args.mold, seed=seed, bars=bars)
     out.text(format_table(runs))
     files = []
     if args.out:
         out_dir = Path(args.out)
         machine = load_machine(args.machine)
+        names = [controller_name(r.controller) for r in runs]
         files.append(
             plot_compare(
-                [(r.controller.upper(), r.result.columns) for r in runs],
+                [(name, r.result.columns) for name, r in zip(names, runs, strict=True)],
                 machine,
-                f"MPC vs SOA: {runs[0].scenario} / {runs[0].mold}",
+                f"{' vs '.join(names)}: {runs[0].scenario} / {runs[0].mold}",
                 out_dir / "compare.png",
             )
         )
         for r in runs:
             files.append(r.result.write_csv(out_dir / f"cycles-{r.controller}.csv"))
+        mpath = out_dir / "metrics.json"
+        mpath.write_text(json.dumps(compare_metrics(runs, args.machine, seed), indent=2) + "\n")
+        files.append(mpath)
         for f in files:
             out.text(f"wrote {f}")
     out.result({"runs": metrics_rows(runs), "files": [str(f) for f in files]})
     return EXIT_OK
+
+
+def compare_metrics(runs: list, machine: str, seed: int | None) -> dict:
+    """``metrics.json`` of a comparison: what ran, and each controller's metrics object as
+    ``immhil sim`` writes it (``fill``, ``pack`` if packing was reached, ``extra``,
+    ``truth``, ``solver``, ...), keyed by controller."""
+    return {
+        "kind": "compare",
+        "machine": machine,
+        "scenario": runs[0].scenario,
+        "mold": runs[0].mold,
+        "seed": seed,
+        "mode": "simulation",
+        "controllers": [r.controller for r in runs],
+        "runs": {r.controller: r.result.metrics for r in runs},
+    }
 
 
 def add_subparser(subparsers: Any) -> None:
@@ -59,13 +82,16 @@ def add_subparser(subparsers: Any) -> None:
         "compare",
         help="one scenario with the MPC and the industrial baseline",
         description="Simulate a scenario with the MPC and with the state-of-the-art (SOA) "
-        "baseline and print one table; with --out also one figure (the paper's Fig. 8).",
+        "baseline, the paper's industrial controller (PID velocity control with trajectory "
+        "planning, override PI pressure limiter, PI packing control), and print one table; "
+        "with --out also the figure (the paper's Fig. 8: compare.png), the cycle CSV of each "
+        "run and metrics.json (each controller's metrics, as immhil sim writes them).",
         epilog="Example:\n  immhil compare --scenario form-injection-p40 --out runs/cmp",
     )
     add_machine_argument(p)
     add_scenario_argument(p)
     add_mold_argument(p, help="mold (default: the scenario's)")
-    add_out_argument(p, "directory for the figure and CSVs")
+    add_out_argument(p, "directory for compare.png, cycles-<controller>.csv and metrics.json")
     add_noise_arguments(p)
     add_json_argument(p)
     p.set_defaults(func=cmd_compare)

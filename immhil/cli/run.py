@@ -126,10 +126,7 @@ def cmd_run(args: argparse.Namespace, out: Out) -> int:
             )
         # still under the handlers: a late signal cannot cut the metrics or the summary
         print_metrics(out, m)
-        out.text(
-            f"  cycles {m['cycles']}, deadline misses {m['deadline_misses']}, "
-            f"setpoints_sha256 {m['setpoints_sha256'][:16]}..."
-        )
+        out.text(f"  cycles {m['cycles']}, setpoints_sha256 {m['setpoints_sha256'][:16]}...")
         if out_dir is not None:
             out.text(f"  wrote {write_metrics(m, out_dir)}")
             fl = m.get("frame_log") or {}

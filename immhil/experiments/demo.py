@@ -21,10 +21,10 @@ from pathlib import Path
 
 from immhil.bus.busconfig import load_bus
 from immhil.config import load_machine, load_mold, load_scenario
+from immhil.experiments.report import run_plot
 from immhil.experiments.sim import build_controller
 from immhil.gateway.hil import FakeInverterProcess, run_hil, write_metrics
-from immhil.record.cycles import read_cycles
-from immhil.record.plots import plot_run
+from immhil.record.metrics import phase_lines
 
 __all__ = ["DEMO_TESTS", "run_demo"]
 
@@ -112,16 +112,9 @@ def run_demo(
             files.append(write_metrics(m, test_dir))
             files.append(test_dir / frame_log)
             files.append(test_dir / "cycles.csv")
-            cols = read_cycles(test_dir / "cycles.csv")
-            if cols.get("t") is not None and cols["t"].size > 0:  # not stopped before cycle 0
-                files.append(
-                    plot_run(
-                        cols,
-                        machine,
-                        f"MPC over the bus: {scenario_name} / {mold_name}",
-                        test_dir / "run.png",
-                    )
-                )
+            # the report's plot: mode and verdict in the title, the plant's true states from
+            # plant.csv, held cycles and a stop marked (immhil.experiments.report)
+            files.append(run_plot(test_dir, machine, test_dir / "run.png", scenario=sc))
         report = out_dir / "report.md"
         report.write_text(_report(results, realtime))
         files.append(report)
@@ -142,18 +135,14 @@ def _report(results: dict[str, dict], realtime: bool) -> str:
         if "fill" not in m:  # stopped before its first cycle
             lines += [f"## {name} (mold {m.get('mold')})", "", "- no cycle ran", ""]
             continue
-        f, p, s = m["fill"], m["pack"], m["solver"]
+        s = m["solver"]
         lines += [
             f"## {name} (mold {m.get('mold')})",
             "",
             f"- cycles: {m['cycles']}, completed: {m['completed']}, deadline misses: "
             f"{m['deadline_misses']}",
-            f"- filling {f['duration_s']:.3f} s: mean |v_s - v_s^d| "
-            f"{f['mean_abs_v_error_mm_s']:.2f} mm/s, max v_s < v_s^d "
-            f"{f['max_v_violation_mm_s']:.2f} mm/s, max p_h over p_h^max "
-            f"{f['max_p_overshoot_bar']:.2f} bar",
-            f"- packing {p['duration_s']:.3f} s: mean |p_h - p_h^d| "
-            f"{p['mean_abs_p_error_bar']:.3f} bar",
+            # a phase that never ran has no metrics (phase_lines says so)
+            *(f"- {line}" for line in phase_lines(m)),
             f"- controller step: median {s['median_us']:.1f} us, p99 {s['p99_us']:.1f} us",
             f"- setpoints_sha256: `{m['setpoints_sha256']}`",
             "",

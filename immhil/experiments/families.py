@@ -14,7 +14,7 @@ from pathlib import Path
 
 from immhil.config import load_machine, load_mold, load_scenario
 from immhil.experiments.sim import SimResult, build_controller, simulate
-from immhil.record.plots import plot_compare, plot_run
+from immhil.record.plots import plot_compare, plot_run, run_title
 
 FILL_KEYS = (
     ("mean_abs_v_error_mm_s", "mean abs(v_s - v_s^d) [mm/s]"),
@@ -97,12 +97,18 @@ def metrics_rows(runs: Sequence[Run]) -> list[dict]:
         row = {"controller": r.controller, "scenario": r.scenario, "mold": r.mold}
         row.update({f"fill.{k}": m["fill"][k] for k, _ in FILL_KEYS})
         row["fill.duration_s"] = m["fill"]["duration_s"]
-        row.update({f"pack.{k}": m["pack"][k] for k, _ in PACK_KEYS})
+        pack = m.get("pack", {})  # absent if packing was never reached
+        row.update({f"pack.{k}": pack.get(k) for k, _ in PACK_KEYS})
         ex = m.get("extra", {})
         for k in ("switchover_time_s", "pack_p_overshoot_bar", "pack_settling_time_s"):
             row[f"extra.{k}"] = ex.get(k)
         rows.append(row)
     return rows
+
+
+def _num(v: float | None, width: int, digits: int) -> str:
+    """A table cell: the value, or "-" for a metric of a phase that never ran."""
+    return f"{'-' if v is None else f'{v:.{digits}f}':>{width}}"
 
 
 def format_table(runs: Sequence[Run]) -> str:
@@ -117,7 +123,8 @@ def format_table(runs: Sequence[Run]) -> str:
             f"{row['controller']:<10} {row['scenario']:<22} {row['mold']:<12} "
             f"{row['fill.mean_abs_v_error_mm_s']:>9.2f} {row['fill.max_v_violation_mm_s']:>7.2f} "
             f"{row['fill.max_p_overshoot_bar']:>7.2f} {row['fill.duration_s']:>7.3f} "
-            f"{row['pack.mean_abs_p_error_bar']:>9.3f} {row['pack.max_v_violation_mm_s']:>8.2f}"
+            f"{_num(row['pack.mean_abs_p_error_bar'], 9, 3)} "
+            f"{_num(row['pack.max_v_violation_mm_s'], 8, 2)}"
         )
     lines.append("units: mm/s, mm/s, bar, s, bar, mm/s (Tab. I / II of the paper)")
     return "\n".join(lines)
@@ -196,7 +203,7 @@ def validation_suite(
             plot_run(
                 r.result.columns,
                 machine,
-                r.label + " (Fig. 7)",
+                run_title(r.scenario, r.mold, r.controller, "simulation") + " (Fig. 7)",
                 out_dir / f"form-injection-{r.controller}.png",
             )
         )
@@ -226,8 +233,9 @@ def results_markdown(runs: Sequence[Run]) -> str:
         lines.append(
             f"| {row['controller']} | {row['scenario']} | {row['mold']} | "
             f"{row['fill.mean_abs_v_error_mm_s']:.2f} | {row['fill.max_v_violation_mm_s']:.2f} | "
-            f"{row['fill.max_p_overshoot_bar']:.2f} | {row['pack.mean_abs_p_error_bar']:.3f} | "
-            f"{row['pack.max_v_violation_mm_s']:.2f} | {row['fill.duration_s']:.3f} |"
+            f"{row['fill.max_p_overshoot_bar']:.2f} | "
+            f"{_num(row['pack.mean_abs_p_error_bar'], 0, 3)} | "
+            f"{_num(row['pack.max_v_violation_mm_s'], 0, 2)} | {row['fill.duration_s']:.3f} |"
         )
     lines.append("")
     lines.append(

@@ -99,16 +99,25 @@ class Column:
     extract: Callable[[Mapping[str, Any]], float]
 
 
+def _phase_value(m: Mapping[str, Any], phase: str, key: str) -> float:
+    """A metric of a phase; NaN if the run never reached the phase (its block is absent),
+    so the statistics skip the run there instead of scoring it 0."""
+    block = m.get(phase)
+    return float(block[key]) if block else float("nan")
+
+
 def _fill(key: str) -> Callable[[Mapping[str, Any]], float]:
-    return lambda m: float(m["fill"][key])
+    return lambda m: _phase_value(m, "fill", key)
 
 
 def _pack(key: str) -> Callable[[Mapping[str, Any]], float]:
-    return lambda m: float(m["pack"][key])
+    return lambda m: _phase_value(m, "pack", key)
 
 
 def _cycle_v_violation(m: Mapping[str, Any]) -> float:
-    return max(float(m["fill"]["max_v_violation_mm_s"]), float(m["pack"]["max_v_violation_mm_s"]))
+    v = [_phase_value(m, ph, "max_v_violation_mm_s") for ph in ("fill", "pack")]
+    v = [x for x in v if x == x]
+    return max(v) if v else float("nan")
 
 
 TABLES: dict[str, tuple[Column, ...]] = {

@@ -12,6 +12,8 @@ Edge units in the keys: mm/s, bar, rpm, s.
 :func:`compute_metrics` works on plain signals; :func:`run_metrics` is the metrics object of a
 run record (the received signals, the ``truth`` block where the record has the plant's true
 states, the solver statistics), and :func:`interpolate_held` prepares a gateway record for it.
+A phase that never ran has no metrics block (absent, not 0). :func:`phase_lines` and
+:func:`limit_line` say them in words for the console and the reports.
 """
 
 from __future__ import annotations
@@ -58,6 +60,9 @@ def compute_metrics(
 ) -> dict:
     """The ``fill`` / ``pack`` metrics and the engineer's extras of one run.
 
+    A phase that never ran has no block: a run stopped in filling has no ``pack`` metrics
+    (and no switch-over extras) rather than zeros that would read as a perfect score.
+
     Parameters
     ----------
     T_s
@@ -85,19 +90,19 @@ def compute_metrics(
     pack = phase == 1
     out: dict = {}
     ev = v - v_d
-    out["fill"] = {
-        "mean_abs_v_error_mm_s": float(np.mean(np.abs(ev[fill])) / MM) if fill.any() else 0.0,
-        "max_v_violation_mm_s": _pos(v_d[fill] - v[fill]) / MM,
-        "max_p_overshoot_bar": _pos(p_h[fill] - p_limit) / BAR,
-        "duration_s": float(fill.sum() * T_s),
-    }
-    out["pack"] = {
-        "mean_abs_p_error_bar": float(np.mean(np.abs(p_h[pack] - p_d[pack])) / BAR)
-        if pack.any()
-        else 0.0,
-        "max_v_violation_mm_s": _pos(v_d[pack] - v[pack]) / MM,
-        "duration_s": float(pack.sum() * T_s),
-    }
+    if fill.any():  # a phase that never ran has no metrics (absent, not 0)
+        out["fill"] = {
+            "mean_abs_v_error_mm_s": float(np.mean(np.abs(ev[fill])) / MM),
+            "max_v_violation_mm_s": _pos(v_d[fill] - v[fill]) / MM,
+            "max_p_overshoot_bar": _pos(p_h[fill] - p_limit) / BAR,
+            "duration_s": float(fill.sum() * T_s),
+        }
+    if pack.any():
+        out["pack"] = {
+            "mean_abs_p_error_bar": float(np.mean(np.abs(p_h[pack] - p_d[pack])) / BAR),
+            "max_v_violation_mm_s": _pos(v_d[pack] - v[pack]) / MM,
+            "duration_s": float(pack.sum() * T_s),
+        }
     extra: dict = {}
     if pack.any():
         i = int(np.argmax(pack))
@@ -182,14 +187,14 @@ def run_metrics(
         p_d=p_d, p_limit=scenario.p_limit, n_p=cols["n_p"], tau_el=cols["tau_el"],
         t_pack=cols["t_pack"], machine=machine,
     )  # fmt: skip
-    out = {"fill": received["fill"], "pack": received["pack"], "extra": received["extra"]}
+    out = {k: received[k] for k in ("fill", "pack", "extra") if k in received}
     if "x_s_true" in cols and np.isfinite(cols["x_s_true"]).all():
         truth = compute_metrics(
             T_s=T_s, phase=cols["phase"], x_s=cols["x_s_true"], p_h=cols["p_h_true"],
             v_d=np.interp(cols["x_s_true"], vx, vv), p_d=p_d, p_limit=scenario.p_limit,
             v_s=cols["v_s_true"],
         )  # fmt: skip
-        out["truth"] = {"fill": truth["fill"], "pack": truth["pack"]}
+        out["truth"] = {k: truth[k] for k in ("fill", "pack") if k in truth}
     us = cols["solve_us"][np.isfinite(cols["solve_us"])]
     it = cols["iterations"][np.isfinite(cols["iterations"])]
     out["solver"] = {
@@ -199,3 +204,45 @@ def run_metrics(
         "max_iterations": int(it.max()) if it.size else None,
     }
     return out
+
+
+def phase_lines(m: dict) -> list[str]:
+    """The metrics of filling and packing (Tab. I/II) as one line each; a phase that never
+    ran says so instead of showing zeros. Empty if no cycle ran (no ``fill`` block)."""
+    if "fill" not in m:
+        return []
+    f = m["fill"]
+    lines = [
+        f"filling  {f['duration_s']:.3f} s: mean |v_s - v_s^d| "
+        f"{f['mean_abs_v_error_mm_s']:.2f} mm/s, max v_s < v_s^d "
+        f"{f['max_v_violation_mm_s']:.2f} mm/s, max p_h over p_h^max "
+        f"{f['max_p_overshoot_bar']:.2f} bar"
+    ]
+    p = m.get("pack")
+    if p:
+        lines.append(
+            f"packing  {p['duration_s']:.3f} s: mean |p_h - p_h^d| "
+            f"{p['mean_abs_p_error_bar']:.3f} bar, max v_s < v_s^d "
+            f"{p['max_v_violation_mm_s']:.2f} mm/s"
+        )
+    else:
+        lines.append("packing  never reached: no packing metrics")
+    return lines
+
+
+def limit_line(extra: dict) -> str | None:
+    """The drive limits the measured signals went beyond, in one line (None without the
+    limit checks): ``n_p`` over ``n_max``, ``dn_p/dt`` outside ``dn_min..dn_max`` (the
+    difference of the measured speed over one cycle), ``tau_el`` over ``tau_max``."""
+    keys = (
+        ("n_p_limit_violation_rpm", "|n_p| over n_max by {:.0f} rpm"),
+        ("dn_p_limit_violation_rpm_s", "dn_p/dt outside its limits by {:.0f} rpm/s"),
+        ("tau_el_limit_violation_Nm", "|tau_el| over tau_max by {:.1f} Nm"),
+    )
+    have = [(extra[k], text) for k, text in keys if extra.get(k) is not None]
+    if not have:
+        return None
+    over = [text.format(v) for v, text in have if v > 0]
+    if not over:
+        return "drive limits: measured speed, acceleration and torque within them"
+    return "drive limits (measured): " + ", ".join(over)
