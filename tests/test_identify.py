@@ -185,7 +185,10 @@ def test_identify_against_the_fake_inverter_recovers_the_plant(tmp_path_factory)
     # what each experiment's run said about itself (held cycles, rejected frames, the bus), so
     # that a failure below can be told apart from a run that went differently
     runs = {
-        e: (out / e / "events.csv").read_text().splitlines()[1:]
+        e: (
+            (out / e / "cycles.csv").read_text().count("\n") - 1,
+            (out / e / "events.csv").read_text().splitlines()[1:][:20],
+        )
         for e in ("compression-rear", "compression-front", "speed-step")
     }
     for name, d in res["parameters"].items():
@@ -193,7 +196,8 @@ def test_identify_against_the_fake_inverter_recovers_the_plant(tmp_path_factory)
         assert abs(d["start"] / true - 1) > 0.29, name
         assert abs(d["identified"] / true - 1) < TOL[name], (name, d, res["experiments"], runs)
         assert d["ci95"][0] < d["identified"] < d["ci95"][1]
-        assert abs(d["identified"] - true) < 4 * d["std"], (name, d)  # honest confidence
+        # honest confidence
+        assert abs(d["identified"] - true) < 4 * d["std"], (name, d, res["experiments"], runs)
         assert abs(d["rel_error"]) < TOL[name]
     assert all(e["p_h_max_bar"] < 80 for e in res["experiments"])
     back = load_machine(out / "machine-identified.yaml")
