@@ -214,3 +214,7 @@ def test_a_paused_listener_counts_exactly_the_frames_it_lost(listened):
     assert not at_end, "it read on to the end of the run"
     assert bus.rx_overruns == len(errors)
     assert bus.rx_lost == sum(sizes)
+
+
+# processes on the bus: deselect with -m "not slow" for a quick run (README)
+pytestmark = pytest.mark.slow

@@ -343,3 +343,7 @@ def _yaml_of(m, key):
         "dn_max_rpm_s": d.dn_max / RPM,
         "delay_cycles": d.delay_cycles,
     }[key]
+
+
+# processes on the bus: deselect with -m "not slow" for a quick run (README)
+pytestmark = pytest.mark.slow

@@ -692,3 +692,7 @@ def test_nmt_reset_node_restores_the_option_codes(master: Master, inverter: Fake
     assert [drive.sdo[i].raw for i in (0x605A, 0x605E, 0x6007)] == [2, 2, 1]
     assert inverter.servo.sm.quick_stop_option_code == 2
     assert inverter.servo.abort_connection_option == 1
+
+
+# processes on the bus: deselect with -m "not slow" for a quick run (README)
+pytestmark = pytest.mark.slow

@@ -7,6 +7,7 @@ import subprocess
 import sys
 
 import can
+import pytest
 
 
 def test_demo_end_to_end(tmp_path):
@@ -36,3 +37,7 @@ def test_demo_end_to_end(tmp_path):
     assert (out / "report.md").read_text().count("setpoints_sha256") == 2
     # the fake-inverter child of each test was stopped and exited cleanly
     assert all(m["fake_inverter_exit"] == 0 for m in res["tests"].values())
+
+
+# processes on the bus: deselect with -m "not slow" for a quick run (README)
+pytestmark = pytest.mark.slow

@@ -887,3 +887,7 @@ def test_heartbeat_follows_the_injected_clock(machine: Any, mold: Any, codec: Fr
         inv.close()
         bus.shutdown()
         probe.shutdown()
+
+
+# processes on the bus: deselect with -m "not slow" for a quick run (README)
+pytestmark = pytest.mark.slow

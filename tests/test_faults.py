@@ -376,3 +376,7 @@ def test_a_controller_that_overruns_its_deadline_is_stopped(tmp_path):
     assert sv["stop_reason"] == "controller_overrun"
     assert 200 + 19 <= sv["stop_cycle"] <= 200 + 19 + 5
     assert state is DriveState.SWITCH_ON_DISABLED
+
+
+# processes on the bus: deselect with -m "not slow" for a quick run (README)
+pytestmark = pytest.mark.slow

@@ -370,3 +370,7 @@ def test_immhil_log_counts_error_frames_and_does_not_warn_with_a_peer(tmp_path, 
 def test_immhil_log_needs_a_file_unless_list(capsys):
     assert main(["log", "--bus", "local"]) == 2
     assert "give the output log file" in capsys.readouterr().err
+
+
+# processes on the bus: deselect with -m "not slow" for a quick run (README)
+pytestmark = pytest.mark.slow

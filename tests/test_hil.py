@@ -200,3 +200,7 @@ def test_report_regenerates_from_the_run_and_from_the_plain_frame_log(lockstep_r
     (cut / "cycles.csv").write_text(text[: len(text) // 2])
     c = build_report(cut, machine=machine)
     assert 0 < c["cycles"] < hil["cycles"]
+
+
+# processes on the bus: deselect with -m "not slow" for a quick run (README)
+pytestmark = pytest.mark.slow

@@ -249,3 +249,10 @@ def test_screw_stops_at_the_front_end_stop(P):
     pressed = (t > 5 * MM / 0.08 + 0.002) & (out[:, 3] > 10 * BAR)
     assert pressed.sum() * h > 0.05  # pressure built up against the stop for > 50 ms
     assert np.all(out[pressed, 0] == 0.0) and np.all(out[pressed, 1] == 0.0)
+
+
+def test_eigenvalues_print_round_off_as_zero():
+    from immhil.plant.analysis import format_eigenvalues
+
+    text = format_eigenvalues(np.array([2.396e-15, -7.56, -35.64 + 653.4j, -35.64 - 653.4j]))
+    assert text == "{0, -7.56, -35.64 +- 653.4i}"

@@ -241,3 +241,7 @@ def test_the_readmes_fault_example_gives_what_it_promises(tmp_path):
         fake.communicate(timeout=30)
     assert p.returncode == 3, stderr
     assert promise in stdout, (promise, stdout[-1500:])
+
+
+# processes on the bus: deselect with -m "not slow" for a quick run (README)
+pytestmark = pytest.mark.slow

@@ -492,7 +492,9 @@ def _tpdo_items(rx: dict, tol: SensorTolerances) -> list[CheckItem]:
                 "TPDO",
                 OK if frac >= tol.min_fraction else (WARN if fresh else FAIL),
                 f"{got} TPDOs for {n_sync} SYNCs, {fresh} fresh (SYNC counter echoed); "
-                f"SYNC at {rx['sync_rate_hz']:.0f} Hz, {rx['late']} waited for late TPDOs",
+                f"SYNC at {rx['sync_rate_hz']:.0f} Hz ({rx['late']} of {n_sync} SYNCs held "
+                "back until the answer to the previous one was in: the check paces itself to "
+                "the nodes, it does not test their timing)",
             )
         )
     return items

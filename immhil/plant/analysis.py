@@ -94,6 +94,12 @@ def operating_points(
     return pts
 
 
+def _num(x: float, e: complex) -> str:
+    """A real part with 4 significant digits; one that is round-off of a zero eigenvalue
+    (below 1e-9 of the largest magnitude around) prints as 0, not as 2.396e-15."""
+    return "0" if abs(x) < 1e-9 * max(1.0, abs(e)) else f"{x:.4g}"
+
+
 def format_eigenvalues(ev: tuple[complex, ...] | np.ndarray) -> str:
     """``{-35.5 +- 696i, -25.0, -7.49}`` in the paper's notation."""
     out = []
@@ -106,7 +112,7 @@ def format_eigenvalues(ev: tuple[complex, ...] | np.ndarray) -> str:
                 if j not in seen and abs(ev[j] - np.conj(e)) < 1e-6 * max(1.0, abs(e)):
                     seen.add(j)
                     break
-            out.append(f"{e.real:.4g} +- {abs(e.imag):.4g}i")
+            out.append(f"{_num(e.real, e)} +- {abs(e.imag):.4g}i")
         else:
-            out.append(f"{e.real:.4g}")
+            out.append(_num(e.real, e))
     return "{" + ", ".join(out) + "}"
