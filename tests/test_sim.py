@@ -118,3 +118,23 @@ def test_write_run_files(setup, tmp_path):
     rows = (tmp_path / "cycles.csv").read_text().splitlines()
     assert len(rows) == res.metrics["cycles"] + 1
     assert rows[0].startswith("k,t_s,phase,x_s_mm,p_h_bar")
+
+
+def test_progress_totals_are_the_nominal_cycles_until_a_run_takes_longer():
+    """The progress bar's total is the scenario's nominal length (2761 cycles ran for an
+    expected ~2760), not the bound with the filling timeout (11502)."""
+    from immhil.control.references import expected_cycles, max_cycles
+
+    sc = load_scenario("form-injection")
+    k_max = max_cycles(sc, 1e-3, 10.0)
+    expected = expected_cycles(sc, 1e-3, k_max)
+    seen: list[tuple[int, int]] = []
+    machine = load_machine("default")
+    res = simulate(
+        machine, load_mold("plate"), sc, build_controller("mpc", machine, sc), seed=0,
+        progress=lambda k, total: seen.append((k, total)),
+    )  # fmt: skip
+    n = res.metrics["cycles"]
+    assert abs(n - expected) < 0.05 * expected and expected < k_max / 2
+    assert all(total == expected for k, total in seen if k < expected)
+    assert all(k < total <= n + 1 for k, total in seen if k >= expected)  # no jump to k_max

@@ -121,6 +121,32 @@ def packing_duration(scenario: object) -> float:
     return float(scenario.pack_t[-1] if dur is None else dur)
 
 
+def expected_cycles(scenario: object, T_s: float, k_max: int) -> int:
+    """The cycles the scenario takes when the screw follows ``x_s^d(t)`` of (20): the nominal
+    filling time (to the switch-over position, or the switch-over time) plus packing; the
+    bound ``k_max`` for a pressure switch-over, whose time no reference tells. For progress
+    displays (:func:`progress_total`)."""
+    sw = scenario.switchover
+    if sw.kind is SwitchoverKind.TIME:
+        t_fill = float(sw.value)
+    elif sw.kind is SwitchoverKind.POSITION:
+        refs = References(scenario, T_s)
+        below = np.flatnonzero(refs.xd_table <= float(sw.value))
+        if below.size == 0:
+            return k_max
+        t_fill = float(below[0]) * T_s
+    else:
+        return k_max
+    return min(k_max, int(math.ceil((t_fill + packing_duration(scenario)) / T_s)) + 1)
+
+
+def progress_total(k: int, expected: int, k_max: int) -> int:
+    """The total a progress display shows at cycle ``k``: the nominal cycles
+    (:func:`expected_cycles`) while the run is within them, then just above ``k`` (the run
+    is nearly done: no jump to the bound ``k_max``)."""
+    return expected if k < expected else min(k_max, k + 1)
+
+
 def max_cycles(scenario: object, T_s: float, fill_timeout: float) -> int:
     """Upper bound of the cycles of one injection cycle: filling timeout plus packing."""
     return int(math.ceil((fill_timeout + packing_duration(scenario)) / T_s)) + 2

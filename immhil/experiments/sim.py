@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from immhil.bus.codec import FrameCodec
-from immhil.control.references import Phase, max_cycles
+from immhil.control.references import Phase, expected_cycles, max_cycles, progress_total
 from immhil.emulator.sync import DriveEmulation
 from immhil.gateway.decode import GatewayCodec
 from immhil.record.cycles import write_cycles
@@ -106,6 +106,7 @@ def simulate(
     drive = DriveEmulation(plant, mold, codec, scenario.x_start, seed=seed)
     gw = GatewayCodec(codec)
     k_max = max_cycles(scenario, T_s, fill_timeout)
+    expected = expected_cycles(scenario, T_s, k_max)  # the progress total while it holds
     rec = RunRecord(CYCLE_COLUMNS, k_max, ReferenceColumns.of(scenario, T_s))
     unit = drive.unit
     logic = getattr(controller, "logic", None)
@@ -127,7 +128,7 @@ def simulate(
             n_d, *controller_values(controller, logic, k),
         ))  # fmt: skip
         if progress is not None and k % 100 == 0:
-            progress(k, k_max)
+            progress(k, progress_total(k, expected, k_max))
         if ph is Phase.FILL and k * T_s >= fill_timeout:
             break
         if ph is Phase.DONE:

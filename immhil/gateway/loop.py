@@ -42,7 +42,7 @@ import numpy as np
 from immhil.bus.codec import FrameCodec
 from immhil.bus.errframes import is_rx_overrun
 from immhil.control.controller import Measurement
-from immhil.control.references import Phase, max_cycles
+from immhil.control.references import Phase, expected_cycles, max_cycles, progress_total
 from immhil.gateway.decode import GatewayCodec
 from immhil.gateway.safety import RX_COMPLETE, RX_TPDO, SafetyMonitor, StopReason, safe_stop
 from immhil.record.metrics import interpolate_held, run_metrics
@@ -178,8 +178,9 @@ def _interpreter_for_the_loop(switch_s: float) -> Iterator[None]:
 
 @contextlib.contextmanager
 def _progress_thread(
-    progress: Callable[[int, int], None] | None, record: RunRecord, period: float
-) -> Iterator[None]:
+    progress: Callable[[int, int], None] | None, record: RunRecord, period: float,
+    expected: int,
+) -> Iterator[None]:  # fmt: skip
     """``progress(rows, max_cycles)`` every ``period`` from a thread of its own, and once at
     the end: never from the loop thread while it runs."""
     if progress is None:
@@ -187,9 +188,12 @@ def _progress_thread(
         return
     done = threading.Event()
 
+    def total() -> int:  # the nominal cycles, then just above the cycles run
+        return progress_total(record.n, expected, record.max_cycles)
+
     def poll() -> None:
         while not done.wait(period):
-            progress(record.n, record.max_cycles)
+            progress(record.n, total())
 
     th = threading.Thread(target=poll, name="immhil-progress", daemon=True)
     th.start()
@@ -198,7 +202,7 @@ def _progress_thread(
     finally:
         done.set()
         th.join()
-        progress(record.n, record.max_cycles)
+        progress(record.n, total())
 
 
 class CyclicLoop:
@@ -262,6 +266,7 @@ class CyclicLoop:
         if logger is not None:
             self.monitor.on_event = logger.event
         k_max = max_cycles(scenario, T_s, options.fill_timeout)
+        self.expected = expected_cycles(scenario, T_s, k_max)
         self.record = RunRecord(CYCLE_COLUMNS, k_max, ReferenceColumns.of(scenario, T_s))
         self.stats = CycleStats()
         self.budget = None if options.lockstep else 0.9 * T_s
@@ -285,7 +290,7 @@ class CyclicLoop:
                 self.logger.follow(self.record)
             try:
                 with (
-                    _progress_thread(progress, self.record, o.progress_s),
+                    _progress_thread(progress, self.record, o.progress_s, self.expected),
                     _interpreter_for_the_loop(o.switch_interval_s),
                 ):
                     signalled = self._cycles()
