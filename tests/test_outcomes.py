@@ -203,7 +203,12 @@ def test_fake_inverter_ends_on_any_number_of_signals(tmp_path):
         assert "Traceback" not in stderr
 
 
-def test_an_interrupted_demo_says_its_results_are_partial(tmp_path):
+@pytest.mark.parametrize(
+    ("sigs", "status"),
+    [([signal.SIGINT], 130), ([signal.SIGINT, signal.SIGTERM, signal.SIGINT], 130)],
+    ids=["sigint", "three-signals"],
+)
+def test_an_interrupted_demo_says_its_results_are_partial(tmp_path, sigs, status):
     out = tmp_path / "demo"
     p = _immhil("demo", "--out", str(out))
     deadline = time.monotonic() + 180
@@ -212,12 +217,15 @@ def test_an_interrupted_demo_says_its_results_are_partial(tmp_path):
         if csv.exists() and csv.read_text().count("\n") > 200:
             break
         time.sleep(0.05)
-    p.send_signal(signal.SIGINT)
+    for s in sigs:
+        p.send_signal(s)
+        time.sleep(0.003)
     stdout, stderr = p.communicate(timeout=120)
-    assert p.returncode == 130, stderr
+    assert p.returncode == status, stderr
     assert "Traceback" not in stderr
     last = stdout.strip().splitlines()[-1]
     assert last.startswith("partial results in") and "interrupted by SIGINT" in last
+    assert "PARTIAL: the demo was interrupted" in (out / "report.md").read_text()
 
 
 def test_the_readmes_fault_example_gives_what_it_promises(tmp_path):

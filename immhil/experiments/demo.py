@@ -116,14 +116,15 @@ def run_demo(
             # plant.csv, held cycles and a stop marked (immhil.experiments.report)
             files.append(run_plot(test_dir, machine, test_dir / "run.png", scenario=sc))
         report = out_dir / "report.md"
-        report.write_text(_report(results, realtime))
+        interrupted = stop is not None and stop.is_set()
+        report.write_text(_report(results, realtime, interrupted))
         files.append(report)
     finally:
         shutil.rmtree(chan_root, ignore_errors=True)
     return {"tests": results, "files": [str(f) for f in files]}
 
 
-def _report(results: dict[str, dict], realtime: bool) -> str:
+def _report(results: dict[str, dict], realtime: bool, interrupted: bool = False) -> str:
     lines = [
         "# immhil demo",
         "",
@@ -131,6 +132,13 @@ def _report(results: dict[str, dict], realtime: bool) -> str:
         f"({'real time' if realtime else 'lockstep, virtual time'}).",
         "",
     ]
+    if interrupted:
+        done = ", ".join(results) or "none"
+        lines += [
+            f"**PARTIAL: the demo was interrupted (SIGINT/SIGTERM) after {len(results)} of "
+            f"{len(DEMO_TESTS)} tests (ran: {done}); the last one ramped down early.**",
+            "",
+        ]
     for name, m in results.items():
         if "fill" not in m:  # stopped before its first cycle
             lines += [f"## {name} (mold {m.get('mold')})", "", "- no cycle ran", ""]
