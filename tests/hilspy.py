@@ -51,8 +51,8 @@ def spied_lockstep_run(
     spies: dict[str, BusSpy] = {}
     real_open = hil.open_gateway_buses
 
-    def spied_open(cfg_: Any, channel: str | None = None) -> tuple[Any, Any]:
-        service, cyclic = real_open(cfg_, channel)
+    def spied_open(cfg_: Any, channel: str | None = None, *nodes: int) -> tuple[Any, Any]:
+        service, cyclic = real_open(cfg_, channel, *nodes)
         spies["service"], spies["cyclic"] = BusSpy(service), BusSpy(cyclic, after_send)
         return service, cyclic
 

@@ -78,6 +78,39 @@ def frame_log_of(args: argparse.Namespace) -> str | None:
     return getattr(args, "frame_log", None)
 
 
+def _node_id(value: str) -> int:
+    """argparse type of ``--drive-node`` / ``--sensor-node``: a CANopen node id 1..127."""
+    try:
+        node = int(value, 0)
+    except ValueError:
+        node = 0
+    if not 1 <= node <= 127:
+        raise argparse.ArgumentTypeError(f"{value!r} is not a CANopen node id (1..127)")
+    return node
+
+
+def add_target_arguments(p: argparse.ArgumentParser) -> None:
+    """``--devices DIR``, ``--drive-node N``, ``--sensor-node N``: the drive the gateway
+    brings up (its EDS files and node ids)."""
+    p.add_argument(
+        "--devices",
+        default=None,
+        metavar="DIR",
+        help="directory with the target's drive.eds and sensor.eds (default: immhil's own "
+        "devices/); the bring-up writes immhil's PDO mapping adapted to them (objects the "
+        "drive lacks, such as the SYNC counter echo 0x2010, are left out), e.g. --devices "
+        "devices/vendor --drive-node 5",
+    )
+    p.add_argument(
+        "--drive-node", type=_node_id, default=1, metavar="N",
+        help="CANopen node id of the drive, 1..127 (default: 1)",
+    )  # fmt: skip
+    p.add_argument(
+        "--sensor-node", type=_node_id, default=2, metavar="N",
+        help="CANopen node id of the sensor interface, 1..127 (default: 2)",
+    )  # fmt: skip
+
+
 def cmd_run(args: argparse.Namespace, out: Out) -> int:
     """The gateway: bring-up, one injection cycle over the bus, shut-down."""
     from pathlib import Path
@@ -97,6 +130,11 @@ def cmd_run(args: argparse.Namespace, out: Out) -> int:
     scenario = load_scenario(args.scenario)
     safety = load_safety(args.safety)
     ctrl = build_controller(args.controller, machine, scenario)
+    if args.drive_node == args.sensor_node:
+        raise ConfigError("--drive-node and --sensor-node must differ", value=args.drive_node)
+    devices = Path(args.devices) if args.devices else None
+    if devices is not None and not devices.is_dir():
+        raise ConfigError("--devices: no such directory", file=str(devices))
     out_dir = Path(args.out) if args.out else None
     mode = "lockstep" if args.lockstep else "real-time"
     with stop_on_signals() as stop:
@@ -123,6 +161,9 @@ def cmd_run(args: argparse.Namespace, out: Out) -> int:
                 node_timeout=args.node_timeout,
                 progress=progress,
                 safety=safety,
+                devices_dir=devices,
+                drive_node=args.drive_node,
+                sensor_node=args.sensor_node,
             )
         # still under the handlers: a late signal cannot cut the metrics or the summary
         print_metrics(out, m)
@@ -204,6 +245,11 @@ def add_subparser(subparsers: Any) -> None:
         "--controller mpc --out runs/hil1\n"
         "  immhil run --bus local --scenario form-injection --lockstep --out runs/hil2 "
         "--frame-log frames.asc\n"
+        "Another drive (its EDS files in a directory, its node id):\n"
+        "  immhil fake-inverter --bus local --mold plate --devices devices/vendor "
+        "--drive-node 5\n"
+        "  immhil run --bus local --scenario form-injection --lockstep --devices "
+        "devices/vendor --drive-node 5\n"
         "A run that ends early says why in its last line and in metrics.json (completed, "
         "stop_reason).",
     )
@@ -229,5 +275,6 @@ def add_subparser(subparsers: Any) -> None:
         default="default",
         help="safety supervision: name under configs/safety/ or YAML path",
     )
+    add_target_arguments(p)
     add_json_argument(p)
     p.set_defaults(func=cmd_run)

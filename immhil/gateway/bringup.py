@@ -37,7 +37,7 @@ from immhil.bus.cia402 import (
     DriveState,
     state_from_statusword,
 )
-from immhil.bus.codec import FrameCodec, default_devices_dir
+from immhil.bus.codec import FrameCodec, PdoLayout, default_devices_dir, load_device
 from immhil.bus.sdo import sdo_read, sdo_write, sdo_write_verify
 from immhil.errors import DriveFault
 from immhil.gateway.loop import CyclicLoop, LoopOptions, LoopResult
@@ -46,6 +46,160 @@ from immhil.gateway.safety import SafetyMonitor
 from immhil.units import UM
 
 log = logging.getLogger(__name__)
+
+FRAME_PDOS: tuple[tuple[str, str, str], ...] = (
+    ("setpoint", "drive", "RPDO1"),
+    ("drive_tpdo1", "drive", "TPDO1"),
+    ("drive_tpdo2", "drive", "TPDO2"),
+    ("sensor", "sensor", "TPDO1"),
+)
+"""Per cyclic frame of the codec: the device and the PDO that carries it."""
+ECHO_OBJECTS = frozenset({0x2010, 0x2011, 0x2103})
+"""The optional counters of immhil's frames: drive SYNC counter echo 0x2010, setpoint counter
+0x2011, sensor SYNC counter echo 0x2103. A target device without one gets a mapping without it."""
+PDO_TRANSMISSION_TYPE = 1
+"""Transmission type the bring-up writes into every cyclic PDO: synchronous, every SYNC."""
+_COB_ID_INVALID = 0x80000000
+_COB_ID_NO_RTR = 0x40000000
+
+
+def gateway_codec(
+    devices_dir: Path | None = None,
+    drive_node: int = 1,
+    sensor_node: int = 2,
+    rated_torque_Nm: float = 220.0,
+) -> FrameCodec:
+    """The codec of the PDO mapping the gateway writes into a target drive and sensor.
+
+    The mapping is immhil's own (the EDS default mapping of ``devices/drive.eds`` and
+    ``devices/sensor.eds``: the frames the loop needs) adapted to the target's description in
+    ``devices_dir``: an echo or counter object (:data:`ECHO_OBJECTS`) the target lacks is left
+    out (the frame then has no echo: ``FrameLayout.has_echo`` False), the COB-IDs are the
+    target's defaults for its node ids, every PDO is synchronous (transmission type 1). The
+    SYNC has immhil's counter (0x1019) if the target drive has 0x1019, else none.
+
+    Parameters
+    ----------
+    devices_dir
+        Directory of the target's ``drive.eds`` and ``sensor.eds``; default immhil's own
+        (the result is then the codec of the EDS default mapping).
+    drive_node, sensor_node
+        CANopen node ids of the target.
+    rated_torque_Nm
+        Motor rated torque the torque fields refer to.
+
+    Raises
+    ------
+    ConfigError
+        If an EDS is missing or invalid, or the target cannot map an object a frame needs.
+    """
+    from immhil.errors import ConfigError
+
+    own_dir = default_devices_dir()
+    target_dir = own_dir if devices_dir is None else Path(devices_dir)
+    own, target = {}, {}
+    for name, node in (("drive", drive_node), ("sensor", sensor_node)):
+        path = target_dir / f"{name}.eds"
+        if not path.is_file():
+            raise ConfigError("device description not found", file=str(path))
+        own[name] = load_device(own_dir / f"{name}.eds", node)
+        target[name] = own[name] if target_dir == own_dir else load_device(path, node)
+    layouts = {}
+    for frame, device, pdo in FRAME_PDOS:
+        od = target[device].od
+        mapping = tuple(
+            e for e in own[device].pdo(pdo).mapping if e >> 16 not in ECHO_OBJECTS or e >> 16 in od
+        )
+        layouts[frame] = target[device].layout(
+            pdo, mapping, transmission_type=PDO_TRANSMISSION_TYPE
+        )
+    drive = target["drive"]
+    overflow = own["drive"].sync_overflow if 0x1019 in drive.od else 0
+    return FrameCodec.from_layouts(
+        layouts,
+        sync_cob_id=own["drive"].sync_cob_id if drive.sync_cob_id is None else drive.sync_cob_id,
+        sync_overflow=overflow,
+        rated_torque_Nm=rated_torque_Nm,
+        where=drive.name,
+        file=str(drive.path),
+    )
+
+
+def pdo_objects(pdo: PdoLayout) -> tuple[int, int]:
+    """The communication and the mapping parameter index of ``pdo`` (0x1400/0x1600, ...)."""
+    comm = (0x1400 if pdo.kind == "RPDO" else 0x1800) + pdo.number - 1
+    return comm, comm + 0x200
+
+
+def write_pdo(node, pdo: PdoLayout) -> dict[str, int | list[int]]:
+    """Write ``pdo`` into ``node`` by the CiA 301 procedure and read it back.
+
+    COB-ID with bit 31 (not valid), transmission type, mapping count 0, the entries, the
+    count, the COB-ID valid (bit 30, RTR, as the node had it). Returns what was read back
+    (``cob_id``, ``transmission_type``, ``mapping``).
+
+    Raises
+    ------
+    DriveFault
+        On an SDO abort or timeout, or if the node reads back anything else.
+    """
+    comm, mapi = pdo_objects(pdo)
+    rtr = sdo_read(node, comm, 1) & _COB_ID_NO_RTR
+    cob = rtr | pdo.cob_id
+    sdo_write(node, comm, 1, cob | _COB_ID_INVALID, 4)
+    sdo_write(node, comm, 2, pdo.transmission_type, 1)
+    sdo_write(node, mapi, 0, 0, 1)
+    for sub, entry in enumerate(pdo.mapping, start=1):
+        sdo_write(node, mapi, sub, entry, 4)
+    sdo_write(node, mapi, 0, len(pdo.mapping), 1)
+    sdo_write(node, comm, 1, cob, 4)
+    count = sdo_read(node, mapi, 0)
+    back = {
+        "cob_id": sdo_read(node, comm, 1),
+        "transmission_type": sdo_read(node, comm, 2),
+        "mapping": [sdo_read(node, mapi, sub) for sub in range(1, count + 1)],
+    }
+    wrote = {"cob_id": cob, "transmission_type": pdo.transmission_type,
+             "mapping": list(pdo.mapping)}  # fmt: skip
+    if back != wrote:
+        diff = ", ".join(
+            f"{k} {_hex(back[k])} (wrote {_hex(wrote[k])})" for k in wrote if back[k] != wrote[k]
+        )
+        raise DriveFault(
+            f"node {node.id}: {pdo.name} (0x{comm:04X}/0x{mapi:04X}) reads back {diff}"
+        )
+    return back
+
+
+def _hex(value: int | list[int]) -> str:
+    if isinstance(value, list):
+        return "[" + ", ".join(f"0x{v:08X}" for v in value) + "]"
+    return f"0x{value:X}"
+
+
+def write_sync_parameters(node, codec: FrameCodec, period_us: int) -> dict[str, int]:
+    """The SYNC parameters of ``node``, written and read back: 0x1005 (if it differs), 0x1006
+    = 0, 0x1019 = the codec's counter overflow (writable only while 0x1006 is 0), 0x1006 =
+    ``period_us``. Objects the node's EDS lacks are left alone. Returns what was read back.
+
+    Raises
+    ------
+    DriveFault
+        On an SDO abort or timeout, or a read-back that differs.
+    """
+    od = node.object_dictionary
+    back = {}
+    if 0x1005 in od and sdo_read(node, 0x1005) & 0x7FF != codec.sync_id:
+        sdo_write_verify(node, 0x1005, 0, codec.sync_id, 4)
+    if 0x1019 in od:
+        if 0x1006 in od:
+            sdo_write(node, 0x1006, 0, 0, 4)
+        sdo_write_verify(node, 0x1019, 0, codec.sync_overflow, 1)
+        back["sync_overflow"] = codec.sync_overflow
+    if 0x1006 in od:
+        sdo_write_verify(node, 0x1006, 0, period_us, 4)
+        back["cycle_period_us"] = period_us
+    return back
 
 
 class Gateway:
@@ -58,11 +212,13 @@ class Gateway:
     machine
         Machine parameters (limits written to the drive, controller model).
     codec
-        Frame codec.
+        Frame codec: the PDO mapping the bring-up writes into the nodes; default
+        :func:`gateway_codec` for ``devices_dir`` and the node ids.
     drive_node, sensor_node
         CANopen node ids.
     devices_dir
-        Directory of the EDS files (object dictionaries of the remote nodes).
+        Directory of the target's EDS files (``drive.eds``, ``sensor.eds``: the object
+        dictionaries of the remote nodes); default immhil's own ``devices/``.
     """
 
     def __init__(
@@ -80,8 +236,8 @@ class Gateway:
         import canopen
 
         self.machine = machine
-        self.codec = codec or FrameCodec.from_devices(
-            devices_dir, rated_torque_Nm=machine.drive.tau_max
+        self.codec = codec or gateway_codec(
+            devices_dir, drive_node, sensor_node, rated_torque_Nm=machine.drive.tau_max
         )
         self.cyclic = cyclic_bus
         self.network = canopen.Network(service_bus)
@@ -140,8 +296,11 @@ class Gateway:
                 ) from err
 
     def bring_up(self, timeout: float = 5.0) -> dict:
-        """Nodes up, identity read, limits and cycle time written and verified, CSV mode,
-        NMT operational, CiA 402 stepped to 'operation enabled'. Returns what was read."""
+        """Nodes up, identity read, SYNC parameters and the codec's PDO mapping written and
+        read back (:func:`write_sync_parameters`, :func:`write_pdo`), limits and cycle time
+        written and verified, CSV mode, NMT operational, CiA 402 stepped to 'operation
+        enabled'. Returns what was read (``identity``, ``sync``, ``pdos`` per frame,
+        ``rated_torque_mNm``)."""
         self.wait_for_nodes(timeout)
         for name, node in (("drive", self.drive), ("sensor", self.sensor)):
             self.identity[name] = {
@@ -151,6 +310,16 @@ class Gateway:
                 "revision": self._sdo_read(node, 0x1018, 3),
                 "serial": self._sdo_read(node, 0x1018, 4),
             }
+        period_us = round(self.machine.drive.T_s * 1e6)
+        nodes = {"drive": self.drive, "sensor": self.sensor}
+        sync = {
+            name: write_sync_parameters(node, self.codec, period_us)
+            for name, node in nodes.items()
+        }
+        pdos = {
+            frame: write_pdo(nodes[device], self.codec.layouts[frame].pdo)
+            for frame, device, _ in FRAME_PDOS
+        }
         from immhil.bus import driveparams
 
         # limits and cycle time from the machine YAML, written and read back (one table)
@@ -161,7 +330,12 @@ class Gateway:
         for node in (self.drive, self.sensor):
             node.nmt.state = "OPERATIONAL"
         self.enable()
-        return {"identity": self.identity, "rated_torque_mNm": rated_mNm}
+        return {
+            "identity": self.identity,
+            "sync": sync,
+            "pdos": pdos,
+            "rated_torque_mNm": rated_mNm,
+        }
 
     def enable(self) -> None:
         """CiA 402: fault reset if needed, then shutdown, switch on, enable operation."""
@@ -243,4 +417,13 @@ class Gateway:
         return loop.run(progress)
 
 
-__all__ = ["Gateway"]
+__all__ = [
+    "ECHO_OBJECTS",
+    "FRAME_PDOS",
+    "PDO_TRANSMISSION_TYPE",
+    "Gateway",
+    "gateway_codec",
+    "pdo_objects",
+    "write_pdo",
+    "write_sync_parameters",
+]

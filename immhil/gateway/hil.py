@@ -143,10 +143,12 @@ def service_filters(drive_node: int = 1, sensor_node: int = 2) -> list[dict]:
     return [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in ids]
 
 
-def open_gateway_buses(cfg: BusConfig, channel: str | None = None):
+def open_gateway_buses(
+    cfg: BusConfig, channel: str | None = None, drive_node: int = 1, sensor_node: int = 2
+):
     """The service and the cyclic bus of the gateway on the same channel."""
     kw = {} if channel is None else {"channel": channel}
-    service = open_bus(cfg, can_filters=service_filters(), **kw)
+    service = open_bus(cfg, can_filters=service_filters(drive_node, sensor_node), **kw)
     try:
         cyclic = open_bus(cfg, **kw)
     except BusError:
@@ -183,6 +185,9 @@ def run_hil(
     fake: FakeInverterProcess | None = None,
     safety: object | None = None,
     lockstep_timeout_s: float = 2.0,
+    devices_dir: Path | None = None,
+    drive_node: int = 1,
+    sensor_node: int = 2,
 ) -> dict:
     """Bring the drive up, run one injection cycle, shut the drive down; returns metrics.
 
@@ -195,7 +200,11 @@ def run_hil(
     ('ready to switch on') on every exit path that can reach it; the logs are closed and
     flushed on every exit path. ``safety`` is the :class:`~immhil.config.SafetyParams` of
     the supervision (default: the built-in defaults); ``metrics["safety"]["stop_reason"]``
-    says whether and why the gateway stopped the machine.
+    says whether and why the gateway stopped the machine. ``devices_dir``, ``drive_node`` and
+    ``sensor_node`` describe the target (its ``drive.eds`` and ``sensor.eds``, default immhil's
+    own, nodes 1 and 2): the bring-up writes the PDO mapping of
+    :func:`~immhil.gateway.bringup.gateway_codec` for it (``metrics["bring_up"]["pdos"]``
+    is what it read back).
     """
     logger = None
     if out_dir is not None:  # the tap first: it sees every frame of the gateway's buses
@@ -204,9 +213,12 @@ def run_hil(
     gw = None
     reached = False  # the nodes answered: the drive is there to be disabled on the way out
     try:
-        service, cyclic = open_gateway_buses(cfg, channel)
+        service, cyclic = open_gateway_buses(cfg, channel, drive_node, sensor_node)
         buses = (cyclic, service)
-        gw = Gateway(service, cyclic, machine)
+        gw = Gateway(
+            service, cyclic, machine, drive_node=drive_node, sensor_node=sensor_node,
+            devices_dir=devices_dir,
+        )  # fmt: skip
         t_end = time.monotonic() + node_timeout
         while True:
             try:

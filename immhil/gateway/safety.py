@@ -5,7 +5,8 @@ the MPC or the estimator:
 
 * :class:`SafetyMonitor` looks at every frame the loop receives and at every setpoint it is
   about to send. It accepts a cycle's three TPDOs only if they have the right length and echo
-  this SYNC; it rejects (and counts) everything else: stale and duplicated frames, wrong DLC,
+  this SYNC (a frame without an echo field: if it came after this SYNC); it rejects (and
+  counts) everything else: stale and duplicated frames, wrong DLC,
   unknown ids, a sensor status with an error bit, values outside the sensors' measuring range
   and jumps no screw can make. A cycle without a valid set holds the last valid measurement
   (``fresh=False``: the controller predicts). It trips, and so asks for a safe stop, on
@@ -194,6 +195,8 @@ class SafetyMonitor:
         self.T_s = d.T_s
         self.tpdo_ids = (codec.drive_tpdo1_id, codec.drive_tpdo2_id, codec.sensor_tpdo_id)
         self.lengths = tuple(codec.frames[i].length for i in self.tpdo_ids)
+        self.echo_at = tuple(_echo_offset(codec, i) for i in self.tpdo_ids)
+        """Per TPDO: the byte of its SYNC counter echo, None without one (see :meth:`frame`)."""
         self.emcy_ids = {cob_emcy(drive_node): "drive", cob_emcy(sensor_node): "sensor"}
         self.hb_ids = {cob_heartbeat(drive_node): "drive", cob_heartbeat(sensor_node): "sensor"}
         self.known_ids = {
@@ -252,6 +255,12 @@ class SafetyMonitor:
     def frame(self, aid: int, data: bytes | bytearray, now: float) -> int:
         """Classify one received frame.
 
+        A TPDO answers this SYNC if its echo field (when the frame has one and the SYNC a
+        counter) holds this SYNC's counter. A TPDO without an echo answers the SYNC it was
+        received after: one received between :meth:`begin_cycle` and the next is this
+        cycle's (the bus delivers in one order, a TPDO after the SYNC that caused it; a
+        second one of the same id in the cycle is a duplicate).
+
         Returns :data:`RX_COMPLETE` if it completed this cycle's set of TPDOs,
         :data:`RX_TPDO` if it is a TPDO of this SYNC but the set is not complete yet (the
         drive is answering this SYNC), :data:`RX_OTHER` otherwise (rejected frames included:
@@ -263,9 +272,10 @@ class SafetyMonitor:
                 if len(data) != self.lengths[i]:
                     self._reject(Reject.WRONG_DLC, f"0x{aid:03X} with {len(data)} bytes")
                     return RX_OTHER
-                if data[-1] != self._counter:
+                at = self.echo_at[i]
+                if at is not None and data[at] != self._counter:
                     self._reject(
-                        Reject.STALE, f"0x{aid:03X} echoes SYNC {data[-1]}, not {self._counter}"
+                        Reject.STALE, f"0x{aid:03X} echoes SYNC {data[at]}, not {self._counter}"
                     )
                     return RX_OTHER
                 if self.got[i] is not None:
@@ -489,6 +499,18 @@ class SafetyMonitor:
             "rejected": dict(self.counters.rejected),
             "events": len(self.events),
         }
+
+
+def _echo_offset(codec: FrameCodec, cob_id: int) -> int | None:
+    """The byte offset of the SYNC counter echo in the TPDO ``cob_id``; None if the frame has
+    no echo or the SYNC no counter (then an echo is the node's own count, no proof of which
+    SYNC the frame answers)."""
+    if not codec.sync_overflow:
+        return None
+    for f in codec.frames[cob_id].fields:
+        if f.name == "counter":
+            return f.entry.offset_bits // 8
+    return None
 
 
 def safe_stop(
