@@ -8,7 +8,15 @@ import numpy as np
 import pytest
 
 from immhil.config import available_configs, load_scenario
-from immhil.experiments.families import compare, format_table, metrics_rows, run_one
+from immhil.experiments.families import (
+    compare,
+    format_table,
+    metrics_rows,
+    run_by_run,
+    run_one,
+    strict_win,
+    verdict,
+)
 from immhil.units import BAR
 
 FORM = sorted(s for s in available_configs("scenarios") if s.startswith("form-injection"))
@@ -60,22 +68,25 @@ def test_mpc_beats_the_baseline_on_the_constraints():
     assert np.all(e_mpc < 1.2 * e_soa)
 
 
-# Runs in which the MPC does NOT (yet) beat the SOA, measured (seed 0, default machine):
-# (scenario, mold): (mean |v_s - v_s^d| MPC, SOA [mm/s], max p_h > p_h^max MPC, SOA [bar]).
-# With immhil's tuning (configs/controllers/mpc.yaml) the MPC wins the other 11 runs. Here
-# the SOA's limiter rides 1.6-2.3 bar above the 50 bar limit for 150 ms (0.37-0.53 s; its
-# PI settles with T_n = 50 ms) and so fills faster in the pressure-limited part; the MPC
-# holds that part at +0.5-1 bar. In a pressure-limited phase the velocity is set by the
-# pressure the controller allows, so a controller that keeps the limit better is slower
+# Runs in which the MPC does NOT beat the SOA by the strict per-metric test, measured (seed 0,
+# default machine): (scenario, mold): (mean |v_s - v_s^d| MPC, SOA [mm/s], max p_h > p_h^max
+# MPC, SOA [bar]). With immhil's tuning (configs/controllers/mpc.yaml) the MPC wins the other
+# 11 runs. Here the SOA's limiter rides 1.6-2.3 bar above the 50 bar limit for 150 ms
+# (0.37-0.53 s; its PI settles with T_n = 50 ms) and so fills faster in the pressure-limited
+# part; the MPC holds that part at +0.5-1 bar. In a pressure-limited phase the velocity is set
+# by the pressure the controller allows, so a controller that keeps the limit better is slower
 # there; the MPC makes up for it everywhere else but here (it leads by 0.36 mm/s after the
 # start-up, and the plate mold's limited phase is long at 50 bar). Every tuning that won
 # this run (more Q_xs, less Gamma_ph) overshot the SOA's 1.53 / 2.54 bar at 45 bar, where
 # the SOA happens to overshoot little: docs/results and the issue 4 note have the numbers.
+# By the per-run verdict (issue 16) these runs are trade-offs: TRADE_OFFS below.
 V_LOSS = {
     ("form-injection-p50", "plate"): (7.84, 7.70, 2.37, 3.17),
 }
 # and the runs in which its pressure overshoot is above the SOA's: none
 P_LOSS: set[tuple[str, str]] = set()
+# the runs in which neither controller dominates the other (issue 16): exactly the V_LOSS runs
+TRADE_OFFS = set(V_LOSS) | P_LOSS
 
 
 def _known(scenario, mold):
@@ -84,7 +95,8 @@ def _known(scenario, mold):
         marks.append(
             pytest.mark.xfail(
                 strict=True,
-                reason="MPC does not beat the SOA here yet: see V_LOSS / P_LOSS (issue 4)",
+                reason="strictly a loss on velocity (issue 4), a trade-off by the non-dominated "
+                "verdict (issue 16): see V_LOSS / P_LOSS",
             )
         )
     return pytest.param(scenario, mold, marks=marks)
@@ -92,12 +104,69 @@ def _known(scenario, mold):
 
 @pytest.mark.parametrize(("scenario", "mold"), [_known(s, m) for s in FORM for m in MOLDS])
 def test_mpc_beats_the_baseline_on_velocity_and_pressure(scenario, mold):
-    """Issue 4: in the same run, a strictly lower mean velocity error and no more pressure
-    overshoot than the SOA. Known losses are strict xfails (an XPASS fails: update V_LOSS)."""
+    """Issue 4, the strict per-metric test: in the same run, a strictly lower mean velocity
+    error and no more pressure overshoot than the SOA. Known losses are strict xfails (an
+    XPASS fails: update V_LOSS)."""
     a = run(scenario, "mpc", mold).result.metrics["fill"]
     b = run(scenario, "soa", mold).result.metrics["fill"]
     assert a["mean_abs_v_error_mm_s"] < b["mean_abs_v_error_mm_s"]
     assert a["max_p_overshoot_bar"] <= b["max_p_overshoot_bar"]
+    assert strict_win(a, b)
+
+
+def test_verdict_judges_domination_on_both_metrics():
+    def f(e, p):
+        return {"mean_abs_v_error_mm_s": e, "max_p_overshoot_bar": p}
+
+    base = f(7.70, 3.17)
+    assert verdict(f(7.0, 3.17), base) == "won"  # better on velocity, same overshoot
+    assert verdict(f(7.70, 2.0), base) == "won"  # better on overshoot, same velocity
+    assert verdict(f(7.0, 2.0), base) == "won"
+    assert verdict(f(7.84, 2.37), base) == "trade-off"  # the p50/plate run
+    assert verdict(f(7.0, 4.0), base) == "trade-off"
+    assert verdict(f(7.84, 3.17), base) == "lost"
+    assert verdict(f(7.84, 4.0), base) == "lost"
+    assert verdict(f(7.70, 3.17), base) == "tie"
+    assert verdict(base, f(7.84, 2.37)) == "trade-off"  # not dominated either way
+    assert strict_win(f(7.0, 3.17), base) and not strict_win(f(7.70, 2.0), base)
+
+
+@functools.cache
+def verdicts():
+    cases = [(s, m) for s in FORM for m in MOLDS]
+    return run_by_run(cases, controllers=("mpc",), run=run)
+
+
+@pytest.mark.parametrize(("scenario", "mold"), [(s, m) for s in FORM for m in MOLDS])
+def test_mpc_is_not_dominated_by_the_baseline_in_any_run(scenario, mold):
+    """Issue 16: the per-run verdict. The MPC dominates the SOA (better on one of velocity
+    error and pressure overshoot, no worse on the other) in every run but the TRADE_OFFS,
+    where each is better on one metric, so neither dominates the other."""
+    v = verdicts()
+    got = v.verdict((scenario, mold), "mpc")
+    if (scenario, mold) in TRADE_OFFS:
+        assert got == "trade-off"
+        a, b = v.fill[(scenario, mold)]["mpc"], v.fill[(scenario, mold)]["soa"]
+        assert a["max_p_overshoot_bar"] < b["max_p_overshoot_bar"]  # the MPC keeps the limit
+        assert a["mean_abs_v_error_mm_s"] > b["mean_abs_v_error_mm_s"]  # the SOA fills faster
+    else:
+        assert got == "won"
+
+
+def test_mpc_beats_the_baseline_on_both_metrics_summed_over_all_runs():
+    v = verdicts()
+    mpc, soa = v.summed("mpc"), v.summed("soa")
+    assert mpc["mean_abs_v_error_mm_s"] < soa["mean_abs_v_error_mm_s"]
+    assert mpc["max_p_overshoot_bar"] < soa["max_p_overshoot_bar"]
+    k = v.counts("mpc")
+    n = len(FORM) * len(MOLDS)
+    assert k == {
+        "won": n - len(TRADE_OFFS),
+        "trade-off": len(TRADE_OFFS),
+        "lost": 0,
+        "tie": 0,
+        "strict": n - len(V_LOSS) - len(P_LOSS),
+    }
 
 
 @pytest.mark.parametrize("scenario", ["melt-cushion-stiff", "melt-cushion-soft"])

@@ -15,8 +15,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from immhil.config import available_configs
-from immhil.experiments.families import run_one, validation_suite
+from immhil.experiments.families import form_injection_cases, run_by_run, validation_suite
 from immhil.experiments.montecarlo import TABLES, run_montecarlo, write_result
 
 PAPER = {
@@ -25,48 +24,94 @@ PAPER = {
 }
 
 
-def run_by_run(seed: int) -> list[str]:
-    """Issue 4's question, every form-injection scenario x mold: does the MPC beat the SOA
-    on mean velocity error AND pressure overshoot in the same run? With immhil's tuning
-    (``mpc``) and with the paper's Tab. IV as printed (``mpc-paper``)."""
-    scenarios = sorted(s for s in available_configs("scenarios") if s.startswith("form-inj"))
-    molds = sorted(m for m in available_configs("molds") if m != "melt-cushion")
+TRADE_OFF_NOTES = {
+    ("form-injection-p50", "plate"): (
+        "the SOA fills faster here because its override limiter rides 1.6-2.3 bar above the "
+        "50 bar limit for 150 ms (0.37-0.53 s; its PI settles with T_n = 50 ms). In that "
+        "pressure-limited part the velocity is set by the pressure a controller allows, and "
+        "the MPC stays closer to the limit: a lower overshoot bought with a higher velocity "
+        "error, not a loss, and no tuning found wins both here without overshooting the SOA "
+        "at 45 bar (issue 4)"
+    ),
+}
+
+
+def _pair(fill: dict) -> str:
+    return f"{fill['mean_abs_v_error_mm_s']:.2f} / {fill['max_p_overshoot_bar']:.2f}"
+
+
+def run_by_run_lines(seed: int) -> list[str]:
+    """The MPC against the SOA in every form-injection scenario x mold, with immhil's tuning
+    (``mpc``) and the paper's Tab. IV as printed (``mpc-paper``): the per-run verdict (not
+    dominated, issue 16), the strict per-metric test (issue 4) and both metrics summed."""
+    v = run_by_run(form_injection_cases(), seed=seed)
+    ctrls = v.controllers
     lines = [
         "## MPC against the SOA baseline, run by run",
         "",
-        "Mean abs(v_s - v_s^d) [mm/s] / max p_h > p_h^max [bar] of each form-injection run; "
-        "*wins*: the MPC is strictly better on velocity and no worse on pressure in the same "
-        "run. `mpc` is immhil's tuning (configs/controllers/mpc.yaml, its departures from "
-        "Tab. IV written in the file), `mpc-paper` the paper's Tab. IV as printed.",
+        "Mean abs(v_s - v_s^d) [mm/s] / max p_h > p_h^max [bar] of the filling of each "
+        "form-injection run. *verdict*: **won** when the MPC is better on one of the two "
+        "metrics and no worse on the other (it dominates the baseline), **lost** when the "
+        "baseline dominates it, **trade-off** when each is better on one metric (neither "
+        "dominates). *strict*: the stricter per-metric test, a lower velocity error *and* no "
+        "more overshoot. `mpc` is immhil's tuning (configs/controllers/mpc.yaml, its departures "
+        "from Tab. IV written in the file), `mpc-paper` the paper's Tab. IV as printed.",
         "",
-        "| scenario | mold | soa | mpc | wins | mpc-paper | wins |",
-        "|---|---|---|---|---|---|---|",
+        "| scenario | mold | soa | " + " | ".join(f"{c} | verdict | strict" for c in ctrls) + " |",
+        "|---|---|---|" + "---|---|---|" * len(ctrls),
     ]
-    wins = {"mpc": 0, "mpc-paper": 0}
-    for sc in scenarios:
-        for mold in molds:
-            fill = {
-                c: run_one("default", sc, c, mold=mold, seed=seed).result.metrics["fill"]
-                for c in ("soa", "mpc", "mpc-paper")
-            }
-            cells = []
-            for c in ("soa", "mpc", "mpc-paper"):
-                m = fill[c]
-                e, p = m["mean_abs_v_error_mm_s"], m["max_p_overshoot_bar"]
-                cells.append(f"{e:.2f} / {p:.2f}")
-                if c != "soa":
-                    b = fill["soa"]
-                    won = e < b["mean_abs_v_error_mm_s"] and p <= b["max_p_overshoot_bar"]
-                    wins[c] += won
-                    cells.append("yes" if won else "**no**")
-            lines.append(f"| {sc} | {mold} | " + " | ".join(cells) + " |")
-    n = len(scenarios) * len(molds)
+    for case, fill in v.fill.items():
+        cells = [_pair(fill[v.baseline])]
+        for c in ctrls:
+            w = v.verdict(case, c)
+            cells += [
+                _pair(fill[c]),
+                w if w == "won" else f"**{w}**",
+                "yes" if v.strict_win(case, c) else "no",
+            ]
+        lines.append(f"| {case[0]} | {case[1]} | " + " | ".join(cells) + " |")
+    n = len(v.fill)
     lines += [
         "",
-        f"The MPC wins {wins['mpc']} of {n} runs with immhil's tuning and "
-        f"{wins['mpc-paper']} of {n} with Tab. IV as printed.",
+        f"Summed over the {n} runs (sum of the mean velocity errors [mm/s], sum of the "
+        "maximum pressure overshoots [bar]):",
         "",
+        "| controller | won | trade-off | lost | strict wins | sum mean abs(v_s - v_s^d) "
+        "| sum max p_h > p_h^max |",
+        "|---|---|---|---|---|---|---|",
     ]
+    for c in (v.baseline, *ctrls):
+        s = v.summed(c)
+        k = v.counts(c) if c != v.baseline else None
+        counts = (
+            " | ".join(str(k[x]) for x in ("won", "trade-off", "lost", "strict"))
+            if k
+            else "- | - | - | -"
+        )
+        lines.append(
+            f"| {c} | {counts} | {s['mean_abs_v_error_mm_s']:.2f} "
+            f"| {s['max_p_overshoot_bar']:.2f} |"
+        )
+    lines.append("")
+    for c in ctrls:
+        k = v.counts(c)
+        lines.append(
+            f"`{c}`: won {k['won']}, trade-off {k['trade-off']}, lost {k['lost']} of {n} "
+            f"runs ({k['strict']} of {n} by the strict test)."
+        )
+    lines.append("")
+    for case in v.fill:
+        if v.verdict(case, "mpc") == "trade-off":
+            fill = v.fill[case]
+            note = TRADE_OFF_NOTES.get(case, "each controller is better on one metric")
+            lines.append(
+                f"{case[0]} / {case[1]} is a **trade-off**, judged as such: the MPC has "
+                f"{fill['mpc']['mean_abs_v_error_mm_s']:.2f} against "
+                f"{fill['soa']['mean_abs_v_error_mm_s']:.2f} mm/s velocity error and "
+                f"{fill['mpc']['max_p_overshoot_bar']:.2f} against "
+                f"{fill['soa']['max_p_overshoot_bar']:.2f} bar overshoot; {note}."
+            )
+            lines.append("")
     return lines
 
 
@@ -164,7 +209,7 @@ def main() -> None:
         lines.append("")
         lines.append(f"![spread](montecarlo-{scenario}/montecarlo.png)")
         lines.append("")
-    lines.extend(run_by_run(args.seed))
+    lines.extend(run_by_run_lines(args.seed))
     lines.append(READING)
     lines.append("## Validation runs, MPC and SOA baseline (paper Figs. 7-13)")
     lines.append("")

@@ -3,6 +3,8 @@
 * :func:`compare`: one scenario with several controllers, one table and one figure (Fig. 8).
 * :func:`validation_suite`: the families of Figs. 9-13 (pressure limits, molds, melt cushions)
   with both controllers, their plots and a Markdown table against the paper's Tab. I / II.
+* :func:`run_by_run`: every form-injection run judged against the SOA baseline
+  (:func:`verdict`: won / trade-off / lost on velocity error and pressure overshoot).
 """
 
 from __future__ import annotations
@@ -12,7 +14,7 @@ from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass
 from pathlib import Path
 
-from immhil.config import load_machine, load_mold, load_scenario
+from immhil.config import available_configs, load_machine, load_mold, load_scenario
 from immhil.experiments.sim import SimResult, build_controller, simulate
 from immhil.record.plots import plot_compare, plot_run, run_title
 
@@ -243,3 +245,101 @@ def results_markdown(runs: Sequence[Run]) -> str:
         "(Tab. II, melt cushion): 0.4 bar, 6.5 mm/s."
     )
     return "\n".join(lines) + "\n"
+
+
+# -- the run-by-run verdict against the baseline (issue 16, item 4) ---------------------------
+
+VERDICT_KEYS = ("mean_abs_v_error_mm_s", "max_p_overshoot_bar")
+"""The two filling metrics a run is judged on: mean velocity error, pressure overshoot."""
+
+
+def strict_win(fill: dict, base: dict) -> bool:
+    """The strict per-metric test: a strictly lower mean velocity error and no more pressure
+    overshoot than the baseline, in the same run (``fill`` and ``base``: filling metrics)."""
+    e, p = (fill[k] for k in VERDICT_KEYS)
+    e_b, p_b = (base[k] for k in VERDICT_KEYS)
+    return e < e_b and p <= p_b
+
+
+def verdict(fill: dict, base: dict) -> str:
+    """The controller against the baseline in one run, on mean velocity error and pressure
+    overshoot of the filling (``fill``, ``base``: filling metrics of the same run).
+
+    Returns
+    -------
+    str
+        ``"won"`` when it is better on one metric and no worse on the other (it dominates
+        the baseline), ``"lost"`` when the baseline dominates it, ``"trade-off"`` when each
+        is better on one metric (neither dominates), ``"tie"`` when both are equal.
+    """
+    e, p = (fill[k] for k in VERDICT_KEYS)
+    e_b, p_b = (base[k] for k in VERDICT_KEYS)
+    if (e, p) == (e_b, p_b):
+        return "tie"
+    if e <= e_b and p <= p_b:
+        return "won"
+    if e >= e_b and p >= p_b:
+        return "lost"
+    return "trade-off"
+
+
+@dataclass(frozen=True)
+class Verdicts:
+    """Every form-injection run of several controllers against a baseline.
+
+    ``fill[(scenario, mold)][controller]`` are the filling metrics of each run.
+    """
+
+    baseline: str
+    controllers: tuple[str, ...]
+    fill: dict[tuple[str, str], dict[str, dict]]
+
+    def verdict(self, case: tuple[str, str], controller: str) -> str:
+        """:func:`verdict` of ``controller`` against the baseline in run ``case``."""
+        runs = self.fill[case]
+        return verdict(runs[controller], runs[self.baseline])
+
+    def strict_win(self, case: tuple[str, str], controller: str) -> bool:
+        """:func:`strict_win` of ``controller`` against the baseline in run ``case``."""
+        runs = self.fill[case]
+        return strict_win(runs[controller], runs[self.baseline])
+
+    def counts(self, controller: str) -> dict[str, int]:
+        """How many runs ``controller`` won, traded off, lost, tied, and won strictly."""
+        out = {"won": 0, "trade-off": 0, "lost": 0, "tie": 0, "strict": 0}
+        for case in self.fill:
+            out[self.verdict(case, controller)] += 1
+            out["strict"] += self.strict_win(case, controller)
+        return out
+
+    def summed(self, controller: str) -> dict[str, float]:
+        """Both verdict metrics of ``controller`` summed over all runs."""
+        return {k: sum(runs[controller][k] for runs in self.fill.values()) for k in VERDICT_KEYS}
+
+
+def form_injection_cases() -> list[tuple[str, str]]:
+    """Every form-injection scenario with every mold but the melt cushion's, sorted."""
+    scenarios = sorted(s for s in available_configs("scenarios") if s.startswith("form-inj"))
+    molds = sorted(m for m in available_configs("molds") if m != "melt-cushion")
+    return [(s, m) for s in scenarios for m in molds]
+
+
+def run_by_run(
+    cases: Sequence[tuple[str, str]],
+    *,
+    controllers: Sequence[str] = ("mpc", "mpc-paper"),
+    baseline: str = "soa",
+    machine_name: str = "default",
+    seed: int | None = 0,
+    run: Callable[[str, str, str], Run] | None = None,
+) -> Verdicts:
+    """Simulate every case with the baseline and each controller and judge them.
+
+    ``run(scenario, controller, mold)`` replaces :func:`run_one` (e.g. a cached one).
+    """
+    sim = run or (lambda s, c, m: run_one(machine_name, s, c, mold=m, seed=seed))
+    fill = {
+        (s, m): {c: sim(s, c, m).result.metrics["fill"] for c in (baseline, *controllers)}
+        for s, m in cases
+    }
+    return Verdicts(baseline, tuple(controllers), fill)
