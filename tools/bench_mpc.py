@@ -1,176 +1,258 @@
-"""Benchmark: per-cycle time of the whole MPC step, and how far the paper's scheme is from optimal.
+"""Benchmark: per-cycle time of the whole MPC step, and its gap to the OCP's optimum.
 
 Usage::
 
     python tools/bench_mpc.py [--scenario form-injection] [--mold plate] [--seed 1]
-                              [--gap-every 10] [--no-gap]
+                              [--horizon N] [--jacobians frozen|exact] [--steps K]
+                              [--gap-every 1] [--no-gap] [--json]
+
+Example: ``python tools/bench_mpc.py --horizon 24 --json``.
 
 Runs one closed form-injection + packing cycle in the offline simulation (the HIL cycle
 schedule through the frame codec, sensor noise on) and times ``MPCController.step`` (load
 estimator, references and phase logic, delay compensation, linearisation, up to N_it Riccati
 iterations, setpoint) after JIT warm-up. Prints median, p99 and max in microseconds and the
-histogram of iterations.
+histogram of iterations; ``--json`` prints one JSON object instead.
 
-Optimality gap: every ``--gap-every``-th cycle the same OCP (same initial state, estimate,
-references, z_0) is re-solved with ``jacobians: exact``, r = 1 and iterations to convergence;
-the benchmark prints the relative cost gap of the paper's solution (frozen Jacobians, r, N_it)
-and ``max_j |tau_j - tau_j*|`` and the setpoint difference.
+Optimality gap, in a second pass of the same (deterministic) closed loop, so that the
+reference solves do not disturb the timed steps: after every ``--gap-every``-th step the OCP
+the controller has just solved is snapshot (:func:`controller_ocp`: its initial state x_0 after
+the delay compensation, z_0, references, weights and the load estimate *as the controller
+clipped it*, ``max(c_no_hat, 0)``) and solved to convergence by :func:`reference_solve`: Gauss-
+Newton on the single-shooting cost with exact Jacobians on every stage, r = 1, an Armijo line
+search on the OCP cost, stopped at ``max_j |dtau~_j| <= 1e-10``, from the controller's solution
+and from the previous reference optimum (the better one counts). A step counts as within 1e-3
+when ``J - J* <= max(1e-3 |J*|, 1e-9)``. ``tau0_nm`` is ``|tau_0 - tau_0*|`` in Nm.
+
+``--horizon N`` replaces the prediction horizon of the controller file (dataclasses.replace,
+the file is not touched); ``--jacobians`` replaces its linearisation mode.
 
 Like the real-time gateway, the benchmark calls ``gc.freeze()`` after warm-up, so the cyclic
-garbage collector does not pause the timed loop. Targets (issue 3, 2-core dev machine):
-median <= 25 us, p99 <= 75 us.
+garbage collector does not pause the timed loop. Timings depend on the machine and its load:
+docs/mpc.md gives the numbers measured on the 2-core development VM.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import gc
+import json
+import sys
 import time
+from collections.abc import Callable, Sequence
 
 import numpy as np
+from numba import njit
 
 from immhil.bus.codec import FrameCodec
-from immhil.config import load_controller, load_machine, load_mold, load_scenario
+from immhil.config import JacobianMode, load_controller, load_machine, load_mold, load_scenario
 from immhil.control import mpc
+from immhil.control.mpc import NX, _linearise, _rollout, _stage, ocp_cost, work_size, work_views
 from immhil.control.references import Phase
+from immhil.control.riccati import RICCATI_OK, qp_cost, riccati_solve
 from immhil.emulator.sync import DriveEmulation
+from immhil.errors import ConfigError
 from immhil.gateway.decode import GatewayCodec
-from immhil.units import RPM
+
+REF_TOL = 1e-10
+"""Convergence of the reference: ``max_j |dtau~_j|`` (normalised torque) of its last step."""
+REF_MAX_IT = 500
+COST_RTOL = (1e-3, 1e-2)
+COST_ATOL = 1e-9
 
 
-def _gap(ctrl: mpc.MPCController) -> tuple[float, float, float, float]:
-    """(relative cost gap, max |tau - tau*| Nm, |n_d - n_d*| rpm, paper cost) at this step."""
-    W = ctrl.W.copy()
-    W[mpc.W_EXACT] = 1.0
-    W[mpc.W_REIG] = 1.0
-    W[mpc.W_NIT] = 300
-    W[mpc.W_DTAU] = 1e-12
-    x0 = ctrl.tmp[3].copy()
-    z0 = float(ctrl.info[mpc.F_Z0])
-    c_no = ctrl.estimator.c_no_hat
-    phase = mpc.PHASE_FILL if ctrl.phase is Phase.FILL else mpc.PHASE_PACK
-    XD, PD = ctrl.XD.copy(), ctrl.PD.copy()
-    T_paper = ctrl.T.copy()
-    S_paper = ctrl.S.copy()
-    N = ctrl.N
+@dataclasses.dataclass(frozen=True)
+class OCP:
+    """One OCP (24) exactly as the controller posed it at a step (normalised, see mpc.py)."""
+
+    x0: np.ndarray
+    z0: float
+    c_no: float
+    phase: int
+    XD: np.ndarray
+    PD: np.ndarray
+    P: np.ndarray
+    W: np.ndarray
+    vx: np.ndarray
+    vv: np.ndarray
+
+
+def clipped_c_no(c_no_hat: float) -> float:
+    """The load estimate the prediction uses: ``max(c_no_hat, 0)``, as ``mpc.mpc_core``."""
+    return c_no_hat if c_no_hat > 0.0 else 0.0
+
+
+def controller_ocp(ctrl: mpc.MPCController) -> OCP:
+    """The OCP the controller solved in its last step (call right after ``step``)."""
+    return OCP(
+        x0=ctrl.tmp[3].copy(),
+        z0=float(ctrl.info[mpc.F_Z0]),
+        c_no=clipped_c_no(ctrl.estimator.c_no_hat),
+        phase=mpc.PHASE_FILL if ctrl.phase is Phase.FILL else mpc.PHASE_PACK,
+        XD=ctrl.XD.copy(),
+        PD=ctrl.PD.copy(),
+        P=ctrl.P,
+        W=ctrl.W.copy(),
+        vx=ctrl.vx,
+        vv=ctrl.vv,
+    )
+
+
+def cost(ocp: OCP, T: np.ndarray) -> float:
+    """Cost (24a) of the normalised input sequence ``T`` (forward integration of (22))."""
+    N = T.shape[0]
     S = np.zeros((N + 1, mpc.NS))
-    g, Om, b = (
-        np.zeros((N + 1, mpc.NS)),
-        np.zeros((N + 1, mpc.NS, mpc.NS)),
-        np.zeros((N + 1, mpc.NS)),
-    )
-    tmp = np.zeros((8, 3))
-    J_paper = mpc.ocp_cost(
-        x0, z0, T_paper, c_no, phase, XD, PD, ctrl.P, W, ctrl.vx, ctrl.vv, S, g, Om, b, tmp
-    )
-    T = T_paper.copy()
-    work = [
-        np.zeros_like(a)
-        for a in (
-            ctrl.S,
-            ctrl.Phi,
-            ctrl.Gam,
-            ctrl.Om,
-            ctrl.g,
-            ctrl.b,
-            ctrl.R,
-            ctrl.d,
-            ctrl.C,
-            ctrl.ds,
-            ctrl.dtau,
-            ctrl.Pm,
-            ctrl.pv,
-            ctrl.K,
-            ctrl.kv,
-        )
-    ]
-    info = np.zeros(mpc.N_INFO)
-    mpc.ocp_solve(
-        x0, z0, T, c_no, phase, XD, PD, ctrl.P, W, ctrl.vx, ctrl.vv, *work, np.zeros((8, 3)), info
-    )
-
-    def cost(tt: np.ndarray) -> float:
-        return mpc.ocp_cost(
-            x0,
-            z0,
-            np.ascontiguousarray(tt),
-            c_no,
-            phase,
-            XD,
-            PD,
-            ctrl.P,
-            W,
-            ctrl.vx,
-            ctrl.vv,
-            S,
-            g,
-            Om,
-            b,
-            tmp,
-        )
-
-    J_opt = cost(T)
-    # the reference optimizer on the same OCP, timed: scipy BFGS (single shooting) from the
-    # same warm start as the MPC (CasADi/IPOPT would go here where installed)
-    from scipy.optimize import minimize
-
-    t0 = time.perf_counter()
-    minimize(cost, T_paper, method="BFGS", options={"gtol": 1e-8, "maxiter": 2000})
-    t_ref = time.perf_counter() - t0
-    ok = info[mpc.F_CONVERGED] == 1.0 and np.all(np.isfinite(T)) and J_opt <= J_paper
-    if not ok:
-        # full Newton-type steps without globalisation can diverge far from the warm start;
-        # then the reference is a quasi-Newton minimisation of the same OCP cost instead
-        res = minimize(cost, T_paper, method="BFGS", options={"gtol": 1e-10, "maxiter": 2000})
-        T = np.ascontiguousarray(res.x)
-        J_opt = cost(T)
-    mpc.ocp_cost(
-        x0, z0, T, c_no, phase, XD, PD, ctrl.P, W, ctrl.vx, ctrl.vv, work[0], g, Om, b, tmp
-    )
-    S_opt = work[0]
-    Tp_ratio = W[mpc.W_TS] / (W[mpc.W_TS] * W[mpc.W_NP])
-    nd_p = S_paper[0, 2] + Tp_ratio * (S_paper[1, 2] - S_paper[0, 2])
-    nd_o = S_opt[0, 2] + Tp_ratio * (S_opt[1, 2] - S_opt[0, 2])
-    rel = (J_paper - J_opt) / max(abs(J_opt), 1e-300)
-    return (
-        rel,
-        float(np.max(np.abs(T_paper - T))) * W[mpc.W_TAUREF],
-        abs(nd_p - nd_o) * W[mpc.W_NREF] / RPM,
-        J_paper - J_opt,
-        t_ref * 1e6,
-    )
+    g, b = np.zeros_like(S), np.zeros_like(S)
+    Om = np.zeros((N + 1, mpc.NS, mpc.NS))
+    return ocp_cost(
+        ocp.x0, ocp.z0, np.ascontiguousarray(T, dtype=np.float64), ocp.c_no, ocp.phase,
+        ocp.XD, ocp.PD, ocp.P, ocp.W, ocp.vx, ocp.vv, S, g, Om, b, np.zeros((8, 3)),
+    )  # fmt: skip
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
-    ap.add_argument("--scenario", default="form-injection")
-    ap.add_argument("--mold", default=None)
-    ap.add_argument("--seed", type=int, default=1)
-    ap.add_argument("--gap-every", type=int, default=10)
-    ap.add_argument("--no-gap", action="store_true")
-    args = ap.parse_args()
-    machine = load_machine("default")
-    sc = load_scenario(args.scenario)
-    mold = load_mold(args.mold or sc.mold or "plate")
+@njit(cache=True)
+def _evaluate(x0, z0, T, c_no, phase, XD, PD, P, W, vx, vv, S, g, Om, b, R, d, tmp) -> float:
+    """Roll out ``T`` into ``S``; stage data (35) into ``g, Om, b, R, d``; returns the cost."""
+    N = T.shape[0]
+    _rollout(x0, z0, T, c_no, P, W, S, tmp[0], tmp[1], tmp[2])
+    J = 0.0
+    for j in range(N + 1):
+        tj = T[j] if j < N else 0.0
+        Jj, dj, Rj, _ = _stage(j, N, phase, S[j], tj, XD[j], PD[j], W, vx, vv, g[j], Om[j], b[j])
+        d[j] = dj
+        R[j] = Rj
+        J += Jj
+    return J
 
-    def closed_loop(with_gap: bool):
-        """One closed cycle; the optimality samples in a separate pass, so that the heavy
-        reference solves do not disturb the timed steps (caches, CPU frequency)."""
-        ctrl = mpc.MPCController(machine, sc, load_controller("mpc"))
-        ctrl.warm_up()
-        # as the real-time gateway does after start-up: no cyclic GC pauses in the timed loop
-        gc.collect()
-        gc.freeze()
-        codec = FrameCodec.from_devices(rated_torque_Nm=machine.drive.tau_max)
-        drive = DriveEmulation(machine, mold, codec, sc.x_start, seed=args.seed)
-        gw = GatewayCodec(codec)
-        times, iters, gaps = [], [], []
-        counter = 0
-        clock = time.perf_counter_ns
-        k = 0
-        while True:
+
+@njit(cache=True)
+def _reference_kernel(x0, z0, T, c_no, phase, XD, PD, P, W, vx, vv, WB, TB, tol, max_it, out):
+    """Globalised Gauss-Newton on the single-shooting cost, in place on ``T``.
+
+    Every iterate is a rollout (defects 0), the linearisation is exact on every stage and
+    r = 1, so the Riccati step is the Gauss-Newton step of the condensed problem, a descent
+    direction; an Armijo backtracking on the cost accepts it. ``out`` = [cost, iterations,
+    converged, max |dtau~| of the last step, Riccati status].
+    """
+    N = T.shape[0]
+    S, _, _, Phi, Gam, Om, g, b, R, d, C, ds, dtau, Pm, pv, K, kv, tmp = work_views(WB, N)
+    ST, _, _, _, _, OmT, gT, bT, RT, dT, _, _, TT, _, _, _, _, tmpT = work_views(TB, N)
+    J = _evaluate(x0, z0, T, c_no, phase, XD, PD, P, W, vx, vv, S, g, Om, b, R, d, tmp)
+    it = 0
+    converged = 0.0
+    status = RICCATI_OK
+    dmax = np.inf
+    while it < max_it:
+        for j in range(N):
+            _linearise(S[j, :NX], T[j], c_no, P, W, Phi[j], Gam[j], tmp[1], tmp[5:8], tmp[4])
+        C[:, :] = 0.0
+        status = riccati_solve(Phi, Gam, Om, g, b, R, d, C, 1.0, ds, dtau, Pm, pv, K, kv)
+        if status != RICCATI_OK:
+            break
+        dmax = np.max(np.abs(dtau))
+        if dmax <= tol:
+            converged = 1.0
+            break
+        slope = 2.0 * qp_cost(ds, dtau, Om, g, b, R, d)  # = grad^T dtau at the QP's minimiser
+        floor = 1e-13 * abs(J)  # cost changes below round-off of J
+        alpha = 1.0
+        accepted = False
+        while alpha > 1e-12:
+            for j in range(N):
+                TT[j] = T[j] + alpha * dtau[j]
+            Jt = _evaluate(x0, z0, TT, c_no, phase, XD, PD, P, W, vx, vv, ST, gT, OmT, bT, RT,
+                           dT, tmpT)  # fmt: skip
+            if Jt <= J + 1e-4 * alpha * min(slope, 0.0) + floor:
+                accepted = True
+                break
+            alpha *= 0.5
+        if not accepted:
+            break
+        T[:] = TT
+        it += 1
+        J = _evaluate(x0, z0, T, c_no, phase, XD, PD, P, W, vx, vv, S, g, Om, b, R, d, tmp)
+    out[0] = J
+    out[1] = it
+    out[2] = converged
+    out[3] = dmax
+    out[4] = status
+
+
+@dataclasses.dataclass(frozen=True)
+class Reference:
+    """The reference optimum of one OCP."""
+
+    T: np.ndarray
+    cost: float
+    converged: bool
+    iterations: int
+    dtau_max: float
+
+
+def reference_solve(ocp: OCP, starts: Sequence[np.ndarray], tol: float = REF_TOL) -> Reference:
+    """The OCP solved to ``max |dtau~| <= tol`` from each start; the lowest converged cost wins
+    (the lowest cost when none converged)."""
+    N = int(ocp.W[mpc.W_N])
+    best: Reference | None = None
+    out = np.zeros(5)
+    for start in starts:
+        T = np.array(start, dtype=np.float64)
+        if not np.all(np.isfinite(T)):
+            continue
+        WB, TB = np.zeros(work_size(N)), np.zeros(work_size(N))
+        _reference_kernel(
+            ocp.x0, ocp.z0, T, ocp.c_no, ocp.phase, ocp.XD, ocp.PD, ocp.P, ocp.W, ocp.vx,
+            ocp.vv, WB, TB, tol, REF_MAX_IT, out,
+        )  # fmt: skip
+        r = Reference(T, float(out[0]), bool(out[2]), int(out[1]), float(out[3]))
+        if best is None or (r.converged, -r.cost) > (best.converged, -best.cost):
+            best = r
+    if best is None:
+        raise ValueError("no finite start for the reference solve")
+    return best
+
+
+def gap(ocp: OCP, T: np.ndarray, ref: Reference) -> tuple[float, float, float]:
+    """``(J - J*, J*, |tau_0 - tau_0*| in Nm)`` of the input sequence ``T`` against ``ref``."""
+    J = cost(ocp, T)
+    return J - ref.cost, ref.cost, abs(float(T[0]) - float(ref.T[0])) * float(ocp.W[mpc.W_TAUREF])
+
+
+def within(dJ: np.ndarray, J_opt: np.ndarray, rtol: float) -> np.ndarray:
+    """Steps whose cost is within ``rtol`` relative (or COST_ATOL absolute) of the optimum."""
+    return dJ <= np.maximum(rtol * np.abs(J_opt), COST_ATOL)
+
+
+def closed_loop(
+    machine: object,
+    scenario: object,
+    mold: object,
+    params: object,
+    seed: int,
+    on_step: Callable[[mpc.MPCController, int], None] | None = None,
+    max_steps: int | None = None,
+) -> tuple[mpc.MPCController, list[float], list[int]]:
+    """One closed cycle; ``(controller, step times [us], iterations)``.
+
+    ``on_step(ctrl, k)`` runs after every step (not timed) until the cycle ends or
+    ``max_steps`` steps ran.
+    """
+    ctrl = mpc.MPCController(machine, scenario, params)
+    ctrl.warm_up()
+    # as the real-time gateway does after start-up: no cyclic GC pauses in the timed loop
+    gc.collect()
+    gc.freeze()
+    codec = FrameCodec.from_devices(rated_torque_Nm=machine.drive.tau_max)
+    drive = DriveEmulation(machine, mold, codec, scenario.x_start, seed=seed)
+    gw = GatewayCodec(codec)
+    times: list[float] = []
+    iters: list[int] = []
+    counter = 0
+    clock = time.perf_counter_ns
+    k = 0
+    try:
+        while max_steps is None or k < max_steps:
             counter = codec.next_sync_counter(counter)
             m = gw.measurement(k, drive.sync(counter))
             t0 = clock()
@@ -179,62 +261,154 @@ def main() -> None:
             if ctrl.phase is Phase.DONE:
                 break
             times.append((t1 - t0) / 1e3)
-            iters.append(ctrl.last.iterations)
-            if with_gap and k % args.gap_every == 0:
-                gaps.append(_gap(ctrl))
+            iters.append(int(ctrl.info[mpc.F_ITER]))
+            if on_step is not None:
+                on_step(ctrl, k)
             drive.receive_setpoint(gw.setpoint(n_d, counter))
             k += 1
+    finally:
         gc.unfreeze()
-        return ctrl, times, iters, gaps
+    return ctrl, times, iters
 
-    ctrl, times, iters, _ = closed_loop(False)
-    gaps = [] if args.no_gap else closed_loop(True)[3]
-    t = np.array(times)
-    it = np.array(iters)
-    print(
-        f"MPC controller step, scenario {sc.name}, mold {mold.name}: {t.size} cycles "
-        f"(fill + pack) after warm-up"
-    )
-    print(
-        f"  median {np.median(t):7.2f} us   p99 {np.percentile(t, 99):7.2f} us   "
-        f"max {t.max():8.2f} us"
-    )
+
+class GapRecorder:
+    """``on_step`` of :func:`closed_loop`: the controller's gap to the reference optimum."""
+
+    def __init__(self, every: int = 1) -> None:
+        self.every = every
+        self.rows: list[tuple[float, float, float]] = []
+        self.unconverged = 0
+        self.reference_worse = 0
+        self._prev: np.ndarray | None = None
+
+    def __call__(self, ctrl: mpc.MPCController, k: int) -> None:
+        if k % self.every:
+            return
+        ocp = controller_ocp(ctrl)
+        T = ctrl.T.copy()
+        starts = [T]
+        if self._prev is not None:
+            a = 1.0 / int(ocp.W[mpc.W_NP])
+            p = self._prev
+            starts.append(np.concatenate([p[:-1] + a * (p[1:] - p[:-1]), p[-1:]]))
+        ref = reference_solve(ocp, starts)
+        self.unconverged += not ref.converged
+        self._prev = ref.T
+        row = gap(ocp, T, ref)
+        self.reference_worse += row[0] < -COST_ATOL  # a sound reference is never worse
+        self.rows.append(row)
+
+
+def riccati_us(ctrl: mpc.MPCController, repeat: int = 2000) -> float:
+    """Median time of one ``riccati_solve`` on the controller's data of its last step [us]."""
+    c = ctrl
+    args = (c.Phi, c.Gam, c.Om, c.g, c.b, c.R, c.d, c.C, float(c.W[mpc.W_REIG]), c.ds, c.dtau,
+            c.Pm, c.pv, c.K, c.kv)  # fmt: skip
+    riccati_solve(*args)
+    t = np.empty(repeat)
+    clock = time.perf_counter_ns
+    for i in range(repeat):
+        t0 = clock()
+        riccati_solve(*args)
+        t[i] = clock() - t0
+    return float(np.median(t)) / 1e3
+
+
+def summary(times: list[float], iters: list[int], rec: GapRecorder | None, N: int) -> dict:
+    """The JSON object of ``--json``."""
+    t = np.asarray(times)
+    it = np.asarray(iters)
+    out: dict = {
+        "step_us": {
+            "median": float(np.median(t)),
+            "p99": float(np.percentile(t, 99)),
+            "max": float(t.max()),
+        },
+        "iterations": {"mean": float(it.mean()), "max": int(it.max())},
+        "N": N,
+        "steps": int(t.size),
+    }
+    if rec is not None and rec.rows:
+        g = np.asarray(rec.rows)
+        out["gap"] = {
+            "frac_cost_1e-3": float(np.mean(within(g[:, 0], g[:, 1], COST_RTOL[0]))),
+            "frac_cost_1e-2": float(np.mean(within(g[:, 0], g[:, 1], COST_RTOL[1]))),
+            "tau0_nm_p99": float(np.percentile(g[:, 2], 99)),
+            "tau0_nm_max": float(g[:, 2].max()),
+            "samples": len(g),
+            "reference_unconverged": rec.unconverged,
+            "reference_worse": rec.reference_worse,
+        }
+    return out
+
+
+def _print_human(s: dict, it: np.ndarray, params: object, name: str) -> None:
+    st = s["step_us"]
+    m = params.mpc
+    print(f"MPC controller step, {name}, N = {m.N}: {s['steps']} cycles (fill + pack)")
+    print(f"  median {st['median']:7.2f} us   p99 {st['p99']:7.2f} us   max {st['max']:8.2f} us")
     hist = np.bincount(it)
     print("  iterations histogram: " + ", ".join(f"{i}: {c}" for i, c in enumerate(hist) if c))
-    print(
-        f"  termination rule ended {np.mean(it < ctrl.params.mpc.N_it) * 100:.1f} % of the "
-        f"steps (the rest used N_it = {ctrl.params.mpc.N_it})"
+    print(f"  iterations mean {s['iterations']['mean']:.2f}, max {s['iterations']['max']}")
+    print(f"  one Riccati recursion (riccati_solve alone): median {s['riccati_us_median']:.2f} us")
+    if "gap" in s:
+        g = s["gap"]
+        print(
+            f"gap to the OCP's optimum ({m.jacobians.value} Jacobians, r = {m.r}, "
+            f"N_it = {m.N_it}), {g['samples']} steps (reference unconverged in "
+            f"{g['reference_unconverged']}, worse than the MPC in {g['reference_worse']}):"
+        )
+        print(
+            f"  cost within 1e-3 of the optimum: {g['frac_cost_1e-3'] * 100:.2f} % of the steps, "
+            f"within 1e-2: {g['frac_cost_1e-2'] * 100:.2f} %"
+        )
+        print(f"  |tau_0 - tau_0*|: p99 {g['tau0_nm_p99']:.3g} Nm, max {g['tau0_nm_max']:.3g} Nm")
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    if gaps:
-        g = np.array(gaps)
-        print(
-            f"optimality of the paper's scheme (frozen Jacobians, r = {ctrl.params.mpc.r}, "
-            f"N_it = {ctrl.params.mpc.N_it}) vs exact Jacobians, r = 1, converged; "
-            f"{len(g)} samples:"
-        )
-        print(
-            f"  relative cost gap: median {np.median(g[:, 0]):.3g}, p99 "
-            f"{np.percentile(g[:, 0], 99):.3g}, max {g[:, 0].max():.3g} (large where the "
-            "optimal cost is ~0)"
-        )
-        print(
-            f"  absolute cost gap: median {np.median(g[:, 3]):.3g}, p99 "
-            f"{np.percentile(g[:, 3], 99):.3g}, max {g[:, 3].max():.3g}"
-        )
-        print(
-            f"  max_j |tau_j - tau_j*|: median {np.median(g[:, 1]):.3g} Nm, p99 "
-            f"{np.percentile(g[:, 1], 99):.3g} Nm, max {g[:, 1].max():.3g} Nm"
-        )
-        print(
-            f"  reference optimizer (scipy BFGS on the same OCP): median "
-            f"{np.median(g[:, 4]):.0f} us per solve, {np.median(g[:, 4]) / np.median(t):.0f}x "
-            "the median MPC step"
-        )
-        print(
-            f"  |n_p^d - n_p^d*|: median {np.median(g[:, 2]):.3g} rpm, p99 "
-            f"{np.percentile(g[:, 2], 99):.3g} rpm, max {g[:, 2].max():.3g} rpm"
-        )
+    ap.add_argument("--scenario", default="form-injection")
+    ap.add_argument("--mold", default=None)
+    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--horizon", type=int, default=None, help="prediction steps N")
+    ap.add_argument("--jacobians", choices=[j.value for j in JacobianMode], default=None)
+    ap.add_argument("--steps", type=int, default=None, help="stop after this many steps")
+    ap.add_argument("--gap-every", type=int, default=1)
+    ap.add_argument("--no-gap", action="store_true")
+    ap.add_argument("--json", action="store_true", help="print one JSON object")
+    args = ap.parse_args(argv)
+    if args.gap_every < 1:
+        ap.error("--gap-every must be >= 1")
+    if args.steps is not None and args.steps < 1:
+        ap.error("--steps must be >= 1")
+    try:
+        machine = load_machine("default")
+        sc = load_scenario(args.scenario)
+        mold = load_mold(args.mold or sc.mold or "plate")
+        params = load_controller("mpc")
+        tuning = params.mpc
+        if args.horizon is not None:
+            tuning = dataclasses.replace(tuning, N=args.horizon)
+        if args.jacobians is not None:
+            tuning = dataclasses.replace(tuning, jacobians=JacobianMode(args.jacobians))
+        params = dataclasses.replace(params, mpc=tuning)
+    except (ConfigError, ValueError) as e:
+        ap.error(str(e).splitlines()[0])
+    ctrl, times, iters = closed_loop(machine, sc, mold, params, args.seed, None, args.steps)
+    rec = None
+    if not args.no_gap:
+        rec = GapRecorder(args.gap_every)
+        closed_loop(machine, sc, mold, params, args.seed, rec, args.steps)
+    s = summary(times, iters, rec, params.mpc.N)
+    s["riccati_us_median"] = riccati_us(ctrl)
+    if args.json:
+        print(json.dumps(s))
+    else:
+        _print_human(s, np.asarray(iters), params, f"scenario {sc.name}, mold {mold.name}")
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -1,0 +1,119 @@
+"""tools/bench_mpc.py: JSON report, reference optimum, and that it is the controller's OCP."""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib.util
+import json
+import sys
+from pathlib import Path
+from types import ModuleType
+
+import numpy as np
+import pytest
+
+from immhil.config import load_controller, load_machine, load_mold, load_scenario
+from immhil.control import mpc
+
+TOOL = Path(__file__).resolve().parent.parent / "tools" / "bench_mpc.py"
+
+
+@pytest.fixture(scope="module")
+def bench() -> ModuleType:
+    """tools/bench_mpc.py imported as a module (tools/ is not a package)."""
+    spec = importlib.util.spec_from_file_location("bench_mpc", TOOL)
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    sys.modules["bench_mpc"] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.fixture(scope="module")
+def setup() -> tuple[object, object, object, object]:
+    sc = load_scenario("form-injection")
+    return load_machine("default"), sc, load_mold(sc.mold or "plate"), load_controller("mpc")
+
+
+def _replay(ocp: object, T_warm: np.ndarray) -> np.ndarray:
+    """The controller's solver (mpc.ocp_solve) run again on the snapshot ``ocp``."""
+    T = T_warm.copy()
+    N = T.size
+    views = mpc.work_views(np.zeros(mpc.work_size(N)), N)
+    S, _, _, Phi, Gam, Om, g, b, R, d, C, ds, dtau, Pm, pv, K, kv, tmp = views
+    mpc.ocp_solve(
+        ocp.x0, ocp.z0, T, ocp.c_no, ocp.phase, ocp.XD, ocp.PD, ocp.P, ocp.W, ocp.vx, ocp.vv,
+        S, Phi, Gam, Om, g, b, R, d, C, ds, dtau, Pm, pv, K, kv, tmp, np.zeros(mpc.N_INFO),
+    )  # fmt: skip
+    return T
+
+
+def test_json_report_keys_and_ranges(bench: ModuleType, capsys: pytest.CaptureFixture) -> None:
+    assert bench.main(["--steps", "12", "--json", "--horizon", "12"]) == 0
+    s = json.loads(capsys.readouterr().out)
+    assert set(s) >= {"step_us", "iterations", "gap", "N"}
+    assert set(s["step_us"]) == {"median", "p99", "max"}
+    assert set(s["iterations"]) == {"mean", "max"}
+    assert set(s["gap"]) >= {"frac_cost_1e-3", "frac_cost_1e-2", "tau0_nm_p99", "tau0_nm_max"}
+    assert s["N"] == 12 and s["steps"] == 12 and s["gap"]["samples"] == 12
+    g = s["gap"]
+    assert 0.0 <= g["frac_cost_1e-3"] <= g["frac_cost_1e-2"] <= 1.0
+    assert 0.0 <= g["tau0_nm_p99"] <= g["tau0_nm_max"]
+    assert g["reference_unconverged"] == 0 and g["reference_worse"] == 0
+    assert s["riccati_us_median"] > 0.0
+    assert 1 <= s["iterations"]["max"] <= load_controller("mpc").mpc.N_it
+
+
+def test_bad_horizon_is_one_line_error(bench: ModuleType, capsys: pytest.CaptureFixture) -> None:
+    with pytest.raises(SystemExit):
+        bench.main(["--horizon", "2", "--steps", "1"])
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert "Gamma_vs_stages" in err and "N = 2" in err
+
+
+def test_reference_is_a_converged_optimum(bench: ModuleType, setup: tuple) -> None:
+    """From its own optimum the reference stays put (gap 0), and never beats it the MPC."""
+    rows = []
+
+    def check(ctrl: mpc.MPCController, k: int) -> None:
+        ocp = bench.controller_ocp(ctrl)
+        ref = bench.reference_solve(ocp, [ctrl.T.copy()])
+        assert ref.converged and ref.dtau_max <= bench.REF_TOL
+        again = bench.reference_solve(ocp, [ref.T])
+        assert again.converged and again.iterations == 0
+        dJ, J_opt, dtau0 = bench.gap(ocp, ref.T, again)
+        assert abs(dJ) <= 1e-12 * max(abs(J_opt), 1.0) and dtau0 == 0.0
+        rows.append(bench.gap(ocp, ctrl.T, ref))
+
+    bench.closed_loop(*setup, seed=1, on_step=check, max_steps=15)
+    g = np.asarray(rows)
+    assert len(g) == 15
+    assert np.all(g[:, 0] >= -1e-12 * np.maximum(np.abs(g[:, 1]), 1.0))
+    # the start-up steps stop at N_it far from the optimum: the gap is measured, not zero
+    assert g[0, 0] > 1e-3 * abs(g[0, 1])
+
+
+def test_reference_solves_the_controllers_clipped_ocp(bench: ModuleType, setup: tuple) -> None:
+    """On steps with c_no_hat < 0 the snapshot carries c_no = 0, as the controller used: the
+    controller's own solver replayed on the snapshot reproduces its solution bit for bit,
+    with the unclipped estimate it does not."""
+    prev: list[np.ndarray] = []
+    checked = []
+
+    def check(ctrl: mpc.MPCController, k: int) -> None:
+        c_hat = ctrl.estimator.c_no_hat
+        if prev and c_hat < 0.0 and ctrl.info[mpc.F_STATUS] == 0:
+            ocp = bench.controller_ocp(ctrl)
+            assert ocp.c_no == 0.0
+            p = prev[-1]
+            a = 1.0 / ctrl.params.mpc.N_p
+            warm = np.concatenate([p[:-1] + a * (p[1:] - p[:-1]), p[-1:]])
+            np.testing.assert_array_equal(_replay(ocp, warm), ctrl.T)
+            unclipped = dataclasses.replace(ocp, c_no=c_hat)
+            assert not np.array_equal(_replay(unclipped, warm), ctrl.T)
+            assert bench.cost(unclipped, ctrl.T) != bench.cost(ocp, ctrl.T)
+            checked.append(k)
+        prev.append(ctrl.T.copy())
+
+    bench.closed_loop(*setup, seed=1, on_step=check, max_steps=12)
+    assert checked, "no step with c_no_hat < 0 in the first 12 steps"
