@@ -33,3 +33,30 @@ def unix_bus_factory(unix_channel: str) -> Iterator[Callable[..., UnixCanBus]]:
     yield make
     for bus in buses:
         bus.shutdown()
+
+
+# -- the default machine, mold and frame codec of the tests against the fake inverter --------
+
+
+@pytest.fixture(scope="module")
+def machine() -> Any:
+    """The ``default`` machine (a test module may define its own)."""
+    from immhil.config import load_machine
+
+    return load_machine("default")
+
+
+@pytest.fixture(scope="module")
+def mold() -> Any:
+    """The ``plate`` mold."""
+    from immhil.config import load_mold
+
+    return load_mold("plate")
+
+
+@pytest.fixture(scope="module")
+def codec(machine: Any) -> Any:
+    """The frame codec of the shipped device descriptions for :func:`machine`."""
+    from immhil.bus.codec import FrameCodec
+
+    return FrameCodec.from_devices(rated_torque_Nm=machine.drive.tau_max)

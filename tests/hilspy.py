@@ -98,3 +98,15 @@ def assert_causal_order(frames: list[Any], codec: Any) -> int:
     ts = [f.timestamp for f in frames]
     assert all(a <= b for a, b in zip(ts, ts[1:], strict=False))
     return n_sync
+
+
+def wait_until(predicate: Callable[[], bool], timeout: float = 3.0) -> bool:
+    """Poll ``predicate`` until it is true or ``timeout`` passes; return its last value."""
+    import time
+
+    end = time.monotonic() + timeout
+    while not predicate():
+        if time.monotonic() > end:
+            return predicate()
+        time.sleep(0.002)
+    return True

@@ -23,11 +23,11 @@ from canopen.objectdictionary import ODArray, ODRecord, ODVariable
 from canopen.objectdictionary import datatypes as dt
 from canopen.profiles.p402 import BaseNode402
 from canopen.sdo import SdoAbortedError
+from hilspy import wait_until
 
 from immhil.bus.busconfig import load_bus, open_bus
 from immhil.bus.cia402 import DriveState, state_from_statusword
 from immhil.bus.codec import FrameCodec, default_devices_dir
-from immhil.config import load_machine, load_mold
 from immhil.emulator.fake_inverter import EMCY_COMMUNICATION, EMCY_SYNC_LENGTH, EMCY_SYNC_LOST
 from immhil.emulator.inverter import FakeInverter
 from immhil.units import RPM
@@ -37,30 +37,6 @@ DEVICES = default_devices_dir()
 WAIT = 3.0  # s: generous upper bound for one frame or state change
 READ_ONLY = 0x06010002
 WATCHED = (0x181, 0x281, 0x182, 0x191)
-
-
-@pytest.fixture(scope="module")
-def machine() -> Any:
-    return load_machine("default")
-
-
-@pytest.fixture(scope="module")
-def mold() -> Any:
-    return load_mold("plate")
-
-
-@pytest.fixture(scope="module")
-def codec(machine: Any) -> FrameCodec:
-    return FrameCodec.from_devices(rated_torque_Nm=machine.drive.tau_max)
-
-
-def wait_until(predicate: Callable[[], bool], timeout: float = WAIT) -> bool:
-    end = time.monotonic() + timeout
-    while not predicate():
-        if time.monotonic() > end:
-            return predicate()
-        time.sleep(0.002)
-    return True
 
 
 class Master:

@@ -25,11 +25,11 @@ import can
 import canopen
 import pytest
 from canopen.sdo import SdoAbortedError, SdoCommunicationError
+from hilspy import wait_until
 
 from immhil.bus.busconfig import load_bus, open_bus
 from immhil.bus.cia402 import DriveState, state_from_statusword
 from immhil.bus.codec import FrameCodec, default_devices_dir
-from immhil.config import load_machine, load_mold
 from immhil.emulator.fake_inverter import (
     EMCY_PDO_LENGTH,
     EMCY_SYNC_LENGTH,
@@ -46,31 +46,6 @@ S = DriveState
 DEVICES = default_devices_dir()
 WAIT = 3.0  # s: generous upper bound for any single frame to arrive
 TPDOS = (0x181, 0x281, 0x182)
-
-
-@pytest.fixture(scope="module")
-def machine() -> Any:
-    return load_machine("default")
-
-
-@pytest.fixture(scope="module")
-def mold() -> Any:
-    return load_mold("plate")
-
-
-@pytest.fixture(scope="module")
-def codec(machine: Any) -> FrameCodec:
-    return FrameCodec.from_devices(rated_torque_Nm=machine.drive.tau_max)
-
-
-def wait_until(predicate: Callable[[], bool], timeout: float = WAIT) -> bool:
-    """Poll ``predicate`` until it is true or ``timeout`` passes; return its last value."""
-    end = time.monotonic() + timeout
-    while not predicate():
-        if time.monotonic() > end:
-            return predicate()
-        time.sleep(0.002)
-    return True
 
 
 class Master:
