@@ -598,7 +598,7 @@ def test_can_viewer_shows_the_frames_on_the_bus(unix_bus_factory: Factory, unix_
     screen = b""
     try:
         deadline = time.monotonic() + 60
-        while time.monotonic() < deadline and b"0x5A5" not in screen:
+        while time.monotonic() < deadline and not (b"0x5A5" in screen and b"DE AD" in screen):
             sender.send(_msg(0x5A5, b"\xde\xad"))
             readable, _, _ = select.select([fd], [], [], 0.2)
             if readable:
