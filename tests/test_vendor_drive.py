@@ -264,3 +264,16 @@ def test_a_mapping_that_reads_back_otherwise_is_a_drive_fault():
     ok.sdo.download = lambda i, s, d: ok.sdo.od.__setitem__((i, s), int.from_bytes(d, "little"))
     back = write_pdo(ok, pdo)
     assert back == {"cob_id": 0x40000185, "transmission_type": 1, "mapping": list(pdo.mapping)}
+
+
+def test_devices_are_found_by_a_shipped_name_or_a_directory(tmp_path, monkeypatch):
+    from immhil.bus.codec import default_devices_dir, resolve_devices_dir
+    from immhil.errors import ConfigError
+
+    monkeypatch.chdir(tmp_path)  # no ./vendor here: the shipped one
+    assert resolve_devices_dir("vendor") == default_devices_dir() / "vendor"
+    own = tmp_path / "mine"
+    own.mkdir()
+    assert resolve_devices_dir(str(own)) == own
+    with pytest.raises(ConfigError, match="shipped: vendor"):
+        resolve_devices_dir("nosuch")

@@ -155,6 +155,33 @@ def default_devices_dir() -> Path:
     return shipped_dir(DEVICES_PACKAGE)
 
 
+def resolve_devices_dir(value: str | Path) -> Path:
+    """The directory of a drive's ``drive.eds`` and ``sensor.eds`` named by ``value``.
+
+    An existing directory wins; otherwise a plain name is looked up among the descriptions
+    shipped with immhil (``vendor`` is ``devices/vendor/``, inside an installed package too).
+
+    Raises
+    ------
+    ConfigError
+        If neither exists; the message lists the shipped names.
+    """
+    path = Path(value)
+    if path.is_dir():
+        return path
+    shipped = default_devices_dir()
+    if path.parent == Path(".") and (shipped / path.name / "drive.eds").is_file():
+        return shipped / path.name
+    names = sorted(d.name for d in shipped.iterdir() if (d / "drive.eds").is_file())
+    raise ConfigError(
+        "no such directory of device descriptions; shipped: "
+        + (", ".join(names) if names else "(none)")
+        + " (or the built-in default: leave --devices out)",
+        key="devices",
+        value=str(value),
+    )
+
+
 # -- device descriptions ----------------------------------------------------------------------
 
 ABORT_NO_OBJECT = 0x06020000

@@ -99,7 +99,7 @@ def add_target_arguments(p: argparse.ArgumentParser) -> None:
         help="directory with the target's drive.eds and sensor.eds (default: immhil's own "
         "devices/); the bring-up writes immhil's PDO mapping adapted to them (objects the "
         "drive lacks, such as the SYNC counter echo 0x2010, are left out), e.g. --devices "
-        "devices/vendor --drive-node 5",
+        "vendor --drive-node 5 (a shipped name or a directory)",
     )
     p.add_argument(
         "--drive-node", type=_node_id, default=1, metavar="N",
@@ -132,9 +132,9 @@ def cmd_run(args: argparse.Namespace, out: Out) -> int:
     ctrl = build_controller(args.controller, machine, scenario)
     if args.drive_node == args.sensor_node:
         raise ConfigError("--drive-node and --sensor-node must differ", value=args.drive_node)
-    devices = Path(args.devices) if args.devices else None
-    if devices is not None and not devices.is_dir():
-        raise ConfigError("--devices: no such directory", file=str(devices))
+    from immhil.bus.codec import resolve_devices_dir
+
+    devices = resolve_devices_dir(args.devices) if args.devices else None
     out_dir = Path(args.out) if args.out else None
     mode = "lockstep" if args.lockstep else "real-time"
     with stop_on_signals() as stop:
@@ -246,10 +246,10 @@ def add_subparser(subparsers: Any) -> None:
         "  immhil run --bus local --scenario form-injection --lockstep --out runs/hil2 "
         "--frame-log frames.asc\n"
         "Another drive (its EDS files in a directory, its node id):\n"
-        "  immhil fake-inverter --bus local --mold plate --devices devices/vendor "
+        "  immhil fake-inverter --bus local --mold plate --devices vendor "
         "--drive-node 5\n"
         "  immhil run --bus local --scenario form-injection --lockstep --devices "
-        "devices/vendor --drive-node 5\n"
+        "vendor --drive-node 5\n"
         "A run that ends early says why in its last line and in metrics.json (completed, "
         "stop_reason).",
     )

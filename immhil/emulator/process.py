@@ -72,7 +72,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     parser.add_argument(
         "--fault-log", default=None, metavar="CSV", help="write every injected fault to CSV"
     )
-    parser.add_argument("--devices", default=None, help="directory of drive.eds and sensor.eds")
+    parser.add_argument(
+        "--devices",
+        default=None,
+        help="drive.eds and sensor.eds of the emulated devices: a directory or a shipped name "
+        "(e.g. vendor); default the built-in ones",
+    )
     return parser
 
 
@@ -127,6 +132,7 @@ def run_fake_inverter(args: argparse.Namespace, out: Any = None) -> int:
 def _serve(args, cfg, machine, mold, plan, timeout, overrides, stop, say) -> int:  # noqa: PLR0913
     """Open the bus, run the fake inverter until ``stop``, close; 0."""
     from immhil.bus.busconfig import open_bus
+    from immhil.bus.codec import resolve_devices_dir
 
     if getattr(args, "realtime", False):
         from immhil.rt import DRIVE_CPU, try_realtime
@@ -145,7 +151,7 @@ def _serve(args, cfg, machine, mold, plan, timeout, overrides, stop, say) -> int
             seed=None if args.no_noise else args.seed,
             sync_timeout_ms=timeout,
             record_path=args.record,
-            devices_dir=args.devices,
+            devices_dir=None if args.devices is None else resolve_devices_dir(args.devices),
             faults=plan,
             fault_log=getattr(args, "fault_log", None),
             poll_s=0.0 if getattr(args, "spin", False) else 0.005,
