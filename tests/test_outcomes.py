@@ -38,6 +38,13 @@ def _immhil(*args: str) -> subprocess.Popen:
     )  # fmt: skip
 
 
+def _send(p: subprocess.Popen, sigs: list[int]) -> None:
+    """The signals in a row, 3 ms apart (three of them within 10 ms)."""
+    for s in sigs:
+        p.send_signal(s)
+        time.sleep(0.003)
+
+
 def _wait_for_cycles(out: Path, proc: subprocess.Popen, rows: int = 200) -> None:
     """Until cycles.csv has ``rows`` rows (the cycle is running)."""
     deadline = time.monotonic() + 120
@@ -63,9 +70,7 @@ def _signalled_run(tmp_path: Path, sigs: list[int], *mode: str) -> tuple[int, st
             "--controller", "mpc", "--out", str(out), "--no-realtime", *mode,
         )  # fmt: skip
         _wait_for_cycles(out, p)
-        for s in sigs:
-            p.send_signal(s)
-            time.sleep(0.003)
+        _send(p, sigs)
         stdout, stderr = p.communicate(timeout=60)
     return p.returncode, stdout, stderr, json.loads((out / "metrics.json").read_text())
 
@@ -165,9 +170,7 @@ def test_log_ends_cleanly_on_repeated_signals(tmp_path):
         for i in range(50):
             bus.send(can.Message(arbitration_id=0x181, data=[i], is_extended_id=False))
         time.sleep(0.5)
-        for s in (signal.SIGINT, signal.SIGTERM, signal.SIGINT):
-            p.send_signal(s)
-            time.sleep(0.003)
+        _send(p, [signal.SIGINT, signal.SIGTERM, signal.SIGINT])
         stdout, stderr = p.communicate(timeout=30)
     finally:
         bus.shutdown()
@@ -192,9 +195,7 @@ def test_fake_inverter_ends_on_any_number_of_signals(tmp_path):
                 msg = bus.recv(0.2)
                 if msg is not None and msg.arbitration_id in (0x701, 0x702):
                     break
-            for s in sigs:
-                p.send_signal(s)
-                time.sleep(0.003)
+            _send(p, sigs)
             stdout, stderr = p.communicate(timeout=30)
         finally:
             bus.shutdown()
@@ -217,9 +218,7 @@ def test_an_interrupted_demo_says_its_results_are_partial(tmp_path, sigs, status
         if csv.exists() and csv.read_text().count("\n") > 200:
             break
         time.sleep(0.05)
-    for s in sigs:
-        p.send_signal(s)
-        time.sleep(0.003)
+    _send(p, sigs)
     stdout, stderr = p.communicate(timeout=120)
     assert p.returncode == status, stderr
     assert "Traceback" not in stderr
