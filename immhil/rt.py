@@ -1,49 +1,325 @@
-"""Real-time scheduling of the processes of a HIL run (Linux; best effort).
+"""Real-time placement of the processes of a HIL run: which CPU, which policy, poll or block.
 
-The gateway's cyclic loop runs with SCHED_FIFO on one CPU when permitted; the fake inverter
-may take the other CPU with SCHED_FIFO (``immhil fake-inverter --realtime``), as a real
-drive's firmware runs on its own processor. Without the permission (a normal user, a
-container without CAP_SYS_NICE) both run with the default scheduler and a clear log line says
-so. Child processes get :func:`normal_scheduling` so that they never inherit the parent's
-real-time policy by accident.
+One decision (:func:`decide`) from the facts of the machine (:func:`probe`: the CPUs of the
+affinity set, whether SCHED_FIFO is permitted), made at start by both processes and printed
+as one line (:meth:`Placement.line`). The default, measured in docs/realtime.md:
+
+* two CPUs or more: the fake inverter busy-polls the bus as SCHED_OTHER pinned to the first
+  CPU (a poller pays no wake-up; SCHED_OTHER leaves the kernel and other threads their time,
+  where a SCHED_FIFO spinner is throttled by the kernel 50 ms a second and starves them); the
+  gateway's loop runs SCHED_FIFO 50 on the second CPU when permitted;
+* one CPU: the fake inverter blocks in receive (a poller would starve the gateway), with
+  SCHED_FIFO above the gateway's loop when permitted, so that it answers at once;
+* without the permission for SCHED_FIFO: SCHED_OTHER with a 1 ns timer slack (prctl
+  ``PR_SET_TIMERSLACK``) instead, so that the loop's sleeps end when asked.
+
+Options of ``immhil fake-inverter`` and ``immhil run`` override each part (arguments of
+:func:`decide`); nothing is read from the environment. Child processes get
+:func:`normal_scheduling` so that they never inherit the parent's placement by accident.
+Linux only; elsewhere everything stays as it is and the line says so.
 """
 
 from __future__ import annotations
 
 import contextlib
+import ctypes
+import ctypes.util
 import os
+from collections.abc import Iterator
+from dataclasses import dataclass
 
 GATEWAY_CPU = 1
-"""CPU of the gateway's loop (the last of a 2-core machine)."""
+"""CPU of the gateway's loop on a 2-core machine (the second CPU of the affinity set)."""
 DRIVE_CPU = 0
-"""CPU of a real-time fake inverter."""
+"""CPU of the fake inverter on a 2-core machine (the first CPU of the affinity set)."""
+ANY_CPU = -1
+"""A CPU override meaning "do not pin" (``--cpu any``)."""
+FIFO = "fifo"
+OTHER = "other"
+POLICIES = (FIFO, OTHER)
+"""The scheduling policies of a placement: SCHED_FIFO, SCHED_OTHER (the default scheduler)."""
+GATEWAY_PRIORITY = 50
+"""SCHED_FIFO priority of the gateway's loop."""
+INVERTER_PRIORITY = 51
+"""SCHED_FIFO priority of a fake inverter that shares the gateway's CPU (above the loop: it
+answers at once and blocks again, the best arrangement of the probes on one CPU)."""
+TIMER_SLACK_NS = 1
+"""Timer slack of a SCHED_OTHER side (the kernel default 50 us delays every sleep's end)."""
+
+_PR_SET_TIMERSLACK = 29
+_PR_GET_TIMERSLACK = 30
 
 
-def try_realtime(cpu: int | None = GATEWAY_CPU, priority: int = 50) -> list[str]:
-    """SCHED_FIFO and CPU affinity when permitted; returns what could not be done.
+@dataclass(frozen=True)
+class Facts:
+    """What the machine offers a process, as :func:`probe` finds it.
 
-    Prefer :func:`realtime`, which restores the previous settings afterwards (child
-    processes started meanwhile would inherit them).
+    Attributes
+    ----------
+    cpus
+        The CPUs of the process's affinity set, sorted (empty: affinity not available).
+    fifo
+        Whether SCHED_FIFO (priority 51) is permitted.
+    why_not
+        Why SCHED_FIFO is not permitted (the error), or why nothing is available.
     """
-    notes = []
+
+    cpus: tuple[int, ...]
+    fifo: bool
+    why_not: str = ""
+
+
+@dataclass(frozen=True)
+class Side:
+    """Where and how one process (or the gateway's loop thread) runs.
+
+    Attributes
+    ----------
+    cpu
+        The CPU it is pinned to, or None (not pinned).
+    policy
+        :data:`FIFO` or :data:`OTHER`.
+    priority
+        SCHED_FIFO priority (0 for SCHED_OTHER).
+    poll
+        Busy-poll the bus instead of blocking in receive (the fake inverter only).
+    timer_slack_ns
+        Timer slack to set, or None (leave it).
+    """
+
+    cpu: int | None
+    policy: str
+    priority: int = 0
+    poll: bool = False
+    timer_slack_ns: int | None = None
+
+    def describe(self) -> str:
+        """``SCHED_FIFO 50 on CPU 1`` and the like."""
+        policy = f"SCHED_FIFO {self.priority}" if self.policy == FIFO else "SCHED_OTHER"
+        if self.timer_slack_ns is not None:
+            policy += f", {self.timer_slack_ns} ns timer slack"
+        where = "not pinned" if self.cpu is None else f"on CPU {self.cpu}"
+        return f"{where} ({policy})"
+
+
+@dataclass(frozen=True)
+class Placement:
+    """The real-time arrangement of a HIL run: the fake inverter and the gateway's loop.
+
+    Attributes
+    ----------
+    inverter, gateway
+        The two sides (:class:`Side`).
+    notes
+        What fell back and why, and warnings about an override (empty: the default held).
+    """
+
+    inverter: Side
+    gateway: Side
+    notes: tuple[str, ...] = ()
+
+    def line(self) -> str:
+        """The one log line of the decision."""
+        inv = self.inverter
+        how = "polls" if inv.poll else "blocks"
+        text = (
+            f"real time: fake inverter {how} {inv.describe()}; gateway loop "
+            f"{self.gateway.describe()}"
+        )
+        if self.notes:
+            text += " -- " + "; ".join(self.notes)
+        return text
+
+
+def _check_cpu(cpu: int | None, cpus: tuple[int, ...], what: str) -> None:
+    if cpu is not None and cpu != ANY_CPU and cpu not in cpus:
+        offered = ", ".join(map(str, cpus)) or "none"
+        raise ValueError(f"{what}: CPU {cpu} is not in this process's CPUs ({offered})")
+
+
+def _check_policy(policy: str | None, what: str) -> None:
+    if policy is not None and policy not in POLICIES:
+        raise ValueError(f"{what}: policy {policy!r} is not one of {', '.join(POLICIES)}")
+
+
+def _policy(
+    wanted: str | None, facts: Facts, priority: int, who: str, notes: list[str]
+) -> tuple[str, int, int | None]:
+    """(policy, priority, timer slack) of one side: FIFO when wanted or by default and
+    permitted, else OTHER with 1 ns timer slack."""
+    if wanted == OTHER:
+        return OTHER, 0, TIMER_SLACK_NS
+    if facts.fifo:
+        return FIFO, priority, None
+    notes.append(f"{who}: SCHED_FIFO not permitted ({facts.why_not or 'no permission'})")
+    return OTHER, 0, TIMER_SLACK_NS
+
+
+def decide(  # noqa: PLR0913
+    facts: Facts,
+    *,
+    inverter_cpu: int | None = None,
+    inverter_poll: bool | None = None,
+    inverter_policy: str | None = None,
+    gateway_cpu: int | None = None,
+    gateway_policy: str | None = None,
+) -> Placement:
+    """The placement of a HIL run from the facts of the machine and the overrides.
+
+    Parameters
+    ----------
+    facts
+        What the machine offers (:func:`probe`).
+    inverter_cpu, gateway_cpu
+        CPU of the fake inverter / of the gateway's loop; None: decide; :data:`ANY_CPU`: do
+        not pin.
+    inverter_poll
+        Busy-poll (True) or block (False); None: poll with two CPUs or more, block with one.
+    inverter_policy, gateway_policy
+        :data:`FIFO` or :data:`OTHER`; None: decide (the fake inverter SCHED_OTHER when it
+        polls; SCHED_FIFO otherwise, when permitted).
+
+    Returns
+    -------
+    Placement
+        The decision; :meth:`Placement.line` says it in one line.
+
+    Raises
+    ------
+    ValueError
+        For a CPU outside ``facts.cpus`` or an unknown policy (a one-line message).
+    """
+    cpus = facts.cpus
+    _check_cpu(inverter_cpu, cpus, "fake inverter")
+    _check_cpu(gateway_cpu, cpus, "gateway loop")
+    _check_policy(inverter_policy, "fake inverter")
+    _check_policy(gateway_policy, "gateway loop")
+    notes: list[str] = []
+    if not cpus:
+        notes.append(f"CPU placement not available ({facts.why_not or 'not Linux'})")
+    inv_cpu = cpus[0] if inverter_cpu is None and cpus else inverter_cpu
+    if gateway_cpu is None and cpus:
+        others = [c for c in cpus if c != inv_cpu]
+        gateway_cpu = others[0] if others else cpus[0]
+    inv_cpu = None if inv_cpu == ANY_CPU else inv_cpu
+    gw_cpu = None if gateway_cpu == ANY_CPU else gateway_cpu
+    shared = len(cpus) < 2 or (inv_cpu is not None and inv_cpu == gw_cpu)
+    poll = inverter_poll
+    if poll is None:
+        poll = not shared
+        if shared and cpus:
+            why = "one CPU" if len(cpus) < 2 else f"CPU {inv_cpu} shared with the gateway loop"
+            notes.append(f"{why}: the fake inverter blocks (a poller would starve the gateway)")
+    elif poll and shared:
+        notes.append("the fake inverter polls on the gateway loop's CPU: it may starve it")
+    if inverter_policy is None and poll:
+        inverter_policy = OTHER  # never SCHED_FIFO with a 100 % poll: RT throttling
+    inv_policy, inv_prio, inv_slack = _policy(
+        inverter_policy, facts, INVERTER_PRIORITY, "fake inverter", notes
+    )
+    if poll and inv_policy == FIFO:
+        notes.append(
+            "SCHED_FIFO with a busy poll: the kernel throttles it ~50 ms a second and it "
+            "starves the other threads of its CPU"
+        )
+    gw_policy, gw_prio, gw_slack = _policy(
+        gateway_policy, facts, GATEWAY_PRIORITY, "gateway loop", notes
+    )
+    return Placement(
+        Side(inv_cpu, inv_policy, inv_prio, poll, inv_slack),
+        Side(gw_cpu, gw_policy, gw_prio, False, gw_slack),
+        tuple(notes),
+    )
+
+
+def probe() -> Facts:
+    """The facts of this process now: its CPUs and whether SCHED_FIFO is permitted (tried on
+    the calling thread and undone at once)."""
     try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-    except (PermissionError, OSError, AttributeError) as err:
-        notes.append(f"SCHED_FIFO not permitted ({err}); running with the default scheduler")
-    if cpu is not None:
+        cpus = tuple(sorted(os.sched_getaffinity(0)))
+        policy = os.sched_getscheduler(0)
+        param = os.sched_getparam(0)
+    except (OSError, AttributeError) as err:
+        return Facts((), False, f"not available on this platform: {err}")
+    if policy == os.SCHED_FIFO and param.sched_priority >= INVERTER_PRIORITY:
+        return Facts(cpus, True)
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(INVERTER_PRIORITY))
+    except OSError as err:
+        return Facts(cpus, False, err.strerror or str(err))
+    with contextlib.suppress(OSError):
+        os.sched_setscheduler(0, policy, param)
+    return Facts(cpus, True)
+
+
+def _libc() -> ctypes.CDLL | None:
+    try:
+        return ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+    except OSError:  # pragma: no cover - no C library
+        return None
+
+
+def timer_slack_ns() -> int | None:
+    """The calling thread's timer slack [ns], or None where prctl is not available."""
+    libc = _libc()
+    if libc is None or not hasattr(libc, "prctl"):
+        return None
+    value = libc.prctl(_PR_GET_TIMERSLACK, 0, 0, 0, 0)
+    return None if value < 0 else int(value)
+
+
+def set_timer_slack(ns: int) -> str | None:
+    """Set the calling thread's timer slack [ns]; returns what failed, or None."""
+    libc = _libc()
+    if libc is None or not hasattr(libc, "prctl"):
+        return "timer slack not available on this platform"
+    if libc.prctl(_PR_SET_TIMERSLACK, ctypes.c_ulong(ns), 0, 0, 0) != 0:
+        return f"timer slack not set ({os.strerror(ctypes.get_errno())})"
+    return None
+
+
+def apply(side: Side) -> list[str]:
+    """Put the calling thread (and the threads it starts later) where ``side`` says; returns
+    what could not be done."""
+    notes = []
+    if side.cpu is not None:
         try:
-            if cpu in os.sched_getaffinity(0):
-                os.sched_setaffinity(0, {cpu})
-            else:
-                notes.append(f"CPU {cpu} not available for affinity")
-        except (PermissionError, OSError, AttributeError) as err:
-            notes.append(f"CPU affinity not permitted ({err})")
+            os.sched_setaffinity(0, {side.cpu})
+        except (OSError, AttributeError) as err:
+            notes.append(f"CPU {side.cpu} affinity not set ({err})")
+    try:
+        if side.policy == FIFO:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(side.priority))
+        else:
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    except (OSError, AttributeError) as err:
+        notes.append(f"SCHED_FIFO not permitted ({err}); running with the default scheduler")
+    if side.timer_slack_ns is not None:
+        note = set_timer_slack(side.timer_slack_ns)
+        if note:
+            notes.append(note)
     return notes
 
 
+def try_realtime(cpu: int | None = GATEWAY_CPU, priority: int = GATEWAY_PRIORITY) -> list[str]:
+    """SCHED_FIFO and CPU affinity when permitted; returns what could not be done.
+
+    Prefer :func:`realtime`, which decides the placement and restores the previous settings
+    afterwards (child processes started meanwhile would inherit them).
+    """
+    if cpu is not None:
+        with contextlib.suppress(OSError, AttributeError):
+            if cpu not in os.sched_getaffinity(0):
+                return [f"CPU {cpu} not available for affinity"] + apply(
+                    Side(None, FIFO, priority)
+                )
+    return apply(Side(cpu, FIFO, priority))
+
+
 @contextlib.contextmanager
-def realtime(cpu: int | None = GATEWAY_CPU):
-    """Real-time scheduling for the duration of a ``with`` block; yields the notes."""
+def placed(side: Side) -> Iterator[list[str]]:
+    """``side`` for the calling thread for the duration of a ``with`` block (policy,
+    affinity and timer slack restored afterwards); yields what could not be done."""
     try:
         policy = os.sched_getscheduler(0)
         param = os.sched_getparam(0)
@@ -51,13 +327,33 @@ def realtime(cpu: int | None = GATEWAY_CPU):
     except (OSError, AttributeError):  # pragma: no cover - not Linux
         yield ["real-time scheduling is not available on this platform"]
         return
+    slack = timer_slack_ns()
     try:
-        yield try_realtime(cpu)
+        yield apply(side)
     finally:
         with contextlib.suppress(OSError):
             os.sched_setscheduler(0, policy, param)
         with contextlib.suppress(OSError):
             os.sched_setaffinity(0, affinity)
+        if slack is not None and side.timer_slack_ns is not None:
+            set_timer_slack(slack)
+
+
+@contextlib.contextmanager
+def realtime(placement: Placement | None = None) -> Iterator[list[str]]:
+    """The gateway's loop placed for the duration of a ``with`` block; yields the notes.
+
+    Parameters
+    ----------
+    placement
+        The decision; default :func:`decide` from :func:`probe` now (the default
+        arrangement: SCHED_FIFO 50 on the second CPU of the affinity set when permitted,
+        else SCHED_OTHER with 1 ns timer slack).
+    """
+    if placement is None:
+        placement = decide(probe())
+    with placed(placement.gateway) as notes:
+        yield notes
 
 
 def normal_scheduling() -> None:
@@ -68,4 +364,22 @@ def normal_scheduling() -> None:
         os.sched_setaffinity(0, range(os.cpu_count() or 1))
 
 
-__all__ = ["DRIVE_CPU", "GATEWAY_CPU", "normal_scheduling", "realtime", "try_realtime"]
+__all__ = [
+    "ANY_CPU",
+    "DRIVE_CPU",
+    "FIFO",
+    "GATEWAY_CPU",
+    "OTHER",
+    "Facts",
+    "Placement",
+    "Side",
+    "apply",
+    "decide",
+    "normal_scheduling",
+    "placed",
+    "probe",
+    "realtime",
+    "set_timer_slack",
+    "timer_slack_ns",
+    "try_realtime",
+]

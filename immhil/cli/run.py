@@ -111,6 +111,72 @@ def add_target_arguments(p: argparse.ArgumentParser) -> None:
     )  # fmt: skip
 
 
+def _cpu_number(value: str) -> int:
+    """argparse type of ``--cpu``: a CPU number, 0 or more."""
+    try:
+        cpu = int(value)
+    except ValueError:
+        cpu = -1
+    if cpu < 0:
+        raise argparse.ArgumentTypeError(f"{value!r} is not a CPU number (0, 1, ...)")
+    return cpu
+
+
+def add_placement_arguments(p: argparse.ArgumentParser) -> None:
+    """``--cpu``, ``--policy``, ``--no-realtime``: the gateway loop's real-time placement."""
+    g = p.add_argument_group(
+        "real-time placement",
+        "in real time the loop runs SCHED_FIFO 50 on the second CPU of the process's CPUs "
+        "when permitted, else SCHED_OTHER with 1 ns timer slack (decided at start, one log "
+        "line; the fake inverter polls on the first CPU, docs/realtime.md). --cpu or --policy "
+        "place the whole gateway process (its helper threads too), e.g. --cpu 3 --policy other",
+    )
+    g.add_argument(
+        "--cpu", type=_cpu_number, default=None, metavar="N",
+        help="CPU of the gateway loop (default: the second of the process's CPUs)",
+    )  # fmt: skip
+    g.add_argument(
+        "--policy", choices=("fifo", "other"), default=None,
+        help="fifo: SCHED_FIFO when permitted (the default); other: the default scheduler",
+    )  # fmt: skip
+    g.add_argument(
+        "--no-realtime", action="store_true",
+        help="leave scheduling and CPUs as they are (no SCHED_FIFO, no affinity)",
+    )  # fmt: skip
+
+
+def gateway_placement(args: argparse.Namespace, out: Out, facts: Any = None) -> tuple[bool, Any]:
+    """The gateway's placement of the options, said in one line: ``(realtime_sched, context)``
+    for :func:`immhil.gateway.hil.run_hil` and the block it runs in.
+
+    Without ``--cpu``/``--policy`` the loop places its own thread (:func:`immhil.rt.realtime`
+    makes the same decision from the same facts); with them the context places the process.
+    """
+    from immhil.errors import ConfigError
+    from immhil.rt import FIFO, OTHER, Side, decide, placed, probe
+
+    if args.lockstep:
+        return False, contextlib.nullcontext()
+    if args.no_realtime:
+        if args.cpu is not None or args.policy is not None:
+            raise ConfigError("--no-realtime leaves the placement alone: no --cpu or --policy")
+        out.text("real time: gateway loop not placed (--no-realtime)")
+        return False, contextlib.nullcontext()
+    try:
+        placement = decide(
+            probe() if facts is None else facts, gateway_cpu=args.cpu, gateway_policy=args.policy
+        )
+    except ValueError as err:
+        raise ConfigError(str(err)) from None
+    out.text(placement.line())
+    gw = placement.gateway
+    if args.cpu is None and args.policy is None:
+        return True, contextlib.nullcontext()
+    if gw.policy == FIFO:  # the loop takes SCHED_FIFO on the one CPU left to the process
+        return True, placed(Side(gw.cpu, OTHER))
+    return False, placed(gw)
+
+
 def cmd_run(args: argparse.Namespace, out: Out) -> int:
     """The gateway: bring-up, one injection cycle over the bus, shut-down."""
     from pathlib import Path
@@ -142,11 +208,15 @@ def cmd_run(args: argparse.Namespace, out: Out) -> int:
             f"gateway: bus '{cfg.name}' ({cfg.interface}:{args.channel or cfg.channel}), "
             f"{mode}, scenario '{scenario.name}', controller {args.controller}"
         )
+        realtime_sched, placement = gateway_placement(args, out)
         enabled = progress_enabled(args)
         with (
+            placement as notes,
             cycles_bar(scenario.name, enabled=enabled, file=out.stderr) as progress,
             _failed_run_marked(out_dir),
         ):
+            for note in notes or ():
+                out.text(f"real time: {note}")
             m = run_hil(
                 cfg,
                 machine,
@@ -157,7 +227,7 @@ def cmd_run(args: argparse.Namespace, out: Out) -> int:
                 frame_log=frame_log or "frames.log",
                 channel=args.channel,
                 stop=stop,
-                realtime_sched=not args.no_realtime,
+                realtime_sched=realtime_sched,
                 node_timeout=args.node_timeout,
                 progress=progress,
                 safety=safety,
@@ -264,9 +334,7 @@ def add_subparser(subparsers: Any) -> None:
     )
     add_out_argument(p, "directory for logs and metrics")
     add_frame_log_argument(p)
-    p.add_argument(
-        "--no-realtime", action="store_true", help="do not ask for SCHED_FIFO and CPU affinity"
-    )
+    add_placement_arguments(p)
     p.add_argument(
         "--node-timeout", type=float, default=10.0, help="seconds to wait for the nodes' heartbeat"
     )

@@ -120,10 +120,21 @@ class InjectionCycles:
 
     def sync(self, counter: int) -> DriveFrames:
         """SYNC: advance, sample, encode, latch (:meth:`DriveEmulation.sync`)."""
-        frames = self.drive.sync(counter)
+        frames = self.answer(counter)
+        self.drive.latch()
+        return frames
+
+    def answer(self, counter: int) -> DriveFrames:
+        """The first half of a SYNC: advance, sample, encode
+        (:meth:`DriveEmulation.answer`); then the frames go out, then :meth:`latch`."""
+        frames = self.drive.answer(counter)
         self.frames = frames
         self.t += self.limits.T_s
         return frames
+
+    def latch(self) -> None:
+        """The second half of a SYNC: the pending setpoint into the delay line."""
+        self.drive.latch()
 
     def step_without_sync(self) -> None:
         """Advance the plant by ``T_s`` without SYNC (a fault reaction on the drive's clock)."""

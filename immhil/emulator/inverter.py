@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import functools
 import logging
+import math
 import threading
 import time
 from collections.abc import Callable
@@ -84,7 +85,8 @@ def _check_arguments(
         )
     if not standstill_rpm > 0 or not fault_reaction_max_s > 0 or not poll_s >= 0:
         raise ConfigError(
-            "standstill_rpm and fault_reaction_max_s must be positive, poll_s >= 0",
+            "standstill_rpm and fault_reaction_max_s must be positive, poll_s and "
+            "poll_window_s >= 0",
             value=(standstill_rpm, fault_reaction_max_s, poll_s),
         )
 
@@ -124,7 +126,12 @@ class FakeInverter:
         Longest fault reaction on the drive's own clock (plant time) [s].
     poll_s
         Receive timeout of :meth:`serve`, the period of the watchdog check without traffic [s];
-        0 polls without blocking (a busy loop: only with a CPU of its own, ``--spin``).
+        0 polls without blocking all the time.
+    poll_window_s
+        After each frame, :meth:`serve` polls the bus without blocking for this long [s]
+        before it blocks again (0: never polls): a busy poll while the SYNCs come saves the
+        wake-up of a blocked process (0.2-0.4 ms on a virtual machine), and burns the CPU
+        only then. Only with a CPU of its own (:func:`immhil.rt.decide`).
     faults
         A :class:`immhil.config.FaultPlan` to inject (:mod:`immhil.emulator.faults`), or None.
     fault_log
@@ -154,6 +161,7 @@ class FakeInverter:
         standstill_rpm: float = 10.0,
         fault_reaction_max_s: float = 2.0,
         poll_s: float = 0.005,
+        poll_window_s: float = 0.0,
         faults: Any = None,
         fault_log: str | Path | None = None,
     ) -> None:
@@ -164,7 +172,7 @@ class FakeInverter:
             sync_timeout_ms,
             standstill_rpm,
             fault_reaction_max_s,
-            poll_s,
+            min(poll_s, poll_window_s),
         )
         self.bus = bus
         self.machine = machine
@@ -186,6 +194,7 @@ class FakeInverter:
             )
         self.seed = seed
         self.poll_s = float(poll_s)
+        self.poll_window_s = float(poll_window_s)
         self.counters = InverterCounters()
         self._clock = clock
         self.network = LoopNetwork(bus, clock)
@@ -314,20 +323,32 @@ class FakeInverter:
         recv = self.bus.recv
         clock = self._clock
         pdo = self.pdo
+        handle = self.handle
+        check = self.check
         poll_s = self.poll_s
+        window = self.poll_window_s
         now = clock()
+        poll_until = -math.inf  # poll without blocking until then (a frame came lately)
+        next_check = now  # while polling, check() at least every poll_s and when a TPDO is due
         while not stop.is_set():
-            timeout = poll_s
-            if pdo.next_due < now + poll_s:  # an event-driven TPDO is due before the poll
-                timeout = max(0.0, pdo.next_due - now)
+            if now < poll_until:
+                timeout = 0.0
+            else:
+                timeout = poll_s
+                if pdo.next_due < now + poll_s:  # an event-driven TPDO is due before the poll
+                    timeout = max(0.0, pdo.next_due - now)
             try:
                 msg = recv(timeout)
             except can.CanError as err:
                 raise BusError(f"fake inverter: receive failed: {err}") from err
             now = clock()
             if msg is not None:
-                self.handle(msg, now)
-            self.check(now)
+                handle(msg, now)
+                poll_until = now + window
+            elif timeout == 0.0 and now < next_check:
+                continue  # an empty poll: nothing is due yet
+            check(now)
+            next_check = min(now + poll_s, pdo.next_due)
 
     def start(self) -> FakeInverter:
         """Run :meth:`serve` in a daemon thread (for tests and embedding); returns self."""

@@ -96,6 +96,7 @@ class _Tx:
     every: int  # transmission type
     sync_start: int
     period: float  # event driven: max(event timer, inhibit time) [s]; 0: no timer events
+    msg: can.Message | None = None  # sent again and again with new data (no allocation)
     codec_id: int = -1  # COB-ID of the codec frame (fault injection), -1: none
     every_sync: bool = False  # started and transmission type 1: goes out on every SYNC
     started: bool = False
@@ -276,6 +277,7 @@ class PdoExchange:
             every=pdo.transmission_type,
             sync_start=pdo.sync_start if node.sync_overflow else 0,
             period=period,
+            msg=can.Message(arbitration_id=pdo.cob_id, is_extended_id=False),
             codec_id=codec_ids[frame] if frame >= 0 else -1,
         )
 
@@ -342,19 +344,20 @@ class PdoExchange:
         if recorder is not None:
             n_active = drive.unit.active_setpoint
             latches = len(drive.latched_cycles)
-        frames = cycles.sync(counter)
+        frames = cycles.answer(counter)
         servo.watchdog.counter = counter
         self._counters.syncs += 1
         fr = (frames.drive1, frames.drive2, frames.sensor)
-        counted = bool(self._drive_sync.overflow)
         if self._injector is not None and cycles.index >= 0:
+            cycles.latch()  # before the plan's events (a fault acts on the latched state)
             self._send_injected(fr, counter, sensor_counter, now)
-        else:
-            self._sync_tpdos(self._drive_tx, fr, counter if counted else 0)
+        else:  # the answer first, the latch (which the frames do not depend on) after it
+            self._sync_tpdos(self._drive_tx, fr, counter if self._drive_sync.overflow else 0)
             if sensor_counter:
                 self._sync_tpdos(
                     self._sensor_tx, fr, sensor_counter if self._sensor_sync.overflow else 0
                 )
+            cycles.latch()
         state = servo.state
         if state is DriveState.QUICK_STOP_ACTIVE or state is DriveState.FAULT_REACTION_ACTIVE:
             self._ramp.after_sync(state)
@@ -401,7 +404,7 @@ class PdoExchange:
                 if data == tx.last:
                     continue
                 tx.last = data
-            self._send(tx.cob_id, data)
+            self._send(tx, data)
 
     # -- event-driven TPDOs and remote requests -----------------------------------------------
 
@@ -413,7 +416,7 @@ class PdoExchange:
         next_due = math.inf
         for tx in self._event_tx:
             if now >= tx.due:
-                self._send(tx.cob_id, fr[tx.frame] if tx.frame >= 0 else tx.build(fr))
+                self._send(tx, fr[tx.frame] if tx.frame >= 0 else tx.build(fr))
                 tx.due += tx.period
                 if tx.due <= now:  # after a stall: no burst, start again from now
                     tx.due = now + tx.period
@@ -425,7 +428,7 @@ class PdoExchange:
         tx = self._rtr.get(cob_id)
         if tx is not None:
             fr = self._current()
-            self._send(tx.cob_id, fr[tx.frame] if tx.frame >= 0 else tx.build(fr))
+            self._send(tx, fr[tx.frame] if tx.frame >= 0 else tx.build(fr))
 
     # -- RPDOs --------------------------------------------------------------------------------
 
@@ -499,13 +502,19 @@ class PdoExchange:
 
     # -- sending ------------------------------------------------------------------------------
 
-    def _send(self, cob_id: int, data: bytes) -> None:
+    def _send(self, tx: _Tx, data: bytes) -> None:
+        """Send a TPDO in its own message object, refilled (python-can's interfaces pack or
+        copy a message in ``send``; none keeps it), so no frame allocates one."""
+        msg = tx.msg
+        assert msg is not None
+        msg.data = data
+        msg.dlc = len(data)
         try:
-            self._bus.send(can.Message(arbitration_id=cob_id, is_extended_id=False, data=data))
+            self._bus.send(msg)
         except can.CanError:
             self._counters.tx_errors += 1
             if self._counters.tx_errors == 1:
-                logger.warning("fake inverter: sending 0x%03X failed", cob_id, exc_info=True)
+                logger.warning("fake inverter: sending 0x%03X failed", tx.cob_id, exc_info=True)
         else:
             self._counters.tpdos += 1
 
@@ -524,11 +533,11 @@ class PdoExchange:
                 if tx.codec_id >= 0 and tx.every != 0:
                     due[tx.codec_id] = tx
                 else:
-                    self._send(tx.cob_id, fr[tx.frame] if tx.frame >= 0 else tx.build(fr))
+                    self._send(tx, fr[tx.frame] if tx.frame >= 0 else tx.build(fr))
         for cob, data in res.frames:
             tx = due.get(cob)
             if tx is not None:
-                self._send(tx.cob_id, data)
+                self._send(tx, data)
         for event, spec in res.events:
             self._injected_event(event, spec, now)
 

@@ -3,11 +3,13 @@
 Command line::
 
     python -m immhil.emulator.fake_inverter --bus local --machine default --mold plate \\
-        [--channel C] [--delay-cycles 2] [--seed N | --no-noise] [--record FILE]
+        [--channel C] [--delay-cycles 2] [--seed N | --no-noise] [--record FILE] \\
+        [--cpu N | --cpu any] [--poll | --block] [--policy other|fifo]
 
 (or ``python -m immhil.emulator``, or ``immhil fake-inverter``) runs until SIGINT or SIGTERM
 (exit status 0, bus shut down); see :func:`add_arguments` and :func:`run_fake_inverter`
-(docs/design.md sections 1 and 5).
+(docs/design.md sections 1 and 5). Where it runs (CPU, policy, poll or block) is decided at
+start by :func:`immhil.rt.decide` and said in one line (docs/realtime.md).
 """
 
 from __future__ import annotations
@@ -24,7 +26,14 @@ from immhil.emulator.inverter import FakeInverter
 from immhil.errors import ImmHilError
 from immhil.signals import stop_on_signals
 
-__all__ = ["add_arguments", "main", "run_fake_inverter"]
+__all__ = [
+    "POLL_WINDOW_S",
+    "add_arguments",
+    "add_placement_arguments",
+    "main",
+    "placement_of",
+    "run_fake_inverter",
+]
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
@@ -51,18 +60,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
         help="SYNC watchdog while the power stage is on; 0 disables it",
     )
     parser.add_argument("--record", default=None, help="CSV file for the true plant states")
-    parser.add_argument(
-        "--realtime",
-        action="store_true",
-        help="SCHED_FIFO on CPU 0 when permitted, as a drive's firmware has its own processor "
-        "(the gateway's loop takes CPU 1)",
-    )
-    parser.add_argument(
-        "--spin",
-        action="store_true",
-        help="poll the bus without blocking (saves the ~0.3 ms wake-up of a blocked process on "
-        "a virtual machine; burns its CPU: use with --realtime)",
-    )
+    add_placement_arguments(parser)
     parser.add_argument(
         "--faults",
         default=None,
@@ -79,6 +77,92 @@ def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
         "(e.g. vendor); default the built-in ones",
     )
     return parser
+
+
+def _cpu(value: str) -> int:
+    """``--cpu``: a CPU number or ``any`` (not pinned)."""
+    from immhil.rt import ANY_CPU
+
+    if value.strip().lower() == "any":
+        return ANY_CPU
+    try:
+        cpu = int(value)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a CPU number or 'any': {value!r}") from None
+    if cpu < 0:
+        raise argparse.ArgumentTypeError(f"a CPU number is 0 or more, got {cpu}")
+    return cpu
+
+
+def add_placement_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--cpu``, ``--poll``/``--block``, ``--policy`` (and the deprecated ``--realtime``,
+    ``--spin``): overrides of the placement :func:`immhil.rt.decide` makes at start."""
+    g = parser.add_argument_group(
+        "real-time placement",
+        "decided at start from the CPUs and permissions the process has (one log line says "
+        "what and why): with two CPUs or more the fake inverter busy-polls the bus as "
+        "SCHED_OTHER on the first CPU (the gateway loop takes the second); with one CPU it "
+        "blocks in receive. These options override each part, e.g. --cpu 3 --block "
+        "--policy fifo (docs/realtime.md)",
+    )
+    g.add_argument(
+        "--cpu", type=_cpu, default=None, metavar="N",
+        help="pin the fake inverter to CPU N ('any': do not pin; default: the first CPU)",
+    )  # fmt: skip
+    poll = g.add_mutually_exclusive_group()
+    poll.add_argument(
+        "--poll", dest="poll", action="store_const", const=True, default=None,
+        help="busy-poll the bus while SYNCs come (default with two CPUs or more)",
+    )  # fmt: skip
+    poll.add_argument(
+        "--block", dest="poll", action="store_const", const=False,
+        help="block in receive (default with one CPU)",
+    )  # fmt: skip
+    g.add_argument(
+        "--policy", choices=("fifo", "other"), default=None,
+        help="scheduling policy: other (default when polling) or fifo (SCHED_FIFO when "
+        "permitted, the default when blocking)",
+    )  # fmt: skip
+    g.add_argument(
+        "--realtime", action="store_true",
+        help="deprecated: --policy fifo --block (with --spin: --policy fifo --poll)",
+    )  # fmt: skip
+    g.add_argument("--spin", action="store_true", help="deprecated: --poll")
+
+
+def placement_of(args: argparse.Namespace, facts: Any = None) -> Any:
+    """The :class:`immhil.rt.Placement` of the options (the deprecated ones mapped), decided
+    from ``facts`` (default :func:`immhil.rt.probe` now).
+
+    Raises
+    ------
+    ConfigError
+        For a CPU this process cannot use.
+    """
+    from immhil.errors import ConfigError
+    from immhil.rt import FIFO, decide, probe
+
+    poll = getattr(args, "poll", None)
+    policy = getattr(args, "policy", None)
+    if getattr(args, "spin", False) and poll is None:
+        poll = True
+    if getattr(args, "realtime", False):
+        policy = policy or FIFO
+        poll = False if poll is None else poll
+    try:
+        return decide(
+            probe() if facts is None else facts,
+            inverter_cpu=getattr(args, "cpu", None),
+            inverter_poll=poll,
+            inverter_policy=policy,
+        )
+    except ValueError as err:
+        raise ConfigError(str(err)) from None
+
+
+POLL_WINDOW_S = 0.5
+"""A polling fake inverter polls this long after the last frame, then blocks until the next
+(idle between runs, it burns no CPU)."""
 
 
 def run_fake_inverter(args: argparse.Namespace, out: Any = None) -> int:
@@ -130,15 +214,16 @@ def run_fake_inverter(args: argparse.Namespace, out: Any = None) -> int:
 
 
 def _serve(args, cfg, machine, mold, plan, timeout, overrides, stop, say) -> int:  # noqa: PLR0913
-    """Open the bus, run the fake inverter until ``stop``, close; 0."""
+    """Open the bus, run the fake inverter until ``stop`` where :func:`placement_of` puts it,
+    close; 0."""
     from immhil.bus.busconfig import open_bus
     from immhil.bus.codec import resolve_devices_dir
+    from immhil.rt import apply
 
-    if getattr(args, "realtime", False):
-        from immhil.rt import DRIVE_CPU, try_realtime
-
-        for note in try_realtime(DRIVE_CPU, priority=49):
-            say(f"fake inverter: {note}")
+    placement = placement_of(args)
+    deprecated = [f"--{o}" for o in ("realtime", "spin") if getattr(args, o, False)]
+    if deprecated:
+        say(f"fake inverter: {' and '.join(deprecated)} deprecated: see --cpu, --poll, --policy")
     bus = open_bus(cfg, **overrides)
     try:
         with FakeInverter(
@@ -154,8 +239,11 @@ def _serve(args, cfg, machine, mold, plan, timeout, overrides, stop, say) -> int
             devices_dir=None if args.devices is None else resolve_devices_dir(args.devices),
             faults=plan,
             fault_log=getattr(args, "fault_log", None),
-            poll_s=0.0 if getattr(args, "spin", False) else 0.005,
+            poll_window_s=POLL_WINDOW_S if placement.inverter.poll else 0.0,
         ) as inverter:
+            say(f"fake inverter: {placement.line()}")
+            for note in apply(placement.inverter):  # after the warm-up of the plant code
+                say(f"fake inverter: {note}")
             say(
                 f"fake inverter: drive node {args.drive_node}, sensor node "
                 f"{args.sensor_node}, machine '{machine.name}', mold '{mold.name}' on "

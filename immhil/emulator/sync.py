@@ -67,6 +67,13 @@ class DriveEmulation:
 
     def sync(self, counter: int) -> DriveFrames:
         """SYNC ``k``: advance, sample and encode, then latch the pending setpoint."""
+        frames = self.answer(counter)
+        self.latch()
+        return frames
+
+    def answer(self, counter: int) -> DriveFrames:
+        """The first half of SYNC ``k``: advance, sample and encode (the fake inverter sends
+        the frames before it calls :meth:`latch`, which they do not depend on)."""
         u = self.unit
         c = self.codec
         u.advance()
@@ -74,11 +81,16 @@ class DriveEmulation:
         s = u.sample()
         self.last_sample = s
         x_m, p_m = u.noisy(s)
-        frames = DriveFrames(
+        return DriveFrames(
             c.encode_drive_tpdo1(self.statusword, s.n_p, counter),
             c.encode_drive_tpdo2(s.tau_el, s.n_demand, counter),
             c.encode_sensor(x_m, p_m + self.p_offset, self.sensor_status, counter),
         )
+
+    def latch(self) -> None:
+        """The second half of SYNC ``k``: latch the setpoint received since SYNC ``k-1`` into
+        the delay line (none: hold the last one)."""
+        u = self.unit
         if self._pending is None:
             self.missed_latches += 1
             u.latch(self._last)
@@ -87,7 +99,6 @@ class DriveEmulation:
             self._last = self._pending
             self._pending = None
             self.latched_cycles.append(self.k)
-        return frames
 
     def receive_setpoint(self, data: bytes) -> None:
         """An RPDO arrived: it is latched at the next SYNC (a later one replaces it)."""

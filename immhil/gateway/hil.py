@@ -43,8 +43,13 @@ class FakeInverterProcess:
     sync_timeout_ms
         The drive's SYNC watchdog. Lockstep runs have no wall-clock guarantee between two
         SYNCs (virtual time), so they pass a generous value; real time keeps the default.
+    cpu, poll, policy
+        Overrides of the child's real-time placement (``--cpu N``, ``--poll``/``--block``,
+        ``--policy``); None each: the child decides (:func:`immhil.rt.decide`: with two CPUs
+        or more it busy-polls as SCHED_OTHER on the first one, with one CPU it blocks).
     realtime, spin
-        ``--realtime`` (SCHED_FIFO on CPU 0 when permitted) and ``--spin`` (busy receive).
+        Deprecated: ``--realtime`` (= ``policy="fifo", poll=False``) and ``--spin``
+        (= ``poll=True``).
     """
 
     def __init__(
@@ -58,6 +63,9 @@ class FakeInverterProcess:
         delay_cycles: int | None = None,
         record: Path | None = None,
         sync_timeout_ms: float | None = None,
+        cpu: int | None = None,
+        poll: bool | None = None,
+        policy: str | None = None,
         realtime: bool = False,
         spin: bool = False,
         extra: list[str] | None = None,
@@ -83,6 +91,12 @@ class FakeInverterProcess:
             cmd += ["--record", str(record)]
         if sync_timeout_ms is not None:
             cmd += ["--sync-timeout-ms", str(sync_timeout_ms)]
+        if cpu is not None:
+            cmd += ["--cpu", "any" if cpu < 0 else str(cpu)]
+        if poll is not None:
+            cmd += ["--poll" if poll else "--block"]
+        if policy is not None:
+            cmd += ["--policy", str(policy)]
         if realtime:
             cmd += ["--realtime"]
         if spin:

@@ -1,0 +1,375 @@
+"""The real-time placement (immhil.rt): the decision from the facts, its options, applying it.
+
+The decision is a pure function of the facts, tested with the facts passed in; applying it
+is tested on a thread of its own (scheduling and timer slack are per thread), where the test
+restores what it changed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import threading
+
+import can
+import pytest
+
+from immhil import rt
+from immhil.errors import ConfigError
+from immhil.rt import ANY_CPU, FIFO, OTHER, Facts, Side, decide
+
+TWO = Facts((0, 1), True)
+TWO_NO_FIFO = Facts((0, 1), False, "Operation not permitted")
+ONE = Facts((3,), True)
+
+linux = pytest.mark.skipif(
+    not hasattr(os, "sched_getaffinity"), reason="CPU affinity is Linux only"
+)
+
+
+# -- the decision -------------------------------------------------------------------------------
+
+
+def test_two_cpus_poller_on_the_first_gateway_fifo_on_the_second():
+    p = decide(TWO)
+    assert p.inverter == Side(0, OTHER, 0, poll=True, timer_slack_ns=1)
+    assert p.gateway == Side(1, FIFO, rt.GATEWAY_PRIORITY)
+    assert p.notes == ()
+    assert p.line() == (
+        "real time: fake inverter polls on CPU 0 (SCHED_OTHER, 1 ns timer slack); "
+        "gateway loop on CPU 1 (SCHED_FIFO 50)"
+    )
+
+
+def test_without_fifo_the_gateway_gets_other_with_timer_slack_and_the_line_says_why():
+    p = decide(TWO_NO_FIFO)
+    assert p.gateway == Side(1, OTHER, 0, timer_slack_ns=1)
+    assert p.inverter.poll and p.inverter.policy == OTHER
+    assert "SCHED_FIFO not permitted (Operation not permitted)" in p.line()
+
+
+def test_one_cpu_the_inverter_blocks_above_the_gateway():
+    p = decide(ONE)
+    assert not p.inverter.poll
+    assert p.inverter.cpu == p.gateway.cpu == 3
+    assert p.inverter.policy == p.gateway.policy == FIFO
+    assert p.inverter.priority > p.gateway.priority
+    assert "one CPU: the fake inverter blocks" in p.line()
+    assert "blocks on CPU 3 (SCHED_FIFO 51)" in p.line()
+
+
+def test_one_cpu_without_fifo_blocks_as_other_and_says_so():
+    p = decide(Facts((0,), False, "no"))
+    assert not p.inverter.poll
+    assert p.inverter.policy == OTHER and p.inverter.timer_slack_ns == 1
+    assert sum("not permitted" in n for n in p.notes) == 2
+
+
+def test_the_first_two_cpus_of_a_larger_affinity_set():
+    p = decide(Facts((2, 3, 5, 7), True))
+    assert (p.inverter.cpu, p.gateway.cpu) == (2, 3)
+    assert p.inverter.poll
+
+
+def test_the_inverter_on_another_cpu_moves_the_gateway_to_the_first_free_one():
+    p = decide(TWO, inverter_cpu=1)
+    assert (p.inverter.cpu, p.gateway.cpu) == (1, 0)
+    assert p.inverter.poll
+
+
+def test_both_on_one_cpu_by_choice_blocks_by_default():
+    p = decide(TWO, inverter_cpu=1, gateway_cpu=1)
+    assert not p.inverter.poll
+    assert "CPU 1 shared with the gateway loop" in p.line()
+
+
+def test_a_forced_poll_on_a_shared_cpu_is_done_and_warned_about():
+    p = decide(ONE, inverter_poll=True)
+    assert p.inverter.poll and p.inverter.policy == OTHER
+    assert any("may starve" in n for n in p.notes)
+
+
+def test_block_on_two_cpus_takes_fifo_when_permitted():
+    p = decide(TWO, inverter_poll=False)
+    assert p.inverter == Side(0, FIFO, rt.INVERTER_PRIORITY, poll=False)
+    assert p.notes == ()
+
+
+def test_fifo_with_a_poll_is_done_only_when_asked_and_warned_about():
+    p = decide(TWO, inverter_poll=True, inverter_policy=FIFO)
+    assert p.inverter.policy == FIFO and p.inverter.poll
+    assert any("throttles" in n for n in p.notes)
+
+
+def test_policy_other_for_the_gateway_and_any_cpu_for_the_inverter():
+    p = decide(TWO, inverter_cpu=ANY_CPU, gateway_policy=OTHER)
+    assert p.inverter.cpu is None
+    assert "not pinned" in p.line()
+    assert p.gateway == Side(0, OTHER, 0, timer_slack_ns=1)
+
+
+def test_no_affinity_leaves_everything_unpinned_and_blocking():
+    p = decide(Facts((), False, "not Linux"))
+    assert p.inverter.cpu is None and p.gateway.cpu is None
+    assert not p.inverter.poll
+    assert "CPU placement not available (not Linux)" in p.line()
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"inverter_cpu": 2}, "fake inverter: CPU 2 is not in this process's CPUs (0, 1)"),
+        ({"gateway_cpu": 9}, "gateway loop: CPU 9 is not in this process's CPUs (0, 1)"),
+        ({"gateway_policy": "rr"}, "gateway loop: policy 'rr' is not one of fifo, other"),
+    ],
+)
+def test_bad_overrides_are_one_line_errors(kwargs, message):
+    with pytest.raises(ValueError, match="^" + message.replace("(", r"\(").replace(")", r"\)")):
+        decide(TWO, **kwargs)
+
+
+# -- the fake inverter's options ----------------------------------------------------------------
+
+
+def _inverter_args(*argv: str) -> argparse.Namespace:
+    from immhil.emulator.process import add_arguments
+
+    return add_arguments(argparse.ArgumentParser()).parse_args(list(argv))
+
+
+@pytest.mark.parametrize(
+    ("argv", "poll", "policy"),
+    [
+        ((), True, OTHER),
+        (("--block",), False, FIFO),
+        (("--poll", "--policy", "fifo"), True, FIFO),
+        (("--realtime",), False, FIFO),  # deprecated: the old blocking SCHED_FIFO
+        (("--spin",), True, OTHER),  # deprecated: --poll
+        (("--realtime", "--spin"), True, FIFO),
+    ],
+)
+def test_fake_inverter_options_and_the_deprecated_ones(argv, poll, policy):
+    from immhil.emulator.process import placement_of
+
+    p = placement_of(_inverter_args(*argv), TWO)
+    assert (p.inverter.poll, p.inverter.policy) == (poll, policy)
+
+
+def test_fake_inverter_cpu_option():
+    from immhil.emulator.process import placement_of
+
+    assert placement_of(_inverter_args("--cpu", "any"), TWO).inverter.cpu is None
+    assert placement_of(_inverter_args("--cpu", "1"), TWO).inverter.cpu == 1
+    with pytest.raises(ConfigError, match="CPU 5 is not in"):
+        placement_of(_inverter_args("--cpu", "5"), TWO)
+    for bad in (("--cpu", "x"), ("--cpu", "-2"), ("--poll", "--block")):
+        with pytest.raises(SystemExit):
+            _inverter_args(*bad)
+
+
+def test_fake_inverter_process_passes_the_overrides_and_nothing_by_default():
+    from immhil.gateway.hil import FakeInverterProcess
+
+    default = FakeInverterProcess("local", "default", "plate").cmd
+    assert not {"--cpu", "--poll", "--block", "--policy", "--realtime", "--spin"} & set(default)
+    cmd = FakeInverterProcess("local", "default", "plate", cpu=1, poll=False, policy="other").cmd
+    assert cmd[-5:] == ["--cpu", "1", "--block", "--policy", "other"]
+    assert FakeInverterProcess("local", "d", "p", cpu=ANY_CPU, poll=True).cmd[-3:] == [
+        "--cpu", "any", "--poll",
+    ]  # fmt: skip
+
+
+# -- the gateway's options (immhil run) ---------------------------------------------------------
+
+
+class _Out:
+    def __init__(self) -> None:
+        self.lines: list[str] = []
+
+    def text(self, line: str) -> None:
+        self.lines.append(line)
+
+
+def _run_args(*argv: str) -> argparse.Namespace:
+    from immhil.cli.run import add_placement_arguments
+
+    p = argparse.ArgumentParser()
+    p.add_argument("--lockstep", action="store_true")
+    add_placement_arguments(p)
+    return p.parse_args(list(argv))
+
+
+def test_run_default_lets_the_loop_place_itself_with_the_same_decision():
+    from immhil.cli.run import gateway_placement
+
+    out = _Out()
+    sched, ctx = gateway_placement(_run_args(), out, TWO)
+    assert sched is True
+    with ctx as notes:
+        assert notes is None  # nothing placed here: the loop's rt.realtime() does it
+    assert out.lines == [decide(TWO).line()]
+
+
+def test_run_lockstep_and_no_realtime_place_nothing():
+    from immhil.cli.run import gateway_placement
+
+    out = _Out()
+    assert gateway_placement(_run_args("--lockstep"), out, TWO)[0] is False
+    assert out.lines == []
+    assert gateway_placement(_run_args("--no-realtime"), out, TWO)[0] is False
+    assert out.lines == ["real time: gateway loop not placed (--no-realtime)"]
+    with pytest.raises(ConfigError, match="--no-realtime"):
+        gateway_placement(_run_args("--no-realtime", "--cpu", "0"), out, TWO)
+
+
+def test_run_policy_other_places_the_process_and_no_fifo_for_the_loop():
+    from immhil.cli.run import gateway_placement
+
+    out = _Out()
+    sched, _ = gateway_placement(_run_args("--policy", "other", "--cpu", "0"), out, TWO)
+    assert sched is False
+    assert "gateway loop on CPU 0 (SCHED_OTHER, 1 ns timer slack)" in out.lines[0]
+    with pytest.raises(ConfigError, match="CPU 4 is not in"):
+        gateway_placement(_run_args("--cpu", "4"), out, TWO)
+
+
+@linux
+def test_run_cpu_with_fifo_narrows_the_cpus_so_the_loop_decides_that_cpu():
+    from immhil.cli.run import gateway_placement
+
+    cpus = sorted(os.sched_getaffinity(0))
+    got = {}
+
+    def body() -> None:
+        facts = Facts(tuple(cpus), True)
+        sched, ctx = gateway_placement(_run_args("--cpu", str(cpus[0])), _Out(), facts)
+        with ctx:
+            got["inside"] = decide(rt.probe()).gateway.cpu
+        got["sched"] = sched
+        got["after"] = sorted(os.sched_getaffinity(0))
+
+    _in_thread(body)
+    assert got == {"inside": cpus[0], "sched": True, "after": cpus}
+
+
+# -- probing and applying -----------------------------------------------------------------------
+
+
+def _in_thread(body) -> None:
+    errors: list[BaseException] = []
+
+    def run() -> None:
+        try:
+            body()
+        except BaseException as err:  # re-raised in the test's thread
+            errors.append(err)
+
+    t = threading.Thread(target=run)
+    t.start()
+    t.join(30)
+    if errors:
+        raise errors[0]
+
+
+@linux
+def test_probe_finds_the_affinity_set_and_leaves_the_policy_alone():
+    before = os.sched_getscheduler(0)
+    facts = rt.probe()
+    assert facts.cpus == tuple(sorted(os.sched_getaffinity(0)))
+    assert os.sched_getscheduler(0) == before
+    assert facts.fifo or facts.why_not
+
+
+@linux
+def test_placed_applies_affinity_and_timer_slack_and_restores_them():
+    cpus = sorted(os.sched_getaffinity(0))
+    got = {}
+
+    def body() -> None:
+        slack = rt.timer_slack_ns()
+        with rt.placed(Side(cpus[-1], OTHER, timer_slack_ns=1)) as notes:
+            got["notes"] = notes
+            got["inside"] = (sorted(os.sched_getaffinity(0)), rt.timer_slack_ns())
+        got["after"] = (sorted(os.sched_getaffinity(0)), rt.timer_slack_ns())
+        got["slack"] = slack
+
+    _in_thread(body)
+    assert got["notes"] == []
+    assert got["inside"] == ([cpus[-1]], 1)
+    assert got["after"] == (cpus, got["slack"])
+
+
+@linux
+def test_realtime_places_the_loop_thread_as_decided_and_restores_it():
+    facts = rt.probe()
+    want = decide(facts).gateway
+    got = {}
+
+    def body() -> None:
+        before = (os.sched_getscheduler(0), sorted(os.sched_getaffinity(0)))
+        with rt.realtime() as notes:
+            got["notes"] = notes
+            got["policy"] = os.sched_getscheduler(0)
+            got["cpus"] = sorted(os.sched_getaffinity(0))
+        got["restored"] = (os.sched_getscheduler(0), sorted(os.sched_getaffinity(0))) == before
+
+    _in_thread(body)
+    assert got["notes"] == []
+    assert got["policy"] == (os.SCHED_FIFO if want.policy == FIFO else os.SCHED_OTHER)
+    assert got["cpus"] == ([want.cpu] if want.cpu is not None else sorted(facts.cpus))
+    assert got["restored"]
+
+
+# -- the fake inverter's receive loop: poll while frames come, then block ----------------------
+
+
+class _ScriptedBus(can.BusABC):
+    """Receives one SYNC, then nothing; records every receive timeout; advances the clock."""
+
+    def __init__(self, clock: list[float], stop: threading.Event, calls: int) -> None:
+        super().__init__(channel="scripted")
+        self.clock = clock
+        self.stop = stop
+        self.calls = calls
+        self.timeouts: list[float | None] = []
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        pass
+
+    def recv(self, timeout: float | None = None) -> can.Message | None:
+        self.timeouts.append(timeout)
+        self.clock[0] += 0.1
+        if len(self.timeouts) >= self.calls:
+            self.stop.set()
+        if len(self.timeouts) == 1:
+            return can.Message(arbitration_id=0x080, is_extended_id=False, data=b"")
+        return None
+
+    def _recv_internal(self, timeout: float | None) -> tuple[None, bool]:
+        return None, False
+
+
+@pytest.mark.parametrize(("window", "polls"), [(0.35, 4), (0.0, 0)])
+def test_serve_polls_for_the_window_after_a_frame_then_blocks(machine, mold, window, polls):
+    from immhil.emulator.inverter import FakeInverter
+
+    clock = [100.0]
+    stop = threading.Event()
+    bus = _ScriptedBus(clock, stop, calls=8)
+    inv = FakeInverter(
+        bus, machine, mold, clock=lambda: clock[0], poll_s=0.005, poll_window_s=window
+    )
+    with inv:
+        inv.serve(stop)
+    assert bus.timeouts == [0.005] + [0.0] * polls + [0.005] * (7 - polls)
+    assert inv.counters.bad_syncs == 1  # the SYNC was handled (no counter byte: malformed)
+    assert math.isinf(inv.pdo.next_due)
+
+
+def test_a_negative_poll_window_is_refused(machine, mold):
+    from immhil.emulator.inverter import FakeInverter
+
+    bus = _ScriptedBus([0.0], threading.Event(), calls=1)
+    with pytest.raises(ConfigError):
+        FakeInverter(bus, machine, mold, poll_window_s=-1.0)
