@@ -1,8 +1,12 @@
-"""Benchmark: the HIL loop on the bus (socket transport; vcan0 too where the kernel has it).
+"""Benchmark: the HIL loop on the bus (socket transport; vcan0 too where the kernel has it),
+and in the same run a minimal probe of the same exchange for comparison (tools/loop_probe.py).
 
 Usage::
 
-    python tools/bench_loop.py [--seconds 60] [--bus local] [--skip-realtime]
+    python tools/bench_loop.py [--seconds 60] [--bus local] [--json] [--skip-probe]
+
+Example: ``python tools/bench_loop.py --seconds 20 --json`` prints one JSON object with the
+loop's figures, the probe's, their ratio and the lockstep rate.
 
 Prints, each as median, p99 and max:
 
@@ -10,19 +14,38 @@ Prints, each as median, p99 and max:
    that answers with three frames (as the drive answers SYNC with three TPDOs);
 2. over a real-time run of ``--seconds`` (repeated form-injection cycles with the MPC against
    the fake-inverter process): SYNC period jitter (deviation of the SYNC period from 1 ms),
-   SYNC -> last TPDO received, SYNC -> RPDO sent, and the deadline misses per 10^4 cycles;
-3. lockstep throughput: cycles per second of one form-injection cycle.
+   SYNC -> last TPDO received (cycles whose TPDOs came complete; the time-outs are counted
+   apart), SYNC -> RPDO sent, and the deadline misses per 10^4 cycles (the loop's own count);
+3. the counted figures of that run and of the probe, run right after it for ``--seconds``
+   with the placement the run had (the fake inverter's and the gateway loop's CPU, policy,
+   priority and timer slack as observed while they ran; poll or block from the fake
+   inverter's CPU time), counted by one function (``loop_probe.count_cycles``): misses as
+   immhil counts them (TPDOs incomplete at the receive deadline, or the RPDO after the next
+   SYNC was due), TPDO time-outs (nothing more came) and late TPDOs (came after the deadline,
+   from the gateway's stale-frame events), late RPDOs, late SYNCs (> 0.5 ms after the slot),
+   SYNC -> RPDO p50/p99/p99.9 and the SYNC jitter p99; and the ratio loop / probe;
+4. lockstep throughput: cycles per second of one form-injection cycle.
 
-Targets (issue 5, this 2-core machine): SYNC -> RPDO p99 <= 500 us, deadline misses <= 10 per
-10^4 cycles, lockstep >= 1500 cycles/s.
+Targets (issue 17, this 2-core machine): misses at most 2x the probe's plus 5 per 10^4 in
+the same run, SYNC -> RPDO p99 <= 450 us, lockstep >= 2500 cycles/s (``targets`` in the
+JSON). The machine may be shared: compare the loop with the probe of the same run, not with
+a figure of another day.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import importlib.util
+import json
 import multiprocessing as mp
+import re
+import shlex
+import sys
 import tempfile
 import time
+from pathlib import Path
+from types import ModuleType
 
 import can
 import numpy as np
@@ -33,7 +56,26 @@ from immhil.experiments.sim import build_controller
 from immhil.gateway.bringup import Gateway
 from immhil.gateway.hil import FakeInverterProcess, open_gateway_buses
 from immhil.gateway.loop import LoopOptions
-from immhil.rt import realtime
+from immhil.rt import Placement, realtime
+
+
+def _load_probe() -> ModuleType:
+    """tools/loop_probe.py (tools/ is not a package): its counting and its probe."""
+    if "loop_probe" in sys.modules:
+        return sys.modules["loop_probe"]
+    path = Path(__file__).resolve().parent / "loop_probe.py"
+    spec = importlib.util.spec_from_file_location("loop_probe", path)
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    sys.modules["loop_probe"] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+loop_probe = _load_probe()
+POLL_SHARE = 0.5
+"""A fake inverter that used more than this CPU time per second of the run polled."""
+_STALE = re.compile(r"echoes SYNC (\d+), not (\d+)")
 
 
 def _stats(label: str, a: np.ndarray, unit: str = "us") -> None:
@@ -104,25 +146,58 @@ def _gateway(cfg_name: str, channel: str | None):
 TIMING_ONLY = SafetyParams(max_missing=10**9, max_missing_rate=1.0, max_overruns=10**9)
 
 
+def loop_columns(rec: object, stale: list[tuple[int, str]], overflow: int, T_s: float) -> dict:
+    """The :func:`loop_probe.count_cycles` columns of one injection cycle's run record.
+
+    The SYNC slot is the one the loop computed the slack to: ``slack = slot + T_s - t_rpdo``;
+    a held (not fresh) cycle has no answer; it is late if a stale TPDO echoing its SYNC came
+    in a later cycle (``stale``: the gateway's ``(k, detail)`` stale-frame events).
+    """
+    n = rec.n
+    sync_s = np.asarray(rec["sync_s"][:n], float)
+    rpdo_us = np.asarray(rec["rpdo_us"][:n], float)
+    slot_s = sync_s + (rpdo_us + np.asarray(rec["slack_us"][:n], float)) * 1e-6 - T_s
+    fresh = np.asarray(rec["fresh"][:n]) > 0.5
+    # rx_latency_us is 0 when the TPDOs never came complete (the loop returns t_sent then)
+    answer = np.where(fresh, np.asarray(rec["rx_latency_us"][:n], float), np.nan)
+    late = np.zeros(n, bool)
+    for k, detail in stale:
+        m = _STALE.search(detail)
+        if m and overflow:
+            i = k - (int(m.group(2)) - int(m.group(1))) % overflow
+        else:  # no echo to tell: the last held cycle before
+            held = np.flatnonzero(~fresh[:k])
+            i = int(held[-1]) if held.size else -1
+        if 0 <= i < n and not fresh[i]:
+            late[i] = True
+    return {"slot_s": slot_s, "sync_s": sync_s, "answer_us": answer, "rpdo_us": rpdo_us,
+            "late": late}  # fmt: skip
+
+
 def realtime_run(
-    cfg_name: str, channel: str | None, seconds: float, fake_rt: bool = False, spin: bool = False
-) -> dict:
-    """Repeated real-time form-injection cycles for ``seconds``; the loop's timing figures."""
+    cfg_name: str, channel: str | None, seconds: float, fake_rt: bool = False, spin: bool = False,
+    inverter_args: list[str] | None = None,
+) -> dict:  # fmt: skip
+    """Repeated real-time form-injection cycles for ``seconds``; the loop's timing figures
+    and the placement observed (:class:`immhil.rt.Placement`, for the probe)."""
     machine = load_machine("default")
     sc = load_scenario("form-injection")
+    runs, sync, lat, rpdo, cycles, misses, timeouts, trips = [], [], [], [], 0, 0, 0, []
     with FakeInverterProcess(
-        cfg_name, "default", "plate", channel=channel, seed=0, realtime=fake_rt, spin=spin
-    ):
+        cfg_name, "default", "plate", channel=channel, seed=0, realtime=fake_rt, spin=spin,
+        extra=inverter_args,
+    ) as fake:  # fmt: skip
         gw, s, c = _gateway(cfg_name, channel)
+        pid = fake.proc.pid
         try:
             ctrl = build_controller("mpc", machine, sc)
             ctrl.warm_up()
             gw.bring_up()
-            sync, lat, rpdo, cycles, misses, trips = [], [], [], 0, 0, []
             t_end = time.monotonic() + seconds
+            cpu0, t0 = loop_probe.cpu_seconds(pid), time.monotonic()
             with realtime() as notes:
-                for note in notes:
-                    print(f"  note: {note}")
+                gateway_side = loop_probe.observe(0)
+                fake_side = loop_probe.observe(pid)
                 while time.monotonic() < t_end:
                     ctrl = build_controller("mpc", machine, sc)
                     ctrl.warm_up()
@@ -132,24 +207,37 @@ def realtime_run(
                     if res.safety["stop_reason"]:  # e.g. the drive's SYNC watchdog fired
                         trips.append(res.safety["stop_detail"])
                     rec = res.record
+                    stale = [(e.k, e.detail) for e in gw.monitor.events if e.kind == "stale"]
+                    runs.append(
+                        loop_columns(rec, stale, gw.codec.sync_overflow, machine.drive.T_s)
+                    )
                     periods = np.diff(rec["sync_s"]) * 1e6
                     sync.append(periods[1:])  # the first period follows the long first cycle
-                    lat.append(rec["rx_latency_us"])
+                    fresh = rec["fresh"] > 0.5  # a time-out records latency 0: left out
+                    lat.append(rec["rx_latency_us"][fresh])
                     rpdo.append(rec["rpdo_us"])
                     cycles += res.stats.cycles
                     misses += res.stats.deadline_misses
+                    timeouts += res.stats.rx_timeouts
+            share = (loop_probe.cpu_seconds(pid) - cpu0) / (time.monotonic() - t0)
             gw.disable()
         finally:
             gw.close()
             s.shutdown()
             c.shutdown()
+    fake_side = dataclasses.replace(fake_side, poll=share > POLL_SHARE)
     return {
         "sync_period_us": np.concatenate(sync),
         "latency_us": np.concatenate(lat),
         "rpdo_us": np.concatenate(rpdo),
         "cycles": cycles,
         "misses": misses,
+        "rx_timeouts": timeouts,
         "trips": trips,
+        "runs": runs,
+        "placement": Placement(fake_side, gateway_side),
+        "inverter_cpu_share": share,
+        "notes": notes,
     }
 
 
@@ -176,38 +264,139 @@ def lockstep_rate(cfg_name: str, channel: str | None) -> tuple[int, float]:
     return m["cycles"], dt
 
 
-def main() -> None:
+def _ratio(a: float | None, b: float | None) -> float | None:
+    return None if a is None or not b else round(a / b, 2)
+
+
+def compare(loop: dict | None, probe: dict | None, lockstep: float | None) -> dict:
+    """Ratio loop / probe and the targets of issue 17 (None where a side is missing)."""
+    have = loop is not None and probe is not None
+    ratio = None
+    if have:
+        ratio = {
+            "misses": _ratio(loop["misses_per_1e4"], probe["misses_per_1e4"]),
+            "late_sync": _ratio(loop["late_sync_per_1e4"], probe["late_sync_per_1e4"]),
+            "sync_to_rpdo_p99": _ratio(
+                loop["sync_to_rpdo_us"]["p99"], probe["sync_to_rpdo_us"]["p99"]
+            ),
+        }
+    p99 = loop["sync_to_rpdo_us"]["p99"] if loop is not None else None
+    targets = {
+        "misses": (loop["misses_per_1e4"] <= 2 * probe["misses_per_1e4"] + 5) if have else None,
+        "sync_to_rpdo_p99": None if p99 is None else p99 <= 450.0,
+        "lockstep": None if lockstep is None else lockstep >= 2500.0,
+    }
+    return {"ratio": ratio, "targets": targets}
+
+
+def bench_bus(name: str, channel: str | None, args: argparse.Namespace) -> dict:
+    """Everything for one bus; prints the human lines unless ``--json``; the JSON object."""
+    say = (lambda *a, **k: None) if args.json else print
+    out: dict = {"bus": name, "loop": None, "probe": None, "lockstep_cycles_s": None}
+    say(f"bus '{name}'")
+    placement = None
+    if not args.probe_only:
+        lat = transport_latency(name, channel)
+        out["transport_one_way_us"] = loop_probe.percentiles(lat)
+        if not args.json:
+            _stats("one-way frame latency", lat)
+    if not (args.skip_realtime or args.probe_only):
+        r = realtime_run(
+            name, channel, args.seconds, args.fake_realtime, args.spin, args.inverter_args
+        )
+        for note in r["notes"]:
+            say(f"  note: {note}")
+        if not args.json:
+            _stats("SYNC period jitter |T - 1 ms|", np.abs(r["sync_period_us"] - 1000.0))
+            _stats("SYNC -> last TPDO received", r["latency_us"])
+            _stats("SYNC -> RPDO sent", r["rpdo_us"])
+        say(
+            f"  deadline misses: {r['misses']} in {r['cycles']} cycles = "
+            f"{r['misses'] / max(r['cycles'], 1) * 1e4:.0f} per 10^4 cycles "
+            f"({r['rx_timeouts']} TPDO time-outs)"
+        )
+        if r["trips"]:
+            say(f"  drive stops during the run: {len(r['trips'])} ({r['trips'][0]})")
+        placement = r["placement"]
+        loop = loop_probe.count_cycles(r["runs"], T_s=load_machine("default").drive.T_s)
+        loop.update(
+            placement=loop_probe.describe(placement), notes=r["notes"],
+            immhil_deadline_misses_per_1e4=round(r["misses"] / max(r["cycles"], 1) * 1e4, 2),
+            drive_stops=len(r["trips"]), inverter_cpu_share=round(r["inverter_cpu_share"], 2),
+        )  # fmt: skip
+        out["loop"] = loop
+        if not args.json:
+            loop_probe.print_figures(f"  loop, counted: {loop['placement']}", loop)
+    if not args.skip_probe and not args.skip_realtime:
+        if placement is None:  # --probe-only: a HIL run's default placement here
+            placement = loop_probe.preset("default")
+        probe = loop_probe.run_probe(args.seconds, placement)
+        out["probe"] = probe
+        if not args.json:
+            for note in probe["notes"]:
+                print(f"  note: {note}")
+            loop_probe.print_figures(f"  probe, same placement: {probe['placement']}", probe)
+    if not args.probe_only:
+        n, dt = lockstep_rate(name, channel)
+        out["lockstep_cycles_s"] = round(n / dt, 1)
+        say(f"  lockstep: {n} cycles in {dt:.2f} s = {n / dt:.0f} cycles/s")
+    out.update(compare(out["loop"], out["probe"], out["lockstep_cycles_s"]))
+    if not args.json and out["ratio"] is not None:
+        q = out["ratio"]
+        print(
+            f"  loop / probe: misses {q['misses']}, late SYNCs {q['late_sync']}, "
+            f"SYNC -> RPDO p99 {q['sync_to_rpdo_p99']}"
+        )
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    """The command (``--help``)."""
     ap = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
+        prog="bench_loop.py", description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )  # fmt: skip
     ap.add_argument("--seconds", type=float, default=60.0, help="length of the real-time run")
-    ap.add_argument("--skip-realtime", action="store_true")
+    ap.add_argument(
+        "--bus", choices=("local", "vcan", "all"), default=None,
+        help="the bus (default: every one available; with --json: local)",
+    )  # fmt: skip
+    ap.add_argument("--skip-realtime", action="store_true", help="no real-time run, no probe")
+    ap.add_argument("--skip-probe", action="store_true", help="no probe after the run")
+    ap.add_argument(
+        "--probe-only", action="store_true",
+        help="only the probe, with a HIL run's default placement (tools/loop_probe.py has "
+        "options for others)",
+    )  # fmt: skip
     ap.add_argument(
         "--fake-realtime", action="store_true", help="fake inverter with SCHED_FIFO on CPU 0"
     )
     ap.add_argument("--spin", action="store_true", help="fake inverter polls without blocking")
-    args = ap.parse_args()
-    buses = [("local", None)]
-    if vcan_available():
-        buses.append(("vcan", None))
-    for name, _ in buses:
+    ap.add_argument(
+        "--inverter-args", type=shlex.split, default=None, metavar="ARGS",
+        help="more options of the fake inverter, e.g. --inverter-args '--cpu 0 --poll'",
+    )  # fmt: skip
+    ap.add_argument("--json", action="store_true", help="print one JSON object")
+    args = ap.parse_args(argv)
+    if not args.seconds > 0:
+        ap.error("--seconds must be positive")
+    if args.probe_only and (args.skip_probe or args.skip_realtime):
+        ap.error("--probe-only with --skip-probe or --skip-realtime leaves nothing to run")
+    if args.json and args.bus == "all":
+        ap.error("--json prints one object: choose --bus local or --bus vcan")
+    if args.bus == "vcan" and not vcan_available():
+        ap.error("no vcan0 on this machine: use --bus local")
+    if args.bus in ("local", "vcan"):
+        names = [args.bus]
+    else:
+        names = ["local"] + (["vcan"] if vcan_available() and not args.json else [])
+    for name in names:
         channel = tempfile.mkdtemp(prefix="bench-loop-") if name == "local" else None
-        print(f"bus '{name}'")
-        _stats("one-way frame latency", transport_latency(name, channel))
-        if not args.skip_realtime:
-            r = realtime_run(name, channel, args.seconds, args.fake_realtime, args.spin)
-            _stats("SYNC period jitter |T - 1 ms|", np.abs(r["sync_period_us"] - 1000.0))
-            _stats("SYNC -> last TPDO received", r["latency_us"])
-            _stats("SYNC -> RPDO sent", r["rpdo_us"])
-            print(
-                f"  deadline misses: {r['misses']} in {r['cycles']} cycles = "
-                f"{r['misses'] / max(r['cycles'], 1) * 1e4:.0f} per 10^4 cycles"
-            )
-            if r["trips"]:
-                print(f"  drive stops during the run: {len(r['trips'])} ({r['trips'][0]})")
-        n, dt = lockstep_rate(name, channel)
-        print(f"  lockstep: {n} cycles in {dt:.2f} s = {n / dt:.0f} cycles/s")
+        out = bench_bus(name, channel, args)
+        if args.json:
+            print(json.dumps(out))
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())
