@@ -12,7 +12,7 @@ from types import ModuleType
 import numpy as np
 import pytest
 
-from immhil.config import load_controller, load_machine, load_mold, load_scenario
+from immhil.config import IterationScheme, load_controller, load_machine, load_mold, load_scenario
 from immhil.control import mpc
 
 TOOL = Path(__file__).resolve().parent.parent / "tools" / "bench_mpc.py"
@@ -40,10 +40,10 @@ def _replay(ocp: object, T_warm: np.ndarray) -> np.ndarray:
     T = T_warm.copy()
     N = T.size
     views = mpc.work_views(np.zeros(mpc.work_size(N)), N)
-    S, _, _, Phi, Gam, Om, g, b, R, d, C, ds, dtau, Pm, pv, K, kv, tmp = views
+    S, _, _, Phi, Gam, Om, g, b, R, d, C, ds, dtau, Pm, pv, K, kv, tmp, aux = views
     mpc.ocp_solve(
         ocp.x0, ocp.z0, T, ocp.c_no, ocp.phase, ocp.XD, ocp.PD, ocp.P, ocp.W, ocp.vx, ocp.vv,
-        S, Phi, Gam, Om, g, b, R, d, C, ds, dtau, Pm, pv, K, kv, tmp, np.zeros(mpc.N_INFO),
+        S, Phi, Gam, Om, g, b, R, d, C, ds, dtau, Pm, pv, K, kv, tmp, aux, np.zeros(mpc.N_INFO),
     )  # fmt: skip
     return T
 
@@ -89,8 +89,9 @@ def test_reference_is_a_converged_optimum(bench: ModuleType, setup: tuple) -> No
     g = np.asarray(rows)
     assert len(g) == 15
     assert np.all(g[:, 0] >= -1e-12 * np.maximum(np.abs(g[:, 1]), 1.0))
-    # the start-up steps stop at N_it far from the optimum: the gap is measured, not zero
-    assert g[0, 0] > 1e-3 * abs(g[0, 1])
+    # the start-up step from the machine at rest converges too (issue 16; App. B as printed
+    # stopped at N_it with a cost of 4.02 against 0.057 here)
+    assert g[0, 0] <= 1e-3 * abs(g[0, 1])
 
 
 def test_reference_solves_the_controllers_clipped_ocp(bench: ModuleType, setup: tuple) -> None:
@@ -117,3 +118,31 @@ def test_reference_solves_the_controllers_clipped_ocp(bench: ModuleType, setup: 
 
     bench.closed_loop(*setup, seed=1, on_step=check, max_steps=12)
     assert checked, "no step with c_no_hat < 0 in the first 12 steps"
+
+
+def test_production_mpc_converges_on_every_step_of_the_cycle(
+    bench: ModuleType, capsys: pytest.CaptureFixture
+) -> None:
+    """Issue 16: on the whole form-injection cycle (start-up at k = 0, the pressure limit,
+    switch-over, packing) the production controller's cost is within 1e-3 of the optimum of
+    the same OCP on >= 99.9 % of the steps, and no first-stage torque is 0.1 Nm off."""
+    assert load_controller("mpc").mpc.iteration is IterationScheme.LINE_SEARCH
+    assert bench.main(["--json"]) == 0
+    g = json.loads(capsys.readouterr().out)["gap"]
+    assert g["samples"] > 2500
+    assert g["reference_unconverged"] == 0 and g["reference_worse"] == 0
+    assert g["frac_cost_1e-3"] >= 0.999
+    assert g["tau0_nm_max"] <= 0.1
+
+
+def test_papers_iteration_stays_selectable_and_misses_the_optimum(
+    bench: ModuleType, capsys: pytest.CaptureFixture
+) -> None:
+    """App. B as printed (``--iteration paper --jacobians frozen``) is kept for comparison: its
+    fixed point is not the OCP's optimum, so some steps end with a first-stage torque more
+    than 1 Nm off however tight dtau_max is (4.8 Nm on this cycle)."""
+    assert bench.main(["--json", "--iteration", "paper", "--jacobians", "frozen",
+                       "--gap-every", "4"]) == 0  # fmt: skip
+    g = json.loads(capsys.readouterr().out)["gap"]
+    assert g["frac_cost_1e-3"] < 0.999
+    assert g["tau0_nm_max"] > 1.0

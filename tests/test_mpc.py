@@ -8,7 +8,14 @@ import numpy as np
 import pytest
 from scipy.optimize import minimize
 
-from immhil.config import JacobianMode, load_controller, load_machine, load_mold, load_scenario
+from immhil.config import (
+    IterationScheme,
+    JacobianMode,
+    load_controller,
+    load_machine,
+    load_mold,
+    load_scenario,
+)
 from immhil.control import mpc
 from immhil.control.controller import Measurement
 from immhil.control.references import Phase
@@ -103,6 +110,7 @@ def solve_ours(ctrl, x0, z0, tau0, c_no, phase, XD, PD, W):
         c.K,
         c.kv,
         c.tmp,
+        c.aux,
         c.info,
     )
     return T
@@ -121,19 +129,39 @@ CASES = {
 }
 
 
+def paper_W(ctrl) -> np.ndarray:
+    """The controller's W with App. B as printed: frozen Jacobians, r = 0.95 (Tab. IV)."""
+    W = ctrl.W.copy()
+    W[mpc.W_SCHEME] = mpc.SCHEME_PAPER
+    W[mpc.W_EXACT] = 0.0
+    W[mpc.W_REIG] = 0.95
+    return W
+
+
+# scheme, exact Jacobians, r: the three iterations that must reach the OCP's optimum
+CONVERGENT = {
+    "paper-exact-r1": (mpc.SCHEME_PAPER, 1.0, 1.0),  # r < 1 would change the fixed point
+    "line-search-exact": (mpc.SCHEME_LINE_SEARCH, 1.0, 0.95),  # r is not used
+    "line-search-frozen": (mpc.SCHEME_LINE_SEARCH, 0.0, 0.95),
+}
+
+
+@pytest.mark.parametrize("scheme", sorted(CONVERGENT))
 @pytest.mark.parametrize("vs_start", [1.0, 0.0], ids=["vs-at-stage-start", "vs-at-stage-end"])
 @pytest.mark.parametrize("case", sorted(CASES))
-def test_exact_newton_type_iterations_reach_the_nlp_optimum(machine, params, case, vs_start):
-    """``jacobians: exact`` iterated to convergence = an independent optimizer (scipy BFGS),
-    with (26) evaluating v_s^d at either end of the stage (config.VelocityBoundPoint)."""
+def test_iterations_reach_the_nlp_optimum(machine, params, case, vs_start, scheme):
+    """Iterated to convergence, App. B with exact Jacobians and r = 1, and the line search
+    with either Jacobian mode (and r = 0.95, unused by it), reach the optimum of an
+    independent optimizer (scipy BFGS) of an independent statement of the OCP, with (26)
+    evaluating v_s^d at either end of the stage (config.VelocityBoundPoint)."""
     x0_si, z0, cfac, phase, ref = CASES[case]
     ctrl = make_ctrl(machine, params)
     W = ctrl.W.copy()
     W[mpc.W_VS_START] = vs_start
-    W[mpc.W_EXACT] = 1.0
-    W[mpc.W_REIG] = 1.0  # r < 1 modifies the Riccati gains: no longer the QP's minimiser
-    W[mpc.W_NIT] = 200
+    W[mpc.W_SCHEME], W[mpc.W_EXACT], W[mpc.W_REIG] = CONVERGENT[scheme]
+    W[mpc.W_NIT] = 400
     W[mpc.W_DTAU] = 1e-13
+    W[mpc.W_DECREASE] = 0.0  # end on the step alone
     S = np.array([W[mpc.W_XREF], W[mpc.W_PREF], W[mpc.W_NREF]])
     x0 = np.array(x0_si) / S
     P = ctrl.P
@@ -191,7 +219,7 @@ def test_frozen_jacobians_are_near_but_not_at_the_optimum(machine, params):
     """The paper's scheme (frozen Phi, Gamma) lands close to the exact optimum."""
     x0_si, z0, cfac, phase, ref = CASES["fill-pressure-limit"]
     ctrl = make_ctrl(machine, params)
-    W = ctrl.W.copy()
+    W = paper_W(ctrl)
     W[mpc.W_NIT] = 200
     W[mpc.W_DTAU] = 1e-13
     S = np.array([W[mpc.W_XREF], W[mpc.W_PREF], W[mpc.W_NREF]])
@@ -218,7 +246,7 @@ def test_frozen_jacobians_are_near_but_not_at_the_optimum(machine, params):
 def test_first_iteration_is_consistent_and_termination_rule(machine, params):
     """After the forward integration the defects vanish; dtau_max stops the iterations."""
     ctrl = make_ctrl(machine, params)
-    W = ctrl.W.copy()
+    W = paper_W(ctrl)
     x0 = np.array([0.1 / W[mpc.W_XREF], 40 * BAR / W[mpc.W_PREF], -1200 * RPM / W[mpc.W_NREF]])
     XD = np.full(ctrl.N + 1, x0[0])
     W[mpc.W_NIT] = 1
@@ -316,12 +344,21 @@ def test_controller_is_deterministic_and_reports(machine, params):
     assert info.solve_us > 0.0
 
 
-def test_exact_mode_closed_loop_runs_like_frozen(machine, params):
-    exact = dataclasses.replace(
-        params, mpc=dataclasses.replace(params.mpc, jacobians=JacobianMode.EXACT)
+def test_line_search_closed_loop_runs_like_the_papers_scheme(machine, params):
+    """The production iteration (line search, exact Jacobians) and App. B as printed (frozen,
+    r = 0.95, dtau_max 0.4 %) drive the same cycle alike: they solve the same OCP, one to
+    its optimum, one near it."""
+    paper = dataclasses.replace(
+        params,
+        mpc=dataclasses.replace(
+            params.mpc,
+            iteration=IterationScheme.PAPER,
+            jacobians=JacobianMode.FROZEN,
+            dtau_max_norm=0.004,
+        ),
     )
-    sc, a = closed_loop(machine, "form-injection", ctrl_params=exact)
-    _, b = closed_loop(machine, "form-injection")
+    sc, a = closed_loop(machine, "form-injection")
+    _, b = closed_loop(machine, "form-injection", ctrl_params=paper)
     fill = a[:, 5] == 0
     assert (a[fill, 3] - sc.p_limit).max() < 5 * BAR
     n = min(len(a), len(b), 1500)

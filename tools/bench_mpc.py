@@ -46,9 +46,16 @@ import numpy as np
 from numba import njit
 
 from immhil.bus.codec import FrameCodec
-from immhil.config import JacobianMode, load_controller, load_machine, load_mold, load_scenario
+from immhil.config import (
+    IterationScheme,
+    JacobianMode,
+    load_controller,
+    load_machine,
+    load_mold,
+    load_scenario,
+)
 from immhil.control import mpc
-from immhil.control.mpc import NX, _linearise, _rollout, _stage, ocp_cost, work_size, work_views
+from immhil.control.mpc import NX, _linearise, evaluate, ocp_cost, work_size, work_views
 from immhil.control.references import Phase
 from immhil.control.riccati import RICCATI_OK, qp_cost, riccati_solve
 from immhil.emulator.sync import DriveEmulation
@@ -112,21 +119,6 @@ def cost(ocp: OCP, T: np.ndarray) -> float:
 
 
 @njit(cache=True)
-def _evaluate(x0, z0, T, c_no, phase, XD, PD, P, W, vx, vv, S, g, Om, b, R, d, tmp) -> float:
-    """Roll out ``T`` into ``S``; stage data (35) into ``g, Om, b, R, d``; returns the cost."""
-    N = T.shape[0]
-    _rollout(x0, z0, T, c_no, P, W, S, tmp[0], tmp[1], tmp[2])
-    J = 0.0
-    for j in range(N + 1):
-        tj = T[j] if j < N else 0.0
-        Jj, dj, Rj, _ = _stage(j, N, phase, S[j], tj, XD[j], PD[j], W, vx, vv, g[j], Om[j], b[j])
-        d[j] = dj
-        R[j] = Rj
-        J += Jj
-    return J
-
-
-@njit(cache=True)
 def _reference_kernel(x0, z0, T, c_no, phase, XD, PD, P, W, vx, vv, WB, TB, tol, max_it, out):
     """Globalised Gauss-Newton on the single-shooting cost, in place on ``T``.
 
@@ -136,9 +128,9 @@ def _reference_kernel(x0, z0, T, c_no, phase, XD, PD, P, W, vx, vv, WB, TB, tol,
     converged, max |dtau~| of the last step, Riccati status].
     """
     N = T.shape[0]
-    S, _, _, Phi, Gam, Om, g, b, R, d, C, ds, dtau, Pm, pv, K, kv, tmp = work_views(WB, N)
-    ST, _, _, _, _, OmT, gT, bT, RT, dT, _, _, TT, _, _, _, _, tmpT = work_views(TB, N)
-    J = _evaluate(x0, z0, T, c_no, phase, XD, PD, P, W, vx, vv, S, g, Om, b, R, d, tmp)
+    S, _, _, Phi, Gam, Om, g, b, R, d, C, ds, dtau, Pm, pv, K, kv, tmp, _ = work_views(WB, N)
+    ST, _, _, _, _, OmT, gT, bT, RT, dT, _, _, TT, _, _, _, _, tmpT, _ = work_views(TB, N)
+    J, _ = evaluate(x0, z0, T, c_no, phase, XD, PD, P, W, vx, vv, S, g, Om, b, R, d, tmp)
     it = 0
     converged = 0.0
     status = RICCATI_OK
@@ -161,8 +153,8 @@ def _reference_kernel(x0, z0, T, c_no, phase, XD, PD, P, W, vx, vv, WB, TB, tol,
         while alpha > 1e-12:
             for j in range(N):
                 TT[j] = T[j] + alpha * dtau[j]
-            Jt = _evaluate(x0, z0, TT, c_no, phase, XD, PD, P, W, vx, vv, ST, gT, OmT, bT, RT,
-                           dT, tmpT)  # fmt: skip
+            Jt, _ = evaluate(x0, z0, TT, c_no, phase, XD, PD, P, W, vx, vv, ST, gT, OmT, bT, RT,
+                             dT, tmpT)  # fmt: skip
             if Jt <= J + 1e-4 * alpha * min(slope, 0.0) + floor:
                 accepted = True
                 break
@@ -171,7 +163,7 @@ def _reference_kernel(x0, z0, T, c_no, phase, XD, PD, P, W, vx, vv, WB, TB, tol,
             break
         T[:] = TT
         it += 1
-        J = _evaluate(x0, z0, T, c_no, phase, XD, PD, P, W, vx, vv, S, g, Om, b, R, d, tmp)
+        J, _ = evaluate(x0, z0, T, c_no, phase, XD, PD, P, W, vx, vv, S, g, Om, b, R, d, tmp)
     out[0] = J
     out[1] = it
     out[2] = converged
@@ -374,6 +366,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--horizon", type=int, default=None, help="prediction steps N")
     ap.add_argument("--jacobians", choices=[j.value for j in JacobianMode], default=None)
+    ap.add_argument(
+        "--iteration", choices=[i.value for i in IterationScheme], default=None,
+        help="iteration scheme (default: the controller file's)",
+    )  # fmt: skip
     ap.add_argument("--steps", type=int, default=None, help="stop after this many steps")
     ap.add_argument("--gap-every", type=int, default=1)
     ap.add_argument("--no-gap", action="store_true")
@@ -393,6 +389,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             tuning = dataclasses.replace(tuning, N=args.horizon)
         if args.jacobians is not None:
             tuning = dataclasses.replace(tuning, jacobians=JacobianMode(args.jacobians))
+        if args.iteration is not None:
+            tuning = dataclasses.replace(tuning, iteration=IterationScheme(args.iteration))
         params = dataclasses.replace(params, mpc=tuning)
     except (ConfigError, ValueError) as e:
         ap.error(str(e).splitlines()[0])

@@ -29,4 +29,5 @@ mpc:                      # Tab. IV
   N_it: 10
   dtau_max_norm: 0.004    # delta tau_max / tau_max (0.4 %)
   jacobians: frozen       # frozen (paper) | exact
+  iteration: paper        # App. B as printed (the default)
   vs_bound_at: stage_end  # (26) as printed: v_s^d(x_s,j)

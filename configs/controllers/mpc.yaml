@@ -44,9 +44,10 @@ mpc:                      # Tab. IV structure
   Gamma_dnp_norm: 20.0    # Gamma_dnp dn_ref^2
   Gamma_vs_norm: 100.0    # Gamma_vs,j v_ref^2 for j <= Gamma_vs_stages, 0 after
   Gamma_vs_stages: 4      # (Tab. IV: 3)
-  r: 0.95
+  r: 0.95                 # App. B eigenvalue scaling: used by iteration: paper only
   e_s_max_norm: 0.2       # e_s^max / D_s (Tab. IV: 0.3)
   N_it: 10
-  dtau_max_norm: 0.004    # delta tau_max / tau_max (0.4 %)
-  jacobians: frozen       # frozen (paper) | exact
+  dtau_max_norm: 1.0e-4   # delta tau_max / tau_max (Tab. IV: 0.4 %; see iteration)
+  jacobians: exact        # frozen (paper) | exact (see iteration)
+  iteration: line_search  # paper (App. B as printed) | line_search (immhil, docs/mpc.md)
   vs_bound_at: stage_start  # (26) at x_s,j-1, where the Euler step evaluates v_s (paper: stage_end)

@@ -30,6 +30,7 @@ from __future__ import annotations
 from immhil.config.controller import (
     CONTROLLER_HELP,
     EstimatorTuning,
+    IterationScheme,
     JacobianMode,
     MPCParams,
     MPCTuning,
@@ -78,6 +79,7 @@ __all__ = [
     "FaultSignal",
     "FaultSpec",
     "HydraulicParams",
+    "IterationScheme",
     "JacobianMode",
     "MPCParams",
     "MPCTuning",

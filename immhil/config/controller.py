@@ -36,6 +36,7 @@ from immhil.units import BAR, MM, RPM
 __all__ = [
     "CONTROLLER_HELP",
     "EstimatorTuning",
+    "IterationScheme",
     "JacobianMode",
     "MPCParams",
     "MPCTuning",
@@ -57,6 +58,19 @@ class JacobianMode(enum.Enum):
     """Derivatives at the start of the horizon, first iteration only (the paper, Sec. IV)."""
     EXACT = "exact"
     """Derivatives along the predicted trajectory in every iteration."""
+
+
+class IterationScheme(enum.Enum):
+    """How the MPC iterates towards the OCP's optimum in one sample."""
+
+    PAPER = "paper"
+    """App. B as printed: full Riccati steps of the QP (36), ``r`` in the backward pass only,
+    the frozen (or exact) linearisation for the gradient too. No globalisation; with frozen
+    Jacobians or ``r < 1`` its fixed point is not the OCP's optimum (docs/mpc.md)."""
+    LINE_SEARCH = "line_search"
+    """immhil's globalised scheme (issue 16): the exact gradient (adjoint along the
+    trajectory), the model of ``jacobians`` and ``r`` for the step, and an Armijo line search
+    on the cost; converges to a stationary point of the OCP in either Jacobian mode."""
 
 
 class VelocityBoundPoint(enum.Enum):
@@ -133,6 +147,8 @@ class MPCTuning:
         Linearisation mode.
     vs_bound_at : VelocityBoundPoint
         Where (26) evaluates ``v_s^d``; default ``stage_end``, the paper as printed.
+    iteration : IterationScheme
+        The iteration per sample; default ``paper``, App. B as printed.
     """
 
     N_p: int = _int("N_p", _AT_LEAST_1)
@@ -156,6 +172,7 @@ class MPCTuning:
     vs_bound_at: VelocityBoundPoint = _enum(
         "vs_bound_at", VelocityBoundPoint, default=VelocityBoundPoint.STAGE_END
     )
+    iteration: IterationScheme = _enum("iteration", IterationScheme, default=IterationScheme.PAPER)
 
     def __post_init__(self) -> None:
         _validate(self)

@@ -14,7 +14,11 @@ Per cycle ``k`` (:meth:`MPCController.step`):
 5. App. B: linearisation (30) frozen at the start point of the first iteration (or exact along
    the trajectory), eigenvalue scaling by ``r``, Riccati backward/forward recursion
    (:mod:`immhil.control.riccati`), update, termination ``max |dtau| <= dtau_max`` or ``N_it``;
-   warm start from the previous sample's solution;
+   warm start from the previous sample's solution. That is ``iteration: paper``; immhil's
+   ``iteration: line_search`` (:func:`_iterate_line_search`) keeps the linearisation and the
+   Riccati recursion but takes the exact gradient and a line search, so that it converges to
+   the OCP's optimum (App. B as printed does not: with frozen Jacobians or ``r < 1`` its fixed
+   point is another point, docs/mpc.md);
 6. the speed setpoint ``n_p^d`` interpolated at ``t = T_s`` from the optimal ``n_p`` trajectory.
 
 Steps 3-6 run in one numba function (:func:`mpc_core`) on preallocated arrays.
@@ -50,7 +54,7 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
-from immhil.config import JacobianMode, MPCParams, VelocityBoundPoint
+from immhil.config import IterationScheme, JacobianMode, MPCParams, VelocityBoundPoint
 from immhil.control.controller import Measurement
 from immhil.control.estimator import E_CNO, E_PH, E_VS, E_XPREV, LoadEstimator, estimator_update
 from immhil.control.references import Phase, PhaseLogic, References, interp_time
@@ -102,13 +106,26 @@ W_DTAU = 27  # delta tau_max / tau_max
 W_EXACT = 28  # 1.0: exact Jacobians, 0.0: frozen (the paper)
 W_N = 29  # N
 W_VS_START = 30  # 1.0: (26) evaluates v_s^d at x_s,j-1 (stage start), 0.0: at x_s,j (printed)
-N_W = 31
+W_SCHEME = 31  # SCHEME_PAPER or SCHEME_LINE_SEARCH (config.IterationScheme)
+W_DECREASE = 32  # DECREASE_RTOL of the line search (0: end on dtau_max alone)
+N_W = 33
+
+SCHEME_PAPER = 0
+SCHEME_LINE_SEARCH = 1
+ARMIJO_C = 1e-4
+"""Sufficient decrease of the line search: ``J(T_a) <= J(T) + ARMIJO_C grad^T (T_a - T)``."""
+DECREASE_RTOL = 1e-6
+"""The line search ends after a full step whose decrease the quadratic model predicted to
+within this fraction of the cost. 1e-5 ended 8 packing steps (costs ~1e-6) 1-2e-3 above the
+optimum; 1e-6 leaves 1 of 2760 above 1e-3 (tools/bench_mpc.py, docs/mpc.md)."""
+ARMIJO_TRIALS = 10
+"""Step lengths the line search tries per iteration: 1, 1/2, 1/4, ..."""
 
 # --- indices of the info vector -----------------------------------------------------------------
 F_ITER = 0  # iterations used
 F_CONVERGED = 1  # 1.0 if the termination rule ended the iterations, 0.0 if N_it did
-F_COST = 2  # cost at the start of the last iteration (see ocp_cost for the final iterate)
-F_ACTIVE = 3  # bit mask of soft constraints active at the start of the last iteration
+F_COST = 2  # paper: cost at the start of the last iteration; line search: of the result
+F_ACTIVE = 3  # bit mask of the soft constraints active there
 F_STATUS = 4  # Riccati status of the last solve (0 ok)
 F_DTAU = 5  # max |dtau~| of the last iteration
 F_NPD = 6  # n_p^d [rev/s]
@@ -230,7 +247,7 @@ def _stage(
     j: int,
     N: int,
     phase: int,
-    s: np.ndarray,
+    S: np.ndarray,
     taut: float,
     xdbar: float,
     pd: float,
@@ -241,27 +258,29 @@ def _stage(
     Om: np.ndarray,
     b: np.ndarray,
 ):
-    """Cost ``J_j`` of (25) / (27) and its derivatives (35) at ``(s_j, tau_j)``.
+    """Cost ``J_j`` of (25) / (27) and its derivatives (35) at ``(s_j, tau_j)``, ``s_j = S[j]``.
 
-    Writes ``g`` (7,), ``Om`` (7, 7), ``b`` (7,) and returns ``(J_j, d_j, R_j, active)``.
+    Writes ``g[j]`` (7,), ``Om[j]`` (7, 7), ``b[j]`` (7,) of the (N+1)-stage arrays and returns
+    ``(J_j, d_j, R_j, active)``. The arrays are indexed in place, not sliced: a row view costs
+    more than the arithmetic of a stage.
     Stage 0 is Remark 3 (only the smoothness and torque terms; ``g_0 = Om_0 = 0`` by
     Remark 5); stage N has no input (``b_N = d_N = R_N = 0``, Remark 5).
     """
     for i in range(NS):
-        g[i] = 0.0
-        b[i] = 0.0
+        g[j, i] = 0.0
+        b[j, i] = 0.0
     # Om has a fixed sparsity pattern (below); entries outside it stay zero from the
     # buffer's initialisation, so only the pattern is reset
-    Om[0, 0] = 0.0
-    Om[1, 1] = 0.0
-    Om[2, 2] = 0.0
-    Om[2, IY + 2] = 0.0
-    Om[IY + 2, 2] = 0.0
-    Om[IY + 2, IY + 2] = 0.0
-    Om[0, IY] = 0.0
-    Om[IY, 0] = 0.0
-    Om[IY, IY] = 0.0
-    Om[IZ, IZ] = 0.0
+    Om[j, 0, 0] = 0.0
+    Om[j, 1, 1] = 0.0
+    Om[j, 2, 2] = 0.0
+    Om[j, 2, IY + 2] = 0.0
+    Om[j, IY + 2, 2] = 0.0
+    Om[j, IY + 2, IY + 2] = 0.0
+    Om[j, 0, IY] = 0.0
+    Om[j, IY, 0] = 0.0
+    Om[j, IY, IY] = 0.0
+    Om[j, IZ, IZ] = 0.0
     J = 0.0
     d = 0.0
     R = 0.0
@@ -269,14 +288,14 @@ def _stage(
     if j < N:
         # 1/2 R_tau (tau_j - tau_{j-1})^2, tau_{j-1} = z_j (28b); Remark 3 at j = 0
         Rw = W[W_R]
-        e = taut - s[IZ]
+        e = taut - S[j, IZ]
         J += 0.5 * Rw * e * e
         d += Rw * e
         R += Rw
         if j > 0:
-            g[IZ] += -Rw * e
-            Om[IZ, IZ] += Rw
-            b[IZ] += -Rw
+            g[j, IZ] += -Rw * e
+            Om[j, IZ, IZ] += Rw
+            b[j, IZ] += -Rw
         # P_tau(tau_j), type (23)
         v, d1, d2 = _penalty(taut, -1.0, 1.0, W[W_GTAU])
         if d2 > 0.0:
@@ -289,53 +308,53 @@ def _stage(
 
     if phase == PHASE_FILL:
         # 1/2 Q_xs (xbar_s^d - x_s)^2, (25)
-        e = s[0] - xdbar
+        e = S[j, 0] - xdbar
         J += 0.5 * W[W_QXS] * e * e
-        g[0] += W[W_QXS] * e
-        Om[0, 0] += W[W_QXS]
+        g[j, 0] += W[W_QXS] * e
+        Om[j, 0, 0] += W[W_QXS]
         # P_ph(p_h), upper limit p_h^max during filling
-        v, d1, d2 = _penalty(s[1], -1e30, W[W_PHMAX], W[W_GPH])
+        v, d1, d2 = _penalty(S[j, 1], -1e30, W[W_PHMAX], W[W_GPH])
         if d2 > 0.0:
             active |= ACTIVE_PH
         J += v
-        g[1] += d1
-        Om[1, 1] += d2
+        g[j, 1] += d1
+        Om[j, 1, 1] += d2
     else:
         # 1/2 Q_ph,j (p_h^d - p_h)^2, (27)
         Q = W[W_QPHN] if j == N else W[W_QPH]
-        e = s[1] - pd
+        e = S[j, 1] - pd
         J += 0.5 * Q * e * e
-        g[1] += Q * e
-        Om[1, 1] += Q
+        g[j, 1] += Q * e
+        Om[j, 1, 1] += Q
     # P_np(n_p), (23)
-    v, d1, d2 = _penalty(s[2], W[W_NPMIN], W[W_NPMAX], W[W_GNP])
+    v, d1, d2 = _penalty(S[j, 2], W[W_NPMIN], W[W_NPMAX], W[W_GNP])
     if d2 > 0.0:
         active |= ACTIVE_NP
     J += v
-    g[2] += d1
-    Om[2, 2] += d2
+    g[j, 2] += d1
+    Om[j, 2, 2] += d2
     # P_dnp((n_p,j - n_p,j-1) / T_p), n_p,j-1 = y_j (28a)
     Tp = W[W_TS] * W[W_NP]
     a = W[W_NREF] / (Tp * W[W_DNREF])
-    u = (s[2] - s[IY + 2]) * a
+    u = (S[j, 2] - S[j, IY + 2]) * a
     v, d1, d2 = _penalty(u, W[W_DNPMIN], W[W_DNPMAX], W[W_GDNP])
     if d2 > 0.0:
         active |= ACTIVE_DNP
     J += v
-    g[2] += d1 * a
-    g[IY + 2] -= d1 * a
-    Om[2, 2] += d2 * a * a
-    Om[2, IY + 2] -= d2 * a * a
-    Om[IY + 2, 2] -= d2 * a * a
-    Om[IY + 2, IY + 2] += d2 * a * a
+    g[j, 2] += d1 * a
+    g[j, IY + 2] -= d1 * a
+    Om[j, 2, 2] += d2 * a * a
+    Om[j, 2, IY + 2] -= d2 * a * a
+    Om[j, IY + 2, 2] -= d2 * a * a
+    Om[j, IY + 2, IY + 2] += d2 * a * a
     # P_vs,j((x_s,j - x_s,j-1) / T_p), one-sided, (26); time-varying weight Gamma_vs,j
     if j <= W[W_VS_STAGES]:
         c = W[W_XREF] / (Tp * W[W_VREF])
         # v_s^d at the stage start x_s,j-1 (= y_j, where the Euler step (22) evaluates the
         # velocity) or at x_s,j as printed; see config.VelocityBoundPoint
         start = W[W_VS_START] > 0.5
-        vd, slope = _interp_slope((s[IY] if start else s[0]) * W[W_XREF], vx, vv)
-        r = (s[0] - s[IY]) * c - vd / W[W_VREF]
+        vd, slope = _interp_slope((S[j, IY] if start else S[j, 0]) * W[W_XREF], vx, vv)
+        r = (S[j, 0] - S[j, IY]) * c - vd / W[W_VREF]
         if r < 0.0:
             active |= ACTIVE_VS
             G = W[W_GVS]
@@ -343,12 +362,12 @@ def _stage(
             a0 = c if start else c - sl  # dr / dx~_j
             a1 = -c - sl if start else -c  # dr / dy~_j
             J += G * r * r
-            g[0] += 2.0 * G * r * a0
-            g[IY] += 2.0 * G * r * a1
-            Om[0, 0] += 2.0 * G * a0 * a0
-            Om[0, IY] += 2.0 * G * a0 * a1
-            Om[IY, 0] += 2.0 * G * a0 * a1
-            Om[IY, IY] += 2.0 * G * a1 * a1
+            g[j, 0] += 2.0 * G * r * a0
+            g[j, IY] += 2.0 * G * r * a1
+            Om[j, 0, 0] += 2.0 * G * a0 * a0
+            Om[j, 0, IY] += 2.0 * G * a0 * a1
+            Om[j, IY, 0] += 2.0 * G * a0 * a1
+            Om[j, IY, IY] += 2.0 * G * a1 * a1
     return J, d, R, active
 
 
@@ -404,7 +423,71 @@ def _defects(
         C[j + 1, IZ] = S[j + 1, IZ] - T[j]
 
 
+@njit(cache=True, inline="always")
+def _stage_data(
+    N: int,
+    phase: int,
+    S: np.ndarray,
+    T: np.ndarray,
+    XD: np.ndarray,
+    PD: np.ndarray,
+    W: np.ndarray,
+    vx: np.ndarray,
+    vv: np.ndarray,
+    g: np.ndarray,
+    Om: np.ndarray,
+    b: np.ndarray,
+    R: np.ndarray,
+    d: np.ndarray,
+):
+    """Stage data (35) of the trajectory ``S``, ``T`` into ``g, Om, b, R, d``; returns
+    ``(cost (24a), active-constraint bit mask)``."""
+    cost = 0.0
+    active = 0
+    for j in range(N + 1):
+        tj = T[j] if j < N else 0.0
+        Jj, dj, Rj, aj = _stage(j, N, phase, S, tj, XD[j], PD[j], W, vx, vv, g, Om, b)
+        d[j] = dj
+        R[j] = Rj
+        cost += Jj
+        active |= aj
+    return cost, active
+
+
 @njit(cache=True)
+def evaluate(
+    x0: np.ndarray,
+    z0: float,
+    T: np.ndarray,
+    c_no: float,
+    phase: int,
+    XD: np.ndarray,
+    PD: np.ndarray,
+    P: np.ndarray,
+    W: np.ndarray,
+    vx: np.ndarray,
+    vv: np.ndarray,
+    S: np.ndarray,
+    g: np.ndarray,
+    Om: np.ndarray,
+    b: np.ndarray,
+    R: np.ndarray,
+    d: np.ndarray,
+    tmp: np.ndarray,
+):
+    """Roll ``T`` out from ``x0`` by (22) into ``S`` and evaluate its stage data (35);
+    returns ``(cost, active)`` as :func:`_stage_data`."""
+    _rollout(x0, z0, T, c_no, P, W, S, tmp[0], tmp[1], tmp[2])
+    return _stage_data(T.shape[0], phase, S, T, XD, PD, W, vx, vv, g, Om, b, R, d)
+
+
+@njit(cache=True, inline="always")
+def aux_size(N: int) -> int:
+    """Length of the work vector ``aux`` of :func:`ocp_solve` (the line search's arrays)."""
+    return NS * NS + NS + (N + 1) * NS + 2 * N
+
+
+@njit(cache=True, inline="always")
 def ocp_solve(
     x0: np.ndarray,
     z0: float,
@@ -433,9 +516,13 @@ def ocp_solve(
     K: np.ndarray,
     kv: np.ndarray,
     tmp: np.ndarray,
+    aux: np.ndarray,
     info: np.ndarray,
 ) -> None:
     """Solve the OCP (24) from ``x0`` (normalised, (3,)) by App. B; in place on ``T``, ``S``.
+
+    ``W[W_SCHEME]`` selects the iteration: :func:`_iterate_paper` (App. B as printed) or
+    :func:`_iterate_line_search` (immhil's globalised scheme).
 
     Parameters
     ----------
@@ -455,17 +542,14 @@ def ocp_solve(
         Output: the optimal augmented trajectory.
     Phi, Gam, Om, g, b, R, d, C, ds, dtau, Pm, pv, K, kv
         Riccati data and work arrays (see :func:`immhil.control.riccati.riccati_solve`).
-    tmp : (8, 3) scratch (row 3 is not touched); ``info`` : (N_INFO,) output.
+    tmp : (8, 3) scratch (row 3 is not touched); ``aux`` : (:func:`aux_size`,) scratch;
+    ``info`` : (N_INFO,) output.
     """
     N = T.shape[0]
-    r_eig = W[W_REIG]
-    xn = tmp[0]
     t3 = tmp[1]
-    dx = tmp[2]
     B3 = tmp[4]
     A3 = tmp[5:8]
     # 0) initialisation: the frozen linearisation at (x_0, tau_0), App. B step 0
-    exact = W[W_EXACT] > 0.5
     _linearise(x0, T[0], c_no, P, W, Phi[0], Gam[0], t3, A3, B3)
     for j in range(1, N):
         for i in range(NS):
@@ -473,7 +557,31 @@ def ocp_solve(
             for m in range(NS):
                 Phi[j, i, m] = Phi[0, i, m]
     # 1) forward integration with the warm start: a consistent trajectory (c = 0)
-    _rollout(x0, z0, T, c_no, P, W, S, xn, t3, dx)
+    _rollout(x0, z0, T, c_no, P, W, S, tmp[0], t3, tmp[2])
+    if W[W_SCHEME] == SCHEME_LINE_SEARCH:
+        _iterate_line_search(x0, z0, T, c_no, phase, XD, PD, P, W, vx, vv, S, Phi, Gam, Om, g,
+                             b, R, d, C, ds, dtau, Pm, pv, K, kv, tmp, aux, info)  # fmt: skip
+    else:
+        _iterate_paper(T, c_no, phase, XD, PD, P, W, vx, vv, S, Phi, Gam, Om, g, b, R, d, C,
+                       ds, dtau, Pm, pv, K, kv, tmp, info)  # fmt: skip
+
+
+@njit(cache=True, inline="always")
+def _iterate_paper(
+    T, c_no, phase, XD, PD, P, W, vx, vv, S, Phi, Gam, Om, g, b, R, d, C, ds, dtau, Pm, pv, K,
+    kv, tmp, info,
+) -> None:  # fmt: skip
+    """App. B steps 2-5 as printed, from the rollout in ``S``: the QP (36) with the frozen
+    (or exact, after the first iteration) linearisation, eigenvalue scaling ``r`` in the
+    backward pass only, full steps on inputs and states, ``max |dtau| <= dtau_max`` or N_it."""
+    N = T.shape[0]
+    r_eig = W[W_REIG]
+    xn = tmp[0]
+    t3 = tmp[1]
+    dx = tmp[2]
+    B3 = tmp[4]
+    A3 = tmp[5:8]
+    exact = W[W_EXACT] > 0.5
     n_it = int(W[W_NIT])
     cost = 0.0
     active = 0
@@ -484,17 +592,7 @@ def ocp_solve(
     while it < n_it:
         it += 1
         # 2) stage data (35) and defects (31)-(33)
-        cost = 0.0
-        active = 0
-        for j in range(N + 1):
-            tj = T[j] if j < N else 0.0
-            Jj, dj, Rj, aj = _stage(
-                j, N, phase, S[j], tj, XD[j], PD[j], W, vx, vv, g[j], Om[j], b[j]
-            )
-            d[j] = dj
-            R[j] = Rj
-            cost += Jj
-            active |= aj
+        cost, active = _stage_data(N, phase, S, T, XD, PD, W, vx, vv, g, Om, b, R, d)
         for i in range(NS):
             C[0, i] = 0.0
         _defects(S, T, c_no, P, W, C, xn, t3, dx)
@@ -516,6 +614,186 @@ def ocp_solve(
                 S[j, i] += ds[j, i]
         # 5) termination
         if max_dt <= W[W_DTAU]:
+            converged = 1.0
+            break
+    info[F_ITER] = it
+    info[F_CONVERGED] = converged
+    info[F_COST] = cost
+    info[F_ACTIVE] = active
+    info[F_STATUS] = status
+    info[F_DTAU] = max_dt
+
+
+@njit(cache=True, inline="always")
+def _adjoint_step_data(N, S, T, c_no, P, W, exact, Phi, Gam, g, d, Pe, Ge, lam, grad, tmp):
+    """Exact gradient of the single-shooting cost and the QP data of the model step.
+
+    Backward sweep with the stage Jacobians (30) at the trajectory: ``lambda_N = g_N``,
+    ``lambda_j = g_j + Phi_j^T lambda_{j+1}``, ``grad_j = d_j + Gam_j^T lambda_{j+1}``
+    (dJ/dtau_j, into ``grad``). The model of the step is the frozen linearisation (App. B step
+    0, already in ``Phi``, ``Gam``) or the exact one (written here). ``g_j``, ``d_j`` get the
+    correction ``(Phi_j^e - Phi_j^m)^T lambda_{j+1}``, ``(Gam_j^e - Gam_j^m)^T lambda_{j+1}``,
+    so that the model's adjoint equals the exact one: the QP's gradient in ``dtau`` is the
+    exact gradient, and a zero step is a stationary point of the OCP itself, whatever the model.
+
+    Only the ``x`` block of (33) depends on the point (``Phi = [[I + T_p A, 0, 0], [I, 0, 0],
+    [0, 0, 0]]``, ``Gam = [T_p B, 0, 1]``, normalised as :func:`_linearise`), so only that block
+    is computed (``Pe`` (3, 3), ``Ge`` (3,)) and corrected; the rest of ``Phi``, ``Gam`` keeps
+    the pattern :func:`ocp_solve` wrote.
+    """
+    Tp = W[W_TS] * W[W_NP]
+    A3 = tmp[5:8]
+    B3 = tmp[4]
+    xs = tmp[1]
+    for i in range(NS):
+        lam[N, i] = g[N, i]
+    for j in range(N - 1, -1, -1):
+        xs[0] = S[j, 0] * W[W_XREF]
+        xs[1] = S[j, 1] * W[W_PREF]
+        xs[2] = S[j, 2] * W[W_NREF]
+        reduced_jacobian(xs, T[j] * W[W_TAUREF], c_no, P, A3, B3)
+        for i in range(NX):
+            Si = W[W_XREF + i]  # x_ref, p_ref, n_ref are consecutive in W
+            Ge[i] = Tp * B3[i] * W[W_TAUREF] / Si
+            for m in range(NX):
+                Pe[i, m] = (1.0 if i == m else 0.0) + Tp * A3[i, m] * W[W_XREF + m] / Si
+        if exact:
+            for i in range(NX):
+                Gam[j, i] = Ge[i]
+                for m in range(NX):
+                    Phi[j, i, m] = Pe[i, m]
+        ln = lam[j + 1]
+        gr = d[j] + ln[IZ]
+        dc = 0.0
+        for m in range(NX):
+            gr += Ge[m] * ln[m]
+            dc += (Ge[m] - Gam[j, m]) * ln[m]
+        grad[j] = gr
+        d[j] += dc
+        for i in range(NX):
+            acc = ln[IY + i]  # y_{j+1} = x_j
+            acm = ln[IY + i]
+            for m in range(NX):
+                acc += Pe[m, i] * ln[m]
+                acm += Phi[j, m, i] * ln[m]
+            lam[j, i] = g[j, i] + acc
+            g[j, i] += acc - acm
+        for i in range(NX, NS):  # y_j, z_j do not enter the dynamics (zero columns)
+            lam[j, i] = g[j, i]
+
+
+@njit(cache=True, inline="always")
+def _iterate_line_search(
+    x0, z0, T, c_no, phase, XD, PD, P, W, vx, vv, S, Phi, Gam, Om, g, b, R, d, C, ds, dtau, Pm,
+    pv, K, kv, tmp, aux, info,
+) -> None:  # fmt: skip
+    """immhil's globalised iteration: Gauss-Newton steps on the single-shooting cost with the
+    exact gradient, the Hessian of the chosen linearisation, and an Armijo line search.
+
+    Every iterate is a rollout of (22) (defects 0). The step is the Riccati solution of the QP
+    (36) with the model ``(Phi_j, Gam_j)`` (frozen at the first stage as App. B step 0, or
+    exact along the trajectory), the same model in the backward and the forward pass and
+    ``r = 1``, with the gradient corrected to the exact one (:func:`_adjoint_step_data`). The
+    QP's Hessian is the Gauss-Newton one of the model (positive definite: ``R_tau`` chains
+    every ``tau_j`` to ``z_0``), so the step is a descent direction of the cost. Since the
+    gradient is exact, the fixed point is a stationary point of the OCP (24) in either
+    Jacobian mode; the mode only changes how fast the iteration gets there. The frozen model
+    serves while it allows full steps; after the first shortened step of a sample the exact
+    linearisation takes over (the frozen one alone converges linearly at best).
+
+    Why ``r`` is not used here: in App. B it makes the feedback law of the forward pass
+    stabilising on the unscaled dynamics; here the forward pass is the QP's own and the line
+    search globalises, and a scaled model only worsens the Hessian (measured: 12-25
+    iterations to 1e-10 with r = 0.95 against 3-7 with r = 1 on the same OCPs).
+
+    Line search: from the full step, halving, on the trial projected onto ``|tau~| <= 1``
+    (beyond it ``P_tau`` with ``Gamma_tau = 1e5`` dominates, and a step that does not yet see
+    the penalty lands deep in it), accepting the first length with the decrease
+    ``ARMIJO_C grad^T (T_trial - T)`` (Armijo along the projection arc). Terminates when the
+    full step moves no input by more than ``dtau_max``, or when an accepted full step's
+    decrease was predicted by the quadratic model to within ``W[W_DECREASE]`` (default
+    :data:`DECREASE_RTOL`) of the cost (the
+    iterate is then the model's minimiser and the model holds around it), or when no length
+    decreases the cost (the last iterate, the best one, is kept), or after N_it iterations.
+    """
+    N = T.shape[0]
+    n1 = N + 1
+    exact = W[W_EXACT] > 0.5
+    o = 0
+    Pe = aux[o : o + NX * NX].reshape((NX, NX))
+    o += NS * NS
+    Ge = aux[o : o + NS]
+    o += NS
+    lam = aux[o : o + n1 * NS].reshape((n1, NS))
+    o += n1 * NS
+    grad = aux[o : o + N]
+    o += N
+    T0 = aux[o : o + N]
+    for j in range(n1):
+        for i in range(NS):
+            C[j, i] = 0.0
+    cost, active = _stage_data(N, phase, S, T, XD, PD, W, vx, vv, g, Om, b, R, d)
+    n_it = int(W[W_NIT])
+    it = 0
+    converged = 0.0
+    status = RICCATI_OK
+    max_dt = 0.0
+    while it < n_it:
+        it += 1
+        _adjoint_step_data(N, S, T, c_no, P, W, exact, Phi, Gam, g, d, Pe, Ge, lam, grad, tmp)
+        status = riccati_solve(Phi, Gam, Om, g, b, R, d, C, 1.0, ds, dtau, Pm, pv, K, kv)
+        if status != RICCATI_OK:
+            break
+        slope = 0.0
+        step = 0.0
+        for j in range(N):
+            slope += grad[j] * dtau[j]
+            T0[j] = T[j]
+            if abs(dtau[j]) > step:
+                step = abs(dtau[j])
+        a = 1.0
+        accepted = False
+        floor = 1e-13 * abs(cost)  # changes below the round-off of the cost
+        for _ in range(ARMIJO_TRIALS):
+            # the trial projected on the torque box |tau~| <= 1: beyond it P_tau (Gamma_tau
+            # = 1e5) dominates the cost, and a Gauss-Newton step that does not yet see the
+            # penalty lands deep in it; Armijo along the projection arc (Bertsekas)
+            dec = 0.0
+            for j in range(N):
+                tj = T0[j] + a * dtau[j]
+                tj = 1.0 if tj > 1.0 else (-1.0 if tj < -1.0 else tj)
+                T[j] = tj
+                dec += grad[j] * (tj - T0[j])
+            c_t, a_t = evaluate(x0, z0, T, c_no, phase, XD, PD, P, W, vx, vv, S, g, Om, b, R,
+                                d, tmp)  # fmt: skip
+            if c_t <= cost + ARMIJO_C * min(dec, 0.0) + floor:
+                accepted = True
+                break
+            a *= 0.5
+        if not accepted:  # back to the last iterate, the best one
+            for j in range(N):
+                T[j] = T0[j]
+            cost, active = evaluate(x0, z0, T, c_no, phase, XD, PD, P, W, vx, vv, S, g, Om, b,
+                                    R, d, tmp)  # fmt: skip
+            max_dt = 0.0
+            converged = 1.0 if step <= W[W_DTAU] else 0.0
+            break
+        # termination, judged on the full step (a shortened one says the model was poor,
+        # not that the optimum is near): the step is below dtau_max, or the quadratic model
+        # predicted the full step's decrease (-grad^T dtau / 2 at its minimiser) to within
+        # DECREASE_RTOL of the cost, so the new iterate is the model's minimiser and the model
+        # is right around it: the next step would change the cost by about that error
+        model_err = abs(c_t - cost - 0.5 * slope)
+        done = step <= W[W_DTAU] or (a == 1.0 and model_err <= W[W_DECREASE] * cost)
+        cost = c_t
+        active = a_t
+        max_dt = a * step
+        if a < 1.0:
+            # a frozen model too poor for a full step: from here on the exact linearisation
+            # (a frozen model alone converges linearly and crawls at the kinks of the
+            # penalties: 2000 iterations without convergence from a standing start)
+            exact = True
+        if done:
             converged = 1.0
             break
     info[F_ITER] = it
@@ -554,7 +832,7 @@ def ocp_cost(
     cost = 0.0
     for j in range(N + 1):
         tj = T[j] if j < N else 0.0
-        Jj, _, _, _ = _stage(j, N, phase, S[j], tj, XD[j], PD[j], W, vx, vv, g[j], Om[j], b[j])
+        Jj, _, _, _ = _stage(j, N, phase, S, tj, XD[j], PD[j], W, vx, vv, g, Om, b)
         cost += Jj
     return cost
 
@@ -607,6 +885,7 @@ def work_size(N: int) -> int:
         + N * NS
         + N
         + 24
+        + aux_size(N)
     )
 
 
@@ -614,8 +893,8 @@ def work_size(N: int) -> int:
 def work_views(WB: np.ndarray, N: int):
     """Carve the OCP's arrays out of one flat buffer (views, no copies).
 
-    Returns ``(S, XD, PD, Phi, Gam, Om, g, b, R, d, C, ds, dtau, Pm, pv, K, kv, tmp)`` with
-    the shapes of :func:`ocp_solve`. One buffer keeps the per-cycle call into numba short.
+    Returns ``(S, XD, PD, Phi, Gam, Om, g, b, R, d, C, ds, dtau, Pm, pv, K, kv, tmp, aux)``
+    with the shapes of :func:`ocp_solve`. One buffer keeps the per-cycle call into numba short.
     """
     n1 = N + 1
     o = 0
@@ -654,7 +933,9 @@ def work_views(WB: np.ndarray, N: int):
     kv = WB[o : o + N]
     o += N
     tmp = WB[o : o + 24].reshape((8, 3))
-    return S, XD, PD, Phi, Gam, Om, g, b, R, d, C, ds, dtau, Pm, pv, K, kv, tmp
+    o += 24
+    aux = WB[o : o + aux_size(N)]
+    return S, XD, PD, Phi, Gam, Om, g, b, R, d, C, ds, dtau, Pm, pv, K, kv, tmp, aux
 
 
 @njit(cache=True, inline="always")
@@ -719,7 +1000,7 @@ def mpc_core(
     T, ZH, NPH = state_views(SB, int(W[W_N]), int(W[W_NP]), int(W[W_NTD]))
     vx, vv, pt, pp, XDT = refs_views(RB)
     N = T.shape[0]
-    S, XD, PD, Phi, Gam, Om, g, b, R, d, C, ds, dtau, Pm, pv, K, kv, tmp = work_views(WB, N)
+    S, XD, PD, Phi, Gam, Om, g, b, R, d, C, ds, dtau, Pm, pv, K, kv, tmp, aux = work_views(WB, N)
     # 1) load estimator (13)-(19) with the measurement of this sample
     estimator_update(ES, x_s, p_h, n_p, P, EG)
     # A negative conductance is unphysical and makes the prediction model unstable (melt
@@ -792,6 +1073,7 @@ def mpc_core(
         K,
         kv,
         tmp,
+        aux,
         info,
     )
     # 6) n_p^d interpolated at t = T_s from the optimal n_p trajectory
@@ -855,6 +1137,9 @@ def controller_vector(machine: object, params: MPCParams, p_limit: float) -> np.
     W[W_EXACT] = 1.0 if m.jacobians is JacobianMode.EXACT else 0.0
     W[W_N] = m.N
     W[W_VS_START] = 1.0 if m.vs_bound_at is VelocityBoundPoint.STAGE_START else 0.0
+    W[W_SCHEME] = (
+        SCHEME_LINE_SEARCH if m.iteration is IterationScheme.LINE_SEARCH else SCHEME_PAPER
+    )
     return W
 
 
@@ -935,6 +1220,7 @@ class MPCController:
             self.K,
             self.kv,
             self.tmp,
+            self.aux,
         ) = work_views(self.WB, N)
         self.info = np.zeros(N_INFO)
         self.vx = self.refs.vx
@@ -1037,7 +1323,9 @@ __all__ = [
     "MPCController",
     "MPCStepInfo",
     "controller_vector",
+    "aux_size",
     "delay_compensation",
+    "evaluate",
     "mpc_core",
     "ocp_solve",
 ]
