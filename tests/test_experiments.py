@@ -81,7 +81,7 @@ def test_mpc_beats_the_baseline_on_the_constraints():
 # the SOA happens to overshoot little: docs/results and the issue 4 note have the numbers.
 # By the per-run verdict (issue 16) these runs are trade-offs: TRADE_OFFS below.
 V_LOSS = {
-    ("form-injection-p50", "plate"): (7.84, 7.70, 2.37, 3.17),
+    ("form-injection-p50", "plate"): (7.89, 7.70, 2.33, 3.17),
 }
 # and the runs in which its pressure overshoot is above the SOA's: none
 P_LOSS: set[tuple[str, str]] = set()

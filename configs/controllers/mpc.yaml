@@ -19,8 +19,14 @@
 # - Gamma_ph 20 -> 30 and e_s^max/D_s 0.3 -> 0.2: the stronger tracking pulls harder against
 #   the soft pressure limit while it is active; these two keep the overshoot below the
 #   SOA's in every run (a bounded lag of 9 mm bounds the pull).
+# - iteration: line_search, jacobians: exact, dtau_max_norm 1e-4 (issue 16): App. B as
+#   printed does not reach the OCP's optimum (with frozen Jacobians or r < 1 its fixed point
+#   is another point: 517 of 2760 steps of the cycle ended > 1 % above the optimum, tau_0 up
+#   to 4.8 Nm off); the line search ends within 1e-3 of it (tools/bench_mpc.py, docs/mpc.md).
+#   The weights were tuned with App. B; the converged controller overshoots 0.05-0.08 bar
+#   less and is 0.05-0.15 mm/s slower in the pressure-limited runs.
 # Result (tools/results.py, docs/results): plate 4.90 mm/s (mpc-paper 5.35, SOA 4.95), less
-# pressure overshoot than the SOA in every run (at most 2.51 bar), the lower mean velocity
+# pressure overshoot than the SOA in every run (at most 2.43 bar), the lower mean velocity
 # error in 11 of 12 runs (mpc-paper: 5 of 12).
 name: mpc
 type: mpc
