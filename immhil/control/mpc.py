@@ -1140,6 +1140,7 @@ def controller_vector(machine: object, params: MPCParams, p_limit: float) -> np.
     W[W_SCHEME] = (
         SCHEME_LINE_SEARCH if m.iteration is IterationScheme.LINE_SEARCH else SCHEME_PAPER
     )
+    W[W_DECREASE] = DECREASE_RTOL
     return W
 
 
