@@ -567,6 +567,17 @@ def ocp_solve(
 
 
 @njit(cache=True, inline="always")
+def _report(info, it, converged, cost, active, status, max_dt) -> None:
+    """The iteration's figures into ``info`` (F_ITER ... F_DTAU)."""
+    info[F_ITER] = it
+    info[F_CONVERGED] = converged
+    info[F_COST] = cost
+    info[F_ACTIVE] = active
+    info[F_STATUS] = status
+    info[F_DTAU] = max_dt
+
+
+@njit(cache=True, inline="always")
 def _iterate_paper(
     T, c_no, phase, XD, PD, P, W, vx, vv, S, Phi, Gam, Om, g, b, R, d, C, ds, dtau, Pm, pv, K,
     kv, tmp, info,
@@ -616,12 +627,7 @@ def _iterate_paper(
         if max_dt <= W[W_DTAU]:
             converged = 1.0
             break
-    info[F_ITER] = it
-    info[F_CONVERGED] = converged
-    info[F_COST] = cost
-    info[F_ACTIVE] = active
-    info[F_STATUS] = status
-    info[F_DTAU] = max_dt
+    _report(info, it, converged, cost, active, status, max_dt)
 
 
 @njit(cache=True, inline="always")
@@ -796,12 +802,7 @@ def _iterate_line_search(
         if done:
             converged = 1.0
             break
-    info[F_ITER] = it
-    info[F_CONVERGED] = converged
-    info[F_COST] = cost
-    info[F_ACTIVE] = active
-    info[F_STATUS] = status
-    info[F_DTAU] = max_dt
+    _report(info, it, converged, cost, active, status, max_dt)
 
 
 @njit(cache=True)
@@ -828,12 +829,9 @@ def ocp_cost(
     Writes the trajectory into ``S`` (N+1, 7); ``g``, ``Om``, ``b`` are scratch.
     """
     N = T.shape[0]
-    _rollout(x0, z0, T, c_no, P, W, S, tmp[0], tmp[1], tmp[2])
-    cost = 0.0
-    for j in range(N + 1):
-        tj = T[j] if j < N else 0.0
-        Jj, _, _, _ = _stage(j, N, phase, S, tj, XD[j], PD[j], W, vx, vv, g, Om, b)
-        cost += Jj
+    R = np.empty(N + 1)  # off the hot path: scratch allocated here
+    d = np.empty(N + 1)
+    cost, _ = evaluate(x0, z0, T, c_no, phase, XD, PD, P, W, vx, vv, S, g, Om, b, R, d, tmp)
     return cost
 
 
