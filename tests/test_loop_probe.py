@@ -130,6 +130,25 @@ def test_loop_columns_recover_slot_answer_and_late_from_the_record():
     assert c["miss"] == 3  # 2, 3 (held), 4 (late SYNC -> RPDO after the next slot)
 
 
+def test_loop_columns_take_the_loops_own_timing_columns():
+    bench = _load("bench_loop")
+    n = 4
+    slot = 7.0 + np.arange(n) * T
+    rec = _Record({
+        "sync_s": slot + 20e-6, "rpdo_us": np.full(n, 200.0), "slack_us": np.full(n, 780.0),
+        "fresh": np.array([1, 0, 0, 1.0]),  # cycle 2 held for a rejection, not for timing
+        "rx_latency_us": np.array([50.0, 0.0, 60.0, 55.0]),
+        "slot_s": slot, "rx_complete": np.array([1, 0, 1, 1.0]),
+        "tpdo_late": np.array([0, 1, 0, 0.0]),
+    })  # fmt: skip
+    cols = bench.loop_columns(rec, [], 240, T)  # the stale events are not needed
+    np.testing.assert_array_equal(cols["slot_s"], slot)
+    assert np.isnan(cols["answer_us"][1]) and cols["answer_us"][2] == 60.0
+    assert cols["late"].tolist() == [False, True, False, False]
+    c = bench.loop_probe.count_cycles([cols], skip_first=0)["counts"]
+    assert (c["miss"], c["late_tpdo"], c["timeout_tpdo"]) == (1, 1, 0)
+
+
 def test_a_stale_frame_across_the_counter_wrap_marks_the_right_cycle():
     bench = _load("bench_loop")
     n = 4

@@ -200,14 +200,13 @@ def _run_args(*argv: str) -> argparse.Namespace:
     return p.parse_args(list(argv))
 
 
-def test_run_default_lets_the_loop_place_itself_with_the_same_decision():
+def test_run_default_passes_the_decision_to_the_loop_thread():
     from immhil.cli.run import gateway_placement
 
     out = _Out()
-    sched, ctx = gateway_placement(_run_args(), out, TWO)
+    sched, placement = gateway_placement(_run_args(), out, TWO)
     assert sched is True
-    with ctx as notes:
-        assert notes is None  # nothing placed here: the loop's rt.realtime() does it
+    assert placement == decide(TWO)  # LoopOptions.placement: the loop's rt.realtime() applies it
     assert out.lines == [decide(TWO).line()]
 
 
@@ -215,42 +214,44 @@ def test_run_lockstep_and_no_realtime_place_nothing():
     from immhil.cli.run import gateway_placement
 
     out = _Out()
-    assert gateway_placement(_run_args("--lockstep"), out, TWO)[0] is False
+    assert gateway_placement(_run_args("--lockstep"), out, TWO) == (False, None)
     assert out.lines == []
-    assert gateway_placement(_run_args("--no-realtime"), out, TWO)[0] is False
+    assert gateway_placement(_run_args("--no-realtime"), out, TWO) == (False, None)
     assert out.lines == ["real time: gateway loop not placed (--no-realtime)"]
     with pytest.raises(ConfigError, match="--no-realtime"):
         gateway_placement(_run_args("--no-realtime", "--cpu", "0"), out, TWO)
 
 
-def test_run_policy_other_places_the_process_and_no_fifo_for_the_loop():
+def test_run_policy_other_places_the_loop_thread_as_sched_other():
     from immhil.cli.run import gateway_placement
 
     out = _Out()
-    sched, _ = gateway_placement(_run_args("--policy", "other", "--cpu", "0"), out, TWO)
-    assert sched is False
+    sched, placement = gateway_placement(_run_args("--policy", "other", "--cpu", "0"), out, TWO)
+    assert sched is True
+    assert placement.gateway == Side(0, OTHER, 0, timer_slack_ns=1)
     assert "gateway loop on CPU 0 (SCHED_OTHER, 1 ns timer slack)" in out.lines[0]
     with pytest.raises(ConfigError, match="CPU 4 is not in"):
         gateway_placement(_run_args("--cpu", "4"), out, TWO)
 
 
 @linux
-def test_run_cpu_with_fifo_narrows_the_cpus_so_the_loop_decides_that_cpu():
+def test_run_cpu_reaches_the_loop_thread_only():
     from immhil.cli.run import gateway_placement
 
     cpus = sorted(os.sched_getaffinity(0))
+    facts = Facts(tuple(cpus), False, "test")  # SCHED_OTHER: no permission needed
+    sched, placement = gateway_placement(_run_args("--cpu", str(cpus[-1])), _Out(), facts)
     got = {}
 
     def body() -> None:
-        facts = Facts(tuple(cpus), True)
-        sched, ctx = gateway_placement(_run_args("--cpu", str(cpus[0])), _Out(), facts)
-        with ctx:
-            got["inside"] = decide(rt.probe()).gateway.cpu
-        got["sched"] = sched
+        with rt.realtime(placement):  # what the loop thread does with LoopOptions.placement
+            got["inside"] = sorted(os.sched_getaffinity(0))
+            got["process"] = sorted(os.sched_getaffinity(os.getpid()))  # the main thread
         got["after"] = sorted(os.sched_getaffinity(0))
 
     _in_thread(body)
-    assert got == {"inside": cpus[0], "sched": True, "after": cpus}
+    assert sched is True
+    assert got == {"inside": [cpus[-1]], "process": cpus, "after": cpus}
 
 
 # -- probing and applying -----------------------------------------------------------------------

@@ -21,8 +21,8 @@ Prints, each as median, p99 and max:
    priority and timer slack as observed while they ran; poll or block from the fake
    inverter's CPU time), counted by one function (``loop_probe.count_cycles``): misses as
    immhil counts them (TPDOs incomplete at the receive deadline, or the RPDO after the next
-   SYNC was due), TPDO time-outs (nothing more came) and late TPDOs (came after the deadline,
-   from the gateway's stale-frame events), late RPDOs, late SYNCs (> 0.5 ms after the slot),
+   SYNC was due), TPDO time-outs (nothing more came) and late TPDOs (came after the deadline:
+   the loop's own ``tpdo_late`` column), late RPDOs, late SYNCs (> 0.5 ms after the slot),
    SYNC -> RPDO p50/p99/p99.9 and the SYNC jitter p99; and the ratio loop / probe;
 4. lockstep throughput: cycles per second of one form-injection cycle.
 
@@ -74,6 +74,8 @@ def _load_probe() -> ModuleType:
 
 loop_probe = _load_probe()
 POLL_SHARE = 0.5
+OWN_COUNTS = ("tpdo_timeouts", "tpdo_late", "rpdo_late", "sync_late")
+"""The loop's own timing counts (``CycleStats``) besides ``deadline_misses``."""
 """A fake inverter that used more than this CPU time per second of the run polled."""
 _STALE = re.compile(r"echoes SYNC (\d+), not (\d+)")
 
@@ -146,16 +148,35 @@ def _gateway(cfg_name: str, channel: str | None):
 TIMING_ONLY = SafetyParams(max_missing=10**9, max_missing_rate=1.0, max_overruns=10**9)
 
 
+def _own_columns(rec: object) -> dict | None:
+    """The loop's own timing columns (``LOOP_TIMING_COLUMNS``), None in an older record."""
+    try:
+        return {c: np.asarray(rec[c][: rec.n], float) for c in ("slot_s", "rx_complete",
+                                                                 "tpdo_late")}  # fmt: skip
+    except KeyError:
+        return None
+
+
 def loop_columns(rec: object, stale: list[tuple[int, str]], overflow: int, T_s: float) -> dict:
     """The :func:`loop_probe.count_cycles` columns of one injection cycle's run record.
 
-    The SYNC slot is the one the loop computed the slack to: ``slack = slot + T_s - t_rpdo``;
-    a held (not fresh) cycle has no answer; it is late if a stale TPDO echoing its SYNC came
-    in a later cycle (``stale``: the gateway's ``(k, detail)`` stale-frame events).
+    The loop records its SYNC slot, whether the TPDOs came complete before the receive
+    deadline and whether they came later (``slot_s``, ``rx_complete``, ``tpdo_late``): they
+    are taken as they are, so that the counts are the loop's own (``CycleStats``). In a
+    record without them (a loop before issue 17 item 3) they are derived: the SYNC slot is
+    the one the loop computed the slack to: ``slack = slot + T_s - t_rpdo``; a held (not
+    fresh) cycle has no answer; it is late if a stale TPDO echoing its SYNC came in a later
+    cycle (``stale``: the gateway's ``(k, detail)`` stale-frame events).
     """
     n = rec.n
     sync_s = np.asarray(rec["sync_s"][:n], float)
     rpdo_us = np.asarray(rec["rpdo_us"][:n], float)
+    own = _own_columns(rec)
+    if own is not None:
+        complete = own["rx_complete"] > 0.5
+        answer = np.where(complete, np.asarray(rec["rx_latency_us"][:n], float), np.nan)
+        return {"slot_s": own["slot_s"], "sync_s": sync_s, "answer_us": answer,
+                "rpdo_us": rpdo_us, "late": own["tpdo_late"] > 0.5}  # fmt: skip
     slot_s = sync_s + (rpdo_us + np.asarray(rec["slack_us"][:n], float)) * 1e-6 - T_s
     fresh = np.asarray(rec["fresh"][:n]) > 0.5
     # rx_latency_us is 0 when the TPDOs never came complete (the loop returns t_sent then)
@@ -183,6 +204,7 @@ def realtime_run(
     machine = load_machine("default")
     sc = load_scenario("form-injection")
     runs, sync, lat, rpdo, cycles, misses, timeouts, trips = [], [], [], [], 0, 0, 0, []
+    own = dict.fromkeys(OWN_COUNTS, 0)
     with FakeInverterProcess(
         cfg_name, "default", "plate", channel=channel, seed=0, realtime=fake_rt, spin=spin,
         extra=inverter_args,
@@ -219,6 +241,8 @@ def realtime_run(
                     cycles += res.stats.cycles
                     misses += res.stats.deadline_misses
                     timeouts += res.stats.rx_timeouts
+                    for key in own:
+                        own[key] += getattr(res.stats, key, 0)
             share = (loop_probe.cpu_seconds(pid) - cpu0) / (time.monotonic() - t0)
             gw.disable()
         finally:
@@ -233,6 +257,7 @@ def realtime_run(
         "cycles": cycles,
         "misses": misses,
         "rx_timeouts": timeouts,
+        "own_counts": own,
         "trips": trips,
         "runs": runs,
         "placement": Placement(fake_side, gateway_side),
@@ -310,10 +335,12 @@ def bench_bus(name: str, channel: str | None, args: argparse.Namespace) -> dict:
             _stats("SYNC period jitter |T - 1 ms|", np.abs(r["sync_period_us"] - 1000.0))
             _stats("SYNC -> last TPDO received", r["latency_us"])
             _stats("SYNC -> RPDO sent", r["rpdo_us"])
+        oc = r["own_counts"]
         say(
             f"  deadline misses: {r['misses']} in {r['cycles']} cycles = "
-            f"{r['misses'] / max(r['cycles'], 1) * 1e4:.0f} per 10^4 cycles "
-            f"({r['rx_timeouts']} TPDO time-outs)"
+            f"{r['misses'] / max(r['cycles'], 1) * 1e4:.0f} per 10^4 cycles (the loop's "
+            f"count: {oc['tpdo_timeouts']} TPDO time-outs, {oc['tpdo_late']} late TPDOs, "
+            f"{oc['rpdo_late']} late RPDOs; {oc['sync_late']} late SYNCs)"
         )
         if r["trips"]:
             say(f"  drive stops during the run: {len(r['trips'])} ({r['trips'][0]})")
@@ -322,6 +349,8 @@ def bench_bus(name: str, channel: str | None, args: argparse.Namespace) -> dict:
         loop.update(
             placement=loop_probe.describe(placement), notes=r["notes"],
             immhil_deadline_misses_per_1e4=round(r["misses"] / max(r["cycles"], 1) * 1e4, 2),
+            **{f"immhil_{k}_per_1e4": round(v / max(r["cycles"], 1) * 1e4, 2)
+               for k, v in r["own_counts"].items()},  # fmt: skip
             drive_stops=len(r["trips"]), inverter_cpu_share=round(r["inverter_cpu_share"], 2),
         )  # fmt: skip
         out["loop"] = loop

@@ -10,8 +10,9 @@ The master (this process) sends a SYNC frame at 1 kHz on absolute deadlines, wit
 own clock (:class:`immhil.gateway.loop.RealClock`: sleep to shortly before, then spin) and its
 rule for a SYNC more than a period late (the missed slots are skipped, not sent as a burst). A
 slave process answers each SYNC with three "TPDO" frames that echo the SYNC's counter; the
-master polls for them until the loop's receive deadline (``LoopOptions.rx_deadline_s``, 0.8 ms
-after the SYNC was sent) and then sends one "RPDO" frame, as
+master polls for them until the loop's receive deadline (the protocol's: the next SYNC's slot
+minus the loop's control budget, which for no work is its floor ``BUDGET_FLOOR_S``, 0.85 ms
+after the slot) and then sends one "RPDO" frame, as
 :class:`immhil.gateway.loop.CyclicLoop` does with the controller's setpoint. Frames are
 SocketCAN ``can_frame`` structs (16 bytes) in preallocated bytearrays, sent with ``send`` and
 received with ``recv_into`` on connected ``socket(AF_UNIX, SOCK_DGRAM)`` pairs.
@@ -279,7 +280,8 @@ def _start_slave(directory: str, side: object) -> subprocess.Popen:
 
 # -- the master ---------------------------------------------------------------------------------
 def _cycles(sock: socket.socket, n: int, rx_deadline_s: float, clock: object) -> dict:
-    """``n`` cycles of SYNC, three TPDOs (until the receive deadline), RPDO; the columns."""
+    """``n`` cycles of SYNC, three TPDOs (until ``rx_deadline_s`` after the SYNC's slot), RPDO;
+    the columns."""
     pc = time.perf_counter
     wait_until = clock.wait_until
     slot, sent, answer, rpdo = [0.0] * n, [0.0] * n, [np.nan] * n, [0.0] * n
@@ -303,7 +305,7 @@ def _cycles(sock: socket.socket, n: int, rx_deadline_s: float, clock: object) ->
         out[_COUNTER] = c
         t_sent = pc()
         send(sync)
-        deadline = t_sent + rx_deadline_s
+        deadline = t_sync + rx_deadline_s
         got = 0
         while True:
             now = pc()
@@ -339,7 +341,7 @@ def _cycles(sock: socket.socket, n: int, rx_deadline_s: float, clock: object) ->
 def probe_columns(seconds: float, placement: object) -> tuple[dict, list[str]]:
     """Run the exchange for ``seconds`` with ``placement`` (:class:`immhil.rt.Placement`);
     the per-cycle columns and the notes."""
-    from immhil.gateway.loop import LoopOptions, RealClock
+    from immhil.gateway.loop import BUDGET_FLOOR_S, RealClock
     from immhil.rt import placed
 
     n = max(int(round(seconds / T_S)), 2)
@@ -360,7 +362,7 @@ def probe_columns(seconds: float, placement: object) -> tuple[dict, list[str]]:
                 gc.collect()
                 gc.disable()
                 try:
-                    cols = _cycles(sock, n, LoopOptions().rx_deadline_s, RealClock())
+                    cols = _cycles(sock, n, T_S - BUDGET_FLOOR_S, RealClock())
                 finally:
                     gc.enable()
             sock.send(bytearray(FRAME.pack(STOP_ID, 0, bytes(8))))

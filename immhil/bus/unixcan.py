@@ -87,6 +87,23 @@ Slot layout, :data:`SLOT_FORMAT` (96 bytes, little-endian)::
     32     64   data, zero padded
 
 Slots with invalid fields are counted in :attr:`UnixCanBus.rx_malformed` and skipped.
+
+The direct path of the cyclic frames
+------------------------------------
+:meth:`UnixCanBus.send_raw` and :meth:`UnixCanBus.recv_raw` do what ``send`` and ``recv`` do,
+for a 1 kHz loop, without python-can's per-frame objects: ``send_raw(arbitration_id, data)``
+puts a classic data frame with an 11-bit id on the bus (the slot written in one step, no
+:class:`can.Message`), ``recv_raw(timeout)`` returns ``(can_id, dlc, data, timestamp)`` (the
+SocketCAN ``can_id`` flags for extended, remote and error frames, see :data:`RAW_EFF_FLAG`),
+and an empty poll (``timeout`` 0) reads two words of the ring and makes no system call. Bus
+order, lock, timestamps, filters, overrun reports and the counters are those of
+``send``/``recv``: every other bus on the channel (a python-can logger included) receives the
+same slots, and both paths may be mixed on one bus. A bus that polls with ``recv_raw`` says so
+in its ring (a "polling until" time, 2 ms after its last empty poll, in the owner's line of
+the header), and senders do not send it wake-ups meanwhile: a wake-up is a system call of the
+sender per frame and receiver, on the path from SYNC to TPDO. Before it waits, a receive
+clears that time, then looks at the ring once more (the same order as for the wake-ups
+themselves), so a bus that blocks is always woken.
 """
 
 from __future__ import annotations
@@ -119,6 +136,11 @@ from immhil.errors import BusError
 
 __all__ = [
     "OVERRUN_ID",
+    "RAW_EFF_FLAG",
+    "RAW_ERR_FLAG",
+    "RAW_FD_FLAG",
+    "RAW_ID_MASK",
+    "RAW_RTR_FLAG",
     "SLOT_FORMAT",
     "WIRE_FORMAT",
     "UnixCanBus",
@@ -126,6 +148,7 @@ __all__ = [
     "UnixCanInitializationError",
     "UnixCanOperationError",
     "channel_directory",
+    "direct_path",
 ]
 
 logger = logging.getLogger(__name__)
@@ -137,18 +160,28 @@ WIRE_FORMAT = struct.Struct("<BBBBI64s")
 _SLOT_HEAD = struct.Struct("<QdII")
 SLOT_FORMAT = struct.Struct("<QdIIBBBBI64s")
 """Layout of one ring slot (96 bytes): :data:`_SLOT_HEAD` then :data:`WIRE_FORMAT`."""
+_SLOT_FIELDS = struct.Struct("<QdIIBBBBI")  # a slot without its data (the direct receive)
+_DATA_AT = _SLOT_FIELDS.size  # 32: the data of a slot
 
 # Ring header: magic, layout version, slots, slot size, owner pid | write index, drop count
-# (written by senders, one cache line) | read index (written by the owner, another line).
+# (written by senders, one cache line) | read index, polling-until time (written by the owner,
+# another line; a ring of a bus that never polls, or of an older immhil, holds 0.0 there).
 _RING_MAGIC = b"IMHRING1"
 _RING_VERSION = 1
 _RING_HEAD = struct.Struct("<8sIIII")
 _OFF_WRITE = 64
 _OFF_LOST = 72
 _OFF_READ = 128
+_OFF_POLL = 136
 _RING_HEADER = 192
 _U64 = struct.Struct("<Q")
 _U64x2 = struct.Struct("<QQ")
+_F64 = struct.Struct("<d")
+_READ_POLL = struct.Struct("<Qd")  # read index and polling-until, read by a sender at once
+_POLL_WINDOW_S = 2e-3
+"""A bus that polled with :meth:`UnixCanBus.recv_raw` (timeout 0) this long ago is still
+looking at its ring: senders do not wake it (``time.monotonic``, the same clock in every
+process)."""
 DEFAULT_RX_BUFFER_FRAMES = 16384
 _RX_BUFFER_LIMITS = (16, 1 << 22)
 
@@ -162,6 +195,23 @@ _FLAG_FD = 0x08
 _FLAG_BRS = 0x10
 _FLAG_ESI = 0x20
 _FLAGS_KNOWN = 0x3F
+
+RAW_EFF_FLAG = 0x80000000
+"""``can_id`` flag of :meth:`UnixCanBus.recv_raw`: an extended (29-bit) id (SocketCAN's
+``CAN_EFF_FLAG``)."""
+RAW_RTR_FLAG = 0x40000000
+"""``can_id`` flag: a remote frame (``CAN_RTR_FLAG``; ``dlc`` is the requested length)."""
+RAW_ERR_FLAG = 0x20000000
+"""``can_id`` flag: an error frame (``CAN_ERR_FLAG``; the id bits are the error class)."""
+RAW_FD_FLAG = 1 << 32
+"""``can_id`` flag: a CAN FD frame (above the 32 bits of SocketCAN's ``can_id``, which has
+another struct for those)."""
+RAW_ID_MASK = 0x1FFFFFFF
+"""The id bits of a ``can_id``."""
+_RAW_FLAGS = (
+    (_FLAG_EXTENDED, RAW_EFF_FLAG), (_FLAG_REMOTE, RAW_RTR_FLAG), (_FLAG_ERROR, RAW_ERR_FLAG),
+    (_FLAG_FD, RAW_FD_FLAG),
+)  # fmt: skip
 
 _FD_LENGTHS = (0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64)
 _SOCKET_SUFFIX = ".sock"
@@ -340,6 +390,20 @@ class _Ring:
         _U64.pack_into(mm, _OFF_WRITE, w + 1)
         return w
 
+    def put_raw(self, length: int, aid: int, data: bytes, ts: float, pid: int, bus_id: int) -> int:
+        """:meth:`put` of a classic data frame with an 11-bit id: the slot in one step."""
+        mm = self.mm
+        w, lost = _U64x2.unpack_from(mm, _OFF_WRITE)
+        if w - _U64.unpack_from(mm, _OFF_READ)[0] >= self.n:
+            _U64.pack_into(mm, _OFF_LOST, lost + 1)
+            return -1
+        off = _RING_HEADER + (w % self.n) * SLOT_FORMAT.size
+        SLOT_FORMAT.pack_into(
+            mm, off, lost, ts, pid, bus_id, WIRE_VERSION, 0, length, 0, aid, data
+        )
+        _U64.pack_into(mm, _OFF_WRITE, w + 1)
+        return w
+
     def read_index(self) -> int:
         """The owner's read index (how far it has read)."""
         return _U64.unpack_from(self.mm, _OFF_READ)[0]
@@ -454,6 +518,7 @@ class UnixCanBus(can.BusABC):
         self._bus_id = secrets.randbits(32)
         self._tx_lock = threading.Lock()
         self._rd = 0  # read index of the own ring (mirrors the one in the ring)
+        self._polling = False  # recv_raw(0) announced in the ring that it polls
         self._seen_lost = 0  # drop count of the own ring already reported
         self._wbuf = bytearray(64)
         self._peers: tuple[str, ...] = ()
@@ -718,7 +783,48 @@ class UnixCanBus(can.BusABC):
         if self._state is BusState.PASSIVE:
             raise UnixCanOperationError("bus is passive (listen only): cannot send")
         wire = self._pack(msg)
-        aid, ext = msg.arbitration_id, msg.is_extended_id
+        self._wake(sock, self._deliver(msg.arbitration_id, msg.is_extended_id, wire, 0, b""))
+
+    def send_raw(self, arbitration_id: int, data: bytes | bytearray) -> None:
+        """:meth:`send` of a classic CAN data frame with an 11-bit id, without a message.
+
+        The same slot in every receiver's buffer, in bus order, with the same lock, timestamp,
+        filters, wake-ups and counters as ``send(can.Message(arbitration_id=arbitration_id,
+        data=data, is_extended_id=False))``; for the cyclic frames of a 1 kHz loop.
+
+        Parameters
+        ----------
+        arbitration_id
+            The 11-bit id (0..0x7FF).
+        data
+            0 to 8 data bytes (bytes or bytearray; it is copied into the buffers at once, so
+            a preallocated bytearray may be refilled after the call).
+
+        Raises
+        ------
+        UnixCanOperationError
+            As :meth:`send`; also for an id beyond 11 bits or more than 8 bytes.
+        """
+        sock = self._check_open()
+        if self._state is BusState.PASSIVE:
+            raise UnixCanOperationError("bus is passive (listen only): cannot send")
+        length = len(data)
+        if length > 8 or not 0 <= arbitration_id <= 0x7FF:
+            raise UnixCanOperationError(
+                f"send_raw takes an 11-bit id and 0..8 bytes, got 0x{arbitration_id:X} with "
+                f"{length} bytes (send() a can.Message for other frames)"
+            )
+        if not isinstance(data, (bytes, bytearray)):
+            data = bytes(data)
+        woken = self._deliver(arbitration_id, False, None, length, data)
+        if woken:
+            self._wake(sock, woken)
+
+    def _deliver(
+        self, aid: int, ext: bool, wire: bytes | None, length: int, data: bytes | bytearray
+    ) -> list[tuple[str, _Ring, int]]:
+        """Write a frame (``wire``, or with None the classic frame ``length``, ``aid``,
+        ``data``) into every receiver's buffer under the bus lock; the receivers to wake."""
         woken = []
         with self._tx_lock:  # flock does not exclude the threads of one open file
             peers = self._current_peers()
@@ -730,7 +836,10 @@ class UnixCanBus(can.BusABC):
                 for path, ring, flt in zip(peers, rings, filters, strict=True):
                     if flt is not None and not _accepts(flt, aid, ext):
                         continue  # it would drop the frame: do not buffer it, do not wake it
-                    index = ring.put(wire, ts, pid, bus_id)
+                    if wire is None:
+                        index = ring.put_raw(length, aid, data, ts, pid, bus_id)
+                    else:
+                        index = ring.put(wire, ts, pid, bus_id)
                     if index < 0:
                         self.tx_dropped += 1
                     else:
@@ -738,10 +847,18 @@ class UnixCanBus(can.BusABC):
             finally:
                 fcntl.flock(self._dir_fd, fcntl.LOCK_UN)
             self.tx_frames += 1
+        return woken
+
+    def _wake(self, sock: socket.socket, woken: list[tuple[str, _Ring, int]]) -> None:
+        """Wake the receivers that may be asleep (those that had read everything before)."""
+        now = time.monotonic()
         for path, ring, index in woken:
             # A receiver that has not read up to this frame has older ones to read: it is
-            # awake or already woken. (The unlock above orders our write before this read.)
-            if ring.read_index() < index:
+            # awake or already woken; one that polls (recv_raw) looks without a wake-up. (The
+            # unlock above orders our write before this read; the receiver clears its polling
+            # time before it looks once more and blocks.)
+            read, polling_until = _READ_POLL.unpack_from(ring.mm, _OFF_READ)
+            if read < index or polling_until > now:
                 continue
             try:
                 sock.sendto(_WAKE, socket.MSG_DONTWAIT, path)
@@ -779,6 +896,8 @@ class UnixCanBus(can.BusABC):
             # Read everything: take the wake-ups, then look again (a frame may have come
             # between the look and the wake-ups; its wake-up is then gone, so wake ourselves
             # to keep fileno() readable while frames wait).
+            if self._polling:
+                self._stop_polling()
             self._drain_wakes(sock)
             if self._pending():
                 self._wake_self(sock)
@@ -794,6 +913,143 @@ class UnixCanBus(can.BusABC):
                 select.select([sock], [], [], wait)
             except (OSError, ValueError) as err:
                 raise UnixCanOperationError(f"select on {self.directory} failed") from err
+
+    def recv_raw(self, timeout: float | None = 0.0) -> tuple[int, int, bytes, float] | None:
+        """:meth:`recv` without a message: the next frame as ``(can_id, dlc, data, timestamp)``.
+
+        The same frames in the same order as ``recv`` (filters, overrun error frames, the
+        counters); ``can_id`` is the id with :data:`RAW_EFF_FLAG`, :data:`RAW_RTR_FLAG`,
+        :data:`RAW_ERR_FLAG` or :data:`RAW_FD_FLAG` set for such frames (a classic data frame
+        with an 11-bit id: the id itself), ``data`` its ``dlc`` bytes (empty for a remote
+        frame), ``timestamp`` the bus timestamp. ``msg.is_rx`` has no counterpart.
+
+        Parameters
+        ----------
+        timeout
+            Seconds to wait; None blocks; 0 (default) polls: an empty poll makes no system
+            call, and announces in the ring that this bus polls, so that for the next 2 ms
+            senders do not wake it (a wake-up is a system call of the sender's; a receive that
+            waits, ``recv_raw`` or ``recv``, ends that first). So, after polling, wait in a
+            receive, not in ``select`` on :meth:`fileno` alone.
+
+        Returns
+        -------
+        tuple or None
+            The frame, or None on timeout.
+        """
+        deadline = None
+        while True:
+            got = self._take_raw()
+            if got is _SKIP:
+                continue
+            if got is not None:
+                return got
+            if timeout == 0.0:
+                # polling: senders need not wake this bus for a while (_POLL_WINDOW_S)
+                until = time.monotonic() + _POLL_WINDOW_S
+                _F64.pack_into(self._ring.mm, _OFF_POLL, until)
+                self._polling = True
+                return None
+            # as _recv_internal: no longer polling, the wake-ups, then look again (see there)
+            sock = self._check_open()
+            if self._polling:
+                self._stop_polling()
+            self._drain_wakes(sock)
+            if self._pending():
+                self._wake_self(sock)
+                continue
+            if deadline is None and timeout is not None:
+                deadline = time.monotonic() + timeout
+            if deadline is None:
+                wait = _RESCAN_S
+            else:
+                wait = deadline - time.monotonic()
+                if wait <= 0.0:
+                    return None
+                wait = min(wait, _RESCAN_S)
+            try:
+                select.select([sock], [], [], wait)
+            except (OSError, ValueError) as err:
+                raise UnixCanOperationError(f"select on {self.directory} failed") from err
+
+    def _stop_polling(self) -> None:
+        """Senders wake this bus again (before it looks at its ring once more and blocks)."""
+        _F64.pack_into(self._ring.mm, _OFF_POLL, 0.0)
+        self._polling = False
+
+    def _take_raw(self) -> Any:
+        """:meth:`_take` as a tuple ``(can_id, dlc, data, timestamp)``, :data:`_SKIP` or None."""
+        ring = self._ring
+        if ring is None:
+            self._check_open()
+        mm, r = ring.mm, self._rd
+        w, lost = _U64x2.unpack_from(mm, _OFF_WRITE)
+        if w <= r:
+            return self._overrun_raw(lost) if lost > self._seen_lost else None
+        off = _RING_HEADER + (r % ring.n) * SLOT_FORMAT.size
+        lost, ts, _pid, _bus, version, flags, length, reserved, aid = _SLOT_FIELDS.unpack_from(
+            mm, off
+        )
+        if lost > self._seen_lost:
+            return self._overrun_raw(lost)  # the gap comes before this frame
+        self._rd = r + 1
+        _U64.pack_into(mm, _OFF_READ, r + 1)
+        if flags:
+            return self._odd_raw(r, off, ts, version, flags, length, reserved, aid)
+        if version != WIRE_VERSION or reserved or length > 8 or aid > 0x7FF:
+            self.rx_malformed += 1
+            logger.debug("malformed slot %d on %s", r, self.directory)
+            return _SKIP
+        self.rx_frames += 1
+        if self._filters is not None and not self._raw_matches(aid, False):
+            return _SKIP
+        return aid, length, mm[off + _DATA_AT : off + _DATA_AT + length], ts
+
+    def _odd_raw(
+        self, r: int, off: int, ts: float, version: int, flags: int, length: int,
+        reserved: int, aid: int,
+    ) -> Any:  # fmt: skip
+        """A slot with flags (extended, remote, error, FD) for :meth:`recv_raw`."""
+        is_fd = bool(flags & _FLAG_FD)
+        is_remote = bool(flags & _FLAG_REMOTE)
+        is_extended = bool(flags & _FLAG_EXTENDED)
+        if (
+            version != WIRE_VERSION
+            or reserved
+            or flags & ~_FLAGS_KNOWN
+            or length > (64 if is_fd else 8)
+            or (is_fd and is_remote)
+            or aid > (0x1FFFFFFF if is_extended else 0x7FF)
+        ):
+            self.rx_malformed += 1
+            logger.debug("malformed slot %d on %s", r, self.directory)
+            return _SKIP
+        self.rx_frames += 1
+        if self._filters is not None and not self._raw_matches(aid, is_extended):
+            return _SKIP
+        can_id = aid
+        for bit, flag in _RAW_FLAGS:
+            if flags & bit:
+                can_id |= flag
+        mm = self._ring.mm
+        data = b"" if is_remote else mm[off + _DATA_AT : off + _DATA_AT + length]
+        return can_id, length, data, ts
+
+    def _raw_matches(self, aid: int, ext: bool) -> bool:
+        """python-can's acceptance filters (:meth:`can.BusABC._matches_filters`) for an id."""
+        for f in self._filters or ():
+            if "extended" in f and f["extended"] != ext:
+                continue
+            if (f["can_id"] ^ aid) & f["can_mask"] == 0:
+                return True
+        return self._filters is None
+
+    def _overrun_raw(self, lost: int) -> Any:
+        """:meth:`_overrun` as a tuple: the overrun error frame's ``can_id``, dlc, data."""
+        msg = self._overrun(lost)
+        if msg is _SKIP:
+            return _SKIP
+        return RAW_ERR_FLAG | msg.arbitration_id, msg.dlc, bytes(msg.data), msg.timestamp
 
     def _pending(self) -> bool:
         """Whether the own ring holds frames not read yet (or an unreported gap)."""
@@ -965,6 +1221,17 @@ class UnixCanBus(can.BusABC):
             except OSError:
                 continue
         return configs
+
+
+def direct_path(bus: object) -> UnixCanBus | None:
+    """``bus`` if its cyclic frames may take the direct path (:meth:`UnixCanBus.send_raw`,
+    :meth:`UnixCanBus.recv_raw`): an ``immhil_unix`` bus whose ``send`` and ``recv`` are its
+    own; None for any other bus, and for one whose ``send`` or ``recv`` is replaced on the
+    instance (a spy, a wrapper): those go through python-can's API."""
+    if not isinstance(bus, UnixCanBus):
+        return None
+    own = vars(bus)
+    return None if "send" in own or "recv" in own else bus
 
 
 def _shm_file(ring_path: str) -> str | None:

@@ -189,7 +189,8 @@ def stop_on_signals() -> Iterator[StopRequest]:
 
 
 def _print_quality(out: Out, m: dict) -> None:
-    """A run on the bus: mode, deadline misses and held cycles (count and per 10^4 cycles),
+    """A run on the bus: mode, deadline misses (in real time split into TPDO time-outs, late
+    TPDOs, late RPDOs, and the late SYNCs) and held cycles (count and per 10^4 cycles),
     receive latency p99; a warning when more than 1 % of the cycles missed their deadline."""
     if "mode" not in m:
         return  # a simulation: no bus, no deadlines
@@ -197,9 +198,15 @@ def _print_quality(out: Out, m: dict) -> None:
     misses = int(m.get("deadline_misses") or 0)
     held = int((m.get("safety") or {}).get("held_cycles") or 0)
     lat = (m.get("timing") or {}).get("rx_latency_p99_us")
+    split = ""
+    if m["mode"] == "real-time" and "rpdo_late" in m:  # the loop's counts, each cycle once
+        split = (
+            f": {m['tpdo_timeouts']} TPDO time-outs, {m['tpdo_late']} late TPDOs, "
+            f"{m['rpdo_late']} late RPDOs; {m['sync_late']} late SYNCs"
+        )
     text = (
-        f"  {m['mode']}: deadline misses {misses} ({misses / n * 1e4:.0f} per 10^4), held "
-        f"cycles {held} ({held / n * 1e4:.0f} per 10^4)"
+        f"  {m['mode']}: deadline misses {misses} ({misses / n * 1e4:.0f} per 10^4{split}), "
+        f"held cycles {held} ({held / n * 1e4:.0f} per 10^4)"
     )
     if lat is not None:
         text += f", receive latency p99 {lat:.0f} us"

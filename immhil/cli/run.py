@@ -128,8 +128,9 @@ def add_placement_arguments(p: argparse.ArgumentParser) -> None:
         "real-time placement",
         "in real time the loop runs SCHED_FIFO 50 on the second CPU of the process's CPUs "
         "when permitted, else SCHED_OTHER with 1 ns timer slack (decided at start, one log "
-        "line; the fake inverter polls on the first CPU, docs/realtime.md). --cpu or --policy "
-        "place the whole gateway process (its helper threads too), e.g. --cpu 3 --policy other",
+        "line; the fake inverter polls on the first CPU, docs/realtime.md). --cpu and --policy "
+        "place the loop thread only (the log writer and the other threads stay where they "
+        "are), e.g. --cpu 3 --policy other",
     )
     g.add_argument(
         "--cpu", type=_cpu_number, default=None, metavar="N",
@@ -146,22 +147,23 @@ def add_placement_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def gateway_placement(args: argparse.Namespace, out: Out, facts: Any = None) -> tuple[bool, Any]:
-    """The gateway's placement of the options, said in one line: ``(realtime_sched, context)``
-    for :func:`immhil.gateway.hil.run_hil` and the block it runs in.
+    """The gateway's placement of the options, said in one line: ``(realtime_sched,
+    placement)`` for :func:`immhil.gateway.hil.run_hil`.
 
-    Without ``--cpu``/``--policy`` the loop places its own thread (:func:`immhil.rt.realtime`
-    makes the same decision from the same facts); with them the context places the process.
+    The placement (:class:`immhil.rt.Placement`, None when nothing is placed) reaches the loop
+    thread alone (``LoopOptions.placement``, :func:`immhil.rt.realtime`), for the cycle; the
+    process and its other threads stay as they are.
     """
     from immhil.errors import ConfigError
-    from immhil.rt import FIFO, OTHER, Side, decide, placed, probe
+    from immhil.rt import decide, probe
 
     if args.lockstep:
-        return False, contextlib.nullcontext()
+        return False, None
     if args.no_realtime:
         if args.cpu is not None or args.policy is not None:
             raise ConfigError("--no-realtime leaves the placement alone: no --cpu or --policy")
         out.text("real time: gateway loop not placed (--no-realtime)")
-        return False, contextlib.nullcontext()
+        return False, None
     try:
         placement = decide(
             probe() if facts is None else facts, gateway_cpu=args.cpu, gateway_policy=args.policy
@@ -169,12 +171,7 @@ def gateway_placement(args: argparse.Namespace, out: Out, facts: Any = None) -> 
     except ValueError as err:
         raise ConfigError(str(err)) from None
     out.text(placement.line())
-    gw = placement.gateway
-    if args.cpu is None and args.policy is None:
-        return True, contextlib.nullcontext()
-    if gw.policy == FIFO:  # the loop takes SCHED_FIFO on the one CPU left to the process
-        return True, placed(Side(gw.cpu, OTHER))
-    return False, placed(gw)
+    return True, placement
 
 
 def cmd_run(args: argparse.Namespace, out: Out) -> int:
@@ -211,12 +208,9 @@ def cmd_run(args: argparse.Namespace, out: Out) -> int:
         realtime_sched, placement = gateway_placement(args, out)
         enabled = progress_enabled(args)
         with (
-            placement as notes,
             cycles_bar(scenario.name, enabled=enabled, file=out.stderr) as progress,
             _failed_run_marked(out_dir),
         ):
-            for note in notes or ():
-                out.text(f"real time: {note}")
             m = run_hil(
                 cfg,
                 machine,
@@ -228,6 +222,7 @@ def cmd_run(args: argparse.Namespace, out: Out) -> int:
                 channel=args.channel,
                 stop=stop,
                 realtime_sched=realtime_sched,
+                placement=placement,
                 node_timeout=args.node_timeout,
                 progress=progress,
                 safety=safety,

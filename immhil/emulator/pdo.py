@@ -45,7 +45,10 @@ EMCY 0x8210 once until a good one): its controlword drives the CiA 402 state mac
 its target velocity reaches the delay line (latched at the next SYNC) only in
 OPERATION_ENABLED, any other mapped object is written as by SDO. Between two SYNCs no plant
 time passes, so applying the controlword on receipt instead of at the next SYNC changes
-nothing physical; RPDO transmission types 0..240, 254 and 255 therefore behave alike.
+nothing physical; RPDO transmission types 0..240, 254 and 255 therefore behave alike. An RPDO
+sent for SYNC ``k`` that arrives after SYNC ``k+1`` is latched at SYNC ``k+2`` (at ``k+1`` the
+drive holds the last setpoint), unless a newer one replaces it first; its setpoint counter
+tells it (``InverterCounters.late_rpdos``; the record CSV's ``setpoint_counter`` at the latch).
 """
 
 from __future__ import annotations
@@ -64,6 +67,7 @@ from canopen.sdo import SdoAbortedError
 
 from immhil.bus.cia402 import DriveState
 from immhil.bus.codec import FRAME_NAMES, FrameCodec, PdoEntry, PdoLayout
+from immhil.bus.unixcan import direct_path
 from immhil.config import FaultSpec
 from immhil.emulator.cycles import InjectionCycles
 from immhil.emulator.emcy import EmcyCause
@@ -190,6 +194,8 @@ class PdoExchange:
         clock: Callable[[], float],
     ) -> None:
         self._bus = bus
+        direct = direct_path(bus)
+        self._send_raw = direct.send_raw if direct is not None else None
         self._drive = drive
         self._sensor = sensor
         self._servo = servo
@@ -453,6 +459,8 @@ class PdoExchange:
         if servo.warning:
             servo.clear_warning(EmcyCause.RPDO_LENGTH)
         counters.rpdos += 1
+        if counter and servo.watchdog.counter and counter != servo.watchdog.counter:
+            counters.late_rpdos += 1
         servo.target_n = n_d
         servo.setpoint_counter = counter or 0
         servo.apply_controlword(word)
@@ -503,14 +511,20 @@ class PdoExchange:
     # -- sending ------------------------------------------------------------------------------
 
     def _send(self, tx: _Tx, data: bytes) -> None:
-        """Send a TPDO in its own message object, refilled (python-can's interfaces pack or
-        copy a message in ``send``; none keeps it), so no frame allocates one."""
-        msg = tx.msg
-        assert msg is not None
-        msg.data = data
-        msg.dlc = len(data)
+        """Send a TPDO: on an ``immhil_unix`` bus by its direct path
+        (:meth:`~immhil.bus.unixcan.UnixCanBus.send_raw`, no message), on any other in its own
+        message object, refilled (python-can's interfaces pack or copy a message in ``send``;
+        none keeps it), so no frame allocates one."""
         try:
-            self._bus.send(msg)
+            send_raw = self._send_raw
+            if send_raw is not None and len(data) <= 8 and tx.cob_id <= 0x7FF:
+                send_raw(tx.cob_id, data)
+            else:
+                msg = tx.msg
+                assert msg is not None
+                msg.data = data
+                msg.dlc = len(data)
+                self._bus.send(msg)
         except can.CanError:
             self._counters.tx_errors += 1
             if self._counters.tx_errors == 1:

@@ -48,6 +48,10 @@ class InverterCounters:
     """RPDOs not passed to the delay line: node not OPERATIONAL, PDO off, or the drive not in
     OPERATION_ENABLED (the controlword still acts in the last case)."""
     bad_rpdos: int = 0
+    late_rpdos: int = 0
+    """RPDOs whose setpoint counter (0x2011) is not the last SYNC's: sent for an earlier SYNC,
+    they arrived after the next one and are latched a SYNC later than meant (or replaced by
+    a newer one before that)."""
     tpdos: int = 0
     tx_errors: int = 0
     sdo_dropped: int = 0

@@ -195,6 +195,7 @@ def run_hil(
     stop: threading.Event | None = None,
     node_timeout: float = 10.0,
     realtime_sched: bool = True,
+    placement: object | None = None,
     progress=None,
     fake: FakeInverterProcess | None = None,
     safety: object | None = None,
@@ -218,7 +219,8 @@ def run_hil(
     ``sensor_node`` describe the target (its ``drive.eds`` and ``sensor.eds``, default immhil's
     own, nodes 1 and 2): the bring-up writes the PDO mapping of
     :func:`~immhil.gateway.bringup.gateway_codec` for it (``metrics["bring_up"]["pdos"]``
-    is what it read back).
+    is what it read back). ``placement`` (:class:`immhil.rt.Placement`) places the loop
+    thread with ``realtime_sched`` (None: the default decision, ``LoopOptions.placement``).
     """
     logger = None
     if out_dir is not None:  # the tap first: it sees every frame of the gateway's buses
@@ -254,7 +256,7 @@ def run_hil(
         info = gw.bring_up()
         opts = LoopOptions(
             lockstep=lockstep, realtime_sched=realtime_sched, safety=safety,
-            lockstep_timeout_s=lockstep_timeout_s,
+            lockstep_timeout_s=lockstep_timeout_s, placement=placement,
         )  # fmt: skip
         res = gw.run(scenario, controller, opts, logger=logger, stop=stop, progress=progress)
         metrics = res.metrics

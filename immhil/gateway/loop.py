@@ -19,9 +19,23 @@ overflowed) is no CAN frame of any node: it is never decoded or supervised as on
 noted as the event ``bus:overrun`` (``bus:error`` for another error class). It is no trip:
 the TPDOs that were lost are caught by the TPDO-loss supervision.
 
+The cyclic frames take the direct path of an ``immhil_unix`` bus
+(:meth:`~immhil.bus.unixcan.UnixCanBus.send_raw`, :meth:`~immhil.bus.unixcan.UnixCanBus.recv_raw`:
+no python-can message per frame, the same frames for every other listener); any other bus, or
+one whose ``send``/``recv`` were replaced on the instance (a spy), goes through python-can's
+``send``/``recv`` (:func:`cyclic_io`).
+
 It gets its bus and its clock from the caller: with ``lockstep=True`` the next SYNC goes out as
 soon as the setpoint is sent (virtual time, deterministic on a loaded machine), otherwise SYNC
 goes out on absolute deadlines ``t0 + k T_s`` (sleep to shortly before, then spin).
+
+The receive deadline in real time follows the protocol (docs/realtime.md): the TPDOs of SYNC
+``k`` are taken until the slot of SYNC ``k+1`` minus the control budget
+(:class:`ControlBudget`: the running p99 of what the loop took from the end of the receive to
+the RPDO sent, plus a margin), so that the RPDO still reaches the drive before SYNC ``k+1``
+(an RPDO after it is latched one SYNC later). Timing is counted per cycle, once
+(:class:`CycleStats`): TPDOs that never came, TPDOs that came too late for their cycle, RPDOs
+sent after the next SYNC was due, SYNCs sent late.
 """
 
 from __future__ import annotations
@@ -41,6 +55,7 @@ import numpy as np
 
 from immhil.bus.codec import FrameCodec
 from immhil.bus.errframes import is_rx_overrun
+from immhil.bus.unixcan import RAW_EFF_FLAG, RAW_ERR_FLAG, RAW_ID_MASK, direct_path
 from immhil.control.controller import Measurement
 from immhil.control.references import Phase, expected_cycles, max_cycles, progress_total
 from immhil.gateway.decode import GatewayCodec
@@ -48,13 +63,17 @@ from immhil.gateway.safety import RX_COMPLETE, RX_TPDO, SafetyMonitor, StopReaso
 from immhil.record.metrics import interpolate_held, run_metrics
 from immhil.record.run import ReferenceColumns, RunRecord, controller_values
 from immhil.record.schema import CONTROLLER_COLUMNS, GATEWAY_ONLY, PHASE_CODE, TIMING_COLUMNS
-from immhil.rt import realtime
+from immhil.rt import Placement, realtime
 
 log = logging.getLogger(__name__)
 
+LOOP_TIMING_COLUMNS = ("slot_s", "rx_deadline_us", "control_us", "rx_complete", "tpdo_late")
+"""In-memory timing columns of the loop (never in ``cycles.csv``): the SYNC slot [s], the
+receive deadline after the SYNC was sent [us], end of the receive -> RPDO sent [us], 1 if the
+three TPDOs came before the deadline, 1 if they did not but came later (set at the end)."""
 CYCLE_COLUMNS = (
     "phase", "x_s", "p_h", "n_p", "tau_el", "n_p_d", *CONTROLLER_COLUMNS,
-    *GATEWAY_ONLY, *TIMING_COLUMNS,
+    *GATEWAY_ONLY, *TIMING_COLUMNS, *LOOP_TIMING_COLUMNS,
 )  # fmt: skip
 """The columns the loop writes per cycle (:meth:`CyclicLoop._record`), in row order; the
 reference columns of ``cycles.csv`` are derived (:class:`~immhil.record.run.ReferenceColumns`)."""
@@ -94,6 +113,100 @@ class RealClock:
             pass
 
 
+RawRecv = Callable[[float | None], "tuple[int, int, bytes, float] | None"]
+RawSend = Callable[[int, bytes], None]
+
+
+def cyclic_io(bus: can.BusABC) -> tuple[RawSend, RawRecv, bool]:
+    """The loop's send and receive on ``bus``: ``send(arbitration_id, data)`` (an 11-bit data
+    frame) and ``recv(timeout) -> (can_id, dlc, data, timestamp) | None`` (``can_id`` with
+    :data:`~immhil.bus.unixcan.RAW_ERR_FLAG` / ``RAW_EFF_FLAG`` for error / extended frames),
+    and whether they are the direct path of an ``immhil_unix`` bus. Other buses, and an
+    ``immhil_unix`` bus whose ``send`` or ``recv`` is replaced on the instance (a spy or a
+    logger wrapping it), get adapters over python-can's ``send``/``recv``."""
+    direct = direct_path(bus)
+    if direct is not None:
+        return direct.send_raw, direct.recv_raw, True
+
+    def send(aid: int, data: bytes) -> None:
+        bus.send(
+            can.Message(arbitration_id=aid, data=data, is_extended_id=False, timestamp=time.time())
+        )
+
+    def recv(timeout: float | None) -> tuple[int, int, bytes, float] | None:
+        msg = bus.recv(timeout)
+        if msg is None:
+            return None
+        can_id = msg.arbitration_id
+        if msg.is_error_frame:
+            can_id |= RAW_ERR_FLAG
+        elif msg.is_extended_id:
+            can_id |= RAW_EFF_FLAG
+        return can_id, msg.dlc, msg.data, msg.timestamp
+
+    return send, recv, False
+
+
+class ControlBudget:
+    """The time the loop keeps for the work after the receive: measurement, controller step,
+    RPDO out [s]. The receive deadline of cycle ``k`` is SYNC ``k+1``'s slot minus it.
+
+    Measured while the loop runs: :attr:`value` is the p99 of the last ``window`` cycles'
+    work (end of the receive -> RPDO sent, GIL hand-overs and preemptions included) plus
+    ``margin``, at least ``floor``, at most ``cap``, recomputed every ``every`` cycles after
+    the RPDO is out (a partial sort of a preallocated window); ``initial`` until then. With
+    ``fixed`` it is that and nothing is measured.
+
+    Parameters
+    ----------
+    fixed
+        A budget given by the caller (:attr:`LoopOptions.control_budget_s`), or None.
+    initial, margin, floor, cap
+        The figures above [s] (:data:`BUDGET_INITIAL_S` and the like).
+    window, every
+        Cycles the p99 is taken over, and how often it is recomputed.
+    """
+
+    __slots__ = ("_n", "_scratch", "_w", "cap", "every", "fixed", "floor", "margin", "value")
+
+    def __init__(
+        self, fixed: float | None = None, *, initial: float = 0.0, margin: float = 0.0,
+        floor: float = 0.0, cap: float = 1.0, window: int = 1024, every: int = 128,
+    ) -> None:  # fmt: skip
+        self.fixed = fixed
+        self.margin, self.floor, self.cap, self.every = margin, floor, cap, every
+        self.value = fixed if fixed is not None else min(max(initial, floor), cap)
+        self._w = np.zeros(window)
+        self._scratch = np.zeros(window)
+        self._n = 0
+
+    def add(self, work_s: float) -> None:
+        """One cycle's work [s] (called after the RPDO is out)."""
+        n = self._n
+        self._w[n % self._w.size] = work_s
+        self._n = n = n + 1
+        if n % self.every == 0 and self.fixed is None:
+            m = min(n, self._w.size)
+            a = self._scratch[:m]
+            a[:] = self._w[:m]
+            i = int(0.99 * (m - 1))
+            a.partition(i)
+            self.value = min(max(float(a[i]) + self.margin, self.floor), self.cap)
+
+
+BUDGET_INITIAL_S = 0.4e-3
+"""Control budget of the first cycles, until the first p99 is measured (128 cycles)."""
+BUDGET_MARGIN_S = 0.1e-3
+"""Added to the measured p99 of the work (a preemption of the loop's CPU shorter than this
+costs no RPDO)."""
+BUDGET_FLOOR_S = 0.15e-3
+"""The budget never goes below this: the TPDOs are taken until at most 0.85 ms after the
+slot of a 1 ms cycle."""
+BUDGET_CAP = 0.6
+"""The budget never goes above this share of the cycle: the drive keeps at least 0.4 T_s to
+answer (a controller slower than that is the controller-overrun supervision's)."""
+
+
 @dataclass(frozen=True)
 class LoopOptions:
     """How the loop runs one injection cycle (times in s)."""
@@ -105,8 +218,18 @@ class LoopOptions:
     real time only)."""
     safety: object | None = None
     """:class:`~immhil.config.SafetyParams` of the supervision (None: the built-in defaults)."""
-    rx_deadline_s: float = 0.8e-3
-    """Receive deadline after SYNC in real time; the cycle holds the last measurement after."""
+    rx_deadline_s: float | None = None
+    """A fixed receive deadline after the SYNC was sent, in real time (the rule before issue
+    17 was 0.8 ms); None (default): the protocol's, SYNC ``k+1``'s slot minus the control
+    budget (:class:`ControlBudget`). The cycle holds the last measurement after it."""
+    control_budget_s: float | None = None
+    """The control budget [s] (:class:`ControlBudget`); None (default): measured, the p99 of
+    the work plus :data:`BUDGET_MARGIN_S`, from :data:`BUDGET_INITIAL_S` until measured."""
+    late_sync_s: float = 0.5e-3
+    """A SYNC sent more than this after its slot counts as late (``sync_late``)."""
+    placement: Placement | None = None
+    """Where the loop thread runs in real time with ``realtime_sched`` (:func:`immhil.rt.realtime`;
+    None: the default decision for this machine)."""
     lockstep_timeout_s: float = 2.0
     """Receive deadline in lockstep (and in the first cycle): long enough never to expire on a
     loaded machine unless frames are really lost ..."""
@@ -129,13 +252,28 @@ class LoopOptions:
 
 @dataclass
 class CycleStats:
-    """Accounting of one injection cycle on the bus."""
+    """Accounting of one injection cycle on the bus; each count counts cycles, once.
+
+    ``deadline_misses`` = cycles with ``rx_timeouts`` or ``rpdo_late`` (one cycle with both
+    counts once); ``rx_timeouts`` = ``tpdo_timeouts + tpdo_late``. In lockstep there are no
+    deadlines: ``deadline_misses``, ``rpdo_late`` and ``sync_late`` stay 0.
+    """
 
     cycles: int = 0
     deadline_misses: int = 0
-    """Cycles whose RPDO went out after the next SYNC was due, or whose TPDOs were late."""
+    """Cycles whose TPDOs were not complete at the receive deadline, or whose RPDO went out
+    after the next SYNC was due."""
     rx_timeouts: int = 0
     """Cycles in which not all three TPDOs of the cycle arrived before the receive deadline."""
+    tpdo_timeouts: int = 0
+    """... of which nothing more came (the TPDOs never came)."""
+    tpdo_late: int = 0
+    """... of which a frame came after the deadline (too late for the cycle)."""
+    rpdo_late: int = 0
+    """Cycles whose RPDO went out after SYNC ``k+1`` was due (the drive latches it a SYNC
+    later)."""
+    sync_late: int = 0
+    """Cycles whose SYNC went out more than ``late_sync_s`` after its slot."""
     frames_sent: int = 0
     frames_received: int = 0
     """Frames received (error frames not included)."""
@@ -270,6 +408,15 @@ class CyclicLoop:
         self.record = RunRecord(CYCLE_COLUMNS, k_max, ReferenceColumns.of(scenario, T_s))
         self.stats = CycleStats()
         self.budget = None if options.lockstep else 0.9 * T_s
+        self.control = ControlBudget(
+            options.control_budget_s, initial=BUDGET_INITIAL_S, margin=BUDGET_MARGIN_S,
+            floor=BUDGET_FLOOR_S, cap=BUDGET_CAP * T_s,
+        )  # fmt: skip
+        self._send, self._recv, self.direct = cyclic_io(bus)
+        self._sync_data: dict[int, bytes] = {}  # SYNC payload by counter (encoded once)
+        self.rx_complete = False
+        self.sync_skips = 0
+        """SYNCs sent more than a period after their slot (the slots skipped, counted late)."""
         self.logic = getattr(controller, "logic", None)
         self.counter = 0
         self.t0 = 0.0
@@ -282,7 +429,8 @@ class CyclicLoop:
         ``progress(k, k_max)`` is called from a thread of its own a few times a second.
         """
         o = self.opts
-        rt = realtime() if (o.realtime_sched and not o.lockstep) else contextlib.nullcontext([])
+        placed = o.realtime_sched and not o.lockstep
+        rt = realtime(o.placement) if placed else contextlib.nullcontext([])
         with rt as notes:
             for note in notes:
                 log.warning(note)
@@ -302,10 +450,10 @@ class CyclicLoop:
 
     def _cycles(self) -> bool:
         """The cyclic phase; True if it ended by the ``stop`` request."""
-        bus, clock, mon = self.bus, self.clock, self.monitor
-        while (old := bus.recv(0)) is not None:  # what is queued from before the cycle is
-            if old.is_error_frame:  # never supervised (the frame log has it from its tap)
-                self._bus_error(old)
+        clock, mon, recv = self.clock, self.monitor, self._recv
+        while (old := recv(0.0)) is not None:  # what is queued from before the cycle is
+            if old[0] & RAW_ERR_FLAG:  # never supervised (the frame log has it from its tap)
+                self._bus_error(old[0], old[2])
         mon.start(clock.now())
         self.t0 = clock.now() + 2e-3
         T_s, stop, lockstep = self.T_s, self.stop, self.lockstep
@@ -316,14 +464,17 @@ class CyclicLoop:
                 self.end = EndReason.SIGNAL
                 return True  # cycle k did not run
             t_sync, t_sent = self._sync(k)
-            t_rx = self._receive(k, t_sent)
+            deadline = self._rx_deadline(k, t_sync, t_sent)
+            t_rx = self._receive(k, t_sent, deadline)
             m = self._measurement(k)
             if m is None:
                 self.end = EndReason.TRIP if mon.trip is not None else EndReason.NO_MEASUREMENT
                 return False  # cycle k sent no setpoint
             n_d, t_done, slack = self._control(m, t_sync)
+            if not lockstep:
+                self.control.add(t_done - t_rx)
             ph = self.controller.phase
-            self._record(k, m, ph, n_d, slack, t_sent, t_rx, t_done)
+            self._record(k, m, ph, n_d, slack, t_sync, t_sent, t_rx, t_done, deadline)
             if k == 0 and not lockstep:
                 self.t0 = clock.now() + 0.5e-3 - T_s  # SYNC 1 half a millisecond from now
             if mon.trip is not None:
@@ -350,67 +501,85 @@ class CyclicLoop:
             now = clock.now()
             if now > t_sync + T_s:
                 # more than a period late: skip the missed slots instead of sending a burst
-                # of SYNCs (the late cycle counted its deadline miss already)
+                # of SYNCs (the late cycle counted its deadline miss already); this SYNC
+                # counts as late, its slot is now
                 self.t0 = now - k * T_s
                 t_sync = now
+                self.sync_skips += 1
             clock.wait_until(t_sync)
-        msg = can.Message(
-            arbitration_id=codec.sync_id,
-            data=codec.encode_sync(counter),
-            is_extended_id=False,
-            timestamp=time.time(),
-        )
+        data = self._sync_data.get(counter)
+        if data is None:
+            data = self._sync_data[counter] = codec.encode_sync(counter)
         t_sent = clock.now()
-        self.bus.send(msg)
+        self._send(codec.sync_id, data)
         self.stats.frames_sent += 1
         self.monitor.begin_cycle(k, counter)
         return t_sync, t_sent
 
-    def _receive(self, k: int, t_sent: float) -> float:
-        """Receive until this cycle's TPDOs are complete or the deadline passes; every frame
-        goes to the monitor. Returns the time the set was complete (``t_sent`` if never)."""
-        bus, clock, mon, o = self.bus, self.clock, self.monitor, self.opts
+    def _rx_deadline(self, k: int, t_sync: float, t_sent: float) -> float:
+        """The receive deadline of cycle ``k``: SYNC ``k+1``'s slot minus the control budget
+        (or the fixed ``rx_deadline_s`` after the SYNC); lockstep and the first cycle wait up
+        to ``lockstep_timeout_s`` (there is no measurement to hold yet)."""
+        o = self.opts
+        if self.lockstep or k == 0:
+            return t_sent + o.lockstep_timeout_s
+        if o.rx_deadline_s is not None:
+            return t_sent + o.rx_deadline_s
+        return t_sync + self.T_s - self.control.value
+
+    def _receive(self, k: int, t_sent: float, deadline: float | None = None) -> float:
+        """Receive until this cycle's TPDOs are complete or the deadline passes (default:
+        :meth:`_rx_deadline` with the slot at ``t_sent``); every frame goes to the monitor.
+        Returns when the receive ended (the set complete, or the deadline);
+        :attr:`rx_complete` says which."""
+        if deadline is None:
+            deadline = self._rx_deadline(k, t_sent, t_sent)
+        recv, clock, mon, o = self._recv, self.clock, self.monitor, self.opts
         lockstep = self.lockstep
-        # the first cycle waits like lockstep: there is no measurement to hold yet
-        deadline = t_sent + (o.lockstep_timeout_s if (lockstep or k == 0) else o.rx_deadline_s)
+        self.rx_complete = False
         spin_end = t_sent + o.spin_rx_s
         stats = self.stats
         while True:
             now = clock.now()
             rem = deadline - now
             if rem <= 0:
-                return t_sent
+                return now
             # poll first: a thread blocked in select() takes ~0.2-0.4 ms to wake on a
             # virtual machine, more than the whole receive budget
-            rx = bus.recv(0.0 if now < spin_end else rem)
+            rx = recv(0.0 if now < spin_end else rem)
             if rx is None:
                 if now < spin_end:
                     continue
-                return t_sent
-            if rx.is_error_frame:  # no frame of a node: its id is the error class
-                self._bus_error(rx)
+                return clock.now()
+            aid, _, data, _ = rx
+            if aid & RAW_ERR_FLAG:  # no frame of a node: its id is the error class
+                self._bus_error(aid, data)
                 continue
             stats.frames_received += 1
-            got = mon.frame(rx.arbitration_id, rx.data, now)
+            got = mon.frame(aid, data, now)
             if got == RX_COMPLETE:
+                self.rx_complete = True
                 return clock.now()
             if got == RX_TPDO and lockstep and k > 0:
                 # the drive answers this SYNC: the rest of its burst follows within
                 # microseconds, so a frame still missing after the settle time is lost
                 deadline = min(deadline, now + o.lockstep_settle_s)
 
-    def _bus_error(self, msg: can.Message) -> None:
-        """An error frame on the cyclic bus: counted and noted, never supervised as a frame
-        (the TPDOs an overrun lost are caught by the TPDO-loss supervision)."""
+    def _bus_error(self, can_id: int, data: bytes) -> None:
+        """An error frame on the cyclic bus (``can_id`` with the error flag): counted and
+        noted, never supervised as a frame (the TPDOs an overrun lost are caught by the
+        TPDO-loss supervision)."""
         self.stats.bus_errors += 1
-        data = bytes(msg.data or b"").hex()
+        aid = can_id & RAW_ID_MASK
+        msg = can.Message(arbitration_id=aid, is_error_frame=True, data=data or b"")
+        hexdata = bytes(data or b"").hex()
         if is_rx_overrun(msg):
             self.monitor.note(
-                "bus:overrun", f"receiver overrun on the cyclic bus: frames lost (data {data})"
+                "bus:overrun", f"receiver overrun on the cyclic bus: frames lost (data {hexdata})"
             )
         else:
             self.monitor.note(
-                "bus:error", f"error frame 0x{msg.arbitration_id:03X} on the cyclic bus ({data})"
+                "bus:error", f"error frame 0x{aid:03X} on the cyclic bus ({hexdata})"
             )
 
     def _measurement(self, k: int) -> Measurement | None:
@@ -419,10 +588,6 @@ class CyclicLoop:
         mon = self.monitor
         mon.check_heartbeats(self.clock.now())
         m, _ = mon.measurement(k)
-        if m is None or not m.fresh:
-            self.stats.rx_timeouts += 1
-            if not self.lockstep:
-                self.stats.deadline_misses += 1
         if mon.trip is not None or m is None:
             if m is None and mon.trip is None:
                 mon.request_stop(StopReason.TPDO_LOSS, f"no valid TPDOs in the first cycle {k}")
@@ -436,32 +601,27 @@ class CyclicLoop:
         t_step = time.perf_counter()
         n_c = self.controller.step(m)
         n_d = mon.setpoint(n_c, time.perf_counter() - t_step, self.budget)
-        out = can.Message(
-            arbitration_id=self.codec.rpdo_id,
-            data=self.gw.setpoint(n_d, counter),
-            is_extended_id=False,
-            timestamp=time.time(),
-        )
-        self.bus.send(out)
+        self._send(self.codec.rpdo_id, self.gw.setpoint(n_d, counter))
         t_done = clock.now()
         self.stats.frames_sent += 1
         if self.lockstep:
             return n_d, t_done, 0.0
-        slack = t_sync + self.T_s - t_done
-        if slack < 0:
-            self.stats.deadline_misses += 1
-        return n_d, t_done, slack
+        return n_d, t_done, t_sync + self.T_s - t_done
 
     def _record(
-        self, k: int, m: Measurement, ph: Phase, n_d: float, slack: float, t_sent: float,
-        t_rx: float, t_done: float,
+        self, k: int, m: Measurement, ph: Phase, n_d: float, slack: float, t_sync: float,
+        t_sent: float, t_rx: float, t_done: float, deadline: float,
     ) -> None:  # fmt: skip
-        """One row of the run record (:data:`CYCLE_COLUMNS`)."""
+        """One row of the run record (:data:`CYCLE_COLUMNS`); ``rx_latency_us`` is 0 for a
+        cycle whose TPDOs did not come complete (``rx_complete`` 0)."""
+        complete = self.rx_complete
         self.record.row(k, (
             PHASE_CODE[ph], m.x_s, m.p_h, m.n_p, m.tau_el, n_d,
             *controller_values(self.controller, self.logic, k),
-            slack * 1e6, (t_rx - t_sent) * 1e6, 1.0 if m.fresh else 0.0,
+            slack * 1e6, (t_rx - t_sent) * 1e6 if complete else 0.0, 1.0 if m.fresh else 0.0,
             t_sent, (t_done - t_sent) * 1e6,
+            t_sync, (deadline - t_sent) * 1e6, (t_done - t_rx) * 1e6, 1.0 if complete else 0.0,
+            0.0,
         ))  # fmt: skip
 
     # -- the end --------------------------------------------------------------------------------
@@ -486,6 +646,7 @@ class CyclicLoop:
         n = self.record.n
         stats, mon, sc, gw = self.stats, self.monitor, self.scenario, self.gw
         stats.cycles = n
+        self._count()
         safety = mon.summary()
         name = getattr(self.controller, "name", "?")
         end = self.end
@@ -506,6 +667,8 @@ class CyclicLoop:
         metrics.update({
             "controller": name, "scenario": sc.name, "mold": None, "cycles": n,
             "deadline_misses": stats.deadline_misses, "rx_timeouts": stats.rx_timeouts,
+            "tpdo_timeouts": stats.tpdo_timeouts, "tpdo_late": stats.tpdo_late,
+            "rpdo_late": stats.rpdo_late, "sync_late": stats.sync_late,
             "setpoints_sha256": gw.setpoints_sha256,
             "completed": bool(cols["phase"][-1] == _DONE) and mon.trip is None,
             "stop_reason": stop_reason,
@@ -514,22 +677,59 @@ class CyclicLoop:
             "mode": "lockstep" if self.lockstep else "real-time", "safety": safety,
         })  # fmt: skip
         if not self.lockstep:
-            metrics["timing"] = _timing(cols)
+            metrics["timing"] = _timing(cols, self.control.value)
         return LoopResult(metrics, stats, self.record, safety)
 
+    def _count(self) -> None:
+        """The timing counts of :attr:`stats` from the record, once per cycle, and the
+        record's ``tpdo_late`` column from the late frames the monitor found."""
+        n, o, stats = self.record.n, self.opts, self.stats
+        if n <= 0:
+            return
+        full = self.record.arrays()
+        complete = full["rx_complete"][:n] > 0.5
+        late_col = full["tpdo_late"]
+        for i in self.monitor.late_cycles:
+            if 0 <= i < n and not complete[i]:
+                late_col[i] = 1.0
+        stats.rx_timeouts = int((~complete).sum())
+        stats.tpdo_late = int((late_col[:n] > 0.5).sum())
+        stats.tpdo_timeouts = stats.rx_timeouts - stats.tpdo_late
+        if self.lockstep:
+            return
+        rpdo_late = full["slack_us"][:n] < 0
+        stats.rpdo_late = int(rpdo_late.sum())
+        stats.deadline_misses = int((rpdo_late | ~complete).sum())
+        sync_late = full["sync_s"][:n] - full["slot_s"][:n] > o.late_sync_s
+        stats.sync_late = int(sync_late.sum()) + self.sync_skips
 
-def _timing(cols: dict) -> dict:
-    """Deadline slack and receive latency of a real-time run [us]."""
-    s, lat = cols["slack_us"], cols["rx_latency_us"]
-    return {
+
+def _timing(cols: dict, budget_s: float) -> dict:
+    """Deadline slack, receive latency (of the cycles whose TPDOs came complete), receive
+    deadline after SYNC and the control budget of a real-time run [us]."""
+    s, lat = cols["slack_us"], cols["rx_latency_us"][cols["rx_complete"] > 0.5]
+    dl, work = cols["rx_deadline_us"][1:], cols["control_us"]  # cycle 0 waits like lockstep
+    out = {
         "slack_median_us": float(np.median(s)), "slack_min_us": float(s.min()),
-        "rx_latency_median_us": float(np.median(lat)),
-        "rx_latency_p99_us": float(np.percentile(lat, 99)),
+        "rx_latency_median_us": float(np.median(lat)) if lat.size else None,
+        "rx_latency_p99_us": float(np.percentile(lat, 99)) if lat.size else None,
+        "control_p99_us": float(np.percentile(work, 99)),
+        "control_budget_us": budget_s * 1e6,
     }  # fmt: skip
+    if dl.size:
+        out["rx_deadline_median_us"] = float(np.median(dl))
+        out["rx_deadline_min_us"] = float(dl.min())
+    return out
 
 
 __all__ = [
+    "BUDGET_CAP",
+    "BUDGET_FLOOR_S",
+    "BUDGET_INITIAL_S",
+    "BUDGET_MARGIN_S",
     "CYCLE_COLUMNS",
+    "LOOP_TIMING_COLUMNS",
+    "ControlBudget",
     "CycleStats",
     "CyclicLoop",
     "EndReason",

@@ -222,6 +222,14 @@ class SafetyMonitor:
         self._counter = 0
         self.got: list[bytes | None] = [None, None, None]
         self.n_got = 0
+        self.complete = False
+        """Whether this cycle's three TPDOs have all arrived (set by :meth:`frame`)."""
+        self.late_cycles: list[int] = []
+        """Cycles whose TPDO set was incomplete when the next SYNC went out and of which a
+        frame came later (too late for its cycle), in the order found (see :meth:`frame`)."""
+        self._begun = False
+        self._waiting: dict[int, int] = {}  # SYNC counter -> its cycle, if its set was incomplete
+        self._prev_incomplete = -1  # the cycle before, if its set was incomplete (no echo)
 
     # -- events ---------------------------------------------------------------------------------
 
@@ -246,11 +254,25 @@ class SafetyMonitor:
     # -- frames ---------------------------------------------------------------------------------
 
     def begin_cycle(self, k: int, counter: int) -> None:
-        """A SYNC with ``counter`` went out for cycle ``k``."""
+        """A SYNC with ``counter`` went out for cycle ``k``.
+
+        If the cycle before has not got all its TPDOs, its SYNC counter is remembered, so that
+        a frame of it that comes now is found too late (:attr:`late_cycles`) rather than lost.
+        """
+        self._prev_incomplete = -1
+        if self._begun and not self.complete:
+            self._waiting[self._counter] = self._prev_incomplete = self._k
+        self._begun = True
+        self._waiting.pop(counter, None)  # the counter is reused: its echo answers this SYNC
         self._k = k
         self._counter = counter
         self.got = [None, None, None]
         self.n_got = 0
+        self.complete = False
+
+    def _late(self, k: int) -> None:
+        if k >= 0:
+            self.late_cycles.append(k)
 
     def frame(self, aid: int, data: bytes | bytearray, now: float) -> int:
         """Classify one received frame.
@@ -260,6 +282,11 @@ class SafetyMonitor:
         received after: one received between :meth:`begin_cycle` and the next is this
         cycle's (the bus delivers in one order, a TPDO after the SYNC that caused it; a
         second one of the same id in the cycle is a duplicate).
+
+        A stale frame that echoes the SYNC of an earlier cycle whose set was incomplete marks
+        that cycle late (:attr:`late_cycles`: its TPDOs came, after its deadline). Without an
+        echo the first duplicate in the cycle after an incomplete one does (the late frame
+        was taken for this cycle's, the drive's own answer came second).
 
         Returns :data:`RX_COMPLETE` if it completed this cycle's set of TPDOs,
         :data:`RX_TPDO` if it is a TPDO of this SYNC but the set is not complete yet (the
@@ -274,16 +301,23 @@ class SafetyMonitor:
                     return RX_OTHER
                 at = self.echo_at[i]
                 if at is not None and data[at] != self._counter:
+                    self._late(self._waiting.pop(data[at], -1))
                     self._reject(
                         Reject.STALE, f"0x{aid:03X} echoes SYNC {data[at]}, not {self._counter}"
                     )
                     return RX_OTHER
                 if self.got[i] is not None:
+                    if at is None:
+                        self._late(self._prev_incomplete)
+                        self._prev_incomplete = -1
                     self._reject(Reject.DUPLICATE, f"0x{aid:03X} twice for SYNC {self._counter}")
                     return RX_OTHER
                 self.got[i] = bytes(data)
                 self.n_got += 1
-                return RX_COMPLETE if self.n_got == 3 else RX_TPDO
+                if self.n_got == 3:
+                    self.complete = True
+                    return RX_COMPLETE
+                return RX_TPDO
         name = self.emcy_ids.get(aid)
         if name is not None:
             if len(data) >= 2:
