@@ -25,10 +25,26 @@ from pathlib import Path
 
 import can
 import pytest
+import yaml
 
 from immhil.gateway.hil import FakeInverterProcess
 
-SCENARIO = "form-injection"  # 2.8 s of cycle time: long enough to be interrupted mid-run
+SCENARIO = "form-injection"  # 2.8 s of cycle time
+LONG_PACK_S = 20.0
+"""Packing time of the scenario that tests interrupt mid-run: lockstep runs the 2761 cycles of
+form-injection in under a second, faster than cycles.csv is flushed (0.2 s) and read here,
+so a test could find the run already over when it acts."""
+
+
+def _long_scenario(tmp_path: Path) -> str:
+    """form-injection with LONG_PACK_S s of packing (21 000 cycles), as a file in tmp_path."""
+    src = Path(__file__).resolve().parents[1] / "configs" / "scenarios" / f"{SCENARIO}.yaml"
+    sc = yaml.safe_load(src.read_text())
+    sc["name"] = f"{SCENARIO}-long"
+    sc["packing_profile"] = [[0.0, 30.0], [LONG_PACK_S, 30.0]]
+    path = tmp_path / "long.yaml"
+    path.write_text(yaml.safe_dump(sc))
+    return str(path)
 
 
 def _immhil(*args: str) -> subprocess.Popen:
@@ -66,7 +82,7 @@ def _signalled_run(tmp_path: Path, sigs: list[int], *mode: str) -> tuple[int, st
         "local", "default", "plate", channel=chan, seed=0, sync_timeout_ms=10000.0
     ):
         p = _immhil(
-            "run", "--bus", "local", "--channel", chan, "--scenario", SCENARIO,
+            "run", "--bus", "local", "--channel", chan, "--scenario", _long_scenario(tmp_path),
             "--controller", "mpc", "--out", str(out), "--no-realtime", *mode,
         )  # fmt: skip
         _wait_for_cycles(out, p)
@@ -92,7 +108,7 @@ def test_an_interrupted_lockstep_run_says_so(tmp_path, sigs, status):
     assert last.startswith("outcome: interrupted by SIG"), last
     assert m["completed"] is False and m["stop_reason"] == "signal"
     assert m["safety"]["stop_reason"] is None  # no trip: a controlled ramp-down
-    assert 200 < m["cycles"] < 2700
+    assert 200 < m["cycles"] < 20000
 
 
 TOLERANT = """\
@@ -142,7 +158,7 @@ def test_a_drive_killed_mid_run_is_a_safe_stop_without_traceback(tmp_path):
         "local", "default", "plate", channel=chan, seed=0, sync_timeout_ms=10000.0
     ) as fake:
         p = _immhil(
-            "run", "--bus", "local", "--channel", chan, "--scenario", SCENARIO,
+            "run", "--bus", "local", "--channel", chan, "--scenario", _long_scenario(tmp_path),
             "--controller", "mpc", "--out", str(out), "--lockstep",
         )  # fmt: skip
         _wait_for_cycles(out, p)
