@@ -4,9 +4,11 @@ bus as third-party listeners see it)."""
 from __future__ import annotations
 
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import pytest
+import yaml
 
 
 class BusSpy:
@@ -110,3 +112,21 @@ def wait_until(predicate: Callable[[], bool], timeout: float = 3.0) -> bool:
             return predicate()
         time.sleep(0.002)
     return True
+
+
+LONG_PACK_S = 20.0
+"""Packing time of the scenario that tests interrupt mid-run: lockstep runs the 2761 cycles of
+form-injection in under a second, faster than cycles.csv is flushed (0.2 s) and read here,
+so a test could find the run already over when it acts."""
+
+
+def long_scenario(tmp_path: Path, scenario: str = "form-injection") -> str:
+    """``scenario`` with LONG_PACK_S s of packing (21 000 cycles of
+    form-injection), as a file in ``tmp_path``; its path."""
+    src = Path(__file__).resolve().parents[1] / "configs" / "scenarios" / f"{scenario}.yaml"
+    sc = yaml.safe_load(src.read_text())
+    sc["name"] = f"{scenario}-long"
+    sc["packing_profile"] = [[0.0, 30.0], [LONG_PACK_S, 30.0]]
+    path = tmp_path / "long.yaml"
+    path.write_text(yaml.safe_dump(sc))
+    return str(path)

@@ -13,6 +13,7 @@ from pathlib import Path
 import can
 import cantools
 import pytest
+from hilspy import long_scenario
 
 from immhil.bus.busconfig import load_bus, vcan_available
 from immhil.bus.codec import default_devices_dir
@@ -146,7 +147,7 @@ def test_sigterm_mid_cycle_leaves_complete_logs_and_a_disabled_drive(tmp_path_fa
                 "--channel",
                 chan,
                 "--scenario",
-                "form-injection",
+                long_scenario(tmp_path_factory.mktemp("sc")),  # lockstep outruns cycles.csv
                 "--lockstep",
                 "--out",
                 str(out),
@@ -170,7 +171,7 @@ def test_sigterm_mid_cycle_leaves_complete_logs_and_a_disabled_drive(tmp_path_fa
     events = (out / "events.csv").read_text()
     assert "stop:signal" in events
     m = json.loads(stdout)
-    assert not m["completed"] and 300 < m["cycles"] < 2700  # stopped mid-cycle
+    assert not m["completed"] and 300 < m["cycles"] < 20000  # stopped mid-cycle
     assert m["stop_reason"] == "signal"
     rows = csv_path.read_text().splitlines()
     assert len(rows) == m["cycles"] + 1  # every cycle of the run is in the CSV

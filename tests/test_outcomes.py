@@ -25,26 +25,11 @@ from pathlib import Path
 
 import can
 import pytest
-import yaml
+from hilspy import long_scenario
 
 from immhil.gateway.hil import FakeInverterProcess
 
 SCENARIO = "form-injection"  # 2.8 s of cycle time
-LONG_PACK_S = 20.0
-"""Packing time of the scenario that tests interrupt mid-run: lockstep runs the 2761 cycles of
-form-injection in under a second, faster than cycles.csv is flushed (0.2 s) and read here,
-so a test could find the run already over when it acts."""
-
-
-def _long_scenario(tmp_path: Path) -> str:
-    """form-injection with LONG_PACK_S s of packing (21 000 cycles), as a file in tmp_path."""
-    src = Path(__file__).resolve().parents[1] / "configs" / "scenarios" / f"{SCENARIO}.yaml"
-    sc = yaml.safe_load(src.read_text())
-    sc["name"] = f"{SCENARIO}-long"
-    sc["packing_profile"] = [[0.0, 30.0], [LONG_PACK_S, 30.0]]
-    path = tmp_path / "long.yaml"
-    path.write_text(yaml.safe_dump(sc))
-    return str(path)
 
 
 def _immhil(*args: str) -> subprocess.Popen:
@@ -82,7 +67,7 @@ def _signalled_run(tmp_path: Path, sigs: list[int], *mode: str) -> tuple[int, st
         "local", "default", "plate", channel=chan, seed=0, sync_timeout_ms=10000.0
     ):
         p = _immhil(
-            "run", "--bus", "local", "--channel", chan, "--scenario", _long_scenario(tmp_path),
+            "run", "--bus", "local", "--channel", chan, "--scenario", long_scenario(tmp_path),
             "--controller", "mpc", "--out", str(out), "--no-realtime", *mode,
         )  # fmt: skip
         _wait_for_cycles(out, p)
@@ -158,7 +143,7 @@ def test_a_drive_killed_mid_run_is_a_safe_stop_without_traceback(tmp_path):
         "local", "default", "plate", channel=chan, seed=0, sync_timeout_ms=10000.0
     ) as fake:
         p = _immhil(
-            "run", "--bus", "local", "--channel", chan, "--scenario", _long_scenario(tmp_path),
+            "run", "--bus", "local", "--channel", chan, "--scenario", long_scenario(tmp_path),
             "--controller", "mpc", "--out", str(out), "--lockstep",
         )  # fmt: skip
         _wait_for_cycles(out, p)
