@@ -416,6 +416,21 @@ class _Ring:
 _SKIP = object()  # a slot that was read but yields no message (filtered, malformed)
 
 
+def _malformed(
+    version: int, reserved: int, flags: int, length: int, aid: int, is_fd: bool,
+    is_remote: bool, is_extended: bool,
+) -> bool:  # fmt: skip
+    """A slot that no sender of this wire version writes (both receive paths check it)."""
+    return bool(
+        version != WIRE_VERSION
+        or reserved
+        or flags & ~_FLAGS_KNOWN
+        or length > (64 if is_fd else 8)
+        or (is_fd and is_remote)
+        or aid > (0x1FFFFFFF if is_extended else 0x7FF)
+    )
+
+
 class UnixCanBus(can.BusABC):
     """python-can bus over shared-memory rings in one directory (see the module docs).
 
@@ -1013,14 +1028,7 @@ class UnixCanBus(can.BusABC):
         is_fd = bool(flags & _FLAG_FD)
         is_remote = bool(flags & _FLAG_REMOTE)
         is_extended = bool(flags & _FLAG_EXTENDED)
-        if (
-            version != WIRE_VERSION
-            or reserved
-            or flags & ~_FLAGS_KNOWN
-            or length > (64 if is_fd else 8)
-            or (is_fd and is_remote)
-            or aid > (0x1FFFFFFF if is_extended else 0x7FF)
-        ):
+        if _malformed(version, reserved, flags, length, aid, is_fd, is_remote, is_extended):
             self.rx_malformed += 1
             logger.debug("malformed slot %d on %s", r, self.directory)
             return _SKIP
@@ -1094,14 +1102,7 @@ class UnixCanBus(can.BusABC):
         is_fd = bool(flags & _FLAG_FD)
         is_remote = bool(flags & _FLAG_REMOTE)
         is_extended = bool(flags & _FLAG_EXTENDED)
-        if (
-            version != WIRE_VERSION
-            or reserved
-            or flags & ~_FLAGS_KNOWN
-            or length > (64 if is_fd else 8)
-            or (is_fd and is_remote)
-            or aid > (0x1FFFFFFF if is_extended else 0x7FF)
-        ):
+        if _malformed(version, reserved, flags, length, aid, is_fd, is_remote, is_extended):
             self.rx_malformed += 1
             logger.debug("malformed slot %d on %s", r, self.directory)
             return _SKIP
