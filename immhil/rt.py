@@ -21,6 +21,7 @@ Linux only; elsewhere everything stays as it is and the line says so.
 
 from __future__ import annotations
 
+import argparse
 import contextlib
 import ctypes
 import ctypes.util
@@ -129,6 +130,30 @@ class Placement:
         if self.notes:
             text += " -- " + "; ".join(self.notes)
         return text
+
+
+def cpu_or_any(value: str) -> int:
+    """argparse type of a ``--cpu`` that may be ``any`` (:data:`ANY_CPU`: not pinned)."""
+    if value.strip().lower() == "any":
+        return ANY_CPU
+    try:
+        cpu = int(value)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a CPU number or 'any': {value!r}") from None
+    if cpu < 0:
+        raise argparse.ArgumentTypeError(f"a CPU number is 0 or more, got {cpu}")
+    return cpu
+
+
+def cpu_number(value: str) -> int:
+    """argparse type of a ``--cpu`` that must name a CPU: a number, 0 or more."""
+    try:
+        cpu = int(value)
+    except ValueError:
+        cpu = -1
+    if cpu < 0:
+        raise argparse.ArgumentTypeError(f"{value!r} is not a CPU number (0, 1, ...)")
+    return cpu
 
 
 def _check_cpu(cpu: int | None, cpus: tuple[int, ...], what: str) -> None:

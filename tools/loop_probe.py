@@ -58,6 +58,8 @@ from pathlib import Path
 
 import numpy as np
 
+from immhil.rt import cpu_or_any
+
 T_S = 1e-3
 """SYNC period [s] (1 kHz)."""
 LATE_SYNC_S = 0.5e-3
@@ -424,18 +426,6 @@ def print_figures(label: str, r: Mapping) -> None:
     )
 
 
-def _cpu(text: str) -> int:
-    if text == "any":
-        return -1  # immhil.rt.ANY_CPU: not pinned
-    try:
-        cpu = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a CPU number or 'any': {text!r}") from None
-    if cpu < 0:
-        raise argparse.ArgumentTypeError(f"a CPU number is 0 or more, got {cpu}")
-    return cpu
-
-
 def placement_from(args: argparse.Namespace) -> object:
     """The placement of the command line: the preset, overridden by the single options."""
     from immhil import rt
@@ -473,9 +463,9 @@ def main(argv: list[str] | None = None) -> int:
         help="a placement (default: a HIL run's default here); the options below override it",
     )  # fmt: skip
     sup = argparse.SUPPRESS  # given: overrides the preset
-    ap.add_argument("--master-cpu", type=_cpu, default=sup, help="CPU of the master, or 'any'")
+    ap.add_argument("--master-cpu", type=cpu_or_any, default=sup, help="master's CPU, or 'any'")
     ap.add_argument("--master-policy", choices=("fifo", "other"), default=sup)
-    ap.add_argument("--slave-cpu", type=_cpu, default=sup, help="CPU of the slave, or 'any'")
+    ap.add_argument("--slave-cpu", type=cpu_or_any, default=sup, help="CPU of the slave, or 'any'")
     ap.add_argument("--slave-policy", choices=("fifo", "other"), default=sup)
     ap.add_argument(
         "--slave-priority", type=int, default=sup, help="SCHED_FIFO priority of a fifo slave"

@@ -22,6 +22,7 @@ from immhil.cli.common import (
     progress_enabled,
     stop_on_signals,
 )
+from immhil.rt import cpu_number
 
 
 def _print_safety(out: Out, m: dict) -> None:
@@ -111,17 +112,6 @@ def add_target_arguments(p: argparse.ArgumentParser) -> None:
     )  # fmt: skip
 
 
-def _cpu_number(value: str) -> int:
-    """argparse type of ``--cpu``: a CPU number, 0 or more."""
-    try:
-        cpu = int(value)
-    except ValueError:
-        cpu = -1
-    if cpu < 0:
-        raise argparse.ArgumentTypeError(f"{value!r} is not a CPU number (0, 1, ...)")
-    return cpu
-
-
 def add_placement_arguments(p: argparse.ArgumentParser) -> None:
     """``--cpu``, ``--policy``, ``--no-realtime``: the gateway loop's real-time placement."""
     g = p.add_argument_group(
@@ -133,7 +123,7 @@ def add_placement_arguments(p: argparse.ArgumentParser) -> None:
         "are), e.g. --cpu 3 --policy other",
     )
     g.add_argument(
-        "--cpu", type=_cpu_number, default=None, metavar="N",
+        "--cpu", type=cpu_number, default=None, metavar="N",
         help="CPU of the gateway loop (default: the second of the process's CPUs)",
     )  # fmt: skip
     g.add_argument(

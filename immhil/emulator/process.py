@@ -24,6 +24,7 @@ from typing import Any
 
 from immhil.emulator.inverter import FakeInverter
 from immhil.errors import ImmHilError
+from immhil.rt import cpu_or_any
 from immhil.signals import stop_on_signals
 
 __all__ = [
@@ -79,21 +80,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     return parser
 
 
-def _cpu(value: str) -> int:
-    """``--cpu``: a CPU number or ``any`` (not pinned)."""
-    from immhil.rt import ANY_CPU
-
-    if value.strip().lower() == "any":
-        return ANY_CPU
-    try:
-        cpu = int(value)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a CPU number or 'any': {value!r}") from None
-    if cpu < 0:
-        raise argparse.ArgumentTypeError(f"a CPU number is 0 or more, got {cpu}")
-    return cpu
-
-
 def add_placement_arguments(parser: argparse.ArgumentParser) -> None:
     """``--cpu``, ``--poll``/``--block``, ``--policy`` (and the deprecated ``--realtime``,
     ``--spin``): overrides of the placement :func:`immhil.rt.decide` makes at start."""
@@ -106,7 +92,7 @@ def add_placement_arguments(parser: argparse.ArgumentParser) -> None:
         "--policy fifo (docs/realtime.md)",
     )
     g.add_argument(
-        "--cpu", type=_cpu, default=None, metavar="N",
+        "--cpu", type=cpu_or_any, default=None, metavar="N",
         help="pin the fake inverter to CPU N ('any': do not pin; default: the first CPU)",
     )  # fmt: skip
     poll = g.add_mutually_exclusive_group()
