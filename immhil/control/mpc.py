@@ -119,7 +119,12 @@ DECREASE_RTOL = 1e-6
 within this fraction of the cost. 1e-5 ended 8 packing steps (costs ~1e-6) 1-2e-3 above the
 optimum; 1e-6 leaves 1 of 2760 above 1e-3 (tools/bench_mpc.py, docs/mpc.md)."""
 ARMIJO_TRIALS = 10
-"""Step lengths the line search tries per iteration: 1, 1/2, 1/4, ..."""
+"""Step lengths the line search tries per iteration: 1, 1/2, 1/4, ... (corrections apart)."""
+SHORT_STEP = 10.0
+"""The predicted-decrease test ends the line search only after full steps up to this many
+``dtau_max`` (measured: 2.36 iterations per step with it, 2.46 without, same optimum)."""
+CORRECTIONS = 3
+"""Active-set corrections of a failed full step per iteration (each a new model, one solve)."""
 
 # --- indices of the info vector -----------------------------------------------------------------
 F_ITER = 0  # iterations used
@@ -133,7 +138,8 @@ F_XS0 = 7  # predicted x_s,0 = x_hat_{k+N_td} [m]
 F_PH0 = 8  # predicted p_h,0 [Pa]
 F_TAU0 = 9  # tau_el,0 [Nm]
 F_Z0 = 10  # z_{0|k} = tau~*_{0|k-N_p} used by the last solve
-N_INFO = 11
+F_EVALS = 11  # line search: rollouts evaluated (trials and restores); paper: 0
+N_INFO = 12
 
 STATUS_FALLBACK = 9
 """``info[F_STATUS]`` when the solve failed (non-finite or diverged): last setpoint held."""
@@ -158,15 +164,32 @@ PHASE_PACK = 1
 
 
 @njit(cache=True, inline="always")
-def _penalty(u: float, lo: float, hi: float, G: float):
-    """Penalty of type (23): value, first and second derivative of ``G/2 (u - bound)^2``."""
+def _penalty(u: float, lo: float, hi: float, G: float, hm: int, bit: int):
+    """Penalty of type (23): value, first and second derivative of ``G/2 (u - bound)^2``,
+    and whether the bound is violated.
+
+    ``hm`` < 0: the derivatives are the penalty's own. ``hm`` >= 0 (the line search's
+    active-set correction): they are those of the piece that ``bit`` of ``hm`` selects,
+    ``G/2 (u - b)^2`` with the nearer bound ``b`` if set, 0 if clear, extended over the kink.
+    """
+    v = 0.0
+    d1 = 0.0
+    d2 = 0.0
+    out = False
     if u > hi:
         e = u - hi
-        return 0.5 * G * e * e, G * e, G
-    if u < lo:
+        v, d1, d2, out = 0.5 * G * e * e, G * e, G, True
+    elif u < lo:
         e = u - lo
-        return 0.5 * G * e * e, G * e, G
-    return 0.0, 0.0, 0.0
+        v, d1, d2, out = 0.5 * G * e * e, G * e, G, True
+    if hm >= 0:
+        if hm & bit:
+            d1 = G * (u - (hi if hi - u < u - lo else lo))
+            d2 = G
+        else:
+            d1 = 0.0
+            d2 = 0.0
+    return v, d1, d2, out
 
 
 @njit(cache=True, inline="always")
@@ -257,6 +280,7 @@ def _stage(
     g: np.ndarray,
     Om: np.ndarray,
     b: np.ndarray,
+    hm: int,
 ):
     """Cost ``J_j`` of (25) / (27) and its derivatives (35) at ``(s_j, tau_j)``, ``s_j = S[j]``.
 
@@ -265,6 +289,11 @@ def _stage(
     more than the arithmetic of a stage.
     Stage 0 is Remark 3 (only the smoothness and torque terms; ``g_0 = Om_0 = 0`` by
     Remark 5); stage N has no input (``b_N = d_N = R_N = 0``, Remark 5).
+
+    ``hm`` < 0: the derivatives of the penalties (23), (26) are their own. ``hm`` >= 0, a mask
+    of ``ACTIVE_*`` bits: they are those of the penalties' pieces of the active set ``hm``
+    instead, extended over the kinks (the line search's active-set correction, see
+    :func:`_penalty`); the cost and the returned ``active`` stay the point's own.
     """
     for i in range(NS):
         g[j, i] = 0.0
@@ -297,8 +326,8 @@ def _stage(
             Om[j, IZ, IZ] += Rw
             b[j, IZ] += -Rw
         # P_tau(tau_j), type (23)
-        v, d1, d2 = _penalty(taut, -1.0, 1.0, W[W_GTAU])
-        if d2 > 0.0:
+        v, d1, d2, out = _penalty(taut, -1.0, 1.0, W[W_GTAU], hm, ACTIVE_TAU)
+        if out:
             active |= ACTIVE_TAU
         J += v
         d += d1
@@ -313,8 +342,8 @@ def _stage(
         g[j, 0] += W[W_QXS] * e
         Om[j, 0, 0] += W[W_QXS]
         # P_ph(p_h), upper limit p_h^max during filling
-        v, d1, d2 = _penalty(S[j, 1], -1e30, W[W_PHMAX], W[W_GPH])
-        if d2 > 0.0:
+        v, d1, d2, out = _penalty(S[j, 1], -1e30, W[W_PHMAX], W[W_GPH], hm, ACTIVE_PH)
+        if out:
             active |= ACTIVE_PH
         J += v
         g[j, 1] += d1
@@ -327,8 +356,8 @@ def _stage(
         g[j, 1] += Q * e
         Om[j, 1, 1] += Q
     # P_np(n_p), (23)
-    v, d1, d2 = _penalty(S[j, 2], W[W_NPMIN], W[W_NPMAX], W[W_GNP])
-    if d2 > 0.0:
+    v, d1, d2, out = _penalty(S[j, 2], W[W_NPMIN], W[W_NPMAX], W[W_GNP], hm, ACTIVE_NP)
+    if out:
         active |= ACTIVE_NP
     J += v
     g[j, 2] += d1
@@ -337,8 +366,8 @@ def _stage(
     Tp = W[W_TS] * W[W_NP]
     a = W[W_NREF] / (Tp * W[W_DNREF])
     u = (S[j, 2] - S[j, IY + 2]) * a
-    v, d1, d2 = _penalty(u, W[W_DNPMIN], W[W_DNPMAX], W[W_GDNP])
-    if d2 > 0.0:
+    v, d1, d2, out = _penalty(u, W[W_DNPMIN], W[W_DNPMAX], W[W_GDNP], hm, ACTIVE_DNP)
+    if out:
         active |= ACTIVE_DNP
     J += v
     g[j, 2] += d1 * a
@@ -355,13 +384,15 @@ def _stage(
         start = W[W_VS_START] > 0.5
         vd, slope = _interp_slope((S[j, IY] if start else S[j, 0]) * W[W_XREF], vx, vv)
         r = (S[j, 0] - S[j, IY]) * c - vd / W[W_VREF]
+        curved = r < 0.0 if hm < 0 else (hm & ACTIVE_VS) != 0
+        G = W[W_GVS]
+        sl = slope * W[W_XREF] / W[W_VREF]  # d(v_s^d / v_ref) / d(x~)
+        a0 = c if start else c - sl  # dr / dx~_j
+        a1 = -c - sl if start else -c  # dr / dy~_j
         if r < 0.0:
             active |= ACTIVE_VS
-            G = W[W_GVS]
-            sl = slope * W[W_XREF] / W[W_VREF]  # d(v_s^d / v_ref) / d(x~)
-            a0 = c if start else c - sl  # dr / dx~_j
-            a1 = -c - sl if start else -c  # dr / dy~_j
             J += G * r * r
+        if curved:  # the gradient of the selected piece (hm >= 0: extended over the kink)
             g[j, 0] += 2.0 * G * r * a0
             g[j, IY] += 2.0 * G * r * a1
             Om[j, 0, 0] += 2.0 * G * a0 * a0
@@ -439,18 +470,30 @@ def _stage_data(
     b: np.ndarray,
     R: np.ndarray,
     d: np.ndarray,
+    HM: np.ndarray,
+    act: np.ndarray,
 ):
     """Stage data (35) of the trajectory ``S``, ``T`` into ``g, Om, b, R, d``; returns
-    ``(cost (24a), active-constraint bit mask)``."""
+    ``(cost (24a), active-constraint bit mask)``.
+
+    ``HM`` (N+1,) or empty: the penalty Hessian's active set per stage (``hm`` of
+    :func:`_stage`; empty: each stage's own). ``act`` (N+1,) or empty: output, each stage's
+    own active set.
+    """
     cost = 0.0
     active = 0
+    masked = HM.shape[0] > 0
+    record = act.shape[0] > 0
     for j in range(N + 1):
         tj = T[j] if j < N else 0.0
-        Jj, dj, Rj, aj = _stage(j, N, phase, S, tj, XD[j], PD[j], W, vx, vv, g, Om, b)
+        hm = int(HM[j]) if masked else -1
+        Jj, dj, Rj, aj = _stage(j, N, phase, S, tj, XD[j], PD[j], W, vx, vv, g, Om, b, hm)
         d[j] = dj
         R[j] = Rj
         cost += Jj
         active |= aj
+        if record:
+            act[j] = aj
     return cost, active
 
 
@@ -477,14 +520,23 @@ def evaluate(
 ):
     """Roll ``T`` out from ``x0`` by (22) into ``S`` and evaluate its stage data (35);
     returns ``(cost, active)`` as :func:`_stage_data`."""
+    none = np.empty(0)
+    return _evaluate(x0, z0, T, c_no, phase, XD, PD, P, W, vx, vv, S, g, Om, b, R, d, tmp, none,
+                     none)  # fmt: skip
+
+
+@njit(cache=True, inline="always")
+def _evaluate(x0, z0, T, c_no, phase, XD, PD, P, W, vx, vv, S, g, Om, b, R, d, tmp, HM, act):
+    """:func:`evaluate` with the Hessian mask ``HM`` and the record ``act`` of
+    :func:`_stage_data`."""
     _rollout(x0, z0, T, c_no, P, W, S, tmp[0], tmp[1], tmp[2])
-    return _stage_data(T.shape[0], phase, S, T, XD, PD, W, vx, vv, g, Om, b, R, d)
+    return _stage_data(T.shape[0], phase, S, T, XD, PD, W, vx, vv, g, Om, b, R, d, HM, act)
 
 
 @njit(cache=True, inline="always")
 def aux_size(N: int) -> int:
     """Length of the work vector ``aux`` of :func:`ocp_solve` (the line search's arrays)."""
-    return NS * NS + NS + (N + 1) * NS + 2 * N
+    return NS * NS + NS + (N + 1) * NS + 4 * N + 3 * (N + 1)
 
 
 @njit(cache=True, inline="always")
@@ -567,8 +619,9 @@ def ocp_solve(
 
 
 @njit(cache=True, inline="always")
-def _report(info, it, converged, cost, active, status, max_dt) -> None:
-    """The iteration's figures into ``info`` (F_ITER ... F_DTAU)."""
+def _report(info, it, converged, cost, active, status, max_dt, evals=0) -> None:
+    """The iteration's figures into ``info`` (F_ITER ... F_DTAU, F_EVALS)."""
+    info[F_EVALS] = evals
     info[F_ITER] = it
     info[F_CONVERGED] = converged
     info[F_COST] = cost
@@ -603,7 +656,8 @@ def _iterate_paper(
     while it < n_it:
         it += 1
         # 2) stage data (35) and defects (31)-(33)
-        cost, active = _stage_data(N, phase, S, T, XD, PD, W, vx, vv, g, Om, b, R, d)
+        none = tmp[0, :0]
+        cost, active = _stage_data(N, phase, S, T, XD, PD, W, vx, vv, g, Om, b, R, d, none, none)
         for i in range(NS):
             C[0, i] = 0.0
         _defects(S, T, c_no, P, W, C, xn, t3, dx)
@@ -689,6 +743,49 @@ def _adjoint_step_data(N, S, T, c_no, P, W, exact, Phi, Gam, g, d, Pe, Ge, lam, 
 
 
 @njit(cache=True, inline="always")
+def _differ(a: np.ndarray, b: np.ndarray) -> bool:
+    """Whether two per-stage active sets differ."""
+    for j in range(a.shape[0]):  # noqa: SIM110 (numba compiles no generator in any())
+        if a[j] != b[j]:
+            return True
+    return False
+
+
+@njit(cache=True)
+def _corrected_step(
+    x0, z0, T, T0, c_no, phase, XD, PD, P, W, vx, vv, S, Phi, Gam, Om, g, b, R, d, C, ds, dtau,
+    Pm, pv, K, kv, tmp, exact, Pe, Ge, lam, gm, grad, hm, act,
+):  # fmt: skip
+    """The line search's active-set correction: the step from the iterate ``T0`` again, with
+    the penalties' derivatives of the active set ``hm`` (a failed full trial's) instead of
+    the iterate's own; returns ``(ok, slope, step)``, ``ok`` when it is a descent direction.
+
+    A full Gauss-Newton step that fails Armijo by orders of magnitude has, as measured on the
+    closed loop, crossed kinks of the penalties (23), (26) the model at the iterate does not
+    see: the optimum rides a bound, the iterate lies just inside it, the model has neither
+    the penalty's curvature nor its pull, and the step lands deep beyond the bound. The
+    model of the trial's active set takes each penalty's quadratic piece on the trial's side
+    of its bound, extended over the kink (:func:`_penalty`), as a semismooth Newton step
+    chooses its generalised derivative; the cost and the gradient of Armijo's test stay the
+    exact ones (``grad``), and the step counts only if it descends along them. Measured on
+    the form-injection cycle: 3.10 -> 2.6 rollouts per step, their p99 14 -> 12 (docs/mpc.md).
+    """
+    N = T.shape[0]
+    for j in range(N):
+        T[j] = T0[j]
+    _evaluate(x0, z0, T, c_no, phase, XD, PD, P, W, vx, vv, S, g, Om, b, R, d, tmp, hm, act)
+    _adjoint_step_data(N, S, T, c_no, P, W, exact, Phi, Gam, g, d, Pe, Ge, lam, gm, tmp)
+    status = riccati_solve(Phi, Gam, Om, g, b, R, d, C, 1.0, ds, dtau, Pm, pv, K, kv)
+    slope = 0.0  # along the exact gradient, as Armijo's test
+    step = 0.0
+    for j in range(N):
+        slope += grad[j] * dtau[j]
+        if abs(dtau[j]) > step:
+            step = abs(dtau[j])
+    return status == RICCATI_OK and slope < 0.0, slope, step
+
+
+@njit(cache=True, inline="always")
 def _iterate_line_search(
     x0, z0, T, c_no, phase, XD, PD, P, W, vx, vv, S, Phi, Gam, Om, g, b, R, d, C, ds, dtau, Pm,
     pv, K, kv, tmp, aux, info,
@@ -704,23 +801,25 @@ def _iterate_line_search(
     every ``tau_j`` to ``z_0``), so the step is a descent direction of the cost. Since the
     gradient is exact, the fixed point is a stationary point of the OCP (24) in either
     Jacobian mode; the mode only changes how fast the iteration gets there. The frozen model
-    serves while it allows full steps; after the first shortened step of a sample the exact
-    linearisation takes over (the frozen one alone converges linearly at best).
+    serves the first iteration of a sample, the exact linearisation the others (the frozen
+    one alone converges linearly at best).
 
     Why ``r`` is not used here: in App. B it makes the feedback law of the forward pass
     stabilising on the unscaled dynamics; here the forward pass is the QP's own and the line
     search globalises, and a scaled model only worsens the Hessian (measured: 12-25
     iterations to 1e-10 with r = 0.95 against 3-7 with r = 1 on the same OCPs).
 
-    Line search: from the full step, halving, on the trial projected onto ``|tau~| <= 1``
-    (beyond it ``P_tau`` with ``Gamma_tau = 1e5`` dominates, and a step that does not yet see
-    the penalty lands deep in it), accepting the first length with the decrease
-    ``ARMIJO_C grad^T (T_trial - T)`` (Armijo along the projection arc). Terminates when the
-    full step moves no input by more than ``dtau_max``, or when an accepted full step's
-    decrease was predicted by the quadratic model to within ``W[W_DECREASE]`` (default
-    :data:`DECREASE_RTOL`) of the cost (the
-    iterate is then the model's minimiser and the model holds around it), or when no length
-    decreases the cost (the last iterate, the best one, is kept), or after N_it iterations.
+    Line search: from the full step, on the trial projected onto ``|tau~| <= 1`` (beyond it
+    ``P_tau`` with ``Gamma_tau = 1e5`` dominates, and a step that does not yet see the penalty
+    lands deep in it), accepting the first length with the decrease
+    ``ARMIJO_C grad^T (T_trial - T)`` (Armijo along the projection arc). A failed full step
+    whose trial has another active set of the penalties than the model is first replaced by
+    the step of the trial's active set (:func:`_corrected_step`, up to :data:`CORRECTIONS`
+    times), then halved. Terminates when the full step moves no input by more than
+    ``dtau_max``, or when a short full step's decrease was predicted by the quadratic model
+    to within ``W[W_DECREASE]`` (default :data:`DECREASE_RTOL`) of the cost (the iterate is
+    then the model's minimiser and the model holds around it), or when no length decreases
+    the cost (the last iterate, the best one, is kept), or after N_it iterations.
     """
     N = T.shape[0]
     n1 = N + 1
@@ -735,15 +834,27 @@ def _iterate_line_search(
     grad = aux[o : o + N]
     o += N
     T0 = aux[o : o + N]
+    o += N
+    act = aux[o : o + n1]  # the iterate's active set per stage
+    o += n1
+    act_t = aux[o : o + n1]  # the last trial's
+    o += n1
+    gm = aux[o : o + N]  # the corrected model's gradient (scratch)
+    o += N
+    dt0 = aux[o : o + N]  # the uncorrected step
+    o += N
+    hm = aux[o : o + n1]  # the active set of the last corrected model
+    none = aux[:0]
     for j in range(n1):
         for i in range(NS):
             C[j, i] = 0.0
-    cost, active = _stage_data(N, phase, S, T, XD, PD, W, vx, vv, g, Om, b, R, d)
+    cost, active = _stage_data(N, phase, S, T, XD, PD, W, vx, vv, g, Om, b, R, d, none, act)
     n_it = int(W[W_NIT])
     it = 0
     converged = 0.0
     status = RICCATI_OK
     max_dt = 0.0
+    evals = 0
     while it < n_it:
         it += 1
         _adjoint_step_data(N, S, T, c_no, P, W, exact, Phi, Gam, g, d, Pe, Ge, lam, grad, tmp)
@@ -759,8 +870,12 @@ def _iterate_line_search(
                 step = abs(dtau[j])
         a = 1.0
         accepted = False
+        corrected = 0
+        halvings = 0
+        for j in range(n1):
+            hm[j] = act[j]
         floor = 1e-13 * abs(cost)  # changes below the round-off of the cost
-        for _ in range(ARMIJO_TRIALS):
+        while True:
             # the trial projected on the torque box |tau~| <= 1: beyond it P_tau (Gamma_tau
             # = 1e5) dominates the cost, and a Gauss-Newton step that does not yet see the
             # penalty lands deep in it; Armijo along the projection arc (Bertsekas)
@@ -770,39 +885,79 @@ def _iterate_line_search(
                 tj = 1.0 if tj > 1.0 else (-1.0 if tj < -1.0 else tj)
                 T[j] = tj
                 dec += grad[j] * (tj - T0[j])
-            c_t, a_t = evaluate(x0, z0, T, c_no, phase, XD, PD, P, W, vx, vv, S, g, Om, b, R,
-                                d, tmp)  # fmt: skip
+            c_t, a_t = _evaluate(x0, z0, T, c_no, phase, XD, PD, P, W, vx, vv, S, g, Om, b, R,
+                                 d, tmp, none, act_t)  # fmt: skip
+            evals += 1
             if c_t <= cost + ARMIJO_C * min(dec, 0.0) + floor:
                 accepted = True
                 break
+            if a == 1.0 and corrected < CORRECTIONS and _differ(hm, act_t):
+                # the full step crossed kinks of the penalties: the step again with the
+                # trial's active set (_corrected_step), the last direction kept as fallback
+                corrected += 1
+                slope0 = slope
+                step0 = step
+                for j in range(N):
+                    dt0[j] = dtau[j]
+                for j in range(n1):
+                    hm[j] = act_t[j]
+                ok, slope, step = _corrected_step(x0, z0, T, T0, c_no, phase, XD, PD, P, W, vx,
+                    vv, S, Phi, Gam, Om, g, b, R, d, C, ds, dtau, Pm, pv, K, kv, tmp, exact, Pe,
+                    Ge, lam, gm, grad, hm, act)  # fmt: skip
+                evals += 1
+                if ok:
+                    continue
+                # no descent direction (or no solution): the last direction, shortened
+                slope = slope0
+                step = step0
+                for j in range(N):
+                    dtau[j] = dt0[j]
+                corrected = CORRECTIONS
+            halvings += 1
+            if halvings >= ARMIJO_TRIALS:
+                break
             a *= 0.5
+        if status != RICCATI_OK:
+            break
         if not accepted:  # back to the last iterate, the best one
             for j in range(N):
                 T[j] = T0[j]
-            cost, active = evaluate(x0, z0, T, c_no, phase, XD, PD, P, W, vx, vv, S, g, Om, b,
-                                    R, d, tmp)  # fmt: skip
+            cost, active = _evaluate(x0, z0, T, c_no, phase, XD, PD, P, W, vx, vv, S, g, Om, b,
+                                     R, d, tmp, none, act)  # fmt: skip
+            evals += 1
             max_dt = 0.0
             converged = 1.0 if step <= W[W_DTAU] else 0.0
             break
         # termination, judged on the full step (a shortened one says the model was poor,
-        # not that the optimum is near): the step is below dtau_max, or the quadratic model
-        # predicted the full step's decrease (-grad^T dtau / 2 at its minimiser) to within
-        # DECREASE_RTOL of the cost, so the new iterate is the model's minimiser and the model
-        # is right around it: the next step would change the cost by about that error
+        # not that the optimum is near): the step is below dtau_max, or a short full step
+        # (<= SHORT_STEP dtau_max) of the exact Gauss-Newton model, uncorrected, whose
+        # decrease (-grad^T dtau / 2 at the model's minimiser) the model predicted to within
+        # DECREASE_RTOL of the cost: the new iterate is the model's minimiser and the model
+        # is right around it. Without the bound on the step the test ended steps of 6e-3
+        # whose prediction matched by chance, 0.66 Nm off the optimum in tau_0 (docs/mpc.md)
         model_err = abs(c_t - cost - 0.5 * slope)
-        done = step <= W[W_DTAU] or (a == 1.0 and model_err <= W[W_DECREASE] * cost)
+        done = step <= W[W_DTAU] or (
+            exact
+            and a == 1.0
+            and corrected == 0
+            and step <= SHORT_STEP * W[W_DTAU]
+            and model_err <= W[W_DECREASE] * cost
+        )
         cost = c_t
         active = a_t
+        for j in range(n1):
+            act[j] = act_t[j]
         max_dt = a * step
-        if a < 1.0:
-            # a frozen model too poor for a full step: from here on the exact linearisation
-            # (a frozen model alone converges linearly and crawls at the kinks of the
-            # penalties: 2000 iterations without convergence from a standing start)
-            exact = True
+        # the frozen model serves the first iteration only, from there on the exact
+        # linearisation: a frozen model alone converges linearly and crawls at the kinks of
+        # the penalties (2000 iterations without convergence from a standing start), and
+        # with it serving while full steps were accepted, 0.5 % of the cycle's steps still
+        # ended at N_it 1e-3 above the optimum (tau0 up to 1.57 Nm off, docs/mpc.md)
+        exact = True
         if done:
             converged = 1.0
             break
-    _report(info, it, converged, cost, active, status, max_dt)
+    _report(info, it, converged, cost, active, status, max_dt, evals)
 
 
 @njit(cache=True)
