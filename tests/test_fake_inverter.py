@@ -10,6 +10,7 @@ sent before this response has been received"). No test asserts wall-clock precis
 from __future__ import annotations
 
 import csv
+import dataclasses
 import os
 import queue
 import signal
@@ -30,6 +31,8 @@ from hilspy import wait_until
 from immhil.bus.busconfig import load_bus, open_bus
 from immhil.bus.cia402 import DriveState, state_from_statusword
 from immhil.bus.codec import FrameCodec, default_devices_dir
+from immhil.bus.cyclic import cyclic_io, raw_can_id
+from immhil.bus.unixcan import RAW_EFF_FLAG, RAW_ERR_FLAG, RAW_RTR_FLAG, direct_path
 from immhil.emulator.fake_inverter import (
     EMCY_PDO_LENGTH,
     EMCY_SYNC_LENGTH,
@@ -804,6 +807,214 @@ def test_pdo_transmission_types_with_injected_clock(
         inv.close()
         bus.shutdown()
         probe.shutdown()
+
+
+# -- one dispatch: handle(msg) and handle_raw, serve on both receive paths ----------------------
+
+STATUSWORD_UPLOAD = bytes([0x40, 0x41, 0x60, 0x00, 0, 0, 0, 0])  # SDO upload of 0x6041
+
+
+def _std(cob: int, data: bytes) -> can.Message:
+    return can.Message(arbitration_id=cob, is_extended_id=False, data=data)
+
+
+def _remote(cob: int) -> can.Message:
+    return can.Message(arbitration_id=cob, is_extended_id=False, is_remote_frame=True, dlc=8)
+
+
+def _download(node: int, index: int, sub: int, value: int, n: int) -> can.Message:
+    """An expedited SDO download of ``n`` bytes."""
+    head = bytes([0x23 | ((4 - n) << 2), index & 0xFF, index >> 8, sub])
+    return _std(0x600 + node, head + value.to_bytes(n, "little") + bytes(4 - n))
+
+
+def _dispatch_frames(codec: FrameCodec) -> list[tuple[str, can.Message]]:
+    """Every kind of frame the dispatch tells apart, labelled."""
+    frames = [
+        ("nmt start", _std(0x000, bytes([0x01, 0x00]))),
+        ("rtr on", _download(1, 0x1800, 1, 0x181, 4)),  # TPDO1 answers remote requests
+        *((f"cw {w}", _download(1, 0x6040, 0, w, 2)) for w in (0x06, 0x07, 0x0F)),
+    ]
+    for k in range(1, 6):
+        frames.append((f"sync {k}", _std(0x080, bytes([k]))))
+        frames.append((f"rpdo {k}", _std(0x201, codec.encode_setpoint(-20.0, 0x0F, k))))
+    frames += [
+        ("rtr 0x181", _remote(0x181)),
+        ("rtr 0x281", _remote(0x281)),  # COB-ID bit 30 set (default): no answer
+        ("extended sync", can.Message(arbitration_id=0x080, is_extended_id=True, data=b"\x06")),
+        ("extended sdo", can.Message(arbitration_id=0x601, data=STATUSWORD_UPLOAD)),
+        ("error frame", can.Message(arbitration_id=0x080, is_error_frame=True, data=bytes(8))),
+        ("sdo upload", _std(0x601, STATUSWORD_UPLOAD)),
+        ("nmt stop drive", _std(0x000, bytes([0x02, 0x01]))),
+        ("sdo stopped", _std(0x601, STATUSWORD_UPLOAD)),  # STOPPED: no SDO
+        ("sync stopped", _std(0x080, bytes([6]))),  # the sensor still answers
+        ("nobody's", _std(0x123, bytes(2))),
+    ]
+    return frames
+
+
+def _sent(probe: can.BusABC) -> list[tuple[int, bytes, bool]]:
+    return [
+        (m.arbitration_id, bytes(m.data), m.is_remote_frame)
+        for m in iter(lambda: probe.recv(0.0), None)
+    ]
+
+
+def _feed(
+    machine: Any, mold: Any, codec: FrameCodec, raw: bool
+) -> tuple[dict[str, list[tuple[int, bytes, bool]]], tuple[Any, ...]]:
+    """The frames of :func:`_dispatch_frames` into a fresh inverter by ``handle`` or
+    ``handle_raw``: what it sent for each, and its state at the end."""
+    channel = f"fi-raw-{os.getpid()}-{time.monotonic_ns()}"
+    bus = can.Bus(interface="virtual", channel=channel, ignore_config=True)
+    probe = can.Bus(interface="virtual", channel=channel, ignore_config=True)
+    now = [50.0]
+    inv = FakeInverter(bus, machine, mold, codec=codec, sync_timeout_ms=None, clock=lambda: now[0])
+    answers = {}
+    try:
+        inv.boot()
+        _sent(probe)  # the boot-ups
+        for label, msg in _dispatch_frames(codec):
+            now[0] += 0.001
+            if raw:
+                inv.handle_raw(raw_can_id(msg), msg.data, msg.timestamp, now[0])
+            else:
+                inv.handle(msg, now[0])
+            answers[label] = _sent(probe)
+        state = (dataclasses.asdict(inv.counters), inv.state, inv.statusword, inv.drive.k)
+    finally:
+        inv.close()
+        bus.shutdown()
+        probe.shutdown()
+    return answers, state
+
+
+def test_raw_dispatch_and_handle_agree(machine: Any, mold: Any, codec: FrameCodec) -> None:
+    by_message = _feed(machine, mold, codec, raw=False)
+    answers, (counters, state, _, k) = by_raw = _feed(machine, mold, codec, raw=True)
+    assert by_raw == by_message  # the same frames answered with the same bytes, the same state
+    for label in ("rtr on", "cw 6", "cw 7", "cw 15"):
+        assert [(cob, data[0]) for cob, data, _ in answers[label]] == [(0x581, 0x60)]
+    for i in range(1, 6):
+        sync = answers[f"sync {i}"]
+        assert [cob for cob, _, _ in sync] == list(TPDOS)
+        assert all(data[-1] == i for _, data, _ in sync)
+        assert answers[f"rpdo {i}"] == []
+    assert answers["rtr 0x181"] == [answers["sync 5"][0]]  # the last SYNC's TPDO1, as data
+    for label in ("rtr 0x281", "extended sync", "extended sdo", "error frame", "nobody's"):
+        assert answers[label] == [], label
+    ((cob, data, _),) = answers["sdo upload"]
+    assert (cob, data[:4]) == (0x581, bytes([0x4B, 0x41, 0x60, 0x00]))
+    assert struct.unpack_from("<H", data, 4)[0] == 0x1237
+    assert answers["sdo stopped"] == []
+    assert [cob for cob, _, _ in answers["sync stopped"]] == [0x182]
+    assert (counters["syncs"], counters["rpdos"], counters["sdo_dropped"]) == (6, 5, 1)
+    assert counters["bad_syncs"] == 0 and counters["faults"] == 1  # stopped while enabled
+    assert state is S.FAULT_REACTION_ACTIVE and k == 6
+
+
+def test_raw_can_id_and_the_python_can_receive_of_cyclic_io() -> None:
+    channel = f"fi-io-{os.getpid()}-{time.monotonic_ns()}"
+    bus = can.Bus(interface="virtual", channel=channel, ignore_config=True)
+    peer = can.Bus(interface="virtual", channel=channel, ignore_config=True)
+    try:
+        send, recv, direct = cyclic_io(bus)
+        assert direct is False
+        sent = [
+            _std(0x080, b"\x05"),
+            _remote(0x181),
+            can.Message(arbitration_id=0x12345, is_extended_id=True, data=b"\x01"),
+            can.Message(arbitration_id=0x004, is_error_frame=True, data=bytes(8)),
+        ]
+        for msg in sent:
+            peer.send(msg)
+        got = [recv(1.0) for _ in sent]
+        assert [rx[0] for rx in got if rx] == [
+            0x080, 0x181 | RAW_RTR_FLAG, 0x12345 | RAW_EFF_FLAG, 0x004 | RAW_ERR_FLAG
+        ]  # fmt: skip
+        assert [raw_can_id(m) for m in sent] == [rx[0] for rx in got if rx]
+        assert got[1] is not None and got[1][1] == 8 and bytes(got[1][2]) == b""  # dlc asked
+        assert recv(0.0) is None
+        send(0x201, b"\x01\x02")
+        back = peer.recv(1.0)
+        assert back is not None and back.arbitration_id == 0x201 and not back.is_extended_id
+        assert bytes(back.data) == b"\x01\x02"
+    finally:
+        bus.shutdown()
+        peer.shutdown()
+
+
+def test_serve_on_the_direct_path_answers_sync_rpdo_and_rtr(
+    unix_channel: str, master: Master, machine: Any, mold: Any, codec: FrameCodec
+) -> None:
+    bus = open_bus(load_bus("local"), channel=unix_channel)
+    received = []
+    recv_raw = bus.recv_raw
+
+    def spy(timeout: float | None = 0.0) -> Any:
+        rx = recv_raw(timeout)
+        if rx is not None:
+            received.append(rx[0])
+        return rx
+
+    bus.recv_raw = spy  # still the direct path: only send and recv replaced would leave it
+    inverter = FakeInverter(bus, machine, mold, codec=codec, sync_timeout_ms=10_000.0)
+    try:
+        assert direct_path(bus) is bus
+        inverter.start()
+        operational(master)
+        master.drive.sdo[0x1800][1].raw = 0x181  # TPDO1 answers remote requests
+        master.enable()
+        counter, frames = master.sync_frames()
+        assert all(frames[cob][-1] == counter for cob in TPDOS)
+        master.setpoint(-20.0, 0x0F, counter)
+        master.barrier()
+        assert inverter.counters.rpdos == 1 and inverter.counters.late_rpdos == 0
+        master.network.send_message(0x181, b"", remote=True)
+        assert master.get(0x181) == frames[0x181]  # the last SYNC's values
+        assert 0x181 | RAW_RTR_FLAG in received and 0x080 in received and 0x201 in received
+    finally:
+        inverter.close()
+        bus.shutdown()
+    assert inverter.exception is None
+
+
+def test_serve_through_python_can_answers_sync_and_rtr_and_ignores_error_frames(
+    machine: Any, mold: Any, codec: FrameCodec
+) -> None:
+    channel = f"fi-serve-{os.getpid()}-{time.monotonic_ns()}"
+    bus = can.Bus(interface="virtual", channel=channel, ignore_config=True)
+    probe = can.Bus(interface="virtual", channel=channel, ignore_config=True)
+    inverter = FakeInverter(bus, machine, mold, codec=codec, sync_timeout_ms=None)
+
+    def answers(cob: int, n: int = 1) -> list[bytes]:
+        out: list[bytes] = []
+        end = time.monotonic() + WAIT
+        while len(out) < n and time.monotonic() < end:
+            m = probe.recv(0.05)
+            if m is not None and m.arbitration_id == cob:
+                out.append(bytes(m.data))
+        return out
+
+    try:
+        inverter.start()
+        probe.send(_std(0x000, bytes([0x01, 0x00])))
+        probe.send(_download(1, 0x1800, 1, 0x181, 4))
+        assert [d[0] for d in answers(0x581)] == [0x60]
+        probe.send(_std(0x080, b"\x07"))
+        (tpdo1,) = answers(0x181)
+        assert tpdo1[-1] == 7
+        probe.send(can.Message(arbitration_id=0x080, is_error_frame=True, data=bytes(8)))
+        probe.send(_remote(0x181))
+        assert answers(0x181) == [tpdo1]
+        probe.send(_std(0x601, STATUSWORD_UPLOAD))  # a barrier: the frames before are handled
+        assert len(answers(0x581)) == 1
+        assert inverter.counters.syncs == 1 and inverter.counters.bad_syncs == 0
+    finally:
+        inverter.close()
+        bus.shutdown()
+        probe.shutdown()
+    assert inverter.exception is None
 
 
 # -- the real process ---------------------------------------------------------------------------

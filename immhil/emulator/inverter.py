@@ -26,6 +26,8 @@ import can
 
 from immhil.bus.cia402 import DriveState, NmtService, cob_rpdo, cob_tpdo
 from immhil.bus.codec import FrameCodec, default_devices_dir
+from immhil.bus.cyclic import cyclic_io, raw_can_id
+from immhil.bus.unixcan import RAW_EFF_FLAG, RAW_ERR_FLAG, RAW_ID_MASK, RAW_RTR_FLAG
 from immhil.emulator.cycles import InjectionCycles
 from immhil.emulator.emcy import EmcyCause
 from immhil.emulator.faults import FaultInjector
@@ -44,6 +46,8 @@ from immhil.units import MM, UM
 __all__ = ["FakeInverter"]
 
 logger = logging.getLogger(__name__)
+
+_IGNORED = RAW_ERR_FLAG | RAW_EFF_FLAG  # no frame of a CANopen node here (11-bit ids)
 
 
 def _codec(
@@ -313,6 +317,10 @@ class FakeInverter:
     def serve(self, stop: threading.Event | None = None) -> None:
         """Boot if needed, then receive and handle frames until ``stop`` is set.
 
+        The frames come by :func:`~immhil.bus.cyclic.cyclic_io`'s receive (on an
+        ``immhil_unix`` bus its direct path, no python-can message per frame) to
+        :meth:`handle_raw`.
+
         Raises
         ------
         BusError
@@ -320,10 +328,10 @@ class FakeInverter:
         """
         stop = self._stop if stop is None else stop
         self.boot()
-        recv = self.bus.recv
+        _, recv, _ = cyclic_io(self.bus)
         clock = self._clock
         pdo = self.pdo
-        handle = self.handle
+        handle_raw = self.handle_raw
         check = self.check
         poll_s = self.poll_s
         window = self.poll_window_s
@@ -338,12 +346,13 @@ class FakeInverter:
                 if pdo.next_due < now + poll_s:  # an event-driven TPDO is due before the poll
                     timeout = max(0.0, pdo.next_due - now)
             try:
-                msg = recv(timeout)
+                rx = recv(timeout)
             except can.CanError as err:
                 raise BusError(f"fake inverter: receive failed: {err}") from err
             now = clock()
-            if msg is not None:
-                handle(msg, now)
+            if rx is not None:
+                can_id, _, data, timestamp = rx
+                handle_raw(can_id, data, timestamp, now)
                 poll_until = now + window
             elif timeout == 0.0 and now < next_check:
                 continue  # an empty poll: nothing is due yet
@@ -439,31 +448,48 @@ class FakeInverter:
     # -- frames ---------------------------------------------------------------------------------
 
     def handle(self, msg: can.Message, now: float | None = None) -> None:
-        """Handle one received frame (SYNC, RPDO, NMT, SDO, RTR; others are ignored)."""
-        if msg.is_error_frame or msg.is_extended_id:
-            return
+        """Handle one received frame (SYNC, RPDO, NMT, SDO, RTR; others are ignored): the
+        message's frame to :meth:`handle_raw` (``now`` default: the clock now)."""
         if now is None:
             now = self._clock()
-        cob = msg.arbitration_id
+        self.handle_raw(raw_can_id(msg), msg.data, msg.timestamp, now)
+
+    def handle_raw(
+        self, can_id: int, data: bytes | bytearray, timestamp: float, now: float
+    ) -> None:
+        """Handle one received frame as :func:`~immhil.bus.cyclic.cyclic_io`'s receive gives
+        it, received at ``now`` (the clock's time).
+
+        ``can_id`` is the id with SocketCAN's flags (:func:`~immhil.bus.cyclic.raw_can_id`):
+        error and extended frames are ignored, a remote frame asks for a TPDO (a CAN FD frame
+        is taken by its 11-bit id); SYNC, RPDOs, NMT, the sensor's own SYNC and SDO requests
+        (if the node's NMT state allows SDO; ``timestamp``, the bus timestamp, goes to the SDO
+        server) go to their handlers; a frame of any other id is ignored.
+        """
         pdo = self.pdo
-        if msg.is_remote_frame:
-            pdo.on_rtr(cob)
-        elif cob == pdo.sync_id:
-            pdo.on_sync(msg.data, now)
-        elif cob in pdo.rx:
-            pdo.on_rpdo(cob, msg.data)
-        elif cob == 0:
-            self._nmt.on_frame(msg.data)
-        elif cob == pdo.sensor_sync_id:
-            pdo.on_sensor_sync(msg.data, now)
+        if can_id > 0x7FF:  # flags
+            if can_id & _IGNORED:
+                return
+            if can_id & RAW_RTR_FLAG:
+                pdo.on_rtr(can_id & RAW_ID_MASK)
+                return
+            can_id &= RAW_ID_MASK
+        if can_id == pdo.sync_id:
+            pdo.on_sync(data, now)
+        elif can_id in pdo.rx:
+            pdo.on_rpdo(can_id, data)
+        elif can_id == 0:
+            self._nmt.on_frame(data)
+        elif can_id == pdo.sensor_sync_id:
+            pdo.on_sensor_sync(data, now)
         else:
-            node = self._sdo_nodes.get(cob)
+            node = self._sdo_nodes.get(can_id)
             if node is None:
                 return
             if not node.allows(NmtService.SDO):
                 self.counters.sdo_dropped += 1
                 return
-            node.local.sdo.on_request(cob, msg.data, msg.timestamp)
+            node.local.sdo.on_request(can_id, data, timestamp)
 
     def check(self, now: float | None = None) -> None:
         """The SYNC watchdog, the event-driven TPDOs and the heartbeats; call it often (the

@@ -23,7 +23,7 @@ The cyclic frames take the direct path of an ``immhil_unix`` bus
 (:meth:`~immhil.bus.unixcan.UnixCanBus.send_raw`, :meth:`~immhil.bus.unixcan.UnixCanBus.recv_raw`:
 no python-can message per frame, the same frames for every other listener); any other bus, or
 one whose ``send``/``recv`` were replaced on the instance (a spy), goes through python-can's
-``send``/``recv`` (:func:`cyclic_io`).
+``send``/``recv`` (:func:`~immhil.bus.cyclic.cyclic_io`).
 
 It gets its bus and its clock from the caller: with ``lockstep=True`` the next SYNC goes out as
 soon as the setpoint is sent (virtual time, deterministic on a loaded machine), otherwise SYNC
@@ -54,8 +54,9 @@ import can
 import numpy as np
 
 from immhil.bus.codec import FrameCodec
+from immhil.bus.cyclic import cyclic_io
 from immhil.bus.errframes import is_rx_overrun
-from immhil.bus.unixcan import RAW_EFF_FLAG, RAW_ERR_FLAG, RAW_ID_MASK, direct_path
+from immhil.bus.unixcan import RAW_ERR_FLAG, RAW_ID_MASK
 from immhil.control.controller import Measurement
 from immhil.control.references import Phase, expected_cycles, max_cycles, progress_total
 from immhil.gateway.decode import GatewayCodec
@@ -111,40 +112,6 @@ class RealClock:
             time.sleep(d)
         while time.perf_counter() < t:
             pass
-
-
-RawRecv = Callable[[float | None], "tuple[int, int, bytes, float] | None"]
-RawSend = Callable[[int, bytes], None]
-
-
-def cyclic_io(bus: can.BusABC) -> tuple[RawSend, RawRecv, bool]:
-    """The loop's send and receive on ``bus``: ``send(arbitration_id, data)`` (an 11-bit data
-    frame) and ``recv(timeout) -> (can_id, dlc, data, timestamp) | None`` (``can_id`` with
-    :data:`~immhil.bus.unixcan.RAW_ERR_FLAG` / ``RAW_EFF_FLAG`` for error / extended frames),
-    and whether they are the direct path of an ``immhil_unix`` bus. Other buses, and an
-    ``immhil_unix`` bus whose ``send`` or ``recv`` is replaced on the instance (a spy or a
-    logger wrapping it), get adapters over python-can's ``send``/``recv``."""
-    direct = direct_path(bus)
-    if direct is not None:
-        return direct.send_raw, direct.recv_raw, True
-
-    def send(aid: int, data: bytes) -> None:
-        bus.send(
-            can.Message(arbitration_id=aid, data=data, is_extended_id=False, timestamp=time.time())
-        )
-
-    def recv(timeout: float | None) -> tuple[int, int, bytes, float] | None:
-        msg = bus.recv(timeout)
-        if msg is None:
-            return None
-        can_id = msg.arbitration_id
-        if msg.is_error_frame:
-            can_id |= RAW_ERR_FLAG
-        elif msg.is_extended_id:
-            can_id |= RAW_EFF_FLAG
-        return can_id, msg.dlc, msg.data, msg.timestamp
-
-    return send, recv, False
 
 
 class ControlBudget:
