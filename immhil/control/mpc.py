@@ -163,7 +163,7 @@ PHASE_FILL = 0
 PHASE_PACK = 1
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, error_model="numpy", inline="always")
 def _penalty(u: float, lo: float, hi: float, G: float, hm: int, bit: int):
     """Penalty of type (23): value, first and second derivative of ``G/2 (u - bound)^2``,
     and whether the bound is violated.
@@ -192,7 +192,7 @@ def _penalty(u: float, lo: float, hi: float, G: float, hm: int, bit: int):
     return v, d1, d2, out
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, error_model="numpy", inline="always")
 def _interp_slope(x: float, xk: np.ndarray, yk: np.ndarray):
     """Value and slope of a piecewise-linear table (constant beyond its ends)."""
     m = xk.shape[0]
@@ -207,7 +207,7 @@ def _interp_slope(x: float, xk: np.ndarray, yk: np.ndarray):
     return yk[i - 1] + s * (x - xk[i - 1]), s
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, error_model="numpy", inline="always")
 def _model_step(
     xt: np.ndarray,
     taut: float,
@@ -229,7 +229,7 @@ def _model_step(
     out[2] = xt[2] + h * dx[2] / W[W_NREF]
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _linearise(
     xt: np.ndarray,
     taut: float,
@@ -265,7 +265,7 @@ def _linearise(
     Gam[IZ] = 1.0  # z_{j+1} = tau_j, (28b)
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, error_model="numpy", inline="always")
 def _stage(
     j: int,
     N: int,
@@ -402,7 +402,7 @@ def _stage(
     return J, d, R, active
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, error_model="numpy", inline="always")
 def _rollout(
     x0: np.ndarray,
     z0: float,
@@ -431,7 +431,7 @@ def _rollout(
         S[j + 1, IZ] = T[j]
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, error_model="numpy", inline="always")
 def _defects(
     S: np.ndarray,
     T: np.ndarray,
@@ -454,7 +454,7 @@ def _defects(
         C[j + 1, IZ] = S[j + 1, IZ] - T[j]
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, error_model="numpy", inline="always")
 def _stage_data(
     N: int,
     phase: int,
@@ -497,7 +497,7 @@ def _stage_data(
     return cost, active
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def evaluate(
     x0: np.ndarray,
     z0: float,
@@ -525,7 +525,7 @@ def evaluate(
                      none)  # fmt: skip
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, error_model="numpy", inline="always")
 def _evaluate(x0, z0, T, c_no, phase, XD, PD, P, W, vx, vv, S, g, Om, b, R, d, tmp, HM, act):
     """:func:`evaluate` with the Hessian mask ``HM`` and the record ``act`` of
     :func:`_stage_data`."""
@@ -533,13 +533,13 @@ def _evaluate(x0, z0, T, c_no, phase, XD, PD, P, W, vx, vv, S, g, Om, b, R, d, t
     return _stage_data(T.shape[0], phase, S, T, XD, PD, W, vx, vv, g, Om, b, R, d, HM, act)
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, error_model="numpy", inline="always")
 def aux_size(N: int) -> int:
     """Length of the work vector ``aux`` of :func:`ocp_solve` (the line search's arrays)."""
     return NS * NS + NS + (N + 1) * NS + 4 * N + 3 * (N + 1)
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, error_model="numpy", inline="always")
 def ocp_solve(
     x0: np.ndarray,
     z0: float,
@@ -618,7 +618,7 @@ def ocp_solve(
                        ds, dtau, Pm, pv, K, kv, tmp, info)  # fmt: skip
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, error_model="numpy", inline="always")
 def _report(info, it, converged, cost, active, status, max_dt, evals=0) -> None:
     """The iteration's figures into ``info`` (F_ITER ... F_DTAU, F_EVALS)."""
     info[F_EVALS] = evals
@@ -630,7 +630,7 @@ def _report(info, it, converged, cost, active, status, max_dt, evals=0) -> None:
     info[F_DTAU] = max_dt
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, error_model="numpy", inline="always")
 def _iterate_paper(
     T, c_no, phase, XD, PD, P, W, vx, vv, S, Phi, Gam, Om, g, b, R, d, C, ds, dtau, Pm, pv, K,
     kv, tmp, info,
@@ -684,7 +684,7 @@ def _iterate_paper(
     _report(info, it, converged, cost, active, status, max_dt)
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, error_model="numpy", inline="always")
 def _adjoint_step_data(N, S, T, c_no, P, W, exact, Phi, Gam, g, d, Pe, Ge, lam, grad, tmp):
     """Exact gradient of the single-shooting cost and the QP data of the model step.
 
@@ -742,7 +742,7 @@ def _adjoint_step_data(N, S, T, c_no, P, W, exact, Phi, Gam, g, d, Pe, Ge, lam, 
             lam[j, i] = g[j, i]
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, error_model="numpy", inline="always")
 def _differ(a: np.ndarray, b: np.ndarray) -> bool:
     """Whether two per-stage active sets differ."""
     for j in range(a.shape[0]):  # noqa: SIM110 (numba compiles no generator in any())
@@ -751,7 +751,7 @@ def _differ(a: np.ndarray, b: np.ndarray) -> bool:
     return False
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _corrected_step(
     x0, z0, T, T0, c_no, phase, XD, PD, P, W, vx, vv, S, Phi, Gam, Om, g, b, R, d, C, ds, dtau,
     Pm, pv, K, kv, tmp, exact, Pe, Ge, lam, gm, grad, hm, act,
@@ -785,7 +785,7 @@ def _corrected_step(
     return status == RICCATI_OK and slope < 0.0, slope, step
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, error_model="numpy", inline="always")
 def _iterate_line_search(
     x0, z0, T, c_no, phase, XD, PD, P, W, vx, vv, S, Phi, Gam, Om, g, b, R, d, C, ds, dtau, Pm,
     pv, K, kv, tmp, aux, info,
@@ -960,7 +960,7 @@ def _iterate_line_search(
     _report(info, it, converged, cost, active, status, max_dt, evals)
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def ocp_cost(
     x0: np.ndarray,
     z0: float,
@@ -990,7 +990,7 @@ def ocp_cost(
     return cost
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def delay_compensation(
     x_s: float,
     p_h: float,
@@ -1042,7 +1042,7 @@ def work_size(N: int) -> int:
     )
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, error_model="numpy", inline="always")
 def work_views(WB: np.ndarray, N: int):
     """Carve the OCP's arrays out of one flat buffer (views, no copies).
 
@@ -1091,7 +1091,7 @@ def work_views(WB: np.ndarray, N: int):
     return S, XD, PD, Phi, Gam, Om, g, b, R, d, C, ds, dtau, Pm, pv, K, kv, tmp, aux
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, error_model="numpy", inline="always")
 def state_views(SB: np.ndarray, N: int, Np: int, Ntd: int):
     """``(T (N,), ZH (Np,), NPH (Ntd,))`` as views of the controller state buffer."""
     return SB[:N], SB[N : N + Np], SB[N + Np : N + Np + Ntd]
@@ -1103,7 +1103,7 @@ def refs_buffer(refs: References) -> np.ndarray:
     return np.concatenate([head, refs.vx, refs.vv, refs.pt, refs.pp, refs.xd_table])
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, error_model="numpy", inline="always")
 def refs_views(RB: np.ndarray):
     """``(vx, vv, pt, pp, XDT)`` as views of :func:`refs_buffer`."""
     nv = int(RB[0])
@@ -1121,7 +1121,7 @@ def refs_views(RB: np.ndarray):
     return vx, vv, pt, pp, RB[o : o + nx]
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def mpc_core(
     x_s: float,
     p_h: float,

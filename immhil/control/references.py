@@ -34,7 +34,7 @@ class Phase(enum.Enum):
 PHASE_TRANSITIONS = frozenset({(Phase.FILL, Phase.PACK), (Phase.PACK, Phase.DONE)})
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _integrate_xd(x0: float, vx: np.ndarray, vv: np.ndarray, T_s: float, n: int) -> np.ndarray:
     """RK4 solution of (20) at ``t = i T_s``, ``i = 0..n-1`` [m]."""
     out = np.empty(n)
@@ -87,7 +87,7 @@ class References:
         return float(interp_table(t_pack, self.pt, self.pp))
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, error_model="numpy", inline="always")
 def interp_time(t: float, T_s: float, table: np.ndarray) -> float:
     """Linear interpolation in a table sampled at ``i T_s`` (held beyond its ends)."""
     if t <= 0.0:

@@ -67,7 +67,7 @@ _NS_APP = 7
 """State dimension of the application (``s = [x(3), y(3), z]``), compiled as a constant."""
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _check_shapes(
     N: int,
     ns: int,
@@ -100,7 +100,7 @@ def _check_shapes(
         raise ValueError("c must have shape (N+1, ns)")
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _zero_step(ds: np.ndarray, dtau: np.ndarray) -> None:
     """Set the step to zero (the result handed back on failure)."""
     for j in range(ds.shape[0]):
@@ -110,7 +110,7 @@ def _zero_step(ds: np.ndarray, dtau: np.ndarray) -> None:
         dtau[j] = 0.0
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, error_model="numpy", inline="always")
 def _recursion(
     ns: int,
     r: float,
@@ -265,7 +265,7 @@ def _recursion(
     return RICCATI_OK
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def riccati_solve(
     Phi: np.ndarray,
     Gam: np.ndarray,
@@ -369,7 +369,7 @@ def riccati_solve(
     return RICCATI_OK
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def qp_cost(
     ds: np.ndarray,
     dtau: np.ndarray,
