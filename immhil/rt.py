@@ -381,6 +381,51 @@ def realtime(placement: Placement | None = None) -> Iterator[list[str]]:
         yield notes
 
 
+@contextlib.contextmanager
+def off_the_inverter(placement: Placement | None = None) -> Iterator[list[str]]:
+    """The calling thread, and every thread it starts meanwhile, kept off the CPU the fake
+    inverter polls on, for the duration of a ``with`` block (the affinity restored after);
+    yields what could not be done.
+
+    The gateway's other threads (the log writer, the memory sampler of the soak) are
+    SCHED_OTHER like the fake inverter's poller: on its CPU the scheduler hands them slices of
+    several milliseconds, in which the fake inverter answers no SYNC. Measured: a soak of 10
+    minutes with the log writer free to run on CPU 0 stopped once (tpdo_loss: the answers of
+    8 SYNCs came at once, 8 ms late, without an injected fault; docs/realtime.md). Off it they
+    run on the gateway's CPU while its loop (SCHED_FIFO) waits for the next SYNC. Nothing
+    changes when the fake inverter does not poll on a CPU of its own (one CPU, ``--block``,
+    no pinning) or the affinity set has no other CPU.
+
+    Parameters
+    ----------
+    placement
+        The decision; default :func:`decide` from :func:`probe` now (the decision the fake
+        inverter makes too when started without overrides).
+    """
+    if placement is None:
+        placement = decide(probe())
+    inv = placement.inverter
+    try:
+        affinity = os.sched_getaffinity(0)
+    except (OSError, AttributeError):  # pragma: no cover - not Linux
+        yield ["CPU affinity is not available on this platform"]
+        return
+    rest = affinity - {inv.cpu} if inv.poll and inv.cpu is not None else affinity
+    if not rest or rest == affinity:
+        yield []
+        return
+    try:
+        os.sched_setaffinity(0, rest)
+    except OSError as err:
+        yield [f"could not keep the gateway off CPU {inv.cpu}: {err}"]
+        return
+    try:
+        yield []
+    finally:
+        with contextlib.suppress(OSError):
+            os.sched_setaffinity(0, affinity)
+
+
 def normal_scheduling() -> None:
     """For child processes (``preexec_fn``): default policy on every CPU of the machine."""
     with contextlib.suppress(OSError, AttributeError):
@@ -401,6 +446,7 @@ __all__ = [
     "apply",
     "decide",
     "normal_scheduling",
+    "off_the_inverter",
     "placed",
     "probe",
     "realtime",

@@ -374,3 +374,31 @@ def test_a_negative_poll_window_is_refused(machine, mold):
     bus = _ScriptedBus([0.0], threading.Event(), calls=1)
     with pytest.raises(ConfigError):
         FakeInverter(bus, machine, mold, poll_window_s=-1.0)
+
+
+@pytest.mark.skipif(
+    not hasattr(os, "sched_getaffinity") or len(os.sched_getaffinity(0)) < 2,
+    reason="needs an affinity set of two CPUs or more",
+)
+def test_off_the_inverter_keeps_the_thread_and_its_new_threads_off_the_pollers_cpu():
+    """The gateway's helper threads (started inside the block) inherit an affinity without
+    the CPU the fake inverter polls on; the caller's affinity comes back afterwards; a fake
+    inverter that blocks or is not pinned changes nothing."""
+    before = os.sched_getaffinity(0)
+    cpus = tuple(sorted(before))
+    p = decide(Facts(cpus, True))
+    assert p.inverter.poll and p.inverter.cpu == cpus[0]
+    seen: list[set[int]] = []
+    with rt.off_the_inverter(p) as notes:
+        assert notes == []
+        inside = os.sched_getaffinity(0)
+        th = threading.Thread(target=lambda: seen.append(os.sched_getaffinity(0)))
+        th.start()
+        th.join()
+    assert inside == before - {cpus[0]}
+    assert seen == [inside]
+    assert os.sched_getaffinity(0) == before
+    blocking = decide(Facts(cpus, True), inverter_poll=False)
+    assert not blocking.inverter.poll
+    with rt.off_the_inverter(blocking):
+        assert os.sched_getaffinity(0) == before

@@ -30,6 +30,7 @@ Prints:
 from __future__ import annotations
 
 import argparse
+import contextlib
 import csv
 import resource
 import sys
@@ -48,7 +49,7 @@ from immhil.gateway.bringup import Gateway
 from immhil.gateway.hil import FakeInverterProcess, open_frame_tap, open_gateway_buses
 from immhil.gateway.loop import LoopOptions, LoopResult
 from immhil.gateway.runlog import RunLogger
-from immhil.rt import realtime
+from immhil.rt import off_the_inverter, realtime
 
 DAMAGING = {"tpdo_loss", "tpdo_late", "stale", "corrupt", "wrong_dlc"}
 
@@ -198,10 +199,14 @@ def main(argv: list[str] | None = None) -> int:
     print(f"soak: {args.minutes:g} min real time, faults '{plan.name}', logs in {out}")
     tally = _Tally()
     t_start = time.monotonic()
+    # the gateway's threads (log writer, memory sampler) off the fake inverter's CPU
+    away = contextlib.nullcontext([]) if args.fake_realtime else off_the_inverter()
     with FakeInverterProcess(
         "local", "default", "plate", channel=chan, seed=0, realtime=args.fake_realtime,
         extra=["--faults", str(plan.source), "--fault-log", str(fault_log)],
-    ) as fake:  # fmt: skip
+    ) as fake, away as away_notes:  # fmt: skip
+        for note in away_notes:
+            print(f"  note: {note}")
         mem = _MemorySampler(fake.proc.pid)
         logger = RunLogger(out, tap=open_frame_tap(cfg, chan))  # before the gateway's buses
         service, cyclic = open_gateway_buses(cfg, chan)

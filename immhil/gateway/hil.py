@@ -14,6 +14,7 @@ import subprocess
 import sys
 import threading
 import time
+from contextlib import nullcontext
 from pathlib import Path
 
 from immhil.bus.busconfig import BusConfig, open_bus
@@ -22,7 +23,7 @@ from immhil.errors import BusError, DriveFault, NodeUnreachable
 from immhil.gateway.bringup import Gateway
 from immhil.gateway.loop import LoopOptions
 from immhil.gateway.runlog import RunLogger
-from immhil.rt import normal_scheduling
+from immhil.rt import normal_scheduling, off_the_inverter
 
 log = logging.getLogger(__name__)
 
@@ -220,60 +221,66 @@ def run_hil(
     own, nodes 1 and 2): the bring-up writes the PDO mapping of
     :func:`~immhil.gateway.bringup.gateway_codec` for it (``metrics["bring_up"]["pdos"]``
     is what it read back). ``placement`` (:class:`immhil.rt.Placement`) places the loop
-    thread with ``realtime_sched`` (None: the default decision, ``LoopOptions.placement``).
+    thread with ``realtime_sched`` (None: the default decision, ``LoopOptions.placement``);
+    in real time the run's other threads (the log writer) stay off the CPU the fake inverter
+    polls on (:func:`immhil.rt.off_the_inverter`).
     """
-    logger = None
-    if out_dir is not None:  # the tap first: it sees every frame of the gateway's buses
-        logger = RunLogger(out_dir, frame_log, tap=open_frame_tap(cfg, channel))
-    buses: tuple = ()
-    gw = None
-    reached = False  # the nodes answered: the drive is there to be disabled on the way out
-    try:
-        service, cyclic = open_gateway_buses(cfg, channel, drive_node, sensor_node)
-        buses = (cyclic, service)
-        gw = Gateway(
-            service, cyclic, machine, drive_node=drive_node, sensor_node=sensor_node,
-            devices_dir=devices_dir,
-        )  # fmt: skip
-        t_end = time.monotonic() + node_timeout
-        while True:
-            try:
-                gw.wait_for_nodes(timeout=0.5)
-                break
-            except DriveFault as err:
-                if fake is not None:
-                    fake.check_alive()
-                if time.monotonic() > t_end:
-                    raise NodeUnreachable(
-                        f"{err} and not within --node-timeout {node_timeout:g} s: is the fake "
-                        f"inverter or the drive on bus '{cfg.name}' (channel "
-                        f"{channel or cfg.channel}) running?"
-                    ) from err
-        reached = True
-        warm_up = getattr(controller, "warm_up", None)
-        if warm_up is not None:
-            warm_up()  # JIT / cache load before the drive is enabled and SYNC supervised
-        info = gw.bring_up()
-        opts = LoopOptions(
-            lockstep=lockstep, realtime_sched=realtime_sched, safety=safety,
-            lockstep_timeout_s=lockstep_timeout_s, placement=placement,
-        )  # fmt: skip
-        res = gw.run(scenario, controller, opts, logger=logger, stop=stop, progress=progress)
-        metrics = res.metrics
-        metrics["bring_up"] = info
-    finally:
-        if gw is not None:
-            tripped = gw.monitor is not None and gw.monitor.trip is not None
-            if reached:
-                _shut_down(gw, tripped)
-            gw.close()
-        for b in buses:
-            b.shutdown()
+    away = off_the_inverter(placement) if realtime_sched and not lockstep else nullcontext([])
+    with away as notes:  # the log writer and the other threads, off the poller's CPU
+        for note in notes:
+            log.warning("real time: %s", note)
+        logger = None
+        if out_dir is not None:  # the tap first: it sees every frame of the gateway's buses
+            logger = RunLogger(out_dir, frame_log, tap=open_frame_tap(cfg, channel))
+        buses: tuple = ()
+        gw = None
+        reached = False  # the nodes answered: the drive is there to be disabled on the way out
+        try:
+            service, cyclic = open_gateway_buses(cfg, channel, drive_node, sensor_node)
+            buses = (cyclic, service)
+            gw = Gateway(
+                service, cyclic, machine, drive_node=drive_node, sensor_node=sensor_node,
+                devices_dir=devices_dir,
+            )  # fmt: skip
+            t_end = time.monotonic() + node_timeout
+            while True:
+                try:
+                    gw.wait_for_nodes(timeout=0.5)
+                    break
+                except DriveFault as err:
+                    if fake is not None:
+                        fake.check_alive()
+                    if time.monotonic() > t_end:
+                        raise NodeUnreachable(
+                            f"{err} and not within --node-timeout {node_timeout:g} s: is the fake "
+                            f"inverter or the drive on bus '{cfg.name}' (channel "
+                            f"{channel or cfg.channel}) running?"
+                        ) from err
+            reached = True
+            warm_up = getattr(controller, "warm_up", None)
+            if warm_up is not None:
+                warm_up()  # JIT / cache load before the drive is enabled and SYNC supervised
+            info = gw.bring_up()
+            opts = LoopOptions(
+                lockstep=lockstep, realtime_sched=realtime_sched, safety=safety,
+                lockstep_timeout_s=lockstep_timeout_s, placement=placement,
+            )  # fmt: skip
+            res = gw.run(scenario, controller, opts, logger=logger, stop=stop, progress=progress)
+            metrics = res.metrics
+            metrics["bring_up"] = info
+        finally:
+            if gw is not None:
+                tripped = gw.monitor is not None and gw.monitor.trip is not None
+                if reached:
+                    _shut_down(gw, tripped)
+                gw.close()
+            for b in buses:
+                b.shutdown()
+            if logger is not None:
+                logger.close()  # after the disable: what the tap still holds, then flushed
         if logger is not None:
-            logger.close()  # after the disable: what the tap still holds, then flushed
-    if logger is not None:
-        metrics["frame_log"] = logger.summary()
-    return metrics
+            metrics["frame_log"] = logger.summary()
+        return metrics
 
 
 NODE_GONE_S = 1.0
