@@ -115,9 +115,10 @@ SCHEME_LINE_SEARCH = 1
 ARMIJO_C = 1e-4
 """Sufficient decrease of the line search: ``J(T_a) <= J(T) + ARMIJO_C grad^T (T_a - T)``."""
 DECREASE_RTOL = 1e-6
-"""The line search ends after a full step whose decrease the quadratic model predicted to
-within this fraction of the cost. 1e-5 ended 8 packing steps (costs ~1e-6) 1-2e-3 above the
-optimum; 1e-6 leaves 1 of 2760 above 1e-3 (tools/bench_mpc.py, docs/mpc.md)."""
+"""The line search ends after a short full step whose decrease the quadratic model predicted
+to within this fraction of the cost (:data:`SHORT_STEP`). 1e-5 ended 8 packing steps (costs
+~1e-6) 1-2e-3 above the optimum; with 1e-6 all 2760 steps of the cycle end within 1e-3
+(tools/bench_mpc.py, docs/mpc.md)."""
 ARMIJO_TRIALS = 10
 """Step lengths the line search tries per iteration: 1, 1/2, 1/4, ... (corrections apart)."""
 SHORT_STEP = 10.0
@@ -476,9 +477,9 @@ def _stage_data(
     """Stage data (35) of the trajectory ``S``, ``T`` into ``g, Om, b, R, d``; returns
     ``(cost (24a), active-constraint bit mask)``.
 
-    ``HM`` (N+1,) or empty: the penalty Hessian's active set per stage (``hm`` of
-    :func:`_stage`; empty: each stage's own). ``act`` (N+1,) or empty: output, each stage's
-    own active set.
+    ``HM`` (N+1,) or empty: the active set per stage whose penalty pieces the derivatives
+    take (``hm`` of :func:`_stage`; empty: each stage's own). ``act`` (N+1,) or empty:
+    output, each stage's own active set.
     """
     cost = 0.0
     active = 0
@@ -768,7 +769,7 @@ def _corrected_step(
     of its bound, extended over the kink (:func:`_penalty`), as a semismooth Newton step
     chooses its generalised derivative; the cost and the gradient of Armijo's test stay the
     exact ones (``grad``), and the step counts only if it descends along them. Measured on
-    the form-injection cycle: 3.10 -> 2.6 rollouts per step, their p99 14 -> 12 (docs/mpc.md).
+    the form-injection cycle: 3.10 -> 2.64 rollouts per step, their p99 14 -> 11 (docs/mpc.md).
     """
     N = T.shape[0]
     for j in range(N):
@@ -917,8 +918,6 @@ def _iterate_line_search(
             if halvings >= ARMIJO_TRIALS:
                 break
             a *= 0.5
-        if status != RICCATI_OK:
-            break
         if not accepted:  # back to the last iterate, the best one
             for j in range(N):
                 T[j] = T0[j]
