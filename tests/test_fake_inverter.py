@@ -685,9 +685,7 @@ def test_record_csv(
 
 
 def test_watchdog_with_injected_clock(machine: Any, mold: Any, codec: FrameCodec) -> None:
-    channel = f"fi-{os.getpid()}-{time.monotonic_ns()}"
-    bus = can.Bus(interface="virtual", channel=channel, ignore_config=True)
-    probe = can.Bus(interface="virtual", channel=channel, ignore_config=True)
+    bus, probe = _virtual_pair("fi")
     now = [100.0]
     inv = FakeInverter(bus, machine, mold, codec=codec, sync_timeout_ms=50.0, clock=lambda: now[0])
     try:
@@ -725,6 +723,15 @@ def test_watchdog_with_injected_clock(machine: Any, mold: Any, codec: FrameCodec
         probe.shutdown()
 
 
+def _virtual_pair(prefix: str) -> tuple[can.BusABC, can.BusABC]:
+    """Two python-can virtual buses on a channel of their own (the inverter's and a peer)."""
+    channel = f"{prefix}-{os.getpid()}-{time.monotonic_ns()}"
+    return (
+        can.Bus(interface="virtual", channel=channel, ignore_config=True),
+        can.Bus(interface="virtual", channel=channel, ignore_config=True),
+    )
+
+
 def _write(node: Any, index: int, subindex: int, value: int) -> None:
     """What an SDO download does in the node (write callbacks, then the data store)."""
     obj = node.od[index]
@@ -735,9 +742,7 @@ def _write(node: Any, index: int, subindex: int, value: int) -> None:
 def test_pdo_transmission_types_with_injected_clock(
     machine: Any, mold: Any, codec: FrameCodec
 ) -> None:
-    channel = f"fi-pdo-{os.getpid()}-{time.monotonic_ns()}"
-    bus = can.Bus(interface="virtual", channel=channel, ignore_config=True)
-    probe = can.Bus(interface="virtual", channel=channel, ignore_config=True)
+    bus, probe = _virtual_pair("fi-pdo")
     now = [10.0]
     inv = FakeInverter(bus, machine, mold, codec=codec, sync_timeout_ms=None, clock=lambda: now[0])
     drive, sensor = inv.drive_node, inv.sensor_node
@@ -865,9 +870,7 @@ def _feed(
 ) -> tuple[dict[str, list[tuple[int, bytes, bool]]], tuple[Any, ...]]:
     """The frames of :func:`_dispatch_frames` into a fresh inverter by ``handle`` or
     ``handle_raw``: what it sent for each, and its state at the end."""
-    channel = f"fi-raw-{os.getpid()}-{time.monotonic_ns()}"
-    bus = can.Bus(interface="virtual", channel=channel, ignore_config=True)
-    probe = can.Bus(interface="virtual", channel=channel, ignore_config=True)
+    bus, probe = _virtual_pair("fi-raw")
     now = [50.0]
     inv = FakeInverter(bus, machine, mold, codec=codec, sync_timeout_ms=None, clock=lambda: now[0])
     answers = {}
@@ -914,9 +917,7 @@ def test_raw_dispatch_and_handle_agree(machine: Any, mold: Any, codec: FrameCode
 
 
 def test_raw_can_id_and_the_python_can_receive_of_cyclic_io() -> None:
-    channel = f"fi-io-{os.getpid()}-{time.monotonic_ns()}"
-    bus = can.Bus(interface="virtual", channel=channel, ignore_config=True)
-    peer = can.Bus(interface="virtual", channel=channel, ignore_config=True)
+    bus, peer = _virtual_pair("fi-io")
     try:
         send, recv, direct = cyclic_io(bus)
         assert direct is False
@@ -982,9 +983,7 @@ def test_serve_on_the_direct_path_answers_sync_rpdo_and_rtr(
 def test_serve_through_python_can_answers_sync_and_rtr_and_ignores_error_frames(
     machine: Any, mold: Any, codec: FrameCodec
 ) -> None:
-    channel = f"fi-serve-{os.getpid()}-{time.monotonic_ns()}"
-    bus = can.Bus(interface="virtual", channel=channel, ignore_config=True)
-    probe = can.Bus(interface="virtual", channel=channel, ignore_config=True)
+    bus, probe = _virtual_pair("fi-serve")
     inverter = FakeInverter(bus, machine, mold, codec=codec, sync_timeout_ms=None)
 
     def answers(cob: int, n: int = 1) -> list[bytes]:
@@ -1052,9 +1051,7 @@ def test_main_reports_config_errors(capsys: pytest.CaptureFixture[str]) -> None:
 
 
 def test_heartbeat_follows_the_injected_clock(machine: Any, mold: Any, codec: FrameCodec) -> None:
-    channel = f"fi-hb-{os.getpid()}-{time.monotonic_ns()}"
-    bus = can.Bus(interface="virtual", channel=channel, ignore_config=True)
-    probe = can.Bus(interface="virtual", channel=channel, ignore_config=True)
+    bus, probe = _virtual_pair("fi-hb")
     now = [0.0]
     inv = FakeInverter(bus, machine, mold, codec=codec, clock=lambda: now[0])
     try:
