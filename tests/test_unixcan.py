@@ -17,9 +17,11 @@ from pathlib import Path
 import can
 import pytest
 
+from immhil.bus import unixcan
 from immhil.bus.busconfig import load_bus, open_bus, vcan_available
 from immhil.bus.unixcan import (
     OVERRUN_ID,
+    RAW_ERR_FLAG,
     SLOT_FORMAT,
     WIRE_FORMAT,
     UnixCanBus,
@@ -247,6 +249,50 @@ def test_gap_after_the_last_frame_is_reported_when_caught_up(unix_bus_factory: F
     got_quiet = _drain(quiet)
     assert len(got_quiet) == 16 and not any(m.is_error_frame for m in got_quiet)
     assert (quiet.rx_overruns, quiet.rx_lost) == (1, 4), "ignored, but still counted"
+
+
+class _PreemptedAtTheWriteIndex:
+    """A stand-in for the transport's word structs: the receiver's first look at its write
+    index returns that index as it was, and the senders' burst ``burst`` happens right after
+    it, before the receiver reads the drop count (a receiver descheduled there)."""
+
+    def __init__(self, real, mm, state: dict) -> None:
+        self.real, self.mm, self.state = real, mm, state
+
+    def unpack_from(self, buf, offset: int = 0):
+        if self.state["armed"] and buf is self.mm and offset == unixcan._OFF_WRITE:
+            self.state["armed"] = False
+            w = unixcan._U64_REAL.unpack_from(buf, offset)[0]
+            self.state["burst"]()
+            return (w, *self.real.unpack_from(buf, offset)[1:])
+        return self.real.unpack_from(buf, offset)
+
+    def __getattr__(self, name: str):
+        return getattr(self.real, name)
+
+
+@pytest.mark.parametrize("path", ["recv", "recv_raw"])
+def test_a_gap_while_the_receiver_looked_at_an_empty_ring_comes_after_the_frames_before_it(
+    unix_bus_factory: Factory, monkeypatch: pytest.MonkeyPatch, path: str
+) -> None:
+    """CI saw a 64-frame logger get its overrun error frame 64 frames early: senders filled
+    its ring and dropped a frame between its look at the write index and at the drop count."""
+    sender = unix_bus_factory()
+    stuck = unix_bus_factory(rx_buffer_frames=16)
+    state = {"armed": True, "burst": lambda: [sender.send(_msg(0x100 + i)) for i in range(20)]}
+    monkeypatch.setattr(unixcan, "_U64_REAL", unixcan._U64, raising=False)
+    for name in ("_U64", "_U64x2"):
+        real = getattr(unixcan, name)
+        monkeypatch.setattr(unixcan, name, _PreemptedAtTheWriteIndex(real, stuck._ring.mm, state))
+    got = []
+    while (m := getattr(stuck, path)(0)) is not None:
+        if path == "recv_raw":
+            got.append("err" if m[0] & RAW_ERR_FLAG else m[0])
+        else:
+            got.append("err" if m.is_error_frame else m.arbitration_id)
+    assert not state["armed"] and sender.tx_dropped == 4
+    assert got == [0x100 + i for i in range(16)] + ["err"], "the gap is after the 16 frames"
+    assert (stuck.rx_overruns, stuck.rx_lost) == (1, 4)
 
 
 def test_one_order_for_every_receiver_and_the_own_echo(unix_bus_factory: Factory) -> None:

@@ -999,7 +999,7 @@ class UnixCanBus(can.BusABC):
             self._check_open()
         mm, r = ring.mm, self._rd
         w, lost = _U64x2.unpack_from(mm, _OFF_WRITE)
-        if w <= r:
+        if w <= r and (lost <= self._seen_lost or self._nothing_before_the_gap(mm, r)):
             return self._overrun_raw(lost) if lost > self._seen_lost else None
         off = _RING_HEADER + (r % ring.n) * SLOT_FORMAT.size
         lost, ts, _pid, _bus, version, flags, length, reserved, aid = _SLOT_FIELDS.unpack_from(
@@ -1052,6 +1052,20 @@ class UnixCanBus(can.BusABC):
                 return True
         return self._filters is None
 
+    @staticmethod
+    def _nothing_before_the_gap(mm: Any, r: int) -> bool:
+        """Whether a grown drop count, read while the ring looked empty at read index ``r``,
+        is a gap after every frame read so far: the write index read once more is still ``r``.
+
+        Senders may fill the ring and drop a frame between the reader's look at the write
+        index and its look at the drop count (a receiver descheduled there for as long as its
+        buffer takes to fill: seen in CI, with a 64-frame buffer). The frames written before
+        the drop are then in the ring, and the gap comes after them, where their successor's
+        slot (its ``lost`` field) reports it. A drop needs a full ring, so while nothing was
+        written beyond ``r`` every drop came after the frames already read.
+        """
+        return _U64.unpack_from(mm, _OFF_WRITE)[0] <= r
+
     def _overrun_raw(self, lost: int) -> Any:
         """:meth:`_overrun` as a tuple: the overrun error frame's ``can_id``, dlc, data."""
         msg = self._overrun(lost)
@@ -1088,8 +1102,8 @@ class UnixCanBus(can.BusABC):
         (read but filtered or malformed) or None (nothing new)."""
         ring = self._ring
         mm, r = ring.mm, self._rd
-        if _U64.unpack_from(mm, _OFF_WRITE)[0] <= r:
-            lost = _U64.unpack_from(mm, _OFF_LOST)[0]
+        w, lost = _U64x2.unpack_from(mm, _OFF_WRITE)
+        if w <= r and (lost <= self._seen_lost or self._nothing_before_the_gap(mm, r)):
             return self._overrun(lost) if lost > self._seen_lost else None
         off = _RING_HEADER + (r % ring.n) * SLOT_FORMAT.size
         lost, ts, pid, _bus, version, flags, length, reserved, aid, data = SLOT_FORMAT.unpack_from(
