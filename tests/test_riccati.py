@@ -18,6 +18,7 @@ from immhil.control.riccati import (
     RiccatiWorkspace,
     qp_cost,
     riccati_solve,
+    riccati_solve_augmented,
 )
 
 RTOL = 1e-9
@@ -637,3 +638,87 @@ def test_allocation_free() -> None:
         if not was_enabled:
             nrt.memsys_disable_stats()
     assert deltas[0] == deltas[1]
+
+
+# --------------------------------------------------------------------------------------------
+# the augmented model's recursion (riccati_solve_augmented)
+# --------------------------------------------------------------------------------------------
+
+
+def augmented_qp(rng: np.random.Generator, N: int) -> QP:
+    """A random QP with the structure of (29): ``Phi_j = [[A_j, 0, 0], [I, 0, 0], 0]``,
+    ``Gam_j = [B_j, 0, gamma_z]``, and otherwise dense random data (general ``Omega``, ``b``,
+    defects ``c`` in every component)."""
+    qp = random_qp(rng, N, 7)
+    Phi = np.zeros_like(qp.Phi)
+    Gam = np.zeros_like(qp.Gam)
+    for j in range(N):
+        Phi[j, :3, :3] = rng.normal(size=(3, 3)) * rng.uniform(0.3, 1.3)
+        Phi[j, 3:6, :3] = np.eye(3)
+        Gam[j, :3] = rng.normal(size=3)
+        Gam[j, 6] = rng.uniform(0.5, 2.0)
+    return qp._replace(Phi=Phi, Gam=Gam)
+
+
+def _solve_both(qp: QP, r: float) -> tuple[tuple, tuple]:
+    out = []
+    for solve in (riccati_solve, riccati_solve_augmented):
+        ws = RiccatiWorkspace(qp.N, qp.ns)
+        status = solve(*qp, r, ws.ds, ws.dtau, ws.P, ws.p, ws.K, ws.k)
+        out.append((status, ws))
+    return out[0], out[1]
+
+
+@pytest.mark.parametrize("seed", range(8))
+@pytest.mark.parametrize("r", [1.0, 0.95])
+@pytest.mark.parametrize("kind", ["random", "application"])
+def test_the_augmented_recursion_equals_the_general_one(seed: int, r: float, kind: str) -> None:
+    """Same step, Riccati matrices, gains and status as :func:`riccati_solve` on data with
+    the structure (29), with defects and eigenvalue scaling."""
+    rng = np.random.default_rng(seed)
+    N = (1, 2, 6, 6, 12, 24, 48, 6)[seed]
+    qp = augmented_qp(rng, N) if kind == "random" else application_qp(rng, per_stage=True)
+    (s_ref, ref), (s_aug, aug) = _solve_both(qp, r)
+    assert s_ref == s_aug == RICCATI_OK
+    assert_close_per_variable(aug.ds, aug.dtau, ref.ds, ref.dtau)
+    for name in ("P", "p", "K", "k"):
+        a, b = getattr(aug, name), getattr(ref, name)
+        scale = np.maximum(np.abs(b), np.max(np.abs(b)) * 1e-12)
+        assert np.max(np.abs(a - b) / scale) < 1e-9, name
+
+
+def test_the_augmented_recursion_reads_only_the_structures_blocks() -> None:
+    """Entries outside A_j, B_j, gamma_z are not read (garbage there changes nothing), and a
+    change inside them does change the step (the comparison above can fail)."""
+    rng = np.random.default_rng(11)
+    qp = augmented_qp(rng, 6)
+    (_, ref), (_, aug) = _solve_both(qp, 1.0)
+    Phi, Gam = qp.Phi.copy(), qp.Gam.copy()
+    Phi[:, 3:, 3:] = 7.0
+    Phi[:, :3, 3:] = -3.0
+    Gam[:, 3:6] = 5.0
+    ws = RiccatiWorkspace(qp.N, qp.ns)
+    riccati_solve_augmented(Phi, Gam, *qp[2:], 1.0, ws.ds, ws.dtau, ws.P, ws.p, ws.K, ws.k)
+    np.testing.assert_array_equal(ws.dtau, aug.dtau)
+    Phi = qp.Phi.copy()
+    Phi[2, 1, 0] += 0.1
+    riccati_solve_augmented(Phi, qp.Gam, *qp[2:], 1.0, ws.ds, ws.dtau, ws.P, ws.p, ws.K, ws.k)
+    assert np.max(np.abs(ws.dtau - ref.dtau)) > 1e-6
+
+
+def test_the_augmented_recursion_reports_failures_as_the_general_one() -> None:
+    rng = np.random.default_rng(3)
+    qp = augmented_qp(rng, 6)
+    R = qp.R.copy()
+    R[4] = -1e6  # curvature negative at stage 4
+    bad = qp._replace(R=R)
+    (s_ref, ref), (s_aug, aug) = _solve_both(bad, 1.0)
+    assert s_ref == s_aug == RICCATI_NONPOSITIVE_CURVATURE
+    assert not aug.dtau.any() and not aug.ds.any()
+    g = qp.g.copy()
+    g[5, 0] = np.inf
+    (s_ref, _), (s_aug, aug) = _solve_both(qp._replace(g=g), 1.0)
+    assert s_ref == s_aug == RICCATI_NONFINITE
+    ws = RiccatiWorkspace(6, 5)
+    with pytest.raises(ValueError, match="ns = 7"):
+        riccati_solve_augmented(*random_qp(rng, 6, 5), 1.0, ws.ds, ws.dtau, ws.P, ws.p, ws.K, ws.k)

@@ -58,7 +58,7 @@ from immhil.config import IterationScheme, JacobianMode, MPCParams, VelocityBoun
 from immhil.control.controller import Measurement
 from immhil.control.estimator import E_CNO, E_PH, E_VS, E_XPREV, LoadEstimator, estimator_update
 from immhil.control.references import Phase, PhaseLogic, References, interp_time
-from immhil.control.riccati import RICCATI_OK, riccati_solve
+from immhil.control.riccati import RICCATI_OK, riccati_solve, riccati_solve_augmented
 from immhil.plant.model import (
     I_ETA_HM,
     I_P_0,
@@ -776,7 +776,7 @@ def _corrected_step(
         T[j] = T0[j]
     _evaluate(x0, z0, T, c_no, phase, XD, PD, P, W, vx, vv, S, g, Om, b, R, d, tmp, hm, act)
     _adjoint_step_data(N, S, T, c_no, P, W, exact, Phi, Gam, g, d, Pe, Ge, lam, gm, tmp)
-    status = riccati_solve(Phi, Gam, Om, g, b, R, d, C, 1.0, ds, dtau, Pm, pv, K, kv)
+    status = riccati_solve_augmented(Phi, Gam, Om, g, b, R, d, C, 1.0, ds, dtau, Pm, pv, K, kv)
     slope = 0.0  # along the exact gradient, as Armijo's test
     step = 0.0
     for j in range(N):
@@ -859,7 +859,7 @@ def _iterate_line_search(
     while it < n_it:
         it += 1
         _adjoint_step_data(N, S, T, c_no, P, W, exact, Phi, Gam, g, d, Pe, Ge, lam, grad, tmp)
-        status = riccati_solve(Phi, Gam, Om, g, b, R, d, C, 1.0, ds, dtau, Pm, pv, K, kv)
+        status = riccati_solve_augmented(Phi, Gam, Om, g, b, R, d, C, 1.0, ds, dtau, Pm, pv, K, kv)
         if status != RICCATI_OK:
             break
         slope = 0.0
@@ -869,6 +869,21 @@ def _iterate_line_search(
             T0[j] = T[j]
             if abs(dtau[j]) > step:
                 step = abs(dtau[j])
+        if step <= W[W_DTAU]:
+            # converged: the step, below the tolerance, is applied as App. B step 4 applies
+            # it, inputs and states by the QP's increments, without a line search (no
+            # rollout: the linearised states are off the rollout's by O(step^2), ~1e-8); the
+            # cost reported is the model's prediction (-grad^T dtau / 2 at its minimiser).
+            # Saves a rollout with its stage data in every converged step (docs/mpc.md)
+            for j in range(N):
+                T[j] += dtau[j]
+            for j in range(1, n1):
+                for i in range(NS):
+                    S[j, i] += ds[j, i]
+            cost += 0.5 * slope
+            max_dt = step
+            converged = 1.0
+            break
         a = 1.0
         accepted = False
         corrected = 0

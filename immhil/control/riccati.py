@@ -101,6 +101,20 @@ def _check_shapes(
 
 
 @njit(cache=True, error_model="numpy")
+def _check_all(N, ns, Phi, Omega, g, b, R, d, c, r, ds, dtau, P, p, K, k) -> None:
+    """:func:`_check_shapes` of the data, the outputs' shapes and ``0 < r <= 1``."""
+    _check_shapes(N, ns, Phi, Omega, g, b, R, d, c)
+    if ds.shape[0] != N + 1 or ds.shape[1] != ns or dtau.shape[0] != N:
+        raise ValueError("ds must have shape (N+1, ns) and dtau shape (N,)")
+    if P.shape[0] != N + 1 or P.shape[1] != ns or P.shape[2] != ns or p.shape[0] != N + 1:
+        raise ValueError("P must have shape (N+1, ns, ns) and p shape (N+1, ns)")
+    if p.shape[1] != ns or K.shape[0] != N or K.shape[1] != ns or k.shape[0] != N:
+        raise ValueError("p must have shape (N+1, ns), K shape (N, ns) and k shape (N,)")
+    if not (r > 0.0 and r <= 1.0):
+        raise ValueError("r must be in (0, 1]")
+
+
+@njit(cache=True, error_model="numpy")
 def _zero_step(ds: np.ndarray, dtau: np.ndarray) -> None:
     """Set the step to zero (the result handed back on failure)."""
     for j in range(ds.shape[0]):
@@ -337,24 +351,23 @@ def riccati_solve(
     """
     N = Gam.shape[0]
     ns = Gam.shape[1]
-    _check_shapes(N, ns, Phi, Omega, g, b, R, d, c)
-    if ds.shape[0] != N + 1 or ds.shape[1] != ns or dtau.shape[0] != N:
-        raise ValueError("ds must have shape (N+1, ns) and dtau shape (N,)")
-    if P.shape[0] != N + 1 or P.shape[1] != ns or P.shape[2] != ns or p.shape[0] != N + 1:
-        raise ValueError("P must have shape (N+1, ns, ns) and p shape (N+1, ns)")
-    if p.shape[1] != ns or K.shape[0] != N or K.shape[1] != ns or k.shape[0] != N:
-        raise ValueError("p must have shape (N+1, ns), K shape (N, ns) and k shape (N,)")
-    if not (r > 0.0 and r <= 1.0):
-        raise ValueError("r must be in (0, 1]")
+    _check_all(N, ns, Phi, Omega, g, b, R, d, c, r, ds, dtau, P, p, K, k)
     if ns == _NS_APP:  # ns a compile-time constant: unrolled loops, ~1.7x faster solve
         status = _recursion(_NS_APP, r, Phi, Gam, Omega, g, b, R, d, c, ds, dtau, P, p, K, k)
     else:
         status = _recursion(ns, r, Phi, Gam, Omega, g, b, R, d, c, ds, dtau, P, p, K, k)
+    return _checked(status, ds, dtau, K, k)
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _checked(status: int, ds: np.ndarray, dtau: np.ndarray, K: np.ndarray, k: np.ndarray) -> int:
+    """The status of a recursion, ``RICCATI_NONFINITE`` if a result is not finite; the step
+    set to zero on failure."""
+    N = dtau.shape[0]
+    ns = ds.shape[1]
     if status != RICCATI_OK:
         _zero_step(ds, dtau)
         return status
-
-    # ---- finiteness of the results ----------------------------------------------------
     finite = True
     for j in range(N):
         finite = finite and math.isfinite(dtau[j]) and math.isfinite(k[j])
@@ -367,6 +380,192 @@ def riccati_solve(
         _zero_step(ds, dtau)
         return RICCATI_NONFINITE
     return RICCATI_OK
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _recursion_augmented(
+    r: float,
+    Phi: np.ndarray,
+    Gam: np.ndarray,
+    Omega: np.ndarray,
+    g: np.ndarray,
+    b: np.ndarray,
+    R: np.ndarray,
+    d: np.ndarray,
+    c: np.ndarray,
+    ds: np.ndarray,
+    dtau: np.ndarray,
+    P: np.ndarray,
+    p: np.ndarray,
+    K: np.ndarray,
+    k: np.ndarray,
+) -> int:
+    """:func:`_recursion` for the augmented model (29), (33) of the application, written
+    out: ``Phi_j = [[A_j, 0, 0], [I, 0, 0], [0, 0, 0]]``, ``Gam_j = [B_j, 0, gamma_z]`` with the
+    blocks ``x`` (0..2), ``y`` (3..5), ``z`` (6); only ``A_j = Phi[j, :3, :3]``,
+    ``B_j = Gam[j, :3]`` and ``gamma_z = Gam[j, 6]`` are read. Same operations as the
+    general recursion, without the products with the structural zeros and ones:
+    ``Phi^T P Phi`` is the ``x`` block ``A^T P_xx A + A^T P_xy + P_yx A + P_yy`` alone.
+    """
+    N = Gam.shape[0]
+    ri = 1.0 / r
+    ri2 = ri * ri
+    for a in range(7):
+        p[N, a] = g[N, a]
+        for e in range(7):
+            P[N, a, e] = 0.5 * (Omega[N, a, e] + Omega[N, e, a])
+    for j in range(N - 1, -1, -1):
+        Pn = P[j + 1]
+        PG = p[j]  # scratch as in _recursion: P_{j+1} Gam_j, then p_j
+        w = ds[j + 1]  # p_{j+1} - P_{j+1} c_{j+1}
+        h = K[j]
+        gzz = Gam[j, 6]
+        # PG = P Gam = P[:, x] B + P[:, z] gamma_z
+        for a in range(7):
+            acc = Pn[a, 6] * gzz
+            for m in range(3):
+                acc += Pn[a, m] * Gam[j, m]
+            PG[a] = acc
+        # 1/g = R_j + Gam_bar^T P Gam_bar, guarded against its rounding error bound
+        quad = gzz * PG[6]
+        mag = abs(gzz) * (abs(Pn[6, 6] * gzz) + abs(Pn[6, 0] * Gam[j, 0])
+                          + abs(Pn[6, 1] * Gam[j, 1]) + abs(Pn[6, 2] * Gam[j, 2]))  # fmt: skip
+        for a in range(3):
+            quad += Gam[j, a] * PG[a]
+            row = abs(Pn[a, 6] * gzz)
+            for m in range(3):
+                row += abs(Pn[a, m] * Gam[j, m])
+            mag += abs(Gam[j, a]) * row
+        den = R[j] + ri2 * quad
+        if not (den > CURVATURE_RTOL * (abs(R[j]) + ri2 * mag)):
+            return RICCATI_NONPOSITIVE_CURVATURE
+        gj = 1.0 / den
+        # h = b_j + Phi_bar^T P Gam_bar: (Phi^T v)_x = A^T v_x + v_y, 0 elsewhere
+        for a in range(3):
+            acc = PG[3 + a]
+            for m in range(3):
+                acc += Phi[j, m, a] * PG[m]
+            h[a] = b[j, a] + ri2 * acc
+        for a in range(3, 7):
+            h[a] = b[j, a]
+        # w = p_{j+1} - P c_{j+1}
+        for a in range(7):
+            acc = 0.0
+            for m in range(7):
+                acc += Pn[a, m] * c[j + 1, m]
+            w[a] = p[j + 1, a] - acc
+        # q = d_j + Gam_bar^T w
+        acc = gzz * w[6]
+        for a in range(3):
+            acc += Gam[j, a] * w[a]
+        gq = gj * (d[j] + ri * acc)
+        # p_j = g_j + Phi_bar^T w - g q h
+        for a in range(3):
+            acc = w[3 + a]
+            for m in range(3):
+                acc += Phi[j, m, a] * w[m]
+            p[j, a] = g[j, a] + ri * acc - gq * h[a]
+        for a in range(3, 7):
+            p[j, a] = g[j, a] - gq * h[a]
+        # P_j = Omega_j + Phi_bar^T P Phi_bar - g h h^T (lower triangle, mirrored below);
+        # Phi^T P Phi is the x block A^T (P_xx A + P_xy) + (P_yx A + P_yy)
+        for e in range(7):
+            for a in range(e, 7):
+                val = 0.5 * (Omega[j, a, e] + Omega[j, e, a]) - gj * h[a] * h[e]
+                P[j, a, e] = val
+        for e in range(3):
+            # column e of Q = P_xx A[:, e] + P_xy[:, e] and of P_yx A[:, e] + P_yy[:, e]
+            qx0 = Pn[0, 3 + e]
+            qx1 = Pn[1, 3 + e]
+            qx2 = Pn[2, 3 + e]
+            qy0 = Pn[3, 3 + e]
+            qy1 = Pn[4, 3 + e]
+            qy2 = Pn[5, 3 + e]
+            for m in range(3):
+                am = Phi[j, m, e]
+                qx0 += Pn[0, m] * am
+                qx1 += Pn[1, m] * am
+                qx2 += Pn[2, m] * am
+                qy0 += Pn[3, m] * am
+                qy1 += Pn[4, m] * am
+                qy2 += Pn[5, m] * am
+            for a in range(e, 3):
+                val = Phi[j, 0, a] * qx0 + Phi[j, 1, a] * qx1 + Phi[j, 2, a] * qx2
+                if a == 0:
+                    val += qy0
+                elif a == 1:
+                    val += qy1
+                else:
+                    val += qy2
+                P[j, a, e] += ri2 * val
+        for e in range(7):
+            for a in range(e + 1, 7):
+                P[j, e, a] = P[j, a, e]
+        for a in range(7):
+            K[j, a] = gj * h[a]
+        k[j] = gq
+    # forward: dtau_j = -K_j^T ds_j - k_j, ds_{j+1} = -c_{j+1} + Phi_j ds_j + Gam_j dtau_j
+    for a in range(7):
+        ds[0, a] = 0.0
+    for j in range(N):
+        acc = 0.0
+        for a in range(7):
+            acc += K[j, a] * ds[j, a]
+        u = -acc - k[j]
+        dtau[j] = u
+        x0 = ds[j, 0]
+        x1 = ds[j, 1]
+        x2 = ds[j, 2]
+        for a in range(3):
+            ds[j + 1, a] = (
+                -c[j + 1, a]
+                + Phi[j, a, 0] * x0
+                + Phi[j, a, 1] * x1
+                + Phi[j, a, 2] * x2
+                + Gam[j, a] * u
+            )
+        ds[j + 1, 3] = -c[j + 1, 3] + x0
+        ds[j + 1, 4] = -c[j + 1, 4] + x1
+        ds[j + 1, 5] = -c[j + 1, 5] + x2
+        ds[j + 1, 6] = -c[j + 1, 6] + Gam[j, 6] * u
+    return RICCATI_OK
+
+
+@njit(cache=True, error_model="numpy")
+def riccati_solve_augmented(
+    Phi: np.ndarray,
+    Gam: np.ndarray,
+    Omega: np.ndarray,
+    g: np.ndarray,
+    b: np.ndarray,
+    R: np.ndarray,
+    d: np.ndarray,
+    c: np.ndarray,
+    r: float,
+    ds: np.ndarray,
+    dtau: np.ndarray,
+    P: np.ndarray,
+    p: np.ndarray,
+    K: np.ndarray,
+    k: np.ndarray,
+) -> int:
+    """:func:`riccati_solve` for stage data with the structure of the augmented model (29):
+    arguments, results and status as there, ``ns = 7``.
+
+    ``Phi_j = [[A_j, 0, 0], [I, 0, 0], [0, 0, 0]]`` and ``Gam_j = [B_j, 0, gamma_z]`` (the
+    ``y_{j+1} = x_j`` and ``z_{j+1} = tau_j`` rows of (28)); the entries outside ``A_j``,
+    ``B_j`` and ``gamma_z`` are not read, so data without this structure give a wrong result
+    silently. :func:`immhil.control.mpc.ocp_solve` writes exactly this structure. The
+    general recursion spends most of its products on the structural zeros and ones; this
+    one skips them (tests/test_riccati.py checks it against :func:`riccati_solve`).
+    """
+    N = Gam.shape[0]
+    ns = Gam.shape[1]
+    if ns != 7:
+        raise ValueError("the augmented model has ns = 7 states")
+    _check_all(N, ns, Phi, Omega, g, b, R, d, c, r, ds, dtau, P, p, K, k)
+    status = _recursion_augmented(r, Phi, Gam, Omega, g, b, R, d, c, ds, dtau, P, p, K, k)
+    return _checked(status, ds, dtau, K, k)
 
 
 @njit(cache=True, error_model="numpy")
