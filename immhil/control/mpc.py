@@ -537,7 +537,7 @@ def _evaluate(x0, z0, T, c_no, phase, XD, PD, P, W, vx, vv, S, g, Om, b, R, d, t
 @njit(cache=True, error_model="numpy", inline="always")
 def aux_size(N: int) -> int:
     """Length of the work vector ``aux`` of :func:`ocp_solve` (the line search's arrays)."""
-    return NS * NS + NS + (N + 1) * NS + 4 * N + 3 * (N + 1)
+    return 2 * (N + 1) * NS + 4 * N + 3 * (N + 1) + N * NX * NX + N * NX
 
 
 @njit(cache=True, error_model="numpy", inline="always")
@@ -686,7 +686,8 @@ def _iterate_paper(
 
 
 @njit(cache=True, error_model="numpy", inline="always")
-def _adjoint_step_data(N, S, T, c_no, P, W, exact, Phi, Gam, g, d, Pe, Ge, lam, grad, tmp):
+def _adjoint_step_data(N, S, T, c_no, P, W, exact, Phi, Gam, g, d, JA, JB, cached, lam, grad,
+                       tmp):  # fmt: skip
     """Exact gradient of the single-shooting cost and the QP data of the model step.
 
     Backward sweep with the stage Jacobians (30) at the trajectory: ``lambda_N = g_N``,
@@ -699,8 +700,10 @@ def _adjoint_step_data(N, S, T, c_no, P, W, exact, Phi, Gam, g, d, Pe, Ge, lam, 
 
     Only the ``x`` block of (33) depends on the point (``Phi = [[I + T_p A, 0, 0], [I, 0, 0],
     [0, 0, 0]]``, ``Gam = [T_p B, 0, 1]``, normalised as :func:`_linearise`), so only that block
-    is computed (``Pe`` (3, 3), ``Ge`` (3,)) and corrected; the rest of ``Phi``, ``Gam`` keeps
-    the pattern :func:`ocp_solve` wrote.
+    is computed (``JA[j]`` (3, 3), ``JB[j]`` (3,)) and corrected; the rest of
+    ``Phi``, ``Gam`` keeps the pattern :func:`ocp_solve` wrote. ``cached``: ``JA``, ``JB``
+    already hold the Jacobians of this trajectory (the line search's correction, from the
+    iterate again), which are then not evaluated once more.
     """
     Tp = W[W_TS] * W[W_NP]
     A3 = tmp[5:8]
@@ -709,33 +712,34 @@ def _adjoint_step_data(N, S, T, c_no, P, W, exact, Phi, Gam, g, d, Pe, Ge, lam, 
     for i in range(NS):
         lam[N, i] = g[N, i]
     for j in range(N - 1, -1, -1):
-        xs[0] = S[j, 0] * W[W_XREF]
-        xs[1] = S[j, 1] * W[W_PREF]
-        xs[2] = S[j, 2] * W[W_NREF]
-        reduced_jacobian(xs, T[j] * W[W_TAUREF], c_no, P, A3, B3)
-        for i in range(NX):
-            Si = W[W_XREF + i]  # x_ref, p_ref, n_ref are consecutive in W
-            Ge[i] = Tp * B3[i] * W[W_TAUREF] / Si
-            for m in range(NX):
-                Pe[i, m] = (1.0 if i == m else 0.0) + Tp * A3[i, m] * W[W_XREF + m] / Si
+        if not cached:
+            xs[0] = S[j, 0] * W[W_XREF]
+            xs[1] = S[j, 1] * W[W_PREF]
+            xs[2] = S[j, 2] * W[W_NREF]
+            reduced_jacobian(xs, T[j] * W[W_TAUREF], c_no, P, A3, B3)
+            for i in range(NX):
+                Si = W[W_XREF + i]  # x_ref, p_ref, n_ref are consecutive in W
+                JB[j, i] = Tp * B3[i] * W[W_TAUREF] / Si
+                for m in range(NX):
+                    JA[j, i, m] = (1.0 if i == m else 0.0) + Tp * A3[i, m] * W[W_XREF + m] / Si
         if exact:
             for i in range(NX):
-                Gam[j, i] = Ge[i]
+                Gam[j, i] = JB[j, i]
                 for m in range(NX):
-                    Phi[j, i, m] = Pe[i, m]
+                    Phi[j, i, m] = JA[j, i, m]
         ln = lam[j + 1]
         gr = d[j] + ln[IZ]
         dc = 0.0
         for m in range(NX):
-            gr += Ge[m] * ln[m]
-            dc += (Ge[m] - Gam[j, m]) * ln[m]
+            gr += JB[j, m] * ln[m]
+            dc += (JB[j, m] - Gam[j, m]) * ln[m]
         grad[j] = gr
         d[j] += dc
         for i in range(NX):
             acc = ln[IY + i]  # y_{j+1} = x_j
             acm = ln[IY + i]
             for m in range(NX):
-                acc += Pe[m, i] * ln[m]
+                acc += JA[j, m, i] * ln[m]
                 acm += Phi[j, m, i] * ln[m]
             lam[j, i] = g[j, i] + acc
             g[j, i] += acc - acm
@@ -755,7 +759,7 @@ def _differ(a: np.ndarray, b: np.ndarray) -> bool:
 @njit(cache=True, error_model="numpy")
 def _corrected_step(
     x0, z0, T, T0, c_no, phase, XD, PD, P, W, vx, vv, S, Phi, Gam, Om, g, b, R, d, C, ds, dtau,
-    Pm, pv, K, kv, tmp, exact, Pe, Ge, lam, gm, grad, hm, act,
+    Pm, pv, K, kv, tmp, exact, S0, JA, JB, lam, gm, grad, hm, act,
 ):  # fmt: skip
     """The line search's active-set correction: the step from the iterate ``T0`` again, with
     the penalties' derivatives of the active set ``hm`` (a failed full trial's) instead of
@@ -774,8 +778,12 @@ def _corrected_step(
     N = T.shape[0]
     for j in range(N):
         T[j] = T0[j]
-    _evaluate(x0, z0, T, c_no, phase, XD, PD, P, W, vx, vv, S, g, Om, b, R, d, tmp, hm, act)
-    _adjoint_step_data(N, S, T, c_no, P, W, exact, Phi, Gam, g, d, Pe, Ge, lam, gm, tmp)
+    # the iterate's rollout (S0) and Jacobians (JA, JB) are known: only the stage data anew
+    for j in range(N + 1):
+        for i in range(NS):
+            S[j, i] = S0[j, i]
+    _stage_data(N, phase, S, T, XD, PD, W, vx, vv, g, Om, b, R, d, hm, act)
+    _adjoint_step_data(N, S, T, c_no, P, W, exact, Phi, Gam, g, d, JA, JB, True, lam, gm, tmp)
     status = riccati_solve_augmented(Phi, Gam, Om, g, b, R, d, C, 1.0, ds, dtau, Pm, pv, K, kv)
     slope = 0.0  # along the exact gradient, as Armijo's test
     step = 0.0
@@ -826,10 +834,12 @@ def _iterate_line_search(
     n1 = N + 1
     exact = W[W_EXACT] > 0.5
     o = 0
-    Pe = aux[o : o + NX * NX].reshape((NX, NX))
-    o += NS * NS
-    Ge = aux[o : o + NS]
-    o += NS
+    S0 = aux[o : o + n1 * NS].reshape((n1, NS))  # the iterate's rollout
+    o += n1 * NS
+    JA = aux[o : o + N * NX * NX].reshape((N, NX, NX))  # its Jacobians (30) per stage
+    o += N * NX * NX
+    JB = aux[o : o + N * NX].reshape((N, NX))
+    o += N * NX
     lam = aux[o : o + n1 * NS].reshape((n1, NS))
     o += n1 * NS
     grad = aux[o : o + N]
@@ -858,7 +868,8 @@ def _iterate_line_search(
     evals = 0
     while it < n_it:
         it += 1
-        _adjoint_step_data(N, S, T, c_no, P, W, exact, Phi, Gam, g, d, Pe, Ge, lam, grad, tmp)
+        _adjoint_step_data(N, S, T, c_no, P, W, exact, Phi, Gam, g, d, JA, JB, False, lam, grad,
+                           tmp)  # fmt: skip
         status = riccati_solve_augmented(Phi, Gam, Om, g, b, R, d, C, 1.0, ds, dtau, Pm, pv, K, kv)
         if status != RICCATI_OK:
             break
@@ -869,6 +880,9 @@ def _iterate_line_search(
             T0[j] = T[j]
             if abs(dtau[j]) > step:
                 step = abs(dtau[j])
+        for j in range(n1):
+            for i in range(NS):
+                S0[j, i] = S[j, i]
         if step <= W[W_DTAU]:
             # converged: the step, below the tolerance, is applied as App. B step 4 applies
             # it, inputs and states by the QP's increments, without a line search (no
@@ -918,8 +932,8 @@ def _iterate_line_search(
                 for j in range(n1):
                     hm[j] = act_t[j]
                 ok, slope, step = _corrected_step(x0, z0, T, T0, c_no, phase, XD, PD, P, W, vx,
-                    vv, S, Phi, Gam, Om, g, b, R, d, C, ds, dtau, Pm, pv, K, kv, tmp, exact, Pe,
-                    Ge, lam, gm, grad, hm, act)  # fmt: skip
+                    vv, S, Phi, Gam, Om, g, b, R, d, C, ds, dtau, Pm, pv, K, kv, tmp, exact, S0,
+                    JA, JB, lam, gm, grad, hm, act)  # fmt: skip
                 evals += 1
                 if ok:
                     continue
