@@ -50,6 +50,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 from numba import njit
@@ -266,6 +267,45 @@ def _linearise(
     Gam[IZ] = 1.0  # z_{j+1} = tau_j, (28b)
 
 
+class StageWeights(NamedTuple):
+    """The weights and limits of ``W`` that the stage cost (25)-(27) uses, as scalars."""
+
+    R: float
+    G_tau: float
+    Q_xs: float
+    ph_max: float
+    G_ph: float
+    Q_ph: float
+    Q_ph_N: float
+    np_min: float
+    np_max: float
+    G_np: float
+    a_dnp: float
+    """``n_ref / (T_p dn_ref)``: the rate ``(n_p,j - n_p,j-1) / T_p`` in units of dn_ref."""
+    dnp_min: float
+    dnp_max: float
+    G_dnp: float
+    vs_stages: float
+    c_vs: float
+    """``x_ref / (T_p v_ref)``: the velocity ``(x_s,j - x_s,j-1) / T_p`` in units of v_ref."""
+    vs_start: bool
+    x_ref: float
+    inv_v_ref: float
+    G_vs: float
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _stage_weights(W: np.ndarray) -> StageWeights:
+    """:class:`StageWeights` of the parameter vector ``W``."""
+    Tp = W[W_TS] * W[W_NP]
+    return StageWeights(
+        W[W_R], W[W_GTAU], W[W_QXS], W[W_PHMAX], W[W_GPH], W[W_QPH], W[W_QPHN], W[W_NPMIN],
+        W[W_NPMAX], W[W_GNP], W[W_NREF] / (Tp * W[W_DNREF]), W[W_DNPMIN], W[W_DNPMAX],
+        W[W_GDNP], W[W_VS_STAGES], W[W_XREF] / (Tp * W[W_VREF]), W[W_VS_START] > 0.5,
+        W[W_XREF], 1.0 / W[W_VREF], W[W_GVS],
+    )  # fmt: skip
+
+
 @njit(cache=True, error_model="numpy", inline="always")
 def _stage(
     j: int,
@@ -275,7 +315,7 @@ def _stage(
     taut: float,
     xdbar: float,
     pd: float,
-    W: np.ndarray,
+    w: StageWeights,
     vx: np.ndarray,
     vv: np.ndarray,
     g: np.ndarray,
@@ -286,8 +326,10 @@ def _stage(
     """Cost ``J_j`` of (25) / (27) and its derivatives (35) at ``(s_j, tau_j)``, ``s_j = S[j]``.
 
     Writes ``g[j]`` (7,), ``Om[j]`` (7, 7), ``b[j]`` (7,) of the (N+1)-stage arrays and returns
-    ``(J_j, d_j, R_j, active)``. The arrays are indexed in place, not sliced: a row view costs
-    more than the arithmetic of a stage.
+    ``(J_j, d_j, R_j, active)``; ``w`` holds the weights and limits of ``W`` the stage needs
+    (:func:`_stage_weights`, read once per evaluation: loads from ``W`` in the stage loop are
+    repeated after every store, since the compiler cannot exclude aliasing). The arrays are
+    indexed in place, not sliced: a row view costs more than the arithmetic of a stage.
     Stage 0 is Remark 3 (only the smoothness and torque terms; ``g_0 = Om_0 = 0`` by
     Remark 5); stage N has no input (``b_N = d_N = R_N = 0``, Remark 5).
 
@@ -317,7 +359,7 @@ def _stage(
     active = 0
     if j < N:
         # 1/2 R_tau (tau_j - tau_{j-1})^2, tau_{j-1} = z_j (28b); Remark 3 at j = 0
-        Rw = W[W_R]
+        Rw = w.R
         e = taut - S[j, IZ]
         J += 0.5 * Rw * e * e
         d += Rw * e
@@ -327,7 +369,7 @@ def _stage(
             Om[j, IZ, IZ] += Rw
             b[j, IZ] += -Rw
         # P_tau(tau_j), type (23)
-        v, d1, d2, out = _penalty(taut, -1.0, 1.0, W[W_GTAU], hm, ACTIVE_TAU)
+        v, d1, d2, out = _penalty(taut, -1.0, 1.0, w.G_tau, hm, ACTIVE_TAU)
         if out:
             active |= ACTIVE_TAU
         J += v
@@ -339,11 +381,11 @@ def _stage(
     if phase == PHASE_FILL:
         # 1/2 Q_xs (xbar_s^d - x_s)^2, (25)
         e = S[j, 0] - xdbar
-        J += 0.5 * W[W_QXS] * e * e
-        g[j, 0] += W[W_QXS] * e
-        Om[j, 0, 0] += W[W_QXS]
+        J += 0.5 * w.Q_xs * e * e
+        g[j, 0] += w.Q_xs * e
+        Om[j, 0, 0] += w.Q_xs
         # P_ph(p_h), upper limit p_h^max during filling
-        v, d1, d2, out = _penalty(S[j, 1], -1e30, W[W_PHMAX], W[W_GPH], hm, ACTIVE_PH)
+        v, d1, d2, out = _penalty(S[j, 1], -1e30, w.ph_max, w.G_ph, hm, ACTIVE_PH)
         if out:
             active |= ACTIVE_PH
         J += v
@@ -351,23 +393,22 @@ def _stage(
         Om[j, 1, 1] += d2
     else:
         # 1/2 Q_ph,j (p_h^d - p_h)^2, (27)
-        Q = W[W_QPHN] if j == N else W[W_QPH]
+        Q = w.Q_ph_N if j == N else w.Q_ph
         e = S[j, 1] - pd
         J += 0.5 * Q * e * e
         g[j, 1] += Q * e
         Om[j, 1, 1] += Q
     # P_np(n_p), (23)
-    v, d1, d2, out = _penalty(S[j, 2], W[W_NPMIN], W[W_NPMAX], W[W_GNP], hm, ACTIVE_NP)
+    v, d1, d2, out = _penalty(S[j, 2], w.np_min, w.np_max, w.G_np, hm, ACTIVE_NP)
     if out:
         active |= ACTIVE_NP
     J += v
     g[j, 2] += d1
     Om[j, 2, 2] += d2
     # P_dnp((n_p,j - n_p,j-1) / T_p), n_p,j-1 = y_j (28a)
-    Tp = W[W_TS] * W[W_NP]
-    a = W[W_NREF] / (Tp * W[W_DNREF])
+    a = w.a_dnp
     u = (S[j, 2] - S[j, IY + 2]) * a
-    v, d1, d2, out = _penalty(u, W[W_DNPMIN], W[W_DNPMAX], W[W_GDNP], hm, ACTIVE_DNP)
+    v, d1, d2, out = _penalty(u, w.dnp_min, w.dnp_max, w.G_dnp, hm, ACTIVE_DNP)
     if out:
         active |= ACTIVE_DNP
     J += v
@@ -378,16 +419,16 @@ def _stage(
     Om[j, IY + 2, 2] -= d2 * a * a
     Om[j, IY + 2, IY + 2] += d2 * a * a
     # P_vs,j((x_s,j - x_s,j-1) / T_p), one-sided, (26); time-varying weight Gamma_vs,j
-    if j <= W[W_VS_STAGES]:
-        c = W[W_XREF] / (Tp * W[W_VREF])
+    if j <= w.vs_stages:
+        c = w.c_vs
         # v_s^d at the stage start x_s,j-1 (= y_j, where the Euler step (22) evaluates the
         # velocity) or at x_s,j as printed; see config.VelocityBoundPoint
-        start = W[W_VS_START] > 0.5
-        vd, slope = _interp_slope((S[j, IY] if start else S[j, 0]) * W[W_XREF], vx, vv)
-        r = (S[j, 0] - S[j, IY]) * c - vd / W[W_VREF]
+        start = w.vs_start
+        vd, slope = _interp_slope((S[j, IY] if start else S[j, 0]) * w.x_ref, vx, vv)
+        r = (S[j, 0] - S[j, IY]) * c - vd * w.inv_v_ref
         curved = r < 0.0 if hm < 0 else (hm & ACTIVE_VS) != 0
-        G = W[W_GVS]
-        sl = slope * W[W_XREF] / W[W_VREF]  # d(v_s^d / v_ref) / d(x~)
+        G = w.G_vs
+        sl = slope * w.x_ref * w.inv_v_ref  # d(v_s^d / v_ref) / d(x~)
         a0 = c if start else c - sl  # dr / dx~_j
         a1 = -c - sl if start else -c  # dr / dy~_j
         if r < 0.0:
@@ -485,10 +526,11 @@ def _stage_data(
     active = 0
     masked = HM.shape[0] > 0
     record = act.shape[0] > 0
+    w = _stage_weights(W)
     for j in range(N + 1):
         tj = T[j] if j < N else 0.0
         hm = int(HM[j]) if masked else -1
-        Jj, dj, Rj, aj = _stage(j, N, phase, S, tj, XD[j], PD[j], W, vx, vv, g, Om, b, hm)
+        Jj, dj, Rj, aj = _stage(j, N, phase, S, tj, XD[j], PD[j], w, vx, vv, g, Om, b, hm)
         d[j] = dj
         R[j] = Rj
         cost += Jj
