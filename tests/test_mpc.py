@@ -368,7 +368,7 @@ def test_line_search_closed_loop_runs_like_the_papers_scheme(machine, params):
 
 
 def test_controller_step_allocates_no_arrays(tmp_path):
-    """Per step, numba allocates nothing but the 8 meminfo wrappers of the array arguments."""
+    """Per step, numba allocates nothing but the 2 meminfo wrappers of the array arguments."""
     import os
     import subprocess
     import sys
@@ -397,7 +397,7 @@ def test_controller_step_allocates_no_arrays(tmp_path):
         timeout=300,
     )
     alloc, free = map(float, out.stdout.split())
-    assert alloc == 8.0  # one per array argument of mpc_core, nothing inside
+    assert alloc == 2.0  # one per array argument of mpc_core (CB, MB), nothing inside
     assert free == alloc  # and all released
 
 

@@ -57,13 +57,23 @@ from numba import njit
 
 from immhil.config import IterationScheme, JacobianMode, MPCParams, VelocityBoundPoint
 from immhil.control.controller import Measurement
-from immhil.control.estimator import E_CNO, E_PH, E_VS, E_XPREV, LoadEstimator, estimator_update
+from immhil.control.estimator import (
+    E_CNO,
+    E_PH,
+    E_VS,
+    E_XPREV,
+    N_EST_GAINS,
+    N_EST_STATE,
+    LoadEstimator,
+    estimator_update,
+)
 from immhil.control.references import Phase, PhaseLogic, References, interp_time
 from immhil.control.riccati import RICCATI_OK, riccati_solve, riccati_solve_augmented
 from immhil.plant.model import (
     I_ETA_HM,
     I_P_0,
     I_V_TH,
+    N_PARAMS,
     TWO_PI,
     pack_machine,
     reduced_jacobian,
@@ -1191,6 +1201,34 @@ def refs_views(RB: np.ndarray):
     return vx, vv, pt, pp, RB[o : o + nx]
 
 
+def const_buffer(P: np.ndarray, W: np.ndarray, EG: np.ndarray, RB: np.ndarray) -> np.ndarray:
+    """The controller's constants in one flat buffer: machine ``P``, weights ``W``, the load
+    estimator's gains ``EG`` and the references ``RB`` (:func:`refs_buffer`)."""
+    return np.concatenate([P, W, EG, RB])
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def const_views(CB: np.ndarray):
+    """``(P, W, EG, RB)`` as views of :func:`const_buffer`."""
+    o = N_PARAMS + N_W
+    return CB[:N_PARAMS], CB[N_PARAMS:o], CB[o : o + N_EST_GAINS], CB[o + N_EST_GAINS :]
+
+
+def memory_size(N: int, Np: int, Ntd: int) -> int:
+    """Length of the controller's memory buffer of :func:`memory_views`."""
+    return N_EST_STATE + N_INFO + N + Np + Ntd + work_size(N)
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def memory_views(MB: np.ndarray, N: int, Np: int, Ntd: int):
+    """``(ES, info, SB, WB)`` as views of the controller's memory: the load estimator's state,
+    the step's report, the controller state of :func:`state_views` and the work buffer of
+    :func:`work_views`."""
+    o = N_EST_STATE + N_INFO
+    n = N + Np + Ntd
+    return MB[:N_EST_STATE], MB[N_EST_STATE:o], MB[o : o + n], MB[o + n :]
+
+
 @njit(cache=True, error_model="numpy")
 def mpc_core(
     x_s: float,
@@ -1200,27 +1238,27 @@ def mpc_core(
     t_fill: float,
     t_pack: float,
     zi: int,
-    ES: np.ndarray,
-    EG: np.ndarray,
-    SB: np.ndarray,
-    RB: np.ndarray,
-    P: np.ndarray,
-    W: np.ndarray,
-    WB: np.ndarray,
-    info: np.ndarray,
+    CB: np.ndarray,
+    MB: np.ndarray,
 ) -> float:
     """Steps 1 and 3-6 of one MPC sample: estimator, delay compensation, OCP, setpoint.
 
-    ``ES``, ``EG`` are the load estimator's state and gains (:mod:`immhil.control.estimator`),
-    updated here with the measured ``x_s``, ``p_h``, ``n_p``. ``SB`` is the controller state of
-    :func:`state_views` (warm start ``T``, the ring buffer ``ZH`` of ``tau~*_0`` of the last
-    N_p samples with write index ``zi`` (Remark 5), the setpoints ``NPH`` sent in the last
-    N_td samples, updated here), ``RB`` the references of :func:`refs_views`, ``WB`` the work
-    buffer of :func:`work_views`. ``t_fill`` is the time since the start of filling at sample
-    k, ``t_pack`` the time since switch-over. Few, flat arrays keep the call from Python
-    short. Returns ``n_p,k^d`` [rev/s].
+    ``CB`` holds the constants (:func:`const_views`: machine ``P``, weights ``W``, the load
+    estimator's gains ``EG``, the references ``RB`` of :func:`refs_views`), ``MB`` the memory
+    (:func:`memory_views`): the load estimator's state ``ES`` (:mod:`immhil.control.estimator`),
+    updated here with the measured ``x_s``, ``p_h``, ``n_p``; the report ``info``; the
+    controller state ``SB`` of :func:`state_views` (warm start ``T``, the ring buffer ``ZH`` of
+    ``tau~*_0`` of the last N_p samples with write index ``zi`` (Remark 5), the setpoints
+    ``NPH`` sent in the last N_td samples, updated here) and the work buffer ``WB`` of
+    :func:`work_views`. ``t_fill`` is the time since the start of filling at sample k,
+    ``t_pack`` the time since switch-over. Two flat arrays keep the call from Python short:
+    numba unboxes every array argument and wraps it in a new meminfo on each call (measured:
+    15 arguments with 8 arrays 1.05 us, 2 arguments 0.31 us). Returns ``n_p,k^d`` [rev/s].
     """
-    T, ZH, NPH = state_views(SB, int(W[W_N]), int(W[W_NP]), int(W[W_NTD]))
+    P, W, EG, RB = const_views(CB)
+    N_, Np_, Ntd_ = int(W[W_N]), int(W[W_NP]), int(W[W_NTD])
+    ES, info, SB, WB = memory_views(MB, N_, Np_, Ntd_)
+    T, ZH, NPH = state_views(SB, N_, Np_, Ntd_)
     vx, vv, pt, pp, XDT = refs_views(RB)
     N = T.shape[0]
     S, XD, PD, Phi, Gam, Om, g, b, R, d, C, ds, dtau, Pm, pv, K, kv, tmp, aux = work_views(WB, N)
@@ -1411,20 +1449,28 @@ class MPCController:
         m = params.mpc
         T_s = machine.drive.T_s
         self.T_s = T_s
-        self.P = pack_machine(machine)
-        self.W = controller_vector(machine, params, scenario.p_limit)
         self.refs = References(scenario, T_s)
         self.logic = PhaseLogic(scenario, T_s)
-        self.estimator = LoadEstimator(machine, params.estimator, T_s)
+        est = LoadEstimator(machine, params.estimator, T_s)
+        self.estimator = est
         N, Np, Ntd = m.N, m.N_p, m.N_td
         self.N = N
-        # state of the controller, explicit
-        self.SB = np.zeros(N + Np + Ntd)
+        # the constants and the memory of mpc_core, each one buffer; the estimator's state and
+        # gains, the controller state and the work arrays are views of them
+        self.CB = const_buffer(
+            pack_machine(machine),
+            controller_vector(machine, params, scenario.p_limit),
+            est.G,
+            refs_buffer(self.refs),
+        )
+        self.P, self.W, est.G, self.RB = const_views(self.CB)
+        self.MB = np.zeros(memory_size(N, Np, Ntd))
+        ES, self.info, self.SB, self.WB = memory_views(self.MB, N, Np, Ntd)
+        ES[:] = est.S
+        est.S = ES
         # tau~_{j|k}; tau~*_0 of the last N_p samples; n_p^d sent in the last N_td samples
         self.T, self.ZH, self.NPH = state_views(self.SB, N, Np, Ntd)
-        self.RB = refs_buffer(self.refs)
-        # work arrays (no allocation per step): one buffer, viewed as the OCP's arrays
-        self.WB = np.zeros(work_size(N))
+        # work arrays (no allocation per step), views of the work buffer
         (
             self.S,
             self.XD,
@@ -1446,7 +1492,6 @@ class MPCController:
             self.tmp,
             self.aux,
         ) = work_views(self.WB, N)
-        self.info = np.zeros(N_INFO)
         self.vx = self.refs.vx
         self.vv = self.refs.vv
         self._k: int | None = None
@@ -1517,8 +1562,7 @@ class MPCController:
             return 0.0
         n_d = mpc_core(
             m.x_s, m.p_h, m.n_p, PHASE_FILL if phase is Phase.FILL else PHASE_PACK, k * self.T_s,
-            self.logic.t_pack(k), self._zi, self.estimator.S, self.estimator.G, self.SB,
-            self.RB, self.P, self.W, self.WB, self.info,
+            self.logic.t_pack(k), self._zi, self.CB, self.MB,
         )  # fmt: skip
         zi = self._zi
         self._zi = (zi + 1) % self.ZH.size
@@ -1546,6 +1590,7 @@ class MPCController:
 __all__ = [
     "MPCController",
     "MPCStepInfo",
+    "const_buffer",
     "controller_vector",
     "aux_size",
     "delay_compensation",
