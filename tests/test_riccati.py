@@ -18,7 +18,6 @@ from immhil.control.riccati import (
     RiccatiWorkspace,
     qp_cost,
     riccati_solve,
-    riccati_solve_augmented,
 )
 
 RTOL = 1e-9
@@ -641,7 +640,7 @@ def test_allocation_free() -> None:
 
 
 # --------------------------------------------------------------------------------------------
-# the augmented model's recursion (riccati_solve_augmented)
+# the augmented model's recursion (riccati_solve(..., augmented=True))
 # --------------------------------------------------------------------------------------------
 
 
@@ -662,10 +661,9 @@ def augmented_qp(rng: np.random.Generator, N: int) -> QP:
 
 def _solve_both(qp: QP, r: float) -> tuple[tuple, tuple]:
     out = []
-    for solve in (riccati_solve, riccati_solve_augmented):
+    for augmented in (False, True):
         ws = RiccatiWorkspace(qp.N, qp.ns)
-        status = solve(*qp, r, ws.ds, ws.dtau, ws.P, ws.p, ws.K, ws.k)
-        out.append((status, ws))
+        out.append((ws.solve(*qp, r, augmented=augmented), ws))
     return out[0], out[1]
 
 
@@ -673,7 +671,7 @@ def _solve_both(qp: QP, r: float) -> tuple[tuple, tuple]:
 @pytest.mark.parametrize("r", [1.0, 0.95])
 @pytest.mark.parametrize("kind", ["random", "application"])
 def test_the_augmented_recursion_equals_the_general_one(seed: int, r: float, kind: str) -> None:
-    """Same step, Riccati matrices, gains and status as :func:`riccati_solve` on data with
+    """Same step, Riccati matrices, gains and status as the general recursion on data with
     the structure (29), with defects and eigenvalue scaling."""
     rng = np.random.default_rng(seed)
     N = (1, 2, 6, 6, 12, 24, 48, 6)[seed]
@@ -698,11 +696,11 @@ def test_the_augmented_recursion_reads_only_the_structures_blocks() -> None:
     Phi[:, :3, 3:] = -3.0
     Gam[:, 3:6] = 5.0
     ws = RiccatiWorkspace(qp.N, qp.ns)
-    riccati_solve_augmented(Phi, Gam, *qp[2:], 1.0, ws.ds, ws.dtau, ws.P, ws.p, ws.K, ws.k)
+    ws.solve(Phi, Gam, *qp[2:], 1.0, augmented=True)
     np.testing.assert_array_equal(ws.dtau, aug.dtau)
     Phi = qp.Phi.copy()
     Phi[2, 1, 0] += 0.1
-    riccati_solve_augmented(Phi, qp.Gam, *qp[2:], 1.0, ws.ds, ws.dtau, ws.P, ws.p, ws.K, ws.k)
+    ws.solve(Phi, qp.Gam, *qp[2:], 1.0, augmented=True)
     assert np.max(np.abs(ws.dtau - ref.dtau)) > 1e-6
 
 
@@ -721,4 +719,4 @@ def test_the_augmented_recursion_reports_failures_as_the_general_one() -> None:
     assert s_ref == s_aug == RICCATI_NONFINITE
     ws = RiccatiWorkspace(6, 5)
     with pytest.raises(ValueError, match="ns = 7"):
-        riccati_solve_augmented(*random_qp(rng, 6, 5), 1.0, ws.ds, ws.dtau, ws.P, ws.p, ws.K, ws.k)
+        ws.solve(*random_qp(rng, 6, 5), 1.0, augmented=True)

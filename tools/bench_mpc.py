@@ -291,18 +291,30 @@ class GapRecorder:
         self.rows.append(row)
 
 
-def riccati_us(ctrl: mpc.MPCController, repeat: int = 2000) -> float:
-    """Median time of one ``riccati_solve`` on the controller's data of its last step [us]."""
+@njit(cache=True)
+def _riccati_calls(augmented, n, Phi, Gam, Om, g, b, R, d, C, r, ds, dtau, Pm, pv, K, kv) -> int:
+    """``n`` calls of the controller's Riccati recursion in a numba loop (no Python between)."""
+    status = 0
+    for _ in range(n):
+        status |= riccati_solve(Phi, Gam, Om, g, b, R, d, C, r, ds, dtau, Pm, pv, K, kv, augmented)
+    return status
+
+
+def riccati_us(ctrl: mpc.MPCController, blocks: int = 200, calls: int = 50) -> float:
+    """Median time of one Riccati recursion, the one the controller runs (``augmented`` in
+    the line search, the general one in App. B as printed),
+    on the data of its last step, timed in blocks of ``calls`` calls in a numba loop [us]."""
     c = ctrl
-    args = (c.Phi, c.Gam, c.Om, c.g, c.b, c.R, c.d, c.C, float(c.W[mpc.W_REIG]), c.ds, c.dtau,
-            c.Pm, c.pv, c.K, c.kv)  # fmt: skip
-    riccati_solve(*args)
-    t = np.empty(repeat)
+    augmented = int(c.W[mpc.W_SCHEME]) == mpc.SCHEME_LINE_SEARCH
+    r = 1.0 if augmented else float(c.W[mpc.W_REIG])
+    args = (c.Phi, c.Gam, c.Om, c.g, c.b, c.R, c.d, c.C, r, c.ds, c.dtau, c.Pm, c.pv, c.K, c.kv)
+    _riccati_calls(augmented, 1, *args)
+    t = np.empty(blocks)
     clock = time.perf_counter_ns
-    for i in range(repeat):
+    for i in range(blocks):
         t0 = clock()
-        riccati_solve(*args)
-        t[i] = clock() - t0
+        _riccati_calls(augmented, calls, *args)
+        t[i] = (clock() - t0) / calls
     return float(np.median(t)) / 1e3
 
 
@@ -342,7 +354,7 @@ def _print_human(s: dict, it: np.ndarray, params: object, name: str) -> None:
     hist = np.bincount(it)
     print("  iterations histogram: " + ", ".join(f"{i}: {c}" for i, c in enumerate(hist) if c))
     print(f"  iterations mean {s['iterations']['mean']:.2f}, max {s['iterations']['max']}")
-    print(f"  one Riccati recursion (riccati_solve alone): median {s['riccati_us_median']:.2f} us")
+    print(f"  one Riccati recursion alone (numba loop): median {s['riccati_us_median']:.2f} us")
     if "gap" in s:
         g = s["gap"]
         print(

@@ -68,7 +68,7 @@ from immhil.control.estimator import (
     estimator_update,
 )
 from immhil.control.references import Phase, PhaseLogic, References, interp_time
-from immhil.control.riccati import RICCATI_OK, riccati_solve, riccati_solve_augmented
+from immhil.control.riccati import RICCATI_OK, riccati_solve
 from immhil.plant.model import (
     I_ETA_HM,
     I_P_0,
@@ -836,7 +836,7 @@ def _corrected_step(
             S[j, i] = S0[j, i]
     _stage_data(N, phase, S, T, XD, PD, W, vx, vv, g, Om, b, R, d, hm, act)
     _adjoint_step_data(N, S, T, c_no, P, W, exact, Phi, Gam, g, d, JA, JB, True, lam, gm, tmp)
-    status = riccati_solve_augmented(Phi, Gam, Om, g, b, R, d, C, 1.0, ds, dtau, Pm, pv, K, kv)
+    status = riccati_solve(Phi, Gam, Om, g, b, R, d, C, 1.0, ds, dtau, Pm, pv, K, kv, True)
     slope = 0.0  # along the exact gradient, as Armijo's test
     step = 0.0
     for j in range(N):
@@ -922,7 +922,7 @@ def _iterate_line_search(
         it += 1
         _adjoint_step_data(N, S, T, c_no, P, W, exact, Phi, Gam, g, d, JA, JB, False, lam, grad,
                            tmp)  # fmt: skip
-        status = riccati_solve_augmented(Phi, Gam, Om, g, b, R, d, C, 1.0, ds, dtau, Pm, pv, K, kv)
+        status = riccati_solve(Phi, Gam, Om, g, b, R, d, C, 1.0, ds, dtau, Pm, pv, K, kv, True)
         if status != RICCATI_OK:
             break
         slope = 0.0
@@ -935,12 +935,17 @@ def _iterate_line_search(
         for j in range(n1):
             for i in range(NS):
                 S0[j, i] = S[j, i]
-        if step <= W[W_DTAU]:
+        inside = True  # the converged step leaves every input inside |tau~| <= 1
+        for j in range(N):
+            if abs(T[j] + dtau[j]) > 1.0:
+                inside = False
+        if step <= W[W_DTAU] and inside:
             # converged: the step, below the tolerance, is applied as App. B step 4 applies
             # it, inputs and states by the QP's increments, without a line search (no
             # rollout: the linearised states are off the rollout's by O(step^2), ~1e-8); the
-            # cost reported is the model's prediction (-grad^T dtau / 2 at its minimiser).
-            # Saves a rollout with its stage data in every converged step (docs/mpc.md)
+            # cost reported is the model's prediction, cost + grad^T dtau / 2 at its minimiser.
+            # Saves a rollout with its stage data in every converged step (docs/mpc.md). A
+            # step onto the torque box takes the trial below (projected, rolled out)
             for j in range(N):
                 T[j] += dtau[j]
             for j in range(1, n1):

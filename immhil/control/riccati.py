@@ -296,6 +296,7 @@ def riccati_solve(
     p: np.ndarray,
     K: np.ndarray,
     k: np.ndarray,
+    augmented: bool = False,
 ) -> int:
     """Solve the QP (36) by the Riccati recursion of App. B (allocation free).
 
@@ -335,6 +336,15 @@ def riccati_solve(
         ``dtau_j = -K_j^T ds_j - k_j``.
     k : ndarray, shape (N,)
         Output: feedforward terms ``k_j = g q``.
+    augmented : bool
+        The data have the structure of the augmented model (29), ``ns = 7``:
+        ``Phi_j = [[A_j, 0, 0], [I, 0, 0], [0, 0, 0]]`` and ``Gam_j = [B_j, 0, gamma_z]`` (the
+        ``y_{j+1} = x_j`` and ``z_{j+1} = tau_j`` rows of (28)), which
+        :func:`immhil.control.mpc.ocp_solve` writes. The recursion written out for it
+        (:func:`_recursion_augmented`) skips the products with the structural zeros and ones,
+        on which the general one spends most of its work (1.65 -> 1.08 us at N = 6, in a
+        numba loop); it reads only ``A_j``, ``B_j`` and ``gamma_z``, so data without the
+        structure give a wrong result silently. Same results otherwise (tests/test_riccati.py).
 
     Returns
     -------
@@ -347,12 +357,17 @@ def riccati_solve(
     Raises
     ------
     ValueError
-        If a shape does not match (36) or ``r`` is not in ``(0, 1]``.
+        If a shape does not match (36) or ``r`` is not in ``(0, 1]`` (or ``ns != 7`` with
+        ``augmented``).
     """
     N = Gam.shape[0]
     ns = Gam.shape[1]
     _check_all(N, ns, Phi, Omega, g, b, R, d, c, r, ds, dtau, P, p, K, k)
-    if ns == _NS_APP:  # ns a compile-time constant: unrolled loops, ~1.7x faster solve
+    if augmented:
+        if ns != _NS_APP:
+            raise ValueError("the augmented model has ns = 7 states")
+        status = _recursion_augmented(r, Phi, Gam, Omega, g, b, R, d, c, ds, dtau, P, p, K, k)
+    elif ns == _NS_APP:  # ns a compile-time constant: unrolled loops, ~1.7x faster solve
         status = _recursion(_NS_APP, r, Phi, Gam, Omega, g, b, R, d, c, ds, dtau, P, p, K, k)
     else:
         status = _recursion(ns, r, Phi, Gam, Omega, g, b, R, d, c, ds, dtau, P, p, K, k)
@@ -532,43 +547,6 @@ def _recursion_augmented(
 
 
 @njit(cache=True, error_model="numpy")
-def riccati_solve_augmented(
-    Phi: np.ndarray,
-    Gam: np.ndarray,
-    Omega: np.ndarray,
-    g: np.ndarray,
-    b: np.ndarray,
-    R: np.ndarray,
-    d: np.ndarray,
-    c: np.ndarray,
-    r: float,
-    ds: np.ndarray,
-    dtau: np.ndarray,
-    P: np.ndarray,
-    p: np.ndarray,
-    K: np.ndarray,
-    k: np.ndarray,
-) -> int:
-    """:func:`riccati_solve` for stage data with the structure of the augmented model (29):
-    arguments, results and status as there, ``ns = 7``.
-
-    ``Phi_j = [[A_j, 0, 0], [I, 0, 0], [0, 0, 0]]`` and ``Gam_j = [B_j, 0, gamma_z]`` (the
-    ``y_{j+1} = x_j`` and ``z_{j+1} = tau_j`` rows of (28)); the entries outside ``A_j``,
-    ``B_j`` and ``gamma_z`` are not read, so data without this structure give a wrong result
-    silently. :func:`immhil.control.mpc.ocp_solve` writes exactly this structure. The
-    general recursion spends most of its products on the structural zeros and ones; this
-    one skips them (tests/test_riccati.py checks it against :func:`riccati_solve`).
-    """
-    N = Gam.shape[0]
-    ns = Gam.shape[1]
-    if ns != 7:
-        raise ValueError("the augmented model has ns = 7 states")
-    _check_all(N, ns, Phi, Omega, g, b, R, d, c, r, ds, dtau, P, p, K, k)
-    status = _recursion_augmented(r, Phi, Gam, Omega, g, b, R, d, c, ds, dtau, P, p, K, k)
-    return _checked(status, ds, dtau, K, k)
-
-
-@njit(cache=True, error_model="numpy")
 def qp_cost(
     ds: np.ndarray,
     dtau: np.ndarray,
@@ -689,13 +667,16 @@ class RiccatiWorkspace:
         d: np.ndarray,
         c: np.ndarray,
         r: float = 1.0,
+        *,
+        augmented: bool = False,
     ) -> int:
         """Run :func:`riccati_solve` into this workspace.
 
         Parameters
         ----------
-        Phi, Gam, Omega, g, b, R, d, c, r
-            Stage data of (36) and the radius ``r``, as in :func:`riccati_solve`.
+        Phi, Gam, Omega, g, b, R, d, c, r, augmented
+            Stage data of (36), the radius ``r`` and the structure, as in
+            :func:`riccati_solve`.
 
         Returns
         -------
@@ -704,5 +685,5 @@ class RiccatiWorkspace:
         """
         return riccati_solve(
             Phi, Gam, Omega, g, b, R, d, c, r,
-            self.ds, self.dtau, self.P, self.p, self.K, self.k,
+            self.ds, self.dtau, self.P, self.p, self.K, self.k, augmented,
         )  # fmt: skip
