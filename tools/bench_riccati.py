@@ -6,7 +6,7 @@ itself), and (b) as individual Python calls of the njit function and of
 :meth:`RiccatiWorkspace.solve` (the real use: dispatch and array unboxing included), timed
 with ``time.perf_counter_ns``. Prints median, p99 and max in microseconds.
 
-Usage: ``python tools/bench_riccati.py [--calls 20000] [--seed 0]``
+Usage: ``python tools/bench_riccati.py [--calls 20000] [--seed 0] [--augmented]``
 """
 
 from __future__ import annotations
@@ -59,22 +59,33 @@ def _timed_loop(  # noqa: PLR0913
     p: np.ndarray,
     K: np.ndarray,
     k: np.ndarray,
+    augmented: bool,
 ) -> int:
     """Call ``riccati_solve`` ``n`` times, storing each call's duration in ``out_ns``."""
     failures = 0
     for i in range(n):
         t0 = _now_ns(ts)
-        status = riccati_solve(Phi, Gam, Omega, g, b, R, d, c, r, ds, dtau, P, p, K, k)
+        status = riccati_solve(Phi, Gam, Omega, g, b, R, d, c, r, ds, dtau, P, p, K, k, augmented)
         out_ns[i] = _now_ns(ts) - t0
         failures += status != 0
     return failures
 
 
-def make_qp(rng: np.random.Generator, N: int, ns: int) -> tuple[np.ndarray, ...]:
-    """Random well-posed stage data of (36) (values do not affect the run time)."""
+def make_qp(
+    rng: np.random.Generator, N: int, ns: int, augmented: bool = False
+) -> tuple[np.ndarray, ...]:
+    """Random well-posed stage data of (36) (values do not affect the run time); with
+    ``augmented`` the structure of (29): ``Phi = [[A, 0, 0], [I, 0, 0], 0]``,
+    ``Gam = [B, 0, 1]``."""
     Phi = np.ascontiguousarray(np.broadcast_to(np.eye(ns) + 0.1 * rng.normal(size=(ns, ns)),
                                                (N, ns, ns)))  # fmt: skip
     Gam = np.ascontiguousarray(np.broadcast_to(rng.normal(size=ns), (N, ns)))
+    if augmented:
+        Phi[:, :, 3:] = 0.0
+        Phi[:, 3:, :] = 0.0
+        Phi[:, 3:6, :3] = np.eye(3)
+        Gam[:, 3:] = 0.0
+        Gam[:, 6] = 1.0
     M = rng.normal(size=(N + 1, ns, ns))
     Omega = M @ M.transpose(0, 2, 1) + 0.1 * np.eye(ns)
     g = rng.normal(size=(N + 1, ns))
@@ -100,31 +111,36 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--calls", type=int, default=20000)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--r", type=float, default=1.0)
+    ap.add_argument(
+        "--augmented", action="store_true",
+        help="data of the augmented model (29) and its recursion, as the MPC's line search",
+    )  # fmt: skip
     args = ap.parse_args(argv)
     n = args.calls
+    aug = args.augmented
 
-    qp = make_qp(np.random.default_rng(args.seed), N_STAGES, N_STATES)
+    qp = make_qp(np.random.default_rng(args.seed), N_STAGES, N_STATES, aug)
     ws = RiccatiWorkspace(N_STAGES, N_STATES)
     outs = (ws.ds, ws.dtau, ws.P, ws.p, ws.K, ws.k)
     ts = np.zeros(2, dtype=np.int64)
     t_loop = np.zeros(n, dtype=np.int64)
 
     # warm-up (compilation / cache load, caches, branch predictors)
-    _timed_loop(1000, t_loop, ts, *qp, args.r, *outs)
+    _timed_loop(1000, t_loop, ts, *qp, args.r, *outs, aug)
     for _ in range(1000):
-        riccati_solve(*qp, args.r, *outs)
-        ws.solve(*qp, args.r)
+        riccati_solve(*qp, args.r, *outs, aug)
+        ws.solve(*qp, args.r, augmented=aug)
 
     gc_was_enabled = gc.isenabled()
     gc.disable()
     try:
-        assert _timed_loop(n, t_loop, ts, *qp, args.r, *outs) == 0
+        assert _timed_loop(n, t_loop, ts, *qp, args.r, *outs, aug) == 0
 
         t_call = np.zeros(n, dtype=np.int64)
         clock = time.perf_counter_ns
         for i in range(n):
             t0 = clock()
-            riccati_solve(*qp, args.r, *outs)
+            riccati_solve(*qp, args.r, *outs, aug)
             t_call[i] = clock() - t0
 
         t_ws = np.zeros(n, dtype=np.int64)
@@ -132,7 +148,7 @@ def main(argv: list[str] | None = None) -> None:
         r = args.r
         for i in range(n):
             t0 = clock()
-            ws.solve(Phi, Gam, Omega, g, b, R, d, c, r)
+            ws.solve(Phi, Gam, Omega, g, b, R, d, c, r, augmented=aug)
             t_ws[i] = clock() - t0
 
         t_clock = np.zeros(n, dtype=np.int64)
