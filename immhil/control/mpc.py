@@ -814,8 +814,9 @@ def _corrected_step(
     Pm, pv, K, kv, tmp, exact, S0, JA, JB, lam, gm, grad, hm, act,
 ):  # fmt: skip
     """The line search's active-set correction: the step from the iterate ``T0`` again, with
-    the penalties' derivatives of the active set ``hm`` (a failed full trial's) instead of
-    the iterate's own; returns ``(ok, slope, step)``, ``ok`` when it is a descent direction.
+    the penalties' derivatives of the active set ``hm`` (the penalties active at the iterate
+    or at a failed full trial) instead of the iterate's own; returns ``(ok, slope, step)``,
+    ``ok`` when it is a descent direction.
 
     A full Gauss-Newton step that fails Armijo by orders of magnitude has, as measured on the
     closed loop, crossed kinks of the penalties (23), (26) the model at the iterate does not
@@ -826,6 +827,10 @@ def _corrected_step(
     chooses its generalised derivative; the cost and the gradient of Armijo's test stay the
     exact ones (``grad``), and the step counts only if it descends along them. Measured on
     the form-injection cycle: 3.10 -> 2.64 rollouts per step, their p99 14 -> 11 (docs/mpc.md).
+    The penalties active at the iterate keep their pieces too (the union of both sets): with
+    the trial's set alone, a penalty the trial had left lost its pull in the model, the
+    corrected step was often no descent direction, and the line search halved a full step
+    down to 1/256 (236 halvings in the cycle, 117 with the union; docs/mpc.md).
     """
     N = T.shape[0]
     for j in range(N):
@@ -875,12 +880,13 @@ def _iterate_line_search(
     lands deep in it), accepting the first length with the decrease
     ``ARMIJO_C grad^T (T_trial - T)`` (Armijo along the projection arc). A failed full step
     whose trial has another active set of the penalties than the model is first replaced by
-    the step of the trial's active set (:func:`_corrected_step`, up to :data:`CORRECTIONS`
-    times), then halved. Terminates when the full step moves no input by more than
-    ``dtau_max``, or when a short full step's decrease was predicted by the quadratic model
-    to within ``W[W_DECREASE]`` (default :data:`DECREASE_RTOL`) of the cost (the iterate is
-    then the model's minimiser and the model holds around it), or when no length decreases
-    the cost (the last iterate, the best one, is kept), or after N_it iterations.
+    the step of the union of the iterate's and the trial's active sets (:func:`_corrected_step`,
+    up to :data:`CORRECTIONS` times), then halved. Terminates when the full step moves no
+    input by more than ``dtau_max``, or when a short full step's decrease was predicted by the
+    quadratic model to within ``W[W_DECREASE]`` (default :data:`DECREASE_RTOL`) of the cost
+    (the iterate is then the model's minimiser and the model holds around it), or when no
+    length decreases the cost (the last iterate, the best one, is kept), or after N_it
+    iterations.
     """
     N = T.shape[0]
     n1 = N + 1
@@ -980,14 +986,15 @@ def _iterate_line_search(
                 break
             if a == 1.0 and corrected < CORRECTIONS and _differ(hm, act_t):
                 # the full step crossed kinks of the penalties: the step again with the
-                # trial's active set (_corrected_step), the last direction kept as fallback
+                # penalties active at the iterate or the trial (_corrected_step), the last
+                # direction kept as fallback
                 corrected += 1
                 slope0 = slope
                 step0 = step
                 for j in range(N):
                     dt0[j] = dtau[j]
                 for j in range(n1):
-                    hm[j] = act_t[j]
+                    hm[j] = int(act[j]) | int(act_t[j])
                 ok, slope, step = _corrected_step(x0, z0, T, T0, c_no, phase, XD, PD, P, W, vx,
                     vv, S, Phi, Gam, Om, g, b, R, d, C, ds, dtau, Pm, pv, K, kv, tmp, exact, S0,
                     JA, JB, lam, gm, grad, hm, act)  # fmt: skip
