@@ -295,6 +295,44 @@ def test_a_gap_while_the_receiver_looked_at_an_empty_ring_comes_after_the_frames
     assert (stuck.rx_overruns, stuck.rx_lost) == (1, 4)
 
 
+class _PreemptedAfterTheReadIndex:
+    """The transport's word struct, with a burst of the senders right after the receiver
+    moved its read index (a receiver descheduled there)."""
+
+    def __init__(self, real, mm, burst) -> None:
+        self.real, self.mm, self.burst = real, mm, burst
+
+    def pack_into(self, buf, offset: int, *values) -> None:
+        self.real.pack_into(buf, offset, *values)
+        if self.burst is not None and buf is self.mm and offset == unixcan._OFF_READ:
+            burst, self.burst = self.burst, None
+            burst()
+
+    def __getattr__(self, name: str):
+        return getattr(self.real, name)
+
+
+def test_recv_raw_returns_the_frame_it_read_when_senders_reuse_its_slot_at_once(
+    unix_bus_factory: Factory, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A full ring's oldest slot is free for the senders as soon as the read index passes
+    it: the data must have been taken out before."""
+    sender = unix_bus_factory()
+    stuck = unix_bus_factory(rx_buffer_frames=16)
+    for i in range(16):
+        sender.send(_msg(0x100 + i, bytes([i] * 8)))
+    hook = _PreemptedAfterTheReadIndex(
+        unixcan._U64, stuck._ring.mm, lambda: sender.send(_msg(0x1FF, b"\xee" * 8))
+    )
+    monkeypatch.setattr(unixcan, "_U64", hook)
+    got = [stuck.recv_raw(0) for _ in range(17)]
+    assert hook.burst is None and sender.tx_dropped == 0
+    assert [(g[0], bytes(g[2])) for g in got] == [
+        *[(0x100 + i, bytes([i] * 8)) for i in range(16)],
+        (0x1FF, b"\xee" * 8),
+    ]
+
+
 def test_one_order_for_every_receiver_and_the_own_echo(unix_bus_factory: Factory) -> None:
     """Frames of several senders (threads) reach every receiver in one order, with one
     timestamp each, non-decreasing in that order."""

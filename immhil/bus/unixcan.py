@@ -1007,10 +1007,12 @@ class UnixCanBus(can.BusABC):
         )
         if lost > self._seen_lost:
             return self._overrun_raw(lost)  # the gap comes before this frame
+        # the data out of the slot before the read index frees it for the senders
+        data = mm[off + _DATA_AT : off + _DATA_AT + length]  # (malformed lengths are dropped)
         self._rd = r + 1
         _U64.pack_into(mm, _OFF_READ, r + 1)
         if flags:
-            return self._odd_raw(r, off, ts, version, flags, length, reserved, aid)
+            return self._odd_raw(r, data, ts, version, flags, length, reserved, aid)
         if version != WIRE_VERSION or reserved or length > 8 or aid > 0x7FF:
             self.rx_malformed += 1
             logger.debug("malformed slot %d on %s", r, self.directory)
@@ -1018,10 +1020,10 @@ class UnixCanBus(can.BusABC):
         self.rx_frames += 1
         if self._filters is not None and not self._raw_matches(aid, False):
             return _SKIP
-        return aid, length, mm[off + _DATA_AT : off + _DATA_AT + length], ts
+        return aid, length, data, ts
 
     def _odd_raw(
-        self, r: int, off: int, ts: float, version: int, flags: int, length: int,
+        self, r: int, data: bytes, ts: float, version: int, flags: int, length: int,
         reserved: int, aid: int,
     ) -> Any:  # fmt: skip
         """A slot with flags (extended, remote, error, FD) for :meth:`recv_raw`."""
@@ -1039,9 +1041,7 @@ class UnixCanBus(can.BusABC):
         for bit, flag in _RAW_FLAGS:
             if flags & bit:
                 can_id |= flag
-        mm = self._ring.mm
-        data = b"" if is_remote else mm[off + _DATA_AT : off + _DATA_AT + length]
-        return can_id, length, data, ts
+        return can_id, length, b"" if is_remote else data, ts
 
     def _raw_matches(self, aid: int, ext: bool) -> bool:
         """python-can's acceptance filters (:meth:`can.BusABC._matches_filters`) for an id."""
