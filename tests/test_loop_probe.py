@@ -3,28 +3,18 @@ timestamps), the loop's columns from a run record, and a short probe run (no tim
 
 from __future__ import annotations
 
-import importlib.util
 import subprocess
 import sys
-from pathlib import Path
 from types import ModuleType
 
 import numpy as np
 import pytest
+from tooling import TOOLS, load_tool
 
-TOOLS = Path(__file__).resolve().parent.parent / "tools"
 T = 1e-3
 
 
-def _load(name: str) -> ModuleType:
-    if name in sys.modules:
-        return sys.modules[name]
-    spec = importlib.util.spec_from_file_location(name, TOOLS / f"{name}.py")
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[name] = module
-    spec.loader.exec_module(module)
-    return module
+_load = load_tool
 
 
 @pytest.fixture(scope="module")
