@@ -42,11 +42,18 @@ SMALL_BUFFER = 64  # the logger's buffer
 HERE_BUFFER = 1024  # the listener's: deep enough for a busy machine, far less than the pause
 
 
+def _interruptible() -> None:
+    """In the child before exec: Ctrl-C stops it, even where the test run ignores SIGINT (a
+    background job of a non-interactive shell does, and an ignored signal stays ignored across
+    exec; the logger would then never flush its file and be killed with its last frames)."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def _start_logger(chan: str, path, *extra: str) -> subprocess.Popen:
     p = subprocess.Popen(
         [sys.executable, "-m", "can.logger", "-i", "immhil_unix", "-c", chan, "-f", str(path),
          *extra],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, preexec_fn=_interruptible,
     )  # fmt: skip
     line = p.stdout.readline()  # printed once its bus is open
     if "UnixCanBus" not in line:
@@ -102,15 +109,18 @@ def listened(tmp_path_factory):
         for p in loggers.values():
             os.kill(p.pid, signal.SIGCONT)
             p.send_signal(signal.SIGINT)
-        for p in loggers.values():
+        killed = []
+        for name, p in loggers.items():
             try:
                 p.wait(30)
             except subprocess.TimeoutExpired:
                 p.kill()
                 p.wait()
+                killed.append(name)
         done.set()
         reader.join(5)
         here.shutdown()
+    assert not killed, f"can.logger {killed} ignored SIGINT and was killed: its log is cut short"
     logs = {k: list(can.LogReader(str(out / f"{k}.log"))) for k in loggers}
     return {
         "metrics": m, "logs": logs, "tap": list(can.LogReader(str(out / "run" / "frames.log"))),

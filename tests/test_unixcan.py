@@ -295,6 +295,60 @@ def test_a_gap_while_the_receiver_looked_at_an_empty_ring_comes_after_the_frames
     assert (stuck.rx_overruns, stuck.rx_lost) == (1, 4)
 
 
+class _PreemptedBeforeTheDropCount:
+    """The transport's word struct, with the receiver running (``drain``) while a sender that
+    found the ring full has not counted its drop yet (a sender descheduled there)."""
+
+    def __init__(self, real, drain) -> None:
+        self.real, self.drain = real, drain
+
+    def pack_into(self, buf, offset: int, *values) -> None:
+        if self.drain is not None and offset == unixcan._OFF_LOST:
+            drain, self.drain = self.drain, None
+            drain()
+        self.real.pack_into(buf, offset, *values)
+
+    def __getattr__(self, name: str):
+        return getattr(self.real, name)
+
+
+@pytest.mark.parametrize("path", ["recv", "recv_raw"])
+def test_a_drop_counted_after_the_receiver_reported_its_gap_is_the_same_gap(
+    unix_bus_factory: Factory, monkeypatch: pytest.MonkeyPatch, path: str
+) -> None:
+    """CI saw a 64-frame logger get two overrun error frames in a row for one gap: a sender
+    saw the ring full, and before it counted its drop the receiver read the ring empty and
+    reported the drops counted so far."""
+    sender = unix_bus_factory()
+    stuck = unix_bus_factory(rx_buffer_frames=16)
+    got: list = []
+
+    def take() -> None:
+        while (m := getattr(stuck, path)(0)) is not None:
+            if path == "recv_raw":
+                got.append("err" if m[0] & RAW_ERR_FLAG else m[0])
+            else:
+                got.append("err" if m.is_error_frame else m.arbitration_id)
+
+    for i in range(18):  # 16 in the ring, 2 dropped
+        sender.send(_msg(0x100 + i))
+    hook = _PreemptedBeforeTheDropCount(unixcan._U64, take)
+    monkeypatch.setattr(unixcan, "_U64", hook)
+    sender.send(_msg(0x1F0))  # dropped: the ring was full when the sender looked
+    monkeypatch.undo()
+    assert hook.drain is None and sender.tx_dropped == 3
+    sender.send(_msg(0x1FF))
+    take()
+    assert got == [0x100 + i for i in range(16)] + ["err", 0x1FF], "one gap, one error frame"
+    assert (stuck.rx_overruns, stuck.rx_lost) == (1, 3)
+    sender.send(_msg(0x1F1))  # a gap after a frame is a gap of its own
+    for i in range(17):
+        sender.send(_msg(0x200 + i))
+    take()
+    assert got[18:] == [0x1F1, *[0x200 + i for i in range(15)], "err"]
+    assert (stuck.rx_overruns, stuck.rx_lost) == (2, 5)
+
+
 class _PreemptedAfterTheReadIndex:
     """The transport's word struct, with a burst of the senders right after the receiver
     moved its read index (a receiver descheduled there)."""

@@ -535,6 +535,7 @@ class UnixCanBus(can.BusABC):
         self._rd = 0  # read index of the own ring (mirrors the one in the ring)
         self._polling = False  # recv_raw(0) announced in the ring that it polls
         self._seen_lost = 0  # drop count of the own ring already reported
+        self._gap_at = -1  # read index at the last reported gap (see _overrun)
         self._wbuf = bytearray(64)
         self._peers: tuple[str, ...] = ()
         self._peer_rings: tuple[_Ring, ...] = ()
@@ -1140,11 +1141,22 @@ class UnixCanBus(can.BusABC):
         return msg if self._matches_filters(msg) else _SKIP
 
     def _overrun(self, lost: int) -> Any:
-        """Report a gap of ``lost - seen`` frames: count it, return the error frame."""
+        """Report a gap of ``lost - seen`` frames: count it, return the error frame.
+
+        Frames lost right after a reported gap, with no frame read in between, belong to that
+        gap: they are counted in :attr:`rx_lost`, without a second error frame. That happens
+        when a sender saw the ring full, decided to drop its frame and was descheduled before
+        it counted the drop, while the receiver emptied the ring and reported the drops
+        counted so far (seen in the CI's 64-frame logger: two error frames in a row).
+        """
         gap = lost - self._seen_lost
         self._seen_lost = lost
-        self.rx_overruns += 1
         self.rx_lost += gap
+        if self._rd == self._gap_at:
+            logger.debug("receive overrun on %s: %d more frames lost", self.directory, gap)
+            return _SKIP
+        self._gap_at = self._rd
+        self.rx_overruns += 1
         logger.debug("receive overrun on %s: %d frames lost", self.directory, gap)
         if self.ignore_rx_error_frames:
             return _SKIP
