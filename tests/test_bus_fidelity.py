@@ -20,13 +20,13 @@ from __future__ import annotations
 import os
 import signal
 import subprocess
-import sys
 import threading
 import time
 
 import can
 import pytest
 from hilspy import assert_causal_order, spied_lockstep_run
+from tooling import start_can_logger
 
 from immhil.bus.codec import FrameCodec
 from immhil.bus.unixcan import UnixCanBus
@@ -42,34 +42,14 @@ SMALL_BUFFER = 64  # the logger's buffer
 HERE_BUFFER = 1024  # the listener's: deep enough for a busy machine, far less than the pause
 
 
-def _interruptible() -> None:
-    """In the child before exec: Ctrl-C stops it, even where the test run ignores SIGINT (a
-    background job of a non-interactive shell does, and an ignored signal stays ignored across
-    exec; the logger would then never flush its file and be killed with its last frames)."""
-    signal.signal(signal.SIGINT, signal.SIG_DFL)
-
-
-def _start_logger(chan: str, path, *extra: str) -> subprocess.Popen:
-    p = subprocess.Popen(
-        [sys.executable, "-m", "can.logger", "-i", "immhil_unix", "-c", chan, "-f", str(path),
-         *extra],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, preexec_fn=_interruptible,
-    )  # fmt: skip
-    line = p.stdout.readline()  # printed once its bus is open
-    if "UnixCanBus" not in line:
-        p.kill()
-        raise AssertionError(f"can.logger did not start: {line}{p.stderr.read()}")
-    return p
-
-
 @pytest.fixture(scope="module")
 def listened(tmp_path_factory):
     chan = str(tmp_path_factory.mktemp("can"))
     out = tmp_path_factory.mktemp("fidelity")
     loggers = {
-        "a": _start_logger(chan, out / "a.log"),
-        "b": _start_logger(chan, out / "b.log"),
-        "slow": _start_logger(
+        "a": start_can_logger(chan, out / "a.log"),
+        "b": start_can_logger(chan, out / "b.log"),
+        "slow": start_can_logger(
             chan, out / "slow.log", "--bus-kwargs", f"rx_buffer_frames={SMALL_BUFFER}"
         ),
     }

@@ -16,6 +16,7 @@ from pathlib import Path
 
 import can
 import pytest
+from tooling import start_can_logger
 
 from immhil.bus import unixcan
 from immhil.bus.busconfig import load_bus, open_bus, vcan_available
@@ -655,26 +656,8 @@ def test_can_logger_records_frames(
     unix_bus_factory: Factory, unix_channel: str, tmp_path: Path
 ) -> None:
     log = tmp_path / "frames.log"
-    logger = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "can.logger",
-            "-i",
-            "immhil_unix",
-            "-c",
-            unix_channel,
-            "-f",
-            str(log),
-        ],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
+    logger = start_can_logger(unix_channel, log)
     try:
-        assert logger.stdout is not None
-        line = logger.stdout.readline()  # printed once the bus is open
-        assert "UnixCanBus" in line, line + logger.stderr.read() if logger.stderr else line
         bus = unix_bus_factory()
         sent = [_msg(0x180 + i, bytes([i, 2 * i])) for i in range(20)]
         for msg in sent:  # spread over about a second, as a slow cyclic sender
