@@ -556,6 +556,7 @@ def test_setpoints_latched_only_when_enabled(master: Master, inverter: FakeInver
         _, frames = master.sync_frames()
         demands.append(c.decode_drive_tpdo2(frames[0x281])[1])
         master.setpoint(target, 0x0F, k)
+    master.barrier()  # the inverter latches after it sent a SYNC's frames: wait for that
     assert len(inverter.drive.latched_cycles) == 6
     # latched at SYNC k, active from SYNC k + D (D = 2), seen in the sample after it
     assert demands[:3] == [0.0, 0.0, 0.0]
