@@ -880,8 +880,16 @@ def _iterate_line_search(
     lands deep in it), accepting the first length with the decrease
     ``ARMIJO_C grad^T (T_trial - T)`` (Armijo along the projection arc). A failed full step
     whose trial has another active set of the penalties than the model is first replaced by
-    the step of the union of the iterate's and the trial's active sets (:func:`_corrected_step`,
-    up to :data:`CORRECTIONS` times), then halved. Terminates when the full step moves no
+    the step of a larger active set (:func:`_corrected_step`, up to :data:`CORRECTIONS`
+    times), then halved. The first correction adds only the trial's penalties of the kinds
+    that are active at the iterate somewhere on the horizon (the iterate rides the pressure
+    limit at stages 1-3, the trial exceeds it at stages 4-6 too); the others, or the first if
+    that adds nothing, take the union of the iterate's and the trial's sets. Measured on the
+    form-injection cycle: with the union first, the penalties a long full step crossed on its
+    way (the speed and its rate, at the last stages) pulled the corrected step to 4-6 times
+    the torque range, its trial failed and the step was halved down to 1/256 (117 halvings
+    in the cycle, 44 steps with 7 or more rollouts); kind first: 7 halvings, 24 such steps,
+    the gap to the optimum unchanged (docs/mpc.md). Terminates when the full step moves no
     input by more than ``dtau_max``, or when a short full step's decrease was predicted by the
     quadratic model to within ``W[W_DECREASE]`` (default :data:`DECREASE_RTOL`) of the cost
     (the iterate is then the model's minimiser and the model holds around it), or when no
@@ -965,8 +973,10 @@ def _iterate_line_search(
         accepted = False
         corrected = 0
         halvings = 0
+        kinds = 0  # the kinds of penalties active at the iterate, at any stage
         for j in range(n1):
             hm[j] = act[j]
+            kinds |= int(act[j])
         floor = 1e-13 * abs(cost)  # changes below the round-off of the cost
         while True:
             # the trial projected on the torque box |tau~| <= 1: beyond it P_tau (Gamma_tau
@@ -993,8 +1003,18 @@ def _iterate_line_search(
                 step0 = step
                 for j in range(N):
                     dt0[j] = dtau[j]
-                for j in range(n1):
-                    hm[j] = int(act[j]) | int(act_t[j])
+                # the first correction adds only the penalties of the kinds already active at
+                # the iterate (a bound it rides, reached at further stages); the next ones,
+                # or the first if that adds none, the union of both sets (docs/mpc.md)
+                grew = False
+                if corrected == 1:
+                    for j in range(n1):
+                        hj = int(act[j]) | (int(act_t[j]) & kinds)
+                        grew = grew or hj != int(act[j])
+                        hm[j] = hj
+                if not grew:
+                    for j in range(n1):
+                        hm[j] = int(act[j]) | int(act_t[j])
                 ok, slope, step = _corrected_step(x0, z0, T, T0, c_no, phase, XD, PD, P, W, vx,
                     vv, S, Phi, Gam, Om, g, b, R, d, C, ds, dtau, Pm, pv, K, kv, tmp, exact, S0,
                     JA, JB, lam, gm, grad, hm, act)  # fmt: skip
