@@ -252,6 +252,18 @@ def test_gap_after_the_last_frame_is_reported_when_caught_up(unix_bus_factory: F
     assert (quiet.rx_overruns, quiet.rx_lost) == (1, 4), "ignored, but still counted"
 
 
+def _ids_until_empty(bus: UnixCanBus, path: str) -> list:
+    """Poll ``bus.recv`` or ``bus.recv_raw`` until nothing is left: the frames' ids, "err"
+    for an overrun error frame."""
+    got: list = []
+    while (m := getattr(bus, path)(0)) is not None:
+        if path == "recv_raw":
+            got.append("err" if m[0] & RAW_ERR_FLAG else m[0])
+        else:
+            got.append("err" if m.is_error_frame else m.arbitration_id)
+    return got
+
+
 class _PreemptedAtTheWriteIndex:
     """A stand-in for the transport's word structs: the receiver's first look at its write
     index returns that index as it was, and the senders' burst ``burst`` happens right after
@@ -285,12 +297,7 @@ def test_a_gap_while_the_receiver_looked_at_an_empty_ring_comes_after_the_frames
     for name in ("_U64", "_U64x2"):
         real = getattr(unixcan, name)
         monkeypatch.setattr(unixcan, name, _PreemptedAtTheWriteIndex(real, stuck._ring.mm, state))
-    got = []
-    while (m := getattr(stuck, path)(0)) is not None:
-        if path == "recv_raw":
-            got.append("err" if m[0] & RAW_ERR_FLAG else m[0])
-        else:
-            got.append("err" if m.is_error_frame else m.arbitration_id)
+    got = _ids_until_empty(stuck, path)
     assert not state["armed"] and sender.tx_dropped == 4
     assert got == [0x100 + i for i in range(16)] + ["err"], "the gap is after the 16 frames"
     assert (stuck.rx_overruns, stuck.rx_lost) == (1, 4)
@@ -325,11 +332,7 @@ def test_a_drop_counted_after_the_receiver_reported_its_gap_is_the_same_gap(
     got: list = []
 
     def take() -> None:
-        while (m := getattr(stuck, path)(0)) is not None:
-            if path == "recv_raw":
-                got.append("err" if m[0] & RAW_ERR_FLAG else m[0])
-            else:
-                got.append("err" if m.is_error_frame else m.arbitration_id)
+        got.extend(_ids_until_empty(stuck, path))
 
     for i in range(18):  # 16 in the ring, 2 dropped
         sender.send(_msg(0x100 + i))
