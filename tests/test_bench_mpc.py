@@ -98,7 +98,7 @@ def test_reference_solves_the_controllers_clipped_ocp(bench: ModuleType, setup: 
     """On steps with c_no_hat < 0 the snapshot carries c_no = 0, as the controller used: the
     controller's own solver replayed on the snapshot reproduces its solution bit for bit,
     with the unclipped estimate it does not."""
-    prev: list[np.ndarray] = []
+    prev: list[tuple[np.ndarray, ...]] = []
     checked = []
 
     def check(ctrl: mpc.MPCController, k: int) -> None:
@@ -106,15 +106,17 @@ def test_reference_solves_the_controllers_clipped_ocp(bench: ModuleType, setup: 
         if prev and c_hat < 0.0 and ctrl.info[mpc.F_STATUS] == 0:
             ocp = bench.controller_ocp(ctrl)
             assert ocp.c_no == 0.0
-            p = prev[-1]
-            a = 1.0 / ctrl.params.mpc.N_p
-            warm = np.concatenate([p[:-1] + a * (p[1:] - p[:-1]), p[-1:]])
+            T, S, K, Phi, Gam, info = prev[-1]
+            warm = T.copy()  # the warm start of this step, as the controller made it
+            mpc.warm_start(warm, ocp.x0, ocp.z0, ocp.phase, ocp.W, S, K, Phi, Gam, info)
             np.testing.assert_array_equal(_replay(ocp, warm), ctrl.T)
             unclipped = dataclasses.replace(ocp, c_no=c_hat)
             assert not np.array_equal(_replay(unclipped, warm), ctrl.T)
             assert bench.cost(unclipped, ctrl.T) != bench.cost(ocp, ctrl.T)
             checked.append(k)
-        prev.append(ctrl.T.copy())
+        prev.append(
+            tuple(v.copy() for v in (ctrl.T, ctrl.S, ctrl.K, ctrl.Phi, ctrl.Gam, ctrl.info))
+        )
 
     bench.closed_loop(*setup, seed=1, on_step=check, max_steps=12)
     assert checked, "no step with c_no_hat < 0 in the first 12 steps"

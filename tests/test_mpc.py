@@ -556,3 +556,59 @@ def test_warm_up_loads_every_kernel_of_the_step_including_the_last_one():
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
     assert int(r.stdout.strip()) >= 1
+
+
+class _RecordingMPC(mpc.MPCController):
+    """The controller, recording per step what its warm start was made from and the result."""
+
+    def __init__(self, *args) -> None:
+        super().__init__(*args)
+        self.rows: list[tuple] = []
+
+    def step(self, m: Measurement) -> float:
+        last = tuple(v.copy() for v in (self.T, self.S, self.K, self.Phi, self.Gam, self.info))
+        n_d = super().step(m)
+        if self.phase is not Phase.DONE and self._k > 0:
+            self.rows.append((last, self.T.copy(), self.tmp[3].copy(), self.info.copy()))
+        return n_d
+
+
+def _warm_starts(ctrl: _RecordingMPC) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Per recorded step: the plain shift, the controller's warm start, the solution, and
+    whether the step solved the same phase as the one before it."""
+    plain, warm, sol, same = [], [], [], []
+    a = 1.0 / ctrl.params.mpc.N_p
+    for (T, S, K, Phi, Gam, info), T_sol, x0, info_now in ctrl.rows:
+        plain.append(np.concatenate([T[:-1] + a * (T[1:] - T[:-1]), T[-1:]]))
+        w = T.copy()
+        phase = int(info_now[mpc.F_PHASE]) - 1
+        mpc.warm_start(w, x0, info_now[mpc.F_Z0], phase, ctrl.W, S, K, Phi, Gam, info)
+        warm.append(w)
+        sol.append(T_sol)
+        same.append(info[mpc.F_PHASE] == info_now[mpc.F_PHASE])
+    return np.array(plain), np.array(warm), np.array(sol), np.array(same)
+
+
+def test_the_predictor_starts_the_line_search_nearer_the_solution(machine, params):
+    """The warm start's tangential predictor (mpc.warm_start): over the closed cycle the
+    warm start is nearer the solution than the plain shift (the last QP's feedback on the
+    change of x_0 and z_0); after switch-over, whose OCP is another, and with App. B as
+    printed the warm start is the plain shift."""
+    sc = load_scenario("form-injection")
+    mold = load_mold(sc.mold or "plate")
+    ctrl = _RecordingMPC(machine, sc, params)
+    simulate(machine, mold, sc, ctrl, seed=1)
+    plain, warm, sol, same = _warm_starts(ctrl)
+    assert len(sol) > 2000 and same.sum() == len(same) - 1  # one phase change: switch-over
+    d_plain = np.abs(plain - sol).max(axis=1)[same]
+    d_warm = np.abs(warm - sol).max(axis=1)[same]
+    assert np.median(d_warm) < 0.7 * np.median(d_plain)  # measured: 0.51
+    assert (d_warm < d_plain).mean() > 0.65  # measured: 0.75
+    np.testing.assert_array_equal(warm[~same], plain[~same])  # the first packing step
+    paper = dataclasses.replace(
+        params, mpc=dataclasses.replace(params.mpc, iteration=IterationScheme.PAPER)
+    )
+    ctrl = _RecordingMPC(machine, sc, paper)
+    simulate(machine, mold, sc, ctrl, seed=1)
+    plain, warm, _, _ = _warm_starts(ctrl)
+    np.testing.assert_array_equal(warm, plain)

@@ -151,7 +151,8 @@ F_PH0 = 8  # predicted p_h,0 [Pa]
 F_TAU0 = 9  # tau_el,0 [Nm]
 F_Z0 = 10  # z_{0|k} = tau~*_{0|k-N_p} used by the last solve
 F_EVALS = 11  # line search: rollouts evaluated (trials and restores); paper: 0
-N_INFO = 12
+F_PHASE = 12  # phase of the last solve + 1 (0: none yet); the predictor's condition
+N_INFO = 13
 
 STATUS_FALLBACK = 9
 """``info[F_STATUS]`` when the solve failed (non-finite or diverged): last setpoint held."""
@@ -1261,6 +1262,62 @@ def memory_views(MB: np.ndarray, N: int, Np: int, Ntd: int):
     return MB[:N_EST_STATE], MB[N_EST_STATE:o], MB[o : o + n], MB[o + n :]
 
 
+@njit(cache=True, error_model="numpy", inline="always")
+def warm_start(T, x0, z0, phase, W, S, K, Phi, Gam, info) -> None:
+    """The warm start of sample k in ``T`` from the last sample's solution ``T``: shifted by
+    ``T_s`` (1/N_p of a stage) and, with the line search, corrected by the tangential
+    predictor; ``x0``, ``z0`` are this sample's initial state (normalised) and ``z_0``.
+
+    The predictor is the last QP's feedback ``dtau_j = -K_j^T ds_j`` on the change of the
+    initial state, ``ds_0 = [x0 - x_pred, 0, z0 - z_pred]``, propagated by that QP's model
+    ``ds_{j+1} = Phi_j ds_j + Gam_j dtau_j`` (29), (36b), projected on ``|tau~| <= 1``.
+    ``S``, ``K``, ``Phi``, ``Gam`` still hold the last sample's solution and its last QP;
+    ``x_pred`` is that solution's state at ``t = T_s`` (interpolated on its first stage,
+    where the shift puts this sample), ``z_pred`` its ``z_0``. It applies when the last
+    sample solved the same phase's OCP (``info[F_PHASE]``) and converged with a sound QP
+    (``info`` still holds its report), never with ``iteration: paper`` (App. B as printed).
+
+    At a converged solution the Riccati gains are the first-order sensitivity of the
+    optimal inputs to the initial state (active set fixed). The measurement noise and the
+    model error move ``x_0`` from sample to sample, the shift and the references move the
+    optimum less, so the line search starts nearer to it. Measured on the form-injection
+    cycle: median first step 8.9e-3 -> 4.0e-3 in ``tau~`` (steps of 2 iterations),
+    iterations 2.34 -> 2.22 mean with exact Jacobians, 2.91 -> 2.85 frozen, the gap to the
+    optimum unchanged (docs/mpc.md). The line search converges to the OCP's optimum from any
+    warm start; the predictor moves the start, not the fixed point.
+    """
+    N = T.shape[0]
+    a = 1.0 / W[W_NP]
+    predict = (
+        W[W_SCHEME] == SCHEME_LINE_SEARCH
+        and info[F_PHASE] == phase + 1.0
+        and info[F_CONVERGED] > 0.5
+        and info[F_STATUS] == RICCATI_OK
+    )
+    for j in range(N - 1):
+        T[j] = T[j] + a * (T[j + 1] - T[j])
+    if not predict:
+        return
+    e0 = x0[0] - (S[0, 0] + a * (S[1, 0] - S[0, 0]))
+    e1 = x0[1] - (S[0, 1] + a * (S[1, 1] - S[0, 1]))
+    e2 = x0[2] - (S[0, 2] + a * (S[1, 2] - S[0, 2]))
+    ez = z0 - S[0, IZ]
+    y0 = 0.0  # the y block of ds_0 (s_0 = [x_0, 0, z_0]), then ds_y,j+1 = ds_x,j (28a)
+    y1 = 0.0
+    y2 = 0.0
+    for j in range(N):
+        u = -(K[j, 0] * e0 + K[j, 1] * e1 + K[j, 2] * e2 + K[j, IY] * y0 + K[j, IY + 1] * y1
+              + K[j, IY + 2] * y2 + K[j, IZ] * ez)  # fmt: skip
+        n0 = Phi[j, 0, 0] * e0 + Phi[j, 0, 1] * e1 + Phi[j, 0, 2] * e2 + Gam[j, 0] * u
+        n1 = Phi[j, 1, 0] * e0 + Phi[j, 1, 1] * e1 + Phi[j, 1, 2] * e2 + Gam[j, 1] * u
+        n2 = Phi[j, 2, 0] * e0 + Phi[j, 2, 1] * e1 + Phi[j, 2, 2] * e2 + Gam[j, 2] * u
+        y0, y1, y2 = e0, e1, e2
+        e0, e1, e2 = n0, n1, n2
+        ez = Gam[j, IZ] * u  # z_{j+1} = tau_j (28b)
+        t = T[j] + u
+        T[j] = 1.0 if t > 1.0 else (-1.0 if t < -1.0 else t)
+
+
 @njit(cache=True, error_model="numpy")
 def mpc_core(
     x_s: float,
@@ -1331,11 +1388,9 @@ def mpc_core(
             w = (tq - pt[i - 1]) / (pt[i] - pt[i - 1])
             pdv = pp[i - 1] + w * (pp[i] - pp[i - 1])
         PD[j] = pdv / W[W_PREF]
-    # warm start: the previous solution shifted by T_s (1/N_p of a stage)
-    a = 1.0 / n_p_
-    for j in range(N - 1):
-        T[j] = T[j] + a * (T[j + 1] - T[j])
     z0 = ZH[zi]  # tau~*_{0|k-N_p}
+    warm_start(T, x0, z0, phase, W, S, K, Phi, Gam, info)
+    info[F_PHASE] = phase + 1.0
     info[F_Z0] = z0
     # 4), 5) the OCP
     ocp_solve(
@@ -1557,6 +1612,7 @@ class MPCController:
         self.T[:] = tau_hold / self.machine.drive.tau_max
         self.ZH[:] = self.T[0]
         self.NPH[:] = m.n_p
+        self.info[F_PHASE] = 0.0  # no last solution to predict from
 
     def _predicted(self, m: Measurement) -> Measurement:
         """A held measurement (``fresh=False``, the gateway got no valid TPDOs this cycle)
@@ -1629,4 +1685,5 @@ __all__ = [
     "evaluate",
     "mpc_core",
     "ocp_solve",
+    "warm_start",
 ]
