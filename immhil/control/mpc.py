@@ -16,7 +16,8 @@ Per cycle ``k`` (:meth:`MPCController.step`):
    (:mod:`immhil.control.riccati`), update, termination ``max |dtau| <= dtau_max`` or ``N_it``;
    warm start from the previous sample's solution. That is ``iteration: paper``; immhil's
    ``iteration: line_search`` (:func:`_iterate_line_search`) keeps the linearisation and the
-   Riccati recursion but takes the exact gradient and a line search, so that it converges to
+   Riccati recursion but takes the exact gradient and a line search (and a warm start
+   corrected by the last QP's feedback, :func:`warm_start`), so that it converges to
    the OCP's optimum (App. B as printed does not: with frozen Jacobians or ``r < 1`` its fixed
    point is another point, docs/mpc.md);
 6. the speed setpoint ``n_p^d`` interpolated at ``t = T_s`` from the optimal ``n_p`` trajectory.
