@@ -9,12 +9,20 @@ happens in the code that polls it. A second signal does not escalate: the stop t
 one started is already as short as a controlled stop can be (the ramp-down takes 20 cycles).
 
 The exit status of an interrupted command is ``128 + signal number`` (130 for SIGINT, 143 for
-SIGTERM), as a shell reports a process killed by that signal.
+SIGTERM), as a shell reports a process killed by that signal; of the first signal, in the order
+the signals arrived. CPython runs the Python handlers of signals that are pending together in
+the order of their numbers, not of their arrival (SIGINT before SIGTERM): signals that come
+while the main thread is in a long C call (a numba kernel, or a thread the host descheduled)
+are all pending when it returns. CI saw SIGTERM, SIGINT, SIGTERM 3 ms apart end a run with 130.
+The arrival order is what CPython's C handler writes, at each delivery, to the wakeup file
+descriptor (:func:`signal.set_wakeup_fd`); :func:`stop_on_signals` installs one and reads the
+first signal from it.
 """
 
 from __future__ import annotations
 
 import contextlib
+import os
 import signal
 import time
 from collections.abc import Iterator
@@ -81,14 +89,27 @@ def stop_on_signals(*, ignore_after_stop: bool = False) -> Iterator[StopRequest]
     microseconds cannot kill it with another status, or before its last line.
     """
     stop = StopRequest()
+    sigs = (signal.SIGINT, signal.SIGTERM)
+    r, w = os.pipe()  # the wakeup fd: the signals' numbers in the order they arrived
+    os.set_blocking(r, False)
+    os.set_blocking(w, False)
 
     def on_signal(signum: int, frame: object) -> None:  # noqa: ARG001 - handler signature
+        if stop.signum is None:  # the first handler to run: which signal came first?
+            try:
+                arrived = os.read(r, 64)  # a system call, no lock
+            except OSError:  # nothing written (a signal raised by code, signal.raise_signal)
+                arrived = b""
+            signum = next((s for s in arrived if s in sigs), signum)
         stop.set(signum)
 
-    sigs = (signal.SIGINT, signal.SIGTERM)
     old = {s: signal.signal(s, on_signal) for s in sigs}
+    old_fd = signal.set_wakeup_fd(w, warn_on_full_buffer=False)
     try:
         yield stop
     finally:
         for s, h in old.items():
             signal.signal(s, signal.SIG_IGN if ignore_after_stop and stop.is_set() else h)
+        signal.set_wakeup_fd(old_fd)
+        os.close(r)
+        os.close(w)
