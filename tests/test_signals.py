@@ -14,7 +14,7 @@ from immhil.signals import stop_on_signals
 
 def _in_a_long_c_call(sigs: list[int]) -> None:
     """The signals sent to this process 3 ms apart by another thread while the main thread
-    is in one C call of about a second (no Python handler can run before it returns)."""
+    is in one C call of about 0.65 s here (no Python handler can run before it returns)."""
     a = np.random.default_rng(0).random((1800, 1800))
     started = threading.Event()
 
@@ -28,7 +28,7 @@ def _in_a_long_c_call(sigs: list[int]) -> None:
     t = threading.Thread(target=send)
     t.start()
     started.set()
-    np.linalg.matrix_power(a, 40)  # ~1 s of BLAS: the signals stay pending until it returns
+    np.linalg.matrix_power(a, 40)  # 0.65 s of BLAS: the signals stay pending until it returns
     t.join()
 
 
