@@ -80,6 +80,7 @@ from immhil.plant.model import (
     reduced_jacobian,
     reduced_rhs,
 )
+from immhil.unowned import unowned
 
 NX = 3  # x = [x_s, p_h, n_p]
 NS = 7  # s = [x, y, z], eq. (29)
@@ -1345,9 +1346,10 @@ def mpc_core(
     numba unboxes every array argument and wraps it in a new meminfo on each call (measured:
     15 arguments with 8 arrays 1.05 us, 2 arguments 0.31 us). Returns ``n_p,k^d`` [rev/s].
     """
-    P, W, EG, RB = const_views(CB)
+    # views without reference counts (immhil.unowned): CB, MB are the caller's for the call
+    P, W, EG, RB = const_views(unowned(CB))
     N_, Np_, Ntd_ = int(W[W_N]), int(W[W_NP]), int(W[W_NTD])
-    ES, info, SB, WB = memory_views(MB, N_, Np_, Ntd_)
+    ES, info, SB, WB = memory_views(unowned(MB), N_, Np_, Ntd_)
     T, ZH, NPH = state_views(SB, N_, Np_, Ntd_)
     vx, vv, pt, pp, XDT = refs_views(RB)
     N = T.shape[0]
