@@ -7,7 +7,9 @@ atomic add each time (``NRT_incref``, ``NRT_decref``). The MPC's kernel
 (:func:`immhil.control.mpc.mpc_core`) makes some 40 views of its two buffers and passes them
 through the whole iteration; its machine code held some 1150 such calls, and they were a third
 of the step (measured on the form-injection cycle with ``tools/bench_mpc.py``: median
-11.6 -> 7.3 us, p99 30 -> 21 us, the same iterates bit for bit; docs/mpc.md).
+11.6 -> 7.3 us, p99 30 -> 21 us, the same iterates bit for bit; docs/mpc.md). The plant's
+cycle (:func:`immhil.plant.drive.advance_cycle`, 8 arrays, the rows of its RK4 scratch) went
+from 2.84 to 1.32 us.
 
 :func:`unowned` returns the same array (data, shape, strides) with no meminfo and no parent.
 Its views then have none either, and numba's runtime skips the count of an array without one
@@ -27,12 +29,12 @@ from numba.np.arrayobj import make_array, populate_array
 
 @intrinsic
 def unowned(typingctx, a):
-    """``a`` (a contiguous 1-D array) without its meminfo, inside a numba kernel only.
+    """``a`` (a C-contiguous array) without its meminfo, inside a numba kernel only.
 
-    Typing fails for any other array (a strided view has strides a flat buffer's views would
-    get wrong).
+    Typing fails for any other layout: the kernels carve views out of flat buffers by offsets,
+    which a strided array would make wrong.
     """
-    if not (isinstance(a, types.Array) and a.ndim == 1 and a.layout == "C"):
+    if not (isinstance(a, types.Array) and a.layout == "C"):
         return None
 
     def codegen(context, builder, signature, args):

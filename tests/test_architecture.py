@@ -21,7 +21,7 @@ from immhil._compat import MOVED
 ROOT = Path(__file__).resolve().parent.parent
 PKG = ROOT / "immhil"
 
-LEAVES = ("errors", "units", "rt", "endpoints", "progress", "signals", "_compat")
+LEAVES = ("errors", "units", "rt", "endpoints", "progress", "signals", "unowned", "_compat")
 LEVELS: tuple[tuple[str, ...], ...] = (
     LEAVES,
     ("config", "plant"),

@@ -29,13 +29,15 @@ def test_an_unowned_buffer_and_its_views_are_the_buffers_memory() -> None:
 
 @njit(cache=False)
 def _first(a: np.ndarray) -> float:
-    return unowned(a)[0]
+    u = unowned(a)
+    return u.ravel()[0] + u.ndim
 
 
-def test_a_strided_or_two_dimensional_array_is_refused_at_compile_time() -> None:
+def test_a_strided_array_is_refused_at_compile_time() -> None:
     a = np.arange(12.0)
-    assert _first(a[3:]) == 3.0
+    assert _first(a[3:]) == 3.0 + 1
+    assert _first(a[3:].reshape((3, 3))) == 3.0 + 2  # C-contiguous, any rank
     with pytest.raises(TypingError):
-        _first(a[::2])  # strided: a view of it would step wrongly
+        _first(a[::2])  # strided: views carved by offsets would step wrongly
     with pytest.raises(TypingError):
-        _first(a.reshape((3, 4)))
+        _first(a.reshape((3, 4)).T)  # Fortran order

@@ -48,6 +48,7 @@ from immhil.plant.model import (
     pack_machine,
     pack_mold,
 )
+from immhil.unowned import unowned
 
 # --- indices into the drive parameter vector DP ----------------------------------------------
 D_KP = 0  # proportional gain [Nm/(rad/s)]
@@ -147,6 +148,8 @@ def advance_cycle(
     """
     m = int(DP[D_SUBSTEPS])
     h = DP[D_T_S] / m
+    X, DS, P, DP = unowned(X), unowned(DS), unowned(P), unowned(DP)
+    xk, kk, mold, work = unowned(xk), unowned(kk), unowned(mold), unowned(work)
     for _ in range(m):
         tau = drive_pi(DS, X[X_NP], h, DP)
         complete_rk4(X, tau, h, P, xk, kk, mold, work)
