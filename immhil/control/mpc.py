@@ -68,7 +68,7 @@ from immhil.control.estimator import (
     LoadEstimator,
     estimator_update,
 )
-from immhil.control.references import Phase, PhaseLogic, References, interp_time
+from immhil.control.references import DONE, FILL, Phase, PhaseLogic, References, interp_time
 from immhil.control.riccati import RICCATI_OK, riccati_solve
 from immhil.plant.model import (
     I_ETA_HM,
@@ -1642,7 +1642,7 @@ class MPCController:
         k = m.k - self._k0
         phase = self.logic.update(k, m.x_s, m.p_h)
         self._k = k
-        if phase is Phase.DONE:
+        if phase is DONE:
             self.estimator.update(m.x_s, m.p_h, m.n_p)
             self.NPH[:-1] = self.NPH[1:]
             if self.NPH.size:
@@ -1652,7 +1652,7 @@ class MPCController:
             self._solve_us = (time.perf_counter_ns() - t0) / 1e3
             return 0.0
         n_d = mpc_core(
-            m.x_s, m.p_h, m.n_p, PHASE_FILL if phase is Phase.FILL else PHASE_PACK, k * self.T_s,
+            m.x_s, m.p_h, m.n_p, PHASE_FILL if phase is FILL else PHASE_PACK, k * self.T_s,
             self.logic.t_pack(k), self._zi, self.CB, self.MB,
         )  # fmt: skip
         zi = self._zi
