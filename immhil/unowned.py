@@ -6,8 +6,8 @@ count whenever a view is bound, passed or goes out of scope: a call into the run
 atomic add each time (``NRT_incref``, ``NRT_decref``). The MPC's kernel
 (:func:`immhil.control.mpc.mpc_core`) makes some 40 views of its two buffers and passes them
 through the whole iteration; its machine code held some 1150 such calls, and they were a third
-of the step (measured on the form-injection cycle with ``tools/bench_mpc.py``: median
-11.6 -> 7.3 us, p99 30 -> 21 us, the same iterates bit for bit; docs/mpc.md). The plant's
+of the step (measured on the form-injection cycle, ``tools/ab_mpc.py``, 8 rounds: median
+11.4 -> 7.2 us, p99 29.8 -> 18.4 us, the same iterates bit for bit; docs/mpc.md). The plant's
 cycle (:func:`immhil.plant.drive.advance_cycle`, 8 arrays, the rows of its RK4 scratch) went
 from 2.84 to 1.32 us.
 
