@@ -81,3 +81,22 @@ class BusError(ImmHilError):
 
 class SafeStop(ImmHilError):
     """The gateway took the machine to a safe stop; the message says why."""
+
+
+class Interrupted(ImmHilError):
+    """A stop request (SIGINT, SIGTERM) found at a stage boundary of a command: the work
+    stopped there, the drive was shut down. The exit status is ``128 + signum`` (130 for
+    SIGINT, 143 for SIGTERM; 130 when no signal is known), as a shell reports it."""
+
+    def __init__(self, signum: int | None, where: str) -> None:
+        import signal
+
+        self.signum = signum
+        self.where = where
+        name = signal.Signals(signum).name if signum is not None else "a stop request"
+        super().__init__(f"interrupted by {name} during {where}")
+
+    @property
+    def exit_status(self) -> int:
+        """``128 + signum`` (130 without a known signal)."""
+        return 128 + (self.signum if self.signum is not None else 2)

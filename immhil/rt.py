@@ -365,24 +365,22 @@ def placed(side: Side) -> Iterator[list[str]]:
 
 
 @contextlib.contextmanager
-def realtime(placement: Placement | None = None) -> Iterator[list[str]]:
+def realtime(placement: Placement) -> Iterator[list[str]]:
     """The gateway's loop placed for the duration of a ``with`` block; yields the notes.
 
     Parameters
     ----------
     placement
-        The decision; default :func:`decide` from :func:`probe` now (the default
-        arrangement: SCHED_FIFO 50 on the second CPU of the affinity set when permitted,
-        else SCHED_OTHER with 1 ns timer slack).
+        The decision of the run (:func:`decide`, made once by the command: by default
+        SCHED_FIFO 50 on the second CPU of the affinity set when permitted, else
+        SCHED_OTHER with 1 ns timer slack).
     """
-    if placement is None:
-        placement = decide(probe())
     with placed(placement.gateway) as notes:
         yield notes
 
 
 @contextlib.contextmanager
-def off_the_inverter(placement: Placement | None = None) -> Iterator[list[str]]:
+def off_the_inverter(placement: Placement) -> Iterator[list[str]]:
     """The calling thread, and every thread it starts meanwhile, kept off the CPU the fake
     inverter polls on, for the duration of a ``with`` block (the affinity restored after);
     yields what could not be done.
@@ -399,11 +397,9 @@ def off_the_inverter(placement: Placement | None = None) -> Iterator[list[str]]:
     Parameters
     ----------
     placement
-        The decision; default :func:`decide` from :func:`probe` now (the decision the fake
-        inverter makes too when started without overrides).
+        The decision of the run (:func:`decide`; the fake inverter started without
+        overrides makes the same one for its side).
     """
-    if placement is None:
-        placement = decide(probe())
     inv = placement.inverter
     try:
         affinity = os.sched_getaffinity(0)

@@ -44,19 +44,21 @@ def spied_lockstep_run(
     Returns the metrics and the spies ``{"service": ..., "cyclic": ...}``.
     """
     from immhil.bus.busconfig import load_bus
+    from immhil.bus.target import Target
     from immhil.config import load_machine, load_scenario
-    from immhil.experiments.sim import build_controller
-    from immhil.gateway import hil
+    from immhil.control.factory import build_controller
+    from immhil.gateway import bringup
     from immhil.gateway.hil import FakeInverterProcess, run_hil
+    from immhil.gateway.loop import LoopOptions
+    from immhil.gateway.session import Session
 
     machine, sc, cfg = load_machine("default"), load_scenario(scenario), load_bus("local")
     spies: dict[str, BusSpy] = {}
-    real_open = hil.open_gateway_buses
+    real_gateway = bringup.Gateway
 
-    def spied_open(cfg_: Any, channel: str | None = None, *nodes: int) -> tuple[Any, Any]:
-        service, cyclic = real_open(cfg_, channel, *nodes)
+    def spied_gateway(service: Any, cyclic: Any, *args: Any, **kw: Any) -> Any:
         spies["service"], spies["cyclic"] = BusSpy(service), BusSpy(cyclic, after_send)
-        return service, cyclic
+        return real_gateway(spies["service"], spies["cyclic"], *args, **kw)
 
     with (
         pytest.MonkeyPatch.context() as mp,
@@ -64,11 +66,13 @@ def spied_lockstep_run(
             "local", "default", sc.mold, channel=chan, seed=3, sync_timeout_ms=10000.0
         ) as fake,
     ):
-        mp.setattr(hil, "open_gateway_buses", spied_open)
+        mp.setattr(bringup, "Gateway", spied_gateway)
+        session = Session(
+            Target(cfg, channel=chan), machine, log_dir=out_dir, check_alive=fake.check_alive
+        )
         m = run_hil(
-            cfg, machine, sc, build_controller("mpc", machine, sc), lockstep=True,
-            out_dir=out_dir, channel=chan, fake=fake, realtime_sched=False,
-        )  # fmt: skip
+            session, sc, build_controller("mpc", machine, sc), LoopOptions(lockstep=True)
+        )
     return m, spies
 
 

@@ -190,7 +190,7 @@ _OLD_PUBLIC = {
         "results_markdown",
     ),
     "immhil.commissioning": (
-        "CheckItem", "frame_bits", "cyclic_bus_load", "bus_check", "drive_command", "connected",
+        "CheckItem", "frame_bits", "cyclic_bus_load", "bus_check", "drive_command",
         "params_command", "SensorTolerances", "sensor_check",
     ),
 }  # fmt: skip

@@ -25,10 +25,14 @@ import yaml
 from immhil.bus.busconfig import load_bus
 from immhil.bus.cia402 import DriveState
 from immhil.bus.codec import FrameCodec
+from immhil.bus.target import Target
 from immhil.commissioning.checks import drive_command
 from immhil.config import SafetyParams, load_machine, load_mold, load_scenario, resolve_config
-from immhil.experiments.sim import build_controller, simulate
+from immhil.control.factory import build_controller
+from immhil.experiments.sim import simulate
 from immhil.gateway.hil import FakeInverterProcess, run_hil
+from immhil.gateway.loop import LoopOptions
+from immhil.gateway.session import Session
 
 SCENARIO = "form-injection"  # fill (~0.7 s, pump at up to 2000 rpm) and 1.5 s of packing
 EXIT_SAFE_STOP = 3
@@ -36,7 +40,7 @@ EXIT_SAFE_STOP = 3
 
 def _drive_state(chan: str) -> DriveState:
     """The drive's CiA 402 state by SDO, as ``immhil drive state`` reads it after a run."""
-    res = drive_command(load_bus("local"), "state", channel=chan, timeout=0.3)
+    res = drive_command(Target(load_bus("local"), channel=chan), "state", timeout=0.3)
     return DriveState(res["state"])
 
 
@@ -306,6 +310,7 @@ class _Faulty:
         self.value = value
         self.sleep_s = sleep_s
         self.name = "faulty"
+        self.logic = inner.logic
         self.k = 0
 
     @property
@@ -336,10 +341,10 @@ def _run_inproc(tmp_path, controller, *, lockstep: bool, safety=None):
     with FakeInverterProcess(
         "local", "default", "plate", channel=chan, seed=0, sync_timeout_ms=10000.0
     ):
-        m = run_hil(
-            load_bus("local"), machine, sc, controller, lockstep=lockstep,
-            out_dir=tmp_path / "run", channel=chan, realtime_sched=False, safety=safety,
-        )  # fmt: skip
+        session = Session(
+            Target(load_bus("local"), channel=chan), machine, log_dir=tmp_path / "run"
+        )
+        m = run_hil(session, sc, controller, LoopOptions(lockstep=lockstep, safety=safety))
         state = _drive_state(chan)
     return m, state
 

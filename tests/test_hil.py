@@ -17,10 +17,14 @@ from hilspy import long_scenario
 
 from immhil.bus.busconfig import load_bus, vcan_available
 from immhil.bus.codec import default_devices_dir
+from immhil.bus.target import Target
 from immhil.commissioning.checks import drive_command
 from immhil.config import SafetyParams, load_machine, load_mold, load_scenario
-from immhil.experiments.sim import build_controller, simulate
+from immhil.control.factory import build_controller
+from immhil.experiments.sim import simulate
 from immhil.gateway.hil import FakeInverterProcess, run_hil
+from immhil.gateway.loop import LoopOptions
+from immhil.gateway.session import Session
 
 RELAXED = SafetyParams(max_missing=100_000, max_missing_rate=1.0, max_overruns=100_000)
 SCENARIO = "melt-cushion-stiff"  # short (2.5 s of cycle time); uses filling and packing
@@ -48,18 +52,12 @@ def _hil(bus_name: str, channel: str | None, out_dir, seed: int, lockstep: bool 
     with FakeInverterProcess(
         bus_name, "default", sc.mold, channel=channel, seed=seed, sync_timeout_ms=wd
     ) as fake:
-        return run_hil(
-            cfg,
-            machine,
-            sc,
-            build_controller("mpc", machine, sc),
-            lockstep=lockstep,
-            out_dir=out_dir,
-            channel=channel,
-            fake=fake,
-            realtime_sched=False,
-            safety=None if lockstep else RELAXED,
-        )
+        session = Session(
+            Target(cfg, channel=channel), machine, log_dir=out_dir,
+            check_alive=fake.check_alive,
+        )  # fmt: skip
+        options = LoopOptions(lockstep=lockstep, safety=None if lockstep else RELAXED)
+        return run_hil(session, sc, build_controller("mpc", machine, sc), options)
 
 
 def _same_metrics(hil: dict, sim: dict) -> None:
@@ -165,7 +163,7 @@ def test_sigterm_mid_cycle_leaves_complete_logs_and_a_disabled_drive(tmp_path_fa
             time.sleep(0.05)
         proc.send_signal(signal.SIGTERM)
         stdout, stderr = proc.communicate(timeout=60)
-        state = drive_command(load_bus("local"), "state", channel=chan)["state"]
+        state = drive_command(Target(load_bus("local"), channel=chan), "state")["state"]
     assert proc.returncode == 143, stderr[-2000:]  # 128 + SIGTERM: interrupted
     assert state == "ready to switch on"  # ramped down, then disabled: power stage off
     events = (out / "events.csv").read_text()

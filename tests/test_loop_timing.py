@@ -91,9 +91,14 @@ class _Controller:
 
     name = "stub"
     phase = Phase.FILL
+    logic = None
+    last = None
 
     def __init__(self, clock: _Clock, slow: set[int], slow_s: float) -> None:
         self.clock, self.slow, self.slow_s = clock, slow, slow_s
+
+    def warm_up(self) -> None:
+        pass
 
     def step(self, m: object) -> float:
         if m.k in self.slow:

@@ -13,6 +13,7 @@ import pytest
 
 from immhil.cli.montecarlo import add_subparser
 from immhil.config import load_machine, load_mold, load_scenario
+from immhil.control.factory import build_controller
 from immhil.errors import ConfigError, ImmHilError
 from immhil.experiments.montecarlo import (
     NOMINAL,
@@ -23,7 +24,7 @@ from immhil.experiments.montecarlo import (
     perturbed_machine,
     run_montecarlo,
 )
-from immhil.experiments.sim import build_controller, simulate
+from immhil.experiments.sim import simulate
 
 # the stiff melt cushion is the shortest full cycle (~0.4 s of wall time with the MPC)
 SCENARIO = "melt-cushion-stiff"

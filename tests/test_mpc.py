@@ -440,6 +440,10 @@ class _Dropping:
         self.inner, self.every, self.n, self.mark = inner, every, n, mark
         self.name = inner.name
         self.last = None
+        self.logic = inner.logic
+
+    def warm_up(self) -> None:
+        self.inner.warm_up()
 
     @property
     def phase(self):
@@ -461,7 +465,8 @@ def test_held_measurements_are_predicted_over():
     cycles held the MPC runs nearly as without losses, and much closer to that lossless run
     than if it took the held values for fresh ones."""
     from immhil.config import load_mold
-    from immhil.experiments.sim import build_controller, simulate
+    from immhil.control.factory import build_controller
+    from immhil.experiments.sim import simulate
 
     machine = load_machine("default")
     sc = load_scenario("form-injection")
@@ -543,7 +548,7 @@ def test_warm_up_loads_every_kernel_of_the_step_including_the_last_one():
     code = (
         "from immhil.config import load_machine, load_scenario\n"
         "from immhil.control.estimator import estimator_update\n"
-        "from immhil.experiments.sim import build_controller\n"
+        "from immhil.control.factory import build_controller\n"
         "m = load_machine('default'); sc = load_scenario('form-injection')\n"
         "c = build_controller('mpc', m, sc)\n"
         "assert not estimator_update.signatures\n"

@@ -204,8 +204,7 @@ def test_run_default_passes_the_decision_to_the_loop_thread():
     from immhil.cli.run import gateway_placement
 
     out = _Out()
-    sched, placement = gateway_placement(_run_args(), out, TWO)
-    assert sched is True
+    placement = gateway_placement(_run_args(), out, TWO)
     assert placement == decide(TWO)  # LoopOptions.placement: the loop's rt.realtime() applies it
     assert out.lines == [decide(TWO).line()]
 
@@ -214,9 +213,9 @@ def test_run_lockstep_and_no_realtime_place_nothing():
     from immhil.cli.run import gateway_placement
 
     out = _Out()
-    assert gateway_placement(_run_args("--lockstep"), out, TWO) == (False, None)
+    assert gateway_placement(_run_args("--lockstep"), out, TWO) is None
     assert out.lines == []
-    assert gateway_placement(_run_args("--no-realtime"), out, TWO) == (False, None)
+    assert gateway_placement(_run_args("--no-realtime"), out, TWO) is None
     assert out.lines == ["real time: gateway loop not placed (--no-realtime)"]
     with pytest.raises(ConfigError, match="--no-realtime"):
         gateway_placement(_run_args("--no-realtime", "--cpu", "0"), out, TWO)
@@ -226,8 +225,8 @@ def test_run_policy_other_places_the_loop_thread_as_sched_other():
     from immhil.cli.run import gateway_placement
 
     out = _Out()
-    sched, placement = gateway_placement(_run_args("--policy", "other", "--cpu", "0"), out, TWO)
-    assert sched is True
+    placement = gateway_placement(_run_args("--policy", "other", "--cpu", "0"), out, TWO)
+    assert placement is not None
     assert placement.gateway == Side(0, OTHER, 0, timer_slack_ns=1)
     assert "gateway loop on CPU 0 (SCHED_OTHER, 1 ns timer slack)" in out.lines[0]
     with pytest.raises(ConfigError, match="CPU 4 is not in"):
@@ -240,7 +239,8 @@ def test_run_cpu_reaches_the_loop_thread_only():
 
     cpus = sorted(os.sched_getaffinity(0))
     facts = Facts(tuple(cpus), False, "test")  # SCHED_OTHER: no permission needed
-    sched, placement = gateway_placement(_run_args("--cpu", str(cpus[-1])), _Out(), facts)
+    placement = gateway_placement(_run_args("--cpu", str(cpus[-1])), _Out(), facts)
+    assert placement is not None
     got = {}
 
     def body() -> None:
@@ -250,7 +250,6 @@ def test_run_cpu_reaches_the_loop_thread_only():
         got["after"] = sorted(os.sched_getaffinity(0))
 
     _in_thread(body)
-    assert sched is True
     assert got == {"inside": [cpus[-1]], "process": cpus, "after": cpus}
 
 
@@ -309,7 +308,7 @@ def test_realtime_places_the_loop_thread_as_decided_and_restores_it():
 
     def body() -> None:
         before = (os.sched_getscheduler(0), sorted(os.sched_getaffinity(0)))
-        with rt.realtime() as notes:
+        with rt.realtime(decide(facts)) as notes:
             got["notes"] = notes
             got["policy"] = os.sched_getscheduler(0)
             got["cpus"] = sorted(os.sched_getaffinity(0))

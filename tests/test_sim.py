@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from immhil.config import load_machine, load_mold, load_scenario
-from immhil.experiments.sim import build_controller, simulate, write_run
+from immhil.control.factory import build_controller
+from immhil.experiments.sim import simulate, write_run
 from immhil.units import RPM, UM
 
 
@@ -16,6 +17,8 @@ class StepSetpoints:
     """A scripted controller: setpoint k * 1 rpm, so each latch is traceable."""
 
     name = "scripted"
+    logic = None
+    last = None
 
     def __init__(self, n: int) -> None:
         from immhil.control.references import Phase
@@ -30,6 +33,9 @@ class StepSetpoints:
         from immhil.control.references import Phase
 
         return Phase.DONE if self._k >= self._n else self._phase
+
+    def warm_up(self) -> None:
+        pass
 
     def step(self, m):
         self._k = m.k

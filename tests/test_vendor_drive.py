@@ -17,11 +17,14 @@ import pytest
 from immhil.bus.busconfig import load_bus
 from immhil.bus.cia402 import DriveState, state_from_statusword
 from immhil.bus.codec import default_devices_dir, load_device
+from immhil.bus.target import Target
 from immhil.cli import main as cli_main
 from immhil.config import load_machine, load_scenario
-from immhil.experiments.sim import build_controller
+from immhil.control.factory import build_controller
 from immhil.gateway.bringup import FRAME_PDOS, gateway_codec, pdo_objects
 from immhil.gateway.hil import FakeInverterProcess, run_hil
+from immhil.gateway.loop import LoopOptions
+from immhil.gateway.session import Session
 
 VENDOR = Path(__file__).resolve().parents[1] / "devices" / "vendor"
 DRIVE_NODE, SENSOR_NODE = 5, 2
@@ -76,11 +79,14 @@ def vendor_run(tmp_path_factory):
         "local", "default", sc.mold, channel=chan, seed=SEED, sync_timeout_ms=10000.0,
         extra=["--devices", str(VENDOR), "--drive-node", str(DRIVE_NODE)],
     ) as fake:  # fmt: skip
-        m = run_hil(
-            load_bus("local"), machine, sc, build_controller("mpc", machine, sc),
-            lockstep=True, out_dir=out, channel=chan, fake=fake, realtime_sched=False,
-            devices_dir=VENDOR, drive_node=DRIVE_NODE, sensor_node=SENSOR_NODE,
+        target = Target(
+            load_bus("local"), channel=chan, devices_dir=VENDOR, drive_node=DRIVE_NODE,
+            sensor_node=SENSOR_NODE,
         )  # fmt: skip
+        session = Session(target, machine, log_dir=out, check_alive=fake.check_alive)
+        m = run_hil(
+            session, sc, build_controller("mpc", machine, sc), LoopOptions(lockstep=True)
+        )
         read_back = _read_pdos(chan)
     return m, out, read_back
 

@@ -50,12 +50,14 @@ from types import ModuleType
 import can
 import numpy as np
 
+from immhil import rt
 from immhil.bus.busconfig import load_bus, open_bus, vcan_available
+from immhil.bus.target import Target
 from immhil.config import SafetyParams, load_machine, load_scenario
-from immhil.experiments.sim import build_controller
-from immhil.gateway.bringup import Gateway
-from immhil.gateway.hil import FakeInverterProcess, open_gateway_buses
+from immhil.control.factory import build_controller
+from immhil.gateway.hil import FakeInverterProcess
 from immhil.gateway.loop import LoopOptions
+from immhil.gateway.session import Session
 from immhil.rt import Placement, realtime
 
 
@@ -130,17 +132,12 @@ def transport_latency(cfg_name: str, channel: str | None, n: int = 3000) -> np.n
     return np.array(out[100:])
 
 
-def _gateway(cfg_name: str, channel: str | None):
-    cfg = load_bus(cfg_name)
-    s, c = open_gateway_buses(cfg, channel)
-    gw = Gateway(s, c, load_machine("default"))
-    for _ in range(40):
-        try:
-            gw.wait_for_nodes(0.5)
-            break
-        except Exception:  # noqa: BLE001 - the child is still starting
-            continue
-    return gw, s, c
+def _session(cfg_name: str, channel: str | None, fake: FakeInverterProcess) -> Session:
+    """The gateway's session with the fake inverter on ``channel``."""
+    return Session(
+        Target(load_bus(cfg_name), channel=channel), load_machine("default"),
+        node_timeout=20.0, check_alive=fake.check_alive,
+    )  # fmt: skip
 
 
 # timing only: the TPDO supervision would cut cycles short on a starved machine (the fault
@@ -205,27 +202,31 @@ def realtime_run(
     sc = load_scenario("form-injection")
     runs, sync, lat, rpdo, cycles, misses, timeouts, trips = [], [], [], [], 0, 0, 0, []
     own = dict.fromkeys(OWN_COUNTS, 0)
+    # --fake-realtime: the fake inverter blocks at SCHED_FIFO; --spin: it polls
+    poll = False if fake_rt else (True if spin else None)
+    policy = "fifo" if fake_rt else None
+    placement = rt.decide(rt.probe(), inverter_poll=poll, inverter_policy=policy)
     with FakeInverterProcess(
-        cfg_name, "default", "plate", channel=channel, seed=0, realtime=fake_rt, spin=spin,
+        cfg_name, "default", "plate", channel=channel, seed=0, poll=poll, policy=policy,
         extra=inverter_args,
     ) as fake:  # fmt: skip
-        gw, s, c = _gateway(cfg_name, channel)
         pid = fake.proc.pid
-        try:
+        with _session(cfg_name, channel, fake) as session:
+            gw = session.gateway
             ctrl = build_controller("mpc", machine, sc)
             ctrl.warm_up()
-            gw.bring_up()
+            session.bring_up()
             t_end = time.monotonic() + seconds
             cpu0, t0 = loop_probe.cpu_seconds(pid), time.monotonic()
-            with realtime() as notes:
+            with realtime(placement) as notes:
                 gateway_side = loop_probe.observe(0)
                 fake_side = loop_probe.observe(pid)
                 while time.monotonic() < t_end:
                     ctrl = build_controller("mpc", machine, sc)
                     ctrl.warm_up()
-                    gw.enable()  # power stage off between shots: no SYNC runs meanwhile
-                    res = gw.run(sc, ctrl, LoopOptions(safety=TIMING_ONLY))
-                    gw.disable()
+                    session.enable()  # power stage off between shots: no SYNC runs meanwhile
+                    res = session.run(sc, ctrl, LoopOptions(safety=TIMING_ONLY))
+                    session.disable()
                     if res.safety["stop_reason"]:  # e.g. the drive's SYNC watchdog fired
                         trips.append(res.safety["stop_detail"])
                     rec = res.record
@@ -244,11 +245,6 @@ def realtime_run(
                     for key in own:
                         own[key] += getattr(res.stats, key, 0)
             share = (loop_probe.cpu_seconds(pid) - cpu0) / (time.monotonic() - t0)
-            gw.disable()
-        finally:
-            gw.close()
-            s.shutdown()
-            c.shutdown()
     fake_side = dataclasses.replace(fake_side, poll=share > POLL_SHARE)
     return {
         "sync_period_us": np.concatenate(sync),
@@ -270,22 +266,18 @@ def lockstep_rate(cfg_name: str, channel: str | None) -> tuple[int, float]:
     """Cycles and wall time of one lockstep form-injection cycle."""
     machine = load_machine("default")
     sc = load_scenario("form-injection")
-    with FakeInverterProcess(
-        cfg_name, "default", "plate", channel=channel, seed=0, sync_timeout_ms=10000
+    with (
+        FakeInverterProcess(
+            cfg_name, "default", "plate", channel=channel, seed=0, sync_timeout_ms=10000
+        ) as fake,
+        _session(cfg_name, channel, fake) as session,
     ):
-        gw, s, c = _gateway(cfg_name, channel)
-        try:
-            ctrl = build_controller("mpc", machine, sc)
-            ctrl.warm_up()
-            gw.bring_up()
-            t0 = time.perf_counter()
-            m = gw.run(sc, ctrl, LoopOptions(lockstep=True, ramp_down_cycles=0)).metrics
-            dt = time.perf_counter() - t0
-            gw.disable()
-        finally:
-            gw.close()
-            s.shutdown()
-            c.shutdown()
+        ctrl = build_controller("mpc", machine, sc)
+        ctrl.warm_up()
+        session.bring_up()
+        t0 = time.perf_counter()
+        m = session.run(sc, ctrl, LoopOptions(lockstep=True, ramp_down_cycles=0)).metrics
+        dt = time.perf_counter() - t0
     return m["cycles"], dt
 
 

@@ -30,8 +30,9 @@ import time
 import numpy as np
 
 from immhil.config import load_machine, load_mold, load_scenario
+from immhil.control.factory import build_controller
 from immhil.experiments.montecarlo import run_montecarlo, warm_worker
-from immhil.experiments.sim import build_controller, simulate
+from immhil.experiments.sim import simulate
 
 SCENARIOS = ("form-injection", "melt-cushion-soft")
 CONTROLLERS = ("mpc", "soa")

@@ -30,7 +30,6 @@ Prints:
 from __future__ import annotations
 
 import argparse
-import contextlib
 import csv
 import resource
 import sys
@@ -43,13 +42,13 @@ from pathlib import Path
 import numpy as np
 
 from immhil.bus.busconfig import load_bus
+from immhil.bus.target import Target
 from immhil.config import load_faults, load_machine, load_safety, load_scenario
-from immhil.experiments.sim import build_controller
-from immhil.gateway.bringup import Gateway
-from immhil.gateway.hil import FakeInverterProcess, open_frame_tap, open_gateway_buses
+from immhil.control.factory import build_controller
+from immhil.gateway.hil import FakeInverterProcess
 from immhil.gateway.loop import LoopOptions, LoopResult
-from immhil.gateway.runlog import RunLogger
-from immhil.rt import off_the_inverter, realtime
+from immhil.gateway.session import Session
+from immhil.rt import decide, off_the_inverter, probe, realtime
 
 DAMAGING = {"tpdo_loss", "tpdo_late", "stale", "corrupt", "wrong_dlc"}
 
@@ -103,16 +102,16 @@ def _gateway_cycle(sync: int, counter: int, overflow: int) -> int:
     return sync + (counter - 1 - sync) % overflow
 
 
-def _enable(gw: Gateway, attempts: int = 5) -> None:
+def _enable(session: Session, attempts: int = 5) -> None:
     """Enable the drive for the next shot (an SDO may time out on a starved machine)."""
     for i in range(attempts):
         try:
-            gw.enable()
+            session.enable()
             return
         except Exception as err:  # noqa: BLE001 - DriveFault from SDO; retried, then raised
             print(f"  enabling the drive failed ({err}); retry {i + 1}", flush=True)
             time.sleep(0.5)
-    gw.enable()
+    session.enable()
 
 
 class _Tally:
@@ -199,66 +198,67 @@ def main(argv: list[str] | None = None) -> int:
     print(f"soak: {args.minutes:g} min real time, faults '{plan.name}', logs in {out}")
     tally = _Tally()
     t_start = time.monotonic()
-    # the gateway's threads (log writer, memory sampler) off the fake inverter's CPU
-    away = contextlib.nullcontext([]) if args.fake_realtime else off_the_inverter()
+    # decided once: with --fake-realtime the fake inverter blocks at SCHED_FIFO (no poller's
+    # CPU to keep off), else it polls on its own CPU and the gateway's threads (log writer,
+    # memory sampler) stay off it
+    fifo = {"inverter_policy": "fifo", "inverter_poll": False} if args.fake_realtime else {}
+    placement = decide(probe(), **fifo)
+    print(f"  {placement.line()}")
     with FakeInverterProcess(
-        "local", "default", "plate", channel=chan, seed=0, realtime=args.fake_realtime,
+        "local", "default", "plate", channel=chan, seed=0,
+        poll=False if args.fake_realtime else None, policy="fifo" if args.fake_realtime else None,
         extra=["--faults", str(plan.source), "--fault-log", str(fault_log)],
-    ) as fake, away as away_notes:  # fmt: skip
+    ) as fake, off_the_inverter(placement) as away_notes:  # fmt: skip
         for note in away_notes:
             print(f"  note: {note}")
         mem = _MemorySampler(fake.proc.pid)
-        logger = RunLogger(out, tap=open_frame_tap(cfg, chan))  # before the gateway's buses
-        service, cyclic = open_gateway_buses(cfg, chan)
-        gw = Gateway(service, cyclic, machine)
+        session = Session(
+            Target(cfg, channel=chan), machine, node_timeout=30.0, log_dir=out,
+            check_alive=fake.check_alive,
+        )  # fmt: skip
         try:
-            for _ in range(60):
-                try:
-                    gw.wait_for_nodes(0.5)
-                    break
-                except Exception:  # noqa: BLE001 - the child is still starting
-                    fake.check_alive()
-            ctrl = build_controller("mpc", machine, sc)
-            ctrl.warm_up()
-            gw.bring_up()
-            mem.start()
-            t_end = time.monotonic() + 60.0 * args.minutes
-            c = 0
-            last_print = 0.0
-            with realtime() as notes:
-                for note in notes:
-                    print(f"  note: {note}")
-                while time.monotonic() < t_end:
-                    ctrl = build_controller("mpc", machine, sc)
-                    ctrl.warm_up()
-                    # between two shots no SYNC runs (controller set-up, metrics, the 0x2200
-                    # write): the power stage is off then, else the drive's SYNC watchdog
-                    # (100 ms) would fault it, as on a real machine
-                    _enable(gw)
-                    res = gw.run(sc, ctrl, LoopOptions(safety=safety), logger=logger)
-                    gw.disable()
-                    tally.add(c, res)
-                    c += 1
-                    now = time.monotonic()
-                    if now - last_print > 30.0:
-                        last_print = now
-                        print(
-                            f"  {now - t_start:6.0f} s: {c} injection cycles, {tally.cycles} "
-                            f"cycles, {sum(tally.stops.values())} safe stops",
-                            flush=True,
-                        )
+            with session:
+                cyclic = session.cyclic
+                ctrl = build_controller("mpc", machine, sc)
+                ctrl.warm_up()
+                session.bring_up()
+                mem.start()
+                t_end = time.monotonic() + 60.0 * args.minutes
+                c = 0
+                last_print = 0.0
+                with realtime(placement) as notes:
+                    for note in notes:
+                        print(f"  note: {note}")
+                    while time.monotonic() < t_end:
+                        ctrl = build_controller("mpc", machine, sc)
+                        ctrl.warm_up()
+                        # between two shots no SYNC runs (controller set-up, metrics, the
+                        # 0x2200 write): the power stage is off then, else the drive's SYNC
+                        # watchdog (100 ms) would fault it, as on a real machine
+                        _enable(session)
+                        res = session.run(sc, ctrl, LoopOptions(safety=safety))
+                        session.disable()
+                        tally.add(c, res)
+                        c += 1
+                        now = time.monotonic()
+                        if now - last_print > 30.0:
+                            last_print = now
+                            print(
+                                f"  {now - t_start:6.0f} s: {c} injection cycles, "
+                                f"{tally.cycles} cycles, {sum(tally.stops.values())} safe stops",
+                                flush=True,
+                            )
         finally:
             mem.stop.set()
-            gw.close()
-            logger.close()
-            sent, received = cyclic.tx_frames, cyclic.rx_frames
-            tx_dropped = getattr(cyclic, "tx_dropped", 0)
-            for b in (cyclic, service):
-                b.shutdown()
+        logger = session.logger
+        assert logger is not None  # log_dir was given
+        sent, received = cyclic.tx_frames, cyclic.rx_frames
+        tx_dropped = getattr(cyclic, "tx_dropped", 0)
     wall = time.monotonic() - t_start
     held = tally.held()
     cycles, misses, stops, rejected = tally.cycles, tally.misses, tally.stops, tally.rejected
-    injected, expected_held, dups = _injected(fault_log, tally.ran, gw.codec.sync_overflow)
+    overflow = session.gateway.codec.sync_overflow
+    injected, expected_held, dups = _injected(fault_log, tally.ran, overflow)
     detected = expected_held & held
     own = held - expected_held
     print(f"\nran {wall / 60:.1f} min: {len(tally.ran)} injection cycles, {cycles} control cycles")

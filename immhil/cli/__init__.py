@@ -97,8 +97,10 @@ def _exit_status_of(err: ImmHilError) -> int:
     """The exit status of an error that ended a command (the table of ``EXIT_STATUS_HELP``):
     a bus that cannot be opened or a node that does not answer (or faults before the run) is
     4, a safe stop 3, everything else (arguments, configuration, files) 2."""
-    from immhil.errors import BusError, DriveFault, SafeStop
+    from immhil.errors import BusError, DriveFault, Interrupted, SafeStop
 
+    if isinstance(err, Interrupted):
+        return err.exit_status
     if isinstance(err, SafeStop):
         return EXIT_SAFE_STOP
     if isinstance(err, (BusError, DriveFault)):

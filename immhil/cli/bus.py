@@ -13,8 +13,9 @@ from immhil.cli.common import (
     add_bus_arguments,
     add_command,
     add_json_argument,
-    add_node_arguments,
+    add_target_arguments,
     stop_on_signals,
+    target_of,
 )
 
 
@@ -136,13 +137,14 @@ def cmd_log(args: argparse.Namespace, out: Out) -> int:
 
 def cmd_bus_check(args: argparse.Namespace, out: Out) -> int:
     """Which nodes answer, who they are, errors, PDO mapping against the EDS, bus load."""
-    from immhil.bus.busconfig import load_bus
     from immhil.commissioning.checks import FAIL, bus_check
 
-    cfg = load_bus(args.bus)
-    nodes = {"drive": args.drive_node, "sensor": args.sensor_node}
-    items = bus_check(cfg, channel=args.channel, nodes=nodes, timeout=args.timeout)
-    out.text(f"bus '{cfg.name}' ({cfg.interface}:{args.channel or cfg.channel})")
+    target = target_of(args)
+    items = bus_check(target, timeout=args.timeout)
+    out.text(
+        f"{target.where()}, interface {target.bus.interface}; EDS {target.eds('drive')} and "
+        f"{target.eds('sensor')}"
+    )
     for it in items:
         out.text(f"  [{it.verdict.upper():>4}] {it.node:<7} {it.item:<15} {it.detail}")
     failed = [it for it in items if it.verdict == FAIL]
@@ -197,8 +199,7 @@ def add_subparser(subparsers: Any) -> None:
         "any item fails.",
         epilog="Example:\n  immhil bus check --bus local",
     )
-    add_bus_arguments(p_bc)
-    add_node_arguments(p_bc)
+    add_target_arguments(p_bc)
     p_bc.add_argument("--timeout", type=float, default=2.0, help="seconds to wait per node")
     add_json_argument(p_bc)
     p_bc.set_defaults(func=cmd_bus_check)

@@ -20,10 +20,13 @@ import json
 import sys
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any, TextIO
+from typing import TYPE_CHECKING, Any, TextIO
 
 from immhil.signals import StopRequest
 from immhil.signals import stop_on_signals as _stop_on_signals
+
+if TYPE_CHECKING:
+    from immhil.bus.target import Target
 
 EXIT_OK = 0
 EXIT_FAILED = 1  # the command ran, but its verdict is negative (cycle incomplete, check failed)
@@ -109,16 +112,76 @@ def add_json_argument(p: argparse.ArgumentParser) -> None:
 
 def add_bus_arguments(
     p: argparse.ArgumentParser, *, bus_help: str = BUS_HELP, channel_help: str = CHANNEL_HELP
-) -> None:
-    """``--bus`` (a config under configs/bus/ or a YAML path) and ``--channel``."""
-    p.add_argument("--bus", default="local", help=bus_help)
-    p.add_argument("--channel", default=None, help=channel_help)
+) -> argparse._ArgumentGroup:
+    """``--bus`` (a config under configs/bus/ or a YAML path) and ``--channel``, in the group
+    "bus and drive" (returned): the commands that open a bus but talk to no drive (``log``,
+    ``fake-inverter`` adds its own node ids to it)."""
+    g = p.add_argument_group(
+        "bus and drive", "where the drive is: the bus, its channel, its EDS files, its node ids"
+    )
+    g.add_argument("--bus", default="local", help=bus_help)
+    g.add_argument("--channel", default=None, help=channel_help)
+    return g
 
 
-def add_node_arguments(p: argparse.ArgumentParser) -> None:
-    """``--drive-node`` and ``--sensor-node``: the CANopen node ids."""
-    p.add_argument("--drive-node", type=int, default=1, help="CANopen node id of the drive")
-    p.add_argument("--sensor-node", type=int, default=2, help="node id of the sensor interface")
+def _node_id(value: str) -> int:
+    """argparse type of ``--drive-node`` / ``--sensor-node``: a CANopen node id 1..127."""
+    try:
+        node = int(value, 0)
+    except ValueError:
+        node = 0
+    if not 1 <= node <= 127:
+        raise argparse.ArgumentTypeError(f"{value!r} is not a CANopen node id (1..127)")
+    return node
+
+
+def add_target_arguments(
+    p: argparse.ArgumentParser, *, bus_help: str = BUS_HELP, channel_help: str = CHANNEL_HELP
+) -> argparse._ArgumentGroup:
+    """The one argument group of every command that talks to a drive: ``--bus``,
+    ``--channel``, ``--devices DIR``, ``--drive-node N``, ``--sensor-node N``
+    (:func:`target_of` makes the :class:`~immhil.bus.target.Target` of them)."""
+    g = add_bus_arguments(p, bus_help=bus_help, channel_help=channel_help)
+    g.add_argument(
+        "--devices",
+        default=None,
+        metavar="DIR",
+        help="directory with the target's drive.eds and sensor.eds (a shipped name such as "
+        "'vendor', or a path; default: immhil's own devices/); the bring-up writes immhil's "
+        "PDO mapping adapted to them (objects the drive lacks, such as the SYNC counter echo "
+        "0x2010, are left out), e.g. --devices vendor --drive-node 5",
+    )
+    g.add_argument(
+        "--drive-node", type=_node_id, default=1, metavar="N",
+        help="CANopen node id of the drive, 1..127",
+    )  # fmt: skip
+    g.add_argument(
+        "--sensor-node", type=_node_id, default=2, metavar="N",
+        help="CANopen node id of the sensor interface, 1..127",
+    )  # fmt: skip
+    return g
+
+
+def target_of(args: argparse.Namespace) -> Target:
+    """The :class:`~immhil.bus.target.Target` of :func:`add_target_arguments`.
+
+    Raises
+    ------
+    ConfigError
+        A bus file or a device directory that does not load, or equal node ids.
+    """
+    from immhil.bus.busconfig import load_bus
+    from immhil.bus.codec import resolve_devices_dir
+    from immhil.bus.target import Target
+
+    devices = getattr(args, "devices", None)
+    return Target(
+        load_bus(args.bus),
+        channel=args.channel,
+        devices_dir=resolve_devices_dir(devices) if devices else None,
+        drive_node=getattr(args, "drive_node", 1),
+        sensor_node=getattr(args, "sensor_node", 2),
+    )
 
 
 def add_machine_argument(
@@ -279,7 +342,7 @@ __all__ = [
     "add_json_argument",
     "add_machine_argument",
     "add_mold_argument",
-    "add_node_arguments",
+    "add_target_arguments",
     "add_noise_arguments",
     "add_out_argument",
     "add_scenario_argument",
@@ -289,4 +352,5 @@ __all__ = [
     "print_metrics",
     "progress_enabled",
     "stop_on_signals",
+    "target_of",
 ]

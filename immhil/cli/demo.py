@@ -28,10 +28,17 @@ def cmd_demo(args: argparse.Namespace, out: Out) -> int:
 
     frame_log = frame_log_of(args) or "frames.log"
     out_dir = default_out_dir(args.out, "demo")
+    placement = None
+    if args.realtime:  # decided once, said in one line (docs/realtime.md)
+        from immhil.rt import decide, probe
+
+        placement = decide(probe())
+        out.text(placement.line())
     with stop_on_signals() as stop:
         res = run_demo(
             out_dir,
             realtime=args.realtime,
+            placement=placement,
             seed=args.seed,
             frame_log=frame_log,
             say=out.text,

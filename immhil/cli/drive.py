@@ -5,19 +5,24 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
-from immhil.cli.common import EXIT_OK, Out, add_bus_arguments, add_command, add_json_argument
+from immhil.cli.common import (
+    EXIT_OK,
+    Out,
+    add_command,
+    add_json_argument,
+    add_target_arguments,
+    target_of,
+)
 
 
 def cmd_drive(args: argparse.Namespace, out: Out) -> int:
     """Read or step the drive's CiA 402 state machine."""
-    from immhil.bus.busconfig import load_bus
     from immhil.commissioning.checks import drive_command
     from immhil.errors import DriveFault, ImmHilError
 
+    target = target_of(args)
     try:
-        res = drive_command(
-            load_bus(args.bus), args.action, channel=args.channel, timeout=args.timeout
-        )
+        res = drive_command(target, args.action, timeout=args.timeout)
     except Exception as err:
         if isinstance(err, DriveFault | ImmHilError):
             raise
@@ -45,7 +50,7 @@ def add_subparser(subparsers: Any) -> None:
         epilog="Examples:\n  immhil drive state --bus local\n  immhil drive enable --bus local",
     )
     p.add_argument("action", choices=("state", "enable", "disable", "fault-reset"))
-    add_bus_arguments(p)
+    add_target_arguments(p)
     p.add_argument("--timeout", type=float, default=5.0, help="seconds to wait for the drive")
     add_json_argument(p)
     p.set_defaults(func=cmd_drive)

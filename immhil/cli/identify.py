@@ -13,13 +13,15 @@ from typing import Any
 from immhil.cli.common import (
     EXIT_OK,
     Out,
-    add_bus_arguments,
     add_command,
     add_json_argument,
     add_machine_argument,
     add_mold_argument,
     add_out_argument,
+    add_target_arguments,
     default_out_dir,
+    stop_on_signals,
+    target_of,
 )
 from immhil.commissioning.identify import PARAMETER_NAMES
 
@@ -78,11 +80,11 @@ def cmd_identify(args: argparse.Namespace, out: Out) -> int:
 
     import numpy as np
 
-    from immhil.bus.busconfig import load_bus
     from immhil.commissioning import identify as idf
     from immhil.config import load_machine, load_mold
+    from immhil.gateway.session import Session
 
-    cfg = load_bus(args.bus)
+    target = target_of(args)
     machine = load_machine(args.machine)
     mold = load_mold(args.mold)
     idf.check_closed_nozzle(mold)
@@ -91,23 +93,19 @@ def cmd_identify(args: argparse.Namespace, out: Out) -> int:
     exps = idf.default_experiments(machine)
     mode = "real-time" if args.realtime else "lockstep"
     out.text(
-        f"identify: bus '{cfg.name}' ({cfg.interface}:{args.channel or cfg.channel}), {mode}, "
+        f"identify: {target.where()}, {mode}, "
         f"start values from machine '{machine.name}', mold '{mold.name}' (nozzle must be closed)"
     )
     out.text("experiments (the pump moves the screw a few mm against the closed nozzle):")
     for e in exps:
         out.text(f"  {e.name}: {e.description}")
     t0 = time.monotonic()
-    records = idf.run_experiments(
-        cfg,
-        machine,
-        exps,
-        channel=args.channel,
-        lockstep=not args.realtime,
-        out_dir=out_dir,
-        node_timeout=args.node_timeout,
-        progress=not args.no_progress,
-    )
+    with stop_on_signals() as stop:
+        session = Session(target, machine, node_timeout=args.node_timeout, stop=stop)
+        records = idf.run_experiments(
+            session, exps, lockstep=not args.realtime, out_dir=out_dir,
+            progress=not args.no_progress,
+        )  # fmt: skip
     t_exp = time.monotonic() - t0
     out.text(f"experiments done in {t_exp:.1f} s; fitting {', '.join(names)}")
     res, fit = _fit_and_write(args, machine, mold, records, names, out_dir)
@@ -145,9 +143,7 @@ def add_subparser(subparsers: Any) -> argparse.ArgumentParser:
         "--sync-timeout-ms 60000\n"
         "  immhil identify --bus local --machine default-off30 --out runs/identify",
     )
-    add_bus_arguments(
-        p, bus_help="bus config name or path", channel_help="override of the bus channel"
-    )
+    add_target_arguments(p)
     add_machine_argument(p, help="machine name or YAML path (the start values)")
     add_mold_argument(
         p,

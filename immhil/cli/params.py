@@ -15,12 +15,13 @@ from immhil.cli.common import (
     MACHINE_HELP,
     Out,
     add_actions,
-    add_bus_arguments,
     add_command,
     add_json_argument,
     add_machine_argument,
     add_mold_argument,
     add_out_argument,
+    add_target_arguments,
+    target_of,
 )
 
 _DERIVED_LABELS = {
@@ -105,22 +106,14 @@ def cmd_params_drive(args: argparse.Namespace, out: Out) -> int:
     from pathlib import Path
 
     from immhil.bus import driveparams
-    from immhil.bus.busconfig import load_bus
     from immhil.commissioning.checks import params_command
     from immhil.config import load_machine
 
     action = args.params_command
-    cfg = load_bus(args.bus)
+    target = target_of(args)
     machine = load_machine(args.machine) if (args.machine or action != "upload") else None
-    res = params_command(
-        cfg,
-        action,
-        machine,
-        channel=args.channel,
-        drive_node=args.drive_node,
-        timeout=args.timeout,
-    )
-    where = f"drive node {args.drive_node} on bus '{cfg.name}' ({args.channel or cfg.channel})"
+    res = params_command(target, action, machine, timeout=args.timeout)
+    where = f"drive node {target.drive_node} on {target.where()} ({target.eds('drive')})"
     what = {
         "upload": "read from",
         "download": "written to and read back from",
@@ -228,8 +221,7 @@ def add_subparser(subparsers: Any) -> None:
             default=None if upload else "default",
             help=MACHINE_HELP + (" (optional)" if upload else ""),
         )
-        add_bus_arguments(p_a)
-        p_a.add_argument("--drive-node", type=int, default=1, help="node id of the drive")
+        add_target_arguments(p_a)
         p_a.add_argument("--timeout", type=float, default=5.0, help="seconds to wait for it")
         if upload:
             add_out_argument(p_a, "write a machine YAML fragment here")

@@ -11,18 +11,19 @@ from immhil.cli.common import (
     EXIT_OK,
     EXIT_SAFE_STOP,
     Out,
-    add_bus_arguments,
     add_command,
     add_controller_argument,
     add_json_argument,
     add_machine_argument,
     add_out_argument,
     add_scenario_argument,
+    add_target_arguments,
     print_metrics,
     progress_enabled,
     stop_on_signals,
+    target_of,
 )
-from immhil.rt import cpu_number
+from immhil.rt import Facts, Placement, cpu_number
 
 
 def _print_safety(out: Out, m: dict) -> None:
@@ -79,39 +80,6 @@ def frame_log_of(args: argparse.Namespace) -> str | None:
     return getattr(args, "frame_log", None)
 
 
-def _node_id(value: str) -> int:
-    """argparse type of ``--drive-node`` / ``--sensor-node``: a CANopen node id 1..127."""
-    try:
-        node = int(value, 0)
-    except ValueError:
-        node = 0
-    if not 1 <= node <= 127:
-        raise argparse.ArgumentTypeError(f"{value!r} is not a CANopen node id (1..127)")
-    return node
-
-
-def add_target_arguments(p: argparse.ArgumentParser) -> None:
-    """``--devices DIR``, ``--drive-node N``, ``--sensor-node N``: the drive the gateway
-    brings up (its EDS files and node ids)."""
-    p.add_argument(
-        "--devices",
-        default=None,
-        metavar="DIR",
-        help="directory with the target's drive.eds and sensor.eds (default: immhil's own "
-        "devices/); the bring-up writes immhil's PDO mapping adapted to them (objects the "
-        "drive lacks, such as the SYNC counter echo 0x2010, are left out), e.g. --devices "
-        "vendor --drive-node 5 (a shipped name or a directory)",
-    )
-    p.add_argument(
-        "--drive-node", type=_node_id, default=1, metavar="N",
-        help="CANopen node id of the drive, 1..127 (default: 1)",
-    )  # fmt: skip
-    p.add_argument(
-        "--sensor-node", type=_node_id, default=2, metavar="N",
-        help="CANopen node id of the sensor interface, 1..127 (default: 2)",
-    )  # fmt: skip
-
-
 def add_placement_arguments(p: argparse.ArgumentParser) -> None:
     """``--cpu``, ``--policy``, ``--no-realtime``: the gateway loop's real-time placement."""
     g = p.add_argument_group(
@@ -136,24 +104,26 @@ def add_placement_arguments(p: argparse.ArgumentParser) -> None:
     )  # fmt: skip
 
 
-def gateway_placement(args: argparse.Namespace, out: Out, facts: Any = None) -> tuple[bool, Any]:
-    """The gateway's placement of the options, said in one line: ``(realtime_sched,
-    placement)`` for :func:`immhil.gateway.hil.run_hil`.
+def gateway_placement(
+    args: argparse.Namespace, out: Out, facts: Facts | None = None
+) -> Placement | None:
+    """The run's real-time placement, decided once from the options and said in one line,
+    for ``LoopOptions.placement`` (None: nothing is placed: lockstep or ``--no-realtime``).
 
-    The placement (:class:`immhil.rt.Placement`, None when nothing is placed) reaches the loop
-    thread alone (``LoopOptions.placement``, :func:`immhil.rt.realtime`), for the cycle; the
-    process and its other threads stay as they are.
+    The placement (:class:`immhil.rt.Placement`) reaches the loop thread alone
+    (:func:`immhil.rt.realtime`), for the cycle, and keeps the run's other threads off the
+    fake inverter's CPU (:func:`immhil.rt.off_the_inverter`); the process stays as it is.
     """
     from immhil.errors import ConfigError
     from immhil.rt import decide, probe
 
-    if args.lockstep:
-        return False, None
+    if getattr(args, "lockstep", False):
+        return None
     if args.no_realtime:
         if args.cpu is not None or args.policy is not None:
             raise ConfigError("--no-realtime leaves the placement alone: no --cpu or --policy")
         out.text("real time: gateway loop not placed (--no-realtime)")
-        return False, None
+        return None
     try:
         placement = decide(
             probe() if facts is None else facts, gateway_cpu=args.cpu, gateway_policy=args.policy
@@ -161,65 +131,48 @@ def gateway_placement(args: argparse.Namespace, out: Out, facts: Any = None) -> 
     except ValueError as err:
         raise ConfigError(str(err)) from None
     out.text(placement.line())
-    return True, placement
+    return placement
 
 
 def cmd_run(args: argparse.Namespace, out: Out) -> int:
     """The gateway: bring-up, one injection cycle over the bus, shut-down."""
     from pathlib import Path
 
-    from immhil.bus.busconfig import load_bus
     from immhil.config import load_machine, load_safety, load_scenario
+    from immhil.control.factory import build_controller
     from immhil.errors import ConfigError
-    from immhil.experiments.sim import build_controller
     from immhil.gateway.hil import run_hil, write_metrics
+    from immhil.gateway.loop import LoopOptions
+    from immhil.gateway.session import Session
     from immhil.progress import cycles_bar
 
     frame_log = frame_log_of(args)
     if frame_log is not None and not args.out:
         raise ConfigError("--frame-log names a file in the output directory: give --out too")
-    cfg = load_bus(args.bus)
+    target = target_of(args)
     machine = load_machine(args.machine)
     scenario = load_scenario(args.scenario)
     safety = load_safety(args.safety)
     ctrl = build_controller(args.controller, machine, scenario)
-    if args.drive_node == args.sensor_node:
-        raise ConfigError("--drive-node and --sensor-node must differ", value=args.drive_node)
-    from immhil.bus.codec import resolve_devices_dir
-
-    devices = resolve_devices_dir(args.devices) if args.devices else None
     out_dir = Path(args.out) if args.out else None
     mode = "lockstep" if args.lockstep else "real-time"
     with stop_on_signals() as stop:
         out.text(
-            f"gateway: bus '{cfg.name}' ({cfg.interface}:{args.channel or cfg.channel}), "
-            f"{mode}, scenario '{scenario.name}', controller {args.controller}"
+            f"gateway: {target.where()}, drive node {target.drive_node}, {mode}, scenario "
+            f"'{scenario.name}', controller {args.controller}"
         )
-        realtime_sched, placement = gateway_placement(args, out)
+        placement = gateway_placement(args, out)
+        session = Session(
+            target, machine, node_timeout=args.node_timeout, log_dir=out_dir,
+            frame_log=frame_log or "frames.log", stop=stop,
+        )  # fmt: skip
+        options = LoopOptions(lockstep=args.lockstep, safety=safety, placement=placement)
         enabled = progress_enabled(args)
         with (
             cycles_bar(scenario.name, enabled=enabled, file=out.stderr) as progress,
             _failed_run_marked(out_dir),
         ):
-            m = run_hil(
-                cfg,
-                machine,
-                scenario,
-                ctrl,
-                lockstep=args.lockstep,
-                out_dir=out_dir,
-                frame_log=frame_log or "frames.log",
-                channel=args.channel,
-                stop=stop,
-                realtime_sched=realtime_sched,
-                placement=placement,
-                node_timeout=args.node_timeout,
-                progress=progress,
-                safety=safety,
-                devices_dir=devices,
-                drive_node=args.drive_node,
-                sensor_node=args.sensor_node,
-            )
+            m = run_hil(session, scenario, ctrl, options, progress=progress)
         # still under the handlers: a late signal cannot cut the metrics or the summary
         print_metrics(out, m)
         out.text(f"  cycles {m['cycles']}, setpoints_sha256 {m['setpoints_sha256'][:16]}...")
@@ -308,7 +261,7 @@ def add_subparser(subparsers: Any) -> None:
         "A run that ends early says why in its last line and in metrics.json (completed, "
         "stop_reason).",
     )
-    add_bus_arguments(p)
+    add_target_arguments(p)
     add_machine_argument(p)
     add_scenario_argument(p)
     add_controller_argument(p)
@@ -328,6 +281,5 @@ def add_subparser(subparsers: Any) -> None:
         default="default",
         help="safety supervision: name under configs/safety/ or YAML path",
     )
-    add_target_arguments(p)
     add_json_argument(p)
     p.set_defaults(func=cmd_run)

@@ -10,34 +10,31 @@ from immhil.cli.common import (
     EXIT_OK,
     Out,
     add_actions,
-    add_bus_arguments,
     add_command,
     add_json_argument,
     add_machine_argument,
-    add_node_arguments,
+    add_target_arguments,
+    target_of,
 )
 
 
 def cmd_sensors_check(args: argparse.Namespace, out: Out) -> int:
     """Sample the sensors at rest and grade them against the machine YAML."""
-    from immhil.bus.busconfig import load_bus
     from immhil.commissioning.checks import FAIL, sensor_check
     from immhil.config import load_machine
     from immhil.units import MM
 
-    cfg = load_bus(args.bus)
+    target = target_of(args)
     machine = load_machine(args.machine)
     res = sensor_check(
-        cfg,
+        target,
         machine,
-        channel=args.channel,
-        nodes={"drive": args.drive_node, "sensor": args.sensor_node},
         duration=args.duration,
         x_expected=None if args.x_expected_mm is None else args.x_expected_mm * MM,
         timeout=args.timeout,
     )
     out.text(
-        f"sensors at rest on bus '{cfg.name}' ({args.channel or cfg.channel}), machine "
+        f"sensors at rest on {target.where()}, machine "
         f"'{machine.name}', {res['stats'].get('syncs', 0)} SYNCs"
     )
     for it in res["items"]:
@@ -72,9 +69,8 @@ def add_subparser(subparsers: Any) -> None:
         epilog="Examples:\n  immhil sensors check --bus local --machine default\n"
         "  immhil sensors check --bus local --x-expected-mm 120 --json",
     )
-    add_bus_arguments(p)
+    add_target_arguments(p)
     add_machine_argument(p)
-    add_node_arguments(p)
     p.add_argument("--duration", type=float, default=1.0, help="seconds of SYNC")
     p.add_argument(
         "--x-expected-mm", type=float, default=None, help="where the screw is known to be"

@@ -27,7 +27,8 @@ def cmd_sim(args: argparse.Namespace, out: Out) -> int:
     from pathlib import Path
 
     from immhil.config import load_machine, load_mold, load_scenario
-    from immhil.experiments.sim import build_controller, simulate, write_run
+    from immhil.control.factory import build_controller
+    from immhil.experiments.sim import simulate, write_run
     from immhil.progress import cycles_bar
 
     machine = load_machine(args.machine)

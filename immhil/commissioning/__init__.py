@@ -23,7 +23,6 @@ _LAZY = dict.fromkeys(
         "CheckItem",
         "SensorTolerances",
         "bus_check",
-        "connected",
         "cyclic_bus_load",
         "drive_command",
         "frame_bits",

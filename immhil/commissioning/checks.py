@@ -9,20 +9,22 @@ the configured bit rate. Every item gets a verdict: ``ok``, ``warn`` or ``fail``
 
 from __future__ import annotations
 
-import contextlib
 import logging
-from collections.abc import Iterator
 from dataclasses import dataclass
-from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import can
 import canopen
 import numpy as np
 
-from immhil.bus.busconfig import BusConfig, open_bus
-from immhil.bus.codec import FrameCodec, default_devices_dir
-from immhil.bus.sdo import sdo_read, sdo_write
+from immhil.bus.codec import FrameCodec
+from immhil.bus.sdo import sdo_read
+from immhil.bus.target import Target
 from immhil.errors import ConfigError, DriveFault, FrameError
+
+if TYPE_CHECKING:
+    from immhil.config import MachineParams
+    from immhil.gateway.loop import RealClock
 
 log = logging.getLogger(__name__)
 
@@ -65,20 +67,20 @@ def cyclic_bus_load(codec: FrameCodec, bitrate: int, period_s: float) -> float:
 
 
 def bus_check(
-    cfg: BusConfig,
+    target: Target,
     *,
-    channel: str | None = None,
-    nodes: dict[str, int] | None = None,
     timeout: float = 2.0,
-    devices_dir: Path | None = None,
     period_s: float = 1e-3,
 ) -> list[CheckItem]:
-    """Check the nodes on the bus; returns one :class:`CheckItem` per finding."""
-    nodes = nodes or {"drive": 1, "sensor": 2}
-    ddir = Path(devices_dir) if devices_dir else default_devices_dir()
-    eds = {"drive": ddir / "drive.eds", "sensor": ddir / "sensor.eds"}
+    """Check the nodes of ``target`` on its bus; returns one :class:`CheckItem` per finding.
+
+    A diagnosis, not a session: a node that does not answer is an item, not an error, and
+    nothing is written to any node (so there is nothing to shut down)."""
+    cfg, nodes = target.bus, target.nodes
+    eds = {name: target.eds(name) for name in nodes}
+    ddir = eds["drive"].parent
     items: list[CheckItem] = []
-    bus = open_bus(cfg, **({"channel": channel} if channel else {}))
+    bus = target.open()
     net = canopen.Network(bus)
     net.connect()
     try:
@@ -163,29 +165,24 @@ DRIVE_ACTIONS = ("state", "enable", "disable", "fault-reset")
 
 
 def drive_command(
-    cfg: BusConfig,
+    target: Target,
     action: str,
     *,
-    channel: str | None = None,
-    machine: object | None = None,
+    machine: MachineParams | None = None,
     timeout: float = 5.0,
-) -> dict:
+) -> dict[str, Any]:
     """Step the drive's CiA 402 state machine by SDO (controlword 0x6040, statusword 0x6041).
 
     ``enable`` does fault reset (if needed), shutdown, switch on, enable operation (CiA 402
     transitions 15, 2, 3, 4); ``disable`` does disable operation and shutdown (5, 8), which
     leaves the power stage off; ``fault-reset`` is the rising edge of controlword bit 7 (15).
-    Returns the statusword and the state before and after, and whether the drive's heartbeat
-    was seen: ``state`` also answers from a drive whose heartbeat is lost (by SDO).
+    The session leaves the drive where the action put it; an error on the way secures it
+    (:class:`~immhil.gateway.session.Session`). Returns the statusword and the state before
+    and after, and whether the drive's heartbeat was seen: ``state`` also answers from a
+    drive whose heartbeat is lost (by SDO).
     """
-    from immhil.bus.cia402 import (
-        CONTROLWORD_DISABLE_VOLTAGE,
-        CONTROLWORD_FAULT_RESET,
-        state_from_statusword,
-    )
-    from immhil.config import load_machine
-    from immhil.gateway.bringup import Gateway
-    from immhil.gateway.hil import open_gateway_buses
+    from immhil.bus.cia402 import state_from_statusword
+    from immhil.gateway.session import Session
 
     if action not in DRIVE_ACTIONS:
         raise ConfigError(
@@ -193,100 +190,41 @@ def drive_command(
             key="action",
             value=action,
         )
-    service, cyclic = open_gateway_buses(cfg, channel)
-    gw = None
-    try:
-        gw = Gateway(service, cyclic, machine or load_machine("default"))
+    missing = DriveFault(
+        f"drive node {target.drive_node} does not answer on {target.where()}: no boot-up or "
+        f"heartbeat within {timeout:g} s"
+    )
+    with Session(
+        target, machine, wait_for=(), node_timeout=timeout, leave_enabled=True
+    ) as session:
         heartbeat = True
         try:
-            gw.drive.nmt.wait_for_heartbeat(timeout)
+            session.drive.nmt.wait_for_heartbeat(timeout)
         except Exception as err:  # canopen raises NmtError on timeout
-            missing = DriveFault(
-                f"drive node {gw.drive.id} does not answer on bus '{cfg.name}' (channel "
-                f"{channel or cfg.channel}): no boot-up or heartbeat within {timeout:g} s"
-            )
             if action != "state":
                 raise missing from err
             heartbeat = False  # a drive that lost its heartbeat may still answer SDO
         try:
-            before = gw.statusword()
+            before = sdo_read(session.drive, 0x6041)
         except DriveFault as err:
             if heartbeat:
                 raise
             raise missing from err
         if action == "enable":
-            gw.enable()
+            session.enable()
         elif action == "disable":
-            gw.disable()
+            session.disable()
         elif action == "fault-reset":
-            sdo_write(gw.drive, 0x6040, 0, CONTROLWORD_DISABLE_VOLTAGE, 2)
-            sdo_write(gw.drive, 0x6040, 0, CONTROLWORD_FAULT_RESET, 2)
-        after = gw.statusword()
-        return {
-            "action": action,
-            "statusword_before": before,
-            "statusword": after,
-            "state_before": state_from_statusword(before).value,
-            "state": state_from_statusword(after).value,
-            "heartbeat": heartbeat,
-        }
-    finally:
-        if gw is not None:
-            gw.close()
-        for b in (cyclic, service):
-            b.shutdown()
-
-
-# --- shared connection of the commands below -----------------------------------------------
-
-
-@contextlib.contextmanager
-def connected(
-    cfg: BusConfig,
-    *,
-    channel: str | None = None,
-    nodes: dict[str, int] | None = None,
-    timeout: float = 5.0,
-    devices_dir: Path | None = None,
-    sdo_timeout: float = 1.0,
-) -> Iterator[tuple[dict[str, canopen.RemoteNode], can.BusABC]]:
-    """Open the service bus (a :class:`canopen.Network`) and the cyclic bus of the gateway,
-    wait for every node's boot-up or heartbeat; yields ``({name: RemoteNode}, cyclic bus)``.
-
-    Raises
-    ------
-    DriveFault
-        If a node does not answer within ``timeout``.
-    """
-    from immhil.gateway.hil import open_gateway_buses
-
-    nodes = nodes or {"drive": 1, "sensor": 2}
-    ddir = Path(devices_dir) if devices_dir else default_devices_dir()
-    service, cyclic = open_gateway_buses(cfg, channel)
-    net = canopen.Network(service)
-    try:
-        net.connect()
-        remote = {}
-        for name, node_id in nodes.items():
-            node = canopen.RemoteNode(node_id, str(ddir / f"{name}.eds"))
-            net.add_node(node)
-            node.sdo.RESPONSE_TIMEOUT = sdo_timeout
-            remote[name] = node
-        for name, node in remote.items():
-            try:
-                node.nmt.wait_for_heartbeat(timeout)
-            except Exception as err:  # canopen raises NmtError on timeout
-                raise DriveFault(
-                    f"{name} node {node.id} does not answer on bus '{cfg.name}' "
-                    f"(channel {channel or cfg.channel}): no boot-up or heartbeat within "
-                    f"{timeout:g} s"
-                ) from err
-        yield remote, cyclic
-    finally:
-        with contextlib.suppress(Exception):
-            net.disconnect()
-        for b in (cyclic, service):
-            b.shutdown()
+            session.fault_reset()
+        after = sdo_read(session.drive, 0x6041)
+    return {
+        "action": action,
+        "statusword_before": before,
+        "statusword": after,
+        "state_before": state_from_statusword(before).value,
+        "state": state_from_statusword(after).value,
+        "heartbeat": heartbeat,
+    }
 
 
 # --- params upload | download | verify -----------------------------------------------------
@@ -295,14 +233,12 @@ PARAMS_ACTIONS = ("upload", "download", "verify")
 
 
 def params_command(
-    cfg: BusConfig,
+    target: Target,
     action: str,
-    machine: object | None,
+    machine: MachineParams | None,
     *,
-    channel: str | None = None,
-    drive_node: int = 1,
     timeout: float = 5.0,
-) -> dict:
+) -> dict[str, Any]:
     """The drive parameters of the machine YAML on the drive (:mod:`immhil.bus.driveparams`).
 
     ``download`` writes the machine's values and reads each back, then compares all;
@@ -320,11 +256,10 @@ def params_command(
         )
     if action != "upload" and machine is None:
         raise ConfigError(f"params {action} needs a machine", key="machine")
-    with connected(cfg, channel=channel, nodes={"drive": drive_node}, timeout=timeout) as (
-        remote,
-        _,
-    ):
-        drive = remote["drive"]
+    from immhil.gateway.session import Session
+
+    with Session(target, machine, wait_for=("drive",), node_timeout=timeout) as session:
+        drive = session.drive
         ctx = driveparams.read_context(drive)
         if action == "download":
             driveparams.download(drive, machine, ctx)
@@ -381,11 +316,9 @@ def _detrend(t: np.ndarray, y: np.ndarray) -> tuple[float, float, float]:
 
 
 def sensor_check(
-    cfg: BusConfig,
-    machine: object,
+    target: Target,
+    machine: MachineParams,
     *,
-    channel: str | None = None,
-    nodes: dict[str, int] | None = None,
     duration: float = 1.0,
     x_expected: float | None = None,
     tol: SensorTolerances | None = None,
@@ -405,11 +338,8 @@ def sensor_check(
     from immhil.gateway.loop import RealClock
 
     tol = tol or SensorTolerances()
-    nodes = nodes or {"drive": 1, "sensor": 2}
     items: list[CheckItem] = []
-    rx = _sample_at_rest(
-        cfg, machine, items, channel, nodes, duration, timeout, clock or RealClock()
-    )
+    rx = _sample_at_rest(target, machine, items, duration, timeout, clock or RealClock())
     if rx is None:
         return {"items": items, "ok": False, "stats": {}}
     stats: dict[str, float | int | None] = {
@@ -427,26 +357,27 @@ def sensor_check(
 
 
 def _sample_at_rest(
-    cfg: BusConfig,
-    m: object,
+    target: Target,
+    m: MachineParams,
     items: list[CheckItem],
-    channel: str | None,
-    nodes: dict[str, int],
     duration: float,
     timeout: float,
-    clock: object,
-) -> dict | None:
+    clock: RealClock,
+) -> dict[str, Any] | None:
     """Connect, check that the power stage is off (an item), put the nodes OPERATIONAL and
     sample for ``duration``; ``None`` if the drive is not at rest (nothing is sampled)."""
     from immhil.bus.cia402 import DriveState, state_from_statusword
+    from immhil.gateway.session import Session
 
     T_s = m.drive.T_s
-    with connected(cfg, channel=channel, nodes=nodes, timeout=timeout) as (remote, bus):
+    with Session(target, m, node_timeout=timeout) as session:
+        remote, bus = session.nodes, session.cyclic
         drive = remote["drive"]
         ctx_rated = sdo_read(drive, 0x6076) / 1000.0
         codec = FrameCodec.from_devices(
-            None, nodes["drive"], nodes["sensor"], rated_torque_Nm=ctx_rated or m.drive.tau_max
-        )
+            target.devices_dir, target.drive_node, target.sensor_node,
+            rated_torque_Nm=ctx_rated or m.drive.tau_max,
+        )  # fmt: skip
         sw = sdo_read(drive, 0x6041)
         state = state_from_statusword(sw)
         on = state in (

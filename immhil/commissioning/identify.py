@@ -64,7 +64,6 @@ All other machine parameters (areas, volumes, masses, friction, ``eta_hm``, ``be
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import enum
 import logging
@@ -74,14 +73,18 @@ import sys
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from immhil.control.controller import Measurement
 from immhil.control.references import Phase
-from immhil.errors import ConfigError, DriveFault, ImmHilError
+from immhil.errors import ConfigError, ImmHilError, Interrupted
 from immhil.plant.model import I_BETA_0, I_BETA_CI, I_BETA_P, I_C_VOL, I_J_P
 from immhil.units import BAR, MM, RPM, UM
+
+if TYPE_CHECKING:
+    from immhil.gateway.session import Session
 
 log = logging.getLogger(__name__)
 
@@ -278,7 +281,10 @@ class ScriptedExperiment:
         """``FILL`` while running, ``DONE`` when the script has ended."""
         return self._phase
 
-    def step(self, m: object) -> float:
+    def warm_up(self) -> None:
+        """Nothing to compile: the script is plain Python."""
+
+    def step(self, m: Measurement) -> float:
         """Setpoint [rev/s] for cycle ``m.k`` from the script and the measured pressure."""
         segs = self.experiment.segments
         if self._phase is Phase.DONE:
@@ -556,22 +562,20 @@ def identified_machine(machine: object, fit: FitResult) -> object:
 
 
 def run_experiments(
-    cfg: object,
-    machine: object,
+    session: Session,
     experiments: Sequence[Experiment],
     *,
-    channel: str | None = None,
     lockstep: bool = True,
     out_dir: Path | None = None,
-    node_timeout: float = 10.0,
     progress: bool = False,
 ) -> list[Record]:
-    """Bring the drive up, run each experiment through the gateway loop, shut the drive down.
+    """In ``session``: bring the drive up, run each experiment through the gateway loop;
+    the session shuts the drive down on every exit (:class:`~immhil.gateway.session.Session`).
 
     Each experiment starts a fresh emulated cycle at its ``x_start`` (0x2200, written by
-    :meth:`~immhil.gateway.bringup.Gateway.run`); frames and ``cycles.csv`` of each go to
-    ``out_dir/<experiment>/``. The drive is left with its power stage off on every exit path
-    that can reach it.
+    :meth:`~immhil.gateway.bringup.Gateway.run`); between two experiments the power stage is
+    off (no SYNC runs then, and the drive's SYNC watchdog would fault it). Frames (enable,
+    run, disable) and ``cycles.csv`` of each go to ``out_dir/<experiment>/``.
 
     Raises
     ------
@@ -581,69 +585,60 @@ def run_experiments(
         An experiment did not run to its end (pressure threshold not reached, screw moved).
     """
     from immhil.bus.cia402 import STATUSWORD_OPERATION_ENABLED, STATUSWORD_STATE_MASK
-    from immhil.gateway.bringup import Gateway
-    from immhil.gateway.hil import open_frame_tap, open_gateway_buses
+    from immhil.bus.sdo import sdo_read
     from immhil.gateway.loop import LoopOptions
     from immhil.gateway.runlog import RunLogger
+    from immhil.gateway.session import open_frame_tap
 
-    service, cyclic = open_gateway_buses(cfg, channel)
-    gw = None
-    brought_up = False
+    machine = session.machine
+    if machine is None:
+        raise ConfigError("the identification needs a machine", key="machine")
     records: list[Record] = []
     bar = _tqdm(len(experiments), progress, "experiments")
     try:
-        gw = Gateway(service, cyclic, machine)
-        t_end = time.monotonic() + node_timeout
-        while True:
-            try:
-                gw.wait_for_nodes(timeout=min(0.5, node_timeout))
-                break
-            except DriveFault as err:
-                if time.monotonic() > t_end:
-                    raise DriveFault(
-                        f"the drive does not answer within {node_timeout:g} s ({err}); is it "
-                        "powered, on this bus and channel?"
-                    ) from err
-        brought_up = True  # from here on the drive may be enabled
-        gw.bring_up()
-        for i, e in enumerate(experiments):
-            bar.set_postfix_str(e.name)
-            ctrl = ScriptedExperiment(e, machine.drive.T_s)
-            logger = None
-            if out_dir is not None:  # the experiment's frames (enable, run, disable) from a tap
-                logger = RunLogger(Path(out_dir) / e.name, tap=open_frame_tap(cfg, channel))
-            opts = LoopOptions(lockstep=lockstep, fill_timeout=min(e.t_max, 60.0))
-            try:
-                state = gw.statusword() & STATUSWORD_STATE_MASK
-                if i > 0 or state != STATUSWORD_OPERATION_ENABLED:
-                    gw.enable()  # the power stage is off between experiments
-                res = gw.run(experiment_scenario(e, machine), ctrl, opts, logger=logger)
-            finally:
-                with contextlib.suppress(DriveFault):  # a lost drive: the error that matters
-                    gw.disable()  # is the one already raised, or the next enable's
-                if logger is not None:
-                    logger.close()
-            if ctrl.aborted:
-                raise IdentifyError(f"experiment {e.name} stopped: {ctrl.aborted}")
-            if ctrl.phase is not Phase.DONE:
-                raise IdentifyError(
-                    f"experiment {e.name} did not reach its pressure thresholds within "
-                    f"{e.t_max:g} s: is the nozzle closed?"
-                )
-            records.append(Record.from_columns(e, res.columns))
-            bar.update(1)
-        return records
+        with session:
+            session.bring_up()
+            for i, e in enumerate(experiments):
+                bar.set_postfix_str(e.name)
+                ctrl = ScriptedExperiment(e, machine.drive.T_s)
+                logger = None
+                if out_dir is not None:  # the experiment's frames (enable, run, disable)
+                    logger = RunLogger(
+                        Path(out_dir) / e.name, tap=open_frame_tap(session.target)
+                    )
+                opts = LoopOptions(lockstep=lockstep, fill_timeout=min(e.t_max, 60.0))
+                try:
+                    state = sdo_read(session.drive, 0x6041) & STATUSWORD_STATE_MASK
+                    if i > 0 or state != STATUSWORD_OPERATION_ENABLED:
+                        session.enable()  # the power stage is off between experiments
+                    res = session.run(
+                        experiment_scenario(e, machine), ctrl, opts, logger=logger
+                    )
+                    trip = res.safety.get("stop_reason")
+                    if trip:  # the session's exit secures the drive after the quick stop
+                        raise IdentifyError(
+                            f"experiment {e.name}: SAFE STOP in cycle "
+                            f"{res.safety.get('stop_cycle')}: {trip} "
+                            f"({res.safety.get('stop_detail')})"
+                        )
+                    session.disable()
+                    if session.stop is not None and session.stop.is_set():
+                        raise Interrupted(session.stop.signum, f"experiment {e.name}")
+                finally:
+                    if logger is not None:
+                        logger.close()
+                if ctrl.aborted:
+                    raise IdentifyError(f"experiment {e.name} stopped: {ctrl.aborted}")
+                if ctrl.phase is not Phase.DONE:
+                    raise IdentifyError(
+                        f"experiment {e.name} did not reach its pressure thresholds within "
+                        f"{e.t_max:g} s: is the nozzle closed?"
+                    )
+                records.append(Record.from_columns(e, res.columns))
+                bar.update(1)
     finally:
         bar.close()
-        if gw is not None:
-            if brought_up:
-                try:
-                    gw.disable()
-                except Exception as err:  # the drive may be gone
-                    log.warning("could not disable the drive: %s", err)
-            gw.close()
-        for b in (cyclic, service):
-            b.shutdown()
+    return records
 
 
 def _tqdm(total: int | None, enabled: bool, desc: str):

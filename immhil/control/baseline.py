@@ -362,6 +362,9 @@ class SOAController:
         """:class:`immhil.control.references.Switchover` once it happened, else None."""
         return self.logic.switchover
 
+    def warm_up(self) -> None:
+        """Nothing to compile: the baseline is plain Python."""
+
     # -- helpers -------------------------------------------------------------------------------
     def _estimate(self, m: Measurement) -> None:
         """Update ``v_hat``, ``a_hat``, ``p_hat``, ``dp_hat`` from a fresh measurement."""

@@ -41,15 +41,44 @@ class Measurement:
     fresh: bool = True
 
 
+class PhaseClock(Protocol):
+    """The packing clock of a controller's phase logic (:class:`~immhil.control.references.
+    PhaseLogic`): what the run record needs of it."""
+
+    def t_pack(self, k: int) -> float:
+        """Time since the switch-over [s] at cycle ``k`` (0 while filling)."""
+        ...
+
+
 class Controller(Protocol):
-    """The interface of the MPC and of the industrial baseline."""
+    """What the gateway loop, the offline simulation and the run record use of a
+    controller: the MPC, the industrial baseline, the identification's scripts.
+
+    Attributes
+    ----------
+    name
+        ``"mpc"``, ``"soa"``, ``"identify"``: the metrics' ``controller``.
+    logic
+        The phase logic whose packing clock the record carries (None: a controller without
+        phases).
+    last
+        What the last :meth:`step` computed (``p_h_hat``, ``q_no_hat``, ``c_no_hat``,
+        ``iterations``, ``solve_us``; a missing one is recorded as NaN), None before the first
+        step.
+    """
 
     name: str
-    """``"mpc"`` or ``"soa"``."""
+    logic: PhaseClock | None
+    last: object | None
 
     @property
     def phase(self) -> Phase:
         """The phase of the injection cycle the controller is in."""
+        ...
+
+    def warm_up(self) -> None:
+        """Compile or load what :meth:`step` runs (numba), before the drive is enabled and
+        before timed cycles; cheap when done."""
         ...
 
     def step(self, m: Measurement) -> float:

@@ -4,7 +4,8 @@ Submodules
 ----------
 sim
     :func:`~.sim.simulate`: a scenario with a controller against the complete plant and the
-    drive on the HIL cycle schedule; :func:`~.sim.build_controller`.
+    drive on the HIL cycle schedule (the controller from
+    :func:`immhil.control.factory.build_controller`).
 families
     The paper's validation families (Figs. 7-13) with both controllers
     (:func:`~.families.validation_suite`, :func:`~.families.compare`).
@@ -36,7 +37,6 @@ _LAZY = {
         ),
         "immhil.experiments.families",
     ),
-    "build_controller": "immhil.experiments.sim",
     "simulate": "immhil.experiments.sim",
     "run_montecarlo": "immhil.experiments.montecarlo",
 }

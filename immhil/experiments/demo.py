@@ -14,17 +14,24 @@ from __future__ import annotations
 
 import shutil
 import tempfile
-import threading
 from collections.abc import Callable
 from contextlib import AbstractContextManager, nullcontext
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from immhil.bus.busconfig import load_bus
+from immhil.bus.target import Target
 from immhil.config import load_machine, load_mold, load_scenario
+from immhil.control.factory import build_controller
 from immhil.experiments.report import run_plot
-from immhil.experiments.sim import build_controller
 from immhil.gateway.hil import FakeInverterProcess, run_hil, write_metrics
+from immhil.gateway.loop import LoopOptions
+from immhil.gateway.session import Session
 from immhil.record.metrics import phase_lines
+
+if TYPE_CHECKING:
+    from immhil.rt import Placement
+    from immhil.signals import StopRequest
 
 __all__ = ["DEMO_TESTS", "run_demo"]
 
@@ -35,9 +42,10 @@ def run_demo(
     out_dir: Path,
     *,
     realtime: bool = False,
+    placement: Placement | None = None,
     seed: int = 0,
     say: Callable[[str], None] = print,
-    stop: threading.Event | None = None,
+    stop: StopRequest | None = None,
     bars: Callable[[str], AbstractContextManager[Callable[[int, int], None]]] | None = None,
     frame_log: str = "frames.log",
 ) -> dict:
@@ -45,12 +53,15 @@ def run_demo(
 
     ``bars(desc)`` gives a context manager yielding a ``progress(k, k_max)`` callback per
     test (:func:`immhil.progress.bar_factory`); None: no progress bars. ``frame_log`` is the
-    file name of each test's frame log (``.log``, ``.asc`` or ``.blf``).
+    file name of each test's frame log (``.log``, ``.asc`` or ``.blf``). ``placement`` is the
+    real-time placement of the gateway loop when ``realtime`` (decided once by the command,
+    :func:`immhil.rt.decide`; None: not placed).
     """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     machine = load_machine("default")
     cfg = load_bus("local")
+    options = LoopOptions(lockstep=not realtime, placement=placement if realtime else None)
     # compile (or load from the numba cache) the plant and the controller once, here, so
     # that on a fresh install the child processes find a warm cache instead of compiling
     # concurrently with the gateway
@@ -91,21 +102,12 @@ def run_demo(
                 record=test_dir / "plant.csv",
             ) as fake:
                 ctrl = build_controller("mpc", machine, sc)
+                session = Session(
+                    Target(cfg, channel=channel), machine, log_dir=test_dir,
+                    frame_log=frame_log, stop=stop, check_alive=fake.check_alive,
+                )  # fmt: skip
                 with bars(scenario_name) if bars else nullcontext(None) as progress:
-                    m = run_hil(
-                        cfg,
-                        machine,
-                        sc,
-                        ctrl,
-                        lockstep=not realtime,
-                        out_dir=test_dir,
-                        frame_log=frame_log,
-                        channel=channel,
-                        stop=stop,
-                        realtime_sched=realtime,
-                        fake=fake,
-                        progress=progress,
-                    )
+                    m = run_hil(session, sc, ctrl, options, progress=progress)
             m["fake_inverter_exit"] = fake.proc.returncode if fake.proc else None
             m["mold"] = mold_name
             results[scenario_name] = m

@@ -15,7 +15,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from immhil.config import available_configs, load_machine, load_mold, load_scenario
-from immhil.experiments.sim import SimResult, build_controller, simulate
+from immhil.control.factory import build_controller
+from immhil.experiments.sim import SimResult, simulate
 from immhil.record.plots import plot_compare, plot_run, run_title
 
 FILL_KEYS = (

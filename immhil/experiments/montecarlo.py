@@ -218,7 +218,8 @@ def run_one(spec: RunSpec) -> dict[str, Any]:
         :func:`immhil.experiments.sim.simulate` (``None`` and ``error`` set if the run raised).
     """
     from immhil.config import load_machine, load_mold, load_scenario
-    from immhil.experiments.sim import build_controller, simulate
+    from immhil.control.factory import build_controller
+    from immhil.experiments.sim import simulate
 
     t0 = time.perf_counter()
     try:
@@ -243,7 +244,7 @@ def run_one(spec: RunSpec) -> dict[str, Any]:
 def warm_worker(controller: str = "mpc") -> None:
     """Load the numba hot paths in this process (an optional pool ``initializer``)."""
     from immhil.config import load_machine, load_scenario
-    from immhil.experiments.sim import build_controller
+    from immhil.control.factory import build_controller
 
     machine = load_machine("default")
     ctrl = build_controller(controller, machine, load_scenario("melt-cushion-stiff"))
@@ -649,7 +650,7 @@ def run_montecarlo(
         If dask is missing or unreachable, or every run failed.
     """
     from immhil.config import load_machine, load_mold, load_scenario
-    from immhil.experiments.sim import build_controller
+    from immhil.control.factory import build_controller
 
     workers = _check_study_arguments(
         runs, seed, spread, workers, scheduler, metrics_source, allow_remote

@@ -36,25 +36,6 @@ CYCLE_COLUMNS = (
 """The columns :func:`simulate` writes per cycle, in row order (the references are derived)."""
 
 
-def build_controller(
-    name: str, machine: object, scenario: object, params: object | None = None
-) -> object:
-    """A controller from its file in ``configs/controllers`` (by name or path): ``"mpc"``
-    (immhil's tuning of the paper's MPC), ``"mpc-paper"`` (Tab. III/IV as printed) or
-    ``"soa"`` (the industrial baseline). The file's ``type`` picks the class; ``params``
-    (already loaded) replaces the file."""
-    from immhil.config import MPCParams, load_controller
-
-    params = params if params is not None else load_controller(name)
-    if isinstance(params, MPCParams):
-        from immhil.control.mpc import MPCController
-
-        return MPCController(machine, scenario, params)
-    from immhil.control.baseline import SOAController
-
-    return SOAController(machine, scenario, params)
-
-
 @dataclass
 class SimResult:
     """Per-cycle signals (SI, :data:`COLUMNS`) and the metrics object of one run."""
@@ -90,7 +71,7 @@ def simulate(
         The plant's mold and the scenario.
     controller
         An object with ``step(Measurement) -> n_p^d`` and ``phase`` (see
-        :func:`build_controller`).
+        :func:`~immhil.control.factory.build_controller`).
     plant
         The true machine (default: ``machine``); differs in model-mismatch studies.
     seed
@@ -109,11 +90,9 @@ def simulate(
     expected = expected_cycles(scenario, T_s, k_max)  # the progress total while it holds
     rec = RunRecord(CYCLE_COLUMNS, k_max, ReferenceColumns.of(scenario, T_s))
     unit = drive.unit
-    logic = getattr(controller, "logic", None)
+    logic = controller.logic
     counter = 0
-    warm_up = getattr(controller, "warm_up", None)
-    if warm_up is not None:
-        warm_up()  # JIT / cache load outside the timed cycles
+    controller.warm_up()  # JIT / cache load outside the timed cycles
     for k in range(k_max):
         counter = codec.next_sync_counter(counter)
         frames = drive.sync(counter)
@@ -138,7 +117,7 @@ def simulate(
     metrics = run_metrics(cols, machine, scenario, T_s)
     metrics.update(
         {
-            "controller": getattr(controller, "name", "?"),
+            "controller": controller.name,
             "scenario": scenario.name,
             "mold": mold.name,
             "cycles": n,
@@ -172,7 +151,6 @@ __all__ = [
     "CYCLE_COLUMNS",
     "PHASE_CODE",
     "SimResult",
-    "build_controller",
     "run_metrics",
     "simulate",
     "write_run",

@@ -8,10 +8,12 @@ Two python-can bus instances are opened on the same channel (docs/design.md sect
 * the cyclic bus, owned by the loop thread alone: SYNC out, TPDOs in, RPDO out. No notifier
   thread sits between a TPDO and the controller.
 
-The frame log is a third listener of its own (a tap, :func:`~immhil.gateway.hil.open_frame_tap`)
-that sees what both buses send and receive, in bus order.
+The frame log is a third listener of its own (a tap,
+:func:`~immhil.gateway.session.open_frame_tap`) that sees what both buses send and receive, in
+bus order.
 
-:class:`Gateway` does the bring-up and the shut-down here; the 1 kHz loop of one injection
+:class:`Gateway` does the bring-up here (the shut-down is the
+:class:`~immhil.gateway.session.Session`'s); the 1 kHz loop of one injection
 cycle is :class:`~immhil.gateway.loop.CyclicLoop` (:meth:`Gateway.run`), the logs its writer
 thread :class:`~immhil.gateway.runlog.RunLogger`.
 """
@@ -21,8 +23,9 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import can
 
@@ -35,7 +38,6 @@ from immhil.bus.cia402 import (
     STATUSWORD_FAULT,
     STATUSWORD_STATE_BITS,
     DriveState,
-    state_from_statusword,
 )
 from immhil.bus.codec import FrameCodec, PdoLayout, default_devices_dir, load_device
 from immhil.bus.sdo import sdo_read, sdo_write, sdo_write_verify
@@ -44,6 +46,12 @@ from immhil.gateway.loop import CyclicLoop, LoopOptions, LoopResult
 from immhil.gateway.runlog import RunLogger
 from immhil.gateway.safety import SafetyMonitor
 from immhil.units import UM
+
+if TYPE_CHECKING:
+    from immhil.bus.target import Target
+    from immhil.config import MachineParams, ScenarioParams
+    from immhil.control.controller import Controller
+    from immhil.signals import StopRequest
 
 log = logging.getLogger(__name__)
 
@@ -203,54 +211,69 @@ def write_sync_parameters(node, codec: FrameCodec, period_us: int) -> dict[str, 
 
 
 class Gateway:
-    """The master side: bring-up, cyclic control, shut-down.
+    """The master side: bring-up and the cyclic run; the shut-down is the
+    :class:`~immhil.gateway.session.Session`'s (the one module that writes it).
 
     Parameters
     ----------
     service_bus, cyclic_bus
-        Two python-can buses on the same channel (see the module docstring).
+        Two python-can buses on the target's channel (see the module docstring).
+    target
+        The drive: its EDS files (the object dictionaries of the remote nodes) and node ids.
     machine
-        Machine parameters (limits written to the drive, controller model).
+        Machine parameters (limits written to the drive, rated torque of the frames); None
+        for a gateway that only talks SDO (:meth:`bring_up` then refuses).
     codec
         Frame codec: the PDO mapping the bring-up writes into the nodes; default
-        :func:`gateway_codec` for ``devices_dir`` and the node ids.
-    drive_node, sensor_node
-        CANopen node ids.
-    devices_dir
-        Directory of the target's EDS files (``drive.eds``, ``sensor.eds``: the object
-        dictionaries of the remote nodes); default immhil's own ``devices/``.
+        :func:`gateway_codec` for the target.
+    sdo_timeout
+        canopen's SDO response timeout of both nodes.
     """
 
     def __init__(
         self,
         service_bus: can.BusABC,
         cyclic_bus: can.BusABC,
-        machine: object,
+        target: Target,
+        machine: MachineParams | None = None,
         codec: FrameCodec | None = None,
         *,
-        drive_node: int = 1,
-        sensor_node: int = 2,
-        devices_dir: Path | None = None,
         sdo_timeout: float = 1.0,
     ) -> None:
         import canopen
 
+        self.target = target
         self.machine = machine
-        self.codec = codec or gateway_codec(
-            devices_dir, drive_node, sensor_node, rated_torque_Nm=machine.drive.tau_max
-        )
+        self._codec = codec
         self.cyclic = cyclic_bus
         self.network = canopen.Network(service_bus)
         self.network.connect()
-        ddir = Path(devices_dir) if devices_dir else default_devices_dir()
-        self.drive = canopen.RemoteNode(drive_node, str(ddir / "drive.eds"))
-        self.sensor = canopen.RemoteNode(sensor_node, str(ddir / "sensor.eds"))
+        self.drive = canopen.RemoteNode(target.drive_node, str(target.eds("drive")))
+        self.sensor = canopen.RemoteNode(target.sensor_node, str(target.eds("sensor")))
         for node in (self.drive, self.sensor):
             self.network.add_node(node)
             node.sdo.RESPONSE_TIMEOUT = sdo_timeout
         self.identity: dict[str, dict[str, int | str]] = {}
         self.monitor: SafetyMonitor | None = None
         """The supervision of the last :meth:`run` (its trip, counters, events)."""
+
+    @property
+    def codec(self) -> FrameCodec:
+        """The frame codec of the target (built on first use: it needs the machine)."""
+        if self._codec is None:
+            t = self.target
+            self._codec = gateway_codec(
+                t.devices_dir, t.drive_node, t.sensor_node,
+                rated_torque_Nm=self._machine().drive.tau_max,
+            )  # fmt: skip
+        return self._codec
+
+    def _machine(self) -> MachineParams:
+        if self.machine is None:
+            from immhil.errors import ConfigError
+
+            raise ConfigError("the bring-up and the cycle need a machine", key="machine")
+        return self.machine
 
     # -- bring-up ------------------------------------------------------------------------------
     # the SDO helpers of immhil.bus.sdo, kept as methods for the callers that have a gateway
@@ -284,15 +307,18 @@ class Gateway:
             time.sleep(0.005)
             sw = self.statusword()
 
-    def wait_for_nodes(self, timeout: float = 5.0) -> None:
-        """Wait for a boot-up message or heartbeat of both nodes."""
-        for node in (self.drive, self.sensor):
+    def wait_for_nodes(
+        self, names: Sequence[str] = ("drive", "sensor"), timeout: float = 5.0
+    ) -> None:
+        """Wait for a boot-up message or heartbeat of the nodes ``names``."""
+        for name in names:
+            node = getattr(self, name)
             try:
                 node.nmt.wait_for_heartbeat(timeout)
             except Exception as err:
                 raise DriveFault(
-                    f"node {node.id} does not answer (no boot-up or heartbeat "
-                    f"within {timeout:g} s)"
+                    f"{name} node {node.id} does not answer (no boot-up or heartbeat within "
+                    f"{timeout:g} s)"
                 ) from err
 
     def bring_up(self, timeout: float = 5.0) -> dict:
@@ -301,7 +327,8 @@ class Gateway:
         written and verified, CSV mode, NMT operational, CiA 402 stepped to 'operation
         enabled'. Returns what was read (``identity``, ``sync``, ``pdos`` per frame,
         ``rated_torque_mNm``)."""
-        self.wait_for_nodes(timeout)
+        machine = self._machine()
+        self.wait_for_nodes(timeout=timeout)
         for name, node in (("drive", self.drive), ("sensor", self.sensor)):
             self.identity[name] = {
                 "device_type": self._sdo_read(node, 0x1000),
@@ -310,7 +337,7 @@ class Gateway:
                 "revision": self._sdo_read(node, 0x1018, 3),
                 "serial": self._sdo_read(node, 0x1018, 4),
             }
-        period_us = round(self.machine.drive.T_s * 1e6)
+        period_us = round(machine.drive.T_s * 1e6)
         nodes = {"drive": self.drive, "sensor": self.sensor}
         sync = {
             name: write_sync_parameters(node, self.codec, period_us)
@@ -323,7 +350,7 @@ class Gateway:
         from immhil.bus import driveparams
 
         # limits and cycle time from the machine YAML, written and read back (one table)
-        rated_mNm = round(driveparams.download(self.drive, self.machine).rated_torque_Nm * 1e3)
+        rated_mNm = round(driveparams.download(self.drive, machine).rated_torque_Nm * 1e3)
         self._sdo_write(self.drive, 0x6060, 0, 9, 1, signed=True)  # cyclic synchronous velocity
         if self._sdo_read(self.drive, 0x6061) != 9:
             raise DriveFault("drive does not report cyclic synchronous velocity mode (0x6061)")
@@ -350,27 +377,12 @@ class Gateway:
         self._sdo_write(self.drive, 0x6040, 0, CONTROLWORD_ENABLE_OPERATION, 2)  # transition 4
         self._expect_state(DriveState.OPERATION_ENABLED)
 
-    def disable(self) -> None:
-        """CiA 402: disable operation (5), then shutdown (8): power stage off, a safe state."""
-        self._sdo_write(self.drive, 0x6040, 0, CONTROLWORD_SWITCH_ON, 2)
-        self._sdo_write(self.drive, 0x6040, 0, CONTROLWORD_SHUTDOWN, 2)
-
     def heartbeat_age(self, node: str = "drive") -> float | None:
         """Seconds since the last heartbeat (or boot-up) of ``"drive"`` or ``"sensor"``, by
         the frames' timestamps; None if none was seen. A node silent for longer than a few
         heartbeat periods is gone: an SDO to it would only time out."""
         stamp = getattr(getattr(self, node).nmt, "timestamp", None)
         return None if stamp is None else max(0.0, time.time() - stamp)
-
-    def secure(self) -> None:
-        """After a safe stop: make sure the power stage is off without stepping toward
-        'switched on'. A drive in 'fault' or 'switch on disabled' is left alone (a fault needs
-        the operator's fault reset); any other state gets 'disable voltage' (CiA 402
-        transitions 7, 9, 10 or 12), which ends in 'switch on disabled'."""
-        state = state_from_statusword(self.statusword())
-        if state in (DriveState.FAULT, DriveState.SWITCH_ON_DISABLED):
-            return
-        self._sdo_write(self.drive, 0x6040, 0, CONTROLWORD_DISABLE_VOLTAGE, 2)
 
     def set_start_position(self, x_start: float) -> None:
         """Emulated dosing stroke: 0x2200 (um) on the fake inverter starts a new cycle."""
@@ -386,30 +398,28 @@ class Gateway:
     # -- the cyclic phase ----------------------------------------------------------------------
     def run(
         self,
-        scenario: object,
-        controller: object,
+        scenario: ScenarioParams,
+        controller: Controller,
         options: LoopOptions | None = None,
         *,
         clock: object | None = None,
         logger: RunLogger | None = None,
-        stop: threading.Event | None = None,
+        stop: StopRequest | threading.Event | None = None,
         progress: Callable[[int, int], None] | None = None,
     ) -> LoopResult:
         """Run one injection cycle (filling and packing) of ``scenario`` with ``controller``.
 
-        The drive must be enabled. The emulated screw start position is written by SDO, then
+        The drive must be enabled and the controller warmed up (``controller.warm_up()``,
+        before the bring-up). The emulated screw start position is written by SDO, then
         :class:`~immhil.gateway.loop.CyclicLoop` runs the cycle on the cyclic bus with the
         :class:`~immhil.gateway.loop.LoopOptions` ``options``; its supervision is
         :attr:`monitor` from here on (a trip ends the cycle with a quick stop). Returns the
         :class:`~immhil.gateway.loop.LoopResult`: metrics (docs/design.md section 5), stats,
         the run record and the safety summary.
         """
-        warm_up = getattr(controller, "warm_up", None)
-        if warm_up is not None:
-            warm_up()  # cheap once the numba cache is loaded
         self.set_start_position(scenario.x_start)
         loop = CyclicLoop(
-            self.cyclic, self.codec, self.machine, scenario, controller, options,
+            self.cyclic, self.codec, self._machine(), scenario, controller, options,
             drive_node=self.drive.id, sensor_node=self.sensor.id, clock=clock, logger=logger,
             stop=stop,
         )  # fmt: skip

@@ -180,9 +180,6 @@ class LoopOptions:
 
     lockstep: bool = False
     """Virtual time: the next SYNC goes out when the setpoint is sent (deterministic)."""
-    realtime_sched: bool = False
-    """SCHED_FIFO on the gateway CPU for the cycle when permitted (:func:`immhil.rt.realtime`;
-    real time only)."""
     safety: object | None = None
     """:class:`~immhil.config.SafetyParams` of the supervision (None: the built-in defaults)."""
     rx_deadline_s: float | None = None
@@ -195,8 +192,9 @@ class LoopOptions:
     late_sync_s: float = 0.5e-3
     """A SYNC sent more than this after its slot counts as late (``sync_late``)."""
     placement: Placement | None = None
-    """Where the loop thread runs in real time with ``realtime_sched`` (:func:`immhil.rt.realtime`;
-    None: the default decision for this machine)."""
+    """Where the loop thread runs in real time (:func:`immhil.rt.realtime`), as decided once
+    for the run (:func:`immhil.rt.decide`, said in one line by the command); None: the loop
+    thread is not placed (lockstep, ``--no-realtime``). Ignored in lockstep."""
     lockstep_timeout_s: float = 2.0
     """Receive deadline in lockstep (and in the first cycle): long enough never to expire on a
     loaded machine unless frames are really lost ..."""
@@ -384,7 +382,7 @@ class CyclicLoop:
         self.rx_complete = False
         self.sync_skips = 0
         """SYNCs sent more than a period after their slot (the slots skipped, counted late)."""
-        self.logic = getattr(controller, "logic", None)
+        self.logic = controller.logic
         self.counter = 0
         self.t0 = 0.0
         self.end = EndReason.NOT_STARTED
@@ -396,8 +394,8 @@ class CyclicLoop:
         ``progress(k, k_max)`` is called from a thread of its own a few times a second.
         """
         o = self.opts
-        placed = o.realtime_sched and not o.lockstep
-        rt = realtime(o.placement) if placed else contextlib.nullcontext([])
+        placement = None if o.lockstep else o.placement
+        rt = realtime(placement) if placement is not None else contextlib.nullcontext([])
         with rt as notes:
             for note in notes:
                 log.warning(note)
@@ -408,7 +406,11 @@ class CyclicLoop:
                     _progress_thread(progress, self.record, o.progress_s, self.expected),
                     _interpreter_for_the_loop(o.switch_interval_s),
                 ):
-                    signalled = self._cycles()
+                    try:
+                        signalled = self._cycles()
+                    except BaseException:
+                        self._quick_stop_on_error()
+                        raise
                 self._stop(signalled)
             finally:
                 if self.logger is not None:
@@ -608,6 +610,20 @@ class CyclicLoop:
                 quick_stop=False, lockstep=self.lockstep,
             )  # fmt: skip
 
+    def _quick_stop_on_error(self) -> None:
+        """An exception inside the cycle (a controller's bug, a bus that failed): the quick
+        stop RPDOs go out as after a trip, if the bus still takes them; the session then
+        secures the drive by SDO (:class:`~immhil.gateway.session.Session`)."""
+        if self.record.n == 0:
+            return
+        try:
+            safe_stop(
+                self.bus, self.codec, self.counter, cycles=self.monitor.p.stop_cycles,
+                T_s=self.T_s, quick_stop=True, lockstep=self.lockstep,
+            )  # fmt: skip
+        except Exception as err:  # the error that matters is the one being raised
+            log.warning("the quick stop after an error in the cycle failed: %s", err)
+
     def _result(self) -> LoopResult:
         """Metrics from the received signals (held cycles interpolated), stats, record."""
         n = self.record.n
@@ -615,7 +631,7 @@ class CyclicLoop:
         stats.cycles = n
         self._count()
         safety = mon.summary()
-        name = getattr(self.controller, "name", "?")
+        name = self.controller.name
         end = self.end
         if end is EndReason.TRIP or mon.trip is not None:
             stop_reason = safety.get("stop_reason") or EndReason.TRIP.value

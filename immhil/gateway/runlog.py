@@ -4,7 +4,7 @@
 to ``cycles.csv`` (:class:`~immhil.record.cycles.CyclesWriter`).
 
 The frame log is a *tap*: a bus of its own (a plain, unfiltered listener on the gateway's
-channel, :func:`~immhil.gateway.hil.open_frame_tap`) that the writer thread reads and writes
+channel, :func:`~immhil.gateway.session.open_frame_tap`) that the writer thread reads and writes
 to a python-can log (candump ``.log`` by default, ``.asc``/``.blf`` by extension) in the order
 the bus delivers the frames, with their own timestamps, channel and direction (``is_rx``).
 It holds what a third-party logger on the bus would hold: the gateway's SYNC and RPDO, the

@@ -1,0 +1,94 @@
+"""Where the drive is: the bus, its channel, the device descriptions and the node ids.
+
+:class:`Target` is the one options object of every command that talks to a drive (``run``,
+``identify``, ``bus check``, ``drive``, ``params``, ``sensors``, ``log``, ``fake-inverter``,
+the soak and the loop benchmark). The CLI fills it from one argument group (``--bus``,
+``--channel``, ``--devices``, ``--drive-node``, ``--sensor-node``:
+:func:`immhil.cli.common.add_target_arguments`), the tools and tests build it in code.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import can
+
+from immhil.bus.busconfig import BusConfig, open_bus
+from immhil.errors import ConfigError
+
+__all__ = ["DEVICE_NAMES", "Target"]
+
+DEVICE_NAMES = ("drive", "sensor")
+"""The two nodes of a target, by the names of their EDS files (``drive.eds``, ``sensor.eds``)."""
+
+
+@dataclass(frozen=True)
+class Target:
+    """A drive and its sensor interface on a bus.
+
+    Attributes
+    ----------
+    bus
+        The bus configuration (``configs/bus/*.yaml``).
+    channel
+        Override of the bus file's channel (tests and the demo use a private one); None: the
+        file's.
+    devices_dir
+        Directory of the target's ``drive.eds`` and ``sensor.eds``; None: immhil's own
+        ``devices/`` (the fake inverter's).
+    drive_node, sensor_node
+        CANopen node ids, 1..127, different.
+
+    Raises
+    ------
+    ConfigError
+        A node id outside 1..127, or both the same.
+    """
+
+    bus: BusConfig
+    channel: str | None = None
+    devices_dir: Path | None = None
+    drive_node: int = 1
+    sensor_node: int = 2
+
+    def __post_init__(self) -> None:
+        for key, node in (("drive_node", self.drive_node), ("sensor_node", self.sensor_node)):
+            if not isinstance(node, int) or not 1 <= node <= 127:
+                raise ConfigError("a CANopen node id is 1..127", key=key, value=node)
+        if self.drive_node == self.sensor_node:
+            raise ConfigError(
+                "the drive and the sensor interface need different node ids",
+                key="sensor_node",
+                value=self.sensor_node,
+            )
+
+    @property
+    def nodes(self) -> dict[str, int]:
+        """``{"drive": drive_node, "sensor": sensor_node}``."""
+        return {"drive": self.drive_node, "sensor": self.sensor_node}
+
+    @property
+    def channel_name(self) -> str:
+        """The channel the buses open: the override, else the bus file's."""
+        return str(self.channel if self.channel is not None else self.bus.channel)
+
+    def where(self) -> str:
+        """``bus 'local' (channel immhil0)``, for messages."""
+        return f"bus '{self.bus.name}' (channel {self.channel_name})"
+
+    def eds(self, name: str) -> Path:
+        """The EDS file of node ``name`` (``"drive"`` or ``"sensor"``)."""
+        from immhil.bus.codec import default_devices_dir
+
+        if name not in DEVICE_NAMES:
+            raise ConfigError("no such node of a target", key="node", value=name)
+        root = self.devices_dir if self.devices_dir is not None else default_devices_dir()
+        return Path(root) / f"{name}.eds"
+
+    def open(self, **overrides: Any) -> can.BusABC:
+        """A python-can bus on the target's channel (:func:`~immhil.bus.busconfig.open_bus`)."""
+        if self.channel is not None:
+            overrides.setdefault("channel", self.channel)
+        return open_bus(self.bus, **overrides)

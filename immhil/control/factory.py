@@ -1,0 +1,39 @@
+"""The controller of a tuning file: the one factory of the gateway, simulation and tools."""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from immhil.config import MachineParams, MPCParams, ScenarioParams, SOAParams
+    from immhil.control.controller import Controller
+
+__all__ = ["build_controller"]
+
+
+def build_controller(
+    name: str,
+    machine: MachineParams,
+    scenario: ScenarioParams,
+    params: MPCParams | SOAParams | None = None,
+) -> Controller:
+    """A controller from its file in ``configs/controllers`` (by name or path): ``"mpc"``
+    (immhil's tuning of the paper's MPC), ``"mpc-paper"`` (Tab. III/IV as printed) or
+    ``"soa"`` (the industrial baseline). The file's ``type`` picks the class; ``params``
+    (already loaded) replaces the file.
+
+    Raises
+    ------
+    ConfigError
+        The file does not load (it names file, key and value).
+    """
+    from immhil.config import MPCParams, load_controller
+
+    params = params if params is not None else load_controller(name)
+    if isinstance(params, MPCParams):
+        from immhil.control.mpc import MPCController
+
+        return MPCController(machine, scenario, params)
+    from immhil.control.baseline import SOAController
+
+    return SOAController(machine, scenario, params)
