@@ -21,37 +21,51 @@ returns scalars, or writes into arrays it was given, never the unowned array or 
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING, TypeVar
+
 from numba import types
 from numba.core import cgutils
 from numba.extending import intrinsic
 from numba.np.arrayobj import make_array, populate_array
 
+if TYPE_CHECKING:
+    import numpy as np
 
-@intrinsic
-def unowned(typingctx, a):
-    """``a`` (a C-contiguous array) without its meminfo, inside a numba kernel only.
+    _A = TypeVar("_A", bound=np.ndarray)
 
-    Typing fails for any other layout: the kernels carve views out of flat buffers by offsets,
-    which a strided array would make wrong.
-    """
-    if not (isinstance(a, types.Array) and a.layout == "C"):
-        return None
+    # What a kernel sees: the intrinsic's typing context is numba's, not an argument of the
+    # call; numba's own annotation of ``@intrinsic`` makes it one (``_Intrinsic.__call__``).
+    def unowned(a: _A) -> _A:
+        """``a`` without its meminfo (the intrinsic below)."""
+        ...
 
-    def codegen(context, builder, signature, args):
-        src = make_array(a)(context, builder, value=args[0])
-        dst = make_array(a)(context, builder)
-        populate_array(
-            dst,
-            data=src.data,
-            shape=src.shape,
-            strides=src.strides,
-            itemsize=src.itemsize,
-            meminfo=None,
-            parent=cgutils.get_null_value(dst.parent.type),
-        )
-        return dst._getvalue()
+else:
 
-    return a(a), codegen
+    @intrinsic
+    def unowned(typingctx, a):
+        """``a`` (a C-contiguous array) without its meminfo, inside a numba kernel only.
+
+        Typing fails for any other layout: the kernels carve views out of flat buffers by offsets,
+        which a strided array would make wrong.
+        """
+        if not (isinstance(a, types.Array) and a.layout == "C"):
+            return None
+
+        def codegen(context, builder, signature, args):
+            src = make_array(a)(context, builder, value=args[0])
+            dst = make_array(a)(context, builder)
+            populate_array(
+                dst,
+                data=src.data,
+                shape=src.shape,
+                strides=src.strides,
+                itemsize=src.itemsize,
+                meminfo=None,
+                parent=cgutils.get_null_value(dst.parent.type),
+            )
+            return dst._getvalue()
+
+        return a(a), codegen
 
 
 __all__ = ["unowned"]
