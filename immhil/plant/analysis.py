@@ -8,6 +8,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from immhil.plant import model as M
+from immhil.plant.params import MachineLike, MoldLike
 from immhil.units import BAR, CM3, MM, RPM
 
 
@@ -26,7 +27,7 @@ class OperatingPoint:
     """Eigenvalues of the reduced model (11) [1/s], sorted by real part."""
 
 
-def derived_quantities(machine: object) -> dict[str, float]:
+def derived_quantities(machine: MachineLike) -> dict[str, float]:
     """Derived quantities a commissioning engineer checks first (edge units in the keys)."""
     s, h, p, d = machine.screw, machine.hydraulics, machine.pump, machine.drive
     two_Aci = 2.0 * s.A_ci
@@ -53,8 +54,8 @@ def derived_quantities(machine: object) -> dict[str, float]:
 
 
 def operating_points(
-    machine: object,
-    mold: object | None = None,
+    machine: MachineLike,
+    mold: MoldLike | None = None,
     *,
     x_fill: float = 50 * MM,
     v_fill: float = -48 * MM,

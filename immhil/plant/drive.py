@@ -48,6 +48,7 @@ from immhil.plant.model import (
     pack_machine,
     pack_mold,
 )
+from immhil.plant.params import MachineLike, MoldLike
 from immhil.unowned import unowned
 
 # --- indices into the drive parameter vector DP ----------------------------------------------
@@ -70,7 +71,7 @@ S_ENABLED = 4  # 1.0: power stage enabled (speed control); 0.0: torque off, the 
 N_DRIVE_STATE = 5
 
 
-def pack_drive(machine: object) -> np.ndarray:
+def pack_drive(machine: MachineLike) -> np.ndarray:
     """Pack the drive section of a :class:`immhil.config.MachineParams` into ``DP``."""
     d = machine.drive
     DP = np.zeros(N_DRIVE_PARAMS)
@@ -190,8 +191,8 @@ class InjectionUnit:
 
     def __init__(
         self,
-        machine: object,
-        mold: object,
+        machine: MachineLike,
+        mold: MoldLike,
         x_start: float,
         *,
         delay_cycles: int | None = None,

@@ -42,6 +42,7 @@ import numpy as np
 from numba import njit
 
 from immhil.errors import ConfigError
+from immhil.plant.params import MachineLike, MoldLike
 
 TWO_PI = 2.0 * math.pi
 
@@ -83,7 +84,7 @@ R_XS, R_PH, R_NP = 0, 1, 2
 M_QREF, M_PREF = 0, 1
 
 
-def pack_machine(machine: object) -> np.ndarray:
+def pack_machine(machine: MachineLike) -> np.ndarray:
     """Pack a :class:`immhil.config.MachineParams` into the parameter vector ``P``.
 
     Parameters
@@ -130,7 +131,7 @@ def pack_machine(machine: object) -> np.ndarray:
     return P
 
 
-def pack_mold(mold: object) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def pack_mold(mold: MoldLike) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Pack a :class:`immhil.config.MoldParams` into ``(xk, kk, mold)``.
 
     Returns
