@@ -10,7 +10,13 @@ from __future__ import annotations
 import contextlib
 import sys
 from collections.abc import Callable, Iterator
-from typing import Any, TextIO
+from typing import TYPE_CHECKING, NoReturn, TextIO
+
+if TYPE_CHECKING:
+    from tqdm import tqdm
+
+    ProgressBar = tqdm[NoReturn]
+    """The bar of :func:`progress_bar` (a tqdm over no iterable: ``update(n)`` counts)."""
 
 
 def progress_bar(
@@ -20,7 +26,7 @@ def progress_bar(
     *,
     enabled: bool = True,
     file: TextIO | None = None,
-) -> Any:
+) -> ProgressBar:
     """A tqdm bar on stderr (or ``file``); a context manager, ``update(n)`` advances it."""
     from tqdm import tqdm
 

@@ -26,6 +26,7 @@ import os
 import signal
 import time
 from collections.abc import Iterator
+from types import FrameType
 
 __all__ = ["StopRequest", "stop_on_signals"]
 
@@ -94,7 +95,7 @@ def stop_on_signals(*, ignore_after_stop: bool = False) -> Iterator[StopRequest]
     os.set_blocking(r, False)
     os.set_blocking(w, False)
 
-    def on_signal(signum: int, frame: object) -> None:  # noqa: ARG001 - handler signature
+    def on_signal(signum: int, frame: FrameType | None) -> None:  # noqa: ARG001 - handler signature
         if stop.signum is None:  # the first handler to run: which signal came first?
             try:
                 arrived = os.read(r, 64)  # a system call, no lock

@@ -21,8 +21,9 @@ from immhil.bus.unixcan import RAW_EFF_FLAG, RAW_ERR_FLAG, RAW_FD_FLAG, RAW_RTR_
 
 __all__ = ["RawRecv", "RawSend", "cyclic_io", "raw_can_id"]
 
-RawRecv = Callable[[float | None], "tuple[int, int, bytes, float] | None"]
-"""``recv(timeout) -> (can_id, dlc, data, timestamp) | None`` (None: timeout)."""
+RawRecv = Callable[[float | None], "tuple[int, int, bytes | bytearray, float] | None"]
+"""``recv(timeout) -> (can_id, dlc, data, timestamp) | None`` (None: timeout); ``data`` is
+``bytes`` on the direct path, python-can's ``bytearray`` through the adapter."""
 RawSend = Callable[[int, bytes], None]
 """``send(arbitration_id, data)``: a classic data frame with an 11-bit id."""
 
@@ -64,7 +65,7 @@ def cyclic_io(bus: can.BusABC) -> tuple[RawSend, RawRecv, bool]:
             can.Message(arbitration_id=aid, data=data, is_extended_id=False, timestamp=time.time())
         )
 
-    def recv(timeout: float | None) -> tuple[int, int, bytes, float] | None:
+    def recv(timeout: float | None) -> tuple[int, int, bytes | bytearray, float] | None:
         msg = bus.recv(timeout)
         if msg is None:
             return None

@@ -34,11 +34,16 @@ from __future__ import annotations
 import enum
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING
 
 from immhil.bus.sdo import SdoAbsent, sdo_read, sdo_write_verify
 from immhil.errors import ConfigError
 from immhil.units import RPM
+
+if TYPE_CHECKING:
+    from canopen import RemoteNode
+
+    from immhil.config import MachineParams
 
 RATED_TORQUE = (0x6076, 0)
 """Motor rated torque [mNm] (u32): read from the drive, it scales 0x6072 and 0x6077."""
@@ -81,7 +86,7 @@ class DriveParameter:
     entries: tuple[Entry, ...]
     raw_unit: str
     """What the raw integers mean (for the reader of ``--json``)."""
-    to_raw: Callable[[Any, DriveContext], tuple[int, ...]]
+    to_raw: Callable[[MachineParams, DriveContext], tuple[int, ...]]
     to_yaml: Callable[[tuple[int, ...], DriveContext], float]
     emulation: bool = False
     """Only the HIL emulation has it: verified if present, never written by a download."""
@@ -106,7 +111,7 @@ def period_to_60c2(period: float) -> tuple[int, int]:
     raise ConfigError("interpolation period not representable in 0x60C2", value=period)
 
 
-def _torque_permille(machine: Any, ctx: DriveContext) -> tuple[int, ...]:
+def _torque_permille(machine: MachineParams, ctx: DriveContext) -> tuple[int, ...]:
     if not ctx.rated_torque_Nm > 0:
         return (1000,)
     return (int(round(1000.0 * machine.drive.tau_max / ctx.rated_torque_Nm)),)
@@ -215,17 +220,19 @@ class ParamValue:
         }
 
 
-def read_context(node: Any) -> DriveContext:
+def read_context(node: RemoteNode) -> DriveContext:
     """The rated torque 0x6076 of the drive."""
     return DriveContext(sdo_read(node, *RATED_TORQUE) / 1000.0)
 
 
-def read_raws(node: Any, p: DriveParameter) -> tuple[int, ...]:
+def read_raws(node: RemoteNode, p: DriveParameter) -> tuple[int, ...]:
     """The raw integers of ``p`` on the drive (:class:`SdoAbsent` if it has no such object)."""
     return tuple(sdo_read(node, e.index, e.subindex, signed=e.signed) for e in p.entries)
 
 
-def download(node: Any, machine: Any, ctx: DriveContext | None = None) -> DriveContext:
+def download(
+    node: RemoteNode, machine: MachineParams, ctx: DriveContext | None = None
+) -> DriveContext:
     """Write every non-emulation parameter of ``machine`` and read it back.
 
     Raises
@@ -242,7 +249,9 @@ def download(node: Any, machine: Any, ctx: DriveContext | None = None) -> DriveC
     return ctx
 
 
-def compare(node: Any, machine: Any | None, ctx: DriveContext | None = None) -> list[ParamValue]:
+def compare(
+    node: RemoteNode, machine: MachineParams | None, ctx: DriveContext | None = None
+) -> list[ParamValue]:
     """Read every parameter from the drive and compare it with ``machine`` (if given).
 
     An emulation parameter the drive lacks is ``ABSENT``; a missing regular one raises.
@@ -257,7 +266,7 @@ def compare(node: Any, machine: Any | None, ctx: DriveContext | None = None) -> 
                 raise
             raw = None
         want = p.to_raw(machine, ctx) if machine is not None else None
-        if machine is None:
+        if want is None:  # no machine to compare with
             verdict = None
         elif raw is None:
             verdict = Verdict.ABSENT

@@ -7,9 +7,12 @@ commissioning commands and the gateway's bring-up. Every failure (abort, timeout
 
 from __future__ import annotations
 
-from typing import Any
+from typing import TYPE_CHECKING
 
 from immhil.errors import DriveFault
+
+if TYPE_CHECKING:
+    from canopen import RemoteNode
 
 ABORT_NO_OBJECT = 0x06020000
 """SDO abort code "object does not exist in the object dictionary"."""
@@ -25,7 +28,7 @@ def _abort_code(err: Exception) -> int | None:
     return getattr(err, "code", None)
 
 
-def sdo_read(node: Any, index: int, sub: int = 0, *, signed: bool = False) -> int:
+def sdo_read(node: RemoteNode, index: int, sub: int = 0, *, signed: bool = False) -> int:
     """Read object ``index:sub`` of ``node`` (a :class:`canopen.RemoteNode`) as an integer.
 
     Raises
@@ -44,7 +47,7 @@ def sdo_read(node: Any, index: int, sub: int = 0, *, signed: bool = False) -> in
 
 
 def sdo_write(
-    node: Any, index: int, sub: int, value: int, size: int, *, signed: bool = False
+    node: RemoteNode, index: int, sub: int, value: int, size: int, *, signed: bool = False
 ) -> None:
     """Write the integer ``value`` as ``size`` bytes to object ``index:sub`` of ``node``.
 
@@ -68,7 +71,7 @@ def sdo_write(
 
 
 def sdo_write_verify(
-    node: Any, index: int, sub: int, value: int, size: int, *, signed: bool = False
+    node: RemoteNode, index: int, sub: int, value: int, size: int, *, signed: bool = False
 ) -> None:
     """:func:`sdo_write`, then read back; a different value is a :class:`DriveFault`."""
     sdo_write(node, index, sub, value, size, signed=signed)

@@ -131,9 +131,9 @@ import math
 from collections import deque
 from dataclasses import dataclass
 
-from immhil.config import SOAParams
+from immhil.config import MachineParams, ScenarioParams, SOAParams
 from immhil.control.controller import Measurement
-from immhil.control.references import Phase, PhaseLogic, References
+from immhil.control.references import Phase, PhaseLogic, References, Switchover
 
 __all__ = ["ActiveLoop", "SOAController", "SOAStepInfo"]
 
@@ -302,7 +302,9 @@ class SOAController:
 
     name = "soa"
 
-    def __init__(self, machine: object, scenario: object, params: SOAParams) -> None:
+    def __init__(
+        self, machine: MachineParams, scenario: ScenarioParams, params: SOAParams
+    ) -> None:
         if not isinstance(params, SOAParams):
             raise TypeError(f"params must be SOAParams, got {type(params).__name__}")
         self.machine = machine
@@ -358,7 +360,7 @@ class SOAController:
         return self.logic.phase
 
     @property
-    def switchover(self) -> object:
+    def switchover(self) -> Switchover | None:
         """:class:`immhil.control.references.Switchover` once it happened, else None."""
         return self.logic.switchover
 

@@ -50,6 +50,7 @@ stability argument of App. A does not cover.
 from __future__ import annotations
 
 import math
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numba import njit
@@ -57,6 +58,9 @@ from numba import njit
 from immhil.errors import ConfigError
 from immhil.plant.model import I_A_AC, I_A_CI, I_N_FLOW, I_P_0, estimator_phi, pack_machine
 from immhil.units import BAR
+
+if TYPE_CHECKING:
+    from immhil.config import EstimatorTuning, MachineParams
 
 # --- indices into the estimator state vector S ----------------------------------------------
 E_PH = 0  # p_h_hat [Pa], the estimate for the time of the next update
@@ -267,8 +271,8 @@ class LoadEstimator:
 
     def __init__(
         self,
-        machine: object,
-        tuning: object,
+        machine: MachineParams,
+        tuning: EstimatorTuning,
         T_s: float,
         dp_min: float = 10.0 * BAR,
         *,

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
-from immhil.config import SwitchoverKind
+from immhil.config import ScenarioParams, SwitchoverKind
 from immhil.plant.model import interp_table
 
 
@@ -69,7 +69,7 @@ class References:
         Length of the tabulated ``x_s^d(t)`` [s]; later times hold the last value.
     """
 
-    def __init__(self, scenario: object, T_s: float, t_max: float = 30.0) -> None:
+    def __init__(self, scenario: ScenarioParams, T_s: float, t_max: float = 30.0) -> None:
         self.scenario = scenario
         self.T_s = float(T_s)
         self.vx = np.ascontiguousarray(scenario.v_x, dtype=np.float64)
@@ -120,13 +120,13 @@ class Switchover:
     """Measured hydraulic pressure [Pa]."""
 
 
-def packing_duration(scenario: object) -> float:
+def packing_duration(scenario: ScenarioParams) -> float:
     """How long packing lasts [s]: the scenario's, or the end of its packing profile."""
     dur = scenario.pack_duration
     return float(scenario.pack_t[-1] if dur is None else dur)
 
 
-def expected_cycles(scenario: object, T_s: float, k_max: int) -> int:
+def expected_cycles(scenario: ScenarioParams, T_s: float, k_max: int) -> int:
     """The cycles the scenario takes when the screw follows ``x_s^d(t)`` of (20): the nominal
     filling time (to the switch-over position, or the switch-over time) plus packing; the
     bound ``k_max`` for a pressure switch-over, whose time no reference tells. For progress
@@ -152,7 +152,7 @@ def progress_total(k: int, expected: int, k_max: int) -> int:
     return expected if k < expected else min(k_max, k + 1)
 
 
-def max_cycles(scenario: object, T_s: float, fill_timeout: float) -> int:
+def max_cycles(scenario: ScenarioParams, T_s: float, fill_timeout: float) -> int:
     """Upper bound of the cycles of one injection cycle: filling timeout plus packing."""
     return int(math.ceil((fill_timeout + packing_duration(scenario)) / T_s)) + 2
 
@@ -164,7 +164,7 @@ class PhaseLogic:
     position ``x_s <= x_switch``, time ``t >= t_switch`` or pressure ``p_h >= p_switch``.
     """
 
-    def __init__(self, scenario: object, T_s: float) -> None:
+    def __init__(self, scenario: ScenarioParams, T_s: float) -> None:
         self.kind = scenario.switchover.kind
         self.value = float(scenario.switchover.value)
         self.pack_duration = packing_duration(scenario)

@@ -56,6 +56,7 @@ def run_demo(
     # concurrently with the gateway
     say("preparing the compiled plant and controller code (the first run compiles them)")
     from immhil.bus.codec import FrameCodec
+    from immhil.control.mpc import MPCController
     from immhil.emulator.sync import DriveEmulation
 
     codec = FrameCodec.from_devices(rated_torque_Nm=machine.drive.tau_max)
@@ -64,7 +65,9 @@ def run_demo(
     warm.receive_setpoint(codec.encode_setpoint(-1.0, 0x0F, 1))
     warm.sync(2)
     _ = warm.unit.q_no
-    build_controller("mpc", machine, load_scenario(DEMO_TESTS[0][0])).warm_up()
+    warm_mpc = build_controller("mpc", machine, load_scenario(DEMO_TESTS[0][0]))
+    if isinstance(warm_mpc, MPCController):  # configs/controllers/mpc.yaml: type mpc
+        warm_mpc.warm_up()
     chan_root = Path(tempfile.mkdtemp(prefix="immhil-demo-"))
     results: dict[str, dict] = {}
     files: list[Path] = []

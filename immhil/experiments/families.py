@@ -132,7 +132,7 @@ def format_table(runs: Sequence[Run]) -> str:
     return "\n".join(lines)
 
 
-FAMILIES = {
+FAMILIES: dict[str, tuple[str, list[tuple[str, str | None]], str]] = {
     # name: (figure of the paper, [(scenario, mold)], title)
     "pressure-limits": (
         "Figs. 9/10",
@@ -179,7 +179,7 @@ def validation_suite(
     done: dict[tuple[str, str, str], Run] = {}
     files: list[Path] = []
     for fam, (fig, cases, title) in FAMILIES.items():
-        fam_runs = {c: [] for c in ("mpc", "soa")}
+        fam_runs: dict[str, list[Run]] = {c: [] for c in ("mpc", "soa")}
         for sc, mold in cases:
             for c in ("mpc", "soa"):
                 if progress:

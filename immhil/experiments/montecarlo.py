@@ -51,7 +51,7 @@ import os
 import time
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -59,6 +59,10 @@ from immhil.endpoints import address_host, is_loopback_host
 from immhil.errors import ConfigError, ImmHilError
 from immhil.progress import progress_bar
 from immhil.units import BAR
+
+if TYPE_CHECKING:
+    from immhil.config import MachineParams
+    from immhil.progress import ProgressBar
 
 log = logging.getLogger(__name__)
 
@@ -176,7 +180,7 @@ def draw_run(seed: int, index: int, spread: float) -> tuple[dict[str, float], in
     return factors, noise_seed
 
 
-def perturbed_machine(machine: str | Path, factors: Mapping[str, float]) -> object:
+def perturbed_machine(machine: str | Path, factors: Mapping[str, float]) -> MachineParams:
     """The machine ``machine`` with the varied parameters multiplied by ``factors``.
 
     Factors of exactly 1 leave a parameter untouched; all factors 1 give the file as it is.
@@ -456,7 +460,7 @@ def _run_local(
     specs: Sequence[RunSpec],
     workers: int,
     executor: cf.Executor | None,
-    bar: Any,
+    bar: ProgressBar,
 ) -> list[dict[str, Any]]:
     if executor is None and workers == 1:
         out = []
@@ -513,7 +517,7 @@ def check_scheduler_address(address: str, allow_remote: bool = False) -> str:
     )
 
 
-def _run_dask(specs: Sequence[RunSpec], address: str, bar: Any) -> list[dict[str, Any]]:
+def _run_dask(specs: Sequence[RunSpec], address: str, bar: ProgressBar) -> list[dict[str, Any]]:
     try:
         from dask.distributed import Client, as_completed
     except ImportError as err:

@@ -23,6 +23,7 @@ import logging
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import can
 import numpy as np
@@ -35,6 +36,9 @@ from immhil.record.metrics import compute_metrics, interpolate_held, limit_line,
 from immhil.record.plots import plot_run, run_mode, run_title
 from immhil.record.schema import PHASE_CODE
 from immhil.units import BAR, CM3, MM, RPM
+
+if TYPE_CHECKING:
+    from immhil.config import MachineParams, ScenarioParams
 
 log = logging.getLogger(__name__)
 
@@ -79,7 +83,7 @@ def cycles_from_frames(path: Path, codec: FrameCodec, T_s: float) -> dict[str, n
     cycles: dict[int, dict] = {}
     order: list[int] = []
     seq = -1
-    current: dict[int, int] = {}
+    current: dict[int | None, int] = {}  # None: the SYNC without counter (sync_overflow 0)
     rejected = 0
     for msg in read_frames(path):
         aid = msg.arbitration_id
@@ -245,7 +249,7 @@ def with_plant_truth(cols: dict[str, np.ndarray], path: Path) -> dict[str, np.nd
     return out
 
 
-def _load(source: Path, machine: object) -> Loaded:
+def _load(source: Path, machine: MachineParams) -> Loaded:
     """The record of a run directory (its ``cycles.csv``, or its frame log if the CSV is
     missing or holds no cycle) or of a frame log, with what the directory says besides."""
     if not source.is_dir():
@@ -321,7 +325,9 @@ def _stored_metrics(path: Path) -> dict | None:
     return stored if isinstance(stored, dict) else None
 
 
-def _with_references(cols: dict[str, np.ndarray], scenario: object | None, T_s: float) -> None:
+def _with_references(
+    cols: dict[str, np.ndarray], scenario: ScenarioParams | None, T_s: float
+) -> None:
     """Fill in ``v_d``, ``p_limit`` and (for a frame log) the phases and ``p_d`` from the
     scenario; what cannot be known becomes NaN."""
     n = cols["t"].size
@@ -346,7 +352,7 @@ def _with_references(cols: dict[str, np.ndarray], scenario: object | None, T_s: 
         cols.setdefault(name, np.full(n, np.nan))
 
 
-def _metrics(cols: dict[str, np.ndarray], machine: object, T_s: float) -> dict | None:
+def _metrics(cols: dict[str, np.ndarray], machine: MachineParams, T_s: float) -> dict | None:
     """The paper's metrics, if the record has phases and references."""
     if not (np.isfinite(cols["phase"]).all() and np.isfinite(cols["v_d"]).all()):
         return None
@@ -435,7 +441,7 @@ def outcome(run: Loaded, cols: dict[str, np.ndarray]) -> Outcome:
     stop = None
     if n == 0:
         status, core = "no cycle", "NO CYCLE: the run stopped before its first cycle"
-        end = st.get("stop_reason")
+        end: Any = st.get("stop_reason")  # a value of metrics.json: anything JSON holds
         if reason:
             core += f" ({reason}{': ' + detail if detail else ''})"
         elif end and end != "not_started":
@@ -456,7 +462,7 @@ def outcome(run: Loaded, cols: dict[str, np.ndarray]) -> Outcome:
     elif signalled:
         status = "interrupted"
         core = f"INTERRUPTED in cycle {k} ({_phase_at(cols, k)}): SIGINT/SIGTERM, ramped down"
-        stop = (k, f"INTERRUPTED in cycle {k} (SIGINT/SIGTERM)")
+        stop = (k if k is not None else n - 1, f"INTERRUPTED in cycle {k} (SIGINT/SIGTERM)")
     elif st.get("completed") is True and not why:
         status, core = "complete", f"COMPLETE: filling and packing ran to the end ({n} cycles)"
     elif st.get("completed") is False:
@@ -492,7 +498,8 @@ def quality(run: Loaded, cols: dict[str, np.ndarray]) -> dict:
     st = run.stored or {}
     safety = st.get("safety") or {}
     n = _cycles(cols)
-    mode = MODES.get(st.get("mode"), st.get("mode")) or run_mode(cols)
+    stored_mode: Any = st.get("mode")  # a value of metrics.json: anything JSON holds
+    mode = MODES.get(stored_mode, stored_mode) or run_mode(cols)
     if mode is None and "controller" in st and "safety" not in st:
         mode = "simulation"
     fresh = cols.get("fresh")
@@ -673,7 +680,7 @@ def _markdown(run: Loaded, res: dict, T_s: float) -> str:
 
 
 def _prepare(
-    source: Path, machine: object, scenario: object | None
+    source: Path, machine: MachineParams, scenario: ScenarioParams | None
 ) -> tuple[Loaded, dict[str, np.ndarray], dict]:
     """Load a run, complete its references, judge it; the columns as recorded (to plot) and
     the summary (``cycles``, ``metrics``, ``outcome``, ``quality``, ``title``)."""
@@ -703,7 +710,9 @@ def _prepare(
     return run, cols, res
 
 
-def _plot(run: Loaded, cols: dict[str, np.ndarray], res: dict, machine, path: Path) -> Path:
+def _plot(
+    run: Loaded, cols: dict[str, np.ndarray], res: dict, machine: MachineParams, path: Path
+) -> Path:
     out = res["outcome"]
     return plot_run(
         cols, machine, res["title"], path,
@@ -712,7 +721,9 @@ def _plot(run: Loaded, cols: dict[str, np.ndarray], res: dict, machine, path: Pa
     )  # fmt: skip
 
 
-def run_plot(source: Path, machine: object, path: Path, *, scenario: object | None = None) -> Path:
+def run_plot(
+    source: Path, machine: MachineParams, path: Path, *, scenario: ScenarioParams | None = None
+) -> Path:
     """The plot of a run directory as :func:`build_report` draws it (title, verdict, plant
     truth from ``plant.csv``, held cycles, the stop), into ``path``."""
     run, cols, res = _prepare(Path(source), machine, scenario)
@@ -720,7 +731,11 @@ def run_plot(source: Path, machine: object, path: Path, *, scenario: object | No
 
 
 def build_report(
-    source: Path, out_dir: Path | None = None, *, machine: object, scenario: object | None = None
+    source: Path,
+    out_dir: Path | None = None,
+    *,
+    machine: MachineParams,
+    scenario: ScenarioParams | None = None,
 ) -> dict:
     """Regenerate plot and ``report.md`` of a run directory or a frame log.
 

@@ -13,6 +13,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -24,6 +25,12 @@ from immhil.record.cycles import write_cycles
 from immhil.record.metrics import run_metrics
 from immhil.record.run import ReferenceColumns, RunRecord, controller_values
 from immhil.record.schema import CONTROLLER_COLUMNS, CSV_UNITS, PHASE_CODE, SIM_COLUMNS
+
+if TYPE_CHECKING:
+    from immhil.config import MachineParams, MoldParams, MPCParams, ScenarioParams, SOAParams
+    from immhil.control.baseline import SOAController
+    from immhil.control.controller import Controller
+    from immhil.control.mpc import MPCController
 
 COLUMNS = SIM_COLUMNS
 """The per-cycle columns (SI) of a simulated run, in CSV order (:mod:`immhil.record.schema`)."""
@@ -37,8 +44,11 @@ CYCLE_COLUMNS = (
 
 
 def build_controller(
-    name: str, machine: object, scenario: object, params: object | None = None
-) -> object:
+    name: str,
+    machine: MachineParams,
+    scenario: ScenarioParams,
+    params: MPCParams | SOAParams | None = None,
+) -> MPCController | SOAController:
     """A controller from its file in ``configs/controllers`` (by name or path): ``"mpc"``
     (immhil's tuning of the paper's MPC), ``"mpc-paper"`` (Tab. III/IV as printed) or
     ``"soa"`` (the industrial baseline). The file's ``type`` picks the class; ``params``
@@ -69,12 +79,12 @@ class SimResult:
 
 
 def simulate(
-    machine: object,
-    mold: object,
-    scenario: object,
-    controller: object,
+    machine: MachineParams,
+    mold: MoldParams,
+    scenario: ScenarioParams,
+    controller: Controller,
     *,
-    plant: object | None = None,
+    plant: MachineParams | None = None,
     seed: int | None = None,
     codec: FrameCodec | None = None,
     fill_timeout: float = 10.0,
@@ -122,6 +132,7 @@ def simulate(
         drive.receive_setpoint(gw.setpoint(n_d, counter))
         ph = controller.phase
         s = drive.last_sample
+        assert s is not None  # drive.sync sampled the plant
         rec.row(k, (
             PHASE_CODE[ph], m.x_s, m.p_h, m.n_p, m.tau_el,
             s.x_s, unit.v_s, unit.p_ac, s.p_h, s.n_p, unit.q_no,
@@ -150,7 +161,7 @@ def simulate(
     return SimResult(cols, metrics, list(drive.latched_cycles))
 
 
-def write_run(res: SimResult, out_dir: Path, machine: object, title: str) -> list[Path]:
+def write_run(res: SimResult, out_dir: Path, machine: MachineParams, title: str) -> list[Path]:
     """Write ``cycles.csv``, ``metrics.json`` and ``run.png`` of a run into ``out_dir``."""
     import json
 

@@ -18,9 +18,14 @@ A phase that never ran has no metrics block (absent, not 0). :func:`phase_lines`
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 
 from immhil.units import BAR, MM, RPM
+
+if TYPE_CHECKING:
+    from immhil.config import MachineParams, ScenarioParams
 
 
 def screw_velocity(x_s: np.ndarray, T_s: float, half_width: int = 2) -> np.ndarray:
@@ -56,7 +61,7 @@ def compute_metrics(
     tau_el: np.ndarray | None = None,
     t_pack: np.ndarray | None = None,
     v_s: np.ndarray | None = None,
-    machine: object | None = None,
+    machine: MachineParams | None = None,
 ) -> dict:
     """The ``fill`` / ``pack`` metrics and the engineer's extras of one run.
 
@@ -174,7 +179,7 @@ def interpolate_held(cols: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
 
 
 def run_metrics(
-    cols: dict[str, np.ndarray], machine: object, scenario: object, T_s: float
+    cols: dict[str, np.ndarray], machine: MachineParams, scenario: ScenarioParams, T_s: float
 ) -> dict:
     """Metrics of a run record (column -> SI array, :mod:`immhil.record.schema`): from the
     received signals, the solver statistics and, where the record has the plant's true

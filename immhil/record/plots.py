@@ -27,11 +27,15 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from immhil.record.metrics import screw_velocity
 from immhil.units import BAR, CM3, MM, RPM
+
+if TYPE_CHECKING:
+    from immhil.config import DriveParams, MachineParams
 
 FILL_COLOR = "#cfe2f3"
 PACK_COLOR = "#d9efd3"
@@ -240,7 +244,7 @@ def _empty_figure(plt, title: str, subtitle: str | None, path: Path) -> Path:
 
 def plot_run(
     cols: dict[str, np.ndarray],
-    machine: object,
+    machine: MachineParams,
     title: str,
     path: Path,
     *,
@@ -368,7 +372,7 @@ def _pressure_panel(ax, cols, fill: np.ndarray, pack: np.ndarray) -> None:
     ax.set_ylabel("hydraulic pressure [bar]")
 
 
-def _pump_panel(ax, cols: dict[str, np.ndarray], d: object) -> None:
+def _pump_panel(ax, cols: dict[str, np.ndarray], d: DriveParams) -> None:
     """Pump speed: the measured speed solid, the setpoint sent black dashed steps, the
     speed limits as red bands and the cycles at the acceleration limit in orange."""
     t = cols["t"]
@@ -425,7 +429,7 @@ def _shared_references(runs: Sequence[tuple[str, dict[str, np.ndarray]]]) -> boo
 
 def plot_compare(
     runs: Sequence[tuple[str, dict[str, np.ndarray]]],
-    machine: object,
+    machine: MachineParams,
     title: str,
     path: Path,
     *,
@@ -467,10 +471,14 @@ def plot_compare(
             for a in ax:
                 a.axvline(t[sw[0]], color=color, lw=0.9, ls="-.", zorder=3)
     whose = "" if shared else ", in its run's colour"
-    style = {"color": "k" if shared else "0.4", "lw": 1.2}
+    key_color = "k" if shared else "0.4"
+
+    def key_line(ls: str) -> Line2D:
+        return Line2D([], [], ls=ls, color=key_color, lw=1.2)
+
     keys = [
-        (Line2D([], [], ls="--", **style), f"v_s^d(x_s): reference (filling){whose}"),
-        (Line2D([], [], ls=":", **style), f"v_s^d(x_s): speed limit (packing){whose}"),
+        (key_line("--"), f"v_s^d(x_s): reference (filling){whose}"),
+        (key_line(":"), f"v_s^d(x_s): speed limit (packing){whose}"),
         (Line2D([], [], ls="-.", color="0.4", lw=1.0), "switch-over, in its run's colour"),
     ]
     keys += [(Line2D([], [], lw=0), text) for text in _glossary(title, [r[0] for r in runs])]
@@ -479,7 +487,7 @@ def plot_compare(
     h, lab = ax[1].get_legend_handles_labels()
     _legend(
         ax[1],
-        h + [Line2D([], [], ls=":", **style), Line2D([], [], ls="--", **style)],
+        h + [key_line(":"), key_line("--")],
         lab + [f"p_h^max: limit (filling){whose}", f"p_h^d(t): reference (packing){whose}"],
     )
     _legend(ax[2])

@@ -13,17 +13,22 @@ import math
 import threading
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from immhil.control.references import Phase, References
+from immhil.control.references import Phase, PhaseLogic, References
 from immhil.record.schema import CSV_UNITS, PHASE_CODE, REFERENCE_COLUMNS
+
+if TYPE_CHECKING:
+    from immhil.config import ScenarioParams
+    from immhil.control.controller import Controller
 
 _FILL = PHASE_CODE[Phase.FILL]
 _NAN = float("nan")
 
 
-def controller_values(controller: object, logic: object | None, k: int) -> tuple:
+def controller_values(controller: Controller, logic: PhaseLogic | None, k: int) -> tuple:
     """The values of :data:`~immhil.record.schema.CONTROLLER_COLUMNS` after the step of cycle
     ``k``: from the controller's ``last`` step (NaN where a controller has no such value) and
     ``logic.t_pack(k)`` (0 without phase logic). The simulation and the gateway loop both
@@ -59,7 +64,7 @@ class ReferenceColumns:
     columns = REFERENCE_COLUMNS
 
     @classmethod
-    def of(cls, scenario: object, T_s: float) -> ReferenceColumns:
+    def of(cls, scenario: ScenarioParams, T_s: float) -> ReferenceColumns:
         """The reference columns of ``scenario`` at cycle time ``T_s`` [s]."""
         return cls(References(scenario, T_s), scenario.p_limit)
 
