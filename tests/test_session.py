@@ -21,7 +21,7 @@ import pytest
 import yaml
 
 from immhil.bus.busconfig import load_bus
-from immhil.bus.cia402 import DriveState, state_from_statusword
+from immhil.bus.cia402 import state_from_statusword
 from immhil.bus.target import Target
 from immhil.commissioning import identify as idf
 from immhil.commissioning.checks import drive_command, params_command, sensor_check
