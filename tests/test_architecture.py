@@ -206,3 +206,23 @@ def test_a_subpackage_keeps_the_names_of_the_module_it_replaced(package):
         assert callable(getattr(pkg, name)), name
     with pytest.raises(AttributeError):
         pkg.no_such_name  # noqa: B018
+
+
+def test_the_drive_is_stepped_by_sdo_in_two_modules_only():
+    """The CiA 402 state machine of the drive is stepped by SDO (controlword 0x6040) only by
+    the bring-up (gateway/bringup.py: up to 'operation enabled', fault reset) and the session
+    (gateway/session.py: the one shut-down); every command and tool goes through them."""
+    import re
+
+    root = Path(__file__).resolve().parents[1] / "immhil"
+    writes = re.compile(r"sdo_write\w*\([^)]*0x6040")
+    places = {
+        p.relative_to(root.parent).as_posix()
+        for base in (root, root.parent / "tools")
+        for p in base.rglob("*.py")
+        if "emulator" not in p.parts and writes.search(p.read_text())
+    }
+    # tools/bench_emulator.py times the emulator's own handling of a controlword (no drive)
+    allowed = {"immhil/gateway/bringup.py", "immhil/gateway/session.py", "tools/bench_emulator.py"}
+    assert places <= allowed, places
+    assert "immhil/gateway/session.py" in places

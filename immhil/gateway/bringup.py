@@ -364,12 +364,17 @@ class Gateway:
             "rated_torque_mNm": rated_mNm,
         }
 
+    def fault_reset(self) -> None:
+        """CiA 402 fault reset: 'disable voltage' (bit 7 low), then the rising edge of
+        controlword bit 7 (transition 15, to 'switch on disabled')."""
+        self._sdo_write(self.drive, 0x6040, 0, CONTROLWORD_DISABLE_VOLTAGE, 2)
+        self._sdo_write(self.drive, 0x6040, 0, CONTROLWORD_FAULT_RESET, 2)
+
     def enable(self) -> None:
         """CiA 402: fault reset if needed, then shutdown, switch on, enable operation."""
         sw = self.statusword()
         if sw & STATUSWORD_FAULT:
-            self._sdo_write(self.drive, 0x6040, 0, CONTROLWORD_DISABLE_VOLTAGE, 2)
-            self._sdo_write(self.drive, 0x6040, 0, CONTROLWORD_FAULT_RESET, 2)  # transition 15
+            self.fault_reset()
         self._sdo_write(self.drive, 0x6040, 0, CONTROLWORD_SHUTDOWN, 2)  # transition 2
         self._expect_state(DriveState.READY_TO_SWITCH_ON)
         self._sdo_write(self.drive, 0x6040, 0, CONTROLWORD_SWITCH_ON, 2)  # transition 3

@@ -43,7 +43,6 @@ from typing import TYPE_CHECKING, Any
 
 from immhil.bus.cia402 import (
     CONTROLWORD_DISABLE_VOLTAGE,
-    CONTROLWORD_FAULT_RESET,
     CONTROLWORD_QUICK_STOP,
     CONTROLWORD_SHUTDOWN,
     CONTROLWORD_SWITCH_ON,
@@ -342,8 +341,7 @@ class Session:
         """CiA 402 fault reset: 'disable voltage', then the rising edge of controlword bit 7
         (transition 15, to 'switch on disabled')."""
         self.touched = True
-        sdo_write(self.drive, 0x6040, 0, CONTROLWORD_DISABLE_VOLTAGE, 2)
-        sdo_write(self.drive, 0x6040, 0, CONTROLWORD_FAULT_RESET, 2)
+        self.gateway.fault_reset()
 
     def run(
         self,
