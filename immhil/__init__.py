@@ -6,7 +6,3 @@ docstrings; equation numbers refer to it.
 """
 
 __version__ = "0.1.0"
-
-from immhil import _compat
-
-_compat.install()  # the import paths of the flat layout (immhil.sim, immhil.mpc, ...) still work

@@ -10,18 +10,18 @@
 from __future__ import annotations
 
 import ast
+import importlib
 import re
 import subprocess
+import sys
 from pathlib import Path
 
 import pytest
 
-from immhil._compat import MOVED
-
 ROOT = Path(__file__).resolve().parent.parent
 PKG = ROOT / "immhil"
 
-LEAVES = ("errors", "units", "rt", "endpoints", "progress", "signals", "unowned", "_compat")
+LEAVES = ("errors", "units", "rt", "endpoints", "progress", "signals", "unowned", "lazy")
 LEVELS: tuple[tuple[str, ...], ...] = (
     LEAVES,
     ("config", "plant"),
@@ -156,53 +156,35 @@ def test_the_outside_pattern_matches_what_it_should():
     assert not _OUTSIDE.search("docs/design.md section 3")
 
 
-@pytest.mark.parametrize("old", sorted(MOVED))
-def test_an_old_flat_module_path_imports_the_moved_module_with_a_warning(old, monkeypatch):
-    import importlib
-    import sys
-
-    monkeypatch.delitem(sys.modules, old, raising=False)
-    with pytest.warns(DeprecationWarning, match=MOVED[old].replace(".", r"\.")):
-        module = importlib.import_module(old)
-    assert module is importlib.import_module(MOVED[old])
-
-
-def test_every_module_of_the_flat_layout_still_imports():
-    """The modules of the flat layout before the move (0.1.0): each is a moved module or a
-    subpackage of the same name that re-exports its public names."""
-    flat = {
-        "analysis", "baseline", "cia402", "cli", "commissioning", "config", "controller",
-        "demo", "drive", "driveparams", "emulation", "endpoints", "errors", "estimator",
-        "experiments", "fake_inverter", "faults", "gateway", "hil", "identify", "metrics",
-        "model", "montecarlo", "mpc", "plots", "progress", "references", "report", "riccati",
-        "rt", "safety", "sim", "units",
-    }  # fmt: skip
-    here = {_unit(p) for p in _modules()}
-    missing = {m for m in flat if f"immhil.{m}" not in MOVED and m not in here}
-    assert not missing
+def test_import_immhil_installs_no_import_hook():
+    """``import immhil`` adds no finder to ``sys.meta_path`` (the flat layout's import hook of
+    0.1.0 is gone) and imports no subpackage."""
+    code = (
+        "import sys; before = list(sys.meta_path); import immhil; "
+        "print(sys.meta_path == before, sorted(m for m in sys.modules if m.startswith('immhil')))"
+    )
+    r = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True
+    )
+    assert r.stdout.split(maxsplit=1) == ["True", "['immhil']\n"], r.stdout + r.stderr
 
 
-# the public names of the flat layout's modules whose name is now a subpackage
-_OLD_PUBLIC = {
-    "immhil.gateway": ("Gateway", "RealClock", "RunLogger", "CycleStats", "interpolate_held"),
-    "immhil.experiments": (
-        "Run", "run_one", "compare", "metrics_rows", "format_table", "validation_suite",
-        "results_markdown",
-    ),
-    "immhil.commissioning": (
-        "CheckItem", "frame_bits", "cyclic_bus_load", "bus_check", "drive_command", "connected",
-        "params_command", "SensorTolerances", "sensor_check",
-    ),
-}  # fmt: skip
+_LAZY_PACKAGES = ("immhil.bus", "immhil.commissioning", "immhil.experiments", "immhil.gateway")
 
 
-@pytest.mark.parametrize("package", sorted(_OLD_PUBLIC))
-def test_a_subpackage_keeps_the_names_of_the_module_it_replaced(package):
-    import importlib
-
+@pytest.mark.parametrize("package", _LAZY_PACKAGES)
+def test_a_subpackage_imports_its_modules_on_first_use(package):
+    """Importing a subpackage imports none of its modules; each name of its ``__all__``
+    resolves on first use (:func:`immhil.lazy.lazy_getattr`); an unknown name raises."""
+    code = (
+        f"import sys, {package} as pkg; print(sorted(m for m in sys.modules "
+        f"if m.startswith('{package}.'))); print([n for n in pkg.__all__ "
+        "if not callable(getattr(pkg, n))])"
+    )
+    r = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True
+    )
+    assert r.stdout.splitlines() == ["[]", "[]"], r.stdout + r.stderr
     pkg = importlib.import_module(package)
-    for name in _OLD_PUBLIC[package]:
-        assert name in pkg.__all__, name
-        assert callable(getattr(pkg, name)), name
-    with pytest.raises(AttributeError):
+    with pytest.raises(AttributeError, match="no_such_name"):
         pkg.no_such_name  # noqa: B018

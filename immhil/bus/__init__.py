@@ -29,7 +29,7 @@ python-can's entry point does not import canopen or cantools.
 
 from __future__ import annotations
 
-from immhil._compat import lazy_getattr
+from immhil.lazy import lazy_getattr
 
 __all__ = ["BusConfig", "FrameCodec", "UnixCanBus", "load_bus", "open_bus", "vcan_available"]
 

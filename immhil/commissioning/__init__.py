@@ -16,7 +16,7 @@ from here as before; they are imported on first use (PEP 562).
 
 from __future__ import annotations
 
-from immhil._compat import lazy_getattr
+from immhil.lazy import lazy_getattr
 
 _LAZY = dict.fromkeys(
     (

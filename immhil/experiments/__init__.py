@@ -21,7 +21,7 @@ names above are importable from here; they are imported on first use (PEP 562).
 
 from __future__ import annotations
 
-from immhil._compat import lazy_getattr
+from immhil.lazy import lazy_getattr
 
 _LAZY = {
     **dict.fromkeys(

@@ -25,7 +25,7 @@ from here; they are imported on first use (PEP 562).
 
 from __future__ import annotations
 
-from immhil._compat import lazy_getattr
+from immhil.lazy import lazy_getattr
 
 _LAZY = {
     "Gateway": "immhil.gateway.bringup",
