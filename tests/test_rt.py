@@ -144,12 +144,9 @@ def _inverter_args(*argv: str) -> argparse.Namespace:
         ((), True, OTHER),
         (("--block",), False, FIFO),
         (("--poll", "--policy", "fifo"), True, FIFO),
-        (("--realtime",), False, FIFO),  # deprecated: the old blocking SCHED_FIFO
-        (("--spin",), True, OTHER),  # deprecated: --poll
-        (("--realtime", "--spin"), True, FIFO),
     ],
 )
-def test_fake_inverter_options_and_the_deprecated_ones(argv, poll, policy):
+def test_fake_inverter_options(argv, poll, policy):
     from immhil.emulator.process import placement_of
 
     p = placement_of(_inverter_args(*argv), TWO)
@@ -163,7 +160,13 @@ def test_fake_inverter_cpu_option():
     assert placement_of(_inverter_args("--cpu", "1"), TWO).inverter.cpu == 1
     with pytest.raises(ConfigError, match="CPU 5 is not in"):
         placement_of(_inverter_args("--cpu", "5"), TWO)
-    for bad in (("--cpu", "x"), ("--cpu", "-2"), ("--poll", "--block")):
+    for bad in (
+        ("--cpu", "x"),
+        ("--cpu", "-2"),
+        ("--poll", "--block"),
+        ("--realtime",),
+        ("--spin",),
+    ):
         with pytest.raises(SystemExit):
             _inverter_args(*bad)
 

@@ -81,8 +81,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
 
 
 def add_placement_arguments(parser: argparse.ArgumentParser) -> None:
-    """``--cpu``, ``--poll``/``--block``, ``--policy`` (and the deprecated ``--realtime``,
-    ``--spin``): overrides of the placement :func:`immhil.rt.decide` makes at start."""
+    """``--cpu``, ``--poll``/``--block``, ``--policy``: overrides of the placement
+    :func:`immhil.rt.decide` makes at start."""
     g = parser.add_argument_group(
         "real-time placement",
         "decided at start from the CPUs and permissions the process has (one log line says "
@@ -109,16 +109,11 @@ def add_placement_arguments(parser: argparse.ArgumentParser) -> None:
         help="scheduling policy: other (default when polling) or fifo (SCHED_FIFO when "
         "permitted, the default when blocking)",
     )  # fmt: skip
-    g.add_argument(
-        "--realtime", action="store_true",
-        help="deprecated: --policy fifo --block (with --spin: --policy fifo --poll)",
-    )  # fmt: skip
-    g.add_argument("--spin", action="store_true", help="deprecated: --poll")
 
 
 def placement_of(args: argparse.Namespace, facts: Any = None) -> Any:
-    """The :class:`immhil.rt.Placement` of the options (the deprecated ones mapped), decided
-    from ``facts`` (default :func:`immhil.rt.probe` now).
+    """The :class:`immhil.rt.Placement` of the options, decided from ``facts`` (default
+    :func:`immhil.rt.probe` now).
 
     Raises
     ------
@@ -126,21 +121,14 @@ def placement_of(args: argparse.Namespace, facts: Any = None) -> Any:
         For a CPU this process cannot use.
     """
     from immhil.errors import ConfigError
-    from immhil.rt import FIFO, decide, probe
+    from immhil.rt import decide, probe
 
-    poll = getattr(args, "poll", None)
-    policy = getattr(args, "policy", None)
-    if getattr(args, "spin", False) and poll is None:
-        poll = True
-    if getattr(args, "realtime", False):
-        policy = policy or FIFO
-        poll = False if poll is None else poll
     try:
         return decide(
             probe() if facts is None else facts,
             inverter_cpu=getattr(args, "cpu", None),
-            inverter_poll=poll,
-            inverter_policy=policy,
+            inverter_poll=getattr(args, "poll", None),
+            inverter_policy=getattr(args, "policy", None),
         )
     except ValueError as err:
         raise ConfigError(str(err)) from None
@@ -207,9 +195,6 @@ def _serve(args, cfg, machine, mold, plan, timeout, overrides, stop, say) -> int
     from immhil.rt import apply
 
     placement = placement_of(args)
-    deprecated = [f"--{o}" for o in ("realtime", "spin") if getattr(args, o, False)]
-    if deprecated:
-        say(f"fake inverter: {' and '.join(deprecated)} deprecated: see --cpu, --poll, --policy")
     bus = open_bus(cfg, **overrides)
     try:
         with FakeInverter(
