@@ -2,6 +2,7 @@
 
 * Imports go one way: a subpackage imports only from its own level or below, never from a
   level above, and the two subpackages of one level never import each other.
+* No two modules import each other (``TYPE_CHECKING`` imports included).
 * At most 12 top-level modules in ``immhil/``.
 * No function over 120 lines outside the numba kernels and the argparse tree.
 * Nothing in the repository cites a file outside it.
@@ -87,6 +88,52 @@ def test_the_import_check_sees_function_local_imports():
     tree = ast.parse("def f():\n    from immhil.cli import main\n    import immhil.gateway.loop\n")
     assert _imported_units(tree) == {"cli", "gateway"}
     assert _imported_units(ast.parse("from immhil import units, rt\n")) == {"units", "rt"}
+
+
+def _module_name(path: Path) -> str:
+    rel = path.relative_to(ROOT).with_suffix("")
+    parts = rel.parts[:-1] if rel.name == "__init__" else rel.parts
+    return ".".join(parts)
+
+
+_MODULES = {_module_name(p) for p in _modules()}
+
+
+def _imported_modules(tree: ast.AST) -> set[str]:
+    """The ``immhil`` modules a module imports, anywhere in it (``TYPE_CHECKING`` blocks and
+    function-local imports too): ``from immhil.a import b`` imports the module ``immhil.a.b``
+    if there is one, else the names of ``immhil.a``."""
+    out: set[str] = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            out.update(a.name for a in node.names if a.name.startswith("immhil"))
+        elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+            if node.module.split(".")[0] != "immhil":
+                continue
+            for alias in node.names:
+                sub = f"{node.module}.{alias.name}"
+                out.add(sub if sub in _MODULES else node.module)
+    return out
+
+
+def test_no_two_modules_import_each_other():
+    imports = {_module_name(p): _imported_modules(ast.parse(p.read_text())) for p in _modules()}
+    pairs = sorted(
+        f"{a} <-> {b}" for a, targets in imports.items() for b in targets
+        if a < b and a in imports.get(b, ())
+    )  # fmt: skip
+    assert not pairs, "\n".join(pairs)
+
+
+def test_the_circle_check_sees_type_checking_imports():
+    tree = ast.parse(
+        "from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n"
+        "    from immhil.emulator.cycles import InjectionCycles\n"
+        "from immhil.emulator import recorder\nfrom immhil.bus import FrameCodec\n"
+    )
+    assert _imported_modules(tree) == {
+        "immhil.emulator.cycles", "immhil.emulator.recorder", "immhil.bus",
+    }  # fmt: skip
 
 
 def test_at_most_twelve_top_level_modules():

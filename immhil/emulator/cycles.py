@@ -16,8 +16,8 @@ from collections.abc import Callable
 from typing import Any
 
 from immhil.bus.codec import DriveFrames, FrameCodec
+from immhil.emulator.counters import InverterCounters
 from immhil.emulator.limits import DriveLimits
-from immhil.emulator.recorder import InverterCounters
 from immhil.emulator.sync import DriveEmulation
 
 __all__ = ["InjectionCycles"]

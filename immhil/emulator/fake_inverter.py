@@ -28,7 +28,8 @@ the names other modules import; the parts live in :mod:`immhil.emulator`:
 :mod:`~immhil.emulator.watchdog`              the SYNC watchdog
 :mod:`~immhil.emulator.emcy`                  EMCY codes, error register, EMCY payload
 :mod:`~immhil.emulator.cycles`                injection cycles, plant time, noise seeds
-:mod:`~immhil.emulator.recorder`              the record CSV and the counters
+:mod:`~immhil.emulator.recorder`              the record CSV
+:mod:`~immhil.emulator.counters`              what the fake inverter has seen and done
 :mod:`~immhil.emulator.faults`                the seeded fault injection (``--faults``)
 :mod:`~immhil.emulator.process`               options, signals, bus, ``main``
 ============================================  ===================================================
@@ -46,6 +47,7 @@ from __future__ import annotations
 
 import sys
 
+from immhil.emulator.counters import InverterCounters
 from immhil.emulator.emcy import (
     EMCY_COMMUNICATION,
     EMCY_PDO_LENGTH,
@@ -57,7 +59,7 @@ from immhil.emulator.emcy import (
 )
 from immhil.emulator.inverter import FakeInverter
 from immhil.emulator.process import add_arguments, main, run_fake_inverter
-from immhil.emulator.recorder import RECORD_COLUMNS, InverterCounters
+from immhil.emulator.recorder import RECORD_COLUMNS
 
 __all__ = [
     "EMCY_COMMUNICATION",

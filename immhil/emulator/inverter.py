@@ -28,6 +28,7 @@ from immhil.bus.cia402 import DriveState, NmtService, cob_rpdo, cob_tpdo
 from immhil.bus.codec import FrameCodec, default_devices_dir
 from immhil.bus.cyclic import cyclic_io, raw_can_id
 from immhil.bus.unixcan import RAW_EFF_FLAG, RAW_ERR_FLAG, RAW_ID_MASK, RAW_RTR_FLAG
+from immhil.emulator.counters import InverterCounters
 from immhil.emulator.cycles import InjectionCycles
 from immhil.emulator.emcy import EmcyCause
 from immhil.emulator.faults import FaultInjector
@@ -36,7 +37,7 @@ from immhil.emulator.nmt import NmtSlaves
 from immhil.emulator.node import CanopenNode, LoopNetwork
 from immhil.emulator.od import MAX_DELAY_CYCLES, DriveObjects, SensorObjects, pressure_offset
 from immhil.emulator.pdo import PdoExchange
-from immhil.emulator.recorder import InverterCounters, Recorder
+from immhil.emulator.recorder import Recorder
 from immhil.emulator.servo import ServoDrive, StopRamp
 from immhil.emulator.sync import DriveEmulation
 from immhil.emulator.watchdog import SyncWatchdog, WatchdogAlarm

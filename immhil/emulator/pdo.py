@@ -69,11 +69,12 @@ from immhil.bus.cia402 import DriveState
 from immhil.bus.codec import FRAME_NAMES, FrameCodec, PdoEntry, PdoLayout
 from immhil.bus.unixcan import direct_path
 from immhil.config import FaultSpec
+from immhil.emulator.counters import InverterCounters
 from immhil.emulator.cycles import InjectionCycles
 from immhil.emulator.emcy import EmcyCause
 from immhil.emulator.faults import Event, FaultInjector
 from immhil.emulator.node import CanopenNode, Pdo, restricted_cob_id
-from immhil.emulator.recorder import InverterCounters, Recorder
+from immhil.emulator.recorder import Recorder
 from immhil.emulator.servo import ServoDrive, StopRamp
 from immhil.errors import FrameError
 from immhil.units import RPM

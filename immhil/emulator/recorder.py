@@ -1,4 +1,4 @@
-"""What the emulated drive did: the record CSV of the true plant states and the counters.
+"""What the emulated drive did: the record CSV of the true plant states.
 
 With a record path the true plant states are written to a CSV file per SYNC (and per fault
 reaction step on the drive's own clock): :data:`RECORD_COLUMNS`. ``k`` is
@@ -14,17 +14,13 @@ from __future__ import annotations
 
 import csv
 from collections.abc import Sequence
-from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
 
+from immhil.emulator.cycles import InjectionCycles
 from immhil.errors import ConfigError
 from immhil.units import BAR, CM3, MM, RPM
 
-if TYPE_CHECKING:
-    from immhil.emulator.cycles import InjectionCycles
-
-__all__ = ["RECORD_COLUMNS", "InverterCounters", "Recorder"]
+__all__ = ["RECORD_COLUMNS", "Recorder"]
 
 RECORD_COLUMNS: tuple[str, ...] = (
     "cycle", "k", "t_s", "sync_counter", "statusword",
@@ -35,32 +31,6 @@ RECORD_COLUMNS: tuple[str, ...] = (
 followed during the step that ended at this row)."""
 
 _FLUSH_ROWS = 100
-
-
-@dataclass
-class InverterCounters:
-    """What the fake inverter has seen and done (for logs, tests and the exit summary)."""
-
-    syncs: int = 0
-    bad_syncs: int = 0
-    rpdos: int = 0
-    rpdos_ignored: int = 0
-    """RPDOs not passed to the delay line: node not OPERATIONAL, PDO off, or the drive not in
-    OPERATION_ENABLED (the controlword still acts in the last case)."""
-    bad_rpdos: int = 0
-    late_rpdos: int = 0
-    """RPDOs whose setpoint counter (0x2011) is not the last SYNC's: sent for an earlier SYNC,
-    they arrived after the next one and are latched a SYNC later than meant (or replaced by
-    a newer one before that)."""
-    tpdos: int = 0
-    tx_errors: int = 0
-    sdo_dropped: int = 0
-    """SDO requests dropped because the node was STOPPED."""
-    faults: int = 0
-    cycles: int = 0
-    """Injection cycles started by 0x2200 writes."""
-    fault_reaction_steps: int = 0
-    """Plant steps taken on the drive's own clock during SYNC-less fault reactions."""
 
 
 class Recorder:

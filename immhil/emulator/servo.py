@@ -59,6 +59,7 @@ from immhil.bus.cia402 import (
     Transition,
     encode_statusword,
 )
+from immhil.emulator.counters import InverterCounters
 from immhil.emulator.cycles import InjectionCycles
 from immhil.emulator.emcy import (
     CAUSE_CODES,
@@ -68,7 +69,7 @@ from immhil.emulator.emcy import (
     emcy_data,
 )
 from immhil.emulator.node import CanopenNode
-from immhil.emulator.recorder import InverterCounters, Recorder
+from immhil.emulator.recorder import Recorder
 from immhil.emulator.watchdog import SyncWatchdog
 from immhil.units import RPM
 
