@@ -1,14 +1,10 @@
-"""CiA 402 drive state machine and CiA 301 NMT slave state machine (pure logic)."""
+"""CiA 402 drive state machine, controlwords and statuswords (pure logic)."""
 
 from __future__ import annotations
-
-import itertools
 
 import pytest
 
 from immhil.bus.cia402 import (
-    NMT_SERVICES,
-    NMT_TRANSITIONS,
     STATUSWORD_FOLLOWS_COMMAND,
     STATUSWORD_REMOTE,
     STATUSWORD_VOLTAGE_ENABLED,
@@ -17,15 +13,9 @@ from immhil.bus.cia402 import (
     Cia402StateMachine,
     Command,
     DriveState,
-    NmtCommand,
-    NmtReset,
-    NmtService,
-    NmtState,
-    NmtStateMachine,
     controlword,
     decode_controlword,
     encode_statusword,
-    nmt_transition,
     state_from_statusword,
 )
 
@@ -301,108 +291,3 @@ def test_statusword_of_operation_enabled_is_the_usual_value() -> None:
 def test_statusword_without_state() -> None:
     with pytest.raises(ValueError, match="no CiA 402 state"):
         state_from_statusword(0x0001)  # ready to switch on without quick stop bit
-
-
-# -- NMT ----------------------------------------------------------------------------------------
-
-N = NmtState
-NC = NmtCommand
-
-NMT_CASES = [
-    (N.PRE_OPERATIONAL, NC.START_REMOTE_NODE, N.OPERATIONAL),
-    (N.STOPPED, NC.START_REMOTE_NODE, N.OPERATIONAL),
-    (N.OPERATIONAL, NC.ENTER_PRE_OPERATIONAL, N.PRE_OPERATIONAL),
-    (N.STOPPED, NC.ENTER_PRE_OPERATIONAL, N.PRE_OPERATIONAL),
-    (N.PRE_OPERATIONAL, NC.STOP_REMOTE_NODE, N.STOPPED),
-    (N.OPERATIONAL, NC.STOP_REMOTE_NODE, N.STOPPED),
-]
-
-
-def nmt_in(state: NmtState) -> NmtStateMachine:
-    nmt = NmtStateMachine()
-    if state is not N.INITIALISING:
-        nmt.boot()
-        if state is N.OPERATIONAL:
-            nmt.command(0x01)
-        elif state is N.STOPPED:
-            nmt.command(0x02)
-    assert nmt.state is state
-    return nmt
-
-
-def test_nmt_boot() -> None:
-    nmt = NmtStateMachine()
-    assert nmt.state is N.INITIALISING
-    assert nmt.command(0x01) is None  # no commands while initialising
-    nmt.boot()
-    assert nmt.state is N.PRE_OPERATIONAL
-
-
-@pytest.mark.parametrize(("source", "command", "target"), NMT_CASES)
-def test_nmt_transitions(source: NmtState, command: NmtCommand, target: NmtState) -> None:
-    nmt = nmt_in(source)
-    t = nmt.command(int(command))
-    assert t is not None and t.changes_state
-    assert (t.source, t.target, t.reset) == (source, target, None)
-    assert nmt.state is target
-    assert set(t.numbers) & {3, 4, 5, 6, 7, 8}
-
-
-@pytest.mark.parametrize("source", [N.PRE_OPERATIONAL, N.OPERATIONAL, N.STOPPED])
-@pytest.mark.parametrize(
-    ("command", "reset", "numbers"),
-    [
-        (NC.RESET_NODE, NmtReset.APPLICATION, (9, 10, 11)),
-        (NC.RESET_COMMUNICATION, NmtReset.COMMUNICATION, (12, 13, 14)),
-    ],
-)
-def test_nmt_resets(
-    source: NmtState, command: NmtCommand, reset: NmtReset, numbers: tuple[int, ...]
-) -> None:
-    nmt = nmt_in(source)
-    t = nmt.command(int(command))
-    assert t is not None and t.changes_state
-    assert t.reset is reset and t.numbers == numbers
-    assert nmt.state is N.INITIALISING
-    nmt.boot()
-    assert nmt.state is N.PRE_OPERATIONAL
-
-
-def test_nmt_commands_that_keep_the_state() -> None:
-    changing = {(s, c) for s, c, _ in NMT_CASES}
-    for state, command in itertools.product(
-        (N.PRE_OPERATIONAL, N.OPERATIONAL, N.STOPPED),
-        (NC.START_REMOTE_NODE, NC.STOP_REMOTE_NODE, NC.ENTER_PRE_OPERATIONAL),
-    ):
-        if (state, command) in changing:
-            continue
-        nmt = nmt_in(state)
-        t = nmt.command(int(command))
-        assert t is not None and not t.changes_state and t.numbers == ()
-        assert nmt.state is state
-
-
-@pytest.mark.parametrize("code", [0x00, 0x03, 0x50, 0x60, 0x7F, 0x83, 0xFF])
-def test_unknown_nmt_commands_are_ignored(code: int) -> None:
-    for state in (N.PRE_OPERATIONAL, N.OPERATIONAL, N.STOPPED):
-        nmt = nmt_in(state)
-        assert nmt.command(code) is None
-        assert nmt.state is state
-        assert nmt_transition(state, code) is None
-
-
-def test_nmt_table_covers_every_reset() -> None:
-    resets = [t for t in NMT_TRANSITIONS.values() if t.reset is not None]
-    assert len(resets) == 6
-
-
-def test_nmt_services() -> None:
-    assert NMT_SERVICES[N.OPERATIONAL] == frozenset(NmtService)
-    assert NMT_SERVICES[N.PRE_OPERATIONAL] == {NmtService.SDO, NmtService.SYNC, NmtService.EMCY}
-    assert NMT_SERVICES[N.STOPPED] == frozenset()
-    assert nmt_in(N.OPERATIONAL).allows(NmtService.PDO)
-    assert not nmt_in(N.PRE_OPERATIONAL).allows(NmtService.PDO)
-    assert nmt_in(N.PRE_OPERATIONAL).allows(NmtService.SDO)
-    assert not nmt_in(N.STOPPED).allows(NmtService.SDO)
-    assert not nmt_in(N.STOPPED).allows(NmtService.EMCY)
-    assert int(N.PRE_OPERATIONAL) == 0x7F and int(N.OPERATIONAL) == 0x05

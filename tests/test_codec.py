@@ -15,10 +15,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from immhil.bus.cia301 import ABORT_NO_OBJECT, ABORT_NOT_MAPPABLE, ABORT_PDO_LENGTH
 from immhil.bus.codec import (
-    ABORT_NO_OBJECT,
-    ABORT_NOT_MAPPABLE,
-    ABORT_PDO_LENGTH,
     SENSOR_POSITION_ERROR,
     SENSOR_POSITION_OVERRANGE,
     SENSOR_PRESSURE_ERROR,

@@ -13,10 +13,14 @@ codec
 busconfig
     Bus YAML files (``configs/bus/*.yaml``): :func:`~immhil.bus.busconfig.load_bus`,
     :func:`~immhil.bus.busconfig.open_bus`.
+cia301
+    The CiA 301 words: the NMT slave state machine, the SDO abort codes and their meaning,
+    the COB-IDs of the predefined connection set and the bits of a COB-ID entry.
 cia402
-    CiA 402 controlwords, statuswords and the power drive state machine, the CiA 301 NMT
-    state machine and the COB-IDs of the predefined connection set: the one definition the
-    gateway, the commissioning commands, the safety monitor and the emulated drive use.
+    CiA 402 controlwords, statuswords and the power drive state machine.
+
+The two are the one definition the gateway, the commissioning commands, the safety monitor and
+the emulated drive use.
 sdo
     SDO read/write helpers with one-line errors.
 driveparams

@@ -1,6 +1,6 @@
-"""CiA 402 power drive state machine and CiA 301 NMT slave state machine: pure logic, no I/O.
+"""CiA 402 power drive state machine, controlwords and statuswords: pure logic, no I/O.
 
-Both are Enums plus transition tables that cite the standards' transition numbers (docs/design.md
+Enums plus transition tables that cite the standards' transition numbers (docs/design.md
 section 6). The fake inverter (:mod:`immhil.emulator.fake_inverter`) drives them from the bus; the
 gateway can use the same tables to command a drive and to read its statusword.
 
@@ -53,31 +53,7 @@ fake inverter adds bit 4 (voltage enabled: the emulated DC link is always charge
 (remote: the drive is commanded over the bus) and, in OPERATION_ENABLED, bit 12 (cyclic
 synchronous velocity: the drive follows the target velocity).
 
-CiA 301 NMT slave
------------------
-
-=====================  =============================  =============================  =======
-command (byte 0)       from                           to                             CiA 301
-=====================  =============================  =============================  =======
-(power on)             --                             INITIALISING                   (1)
-(boot-up sent)         INITIALISING                   PRE_OPERATIONAL                (2)
-0x01 start             PRE_OPERATIONAL, STOPPED       OPERATIONAL                    (3),(6)
-0x80 enter pre-op      OPERATIONAL, STOPPED           PRE_OPERATIONAL                (4),(7)
-0x02 stop              PRE_OPERATIONAL, OPERATIONAL   STOPPED                        (5),(8)
-0x81 reset node        any                            INITIALISING (reset appl.)     (9)-(11)
-0x82 reset comm.       any                            INITIALISING (reset comm.)     (12)-(14)
-=====================  =============================  =============================  =======
-
-The standard numbers the arrows of its Fig. "NMT state diagram" in pairs and triples per
-service; the table cites the numbers of the service, not of the single arrow. Services per
-state (:data:`NMT_SERVICES`): SDO in PRE_OPERATIONAL and OPERATIONAL, PDO only in OPERATIONAL,
-SYNC and EMCY in PRE_OPERATIONAL and OPERATIONAL, NMT and heartbeat always.
-
-python-canopen's :class:`canopen.nmt.NmtSlave` (used by :class:`canopen.LocalNode`) keeps a
-state and produces the heartbeat, which the fake inverter reuses. It lacks what this module
-adds: it accepts command codes that CiA 301 does not define for NMT (0x50, 0x60), after a reset
-command from the bus it stays in INITIALISING (no boot-up, no return to PRE_OPERATIONAL), it
-does not distinguish the two resets, and it does not gate the services per state.
+The CiA 301 words (NMT, SDO abort codes, COB-IDs) are :mod:`immhil.bus.cia301`.
 """
 
 from __future__ import annotations
@@ -88,45 +64,28 @@ from dataclasses import dataclass
 from types import MappingProxyType
 
 __all__ = [
-    "COB_NMT",
-    "COB_SYNC",
     "CONTROLWORD_DISABLE_VOLTAGE",
     "CONTROLWORD_ENABLE_OPERATION",
+    "CONTROLWORD_FAULT_RESET",
     "CONTROLWORD_QUICK_STOP",
     "CONTROLWORD_SHUTDOWN",
     "CONTROLWORD_SWITCH_ON",
     "STATUSWORD_FAULT",
-    "STATUSWORD_OPERATION_ENABLED",
-    "STATUSWORD_STATE_MASK",
-    "cob_emcy",
-    "cob_heartbeat",
-    "cob_rpdo",
-    "cob_sdo_rx",
-    "cob_sdo_tx",
-    "cob_tpdo",
-    "CONTROLWORD_FAULT_RESET",
-    "NMT_SERVICES",
-    "NMT_TRANSITIONS",
     "STATUSWORD_FOLLOWS_COMMAND",
+    "STATUSWORD_OPERATION_ENABLED",
     "STATUSWORD_REMOTE",
     "STATUSWORD_STATE_BITS",
+    "STATUSWORD_STATE_MASK",
     "STATUSWORD_VOLTAGE_ENABLED",
     "STATUSWORD_WARNING",
     "TRANSITIONS",
     "Cia402StateMachine",
     "Command",
     "DriveState",
-    "NmtCommand",
-    "NmtReset",
-    "NmtService",
-    "NmtState",
-    "NmtStateMachine",
-    "NmtTransition",
     "Transition",
     "controlword",
     "decode_controlword",
     "encode_statusword",
-    "nmt_transition",
     "state_from_statusword",
 ]
 
@@ -517,221 +476,3 @@ class Cia402StateMachine:
     def statusword(self, **bits: bool) -> int:
         """The statusword of the current state (keywords as :func:`encode_statusword`)."""
         return encode_statusword(self.state, **bits)
-
-
-# -- CiA 301 NMT slave -------------------------------------------------------------------------
-
-
-class NmtState(enum.IntEnum):
-    """NMT slave states; the value is the state code of the heartbeat (CiA 301)."""
-
-    INITIALISING = 0x00
-    STOPPED = 0x04
-    OPERATIONAL = 0x05
-    PRE_OPERATIONAL = 0x7F
-
-
-class NmtCommand(enum.IntEnum):
-    """NMT command specifiers (byte 0 of the NMT frame 0x000, CiA 301)."""
-
-    START_REMOTE_NODE = 0x01
-    STOP_REMOTE_NODE = 0x02
-    ENTER_PRE_OPERATIONAL = 0x80
-    RESET_NODE = 0x81
-    RESET_COMMUNICATION = 0x82
-
-
-class NmtReset(enum.Enum):
-    """What a reset command resets before the node boots again."""
-
-    APPLICATION = "application"
-    """Reset node: manufacturer and profile area (0x2000-0x9FFF) and communication area."""
-    COMMUNICATION = "communication"
-    """Reset communication: communication area 0x1000-0x1FFF only."""
-
-
-class NmtService(enum.Enum):
-    """CiA 301 services whose availability depends on the NMT state."""
-
-    SDO = "sdo"
-    PDO = "pdo"
-    SYNC = "sync"
-    EMCY = "emcy"
-
-
-NMT_SERVICES: Mapping[NmtState, frozenset[NmtService]] = MappingProxyType(
-    {
-        NmtState.INITIALISING: frozenset(),
-        NmtState.PRE_OPERATIONAL: frozenset({NmtService.SDO, NmtService.SYNC, NmtService.EMCY}),
-        NmtState.OPERATIONAL: frozenset(NmtService),
-        NmtState.STOPPED: frozenset(),
-    }
-)
-"""Services available per NMT state (NMT and heartbeat are always available)."""
-
-
-@dataclass(frozen=True)
-class NmtTransition:
-    """The effect of an NMT command.
-
-    Attributes
-    ----------
-    command
-        The command.
-    source, target
-        States before and after (``target`` INITIALISING for the resets: the node then
-        boots and enters PRE_OPERATIONAL, transition (2)).
-    numbers
-        The CiA 301 numbers of this service's arrows.
-    reset
-        What a reset command resets, None for the other commands.
-    """
-
-    command: NmtCommand
-    source: NmtState
-    target: NmtState
-    numbers: tuple[int, ...]
-    reset: NmtReset | None = None
-
-    @property
-    def changes_state(self) -> bool:
-        """False for a command that leaves the state as it is (start while operational)."""
-        return self.source is not self.target or self.reset is not None
-
-
-_N = NmtState
-_C = NmtCommand
-
-# (source, command) -> (target, CiA 301 numbers, reset). Pairs not listed: no state change.
-_NMT_TABLE: Mapping[tuple[NmtState, NmtCommand], tuple[NmtState, tuple[int, ...]]] = (
-    MappingProxyType(
-        {
-            (_N.PRE_OPERATIONAL, _C.START_REMOTE_NODE): (_N.OPERATIONAL, (3, 6)),
-            (_N.STOPPED, _C.START_REMOTE_NODE): (_N.OPERATIONAL, (3, 6)),
-            (_N.OPERATIONAL, _C.ENTER_PRE_OPERATIONAL): (_N.PRE_OPERATIONAL, (4, 7)),
-            (_N.STOPPED, _C.ENTER_PRE_OPERATIONAL): (_N.PRE_OPERATIONAL, (4, 7)),
-            (_N.PRE_OPERATIONAL, _C.STOP_REMOTE_NODE): (_N.STOPPED, (5, 8)),
-            (_N.OPERATIONAL, _C.STOP_REMOTE_NODE): (_N.STOPPED, (5, 8)),
-        }
-    )
-)
-_RESETS: Mapping[NmtCommand, tuple[NmtReset, tuple[int, ...]]] = MappingProxyType(
-    {
-        _C.RESET_NODE: (NmtReset.APPLICATION, (9, 10, 11)),
-        _C.RESET_COMMUNICATION: (NmtReset.COMMUNICATION, (12, 13, 14)),
-    }
-)
-
-NMT_TRANSITIONS: Mapping[tuple[NmtState, NmtCommand], NmtTransition] = MappingProxyType(
-    {
-        **{
-            (source, command): NmtTransition(command, source, target, numbers)
-            for (source, command), (target, numbers) in _NMT_TABLE.items()
-        },
-        **{
-            (source, command): NmtTransition(
-                command, source, NmtState.INITIALISING, numbers, reset
-            )
-            for source in (_N.PRE_OPERATIONAL, _N.OPERATIONAL, _N.STOPPED)
-            for command, (reset, numbers) in _RESETS.items()
-        },
-    }
-)
-"""Every state-changing NMT command by ``(state, command)``."""
-
-
-def nmt_transition(state: NmtState, command: int) -> NmtTransition | None:
-    """What an NMT command does in a state.
-
-    Parameters
-    ----------
-    state
-        The current NMT state.
-    command
-        The command specifier (byte 0 of the NMT frame).
-
-    Returns
-    -------
-    NmtTransition or None
-        The transition; for a valid command that does not change the state (start while
-        OPERATIONAL) a transition with ``source is target``; None for a code that is not a
-        CiA 301 NMT command (the node ignores it) and for any command while INITIALISING.
-    """
-    try:
-        cmd = NmtCommand(command)
-    except ValueError:
-        return None
-    if state is NmtState.INITIALISING:
-        return None
-    found = NMT_TRANSITIONS.get((state, cmd))
-    if found is not None:
-        return found
-    return NmtTransition(cmd, state, state, ())
-
-
-class NmtStateMachine:
-    """The NMT slave state of one node (pure logic).
-
-    Starts in INITIALISING (transition (1), power on); :meth:`boot` enters PRE_OPERATIONAL
-    (transition (2)) when the node has sent its boot-up message.
-    """
-
-    def __init__(self) -> None:
-        self.state = NmtState.INITIALISING
-
-    def boot(self) -> None:
-        """Initialisation finished: enter PRE_OPERATIONAL (transition (2))."""
-        self.state = NmtState.PRE_OPERATIONAL
-
-    def command(self, command: int) -> NmtTransition | None:
-        """Apply an NMT command; see :func:`nmt_transition`.
-
-        After a reset the state is INITIALISING: the caller performs the reset, sends the
-        boot-up message and calls :meth:`boot`.
-        """
-        transition = nmt_transition(self.state, command)
-        if transition is not None:
-            self.state = transition.target
-        return transition
-
-    def allows(self, service: NmtService) -> bool:
-        """True if ``service`` is available in the current state."""
-        return service in NMT_SERVICES[self.state]
-
-
-# -- CiA 301 predefined connection set (COB-IDs) -----------------------------------------------
-
-COB_NMT = 0x000
-"""NMT service (master to all nodes)."""
-COB_SYNC = 0x080
-"""SYNC (the default of 0x1005)."""
-
-
-def cob_emcy(node: int) -> int:
-    """EMCY of ``node`` (the default of 0x1014)."""
-    return 0x080 + node
-
-
-def cob_tpdo(n: int, node: int) -> int:
-    """TPDO ``n`` (1..4) of ``node``: 0x180, 0x280, 0x380, 0x480 + node."""
-    return 0x080 + 0x100 * n + node
-
-
-def cob_rpdo(n: int, node: int) -> int:
-    """RPDO ``n`` (1..4) of ``node``: 0x200, 0x300, 0x400, 0x500 + node."""
-    return 0x100 + 0x100 * n + node
-
-
-def cob_sdo_tx(node: int) -> int:
-    """SDO response of ``node`` (server to client)."""
-    return 0x580 + node
-
-
-def cob_sdo_rx(node: int) -> int:
-    """SDO request to ``node`` (client to server)."""
-    return 0x600 + node
-
-
-def cob_heartbeat(node: int) -> int:
-    """Heartbeat / boot-up of ``node`` (NMT error control)."""
-    return 0x700 + node

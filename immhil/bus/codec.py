@@ -73,15 +73,22 @@ from pathlib import Path
 from types import MappingProxyType
 from typing import Any
 
-from immhil.bus.cia402 import cob_emcy, cob_heartbeat
+from immhil.bus.cia301 import (
+    ABORT_NO_OBJECT,
+    ABORT_NOT_MAPPABLE,
+    ABORT_PDO_LENGTH,
+    COB_ID_CAN_ID,
+    COB_ID_EXTENDED,
+    COB_ID_INVALID,
+    COB_SYNC,
+    cob_emcy,
+    cob_heartbeat,
+)
 from immhil.config.files import DEVICES_PACKAGE, shipped_dir
 from immhil.errors import ConfigError, FrameError
 from immhil.units import BAR, MM, RPM, UM
 
 __all__ = [
-    "ABORT_NOT_MAPPABLE",
-    "ABORT_NO_OBJECT",
-    "ABORT_PDO_LENGTH",
     "FRAME_NAMES",
     "SENSOR_POSITION_ERROR",
     "SENSOR_POSITION_OVERRANGE",
@@ -130,10 +137,6 @@ _SIGNED_TYPES = frozenset({0x0002, 0x0003, 0x0004})
 _UNIT_TO_SI: Mapping[str, float] = MappingProxyType(
     {"um": UM, "mm": MM, "m": 1.0, "bar": BAR, "Pa": 1.0, "rpm": RPM, "rev/s": 1.0, "Nm": 1.0}
 )
-
-_COB_ID_MASK = 0x7FF
-_COB_ID_INVALID = 0x80000000
-_COB_ID_EXTENDED = 0x20000000
 
 
 @dataclass(frozen=True, slots=True)
@@ -184,13 +187,6 @@ def resolve_devices_dir(value: str | Path) -> Path:
 
 # -- device descriptions ----------------------------------------------------------------------
 
-ABORT_NO_OBJECT = 0x06020000
-"""CiA 301 SDO abort: object does not exist in the object dictionary."""
-ABORT_NOT_MAPPABLE = 0x06040041
-"""CiA 301 SDO abort: object cannot be mapped to the PDO."""
-ABORT_PDO_LENGTH = 0x06040042
-"""CiA 301 SDO abort: number and length of the objects to be mapped would exceed the PDO length."""
-
 
 class PdoMappingError(ConfigError):
     """A PDO mapping that cannot be compiled.
@@ -199,7 +195,8 @@ class PdoMappingError(ConfigError):
     ----------
     abort_code
         The CiA 301 SDO abort code a device answers the mapping with:
-        :data:`ABORT_NO_OBJECT`, :data:`ABORT_NOT_MAPPABLE` or :data:`ABORT_PDO_LENGTH`.
+        :data:`~immhil.bus.cia301.ABORT_NO_OBJECT`, :data:`~immhil.bus.cia301.ABORT_NOT_MAPPABLE`
+        or :data:`~immhil.bus.cia301.ABORT_PDO_LENGTH`.
     """
 
     def __init__(self, message: str, *, abort_code: int, **where: Any) -> None:
@@ -481,11 +478,11 @@ def _type_range(data_type: int, bits: int) -> tuple[int, int]:
 
 
 def _cob_id(raw: int, where: str, path: Path) -> tuple[int, bool]:
-    if raw & _COB_ID_EXTENDED:
+    if raw & COB_ID_EXTENDED:
         raise ConfigError(
             f"{where}: 29-bit COB-IDs are not supported", file=str(path), value=hex(raw)
         )
-    return raw & _COB_ID_MASK, not raw & _COB_ID_INVALID
+    return raw & COB_ID_CAN_ID, not raw & COB_ID_INVALID
 
 
 def mapped_entry(
@@ -685,7 +682,7 @@ def load_device(path: str | Path, node_id: int) -> DeviceDescription:
     sync_var = od.get_variable(0x1005)
     sync_cob_id = None
     if sync_var is not None:
-        sync_cob_id = _int_value(od, 0x1005, 0, path, None) & _COB_ID_MASK
+        sync_cob_id = _int_value(od, 0x1005, 0, path, None) & COB_ID_CAN_ID
     return DeviceDescription(
         name=path.stem,
         path=path,
@@ -696,7 +693,7 @@ def load_device(path: str | Path, node_id: int) -> DeviceDescription:
         sync_cob_id=sync_cob_id,
         sync_overflow=_int_value(od, 0x1019, 0, path, 0),
         cycle_period_us=_int_value(od, 0x1006, 0, path, 0),
-        emcy_cob_id=_int_value(od, 0x1014, 0, path, cob_emcy(node_id)) & _COB_ID_MASK,
+        emcy_cob_id=_int_value(od, 0x1014, 0, path, cob_emcy(node_id)) & COB_ID_CAN_ID,
         heartbeat_cob_id=cob_heartbeat(node_id),
         od=od,
     )
@@ -1012,7 +1009,7 @@ class FrameCodec:
         cls,
         layouts: Mapping[str, PdoLayout],
         *,
-        sync_cob_id: int = 0x080,
+        sync_cob_id: int = COB_SYNC,
         sync_overflow: int = 240,
         rated_torque_Nm: float = 220.0,
         where: str = "",
@@ -1093,7 +1090,7 @@ class FrameCodec:
             frames[frame_name] = layout
             permutations[frame_name] = (to_frame, to_args)
         return cls(
-            frames, permutations, sync_cob_id & _COB_ID_MASK, sync_overflow, rated_torque_Nm
+            frames, permutations, sync_cob_id & COB_ID_CAN_ID, sync_overflow, rated_torque_Nm
         )
 
     @classmethod

@@ -9,12 +9,8 @@ from __future__ import annotations
 
 from typing import Any
 
+from immhil.bus.cia301 import ABORT_NO_OBJECT, ABORT_NO_SUBINDEX
 from immhil.errors import DriveFault
-
-ABORT_NO_OBJECT = 0x06020000
-"""SDO abort code "object does not exist in the object dictionary"."""
-ABORT_NO_SUBINDEX = 0x06090011
-"""SDO abort code "sub-index does not exist"."""
 
 
 class SdoAbsent(DriveFault):

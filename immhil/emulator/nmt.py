@@ -14,7 +14,8 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
-from immhil.bus.cia402 import DriveState, NmtReset, NmtState
+from immhil.bus.cia301 import NmtReset, NmtState
+from immhil.bus.cia402 import DriveState
 from immhil.emulator.cycles import InjectionCycles
 from immhil.emulator.emcy import EmcyCause
 from immhil.emulator.limits import DriveLimits

@@ -45,22 +45,27 @@ import can
 from canopen import LocalNode, Network
 from canopen.objectdictionary import ODVariable
 
-from immhil.bus.cia402 import (
+from immhil.bus.cia301 import (
+    ABORT_DEVICE_STATE,
+    ABORT_PDO_LENGTH,
+    ABORT_RANGE,
+    ABORT_UNSUPPORTED,
+    COB_ID_CAN_ID,
+    COB_ID_EXTENDED,
+    COB_ID_INVALID,
+    COB_ID_NO_RTR,
+    COB_ID_RESERVED,
+    COB_SYNC,
     NmtCommand,
     NmtReset,
     NmtService,
     NmtState,
     NmtStateMachine,
     NmtTransition,
+    restricted_cob_id,
 )
 from immhil.bus.codec import PdoLayout, PdoMappingError, compile_pdo, mapped_entry
-from immhil.emulator.aborts import (
-    ABORT_DEVICE_STATE,
-    ABORT_PDO_LENGTH,
-    ABORT_RANGE,
-    ABORT_UNSUPPORTED,
-    abort,
-)
+from immhil.emulator.aborts import abort
 from immhil.errors import ConfigError
 
 __all__ = [
@@ -69,7 +74,6 @@ __all__ = [
     "LoopNetwork",
     "Pdo",
     "PeriodicFrame",
-    "restricted_cob_id",
 ]
 
 logger = logging.getLogger(__name__)
@@ -145,22 +149,6 @@ class LoopNetwork(Network):
                         logger.warning("periodic frame 0x%03X not sent", task.can_id)
 
 
-def restricted_cob_id(cob_id: int) -> bool:
-    """True for the CAN-IDs CiA 301 reserves (NMT, SDO, heartbeat, ...): no SYNC or PDO."""
-    return (
-        cob_id <= 0x07F
-        or 0x101 <= cob_id <= 0x180
-        or 0x581 <= cob_id <= 0x5FF
-        or 0x601 <= cob_id <= 0x67F
-        or 0x6E0 <= cob_id <= 0x6FF
-        or cob_id >= 0x701
-    )
-
-
-_COB_INVALID = 0x80000000
-_COB_NO_RTR = 0x40000000
-_COB_EXTENDED = 0x20000000
-_COB_RESERVED = 0x1FFFF800  # bits 11-28: 0 for an 11-bit CAN-ID
 TRANSMISSION_TYPES = frozenset((*range(241), 254, 255))
 """PDO transmission types the emulated nodes take: 0 (synchronous acyclic), 1..240 (every
 n-th SYNC), 254/255 (event driven: the event timer)."""
@@ -223,17 +211,17 @@ class Pdo:
     @property
     def cob_id(self) -> int:
         """The 11-bit CAN-ID."""
-        return self.cob_raw & 0x7FF
+        return self.cob_raw & COB_ID_CAN_ID
 
     @property
     def valid(self) -> bool:
         """COB-ID bit 31 clear: the PDO exists."""
-        return not self.cob_raw & _COB_INVALID
+        return not self.cob_raw & COB_ID_INVALID
 
     @property
     def rtr_allowed(self) -> bool:
         """COB-ID bit 30 clear: a remote request triggers the TPDO."""
-        return not self.cob_raw & _COB_NO_RTR
+        return not self.cob_raw & COB_ID_NO_RTR
 
     @property
     def active(self) -> bool:
@@ -270,11 +258,11 @@ class Pdo:
     def _write_comm(self, sub: int, value: int) -> None:
         where = f"0x{self.comm_index:04X}sub{sub}"
         if sub == 1:
-            if value & _COB_EXTENDED:
+            if value & COB_ID_EXTENDED:
                 raise abort(ABORT_RANGE, f"{where}: 29-bit CAN-IDs are not supported")
-            if value & _COB_RESERVED:
+            if value & COB_ID_RESERVED:
                 raise abort(ABORT_RANGE, f"{where}: bits 11-28 must be 0 (11-bit CAN-ID)")
-            cob_id, valid = value & 0x7FF, not value & _COB_INVALID
+            cob_id, valid = value & COB_ID_CAN_ID, not value & COB_ID_INVALID
             if self.valid and valid and cob_id != self.cob_id:
                 raise abort(ABORT_RANGE, f"{where}: the CAN-ID changes only while bit 31 is set")
             if valid and restricted_cob_id(cob_id):
@@ -376,7 +364,7 @@ class CanopenNode:
                 number = comm - (0x1400 if rpdo else 0x1800) + 1
                 self.pdos[comm] = Pdo(self.od, "RPDO" if rpdo else "TPDO", number, eds)
         self._sync_defaults = (
-            self._default(0x1005, 0x80),
+            self._default(0x1005, COB_SYNC),
             self._default(0x1006, 0),
             self._default(0x1019, 0),
         )
@@ -388,7 +376,7 @@ class CanopenNode:
     def reset_sync(self) -> None:
         """SYNC parameters back to the EDS defaults."""
         cob, period, overflow = self._sync_defaults
-        self.sync_id = cob & 0x7FF
+        self.sync_id = cob & COB_ID_CAN_ID
         """0x1005 COB-ID SYNC (11 bit)."""
         self.cycle_period_us = period
         """0x1006 communication cycle period [us]."""
@@ -426,13 +414,15 @@ class CanopenNode:
             return True
         if index == 0x1005:
             value = int(value)
-            if value & 0x40000000:
+            if value & COB_ID_NO_RTR:  # of 0x1005: the node generates the SYNC
                 raise abort(ABORT_RANGE, "0x1005: the node cannot generate the SYNC (bit 30)")
-            if value & 0x3FFFF800:
+            if value & (COB_ID_EXTENDED | COB_ID_RESERVED):
                 raise abort(ABORT_RANGE, "0x1005: only 11-bit CAN-IDs (bits 11-29 must be 0)")
-            if restricted_cob_id(value & 0x7FF):
-                raise abort(ABORT_RANGE, f"0x1005: CAN-ID 0x{value & 0x7FF:03X} is restricted")
-            self.sync_id = value & 0x7FF
+            if restricted_cob_id(value & COB_ID_CAN_ID):
+                raise abort(
+                    ABORT_RANGE, f"0x1005: CAN-ID 0x{value & COB_ID_CAN_ID:03X} is restricted"
+                )
+            self.sync_id = value & COB_ID_CAN_ID
             return True
         if index == 0x1006:
             self.cycle_period_us = int(value)

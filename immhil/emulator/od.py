@@ -51,9 +51,10 @@ from typing import Any
 
 from canopen.sdo import SdoAbortedError
 
+from immhil.bus.cia301 import ABORT_GENERAL, ABORT_RANGE, ABORT_TOO_HIGH, ABORT_TOO_LOW
 from immhil.bus.cia402 import DriveState
 from immhil.bus.driveparams import period_to_60c2
-from immhil.emulator.aborts import ABORT_GENERAL, ABORT_RANGE, ABORT_TOO_HIGH, ABORT_TOO_LOW, abort
+from immhil.emulator.aborts import abort
 from immhil.emulator.cycles import InjectionCycles
 from immhil.emulator.limits import DriveLimits
 from immhil.emulator.node import CanopenNode

@@ -65,6 +65,7 @@ import can
 from canopen.objectdictionary import ODVariable
 from canopen.sdo import SdoAbortedError
 
+from immhil.bus.cia301 import restricted_cob_id
 from immhil.bus.cia402 import DriveState
 from immhil.bus.codec import FRAME_NAMES, FrameCodec, PdoEntry, PdoLayout
 from immhil.bus.unixcan import direct_path
@@ -73,7 +74,7 @@ from immhil.emulator.counters import InverterCounters
 from immhil.emulator.cycles import InjectionCycles
 from immhil.emulator.emcy import EmcyCause
 from immhil.emulator.faults import Event, FaultInjector
-from immhil.emulator.node import CanopenNode, Pdo, restricted_cob_id
+from immhil.emulator.node import CanopenNode, Pdo
 from immhil.emulator.recorder import Recorder
 from immhil.emulator.servo import ServoDrive, StopRamp
 from immhil.errors import FrameError

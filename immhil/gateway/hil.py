@@ -18,7 +18,7 @@ from contextlib import nullcontext
 from pathlib import Path
 
 from immhil.bus.busconfig import BusConfig, open_bus
-from immhil.bus.cia402 import cob_emcy, cob_heartbeat, cob_sdo_tx
+from immhil.bus.cia301 import cob_emcy, cob_heartbeat, cob_sdo_tx
 from immhil.errors import BusError, DriveFault, NodeUnreachable
 from immhil.gateway.bringup import Gateway
 from immhil.gateway.loop import LoopOptions

@@ -55,16 +55,11 @@ from dataclasses import dataclass, field
 import can
 import numpy as np
 
+from immhil.bus.cia301 import COB_NMT, NmtState, cob_emcy, cob_heartbeat, cob_sdo_rx, cob_sdo_tx
 from immhil.bus.cia402 import (
-    COB_NMT,
     CONTROLWORD_ENABLE_OPERATION,
     CONTROLWORD_QUICK_STOP,
     DriveState,
-    NmtState,
-    cob_emcy,
-    cob_heartbeat,
-    cob_sdo_rx,
-    cob_sdo_tx,
     state_from_statusword,
 )
 from immhil.bus.codec import (
