@@ -1,10 +1,28 @@
-"""The one exception hierarchy of immhil.
+"""The one exception hierarchy of immhil, and the exit status of each error.
 
 Every error that immhil raises on purpose derives from :class:`ImmHilError`, so a caller (the
-CLI above all) can tell a user mistake or a machine fault from a programming error.
+CLI above all) can tell a user mistake or a machine fault from a programming error. The exit
+statuses of a command (:data:`EXIT_OK` ... :data:`EXIT_TERMINATED`, the table
+:data:`EXIT_STATUS_HELP`) live here, below every subpackage, so that ``immhil`` and the fake
+inverter's own entry (``python -m immhil.emulator.fake_inverter``) end with the same status
+(:func:`exit_status`).
 """
 
 from __future__ import annotations
+
+EXIT_OK = 0
+EXIT_FAILED = 1  # the command ran, but its verdict is negative (cycle incomplete, check failed)
+EXIT_USAGE = 2  # user mistake: bad arguments, bad config, missing file
+EXIT_SAFE_STOP = 3  # the gateway stopped the machine (a fault: metrics "safety.stop_reason")
+EXIT_UNREACHABLE = 4  # the bus cannot be opened, or a node does not answer at all
+EXIT_INTERRUPTED = 130  # SIGINT (Ctrl-C), as a shell reports it: 128 + 2
+EXIT_TERMINATED = 143  # SIGTERM: 128 + 15
+
+EXIT_STATUS_HELP = (
+    "Exit status: 0 done, 1 cycle or check not completed, 2 usage or config error, 3 safe "
+    "stop, 4 bus or node not reachable, 130 interrupted (SIGINT), 143 terminated (SIGTERM)."
+)
+"""The one table of exit statuses, for every command's ``--help`` and the README."""
 
 
 class ImmHilError(Exception):
@@ -81,3 +99,17 @@ class BusError(ImmHilError):
 
 class SafeStop(ImmHilError):
     """The gateway took the machine to a safe stop; the message says why."""
+
+
+def exit_status(err: ImmHilError | KeyboardInterrupt) -> int:
+    """The exit status of an error that ended a command (the table of :data:`EXIT_STATUS_HELP`):
+    a safe stop 3; a bus that cannot be opened or a node that does not answer (or faults
+    before the run) 4; a ``KeyboardInterrupt`` 130; everything else (arguments,
+    configuration, files) 2."""
+    if isinstance(err, KeyboardInterrupt):
+        return EXIT_INTERRUPTED
+    if isinstance(err, SafeStop):
+        return EXIT_SAFE_STOP
+    if isinstance(err, (BusError, DriveFault)):
+        return EXIT_UNREACHABLE
+    return EXIT_USAGE

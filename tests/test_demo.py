@@ -35,8 +35,8 @@ def test_demo_end_to_end(tmp_path):
     fi = res["tests"]["form-injection"]
     assert fi["fill"]["max_p_overshoot_bar"] < 5.0
     assert (out / "report.md").read_text().count("setpoints_sha256") == 2
-    # the fake-inverter child of each test was stopped and exited cleanly
-    assert all(m["fake_inverter_exit"] == 0 for m in res["tests"].values())
+    # the fake-inverter child of each test was stopped by SIGTERM and exited cleanly with 143
+    assert all(m["fake_inverter_exit"] == 143 for m in res["tests"].values())
 
 
 # processes on the bus: deselect with -m "not slow" for a quick run (README)

@@ -33,6 +33,7 @@ from immhil.bus.cia402 import DriveState, state_from_statusword
 from immhil.bus.codec import FrameCodec, default_devices_dir
 from immhil.bus.cyclic import cyclic_io, raw_can_id
 from immhil.bus.unixcan import RAW_EFF_FLAG, RAW_ERR_FLAG, RAW_RTR_FLAG, direct_path
+from immhil.config import load_faults
 from immhil.emulator.fake_inverter import (
     EMCY_PDO_LENGTH,
     EMCY_SYNC_LENGTH,
@@ -41,6 +42,7 @@ from immhil.emulator.fake_inverter import (
     FakeInverter,
     main,
 )
+from immhil.emulator.process import stop_line
 from immhil.emulator.sync import DriveEmulation
 from immhil.plant.drive import D_N_MAX, D_T_S, D_TAU_MAX
 from immhil.units import RPM
@@ -682,6 +684,31 @@ def test_record_csv(
     assert float(body[0]["x_s_mm"]) == pytest.approx(120.0, abs=1e-3)
 
 
+def test_the_stop_line_counts_what_the_fault_log_lists(
+    master: Master, start_inverter: Callable[..., FakeInverter], tmp_path: Path
+) -> None:
+    """``N faults injected`` is the number of lines of the fault log; ``1 injection cycle`` the
+    0x2200 write (not the 320 SYNCs); ``0 drive faults`` the drive's own (none here)."""
+    log = tmp_path / "faults.csv"
+    inverter = start_inverter(faults=load_faults("tpdo-loss"), fault_log=log)
+    operational(master)
+    master.drive.sdo[0x2200].raw = 120_000
+    master.enable()
+    for k in range(320):  # the plan's faults lie within 0.05..0.301 s of cycle time
+        master.sync()
+        if k % 40 == 39:
+            master.barrier()
+    master.barrier()
+    inverter.close()
+    with log.open() as f:
+        injected = len(list(csv.DictReader(f)))
+    assert injected > 20  # the burst of 20 lost sensor frames and some single ones
+    assert stop_line(inverter) == (
+        f"stopped after 320 SYNCs, 0 setpoints, 1 injection cycle, 0 drive faults, "
+        f"{injected} faults injected"
+    )
+
+
 # -- deterministic watchdog with an injected clock (virtual bus, no threads) --------------------
 
 
@@ -1040,15 +1067,92 @@ def test_subprocess_runs_and_exits_cleanly_on_sigterm(master: Master, unix_chann
         if proc.poll() is None:
             proc.kill()
             proc.wait()
-    assert rc == 0, err
-    assert "stopped after 1 SYNCs" in err
+    assert rc == 143, err  # 128 + SIGTERM
+    assert "fake inverter: stopped by SIGTERM after 1 SYNC, " in err
     leftovers = [p for p in Path(unix_channel).iterdir() if p.name.startswith(f"{proc.pid}-")]
     assert leftovers == []  # the bus was shut down (socket file removed)
 
 
-def test_main_reports_config_errors(capsys: pytest.CaptureFixture[str]) -> None:
-    assert main(["--machine", "no-such-machine", "--channel", "/nonexistent/x"]) == 2
+def test_main_reports_config_errors(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
+    assert main(["--machine", "no-such-machine", "--channel", str(tmp_path)]) == 2
     assert "no-such-machine" in capsys.readouterr().err
+
+
+# the two spellings of the one entry: the same options, the same run, the same exit statuses
+SPELLINGS = {
+    "python -m immhil.emulator.fake_inverter": (
+        sys.executable,
+        "-m",
+        "immhil.emulator.fake_inverter",
+    ),
+    "immhil fake-inverter": (sys.executable, "-m", "immhil", "fake-inverter"),
+}
+
+
+def _error_of(r: subprocess.CompletedProcess) -> str:
+    """The one error line of a process that did not start (no traceback)."""
+    assert "Traceback" not in r.stderr
+    lines = [ln for ln in r.stderr.splitlines() if "error:" in ln]
+    assert len(lines) == 1, r.stderr
+    return lines[0]
+
+
+@pytest.mark.parametrize("spelling", SPELLINGS)
+def test_a_bad_configuration_exits_with_2(spelling: str, tmp_path: Path) -> None:
+    r = subprocess.run(
+        [*SPELLINGS[spelling], "--machine", "no-such-machine", "--channel", str(tmp_path)],
+        capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert r.returncode == 2, r.stderr
+    assert "no-such-machine" in _error_of(r)
+
+
+@pytest.mark.parametrize("spelling", SPELLINGS)
+def test_a_bus_that_cannot_be_opened_exits_with_4(spelling: str, tmp_path: Path) -> None:
+    (tmp_path / "file").write_text("")  # no channel directory can be made below a file
+    channel = tmp_path / "file" / "can"
+    r = subprocess.run(
+        [*SPELLINGS[spelling], "--bus", "local", "--channel", str(channel)],
+        capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert r.returncode == 4, r.stderr
+    assert f"channel '{channel}'" in _error_of(r)
+
+
+@pytest.mark.parametrize("spelling", SPELLINGS)
+@pytest.mark.parametrize(
+    ("sig", "status"), [(signal.SIGINT, 130), (signal.SIGTERM, 143)], ids=["sigint", "sigterm"]
+)
+def test_a_signal_stops_it_with_the_status_of_the_signal(
+    spelling: str, sig: signal.Signals, status: int, unix_channel: str
+) -> None:
+    proc = subprocess.Popen(
+        [*SPELLINGS[spelling], "--bus", "local", "--channel", unix_channel, "--faults",
+         "tpdo-loss"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    bus = can.Bus(interface="immhil_unix", channel=unix_channel)
+    try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:  # the boot-up: the signal handlers are installed
+            msg = bus.recv(0.2)
+            if msg is not None and msg.arbitration_id == 0x701:
+                break
+        else:
+            pytest.fail("no boot-up from the fake inverter")
+        proc.send_signal(sig)
+        out, err = proc.communicate(timeout=30)
+    finally:
+        bus.shutdown()
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == status, err
+    assert "Traceback" not in err
+    assert (
+        f"fake inverter: stopped by {sig.name} after 0 SYNCs, 0 setpoints, 0 injection "
+        "cycles, 0 drive faults, 0 faults injected"
+    ) in out + err
 
 
 def test_heartbeat_follows_the_injected_clock(machine: Any, mold: Any, codec: FrameCodec) -> None:

@@ -200,8 +200,8 @@ def test_fake_inverter_ends_on_any_number_of_signals(tmp_path):
             stdout, stderr = p.communicate(timeout=30)
         finally:
             bus.shutdown()
-        assert p.returncode == 0, stderr
-        assert "fake inverter: stopped after" in stdout + stderr
+        assert p.returncode == 128 + sigs[0], stderr  # the first signal's status
+        assert f"fake inverter: stopped by {sigs[0].name} after" in stdout + stderr
         assert "Traceback" not in stderr
 
 

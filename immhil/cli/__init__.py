@@ -32,15 +32,8 @@ from immhil.cli import (
     sensors,
     sim,
 )
-from immhil.cli.common import (
-    EXIT_INTERRUPTED,
-    EXIT_SAFE_STOP,
-    EXIT_UNREACHABLE,
-    EXIT_USAGE,
-    Formatter,
-    Out,
-)
-from immhil.errors import ImmHilError
+from immhil.cli.common import EXIT_INTERRUPTED, Formatter, Out
+from immhil.errors import ImmHilError, exit_status
 
 log = logging.getLogger("immhil")
 
@@ -93,19 +86,6 @@ def _setup_logging(verbose: int, quiet: int) -> None:
     )
 
 
-def _exit_status_of(err: ImmHilError) -> int:
-    """The exit status of an error that ended a command (the table of ``EXIT_STATUS_HELP``):
-    a bus that cannot be opened or a node that does not answer (or faults before the run) is
-    4, a safe stop 3, everything else (arguments, configuration, files) 2."""
-    from immhil.errors import BusError, DriveFault, SafeStop
-
-    if isinstance(err, SafeStop):
-        return EXIT_SAFE_STOP
-    if isinstance(err, (BusError, DriveFault)):
-        return EXIT_UNREACHABLE
-    return EXIT_USAGE
-
-
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``immhil`` console script; returns the exit status."""
     parser = build_parser()
@@ -119,7 +99,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.debug:
             raise
         print(f"immhil: error: {err}", file=sys.stderr)
-        return _exit_status_of(err)
+        return exit_status(err)
     except KeyboardInterrupt:
         print("immhil: interrupted", file=sys.stderr)
         return EXIT_INTERRUPTED

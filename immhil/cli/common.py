@@ -2,7 +2,9 @@
 
 * :class:`Out`: human text on stdout, or with ``--json`` one JSON object on stdout and the
   human text on stderr;
-* the exit statuses (:data:`EXIT_OK` ... :data:`EXIT_INTERRUPTED`);
+* the exit statuses (:data:`EXIT_OK` ... :data:`EXIT_TERMINATED`, defined in
+  :mod:`immhil.errors` with :func:`immhil.errors.exit_status`, so that the fake inverter's
+  own entry ends with the same ones);
 * :class:`Formatter` and :func:`add_command`, which every command module uses to register its
   parser; the argument groups used by more than one command (``--json``, ``--bus`` /
   ``--channel``, ``--machine``, ``--mold``, ``--scenario``, ``--controller``, ``--seed`` /
@@ -22,22 +24,18 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any, TextIO
 
+from immhil.errors import (
+    EXIT_FAILED,
+    EXIT_INTERRUPTED,
+    EXIT_OK,
+    EXIT_SAFE_STOP,
+    EXIT_STATUS_HELP,
+    EXIT_TERMINATED,
+    EXIT_UNREACHABLE,
+    EXIT_USAGE,
+)
 from immhil.signals import StopRequest
 from immhil.signals import stop_on_signals as _stop_on_signals
-
-EXIT_OK = 0
-EXIT_FAILED = 1  # the command ran, but its verdict is negative (cycle incomplete, check failed)
-EXIT_USAGE = 2  # user mistake: bad arguments, bad config, missing file
-EXIT_SAFE_STOP = 3  # the gateway stopped the machine (a fault: metrics "safety.stop_reason")
-EXIT_UNREACHABLE = 4  # the bus cannot be opened, or a node does not answer at all
-EXIT_INTERRUPTED = 130  # SIGINT (Ctrl-C), as a shell reports it: 128 + 2
-EXIT_TERMINATED = 143  # SIGTERM: 128 + 15
-
-EXIT_STATUS_HELP = (
-    "Exit status: 0 done, 1 cycle or check not completed, 2 usage or config error, 3 safe "
-    "stop, 4 bus or node not reachable, 130 interrupted (SIGINT), 143 terminated (SIGTERM)."
-)
-"""The one table of exit statuses, for every command's ``--help`` and the README."""
 
 BUS_HELP = "bus config name or YAML path"
 CHANNEL_HELP = "override the bus channel"

@@ -34,12 +34,13 @@ the names other modules import; the parts live in :mod:`immhil.emulator`:
 :mod:`~immhil.emulator.process`               options, signals, bus, ``main``
 ============================================  ===================================================
 
-Command line::
+Command line (the same as ``immhil fake-inverter``)::
 
     python -m immhil.emulator.fake_inverter --bus local --machine default --mold plate \\
         [--channel C] [--delay-cycles 2] [--seed N | --no-noise] [--record FILE]
 
-runs until SIGINT or SIGTERM (exit status 0, bus shut down); see :func:`add_arguments` and
+runs until SIGINT or SIGTERM (bus shut down, exit status 130 or 143; 2 for a bad option or
+configuration, 4 for a bus that cannot be opened); see :func:`add_arguments` and
 :func:`run_fake_inverter`.
 """
 

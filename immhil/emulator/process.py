@@ -1,15 +1,19 @@
 """The fake inverter process: options, signals, bus, and ``main``.
 
-Command line::
+Command line (``immhil fake-inverter`` for a user, ``python -m immhil.emulator.fake_inverter``
+for the child that :class:`immhil.gateway.hil.FakeInverterProcess` starts: the same options,
+the same :func:`run_fake_inverter`, the same exit statuses)::
 
     python -m immhil.emulator.fake_inverter --bus local --machine default --mold plate \\
         [--channel C] [--delay-cycles 2] [--seed N | --no-noise] [--record FILE] \\
         [--cpu N | --cpu any] [--poll | --block] [--policy other|fifo]
 
-(or ``python -m immhil.emulator``, or ``immhil fake-inverter``) runs until SIGINT or SIGTERM
-(exit status 0, bus shut down); see :func:`add_arguments` and :func:`run_fake_inverter`
-(docs/design.md sections 1 and 5). Where it runs (CPU, policy, poll or block) is decided at
-start by :func:`immhil.rt.decide` and said in one line (docs/realtime.md).
+runs until SIGINT or SIGTERM, shuts the bus down and exits with the status of the signal
+(130, 143); a bad option or configuration exits with 2, a bus that cannot be opened with 4
+(:data:`immhil.errors.EXIT_STATUS_HELP`, :func:`immhil.errors.exit_status`); see
+:func:`add_arguments` and :func:`run_fake_inverter` (docs/design.md sections 1 and 5). Where it
+runs (CPU, policy, poll or block) is decided at start by :func:`immhil.rt.decide` and said in
+one line (docs/realtime.md).
 """
 
 from __future__ import annotations
@@ -23,22 +27,47 @@ from collections.abc import Sequence
 from typing import Any
 
 from immhil.emulator.inverter import FakeInverter
-from immhil.errors import ImmHilError
+from immhil.errors import EXIT_OK, EXIT_STATUS_HELP, ImmHilError, exit_status
 from immhil.rt import cpu_or_any
-from immhil.signals import stop_on_signals
+from immhil.signals import StopRequest, stop_on_signals
 
 __all__ = [
+    "DESCRIPTION",
+    "EXAMPLES",
+    "HELP",
     "POLL_WINDOW_S",
+    "PROG",
     "add_arguments",
     "add_placement_arguments",
     "main",
     "placement_of",
     "run_fake_inverter",
+    "stop_line",
 ]
 
 
+HELP = "emulate the servo drive, sensor interface and injection unit on a bus"
+"""The one-line help of the command."""
+
+DESCRIPTION = (
+    "A CANopen slave process (drive node 1, sensor node 2): NMT, heartbeat, SDO, CiA 402, "
+    "synchronous PDOs, the setpoint delay line, plant + drive + mold. Runs until SIGINT/SIGTERM. "
+    "--faults injects the seeded faults of a plan (configs/faults/): lost, late, duplicated, "
+    "stale, corrupted or cut TPDOs, stuck, out-of-range or failing sensors, an inverter fault "
+    "with EMCY, heartbeat loss, or the process's own death (SIGKILL)."
+)
+"""The description of the command's ``--help``."""
+
+EXAMPLES = (
+    "Examples:\n  {prog} --bus local --machine default --mold plate"
+    "\n  {prog} --bus local --faults tpdo-loss --fault-log faults.csv"
+)
+"""The examples of the command's ``--help``, for ``prog`` the command's spelling."""
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
-    """Add the fake inverter's options to ``parser`` (``immhil fake-inverter`` uses this)."""
+    """Add the fake inverter's options to ``parser`` (``immhil fake-inverter`` and
+    :func:`main` both use this)."""
     parser.add_argument("--bus", default="local", help="bus config name or YAML path")
     parser.add_argument("--channel", default=None, help="override the bus config's channel")
     parser.add_argument("--machine", default="default", help="machine name or YAML path")
@@ -152,7 +181,9 @@ def run_fake_inverter(args: argparse.Namespace, out: Any = None) -> int:
     Returns
     -------
     int
-        0 after a clean stop.
+        The exit status: 130 after SIGINT, 143 after SIGTERM (the first signal's,
+        :attr:`immhil.signals.StopRequest.exit_status`), 0 after a stop by code (not in the
+        main thread: a :class:`threading.Event`).
 
     Raises
     ------
@@ -184,12 +215,15 @@ def run_fake_inverter(args: argparse.Namespace, out: Any = None) -> int:
     else:
         handlers = contextlib.nullcontext(threading.Event())
     with handlers as stop:
-        return _serve(args, cfg, machine, mold, plan, timeout, overrides, stop, say)
+        _serve(args, cfg, machine, mold, plan, timeout, overrides, stop, say)
+    if isinstance(stop, StopRequest) and stop.signum is not None:
+        return stop.exit_status
+    return EXIT_OK
 
 
-def _serve(args, cfg, machine, mold, plan, timeout, overrides, stop, say) -> int:  # noqa: PLR0913
+def _serve(args, cfg, machine, mold, plan, timeout, overrides, stop, say) -> None:  # noqa: PLR0913
     """Open the bus, run the fake inverter until ``stop`` where :func:`placement_of` puts it,
-    close; 0."""
+    close."""
     from immhil.bus.busconfig import open_bus
     from immhil.bus.codec import resolve_devices_dir
     from immhil.rt import apply
@@ -221,25 +255,48 @@ def _serve(args, cfg, machine, mold, plan, timeout, overrides, stop, say) -> int
                 f"{getattr(bus, 'channel_info', cfg.name)}"
             )
             inverter.serve(stop)
-            c = inverter.counters
-            say(
-                f"fake inverter: stopped after {c.syncs} SYNCs, {c.rpdos} setpoints, "
-                f"{c.cycles} cycles, {c.faults} faults"
-            )
+        say(f"fake inverter: {stop_line(inverter, stop)}")
     finally:
         bus.shutdown()
-    return 0
+
+
+def stop_line(inverter: FakeInverter, stop: Any = None) -> str:
+    """``stopped by SIGTERM after 812 SYNCs, 810 setpoints, 1 injection cycle, 0 drive
+    faults, 25 faults injected``: the counters of the run (``injection cycle``: a 0x2200
+    write, not a SYNC; ``drive faults``: the drive's own CiA 402 faults; ``faults injected``:
+    the lines of the fault log, only with ``--faults``)."""
+    c = inverter.counters
+    why = f" by {stop.name}" if isinstance(stop, StopRequest) and stop.signum else ""
+    line = (
+        f"stopped{why} after {_n(c.syncs, 'SYNC')}, {_n(c.rpdos, 'setpoint')}, "
+        f"{_n(c.cycles, 'injection cycle')}, {_n(c.faults, 'drive fault')}"
+    )
+    if inverter.injector is not None:
+        line += f", {_n(inverter.injector.injected, 'fault')} injected"
+    return line
+
+
+def _n(count: int, word: str) -> str:
+    return f"{count} {word}{'' if count == 1 else 's'}"
+
+
+PROG = "python -m immhil.emulator.fake_inverter"
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m immhil.emulator[.fake_inverter]``: parse ``argv``, run; the exit status."""
+    """``python -m immhil.emulator.fake_inverter``: parse ``argv`` (the options of
+    ``immhil fake-inverter``, and ``-v``, ``--debug``), :func:`run_fake_inverter`; the exit
+    status of ``immhil fake-inverter`` (:func:`immhil.errors.exit_status`: 2 for a bad option
+    or configuration, 4 for a bus that cannot be opened, 130/143 for SIGINT/SIGTERM)."""
     parser = argparse.ArgumentParser(
-        prog="python -m immhil.emulator.fake_inverter",
-        description="Emulate the servo drive (CiA 402), the sensor interface and the "
-        "injection unit as CANopen slaves until SIGINT or SIGTERM.",
+        prog=PROG,
+        description=DESCRIPTION,
+        epilog=f"{EXAMPLES.format(prog=PROG)}\n{EXIT_STATUS_HELP}",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
+    parser.add_argument("-v", "--verbose", action="count", default=0, help="more log output")
+    parser.add_argument("--debug", action="store_true", help="show tracebacks on errors")
     add_arguments(parser)
-    parser.add_argument("-v", "--verbose", action="count", default=0, help="more logging")
     args = parser.parse_args(argv)
     logging.basicConfig(
         level=max(logging.DEBUG, logging.WARNING - 10 * args.verbose),
@@ -248,6 +305,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     try:
         return run_fake_inverter(args)
-    except ImmHilError as err:
-        sys.stderr.write(f"fake inverter: error: {err}\n")
-        return 2
+    except (ImmHilError, KeyboardInterrupt) as err:
+        if args.debug:
+            raise
+        sys.stderr.write(
+            "fake inverter: interrupted\n"
+            if isinstance(err, KeyboardInterrupt)
+            else f"fake inverter: error: {err}\n"
+        )
+        return exit_status(err)
