@@ -17,6 +17,7 @@ import signal
 import struct
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -672,7 +673,9 @@ def test_record_csv(
         rows = list(csv.reader(f))
     assert tuple(rows[0]) == RECORD_COLUMNS
     body = [dict(zip(RECORD_COLUMNS, r, strict=True)) for r in rows[1:]]
-    assert len(body) == 10
+    *body, last = body
+    assert (last["event"], last["sync_counter"], last["k"]) == ("exit", "0", "10")
+    assert len(body) == 10 and all(r["event"] == "sync" for r in body)
     assert [int(r["k"]) for r in body] == list(range(1, 11))
     assert [int(r["sync_counter"]) for r in body] == list(range(1, 11))
     assert float(body[-1]["t_s"]) == pytest.approx(10e-3)
@@ -707,6 +710,55 @@ def test_the_stop_line_counts_what_the_fault_log_lists(
         f"stopped after 320 SYNCs, 0 setpoints, 1 injection cycle, 0 drive faults, "
         f"{injected} faults injected"
     )
+
+
+def _exit_row(path: Path) -> dict[str, str]:
+    """The record's last row, which must be the one written at exit."""
+    with path.open() as f:
+        rows = list(csv.DictReader(f))
+    assert rows and rows[-1]["event"] == "exit", rows[-3:]
+    assert [r["event"] for r in rows].count("exit") == 1
+    return rows[-1]
+
+
+@pytest.mark.parametrize(
+    ("words", "state", "torque"),
+    [
+        ((), S.OPERATION_ENABLED, True),  # left running: the torque of its speed loop
+        ((0x07,), S.SWITCHED_ON, False),  # disable operation: the power stage is off
+        ((0x00,), S.SWITCH_ON_DISABLED, False),  # disable voltage
+    ],
+    ids=["enabled", "switched-on", "disabled"],
+)
+def test_the_record_ends_with_the_drive_at_exit(
+    master: Master,
+    start_inverter: Callable[..., FakeInverter],
+    tmp_path: Path,
+    words: tuple[int, ...],
+    state: DriveState,
+    torque: bool,
+) -> None:
+    """The last row: the statusword after the last SDO write, and the torque applied then."""
+    path = tmp_path / "plant.csv"
+    inverter = start_inverter(record_path=path)
+    operational(master)
+    master.drive.sdo[0x2200].raw = 120_000
+    master.enable()
+    for _ in range(20):
+        counter, _ = master.sync_frames()
+        master.setpoint(-2500.0 * RPM, 0x0F, counter)
+    master.barrier()
+    assert master.controlword(*words) is state
+    inverter.close()
+    row = _exit_row(path)
+    assert state_from_statusword(int(row["statusword"])) is state
+    assert int(row["statusword"]) == inverter.statusword
+    assert (row["sync_counter"], row["k"], row["cycle"]) == ("0", "20", "0")
+    tau = float(row["tau_el_Nm"])
+    if torque:
+        assert tau != 0.0 and tau == pytest.approx(inverter.drive.unit.sample().tau_el)
+    else:
+        assert tau == 0.0 and float(row["n_active_rpm"]) == 0.0
 
 
 # -- deterministic watchdog with an injected clock (virtual bus, no threads) --------------------
@@ -1126,9 +1178,10 @@ def test_a_bus_that_cannot_be_opened_exits_with_4(spelling: str, tmp_path: Path)
 def test_a_signal_stops_it_with_the_status_of_the_signal(
     spelling: str, sig: signal.Signals, status: int, unix_channel: str
 ) -> None:
+    record = Path(unix_channel) / "plant.csv"
     proc = subprocess.Popen(
         [*SPELLINGS[spelling], "--bus", "local", "--channel", unix_channel, "--faults",
-         "tpdo-loss"],
+         "tpdo-loss", "--record", str(record)],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
     bus = can.Bus(interface="immhil_unix", channel=unix_channel)
@@ -1153,6 +1206,30 @@ def test_a_signal_stops_it_with_the_status_of_the_signal(
         f"fake inverter: stopped by {sig.name} after 0 SYNCs, 0 setpoints, 0 injection "
         "cycles, 0 drive faults, 0 faults injected"
     ) in out + err
+    row = _exit_row(record)  # written on the way out after the signal
+    assert state_from_statusword(int(row["statusword"])) is S.SWITCH_ON_DISABLED
+    assert float(row["tau_el_Nm"]) == 0.0
+
+
+def test_serve_handles_the_frames_received_before_the_stop(
+    machine: Any, mold: Any, codec: FrameCodec, tmp_path: Path
+) -> None:
+    """An NMT command that came just before the stop acts before the record's exit row."""
+    bus, probe = _virtual_pair("fi-drain")
+    path = tmp_path / "plant.csv"
+    inv = FakeInverter(bus, machine, mold, codec=codec, record_path=path)
+    try:
+        probe.send(_std(0x000, bytes([0x01, 0x00])))  # start both nodes
+        probe.send(_std(0x000, bytes([0x02, 0x01])))  # stop the drive
+        stop = threading.Event()
+        stop.set()  # already: serve only boots and handles what was received
+        inv.serve(stop)
+        assert inv.sensor_node.operational and not inv.drive_node.operational
+    finally:
+        inv.close()
+        bus.shutdown()
+        probe.shutdown()
+    assert _exit_row(path)["k"] == "0"
 
 
 def test_heartbeat_follows_the_injected_clock(machine: Any, mold: Any, codec: FrameCodec) -> None:

@@ -366,7 +366,8 @@ def test_serve_polls_for_the_window_after_a_frame_then_blocks(machine, mold, win
     )
     with inv:
         inv.serve(stop)
-    assert bus.timeouts == [0.005] + [0.0] * polls + [0.005] * (7 - polls)
+    # the loop's 8 receives, then one that finds nothing received before the stop (the drain)
+    assert bus.timeouts == [0.005] + [0.0] * polls + [0.005] * (7 - polls) + [0.0]
     assert inv.counters.bad_syncs == 1  # the SYNC was handled (no counter byte: malformed)
     assert math.isinf(inv.pdo.next_due)
 

@@ -51,6 +51,10 @@ logger = logging.getLogger(__name__)
 
 _IGNORED = RAW_ERR_FLAG | RAW_EFF_FLAG  # no frame of a CANopen node here (11-bit ids)
 
+DRAIN_FRAMES = 1000
+"""At most this many frames received before a stop are handled after it (a master that
+still sends SYNCs at 1 kHz cannot keep :meth:`FakeInverter.serve` from returning)."""
+
 
 def _codec(
     devices_dir: Path,
@@ -317,7 +321,10 @@ class FakeInverter:
         )
 
     def serve(self, stop: threading.Event | None = None) -> None:
-        """Boot if needed, then receive and handle frames until ``stop`` is set.
+        """Boot if needed, then receive and handle frames until ``stop`` is set; then the
+        frames received by then (at most :data:`DRAIN_FRAMES`: an unconfirmed NMT command of
+        the master's shut-down that came just before the stop, say), so that the record's
+        exit row shows what the master's last commands did.
 
         The frames come by :func:`~immhil.bus.cyclic.cyclic_io`'s receive (on an
         ``immhil_unix`` bus its direct path, no python-can message per frame) to
@@ -360,6 +367,15 @@ class FakeInverter:
                 continue  # an empty poll: nothing is due yet
             check(now)
             next_check = min(now + poll_s, pdo.next_due)
+        for _ in range(DRAIN_FRAMES):
+            try:
+                rx = recv(0.0)
+            except can.CanError as err:
+                raise BusError(f"fake inverter: receive failed: {err}") from err
+            if rx is None:
+                break
+            can_id, _, data, timestamp = rx
+            handle_raw(can_id, data, timestamp, clock())
 
     def start(self) -> FakeInverter:
         """Run :meth:`serve` in a daemon thread (for tests and embedding); returns self."""
@@ -389,12 +405,16 @@ class FakeInverter:
                 raise BusError("fake inverter thread did not stop")
 
     def close(self) -> None:
-        """Stop the thread and the heartbeats, close the record file (the bus stays open)."""
+        """Stop the thread and the heartbeats, write the record's last row (the drive at exit,
+        :meth:`~immhil.emulator.recorder.Recorder.record_exit`; not if the thread did not stop)
+        and close the record file (the bus stays open)."""
         if self._closed:
             return
         self._closed = True
         try:
             self.stop()
+            if self._recorder is not None:
+                self._recorder.record_exit(self._cycles, self.servo.statusword)
         finally:
             for node in self._nodes:
                 node.stop()

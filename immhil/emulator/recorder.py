@@ -1,13 +1,23 @@
 """What the emulated drive did: the record CSV of the true plant states.
 
-With a record path the true plant states are written to a CSV file per SYNC (and per fault
-reaction step on the drive's own clock): :data:`RECORD_COLUMNS`. ``k`` is
-:attr:`DriveEmulation.k <immhil.emulator.sync.DriveEmulation.k>` (the SYNC number in the
-cycle, 1-based, the numbering of ``DriveEmulation.latched_cycles``; ``immhil sim``'s row ``k``
-is this ``k - 1``), ``t_s`` the plant time since the cycle start; ``latched`` is 1 at the SYNC
-at which a new setpoint was latched, with its value and its setpoint counter 0x2011. Rows of
-fault reaction steps without SYNC have SYNC counter 0. The file is flushed every 100 rows and
-closed by :meth:`Recorder.close`.
+With a record path the true plant states are written to a CSV file (:data:`RECORD_COLUMNS`),
+one row per
+
+* SYNC (``event`` ``sync``),
+* fault reaction step on the drive's own clock, without SYNC (``step``, SYNC counter 0),
+* and one last row when the fake inverter exits (``exit``, SYNC counter 0,
+  :meth:`Recorder.record_exit`): written by :meth:`FakeInverter.close
+  <immhil.emulator.inverter.FakeInverter.close>` after the last frame was handled (the last
+  SDO and NMT command of the gateway's shut-down included), with the drive's statusword 0x6041
+  at exit, the plant now, and ``tau_el_Nm`` the torque the drive applies then: 0 with the
+  power stage off. A record without it was cut (the process was killed).
+
+``k`` is :attr:`DriveEmulation.k <immhil.emulator.sync.DriveEmulation.k>` (the SYNC number in
+the cycle, 1-based, the numbering of ``DriveEmulation.latched_cycles``; ``immhil sim``'s row
+``k`` is this ``k - 1``; the SYNCs so far in the rows without SYNC), ``t_s`` the plant time
+since the cycle start; ``latched`` is 1 at the SYNC at which a new setpoint was latched, with
+its value and its setpoint counter 0x2011. The file is flushed every 100 rows and closed by
+:meth:`Recorder.close`.
 """
 
 from __future__ import annotations
@@ -20,15 +30,23 @@ from immhil.emulator.cycles import InjectionCycles
 from immhil.errors import ConfigError
 from immhil.units import BAR, CM3, MM, RPM
 
-__all__ = ["RECORD_COLUMNS", "Recorder"]
+__all__ = ["EVENT_EXIT", "EVENT_STEP", "EVENT_SYNC", "RECORD_COLUMNS", "Recorder"]
 
 RECORD_COLUMNS: tuple[str, ...] = (
     "cycle", "k", "t_s", "sync_counter", "statusword",
     "x_s_mm", "v_s_mm_s", "p_ac_bar", "p_h_bar", "n_p_rpm", "q_no_cm3_s", "tau_el_Nm",
-    "n_active_rpm", "latched", "n_latched_rpm", "setpoint_counter",
+    "n_active_rpm", "latched", "n_latched_rpm", "setpoint_counter", "event",
 )  # fmt: skip
 """Columns of the record CSV (true plant states; ``n_active_rpm`` is the setpoint the drive
-followed during the step that ended at this row)."""
+followed during the step that ended at this row; ``event`` is ``sync``, ``step`` or ``exit``,
+see the module docstring)."""
+
+EVENT_SYNC = "sync"
+"""``event`` of a row written at a SYNC."""
+EVENT_STEP = "step"
+"""``event`` of a fault reaction step on the drive's own clock (SYNC counter 0)."""
+EVENT_EXIT = "exit"
+"""``event`` of the last row, written when the fake inverter exits (SYNC counter 0)."""
 
 _FLUSH_ROWS = 100
 
@@ -92,6 +110,34 @@ class Recorder:
                 s.x_s / MM, unit.v_s / MM, unit.p_ac / BAR, s.p_h / BAR, s.n_p / RPM,
                 unit.q_no / CM3, s.tau_el, n_active / RPM, int(latched),
                 "" if sp is None else sp[0] / RPM, "" if sp is None else sp[1],
+                EVENT_SYNC if counter else EVENT_STEP,
+            )
+        )  # fmt: skip
+
+    def record_exit(self, cycles: InjectionCycles, statusword: int) -> None:
+        """The last row (``event`` ``exit``): the drive as the fake inverter leaves it.
+
+        Parameters
+        ----------
+        cycles
+            The emulation.
+        statusword
+            The drive's statusword 0x6041 at exit.
+
+        The torque is the one the drive applies now: the last one its speed loop computed
+        while the power stage is on (a quick stop's ramp included), 0 with it off (the plant
+        keeps the torque of its last step, which the drive no longer applies). ``n_active_rpm``
+        is the setpoint it follows now (0 with the power stage off).
+        """
+        drive = cycles.drive
+        unit = drive.unit
+        s = unit.sample()
+        tau = s.tau_el if unit.enabled else 0.0
+        self._row(
+            (
+                cycles.index, drive.k, cycles.t, 0, statusword,
+                s.x_s / MM, unit.v_s / MM, unit.p_ac / BAR, s.p_h / BAR, s.n_p / RPM,
+                unit.q_no / CM3, tau, unit.active_setpoint / RPM, 0, "", "", EVENT_EXIT,
             )
         )  # fmt: skip
 
