@@ -14,6 +14,7 @@ import csv
 import dataclasses
 import os
 import signal
+import time
 from collections.abc import Callable
 from pathlib import Path
 
@@ -127,11 +128,23 @@ def bench(tmp_path):
             record=record,
         ).__enter__()  # fmt: skip
         made.append(fake)
+        bus = target.open()  # its heartbeat: it is up, its signal handlers and record open
+        try:
+            deadline = time.monotonic() + 120.0
+            while time.monotonic() < deadline:
+                fake.check_alive()
+                msg = bus.recv(0.5)
+                if msg is not None and msg.arbitration_id == 0x700 + target.drive_node:
+                    break
+            else:
+                pytest.fail("the fake inverter sent no heartbeat within 120 s")
+        finally:
+            bus.shutdown()
         return target, fake
 
     def final() -> tuple[str, float]:
         for fake in made:
-            assert fake.stop() == 0  # it exited by itself on SIGTERM, record closed
+            assert fake.stop() == 143  # it ended on SIGTERM by itself, its record closed
         return _final(record)
 
     yield start, final
@@ -145,7 +158,7 @@ RUN_ROWS = [
     # (id, where: stage or "cycle", what: "raise" | "signal" | None, ending, final state)
     ("done", None, None, Ending.DONE, ON),
     ("trip", "trip", None, Ending.SAFE_STOP, OFF),
-    ("raise-open", Stage.OPEN, "raise", None, OFF),
+    ("raise-open", Stage.OPEN, "raise", Ending.UNTOUCHED, OFF),
     ("raise-nodes", Stage.NODES, "raise", Ending.UNTOUCHED, OFF),
     ("raise-bring-up", Stage.BRING_UP, "raise", Ending.UNTOUCHED, OFF),
     ("raise-run", Stage.RUN, "raise", Ending.ERROR, OFF),
@@ -186,7 +199,7 @@ def test_a_hil_run_leaves_the_drive_safe(bench, tmp_path, where, what, ending, s
     assert session.ending is ending
     if m is not None:
         assert m["shut_down"]["ending"] == ending.value
-        assert m["completed"] == (where is None)
+        assert m["completed"] == (where in (None, Stage.SHUT_DOWN))  # a signal after the end
     got, tau = final()
     assert got == state
     assert tau == 0.0  # the power stage is off either way
@@ -280,4 +293,4 @@ def test_a_session_that_never_reached_the_nodes_says_where_it_looked(tmp_path):
     with pytest.raises(Exception, match=r"drive node 5 does not answer on bus 'local'") as e:
         s.__enter__()
     assert "--node-timeout 0.3 s" in str(e.value) and "--drive-node 5" in str(e.value)
-    assert s.ending is None and not s.reached
+    assert s.ending is Ending.UNTOUCHED and not s.reached

@@ -2,13 +2,15 @@
 
 :class:`Target` is the one options object of every command that talks to a drive (``run``,
 ``identify``, ``bus check``, ``drive``, ``params``, ``sensors``, ``log``, ``fake-inverter``,
-the soak and the loop benchmark). The CLI fills it from one argument group (``--bus``,
-``--channel``, ``--devices``, ``--drive-node``, ``--sensor-node``:
-:func:`immhil.cli.common.add_target_arguments`), the tools and tests build it in code.
+the soak and the loop benchmark). Every command fills it from one argument group (``--bus``,
+``--channel``, ``--devices``, ``--drive-node``, ``--sensor-node``: :func:`add_target_arguments`
+and :func:`target_of`, here so that the fake inverter's command line below the CLI uses the
+same), the tools and tests build it in code.
 """
 
 from __future__ import annotations
 
+import argparse
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -18,7 +20,7 @@ import can
 from immhil.bus.busconfig import BusConfig, open_bus
 from immhil.errors import ConfigError
 
-__all__ = ["DEVICE_NAMES", "Target"]
+__all__ = ["DEVICE_NAMES", "Target", "add_target_arguments", "target_of"]
 
 DEVICE_NAMES = ("drive", "sensor")
 """The two nodes of a target, by the names of their EDS files (``drive.eds``, ``sensor.eds``)."""
@@ -92,3 +94,70 @@ class Target:
         if self.channel is not None:
             overrides.setdefault("channel", self.channel)
         return open_bus(self.bus, **overrides)
+
+
+BUS_HELP = "bus config: a name under configs/bus/ (local, vcan, virtual) or a YAML path"
+CHANNEL_HELP = "override the bus file's channel (e.g. a private directory of the socket transport)"
+
+
+def _node_id(value: str) -> int:
+    """argparse type of ``--drive-node`` / ``--sensor-node``: a CANopen node id 1..127."""
+    try:
+        node = int(value, 0)
+    except ValueError:
+        node = 0
+    if not 1 <= node <= 127:
+        raise argparse.ArgumentTypeError(f"{value!r} is not a CANopen node id (1..127)")
+    return node
+
+
+def add_target_arguments(
+    p: argparse.ArgumentParser, *, devices_help: str | None = None
+) -> argparse._ArgumentGroup:
+    """The one argument group of every command that talks to a drive (and of the fake
+    inverter, which is one): ``--bus``, ``--channel``, ``--devices DIR``, ``--drive-node N``,
+    ``--sensor-node N`` (:func:`target_of` makes the :class:`Target` of them)."""
+    g = p.add_argument_group(
+        "bus and drive", "where the drive is: the bus, its channel, its EDS files, its node ids"
+    )
+    g.add_argument("--bus", default="local", help=BUS_HELP)
+    g.add_argument("--channel", default=None, help=CHANNEL_HELP)
+    g.add_argument(
+        "--devices",
+        default=None,
+        metavar="DIR",
+        help=devices_help
+        or "directory with the drive's drive.eds and sensor.eds (a shipped name such as "
+        "'vendor', or a path; default: immhil's own devices/); the bring-up writes immhil's "
+        "PDO mapping adapted to them (objects the drive lacks, such as the SYNC counter echo "
+        "0x2010, are left out), e.g. --devices vendor --drive-node 5",
+    )
+    g.add_argument(
+        "--drive-node", type=_node_id, default=1, metavar="N",
+        help="CANopen node id of the drive, 1..127",
+    )  # fmt: skip
+    g.add_argument(
+        "--sensor-node", type=_node_id, default=2, metavar="N",
+        help="CANopen node id of the sensor interface, 1..127",
+    )  # fmt: skip
+    return g
+
+
+def target_of(args: argparse.Namespace) -> Target:
+    """The :class:`Target` of :func:`add_target_arguments`.
+
+    Raises
+    ------
+    ConfigError
+        A bus file or a device directory that does not load, or equal node ids.
+    """
+    from immhil.bus.busconfig import load_bus
+    from immhil.bus.codec import resolve_devices_dir
+
+    return Target(
+        load_bus(args.bus),
+        channel=args.channel,
+        devices_dir=resolve_devices_dir(args.devices) if args.devices else None,
+        drive_node=args.drive_node,
+        sensor_node=args.sensor_node,
+    )

@@ -10,7 +10,6 @@ from immhil.cli.common import (
     EXIT_OK,
     Out,
     add_actions,
-    add_bus_arguments,
     add_command,
     add_json_argument,
     add_target_arguments,
@@ -176,7 +175,7 @@ def add_subparser(subparsers: Any) -> None:
         action="store_true",
         help="print the live channels of the configured interface and exit",
     )
-    add_bus_arguments(p_log)
+    add_target_arguments(p_log)
     p_log.add_argument("--decode", action="store_true", help="print frames decoded by the DBC")
     p_log.add_argument("--duration", type=float, default=None, help="stop after seconds")
     add_json_argument(p_log)

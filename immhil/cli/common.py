@@ -2,7 +2,9 @@
 
 * :class:`Out`: human text on stdout, or with ``--json`` one JSON object on stdout and the
   human text on stderr;
-* the exit statuses (:data:`EXIT_OK` ... :data:`EXIT_INTERRUPTED`);
+* the exit statuses (:data:`EXIT_OK` ... :data:`EXIT_TERMINATED`, defined in
+  :mod:`immhil.errors` with :func:`immhil.errors.exit_status`, so that the fake inverter's
+  own entry ends with the same ones);
 * :class:`Formatter` and :func:`add_command`, which every command module uses to register its
   parser; the argument groups used by more than one command (``--json``, ``--bus`` /
   ``--channel``, ``--machine``, ``--mold``, ``--scenario``, ``--controller``, ``--seed`` /
@@ -20,30 +22,22 @@ import json
 import sys
 from collections.abc import Iterator
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, TextIO
+from typing import Any, TextIO
 
+from immhil.bus.target import add_target_arguments, target_of
+from immhil.errors import (
+    EXIT_FAILED,
+    EXIT_INTERRUPTED,
+    EXIT_OK,
+    EXIT_SAFE_STOP,
+    EXIT_STATUS_HELP,
+    EXIT_TERMINATED,
+    EXIT_UNREACHABLE,
+    EXIT_USAGE,
+)
 from immhil.signals import StopRequest
 from immhil.signals import stop_on_signals as _stop_on_signals
 
-if TYPE_CHECKING:
-    from immhil.bus.target import Target
-
-EXIT_OK = 0
-EXIT_FAILED = 1  # the command ran, but its verdict is negative (cycle incomplete, check failed)
-EXIT_USAGE = 2  # user mistake: bad arguments, bad config, missing file
-EXIT_SAFE_STOP = 3  # the gateway stopped the machine (a fault: metrics "safety.stop_reason")
-EXIT_UNREACHABLE = 4  # the bus cannot be opened, or a node does not answer at all
-EXIT_INTERRUPTED = 130  # SIGINT (Ctrl-C), as a shell reports it: 128 + 2
-EXIT_TERMINATED = 143  # SIGTERM: 128 + 15
-
-EXIT_STATUS_HELP = (
-    "Exit status: 0 done, 1 cycle or check not completed, 2 usage or config error, 3 safe "
-    "stop, 4 bus or node not reachable, 130 interrupted (SIGINT), 143 terminated (SIGTERM)."
-)
-"""The one table of exit statuses, for every command's ``--help`` and the README."""
-
-BUS_HELP = "bus config name or YAML path"
-CHANNEL_HELP = "override the bus channel"
 MACHINE_HELP = "machine name or YAML path"
 MOLD_HELP = "mold name or YAML path (default: the scenario's mold)"
 SCENARIO_HELP = "scenario name or path"
@@ -108,80 +102,6 @@ def add_actions(parser: argparse.ArgumentParser, dest: str) -> Any:
 def add_json_argument(p: argparse.ArgumentParser) -> None:
     """``--json``: the result as one JSON object on stdout (:class:`Out`)."""
     p.add_argument("--json", action="store_true", help=JSON_HELP)
-
-
-def add_bus_arguments(
-    p: argparse.ArgumentParser, *, bus_help: str = BUS_HELP, channel_help: str = CHANNEL_HELP
-) -> argparse._ArgumentGroup:
-    """``--bus`` (a config under configs/bus/ or a YAML path) and ``--channel``, in the group
-    "bus and drive" (returned): the commands that open a bus but talk to no drive (``log``,
-    ``fake-inverter`` adds its own node ids to it)."""
-    g = p.add_argument_group(
-        "bus and drive", "where the drive is: the bus, its channel, its EDS files, its node ids"
-    )
-    g.add_argument("--bus", default="local", help=bus_help)
-    g.add_argument("--channel", default=None, help=channel_help)
-    return g
-
-
-def _node_id(value: str) -> int:
-    """argparse type of ``--drive-node`` / ``--sensor-node``: a CANopen node id 1..127."""
-    try:
-        node = int(value, 0)
-    except ValueError:
-        node = 0
-    if not 1 <= node <= 127:
-        raise argparse.ArgumentTypeError(f"{value!r} is not a CANopen node id (1..127)")
-    return node
-
-
-def add_target_arguments(
-    p: argparse.ArgumentParser, *, bus_help: str = BUS_HELP, channel_help: str = CHANNEL_HELP
-) -> argparse._ArgumentGroup:
-    """The one argument group of every command that talks to a drive: ``--bus``,
-    ``--channel``, ``--devices DIR``, ``--drive-node N``, ``--sensor-node N``
-    (:func:`target_of` makes the :class:`~immhil.bus.target.Target` of them)."""
-    g = add_bus_arguments(p, bus_help=bus_help, channel_help=channel_help)
-    g.add_argument(
-        "--devices",
-        default=None,
-        metavar="DIR",
-        help="directory with the target's drive.eds and sensor.eds (a shipped name such as "
-        "'vendor', or a path; default: immhil's own devices/); the bring-up writes immhil's "
-        "PDO mapping adapted to them (objects the drive lacks, such as the SYNC counter echo "
-        "0x2010, are left out), e.g. --devices vendor --drive-node 5",
-    )
-    g.add_argument(
-        "--drive-node", type=_node_id, default=1, metavar="N",
-        help="CANopen node id of the drive, 1..127",
-    )  # fmt: skip
-    g.add_argument(
-        "--sensor-node", type=_node_id, default=2, metavar="N",
-        help="CANopen node id of the sensor interface, 1..127",
-    )  # fmt: skip
-    return g
-
-
-def target_of(args: argparse.Namespace) -> Target:
-    """The :class:`~immhil.bus.target.Target` of :func:`add_target_arguments`.
-
-    Raises
-    ------
-    ConfigError
-        A bus file or a device directory that does not load, or equal node ids.
-    """
-    from immhil.bus.busconfig import load_bus
-    from immhil.bus.codec import resolve_devices_dir
-    from immhil.bus.target import Target
-
-    devices = getattr(args, "devices", None)
-    return Target(
-        load_bus(args.bus),
-        channel=args.channel,
-        devices_dir=resolve_devices_dir(devices) if devices else None,
-        drive_node=getattr(args, "drive_node", 1),
-        sensor_node=getattr(args, "sensor_node", 2),
-    )
 
 
 def add_machine_argument(
@@ -336,7 +256,6 @@ __all__ = [
     "Formatter",
     "Out",
     "add_actions",
-    "add_bus_arguments",
     "add_command",
     "add_controller_argument",
     "add_json_argument",

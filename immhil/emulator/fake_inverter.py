@@ -28,17 +28,19 @@ the names other modules import; the parts live in :mod:`immhil.emulator`:
 :mod:`~immhil.emulator.watchdog`              the SYNC watchdog
 :mod:`~immhil.emulator.emcy`                  EMCY codes, error register, EMCY payload
 :mod:`~immhil.emulator.cycles`                injection cycles, plant time, noise seeds
-:mod:`~immhil.emulator.recorder`              the record CSV and the counters
+:mod:`~immhil.emulator.recorder`              the record CSV
+:mod:`~immhil.emulator.counters`              what the fake inverter has seen and done
 :mod:`~immhil.emulator.faults`                the seeded fault injection (``--faults``)
 :mod:`~immhil.emulator.process`               options, signals, bus, ``main``
 ============================================  ===================================================
 
-Command line::
+Command line (the same as ``immhil fake-inverter``)::
 
     python -m immhil.emulator.fake_inverter --bus local --machine default --mold plate \\
         [--channel C] [--delay-cycles 2] [--seed N | --no-noise] [--record FILE]
 
-runs until SIGINT or SIGTERM (exit status 0, bus shut down); see :func:`add_arguments` and
+runs until SIGINT or SIGTERM (bus shut down, exit status 130 or 143; 2 for a bad option or
+configuration, 4 for a bus that cannot be opened); see :func:`add_arguments` and
 :func:`run_fake_inverter`.
 """
 
@@ -46,6 +48,7 @@ from __future__ import annotations
 
 import sys
 
+from immhil.emulator.counters import InverterCounters
 from immhil.emulator.emcy import (
     EMCY_COMMUNICATION,
     EMCY_PDO_LENGTH,
@@ -57,7 +60,7 @@ from immhil.emulator.emcy import (
 )
 from immhil.emulator.inverter import FakeInverter
 from immhil.emulator.process import add_arguments, main, run_fake_inverter
-from immhil.emulator.recorder import RECORD_COLUMNS, InverterCounters
+from immhil.emulator.recorder import RECORD_COLUMNS
 
 __all__ = [
     "EMCY_COMMUNICATION",

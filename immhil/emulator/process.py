@@ -1,15 +1,19 @@
 """The fake inverter process: options, signals, bus, and ``main``.
 
-Command line::
+Command line (``immhil fake-inverter`` for a user, ``python -m immhil.emulator.fake_inverter``
+for the child that :class:`immhil.gateway.hil.FakeInverterProcess` starts: the same options,
+the same :func:`run_fake_inverter`, the same exit statuses)::
 
     python -m immhil.emulator.fake_inverter --bus local --machine default --mold plate \\
         [--channel C] [--delay-cycles 2] [--seed N | --no-noise] [--record FILE] \\
         [--cpu N | --cpu any] [--poll | --block] [--policy other|fifo]
 
-(or ``python -m immhil.emulator``, or ``immhil fake-inverter``) runs until SIGINT or SIGTERM
-(exit status 0, bus shut down); see :func:`add_arguments` and :func:`run_fake_inverter`
-(docs/design.md sections 1 and 5). Where it runs (CPU, policy, poll or block) is decided at
-start by :func:`immhil.rt.decide` and said in one line (docs/realtime.md).
+runs until SIGINT or SIGTERM, shuts the bus down and exits with the status of the signal
+(130, 143); a bad option or configuration exits with 2, a bus that cannot be opened with 4
+(:data:`immhil.errors.EXIT_STATUS_HELP`, :func:`immhil.errors.exit_status`); see
+:func:`add_arguments` and :func:`run_fake_inverter` (docs/design.md sections 1 and 5). Where it
+runs (CPU, policy, poll or block) is decided at start by :func:`immhil.rt.decide` and said in
+one line (docs/realtime.md).
 """
 
 from __future__ import annotations
@@ -22,31 +26,56 @@ import threading
 from collections.abc import Sequence
 from typing import Any
 
+from immhil.bus.target import add_target_arguments
 from immhil.emulator.inverter import FakeInverter
-from immhil.errors import ImmHilError
+from immhil.errors import EXIT_OK, EXIT_STATUS_HELP, ImmHilError, exit_status
 from immhil.rt import cpu_or_any
-from immhil.signals import stop_on_signals
+from immhil.signals import StopRequest, stop_on_signals
 
 __all__ = [
+    "DESCRIPTION",
+    "EXAMPLES",
+    "HELP",
     "POLL_WINDOW_S",
+    "PROG",
     "add_arguments",
     "add_placement_arguments",
     "main",
     "placement_of",
     "run_fake_inverter",
+    "stop_line",
 ]
 
 
+HELP = "emulate the servo drive, sensor interface and injection unit on a bus"
+"""The one-line help of the command."""
+
+DESCRIPTION = (
+    "A CANopen slave process (drive node 1, sensor node 2): NMT, heartbeat, SDO, CiA 402, "
+    "synchronous PDOs, the setpoint delay line, plant + drive + mold. Runs until SIGINT/SIGTERM. "
+    "--faults injects the seeded faults of a plan (configs/faults/): lost, late, duplicated, "
+    "stale, corrupted or cut TPDOs, stuck, out-of-range or failing sensors, an inverter fault "
+    "with EMCY, heartbeat loss, or the process's own death (SIGKILL)."
+)
+"""The description of the command's ``--help``."""
+
+EXAMPLES = (
+    "Examples:\n  {prog} --bus local --machine default --mold plate"
+    "\n  {prog} --bus local --faults tpdo-loss --fault-log faults.csv"
+)
+"""The examples of the command's ``--help``, for ``prog`` the command's spelling."""
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
-    """Add the fake inverter's options to ``parser`` (``immhil fake-inverter`` uses this)."""
-    parser.add_argument("--bus", default="local", help="bus config name or YAML path")
-    parser.add_argument("--channel", default=None, help="override the bus config's channel")
+    """Add the fake inverter's options to ``parser`` (``immhil fake-inverter`` and
+    :func:`main` both use this)."""
+    add_target_arguments(
+        parser,
+        devices_help="drive.eds and sensor.eds of the emulated devices: a directory or a "
+        "shipped name (e.g. vendor); default the built-in ones",
+    )
     parser.add_argument("--machine", default="default", help="machine name or YAML path")
     parser.add_argument("--mold", default="plate", help="mold name or YAML path")
-    parser.add_argument("--drive-node", type=int, default=1, help="CANopen node id of the drive")
-    parser.add_argument(
-        "--sensor-node", type=int, default=2, help="CANopen node id of the sensor interface"
-    )
     parser.add_argument(
         "--delay-cycles", type=int, default=None, help="setpoint delay D (default: machine's)"
     )
@@ -71,18 +100,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     parser.add_argument(
         "--fault-log", default=None, metavar="CSV", help="write every injected fault to CSV"
     )
-    parser.add_argument(
-        "--devices",
-        default=None,
-        help="drive.eds and sensor.eds of the emulated devices: a directory or a shipped name "
-        "(e.g. vendor); default the built-in ones",
-    )
     return parser
 
 
 def add_placement_arguments(parser: argparse.ArgumentParser) -> None:
-    """``--cpu``, ``--poll``/``--block``, ``--policy`` (and the deprecated ``--realtime``,
-    ``--spin``): overrides of the placement :func:`immhil.rt.decide` makes at start."""
+    """``--cpu``, ``--poll``/``--block``, ``--policy``: overrides of the placement
+    :func:`immhil.rt.decide` makes at start."""
     g = parser.add_argument_group(
         "real-time placement",
         "decided at start from the CPUs and permissions the process has (one log line says "
@@ -109,16 +132,11 @@ def add_placement_arguments(parser: argparse.ArgumentParser) -> None:
         help="scheduling policy: other (default when polling) or fifo (SCHED_FIFO when "
         "permitted, the default when blocking)",
     )  # fmt: skip
-    g.add_argument(
-        "--realtime", action="store_true",
-        help="deprecated: --policy fifo --block (with --spin: --policy fifo --poll)",
-    )  # fmt: skip
-    g.add_argument("--spin", action="store_true", help="deprecated: --poll")
 
 
 def placement_of(args: argparse.Namespace, facts: Any = None) -> Any:
-    """The :class:`immhil.rt.Placement` of the options (the deprecated ones mapped), decided
-    from ``facts`` (default :func:`immhil.rt.probe` now).
+    """The :class:`immhil.rt.Placement` of the options, decided from ``facts`` (default
+    :func:`immhil.rt.probe` now).
 
     Raises
     ------
@@ -126,21 +144,14 @@ def placement_of(args: argparse.Namespace, facts: Any = None) -> Any:
         For a CPU this process cannot use.
     """
     from immhil.errors import ConfigError
-    from immhil.rt import FIFO, decide, probe
+    from immhil.rt import decide, probe
 
-    poll = getattr(args, "poll", None)
-    policy = getattr(args, "policy", None)
-    if getattr(args, "spin", False) and poll is None:
-        poll = True
-    if getattr(args, "realtime", False):
-        policy = policy or FIFO
-        poll = False if poll is None else poll
     try:
         return decide(
             probe() if facts is None else facts,
             inverter_cpu=getattr(args, "cpu", None),
-            inverter_poll=poll,
-            inverter_policy=policy,
+            inverter_poll=getattr(args, "poll", None),
+            inverter_policy=getattr(args, "policy", None),
         )
     except ValueError as err:
         raise ConfigError(str(err)) from None
@@ -164,7 +175,9 @@ def run_fake_inverter(args: argparse.Namespace, out: Any = None) -> int:
     Returns
     -------
     int
-        0 after a clean stop.
+        The exit status: 130 after SIGINT, 143 after SIGTERM (the first signal's,
+        :attr:`immhil.signals.StopRequest.exit_status`), 0 after a stop by code (not in the
+        main thread: a :class:`threading.Event`).
 
     Raises
     ------
@@ -196,20 +209,20 @@ def run_fake_inverter(args: argparse.Namespace, out: Any = None) -> int:
     else:
         handlers = contextlib.nullcontext(threading.Event())
     with handlers as stop:
-        return _serve(args, cfg, machine, mold, plan, timeout, overrides, stop, say)
+        _serve(args, cfg, machine, mold, plan, timeout, overrides, stop, say)
+    if isinstance(stop, StopRequest) and stop.signum is not None:
+        return stop.exit_status
+    return EXIT_OK
 
 
-def _serve(args, cfg, machine, mold, plan, timeout, overrides, stop, say) -> int:  # noqa: PLR0913
+def _serve(args, cfg, machine, mold, plan, timeout, overrides, stop, say) -> None:  # noqa: PLR0913
     """Open the bus, run the fake inverter until ``stop`` where :func:`placement_of` puts it,
-    close; 0."""
+    close."""
     from immhil.bus.busconfig import open_bus
     from immhil.bus.codec import resolve_devices_dir
     from immhil.rt import apply
 
     placement = placement_of(args)
-    deprecated = [f"--{o}" for o in ("realtime", "spin") if getattr(args, o, False)]
-    if deprecated:
-        say(f"fake inverter: {' and '.join(deprecated)} deprecated: see --cpu, --poll, --policy")
     bus = open_bus(cfg, **overrides)
     try:
         with FakeInverter(
@@ -236,25 +249,48 @@ def _serve(args, cfg, machine, mold, plan, timeout, overrides, stop, say) -> int
                 f"{getattr(bus, 'channel_info', cfg.name)}"
             )
             inverter.serve(stop)
-            c = inverter.counters
-            say(
-                f"fake inverter: stopped after {c.syncs} SYNCs, {c.rpdos} setpoints, "
-                f"{c.cycles} cycles, {c.faults} faults"
-            )
+        say(f"fake inverter: {stop_line(inverter, stop)}")
     finally:
         bus.shutdown()
-    return 0
+
+
+def stop_line(inverter: FakeInverter, stop: Any = None) -> str:
+    """``stopped by SIGTERM after 812 SYNCs, 810 setpoints, 1 injection cycle, 0 drive
+    faults, 25 faults injected``: the counters of the run (``injection cycle``: a 0x2200
+    write, not a SYNC; ``drive faults``: the drive's own CiA 402 faults; ``faults injected``:
+    the lines of the fault log, only with ``--faults``)."""
+    c = inverter.counters
+    why = f" by {stop.name}" if isinstance(stop, StopRequest) and stop.signum else ""
+    line = (
+        f"stopped{why} after {_n(c.syncs, 'SYNC')}, {_n(c.rpdos, 'setpoint')}, "
+        f"{_n(c.cycles, 'injection cycle')}, {_n(c.faults, 'drive fault')}"
+    )
+    if inverter.injector is not None:
+        line += f", {_n(inverter.injector.injected, 'fault')} injected"
+    return line
+
+
+def _n(count: int, word: str) -> str:
+    return f"{count} {word}{'' if count == 1 else 's'}"
+
+
+PROG = "python -m immhil.emulator.fake_inverter"
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m immhil.emulator[.fake_inverter]``: parse ``argv``, run; the exit status."""
+    """``python -m immhil.emulator.fake_inverter``: parse ``argv`` (the options of
+    ``immhil fake-inverter``, and ``-v``, ``--debug``), :func:`run_fake_inverter`; the exit
+    status of ``immhil fake-inverter`` (:func:`immhil.errors.exit_status`: 2 for a bad option
+    or configuration, 4 for a bus that cannot be opened, 130/143 for SIGINT/SIGTERM)."""
     parser = argparse.ArgumentParser(
-        prog="python -m immhil.emulator.fake_inverter",
-        description="Emulate the servo drive (CiA 402), the sensor interface and the "
-        "injection unit as CANopen slaves until SIGINT or SIGTERM.",
+        prog=PROG,
+        description=DESCRIPTION,
+        epilog=f"{EXAMPLES.format(prog=PROG)}\n{EXIT_STATUS_HELP}",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
+    parser.add_argument("-v", "--verbose", action="count", default=0, help="more log output")
+    parser.add_argument("--debug", action="store_true", help="show tracebacks on errors")
     add_arguments(parser)
-    parser.add_argument("-v", "--verbose", action="count", default=0, help="more logging")
     args = parser.parse_args(argv)
     logging.basicConfig(
         level=max(logging.DEBUG, logging.WARNING - 10 * args.verbose),
@@ -263,6 +299,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     try:
         return run_fake_inverter(args)
-    except ImmHilError as err:
-        sys.stderr.write(f"fake inverter: error: {err}\n")
-        return 2
+    except (ImmHilError, KeyboardInterrupt) as err:
+        if args.debug:
+            raise
+        sys.stderr.write(
+            "fake inverter: interrupted\n"
+            if isinstance(err, KeyboardInterrupt)
+            else f"fake inverter: error: {err}\n"
+        )
+        return exit_status(err)

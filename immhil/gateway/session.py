@@ -156,7 +156,7 @@ def service_filters(nodes: Sequence[int]) -> list[dict[str, Any]]:
     The canopen notifier thread then never wakes for the 5 cyclic frames per millisecond,
     which would compete with the loop thread for the GIL.
     """
-    from immhil.bus.cia402 import cob_emcy, cob_heartbeat, cob_sdo_tx
+    from immhil.bus.cia301 import cob_emcy, cob_heartbeat, cob_sdo_tx
 
     ids = [f(node) for node in nodes for f in (cob_sdo_tx, cob_heartbeat, cob_emcy)]
     return [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in ids]
@@ -294,6 +294,7 @@ class Session:
             self._wait_for_nodes()
             self.reached = True
         except BaseException:
+            self._shut_down(self._ending(error=True))  # nothing was touched yet: no command
             self._close()
             raise
         return self
