@@ -68,8 +68,14 @@ class Controller(Protocol):
     """
 
     name: str
-    logic: PhaseClock | None
-    last: object | None
+
+    # read-only members (properties), so a controller may narrow them: PhaseLogic for the
+    # MPC's logic, MPCStepInfo for its last step, None for a script without phases
+    @property
+    def logic(self) -> PhaseClock | None: ...
+
+    @property
+    def last(self) -> object | None: ...
 
     @property
     def phase(self) -> Phase:

@@ -21,7 +21,6 @@ thread :class:`~immhil.gateway.runlog.RunLogger`.
 from __future__ import annotations
 
 import logging
-import threading
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -42,12 +41,14 @@ from immhil.bus.cia402 import (
 from immhil.bus.codec import FrameCodec, PdoLayout, default_devices_dir, load_device
 from immhil.bus.sdo import sdo_read, sdo_write, sdo_write_verify
 from immhil.errors import DriveFault
-from immhil.gateway.loop import CyclicLoop, LoopOptions, LoopResult
+from immhil.gateway.loop import Clock, CyclicLoop, LoopOptions, LoopResult
 from immhil.gateway.runlog import RunLogger
 from immhil.gateway.safety import SafetyMonitor
 from immhil.units import UM
 
 if TYPE_CHECKING:
+    from canopen import RemoteNode
+
     from immhil.bus.target import Target
     from immhil.config import MachineParams, ScenarioParams
     from immhil.control.controller import Controller
@@ -123,9 +124,14 @@ def gateway_codec(
         )
     drive = target["drive"]
     overflow = own["drive"].sync_overflow if 0x1019 in drive.od else 0
+    sync_cob_id = own["drive"].sync_cob_id if drive.sync_cob_id is None else drive.sync_cob_id
+    if sync_cob_id is None:
+        raise ConfigError(
+            "the drive EDS has no 0x1005 COB-ID SYNC", file=str(own_dir / "drive.eds")
+        )
     return FrameCodec.from_layouts(
         layouts,
-        sync_cob_id=own["drive"].sync_cob_id if drive.sync_cob_id is None else drive.sync_cob_id,
+        sync_cob_id=sync_cob_id,
         sync_overflow=overflow,
         rated_torque_Nm=rated_torque_Nm,
         where=drive.name,
@@ -139,7 +145,7 @@ def pdo_objects(pdo: PdoLayout) -> tuple[int, int]:
     return comm, comm + 0x200
 
 
-def write_pdo(node, pdo: PdoLayout) -> dict[str, int | list[int]]:
+def write_pdo(node: RemoteNode, pdo: PdoLayout) -> dict[str, int | list[int]]:
     """Write ``pdo`` into ``node`` by the CiA 301 procedure and read it back.
 
     COB-ID with bit 31 (not valid), transmission type, mapping count 0, the entries, the
@@ -162,12 +168,12 @@ def write_pdo(node, pdo: PdoLayout) -> dict[str, int | list[int]]:
     sdo_write(node, mapi, 0, len(pdo.mapping), 1)
     sdo_write(node, comm, 1, cob, 4)
     count = sdo_read(node, mapi, 0)
-    back = {
+    back: dict[str, int | list[int]] = {
         "cob_id": sdo_read(node, comm, 1),
         "transmission_type": sdo_read(node, comm, 2),
         "mapping": [sdo_read(node, mapi, sub) for sub in range(1, count + 1)],
     }
-    wrote = {"cob_id": cob, "transmission_type": pdo.transmission_type,
+    wrote: dict[str, int | list[int]] = {"cob_id": cob, "transmission_type": pdo.transmission_type,
              "mapping": list(pdo.mapping)}  # fmt: skip
     if back != wrote:
         diff = ", ".join(
@@ -185,7 +191,7 @@ def _hex(value: int | list[int]) -> str:
     return f"0x{value:X}"
 
 
-def write_sync_parameters(node, codec: FrameCodec, period_us: int) -> dict[str, int]:
+def write_sync_parameters(node: RemoteNode, codec: FrameCodec, period_us: int) -> dict[str, int]:
     """The SYNC parameters of ``node``, written and read back: 0x1005 (if it differs), 0x1006
     = 0, 0x1019 = the codec's counter overflow (writable only while 0x1006 is 0), 0x1006 =
     ``period_us``. Objects the node's EDS lacks are left alone. Returns what was read back.
@@ -278,18 +284,18 @@ class Gateway:
     # -- bring-up ------------------------------------------------------------------------------
     # the SDO helpers of immhil.bus.sdo, kept as methods for the callers that have a gateway
     @staticmethod
-    def _sdo_read(node, index: int, sub: int = 0) -> int:
+    def _sdo_read(node: RemoteNode, index: int, sub: int = 0) -> int:
         return sdo_read(node, index, sub)
 
     @staticmethod
     def _sdo_write(
-        node, index: int, sub: int, value: int, size: int, signed: bool = False
+        node: RemoteNode, index: int, sub: int, value: int, size: int, signed: bool = False
     ) -> None:
         sdo_write(node, index, sub, value, size, signed=signed)
 
     @staticmethod
     def _write_verify(
-        node, index: int, sub: int, value: int, size: int, signed: bool = False
+        node: RemoteNode, index: int, sub: int, value: int, size: int, signed: bool = False
     ) -> None:
         sdo_write_verify(node, index, sub, value, size, signed=signed)
 
@@ -343,10 +349,11 @@ class Gateway:
             name: write_sync_parameters(node, self.codec, period_us)
             for name, node in nodes.items()
         }
-        pdos = {
-            frame: write_pdo(nodes[device], self.codec.layouts[frame].pdo)
-            for frame, device, _ in FRAME_PDOS
-        }
+        pdos = {}
+        for frame, device, _ in FRAME_PDOS:
+            pdo = self.codec.layouts[frame].pdo
+            assert pdo is not None, "FRAME_PDOS names PDO frames only (not the SYNC)"
+            pdos[frame] = write_pdo(nodes[device], pdo)
         from immhil.bus import driveparams
 
         # limits and cycle time from the machine YAML, written and read back (one table)
@@ -402,9 +409,9 @@ class Gateway:
         controller: Controller,
         options: LoopOptions | None = None,
         *,
-        clock: object | None = None,
+        clock: Clock | None = None,
         logger: RunLogger | None = None,
-        stop: StopRequest | threading.Event | None = None,
+        stop: StopRequest | None = None,
         progress: Callable[[int, int], None] | None = None,
     ) -> LoopResult:
         """Run one injection cycle (filling and packing) of ``scenario`` with ``controller``.
@@ -420,8 +427,8 @@ class Gateway:
         self.set_start_position(scenario.x_start)
         loop = CyclicLoop(
             self.cyclic, self.codec, self._machine(), scenario, controller, options,
-            drive_node=self.drive.id, sensor_node=self.sensor.id, clock=clock, logger=logger,
-            stop=stop,
+            drive_node=self.target.drive_node, sensor_node=self.target.sensor_node,
+            clock=clock, logger=logger, stop=stop,
         )  # fmt: skip
         self.monitor = loop.monitor
         return loop.run(progress)

@@ -13,7 +13,7 @@ import signal
 import subprocess
 import sys
 from collections.abc import Callable
-from contextlib import nullcontext
+from contextlib import AbstractContextManager, nullcontext
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -163,7 +163,9 @@ def run_hil(
     the fake inverter polls on (:func:`immhil.rt.off_the_inverter`).
     """
     placement = None if options.lockstep else options.placement
-    away = off_the_inverter(placement) if placement is not None else nullcontext([])
+    away: AbstractContextManager[list[str]] = (
+        off_the_inverter(placement) if placement is not None else nullcontext([])
+    )
     with away as notes:  # the log writer and the other threads, off the poller's CPU
         for note in notes:
             log.warning("real time: %s", note)

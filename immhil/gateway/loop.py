@@ -49,6 +49,7 @@ import threading
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
+from typing import TYPE_CHECKING, Protocol
 
 import can
 import numpy as np
@@ -65,6 +66,12 @@ from immhil.record.metrics import interpolate_held, run_metrics
 from immhil.record.run import ReferenceColumns, RunRecord, controller_values
 from immhil.record.schema import CONTROLLER_COLUMNS, GATEWAY_ONLY, PHASE_CODE, TIMING_COLUMNS
 from immhil.rt import Placement, realtime
+
+if TYPE_CHECKING:
+    from immhil.config import MachineParams, SafetyParams, ScenarioParams
+    from immhil.control.controller import Controller
+    from immhil.gateway.runlog import RunLogger
+    from immhil.signals import StopRequest
 
 log = logging.getLogger(__name__)
 
@@ -93,6 +100,18 @@ class EndReason(enum.Enum):
     NO_MEASUREMENT = "no_measurement"  # no valid measurement to compute a setpoint from
     MAX_CYCLES = "max_cycles"  # the record's cycle budget ran out
     NOT_STARTED = "not_started"
+
+
+class Clock(Protocol):
+    """The loop's time: :class:`RealClock`, or a test's virtual clock."""
+
+    def now(self) -> float:
+        """The time [s]."""
+        ...
+
+    def wait_until(self, t: float) -> None:
+        """Return at (just after) ``t``."""
+        ...
 
 
 class RealClock:
@@ -180,7 +199,7 @@ class LoopOptions:
 
     lockstep: bool = False
     """Virtual time: the next SYNC goes out when the setpoint is sent (deterministic)."""
-    safety: object | None = None
+    safety: SafetyParams | None = None
     """:class:`~immhil.config.SafetyParams` of the supervision (None: the built-in defaults)."""
     rx_deadline_s: float | None = None
     """A fixed receive deadline after the SYNC was sent, in real time (the rule before issue
@@ -319,8 +338,9 @@ class CyclicLoop:
     codec
         The frame codec.
     machine, scenario, controller
-        Machine parameters, the scenario, and an object with ``step(Measurement) -> n_p^d``
-        [rev/s] and ``phase`` (optionally ``last``, ``logic``).
+        Machine parameters, the scenario, and the
+        :class:`~immhil.control.controller.Controller` (``step(Measurement) -> n_p^d`` [rev/s],
+        ``phase``, ``name``, ``last``, ``logic``).
     options
         :class:`LoopOptions` (None: the defaults, real time).
     drive_node, sensor_node
@@ -330,30 +350,31 @@ class CyclicLoop:
     logger
         The run's logs (:class:`~immhil.gateway.runlog.RunLogger`), or None.
     stop
-        Set from outside (SIGINT/SIGTERM): the cycle ends with the controlled ramp-down.
+        The :class:`~immhil.signals.StopRequest` set from outside (SIGINT/SIGTERM): the cycle
+        ends with the controlled ramp-down.
     """
 
     def __init__(
         self,
         bus: can.BusABC,
         codec: FrameCodec,
-        machine: object,
-        scenario: object,
-        controller: object,
+        machine: MachineParams,
+        scenario: ScenarioParams,
+        controller: Controller,
         options: LoopOptions | None = None,
         *,
         drive_node: int = 1,
         sensor_node: int = 2,
-        clock: object | None = None,
-        logger: object | None = None,
-        stop: threading.Event | None = None,
+        clock: Clock | None = None,
+        logger: RunLogger | None = None,
+        stop: StopRequest | None = None,
     ) -> None:
         from immhil.config import SafetyParams
 
         options = options if options is not None else LoopOptions()
         self.bus, self.codec, self.opts = bus, codec, options
         self.machine, self.scenario, self.controller = machine, scenario, controller
-        self.clock = clock or RealClock()
+        self.clock: Clock = clock or RealClock()
         self.logger, self.stop = logger, stop
         self.T_s = T_s = machine.drive.T_s
         self.lockstep = options.lockstep
@@ -395,7 +416,9 @@ class CyclicLoop:
         """
         o = self.opts
         placement = None if o.lockstep else o.placement
-        rt = realtime(placement) if placement is not None else contextlib.nullcontext([])
+        rt: contextlib.AbstractContextManager[list[str]] = (
+            realtime(placement) if placement is not None else contextlib.nullcontext([])
+        )
         with rt as notes:
             for note in notes:
                 log.warning(note)
@@ -534,7 +557,7 @@ class CyclicLoop:
                 # microseconds, so a frame still missing after the settle time is lost
                 deadline = min(deadline, now + o.lockstep_settle_s)
 
-    def _bus_error(self, can_id: int, data: bytes) -> None:
+    def _bus_error(self, can_id: int, data: bytes | bytearray) -> None:
         """An error frame on the cyclic bus (``can_id`` with the error flag): counted and
         noted, never supervised as a frame (the TPDOs an overrun lost are caught by the
         TPDO-loss supervision)."""

@@ -187,6 +187,7 @@ class RunLogger:
             self._written = n
 
     def _write_frame(self, msg: can.Message) -> None:
+        assert self._writer is not None, "frames come only from the tap, which has a writer"
         self._writer.on_message_received(msg)
         self.frames_logged += 1
         if msg.is_error_frame:

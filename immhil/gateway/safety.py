@@ -51,6 +51,7 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import can
 import numpy as np
@@ -77,6 +78,9 @@ from immhil.bus.codec import (
 )
 from immhil.control.controller import Measurement
 from immhil.gateway.decode import decode_cycle
+
+if TYPE_CHECKING:
+    from immhil.config import MachineParams, SafetyParams
 
 log = logging.getLogger(__name__)
 
@@ -173,8 +177,8 @@ class SafetyMonitor:
 
     def __init__(
         self,
-        params: object,
-        machine: object,
+        params: SafetyParams,
+        machine: MachineParams,
         codec: FrameCodec,
         *,
         drive_node: int = 1,
@@ -396,7 +400,9 @@ class SafetyMonitor:
                 f"0x{self.tpdo_ids[i]:03X}" for i in range(3) if got[i] is None
             ))  # fmt: skip
         elif why is None:
-            cand, status = decode_cycle(c, k, DriveFrames(*got))
+            d1, d2, sensor = got
+            assert d1 is not None and d2 is not None and sensor is not None, "n_got is 3"
+            cand, status = decode_cycle(c, k, DriveFrames(d1, d2, sensor))
             why = self._check_values(cand.x_s, cand.p_h, status)
             if why is None:
                 m = cand
@@ -408,6 +414,7 @@ class SafetyMonitor:
             self._check_trips(m)
             self._last = m
             return m, sw
+        assert why is not None, "a cycle without a measurement has a reason"
         self._reject(*why)
         self._bad_run += 1
         self.counters.held_cycles += 1

@@ -17,18 +17,18 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from immhil.control.references import Phase, PhaseLogic, References
+from immhil.control.references import Phase, References
 from immhil.record.schema import CSV_UNITS, PHASE_CODE, REFERENCE_COLUMNS
 
 if TYPE_CHECKING:
     from immhil.config import ScenarioParams
-    from immhil.control.controller import Controller
+    from immhil.control.controller import Controller, PhaseClock
 
 _FILL = PHASE_CODE[Phase.FILL]
 _NAN = float("nan")
 
 
-def controller_values(controller: Controller, logic: PhaseLogic | None, k: int) -> tuple:
+def controller_values(controller: Controller, logic: PhaseClock | None, k: int) -> tuple:
     """The values of :data:`~immhil.record.schema.CONTROLLER_COLUMNS` after the step of cycle
     ``k``: from the controller's ``last`` step (NaN where a controller has no such value) and
     ``logic.t_pack(k)`` (0 without phase logic). The simulation and the gateway loop both
