@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from immhil.cli.common import (
     EXIT_OK,
@@ -25,6 +25,10 @@ from immhil.cli.common import (
 )
 from immhil.commissioning.identify import PARAMETER_NAMES
 
+if TYPE_CHECKING:
+    from immhil.commissioning.identify import FitResult, Record
+    from immhil.config import MachineParams, MoldParams
+
 
 def _parameter_names(spec: str) -> tuple[str, ...]:
     """The names of ``--params`` (comma-separated), checked against :data:`PARAMETER_NAMES`."""
@@ -39,12 +43,12 @@ def _parameter_names(spec: str) -> tuple[str, ...]:
 
 def _fit_and_write(
     args: argparse.Namespace,
-    machine: Any,
-    mold: Any,
-    records: list,
+    machine: MachineParams,
+    mold: MoldParams,
+    records: list[Record],
     names: tuple[str, ...],
     out_dir: Path,
-) -> tuple[dict[str, Any], Any]:
+) -> tuple[dict[str, Any], FitResult]:
     """Fit ``names`` to ``records``; write the machine YAML, plot and report; the result."""
     from immhil.commissioning import identify as idf
     from immhil.config import load_machine

@@ -24,7 +24,7 @@ from immhil.errors import ConfigError, DriveFault, FrameError
 
 if TYPE_CHECKING:
     from immhil.config import MachineParams
-    from immhil.gateway.loop import RealClock
+    from immhil.gateway.loop import Clock
 
 log = logging.getLogger(__name__)
 
@@ -64,6 +64,17 @@ def cyclic_bus_load(codec: FrameCodec, bitrate: int, period_s: float) -> float:
         for i in (codec.rpdo_id, codec.drive_tpdo1_id, codec.drive_tpdo2_id, codec.sensor_tpdo_id)
     ]
     return sum(frame_bits(d) for d in dlcs) / period_s / bitrate
+
+
+def _eds_default(node: canopen.RemoteNode, index: int, sub: int) -> int:
+    """The default value of ``index:sub`` in the EDS of ``node``."""
+    obj = node.object_dictionary[index]
+    if isinstance(obj, canopen.objectdictionary.ODVariable):
+        raise ConfigError(f"EDS object 0x{index:04X} has no subindices")
+    default = obj[sub].default
+    if default is None:
+        raise ConfigError(f"EDS object 0x{index:04X}:{sub} has no default value")
+    return int(default)
 
 
 def bus_check(
@@ -122,15 +133,14 @@ def bus_check(
                     )
                 )
                 for pdo, index in _PDOS.get(name, ()):
-                    od = node.object_dictionary[index]
                     count = sdo_read(node, index, 0)
-                    want_count = int(od[0].default)
+                    want_count = _eds_default(node, index, 0)
                     diffs = []
                     if count != want_count:
                         diffs.append(f"{count} entries, EDS {want_count}")
                     for sub in range(1, min(count, want_count) + 1):
                         got = sdo_read(node, index, sub)
-                        want = int(od[sub].default)
+                        want = _eds_default(node, index, sub)
                         if got != want:
                             diffs.append(f"sub {sub}: 0x{got:08X}, EDS 0x{want:08X}")
                     items.append(
@@ -262,6 +272,7 @@ def params_command(
         drive = session.drive
         ctx = driveparams.read_context(drive)
         if action == "download":
+            assert machine is not None, "checked above: download needs a machine"
             driveparams.download(drive, machine, ctx)
         rows = driveparams.compare(drive, machine, ctx)
     ok = all(r.verdict is not driveparams.Verdict.MISMATCH for r in rows)
@@ -323,7 +334,7 @@ def sensor_check(
     x_expected: float | None = None,
     tol: SensorTolerances | None = None,
     timeout: float = 5.0,
-    clock: object | None = None,
+    clock: Clock | None = None,
 ) -> dict:
     """Sample the sensors at rest: nodes OPERATIONAL, SYNC at 1/T_s for ``duration`` [s].
 
@@ -362,7 +373,7 @@ def _sample_at_rest(
     items: list[CheckItem],
     duration: float,
     timeout: float,
-    clock: RealClock,
+    clock: Clock,
 ) -> dict[str, Any] | None:
     """Connect, check that the power stage is off (an item), put the nodes OPERATIONAL and
     sample for ``duration``; ``None`` if the drive is not at rest (nothing is sampled)."""
@@ -432,7 +443,7 @@ def _tpdo_items(rx: dict, tol: SensorTolerances) -> list[CheckItem]:
 
 
 def _value_items(
-    rx: dict, m: object, x_expected: float | None, tol: SensorTolerances, stats: dict
+    rx: dict, m: MachineParams, x_expected: float | None, tol: SensorTolerances, stats: dict
 ) -> list[CheckItem]:
     """Status, position, pressure, noise and pump items of the samples; fills ``stats``."""
     from immhil.units import BAR, MM, RPM, UM
@@ -537,7 +548,12 @@ def _value_items(
 
 
 def _sample(
-    bus: can.BusABC, codec: FrameCodec, clock, T_s: float, n_sync: int, max_wait: float = 0.02
+    bus: can.BusABC,
+    codec: FrameCodec,
+    clock: Clock,
+    T_s: float,
+    n_sync: int,
+    max_wait: float = 0.02,
 ) -> dict:
     """Send ``n_sync`` SYNCs every ``T_s`` (or as soon as both TPDOs of the previous one are
     in, if that takes longer, at most ``max_wait`` [s] more) and decode the TPDOs."""
@@ -549,7 +565,7 @@ def _sample(
     ids = {codec.sensor_tpdo_id: "sensor", codec.drive_tpdo1_id: "drive"}
     counter = 0
     recent: dict[int, int] = {}  # SYNC counter -> k, of the last 20 SYNCs sent
-    last_echo = {"sensor": None, "drive": None}
+    last_echo: dict[str, int | None] = {"sensor": None, "drive": None}
     t0 = clock.now()
     k = 0
 

@@ -84,6 +84,7 @@ from immhil.plant.model import I_BETA_0, I_BETA_CI, I_BETA_P, I_C_VOL, I_J_P
 from immhil.units import BAR, MM, RPM, UM
 
 if TYPE_CHECKING:
+    from immhil.config import MachineParams, MoldParams, ScenarioParams
     from immhil.gateway.session import Session
 
 log = logging.getLogger(__name__)
@@ -140,7 +141,7 @@ PARAMETER_NAMES: tuple[str, ...] = tuple(p.name for p in PARAMETERS)
 CHANNELS = ("x_s", "p_h", "n_p", "tau_el")
 
 
-def channel_sigmas(machine: object) -> np.ndarray:
+def channel_sigmas(machine: MachineParams) -> np.ndarray:
     """Noise level [SI] of ``x_s``, ``p_h``, ``n_p``, ``tau_el`` used to weight residuals."""
     q = 1.0 / math.sqrt(12.0)
     s = machine.sensors
@@ -201,7 +202,7 @@ class Experiment:
         return max([s.p_above or 0.0 for s in self.segments])
 
 
-def default_experiments(machine: object) -> tuple[Experiment, ...]:
+def default_experiments(machine: MachineParams) -> tuple[Experiment, ...]:
     """The three experiments of the module docstring for ``machine`` (closed nozzle)."""
     x_rear = 0.8 * machine.screw.x_max
     x_front = max(machine.screw.x_0, 0.2 * machine.screw.x_max)
@@ -313,7 +314,7 @@ class ScriptedExperiment:
         return 0.0
 
 
-def experiment_scenario(experiment: Experiment, machine: object) -> object:
+def experiment_scenario(experiment: Experiment, machine: MachineParams) -> ScenarioParams:
     """The :class:`~immhil.config.ScenarioParams` the gateway loop needs for ``experiment``.
 
     Only ``x_start`` and the pressure limit matter (the references are logged, not used).
@@ -350,11 +351,8 @@ class Record:
     def from_columns(experiment: Experiment, cols: dict[str, np.ndarray]) -> Record:
         """From the per-cycle columns of a run (:attr:`~immhil.gateway.loop.LoopResult.columns`
         of the gateway, or the simulation's)."""
-        return Record(
-            experiment,
-            *(np.asarray(cols[c], dtype=np.float64).copy() for c in CHANNELS),
-            np.asarray(cols["n_p_d"], dtype=np.float64).copy(),
-        )
+        col = {c: np.asarray(cols[c], dtype=np.float64).copy() for c in (*CHANNELS, "n_p_d")}
+        return Record(experiment, col["x_s"], col["p_h"], col["n_p"], col["tau_el"], col["n_p_d"])
 
     def measured(self) -> np.ndarray:
         """``(cycles, 4)`` array of ``x_s, p_h, n_p, tau_el``."""
@@ -367,7 +365,10 @@ class Record:
 
 
 def replay(
-    machine: object, mold: object, record: Record, values: dict[int, float] | None = None
+    machine: MachineParams,
+    mold: MoldParams,
+    record: Record,
+    values: dict[int, float] | None = None,
 ) -> np.ndarray:
     """Simulate ``record``'s experiment on ``machine`` with its logged setpoints.
 
@@ -455,23 +456,24 @@ class FitResult:
         raise KeyError(name)
 
 
-def _start_values(machine: object, names: Sequence[str]) -> np.ndarray:
+def _start_values(machine: MachineParams, names: Sequence[str]) -> np.ndarray:
     by = {p.name: p for p in PARAMETERS}
     return np.array([getattr(getattr(machine, by[n].section), by[n].attr) for n in names])
 
 
 def fit_parameters(
-    machine: object,
-    mold: object,
+    machine: MachineParams,
+    mold: MoldParams,
     records: Sequence[Record],
     *,
     names: Sequence[str] = PARAMETER_NAMES,
-    progress: Callable[[int], None] | None = None,
+    progress: Callable[[int], object] | None = None,
 ) -> FitResult:
     """Fit ``names`` (default all of :data:`PARAMETERS`) to ``records``; see the module doc.
 
     The unknowns are the factors ``theta = value / start`` (start: ``machine``), bounded to
-    ``[0.2, 5]``. Every other parameter is taken from ``machine``.
+    ``[0.2, 5]``. Every other parameter is taken from ``machine``. ``progress(n)`` is called
+    after the ``n``-th model evaluation (what it returns is ignored).
     """
     from scipy.optimize import least_squares
 
@@ -543,7 +545,7 @@ def fit_parameters(
     )
 
 
-def identified_machine(machine: object, fit: FitResult) -> object:
+def identified_machine(machine: MachineParams, fit: FitResult) -> MachineParams:
     """``machine`` with the identified values (``dataclasses.replace`` per section)."""
     by = {p.name: p for p in PARAMETERS}
     sections: dict[str, dict[str, float]] = {}
@@ -647,7 +649,7 @@ def _tqdm(total: int | None, enabled: bool, desc: str):
     return tqdm(total=total, file=sys.stderr, disable=not enabled, desc=desc, unit="exp")
 
 
-def check_closed_nozzle(mold: object) -> None:
+def check_closed_nozzle(mold: MoldParams) -> None:
     """Raise :class:`~immhil.errors.ConfigError` unless the mold is a closed nozzle."""
     if any(k != 0.0 for k in mold.k_tab):
         raise ConfigError(
@@ -667,7 +669,7 @@ def _fmt(v: float) -> str:
     return f"{v:.6g}"
 
 
-def write_machine_yaml(machine: object, fit: FitResult, path: Path) -> Path:
+def write_machine_yaml(machine: MachineParams, fit: FitResult, path: Path) -> Path:
     """The machine file of ``machine`` with the identified values, validated by loading it.
 
     The original text is kept (comments included); the value of each identified key is
@@ -686,7 +688,11 @@ def write_machine_yaml(machine: object, fit: FitResult, path: Path) -> Path:
             f"{_fmt(e.value / p.unit)}  # identified: 95 % [{_fmt(lo / p.unit)}, "
             f"{_fmt(hi / p.unit)}]; {src.name} had {_fmt(e.start / p.unit)}"
         )
-        text, n = pat.subn(lambda mm, new=new: mm.group(1) + new, text, count=1)
+
+        def keep_key(mm: re.Match[str], new: str = new) -> str:
+            return mm.group(1) + new
+
+        text, n = pat.subn(keep_key, text, count=1)
         if n != 1:
             raise ConfigError(f"key '{p.key}' not found in the machine file", file=str(src))
     text, n = re.subn(
@@ -711,7 +717,10 @@ def write_machine_yaml(machine: object, fit: FitResult, path: Path) -> Path:
 
 
 def result_dict(
-    machine: object, fit: FitResult, records: Sequence[Record], truth: object | None = None
+    machine: MachineParams,
+    fit: FitResult,
+    records: Sequence[Record],
+    truth: MachineParams | None = None,
 ) -> dict[str, Any]:
     """The JSON result (edge units: bar, 1/bar, kg m^2)."""
     by = {p.name: p for p in PARAMETERS}
@@ -784,7 +793,7 @@ def plot_fit(
     records: Sequence[Record],
     sims_start: Sequence[np.ndarray],
     sims_fit: Sequence[np.ndarray],
-    machine: object,
+    machine: MachineParams,
     path: Path,
 ) -> Path:
     """Measured vs model responses (machine file and identified) of every experiment."""
