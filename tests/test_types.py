@@ -33,8 +33,8 @@ def _mypy(*args: str) -> subprocess.CompletedProcess[str]:
 
 @pytest.mark.xfail(
     strict=False,
-    reason="gateway/, commissioning/, cli/, emulator/, bus/codec.py, bus/unixcan.py and "
-    "control/mpc.py still have type errors (issue 25)",
+    reason="emulator/, bus/codec.py, bus/unixcan.py, control/mpc.py and _compat.py still "
+    "have type errors (issue 25)",
 )
 def test_the_package_type_checks():
     res = _mypy()
