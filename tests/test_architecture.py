@@ -31,6 +31,7 @@ LEVELS: tuple[tuple[str, ...], ...] = (
     ("emulator", "gateway"),
     ("commissioning", "experiments"),
     ("cli",),
+    ("testing",),
 )
 """Bottom to top (docs/design.md section 4)."""
 LEVEL = {name: i for i, names in enumerate(LEVELS) for name in names}
