@@ -13,9 +13,9 @@ while the power stage is off (SYNCs advance the plant).
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import Any
 
 from immhil.bus.codec import DriveFrames, FrameCodec
+from immhil.config import MachineParams, MoldParams
 from immhil.emulator.counters import InverterCounters
 from immhil.emulator.limits import DriveLimits
 from immhil.emulator.sync import DriveEmulation
@@ -47,8 +47,8 @@ class InjectionCycles:
 
     def __init__(
         self,
-        machine: Any,
-        mold: Any,
+        machine: MachineParams,
+        mold: MoldParams,
         codec: FrameCodec,
         make_codec: Callable[[float], FrameCodec],
         limits: DriveLimits,

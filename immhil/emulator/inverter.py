@@ -20,7 +20,6 @@ import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
 
 import can
 
@@ -29,6 +28,7 @@ from immhil.bus.cia402 import DriveState
 from immhil.bus.codec import FrameCodec, default_devices_dir
 from immhil.bus.cyclic import cyclic_io, raw_can_id
 from immhil.bus.unixcan import RAW_EFF_FLAG, RAW_ERR_FLAG, RAW_ID_MASK, RAW_RTR_FLAG
+from immhil.config import FaultPlan, MachineParams, MoldParams
 from immhil.emulator.counters import InverterCounters
 from immhil.emulator.cycles import InjectionCycles
 from immhil.emulator.emcy import EmcyCause
@@ -156,8 +156,8 @@ class FakeInverter:
     def __init__(
         self,
         bus: can.BusABC,
-        machine: Any,
-        mold: Any,
+        machine: MachineParams,
+        mold: MoldParams,
         *,
         codec: FrameCodec | None = None,
         drive_node: int = 1,
@@ -172,7 +172,7 @@ class FakeInverter:
         fault_reaction_max_s: float = 2.0,
         poll_s: float = 0.005,
         poll_window_s: float = 0.0,
-        faults: Any = None,
+        faults: FaultPlan | None = None,
         fault_log: str | Path | None = None,
     ) -> None:
         _check_arguments(
@@ -218,7 +218,7 @@ class FakeInverter:
         self._sdo_nodes = {n.sdo_rx_id: n for n in self._nodes}
         delay = int(machine.drive.delay_cycles) if delay_cycles is None else int(delay_cycles)
         defaults = DriveLimits.from_machine(machine.drive, float(codec.rated_torque_Nm), delay)
-        x_start = int(self.drive_node.od[0x2200].default) * UM
+        x_start = self.drive_node.default(0x2200) * UM
         self._cycles = cycles = InjectionCycles(
             machine,
             mold,

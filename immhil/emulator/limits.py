@@ -19,8 +19,8 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
-from typing import Any
 
+from immhil.config import DriveParams
 from immhil.plant.drive import InjectionUnit
 
 __all__ = ["DriveLimits"]
@@ -58,7 +58,9 @@ class DriveLimits:
     tau_permille: int
 
     @classmethod
-    def from_machine(cls, drive: Any, rated_torque_Nm: float, delay_cycles: int) -> DriveLimits:
+    def from_machine(
+        cls, drive: DriveParams, rated_torque_Nm: float, delay_cycles: int
+    ) -> DriveLimits:
         """The limits of the machine's drive section (``machine.drive``) with a rated torque
         [Nm] (the frame codec's) and a delay line length."""
         tau_max = float(drive.tau_max)

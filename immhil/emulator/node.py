@@ -43,7 +43,7 @@ from typing import Any
 
 import can
 from canopen import LocalNode, Network
-from canopen.objectdictionary import ODVariable
+from canopen.objectdictionary import ObjectDictionary, ODVariable
 
 from immhil.bus.cia301 import (
     ABORT_DEVICE_STATE,
@@ -74,6 +74,7 @@ __all__ = [
     "LoopNetwork",
     "Pdo",
     "PeriodicFrame",
+    "od_variable",
 ]
 
 logger = logging.getLogger(__name__)
@@ -83,6 +84,13 @@ _NMT_CODES = {
     NmtState.STOPPED: int(NmtCommand.STOP_REMOTE_NODE),
     NmtState.PRE_OPERATIONAL: int(NmtCommand.ENTER_PRE_OPERATIONAL),
 }
+
+
+def od_variable(od: ObjectDictionary, index: int, subindex: int = 0) -> ODVariable:
+    """The variable ``index``/``subindex`` of an object dictionary (a VAR object is its own
+    variable, whatever the subindex)."""
+    obj = od[index]
+    return obj if isinstance(obj, ODVariable) else obj[subindex]
 
 
 class PeriodicFrame:
@@ -371,7 +379,13 @@ class CanopenNode:
         self.reset_sync()
 
     def _default(self, index: int, fallback: int) -> int:
-        return int(self.od[index].default) if index in self.od else fallback
+        return self.default(index) if index in self.od else fallback
+
+    def default(self, index: int) -> int:
+        """The EDS default value of the VAR object ``index`` (an integer object)."""
+        value = od_variable(self.od, index).default
+        assert value is not None, f"0x{index:04X} has a DefaultValue in the device description"
+        return int(value)
 
     def reset_sync(self) -> None:
         """SYNC parameters back to the EDS defaults."""
@@ -439,10 +453,8 @@ class CanopenNode:
 
     def store(self, index: int, subindex: int, value: int) -> None:
         """Put a value into the node's data store (as if written by SDO, no callbacks)."""
-        obj = self.od[index]
-        if not isinstance(obj, ODVariable):
-            obj = obj[subindex]
-        self.local.data_store.setdefault(index, {})[subindex] = obj.encode_raw(value)
+        raw = od_variable(self.od, index, subindex).encode_raw(value)
+        self.local.data_store.setdefault(index, {})[subindex] = raw
 
     def boot(self) -> None:
         """Initialisation done: boot-up message, PRE-OPERATIONAL, heartbeat per 0x1017."""

@@ -57,7 +57,7 @@ from immhil.bus.driveparams import period_to_60c2
 from immhil.emulator.aborts import abort
 from immhil.emulator.cycles import InjectionCycles
 from immhil.emulator.limits import DriveLimits
-from immhil.emulator.node import CanopenNode
+from immhil.emulator.node import CanopenNode, od_variable
 from immhil.emulator.servo import (
     ABORT_CONNECTION_OPTIONS,
     FAULT_REACTION_OPTIONS,
@@ -85,7 +85,9 @@ def pressure_offset(sensor: CanopenNode) -> float:
     local = sensor.local
     if 0x2104 not in local.object_dictionary:
         return 0.0
-    return local.object_dictionary[0x2104].decode_raw(local.get_data(0x2104, 0)) * 0.01 * BAR
+    raw = od_variable(local.object_dictionary, 0x2104).decode_raw(local.get_data(0x2104, 0))
+    assert isinstance(raw, int), "0x2104 is an INTEGER16 in the sensor's device description"
+    return raw * 0.01 * BAR
 
 
 # -- the limits objects: (limits, subindex, raw value) -> new limits, or an SDO abort ------------

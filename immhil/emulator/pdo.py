@@ -59,7 +59,6 @@ import os
 import signal
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
 
 import can
 from canopen.objectdictionary import ODVariable
@@ -67,14 +66,14 @@ from canopen.sdo import SdoAbortedError
 
 from immhil.bus.cia301 import restricted_cob_id
 from immhil.bus.cia402 import DriveState
-from immhil.bus.codec import FRAME_NAMES, FrameCodec, PdoEntry, PdoLayout
+from immhil.bus.codec import FRAME_NAMES, FrameCodec, PdoLayout
 from immhil.bus.unixcan import direct_path
 from immhil.config import FaultSpec
 from immhil.emulator.counters import InverterCounters
 from immhil.emulator.cycles import InjectionCycles
 from immhil.emulator.emcy import EmcyCause
 from immhil.emulator.faults import Event, FaultInjector
-from immhil.emulator.node import CanopenNode, Pdo
+from immhil.emulator.node import CanopenNode, Pdo, od_variable
 from immhil.emulator.recorder import Recorder
 from immhil.emulator.servo import ServoDrive, StopRamp
 from immhil.errors import FrameError
@@ -118,7 +117,7 @@ class _Rx:
     active: bool
     fast: bool  # the mapping is the codec's setpoint frame
     layout: PdoLayout | None
-    targets: tuple[tuple[int, int, Any], ...]  # (index, subindex, od variable) per entry
+    targets: tuple[tuple[int, int, ODVariable], ...]  # (index, subindex, od variable) per entry
 
 
 class _SyncConsumer:
@@ -141,11 +140,6 @@ class _SyncConsumer:
             return 0
         self.count = counter = self.count % OWN_SYNC_CYCLE + 1
         return counter
-
-
-def _od_variable(od: Any, entry: PdoEntry) -> Any:
-    obj = od[entry.index]
-    return obj if isinstance(obj, ODVariable) else obj[entry.subindex]
 
 
 class PdoExchange:
@@ -321,7 +315,10 @@ class PdoExchange:
             return _Rx(active, False, None, ())
         setpoint = codec.layouts[FRAME_NAMES[0]].pdo
         fast = setpoint is not None and layout.mapping == setpoint.mapping
-        targets = tuple((e.index, e.subindex, _od_variable(node.od, e)) for e in layout.entries)
+        targets = tuple(
+            (e.index, e.subindex, od_variable(node.od, e.index, e.subindex))
+            for e in layout.entries
+        )
         return _Rx(active, fast, layout, targets)
 
     # -- SYNC ---------------------------------------------------------------------------------
@@ -524,7 +521,9 @@ class PdoExchange:
             else:
                 msg = tx.msg
                 assert msg is not None
-                msg.data = data
+                # python-can types Message.data as bytearray; its interfaces read any bytes,
+                # and refilling with the codec's bytes copies nothing
+                msg.data = data  # type: ignore[assignment]
                 msg.dlc = len(data)
                 self._bus.send(msg)
         except can.CanError:
@@ -551,9 +550,9 @@ class PdoExchange:
                 else:
                     self._send(tx, fr[tx.frame] if tx.frame >= 0 else tx.build(fr))
         for cob, data in res.frames:
-            tx = due.get(cob)
-            if tx is not None:
-                self._send(tx, data)
+            held = due.get(cob)
+            if held is not None:
+                self._send(held, data)
         for event, spec in res.events:
             self._injected_event(event, spec, now)
 

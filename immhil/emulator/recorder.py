@@ -102,7 +102,11 @@ class Recorder:
         """
         drive = cycles.drive
         unit = drive.unit
-        s = drive.last_sample if counter else unit.sample()
+        if counter:
+            s = drive.last_sample
+            assert s is not None, "a SYNC row is recorded after that SYNC's answer"
+        else:
+            s = unit.sample()
         sp = cycles.take_setpoint() if latched else None
         self._row(
             (

@@ -359,6 +359,7 @@ class StopRamp:
         unit = drive.unit
         unit.quick_stop()
         sample = drive.last_sample
+        assert sample is not None, "called after the SYNC's answer, which sampled the plant"
         if not unit.enabled or (
             abs(sample.n_p) <= self._n_stop and abs(sample.n_demand) <= self._n_stop
         ):

@@ -20,7 +20,8 @@ from __future__ import annotations
 
 from immhil.bus.cia402 import STATUSWORD_OPERATION_ENABLED
 from immhil.bus.codec import DriveFrames, FrameCodec
-from immhil.plant.drive import InjectionUnit
+from immhil.config import MachineParams, MoldParams
+from immhil.plant.drive import InjectionUnit, Sample
 
 
 class DriveEmulation:
@@ -42,8 +43,8 @@ class DriveEmulation:
 
     def __init__(
         self,
-        machine: object,
-        mold: object,
+        machine: MachineParams,
+        mold: MoldParams,
         codec: FrameCodec,
         x_start: float,
         *,
@@ -63,7 +64,8 @@ class DriveEmulation:
         """SYNC number at which each received setpoint was latched (in order of arrival)."""
         self.missed_latches = 0
         """SYNCs at which no new setpoint had arrived (the last one was held)."""
-        self.last_sample = None
+        self.last_sample: Sample | None = None
+        """The true sample of the last SYNC (None before the first)."""
 
     def sync(self, counter: int) -> DriveFrames:
         """SYNC ``k``: advance, sample and encode, then latch the pending setpoint."""
