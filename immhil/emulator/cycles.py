@@ -100,7 +100,8 @@ class InjectionCycles:
         return seed
 
     def warm_up(self, x_start: float) -> None:
-        """Load the compiled plant code now (about 1 s), not at the first SYNC."""
+        """Load the compiled plant code now, not at the first SYNC (how long that takes:
+        docs/realtime.md, "The default arrangement")."""
         spare = DriveEmulation(self.machine, self.mold, self.codec, x_start)
         spare.sync(1)
         _ = spare.unit.q_no

@@ -140,8 +140,9 @@ class FakeInverter:
     poll_window_s
         After each frame, :meth:`serve` polls the bus without blocking for this long [s]
         before it blocks again (0: never polls): a busy poll while the SYNCs come saves the
-        wake-up of a blocked process (0.2-0.4 ms on a virtual machine), and burns the CPU
-        only then. Only with a CPU of its own (:func:`immhil.rt.decide`).
+        wake-up of a blocked process (its cost on a virtual machine: docs/realtime.md, "The
+        default arrangement"), and burns the CPU only then. Only with a CPU of its own
+        (:func:`immhil.rt.decide`).
     faults
         A :class:`immhil.config.FaultPlan` to inject (:mod:`immhil.emulator.faults`), or None.
     fault_log
