@@ -80,9 +80,10 @@ class VelocityBoundPoint(enum.Enum):
     velocity at the start of stage j, ``x_s,j-1``. (26) as printed compares it with
     ``v_s^d(x_s,j)``, the profile one stage further on. Where the profile falls with
     position, that bound is stricter than the profile by ``|dv_s^d/dx_s| |v_s| T_p``, and the
-    screw runs that much below ``v_s^d``: 4 mm/s in the 110 -> 60 mm/s ramp of
-    ``form-injection`` (slope 5 1/s, 80 mm/s, T_p = 10 ms), measured in
-    ``tests/test_mpc.py::test_velocity_bound_at_the_stage_start_removes_the_ramp_lag``.
+    screw runs that much below ``v_s^d`` (in the 110 -> 60 mm/s ramp of ``form-injection``:
+    slope 5 1/s, 80 mm/s, T_p = 10 ms). The lag measured with each choice: docs/mpc.md,
+    "Where (26) evaluates the velocity profile"
+    (``tests/test_mpc.py::test_velocity_bound_at_the_stage_start_removes_the_ramp_lag``).
     """
 
     STAGE_START = "stage_start"
