@@ -5,11 +5,12 @@ view made by slicing or ``reshape`` shares its parent's. Numba increments and de
 count whenever a view is bound, passed or goes out of scope: a call into the runtime with an
 atomic add each time (``NRT_incref``, ``NRT_decref``). The MPC's kernel
 (:func:`immhil.control.mpc.mpc_core`) makes some 40 views of its two buffers and passes them
-through the whole iteration; its machine code held some 1150 such calls, and they were a third
-of the step (measured on the form-injection cycle, ``tools/ab_mpc.py``, 8 rounds: median
-11.4 -> 7.2 us, p99 29.8 -> 18.4 us, the same iterates bit for bit; docs/mpc.md). The plant's
-cycle (:func:`immhil.plant.drive.advance_cycle`, 8 arrays, the rows of its RK4 scratch) went
-from 2.84 to 1.32 us.
+through the whole iteration; its machine code was full of such calls, and they were a large
+part of the step, as were the counts in the plant's cycle
+(:func:`immhil.plant.drive.advance_cycle`, 8 arrays, the rows of its RK4 scratch). The count of
+calls, the step times before and after (``tools/ab_mpc.py``, the same iterates bit for bit) and
+the plant cycle's: docs/mpc.md, item 7 of "Two iteration schemes" and the table of the views
+without reference counts in "Step time".
 
 :func:`unowned` returns the same array (data, shape, strides) with no meminfo and no parent.
 Its views then have none either, and numba's runtime skips the count of an array without one
