@@ -387,10 +387,10 @@ def off_the_inverter(placement: Placement) -> Iterator[list[str]]:
 
     The gateway's other threads (the log writer, the memory sampler of the soak) are
     SCHED_OTHER like the fake inverter's poller: on its CPU the scheduler hands them slices of
-    several milliseconds, in which the fake inverter answers no SYNC. Measured: a soak of 10
-    minutes with the log writer free to run on CPU 0 stopped once (tpdo_loss: the answers of
-    8 SYNCs came at once, 8 ms late, without an injected fault; docs/realtime.md). Off it they
-    run on the gateway's CPU while its loop (SCHED_FIFO) waits for the next SYNC. Nothing
+    several milliseconds, in which the fake inverter answers no SYNC: soaks with the log
+    writer free to run on the fake inverter's CPU stopped on ``tpdo_loss`` without an injected
+    fault (the soaks and the late answers: docs/realtime.md, "The default arrangement"). Off
+    it they run on the gateway's CPU while its loop (SCHED_FIFO) waits for the next SYNC. Nothing
     changes when the fake inverter does not poll on a CPU of its own (one CPU, ``--block``,
     no pinning) or the affinity set has no other CPU.
 
