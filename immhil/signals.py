@@ -13,7 +13,8 @@ SIGTERM), as a shell reports a process killed by that signal; of the first signa
 the signals arrived. CPython runs the Python handlers of signals that are pending together in
 the order of their numbers, not of their arrival (SIGINT before SIGTERM): signals that come
 while the main thread is in a long C call (a numba kernel, or a thread the host descheduled)
-are all pending when it returns. CI saw SIGTERM, SIGINT, SIGTERM 3 ms apart end a run with 130.
+are all pending when it returns; CI saw a run end with the wrong status that way (docs/design.md
+section 5).
 The arrival order is what CPython's C handler writes, at each delivery, to the wakeup file
 descriptor (:func:`signal.set_wakeup_fd`); :func:`stop_on_signals` installs one and reads the
 first signal from it.
