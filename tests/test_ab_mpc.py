@@ -5,16 +5,13 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
-from tooling import load_tool
 
 from immhil.config import load_controller
 from immhil.control import mpc
-
-_tool = load_tool
+from tools import ab_mpc as ab
 
 
 def test_both_versions_run_the_same_cycle_in_turn_and_the_tree_is_restored() -> None:
-    ab = _tool("ab_mpc")
     seen = []
 
     class Spy:
@@ -39,7 +36,6 @@ def test_both_versions_run_the_same_cycle_in_turn_and_the_tree_is_restored() -> 
 
 
 def test_a_missing_file_is_a_usage_error(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
-    ab = _tool("ab_mpc")
     with pytest.raises(SystemExit) as e:
         ab.main(["--a", str(tmp_path / "nope.py")])
     assert e.value.code == 2
@@ -49,7 +45,6 @@ def test_a_missing_file_is_a_usage_error(tmp_path: Path, capsys: pytest.CaptureF
 def test_a_version_is_loaded_as_a_module_of_its_own() -> None:
     """The tree's own mpc.py loaded as version A: another module with the same interface
     (loading compiles nothing; numba compiles on the first call)."""
-    ab = _tool("ab_mpc")
     a = ab.load_version(Path(mpc.__file__))
     assert a is not mpc and a.MPCController is not mpc.MPCController
     assert a.MPCStepInfo.__dataclass_params__.frozen

@@ -5,6 +5,7 @@
 * At most 12 top-level modules in ``immhil/``.
 * No function over 120 lines outside the numba kernels and the argparse tree.
 * Nothing in the repository cites a file outside it.
+* The package never imports ``tools`` (the benchmarks are not shipped).
 """
 
 from __future__ import annotations
@@ -87,6 +88,26 @@ def test_the_import_check_sees_function_local_imports():
     tree = ast.parse("def f():\n    from immhil.cli import main\n    import immhil.gateway.loop\n")
     assert _imported_units(tree) == {"cli", "gateway"}
     assert _imported_units(ast.parse("from immhil import units, rt\n")) == {"units", "rt"}
+
+
+def _imported_modules(tree: ast.AST) -> set[str]:
+    """Every module name a module imports (anywhere in it)."""
+    out: set[str] = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            out.update(a.name for a in node.names)
+        elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+            out.add(node.module)
+    return out
+
+
+def test_the_package_never_imports_the_tools():
+    wrong = [
+        str(path.relative_to(ROOT))
+        for path in _modules()
+        if any(m.split(".")[0] == "tools" for m in _imported_modules(ast.parse(path.read_text())))
+    ]
+    assert not wrong, f"tools/ is not shipped, yet imported by: {wrong}"
 
 
 def test_at_most_twelve_top_level_modules():

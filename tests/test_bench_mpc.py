@@ -3,30 +3,14 @@
 from __future__ import annotations
 
 import dataclasses
-import importlib.util
 import json
-import sys
-from pathlib import Path
-from types import ModuleType
 
 import numpy as np
 import pytest
 
 from immhil.config import IterationScheme, load_controller, load_machine, load_mold, load_scenario
 from immhil.control import mpc
-
-TOOL = Path(__file__).resolve().parent.parent / "tools" / "bench_mpc.py"
-
-
-@pytest.fixture(scope="module")
-def bench() -> ModuleType:
-    """tools/bench_mpc.py imported as a module (tools/ is not a package)."""
-    spec = importlib.util.spec_from_file_location("bench_mpc", TOOL)
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    sys.modules["bench_mpc"] = module
-    spec.loader.exec_module(module)
-    return module
+from tools import bench_mpc as bench
 
 
 @pytest.fixture(scope="module")
@@ -48,7 +32,7 @@ def _replay(ocp: object, T_warm: np.ndarray) -> np.ndarray:
     return T
 
 
-def test_json_report_keys_and_ranges(bench: ModuleType, capsys: pytest.CaptureFixture) -> None:
+def test_json_report_keys_and_ranges(capsys: pytest.CaptureFixture) -> None:
     assert bench.main(["--steps", "12", "--json", "--horizon", "12"]) == 0
     s = json.loads(capsys.readouterr().out)
     assert set(s) >= {"step_us", "iterations", "gap", "N"}
@@ -64,14 +48,14 @@ def test_json_report_keys_and_ranges(bench: ModuleType, capsys: pytest.CaptureFi
     assert 1 <= s["iterations"]["max"] <= load_controller("mpc").mpc.N_it
 
 
-def test_bad_horizon_is_one_line_error(bench: ModuleType, capsys: pytest.CaptureFixture) -> None:
+def test_bad_horizon_is_one_line_error(capsys: pytest.CaptureFixture) -> None:
     with pytest.raises(SystemExit):
         bench.main(["--horizon", "2", "--steps", "1"])
     err = capsys.readouterr().err.strip().splitlines()[-1]
     assert "Gamma_vs_stages" in err and "N = 2" in err
 
 
-def test_reference_is_a_converged_optimum(bench: ModuleType, setup: tuple) -> None:
+def test_reference_is_a_converged_optimum(setup: tuple) -> None:
     """From its own optimum the reference stays put (gap 0), and never beats it the MPC."""
     rows = []
 
@@ -94,7 +78,7 @@ def test_reference_is_a_converged_optimum(bench: ModuleType, setup: tuple) -> No
     assert g[0, 0] <= 1e-3 * abs(g[0, 1])
 
 
-def test_reference_solves_the_controllers_clipped_ocp(bench: ModuleType, setup: tuple) -> None:
+def test_reference_solves_the_controllers_clipped_ocp(setup: tuple) -> None:
     """On steps with c_no_hat < 0 the snapshot carries c_no = 0, as the controller used: the
     controller's own solver replayed on the snapshot reproduces its solution bit for bit,
     with the unclipped estimate it does not."""
@@ -123,7 +107,7 @@ def test_reference_solves_the_controllers_clipped_ocp(bench: ModuleType, setup: 
 
 
 def test_production_mpc_converges_on_every_step_of_the_cycle(
-    bench: ModuleType, capsys: pytest.CaptureFixture
+    capsys: pytest.CaptureFixture,
 ) -> None:
     """Issue 16: on the whole form-injection cycle (start-up at k = 0, the pressure limit,
     switch-over, packing) the production controller's cost is within 1e-3 of the optimum of
@@ -138,7 +122,7 @@ def test_production_mpc_converges_on_every_step_of_the_cycle(
 
 
 def test_papers_iteration_stays_selectable_and_misses_the_optimum(
-    bench: ModuleType, capsys: pytest.CaptureFixture
+    capsys: pytest.CaptureFixture,
 ) -> None:
     """App. B as printed (``--iteration paper --jacobians frozen``) is kept for comparison: its
     fixed point is not the OCP's optimum, so some steps end with a first-stage torque more

@@ -2,10 +2,7 @@
 
 from __future__ import annotations
 
-import importlib.util
-import sys
 from pathlib import Path
-from types import ModuleType
 
 import canopen
 import cantools
@@ -14,20 +11,9 @@ from canopen.objectdictionary import datatypes as dt
 
 from immhil.bus.codec import FrameCodec, default_devices_dir, load_device
 from immhil.errors import ConfigError
+from tools import eds2dbc
 
 DEVICES = default_devices_dir()
-TOOL = DEVICES.parent / "tools" / "eds2dbc.py"
-
-
-@pytest.fixture(scope="module")
-def eds2dbc() -> ModuleType:
-    """tools/eds2dbc.py imported as a module (tools/ is not a package)."""
-    spec = importlib.util.spec_from_file_location("eds2dbc", TOOL)
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    sys.modules["eds2dbc"] = module
-    spec.loader.exec_module(module)
-    return module
 
 
 @pytest.fixture(scope="module")
@@ -38,7 +24,7 @@ def committed_dbc() -> cantools.database.can.Database:
 # -- the DBC is derived from the EDS ------------------------------------------------------------
 
 
-def test_committed_dbc_equals_the_one_derived_from_the_eds(eds2dbc, committed_dbc) -> None:
+def test_committed_dbc_equals_the_one_derived_from_the_eds(committed_dbc) -> None:
     regenerated = eds2dbc.build_database(eds2dbc.load_devices())
     assert eds2dbc.compare_databases(regenerated, committed_dbc) == []
     # and the comparison is not vacuous: it covers every message and signal
@@ -46,7 +32,7 @@ def test_committed_dbc_equals_the_one_derived_from_the_eds(eds2dbc, committed_db
     assert sum(len(m.signals) for m in committed_dbc.messages) == 22
 
 
-def test_regenerated_dbc_text_round_trips_through_cantools(eds2dbc, tmp_path: Path) -> None:
+def test_regenerated_dbc_text_round_trips_through_cantools(tmp_path: Path) -> None:
     out = tmp_path / "out.dbc"
     assert eds2dbc.main(["-o", str(out)]) == 0
     again = cantools.database.load_file(str(out))
@@ -54,7 +40,7 @@ def test_regenerated_dbc_text_round_trips_through_cantools(eds2dbc, tmp_path: Pa
     assert eds2dbc.main(["--check", "-o", str(out)]) == 0
 
 
-def test_comparison_detects_a_changed_signal(eds2dbc, committed_dbc) -> None:
+def test_comparison_detects_a_changed_signal(committed_dbc) -> None:
     text = (DEVICES / "immhil.dbc").read_text()
     changed = text.replace(
         "SG_ velocity_actual_value : 16|32@1- (0.01,0)",
@@ -65,7 +51,7 @@ def test_comparison_detects_a_changed_signal(eds2dbc, committed_dbc) -> None:
     assert any("velocity_actual_value: scale" in d for d in diffs)
 
 
-def test_check_mode_reports_a_stale_dbc(eds2dbc, tmp_path: Path) -> None:
+def test_check_mode_reports_a_stale_dbc(tmp_path: Path) -> None:
     stale = tmp_path / "stale.dbc"
     stale.write_text((DEVICES / "immhil.dbc").read_text().replace('"rpm"', '"1/min"', 1))
     assert eds2dbc.main(["--check", "-o", str(stale)]) == 1

@@ -106,6 +106,7 @@ def test_wheel_holds_the_packages_and_the_shipped_files(tmp_path: Path) -> None:
         assert not missing, f"not in the wheel: {sorted(missing)}"
     modules = {p.relative_to(ROOT).as_posix() for p in (ROOT / "immhil").rglob("*.py")}
     assert not modules - names, f"modules not in the wheel: {sorted(modules - names)}"
+    assert not [n for n in names if n.startswith("tools/")], "the benchmarks are not shipped"
     assert "immhil/py.typed" in names
     assert "immhil_unix = immhil.bus.unixcan:UnixCanBus" in entry_points
     assert "immhil = immhil.cli:main" in entry_points

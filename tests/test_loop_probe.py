@@ -5,21 +5,14 @@ from __future__ import annotations
 
 import subprocess
 import sys
-from types import ModuleType
+from pathlib import Path
 
 import numpy as np
 import pytest
-from tooling import TOOLS, load_tool
+
+from tools import bench_loop, loop_probe
 
 T = 1e-3
-
-
-_load = load_tool
-
-
-@pytest.fixture(scope="module")
-def probe() -> ModuleType:
-    return _load("loop_probe")
 
 
 def _run(n: int) -> dict:
@@ -31,17 +24,17 @@ def _run(n: int) -> dict:
     }  # fmt: skip
 
 
-def test_healthy_cycles_count_nothing(probe):
-    r = probe.count_cycles([_run(101)])
+def test_healthy_cycles_count_nothing():
+    r = loop_probe.count_cycles([_run(101)])
     assert r["cycles"] == 100  # the first cycle of a run is left out
     for key in ("misses", "late_rpdo", "late_tpdo", "timeout_tpdo", "late_sync"):
         assert r[f"{key}_per_1e4"] == 0.0
     assert r["sync_to_rpdo_us"]["p99"] == pytest.approx(100.0)
     assert r["sync_jitter_us_p99"] == pytest.approx(0.0, abs=1e-3)
-    assert set(probe.KEYS) <= set(r)
+    assert set(loop_probe.KEYS) <= set(r)
 
 
-def test_each_kind_is_counted_apart_and_a_miss_is_a_cycle(probe):
+def test_each_kind_is_counted_apart_and_a_miss_is_a_cycle():
     run = _run(11)
     run["answer_us"][2] = np.nan  # held, nothing came later: a time-out
     run["answer_us"][3] = np.nan  # held, its TPDOs came in a later cycle: late
@@ -53,7 +46,7 @@ def test_each_kind_is_counted_apart_and_a_miss_is_a_cycle(probe):
     run["sync_s"][7] += 0.3e-3  # a little late: no late SYNC, RPDO still in time
     run["answer_us"][8] = np.nan  # held and RPDO late: one miss, counted under both kinds
     run["rpdo_us"][8] = 1100.0
-    r = probe.count_cycles([run], skip_first=0)
+    r = loop_probe.count_cycles([run], skip_first=0)
     c = r["counts"]
     assert c["timeout_tpdo"] == 2  # cycles 2 and 8
     assert c["late_tpdo"] == 1
@@ -67,22 +60,22 @@ def test_each_kind_is_counted_apart_and_a_miss_is_a_cycle(probe):
     assert r["sync_to_tpdo_us"]["p50"] == pytest.approx(50.0)
 
 
-def test_jitter_is_per_run_not_across_runs(probe):
+def test_jitter_is_per_run_not_across_runs():
     a, b = _run(50), _run(50)
     for k in ("slot_s", "sync_s"):
         b[k] += 7.0  # the next shot starts seconds later
     b["sync_s"][20] += 0.2e-3  # one SYNC 200 us late: two periods off by 200 us
-    r = probe.count_cycles([a, b])
+    r = loop_probe.count_cycles([a, b])
     assert r["cycles"] == 98
     assert r["sync_jitter_us_p99"] == pytest.approx(200.0, rel=0.05)
     assert r["late_sync_per_1e4"] == 0.0
 
 
-def test_the_threshold_of_a_late_sync(probe):
+def test_the_threshold_of_a_late_sync():
     run = _run(3)
-    run["sync_s"][1] += probe.LATE_SYNC_S * 0.99
-    run["sync_s"][2] += probe.LATE_SYNC_S * 1.01
-    f = probe.classify(**run)
+    run["sync_s"][1] += loop_probe.LATE_SYNC_S * 0.99
+    run["sync_s"][2] += loop_probe.LATE_SYNC_S * 1.01
+    f = loop_probe.classify(**run)
     assert f["late_sync"].tolist() == [False, False, True]
 
 
@@ -97,7 +90,6 @@ class _Record:
 
 
 def test_loop_columns_recover_slot_answer_and_late_from_the_record():
-    bench = _load("bench_loop")
     n = 6
     slot = 5.0 + np.arange(n) * T
     sync = slot + np.array([0, 10, 0, 0, 600, 0]) * 1e-6
@@ -110,18 +102,17 @@ def test_loop_columns_recover_slot_answer_and_late_from_the_record():
     })  # fmt: skip
     # the TPDOs of cycle 2 (counter 3) came in cycle 3 (counter 4); counters 1..240
     stale = [(3, "0x181 echoes SYNC 3, not 4"), (3, "0x281 echoes SYNC 3, not 4")]
-    cols = bench.loop_columns(rec, stale, 240, T)
+    cols = bench_loop.loop_columns(rec, stale, 240, T)
     np.testing.assert_allclose(cols["slot_s"], slot, atol=1e-9)
     assert np.isnan(cols["answer_us"][2]) and np.isnan(cols["answer_us"][3])
     assert cols["answer_us"][1] == 70.0
     assert cols["late"].tolist() == [False, False, True, False, False, False]
-    c = bench.loop_probe.count_cycles([cols], skip_first=0)["counts"]
+    c = bench_loop.loop_probe.count_cycles([cols], skip_first=0)["counts"]
     assert (c["late_tpdo"], c["timeout_tpdo"], c["late_rpdo"], c["late_sync"]) == (1, 1, 1, 1)
     assert c["miss"] == 3  # 2, 3 (held), 4 (late SYNC -> RPDO after the next slot)
 
 
 def test_loop_columns_take_the_loops_own_timing_columns():
-    bench = _load("bench_loop")
     n = 4
     slot = 7.0 + np.arange(n) * T
     rec = _Record({
@@ -131,16 +122,15 @@ def test_loop_columns_take_the_loops_own_timing_columns():
         "slot_s": slot, "rx_complete": np.array([1, 0, 1, 1.0]),
         "tpdo_late": np.array([0, 1, 0, 0.0]),
     })  # fmt: skip
-    cols = bench.loop_columns(rec, [], 240, T)  # the stale events are not needed
+    cols = bench_loop.loop_columns(rec, [], 240, T)  # the stale events are not needed
     np.testing.assert_array_equal(cols["slot_s"], slot)
     assert np.isnan(cols["answer_us"][1]) and cols["answer_us"][2] == 60.0
     assert cols["late"].tolist() == [False, True, False, False]
-    c = bench.loop_probe.count_cycles([cols], skip_first=0)["counts"]
+    c = bench_loop.loop_probe.count_cycles([cols], skip_first=0)["counts"]
     assert (c["miss"], c["late_tpdo"], c["timeout_tpdo"]) == (1, 1, 0)
 
 
 def test_a_stale_frame_across_the_counter_wrap_marks_the_right_cycle():
-    bench = _load("bench_loop")
     n = 4
     slot = np.arange(n) * T
     rec = _Record({
@@ -148,18 +138,18 @@ def test_a_stale_frame_across_the_counter_wrap_marks_the_right_cycle():
         "slack_us": np.full(n, 900.0), "fresh": np.array([1, 0, 0, 1.0]),
         "rx_latency_us": np.array([50.0, 0.0, 0.0, 50.0]),
     })  # fmt: skip
-    cols = bench.loop_columns(rec, [(3, "0x181 echoes SYNC 240, not 2")], 240, T)
+    cols = bench_loop.loop_columns(rec, [(3, "0x181 echoes SYNC 240, not 2")], 240, T)
     assert cols["late"].tolist() == [False, True, False, False]
 
 
-def test_a_short_probe_counts_every_cycle(probe):
+def test_a_short_probe_counts_every_cycle():
     from immhil import rt
 
     placement = rt.decide(
         rt.probe(), inverter_cpu=rt.ANY_CPU, inverter_poll=False, inverter_policy=rt.OTHER,
         gateway_cpu=rt.ANY_CPU, gateway_policy=rt.OTHER,
     )  # fmt: skip
-    r = probe.run_probe(0.3, placement)
+    r = loop_probe.run_probe(0.3, placement)
     assert r["cycles"] == 299
     c = r["counts"]
     assert c["incomplete"] == c["late_tpdo"] + c["timeout_tpdo"]
@@ -167,11 +157,16 @@ def test_a_short_probe_counts_every_cycle(probe):
     assert "blocks" in r["placement"]
 
 
-def test_bad_options_give_one_line():
+ROOT = Path(loop_probe.__file__).resolve().parents[1]
+
+
+@pytest.mark.parametrize("command", [["tools/loop_probe.py"], ["-m", "tools.loop_probe"]])
+def test_bad_options_give_one_line(command):
+    """As a script and as a module of the tools package, from the repository root."""
     for args in (["--slave-cpu", "x"], ["--seconds", "0"], ["--master-cpu", "99"]):
         p = subprocess.run(
-            [sys.executable, str(TOOLS / "loop_probe.py"), *args],
-            capture_output=True, text=True, timeout=60,
+            [sys.executable, *command, *args], cwd=ROOT, capture_output=True, text=True,
+            timeout=60,
         )  # fmt: skip
         assert p.returncode == 2, p.stderr
         assert "Traceback" not in p.stderr

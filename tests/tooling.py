@@ -1,28 +1,13 @@
-"""What the tests start: the scripts under tools/ as modules (tools/ is not a package), and
-python-can's own logger as a process."""
+"""What the tests start as a process: python-can's own logger. (The tools under tools/ are a
+package: the tests import them as ``tools.<name>``, the repository root being on the path by
+pyproject's ``pythonpath``.)"""
 
 from __future__ import annotations
 
-import importlib.util
 import signal
 import subprocess
 import sys
 from pathlib import Path
-from types import ModuleType
-
-TOOLS = Path(__file__).resolve().parent.parent / "tools"
-
-
-def load_tool(name: str) -> ModuleType:
-    """``tools/<name>.py`` imported once as the module ``name``."""
-    if name in sys.modules:
-        return sys.modules[name]
-    spec = importlib.util.spec_from_file_location(name, TOOLS / f"{name}.py")
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[name] = module
-    spec.loader.exec_module(module)
-    return module
 
 
 def _interruptible() -> None:

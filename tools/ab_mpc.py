@@ -24,19 +24,14 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
+if not __package__:  # run as ``python tools/X.py``: import the tools as ``python -m`` does
+    sys.path[0] = str(Path(__file__).resolve().parents[1])
+
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-import bench_mpc  # noqa: E402  (the closed loop of the MPC benchmark)
-
-from immhil.config import (  # noqa: E402
-    JacobianMode,
-    load_controller,
-    load_machine,
-    load_mold,
-    load_scenario,
-)
-from immhil.control import mpc as tree_mpc  # noqa: E402
+from immhil.config import JacobianMode, load_controller, load_machine, load_mold, load_scenario
+from immhil.control import mpc as tree_mpc
+from tools import bench_mpc  # the closed loop of the MPC benchmark
 
 
 def load_version(path: Path) -> object:

@@ -36,7 +36,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import importlib.util
 import json
 import multiprocessing as mp
 import re
@@ -45,7 +44,9 @@ import sys
 import tempfile
 import time
 from pathlib import Path
-from types import ModuleType
+
+if not __package__:  # run as ``python tools/X.py``: import the tools as ``python -m`` does
+    sys.path[0] = str(Path(__file__).resolve().parents[1])
 
 import can
 import numpy as np
@@ -57,22 +58,8 @@ from immhil.gateway.bringup import Gateway
 from immhil.gateway.hil import FakeInverterProcess, open_gateway_buses
 from immhil.gateway.loop import LoopOptions
 from immhil.rt import Placement, realtime
+from tools import loop_probe  # its counting and its probe
 
-
-def _load_probe() -> ModuleType:
-    """tools/loop_probe.py (tools/ is not a package): its counting and its probe."""
-    if "loop_probe" in sys.modules:
-        return sys.modules["loop_probe"]
-    path = Path(__file__).resolve().parent / "loop_probe.py"
-    spec = importlib.util.spec_from_file_location("loop_probe", path)
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    sys.modules["loop_probe"] = module
-    spec.loader.exec_module(module)
-    return module
-
-
-loop_probe = _load_probe()
 POLL_SHARE = 0.5
 OWN_COUNTS = ("tpdo_timeouts", "tpdo_late", "rpdo_late", "sync_late")
 """The loop's own timing counts (``CycleStats``) besides ``deadline_misses``."""
