@@ -5,7 +5,8 @@
 * At most 12 top-level modules in ``immhil/``.
 * No function over 120 lines outside the numba kernels and the argparse tree.
 * Nothing in the repository cites a file outside it.
-* The package never imports ``tools`` (the benchmarks are not shipped).
+* The package never imports ``tools`` (the benchmarks are not shipped), and the tools compute
+  their statistics in one module, ``tools/stats.py``.
 """
 
 from __future__ import annotations
@@ -108,6 +109,21 @@ def test_the_package_never_imports_the_tools():
         if any(m.split(".")[0] == "tools" for m in _imported_modules(ast.parse(path.read_text())))
     ]
     assert not wrong, f"tools/ is not shipped, yet imported by: {wrong}"
+
+
+_PERCENTILES = {"percentile", "nanpercentile", "quantile", "nanquantile"}
+
+
+def test_the_tools_compute_percentiles_only_in_tools_stats():
+    """One summary of samples (tools/stats.py): no tool computes a percentile of its own."""
+    wrong = []
+    for path in sorted((ROOT / "tools").glob("*.py")):
+        if path.name == "stats.py":
+            continue
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Attribute) and node.attr in _PERCENTILES:
+                wrong.append(f"{path.relative_to(ROOT)}:{node.lineno} {ast.unparse(node)}")
+    assert not wrong, "use tools.stats.summarize:\n" + "\n".join(wrong)
 
 
 def test_at_most_twelve_top_level_modules():

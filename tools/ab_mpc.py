@@ -32,6 +32,7 @@ import numpy as np
 from immhil.config import JacobianMode, load_controller, load_machine, load_mold, load_scenario
 from immhil.control import mpc as tree_mpc
 from tools import bench_mpc  # the closed loop of the MPC benchmark
+from tools.stats import summarize
 
 
 def load_version(path: Path) -> object:
@@ -59,15 +60,7 @@ def rounds(versions: dict[str, object], n: int, params: object) -> dict[str, lis
                 _, times, iters = bench_mpc.closed_loop(machine, sc, mold, params, seed=1)
             finally:
                 bench_mpc.mpc = tree_mpc
-            t = np.asarray(times)
-            out[name].append(
-                {
-                    "median": float(np.median(t)),
-                    "p99": float(np.percentile(t, 99)),
-                    "max": float(t.max()),
-                    "iterations": int(np.sum(iters)),
-                }
-            )
+            out[name].append({**summarize(times).as_dict(), "iterations": int(np.sum(iters))})
     return out
 
 

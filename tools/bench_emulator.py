@@ -34,16 +34,21 @@ import argparse
 import contextlib
 import json
 import logging
+import sys
 import tempfile
 import time
 from collections.abc import Callable
 from pathlib import Path
+
+if not __package__:  # run as ``python tools/X.py``: import the tools as ``python -m`` does
+    sys.path[0] = str(Path(__file__).resolve().parents[1])
 
 import can
 import numpy as np
 
 from immhil.config import load_machine, load_mold
 from immhil.emulator.inverter import FakeInverter
+from tools.stats import Summary, summarize
 
 SYNC_ID, RPDO_ID = 0x080, 0x201
 
@@ -224,17 +229,9 @@ WHAT_SERVE = ("SYNC -> third TPDO sent", "serve(SYNC) iteration", "serve(RPDO) i
 KEYS = ("sync_to_third_tpdo_us", "handle_sync_us", "handle_rpdo_us")
 
 
-def figures(a: np.ndarray) -> dict[str, dict[str, float]]:
-    """Median, p99 and max [us] of each column of :func:`measure`."""
-    out = {}
-    for i, key in enumerate(KEYS):
-        x = a[:, i]
-        x = x[np.isfinite(x)]
-        out[key] = {
-            "median": float(np.median(x)), "p99": float(np.percentile(x, 99)),
-            "max": float(x.max()), "n": int(x.size),
-        }  # fmt: skip
-    return out
+def figures(a: np.ndarray) -> dict[str, Summary]:
+    """The summary [us] of each column of :func:`measure` (its finite samples)."""
+    return {key: summarize(a[:, i]) for i, key in enumerate(KEYS)}
 
 
 def main() -> None:
@@ -264,7 +261,8 @@ def main() -> None:
     with contextlib.redirect_stdout(None) if args.json else contextlib.nullcontext():
         res = figures(measure(args.cycles, args.repeats, args.bus, args.record, args.feed))
     if args.json:
-        print(json.dumps({"bus": args.bus, "feed": args.feed, "record": args.record, **res}))
+        figs = {k: s.as_dict(("median", "p99", "max", "n")) for k, s in res.items()}
+        print(json.dumps({"bus": args.bus, "feed": args.feed, "record": args.record, **figs}))
         return
     extra = ", record CSV" if args.record else ""
     print(
@@ -272,11 +270,7 @@ def main() -> None:
         "(microseconds per SYNC)"
     )
     for what, key in zip(WHAT_SERVE if args.feed == "serve" else WHAT, KEYS, strict=True):
-        f = res[key]
-        print(
-            f"  {what:<26} median {f['median']:7.1f} us   p99 {f['p99']:7.1f} us"
-            f"   max {f['max']:8.1f} us   (n={f['n']})"
-        )
+        print(f"  {what:<26} {res[key].line(digits=1)}")
 
 
 if __name__ == "__main__":

@@ -59,6 +59,7 @@ from immhil.gateway.hil import FakeInverterProcess, open_gateway_buses
 from immhil.gateway.loop import LoopOptions
 from immhil.rt import Placement, realtime
 from tools import loop_probe  # its counting and its probe
+from tools.stats import summarize
 
 POLL_SHARE = 0.5
 OWN_COUNTS = ("tpdo_timeouts", "tpdo_late", "rpdo_late", "sync_late")
@@ -67,16 +68,8 @@ OWN_COUNTS = ("tpdo_timeouts", "tpdo_late", "rpdo_late", "sync_late")
 _STALE = re.compile(r"echoes SYNC (\d+), not (\d+)")
 
 
-def _stats(label: str, a: np.ndarray, unit: str = "us") -> None:
-    a = np.asarray(a, dtype=float)
-    a = a[np.isfinite(a)]
-    if a.size == 0:
-        print(f"  {label:<34} (no samples)")
-        return
-    print(
-        f"  {label:<34} median {np.median(a):8.1f} {unit}   p99 {np.percentile(a, 99):8.1f} "
-        f"{unit}   max {a.max():8.1f} {unit}   (n={a.size})"
-    )
+def _stats(label: str, a: np.ndarray) -> None:
+    print(f"  {label:<34} {summarize(a).line(digits=1)}")
 
 
 def _echo(cfg_name: str, channel: str | None) -> None:

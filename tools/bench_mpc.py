@@ -41,6 +41,10 @@ import json
 import sys
 import time
 from collections.abc import Callable, Sequence
+from pathlib import Path
+
+if not __package__:  # run as ``python tools/X.py``: import the tools as ``python -m`` does
+    sys.path[0] = str(Path(__file__).resolve().parents[1])
 
 import numpy as np
 from numba import njit
@@ -61,6 +65,7 @@ from immhil.control.riccati import RICCATI_OK, qp_cost, riccati_solve
 from immhil.emulator.sync import DriveEmulation
 from immhil.errors import ConfigError
 from immhil.gateway.decode import GatewayCodec
+from tools.stats import Summary, summarize
 
 REF_TOL = 1e-10
 """Convergence of the reference: ``max_j |dtau~_j|`` (normalised torque) of its last step."""
@@ -320,25 +325,21 @@ def riccati_us(ctrl: mpc.MPCController, blocks: int = 200, calls: int = 50) -> f
 
 def summary(times: list[float], iters: list[int], rec: GapRecorder | None, N: int) -> dict:
     """The JSON object of ``--json``."""
-    t = np.asarray(times)
     it = np.asarray(iters)
     out: dict = {
-        "step_us": {
-            "median": float(np.median(t)),
-            "p99": float(np.percentile(t, 99)),
-            "max": float(t.max()),
-        },
+        "step_us": summarize(times).as_dict(),
         "iterations": {"mean": float(it.mean()), "max": int(it.max())},
         "N": N,
-        "steps": int(t.size),
+        "steps": len(times),
     }
     if rec is not None and rec.rows:
         g = np.asarray(rec.rows)
+        tau0 = summarize(g[:, 2])
         out["gap"] = {
             "frac_cost_1e-3": float(np.mean(within(g[:, 0], g[:, 1], COST_RTOL[0]))),
             "frac_cost_1e-2": float(np.mean(within(g[:, 0], g[:, 1], COST_RTOL[1]))),
-            "tau0_nm_p99": float(np.percentile(g[:, 2], 99)),
-            "tau0_nm_max": float(g[:, 2].max()),
+            "tau0_nm_p99": tau0.p99,
+            "tau0_nm_max": tau0.max,
             "samples": len(g),
             "reference_unconverged": rec.unconverged,
             "reference_worse": rec.reference_worse,
@@ -346,11 +347,10 @@ def summary(times: list[float], iters: list[int], rec: GapRecorder | None, N: in
     return out
 
 
-def _print_human(s: dict, it: np.ndarray, params: object, name: str) -> None:
-    st = s["step_us"]
+def _print_human(s: dict, step: Summary, it: np.ndarray, params: object, name: str) -> None:
     m = params.mpc
     print(f"MPC controller step, {name}, N = {m.N}: {s['steps']} cycles (fill + pack)")
-    print(f"  median {st['median']:7.2f} us   p99 {st['p99']:7.2f} us   max {st['max']:8.2f} us")
+    print(f"  {step.line()}")
     hist = np.bincount(it)
     print("  iterations histogram: " + ", ".join(f"{i}: {c}" for i, c in enumerate(hist) if c))
     print(f"  iterations mean {s['iterations']['mean']:.2f}, max {s['iterations']['max']}")
@@ -416,7 +416,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.json:
         print(json.dumps(s))
     else:
-        _print_human(s, np.asarray(iters), params, f"scenario {sc.name}, mold {mold.name}")
+        where = f"scenario {sc.name}, mold {mold.name}"
+        _print_human(s, summarize(times), np.asarray(iters), params, where)
     return 0
 
 

@@ -12,13 +12,19 @@ stroke after JIT warm-up. Target (issue 2): median <= 10 us.
 from __future__ import annotations
 
 import argparse
+import sys
 import time
+from pathlib import Path
+
+if not __package__:  # run as ``python tools/X.py``: import the tools as ``python -m`` does
+    sys.path[0] = str(Path(__file__).resolve().parents[1])
 
 import numpy as np
 
 from immhil.config import load_machine, load_mold
 from immhil.plant.drive import InjectionUnit
 from immhil.units import MM, RPM
+from tools.stats import summarize
 
 
 def main() -> None:
@@ -41,16 +47,13 @@ def main() -> None:
         unit.advance()
         t[k] = clock() - t0
         unit.latch(-2000 * RPM if k % 1500 < 900 else 0.0)
-    us = t / 1e3
+    us = summarize(t / 1e3)
     print(
         f"plant + drive advance, 1 ms cycle, {machine.drive.substeps} RK4 substeps, "
         f"{args.cycles} cycles"
     )
-    print(
-        f"  median {np.median(us):7.2f} us   p99 {np.percentile(us, 99):7.2f} us   "
-        f"max {us.max():7.2f} us"
-    )
-    print(f"  share of a 1 ms cycle (median): {np.median(us) / 10:.2f} %")
+    print(f"  {us.line()}")
+    print(f"  share of a 1 ms cycle (median): {us.median / 10:.2f} %")
 
 
 if __name__ == "__main__":

@@ -15,12 +15,18 @@ import argparse
 import ctypes
 import ctypes.util
 import gc
+import sys
 import time
+from pathlib import Path
+
+if not __package__:  # run as ``python tools/X.py``: import the tools as ``python -m`` does
+    sys.path[0] = str(Path(__file__).resolve().parents[1])
 
 import numpy as np
 from numba import njit
 
 from immhil.control.riccati import RiccatiWorkspace, riccati_solve
+from tools.stats import summarize
 
 N_STAGES = 6
 N_STATES = 7
@@ -98,11 +104,7 @@ def make_qp(
 
 def summary(name: str, t_ns: np.ndarray) -> str:
     """One line with median, p99 and max in microseconds."""
-    us = t_ns / 1e3
-    return (
-        f"{name:<34s} median {np.median(us):7.3f} us   p99 {np.percentile(us, 99):7.3f} us   "
-        f"max {np.max(us):8.3f} us   (n={us.size})"
-    )
+    return f"{name:<34s} {summarize(t_ns / 1e3).line(digits=3)}"
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -25,22 +25,22 @@ import argparse
 import concurrent.futures as cf
 import multiprocessing
 import os
+import sys
 import time
+from pathlib import Path
+
+if not __package__:  # run as ``python tools/X.py``: import the tools as ``python -m`` does
+    sys.path[0] = str(Path(__file__).resolve().parents[1])
 
 import numpy as np
 
 from immhil.config import load_machine, load_mold, load_scenario
 from immhil.experiments.montecarlo import run_montecarlo, warm_worker
 from immhil.experiments.sim import build_controller, simulate
+from tools.stats import summarize
 
 SCENARIOS = ("form-injection", "melt-cushion-soft")
 CONTROLLERS = ("mpc", "soa")
-
-
-def _stats(x: list[float]) -> tuple[float, float, float]:
-    a = np.asarray(x)
-    p99 = float(np.percentile(a, 99)) if a.size >= 100 else float(a.max())
-    return float(np.median(a)), p99, float(a.max())
 
 
 def bench_cycle(scenario_name: str, controller: str, repeat: int, seed: int) -> dict:
@@ -57,16 +57,16 @@ def bench_cycle(scenario_name: str, controller: str, repeat: int, seed: int) -> 
         res = simulate(machine, mold, scenario, ctrl, seed=seed)
         walls.append(time.perf_counter() - t0)
     sim_t = res.metrics["cycles"] * machine.drive.T_s
-    med, p99, mx = _stats(walls)
+    s = summarize(walls)
     return {
         "scenario": scenario_name,
         "controller": controller,
         "sim_s": sim_t,
-        "median_s": med,
-        "p99_s": p99,
-        "max_s": mx,
-        "rtf": sim_t / med,
-        "rtf_worst": sim_t / mx,
+        "median_s": s.median,
+        "p99_s": s.p99 if s.n >= 100 else s.max,  # a p99 of fewer samples is interpolated
+        "max_s": s.max,
+        "rtf": sim_t / s.median,
+        "rtf_worst": sim_t / s.max,
         "completed": res.metrics["completed"],
     }
 

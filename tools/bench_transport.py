@@ -21,20 +21,25 @@ from __future__ import annotations
 
 import argparse
 import struct
+import sys
 import tempfile
 import time
+from pathlib import Path
+
+if not __package__:  # run as ``python tools/X.py``: import the tools as ``python -m`` does
+    sys.path[0] = str(Path(__file__).resolve().parents[1])
 
 import can
 import numpy as np
 
 from immhil.bus.unixcan import SLOT_FORMAT, UnixCanBus
+from tools.stats import Summary, summarize
 
 
-def _stats(label: str, a_us: np.ndarray) -> None:
-    print(
-        f"  {label:<44} median {np.median(a_us):7.2f} us   p99 {np.percentile(a_us, 99):7.2f} us"
-        f"   max {a_us.max():8.2f} us"
-    )
+def _stats(label: str, a_us: np.ndarray) -> Summary:
+    s = summarize(a_us)
+    print(f"  {label:<44} {s.line()}")
+    return s
 
 
 def send_cost(n_receivers: int, frames: int) -> np.ndarray:
@@ -111,10 +116,9 @@ def main() -> None:
     for n in (1, 2, 4):
         _stats(f"send, {n} receiver(s)", send_cost(n, args.frames))
     _stats("recv(0) of a buffered frame", recv_cost(args.frames))
-    skip = shared_ring_skip_cost(args.frames)
-    _stats("shared ring: skip a foreign frame", skip)
+    skip = _stats("shared ring: skip a foreign frame", shared_ring_skip_cost(args.frames))
     print(
-        f"  shared ring at 5 frames/ms: {np.median(skip) * 5000 / 1000:.2f} ms of CPU (GIL) per "
+        f"  shared ring at 5 frames/ms: {skip.median * 5000 / 1000:.2f} ms of CPU (GIL) per "
         "second for each filtered receiver; a ring per receiver: 0"
     )
 

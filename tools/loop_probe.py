@@ -56,9 +56,13 @@ import time
 from collections.abc import Iterable, Mapping
 from pathlib import Path
 
+if not __package__:  # run as ``python tools/X.py``: import the tools as ``python -m`` does
+    sys.path[0] = str(Path(__file__).resolve().parents[1])
+
 import numpy as np
 
 from immhil.rt import cpu_or_any
+from tools.stats import summarize
 
 T_S = 1e-3
 """SYNC period [s] (1 kHz)."""
@@ -124,13 +128,10 @@ def classify(
 
 
 def percentiles(a: np.ndarray) -> dict:
-    """p50, p99 and p99.9 of the finite values (None if there are none)."""
-    a = a[np.isfinite(a)]
-    if a.size == 0:
-        return {"p50": None, "p99": None, "p999": None}
-    p = np.percentile(a, [50, 99, 99.9])
-    return {"p50": round(float(p[0]), 1), "p99": round(float(p[1]), 1),
-            "p999": round(float(p[2]), 1)}  # fmt: skip
+    """p50 (the median), p99 and p99.9 of the finite values to 0.1 (None if there are none)."""
+    s = summarize(a)
+    figures = {"p50": s.median, "p99": s.p99, "p999": s.p999}
+    return {k: round(v, 1) if s.n else None for k, v in figures.items()}
 
 
 def count_cycles(
@@ -162,7 +163,7 @@ def count_cycles(
     def per(name: str) -> float | None:
         return round(counts.get(name, 0) / n * 1e4, 2) if n else None
 
-    jit = np.concatenate(jitter) if jitter else np.zeros(0)
+    jit = summarize(np.concatenate(jitter) if jitter else np.zeros(0))
     return {
         "sync_to_rpdo_us": percentiles(np.concatenate(rpdo) if rpdo else np.zeros(0)),
         "misses_per_1e4": per("miss"),
@@ -170,7 +171,7 @@ def count_cycles(
         "late_tpdo_per_1e4": per("late_tpdo"),
         "timeout_tpdo_per_1e4": per("timeout_tpdo"),
         "late_sync_per_1e4": per("late_sync"),
-        "sync_jitter_us_p99": round(float(np.percentile(jit, 99)), 1) if jit.size else None,
+        "sync_jitter_us_p99": round(jit.p99, 1) if jit.n else None,
         "misses_with_late_sync_per_1e4": per("misses_with_late_sync"),
         "sync_to_tpdo_us": percentiles(np.concatenate(answer) if answer else np.zeros(0)),
         "cycles": n,

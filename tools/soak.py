@@ -40,6 +40,9 @@ import time
 from collections import Counter
 from pathlib import Path
 
+if not __package__:  # run as ``python tools/X.py``: import the tools as ``python -m`` does
+    sys.path[0] = str(Path(__file__).resolve().parents[1])
+
 import numpy as np
 
 from immhil.bus.busconfig import load_bus
@@ -50,6 +53,7 @@ from immhil.gateway.hil import FakeInverterProcess, open_frame_tap, open_gateway
 from immhil.gateway.loop import LoopOptions, LoopResult
 from immhil.gateway.runlog import RunLogger
 from immhil.rt import off_the_inverter, realtime
+from tools.stats import summarize
 
 DAMAGING = {"tpdo_loss", "tpdo_late", "stale", "corrupt", "wrong_dlc"}
 
@@ -89,11 +93,10 @@ def _mem_line(label: str, t: np.ndarray, kb: np.ndarray) -> str:
         return float(np.median(kb[sel])) if sel.any() else float(kb[-1])
 
     early, mid, late = at(0.05), at(0.5), at(0.95)
-    mb = kb / 1024.0
     return (
-        f"  {label:<22} median {np.median(mb):7.1f} MB   p99 {np.percentile(mb, 99):7.1f} MB   "
-        f"max {mb.max():7.1f} MB   growth {(mid - early) / 1024.0:+.1f} MB in the first half, "
-        f"{(late - mid) / 1024.0:+.1f} MB in the second"
+        f"  {label:<22} {summarize(kb / 1024.0).line('MB', digits=1)}   growth "
+        f"{(mid - early) / 1024.0:+.1f} MB in the first half, {(late - mid) / 1024.0:+.1f} MB "
+        "in the second"
     )
 
 
