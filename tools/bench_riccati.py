@@ -127,8 +127,9 @@ def main(argv: list[str] | None = None) -> None:
     ts = np.zeros(2, dtype=np.int64)
     t_loop = np.zeros(n, dtype=np.int64)
 
-    # warm-up (compilation / cache load, caches, branch predictors)
-    _timed_loop(1000, t_loop, ts, *qp, args.r, *outs, aug)
+    # warm-up (compilation / cache load, caches, branch predictors); a buffer of its own: the
+    # njit loop does not check bounds, and t_loop holds only --calls entries
+    _timed_loop(1000, np.zeros(1000, dtype=np.int64), ts, *qp, args.r, *outs, aug)
     for _ in range(1000):
         riccati_solve(*qp, args.r, *outs, aug)
         ws.solve(*qp, args.r, augmented=aug)
