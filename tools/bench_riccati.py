@@ -1,10 +1,11 @@
 """Benchmark :func:`immhil.control.riccati.riccati_solve` for the application size N = 6, ns = 7.
 
 Times the solve after warm-up (a) inside a small njit loop, each call timed with
-``clock_gettime(CLOCK_MONOTONIC)`` through ctypes (about 20-30 ns of the figure is the clock
-itself), and (b) as individual Python calls of the njit function and of
-:meth:`RiccatiWorkspace.solve` (the real use: dispatch and array unboxing included), timed
-with ``time.perf_counter_ns``. Prints median, p99 and max in microseconds.
+``clock_gettime(CLOCK_MONOTONIC)`` through ctypes (the clock call is part of the figure), and
+(b) as individual Python calls of the njit function and of :meth:`RiccatiWorkspace.solve` (the
+real use: dispatch and array unboxing included), timed with ``time.perf_counter_ns`` (whose own
+cost the last line prints). Prints median, p99 and max in microseconds. docs/mpc.md gives the
+recursion's time inside the MPC step (``riccati_us_median``) as measured.
 
 Usage: ``python tools/bench_riccati.py [--calls 20000] [--seed 0] [--augmented]``
 """

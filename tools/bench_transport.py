@@ -14,7 +14,8 @@ Prints, each as median, p99 and max (microseconds, in one process, no wake-ups w
    at 5 frames per millisecond. With a ring per receiver, senders never write such frames into
    its ring (the filters are published), so it pays nothing.
 
-The one-way latency between two processes is in ``tools/bench_loop.py``.
+The one-way latency between two processes is in ``tools/bench_loop.py``. docs/design.md
+section 3.1 gives what these figures decided.
 """
 
 from __future__ import annotations

@@ -6,8 +6,8 @@ Usage::
 
 Runs the paper's validation families with both controllers (``immhil experiments``: Figs. 7-13
 in simulation) and the Monte-Carlo sensitivity study of Sec. IV-C (``immhil montecarlo``) for
-form injection (Tab. I) and both melt cushions (Tab. II), and writes ``results.md`` with the
-tables and the plots beside it into ``--out``. About two minutes on two cores.
+form injection (Tab. I) and both melt cushions (Tab. II), and writes ``README.md`` with the
+tables, the validation suite's ``results.md`` and the plots beside it into ``--out``.
 """
 
 from __future__ import annotations
