@@ -36,7 +36,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import importlib.util
 import json
 import multiprocessing as mp
 import re
@@ -45,7 +44,9 @@ import sys
 import tempfile
 import time
 from pathlib import Path
-from types import ModuleType
+
+if not __package__:  # run as ``python tools/X.py``: import the tools as ``python -m`` does
+    sys.path[0] = str(Path(__file__).resolve().parents[1])
 
 import can
 import numpy as np
@@ -59,22 +60,9 @@ from immhil.gateway.hil import FakeInverterProcess
 from immhil.gateway.loop import LoopOptions
 from immhil.gateway.session import Session
 from immhil.rt import Placement, realtime
+from tools import loop_probe  # its counting and its probe
+from tools.stats import summarize
 
-
-def _load_probe() -> ModuleType:
-    """tools/loop_probe.py (tools/ is not a package): its counting and its probe."""
-    if "loop_probe" in sys.modules:
-        return sys.modules["loop_probe"]
-    path = Path(__file__).resolve().parent / "loop_probe.py"
-    spec = importlib.util.spec_from_file_location("loop_probe", path)
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    sys.modules["loop_probe"] = module
-    spec.loader.exec_module(module)
-    return module
-
-
-loop_probe = _load_probe()
 POLL_SHARE = 0.5
 OWN_COUNTS = ("tpdo_timeouts", "tpdo_late", "rpdo_late", "sync_late")
 """The loop's own timing counts (``CycleStats``) besides ``deadline_misses``."""
@@ -82,16 +70,8 @@ OWN_COUNTS = ("tpdo_timeouts", "tpdo_late", "rpdo_late", "sync_late")
 _STALE = re.compile(r"echoes SYNC (\d+), not (\d+)")
 
 
-def _stats(label: str, a: np.ndarray, unit: str = "us") -> None:
-    a = np.asarray(a, dtype=float)
-    a = a[np.isfinite(a)]
-    if a.size == 0:
-        print(f"  {label:<34} (no samples)")
-        return
-    print(
-        f"  {label:<34} median {np.median(a):8.1f} {unit}   p99 {np.percentile(a, 99):8.1f} "
-        f"{unit}   max {a.max():8.1f} {unit}   (n={a.size})"
-    )
+def _stats(label: str, a: np.ndarray) -> None:
+    print(f"  {label:<34} {summarize(a).line(digits=1)}")
 
 
 def _echo(cfg_name: str, channel: str | None) -> None:

@@ -1,10 +1,11 @@
 """Benchmark :func:`immhil.control.riccati.riccati_solve` for the application size N = 6, ns = 7.
 
 Times the solve after warm-up (a) inside a small njit loop, each call timed with
-``clock_gettime(CLOCK_MONOTONIC)`` through ctypes (about 20-30 ns of the figure is the clock
-itself), and (b) as individual Python calls of the njit function and of
-:meth:`RiccatiWorkspace.solve` (the real use: dispatch and array unboxing included), timed
-with ``time.perf_counter_ns``. Prints median, p99 and max in microseconds.
+``clock_gettime(CLOCK_MONOTONIC)`` through ctypes (the clock call is part of the figure), and
+(b) as individual Python calls of the njit function and of :meth:`RiccatiWorkspace.solve` (the
+real use: dispatch and array unboxing included), timed with ``time.perf_counter_ns`` (whose own
+cost the last line prints). Prints median, p99 and max in microseconds. docs/mpc.md gives the
+recursion's time inside the MPC step (``riccati_us_median``) as measured.
 
 Usage: ``python tools/bench_riccati.py [--calls 20000] [--seed 0] [--augmented]``
 """
@@ -15,12 +16,18 @@ import argparse
 import ctypes
 import ctypes.util
 import gc
+import sys
 import time
+from pathlib import Path
+
+if not __package__:  # run as ``python tools/X.py``: import the tools as ``python -m`` does
+    sys.path[0] = str(Path(__file__).resolve().parents[1])
 
 import numpy as np
 from numba import njit
 
 from immhil.control.riccati import RiccatiWorkspace, riccati_solve
+from tools.stats import summarize
 
 N_STAGES = 6
 N_STATES = 7
@@ -98,11 +105,7 @@ def make_qp(
 
 def summary(name: str, t_ns: np.ndarray) -> str:
     """One line with median, p99 and max in microseconds."""
-    us = t_ns / 1e3
-    return (
-        f"{name:<34s} median {np.median(us):7.3f} us   p99 {np.percentile(us, 99):7.3f} us   "
-        f"max {np.max(us):8.3f} us   (n={us.size})"
-    )
+    return f"{name:<34s} {summarize(t_ns / 1e3).line(digits=3)}"
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -125,8 +128,9 @@ def main(argv: list[str] | None = None) -> None:
     ts = np.zeros(2, dtype=np.int64)
     t_loop = np.zeros(n, dtype=np.int64)
 
-    # warm-up (compilation / cache load, caches, branch predictors)
-    _timed_loop(1000, t_loop, ts, *qp, args.r, *outs, aug)
+    # warm-up (compilation / cache load, caches, branch predictors); a buffer of its own: the
+    # njit loop does not check bounds, and t_loop holds only --calls entries
+    _timed_loop(1000, np.zeros(1000, dtype=np.int64), ts, *qp, args.r, *outs, aug)
     for _ in range(1000):
         riccati_solve(*qp, args.r, *outs, aug)
         ws.solve(*qp, args.r, augmented=aug)
