@@ -16,16 +16,14 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from immhil.bus.codec import (
-    ABORT_NO_OBJECT,
-    ABORT_NOT_MAPPABLE,
-    ABORT_PDO_LENGTH,
     SENSOR_POSITION_ERROR,
     SENSOR_POSITION_OVERRANGE,
     SENSOR_PRESSURE_ERROR,
     SENSOR_PRESSURE_OVERRANGE,
     FrameCodec,
+)
+from immhil.bus.eds import (
     PdoMappingError,
-    compile_pdo,
     default_devices_dir,
     load_device,
 )
@@ -433,22 +431,6 @@ def test_cyclic_frames_are_compiled_pdo_layouts() -> None:
         tpdo1.unpack(data[:-1])
     with pytest.raises(FrameError):
         tpdo1.pack(0x10000, 0, 0)
-
-
-def test_compile_pdo_refuses_with_the_cia301_abort_codes() -> None:
-    od = load_device(DEVICES / "drive.eds", 1).od
-    for mapping, code in (
-        ((0x50000008,), ABORT_NO_OBJECT),
-        ((0x60760020,), ABORT_NOT_MAPPABLE),  # PDOMapping=0
-        ((0x606C0010,), ABORT_NOT_MAPPABLE),  # 16 bits of an INTEGER32
-        ((0x60410010,), ABORT_NOT_MAPPABLE),  # read-only object in an RPDO
-        ((0x60FF0020, 0x60FF0020, 0x60FF0020), ABORT_PDO_LENGTH),  # 96 bits
-    ):
-        with pytest.raises(PdoMappingError) as info:
-            compile_pdo(od, "RPDO", 1, mapping, cob_id=0x201)
-        assert info.value.abort_code == code, mapping
-    layout = compile_pdo(od, "TPDO", 3, (0x60410010, 0x60610008), cob_id=0x381)
-    assert (layout.name, layout.length, layout.struct_format()) == ("TPDO3", 3, "<Hb")
 
 
 def test_codec_from_a_chosen_mapping_without_echo() -> None:

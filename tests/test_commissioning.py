@@ -240,7 +240,7 @@ def _write_pressure_offset(chan, offset_bar):
     import canopen
 
     from immhil.bus.busconfig import load_bus, open_bus
-    from immhil.bus.codec import default_devices_dir
+    from immhil.bus.eds import default_devices_dir
 
     bus = open_bus(load_bus("local"), channel=chan)
     net = canopen.Network(bus)

@@ -27,7 +27,8 @@ from hilspy import wait_until
 
 from immhil.bus.busconfig import load_bus, open_bus
 from immhil.bus.cia402 import DriveState, state_from_statusword
-from immhil.bus.codec import FrameCodec, default_devices_dir
+from immhil.bus.codec import FrameCodec
+from immhil.bus.eds import default_devices_dir
 from immhil.emulator.fake_inverter import EMCY_COMMUNICATION, EMCY_SYNC_LENGTH, EMCY_SYNC_LOST
 from immhil.emulator.inverter import FakeInverter
 from immhil.units import RPM

@@ -12,7 +12,8 @@ import cantools
 import pytest
 from canopen.objectdictionary import datatypes as dt
 
-from immhil.bus.codec import FrameCodec, default_devices_dir, load_device
+from immhil.bus.codec import FrameCodec
+from immhil.bus.eds import default_devices_dir, load_device
 from immhil.errors import ConfigError
 
 DEVICES = default_devices_dir()

@@ -30,8 +30,9 @@ from hilspy import wait_until
 
 from immhil.bus.busconfig import load_bus, open_bus
 from immhil.bus.cia402 import DriveState, state_from_statusword
-from immhil.bus.codec import FrameCodec, default_devices_dir
+from immhil.bus.codec import FrameCodec
 from immhil.bus.cyclic import cyclic_io, raw_can_id
+from immhil.bus.eds import default_devices_dir
 from immhil.bus.unixcan import RAW_EFF_FLAG, RAW_ERR_FLAG, RAW_RTR_FLAG, direct_path
 from immhil.emulator.fake_inverter import (
     EMCY_PDO_LENGTH,

@@ -16,7 +16,7 @@ import pytest
 from hilspy import long_scenario
 
 from immhil.bus.busconfig import load_bus, vcan_available
-from immhil.bus.codec import default_devices_dir
+from immhil.bus.eds import default_devices_dir
 from immhil.commissioning.checks import drive_command
 from immhil.config import SafetyParams, load_machine, load_mold, load_scenario
 from immhil.experiments.sim import build_controller, simulate

@@ -17,7 +17,7 @@ from pathlib import Path
 import pytest
 
 from immhil.bus.busconfig import load_bus
-from immhil.bus.codec import default_devices_dir
+from immhil.bus.eds import default_devices_dir
 from immhil.config import available_configs, load_machine, resolve_config
 from immhil.config.files import CONFIGS_PACKAGE, DEVICES_PACKAGE, shipped_dir
 

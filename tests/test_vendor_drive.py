@@ -16,7 +16,7 @@ import pytest
 
 from immhil.bus.busconfig import load_bus
 from immhil.bus.cia402 import DriveState, state_from_statusword
-from immhil.bus.codec import default_devices_dir, load_device
+from immhil.bus.eds import default_devices_dir, load_device
 from immhil.cli import main as cli_main
 from immhil.config import load_machine, load_scenario
 from immhil.experiments.sim import build_controller
@@ -267,7 +267,7 @@ def test_a_mapping_that_reads_back_otherwise_is_a_drive_fault():
 
 
 def test_devices_are_found_by_a_shipped_name_or_a_directory(tmp_path, monkeypatch):
-    from immhil.bus.codec import default_devices_dir, resolve_devices_dir
+    from immhil.bus.eds import default_devices_dir, resolve_devices_dir
     from immhil.errors import ConfigError
 
     monkeypatch.chdir(tmp_path)  # no ./vendor here: the shipped one

@@ -36,8 +36,8 @@ tools ignore unknown keys. immhil therefore writes them the canopen way::
     Factor=0.01          ; physical value = raw * Factor
     Unit=rpm
 
-Both this tool and the frame codec (:func:`immhil.bus.codec.load_device`) read the EDS through
-canopen, so there is one parser. ``Factor`` becomes the DBC scale (offset is always 0),
+Both this tool and the frame codec read the EDS through :func:`immhil.bus.eds.load_device`
+(canopen), so there is one parser. ``Factor`` becomes the DBC scale (offset is always 0),
 ``Unit`` the DBC unit, ``LowLimit``/``HighLimit`` (raw) times ``Factor`` the signal's
 minimum/maximum (the codec saturates there), ``Description`` the signal comment. A ``%``
 unit on a torque object means percent of the motor rated torque 0x6076 (CiA 402 per mille
@@ -62,7 +62,7 @@ REPO = Path(__file__).resolve().parent.parent
 if str(REPO) not in sys.path:  # run as a script from a checkout
     sys.path.insert(0, str(REPO))
 
-from immhil.bus.codec import DeviceDescription, PdoLayout, load_device  # noqa: E402
+from immhil.bus.eds import DeviceDescription, PdoLayout, load_device  # noqa: E402
 from immhil.errors import ConfigError  # noqa: E402
 
 logger = logging.getLogger("eds2dbc")
@@ -222,7 +222,7 @@ def build_database(devices: Sequence[DeviceDescription]) -> Database:
     Parameters
     ----------
     devices
-        The device descriptions (see :func:`immhil.bus.codec.load_device`).
+        The device descriptions (see :func:`immhil.bus.eds.load_device`).
 
     Returns
     -------

@@ -7,9 +7,13 @@ unixcan
     sockets, one bus order for every listener (the default transport of tests and demo).
 errframes
     Error frames in SocketCAN's form (the receive overrun), made and recognised.
+eds
+    The EDS -> PDO compiler: :func:`~immhil.bus.eds.load_device` reads an EDS with canopen,
+    :func:`~immhil.bus.eds.compile_pdo` compiles a PDO mapping into one
+    :class:`~immhil.bus.eds.PdoLayout` (a precompiled struct); generic, no immhil frame in it.
 codec
-    :class:`~immhil.bus.codec.FrameCodec`: SI values <-> CANopen PDO bytes, compiled from the
-    EDS files in ``devices/``.
+    :class:`~immhil.bus.codec.FrameCodec`: SI values <-> the bytes of immhil's cyclic frames
+    (setpoint, drive and sensor TPDOs), built on the PDOs of ``devices/*.eds``.
 busconfig
     Bus YAML files (``configs/bus/*.yaml``): :func:`~immhil.bus.busconfig.load_bus`,
     :func:`~immhil.bus.busconfig.open_bus`.

@@ -94,7 +94,7 @@ def cmd_log(args: argparse.Namespace, out: Out) -> int:
     if args.decode:
         import cantools
 
-        from immhil.bus.codec import default_devices_dir
+        from immhil.bus.eds import default_devices_dir
 
         db = cantools.database.load_file(str(default_devices_dir() / "immhil.dbc"))
     # the handlers cover everything from the open to the summary: a signal at any point ends

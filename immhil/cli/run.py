@@ -185,7 +185,7 @@ def cmd_run(args: argparse.Namespace, out: Out) -> int:
     ctrl = build_controller(args.controller, machine, scenario)
     if args.drive_node == args.sensor_node:
         raise ConfigError("--drive-node and --sensor-node must differ", value=args.drive_node)
-    from immhil.bus.codec import resolve_devices_dir
+    from immhil.bus.eds import resolve_devices_dir
 
     devices = resolve_devices_dir(args.devices) if args.devices else None
     out_dir = Path(args.out) if args.out else None

@@ -20,7 +20,8 @@ import canopen
 import numpy as np
 
 from immhil.bus.busconfig import BusConfig, open_bus
-from immhil.bus.codec import FrameCodec, default_devices_dir
+from immhil.bus.codec import FrameCodec
+from immhil.bus.eds import default_devices_dir
 from immhil.bus.sdo import sdo_read, sdo_write
 from immhil.errors import ConfigError, DriveFault, FrameError
 

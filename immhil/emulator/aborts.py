@@ -6,7 +6,7 @@ import logging
 
 from canopen.sdo import SdoAbortedError
 
-from immhil.bus.codec import ABORT_NO_OBJECT, ABORT_NOT_MAPPABLE, ABORT_PDO_LENGTH
+from immhil.bus.eds import ABORT_NO_OBJECT, ABORT_NOT_MAPPABLE, ABORT_PDO_LENGTH
 
 __all__ = [
     "ABORT_DEVICE_STATE",

@@ -25,8 +25,9 @@ from typing import Any
 import can
 
 from immhil.bus.cia402 import DriveState, NmtService, cob_rpdo, cob_tpdo
-from immhil.bus.codec import FrameCodec, default_devices_dir
+from immhil.bus.codec import FrameCodec
 from immhil.bus.cyclic import cyclic_io, raw_can_id
+from immhil.bus.eds import default_devices_dir
 from immhil.bus.unixcan import RAW_EFF_FLAG, RAW_ERR_FLAG, RAW_ID_MASK, RAW_RTR_FLAG
 from immhil.emulator.cycles import InjectionCycles
 from immhil.emulator.emcy import EmcyCause

@@ -53,7 +53,7 @@ from immhil.bus.cia402 import (
     NmtStateMachine,
     NmtTransition,
 )
-from immhil.bus.codec import PdoLayout, PdoMappingError, compile_pdo, mapped_entry
+from immhil.bus.eds import PdoLayout, PdoMappingError, compile_pdo, mapped_entry
 from immhil.emulator.aborts import (
     ABORT_DEVICE_STATE,
     ABORT_PDO_LENGTH,

@@ -19,7 +19,7 @@ its synchronous TPDOs on its own SYNC with the sample of the drive's last one.
 
 TPDOs
 -----
-Each TPDO carries exactly its mapped objects (:class:`~immhil.bus.codec.PdoLayout`, compiled
+Each TPDO carries exactly its mapped objects (:class:`~immhil.bus.eds.PdoLayout`, compiled
 when the mapping is written, never per frame). A TPDO whose mapping is one of the frame
 codec's frames sends that frame's bytes (the hot path: no per-object work at all); any other
 mapping is built from precompiled slices of those frames (the objects sampled at that SYNC)
@@ -66,7 +66,8 @@ from canopen.objectdictionary import ODVariable
 from canopen.sdo import SdoAbortedError
 
 from immhil.bus.cia402 import DriveState
-from immhil.bus.codec import FRAME_NAMES, FrameCodec, PdoEntry, PdoLayout
+from immhil.bus.codec import FRAME_NAMES, FrameCodec
+from immhil.bus.eds import PdoEntry, PdoLayout
 from immhil.bus.unixcan import direct_path
 from immhil.config import FaultSpec
 from immhil.emulator.cycles import InjectionCycles

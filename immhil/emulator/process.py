@@ -203,7 +203,7 @@ def _serve(args, cfg, machine, mold, plan, timeout, overrides, stop, say) -> int
     """Open the bus, run the fake inverter until ``stop`` where :func:`placement_of` puts it,
     close; 0."""
     from immhil.bus.busconfig import open_bus
-    from immhil.bus.codec import resolve_devices_dir
+    from immhil.bus.eds import resolve_devices_dir
     from immhil.rt import apply
 
     placement = placement_of(args)

@@ -37,7 +37,8 @@ from immhil.bus.cia402 import (
     DriveState,
     state_from_statusword,
 )
-from immhil.bus.codec import FrameCodec, PdoLayout, default_devices_dir, load_device
+from immhil.bus.codec import FrameCodec
+from immhil.bus.eds import PdoLayout, default_devices_dir, load_device
 from immhil.bus.sdo import sdo_read, sdo_write, sdo_write_verify
 from immhil.errors import DriveFault
 from immhil.gateway.loop import CyclicLoop, LoopOptions, LoopResult
