@@ -18,7 +18,6 @@ import can
 import pytest
 from tooling import start_can_logger
 
-from immhil.bus import unixcan
 from immhil.bus.busconfig import load_bus, open_bus, vcan_available
 from immhil.bus.unixcan import (
     OVERRUN_ID,
@@ -29,9 +28,12 @@ from immhil.bus.unixcan import (
     UnixCanError,
     UnixCanInitializationError,
     UnixCanOperationError,
-    _unlink_files,
     channel_directory,
+    constants,
+    ring,
 )
+from immhil.bus.unixcan import bus as unixcan_bus
+from immhil.bus.unixcan.utils import unlink_files
 from immhil.errors import BusError, ConfigError
 
 Factory = Callable[..., UnixCanBus]
@@ -264,6 +266,14 @@ def _ids_until_empty(bus: UnixCanBus, path: str) -> list:
     return got
 
 
+def _stand_in(monkeypatch: pytest.MonkeyPatch, name: str, hook: object) -> None:
+    """Replace the word struct ``name`` of the transport (:mod:`immhil.bus.unixcan.constants`)
+    where the bus and the ring read it."""
+    for module in (unixcan_bus, ring):
+        assert getattr(module, name) is getattr(constants, name)
+        monkeypatch.setattr(module, name, hook)
+
+
 class _PreemptedAtTheWriteIndex:
     """A stand-in for the transport's word structs: the receiver's first look at its write
     index returns that index as it was, and the senders' burst ``burst`` happens right after
@@ -273,9 +283,9 @@ class _PreemptedAtTheWriteIndex:
         self.real, self.mm, self.state = real, mm, state
 
     def unpack_from(self, buf, offset: int = 0):
-        if self.state["armed"] and buf is self.mm and offset == unixcan._OFF_WRITE:
+        if self.state["armed"] and buf is self.mm and offset == constants.OFF_WRITE:
             self.state["armed"] = False
-            w = unixcan._U64_REAL.unpack_from(buf, offset)[0]
+            w = constants.U64.unpack_from(buf, offset)[0]
             self.state["burst"]()
             return (w, *self.real.unpack_from(buf, offset)[1:])
         return self.real.unpack_from(buf, offset)
@@ -293,10 +303,9 @@ def test_a_gap_while_the_receiver_looked_at_an_empty_ring_comes_after_the_frames
     sender = unix_bus_factory()
     stuck = unix_bus_factory(rx_buffer_frames=16)
     state = {"armed": True, "burst": lambda: [sender.send(_msg(0x100 + i)) for i in range(20)]}
-    monkeypatch.setattr(unixcan, "_U64_REAL", unixcan._U64, raising=False)
-    for name in ("_U64", "_U64x2"):
-        real = getattr(unixcan, name)
-        monkeypatch.setattr(unixcan, name, _PreemptedAtTheWriteIndex(real, stuck._ring.mm, state))
+    for name in ("U64", "U64x2"):
+        real = getattr(constants, name)
+        _stand_in(monkeypatch, name, _PreemptedAtTheWriteIndex(real, stuck._ring.mm, state))
     got = _ids_until_empty(stuck, path)
     assert not state["armed"] and sender.tx_dropped == 4
     assert got == [0x100 + i for i in range(16)] + ["err"], "the gap is after the 16 frames"
@@ -311,7 +320,7 @@ class _PreemptedBeforeTheDropCount:
         self.real, self.drain = real, drain
 
     def pack_into(self, buf, offset: int, *values) -> None:
-        if self.drain is not None and offset == unixcan._OFF_LOST:
+        if self.drain is not None and offset == constants.OFF_LOST:
             drain, self.drain = self.drain, None
             drain()
         self.real.pack_into(buf, offset, *values)
@@ -336,8 +345,8 @@ def test_a_drop_counted_after_the_receiver_reported_its_gap_is_the_same_gap(
 
     for i in range(18):  # 16 in the ring, 2 dropped
         sender.send(_msg(0x100 + i))
-    hook = _PreemptedBeforeTheDropCount(unixcan._U64, take)
-    monkeypatch.setattr(unixcan, "_U64", hook)
+    hook = _PreemptedBeforeTheDropCount(constants.U64, take)
+    _stand_in(monkeypatch, "U64", hook)
     sender.send(_msg(0x1F0))  # dropped: the ring was full when the sender looked
     monkeypatch.undo()
     assert hook.drain is None and sender.tx_dropped == 3
@@ -362,7 +371,7 @@ class _PreemptedAfterTheReadIndex:
 
     def pack_into(self, buf, offset: int, *values) -> None:
         self.real.pack_into(buf, offset, *values)
-        if self.burst is not None and buf is self.mm and offset == unixcan._OFF_READ:
+        if self.burst is not None and buf is self.mm and offset == constants.OFF_READ:
             burst, self.burst = self.burst, None
             burst()
 
@@ -380,9 +389,9 @@ def test_recv_raw_returns_the_frame_it_read_when_senders_reuse_its_slot_at_once(
     for i in range(16):
         sender.send(_msg(0x100 + i, bytes([i] * 8)))
     hook = _PreemptedAfterTheReadIndex(
-        unixcan._U64, stuck._ring.mm, lambda: sender.send(_msg(0x1FF, b"\xee" * 8))
+        constants.U64, stuck._ring.mm, lambda: sender.send(_msg(0x1FF, b"\xee" * 8))
     )
-    monkeypatch.setattr(unixcan, "_U64", hook)
+    _stand_in(monkeypatch, "U64", hook)
     got = [stuck.recv_raw(0) for _ in range(17)]
     assert hook.burst is None and sender.tx_dropped == 0
     assert [(g[0], bytes(g[2])) for g in got] == [
@@ -608,7 +617,7 @@ def test_detect_available_configs_lists_named_channels(tmp_path: Path, monkeypat
     finally:
         bus.shutdown()
         dead.shutdown()
-        _unlink_files(dead._own_path[: -len(".sock")])  # what the dead process left
+        unlink_files(dead._own_path[: -len(".sock")])  # what the dead process left
     assert [c["channel"] for c in configs] == ["chanx"], "only channels with a live bus"
     assert {"interface": "immhil_unix", "channel": "chanx"} in configs
 

@@ -1,0 +1,178 @@
+"""One receive buffer of an ``immhil_unix`` bus: a memory-mapped ring of frame slots.
+
+The ring's layout (header and slots) is described in :mod:`immhil.bus.unixcan`; the owner
+reads it, senders write into it while they hold the channel's bus lock.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import mmap
+import os
+import secrets
+import struct
+
+from immhil.bus.unixcan.constants import (
+    OFF_LOST,
+    OFF_READ,
+    OFF_WRITE,
+    RING_HEAD,
+    RING_HEADER,
+    RING_MAGIC,
+    RING_VERSION,
+    SHM_DIR,
+    SHM_PREFIX,
+    SLOT_FORMAT,
+    SLOT_HEAD,
+    U64,
+    WIRE_VERSION,
+    U64x2,
+)
+
+logger = logging.getLogger(__name__)
+
+
+class Ring:
+    """One receive buffer, memory-mapped (see :mod:`immhil.bus.unixcan` for the layout).
+
+    The owner creates it (:meth:`create`) and reads it; senders open it (:meth:`open`) and
+    write into it while they hold the channel's bus lock, so there is one writer at a time.
+    """
+
+    __slots__ = ("mm", "n", "path")
+
+    def __init__(self, path: str, mm: mmap.mmap, n: int) -> None:
+        self.path, self.mm, self.n = path, mm, n
+
+    @classmethod
+    def create(cls, path: str, n: int) -> Ring:
+        """Create a new ring of ``n`` slots at ``path`` (``O_EXCL``: never someone else's).
+
+        The memory is a file in ``/dev/shm`` (tmpfs) where there is one, and ``path`` a
+        symbolic link to it: a shared mapping of a file on a disk file system is written back
+        to the disk, and a write to a page under write-back waits for it (milliseconds). The
+        pages are touched here, so that no frame pays a page fault.
+        """
+        size = RING_HEADER + n * SLOT_FORMAT.size
+        backing = shm_file(path)
+        target = backing or path
+        fd = os.open(target, os.O_RDWR | os.O_CREAT | os.O_EXCL, 0o600)
+        try:
+            os.ftruncate(fd, size)
+            mm = mmap.mmap(fd, size)
+            zeros = bytes(1 << 16)
+            for off in range(0, size, len(zeros)):
+                mm[off : off + len(zeros)] = zeros[: size - off]
+            RING_HEAD.pack_into(mm, 0, RING_MAGIC, RING_VERSION, n, SLOT_FORMAT.size, os.getpid())
+            if backing is not None:
+                os.symlink(backing, path)
+        except BaseException:
+            os.close(fd)
+            with contextlib.suppress(OSError):
+                os.unlink(target)
+            raise
+        os.close(fd)
+        return cls(path, mm, n)
+
+    @classmethod
+    def open(cls, path: str) -> Ring | None:
+        """Map a peer's ring, or None if it is missing or of another layout."""
+        try:
+            fd = os.open(path, os.O_RDWR)
+        except OSError:
+            return None
+        try:
+            size = os.fstat(fd).st_size
+            if size < RING_HEADER:
+                return None
+            mm = mmap.mmap(fd, size)
+        except OSError:
+            return None
+        finally:
+            os.close(fd)
+        magic, version, n, slot, _pid = RING_HEAD.unpack_from(mm, 0)
+        if (
+            magic != RING_MAGIC
+            or version != RING_VERSION
+            or slot != SLOT_FORMAT.size
+            or size != RING_HEADER + n * slot
+        ):
+            mm.close()
+            logger.debug("ring %s has another layout: not a peer", path)
+            return None
+        return cls(path, mm, n)
+
+    def put(self, wire: bytes, ts: float, pid: int, bus_id: int) -> int:
+        """Write one frame; its index, or -1 if the ring is full (the frame is dropped).
+
+        Only with the bus lock held. The slot is complete before the write index moves on.
+        """
+        mm = self.mm
+        w, lost = U64x2.unpack_from(mm, OFF_WRITE)
+        if w - U64.unpack_from(mm, OFF_READ)[0] >= self.n:
+            U64.pack_into(mm, OFF_LOST, lost + 1)
+            return -1
+        off = RING_HEADER + (w % self.n) * SLOT_FORMAT.size
+        SLOT_HEAD.pack_into(mm, off, lost, ts, pid, bus_id)
+        mm[off + SLOT_HEAD.size : off + SLOT_FORMAT.size] = wire
+        U64.pack_into(mm, OFF_WRITE, w + 1)
+        return w
+
+    def put_raw(self, length: int, aid: int, data: bytes, ts: float, pid: int, bus_id: int) -> int:
+        """:meth:`put` of a classic data frame with an 11-bit id: the slot in one step."""
+        mm = self.mm
+        w, lost = U64x2.unpack_from(mm, OFF_WRITE)
+        if w - U64.unpack_from(mm, OFF_READ)[0] >= self.n:
+            U64.pack_into(mm, OFF_LOST, lost + 1)
+            return -1
+        off = RING_HEADER + (w % self.n) * SLOT_FORMAT.size
+        SLOT_FORMAT.pack_into(
+            mm, off, lost, ts, pid, bus_id, WIRE_VERSION, 0, length, 0, aid, data
+        )
+        U64.pack_into(mm, OFF_WRITE, w + 1)
+        return w
+
+    def read_index(self) -> int:
+        """The owner's read index (how far it has read)."""
+        return U64.unpack_from(self.mm, OFF_READ)[0]
+
+    def close(self) -> None:
+        with contextlib.suppress(BufferError, ValueError):
+            self.mm.close()
+
+
+def shm_file(ring_path: str) -> str | None:
+    """A new file name in ``/dev/shm`` for a ring, or None where there is no such directory."""
+    if not (os.path.isdir(SHM_DIR) and os.access(SHM_DIR, os.W_OK | os.X_OK)):
+        return None
+    uid = os.geteuid() if hasattr(os, "geteuid") else 0
+    name = f"{SHM_PREFIX}{uid}-{secrets.token_hex(6)}-{os.path.basename(ring_path)}"
+    return os.path.join(SHM_DIR, name)
+
+
+def sweep_shm() -> None:
+    """Remove the rings in ``/dev/shm`` of this user whose owner process is gone.
+
+    A killed bus leaves its ring behind; its peers remove it when they find its socket dead,
+    but a channel directory that was deleted leaves nobody to do that.
+    """
+    uid = os.geteuid() if hasattr(os, "geteuid") else 0
+    try:
+        names = [n for n in os.listdir(SHM_DIR) if n.startswith(f"{SHM_PREFIX}{uid}-")]
+    except OSError:
+        return
+    for name in names:
+        path = os.path.join(SHM_DIR, name)
+        try:
+            with open(path, "rb") as fh:
+                head = fh.read(RING_HEAD.size)
+            magic, _v, _n, _slot, pid = RING_HEAD.unpack(head)
+            if magic != RING_MAGIC:
+                continue
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            with contextlib.suppress(OSError):
+                os.unlink(path)
+        except (OSError, struct.error):
+            continue
