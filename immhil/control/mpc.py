@@ -68,6 +68,7 @@ from immhil.control.estimator import (
     LoadEstimator,
     estimator_update,
 )
+from immhil.control.layout import REST, FlatLayout
 from immhil.control.references import DONE, FILL, Phase, PhaseLogic, References, interp_time
 from immhil.control.riccati import RICCATI_OK, riccati_solve
 from immhil.plant.model import (
@@ -590,12 +591,6 @@ def _evaluate(x0, z0, T, c_no, phase, XD, PD, P, W, vx, vv, S, g, Om, b, R, d, t
 
 
 @njit(cache=True, error_model="numpy", inline="always")
-def aux_size(N: int) -> int:
-    """Length of the work vector ``aux`` of :func:`ocp_solve` (the line search's arrays)."""
-    return 2 * (N + 1) * NS + 4 * N + 3 * (N + 1) + N * NX * NX + N * NX
-
-
-@njit(cache=True, error_model="numpy", inline="always")
 def ocp_solve(
     x0: np.ndarray,
     z0: float,
@@ -902,28 +897,7 @@ def _iterate_line_search(
     N = T.shape[0]
     n1 = N + 1
     exact = W[W_EXACT] > 0.5
-    o = 0
-    S0 = aux[o : o + n1 * NS].reshape((n1, NS))  # the iterate's rollout
-    o += n1 * NS
-    JA = aux[o : o + N * NX * NX].reshape((N, NX, NX))  # its Jacobians (30) per stage
-    o += N * NX * NX
-    JB = aux[o : o + N * NX].reshape((N, NX))
-    o += N * NX
-    lam = aux[o : o + n1 * NS].reshape((n1, NS))
-    o += n1 * NS
-    grad = aux[o : o + N]
-    o += N
-    T0 = aux[o : o + N]
-    o += N
-    act = aux[o : o + n1]  # the iterate's active set per stage
-    o += n1
-    act_t = aux[o : o + n1]  # the last trial's
-    o += n1
-    gm = aux[o : o + N]  # the corrected model's gradient (scratch)
-    o += N
-    dt0 = aux[o : o + N]  # the uncorrected step
-    o += N
-    hm = aux[o : o + n1]  # the active set of the last corrected model
+    S0, JA, JB, lam, grad, T0, act, act_t, gm, dt0, hm = aux_views(aux, N)  # AUX
     none = aux[:0]
     for j in range(n1):
         for i in range(NS):
@@ -1135,81 +1109,106 @@ def delay_compensation(
     out[2] = NPH[n_td - 1] if n_td > 0 else tmp[2]
 
 
-def work_size(N: int) -> int:
-    """Length of the flat work buffer of :func:`work_views` for ``N`` stages."""
-    n1 = N + 1
-    return (
-        n1 * NS
-        + 2 * n1
-        + N * NS * NS
-        + N * NS
-        + n1 * NS * NS
-        + 2 * n1 * NS
-        + 2 * n1
-        + 2 * n1 * NS
-        + N
-        + n1 * NS * NS
-        + n1 * NS
-        + N * NS
-        + N
-        + 24
-        + aux_size(N)
-    )
+# -- the flat buffers of mpc_core -------------------------------------------------------------
+# Each buffer's layout is one table (immhil.control.layout): the offsets, the lengths and the
+# views functions below are derived from it, never written out by hand.
+
+AUX = FlatLayout(
+    "aux_views",
+    ("N",),
+    (
+        ("S0", ("N + 1", NS)),  # the line search's iterate: its rollout
+        ("JA", ("N", NX, NX)),  # its Jacobians (30) per stage
+        ("JB", ("N", NX)),
+        ("lam", ("N + 1", NS)),  # the adjoints
+        ("grad", ("N",)),  # the exact gradient
+        ("T0", ("N",)),  # the iterate's inputs
+        ("act", ("N + 1",)),  # the iterate's active set per stage
+        ("act_t", ("N + 1",)),  # the last trial's
+        ("gm", ("N",)),  # the corrected model's gradient (scratch)
+        ("dt0", ("N",)),  # the uncorrected step
+        ("hm", ("N + 1",)),  # the active set of the last corrected model
+    ),
+)
+"""The work vector ``aux`` of :func:`ocp_solve`: the arrays of :func:`_iterate_line_search`."""
+
+WORK = FlatLayout(
+    "work_views",
+    ("N",),
+    (
+        ("S", ("N + 1", NS)),
+        ("XD", ("N + 1",)),
+        ("PD", ("N + 1",)),
+        ("Phi", ("N", NS, NS)),
+        ("Gam", ("N", NS)),
+        ("Om", ("N + 1", NS, NS)),
+        ("g", ("N + 1", NS)),
+        ("b", ("N + 1", NS)),
+        ("R", ("N + 1",)),
+        ("d", ("N + 1",)),
+        ("C", ("N + 1", NS)),
+        ("ds", ("N + 1", NS)),
+        ("dtau", ("N",)),
+        ("Pm", ("N + 1", NS, NS)),
+        ("pv", ("N + 1", NS)),
+        ("K", ("N", NS)),
+        ("kv", ("N",)),
+        ("tmp", (8, 3)),
+        ("aux", AUX),
+    ),
+)
+"""The OCP's arrays with the shapes of :func:`ocp_solve`. One buffer keeps the per-cycle call
+into numba short."""
+
+STATE = FlatLayout(
+    "state_views",
+    ("N", "Np", "Ntd"),
+    (
+        ("T", ("N",)),  # warm start tau~_{j|k}
+        ("ZH", ("Np",)),  # tau~*_0 of the last N_p samples (Remark 5)
+        ("NPH", ("Ntd",)),  # n_p^d sent in the last N_td samples
+    ),
+)
+"""The controller state of :func:`mpc_core`."""
+
+MEMORY = FlatLayout(
+    "memory_views",
+    ("N", "Np", "Ntd"),
+    (
+        ("ES", (N_EST_STATE,)),  # the load estimator's state (immhil.control.estimator)
+        ("info", (N_INFO,)),  # the step's report (F_*)
+        ("SB", STATE),
+        ("WB", WORK),
+    ),
+)
+"""The controller's memory ``MB``: everything :func:`mpc_core` writes."""
+
+CONST = FlatLayout(
+    "const_views",
+    (),
+    (
+        ("P", (N_PARAMS,)),  # machine (immhil.plant.model.pack_machine)
+        ("W", (N_W,)),  # weights, limits, references (W_*)
+        ("EG", (N_EST_GAINS,)),  # the load estimator's gains
+        ("RB", REST),  # the references of refs_buffer (their sizes in its head)
+    ),
+)
+"""The controller's constants ``CB``: everything :func:`mpc_core` only reads."""
+
+aux_views = AUX.views_function(__name__, "``aux`` (:data:`AUX`)")
+aux_size = AUX.size_function("aux_size", __name__, "Length of ``aux`` (:data:`AUX`).")
+work_views = WORK.views_function(__name__, "the work buffer ``WB`` (:data:`WORK`)")
+work_size = WORK.size_function("work_size", __name__, "Length of ``WB`` (:data:`WORK`).")
+state_views = STATE.views_function(__name__, "the controller state ``SB`` (:data:`STATE`)")
+memory_views = MEMORY.views_function(__name__, "the controller's memory ``MB`` (:data:`MEMORY`)")
+memory_size = MEMORY.size_function("memory_size", __name__, "Length of ``MB`` (:data:`MEMORY`).")
+const_views = CONST.views_function(__name__, "the constants ``CB`` (:data:`CONST`)")
 
 
-@njit(cache=True, error_model="numpy", inline="always")
-def work_views(WB: np.ndarray, N: int):
-    """Carve the OCP's arrays out of one flat buffer (views, no copies).
-
-    Returns ``(S, XD, PD, Phi, Gam, Om, g, b, R, d, C, ds, dtau, Pm, pv, K, kv, tmp, aux)``
-    with the shapes of :func:`ocp_solve`. One buffer keeps the per-cycle call into numba short.
-    """
-    n1 = N + 1
-    o = 0
-    S = WB[o : o + n1 * NS].reshape((n1, NS))
-    o += n1 * NS
-    XD = WB[o : o + n1]
-    o += n1
-    PD = WB[o : o + n1]
-    o += n1
-    Phi = WB[o : o + N * NS * NS].reshape((N, NS, NS))
-    o += N * NS * NS
-    Gam = WB[o : o + N * NS].reshape((N, NS))
-    o += N * NS
-    Om = WB[o : o + n1 * NS * NS].reshape((n1, NS, NS))
-    o += n1 * NS * NS
-    g = WB[o : o + n1 * NS].reshape((n1, NS))
-    o += n1 * NS
-    b = WB[o : o + n1 * NS].reshape((n1, NS))
-    o += n1 * NS
-    R = WB[o : o + n1]
-    o += n1
-    d = WB[o : o + n1]
-    o += n1
-    C = WB[o : o + n1 * NS].reshape((n1, NS))
-    o += n1 * NS
-    ds = WB[o : o + n1 * NS].reshape((n1, NS))
-    o += n1 * NS
-    dtau = WB[o : o + N]
-    o += N
-    Pm = WB[o : o + n1 * NS * NS].reshape((n1, NS, NS))
-    o += n1 * NS * NS
-    pv = WB[o : o + n1 * NS].reshape((n1, NS))
-    o += n1 * NS
-    K = WB[o : o + N * NS].reshape((N, NS))
-    o += N * NS
-    kv = WB[o : o + N]
-    o += N
-    tmp = WB[o : o + 24].reshape((8, 3))
-    o += 24
-    aux = WB[o : o + aux_size(N)]
-    return S, XD, PD, Phi, Gam, Om, g, b, R, d, C, ds, dtau, Pm, pv, K, kv, tmp, aux
-
-
-@njit(cache=True, error_model="numpy", inline="always")
-def state_views(SB: np.ndarray, N: int, Np: int, Ntd: int):
-    """``(T (N,), ZH (Np,), NPH (Ntd,))`` as views of the controller state buffer."""
-    return SB[:N], SB[N : N + Np], SB[N + Np : N + Np + Ntd]
+def const_buffer(P: np.ndarray, W: np.ndarray, EG: np.ndarray, RB: np.ndarray) -> np.ndarray:
+    """The controller's constants in one flat buffer (:data:`CONST`): machine ``P``, weights
+    ``W``, the load estimator's gains ``EG`` and the references ``RB`` (:func:`refs_buffer`)."""
+    return CONST.concatenate((P, W, EG, RB))
 
 
 def refs_buffer(refs: References) -> np.ndarray:
@@ -1234,34 +1233,6 @@ def refs_views(RB: np.ndarray):
     pp = RB[o : o + npk]
     o += npk
     return vx, vv, pt, pp, RB[o : o + nx]
-
-
-def const_buffer(P: np.ndarray, W: np.ndarray, EG: np.ndarray, RB: np.ndarray) -> np.ndarray:
-    """The controller's constants in one flat buffer: machine ``P``, weights ``W``, the load
-    estimator's gains ``EG`` and the references ``RB`` (:func:`refs_buffer`)."""
-    return np.concatenate([P, W, EG, RB])
-
-
-@njit(cache=True, error_model="numpy", inline="always")
-def const_views(CB: np.ndarray):
-    """``(P, W, EG, RB)`` as views of :func:`const_buffer`."""
-    o = N_PARAMS + N_W
-    return CB[:N_PARAMS], CB[N_PARAMS:o], CB[o : o + N_EST_GAINS], CB[o + N_EST_GAINS :]
-
-
-def memory_size(N: int, Np: int, Ntd: int) -> int:
-    """Length of the controller's memory buffer of :func:`memory_views`."""
-    return N_EST_STATE + N_INFO + N + Np + Ntd + work_size(N)
-
-
-@njit(cache=True, error_model="numpy", inline="always")
-def memory_views(MB: np.ndarray, N: int, Np: int, Ntd: int):
-    """``(ES, info, SB, WB)`` as views of the controller's memory: the load estimator's state,
-    the step's report, the controller state of :func:`state_views` and the work buffer of
-    :func:`work_views`."""
-    o = N_EST_STATE + N_INFO
-    n = N + Np + Ntd
-    return MB[:N_EST_STATE], MB[N_EST_STATE:o], MB[o : o + n], MB[o + n :]
 
 
 @njit(cache=True, error_model="numpy", inline="always")
