@@ -89,6 +89,42 @@ def test_the_import_check_sees_function_local_imports():
     assert _imported_units(ast.parse("from immhil import units, rt\n")) == {"units", "rt"}
 
 
+def _imported_modules(path: Path) -> set[str]:
+    """The ``immhil`` modules a module imports (absolute imports, anywhere in it)."""
+    out: set[str] = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            out.update(a.name for a in node.names if a.name.startswith("immhil"))
+        elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+            out.update([node.module] if node.module.startswith("immhil") else [])
+    return out
+
+
+# inside a subpackage: the generic half of a split module never imports the specific half
+_INNER_RULES = (
+    # (modules, the immhil modules they may import: prefixes)
+    (("bus/eds.py",), ("immhil.bus.cia402", "immhil.config", "immhil.errors")),
+    (("bus/unixcan",), ("immhil.bus.unixcan", "immhil.bus.errframes", "immhil.errors")),
+    (("control/layout.py",), ()),
+)
+
+
+@pytest.mark.parametrize(("where", "allowed"), _INNER_RULES)
+def test_the_generic_halves_import_nothing_of_the_specific_ones(where, allowed):
+    """``bus/eds.py`` (any EDS) knows nothing of immhil's frames (``bus/codec.py``), the
+    ``immhil_unix`` transport nothing of CANopen (its python-can entry point loads no more than
+    it), ``control/layout.py`` (flat buffers) nothing of the MPC."""
+    paths = [p for p in _modules() if p.relative_to(PKG).as_posix().startswith(where)]
+    assert paths, where
+    wrong = [
+        f"{p.relative_to(ROOT)} imports {m}"
+        for p in paths
+        for m in sorted(_imported_modules(p))
+        if not any(m == a or m.startswith(a + ".") for a in allowed)
+    ]
+    assert not wrong, "\n".join(wrong)
+
+
 def test_at_most_twelve_top_level_modules():
     top = sorted(p.name for p in PKG.glob("*.py"))
     assert len(top) <= 12, top
