@@ -53,7 +53,6 @@ from immhil.bus.unixcan.constants import (
     SLOT_FIELDS,
     SLOT_FORMAT,
     SOCKET_SUFFIX,
-    SUN_PATH_MAX,
     U64,
     WAKE,
     WIRE_VERSION,
@@ -61,7 +60,7 @@ from immhil.bus.unixcan.constants import (
 )
 from immhil.bus.unixcan.errors import UnixCanInitializationError, UnixCanOperationError
 from immhil.bus.unixcan.frames import is_malformed, pack_wire, slot_can_id, slot_message
-from immhil.bus.unixcan.ring import Ring, sweep_shm
+from immhil.bus.unixcan.ring import Ring, create_receiver, sweep_shm
 from immhil.bus.unixcan.utils import (
     accepts,
     channel_directory,
@@ -72,7 +71,6 @@ from immhil.bus.unixcan.utils import (
     raw_matches,
     read_filters,
     unlink_files,
-    unlink_ring,
 )
 
 __all__ = ["UnixCanBus", "direct_path"]
@@ -202,7 +200,9 @@ class UnixCanBus(can.BusABC):
                 f"channel {self.channel!r}: cannot open {self.directory}: {err.strerror or err}"
             ) from err
         try:
-            self._sock = self._bind(n)
+            self._sock, self._ring, self._own_path = create_receiver(
+                self.directory, self.channel, self._pid, n
+            )
             self.channel_info = f"immhil_unix shared-memory bus in {self.directory}"
             super().__init__(channel=self.channel, can_filters=can_filters, **kwargs)
         except BaseException:
@@ -210,49 +210,6 @@ class UnixCanBus(can.BusABC):
             raise
 
     # -- set-up -------------------------------------------------------------------------------
-
-    def _bind(self, n: int) -> socket.socket:
-        """Create this bus's ring, then bind its wake-up socket next to it.
-
-        The ring exists before the socket: a sender that finds the socket finds the ring.
-        """
-        sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
-        try:
-            for _attempt in range(8):
-                stem = os.path.join(self.directory, f"{self._pid}-{secrets.token_hex(4)}")
-                path = stem + SOCKET_SUFFIX
-                if len(os.fsencode(path)) > SUN_PATH_MAX:
-                    raise UnixCanInitializationError(
-                        f"channel {self.channel!r}: socket path {path!r} is longer than the "
-                        f"{SUN_PATH_MAX} bytes AF_UNIX allows; use a shorter directory"
-                    )
-                try:
-                    ring = Ring.create(stem + RING_SUFFIX, n)
-                except FileExistsError:
-                    continue
-                except OSError as err:
-                    raise UnixCanInitializationError(
-                        f"channel {self.channel!r}: cannot create the receive buffer "
-                        f"{stem + RING_SUFFIX}: {err.strerror or err}"
-                    ) from err
-                try:
-                    sock.bind(path)
-                except OSError as err:
-                    ring.close()
-                    unlink_ring(stem)  # the socket file is not ours
-                    if err.errno == errno.EADDRINUSE:
-                        continue
-                    raise UnixCanInitializationError(
-                        f"channel {self.channel!r}: cannot bind {path}: {err.strerror or err}"
-                    ) from err
-                self._ring, self._own_path = ring, path
-                return sock
-            raise UnixCanInitializationError(
-                f"channel {self.channel!r}: no free socket name in {self.directory}"
-            )
-        except BaseException:
-            sock.close()
-            raise
 
     # -- peers --------------------------------------------------------------------------------
 

@@ -7,11 +7,14 @@ reads it, senders write into it while they hold the channel's bus lock.
 from __future__ import annotations
 
 import contextlib
+import errno
 import logging
 import mmap
 import os
 import secrets
+import socket
 import struct
+from pathlib import Path
 
 from immhil.bus.unixcan.constants import (
     OFF_LOST,
@@ -20,15 +23,20 @@ from immhil.bus.unixcan.constants import (
     RING_HEAD,
     RING_HEADER,
     RING_MAGIC,
+    RING_SUFFIX,
     RING_VERSION,
     SHM_DIR,
     SHM_PREFIX,
     SLOT_FORMAT,
     SLOT_HEAD,
+    SOCKET_SUFFIX,
+    SUN_PATH_MAX,
     U64,
     WIRE_VERSION,
     U64x2,
 )
+from immhil.bus.unixcan.errors import UnixCanInitializationError
+from immhil.bus.unixcan.utils import unlink_ring
 
 logger = logging.getLogger(__name__)
 
@@ -176,3 +184,58 @@ def sweep_shm() -> None:
                 os.unlink(path)
         except (OSError, struct.error):
             continue
+
+
+def create_receiver(
+    directory: Path, channel: str, pid: int, n: int
+) -> tuple[socket.socket, Ring, str]:
+    """Create a bus's ring of ``n`` slots, then bind its wake-up socket next to it.
+
+    The ring exists before the socket: a sender that finds the socket finds the ring.
+
+    Returns
+    -------
+    tuple
+        ``(socket, ring, socket path)``.
+
+    Raises
+    ------
+    UnixCanInitializationError
+        If the socket path is too long, or the ring or the socket cannot be made.
+    """
+    sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    try:
+        for _attempt in range(8):
+            stem = os.path.join(directory, f"{pid}-{secrets.token_hex(4)}")
+            path = stem + SOCKET_SUFFIX
+            if len(os.fsencode(path)) > SUN_PATH_MAX:
+                raise UnixCanInitializationError(
+                    f"channel {channel!r}: socket path {path!r} is longer than the "
+                    f"{SUN_PATH_MAX} bytes AF_UNIX allows; use a shorter directory"
+                )
+            try:
+                ring = Ring.create(stem + RING_SUFFIX, n)
+            except FileExistsError:
+                continue
+            except OSError as err:
+                raise UnixCanInitializationError(
+                    f"channel {channel!r}: cannot create the receive buffer "
+                    f"{stem + RING_SUFFIX}: {err.strerror or err}"
+                ) from err
+            try:
+                sock.bind(path)
+            except OSError as err:
+                ring.close()
+                unlink_ring(stem)  # the socket file is not ours
+                if err.errno == errno.EADDRINUSE:
+                    continue
+                raise UnixCanInitializationError(
+                    f"channel {channel!r}: cannot bind {path}: {err.strerror or err}"
+                ) from err
+            return sock, ring, path
+        raise UnixCanInitializationError(
+            f"channel {channel!r}: no free socket name in {directory}"
+        )
+    except BaseException:
+        sock.close()
+        raise
