@@ -82,7 +82,7 @@ class Target:
 
     def eds(self, name: str) -> Path:
         """The EDS file of node ``name`` (``"drive"`` or ``"sensor"``)."""
-        from immhil.bus.codec import default_devices_dir
+        from immhil.bus.eds import default_devices_dir
 
         if name not in DEVICE_NAMES:
             raise ConfigError("no such node of a target", key="node", value=name)
@@ -152,7 +152,7 @@ def target_of(args: argparse.Namespace) -> Target:
         A bus file or a device directory that does not load, or equal node ids.
     """
     from immhil.bus.busconfig import load_bus
-    from immhil.bus.codec import resolve_devices_dir
+    from immhil.bus.eds import resolve_devices_dir
 
     return Target(
         load_bus(args.bus),

@@ -64,7 +64,7 @@ from immhil.bus.cia301 import (
     NmtTransition,
     restricted_cob_id,
 )
-from immhil.bus.codec import PdoLayout, PdoMappingError, compile_pdo, mapped_entry
+from immhil.bus.eds import PdoLayout, PdoMappingError, compile_pdo, mapped_entry
 from immhil.emulator.aborts import abort
 from immhil.errors import ConfigError
 

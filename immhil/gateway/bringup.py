@@ -38,7 +38,8 @@ from immhil.bus.cia402 import (
     STATUSWORD_STATE_BITS,
     DriveState,
 )
-from immhil.bus.codec import FrameCodec, PdoLayout, default_devices_dir, load_device
+from immhil.bus.codec import FrameCodec
+from immhil.bus.eds import PdoLayout, default_devices_dir, load_device
 from immhil.bus.sdo import sdo_read, sdo_write, sdo_write_verify
 from immhil.errors import DriveFault
 from immhil.gateway.loop import Clock, CyclicLoop, LoopOptions, LoopResult
