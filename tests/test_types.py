@@ -31,12 +31,9 @@ def _mypy(*args: str) -> subprocess.CompletedProcess[str]:
     )
 
 
-@pytest.mark.xfail(
-    strict=False,
-    reason="emulator/, bus/codec.py, bus/unixcan.py, control/mpc.py and _compat.py still "
-    "have type errors (issue 25)",
-)
 def test_the_package_type_checks():
+    """mypy over immhil/ with the configuration of pyproject.toml: 0 errors. This is the type
+    check of CI (.ci/run runs the suite)."""
     res = _mypy()
     out = res.stdout + res.stderr
     assert res.returncode == 0, out

@@ -426,7 +426,7 @@ def mapped_entry(
     Raises
     ------
     PdoMappingError
-        :data:`ABORT_NO_OBJECT` if the object does not exist, :data:`ABORT_NOT_MAPPABLE` if
+        ``ABORT_NO_OBJECT`` if the object does not exist, ``ABORT_NOT_MAPPABLE`` if
         it is not PDO mappable, has the wrong access for the direction, or is mapped with
         another length than its data type's (only whole byte-aligned integers are mapped).
     """
@@ -472,7 +472,7 @@ def mapped_entry(
     return PdoEntry(
         index=index,
         subindex=subindex,
-        name=var.name if parent is var else f"{parent.name} {var.name}",
+        name=var.name if parent is var or parent is None else f"{parent.name} {var.name}",
         data_type=var.data_type,
         bits=bits,
         offset_bits=offset_bits,

@@ -26,6 +26,7 @@ is the caller's, e.g. the references of variable size).
 
 from __future__ import annotations
 
+import math
 import sys
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -193,6 +194,7 @@ class FlatLayout:
                 or any(isinstance(d, str) for d in shape)
             ):
                 continue
-            if np.size(part) != int(np.prod(shape, dtype=np.int64)):
+            size = math.prod(int(d) for d in shape)  # every dimension a number here
+            if np.size(part) != size:
                 raise ValueError(f"{self.name}.{name}: {np.size(part)} values, not {shape}")
         return np.concatenate([np.ravel(p) for p in parts])

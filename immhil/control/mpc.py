@@ -56,7 +56,14 @@ from typing import NamedTuple
 import numpy as np
 from numba import njit
 
-from immhil.config import IterationScheme, JacobianMode, MPCParams, VelocityBoundPoint
+from immhil.config import (
+    IterationScheme,
+    JacobianMode,
+    MachineParams,
+    MPCParams,
+    ScenarioParams,
+    VelocityBoundPoint,
+)
 from immhil.control.controller import Measurement
 from immhil.control.estimator import (
     E_CNO,
@@ -1424,7 +1431,7 @@ def mpc_core(
     return n_d
 
 
-def controller_vector(machine: object, params: MPCParams, p_limit: float) -> np.ndarray:
+def controller_vector(machine: MachineParams, params: MPCParams, p_limit: float) -> np.ndarray:
     """The parameter vector ``W`` (normalised Tab. IV weights, limits, references)."""
     m, ref, drv = params.mpc, machine.reference, machine.drive
     W = np.zeros(N_W)
@@ -1502,7 +1509,9 @@ class MPCController:
         :class:`immhil.config.MPCParams`.
     """
 
-    def __init__(self, machine: object, scenario: object, params: MPCParams) -> None:
+    def __init__(
+        self, machine: MachineParams, scenario: ScenarioParams, params: MPCParams
+    ) -> None:
         self.name = params.name  # "mpc", "mpc-paper", ...: the file's name, in metrics/plots
         self.machine = machine
         self.scenario = scenario
@@ -1606,11 +1615,13 @@ class MPCController:
         A measurement with ``fresh=False`` is replaced by the prediction (:meth:`_predicted`).
         """
         t0 = time.perf_counter_ns()
-        if self._k0 is None:
+        k0 = self._k0
+        if k0 is None:
             self._start(m)
+            k0 = m.k
         elif not m.fresh:
             m = self._predicted(m)
-        k = m.k - self._k0
+        k = m.k - k0
         phase = self.logic.update(k, m.x_s, m.p_h)
         self._k = k
         if phase is DONE:

@@ -284,6 +284,13 @@ class UnixCanBus(can.BusABC):
 
     # -- python-can contract ------------------------------------------------------------------
 
+    def _own_ring(self) -> Ring:
+        """The bus's own receive ring (raises once the bus is shut down)."""
+        ring = self._ring
+        if ring is None:
+            raise UnixCanOperationError(f"bus on {self.directory} is shut down")
+        return ring
+
     def _check_open(self) -> socket.socket:
         sock = self._sock
         if sock is None:
@@ -358,7 +365,10 @@ class UnixCanBus(can.BusABC):
         with self._tx_lock:  # flock does not exclude the threads of one open file
             peers = self._current_peers()
             rings, filters = self._peer_rings, self._peer_filters
-            fcntl.flock(self._dir_fd, fcntl.LOCK_EX)  # the bus is ours: arbitration won
+            dir_fd = self._dir_fd
+            if dir_fd is None:
+                raise UnixCanOperationError(f"bus on {self.directory} is shut down")
+            fcntl.flock(dir_fd, fcntl.LOCK_EX)  # the bus is ours: arbitration won
             try:
                 ts = time.time()
                 pid, bus_id = self._pid, self._bus_id
@@ -374,7 +384,7 @@ class UnixCanBus(can.BusABC):
                     else:
                         woken.append((path, ring, index))
             finally:
-                fcntl.flock(self._dir_fd, fcntl.LOCK_UN)
+                fcntl.flock(dir_fd, fcntl.LOCK_UN)
             self.tx_frames += 1
         return woken
 
@@ -476,7 +486,7 @@ class UnixCanBus(can.BusABC):
             if timeout == 0.0:
                 # polling: senders need not wake this bus for a while (POLL_WINDOW_S)
                 until = time.monotonic() + POLL_WINDOW_S
-                F64.pack_into(self._ring.mm, OFF_POLL, until)
+                F64.pack_into(self._own_ring().mm, OFF_POLL, until)
                 self._polling = True
                 return None
             # as _recv_internal: no longer polling, the wake-ups, then look again (see there)
@@ -503,14 +513,14 @@ class UnixCanBus(can.BusABC):
 
     def _stop_polling(self) -> None:
         """Senders wake this bus again (before it looks at its ring once more and blocks)."""
-        F64.pack_into(self._ring.mm, OFF_POLL, 0.0)
+        F64.pack_into(self._own_ring().mm, OFF_POLL, 0.0)
         self._polling = False
 
     def _take_raw(self) -> Any:
         """:meth:`_take` as a tuple ``(can_id, dlc, data, timestamp)``, :data:`_SKIP` or None."""
         ring = self._ring
         if ring is None:
-            self._check_open()
+            raise UnixCanOperationError(f"bus on {self.directory} is shut down")
         mm, r = ring.mm, self._rd
         w, lost = U64x2.unpack_from(mm, OFF_WRITE)
         if w <= r and (lost <= self._seen_lost or self._nothing_before_the_gap(mm, r)):
@@ -576,7 +586,7 @@ class UnixCanBus(can.BusABC):
 
     def _pending(self) -> bool:
         """Whether the own ring holds frames not read yet (or an unreported gap)."""
-        mm = self._ring.mm
+        mm = self._own_ring().mm
         return (
             U64.unpack_from(mm, OFF_WRITE)[0] > self._rd
             or U64.unpack_from(mm, OFF_LOST)[0] > self._seen_lost
@@ -602,6 +612,8 @@ class UnixCanBus(can.BusABC):
         """The next message of the own ring: a frame, an overrun error frame, :data:`_SKIP`
         (read but filtered or malformed) or None (nothing new)."""
         ring = self._ring
+        if ring is None:
+            raise UnixCanOperationError(f"bus on {self.directory} is shut down")
         mm, r = ring.mm, self._rd
         w, lost = U64x2.unpack_from(mm, OFF_WRITE)
         if w <= r and (lost <= self._seen_lost or self._nothing_before_the_gap(mm, r)):
@@ -684,13 +696,13 @@ class UnixCanBus(can.BusABC):
         if sock is not None:
             sock.close()
             unlink_files(file_stem(self._own_path))
-        for ring in self._peer_rings:
-            if ring is not self._ring:
-                ring.close()
+        for peer in self._peer_rings:
+            if peer is not self._ring:
+                peer.close()
         self._peers, self._peer_rings, self._peer_filters = (), (), ()
-        ring, self._ring = self._ring, None
-        if ring is not None:
-            ring.close()
+        own, self._ring = self._ring, None
+        if own is not None:
+            own.close()
         fd, self._dir_fd = self._dir_fd, None
         if fd is not None:
             os.close(fd)

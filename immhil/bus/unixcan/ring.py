@@ -127,7 +127,9 @@ class Ring:
         U64.pack_into(mm, OFF_WRITE, w + 1)
         return w
 
-    def put_raw(self, length: int, aid: int, data: bytes, ts: float, pid: int, bus_id: int) -> int:
+    def put_raw(
+        self, length: int, aid: int, data: bytes | bytearray, ts: float, pid: int, bus_id: int
+    ) -> int:
         """:meth:`put` of a classic data frame with an 11-bit id: the slot in one step."""
         mm = self.mm
         w, lost = U64x2.unpack_from(mm, OFF_WRITE)
