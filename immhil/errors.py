@@ -97,6 +97,11 @@ class BusError(ImmHilError):
     """A bus could not be opened or used."""
 
 
+class BusBusy(BusError):
+    """Another master is on the bus (SYNC, NMT, SDO requests, the drive's RPDO): the gateway
+    does not take it (exit status 4, as a bus that cannot be used)."""
+
+
 class SafeStop(ImmHilError):
     """The gateway took the machine to a safe stop; the message says why."""
 

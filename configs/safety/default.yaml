@@ -17,3 +17,4 @@ max_overruns: 20           # consecutive controller deadline overruns -> safe st
 max_invalid_setpoints: 3   # consecutive non-finite / out-of-range setpoints -> safe stop
 heartbeat_timeout_ms: 350  # 3.5 heartbeat periods of 100 ms
 stop_cycles: 200           # SYNCs kept running while the drive performs its quick stop
+max_foreign_frames: 3      # SYNC/RPDO/NMT/SDO of another master, or a 2nd TPDO producer -> stop

@@ -85,6 +85,11 @@ class SafetyParams:
         A node whose heartbeat is older than this is lost [s]: safe stop.
     stop_cycles : int
         Cycles the safe stop keeps SYNC running so the drive can finish its quick stop.
+    max_foreign_frames : int
+        Safe stop after this many frames that only a master sends (SYNC, the drive's RPDO,
+        NMT, SDO requests to the gateway's nodes) or TPDOs of a second producer, none of them
+        sent by this gateway (``another_master`` / ``second_producer``). One can be a
+        tool's stray frame; three in one run are another master.
     """
 
     name: str = _str("name", _NONEMPTY, default="default")
@@ -110,6 +115,7 @@ class SafetyParams:
     max_invalid_setpoints: int = _int("max_invalid_setpoints", _AT_LEAST_1, default=3)
     heartbeat_timeout: float = _num("heartbeat_timeout_ms", _MS, default=0.35)
     stop_cycles: int = _int("stop_cycles", _AT_LEAST_1, default=200)
+    max_foreign_frames: int = _int("max_foreign_frames", _AT_LEAST_1, default=3)
     source: str = ""
 
     def __post_init__(self) -> None:

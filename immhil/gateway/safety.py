@@ -27,6 +27,11 @@ the MPC or the estimator:
   ``node_state``          a heartbeat reports a node not OPERATIONAL          same cycle
   ``controller_overrun``  ``max_overruns`` steps in a row past the deadline   max_overruns
   ``controller_invalid``  ``max_invalid_setpoints`` bad setpoints in a row    that many
+  ``another_master``      SYNC, RPDO, NMT or an SDO request to its nodes      max_foreign
+                          that this gateway did not send (it never receives   _frames
+                          its own frames on the cyclic bus)
+  ``second_producer``     a TPDO id with two payloads for one SYNC (with an   max_foreign
+                          echo, or after a complete cycle)                    _frames
   ======================  ==================================================  ============
 
   A non-finite or out-of-range setpoint (beyond twice the drive's speed limit: the drive
@@ -106,6 +111,8 @@ class StopReason(enum.Enum):
     NODE_STATE = "node_state"
     CONTROLLER_OVERRUN = "controller_overrun"
     CONTROLLER_INVALID = "controller_invalid"
+    ANOTHER_MASTER = "another_master"  # SYNC, RPDO, NMT or SDO requests this gateway did not send
+    SECOND_PRODUCER = "second_producer"  # one TPDO id with two payloads for one SYNC
     SIGNAL = "signal"  # SIGINT / SIGTERM: controlled ramp-down, not a quick stop
 
 
@@ -148,6 +155,9 @@ class SafetyCounters:
     rejected: dict[str, int] = field(default_factory=lambda: {r.value: 0 for r in Reject})
     held_cycles: int = 0
     overruns: int = 0
+    foreign: dict[str, int] = field(default_factory=dict)
+    """Frames another node sent as a master would (``"0x080 SYNC"`` -> count), and TPDOs of
+    a second producer (``"0x182 second producer"``)."""
 
 
 class SafetyMonitor:
@@ -203,6 +213,13 @@ class SafetyMonitor:
             *self.hb_ids, *(cob_sdo_tx(n) for n in (drive_node, sensor_node)),
             *(cob_sdo_rx(n) for n in (drive_node, sensor_node)),
         }  # fmt: skip
+        self.master_ids = {
+            codec.sync_id: "SYNC", codec.rpdo_id: "RPDO (the drive's setpoint)", COB_NMT: "NMT",
+            cob_sdo_rx(drive_node): "SDO request to the drive",
+            cob_sdo_rx(sensor_node): "SDO request to the sensor",
+        }  # fmt: skip
+        """What only a master sends: the cyclic bus never receives this gateway's own frames,
+        so any of them comes from another master (docs/faults.md)."""
         self.hb_seen = {name: now for name in self.hb_ids.values()}
         self.counters = SafetyCounters()
         self.events: list[SafetyEvent] = []
@@ -306,6 +323,13 @@ class SafetyMonitor:
                     )
                     return RX_OTHER
                 if self.got[i] is not None:
+                    # another payload for the same SYNC: a second producer of this id, unless
+                    # (no echo) it may be the late answer of an incomplete cycle before
+                    if self.got[i] != data and (at is not None or self._prev_incomplete < 0):
+                        self._foreign(
+                            StopReason.SECOND_PRODUCER, f"0x{aid:03X} second producer",
+                            f"0x{aid:03X} with two payloads for SYNC {self._counter}",
+                        )  # fmt: skip
                     if at is None:
                         self._late(self._prev_incomplete)
                         self._prev_incomplete = -1
@@ -339,9 +363,23 @@ class SafetyMonitor:
                     StopReason.NODE_STATE, f"the {name} reports NMT state 0x{state:02X}"
                 )
             return RX_OTHER
+        what = self.master_ids.get(aid)
+        if what is not None:
+            self._foreign(StopReason.ANOTHER_MASTER, f"0x{aid:03X} {what}", f"{what} 0x{aid:03X}")
+            return RX_OTHER
         if aid not in self.known_ids:
             self._reject(Reject.UNKNOWN_ID, f"0x{aid:03X}")
         return RX_OTHER
+
+    def _foreign(self, reason: StopReason, key: str, detail: str) -> None:
+        """A frame of another master or producer: counted, noted; ``max_foreign_frames`` of
+        them (all kinds together) trip ``reason`` with what was seen, id and count."""
+        c = self.counters.foreign
+        c[key] = c.get(key, 0) + 1
+        self.note("foreign", f"{detail} not sent by this gateway's drive or by this gateway")
+        if sum(c.values()) >= self.p.max_foreign_frames:
+            seen = ", ".join(f"{n} x {k}" for k, n in c.items())
+            self.request_stop(reason, f"another master or producer on the bus: {seen}")
 
     def start(self, now: float) -> None:
         """Supervision starts now: the heartbeat clocks restart (frames queued before the
@@ -533,6 +571,7 @@ class SafetyMonitor:
             "held_cycles": self.counters.held_cycles,
             "overruns": self.counters.overruns,
             "rejected": dict(self.counters.rejected),
+            "foreign": dict(self.counters.foreign),
             "events": len(self.events),
         }
 

@@ -51,7 +51,7 @@ from immhil.bus.cia402 import (
 )
 from immhil.bus.sdo import sdo_read, sdo_write
 from immhil.bus.target import DEVICE_NAMES, Target
-from immhil.errors import BusError, DriveFault, Interrupted, NodeUnreachable
+from immhil.errors import BusBusy, BusError, DriveFault, Interrupted, NodeUnreachable
 
 if TYPE_CHECKING:
     import can
@@ -79,6 +79,10 @@ __all__ = [
 
 NODE_GONE_S = 1.0
 """A node whose last heartbeat is older than this is gone (its heartbeat period is 0.1 s)."""
+
+LISTEN_S = 0.25
+"""How long the session listens before it takes the bus for another master: a SYNC producer
+at 1 kHz sends 250 frames meanwhile, a master's SDO or NMT traffic of a bring-up a few."""
 
 QUICK_STOP_WAIT_S = 1.0
 """How long the shut-down after an error waits for the drive's own quick stop ramp to end
@@ -224,6 +228,7 @@ class Session:
         check_alive: Callable[[], None] | None = None,
         on_stage: Callable[[Stage], None] | None = None,
         leave_enabled: bool = False,
+        listen_s: float = LISTEN_S,
     ) -> None:
         self.target, self.machine = target, machine
         self.wait_for = tuple(wait_for)
@@ -231,6 +236,8 @@ class Session:
         self.log_dir, self.frame_log = log_dir, frame_log
         self.stop, self.check_alive, self.on_stage = stop, check_alive, on_stage
         self.leave_enabled = leave_enabled
+        self.listen_s = listen_s
+        self._claimed = False
         self.logger: RunLogger | None = None
         self._gateway: Gateway | None = None
         self._buses: tuple[can.BusABC, ...] = ()
@@ -320,16 +327,50 @@ class Session:
                         f"at --drive-node {t.drive_node} / --sensor-node {t.sensor_node}?"
                     ) from err
 
+    def claim_bus(self) -> None:
+        """Before the session first writes to the drive: listen :data:`LISTEN_S` on the bus
+        for another master (SYNC, the drive's RPDO, NMT, SDO requests to the target's nodes:
+        frames only a master sends) and refuse with :class:`~immhil.errors.BusBusy` (exit
+        status 4) naming what was seen; a running gateway is not disturbed by this one. Works
+        on any python-can bus; done once per session."""
+        if self._claimed:
+            return
+        self._claimed = True
+        t = self.target
+        ids = {0x000: "NMT", 0x080: "SYNC", 0x200 + t.drive_node: "RPDO of the drive",
+               0x600 + t.drive_node: "SDO request to the drive",
+               0x600 + t.sensor_node: "SDO request to the sensor"}  # fmt: skip
+        if self.machine is not None:  # the target's own SYNC and RPDO ids (its EDS)
+            codec = self.gateway.codec
+            ids[codec.sync_id], ids[codec.rpdo_id] = "SYNC", "RPDO of the drive"
+        seen: dict[int, int] = {}
+        bus = self.cyclic
+        t_end = time.monotonic() + self.listen_s
+        while (left := t_end - time.monotonic()) > 0:
+            msg = bus.recv(left)
+            if msg is not None and not msg.is_error_frame and msg.arbitration_id in ids:
+                seen[msg.arbitration_id] = seen.get(msg.arbitration_id, 0) + 1
+        if seen:
+            what = ", ".join(f"{n} x {ids[i]} (0x{i:03X})" for i, n in sorted(seen.items()))
+            raise BusBusy(
+                f"another master is on {t.where()}: {what} in {self.listen_s:g} s; the gateway "
+                "does not share the bus with one (stop the other gateway, PLC or tool first)"
+            )
+
     def bring_up(self) -> dict[str, Any]:
         """:meth:`~immhil.gateway.bringup.Gateway.bring_up`: identity, SYNC, PDO mapping,
-        limits, mode, NMT operational, 'operation enabled'; returns what it read back."""
+        limits, mode, NMT operational, 'operation enabled'; returns what it read back.
+        Refuses a bus with another master on it first (:meth:`claim_bus`)."""
         self._stage(Stage.BRING_UP)
+        self.claim_bus()
         self.touched = True
         return self.gateway.bring_up()
 
     def enable(self) -> None:
-        """CiA 402 to 'operation enabled' (fault reset if needed)."""
+        """CiA 402 to 'operation enabled' (fault reset if needed), on a bus without another
+        master (:meth:`claim_bus`, the first time)."""
         self._stage(Stage.ENABLE)
+        self.claim_bus()
         self.touched = True
         self.gateway.enable()
 
