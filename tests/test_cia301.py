@@ -144,8 +144,14 @@ def test_every_abort_code_canopen_knows_has_its_cia301_words() -> None:
 
 def test_every_named_abort_code_is_a_cia301_code() -> None:
     named = {n: getattr(cia301, n) for n in cia301.__all__ if n.startswith("ABORT_")}
-    assert len(named) == 11 and len(set(named.values())) == 11
+    assert len(named) == 12 and len(set(named.values())) == 12
     assert set(named.values()) <= set(SDO_ABORTS)
+
+
+def test_the_abort_frame() -> None:
+    assert cia301.abort_frame(0x1018, 2, cia301.ABORT_COMMAND) == bytes.fromhex(
+        "80181002 01000405"
+    )
 
 
 def test_abort_text() -> None:

@@ -35,7 +35,8 @@ SDO abort codes
 
 :data:`SDO_ABORTS` gives the words of CiA 301 for every abort code (the codes of canopen's
 ``SdoAbortedError.CODES``, and the same meaning); the ``ABORT_*`` constants name the codes
-immhil sends or tells apart. :func:`abort_text` makes a code readable for a log or an error.
+immhil sends or tells apart. :func:`abort_text` makes a code readable for a log or an error;
+:func:`abort_frame` is the frame of an abort.
 
 Predefined connection set
 -------------------------
@@ -56,6 +57,7 @@ from dataclasses import dataclass
 from types import MappingProxyType
 
 __all__ = [
+    "ABORT_COMMAND",
     "ABORT_DEVICE_STATE",
     "ABORT_GENERAL",
     "ABORT_NOT_MAPPABLE",
@@ -83,6 +85,7 @@ __all__ = [
     "NmtState",
     "NmtStateMachine",
     "NmtTransition",
+    "abort_frame",
     "abort_text",
     "cob_emcy",
     "cob_heartbeat",
@@ -318,6 +321,9 @@ SDO_ABORTS: Mapping[int, str] = MappingProxyType(
 )
 """The SDO abort codes of CiA 301 and their meaning, in the standard's words."""
 
+ABORT_COMMAND = 0x05040001
+"""Client/server command specifier not valid or unknown (an SDO request the server cannot
+take: an unknown command specifier, not 8 bytes long, a segment outside a transfer)."""
 ABORT_UNSUPPORTED = 0x06010000
 """Unsupported access to an object (a PDO mapping written while the PDO exists or is mapped)."""
 ABORT_READ_ONLY = 0x06010002
@@ -347,6 +353,14 @@ def abort_text(code: int) -> str:
     """``0x06090030 (invalid value for parameter (download only))``: the code and its meaning
     (``not a CiA 301 abort code`` for a code :data:`SDO_ABORTS` does not list)."""
     return f"0x{code:08X} ({SDO_ABORTS.get(code, 'not a CiA 301 abort code')})"
+
+
+def abort_frame(index: int, subindex: int, code: int) -> bytes:
+    """The 8 bytes of an SDO abort transfer (command specifier 0x80) for the multiplexer
+    ``index``/``subindex``."""
+    return bytes((0x80, index & 0xFF, index >> 8 & 0xFF, subindex & 0xFF)) + code.to_bytes(
+        4, "little"
+    )
 
 
 # -- COB-ID entries (0x1005, 0x1014, 0x1400+ / 0x1800+ sub 1) --------------------------------

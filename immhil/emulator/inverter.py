@@ -23,7 +23,14 @@ from pathlib import Path
 
 import can
 
-from immhil.bus.cia301 import NmtService, cob_rpdo, cob_tpdo
+from immhil.bus.cia301 import (
+    NmtService,
+    cob_emcy,
+    cob_heartbeat,
+    cob_rpdo,
+    cob_sdo_tx,
+    cob_tpdo,
+)
 from immhil.bus.cia402 import DriveState
 from immhil.bus.codec import FrameCodec, default_devices_dir
 from immhil.bus.cyclic import cyclic_io, raw_can_id
@@ -217,6 +224,9 @@ class FakeInverter:
         )
         self._nodes = (self.drive_node, self.sensor_node)
         self._sdo_nodes = {n.sdo_rx_id: n for n in self._nodes}
+        self._own_ids = frozenset(
+            cob(n.node_id) for n in self._nodes for cob in (cob_emcy, cob_sdo_tx, cob_heartbeat)
+        )  # and the TPDOs' (PdoExchange.tx_ids): the CAN-IDs only the two nodes send
         delay = int(machine.drive.delay_cycles) if delay_cycles is None else int(delay_cycles)
         defaults = DriveLimits.from_machine(machine.drive, float(codec.rated_torque_Nm), delay)
         x_start = self.drive_node.default(0x2200) * UM
@@ -488,13 +498,20 @@ class FakeInverter:
         is taken by its 11-bit id); SYNC, RPDOs, NMT, the sensor's own SYNC and SDO requests
         (if the node's NMT state allows SDO; ``timestamp``, the bus timestamp, goes to the SDO
         server) go to their handlers; a frame of any other id is ignored.
+
+        No frame raises: a malformed one is ignored (or answered with an SDO abort) and
+        counted, as is every frame no service takes (:class:`InverterCounters`
+        ``bad_syncs``, ``bad_rpdos``, ``malformed_frames``, ``foreign_frames``,
+        ``ignored_frames``; docs/faults.md, "Hostile frames").
         """
         pdo = self.pdo
         if can_id > 0x7FF:  # flags
             if can_id & _IGNORED:
+                self.counters.ignored_frames += 1
                 return
             if can_id & RAW_RTR_FLAG:
-                pdo.on_rtr(can_id & RAW_ID_MASK)
+                if not pdo.on_rtr(can_id & RAW_ID_MASK):
+                    self.counters.ignored_frames += 1
                 return
             can_id &= RAW_ID_MASK
         if can_id == pdo.sync_id:
@@ -502,17 +519,28 @@ class FakeInverter:
         elif can_id in pdo.rx:
             pdo.on_rpdo(can_id, data)
         elif can_id == 0:
-            self._nmt.on_frame(data)
+            if not self._nmt.on_frame(data):
+                self.counters.malformed_frames += 1
         elif can_id == pdo.sensor_sync_id:
             pdo.on_sensor_sync(data, now)
         else:
-            node = self._sdo_nodes.get(can_id)
-            if node is None:
-                return
-            if not node.allows(NmtService.SDO):
-                self.counters.sdo_dropped += 1
-                return
-            node.local.sdo.on_request(can_id, data, timestamp)
+            self._other(can_id, data, timestamp)
+
+    def _other(self, can_id: int, data: bytes | bytearray, timestamp: float) -> None:
+        """A frame that is no SYNC, RPDO or NMT: an SDO request to a node (in an NMT state that
+        allows SDO), one on a CAN-ID the nodes send themselves, or one for no service."""
+        counters = self.counters
+        node = self._sdo_nodes.get(can_id)
+        if node is None:
+            if can_id in self._own_ids or can_id in self.pdo.tx_ids:
+                counters.foreign_frames += 1
+            else:
+                counters.ignored_frames += 1
+            return
+        if not node.allows(NmtService.SDO):
+            counters.sdo_dropped += 1
+        elif not node.sdo_request(data, timestamp):
+            counters.malformed_frames += 1
 
     def check(self, now: float | None = None) -> None:
         """The SYNC watchdog, the event-driven TPDOs and the heartbeats; call it often (the

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
-from immhil.bus.cia301 import NmtReset, NmtState
+from immhil.bus.cia301 import NmtCommand, NmtReset, NmtState
 from immhil.bus.cia402 import DriveState
 from immhil.emulator.cycles import InjectionCycles
 from immhil.emulator.emcy import EmcyCause
@@ -25,6 +25,8 @@ from immhil.emulator.pdo import PdoExchange
 from immhil.emulator.servo import ServoDrive
 
 __all__ = ["NmtSlaves"]
+
+_COMMANDS = frozenset(int(c) for c in NmtCommand)
 
 
 class NmtSlaves:
@@ -70,14 +72,18 @@ class NmtSlaves:
         self._rated_torque_Nm = rated_torque_Nm
         self._clock = clock
 
-    def on_frame(self, data: bytes | bytearray) -> None:
-        """An NMT frame: command byte, node id (0: all nodes)."""
+    def on_frame(self, data: bytes | bytearray) -> bool:
+        """An NMT frame: command byte, node id (0: all nodes); False (and ignored) if it is
+        malformed: not 2 bytes, a command CiA 301 does not define, a node id over 127."""
         if len(data) != 2:
-            return
+            return False
         command, node_id = data[0], data[1]
+        if command not in _COMMANDS or node_id > 127:
+            return False
         for node in (self._drive, self._sensor):
             if node_id in (0, node.node_id):
                 self._command(node, command)
+        return True
 
     def _command(self, node: CanopenNode, command: int) -> None:
         was_operational = node.operational

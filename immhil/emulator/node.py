@@ -32,11 +32,18 @@ value aborts the SDO with the code given, docs/canopen.md lists them all):
 ==================  ==========================================================================
 
 An NMT reset of the communication returns all of them to the EDS defaults.
+
+SDO requests reach canopen's SDO server only in a form it can parse
+(:meth:`CanopenNode.sdo_request`): 8 bytes, a command specifier of CiA 301, a segment only in
+a segmented transfer. Any other request is answered with abort 0x05040001 (command specifier
+not valid or unknown) where its multiplexer is known (bytes 1-3 of an initiate request, the
+transfer's for a segment), else dropped; an abort request is never answered.
 """
 
 from __future__ import annotations
 
 import logging
+import struct
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -46,6 +53,7 @@ from canopen import LocalNode, Network
 from canopen.objectdictionary import ObjectDictionary, ODVariable
 
 from immhil.bus.cia301 import (
+    ABORT_COMMAND,
     ABORT_DEVICE_STATE,
     ABORT_PDO_LENGTH,
     ABORT_RANGE,
@@ -62,6 +70,7 @@ from immhil.bus.cia301 import (
     NmtState,
     NmtStateMachine,
     NmtTransition,
+    abort_frame,
     restricted_cob_id,
 )
 from immhil.bus.codec import PdoLayout, PdoMappingError, compile_pdo, mapped_entry
@@ -156,6 +165,14 @@ class LoopNetwork(Network):
                     if self.tx_errors == 1:
                         logger.warning("periodic frame 0x%03X not sent", task.can_id)
 
+
+SDO_LENGTH = 8
+"""Every SDO frame of CiA 301 has 8 data bytes."""
+_SDO_CCS_ABORT = 4
+_SDO_CCS_INVALID = 7
+_SDO_INITIATE = frozenset((1, 2, 5, 6, _SDO_CCS_INVALID))
+"""Client command specifiers whose request carries the multiplexer: initiate download (1),
+upload (2), block upload (5), block download (6), and the one CiA 301 does not define (7)."""
 
 TRANSMISSION_TYPES = frozenset((*range(241), 254, 255))
 """PDO transmission types the emulated nodes take: 0 (synchronous acyclic), 1..240 (every
@@ -450,6 +467,55 @@ class CanopenNode:
             self.sync_overflow = value
             return True
         return False
+
+    def sdo_request(self, data: bytes | bytearray, timestamp: float) -> bool:
+        """Serve an SDO request; False if it is malformed (the module docstring: answered
+        with abort 0x05040001 or dropped, never passed on)."""
+        n = len(data)
+        if not n:
+            return False
+        server = self.local.sdo
+        ccs = data[0] >> 5
+        if ccs in _SDO_INITIATE:  # carries the multiplexer in bytes 1-3
+            if n < 4:
+                return False
+            if n != SDO_LENGTH or ccs == _SDO_CCS_INVALID:
+                self._sdo_abort(data[1] | data[2] << 8, data[3], "not a request of CiA 301")
+                return False
+        elif ccs == _SDO_CCS_ABORT:
+            if n != SDO_LENGTH:
+                return False  # an abort is never answered
+        else:  # a segment: the multiplexer is the transfer's
+            index, subindex = server._index, server._subindex  # None: no transfer ever
+            if index is None or subindex is None:
+                return False
+            if n != SDO_LENGTH or server._buffer is None:
+                self._sdo_abort(index, subindex, "segment outside a transfer or not 8 bytes")
+                return False
+        try:
+            server.on_request(self.sdo_rx_id, data, timestamp)
+        except struct.error:  # canopen's own parsing (its abort of a request it cannot read)
+            logger.info("%s node %d: SDO request %s not parsed", self.name, self.node_id, data)
+            return False
+        return True
+
+    def _sdo_abort(self, index: int, subindex: int, why: str) -> None:
+        logger.info(
+            "%s node %d: SDO abort 0x%08X of 0x%04X sub%d: %s",
+            self.name,
+            self.node_id,
+            ABORT_COMMAND,
+            index,
+            subindex,
+            why,
+        )
+        server = self.local.sdo
+        try:
+            server.network.send_message(
+                server.tx_cobid, abort_frame(index, subindex, ABORT_COMMAND)
+            )
+        except can.CanError:
+            logger.warning("%s node %d: SDO abort not sent", self.name, self.node_id)
 
     def store(self, index: int, subindex: int, value: int) -> None:
         """Put a value into the node's data store (as if written by SDO, no callbacks)."""

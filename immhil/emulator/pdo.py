@@ -172,6 +172,8 @@ class PdoExchange:
         COB-ID of the sensor's SYNC if it differs from the drive's, else -1.
     rx : dict
         The drive's RPDOs by COB-ID.
+    tx_ids : frozenset
+        The COB-IDs of the valid TPDOs of both nodes (whatever their NMT state).
     next_due : float
         When the next event-driven TPDO is due (inf: none).
     """
@@ -211,6 +213,7 @@ class PdoExchange:
         self.sync_id = drive.sync_id
         self.sensor_sync_id = -1
         self.rx: dict[int, _Rx] = {}
+        self.tx_ids: frozenset[int] = frozenset()
         self.next_due = math.inf
 
     # -- configuration ------------------------------------------------------------------------
@@ -234,6 +237,9 @@ class PdoExchange:
         self._sensor_tx, sensor_events = self._transmitters(sensor, "sensor", codec, now)
         self._event_tx = drive_events + sensor_events
         self.next_due = min((tx.due for tx in self._event_tx), default=math.inf)
+        self.tx_ids = frozenset(
+            pdo.cob_id for node in (drive, sensor) for pdo in node.tpdos if pdo.valid
+        )
         self.rx = {
             pdo.cob_id: self._receiver(drive, pdo, codec)
             for pdo in drive.rpdos
@@ -373,7 +379,9 @@ class PdoExchange:
     def on_sensor_sync(self, data: bytes | bytearray, now: float) -> None:
         """A frame on the sensor's own SYNC COB-ID (one that differs from the drive's)."""
         counter = self._sensor_sync.accept(data)
-        if counter:
+        if not counter:
+            self._counters.bad_syncs += 1
+        else:
             self._sync_tpdos(
                 self._sensor_tx, self._current(), counter if self._sensor_sync.overflow else 0
             )
@@ -428,12 +436,15 @@ class PdoExchange:
             next_due = min(next_due, tx.due)
         self.next_due = next_due
 
-    def on_rtr(self, cob_id: int) -> None:
-        """A remote frame: send the TPDO at once if its COB-ID allows RTR (bit 30 clear)."""
+    def on_rtr(self, cob_id: int) -> bool:
+        """A remote frame: send the TPDO at once if its COB-ID allows RTR (bit 30 clear);
+        False if no TPDO answers it."""
         tx = self._rtr.get(cob_id)
-        if tx is not None:
-            fr = self._current()
-            self._send(tx, fr[tx.frame] if tx.frame >= 0 else tx.build(fr))
+        if tx is None:
+            return False
+        fr = self._current()
+        self._send(tx, fr[tx.frame] if tx.frame >= 0 else tx.build(fr))
+        return True
 
     # -- RPDOs --------------------------------------------------------------------------------
 

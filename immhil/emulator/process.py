@@ -258,7 +258,10 @@ def stop_line(inverter: FakeInverter, stop: Any = None) -> str:
     """``stopped by SIGTERM after 812 SYNCs, 810 setpoints, 1 injection cycle, 0 drive
     faults, 25 faults injected``: the counters of the run (``injection cycle``: a 0x2200
     write, not a SYNC; ``drive faults``: the drive's own CiA 402 faults; ``faults injected``:
-    the lines of the fault log, only with ``--faults``)."""
+    the lines of the fault log, only with ``--faults``), then, if there were any, ``malformed
+    frames ignored: N`` (bad SYNCs, bad RPDOs, malformed NMT and SDO frames; an SDO request
+    among them answered with an abort) and ``frames of another sender on its own CAN-IDs: N``
+    (:class:`~immhil.emulator.counters.InverterCounters`)."""
     c = inverter.counters
     why = f" by {stop.name}" if isinstance(stop, StopRequest) and stop.signum else ""
     line = (
@@ -267,6 +270,10 @@ def stop_line(inverter: FakeInverter, stop: Any = None) -> str:
     )
     if inverter.injector is not None:
         line += f", {_n(inverter.injector.injected, 'fault')} injected"
+    if c.malformed:
+        line += f", malformed frames ignored: {c.malformed}"
+    if c.foreign_frames:
+        line += f", frames of another sender on its own CAN-IDs: {c.foreign_frames}"
     return line
 
 
