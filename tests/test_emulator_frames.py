@@ -3,9 +3,10 @@ frames on any of its services are counted and ignored, or answered with the SDO 
 CiA 301, never an exception (docs/faults.md, "Hostile frames").
 
 In process the frames go to :meth:`FakeInverter.handle` with a python-can ``virtual`` bus
-for the answers (as tests/test_fake_inverter.py does it); once a real
-``python -m immhil.emulator.fake_inverter`` process gets them from a bus of the test's own on
-its private channel.
+for the answers (as tests/test_fake_inverter.py does it); then through the receive loop
+(:meth:`FakeInverter.serve`): in a thread over the ``virtual`` bus, and in a real
+``python -m immhil.emulator.fake_inverter`` process from a bus of the test's own on its private
+``immhil_unix`` channel.
 """
 
 from __future__ import annotations
@@ -379,44 +380,81 @@ def test_any_frames_on_every_service(
         rig.close()
 
 
-# -- a real process -----------------------------------------------------------------------------
+# -- serve: the receive loop, in a thread and in a real process ---------------------------------
+
+HOSTILE = (
+    _std(0x601, b""),  # what killed the process (issue 26)
+    _std(0x601, b"\x40\x00"),
+    _std(0x602, bytes([0xE0, 0, 0x10, 0, 0, 0, 0, 0])),
+    _std(0x601, bytes([0x60, 0, 0, 0, 0, 0, 0, 0])),
+    _std(0x000, b"\x01"),
+    _std(0x080, bytes([1, 2, 3])),
+    _std(0x181, bytes(8)),
+    can.Message(arbitration_id=0x601, is_extended_id=False, is_remote_frame=True, dlc=8),
+    can.Message(arbitration_id=0x601, is_extended_id=True, data=b""),
+    can.Message(arbitration_id=0x601, is_extended_id=False, is_fd=True, data=bytes(64)),
+    can.Message(arbitration_id=0x000, is_extended_id=False, is_fd=True, data=bytes(12)),
+    can.Message(arbitration_id=0x080, is_extended_id=False, is_error_frame=True),
+)
+"""Malformed: the SDO of 0, 2 and 64 bytes, 0xE0, the segment, two NMT, the SYNC (8); on its
+own id: 0x181 (1); for no service: the remote, extended and error frame (3)."""
+
+
+def _receive(bus: can.BusABC, cob: int, timeout: float) -> bytes | None:
+    """The data of the next frame on ``cob`` within ``timeout`` (None: none came)."""
+    end = time.monotonic() + timeout
+    while (left := end - time.monotonic()) > 0:
+        msg = bus.recv(left)
+        if msg is not None and msg.arbitration_id == cob and not msg.is_error_frame:
+            return bytes(msg.data)
+    return None
+
+
+def _device_type(bus: can.BusABC) -> bytes | None:
+    """The answer of an SDO upload of 0x1000 after the aborts of the hostile frames."""
+    bus.send(_std(0x601, SDO_1000))
+    answer = _receive(bus, 0x581, 10.0)
+    while answer is not None and answer[0] == 0x80:  # the aborts of the hostile requests
+        answer = _receive(bus, 0x581, 10.0)
+    return answer
+
+
+def test_serve_in_a_thread_survives_hostile_frames(
+    machine: Any, mold: Any, codec: FrameCodec
+) -> None:
+    channel = f"frames-serve-{os.getpid()}-{time.monotonic_ns()}"
+    bus = can.Bus(interface="virtual", channel=channel, ignore_config=True)
+    peer = can.Bus(interface="virtual", channel=channel, ignore_config=True)
+    inv = FakeInverter(bus, machine, mold, codec=codec)
+    try:
+        inv.start()
+        assert _receive(peer, 0x701, 10.0) == b"\x00"
+        for msg in HOSTILE:
+            peer.send(msg)
+        answer = _device_type(peer)
+        assert answer is not None and answer[:4] == bytes([0x43, 0x00, 0x10, 0x00])
+        inv.stop()
+        assert inv.exception is None
+        c = inv.counters
+        assert (c.malformed, c.foreign_frames, c.ignored_frames) == (8, 1, 3)
+    finally:
+        inv.close()
+        bus.shutdown()
+        peer.shutdown()
 
 
 def test_the_process_survives_hostile_frames(unix_channel: str) -> None:
-    bus = open_bus(load_bus("local"), channel=unix_channel)
+    bus = open_bus(load_bus("local"), channel=unix_channel, fd=True)  # FD frames too
     cmd = [
         sys.executable, "-m", "immhil.emulator.fake_inverter", "--bus", "local", "--channel",
         unix_channel, "--machine", "default", "--mold", "plate", "--no-noise",
     ]  # fmt: skip
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-
-    def receive(cob: int, timeout: float) -> bytes | None:
-        end = time.monotonic() + timeout
-        while (left := end - time.monotonic()) > 0:
-            msg = bus.recv(left)
-            if msg is not None and msg.arbitration_id == cob and not msg.is_error_frame:
-                return bytes(msg.data)
-        return None
-
     try:
-        assert receive(0x701, 60.0) == b"\x00", "no boot-up from the fake inverter"
-        hostile = [
-            _std(0x601, b""),  # what killed it (issue 26)
-            _std(0x601, b"\x40\x00"),
-            _std(0x602, bytes([0xE0, 0, 0x10, 0, 0, 0, 0, 0])),
-            _std(0x601, bytes([0x60, 0, 0, 0, 0, 0, 0, 0])),
-            _std(0x000, b"\x01"),
-            _std(0x080, bytes([1, 2, 3])),
-            _std(0x181, bytes(8)),
-            can.Message(arbitration_id=0x601, is_extended_id=False, is_remote_frame=True, dlc=8),
-            can.Message(arbitration_id=0x601, is_extended_id=True, data=b""),
-        ]
-        for msg in hostile:
+        assert _receive(bus, 0x701, 60.0) == b"\x00", "no boot-up from the fake inverter"
+        for msg in HOSTILE:
             bus.send(msg)
-        bus.send(_std(0x601, SDO_1000))
-        answer = receive(0x581, 10.0)
-        while answer is not None and answer[0] == 0x80:  # the abort of the 0xE0 request is 0x582
-            answer = receive(0x581, 10.0)
+        answer = _device_type(bus)
         assert answer is not None and answer[:4] == bytes([0x43, 0x00, 0x10, 0x00])
         assert proc.poll() is None
         proc.send_signal(signal.SIGTERM)
@@ -428,5 +466,4 @@ def test_the_process_survives_hostile_frames(unix_channel: str) -> None:
             proc.wait()
     assert proc.returncode == 143, err
     assert "Traceback" not in err
-    # the 0-byte and 2-byte SDO, 0xE0, the segment, NMT, SYNC
-    assert "malformed frames ignored: 6, frames of another sender on its own CAN-IDs: 1" in err
+    assert "malformed frames ignored: 8, frames of another sender on its own CAN-IDs: 1" in err
