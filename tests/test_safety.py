@@ -262,3 +262,41 @@ def test_a_statusword_that_encodes_no_state_is_rejected_not_a_trip():
     _, m = _cycle(mon, 1, lambda c: _frames(c, sw=0x65C2))  # a damaged frame's statusword
     assert mon.trip is None and not m.fresh
     assert mon.counters.rejected["implausible"] == 1
+
+
+def test_a_second_producer_of_a_tpdo_trips_after_max_foreign_frames():
+    """Two payloads on one TPDO id for one SYNC (with its echo): a second producer. An
+    identical repetition is a duplicate only (the fault injection's duplicates)."""
+    mon = _monitor(max_foreign_frames=3)
+    for k in range(5):
+        res, m = _cycle(mon, k, lambda c: _frames(c, p=30 * BAR))
+        assert res[-1] == RX_COMPLETE
+        same = _frames(CODEC.next_sync_counter(k), p=30 * BAR)[2]
+        assert mon.frame(*same, k * 1e-3) == RX_OTHER  # the same frame again: a duplicate
+    assert mon.trip is None and mon.counters.foreign == {}
+    for k in range(5, 8):
+        counter = CODEC.next_sync_counter(k)
+        mon.begin_cycle(k, counter)
+        for aid, data in _frames(counter, p=30 * BAR):
+            mon.frame(aid, data, k * 1e-3)
+        forged = _frames(counter, p=25 * BAR)[2]  # fresh-looking, 5 bar less
+        mon.frame(*forged, k * 1e-3)
+        assert (mon.trip is not None) == (k == 7)  # the third one trips
+    assert mon.trip.reason.value == "second_producer"
+    assert "3 x 0x182 second producer" in mon.trip.detail
+
+
+@pytest.mark.parametrize(
+    ("aid", "what"),
+    [(0x080, "SYNC"), (0x201, "RPDO (the drive's setpoint)"), (0x000, "NMT"),
+     (0x601, "SDO request to the drive"), (0x602, "SDO request to the sensor")],
+)  # fmt: skip
+def test_frames_only_a_master_sends_trip_another_master(aid, what):
+    mon = _monitor(max_foreign_frames=2)
+    _cycle(mon, 0, _frames)
+    assert mon.frame(aid, b"\x01", 0.0) == RX_OTHER
+    assert mon.trip is None and mon.counters.foreign == {f"0x{aid:03X} {what}": 1}
+    mon.frame(aid, b"\x01", 0.0)
+    assert mon.trip is not None and mon.trip.reason.value == "another_master"
+    assert f"2 x 0x{aid:03X} {what}" in mon.trip.detail
+    assert mon.summary()["foreign"] == {f"0x{aid:03X} {what}": 2}
