@@ -65,6 +65,10 @@ class FakeInverterHandle:
         state at exit).
     fault_log
         The CSV of the faults it injected, None without a fault plan.
+    process
+        The raw :class:`~immhil.gateway.hil.FakeInverterProcess`: ``process.proc`` is the
+        ``Popen`` (for a test that signals it itself), ``process.check_alive`` what a
+        :class:`~immhil.gateway.session.Session` takes as ``check_alive``.
     """
 
     channel: str
@@ -119,19 +123,24 @@ def start_fake_inverter(
     drive_node: int | None = None,
     sensor_node: int | None = None,
     bus: str = "local",
+    channel: str | None = None,
     lockstep: bool = True,
     **options: Any,
 ) -> FakeInverterHandle:
     """Start a fake inverter with its channel, record and fault log under ``root``.
 
     Names and paths as ``immhil fake-inverter`` takes them; ``options`` are further options of
-    it (``seed=3`` -> ``--seed 3``). With ``lockstep`` (the default) the drive's SYNC watchdog
-    is :data:`LOCKSTEP_SYNC_TIMEOUT_MS` unless ``sync_timeout_ms`` is given.
+    it (``seed=3`` -> ``--seed 3``). ``channel``: a channel the caller made (listeners already
+    on it), kept by :meth:`FakeInverterHandle.stop`; None: on ``bus="local"`` a private one
+    removed by it, on other buses the bus file's. With ``lockstep`` (the default) the drive's
+    SYNC watchdog is :data:`LOCKSTEP_SYNC_TIMEOUT_MS` unless ``sync_timeout_ms`` is given.
     """
     root.mkdir(parents=True, exist_ok=True)
     # a channel of its own, short: AF_UNIX socket paths have 107 bytes (a test's tmp_path is
     # often longer); removed by stop()
-    channel = tempfile.mkdtemp(prefix="immhil-") if bus == "local" else None
+    private = channel is None and bus == "local"
+    if private:
+        channel = tempfile.mkdtemp(prefix="immhil-")
     record = root / "plant.csv"
     fault_log = root / "faults.csv" if faults is not None else None
     extra = _options({"devices": devices, "drive_node": drive_node, "sensor_node": sensor_node})
@@ -146,7 +155,7 @@ def start_fake_inverter(
     from immhil.bus.busconfig import load_bus
 
     ch = channel if channel is not None else str(load_bus(bus).channel)
-    return FakeInverterHandle(ch, bus, record, fault_log, proc, private=channel is not None)
+    return FakeInverterHandle(ch, bus, record, fault_log, proc, private=private)
 
 
 @dataclass(frozen=True)
