@@ -38,8 +38,9 @@ class BusSpy:
 def spied_lockstep_run(
     chan: str, out_dir: Any, scenario: str, after_send: Callable[[Any], None] | None = None
 ) -> tuple[dict, dict[str, BusSpy]]:
-    """One lockstep HIL run (fake-inverter process, seed 3, MPC) with ``out_dir``, the
-    gateway's service and cyclic buses spied on (``after_send`` on the cyclic one).
+    """One lockstep HIL run (fake-inverter process on ``chan``, seed 3, MPC) with ``out_dir``,
+    the gateway's service and cyclic buses spied on (``after_send`` on the cyclic one). The
+    fake inverter's record is in ``out_dir`` + ``-fake-inverter``, a sibling.
 
     Returns the metrics and the spies ``{"service": ..., "cyclic": ...}``.
     """
@@ -48,9 +49,10 @@ def spied_lockstep_run(
     from immhil.config import load_machine, load_scenario
     from immhil.control.factory import build_controller
     from immhil.gateway import bringup
-    from immhil.gateway.hil import FakeInverterProcess, run_hil
+    from immhil.gateway.hil import run_hil
     from immhil.gateway.loop import LoopOptions
     from immhil.gateway.session import Session
+    from immhil.testing.hil import start_fake_inverter
 
     machine, sc, cfg = load_machine("default"), load_scenario(scenario), load_bus("local")
     spies: dict[str, BusSpy] = {}
@@ -58,21 +60,24 @@ def spied_lockstep_run(
 
     def spied_gateway(service: Any, cyclic: Any, *args: Any, **kw: Any) -> Any:
         spies["service"], spies["cyclic"] = BusSpy(service), BusSpy(cyclic, after_send)
-        return real_gateway(spies["service"], spies["cyclic"], *args, **kw)
+        return real_gateway(service, cyclic, *args, **kw)  # the spies patched them in place
 
-    with (
-        pytest.MonkeyPatch.context() as mp,
-        FakeInverterProcess(
-            "local", "default", sc.mold, channel=chan, seed=3, sync_timeout_ms=10000.0
-        ) as fake,
-    ):
-        mp.setattr(bringup, "Gateway", spied_gateway)
-        session = Session(
-            Target(cfg, channel=chan), machine, log_dir=out_dir, check_alive=fake.check_alive
-        )
-        m = run_hil(
-            session, sc, build_controller("mpc", machine, sc), LoopOptions(lockstep=True)
-        )
+    out_dir = Path(out_dir)
+    fake = start_fake_inverter(
+        out_dir.with_name(out_dir.name + "-fake-inverter"), mold=sc.mold, channel=chan, seed=3
+    )
+    try:
+        with pytest.MonkeyPatch.context() as mp:
+            mp.setattr(bringup, "Gateway", spied_gateway)
+            session = Session(
+                Target(cfg, channel=chan), machine, log_dir=out_dir,
+                check_alive=fake.process.check_alive,
+            )  # fmt: skip
+            m = run_hil(
+                session, sc, build_controller("mpc", machine, sc), LoopOptions(lockstep=True)
+            )
+    finally:
+        fake.stop()
     return m, spies
 
 
