@@ -32,7 +32,6 @@ from immhil.bus.errframes import is_rx_overrun
 from immhil.bus.unixcan import UnixCanBus, channel_directory
 from immhil.cli import main
 from immhil.config import load_machine, load_scenario
-from immhil.gateway.hil import FakeInverterProcess
 from immhil.gateway.loop import CyclicLoop, LoopOptions
 from immhil.gateway.runlog import RunLogger
 
@@ -149,17 +148,13 @@ def test_an_error_frame_on_the_cyclic_bus_is_skipped_counted_and_logged(spied_ru
     assert not any(f.arbitration_id == 0x004 for f in frames if not f.is_error_frame)
 
 
-def test_a_frame_log_in_asc_and_a_wrong_extension(tmp_path_factory, capsys):
-    chan = str(tmp_path_factory.mktemp("can"))
+def test_a_frame_log_in_asc_and_a_wrong_extension(fake_inverter, tmp_path_factory, capsys):
     out = tmp_path_factory.mktemp("asc")
-    mold = load_scenario(SCENARIO).mold
-    with FakeInverterProcess(
-        "local", "default", mold, channel=chan, seed=1, sync_timeout_ms=10000.0
-    ):
-        status = main([
-            "run", "--bus", "local", "--channel", chan, "--scenario", SCENARIO, "--lockstep",
-            "--no-realtime", "--out", str(out), "--frame-log", "x.asc", "--json",
-        ])  # fmt: skip
+    fake = fake_inverter(mold=load_scenario(SCENARIO).mold, seed=1)
+    status = main([
+        "run", "--bus", "local", "--channel", fake.channel, "--scenario", SCENARIO,
+        "--lockstep", "--no-realtime", "--out", str(out), "--frame-log", "x.asc", "--json",
+    ])  # fmt: skip
     captured = capsys.readouterr()
     assert status == 0, captured.err[-2000:]
     m = json.loads(captured.out)
@@ -243,7 +238,7 @@ def test_the_loop_skips_and_counts_an_error_frame_among_the_tpdos():
         frame(CODEC.sensor_tpdo_id, CODEC.encode_sensor(0.05, 30e5, 0, counter)),
     ])  # fmt: skip
     loop = CyclicLoop(
-        bus, CODEC, machine, sc, SimpleNamespace(name="stub", phase=None),
+        bus, CODEC, machine, sc, SimpleNamespace(name="stub", phase=None, logic=None),
         LoopOptions(lockstep=True, lockstep_timeout_s=0.5),
     )  # fmt: skip
     loop.monitor.begin_cycle(3, counter)
