@@ -10,7 +10,6 @@ import pytest
 
 from immhil.bus.codec import FrameCodec
 from immhil.commissioning.checks import cyclic_bus_load, frame_bits
-from immhil.gateway.hil import FakeInverterProcess
 
 
 def test_frame_bits_worst_case():
@@ -49,11 +48,11 @@ def _bus_check(chan, *extra):
     )
 
 
-def test_bus_check_finds_both_nodes_and_flags_a_missing_one(tmp_path_factory):
-    chan = str(tmp_path_factory.mktemp("can"))
-    with FakeInverterProcess("local", "default", "plate", channel=chan, seed=0):
-        ok = _bus_check(chan, "--timeout", "10")
-        missing = _bus_check(chan, "--sensor-node", "5", "--timeout", "1")
+def test_bus_check_finds_both_nodes_and_flags_a_missing_one(fake_inverter):
+    # the drive's own SYNC watchdog (100 ms): the commands run in real time, not lockstep
+    chan = fake_inverter(seed=0, lockstep=False).channel
+    ok = _bus_check(chan, "--timeout", "10")
+    missing = _bus_check(chan, "--sensor-node", "5", "--timeout", "1")
     assert ok.returncode == 0, ok.stderr[-2000:]
     res = json.loads(ok.stdout)
     assert res["ok"]
@@ -97,13 +96,12 @@ def _drive(chan, action):
     return json.loads(r.stdout)
 
 
-def test_drive_state_transitions_from_the_cli(tmp_path_factory):
-    chan = str(tmp_path_factory.mktemp("can"))
-    with FakeInverterProcess("local", "default", "plate", channel=chan, seed=0):
-        first = _drive(chan, "state")
-        enabled = _drive(chan, "enable")
-        again = _drive(chan, "state")
-        disabled = _drive(chan, "disable")
+def test_drive_state_transitions_from_the_cli(fake_inverter):
+    chan = fake_inverter(seed=0, lockstep=False).channel
+    first = _drive(chan, "state")
+    enabled = _drive(chan, "enable")
+    again = _drive(chan, "state")
+    disabled = _drive(chan, "disable")
     assert first["state"] == "switch on disabled"
     assert enabled["state"] == "operation enabled"
     assert again["state"] == "operation enabled"
@@ -172,20 +170,19 @@ def _modified_machine(tmp_path):
     return path
 
 
-def test_params_download_verify_upload_round_trip(tmp_path, tmp_path_factory):
+def test_params_download_verify_upload_round_trip(fake_inverter, tmp_path):
     import yaml
 
     from immhil.config import load_machine
 
-    chan = str(tmp_path_factory.mktemp("can"))
     modified = _modified_machine(tmp_path)
     fragment = tmp_path / "upload.yaml"
-    with FakeInverterProcess("local", "default", "plate", channel=chan, seed=0):
-        fresh = _params("verify", chan, "--machine", "default", "--timeout", "10")
-        down = _params("download", chan, "--machine", str(modified))
-        same = _params("verify", chan, "--machine", str(modified))
-        other = _params("verify", chan, "--machine", "default")
-        up = _params("upload", chan, "--out", str(fragment))
+    chan = fake_inverter(seed=0, lockstep=False).channel
+    fresh = _params("verify", chan, "--machine", "default", "--timeout", "10")
+    down = _params("download", chan, "--machine", str(modified))
+    same = _params("verify", chan, "--machine", str(modified))
+    other = _params("verify", chan, "--machine", "default")
+    up = _params("upload", chan, "--out", str(fragment))
     for r in (fresh, down, same, up):
         assert r.returncode == 0, r.stderr[-2000:]
     # a fresh fake inverter holds the default machine's limits
@@ -260,18 +257,17 @@ def _items(res):
     return {(i["node"], i["item"]): i for i in res["items"]}
 
 
-def test_sensor_check_at_rest_detects_a_pressure_offset(tmp_path_factory):
-    chan = str(tmp_path_factory.mktemp("can"))
-    with FakeInverterProcess("local", "default", "plate", channel=chan, seed=0):
-        clean = _sensors(chan, "--timeout", "10")
-        _write_pressure_offset(chan, 1.0)
-        small = _sensors(chan, "--duration", "0.3")
-        _write_pressure_offset(chan, 3.0)
-        large = _sensors(chan, "--duration", "0.3")
-        _write_pressure_offset(chan, 0.0)
-        _drive(chan, "enable")
-        enabled = _sensors(chan)
-        _drive(chan, "disable")
+def test_sensor_check_at_rest_detects_a_pressure_offset(fake_inverter):
+    chan = fake_inverter(seed=0, lockstep=False).channel
+    clean = _sensors(chan, "--timeout", "10")
+    _write_pressure_offset(chan, 1.0)
+    small = _sensors(chan, "--duration", "0.3")
+    _write_pressure_offset(chan, 3.0)
+    large = _sensors(chan, "--duration", "0.3")
+    _write_pressure_offset(chan, 0.0)
+    _drive(chan, "enable")
+    enabled = _sensors(chan)
+    _drive(chan, "disable")
     assert clean.returncode == 0, clean.stderr[-2000:]
     res = json.loads(clean.stdout)
     got = _items(res)
