@@ -22,12 +22,14 @@ from immhil.commissioning.checks import drive_command
 from immhil.config import SafetyParams, load_machine, load_mold, load_scenario
 from immhil.control.factory import build_controller
 from immhil.experiments.sim import simulate
-from immhil.gateway.hil import FakeInverterProcess, run_hil
+from immhil.gateway.hil import run_hil
 from immhil.gateway.loop import LoopOptions
 from immhil.gateway.session import Session
+from immhil.testing.hil import FakeInverterHandle, start_fake_inverter
 
 RELAXED = SafetyParams(max_missing=100_000, max_missing_rate=1.0, max_overruns=100_000)
 SCENARIO = "melt-cushion-stiff"  # short (2.5 s of cycle time); uses filling and packing
+MOLD = load_scenario(SCENARIO).mold
 
 
 def _sim_metrics(seed: int) -> dict:
@@ -38,26 +40,25 @@ def _sim_metrics(seed: int) -> dict:
     ).metrics
 
 
-def _hil(bus_name: str, channel: str | None, out_dir, seed: int, lockstep: bool = True):
-    """One HIL cycle. Real time runs with the TPDO supervision relaxed: they check the
-    behaviour of the real-time path, and a shared 2-core CI box can starve the fake inverter
-    for more than the 10 cycles after which the default supervision stops the machine
-    (tests/test_faults.py tests that stop)."""
+def _hil(fake: FakeInverterHandle, out_dir, lockstep: bool = True) -> dict:
+    """One HIL cycle against ``fake`` (started with the same ``lockstep``: lockstep is
+    virtual time, a loaded CI machine may pause longer than the drive's default SYNC watchdog
+    of 100 ms between two SYNCs, so lockstep fake inverters relax it), which is stopped after
+    it. Real time runs with the TPDO supervision relaxed: they check the behaviour of the
+    real-time path, and a shared 2-core CI box can starve the fake inverter for more than the
+    10 cycles after which the default supervision stops the machine (tests/test_faults.py
+    tests that stop)."""
     machine = load_machine("default")
     sc = load_scenario(SCENARIO)
-    cfg = load_bus(bus_name)
-    # lockstep is virtual time: a loaded CI machine may pause longer than the drive's default
-    # SYNC watchdog (100 ms) between two SYNCs, so lockstep runs relax it
-    wd = 10000.0 if lockstep else None
-    with FakeInverterProcess(
-        bus_name, "default", sc.mold, channel=channel, seed=seed, sync_timeout_ms=wd
-    ) as fake:
+    try:
         session = Session(
-            Target(cfg, channel=channel), machine, log_dir=out_dir,
-            check_alive=fake.check_alive,
+            Target(load_bus(fake.bus), channel=fake.channel), machine, log_dir=out_dir,
+            check_alive=fake.process.check_alive,
         )  # fmt: skip
         options = LoopOptions(lockstep=lockstep, safety=None if lockstep else RELAXED)
         return run_hil(session, sc, build_controller("mpc", machine, sc), options)
+    finally:
+        fake.stop()
 
 
 def _same_metrics(hil: dict, sim: dict) -> None:
@@ -69,9 +70,9 @@ def _same_metrics(hil: dict, sim: dict) -> None:
 
 @pytest.fixture(scope="module")
 def lockstep_run(tmp_path_factory):
-    chan = str(tmp_path_factory.mktemp("can"))
     out = tmp_path_factory.mktemp("hil")
-    return _hil("local", chan, out, seed=3), out
+    fake = start_fake_inverter(tmp_path_factory.mktemp("fake-inverter"), mold=MOLD, seed=3)
+    return _hil(fake, out), out
 
 
 def test_lockstep_hil_equals_offline_simulation(lockstep_run):
@@ -104,16 +105,15 @@ def test_frame_log_counts_and_decodes(lockstep_run):
     reason="no SocketCAN vcan0 interface on this host "
     "(the same test runs over the socket transport above)",
 )
-def test_lockstep_hil_over_vcan_equals_offline_simulation(tmp_path):
-    hil = _hil("vcan", None, tmp_path, seed=4)
+def test_lockstep_hil_over_vcan_equals_offline_simulation(fake_inverter, tmp_path):
+    hil = _hil(fake_inverter(bus="vcan", mold=MOLD, seed=4), tmp_path / "run")
     _same_metrics(hil, _sim_metrics(seed=4))
 
 
-def test_short_realtime_run_completes_and_shuts_down(tmp_path_factory):
+def test_short_realtime_run_completes_and_shuts_down(fake_inverter, tmp_path_factory):
     """Real-time mode: bring-up, cycles, logs, drive disabled; checks behaviour, not timing."""
-    chan = str(tmp_path_factory.mktemp("can"))
     out = tmp_path_factory.mktemp("rt")
-    hil = _hil("local", chan, out, seed=5, lockstep=False)
+    hil = _hil(fake_inverter(mold=MOLD, seed=5, lockstep=False), out, lockstep=False)
     assert hil["completed"]
     assert hil["mode"] == "real-time"
     assert hil["cycles"] > 2000
@@ -122,48 +122,47 @@ def test_short_realtime_run_completes_and_shuts_down(tmp_path_factory):
     assert hil["fill"]["max_p_overshoot_bar"] < 5.0  # it controlled the machine
 
 
-def test_sigterm_mid_cycle_leaves_complete_logs_and_a_disabled_drive(tmp_path_factory):
+def test_sigterm_mid_cycle_leaves_complete_logs_and_a_disabled_drive(
+    fake_inverter, tmp_path_factory
+):
     """``immhil run`` stopped by SIGTERM: controlled stop, logs flushed and readable."""
     import signal
     import subprocess
     import sys
     import time
 
-    chan = str(tmp_path_factory.mktemp("can"))
     out = tmp_path_factory.mktemp("term")
-    with FakeInverterProcess(
-        "local", "default", "plate", channel=chan, seed=0, sync_timeout_ms=10000.0
-    ):
-        proc = subprocess.Popen(
-            [
-                sys.executable,
-                "-m",
-                "immhil.cli",
-                "run",
-                "--bus",
-                "local",
-                "--channel",
-                chan,
-                "--scenario",
-                long_scenario(tmp_path_factory.mktemp("sc")),  # lockstep outruns cycles.csv
-                "--lockstep",
-                "--out",
-                str(out),
-                "--json",
-            ],
-            stdout=subprocess.PIPE,
-            stderr=subprocess.PIPE,
-            text=True,
-        )
-        csv_path = out / "cycles.csv"
-        t_end = time.monotonic() + 120
-        while time.monotonic() < t_end:  # wait until the cycle is well under way
-            if csv_path.exists() and len(csv_path.read_text().splitlines()) > 300:
-                break
-            time.sleep(0.05)
-        proc.send_signal(signal.SIGTERM)
-        stdout, stderr = proc.communicate(timeout=60)
-        state = drive_command(Target(load_bus("local"), channel=chan), "state")["state"]
+    chan = fake_inverter(seed=0).channel
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "immhil.cli",
+            "run",
+            "--bus",
+            "local",
+            "--channel",
+            chan,
+            "--scenario",
+            long_scenario(tmp_path_factory.mktemp("sc")),  # lockstep outruns cycles.csv
+            "--lockstep",
+            "--out",
+            str(out),
+            "--json",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    csv_path = out / "cycles.csv"
+    t_end = time.monotonic() + 120
+    while time.monotonic() < t_end:  # wait until the cycle is well under way
+        if csv_path.exists() and len(csv_path.read_text().splitlines()) > 300:
+            break
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGTERM)
+    stdout, stderr = proc.communicate(timeout=60)
+    state = drive_command(Target(load_bus("local"), channel=chan), "state")["state"]
     assert proc.returncode == 143, stderr[-2000:]  # 128 + SIGTERM: interrupted
     assert state == "ready to switch on"  # ramped down, then disabled: power stage off
     events = (out / "events.csv").read_text()
