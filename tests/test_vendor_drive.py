@@ -22,9 +22,10 @@ from immhil.cli import main as cli_main
 from immhil.config import load_machine, load_scenario
 from immhil.control.factory import build_controller
 from immhil.gateway.bringup import FRAME_PDOS, gateway_codec, pdo_objects
-from immhil.gateway.hil import FakeInverterProcess, run_hil
+from immhil.gateway.hil import run_hil
 from immhil.gateway.loop import LoopOptions
 from immhil.gateway.session import Session
+from immhil.testing.hil import start_fake_inverter
 
 VENDOR = Path(__file__).resolve().parents[1] / "devices" / "vendor"
 DRIVE_NODE, SENSOR_NODE = 5, 2
@@ -71,23 +72,23 @@ def _read_pdos(channel: str) -> dict[str, dict]:
 
 @pytest.fixture(scope="module")
 def vendor_run(tmp_path_factory):
-    chan = str(tmp_path_factory.mktemp("can"))
     out = tmp_path_factory.mktemp("vendor")
     machine = load_machine("default")
     sc = load_scenario(SCENARIO)
-    with FakeInverterProcess(
-        "local", "default", sc.mold, channel=chan, seed=SEED, sync_timeout_ms=10000.0,
-        extra=["--devices", str(VENDOR), "--drive-node", str(DRIVE_NODE)],
-    ) as fake:  # fmt: skip
+    fake = start_fake_inverter(
+        tmp_path_factory.mktemp("fake-inverter"), mold=sc.mold, devices=str(VENDOR),
+        drive_node=DRIVE_NODE, seed=SEED,
+    )  # fmt: skip
+    try:
         target = Target(
-            load_bus("local"), channel=chan, devices_dir=VENDOR, drive_node=DRIVE_NODE,
+            load_bus("local"), channel=fake.channel, devices_dir=VENDOR, drive_node=DRIVE_NODE,
             sensor_node=SENSOR_NODE,
         )  # fmt: skip
-        session = Session(target, machine, log_dir=out, check_alive=fake.check_alive)
-        m = run_hil(
-            session, sc, build_controller("mpc", machine, sc), LoopOptions(lockstep=True)
-        )
-        read_back = _read_pdos(chan)
+        session = Session(target, machine, log_dir=out, check_alive=fake.process.check_alive)
+        m = run_hil(session, sc, build_controller("mpc", machine, sc), LoopOptions(lockstep=True))
+        read_back = _read_pdos(fake.channel)
+    finally:
+        fake.stop()
     return m, out, read_back
 
 
