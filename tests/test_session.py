@@ -30,10 +30,11 @@ from immhil.config import load_machine, load_scenario
 from immhil.control.controller import Measurement
 from immhil.control.factory import build_controller
 from immhil.errors import Interrupted
-from immhil.gateway.hil import FakeInverterProcess, run_hil
+from immhil.gateway.hil import run_hil
 from immhil.gateway.loop import LoopOptions
 from immhil.gateway.session import Ending, Session, Stage
 from immhil.signals import StopRequest, stop_on_signals
+from immhil.testing.hil import FakeInverterHandle
 
 pytestmark = pytest.mark.slow
 
@@ -114,25 +115,20 @@ def _at(stage: Stage, act: Callable[[], None], nth: int = 1) -> Callable[[Stage]
 
 
 @pytest.fixture
-def bench(tmp_path):
-    """A fake inverter of its own (lockstep watchdog, a record) on a private channel."""
-    chan = tmp_path / "can"
-    chan.mkdir()
-    record = tmp_path / "plant.csv"
-    target = Target(load_bus("local"), channel=str(chan))
-    made = []
+def bench(fake_inverter):
+    """A fake inverter of its own (the ``fake_inverter`` fixture's: lockstep watchdog, a
+    record, a private channel), up once its heartbeat is on the bus."""
+    made: list[FakeInverterHandle] = []
 
-    def start(mold: str = "plate") -> tuple[Target, FakeInverterProcess]:
-        fake = FakeInverterProcess(
-            "local", "default", mold, channel=str(chan), seed=0, sync_timeout_ms=10000.0,
-            record=record,
-        ).__enter__()  # fmt: skip
+    def start(mold: str = "plate") -> tuple[Target, FakeInverterHandle]:
+        fake = fake_inverter(mold=mold, seed=0)
         made.append(fake)
+        target = Target(load_bus("local"), channel=fake.channel)
         bus = target.open()  # its heartbeat: it is up, its signal handlers and record open
         try:
             deadline = time.monotonic() + 120.0
             while time.monotonic() < deadline:
-                fake.check_alive()
+                fake.process.check_alive()
                 msg = bus.recv(0.5)
                 if msg is not None and msg.arbitration_id == 0x700 + target.drive_node:
                     break
@@ -145,11 +141,9 @@ def bench(tmp_path):
     def final() -> tuple[str, float]:
         for fake in made:
             assert fake.stop() == 143  # it ended on SIGTERM by itself, its record closed
-        return _final(record)
+        return _final(made[-1].record)
 
-    yield start, final
-    for fake in made:
-        fake.stop()
+    return start, final
 
 
 # -- a HIL run -----------------------------------------------------------------------------------
@@ -189,7 +183,7 @@ def test_a_hil_run_leaves_the_drive_safe(bench, tmp_path, where, what, ending, s
             ctrl = _Faulty(ctrl, 150, lambda: None)
             ctrl.step = lambda m: float("nan")  # three invalid setpoints: controller_invalid
         session = Session(target, machine, log_dir=tmp_path / "run", stop=stop,
-                          check_alive=fake.check_alive, on_stage=hook)  # fmt: skip
+                          check_alive=fake.process.check_alive, on_stage=hook)  # fmt: skip
         try:
             m = run_hil(session, sc, ctrl, LoopOptions(lockstep=True))
         except (Boom, Interrupted) as err:
@@ -229,7 +223,7 @@ def test_an_identification_leaves_the_drive_safe(bench, tmp_path, where, what, n
     with stop_on_signals() as stop:
         act = _raise if what == "raise" else _sigint(stop)
         hook = _at(where, act, nth) if where is not None else None
-        session = Session(target, machine, stop=stop, check_alive=fake.check_alive,
+        session = Session(target, machine, stop=stop, check_alive=fake.process.check_alive,
                           on_stage=hook)  # fmt: skip
         try:
             records = idf.run_experiments(session, exps, out_dir=tmp_path / "id")
