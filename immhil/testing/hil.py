@@ -62,7 +62,7 @@ class FakeInverterHandle:
         What ``--bus`` takes for it (``"local"``, or the bus file given).
     record
         The CSV of the true plant states it writes (``--record``; its last row is the drive's
-        state at exit).
+        state at exit); None when started with ``record=False``.
     fault_log
         The CSV of the faults it injected, None without a fault plan.
     process
@@ -73,7 +73,7 @@ class FakeInverterHandle:
 
     channel: str
     bus: str
-    record: Path
+    record: Path | None
     fault_log: Path | None
     process: FakeInverterProcess
     private: bool = False
@@ -125,6 +125,7 @@ def start_fake_inverter(
     bus: str = "local",
     channel: str | None = None,
     lockstep: bool = True,
+    record: bool = True,
     **options: Any,
 ) -> FakeInverterHandle:
     """Start a fake inverter with its channel, record and fault log under ``root``.
@@ -134,6 +135,8 @@ def start_fake_inverter(
     on it), kept by :meth:`FakeInverterHandle.stop`; None: on ``bus="local"`` a private one
     removed by it, on other buses the bus file's. With ``lockstep`` (the default) the drive's
     SYNC watchdog is :data:`LOCKSTEP_SYNC_TIMEOUT_MS` unless ``sync_timeout_ms`` is given.
+    ``record=False`` writes no record: a CSV row per SYNC is time the fake inverter spends in
+    its cycle, which a real-time run on a loaded machine may not have.
     """
     root.mkdir(parents=True, exist_ok=True)
     # a channel of its own, short: AF_UNIX socket paths have 107 bytes (a test's tmp_path is
@@ -141,7 +144,7 @@ def start_fake_inverter(
     private = channel is None and bus == "local"
     if private:
         channel = tempfile.mkdtemp(prefix="immhil-")
-    record = root / "plant.csv"
+    record_path = root / "plant.csv" if record else None
     fault_log = root / "faults.csv" if faults is not None else None
     extra = _options({"devices": devices, "drive_node": drive_node, "sensor_node": sensor_node})
     if faults is not None:
@@ -149,13 +152,13 @@ def start_fake_inverter(
     sync_timeout = options.pop("sync_timeout_ms", LOCKSTEP_SYNC_TIMEOUT_MS if lockstep else None)
     extra += _options(options)
     proc = FakeInverterProcess(
-        bus, machine, mold, channel=channel, seed=None, record=record,
+        bus, machine, mold, channel=channel, seed=None, record=record_path,
         sync_timeout_ms=sync_timeout, extra=extra,
     ).__enter__()  # fmt: skip
     from immhil.bus.busconfig import load_bus
 
     ch = channel if channel is not None else str(load_bus(bus).channel)
-    return FakeInverterHandle(ch, bus, record, fault_log, proc, private=private)
+    return FakeInverterHandle(ch, bus, record_path, fault_log, proc, private=private)
 
 
 @dataclass(frozen=True)

@@ -37,14 +37,15 @@ def fake_inverter(tmp_path: Path) -> Iterator[Callable[..., FakeInverterHandle]]
     """A factory of fake-inverter processes, each on a private channel of its own.
 
     ``fake_inverter(machine="default", mold="plate", faults=None, devices=None,
-    drive_node=None, sensor_node=None, bus="local", channel=None, lockstep=True, **options)``
-    returns a :class:`~immhil.testing.hil.FakeInverterHandle`: ``channel`` (for
+    drive_node=None, sensor_node=None, bus="local", channel=None, lockstep=True, record=True,
+    **options)`` returns a :class:`~immhil.testing.hil.FakeInverterHandle`: ``channel`` (for
     ``can.Bus(interface="immhil_unix", channel=...)``), ``bus`` (what ``--bus`` takes),
-    ``record``, ``fault_log``, ``process`` (the raw process, for a test that signals it
-    itself), ``stop() -> exit status``. Options are ``immhil fake-inverter``'s (``seed=3``,
-    ``sync_timeout_ms=100``); the SYNC watchdog is relaxed for lockstep unless given
-    (``lockstep=False`` keeps the drive's default). Every one still running is stopped at
-    teardown; one that died on its own (not by its ``stop()``) fails the test.
+    ``record`` (None with ``record=False``), ``fault_log``, ``process`` (the raw process, for
+    a test that signals it itself), ``stop() -> exit status``. Options are ``immhil
+    fake-inverter``'s (``seed=3``, ``sync_timeout_ms=100``); the SYNC watchdog is relaxed for
+    lockstep unless given (``lockstep=False`` keeps the drive's default). Every one still
+    running is stopped at teardown; one that died on its own (not by its ``stop()``) fails the
+    test.
     """
     from immhil.testing.hil import start_fake_inverter
 
