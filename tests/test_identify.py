@@ -23,7 +23,6 @@ from immhil.control.controller import Measurement
 from immhil.control.references import Phase
 from immhil.errors import ConfigError
 from immhil.experiments.sim import simulate
-from immhil.gateway.hil import FakeInverterProcess
 from immhil.units import BAR, MM
 
 TOL = {"beta_p": 0.02, "beta_ci": 0.02, "beta_0": 0.02, "J_p": 0.02, "c_vol": 0.05}
@@ -163,18 +162,15 @@ def _cli(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
     )
 
 
-def test_identify_against_the_fake_inverter_recovers_the_plant(tmp_path_factory):
-    channel = str(tmp_path_factory.mktemp("can"))
+def test_identify_against_the_fake_inverter_recovers_the_plant(fake_inverter, tmp_path_factory):
     out = tmp_path_factory.mktemp("identify")
     truth = load_machine("default")
     t0 = time.monotonic()
-    with FakeInverterProcess(
-        "local", "default", "melt-cushion", channel=channel, seed=0, sync_timeout_ms=120000
-    ):
-        p = _cli(
-            "identify", "--bus", "local", "--channel", channel, "--machine", "default-off30",
-            "--reference", "default", "--out", str(out), "--json", "--no-progress",
-        )  # fmt: skip
+    channel = fake_inverter(mold="melt-cushion", seed=0, sync_timeout_ms=120000).channel
+    p = _cli(
+        "identify", "--bus", "local", "--channel", channel, "--machine", "default-off30",
+        "--reference", "default", "--out", str(out), "--json", "--no-progress",
+    )  # fmt: skip
     assert p.returncode == 0, p.stderr
     res = json.loads(p.stdout)
     assert [e["name"] for e in res["experiments"]] == [
