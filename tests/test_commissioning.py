@@ -49,8 +49,9 @@ def _bus_check(chan, *extra):
 
 
 def test_bus_check_finds_both_nodes_and_flags_a_missing_one(fake_inverter):
-    # the drive's own SYNC watchdog (100 ms): the commands run in real time, not lockstep
-    chan = fake_inverter(seed=0, lockstep=False).channel
+    # the drive's own SYNC watchdog (100 ms) and no record (its CSV row per SYNC is time the
+    # fake inverter spends in its cycle): the commands run in real time, not lockstep
+    chan = fake_inverter(seed=0, lockstep=False, record=False).channel
     ok = _bus_check(chan, "--timeout", "10")
     missing = _bus_check(chan, "--sensor-node", "5", "--timeout", "1")
     assert ok.returncode == 0, ok.stderr[-2000:]
@@ -97,7 +98,7 @@ def _drive(chan, action):
 
 
 def test_drive_state_transitions_from_the_cli(fake_inverter):
-    chan = fake_inverter(seed=0, lockstep=False).channel
+    chan = fake_inverter(seed=0, lockstep=False, record=False).channel
     first = _drive(chan, "state")
     enabled = _drive(chan, "enable")
     again = _drive(chan, "state")
@@ -177,7 +178,7 @@ def test_params_download_verify_upload_round_trip(fake_inverter, tmp_path):
 
     modified = _modified_machine(tmp_path)
     fragment = tmp_path / "upload.yaml"
-    chan = fake_inverter(seed=0, lockstep=False).channel
+    chan = fake_inverter(seed=0, lockstep=False, record=False).channel
     fresh = _params("verify", chan, "--machine", "default", "--timeout", "10")
     down = _params("download", chan, "--machine", str(modified))
     same = _params("verify", chan, "--machine", str(modified))
@@ -258,7 +259,7 @@ def _items(res):
 
 
 def test_sensor_check_at_rest_detects_a_pressure_offset(fake_inverter):
-    chan = fake_inverter(seed=0, lockstep=False).channel
+    chan = fake_inverter(seed=0, lockstep=False, record=False).channel
     clean = _sensors(chan, "--timeout", "10")
     _write_pressure_offset(chan, 1.0)
     small = _sensors(chan, "--duration", "0.3")
