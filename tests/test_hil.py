@@ -113,7 +113,8 @@ def test_lockstep_hil_over_vcan_equals_offline_simulation(fake_inverter, tmp_pat
 def test_short_realtime_run_completes_and_shuts_down(fake_inverter, tmp_path_factory):
     """Real-time mode: bring-up, cycles, logs, drive disabled; checks behaviour, not timing."""
     out = tmp_path_factory.mktemp("rt")
-    hil = _hil(fake_inverter(mold=MOLD, seed=5, lockstep=False), out, lockstep=False)
+    fake = fake_inverter(mold=MOLD, seed=5, lockstep=False, record=False)  # no CSV per SYNC
+    hil = _hil(fake, out, lockstep=False)
     assert hil["completed"]
     assert hil["mode"] == "real-time"
     assert hil["cycles"] > 2000
