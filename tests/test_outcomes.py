@@ -21,13 +21,14 @@ import signal
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import can
 import pytest
 from hilspy import long_scenario
 
-from immhil.gateway.hil import FakeInverterProcess
+from immhil.testing.hil import FakeInverterHandle
 
 SCENARIO = "form-injection"  # 2.8 s of cycle time
 
@@ -59,20 +60,19 @@ def _wait_for_cycles(out: Path, proc: subprocess.Popen, rows: int = 200) -> None
     raise AssertionError("the cycle never started")
 
 
-def _signalled_run(tmp_path: Path, sigs: list[int], *mode: str) -> tuple[int, str, str, dict]:
-    chan = str(tmp_path / "can")
-    os.mkdir(chan)
+def _signalled_run(
+    fake_inverter: Callable[..., FakeInverterHandle], tmp_path: Path, sigs: list[int], *mode: str
+) -> tuple[int, str, str, dict]:
+    # no record: its CSV row per SYNC is time a real-time fake inverter does not have here
+    chan = fake_inverter(seed=0, record=False).channel
     out = tmp_path / "run"
-    with FakeInverterProcess(
-        "local", "default", "plate", channel=chan, seed=0, sync_timeout_ms=10000.0
-    ):
-        p = _immhil(
-            "run", "--bus", "local", "--channel", chan, "--scenario", long_scenario(tmp_path),
-            "--controller", "mpc", "--out", str(out), "--no-realtime", *mode,
-        )  # fmt: skip
-        _wait_for_cycles(out, p)
-        _send(p, sigs)
-        stdout, stderr = p.communicate(timeout=60)
+    p = _immhil(
+        "run", "--bus", "local", "--channel", chan, "--scenario", long_scenario(tmp_path),
+        "--controller", "mpc", "--out", str(out), "--no-realtime", *mode,
+    )  # fmt: skip
+    _wait_for_cycles(out, p)
+    _send(p, sigs)
+    stdout, stderr = p.communicate(timeout=60)
     return p.returncode, stdout, stderr, json.loads((out / "metrics.json").read_text())
 
 
@@ -85,8 +85,8 @@ def _signalled_run(tmp_path: Path, sigs: list[int], *mode: str) -> tuple[int, st
     ],
     ids=["sigint", "sigterm", "three-signals"],
 )
-def test_an_interrupted_lockstep_run_says_so(tmp_path, sigs, status):
-    code, stdout, stderr, m = _signalled_run(tmp_path, sigs, "--lockstep")
+def test_an_interrupted_lockstep_run_says_so(fake_inverter, tmp_path, sigs, status):
+    code, stdout, stderr, m = _signalled_run(fake_inverter, tmp_path, sigs, "--lockstep")
     assert code == status, stderr
     assert "Traceback" not in stderr
     last = stdout.strip().splitlines()[-1]
@@ -108,10 +108,12 @@ heartbeat_timeout_ms: 5000
 signal, not about the machine's timing."""
 
 
-def test_an_interrupted_real_time_run_says_so(tmp_path):
+def test_an_interrupted_real_time_run_says_so(fake_inverter, tmp_path):
     safety = tmp_path / "tolerant.yaml"
     safety.write_text(TOLERANT)
-    code, stdout, stderr, m = _signalled_run(tmp_path, [signal.SIGINT], "--safety", str(safety))
+    code, stdout, stderr, m = _signalled_run(
+        fake_inverter, tmp_path, [signal.SIGINT], "--safety", str(safety)
+    )
     assert code == 130, stderr
     assert stdout.strip().splitlines()[-1].startswith("outcome: interrupted by SIGINT")
     assert m["completed"] is False and m["stop_reason"] == "signal"
@@ -135,20 +137,17 @@ def test_no_drive_is_unreachable_within_the_node_timeout(tmp_path):
     assert m["completed"] is False and m["stop_reason"] == "NodeUnreachable"
 
 
-def test_a_drive_killed_mid_run_is_a_safe_stop_without_traceback(tmp_path):
-    chan = str(tmp_path / "can")
-    os.mkdir(chan)
+def test_a_drive_killed_mid_run_is_a_safe_stop_without_traceback(fake_inverter, tmp_path):
+    fake = fake_inverter(seed=0)
     out = tmp_path / "run"
-    with FakeInverterProcess(
-        "local", "default", "plate", channel=chan, seed=0, sync_timeout_ms=10000.0
-    ) as fake:
-        p = _immhil(
-            "run", "--bus", "local", "--channel", chan, "--scenario", long_scenario(tmp_path),
-            "--controller", "mpc", "--out", str(out), "--lockstep",
-        )  # fmt: skip
-        _wait_for_cycles(out, p)
-        fake.proc.kill()
-        stdout, stderr = p.communicate(timeout=60)
+    p = _immhil(
+        "run", "--bus", "local", "--channel", fake.channel, "--scenario",
+        long_scenario(tmp_path), "--controller", "mpc", "--out", str(out), "--lockstep",
+    )  # fmt: skip
+    _wait_for_cycles(out, p)
+    fake.process.proc.kill()  # the raw process: a drive gone without a word
+    stdout, stderr = p.communicate(timeout=60)
+    assert fake.stop() == -9  # it died of the SIGKILL (by the test: no teardown failure)
     assert p.returncode == 3, stderr
     assert "Traceback" not in stderr
     assert "the drive is gone" in stderr
