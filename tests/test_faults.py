@@ -16,6 +16,7 @@ import math
 import re
 import subprocess
 import sys
+from collections.abc import Callable
 from pathlib import Path
 
 import can
@@ -30,9 +31,10 @@ from immhil.commissioning.checks import drive_command
 from immhil.config import SafetyParams, load_machine, load_mold, load_scenario, resolve_config
 from immhil.control.factory import build_controller
 from immhil.experiments.sim import simulate
-from immhil.gateway.hil import FakeInverterProcess, run_hil
+from immhil.gateway.hil import run_hil
 from immhil.gateway.loop import LoopOptions
 from immhil.gateway.session import Session
+from immhil.testing.hil import FakeInverterHandle
 
 SCENARIO = "form-injection"  # fill (~0.7 s, pump at up to 2000 rpm) and 1.5 s of packing
 EXIT_SAFE_STOP = 3
@@ -45,22 +47,24 @@ def _drive_state(chan: str) -> DriveState:
 
 
 def _run(
+    fake_inverter: Callable[..., FakeInverterHandle],
     tmp: Path,
     faults: list[dict] | None,
     *,
     safety: dict | None = None,
     scenario: str | Path = SCENARIO,
 ):
-    """Fake inverter with ``faults``, then ``immhil run --lockstep``; returns a result dict."""
-    chan = str(tmp / "can")
-    Path(chan).mkdir(parents=True)
+    """Fake inverter (the ``fake_inverter`` fixture's) with ``faults``, then ``immhil run
+    --lockstep``; returns a result dict."""
+    tmp.mkdir(parents=True, exist_ok=True)
     out = tmp / "run"
-    extra = []
-    fault_log = tmp / "faults.csv"
+    plan = None
     if faults is not None:
         plan = tmp / "plan.yaml"
         plan.write_text(yaml.safe_dump({"name": "test", "seed": 3, "faults": faults}))
-        extra = ["--faults", str(plan), "--fault-log", str(fault_log)]
+    # no record: nothing reads it, and in lockstep its CSV row per SYNC is on every cycle's path
+    fake = fake_inverter(faults=None if plan is None else str(plan), seed=0, record=False)
+    chan = fake.channel
     cmd = [
         sys.executable, "-m", "immhil.cli", "--quiet", "run", "--bus", "local",
         "--channel", chan, "--scenario", str(scenario), "--lockstep", "--out", str(out), "--json",
@@ -69,17 +73,18 @@ def _run(
         sp = tmp / "safety.yaml"
         sp.write_text(yaml.safe_dump({"name": "test", **safety}))
         cmd += ["--safety", str(sp)]
-    with FakeInverterProcess(
-        "local", "default", "plate", channel=chan, seed=0, sync_timeout_ms=10000.0, extra=extra
-    ) as fake:
-        r = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
-        alive = fake.proc.poll() is None
-        state = _drive_state(chan) if alive else None
-        fake_status = fake.stop()
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    state = _drive_state(chan) if fake.alive else None
+    fake_status = fake.stop()  # stopped here: one its plan killed ("die") fails no teardown
     assert r.stdout, r.stderr[-3000:]
     m = json.loads(r.stdout)
     events = list(csv.DictReader((out / "events.csv").open()))
-    injected = list(csv.DictReader(fault_log.open())) if fault_log.exists() else []
+    fault_log = fake.fault_log
+    injected = (
+        list(csv.DictReader(fault_log.open()))
+        if fault_log is not None and fault_log.exists()
+        else []
+    )
     rows = list(csv.DictReader((out / "cycles.csv").open()))
     return {
         "status": r.returncode, "stderr": r.stderr, "metrics": m, "safety": m["safety"],
@@ -131,8 +136,10 @@ def _clean_sha() -> str:
 # -- frames lost, late, repeated, damaged ------------------------------------------------------
 
 
-def test_a_burst_of_lost_sensor_frames_stops_the_machine(tmp_path):
-    res = _run(tmp_path, [{"kind": "tpdo_loss", "frames": "sensor", "start_s": 0.2}])
+def test_a_burst_of_lost_sensor_frames_stops_the_machine(fake_inverter, tmp_path):
+    res = _run(
+        fake_inverter, tmp_path, [{"kind": "tpdo_loss", "frames": "sensor", "start_s": 0.2}]
+    )
     assert res["injected"] and int(res["injected"][0]["sync"]) == 200
     # cycles 200..209 are held (max_missing = 10), the 11th trips
     k = _trip(res, "tpdo_loss", 200, 10)
@@ -142,9 +149,13 @@ def test_a_burst_of_lost_sensor_frames_stops_the_machine(tmp_path):
     assert res["state"] is DriveState.SWITCH_ON_DISABLED  # quick stop completed (option 2)
 
 
-def test_a_high_loss_rate_stops_the_machine(tmp_path):
+def test_a_high_loss_rate_stops_the_machine(fake_inverter, tmp_path):
     # the sensor frames only: with all three lost a lockstep cycle waits the full 2 s timeout
-    res = _run(tmp_path, [{"kind": "tpdo_loss", "frames": "sensor", "rate": 0.45, "start_s": 0.1}])
+    res = _run(
+        fake_inverter,
+        tmp_path,
+        [{"kind": "tpdo_loss", "frames": "sensor", "rate": 0.45, "start_s": 0.1}],
+    )
     k = _trip(res, "tpdo_rate", 100, 100)
     held = res["safety"]["held_cycles"]
     assert held > 30  # more than 30 % of the 100-cycle window, the trip cycle included
@@ -154,8 +165,9 @@ def test_a_high_loss_rate_stops_the_machine(tmp_path):
     assert res["state"] is DriveState.SWITCH_ON_DISABLED
 
 
-def test_single_lost_frames_are_held_and_predicted_over(tmp_path):
+def test_single_lost_frames_are_held_and_predicted_over(fake_inverter, tmp_path):
     res = _run(
+        fake_inverter,
         tmp_path,
         [{"kind": "tpdo_loss", "frames": "drive2", "rate": 0.05, "start_s": 0.1, "end_s": 0.6}],
     )
@@ -168,8 +180,8 @@ def test_single_lost_frames_are_held_and_predicted_over(tmp_path):
     assert res["metrics"]["fill"]["max_v_violation_mm_s"] < 6.0
 
 
-def test_late_frames_are_rejected_as_stale(tmp_path):
-    res = _run(tmp_path, [{"kind": "tpdo_late", "start_s": 0.2, "end_s": 0.2045}])
+def test_late_frames_are_rejected_as_stale(fake_inverter, tmp_path):
+    res = _run(fake_inverter, tmp_path, [{"kind": "tpdo_late", "start_s": 0.2, "end_s": 0.2045}])
     assert len(res["injected"]) == 5  # cycles 200..204, all three frames each
     _rode_through(res, held=5)
     assert res["safety"]["rejected"]["stale"] == 15
@@ -177,8 +189,8 @@ def test_late_frames_are_rejected_as_stale(tmp_path):
     assert held == [200, 201, 202, 203, 204]
 
 
-def test_duplicated_frames_are_rejected_and_change_nothing(tmp_path):
-    res = _run(tmp_path, [{"kind": "duplicate", "start_s": 0.2, "end_s": 0.2095}])
+def test_duplicated_frames_are_rejected_and_change_nothing(fake_inverter, tmp_path):
+    res = _run(fake_inverter, tmp_path, [{"kind": "duplicate", "start_s": 0.2, "end_s": 0.2095}])
     _rode_through(res, held=0)
     rej = res["safety"]["rejected"]
     # a copy that arrives before the set is complete is a duplicate, one after it is stale
@@ -187,20 +199,25 @@ def test_duplicated_frames_are_rejected_and_change_nothing(tmp_path):
     assert res["metrics"]["setpoints_sha256"] == _clean_sha()  # no effect on the control
 
 
-def test_stale_frames_are_held(tmp_path):
-    res = _run(tmp_path, [{"kind": "stale", "frames": "sensor", "start_s": 0.3, "end_s": 0.3035}])
+def test_stale_frames_are_held(fake_inverter, tmp_path):
+    res = _run(
+        fake_inverter,
+        tmp_path,
+        [{"kind": "stale", "frames": "sensor", "start_s": 0.3, "end_s": 0.3035}],
+    )
     _rode_through(res, held=4)
     assert res["safety"]["rejected"]["stale"] == 4
 
 
-def test_corrupted_frames_never_reach_the_controller(tmp_path):
-    res = _run(tmp_path, [{"kind": "corrupt", "start_s": 0.25, "end_s": 0.2525}])
+def test_corrupted_frames_never_reach_the_controller(fake_inverter, tmp_path):
+    res = _run(fake_inverter, tmp_path, [{"kind": "corrupt", "start_s": 0.25, "end_s": 0.2525}])
     _rode_through(res, held=3)
     assert res["safety"]["rejected"]["stale"] == 9  # the XORed echo matches no SYNC
 
 
-def test_wrong_dlc_is_rejected(tmp_path):
+def test_wrong_dlc_is_rejected(fake_inverter, tmp_path):
     res = _run(
+        fake_inverter,
         tmp_path,
         [{"kind": "wrong_dlc", "frames": "sensor", "dlc": 5, "start_s": 0.2, "end_s": 0.2015}],
     )
@@ -212,15 +229,18 @@ def test_wrong_dlc_is_rejected(tmp_path):
 # -- sensor values -------------------------------------------------------------------------------
 
 
-def test_a_stuck_position_sensor_stops_the_machine(tmp_path):
-    res = _run(tmp_path, [{"kind": "sensor_stuck", "signal": "position", "start_s": 0.1}])
+def test_a_stuck_position_sensor_stops_the_machine(fake_inverter, tmp_path):
+    res = _run(
+        fake_inverter, tmp_path, [{"kind": "sensor_stuck", "signal": "position", "start_s": 0.1}]
+    )
     _trip(res, "stuck_sensor", 100, 60)  # 50 cycles unchanged while the pump turns
     assert res["state"] is DriveState.SWITCH_ON_DISABLED
 
 
-def test_out_of_range_values_are_rejected_then_stop(tmp_path):
+def test_out_of_range_values_are_rejected_then_stop(fake_inverter, tmp_path):
     # 600 bar: the transducer saturates at 400 bar and sets its overrange bit
     short = _run(
+        fake_inverter,
         tmp_path / "a",
         [{"kind": "sensor_out_of_range", "signal": "pressure", "start_s": 0.2, "end_s": 0.2025}],
     )
@@ -228,6 +248,7 @@ def test_out_of_range_values_are_rejected_then_stop(tmp_path):
     assert short["safety"]["rejected"]["sensor_error"] == 3
     # 200 mm: inside what the frame can carry, outside the encoder's -5..155 mm, no status bit
     long = _run(
+        fake_inverter,
         tmp_path / "b",
         [{"kind": "sensor_out_of_range", "signal": "position", "value": 200.0, "start_s": 0.2}],
     )
@@ -236,16 +257,18 @@ def test_out_of_range_values_are_rejected_then_stop(tmp_path):
     assert "out_of_range" in long["safety"]["stop_detail"]
 
 
-def test_a_sensor_error_status_stops_the_machine(tmp_path):
-    res = _run(tmp_path, [{"kind": "sensor_error", "signal": "pressure", "start_s": 0.15}])
+def test_a_sensor_error_status_stops_the_machine(fake_inverter, tmp_path):
+    res = _run(
+        fake_inverter, tmp_path, [{"kind": "sensor_error", "signal": "pressure", "start_s": 0.15}]
+    )
     _trip(res, "tpdo_loss", 150, 10)
     assert "sensor_error" in res["safety"]["stop_detail"]
     assert res["safety"]["rejected"]["sensor_error"] == 11
 
 
-def test_pressure_above_the_trip_limit_stops_the_machine(tmp_path):
+def test_pressure_above_the_trip_limit_stops_the_machine(fake_inverter, tmp_path):
     # no fault injected: the form-injection cycle reaches its 55 bar limit, the trip is at 40
-    res = _run(tmp_path, None, safety={"p_trip_bar": 40.0})
+    res = _run(fake_inverter, tmp_path, None, safety={"p_trip_bar": 40.0})
     k = _trip(res, "pressure_trip", 1, 2000)
     p = [float(r["p_h_bar"]) for r in res["rows"]]
     assert len(p) == k and max(p) <= 40.0  # the first cycle above the limit trips
@@ -254,8 +277,9 @@ def test_pressure_above_the_trip_limit_stops_the_machine(tmp_path):
     assert res["state"] is DriveState.SWITCH_ON_DISABLED
 
 
-def test_a_position_outside_the_stroke_stops_the_machine(tmp_path):
+def test_a_position_outside_the_stroke_stops_the_machine(fake_inverter, tmp_path):
     res = _run(
+        fake_inverter,
         tmp_path,
         [{"kind": "sensor_out_of_range", "signal": "position", "value": 152.0, "start_s": 0.2}],
         safety={"max_dx_mm": 100.0},  # let the jump through to the stroke check
@@ -266,22 +290,24 @@ def test_a_position_outside_the_stroke_stops_the_machine(tmp_path):
 # -- the drive and the fake-inverter process -----------------------------------------------------
 
 
-def test_an_inverter_fault_with_emcy_stops_the_gateway(tmp_path):
-    res = _run(tmp_path, [{"kind": "inverter_fault", "emcy_code": 0x2310, "start_s": 0.3}])
+def test_an_inverter_fault_with_emcy_stops_the_gateway(fake_inverter, tmp_path):
+    res = _run(
+        fake_inverter, tmp_path, [{"kind": "inverter_fault", "emcy_code": 0x2310, "start_s": 0.3}]
+    )
     k = _trip(res, "emcy", 300, 1)
     assert "0x2310" in res["safety"]["stop_detail"]
     assert k == 301  # the EMCY follows the TPDOs of SYNC 300
     assert res["state"] is DriveState.FAULT
 
 
-def test_the_fake_inverter_dying_mid_cycle_stops_the_gateway(tmp_path):
-    res = _run(tmp_path, [{"kind": "die", "start_s": 0.4}])
+def test_the_fake_inverter_dying_mid_cycle_stops_the_gateway(fake_inverter, tmp_path):
+    res = _run(fake_inverter, tmp_path, [{"kind": "die", "start_s": 0.4}])
     assert res["fake_status"] == -9  # SIGKILL
     _trip(res, "heartbeat_loss", 400, 1)  # the first cycle without TPDOs waits 2 s, then
     assert res["injected"][0]["kind"] == "die"  # the fault log survived the SIGKILL
 
 
-def test_heartbeat_loss_stops_the_gateway(tmp_path):
+def test_heartbeat_loss_stops_the_gateway(fake_inverter, tmp_path):
     """The heartbeat is wall-clock time, the lockstep cycle virtual time: the gateway trips
     when the drive's heartbeat has been silent for the lockstep heartbeat timeout (1 s of
     wall time, however many cycles that is), so the scenario packs long enough (8 s of cycle
@@ -290,7 +316,12 @@ def test_heartbeat_loss_stops_the_gateway(tmp_path):
     sc["packing_profile"] = [[0.0, 30.0], [8.0, 30.0]]
     long_scenario = tmp_path / "long-packing.yaml"
     long_scenario.write_text(yaml.safe_dump(sc))
-    res = _run(tmp_path, [{"kind": "heartbeat_loss", "start_s": 0.3}], scenario=long_scenario)
+    res = _run(
+        fake_inverter,
+        tmp_path,
+        [{"kind": "heartbeat_loss", "start_s": 0.3}],
+        scenario=long_scenario,
+    )
     _trip(res, "heartbeat_loss", 300, 9000)
     (trip,) = [e for e in res["events"] if e["kind"] == "trip:heartbeat_loss"]
     silent_ms = float(re.search(r"for (\d+) ms", trip["detail"]).group(1))
@@ -333,27 +364,23 @@ class _Faulty:
         return self.value
 
 
-def _run_inproc(tmp_path, controller, *, lockstep: bool, safety=None):
-    chan = str(tmp_path / "can")
-    Path(chan).mkdir()
+def _run_inproc(fake_inverter, tmp_path, controller, *, lockstep: bool, safety=None):
     machine = load_machine("default")
     sc = load_scenario(SCENARIO)
-    with FakeInverterProcess(
-        "local", "default", "plate", channel=chan, seed=0, sync_timeout_ms=10000.0
-    ):
-        session = Session(
-            Target(load_bus("local"), channel=chan), machine, log_dir=tmp_path / "run"
-        )
-        m = run_hil(session, sc, controller, LoopOptions(lockstep=lockstep, safety=safety))
-        state = _drive_state(chan)
+    # the relaxed SYNC watchdog in real time too: the test is about the controller's faults;
+    # no record (a CSV row per SYNC is time a real-time fake inverter may not have)
+    chan = fake_inverter(seed=0, lockstep=True, record=False).channel
+    session = Session(Target(load_bus("local"), channel=chan), machine, log_dir=tmp_path / "run")
+    m = run_hil(session, sc, controller, LoopOptions(lockstep=lockstep, safety=safety))
+    state = _drive_state(chan)
     return m, state
 
 
-def test_non_finite_setpoints_are_never_sent(tmp_path):
+def test_non_finite_setpoints_are_never_sent(fake_inverter, tmp_path):
     machine = load_machine("default")
     sc = load_scenario(SCENARIO)
     ctrl = _Faulty(build_controller("mpc", machine, sc), k_bad=300, value=math.nan)
-    m, state = _run_inproc(tmp_path, ctrl, lockstep=True)
+    m, state = _run_inproc(fake_inverter, tmp_path, ctrl, lockstep=True)
     sv = m["safety"]
     assert sv["stop_reason"] == "controller_invalid" and sv["stop_cycle"] == 302
     assert sv["rejected"]["bad_setpoint"] == 3
@@ -369,14 +396,14 @@ def test_non_finite_setpoints_are_never_sent(tmp_path):
     assert state is DriveState.SWITCH_ON_DISABLED
 
 
-def test_a_controller_that_overruns_its_deadline_is_stopped(tmp_path):
+def test_a_controller_that_overruns_its_deadline_is_stopped(fake_inverter, tmp_path):
     machine = load_machine("default")
     sc = load_scenario(SCENARIO)
     ctrl = _Faulty(build_controller("mpc", machine, sc), k_bad=200, sleep_s=2e-3)
     # real time (overruns need a deadline); the TPDO supervision is relaxed so that a loaded
     # CI machine cannot trip it first
     safety = SafetyParams(max_missing=100_000, max_missing_rate=1.0)
-    m, state = _run_inproc(tmp_path, ctrl, lockstep=False, safety=safety)
+    m, state = _run_inproc(fake_inverter, tmp_path, ctrl, lockstep=False, safety=safety)
     sv = m["safety"]
     assert sv["stop_reason"] == "controller_overrun"
     assert 200 + 19 <= sv["stop_cycle"] <= 200 + 19 + 5
