@@ -62,14 +62,18 @@ class FakeInverterHandle:
         What ``--bus`` takes for it (``"local"``, or the bus file given).
     record
         The CSV of the true plant states it writes (``--record``; its last row is the drive's
-        state at exit).
+        state at exit); None when started with ``record=False``.
     fault_log
         The CSV of the faults it injected, None without a fault plan.
+    process
+        The raw :class:`~immhil.gateway.hil.FakeInverterProcess`: ``process.proc`` is the
+        ``Popen`` (for a test that signals it itself), ``process.check_alive`` what a
+        :class:`~immhil.gateway.session.Session` takes as ``check_alive``.
     """
 
     channel: str
     bus: str
-    record: Path
+    record: Path | None
     fault_log: Path | None
     process: FakeInverterProcess
     private: bool = False
@@ -119,20 +123,28 @@ def start_fake_inverter(
     drive_node: int | None = None,
     sensor_node: int | None = None,
     bus: str = "local",
+    channel: str | None = None,
     lockstep: bool = True,
+    record: bool = True,
     **options: Any,
 ) -> FakeInverterHandle:
     """Start a fake inverter with its channel, record and fault log under ``root``.
 
     Names and paths as ``immhil fake-inverter`` takes them; ``options`` are further options of
-    it (``seed=3`` -> ``--seed 3``). With ``lockstep`` (the default) the drive's SYNC watchdog
-    is :data:`LOCKSTEP_SYNC_TIMEOUT_MS` unless ``sync_timeout_ms`` is given.
+    it (``seed=3`` -> ``--seed 3``). ``channel``: a channel the caller made (listeners already
+    on it), kept by :meth:`FakeInverterHandle.stop`; None: on ``bus="local"`` a private one
+    removed by it, on other buses the bus file's. With ``lockstep`` (the default) the drive's
+    SYNC watchdog is :data:`LOCKSTEP_SYNC_TIMEOUT_MS` unless ``sync_timeout_ms`` is given.
+    ``record=False`` writes no record: a CSV row per SYNC is time the fake inverter spends in
+    its cycle, which a real-time run on a loaded machine may not have.
     """
     root.mkdir(parents=True, exist_ok=True)
     # a channel of its own, short: AF_UNIX socket paths have 107 bytes (a test's tmp_path is
     # often longer); removed by stop()
-    channel = tempfile.mkdtemp(prefix="immhil-") if bus == "local" else None
-    record = root / "plant.csv"
+    private = channel is None and bus == "local"
+    if private:
+        channel = tempfile.mkdtemp(prefix="immhil-")
+    record_path = root / "plant.csv" if record else None
     fault_log = root / "faults.csv" if faults is not None else None
     extra = _options({"devices": devices, "drive_node": drive_node, "sensor_node": sensor_node})
     if faults is not None:
@@ -140,13 +152,13 @@ def start_fake_inverter(
     sync_timeout = options.pop("sync_timeout_ms", LOCKSTEP_SYNC_TIMEOUT_MS if lockstep else None)
     extra += _options(options)
     proc = FakeInverterProcess(
-        bus, machine, mold, channel=channel, seed=None, record=record,
+        bus, machine, mold, channel=channel, seed=None, record=record_path,
         sync_timeout_ms=sync_timeout, extra=extra,
     ).__enter__()  # fmt: skip
     from immhil.bus.busconfig import load_bus
 
     ch = channel if channel is not None else str(load_bus(bus).channel)
-    return FakeInverterHandle(ch, bus, record, fault_log, proc, private=channel is not None)
+    return FakeInverterHandle(ch, bus, record_path, fault_log, proc, private=private)
 
 
 @dataclass(frozen=True)
