@@ -130,8 +130,8 @@ def test_no_drive_is_unreachable_within_the_node_timeout(tmp_path):
     stdout, stderr = p.communicate(timeout=60)
     assert p.returncode == 4, stderr
     lines = [ln for ln in stderr.splitlines() if ln.strip()]
-    assert lines[-1].startswith("immhil: error: node")
-    assert "not within --node-timeout 1 s" in lines[-1]
+    assert lines[-1].startswith("immhil: error: drive node 1 does not answer on bus 'local'")
+    assert "no boot-up or heartbeat within --node-timeout 1 s" in lines[-1]
     assert "Traceback" not in stderr
     m = json.loads((out / "metrics.json").read_text())
     assert m["completed"] is False and m["stop_reason"] == "NodeUnreachable"

@@ -98,6 +98,10 @@ class FakeInverterProcess:
             cmd += ["--policy", str(policy)]
         self.cmd = cmd + list(extra or [])
         self.proc: subprocess.Popen[str] | None = None
+        self.stdout_text = ""
+        """What the child wrote on stdout, read when :meth:`stop` closed its pipes."""
+        self.stderr_text = ""
+        """What the child wrote on stderr (its lines and its stop line), likewise."""
 
     def __enter__(self) -> FakeInverterProcess:
         self.proc = subprocess.Popen(
@@ -131,8 +135,9 @@ class FakeInverterProcess:
             except subprocess.TimeoutExpired:
                 p.kill()
                 p.wait(timeout)
-        for f in (p.stdout, p.stderr):
-            if f is not None:
+        for name, f in (("stdout_text", p.stdout), ("stderr_text", p.stderr)):
+            if f is not None and not f.closed:
+                setattr(self, name, f.read())  # what it said, kept: the pipes close now
                 f.close()
         return p.returncode
 

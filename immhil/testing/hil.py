@@ -96,11 +96,12 @@ class FakeInverterHandle:
         return -1 if status is None else status
 
     def stderr(self) -> str:
-        """What it wrote on stderr (after :meth:`stop`, or once it died)."""
+        """What it wrote on stderr (its lines and its stop line): after :meth:`stop`, or
+        once it died; "" while it runs."""
         p = self.process.proc
-        if p is None or p.stderr is None or p.stderr.closed or p.poll() is None:
-            return ""
-        return p.stderr.read()
+        if p is not None and p.stderr is not None and not p.stderr.closed:
+            return p.stderr.read() if p.poll() is not None else ""
+        return self.process.stderr_text
 
     def check(self) -> None:
         """Raise AssertionError if the process died on its own (not by :meth:`stop`)."""

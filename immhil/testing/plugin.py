@@ -109,9 +109,12 @@ def hil_run(request: pytest.FixtureRequest, tmp_path: Path) -> Callable[..., Hil
             mold = load_scenario(scenario).mold or "plate"
         root = tmp_path / f"hil-{runs['n']}"
         runs["n"] += 1
+        # a real-time run without the record: a CSV row per SYNC costs the fake inverter time
+        # its 1 ms answers need on a shared machine (a lockstep run has the time)
         fake = start_fake_inverter(
             root, machine=machine, mold=mold, faults=faults, devices=devices,
             drive_node=drive_node, sensor_node=sensor_node, lockstep=not realtime,
+            record=not realtime,
         )  # fmt: skip
         return run_gateway(
             fake, root / "run", scenario=scenario, controller=controller, machine=machine,
