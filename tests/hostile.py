@@ -1,4 +1,4 @@
-"""A hostile third node for the one-master tests (tests/test_one_master.py), as a process.
+"""A hostile third node for the one-master tests (tests/hil/test_one_master.py), as a process.
 
 ``python tests/hostile.py MODE CHANNEL [AFTER]`` opens its own python-can bus on the socket
 transport's ``CHANNEL`` and, once it has seen ``AFTER`` SYNCs of the gateway (0: at once),

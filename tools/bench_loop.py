@@ -121,7 +121,7 @@ def _session(cfg_name: str, channel: str | None, fake: FakeInverterProcess) -> S
 
 
 # timing only: the TPDO supervision would cut cycles short on a starved machine (the fault
-# reactions are tested in tests/test_faults.py and soaked by tools/soak.py)
+# reactions are tested in tests/hil/test_faults.py and soaked by tools/soak.py)
 TIMING_ONLY = SafetyParams(max_missing=10**9, max_missing_rate=1.0, max_overruns=10**9)
 
 

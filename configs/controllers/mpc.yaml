@@ -8,7 +8,7 @@
 # 3 molds, seed 0) and both melt cushions against the SOA baseline:
 # - vs_bound_at: stage_start. (26) compares the Euler velocity of stage j, which is the
 #   velocity at x_s,j-1, with v_s^d one stage further on (x_s,j): on the 110 -> 60 mm/s ramp
-#   the screw ran 4.3-4.8 mm/s slow (tests/test_mpc.py, ramp_lag). Plate mold with the
+#   the screw ran 4.3-4.8 mm/s slow (tests/control/test_mpc.py, ramp_lag). Plate mold with the
 #   weights of Tab. IV: 5.35 -> 4.99 mm/s.
 # - Gamma_vs_stages 3 -> 4: with P_vs only on j <= 3, every plan deferred the catch-up of the
 #   start-up position lag to j > 3, which the receding horizon never reaches; the screw ran

@@ -83,7 +83,7 @@ class VelocityBoundPoint(enum.Enum):
     screw runs that much below ``v_s^d`` (in the 110 -> 60 mm/s ramp of ``form-injection``:
     slope 5 1/s, 80 mm/s, T_p = 10 ms). The lag measured with each choice: docs/mpc.md,
     "Where (26) evaluates the velocity profile"
-    (``tests/test_mpc.py::test_velocity_bound_at_the_stage_start_removes_the_ramp_lag``).
+    (``tests/control/test_mpc.py::test_velocity_bound_at_the_stage_start_removes_the_ramp_lag``).
     """
 
     STAGE_START = "stage_start"

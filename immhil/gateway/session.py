@@ -25,7 +25,7 @@ drive gone                a safe stop for a lost node and no heartbeat for
 The first stage that a stop request (SIGINT, SIGTERM: :class:`~immhil.signals.StopRequest`)
 finds set raises :class:`~immhil.errors.Interrupted`; inside the cycle the loop itself ramps
 down. ``on_stage`` is called at the start of every :class:`Stage`; the stage-by-stage tests
-raise from it (tests/test_session.py).
+raise from it (tests/hil/test_session.py).
 
 No other module writes a shut-down sequence: :func:`disable` and :func:`secure` are the
 commands' ``drive disable`` and the identification's power stage off between two experiments.

@@ -133,7 +133,7 @@ def test_run_logger_follows_records(tmp_path):
 
 def test_report_of_a_cut_record_and_of_an_empty_one(tmp_path):
     """A record of one cycle, a header alone, an empty file: each gives a report with a
-    verdict (tests/test_report.py has the other kinds of run)."""
+    verdict (tests/experiments/test_report.py has the other kinds of run)."""
     run = tmp_path / "run"
     run.mkdir()
     write_cycles(run / "cycles.csv", _record(1).columns())  # a single cycle

@@ -35,7 +35,7 @@ from immhil.emulator.faults import FaultInjector
 from immhil.errors import ConfigError, FrameError
 from immhil.gateway.safety import SafetyMonitor
 
-CONFIGS = Path(__file__).resolve().parent.parent / "configs"
+CONFIGS = Path(__file__).resolve().parents[2] / "configs"
 FUZZ = settings(
     max_examples=60,
     deadline=None,

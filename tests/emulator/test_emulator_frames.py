@@ -3,7 +3,7 @@ frames on any of its services are counted and ignored, or answered with the SDO 
 CiA 301, never an exception (docs/faults.md, "Hostile frames").
 
 In process the frames go to :meth:`FakeInverter.handle` with a python-can ``virtual`` bus
-for the answers (as tests/test_fake_inverter.py does it); then through the receive loop
+for the answers (as tests/emulator/test_fake_inverter.py does it); then through the receive loop
 (:meth:`FakeInverter.serve`): in a thread over the ``virtual`` bus, and in a real
 ``python -m immhil.emulator.fake_inverter`` process from a bus of the test's own on its private
 ``immhil_unix`` channel.

@@ -27,7 +27,7 @@ from immhil.gateway.loop import LoopOptions
 from immhil.gateway.session import Session
 from immhil.testing.hil import start_fake_inverter
 
-VENDOR = Path(__file__).resolve().parents[1] / "devices" / "vendor"
+VENDOR = Path(__file__).resolve().parents[2] / "devices" / "vendor"
 DRIVE_NODE, SENSOR_NODE = 5, 2
 SCENARIO = "form-injection"
 SEED = 1
@@ -222,7 +222,7 @@ def test_monitor_without_echo_takes_the_tpdos_after_this_sync():
 
 def test_default_codec_keeps_the_echo_check_on_the_last_byte():
     """immhil's own drive: the gateway's codec is the EDS default one, echoes in the last
-    byte of every TPDO (the identity test in tests/test_hil.py runs it)."""
+    byte of every TPDO (the identity test in tests/hil/test_hil.py runs it)."""
     from immhil.bus.codec import FrameCodec
     from immhil.config import SafetyParams
     from immhil.gateway.safety import SafetyMonitor

@@ -16,7 +16,7 @@ import pytest
 
 pytestmark = pytest.mark.slow
 
-EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "hil-tests"
+EXAMPLE = Path(__file__).resolve().parents[2] / "examples" / "hil-tests"
 
 
 def _pytest(cwd: Path, *args: str) -> subprocess.CompletedProcess[str]:

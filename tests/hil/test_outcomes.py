@@ -229,7 +229,7 @@ def test_an_interrupted_demo_says_its_results_are_partial(tmp_path, sigs, status
 
 def test_the_readmes_fault_example_gives_what_it_promises(tmp_path):
     """README: fake inverter with --faults tpdo-loss, lockstep run -> SAFE STOP in cycle 310."""
-    readme = (Path(__file__).parents[1] / "README.md").read_text()
+    readme = (Path(__file__).parents[2] / "README.md").read_text()
     fi_line = next(ln for ln in readme.splitlines() if "--faults tpdo-loss" in ln)
     run_line = next(ln for ln in readme.splitlines() if "runs/faulty" in ln)
     promise = run_line.split("# -> ")[1].strip()

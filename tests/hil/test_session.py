@@ -48,7 +48,7 @@ class Boom(RuntimeError):
 
 def _short_scenario(tmp: Path) -> str:
     """form-injection from 40 mm with 0.1 s of packing: ~350 cycles."""
-    src = Path(__file__).resolve().parents[1] / "configs" / "scenarios" / "form-injection.yaml"
+    src = Path(__file__).resolve().parents[2] / "configs" / "scenarios" / "form-injection.yaml"
     sc = yaml.safe_load(src.read_text())
     sc.update(name="form-injection-short", x_start_mm=40.0,
               packing_profile=[[0.0, 30.0], [0.1, 30.0]])  # fmt: skip

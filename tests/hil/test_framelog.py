@@ -1,6 +1,6 @@
 """The frame log is a tap on the bus: complete, in bus order, with direction and channel.
 
-One lockstep HIL run (the short scenario of tests/test_hil.py) with spies on the gateway's two
+One lockstep HIL run (the short scenario of tests/hil/test_hil.py) with spies on the gateway's two
 buses is checked against its ``frames.log``: the gateway's own frames as sent, the whole
 service traffic of bring-up and shut-down, every SDO response after its request, every TPDO
 after the SYNC it answers. An error frame put on the bus during the run is skipped and counted

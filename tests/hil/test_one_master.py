@@ -8,7 +8,7 @@ A second gateway started beside a running one refuses the bus (exit status 4) an
 first one alone.
 
 A forged sensor TPDO with the right echo (a second producer) is tested on the supervision
-itself (tests/test_safety.py): a forger in Python lags a lockstep bus by cycles, so its frames
+itself (tests/gateway/test_safety.py): a forger in Python lags a lockstep bus by cycles, so its frames
 are stale there, and in real time the run with it did not hold its deadlines here (the
 forger's process beside the fake inverter's poller on a 2-core machine: tpdo_loss first).
 """
@@ -29,7 +29,7 @@ from immhil.testing.hil import run_gateway, start_fake_inverter
 
 pytestmark = pytest.mark.slow
 
-HOSTILE = Path(__file__).resolve().parent / "hostile.py"
+HOSTILE = Path(__file__).resolve().parents[1] / "hostile.py"
 AFTER = 300  # SYNCs of the gateway before the hostile node acts: mid-fill
 
 

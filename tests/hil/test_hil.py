@@ -46,7 +46,7 @@ def _hil(fake: FakeInverterHandle, out_dir, lockstep: bool = True) -> dict:
     of 100 ms between two SYNCs, so lockstep fake inverters relax it), which is stopped after
     it. Real time runs with the TPDO supervision relaxed: they check the behaviour of the
     real-time path, and a shared 2-core CI box can starve the fake inverter for more than the
-    10 cycles after which the default supervision stops the machine (tests/test_faults.py
+    10 cycles after which the default supervision stops the machine (tests/hil/test_faults.py
     tests that stop)."""
     machine = load_machine("default")
     sc = load_scenario(SCENARIO)
