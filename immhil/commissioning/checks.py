@@ -382,7 +382,6 @@ def _sample_at_rest(
 
     T_s = m.drive.T_s
     with Session(target, m, node_timeout=timeout) as session:
-        session.claim_bus()  # it sends SYNC: not on a bus with another master
         remote, bus = session.nodes, session.cyclic
         drive = remote["drive"]
         ctx_rated = sdo_read(drive, 0x6076) / 1000.0

@@ -344,7 +344,8 @@ def riccati_solve(
         (:func:`_recursion_augmented`) skips the products with the structural zeros and ones,
         on which the general one spends most of its work (1.65 -> 1.08 us at N = 6, in a
         numba loop); it reads only ``A_j``, ``B_j`` and ``gamma_z``, so data without the
-        structure give a wrong result silently. Same results otherwise (tests/control/test_riccati.py).
+        structure give a wrong result silently. Same results otherwise
+        (tests/control/test_riccati.py).
 
     Returns
     -------

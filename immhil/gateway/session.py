@@ -297,6 +297,7 @@ class Session:
             self._gateway = Gateway(
                 service, cyclic, self.target, self.machine, sdo_timeout=self.sdo_timeout
             )
+            self.claim_bus()  # before the session's own first frame: the cyclic bus sees it
             self._stage(Stage.NODES)
             self._wait_for_nodes()
             self.reached = True
@@ -328,11 +329,14 @@ class Session:
                     ) from err
 
     def claim_bus(self) -> None:
-        """Before the session first writes to the drive: listen :data:`LISTEN_S` on the bus
-        for another master (SYNC, the drive's RPDO, NMT, SDO requests to the target's nodes:
-        frames only a master sends) and refuse with :class:`~immhil.errors.BusBusy` (exit
-        status 4) naming what was seen; a running gateway is not disturbed by this one. Works
-        on any python-can bus; done once per session."""
+        """When the session opens, before it sends anything: listen :data:`LISTEN_S` on the
+        bus for another master (SYNC, the drive's RPDO, NMT, SDO requests to the target's
+        nodes: frames only a master sends) and refuse with :class:`~immhil.errors.BusBusy`
+        (exit status 4) naming what was seen. A running gateway is not disturbed by this one:
+        even an SDO read of a reading command (``drive state``, ``params verify``) would be
+        another master's frame to it, which it stops the machine for. Works on any python-can
+        bus; done once per session (the session's own SDO requests come later, and the cyclic
+        bus sees them)."""
         if self._claimed:
             return
         self._claimed = True
@@ -359,18 +363,14 @@ class Session:
 
     def bring_up(self) -> dict[str, Any]:
         """:meth:`~immhil.gateway.bringup.Gateway.bring_up`: identity, SYNC, PDO mapping,
-        limits, mode, NMT operational, 'operation enabled'; returns what it read back.
-        Refuses a bus with another master on it first (:meth:`claim_bus`)."""
+        limits, mode, NMT operational, 'operation enabled'; returns what it read back."""
         self._stage(Stage.BRING_UP)
-        self.claim_bus()
         self.touched = True
         return self.gateway.bring_up()
 
     def enable(self) -> None:
-        """CiA 402 to 'operation enabled' (fault reset if needed), on a bus without another
-        master (:meth:`claim_bus`, the first time)."""
+        """CiA 402 to 'operation enabled' (fault reset if needed)."""
         self._stage(Stage.ENABLE)
-        self.claim_bus()
         self.touched = True
         self.gateway.enable()
 
