@@ -376,7 +376,7 @@ class SafetyMonitor:
         them (all kinds together) trip ``reason`` with what was seen, id and count."""
         c = self.counters.foreign
         c[key] = c.get(key, 0) + 1
-        self.note("foreign", f"{detail} not sent by this gateway's drive or by this gateway")
+        self.note("foreign", f"{detail}: not this gateway's (another master or producer)")
         if sum(c.values()) >= self.p.max_foreign_frames:
             seen = ", ".join(f"{n} x {k}" for k, n in c.items())
             self.request_stop(reason, f"another master or producer on the bus: {seen}")

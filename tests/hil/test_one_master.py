@@ -79,7 +79,9 @@ def test_a_hostile_node_mid_run_stops_the_machine(tmp_path, mode, realtime, reas
     finally:
         _stop(hostile)
     r.expect(3, stop_reason=reason)
-    assert AFTER - 2 <= r.stop_cycle <= AFTER + 20, r.describe()  # within a few cycles
+    first = min(int(e["cycle"]) for e in r.events if e["kind"] == "foreign")
+    assert first >= AFTER - 2, r.describe()  # the hostile node acts after AFTER SYNCs ...
+    assert r.stop_cycle - first <= 3, r.describe()  # ... the gateway stops within 3 cycles
     detail = r.metrics["safety"]["stop_detail"]
     assert seen in detail, detail  # names the id and what it was
     assert any(e["kind"] == f"trip:{reason}" for e in r.events)
