@@ -144,7 +144,7 @@ ARMIJO_TRIALS = 10
 """Step lengths the line search tries per iteration: 1, 1/2, 1/4, ... (corrections apart)."""
 SHORT_STEP = 10.0
 """The predicted-decrease test ends the line search only after full steps up to this many
-``dtau_max`` (measured: 2.36 iterations per step with it, 2.46 without, same optimum)."""
+``dtau_max`` (fewer iterations per step with it, the same optimum: docs/mpc.md)."""
 CORRECTIONS = 3
 """Active-set corrections of a failed full step per iteration (each a new model, one solve)."""
 
@@ -877,8 +877,8 @@ def _iterate_line_search(
 
     Why ``r`` is not used here: in App. B it makes the feedback law of the forward pass
     stabilising on the unscaled dynamics; here the forward pass is the QP's own and the line
-    search globalises, and a scaled model only worsens the Hessian (measured: 12-25
-    iterations to 1e-10 with r = 0.95 against 3-7 with r = 1 on the same OCPs).
+    search globalises, and a scaled model only worsens the Hessian (more iterations to 1e-10
+    with r = 0.95 than with r = 1 on the same OCPs: docs/mpc.md, "Two iteration schemes").
 
     Line search: from the full step, on the trial projected onto ``|tau~| <= 1`` (beyond it
     ``P_tau`` with ``Gamma_tau = 1e5`` dominates, and a step that does not yet see the penalty

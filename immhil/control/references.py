@@ -33,9 +33,8 @@ class Phase(enum.Enum):
 # transitions of the phase machine: (from, to)
 PHASE_TRANSITIONS = frozenset({(Phase.FILL, Phase.PACK), (Phase.PACK, Phase.DONE)})
 
-# the members as module names, for the per-cycle code: an Enum member read from its class
-# costs 120 ns on CPython 3.11 (a descriptor), a module global 20 ns (PhaseLogic.update
-# 0.42 -> 0.10 us per cycle)
+# the members as module names, for the per-cycle code: an Enum member read from its class is a
+# descriptor call, a module global is not (the cost of each: docs/mpc.md, "Step time")
 FILL, PACK, DONE = Phase.FILL, Phase.PACK, Phase.DONE
 
 
