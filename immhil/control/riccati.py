@@ -343,8 +343,8 @@ def riccati_solve(
         :func:`immhil.control.mpc.ocp_solve` writes. The recursion written out for it
         (:func:`_recursion_augmented`) skips the products with the structural zeros and ones,
         on which the general one spends most of its work (the gain: docs/mpc.md, item 7 of
-        "Two iteration schemes"); it reads only ``A_j``, ``B_j`` and ``gamma_z``, so data without the
-        structure give a wrong result silently. Same results otherwise
+        "Two iteration schemes"); it reads only ``A_j``, ``B_j`` and ``gamma_z``, so data
+        without the structure give a wrong result silently. Same results otherwise
         (tests/control/test_riccati.py).
 
     Returns
