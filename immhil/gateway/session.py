@@ -237,7 +237,6 @@ class Session:
         self.stop, self.check_alive, self.on_stage = stop, check_alive, on_stage
         self.leave_enabled = leave_enabled
         self.listen_s = listen_s
-        self._claimed = False
         self.logger: RunLogger | None = None
         self._gateway: Gateway | None = None
         self._buses: tuple[can.BusABC, ...] = ()
@@ -297,7 +296,7 @@ class Session:
             self._gateway = Gateway(
                 service, cyclic, self.target, self.machine, sdo_timeout=self.sdo_timeout
             )
-            self.claim_bus()  # before the session's own first frame: the cyclic bus sees it
+            self._claim_bus()  # before the session's own first frame: the cyclic bus sees it
             self._stage(Stage.NODES)
             self._wait_for_nodes()
             self.reached = True
@@ -328,18 +327,15 @@ class Session:
                         f"at --drive-node {t.drive_node} / --sensor-node {t.sensor_node}?"
                     ) from err
 
-    def claim_bus(self) -> None:
+    def _claim_bus(self) -> None:
         """When the session opens, before it sends anything: listen :data:`LISTEN_S` on the
         bus for another master (SYNC, the drive's RPDO, NMT, SDO requests to the target's
         nodes: frames only a master sends) and refuse with :class:`~immhil.errors.BusBusy`
         (exit status 4) naming what was seen. A running gateway is not disturbed by this one:
         even an SDO read of a reading command (``drive state``, ``params verify``) would be
         another master's frame to it, which it stops the machine for. Works on any python-can
-        bus; done once per session (the session's own SDO requests come later, and the cyclic
-        bus sees them)."""
-        if self._claimed:
-            return
-        self._claimed = True
+        bus; done when the session opens (its own SDO requests come later, and the cyclic bus
+        sees them)."""
         t = self.target
         ids = {0x000: "NMT", 0x080: "SYNC", 0x200 + t.drive_node: "RPDO of the drive",
                0x600 + t.drive_node: "SDO request to the drive",

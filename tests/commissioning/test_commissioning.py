@@ -28,24 +28,7 @@ def test_cyclic_bus_load_of_the_default_layout():
 
 
 def _bus_check(chan, *extra):
-    return subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "immhil.cli",
-            "bus",
-            "check",
-            "--bus",
-            "local",
-            "--channel",
-            chan,
-            "--json",
-            *extra,
-        ],
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
+    return _cli("bus", "check", "--bus", "local", "--channel", chan, "--json", *extra)
 
 
 def test_bus_check_finds_both_nodes_and_flags_a_missing_one(fake_inverter):
