@@ -6,6 +6,7 @@ from collections.abc import Callable, Iterator
 from typing import Any
 
 import pytest
+from emuspy import inverter, master, start_inverter  # noqa: F401 (fixtures, tests/emuspy.py)
 
 from immhil.bus.unixcan import UnixCanBus
 

@@ -18,3 +18,4 @@ max_invalid_setpoints: 3   # consecutive non-finite / out-of-range setpoints -> 
 heartbeat_timeout_ms: 350  # 3.5 heartbeat periods of 100 ms
 stop_cycles: 200           # SYNCs kept running while the drive performs its quick stop
 max_foreign_frames: 3      # SYNC/RPDO/NMT/SDO of another master, or a 2nd TPDO producer -> stop
+stamp_slack_ms: 0.0        # a TPDO counts if stamped after its SYNC was sent, before the deadline

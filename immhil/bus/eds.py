@@ -66,7 +66,6 @@ _STRUCT_CODES: Mapping[int, tuple[str, int]] = MappingProxyType(
 _SIGNED_TYPES = frozenset({0x0002, 0x0003, 0x0004})
 
 
-
 def default_devices_dir() -> Path:
     """Return the device descriptions shipped with immhil (``devices/`` of the source tree).
 
@@ -105,7 +104,6 @@ def resolve_devices_dir(value: str | Path) -> Path:
 
 
 # -- device descriptions ----------------------------------------------------------------------
-
 
 
 class PdoMappingError(ConfigError):

@@ -285,6 +285,10 @@ class ScriptedExperiment:
     def warm_up(self) -> None:
         """Nothing to compile: the script is plain Python."""
 
+    def predicted_p_h(self) -> float:
+        """NaN: a script has no pressure model (the held value alone is supervised)."""
+        return math.nan
+
     def step(self, m: Measurement) -> float:
         """Setpoint [rev/s] for cycle ``m.k`` from the script and the measured pressure."""
         segs = self.experiment.segments
@@ -605,17 +609,13 @@ def run_experiments(
                 ctrl = ScriptedExperiment(e, machine.drive.T_s)
                 logger = None
                 if out_dir is not None:  # the experiment's frames (enable, run, disable)
-                    logger = RunLogger(
-                        Path(out_dir) / e.name, tap=open_frame_tap(session.target)
-                    )
+                    logger = RunLogger(Path(out_dir) / e.name, tap=open_frame_tap(session.target))
                 opts = LoopOptions(lockstep=lockstep, fill_timeout=min(e.t_max, 60.0))
                 try:
                     state = sdo_read(session.drive, 0x6041) & STATUSWORD_STATE_MASK
                     if i > 0 or state != STATUSWORD_OPERATION_ENABLED:
                         session.enable()  # the power stage is off between experiments
-                    res = session.run(
-                        experiment_scenario(e, machine), ctrl, opts, logger=logger
-                    )
+                    res = session.run(experiment_scenario(e, machine), ctrl, opts, logger=logger)
                     trip = res.safety.get("stop_reason")
                     if trip:  # the session's exit secures the drive after the quick stop
                         raise IdentifyError(

@@ -90,6 +90,12 @@ class SafetyParams:
         NMT, SDO requests to the gateway's nodes) or TPDOs of a second producer, none of them
         sent by this gateway (``another_master`` / ``second_producer``). One can be a
         tool's stray frame; three in one run are another master.
+    stamp_slack : float
+        A TPDO counts for cycle ``k`` only if the bus stamped it after the gateway sent SYNC
+        ``k`` and before the cycle's receive deadline, each widened by this [s] (YAML
+        ``stamp_slack_ms``). 0 on one host: the socket transport and SocketCAN stamp in the
+        clock the gateway reads when it sends, and an answer enters the bus after its SYNC.
+        An adapter whose hardware stamps drift from the host's clock needs its drift here.
     """
 
     name: str = _str("name", _NONEMPTY, default="default")
@@ -116,6 +122,10 @@ class SafetyParams:
     heartbeat_timeout: float = _num("heartbeat_timeout_ms", _MS, default=0.35)
     stop_cycles: int = _int("stop_cycles", _AT_LEAST_1, default=200)
     max_foreign_frames: int = _int("max_foreign_frames", _AT_LEAST_1, default=3)
+    stamp_slack: float = _num(
+        "stamp_slack_ms", _MS,
+        rule=_Rule("must be in 0..100 ms", lambda v: 0.0 <= v <= 0.1), default=0.0,
+    )  # fmt: skip
     source: str = ""
 
     def __post_init__(self) -> None:

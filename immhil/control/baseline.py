@@ -337,6 +337,7 @@ class SOAController:
         """Forget everything: a new injection cycle starts (screw at rest)."""
         self.logic = PhaseLogic(self.scenario, self.T_s)
         self._k_last: int | None = None  # cycle of the last fresh measurement
+        self._k = 0  # cycle of the last step
         self._x_last = 0.0
         self._v_hat = 0.0  # screw velocity estimate [m/s]
         self._a_hat = 0.0  # screw acceleration estimate [m/s^2]
@@ -392,8 +393,17 @@ class SOAController:
         return self._V_th * eta / self._two_A_ci
 
     # -- the cycle -----------------------------------------------------------------------------
+    def predicted_p_h(self) -> float:
+        """The filtered pressure extrapolated with its rate estimate from the last fresh
+        measurement to the last step [Pa] (``p_hat + dp_hat (k - k_last) T_s``): the
+        baseline's only pressure model (it holds ``p_hat`` while frames are missing)."""
+        if self._k_last is None:
+            return math.nan
+        return self._p_hat + self._dp_hat * (self._k - self._k_last) * self.T_s
+
     def step(self, m: Measurement) -> float:
         """One cycle: return the pump speed setpoint ``n_p^d`` [rev/s]."""
+        self._k = m.k
         self._estimate(m)
         phase = self.logic.update(m.k, m.x_s, m.p_h)
         if phase is Phase.FILL:

@@ -90,3 +90,10 @@ class Controller(Protocol):
     def step(self, m: Measurement) -> float:
         """One cycle: return the pump speed setpoint ``n_p^d`` [rev/s] for the drive."""
         ...
+
+    def predicted_p_h(self) -> float:
+        """The hydraulic pressure the controller's model predicts after the last
+        :meth:`step` [Pa]; NaN for a controller without a pressure model. The gateway
+        supervises it in the cycles that hold a measurement (blind is not safe:
+        :meth:`~immhil.gateway.safety.SafetyMonitor.held_prediction`)."""
+        ...

@@ -1644,6 +1644,11 @@ class MPCController:
         self._solve_us = (time.perf_counter_ns() - t0) / 1e3
         return n_d
 
+    def predicted_p_h(self) -> float:
+        """The estimator's one-step prediction ``p_h_hat`` (13a) after the last step [Pa]:
+        with a held measurement (13) runs open loop, so this is the model's pressure."""
+        return self.estimator.p_h_hat
+
     @property
     def last(self) -> MPCStepInfo | None:
         """What the last :meth:`step` reports (built on demand, off the hot path)."""

@@ -406,6 +406,8 @@ class CyclicLoop:
         self.logic = controller.logic
         self.counter = 0
         self.t0 = 0.0
+        self.w_sent = 0.0
+        """Wall-clock time (the bus's timestamps) just before this cycle's SYNC was sent."""
         self.end = EndReason.NOT_STARTED
 
     # -- the run --------------------------------------------------------------------------------
@@ -457,6 +459,7 @@ class CyclicLoop:
                 return True  # cycle k did not run
             t_sync, t_sent = self._sync(k)
             deadline = self._rx_deadline(k, t_sync, t_sent)
+            mon.receive_until(self.w_sent + (deadline - t_sent))
             t_rx = self._receive(k, t_sent, deadline)
             m = self._measurement(k)
             if m is None:
@@ -465,6 +468,8 @@ class CyclicLoop:
             n_d, t_done, slack = self._control(m, t_sync)
             if not lockstep:
                 self.control.add(t_done - t_rx)
+            if not m.fresh:  # blind is not safe: the model's pressure is supervised too
+                mon.held_prediction(self.controller.predicted_p_h(), n_d)
             ph = self.controller.phase
             self._record(k, m, ph, n_d, slack, t_sync, t_sent, t_rx, t_done, deadline)
             if k == 0 and not lockstep:
@@ -503,9 +508,10 @@ class CyclicLoop:
         if data is None:
             data = self._sync_data[counter] = codec.encode_sync(counter)
         t_sent = clock.now()
+        self.w_sent = w_sent = time.time()  # the bus clock: its TPDOs are stamped after this
         self._send(codec.sync_id, data)
         self.stats.frames_sent += 1
-        self.monitor.begin_cycle(k, counter)
+        self.monitor.begin_cycle(k, counter, w_sent)
         return t_sync, t_sent
 
     def _rx_deadline(self, k: int, t_sync: float, t_sent: float) -> float:
@@ -543,12 +549,12 @@ class CyclicLoop:
                 if now < spin_end:
                     continue
                 return clock.now()
-            aid, _, data, _ = rx
+            aid, _, data, stamp = rx
             if aid & RAW_ERR_FLAG:  # no frame of a node: its id is the error class
                 self._bus_error(aid, data)
                 continue
             stats.frames_received += 1
-            got = mon.frame(aid, data, now)
+            got = mon.frame(aid, data, now, stamp)
             if got == RX_COMPLETE:
                 self.rx_complete = True
                 return clock.now()

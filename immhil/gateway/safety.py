@@ -4,9 +4,11 @@ Two small pieces that depend on nothing but the frame codec and the CiA 402 word
 the MPC or the estimator:
 
 * :class:`SafetyMonitor` looks at every frame the loop receives and at every setpoint it is
-  about to send. It accepts a cycle's three TPDOs only if they have the right length and echo
-  this SYNC (a frame without an echo field: if it came after this SYNC); it rejects (and
-  counts) everything else: stale and duplicated frames, wrong DLC,
+  about to send. It accepts a cycle's three TPDOs only if they have the right length, echo
+  this SYNC (a frame without an echo field: if it came after this SYNC) and entered the bus
+  after this SYNC was sent and before the receive deadline, by the bus's timestamps (the
+  echo alone repeats every 240 SYNCs); it rejects (and counts) everything else: stale, old,
+  late and duplicated frames, wrong DLC,
   unknown ids, a sensor status with an error bit, values outside the sensors' measuring range
   and jumps no screw can make. A cycle without a valid set holds the last valid measurement
   (``fresh=False``: the controller predicts). It trips, and so asks for a safe stop, on
@@ -16,7 +18,9 @@ the MPC or the estimator:
   ======================  ==================================================  ============
   ``tpdo_loss``           more than ``max_missing`` invalid cycles in a row   max_missing+1
   ``tpdo_rate``           more than ``max_missing_rate`` of the window        window
-  ``pressure_trip``       valid ``p_h > p_trip``                              same cycle
+  ``pressure_trip``       valid ``p_h > p_trip``; while the measurement is    same cycle
+                          held, the controller's predicted ``p_h`` or the
+                          worst case (pump flow into a blocked screw)
   ``stroke``              valid ``x_s`` outside ``0..x_max`` (+ margin)       same cycle
   ``stuck_sensor``        same reading ``stuck_cycles`` while the pump turns  stuck_cycles
   ``emcy``                an EMCY with a non-zero error code                  same cycle
@@ -31,7 +35,8 @@ the MPC or the estimator:
                           that this gateway did not send (it never receives   _frames
                           its own frames on the cyclic bus)
   ``second_producer``     a TPDO id with two payloads for one SYNC (with an   max_foreign
-                          echo, or after a complete cycle)                    _frames
+                          echo, or after a complete cycle), or a TPDO that    _frames
+                          echoes this SYNC but entered the bus before it
   ======================  ==================================================  ============
 
   A non-finite or out-of-range setpoint (beyond twice the drive's speed limit: the drive
@@ -78,6 +83,7 @@ from immhil.bus.codec import (
 )
 from immhil.control.controller import Measurement
 from immhil.gateway.decode import decode_cycle
+from immhil.plant.model import compliance_volume, pack_machine
 
 if TYPE_CHECKING:
     from immhil.config import MachineParams, SafetyParams
@@ -95,6 +101,11 @@ CW_QUICK_STOP = CONTROLWORD_QUICK_STOP
 CW_ENABLE_OPERATION = CONTROLWORD_ENABLE_OPERATION
 RX_OTHER, RX_TPDO, RX_COMPLETE = 0, 1, 2
 """Results of :meth:`SafetyMonitor.frame`."""
+STAMP_CLOCK_TOLERANCE_S = 1.0
+"""A bus whose first TPDO is stamped further than this from ``time.time()`` stamps in another
+clock (:meth:`SafetyMonitor._calibrate`). The answer to SYNC 0 enters the bus milliseconds
+before it is read; a second is far beyond any scheduling delay and far below the offset of
+a clock that is not the wall clock (seconds since an adapter's power-up, or 0)."""
 
 
 class StopReason(enum.Enum):
@@ -121,6 +132,8 @@ class Reject(enum.Enum):
 
     MISSING = "missing"  # no TPDO of this SYNC before the receive deadline
     STALE = "stale"  # echo of another SYNC (late or repeated frame)
+    OLD = "old"  # entered the bus before this SYNC was sent (its echo may look right)
+    LATE = "late"  # entered the bus after this cycle's receive deadline
     DUPLICATE = "duplicate"  # a second frame for this SYNC
     WRONG_DLC = "wrong_dlc"
     UNKNOWN_ID = "unknown_id"
@@ -201,6 +214,14 @@ class SafetyMonitor:
         self.p_trip = params.p_trip if params.p_trip is not None else machine.hydraulics.p_h_max
         self.n_max = d.n_max
         self.dn_stop = abs(d.dn_min) * d.T_s  # safe setpoint ramp per cycle [rev/s]
+        # the plant's own function, as plain Python (no compile for one number)
+        v_c = compliance_volume.py_func(scr.x_max, pack_machine(machine))
+        self.dp_per_rev = machine.pump.V_th / v_c
+        """Pressure rise per pump revolution into a blocked screw [Pa/rev]: eq. (4) with
+        ``v_s = 0``, ``eta_vol = 1`` and the compliance volume ``V_p / beta_p + 2 (V_ci0 -
+        A_ci x_s) / beta_ci`` at its smallest (``x_s = x_max``). 8.9 bar per ms at 3000 rpm
+        for the default machine."""
+        self._p_bound = 0.0  # the worst-case pressure while held [Pa] (held_prediction)
         self.T_s = d.T_s
         self.tpdo_ids = (codec.drive_tpdo1_id, codec.drive_tpdo2_id, codec.sensor_tpdo_id)
         self.lengths = tuple(codec.frames[i].length for i in self.tpdo_ids)
@@ -246,6 +267,12 @@ class SafetyMonitor:
         self._begun = False
         self._waiting: dict[int, int] = {}  # SYNC counter -> its cycle, if its set was incomplete
         self._prev_incomplete = -1  # the cycle before, if its set was incomplete (no echo)
+        self.slack = params.stamp_slack
+        self._since = -math.inf  # bus time: this cycle's TPDOs entered the bus at or after ...
+        self._until = math.inf  # ... and at or before this (see begin_cycle, receive_until)
+        self.stamps: bool | None = None
+        """Whether the bus stamps frames in the wall clock (time.time()), so that the time
+        check of :meth:`frame` works; None until the run's first TPDO (:meth:`_calibrate`)."""
 
     # -- events ---------------------------------------------------------------------------------
 
@@ -269,12 +296,16 @@ class SafetyMonitor:
 
     # -- frames ---------------------------------------------------------------------------------
 
-    def begin_cycle(self, k: int, counter: int) -> None:
-        """A SYNC with ``counter`` went out for cycle ``k``.
+    def begin_cycle(self, k: int, counter: int, sent_at: float | None = None) -> None:
+        """A SYNC with ``counter`` went out for cycle ``k``; ``sent_at`` is the wall-clock time
+        (``time.time()``) taken just before it was sent: a TPDO of this cycle entered the bus
+        after it (None: no time check, the echo alone decides).
 
         If the cycle before has not got all its TPDOs, its SYNC counter is remembered, so that
         a frame of it that comes now is found too late (:attr:`late_cycles`) rather than lost.
         """
+        self._since = -math.inf if sent_at is None else sent_at - self.slack
+        self._until = math.inf
         self._prev_incomplete = -1
         if self._begun and not self.complete:
             self._waiting[self._counter] = self._prev_incomplete = self._k
@@ -286,18 +317,51 @@ class SafetyMonitor:
         self.n_got = 0
         self.complete = False
 
+    def receive_until(self, at: float) -> None:
+        """The receive deadline of this cycle in wall-clock time [s]: a TPDO that entered the
+        bus after it is not this cycle's (:meth:`frame`)."""
+        self._until = at + self.slack
+
+    def _calibrate(self, stamp: float) -> bool:
+        """Whether the bus stamps frames in the wall clock: the run's first TPDO (read in
+        cycle 0, after what was queued before was dropped) is stamped within
+        :data:`STAMP_CLOCK_TOLERANCE_S` of ``time.time()``. A bus that stamps in another clock
+        (an adapter's own counter, 0) cannot tell old frames by time: the echo alone decides,
+        said once (event ``stamps``) and in the log."""
+        offset = stamp - time.time()
+        self.stamps = ok = abs(offset) <= STAMP_CLOCK_TOLERANCE_S
+        if not ok:
+            detail = (
+                f"the bus stamps frames {offset:+.3f} s off the wall clock: old frames are "
+                "told by the SYNC echo alone"
+            )
+            self.note("stamps", detail)
+            log.warning("%s", detail)
+        return ok
+
     def _late(self, k: int) -> None:
         if k >= 0:
             self.late_cycles.append(k)
 
-    def frame(self, aid: int, data: bytes | bytearray, now: float) -> int:
-        """Classify one received frame.
+    def frame(
+        self, aid: int, data: bytes | bytearray, now: float, stamp: float | None = None
+    ) -> int:
+        """Classify one received frame; ``stamp`` is the time it entered the bus (the bus's
+        timestamp, ``time.time()`` clock; None: unknown).
 
         A TPDO answers this SYNC if its echo field (when the frame has one and the SYNC a
         counter) holds this SYNC's counter. A TPDO without an echo answers the SYNC it was
         received after: one received between :meth:`begin_cycle` and the next is this
         cycle's (the bus delivers in one order, a TPDO after the SYNC that caused it; a
         second one of the same id in the cycle is a duplicate).
+
+        Freshness is also told by time, not by the counter alone (an 8-bit echo repeats every
+        240 SYNCs, so a backlog of old frames echoes the right counter now and then): a TPDO
+        counts for this cycle only if it entered the bus after this SYNC was sent and before
+        the receive deadline (:meth:`begin_cycle`, :meth:`receive_until`, each widened by
+        ``stamp_slack``); else it is rejected as ``old`` or ``late``. An old TPDO that echoes
+        this very SYNC was sent before the SYNC it claims to answer: a forged frame or a
+        drive answering another master's SYNC, counted as a second producer.
 
         A stale frame that echoes the SYNC of an earlier cycle whose set was incomplete marks
         that cycle late (:attr:`late_cycles`: its TPDOs came, after its deadline). Without an
@@ -322,6 +386,13 @@ class SafetyMonitor:
                         Reject.STALE, f"0x{aid:03X} echoes SYNC {data[at]}, not {self._counter}"
                     )
                     return RX_OTHER
+                if stamp is not None:
+                    ok = self.stamps
+                    if ok is None:  # the run's first TPDO: the answer to SYNC 0
+                        ok = self._calibrate(stamp)
+                    if ok and not self._since <= stamp <= self._until:
+                        self._untimely(aid, stamp, at is not None)
+                        return RX_OTHER
                 if self.got[i] is not None:
                     # another payload for the same SYNC: a second producer of this id, unless
                     # (no echo) it may be the late answer of an incomplete cycle before
@@ -370,6 +441,25 @@ class SafetyMonitor:
         if aid not in self.known_ids:
             self._reject(Reject.UNKNOWN_ID, f"0x{aid:03X}")
         return RX_OTHER
+
+    def _untimely(self, aid: int, stamp: float, echoed: bool) -> None:
+        """A TPDO of this cycle's id that entered the bus before this SYNC or after the
+        receive deadline (:meth:`frame`): rejected; before the SYNC with its echo: foreign."""
+        if stamp < self._since:
+            ago = (self._since + self.slack - stamp) * 1e3
+            self._reject(
+                Reject.OLD, f"0x{aid:03X} entered the bus {ago:.3f} ms before SYNC {self._counter}"
+            )  # fmt: skip
+            if echoed:
+                self._foreign(
+                    StopReason.SECOND_PRODUCER, f"0x{aid:03X} before its SYNC",
+                    f"0x{aid:03X} echoing SYNC {self._counter} {ago:.3f} ms before it was sent",
+                )  # fmt: skip
+        else:
+            after = (stamp - self._until + self.slack) * 1e3
+            self._reject(
+                Reject.LATE, f"0x{aid:03X} entered the bus {after:.3f} ms after the deadline"
+            )  # fmt: skip
 
     def _foreign(self, reason: StopReason, key: str, detail: str) -> None:
         """A frame of another master or producer: counted, noted; ``max_foreign_frames`` of
@@ -469,6 +559,43 @@ class SafetyMonitor:
         if last is None:
             return None, sw
         return Measurement(k, last.x_s, last.p_h, last.n_p, last.tau_el, fresh=False), sw
+
+    def held_prediction(self, p_h_hat: float, n_d: float) -> None:
+        """Blind is not safe: in a cycle that holds the measurement (:meth:`measurement` gave
+        ``fresh=False``) the pressure is supervised although no frame shows it, by two
+        predictions besides the held value (which was below the trip when it was fresh):
+
+        * the controller's: ``p_h_hat`` [Pa] (NaN: a controller without a pressure model);
+        * the worst case, the supervision's own: all the pump's flow into a blocked screw,
+          eq. (4) with ``v_s = 0`` and ``eta_vol = 1``, ``dp_h/dt <= V_th (-n_p) / V_c``
+          with the smallest compliance volume of the stroke (:attr:`dp_per_rev`), summed
+          over the held cycles from the last measured pressure, at the faster of the last
+          measured speed and the setpoint ``n_d`` [rev/s] sent this cycle (negative:
+          injecting; the drive follows its setpoint and does not run beyond it).
+
+        Either above ``p_trip``: the trip ``pressure_trip``. Called after the setpoint is
+        sent (the trip takes effect at the end of the cycle, like every trip)."""
+        last = self._last
+        if last is None:
+            return
+        if self._bad_run == 1:  # the first held cycle of this run of them
+            self._p_bound = last.p_h
+        self._p_bound += self.dp_per_rev * max(0.0, -last.n_p, -n_d) * self.T_s
+        p_trip = self.p_trip
+        if p_h_hat > p_trip:  # NaN compares False
+            what = f"predicted p_h {p_h_hat / 1e5:.2f} bar (the controller's model)"
+        elif self._p_bound > p_trip:
+            what = (
+                f"worst-case p_h {self._p_bound / 1e5:.2f} bar (the pump's flow into a "
+                "blocked screw)"
+            )
+        else:
+            return
+        self.request_stop(
+            StopReason.PRESSURE_TRIP,
+            f"{what} above the trip limit {p_trip / 1e5:.1f} bar while the measurement is held "
+            f"({self._bad_run} cycles, last measured {last.p_h / 1e5:.2f} bar)",
+        )  # fmt: skip
 
     def _check_values(self, x_s: float, p_h: float, status: int) -> tuple[Reject, str] | None:
         p = self.p

@@ -8,10 +8,12 @@ the test, not by the load of the machine.
 
 from __future__ import annotations
 
+import time
+
 import can
 import numpy as np
 import pytest
-import test_fake_inverter as fi
+from emuspy import Master, operational
 
 from immhil.bus.codec import FrameCodec
 from immhil.config import SafetyParams, load_machine, load_scenario
@@ -30,7 +32,6 @@ from immhil.units import RPM
 CODEC = FrameCodec.from_devices()
 MACHINE = load_machine("default")
 T = MACHINE.drive.T_s
-master, start_inverter, inverter = fi.master, fi.start_inverter, fi.inverter  # fixtures
 LAX = SafetyParams(max_missing=10**6, max_missing_rate=1.0, heartbeat_timeout=100.0)
 
 
@@ -48,12 +49,18 @@ class _Clock:
         self.t = max(self.t, t)
 
 
+def _msg(aid: int, data: bytes, stamp: float) -> can.Message:
+    return can.Message(arbitration_id=aid, data=data, is_extended_id=False, timestamp=stamp)
+
+
 class _Drive:
     """A cyclic bus whose drive answers each SYNC with its three TPDOs at once; cycle ``k``'s
     sensor TPDO is ``drop``-ped or held back until the next SYNC (``late``)."""
 
-    def __init__(self, drop: set[int], late: set[int]) -> None:
-        self.drop, self.late = drop, late
+    def __init__(
+        self, drop: set[int], late: set[int], old: set[int] = frozenset(), stamp: bool = False
+    ) -> None:
+        self.drop, self.late, self.old, self.stamp = drop, late, old, stamp
         self.queue: list[can.Message] = []
         self.held: list[can.Message] = []
         self.k = -1
@@ -74,8 +81,12 @@ class _Drive:
             (CODEC.drive_tpdo2_id, CODEC.encode_drive_tpdo2(0.0, 0.0, c)),
             (CODEC.sensor_tpdo_id, CODEC.encode_sensor(0.05, 30e5, 0, c)),
         ]
+        if self.k in self.old:  # a backlog frame with this SYNC's echo, 1253 ms old
+            forged = CODEC.encode_sensor(0.05, 70e5, 0, c)  # a plausible jump
+            t_old = time.time() - 1.253
+            self.queue.append(_msg(CODEC.sensor_tpdo_id, forged, t_old))
         for aid, data in frames:
-            m = can.Message(arbitration_id=aid, data=data, is_extended_id=False)
+            m = _msg(aid, data, time.time() if self.stamp else 0.0)
             if aid == CODEC.sensor_tpdo_id and self.k in self.drop:
                 continue
             (
@@ -105,11 +116,14 @@ class _Controller:
             self.clock.t += self.slow_s
         return 0.0
 
+    def predicted_p_h(self) -> float:
+        return float("nan")
 
-def _run(drop=(), late=(), slow=(), slow_s=1.7e-3, **options):
+
+def _run(drop=(), late=(), slow=(), slow_s=1.7e-3, old=(), stamp=False, safety=LAX, **options):
     clock = _Clock()
-    bus = _Drive(set(drop), set(late))
-    opts = LoopOptions(safety=LAX, fill_timeout=0.3, ramp_down_cycles=0, **options)
+    bus = _Drive(set(drop), set(late), set(old), stamp)
+    opts = LoopOptions(safety=safety, fill_timeout=0.3, ramp_down_cycles=0, **options)
     loop = CyclicLoop(
         bus, CODEC, MACHINE, load_scenario("form-injection"),
         _Controller(clock, set(slow), slow_s), opts, clock=clock,
@@ -255,9 +269,9 @@ def test_without_an_echo_a_duplicate_after_an_incomplete_cycle_marks_it_late():
 
 
 def test_the_drive_latches_an_rpdo_after_the_next_sync_a_sync_later_and_counts_it(
-    master: fi.Master, inverter: object
+    master: Master, inverter: object
 ) -> None:
-    fi.operational(master)
+    operational(master)
     master.enable()
     master.drain_all()
     target = -500.0 * RPM
@@ -272,3 +286,30 @@ def test_the_drive_latches_an_rpdo_after_the_next_sync_a_sync_later_and_counts_i
     a, b = emulation.latched_cycles[-2:]
     assert b == a + 2  # one SYNC later than meant
     assert inverter.counters.late_rpdos == 1
+
+
+def test_a_backlog_frame_with_the_right_echo_never_reaches_the_controller():
+    """Issue 26: freshness by time. The sensor frame queued ahead of the drive's answer
+    echoes this SYNC's counter (as a backlog does every 240 SYNCs) but entered the bus 1253 ms
+    before the SYNC: rejected as ``old`` (the drive's genuine answer is taken), counted as a
+    second producer, and the third trips the machine."""
+    safety = SafetyParams(max_missing=10**6, max_missing_rate=1.0, heartbeat_timeout=100.0)
+    loop, res, _ = _run(old={40, 60, 80}, stamp=True, safety=safety, lockstep=True)
+    rec = res.record
+    assert rec["p_h"].max() < 50e5  # the forged 70 bar never reached the controller
+    assert rec["fresh"][:81].all()  # the genuine answers were taken each time
+    assert res.safety["rejected"]["old"] == 3
+    assert res.safety["stop_reason"] == "second_producer" and res.safety["stop_cycle"] == 80
+    assert "3 x 0x182 before its SYNC" in res.safety["stop_detail"]
+
+
+def test_the_same_backlog_on_a_bus_without_stamps_is_taken_and_the_run_says_why():
+    """The limit of the echo (a bus whose stamps are no wall-clock time, 0 here): the old
+    frame with the right echo comes first and is taken, the genuine answer is read a cycle
+    later as stale. What the run can do is say that time could not be checked (the event
+    ``stamps`` and a warning): the reason the check by time exists."""
+    safety = SafetyParams(max_missing=10**6, max_missing_rate=1.0, heartbeat_timeout=100.0)
+    loop, res, _ = _run(old={40, 60, 80}, stamp=False, safety=safety, lockstep=True)
+    assert res.record["p_h"][40] == pytest.approx(70e5, abs=0.1e5)
+    assert res.safety["rejected"]["old"] == 0
+    assert any(e.kind == "stamps" for e in loop.monitor.events)

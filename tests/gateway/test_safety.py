@@ -300,3 +300,150 @@ def test_frames_only_a_master_sends_trip_another_master(aid, what):
     assert mon.trip is not None and mon.trip.reason.value == "another_master"
     assert f"2 x 0x{aid:03X} {what}" in mon.trip.detail
     assert mon.summary()["foreign"] == {f"0x{aid:03X} {what}": 2}
+
+
+# -- freshness by time (issue 26): the bus's stamps, not the echo alone ---------------------------
+
+
+def _timed_cycle(mon, k, sent_at, stamps, frames=_frames, until=None):
+    """Cycle ``k``: SYNC sent at ``sent_at`` (wall clock), the three TPDOs stamped ``stamps``."""
+    counter = CODEC.next_sync_counter(k)
+    mon.begin_cycle(k, counter, sent_at)
+    if until is not None:
+        mon.receive_until(until)
+    res = [
+        mon.frame(aid, data, k * 1e-3, st)
+        for (aid, data), st in zip(frames(counter), stamps, strict=True)
+    ]
+    return res, mon.measurement(k)[0]
+
+
+def test_a_frame_older_than_its_sync_is_rejected_although_its_echo_is_right():
+    """A backlog frame that echoes this SYNC's counter (8 bits repeat every 240 SYNCs) but
+    entered the bus before the SYNC was sent: ``old``, never given to the controller; with
+    the echo of this very SYNC it claims to answer a SYNC not yet sent: a second producer."""
+    import time
+
+    mon = _monitor(max_foreign_frames=3)
+    t = time.time()
+    res, m = _timed_cycle(mon, 0, t, (t + 1e-4,) * 3)  # answers after the SYNC: fresh
+    assert res[-1] == RX_COMPLETE and m.fresh
+    for k in (1, 2, 3):
+        t = time.time()
+        old = (t - 1.253, t + 1e-4, t + 1e-4)  # TPDO1 1253 ms older than the SYNC
+        res, m = _timed_cycle(mon, k, t, old, lambda c: _frames(c, p=99 * BAR))
+        assert res[0] == RX_OTHER and not m.fresh  # held: the old frame is not this cycle's
+        assert m.p_h == pytest.approx(30 * BAR, abs=0.01 * BAR)
+    r = mon.counters.rejected
+    assert r["old"] == 3 and r["stale"] == 0 and mon.stamps is True
+    ev = [e for e in mon.events if e.kind == "old"]
+    assert "0x181 entered the bus 1253.0" in ev[0].detail and "before SYNC" in ev[0].detail
+    assert mon.trip is not None and mon.trip.reason is StopReason.SECOND_PRODUCER
+    assert "3 x 0x181 before its SYNC" in mon.trip.detail
+
+
+def test_without_a_sync_counter_an_old_frame_is_stale_by_time_not_foreign():
+    """A SYNC without counter (0x1019 = 0): no echo; an answer to the SYNC before that came
+    late is rejected by its stamp, and it is no other producer's."""
+    import time
+
+    from immhil.bus.eds import default_devices_dir, load_device
+
+    drive = load_device(default_devices_dir() / "drive.eds", 1)
+    sensor = load_device(default_devices_dir() / "sensor.eds", 2)
+    layouts = {
+        "setpoint": drive.pdo("RPDO1"), "drive_tpdo1": drive.pdo("TPDO1"),
+        "drive_tpdo2": drive.pdo("TPDO2"), "sensor": sensor.pdo("TPDO1"),
+    }  # fmt: skip
+    codec = FrameCodec.from_layouts(layouts, sync_overflow=0)
+    mon = SafetyMonitor(SafetyParams(), MACHINE, codec, now=0.0)
+    t = time.time()
+    mon.begin_cycle(0, 0, t)
+    frames = _frames(0)
+    assert [mon.frame(a, d, 0.0, t + 1e-4) for a, d in frames] == [RX_TPDO, RX_TPDO, RX_COMPLETE]
+    mon.measurement(0)
+    t2 = t + 1e-3
+    mon.begin_cycle(1, 0, t2)
+    assert mon.frame(*frames[2], 0.0, t2 - 2e-4) == RX_OTHER  # cycle 0's, read now
+    assert mon.counters.rejected["old"] == 1 and mon.counters.foreign == {}
+
+
+def test_a_frame_after_the_receive_deadline_is_late():
+    import time
+
+    mon = _monitor()
+    _cycle(mon, 0, _frames)
+    t = time.time()
+    res, m = _timed_cycle(mon, 1, t, (t + 1e-4, t + 2e-4, t + 1.2e-3), until=t + 0.85e-3)
+    assert res == [RX_TPDO, RX_TPDO, RX_OTHER] and not m.fresh
+    assert mon.counters.rejected["late"] == 1
+    assert "after the deadline" in [e for e in mon.events if e.kind == "late"][0].detail
+
+
+def test_the_stamp_slack_widens_the_window():
+    import time
+
+    mon = _monitor(stamp_slack=0.5e-3)  # an adapter whose stamps drift 0.3 ms from the host
+    t = time.time()
+    res, m = _timed_cycle(mon, 0, t, (t - 0.3e-3,) * 3)
+    assert res[-1] == RX_COMPLETE and m.fresh
+
+
+def test_a_bus_that_stamps_in_another_clock_leaves_the_echo_alone_and_says_so():
+    """Stamps seconds off the wall clock (an adapter's own counter, or 0): no time check."""
+    mon = _monitor()
+    res, m = _timed_cycle(mon, 0, 1.7e9, (12.5, 12.5, 12.5))
+    assert res[-1] == RX_COMPLETE and m.fresh and mon.stamps is False
+    (ev,) = [e for e in mon.events if e.kind == "stamps"]
+    assert "off the wall clock" in ev.detail and "SYNC echo alone" in ev.detail
+
+
+def test_the_stamp_slack_is_bounded_in_the_safety_file(tmp_path):
+    f = tmp_path / "s.yaml"
+    f.write_text("name: s\nstamp_slack_ms: 500\n")
+    with pytest.raises(ConfigError, match="stamp_slack_ms"):
+        load_safety(f)
+
+
+# -- blind is not safe (issue 26): the prediction is supervised while frames are held -------------
+
+
+def test_a_predicted_pressure_above_the_trip_trips_while_the_measurement_is_held():
+    mon = _monitor(max_missing=1000)
+    _cycle(mon, 0, lambda c: _frames(c, p=55 * BAR))
+    _, m = _cycle(mon, 1, lambda c: _frames(c)[:2])  # the sensor frame is missing: held
+    assert not m.fresh and m.p_h == pytest.approx(55 * BAR, abs=0.01 * BAR)
+    mon.held_prediction(float("nan"), 0.0)  # no model, pump at rest: nothing to add
+    mon.held_prediction(mon.p_trip - 1.0, 0.0)  # predicted below the trip
+    assert mon.trip is None
+    mon.held_prediction(mon.p_trip + 2 * BAR, 0.0)
+    assert mon.trip is not None and mon.trip.reason is StopReason.PRESSURE_TRIP
+    assert "predicted p_h" in mon.trip.detail and "held (1 cycles" in mon.trip.detail
+    assert "last measured 55.00 bar" in mon.trip.detail
+
+
+def test_the_worst_case_pressure_trips_a_long_blind_injection():
+    """The supervision's own bound: all the pump's flow into a blocked screw (eq. (4), v_s =
+    0), 8.9 bar per ms at 3000 rpm on the default machine; from 55 bar at 1500 rpm
+    injecting, the 210-bar trip is 35 held cycles away. Decompressing adds nothing."""
+    mon = _monitor(max_missing=1000)
+    _cycle(mon, 0, lambda c: _frames(c, p=55 * BAR))
+    per_cycle = mon.dp_per_rev * 25.0 * MACHINE.drive.T_s
+    assert per_cycle == pytest.approx(4.45 * BAR, rel=0.01)
+    for k in range(1, 36):
+        _, m = _cycle(mon, k, lambda c: _frames(c)[:2])  # held
+        mon.held_prediction(float("nan"), 10.0 if k < 5 else -25.0)  # 4 cycles decompressing
+        assert (mon.trip is not None) == (k >= 4 + 35), k
+    for k in range(36, 40):
+        _cycle(mon, k, lambda c: _frames(c)[:2])
+        mon.held_prediction(float("nan"), -25.0)
+    assert mon.trip is not None and "worst-case p_h" in mon.trip.detail
+    assert mon.trip.k == 39 and "(39 cycles, last measured 55.00 bar)" in mon.trip.detail
+    mon2 = _monitor(max_missing=1000)
+    _cycle(mon2, 0, lambda c: _frames(c, p=55 * BAR))
+    for k in range(1, 30):
+        held = k % 10 != 0
+        _, m = _cycle(mon2, k, lambda c, held=held: _frames(c)[:2] if held else _frames(c))
+        if not m.fresh:  # fresh every 10 cycles; the loop asks only in held cycles
+            mon2.held_prediction(float("nan"), -25.0)
+    assert mon2.trip is None  # the bound starts again from each fresh measurement

@@ -53,17 +53,19 @@ def _run(
     *,
     safety: dict | None = None,
     scenario: str | Path = SCENARIO,
+    record: bool = False,
 ):
     """Fake inverter (the ``fake_inverter`` fixture's) with ``faults``, then ``immhil run
-    --lockstep``; returns a result dict."""
+    --lockstep``; returns a result dict (``truth``: the fake inverter's record of the true
+    plant, with ``record``)."""
     tmp.mkdir(parents=True, exist_ok=True)
     out = tmp / "run"
     plan = None
     if faults is not None:
         plan = tmp / "plan.yaml"
         plan.write_text(yaml.safe_dump({"name": "test", "seed": 3, "faults": faults}))
-    # no record: nothing reads it, and in lockstep its CSV row per SYNC is on every cycle's path
-    fake = fake_inverter(faults=None if plan is None else str(plan), seed=0, record=False)
+    # no record unless asked: in lockstep its CSV row per SYNC is on every cycle's path
+    fake = fake_inverter(faults=None if plan is None else str(plan), seed=0, record=record)
     chan = fake.channel
     cmd = [
         sys.executable, "-m", "immhil.cli", "--quiet", "run", "--bus", "local",
@@ -86,7 +88,9 @@ def _run(
         else []
     )
     rows = list(csv.DictReader((out / "cycles.csv").open()))
+    truth = list(csv.DictReader(fake.record.open())) if record and fake.record else []
     return {
+        "truth": truth,
         "status": r.returncode, "stderr": r.stderr, "metrics": m, "safety": m["safety"],
         "events": events, "injected": injected, "rows": rows, "state": state,
         "fake_status": fake_status, "out": out,
@@ -277,6 +281,25 @@ def test_pressure_above_the_trip_limit_stops_the_machine(fake_inverter, tmp_path
     assert res["state"] is DriveState.SWITCH_ON_DISABLED
 
 
+def test_a_pressure_rise_while_blind_trips_on_the_prediction(fake_inverter, tmp_path):
+    """Blind is not safe (issue 26): every sensor frame is lost from 70 ms on, during the
+    pressure rise (25 bar then; the true pressure crosses 40 bar near 100 ms), and the
+    supervision tolerates the loss (``max_missing`` 100000). The held measurement stays at
+    25 bar; the worst-case prediction (the pump's flow into a blocked screw) trips within a
+    few held cycles, before the true pressure (the fake inverter's record) reaches the trip."""
+    lost = [{"kind": "tpdo_loss", "frames": "sensor", "rate": 1.0, "burst": 1000,
+             "start_s": 0.07, "end_s": 0.071}]  # fmt: skip
+    tolerant = {"p_trip_bar": 40.0, "max_missing": 100000, "max_missing_rate": 1.0}
+    res = _run(fake_inverter, tmp_path, lost, safety=tolerant, record=True)
+    _trip(res, "pressure_trip", 70, 10)
+    detail = res["safety"]["stop_detail"]
+    assert "worst-case p_h" in detail and "while the measurement is held" in detail, detail
+    held = [float(r["p_h_bar"]) for r in res["rows"][70:]]
+    assert max(held) < 30.0  # what the frames showed
+    true_p = [float(r["p_h_bar"]) for r in res["truth"] if r["event"] == "sync"]
+    assert max(true_p) < 40.0, max(true_p)  # the plant's own truth, the stop included
+
+
 def test_a_position_outside_the_stroke_stops_the_machine(fake_inverter, tmp_path):
     res = _run(
         fake_inverter,
@@ -350,6 +373,9 @@ class _Faulty:
 
     def warm_up(self) -> None:
         self.inner.warm_up()
+
+    def predicted_p_h(self) -> float:
+        return self.inner.predicted_p_h()
 
     def step(self, m) -> float:
         import time

@@ -84,6 +84,9 @@ class _Faulty:
     def warm_up(self) -> None:
         self.inner.warm_up()
 
+    def predicted_p_h(self) -> float:
+        return self.inner.predicted_p_h()
+
     def step(self, m: Measurement) -> float:
         if m.k == self.k:
             self.act()
