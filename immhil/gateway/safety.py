@@ -35,8 +35,10 @@ the MPC or the estimator:
                           that this gateway did not send (it never receives   _frames
                           its own frames on the cyclic bus)
   ``second_producer``     a TPDO id with two payloads for one SYNC (with an   max_foreign
-                          echo, or after a complete cycle), or a TPDO that    _frames
-                          echoes this SYNC but entered the bus before it
+                          echo: also when the second one comes up to 8       _frames
+                          cycles late; without: after a complete cycle), or
+                          a TPDO that echoes this SYNC but entered the bus
+                          before it
   ======================  ==================================================  ============
 
   A non-finite or out-of-range setpoint (beyond twice the drive's speed limit: the drive
@@ -101,6 +103,11 @@ CW_QUICK_STOP = CONTROLWORD_QUICK_STOP
 CW_ENABLE_OPERATION = CONTROLWORD_ENABLE_OPERATION
 RX_OTHER, RX_TPDO, RX_COMPLETE = 0, 1, 2
 """Results of :meth:`SafetyMonitor.frame`."""
+ANSWERED_CYCLES = 8
+"""Cycles whose taken TPDOs a stale frame is compared with (:meth:`SafetyMonitor.frame`): a
+forger in another process that lags the bus by up to this many cycles is still found. A
+frame corrupted inside a node (the CAN CRC never sees that) whose echo lands on one of these
+counters counts as a second answer too: about 1 in 32 such frames with 8 cycles."""
 STAMP_CLOCK_TOLERANCE_S = 1.0
 """A bus whose first TPDO is stamped further than this from ``time.time()`` stamps in another
 clock (:meth:`SafetyMonitor._calibrate`). The answer to SYNC 0 enters the bus milliseconds
@@ -266,6 +273,8 @@ class SafetyMonitor:
         frame came later (too late for its cycle), in the order found (see :meth:`frame`)."""
         self._begun = False
         self._waiting: dict[int, int] = {}  # SYNC counter -> its cycle, if its set was incomplete
+        self._answered: list[tuple[int, list[bytes | None]] | None] = [None] * ANSWERED_CYCLES
+        """(SYNC counter, the TPDOs taken) of the last cycles, by ``k % ANSWERED_CYCLES``."""
         self._prev_incomplete = -1  # the cycle before, if its set was incomplete (no echo)
         self.slack = params.stamp_slack
         self._since = -math.inf  # bus time: this cycle's TPDOs entered the bus at or after ...
@@ -307,8 +316,10 @@ class SafetyMonitor:
         self._since = -math.inf if sent_at is None else sent_at - self.slack
         self._until = math.inf
         self._prev_incomplete = -1
-        if self._begun and not self.complete:
-            self._waiting[self._counter] = self._prev_incomplete = self._k
+        if self._begun:
+            self._answered[self._k % ANSWERED_CYCLES] = (self._counter, self.got)
+            if not self.complete:
+                self._waiting[self._counter] = self._prev_incomplete = self._k
         self._begun = True
         self._waiting.pop(counter, None)  # the counter is reused: its echo answers this SYNC
         self._k = k
@@ -382,6 +393,7 @@ class SafetyMonitor:
                 at = self.echo_at[i]
                 if at is not None and data[at] != self._counter:
                     self._late(self._waiting.pop(data[at], -1))
+                    self._second_answer(i, aid, data, data[at])
                     self._reject(
                         Reject.STALE, f"0x{aid:03X} echoes SYNC {data[at]}, not {self._counter}"
                     )
@@ -441,6 +453,20 @@ class SafetyMonitor:
         if aid not in self.known_ids:
             self._reject(Reject.UNKNOWN_ID, f"0x{aid:03X}")
         return RX_OTHER
+
+    def _second_answer(self, i: int, aid: int, data: bytes | bytearray, echo: int) -> None:
+        """A stale TPDO (it echoes an earlier SYNC): if one of the last
+        :data:`ANSWERED_CYCLES` cycles with that counter took another payload of this id, two
+        nodes answered that SYNC (a forger that came after the drive, or lags it)."""
+        for entry in self._answered:
+            if entry is not None and entry[0] == echo:
+                taken = entry[1][i]
+                if taken is not None and taken != data:
+                    self._foreign(
+                        StopReason.SECOND_PRODUCER, f"0x{aid:03X} second producer",
+                        f"0x{aid:03X} with two payloads for SYNC {echo}",
+                    )  # fmt: skip
+                return
 
     def _untimely(self, aid: int, stamp: float, echoed: bool) -> None:
         """A TPDO of this cycle's id that entered the bus before this SYNC or after the

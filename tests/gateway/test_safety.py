@@ -447,3 +447,33 @@ def test_the_worst_case_pressure_trips_a_long_blind_injection():
         if not m.fresh:  # fresh every 10 cycles; the loop asks only in held cycles
             mon2.held_prediction(float("nan"), -25.0)
     assert mon2.trip is None  # the bound starts again from each fresh measurement
+
+
+def test_a_second_answer_read_a_cycle_late_is_a_second_producer():
+    """Issue 26's forger: its sensor frame with the right echo comes first and completes the
+    set; the drive's own answer is read in the next cycle, stale. Its payload differs from
+    the one taken for that SYNC: two producers (an identical late copy is only stale)."""
+    mon = _monitor(max_foreign_frames=3)
+    prev = None
+    for k in range(6):
+        counter = CODEC.next_sync_counter(k)
+        mon.begin_cycle(k, counter)
+        if prev is not None:  # the late copy of the last cycle's genuine sensor frame
+            mon.frame(*prev, k * 1e-3)
+        d1, d2, genuine = _frames(counter, p=30 * BAR)
+        forged = _frames(counter, p=35 * BAR)[2]
+        first = forged if k >= 3 else genuine  # from cycle 3 on the forger is first
+        for aid, data in (d1, d2, first):
+            mon.frame(aid, data, k * 1e-3)
+        mon.measurement(k)
+        prev = genuine
+    assert mon.counters.rejected["stale"] == 5
+    assert mon.counters.foreign == {"0x182 second producer": 2}  # cycles 3, 4 read in 4, 5
+    assert mon.trip is None
+    mon.begin_cycle(6, CODEC.next_sync_counter(6))
+    mon.frame(*prev, 6e-3)
+    assert mon.trip is not None and mon.trip.reason is StopReason.SECOND_PRODUCER
+    assert (
+        "0x182 with two payloads for SYNC"
+        in [e for e in mon.events if e.kind == "foreign"][0].detail
+    )

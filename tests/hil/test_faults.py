@@ -427,8 +427,10 @@ def test_a_controller_that_overruns_its_deadline_is_stopped(fake_inverter, tmp_p
     sc = load_scenario(SCENARIO)
     ctrl = _Faulty(build_controller("mpc", machine, sc), k_bad=200, sleep_s=2e-3)
     # real time (overruns need a deadline); the TPDO supervision is relaxed so that a loaded
-    # CI machine cannot trip it first
-    safety = SafetyParams(max_missing=100_000, max_missing_rate=1.0)
+    # CI machine cannot trip it first, and so is the pressure trip: each late step holds the
+    # next cycle's measurement, and the blind worst case (the pump's flow into a blocked
+    # screw, about 6 bar per held cycle while filling) would reach 210 bar before 20 overruns
+    safety = SafetyParams(max_missing=100_000, max_missing_rate=1.0, p_trip=1000e5)
     m, state = _run_inproc(fake_inverter, tmp_path, ctrl, lockstep=False, safety=safety)
     sv = m["safety"]
     assert sv["stop_reason"] == "controller_overrun"

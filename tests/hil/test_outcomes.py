@@ -103,9 +103,11 @@ missing_window: 100
 max_missing_rate: 0.99
 max_overruns: 100000
 heartbeat_timeout_ms: 5000
+p_trip_bar: 1000
 """
 """Safety limits that a loaded 2-core machine cannot trip in real time: the test is about the
-signal, not about the machine's timing."""
+signal, not about the machine's timing (the pressure trip too: a long held burst while filling
+trips the blind worst case, the pump's flow into a blocked screw)."""
 
 
 def test_an_interrupted_real_time_run_says_so(fake_inverter, tmp_path):
