@@ -38,7 +38,7 @@ the MPC or the estimator:
                           echo: also when the second one comes up to 8       _frames
                           cycles late; without: after a complete cycle), or
                           a TPDO that echoes this SYNC but entered the bus
-                          before it
+                          before it, or echoes the next SYNC
   ======================  ==================================================  ============
 
   A non-finite or out-of-range setpoint (beyond twice the drive's speed limit: the drive
@@ -264,6 +264,7 @@ class SafetyMonitor:
         self._stuck = [0, 0]  # cycles the position / pressure reading has not changed
         self._k = 0
         self._counter = 0
+        self._next = -1  # the counter of the next SYNC (a TPDO echoing it is no answer yet)
         self.got: list[bytes | None] = [None, None, None]
         self.n_got = 0
         self.complete = False
@@ -324,6 +325,7 @@ class SafetyMonitor:
         self._waiting.pop(counter, None)  # the counter is reused: its echo answers this SYNC
         self._k = k
         self._counter = counter
+        self._next = self.codec.next_sync_counter(counter)
         self.got = [None, None, None]
         self.n_got = 0
         self.complete = False
@@ -371,8 +373,9 @@ class SafetyMonitor:
         counts for this cycle only if it entered the bus after this SYNC was sent and before
         the receive deadline (:meth:`begin_cycle`, :meth:`receive_until`, each widened by
         ``stamp_slack``); else it is rejected as ``old`` or ``late``. An old TPDO that echoes
-        this very SYNC was sent before the SYNC it claims to answer: a forged frame or a
-        drive answering another master's SYNC, counted as a second producer.
+        this very SYNC, and a TPDO that echoes the next one, were sent before the SYNC they
+        claim to answer: a forged frame or a drive answering another master's SYNC, counted
+        as a second producer.
 
         A stale frame that echoes the SYNC of an earlier cycle whose set was incomplete marks
         that cycle late (:attr:`late_cycles`: its TPDOs came, after its deadline). Without an
@@ -392,8 +395,15 @@ class SafetyMonitor:
                     return RX_OTHER
                 at = self.echo_at[i]
                 if at is not None and data[at] != self._counter:
-                    self._late(self._waiting.pop(data[at], -1))
-                    self._second_answer(i, aid, data, data[at])
+                    echo = data[at]
+                    if echo == self._next:  # the answer to a SYNC not sent yet
+                        self._foreign(
+                            StopReason.SECOND_PRODUCER, f"0x{aid:03X} before its SYNC",
+                            f"0x{aid:03X} echoing SYNC {echo} before it was sent",
+                        )  # fmt: skip
+                    else:
+                        self._late(self._waiting.pop(echo, -1))
+                        self._second_answer(i, aid, data, echo)
                     self._reject(
                         Reject.STALE, f"0x{aid:03X} echoes SYNC {data[at]}, not {self._counter}"
                     )

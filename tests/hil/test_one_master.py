@@ -7,11 +7,11 @@ and the fake inverter's own record of the true plant shows the pressure never ab
 A second gateway started beside a running one refuses the bus (exit status 4) and leaves the
 first one alone.
 
-A forged sensor TPDO with the right echo (a second producer) is tested on the supervision
-itself (tests/gateway/test_safety.py): a forger in Python lags a lockstep bus by cycles, so
-its frames are stale there, and in real time the run with it did not hold its deadlines here
-(the forger's process beside the fake inverter's poller on a 2-core machine: tpdo_loss
-first).
+A forged sensor TPDO with the right echo, racing the drive (``tpdo``) or sent before the SYNC it
+claims to answer (``ahead``), is a second producer whichever comes first: two payloads for one
+SYNC in the cycle, the drive's own answer read a cycle late with another payload than the one
+taken, or a frame stamped before its SYNC was sent (freshness by time). Every case runs in
+lockstep and in real time (marked ``realtime``).
 """
 
 from __future__ import annotations
@@ -52,26 +52,49 @@ def _stop(p: subprocess.Popen[str]) -> None:
         p.wait(10)
 
 
-def _max_true_pressure_bar(record: Path) -> float:
+def _true_pressure_bar(record: Path) -> dict[int, float]:
+    """SYNC number (1-based: the gateway's cycle k is SYNC k+1) -> the plant's true p_h
+    [bar], from the fake inverter's record."""
     with record.open() as f:
-        return max(float(r["p_h_bar"]) for r in csv.DictReader(f))
+        return {
+            int(r["k"]): float(r["p_h_bar"]) for r in csv.DictReader(f) if r["event"] == "sync"
+        }
 
 
+TOLERANT = """\
+name: tolerant
+max_missing: 100000
+max_missing_rate: 1.0
+max_overruns: 100000
+heartbeat_timeout_ms: 5000
+p_trip_bar: 1000
+"""
+"""The real-time runs' supervision: a loaded 2-core machine's own delays (held cycles, late
+steps) must not trip before the hostile node acts; the pressure trip is off for the same
+reason (the blind worst case trips a long held burst). What protects the plant here is the
+one-master supervision: the plant's true pressure is checked against the machine's p_h_max."""
+
+CASES = [
+    ("sync", "another_master", "0x080 SYNC"),
+    ("rpdo", "another_master", "0x201 RPDO (the drive's setpoint)"),
+    ("tpdo", "second_producer", "0x182"),
+    ("ahead", "second_producer", "0x182"),
+]
+"""Hostile mode (tests/hostile.py), the trip it must cause, what the trip must name."""
+
+
+@pytest.mark.parametrize(("mode", "reason", "seen"), CASES, ids=[c[0] for c in CASES])
 @pytest.mark.parametrize(
-    ("mode", "realtime", "reason", "seen"),
-    [
-        ("sync", False, "another_master", "0x080 SYNC"),
-        ("rpdo", False, "another_master", "0x201 RPDO (the drive's setpoint)"),
-        # real time (True) passes on a quiet machine; beside the rest of the suite on 2 cores
-        # the fake inverter with its record misses its deadlines first (tpdo_rate): issue 31
-    ],
-    ids=["sync-lockstep", "rpdo-lockstep"],
-)
+    "realtime", [False, pytest.param(True, marks=pytest.mark.realtime)],
+    ids=["lockstep", "realtime"],
+)  # fmt: skip
 def test_a_hostile_node_mid_run_stops_the_machine(tmp_path, mode, realtime, reason, seen):
     fake = start_fake_inverter(tmp_path / "drive", mold="plate", lockstep=not realtime)
     hostile = _hostile(mode, fake.channel)
-    # in real time the lenient supervision: a shared CI machine's own delays must not trip first
-    safety = "lenient" if realtime else None
+    safety = None
+    if realtime:
+        safety = str(tmp_path / "tolerant.yaml")
+        Path(safety).write_text(TOLERANT)
     try:
         r = run_gateway(
             fake, tmp_path / "run", scenario="form-injection", realtime=realtime, safety=safety
@@ -79,15 +102,26 @@ def test_a_hostile_node_mid_run_stops_the_machine(tmp_path, mode, realtime, reas
     finally:
         _stop(hostile)
     r.expect(3, stop_reason=reason)
-    first = min(int(e["cycle"]) for e in r.events if e["kind"] == "foreign")
-    assert first >= AFTER - 2, r.describe()  # the hostile node acts after AFTER SYNCs ...
-    assert r.stop_cycle - first <= 3, r.describe()  # ... the gateway stops within 3 cycles
+    foreign = [int(e["cycle"]) for e in r.events if e["kind"] == "foreign"]
+    assert foreign[0] >= AFTER - 2, r.describe()  # the hostile node acts after AFTER SYNCs
+    # the gateway stops in the cycle it sees the third foreign frame (max_foreign_frames);
+    # how far apart the hostile node's frames come is its own process's lag
+    assert r.stop_cycle == foreign[2], r.describe()
     detail = r.metrics["safety"]["stop_detail"]
     assert seen in detail, detail  # names the id and what it was
     assert any(e["kind"] == f"trip:{reason}" for e in r.events)
-    assert any(e["kind"] == "foreign" for e in r.events)
-    p_trip_bar = load_machine("default").hydraulics.p_h_max / 1e5
-    assert _max_true_pressure_bar(fake.record) < p_trip_bar  # the plant's own truth
+    truth = _true_pressure_bar(fake.record)
+    p_max_bar = load_machine("default").hydraulics.p_h_max / 1e5
+    assert max(truth.values()) < p_max_bar  # the plant's own truth
+    if mode in ("tpdo", "ahead"):  # the forged +8 bar reached the controller at most in
+        # the cycles that won the race, each of them one of the three foreign counts
+        p = r.cycles["p_h_bar"]
+        fresh = r.cycles["fresh"] > 0.5
+        forged = [
+            k for k in range(len(p))
+            if fresh[k] and k + 1 in truth and abs(p[k] - truth[k + 1]) > 4.0
+        ]  # fmt: skip
+        assert len(forged) <= 3, (forged, r.describe())
 
 
 def test_a_bus_with_another_sync_producer_is_refused(tmp_path):
