@@ -1,7 +1,9 @@
 """A hostile third node for the one-master tests (tests/hil/test_one_master.py), as a process.
 
-``python tests/hostile.py MODE CHANNEL [AFTER]`` opens its own python-can bus on the socket
-transport's ``CHANNEL`` and, once it has seen ``AFTER`` SYNCs of the gateway (0: at once),
+``python tests/hostile.py MODE CHANNEL [AFTER [WAIT]]`` opens its own python-can bus on the
+socket transport's ``CHANNEL`` and, once it has seen ``AFTER`` SYNCs of the gateway (0: at
+once; WAIT ``poll``, the default, polls the bus so that it acts within a lockstep cycle,
+``block`` waits in ``recv`` and leaves the CPU to the real-time loop and drive),
 
 * ``sync``: produces SYNC (0x080, with a counter) at 1 kHz, as a second master would;
 * ``rpdo``: answers every SYNC with an RPDO on the drive's id (0x201): a forged setpoint;
@@ -25,7 +27,7 @@ import can
 from immhil.bus.codec import FrameCodec
 
 
-def main(mode: str, channel: str, after: int) -> None:
+def main(mode: str, channel: str, after: int, wait: str = "poll") -> None:
     stop = []
     signal.signal(signal.SIGTERM, lambda *_: stop.append(1))
     codec = FrameCodec.from_devices()
@@ -40,7 +42,11 @@ def main(mode: str, channel: str, after: int) -> None:
             # acting: poll, so that a forged frame lands inside the gateway's cycle (a blocked
             # receiver wakes 0.2-0.4 ms late on a virtual machine, after a lockstep cycle)
             acting = syncs >= after
-            msg = bus.recv(0.0 if acting and mode != "sync" else 0.0005 if acting else 0.05)
+            if not acting or wait == "block":
+                timeout = 0.0002 if acting and mode == "sync" else 0.05
+            else:
+                timeout = 0.0005 if mode == "sync" else 0.0
+            msg = bus.recv(timeout)
             if msg is not None and msg.arbitration_id == sensor_id and msg.dlc == 8:
                 x_s, p_h, _, _ = codec.decode_sensor(bytes(msg.data))
             sync = msg is not None and msg.arbitration_id == 0x080
@@ -66,4 +72,5 @@ def main(mode: str, channel: str, after: int) -> None:
 
 
 if __name__ == "__main__":
-    main(sys.argv[1], sys.argv[2], int(sys.argv[3]) if len(sys.argv) > 3 else 0)
+    argv = sys.argv[1:]
+    main(argv[0], argv[1], int(argv[2]) if len(argv) > 2 else 0, *argv[3:4])

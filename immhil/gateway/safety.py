@@ -265,6 +265,7 @@ class SafetyMonitor:
         self._k = 0
         self._counter = 0
         self._next = -1  # the counter of the next SYNC (a TPDO echoing it is no answer yet)
+        self._next_of = [codec.next_sync_counter(c) for c in range(256)]
         self.got: list[bytes | None] = [None, None, None]
         self.n_got = 0
         self.complete = False
@@ -325,7 +326,7 @@ class SafetyMonitor:
         self._waiting.pop(counter, None)  # the counter is reused: its echo answers this SYNC
         self._k = k
         self._counter = counter
-        self._next = self.codec.next_sync_counter(counter)
+        self._next = self._next_of[counter]
         self.got = [None, None, None]
         self.n_got = 0
         self.complete = False

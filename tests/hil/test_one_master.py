@@ -34,9 +34,11 @@ HOSTILE = Path(__file__).resolve().parents[1] / "hostile.py"
 AFTER = 300  # SYNCs of the gateway before the hostile node acts: mid-fill
 
 
-def _hostile(mode: str, channel: str, after: int = AFTER) -> subprocess.Popen[str]:
+def _hostile(
+    mode: str, channel: str, after: int = AFTER, wait: str = "poll"
+) -> subprocess.Popen[str]:
     p = subprocess.Popen(
-        [sys.executable, str(HOSTILE), mode, channel, str(after)],
+        [sys.executable, str(HOSTILE), mode, channel, str(after), wait],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
     assert p.stdout is not None and p.stdout.readline().strip() == "ready", p.stderr
@@ -90,7 +92,8 @@ CASES = [
 )  # fmt: skip
 def test_a_hostile_node_mid_run_stops_the_machine(tmp_path, mode, realtime, reason, seen):
     fake = start_fake_inverter(tmp_path / "drive", mold="plate", lockstep=not realtime)
-    hostile = _hostile(mode, fake.channel)
+    # in real time it waits in recv: a polling process would take a core from the loop
+    hostile = _hostile(mode, fake.channel, wait="block" if realtime else "poll")
     safety = None
     if realtime:
         safety = str(tmp_path / "tolerant.yaml")
