@@ -254,6 +254,42 @@ def test_gap_after_the_last_frame_is_reported_when_caught_up(unix_bus_factory: F
     assert (quiet.rx_overruns, quiet.rx_lost) == (1, 4), "ignored, but still counted"
 
 
+@pytest.mark.parametrize("path", ["recv", "recv_raw"])
+def test_overrun_error_frames_carry_the_time_of_their_gap(
+    unix_bus_factory: Factory, path: str
+) -> None:
+    """Issue 27: an error frame stamped when it was read came later than the frame after its
+    gap. It carries the bus time of the last frame before the gap: the stamps of everything
+    received are non-decreasing in bus order, for a gap before a frame and one at the end."""
+    sender = unix_bus_factory()
+    stuck = unix_bus_factory(rx_buffer_frames=16)
+    for i in range(20):  # 16 in the ring, 4 lost
+        sender.send(_msg(0x100 + i))
+    got = [getattr(stuck, path)(0)]  # one read: room for one frame after the gap
+    sender.send(_msg(0x1F0))
+    while (m := getattr(stuck, path)(0)) is not None:
+        got.append(m)
+    for i in range(18):  # 16 more in the ring, 2 lost at its end
+        sender.send(_msg(0x200 + i))
+    while (m := getattr(stuck, path)(0)) is not None:
+        got.append(m)
+    if path == "recv":
+        rows = [("err" if m.is_error_frame else m.arbitration_id, m.timestamp) for m in got]
+    else:
+        rows = [("err" if m[0] & RAW_ERR_FLAG else m[0], m[3]) for m in got]
+    ids = [i for i, _ in rows]
+    assert ids == [
+        *[0x100 + i for i in range(16)], "err", 0x1F0, *[0x200 + i for i in range(16)], "err"
+    ]
+    assert (stuck.rx_overruns, stuck.rx_lost) == (2, 6)
+    stamps = [t for _, t in rows]
+    assert stamps == sorted(stamps), "bus timestamps are non-decreasing, error frames included"
+    errors = [k for k, i in enumerate(ids) if i == "err"]
+    assert [stamps[k] for k in errors] == [stamps[k - 1] for k in errors], (
+        "the time of the gap: the last frame before it"
+    )
+
+
 def _ids_until_empty(bus: UnixCanBus, path: str) -> list:
     """Poll ``bus.recv`` or ``bus.recv_raw`` until nothing is left: the frames' ids, "err"
     for an overrun error frame."""

@@ -14,15 +14,17 @@ What a receiver sees (the promises of a CAN bus)
   loses the newest frames, as a SocketCAN socket whose queue is full does, and is told: at the
   place of the gap it receives an error frame in SocketCAN form (``is_error_frame``,
   ``arbitration_id`` 0x004 = ``CAN_ERR_CRTL``, 8 data bytes, ``data[1]`` 0x01 =
-  ``CAN_ERR_CRTL_RX_OVERFLOW``), and :attr:`UnixCanBus.rx_overruns` / ``rx_lost`` count the
-  gaps and the frames. ``ignore_rx_error_frames=True`` suppresses the error frames (as with
+  ``CAN_ERR_CRTL_RX_OVERFLOW``), stamped with the time of the gap (the bus timestamp of the
+  last frame before it), and :attr:`UnixCanBus.rx_overruns` / ``rx_lost`` count the gaps and
+  the frames. ``ignore_rx_error_frames=True`` suppresses the error frames (as with
   python-can's socketcan interface); the counters still count.
 - **Bus timestamps.** ``msg.timestamp`` is the wall-clock time (``time.time()``) at which the
   frame entered the bus, the same for every receiver, taken while the sender holds the bus:
-  the timestamps are non-decreasing in bus order. This is the moment the frame reached every
-  receiver's buffer (a hardware timestamp of one shared controller); a time taken when the
-  receiving process gets round to reading would mostly measure its scheduling (frames queued
-  during a bring-up were stamped 64 ms late and squeezed into 0.4 ms that way).
+  the timestamps are non-decreasing in bus order (the error frames of gaps included). This
+  is the moment the frame reached every receiver's buffer (a hardware timestamp of one shared
+  controller); a time taken when the receiving process gets round to reading would mostly
+  measure its scheduling (frames queued during a bring-up were stamped 64 ms late and squeezed
+  into 0.4 ms that way).
 - **Who sent it.** ``msg.is_rx`` is False for frames sent by any bus of the receiving process,
   True for frames of other processes. This is SocketCAN's rule (python-can sets
   ``is_rx = not MSG_DONTROUTE``: False for frames created on the local host) with a process in

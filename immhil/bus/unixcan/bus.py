@@ -178,6 +178,7 @@ class UnixCanBus(can.BusABC):
         self.rx_lost = 0
         self.rx_malformed = 0
         self.peers_lost = 0
+        self._last_ts = 0.0  # bus timestamp of the last frame read (the time of a gap)
         self._pid = os.getpid()
         self._bus_id = secrets.randbits(32)
         self._tx_lock = threading.Lock()
@@ -542,6 +543,7 @@ class UnixCanBus(can.BusABC):
             logger.debug("malformed slot %d on %s", r, self.directory)
             return _SKIP
         self.rx_frames += 1
+        self._last_ts = ts
         if self._filters is not None and not raw_matches(self._filters, aid, False):
             return _SKIP
         return aid, length, data, ts
@@ -559,6 +561,7 @@ class UnixCanBus(can.BusABC):
             logger.debug("malformed slot %d on %s", r, self.directory)
             return _SKIP
         self.rx_frames += 1
+        self._last_ts = ts
         if self._filters is not None and not raw_matches(self._filters, aid, is_extended):
             return _SKIP
         return slot_can_id(aid, flags), length, b"" if is_remote else data, ts
@@ -634,6 +637,7 @@ class UnixCanBus(can.BusABC):
             logger.debug("malformed slot %d on %s", r, self.directory)
             return _SKIP
         self.rx_frames += 1
+        self._last_ts = ts
         msg = slot_message(ts, flags, length, aid, data, self.channel, pid != self._pid)
         # Filtered here rather than in BusABC.recv, so that recv(0) skips non-matching frames
         # that are queued before a matching one instead of returning None.
@@ -647,6 +651,12 @@ class UnixCanBus(can.BusABC):
         when a sender saw the ring full, decided to drop its frame and was descheduled before
         it counted the drop, while the receiver emptied the ring and reported the drops
         counted so far (seen in the CI's 64-frame logger: two error frames in a row).
+
+        The error frame carries the time of the gap, not of the read: the bus timestamp of the
+        last frame read before it (the frames lost entered the bus after it; a drop needs a
+        full ring, so that frame is always there). The stamps stay non-decreasing in bus order,
+        the error frames' included (a time of the read came later than the frames after the
+        gap: 2 of 4 error frames of a logger with a small buffer, issue 27).
         """
         gap = lost - self._seen_lost
         self._seen_lost = lost
@@ -659,7 +669,7 @@ class UnixCanBus(can.BusABC):
         logger.debug("receive overrun on %s: %d frames lost", self.directory, gap)
         if self.ignore_rx_error_frames:
             return _SKIP
-        return overrun_frame(self.channel, time.time())
+        return overrun_frame(self.channel, self._last_ts or time.time())
 
     def fileno(self) -> int:
         """Return the wake-up socket's file descriptor (readable when frames are waiting)."""
