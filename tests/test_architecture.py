@@ -329,3 +329,17 @@ def test_the_drive_is_stepped_by_sdo_in_two_modules_only():
     allowed = {"immhil/gateway/bringup.py", "immhil/gateway/session.py", "tools/bench_emulator.py"}
     assert places <= allowed, places
     assert "immhil/gateway/session.py" in places
+
+
+def test_the_socket_transport_removes_files_in_one_module():
+    """``immhil_unix`` removes files only in ``bus/unixcan/utils.py``: ``unlink_if_same`` (a
+    file that the bus made, still that file), ``unlink_files`` (a dead peer's files, when they
+    are files of this user's buses) and the filter file's own temporary name; a planted link
+    must never make a bus unlink anything else (issue 26)."""
+    removes = re.compile(r"\bos\.(unlink|remove|rmdir|removedirs)\(|\brmtree\(")
+    places = {
+        p.relative_to(PKG).as_posix()
+        for p in (PKG / "bus" / "unixcan").glob("*.py")
+        if removes.search(p.read_text())
+    }
+    assert places == {"bus/unixcan/utils.py"}, places

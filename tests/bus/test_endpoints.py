@@ -189,14 +189,17 @@ def test_open_bus_checks_a_channel_override() -> None:
 # --- the socket transport --------------------------------------------------------------------
 
 
-def test_unix_channels_are_local_files() -> None:
-    """AF_UNIX never leaves the host: a name is a directory under the temp dir, anything with
-    "/" is the directory the user names (it must be theirs: checked when the bus opens)."""
+def test_unix_channels_are_local_files(monkeypatch: pytest.MonkeyPatch) -> None:
+    """AF_UNIX never leaves the host: a name is a directory under the user's base directory
+    in the temp dir (no runtime directory set here), anything with "/" is the directory the
+    user names (it must be theirs: checked when the bus opens)."""
+    import os
     import tempfile
 
     from immhil.bus.unixcan import UnixCanInitializationError, channel_directory
 
-    base = Path(tempfile.gettempdir()) / "immhil-can"
+    monkeypatch.delenv("XDG_RUNTIME_DIR", raising=False)
+    base = Path(tempfile.gettempdir()) / f"immhil-can-{os.geteuid()}"
     assert channel_directory(load_bus("local").channel) == base / "immhil0"
     assert channel_directory("./here") == Path("./here")
     for bad in ("..", ".", "", "a\0b"):

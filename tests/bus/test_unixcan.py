@@ -279,7 +279,11 @@ def test_overrun_error_frames_carry_the_time_of_their_gap(
         rows = [("err" if m[0] & RAW_ERR_FLAG else m[0], m[3]) for m in got]
     ids = [i for i, _ in rows]
     assert ids == [
-        *[0x100 + i for i in range(16)], "err", 0x1F0, *[0x200 + i for i in range(16)], "err"
+        *[0x100 + i for i in range(16)],
+        "err",
+        0x1F0,
+        *[0x200 + i for i in range(16)],
+        "err",
     ]
     assert (stuck.rx_overruns, stuck.rx_lost) == (2, 6)
     stamps = [t for _, t in rows]
@@ -620,13 +624,6 @@ def test_unusable_channel_paths(tmp_path: Path) -> None:
         can.Bus(interface="immhil_unix", ignore_config=True)
 
 
-def test_channel_names_map_to_the_temp_directory() -> None:
-    import tempfile
-
-    assert channel_directory("immhil0") == Path(tempfile.gettempdir()) / "immhil-can" / "immhil0"
-    assert channel_directory("/x/y") == Path("/x/y")
-
-
 def test_entry_point_opens_the_bus(unix_channel: str) -> None:
     with (
         can.Bus(interface="immhil_unix", channel=unix_channel) as a,
@@ -643,11 +640,12 @@ def test_detect_available_configs_lists_named_channels(tmp_path: Path, monkeypat
     import tempfile
 
     monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
+    monkeypatch.delenv("XDG_RUNTIME_DIR", raising=False)
     bus = UnixCanBus("chanx")
     dead = UnixCanBus("chandead")
     dead._sock.close()  # killed: its files stay behind, nobody is bound to them
     dead._sock = None
-    (tmp_path / "immhil-can" / "chanempty").mkdir()
+    (tmp_path / f"immhil-can-{os.geteuid()}" / "chanempty").mkdir()
     try:
         configs = can.detect_available_configs(interfaces=["immhil_unix"])
     finally:

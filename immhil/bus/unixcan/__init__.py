@@ -36,9 +36,25 @@ What a receiver sees (the promises of a CAN bus)
 How it works
 ------------
 The channel names a directory: a channel that contains ``"/"`` is that path, any other channel
-``c`` is ``<tempfile.gettempdir()>/immhil-can/<c>``. The directory is created with mode 0700
-and must belong to the user, so only processes of the same user can take part (the shared
-``immhil-can`` base directory is sticky and world-writable, like ``/tmp``).
+``c`` is ``<base>/c`` in the user's base directory (:func:`base_directory`):
+``$XDG_RUNTIME_DIR/immhil-can`` where that is a usable runtime directory of the user (the
+user's own, not a link, mode 0700), else ``<tempfile.gettempdir()>/immhil-can-<uid>``. That one
+environment variable is read because it is the OS's convention for a user's runtime files
+(``/run/user/<uid>``, made by the login manager), not a setting of immhil's; processes that
+share a named channel must see the same value, or use a path channel.
+
+Only processes of the same user take part: the base directory and the channel directory are
+created with mode 0700 and must belong to the user and not be writable by others; on the way
+to them (a path channel, the temp directory) every directory must belong to the user or root
+and not be writable by others unless sticky (like ``/tmp``), and a symbolic link is followed
+only if it belongs to the user or root. Anything else is refused when the bus opens with
+:class:`UnixCanUnsafePathError`, one line naming the path, its owner and mode, and the fix.
+(The shared, world-writable ``immhil-can`` base directory of the earlier transport let another
+user who made it first swap a channel's directory for their own: issue 26.) A bus maps a
+peer's ring, and unlinks a dead peer's files, only if they are files that a bus of the user
+made (owner, name; the ring's memory a file of the user in ``/dev/shm`` named after the ring),
+and at shut-down unlinks only its own files that are still the files it made (device and
+inode): a planted ``.ring`` link never makes a bus write or unlink anything it points at.
 
 Every bus instance owns two files in the directory, ``<pid>-<random>.ring`` and
 ``<pid>-<random>.sock``:
@@ -123,10 +139,11 @@ frames
 ring
     The memory-mapped receive buffer of one bus, and its memory in ``/dev/shm``.
 utils
-    The channel's files: :func:`channel_directory`, the published filters, unlinking, the
-    search for live channels.
+    The channel's files: :func:`base_directory`, :func:`channel_directory`, the checked
+    opening of the directories, the published filters, unlinking, the search for live
+    channels.
 errors
-    :class:`UnixCanError` and its two kinds.
+    :class:`UnixCanError` and its kinds (initialization, unsafe path, operation).
 """
 
 from __future__ import annotations
@@ -146,8 +163,9 @@ from immhil.bus.unixcan.errors import (
     UnixCanError,
     UnixCanInitializationError,
     UnixCanOperationError,
+    UnixCanUnsafePathError,
 )
-from immhil.bus.unixcan.utils import channel_directory
+from immhil.bus.unixcan.utils import base_directory, channel_directory
 
 __all__ = [
     "OVERRUN_ID",
@@ -162,6 +180,8 @@ __all__ = [
     "UnixCanError",
     "UnixCanInitializationError",
     "UnixCanOperationError",
+    "UnixCanUnsafePathError",
+    "base_directory",
     "channel_directory",
     "direct_path",
 ]

@@ -58,19 +58,25 @@ from immhil.bus.unixcan.constants import (
     WIRE_VERSION,
     U64x2,
 )
-from immhil.bus.unixcan.errors import UnixCanInitializationError, UnixCanOperationError
+from immhil.bus.unixcan.errors import (
+    UnixCanInitializationError,
+    UnixCanOperationError,
+    UnixCanUnsafePathError,
+)
 from immhil.bus.unixcan.frames import is_malformed, pack_wire, slot_can_id, slot_message
 from immhil.bus.unixcan.ring import Ring, create_receiver, sweep_shm
 from immhil.bus.unixcan.utils import (
+    FileId,
     accepts,
     channel_directory,
     file_stem,
     find_available_channels,
-    prepare_channel_directory,
+    open_channel_directory,
     publish_filters,
     raw_matches,
     read_filters,
     unlink_files,
+    unlink_if_same,
 )
 
 __all__ = ["UnixCanBus", "direct_path"]
@@ -120,6 +126,9 @@ class UnixCanBus(can.BusABC):
         Ring slots rejected (invalid fields).
     peers_lost : int
         Peers removed because their socket was gone.
+    peers_refused : int
+        Sockets in the channel directory whose ring was not taken: not a file that a bus of
+        this user made (a link elsewhere, another user's file; a warning names it, once).
     rx_buffer_frames : int
         Depth of the receive buffer.
 
@@ -134,6 +143,9 @@ class UnixCanBus(can.BusABC):
     UnixCanInitializationError
         If the channel directory cannot be created or used, the socket path is too long, or
         ``rx_buffer_frames`` is out of range.
+    UnixCanUnsafePathError
+        (an :class:`UnixCanInitializationError`) If another user could change the channel
+        directory, the base directory or the way to them (see :func:`open_channel_directory`).
     """
 
     def __init__(
@@ -150,6 +162,8 @@ class UnixCanBus(can.BusABC):
         self._ring: Ring | None = None
         self._dir_fd: int | None = None
         self._own_path: str = ""
+        self._sock_id: FileId | None = None  # the files this bus made (unlinked at shutdown)
+        self._flt_id: FileId | None = None
         if channel is None:
             raise UnixCanInitializationError(
                 "immhil_unix needs a channel: a name (e.g. 'immhil0') or a directory path"
@@ -178,6 +192,8 @@ class UnixCanBus(can.BusABC):
         self.rx_lost = 0
         self.rx_malformed = 0
         self.peers_lost = 0
+        self.peers_refused = 0
+        self._refused: set[str] = set()  # socket paths whose ring was refused
         self._last_ts = 0.0  # bus timestamp of the last frame read (the time of a gap)
         self._pid = os.getpid()
         self._bus_id = secrets.randbits(32)
@@ -192,16 +208,10 @@ class UnixCanBus(can.BusABC):
         self._peer_filters: tuple[tuple[tuple[int, int, bool | None], ...] | None, ...] = ()
         self._dir_mtime_ns: int | None = None
         self._peers_racy = True
-        prepare_channel_directory(self.directory, self.channel)
+        self._dir_fd = open_channel_directory(self.directory, self.channel)
         sweep_shm()
         try:
-            self._dir_fd = os.open(self.directory, os.O_RDONLY | getattr(os, "O_DIRECTORY", 0))
-        except OSError as err:
-            raise UnixCanInitializationError(
-                f"channel {self.channel!r}: cannot open {self.directory}: {err.strerror or err}"
-            ) from err
-        try:
-            self._sock, self._ring, self._own_path = create_receiver(
+            self._sock, self._ring, self._own_path, self._sock_id = create_receiver(
                 self.directory, self.channel, self._pid, n
             )
             self.channel_info = f"immhil_unix shared-memory bus in {self.directory}"
@@ -247,8 +257,10 @@ class UnixCanBus(can.BusABC):
         for path in paths:
             if path == own:
                 ring = self._ring
+            elif path in self._refused:
+                continue
             else:
-                ring = known.pop(path, None) or Ring.open(file_stem(path) + RING_SUFFIX)
+                ring = known.pop(path, None) or self._open_peer(path)
             if ring is not None:
                 peers.append(path)
                 rings.append(ring)
@@ -261,6 +273,19 @@ class UnixCanBus(can.BusABC):
         # A change in the same timestamp tick as the one we saw would not move the mtime.
         window = RACY_WINDOW_NS if mtime_ns % 1_000_000_000 == 0 else RACY_WINDOW_FINE_NS
         self._peers_racy = time.time_ns() - mtime_ns < window
+
+    def _open_peer(self, path: str) -> Ring | None:
+        """Map the ring of the peer whose socket is ``path``, or None. A ring that is no file of
+        a bus of this user (a link elsewhere: :func:`.utils.ring_memory`) is refused with a
+        warning, and that peer is not looked at again; a missing ring is looked for again at
+        the next look at the directory."""
+        try:
+            return Ring.open(file_stem(path) + RING_SUFFIX)
+        except UnixCanUnsafePathError as err:
+            self._refused.add(path)
+            self.peers_refused += 1
+            logger.warning("immhil_unix channel %r: %s", self.channel, err)
+            return None
 
     def _drop_peer(self, path: str, err: OSError) -> None:
         """Remove a dead peer from the cache and unlink its stale files."""
@@ -698,14 +723,21 @@ class UnixCanBus(can.BusABC):
         machine). Receive-side filtering stays as the backstop.
         """
         if self._own_path:
-            publish_filters(file_stem(self._own_path) + FILTER_SUFFIX, filters)
+            path = file_stem(self._own_path) + FILTER_SUFFIX
+            self._flt_id = publish_filters(path, filters, self._flt_id)
 
     def shutdown(self) -> None:
-        """Close the socket and the buffers and unlink the files; safe to call more than once."""
+        """Close the socket and the buffers and unlink the files it made (those that are still
+        the files it made: device, inode, type, a link's target); safe to call more than
+        once."""
         sock, self._sock = self._sock, None
         if sock is not None:
             sock.close()
-            unlink_files(file_stem(self._own_path))
+            unlink_if_same(self._own_path, self._sock_id)
+            unlink_if_same(file_stem(self._own_path) + FILTER_SUFFIX, self._flt_id)
+            self._sock_id = self._flt_id = None
+            if self._ring is not None:
+                self._ring.unlink()
         for peer in self._peer_rings:
             if peer is not self._ring:
                 peer.close()

@@ -6,7 +6,12 @@ import can
 
 from immhil.errors import BusError
 
-__all__ = ["UnixCanError", "UnixCanInitializationError", "UnixCanOperationError"]
+__all__ = [
+    "UnixCanError",
+    "UnixCanInitializationError",
+    "UnixCanOperationError",
+    "UnixCanUnsafePathError",
+]
 
 
 class UnixCanError(BusError, can.CanError):
@@ -15,6 +20,14 @@ class UnixCanError(BusError, can.CanError):
 
 class UnixCanInitializationError(UnixCanError, can.CanInitializationError):
     """An ``immhil_unix`` bus could not be opened (unusable channel directory)."""
+
+
+class UnixCanUnsafePathError(UnixCanInitializationError):
+    """A path of a channel that another user could change or that no bus of this user made: the
+    channel's directory, the base directory of named channels, a directory or link on the way
+    to them (the bus refuses to open), or a peer's file, such as a ring that links elsewhere
+    (never opened, written or unlinked). The message is one line: the path, its owner and
+    mode, and the fix."""
 
 
 class UnixCanOperationError(UnixCanError, can.CanOperationError):

@@ -13,6 +13,7 @@ import mmap
 import os
 import secrets
 import socket
+import stat
 import struct
 from pathlib import Path
 
@@ -36,7 +37,7 @@ from immhil.bus.unixcan.constants import (
     U64x2,
 )
 from immhil.bus.unixcan.errors import UnixCanInitializationError
-from immhil.bus.unixcan.utils import unlink_ring
+from immhil.bus.unixcan.utils import FileId, file_id, open_ring_memory, unlink_if_same
 
 logger = logging.getLogger(__name__)
 
@@ -46,12 +47,17 @@ class Ring:
 
     The owner creates it (:meth:`create`) and reads it; senders open it (:meth:`open`) and
     write into it while they hold the channel's bus lock, so there is one writer at a time.
+    ``made`` are the files that :meth:`create` made, by path and
+    :data:`~immhil.bus.unixcan.utils.FileId`: the ones :meth:`unlink` removes (none for a
+    peer's ring).
     """
 
-    __slots__ = ("mm", "n", "path")
+    __slots__ = ("made", "mm", "n", "path")
 
-    def __init__(self, path: str, mm: mmap.mmap, n: int) -> None:
-        self.path, self.mm, self.n = path, mm, n
+    def __init__(
+        self, path: str, mm: mmap.mmap, n: int, made: tuple[tuple[str, FileId | None], ...] = ()
+    ) -> None:
+        self.path, self.mm, self.n, self.made = path, mm, n, made
 
     @classmethod
     def create(cls, path: str, n: int) -> Ring:
@@ -60,12 +66,14 @@ class Ring:
         The memory is a file in ``/dev/shm`` (tmpfs) where there is one, and ``path`` a
         symbolic link to it: a shared mapping of a file on a disk file system is written back
         to the disk, and a write to a page under write-back waits for it (milliseconds). The
-        pages are touched here, so that no frame pays a page fault.
+        pages are touched here, so that no frame pays a page fault. The link is made with
+        ``symlink`` (which never replaces a file), the memory with ``O_EXCL``.
         """
         size = RING_HEADER + n * SLOT_FORMAT.size
         backing = shm_file(path)
         target = backing or path
-        fd = os.open(target, os.O_RDWR | os.O_CREAT | os.O_EXCL, 0o600)
+        fd = os.open(target, os.O_RDWR | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW, 0o600)
+        made: tuple[tuple[str, FileId | None], ...] = ((target, file_id(target, os.fstat(fd))),)
         try:
             os.ftruncate(fd, size)
             mm = mmap.mmap(fd, size)
@@ -75,20 +83,26 @@ class Ring:
             RING_HEAD.pack_into(mm, 0, RING_MAGIC, RING_VERSION, n, SLOT_FORMAT.size, os.getpid())
             if backing is not None:
                 os.symlink(backing, path)
+                made += ((path, file_id(path)),)
         except BaseException:
             os.close(fd)
-            with contextlib.suppress(OSError):
-                os.unlink(target)
+            unlink_if_same(target, made[0][1])
             raise
         os.close(fd)
-        return cls(path, mm, n)
+        return cls(path, mm, n, made)
 
     @classmethod
     def open(cls, path: str) -> Ring | None:
-        """Map a peer's ring, or None if it is missing or of another layout."""
-        try:
-            fd = os.open(path, os.O_RDWR)
-        except OSError:
+        """Map a peer's ring, or None if it is missing or of another layout.
+
+        Raises
+        ------
+        UnixCanUnsafePathError
+            If it is not a file that a bus of this user made
+            (:func:`~immhil.bus.unixcan.utils.ring_memory`): a planted link is never followed.
+        """
+        fd = open_ring_memory(path)
+        if fd is None:
             return None
         try:
             size = os.fstat(fd).st_size
@@ -151,6 +165,11 @@ class Ring:
         with contextlib.suppress(BufferError, ValueError):
             self.mm.close()
 
+    def unlink(self) -> None:
+        """Unlink the files that :meth:`create` made, those that are still those files."""
+        for path, ident in self.made:
+            unlink_if_same(path, ident)
+
 
 def shm_file(ring_path: str) -> str | None:
     """A new file name in ``/dev/shm`` for a ring, or None where there is no such directory."""
@@ -165,7 +184,9 @@ def sweep_shm() -> None:
     """Remove the rings in ``/dev/shm`` of this user whose owner process is gone.
 
     A killed bus leaves its ring behind; its peers remove it when they find its socket dead,
-    but a channel directory that was deleted leaves nobody to do that.
+    but a channel directory that was deleted leaves nobody to do that. Only regular files of
+    this user are looked at (opened without following a link; ``/dev/shm`` is writable by
+    everyone).
     """
     uid = os.geteuid() if hasattr(os, "geteuid") else 0
     try:
@@ -174,23 +195,30 @@ def sweep_shm() -> None:
         return
     for name in names:
         path = os.path.join(SHM_DIR, name)
+        ident = None
         try:
-            with open(path, "rb") as fh:
-                head = fh.read(RING_HEAD.size)
+            fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW | os.O_NONBLOCK)
+            try:
+                st = os.fstat(fd)
+                if not stat.S_ISREG(st.st_mode) or st.st_uid != uid:
+                    continue
+                ident = file_id(path, st)
+                head = os.read(fd, RING_HEAD.size)
+            finally:
+                os.close(fd)
             magic, _v, _n, _slot, pid = RING_HEAD.unpack(head)
-            if magic != RING_MAGIC:
+            if magic != RING_MAGIC or pid <= 0:
                 continue
             os.kill(pid, 0)
         except ProcessLookupError:
-            with contextlib.suppress(OSError):
-                os.unlink(path)
+            unlink_if_same(path, ident)
         except (OSError, struct.error):
             continue
 
 
 def create_receiver(
     directory: Path, channel: str, pid: int, n: int
-) -> tuple[socket.socket, Ring, str]:
+) -> tuple[socket.socket, Ring, str, FileId | None]:
     """Create a bus's ring of ``n`` slots, then bind its wake-up socket next to it.
 
     The ring exists before the socket: a sender that finds the socket finds the ring.
@@ -198,7 +226,7 @@ def create_receiver(
     Returns
     -------
     tuple
-        ``(socket, ring, socket path)``.
+        ``(socket, ring, socket path, FileId of the socket file)``.
 
     Raises
     ------
@@ -228,13 +256,13 @@ def create_receiver(
                 sock.bind(path)
             except OSError as err:
                 ring.close()
-                unlink_ring(stem)  # the socket file is not ours
+                ring.unlink()  # the socket file is not ours
                 if err.errno == errno.EADDRINUSE:
                     continue
                 raise UnixCanInitializationError(
                     f"channel {channel!r}: cannot bind {path}: {err.strerror or err}"
                 ) from err
-            return sock, ring, path
+            return sock, ring, path, file_id(path)
         raise UnixCanInitializationError(
             f"channel {channel!r}: no free socket name in {directory}"
         )
