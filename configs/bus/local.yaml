@@ -1,6 +1,7 @@
 # Default transport: immhil's AF_UNIX datagram python-can interface (immhil.bus.unixcan).
-# Many processes on one host, no kernel module, no server, no network. The channel names the
-# directory <tmp>/immhil-can/<channel> (a channel with "/" is a path).
+# Many processes of one user on one host, no kernel module, no server, no network. The channel
+# names the directory <base>/<channel>, <base> being $XDG_RUNTIME_DIR/immhil-can or
+# <tmp>/immhil-can-<uid> (a channel with "/" is that path).
 name: local
 interface: immhil_unix
 channel: immhil0
