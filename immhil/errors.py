@@ -15,12 +15,14 @@ EXIT_FAILED = 1  # the command ran, but its verdict is negative (cycle incomplet
 EXIT_USAGE = 2  # user mistake: bad arguments, bad config, missing file
 EXIT_SAFE_STOP = 3  # the gateway stopped the machine (a fault: metrics "safety.stop_reason")
 EXIT_UNREACHABLE = 4  # the bus cannot be opened, or a node does not answer at all
+EXIT_OUTPUT = 5  # the run's files cannot be written: no space, read-only, an I/O error
 EXIT_INTERRUPTED = 130  # SIGINT (Ctrl-C), as a shell reports it: 128 + 2
 EXIT_TERMINATED = 143  # SIGTERM: 128 + 15
 
 EXIT_STATUS_HELP = (
     "Exit status: 0 done, 1 cycle or check not completed, 2 usage or config error, 3 safe "
-    "stop, 4 bus or node not reachable, 130 interrupted (SIGINT), 143 terminated (SIGTERM)."
+    "stop, 4 bus or node not reachable, 5 output not writable (disk full, read-only), 130 "
+    "interrupted (SIGINT), 143 terminated (SIGTERM)."
 )
 """The one table of exit statuses, for every command's ``--help`` and the README."""
 
@@ -102,6 +104,26 @@ class BusBusy(BusError):
     does not take it (exit status 4, as a bus that cannot be used)."""
 
 
+class OutputError(ImmHilError):
+    """A run's files cannot be written: not enough free space for the run, a directory that
+    is read-only, a write that failed during the run (ENOSPC, EROFS, EIO). Exit status 5.
+
+    Parameters
+    ----------
+    message
+        One line naming the path and what failed.
+    path
+        The file or directory.
+    errno
+        The ``OSError``'s errno, if any.
+    """
+
+    def __init__(self, message: str, *, path: str | None = None, errno: int | None = None) -> None:
+        self.path = path
+        self.errno = errno
+        super().__init__(_one_line(message))
+
+
 class SafeStop(ImmHilError):
     """The gateway took the machine to a safe stop; the message says why."""
 
@@ -128,7 +150,8 @@ class Interrupted(ImmHilError):
 def exit_status(err: ImmHilError | KeyboardInterrupt) -> int:
     """The exit status of an error that ended a command (the table of :data:`EXIT_STATUS_HELP`):
     a safe stop 3; a bus that cannot be opened or a node that does not answer (or faults
-    before the run) 4; a ``KeyboardInterrupt`` 130; a stop request at a stage boundary
+    before the run) 4; a run's files that cannot be written (:class:`OutputError`) 5; a
+    ``KeyboardInterrupt`` 130; a stop request at a stage boundary
     (:class:`Interrupted`) 128 + its signal; everything else (arguments,
     configuration, files) 2."""
     if isinstance(err, KeyboardInterrupt):
@@ -139,4 +162,6 @@ def exit_status(err: ImmHilError | KeyboardInterrupt) -> int:
         return EXIT_SAFE_STOP
     if isinstance(err, (BusError, DriveFault)):
         return EXIT_UNREACHABLE
+    if isinstance(err, OutputError):
+        return EXIT_OUTPUT
     return EXIT_USAGE

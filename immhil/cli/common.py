@@ -10,14 +10,16 @@
   ``--channel``, ``--machine``, ``--mold``, ``--scenario``, ``--controller``, ``--seed`` /
   ``--no-noise``, the node ids, ``--out``), each written once;
 * :func:`print_metrics` (the metrics of one cycle, paper Tab. I/II), :func:`stop_on_signals`
-  (SIGINT/SIGTERM record a stop request) and :func:`default_out_dir`.
+  (SIGINT/SIGTERM record a stop request);
+* :func:`add_run_dir_arguments` and :func:`claim_out`: ``--out`` and ``--overwrite`` of the
+  commands that write a run directory (:func:`immhil.record.rundir.claim_run_dir`: a new one
+  per run, an earlier run never overwritten, the free space checked first).
 """
 
 from __future__ import annotations
 
 import argparse
 import contextlib
-import datetime as _dt
 import json
 import sys
 from collections.abc import Iterator
@@ -29,6 +31,7 @@ from immhil.errors import (
     EXIT_FAILED,
     EXIT_INTERRUPTED,
     EXIT_OK,
+    EXIT_OUTPUT,
     EXIT_SAFE_STOP,
     EXIT_STATUS_HELP,
     EXIT_TERMINATED,
@@ -153,6 +156,59 @@ def add_out_argument(p: argparse.ArgumentParser, help: str, *, default: str | No
     p.add_argument("--out", default=default, help=help)
 
 
+RUN_DIR_HELP = (
+    "{what}; default: {default}. A run never replaces an earlier one: an --out that exists "
+    "and is not empty is refused (exit status 2) unless --overwrite"
+)
+
+
+def add_run_dir_arguments(
+    p: argparse.ArgumentParser, what: str, *, default: str = "a new runs/{command}-<UTC time>"
+) -> None:
+    """``--out`` and ``--overwrite`` of a command that writes a run directory
+    (:func:`claim_out`); ``default`` says where it writes without ``--out``."""
+    p.add_argument(
+        "--out", default=None, metavar="DIR",
+        help=RUN_DIR_HELP.format(what=what, default=default.format(command=p.prog.split()[-1])),
+    )  # fmt: skip
+    p.add_argument(
+        "--overwrite", action="store_true",
+        help="replace the run in a non-empty --out: it is emptied first, so no file of the "
+        "earlier run survives; refused for a directory that holds no immhil run (no "
+        ".immhil-run, metrics.json or cycles.csv at its top)",
+    )  # fmt: skip
+
+
+def claim_out(
+    args: argparse.Namespace, out: Out, command: str, *, needed: int = 0,
+    reserve: int | None = None, optional: bool = False,
+) -> Path | None:  # fmt: skip
+    """The run directory of this run (:func:`immhil.record.rundir.claim_run_dir`): ``--out``,
+    or a new ``runs/<command>-<UTC time>`` (said in one line), or None when ``optional`` and
+    no ``--out`` was given (the command then writes nothing). ``needed``: the command's
+    estimate of what it writes [bytes], checked against the free space."""
+    from immhil.record.rundir import RESERVE_BYTES, claim_run_dir
+
+    if optional and not args.out:
+        return None
+    rd = claim_run_dir(
+        args.out or None, command, overwrite=args.overwrite, needed=needed,
+        reserve=RESERVE_BYTES if reserve is None else reserve,
+    )  # fmt: skip
+    if rd.new:
+        out.text(f"run directory: {rd.path}")
+    return rd.path
+
+
+def release_reserve(out_dir: Path | None) -> None:
+    """Before the files of a run's end: the space the run directory's marker held
+    (:meth:`immhil.record.rundir.RunDir.release`)."""
+    from immhil.record.rundir import RunDir
+
+    if out_dir is not None:
+        RunDir(out_dir, False).release()
+
+
 def progress_enabled(args: argparse.Namespace) -> bool:
     """Progress bars on stderr unless ``immhil -q``."""
     return args.quiet == 0
@@ -201,13 +257,6 @@ def _print_quality(out: Out, m: dict) -> None:
         )
 
 
-def default_out_dir(out: str | None, prefix: str) -> Path:
-    """``out``, or ``runs/<prefix>-<local time YYYYmmdd-HHMMSS>``."""
-    if out:
-        return Path(out)
-    return Path("runs") / (prefix + "-" + _dt.datetime.now().strftime("%Y%m%d-%H%M%S"))
-
-
 def print_metrics(out: Out, m: dict) -> None:
     """The metrics of one cycle (paper Tab. I/II) as a few lines of text; a phase that never
     ran says so (:func:`~immhil.record.metrics.phase_lines`, the wording of the reports)."""
@@ -248,6 +297,7 @@ __all__ = [
     "EXIT_FAILED",
     "EXIT_INTERRUPTED",
     "EXIT_OK",
+    "EXIT_OUTPUT",
     "EXIT_SAFE_STOP",
     "EXIT_STATUS_HELP",
     "EXIT_TERMINATED",
@@ -264,12 +314,14 @@ __all__ = [
     "add_target_arguments",
     "add_noise_arguments",
     "add_out_argument",
+    "add_run_dir_arguments",
     "add_scenario_argument",
     "add_seed_argument",
-    "default_out_dir",
+    "claim_out",
     "noise_seed",
     "print_metrics",
     "progress_enabled",
+    "release_reserve",
     "stop_on_signals",
     "target_of",
 ]

@@ -13,8 +13,9 @@ from immhil.cli.common import (
     add_machine_argument,
     add_mold_argument,
     add_noise_arguments,
-    add_out_argument,
+    add_run_dir_arguments,
     add_scenario_argument,
+    claim_out,
     noise_seed,
     progress_enabled,
 )
@@ -24,7 +25,6 @@ def cmd_compare(args: argparse.Namespace, out: Out) -> int:
     """The same scenario with the MPC and the industrial baseline: a table and, with --out, a
     figure, the cycle CSVs and metrics.json."""
     import json
-    from pathlib import Path
 
     from immhil.config import load_machine
     from immhil.experiments.families import compare, format_table, metrics_rows
@@ -33,11 +33,11 @@ def cmd_compare(args: argparse.Namespace, out: Out) -> int:
 
     bars = bar_factory(progress_enabled(args), out.stderr)
     seed = noise_seed(args)
+    out_dir = claim_out(args, out, "compare", reserve=0, optional=True)
     runs = compare(args.machine, args.scenario, mold=args.mold, seed=seed, bars=bars)
     out.text(format_table(runs))
     files = []
-    if args.out:
-        out_dir = Path(args.out)
+    if out_dir is not None:
         machine = load_machine(args.machine)
         names = [controller_name(r.controller) for r in runs]
         files.append(
@@ -91,7 +91,10 @@ def add_subparser(subparsers: Any) -> None:
     add_machine_argument(p)
     add_scenario_argument(p)
     add_mold_argument(p, help="mold (default: the scenario's)")
-    add_out_argument(p, "directory for compare.png, cycles-<controller>.csv and metrics.json")
+    add_run_dir_arguments(
+        p, "directory for compare.png, cycles-<controller>.csv and metrics.json",
+        default="none written",
+    )  # fmt: skip
     add_noise_arguments(p)
     add_json_argument(p)
     p.set_defaults(func=cmd_compare)

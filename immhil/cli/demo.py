@@ -8,12 +8,13 @@ from typing import Any
 from immhil.cli.common import (
     EXIT_FAILED,
     EXIT_OK,
+    EXIT_OUTPUT,
     Out,
     add_command,
     add_json_argument,
-    add_out_argument,
+    add_run_dir_arguments,
     add_seed_argument,
-    default_out_dir,
+    claim_out,
     print_metrics,
     progress_enabled,
     stop_on_signals,
@@ -23,11 +24,12 @@ from immhil.cli.run import add_frame_log_argument, frame_log_of
 
 def cmd_demo(args: argparse.Namespace, out: Out) -> int:
     """The demo: fake inverter process, MPC over the bus, logs, metrics, plots, report."""
-    from immhil.experiments.demo import run_demo
+    from immhil.experiments.demo import demo_bytes, run_demo
     from immhil.progress import bar_factory
 
     frame_log = frame_log_of(args) or "frames.log"
-    out_dir = default_out_dir(args.out, "demo")
+    out_dir = claim_out(args, out, "demo", needed=demo_bytes(frame_log))
+    assert out_dir is not None
     placement = None
     if args.realtime:  # decided once, said in one line (docs/realtime.md)
         from immhil.rt import decide, probe
@@ -48,6 +50,14 @@ def cmd_demo(args: argparse.Namespace, out: Out) -> int:
         for name, m in res["tests"].items():
             out.text(f"{name}:")
             print_metrics(out, m)
+        failed = [m["write_error"] for m in res["tests"].values() if m.get("write_error")]
+        if failed:
+            out.text(
+                f"outcome: {failed[0]['error']}: the demo stopped after {len(res['tests'])} "
+                f"test(s), ramped down; partial results in {out_dir}/"
+            )
+            out.result(res)
+            return EXIT_OUTPUT
         if stop.is_set():
             out.text(
                 f"partial results in {out_dir}/: interrupted by {stop.name} after "
@@ -78,7 +88,7 @@ def add_subparser(subparsers: Any) -> None:
         epilog="Example:\n  immhil demo --out runs/first\n"
         "  immhil demo --out runs/asc --frame-log frames.asc",
     )
-    add_out_argument(p, "output directory (default: runs/demo-<timestamp>)")
+    add_run_dir_arguments(p, "output directory")
     p.add_argument(
         "--realtime",
         action="store_true",

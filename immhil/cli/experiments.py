@@ -12,7 +12,8 @@ from immhil.cli.common import (
     add_json_argument,
     add_machine_argument,
     add_noise_arguments,
-    add_out_argument,
+    add_run_dir_arguments,
+    claim_out,
     noise_seed,
     progress_enabled,
 )
@@ -20,11 +21,11 @@ from immhil.cli.common import (
 
 def cmd_experiments(args: argparse.Namespace, out: Out) -> int:
     """The paper's validation families with both controllers: plots and results.md."""
-    from pathlib import Path
-
     from immhil.experiments.families import FAMILIES, validation_suite
     from immhil.progress import progress_bar
 
+    out_dir = claim_out(args, out, "experiments", reserve=0)
+    assert out_dir is not None
     n = sum(len(c) for _, c, _ in FAMILIES.values()) * 2
     bar = progress_bar(n, "experiments", "run", enabled=progress_enabled(args), file=out.stderr)
 
@@ -34,11 +35,11 @@ def cmd_experiments(args: argparse.Namespace, out: Out) -> int:
 
     try:
         res = validation_suite(
-            Path(args.out), machine_name=args.machine, seed=noise_seed(args), progress=step
+            out_dir, machine_name=args.machine, seed=noise_seed(args), progress=step
         )
     finally:
         bar.close()
-    out.text((Path(args.out) / "results.md").read_text())
+    out.text((out_dir / "results.md").read_text())
     for f in res["files"]:
         out.text(f"wrote {f}")
     out.result(res)
@@ -54,10 +55,10 @@ def add_subparser(subparsers: Any) -> None:
         description="Run form injection at four pressure limits, into three molds, and the "
         "two melt cushion tests, with the MPC and the SOA baseline; write the figures and a "
         "Markdown table (results.md) against the paper's Tab. I / II.",
-        epilog="Example:\n  immhil experiments --out docs/results",
+        epilog="Example:\n  immhil experiments --out runs/exp",
     )
     add_machine_argument(p)
-    add_out_argument(p, "output directory", default="runs/experiments")
+    add_run_dir_arguments(p, "output directory")
     add_noise_arguments(p)
     add_json_argument(p)
     p.set_defaults(func=cmd_experiments)

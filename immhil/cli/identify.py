@@ -17,16 +17,19 @@ from immhil.cli.common import (
     add_json_argument,
     add_machine_argument,
     add_mold_argument,
-    add_out_argument,
+    add_run_dir_arguments,
     add_target_arguments,
-    default_out_dir,
+    claim_out,
     stop_on_signals,
     target_of,
 )
 from immhil.commissioning.identify import PARAMETER_NAMES
 
 if TYPE_CHECKING:
-    from immhil.commissioning.identify import FitResult, Record
+    from collections.abc import Sequence
+
+    from immhil.bus.target import Target
+    from immhil.commissioning.identify import Experiment, FitResult, Record
     from immhil.config import MachineParams, MoldParams
 
 
@@ -77,6 +80,20 @@ def _fit_and_write(
     return res, fit
 
 
+def _log_bytes(exps: Sequence[Experiment], machine: MachineParams, target: Target) -> int:
+    """What the experiments' logs take at most [bytes], for the free-space check."""
+    from immhil.commissioning.identify import experiment_scenario
+    from immhil.control.references import max_cycles
+    from immhil.gateway.runlog import log_bytes
+
+    T_s = machine.drive.T_s
+    return sum(
+        log_bytes(max_cycles(experiment_scenario(e, machine), T_s, min(e.t_max, 60.0)),
+                  "frames.log", target.channel_name)
+        for e in exps
+    )  # fmt: skip
+
+
 def cmd_identify(args: argparse.Namespace, out: Out) -> int:
     """The ``identify`` subcommand: experiments over the bus, fit, machine YAML and report."""
     import json
@@ -93,8 +110,9 @@ def cmd_identify(args: argparse.Namespace, out: Out) -> int:
     mold = load_mold(args.mold)
     idf.check_closed_nozzle(mold)
     names = _parameter_names(args.params)
-    out_dir = default_out_dir(args.out, "identify")
     exps = idf.default_experiments(machine)
+    out_dir = claim_out(args, out, "identify", needed=_log_bytes(exps, machine, target))
+    assert out_dir is not None
     mode = "real-time" if args.realtime else "lockstep"
     out.text(
         f"identify: {target.where()}, {mode}, "
@@ -165,7 +183,7 @@ def add_subparser(subparsers: Any) -> argparse.ArgumentParser:
         metavar="MACHINE",
         help="a machine file to compare the identified values with (e.g. the fake inverter's)",
     )
-    add_out_argument(p, "output directory (default runs/identify-<time>)")
+    add_run_dir_arguments(p, "output directory")
     p.add_argument(
         "--realtime",
         action="store_true",

@@ -18,9 +18,10 @@ from immhil.cli.common import (
     add_json_argument,
     add_machine_argument,
     add_mold_argument,
-    add_out_argument,
+    add_run_dir_arguments,
     add_scenario_argument,
     add_seed_argument,
+    claim_out,
 )
 from immhil.experiments.montecarlo import (
     METRICS_SOURCES,
@@ -33,8 +34,7 @@ from immhil.experiments.montecarlo import (
 
 def cmd_montecarlo(args: argparse.Namespace, out: Out) -> int:
     """The ``montecarlo`` subcommand: run the study, print the table, optionally write files."""
-    from pathlib import Path
-
+    out_dir = claim_out(args, out, "montecarlo", reserve=0, optional=True)
     out.text(
         f"Monte-Carlo: {args.runs} runs of '{args.scenario}' with {args.controller}, "
         f"seed {args.seed}, spread +-{args.spread * 100:g} %"
@@ -56,8 +56,8 @@ def cmd_montecarlo(args: argparse.Namespace, out: Out) -> int:
         metrics_source=args.metrics,
     )
     out.text(format_table(result))
-    if args.out:
-        for f in write_result(result, Path(args.out)):
+    if out_dir is not None:
+        for f in write_result(result, out_dir):
             out.text(f"  wrote {f}")
     out.result(json.loads(result.to_json()))  # NaN (a failed run) as null
     return EXIT_OK
@@ -116,7 +116,7 @@ def add_subparser(subparsers: Any) -> argparse.ArgumentParser:
         default="received",
         help="metrics from the gateway's signals or from the true plant states",
     )
-    add_out_argument(p, "directory for montecarlo.json and .png")
+    add_run_dir_arguments(p, "directory for montecarlo.json and .png", default="none written")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_json_argument(p)
     p.set_defaults(func=cmd_montecarlo)

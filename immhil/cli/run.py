@@ -9,17 +9,20 @@ from typing import Any
 from immhil.cli.common import (
     EXIT_FAILED,
     EXIT_OK,
+    EXIT_OUTPUT,
     EXIT_SAFE_STOP,
     Out,
     add_command,
     add_controller_argument,
     add_json_argument,
     add_machine_argument,
-    add_out_argument,
+    add_run_dir_arguments,
     add_scenario_argument,
     add_target_arguments,
+    claim_out,
     print_metrics,
     progress_enabled,
+    release_reserve,
     stop_on_signals,
     target_of,
 )
@@ -136,25 +139,27 @@ def gateway_placement(
 
 def cmd_run(args: argparse.Namespace, out: Out) -> int:
     """The gateway: bring-up, one injection cycle over the bus, shut-down."""
-    from pathlib import Path
-
     from immhil.config import load_machine, load_safety, load_scenario
     from immhil.control.factory import build_controller
-    from immhil.errors import ConfigError
+    from immhil.control.references import max_cycles
+    from immhil.errors import OutputError
     from immhil.gateway.hil import run_hil, write_metrics
     from immhil.gateway.loop import LoopOptions
+    from immhil.gateway.runlog import log_bytes
     from immhil.gateway.session import Session
     from immhil.progress import cycles_bar
 
-    frame_log = frame_log_of(args)
-    if frame_log is not None and not args.out:
-        raise ConfigError("--frame-log names a file in the output directory: give --out too")
+    frame_log = frame_log_of(args) or "frames.log"
     target = target_of(args)
     machine = load_machine(args.machine)
     scenario = load_scenario(args.scenario)
     safety = load_safety(args.safety)
     ctrl = build_controller(args.controller, machine, scenario)
-    out_dir = Path(args.out) if args.out else None
+    options = LoopOptions(lockstep=args.lockstep, safety=safety)
+    cycles = max_cycles(scenario, machine.drive.T_s, options.fill_timeout)  # at most
+    needed = log_bytes(cycles, frame_log, target.channel_name)
+    out_dir = claim_out(args, out, "run", needed=needed)  # before the bus is touched
+    assert out_dir is not None
     mode = "lockstep" if args.lockstep else "real-time"
     with stop_on_signals() as stop:
         out.text(
@@ -164,7 +169,7 @@ def cmd_run(args: argparse.Namespace, out: Out) -> int:
         placement = gateway_placement(args, out)
         session = Session(
             target, machine, node_timeout=args.node_timeout, log_dir=out_dir,
-            frame_log=frame_log or "frames.log", stop=stop,
+            frame_log=frame_log, stop=stop,
         )  # fmt: skip
         options = LoopOptions(lockstep=args.lockstep, safety=safety, placement=placement)
         enabled = progress_enabled(args)
@@ -176,10 +181,15 @@ def cmd_run(args: argparse.Namespace, out: Out) -> int:
         # still under the handlers: a late signal cannot cut the metrics or the summary
         print_metrics(out, m)
         out.text(f"  cycles {m['cycles']}, setpoints_sha256 {m['setpoints_sha256'][:16]}...")
-        if out_dir is not None:
+        release_reserve(out_dir)  # metrics.json finds room even if the disk filled up
+        try:
             out.text(f"  wrote {write_metrics(m, out_dir)}")
-            fl = m.get("frame_log") or {}
-            errors = f", {fl['error_frames']} error frames" if fl.get("error_frames") else ""
+        except OutputError as err:
+            out.text(f"  {err}")
+            m.setdefault("write_error", {"file": err.path, "error": str(err)})
+        fl = m.get("frame_log") or {}
+        errors = f", {fl['error_frames']} error frames" if fl.get("error_frames") else ""
+        if "write_error" not in m:
             out.text(
                 f"  wrote {fl.get('file')} ({fl.get('frames', 0)} frames{errors}) and "
                 f"{out_dir / 'cycles.csv'}"
@@ -206,6 +216,17 @@ def run_outcome(m: dict, stop: Any) -> tuple[int, str]:
             f"outcome: interrupted by {stop.name} after {cycles} cycles, ramped down: the "
             "cycle did not complete"
         )
+    failed = m.get("write_error")
+    if failed:
+        if m.get("completed"):
+            return EXIT_OUTPUT, (
+                f"outcome: the cycle completed ({cycles} cycles), but {failed['error']}: the "
+                "logs are incomplete"
+            )
+        return EXIT_OUTPUT, (
+            f"outcome: {failed['error']}: ramped down after {cycles} cycles, the cycle did "
+            "not complete"
+        )
     if m.get("completed"):
         return EXIT_OK, f"outcome: the cycle completed ({cycles} cycles)"
     why = m.get("stop_reason") or "unknown"
@@ -215,19 +236,22 @@ def run_outcome(m: dict, stop: Any) -> tuple[int, str]:
 @contextlib.contextmanager
 def _failed_run_marked(out_dir: Any):
     """A run that failed before it could write its metrics (no drive, a bus error) leaves a
-    ``metrics.json`` that says so, so the directory never looks like a run."""
-    from immhil.errors import ImmHilError
+    ``metrics.json`` that says so, so the directory never looks like a completed run (if it
+    can be written: the error that ended the run is the one reported)."""
+    from immhil.errors import ImmHilError, OutputError
     from immhil.gateway.hil import write_metrics
 
     try:
         yield
     except ImmHilError as err:
         if out_dir is not None:
-            write_metrics(
-                {"completed": False, "stop_reason": type(err).__name__, "error": str(err),
-                 "cycles": 0},
-                out_dir,
-            )  # fmt: skip
+            release_reserve(out_dir)
+            with contextlib.suppress(OutputError):
+                write_metrics(
+                    {"completed": False, "stop_reason": type(err).__name__, "error": str(err),
+                     "cycles": 0},
+                    out_dir,
+                )  # fmt: skip
         raise
 
 
@@ -259,7 +283,10 @@ def add_subparser(subparsers: Any) -> None:
         "  immhil run --bus local --scenario form-injection --lockstep --devices "
         "vendor --drive-node 5\n"
         "A run that ends early says why in its last line and in metrics.json (completed, "
-        "stop_reason).",
+        "stop_reason). Without --out every run gets a new directory runs/run-<UTC time>; "
+        "before the bus is touched the free space is checked against what the run can write "
+        "(its longest cycle's rows and frames); a log that cannot be written during the run "
+        "(a full disk) ends the cycle with the ramp-down, exit status 5.",
     )
     add_target_arguments(p)
     add_machine_argument(p)
@@ -270,7 +297,7 @@ def add_subparser(subparsers: Any) -> None:
         action="store_true",
         help="next SYNC as soon as the setpoint is sent (virtual time)",
     )
-    add_out_argument(p, "directory for logs and metrics")
+    add_run_dir_arguments(p, "directory for the logs and metrics.json")
     add_frame_log_argument(p)
     add_placement_arguments(p)
     p.add_argument(

@@ -14,8 +14,9 @@ from immhil.cli.common import (
     add_machine_argument,
     add_mold_argument,
     add_noise_arguments,
-    add_out_argument,
+    add_run_dir_arguments,
     add_scenario_argument,
+    claim_out,
     noise_seed,
     print_metrics,
     progress_enabled,
@@ -24,8 +25,6 @@ from immhil.cli.common import (
 
 def cmd_sim(args: argparse.Namespace, out: Out) -> int:
     """Offline simulation of one scenario with one controller."""
-    from pathlib import Path
-
     from immhil.config import load_machine, load_mold, load_scenario
     from immhil.control.factory import build_controller
     from immhil.experiments.sim import simulate, write_run
@@ -41,6 +40,7 @@ def cmd_sim(args: argparse.Namespace, out: Out) -> int:
     mold = load_mold(mold_name)
     ctrl = build_controller(args.controller, machine, scenario)
     seed = noise_seed(args)
+    out_dir = claim_out(args, out, "sim", reserve=0, optional=True)
     out.text(
         f"simulating '{scenario.name}' into mold '{mold.name}' with {args.controller} "
         f"(machine '{machine.name}', noise {'off' if seed is None else f'seed {seed}'})"
@@ -48,10 +48,15 @@ def cmd_sim(args: argparse.Namespace, out: Out) -> int:
     with cycles_bar(args.controller, enabled=progress_enabled(args), file=out.stderr) as progress:
         res = simulate(machine, mold, scenario, ctrl, seed=seed, progress=progress)
     print_metrics(out, res.metrics)
-    if args.out:
+    if out_dir is not None:
         title = f"{args.controller}: {scenario.name} / {mold.name}"
-        for f in write_run(res, Path(args.out), machine, title):
-            out.text(f"  wrote {f}")
+        try:
+            for f in write_run(res, out_dir, machine, title):
+                out.text(f"  wrote {f}")
+        except OSError as err:
+            from immhil.record.rundir import output_error
+
+            raise output_error(err.filename or out_dir, err) from None
     out.result(res.metrics)
     return EXIT_OK
 
@@ -73,7 +78,7 @@ def add_subparser(subparsers: Any) -> None:
     add_mold_argument(p)
     add_scenario_argument(p)
     add_controller_argument(p)
-    add_out_argument(p, "directory for CSV, metrics and plots")
+    add_run_dir_arguments(p, "directory for CSV, metrics and plots", default="none written")
     add_noise_arguments(p)
     add_json_argument(p)
     p.set_defaults(func=cmd_sim)

@@ -585,6 +585,8 @@ def run_experiments(
         A node does not answer or the drive faults.
     IdentifyError
         An experiment did not run to its end (pressure threshold not reached, screw moved).
+    OutputError
+        An experiment's logs could not be written (a full disk: its cycle ramped down).
     """
     from immhil.bus.cia402 import STATUSWORD_OPERATION_ENABLED, STATUSWORD_STATE_MASK
     from immhil.bus.sdo import sdo_read
@@ -629,6 +631,8 @@ def run_experiments(
                 finally:
                     if logger is not None:
                         logger.close()
+                if logger is not None and logger.failure is not None:
+                    raise logger.failure  # the cycle ramped down: a full disk, one line
                 if ctrl.aborted:
                     raise IdentifyError(f"experiment {e.name} stopped: {ctrl.aborted}")
                 if ctrl.phase is not Phase.DONE:

@@ -23,11 +23,13 @@ from immhil.bus.busconfig import load_bus
 from immhil.bus.target import Target
 from immhil.config import load_machine, load_mold, load_scenario
 from immhil.control.factory import build_controller
+from immhil.errors import OutputError
 from immhil.experiments.report import run_plot
 from immhil.gateway.hil import FakeInverterProcess, run_hil, write_metrics
 from immhil.gateway.loop import LoopOptions
 from immhil.gateway.session import Session
 from immhil.record.metrics import phase_lines
+from immhil.record.rundir import RunDir, output_error
 
 if TYPE_CHECKING:
     from immhil.rt import Placement
@@ -36,6 +38,26 @@ if TYPE_CHECKING:
 __all__ = ["DEMO_TESTS", "run_demo"]
 
 DEMO_TESTS = (("form-injection", "plate"), ("melt-cushion-stiff", "melt-cushion"))
+
+PLANT_ROW_BYTES = 250
+"""Bytes per SYNC of the fake inverter's ``plant.csv`` (200 measured: 554 kB for 2761 cycles)."""
+PLOT_BYTES = 500_000
+"""A test's ``run.png``, generously."""
+
+
+def demo_bytes(frame_log: str = "frames.log") -> int:
+    """What :func:`run_demo` writes at most [bytes]: per test the gateway's logs of its
+    longest cycle (:func:`~immhil.gateway.runlog.log_bytes`), ``plant.csv`` and the plot."""
+    from immhil.control.references import max_cycles
+    from immhil.gateway.runlog import log_bytes
+
+    T_s = load_machine("default").drive.T_s
+    total = 0
+    for scenario_name, _ in DEMO_TESTS:
+        k = max_cycles(load_scenario(scenario_name), T_s, LoopOptions().fill_timeout)
+        total += log_bytes(k, frame_log, "/tmp/immhil-demo-xxxxxxxx/bus0") + k * PLANT_ROW_BYTES
+        total += PLOT_BYTES
+    return total
 
 
 def run_demo(
@@ -55,7 +77,9 @@ def run_demo(
     test (:func:`immhil.progress.bar_factory`); None: no progress bars. ``frame_log`` is the
     file name of each test's frame log (``.log``, ``.asc`` or ``.blf``). ``placement`` is the
     real-time placement of the gateway loop when ``realtime`` (decided once by the command,
-    :func:`immhil.rt.decide`; None: not placed).
+    :func:`immhil.rt.decide`; None: not placed). A test whose logs could not be written (its
+    metrics' ``"write_error"``: a full disk) ends the demo after it; what can still be written
+    is (its ``metrics.json`` first, in the space ``out_dir``'s run marker held).
     """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -111,7 +135,14 @@ def run_demo(
             m["fake_inverter_exit"] = fake.proc.returncode if fake.proc else None
             m["mold"] = mold_name
             results[scenario_name] = m
-            files.append(write_metrics(m, test_dir))
+            if "write_error" in m:
+                RunDir(out_dir, False).release()
+            try:
+                files.append(write_metrics(m, test_dir))
+            except OutputError as err:
+                m.setdefault("write_error", {"file": err.path, "error": str(err)})
+            if "write_error" in m:
+                break  # a full disk: no next test
             files.append(test_dir / frame_log)
             files.append(test_dir / "cycles.csv")
             # the report's plot: mode and verdict in the title, the plant's true states from
@@ -119,8 +150,11 @@ def run_demo(
             files.append(run_plot(test_dir, machine, test_dir / "run.png", scenario=sc))
         report = out_dir / "report.md"
         interrupted = stop is not None and stop.is_set()
-        report.write_text(_report(results, realtime, interrupted))
-        files.append(report)
+        try:
+            report.write_text(_report(results, realtime, interrupted))
+            files.append(report)
+        except OSError as err:
+            say(str(output_error(report, err)))
     finally:
         shutil.rmtree(chan_root, ignore_errors=True)
     return {"tests": results, "files": [str(f) for f in files]}

@@ -165,7 +165,9 @@ def run_hil(
     ``metrics["safety"]["stop_reason"]`` says whether and why the gateway stopped the
     machine. In real time (``options.placement`` set and not lockstep) the loop thread is
     placed as decided there and the run's other threads (the log writer) stay off the CPU
-    the fake inverter polls on (:func:`immhil.rt.off_the_inverter`).
+    the fake inverter polls on (:func:`immhil.rt.off_the_inverter`). A log file that could not
+    be written (the logger's :attr:`~immhil.gateway.runlog.RunLogger.failure`: the cycle
+    ramped down, or it came after the cycle) is ``"write_error"``: ``{"file", "error"}``.
     """
     placement = None if options.lockstep else options.placement
     away: AbstractContextManager[list[str]] = (
@@ -183,13 +185,27 @@ def run_hil(
         metrics["shut_down"] = session.summary()
         if session.logger is not None:
             metrics["frame_log"] = session.logger.summary()
+            failure = session.logger.failure
+            if failure is not None:
+                metrics["write_error"] = {"file": failure.path, "error": str(failure)}
         return metrics
 
 
 def write_metrics(metrics: dict, out_dir: Path) -> Path:
-    """``metrics.json`` into ``out_dir``."""
+    """``metrics.json`` into ``out_dir``.
+
+    Raises
+    ------
+    OutputError
+        It could not be written (one line naming it: a full disk, a read-only directory).
+    """
+    from immhil.record.rundir import output_error
+
     out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
     p = out_dir / "metrics.json"
-    p.write_text(json.dumps(metrics, indent=2, default=str) + "\n")
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        p.write_text(json.dumps(metrics, indent=2, default=str) + "\n")
+    except OSError as err:
+        raise output_error(p, err) from None
     return p

@@ -95,6 +95,7 @@ class EndReason(enum.Enum):
 
     DONE = "done"  # the cycle completed (packing over)
     SIGNAL = "signal"  # SIGINT / SIGTERM: controlled ramp-down
+    WRITE_FAILED = "write_failed"  # a log file could not be written: controlled ramp-down
     TRIP = "trip"  # the safety supervision stopped the machine
     FILL_TIMEOUT = "fill_timeout"  # filling did not reach switch-over in fill_timeout
     NO_MEASUREMENT = "no_measurement"  # no valid measurement to compute a setpoint from
@@ -351,7 +352,9 @@ class CyclicLoop:
         The run's logs (:class:`~immhil.gateway.runlog.RunLogger`), or None.
     stop
         The :class:`~immhil.signals.StopRequest` set from outside (SIGINT/SIGTERM): the cycle
-        ends with the controlled ramp-down.
+        ends with the controlled ramp-down. So does a write of the ``logger`` that failed
+        (its :attr:`~immhil.gateway.runlog.RunLogger.failure`, polled every cycle: a full
+        disk): :attr:`EndReason.WRITE_FAILED`.
     """
 
     def __init__(
@@ -441,20 +444,24 @@ class CyclicLoop:
         return self._result()
 
     def _cycles(self) -> bool:
-        """The cyclic phase; True if it ended by the ``stop`` request."""
+        """The cyclic phase; True if it ended by a request to stop (the ``stop`` request, or
+        the logger's failure: :attr:`end` says which)."""
         clock, mon, recv = self.clock, self.monitor, self._recv
         while (old := recv(0.0)) is not None:  # what is queued from before the cycle is
             if old[0] & RAW_ERR_FLAG:  # never supervised (the frame log has it from its tap)
                 self._bus_error(old[0], old[2])
         mon.start(clock.now())
         self.t0 = clock.now() + 2e-3
-        T_s, stop, lockstep = self.T_s, self.stop, self.lockstep
+        T_s, stop, lockstep, logger = self.T_s, self.stop, self.lockstep, self.logger
         fill_timeout = self.opts.fill_timeout
         self.end = EndReason.MAX_CYCLES
         for k in range(self.record.max_cycles):
             if stop is not None and stop.is_set():
                 self.end = EndReason.SIGNAL
                 return True  # cycle k did not run
+            if logger is not None and logger.failure is not None:
+                self.end = EndReason.WRITE_FAILED
+                return True  # cycle k did not run: the logs cannot be written
             t_sync, t_sent = self._sync(k)
             deadline = self._rx_deadline(k, t_sync, t_sent)
             t_rx = self._receive(k, t_sent, deadline)
@@ -626,7 +633,10 @@ class CyclicLoop:
                 quick_stop=True, lockstep=self.lockstep,
             )  # fmt: skip
         elif self.record.n > 0:
-            if signalled:
+            if signalled and self.end is EndReason.WRITE_FAILED:
+                why = self.logger.failure if self.logger is not None else None
+                mon.note(f"stop:{EndReason.WRITE_FAILED.value}", f"{why}: ramp-down")
+            elif signalled:
                 mon.note(f"stop:{StopReason.SIGNAL.value}", "SIGINT/SIGTERM: ramp-down")
             safe_stop(
                 self.bus, self.codec, self.counter, cycles=o.ramp_down_cycles, T_s=self.T_s,

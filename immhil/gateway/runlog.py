@@ -14,6 +14,14 @@ loop never touches a frame for the log; it only enqueues events, and the rows it
 its :class:`~immhil.record.run.RunRecord` are picked up by the writer thread from the record
 itself (:meth:`RunLogger.follow`). All files are flushed in bounded intervals and closed on
 exit.
+
+A write that fails (``OSError``: ENOSPC on a full disk, EROFS, EIO) kills no thread and raises
+nothing: the file that failed is written no more (the others go on, the tap is still read and
+its frames counted as dropped), the first failure is kept in :attr:`RunLogger.failure` (an
+:class:`~immhil.errors.OutputError` naming the file) and said in one log line. The loop polls
+it every cycle and ends the cycle with the controlled ramp-down
+(:class:`~immhil.gateway.loop.EndReason` ``WRITE_FAILED``); the command says so in its outcome
+line and exits with status 5 (docs/faults.md).
 """
 
 from __future__ import annotations
@@ -27,16 +35,43 @@ from pathlib import Path, PurePath
 
 import can
 
-from immhil.errors import ConfigError
+from immhil.errors import ConfigError, OutputError
 from immhil.gateway.safety import SafetyEvent
-from immhil.record.cycles import CyclesWriter
+from immhil.record.cycles import CyclesWriter, row_bytes
 from immhil.record.run import RunRecord
+from immhil.record.rundir import output_error
 from immhil.record.schema import GATEWAY_COLUMNS
 
 log = logging.getLogger(__name__)
 
 FRAME_LOG_SUFFIXES = (".log", ".asc", ".blf")
 """The frame log formats: candump ``.log``, Vector ``.asc``, binary ``.blf``."""
+
+FRAMES_PER_CYCLE = 9
+"""Frames on the bus per cycle, for the size estimate (:func:`log_bytes`): SYNC, the TPDOs,
+the RPDO, heartbeats; 8.4 measured (23309 frames in a 2761-cycle form-injection run)."""
+SERVICE_FRAMES = 2000
+"""Frames of bring-up and shut-down (NMT, SDO, heartbeats while waiting), generously."""
+FRAME_BYTES = {".log": 40, ".asc": 80, ".blf": 48}
+"""Bytes per frame of each format (the channel name comes on top in ``.log``): candump lines
+were 49-63 bytes with a 20-character channel; an ASC line is longer, a BLF object 48 bytes
+before compression."""
+EVENT_BYTES_PER_CYCLE = 8
+"""``events.csv`` per cycle: a held cycle is a line of ~40 bytes; a clean run has none."""
+
+
+def log_bytes(cycles: int, frame_log: str | None = "frames.log", channel: str = "") -> int:
+    """What a :class:`RunLogger` writes for a run of at most ``cycles`` cycles [bytes]: the
+    rows of ``cycles.csv`` (:func:`~immhil.record.cycles.row_bytes`), the frame log (None: no
+    frame log), ``events.csv``; the estimate of the free-space check before bring-up."""
+    total = cycles * (row_bytes(GATEWAY_COLUMNS) + EVENT_BYTES_PER_CYCLE)
+    if frame_log is not None:
+        per_frame = FRAME_BYTES[PurePath(frame_log).suffix.lower()]
+        if PurePath(frame_log).suffix.lower() == ".log":
+            per_frame += len(channel)
+        total += (cycles * FRAMES_PER_CYCLE + SERVICE_FRAMES) * per_frame
+    return total
+
 
 _STOP = object()
 _BATCH_MAX = 4096  # frames per batch: a flood of frames still lets events and rows through
@@ -105,6 +140,11 @@ class RunLogger:
     frames_logged, error_frames
         Frames written to the frame log, and how many of them were error frames (a receiver
         overrun of the tap: the bus went on, the log lost frames there).
+    failure
+        The first write that failed (an :class:`~immhil.errors.OutputError` naming the file),
+        None while every write succeeded (module docstring).
+    frames_dropped
+        Frames read from the tap after the frame log failed (not written).
     """
 
     def __init__(
@@ -125,9 +165,15 @@ class RunLogger:
             self.csv_path = self.out_dir / "cycles.csv"
             self.events_path = self.out_dir / "events.csv"
             self._writer = can.Logger(str(self.frames_path)) if tap is not None else None
-        except BaseException:
+            self._cycles = CyclesWriter(self.csv_path, GATEWAY_COLUMNS)
+            self._events_file = self.events_path.open("w", newline="")
+            self._events = csv.writer(self._events_file)
+            self._events.writerow(["cycle", "kind", "detail"])
+        except BaseException as err:
             if tap is not None:
                 tap.shutdown()
+            if isinstance(err, OSError):  # a read-only or full directory: one line
+                raise output_error(err.filename or self.out_dir, err) from None
             raise
         self.flush_s, self.batch_s, self.drain_s = flush_s, batch_s, drain_s
         self._bus = tap  # owned: shut down in close()
@@ -135,10 +181,9 @@ class RunLogger:
         self.tap_counters: dict[str, int] = {}
         self.tap_error: str | None = None
         self._q: queue.SimpleQueue = queue.SimpleQueue()
-        self._cycles = CyclesWriter(self.csv_path, GATEWAY_COLUMNS)
-        self._events_file = self.events_path.open("w", newline="")
-        self._events = csv.writer(self._events_file)
-        self._events.writerow(["cycle", "kind", "detail"])
+        self.failure: OutputError | None = None
+        self._failed: set[Path] = set()  # the files written no more
+        self.frames_dropped = 0
         self._record: RunRecord | None = None
         self._written = 0  # rows of the followed record in cycles.csv
         self.events_logged = 0
@@ -176,19 +221,43 @@ class RunLogger:
         }
         if self.tap_error is not None:
             s["tap_error"] = self.tap_error
+        if self.frames_path in self._failed:
+            s["frames_dropped"] = self.frames_dropped
         return s
+
+    def _fail(self, path: Path | None, err: OSError) -> None:
+        """A write to ``path`` failed: it is written no more; the first failure is kept and
+        said in one line (module docstring)."""
+        if path is None or path in self._failed:
+            return
+        self._failed.add(path)
+        if self.failure is None:
+            self.failure = output_error(path, err)
+            log.error("%s: the cycle stops (ramp-down)", self.failure)
 
     # -- the writer thread ----------------------------------------------------------------------
     def _rows(self) -> None:
         rec = self._record
         if rec is not None:
             n = rec.derive()
-            self._cycles.write(rec.arrays(), self._written, n)
+            if self.csv_path not in self._failed:
+                try:
+                    self._cycles.write(rec.arrays(), self._written, n)
+                except OSError as err:
+                    self._fail(self.csv_path, err)
             self._written = n
 
     def _write_frame(self, msg: can.Message) -> None:
         assert self._writer is not None, "frames come only from the tap, which has a writer"
-        self._writer.on_message_received(msg)
+        if self.frames_path in self._failed:
+            self.frames_dropped += 1
+            return
+        try:
+            self._writer.on_message_received(msg)
+        except OSError as err:
+            self._fail(self.frames_path, err)
+            self.frames_dropped += 1
+            return
         self.frames_logged += 1
         if msg.is_error_frame:
             self.error_frames += 1
@@ -205,17 +274,18 @@ class RunLogger:
         if tap is None:
             return 0
         recv, write = tap.recv, self._write_frame
-        try:
-            while n < limit:
+        while n < limit:
+            try:
                 msg = recv(0)
-                if msg is None:
-                    break
-                write(msg)
-                n += 1
-                if until is not None and not n & 0xFF and time.monotonic() > until:
-                    break
-        except (can.CanError, OSError) as err:
-            self._tap_failed(err)
+            except (can.CanError, OSError) as err:  # the bus, not a file (_write_frame's)
+                self._tap_failed(err)
+                break
+            if msg is None:
+                break
+            write(msg)
+            n += 1
+            if until is not None and not n & 0xFF and time.monotonic() > until:
+                break
         return n
 
     def _wait(self) -> list:
@@ -241,7 +311,13 @@ class RunLogger:
             if item is _STOP:
                 return True
             if isinstance(item, SafetyEvent):
-                self._events.writerow([item.k, item.kind, item.detail])
+                if self.events_path in self._failed:
+                    continue
+                try:
+                    self._events.writerow([item.k, item.kind, item.detail])
+                except OSError as err:
+                    self._fail(self.events_path, err)
+                    continue
                 self.events_logged += 1
             else:  # _Follow: finish the current record, start the next
                 self._rows()
@@ -277,12 +353,21 @@ class RunLogger:
             else:
                 pending = self._wait()
 
+    def _files(self) -> list[tuple[Path | None, object]]:
+        """(path, what flushes or closes it) of the three files."""
+        return [(self.csv_path, self._cycles), (self.events_path, self._events_file),
+                (self.frames_path, self._writer)]  # fmt: skip
+
     def _flush(self) -> None:
-        self._cycles.flush()
-        self._events_file.flush()
-        f = getattr(self._writer, "file", None)
-        if f is not None and hasattr(f, "flush"):
-            f.flush()
+        for path, f in self._files():
+            if path in self._failed:
+                continue
+            flush = getattr(getattr(f, "file", f), "flush", None)  # can.Logger: its file
+            try:
+                if flush is not None:
+                    flush()
+            except OSError as err:
+                self._fail(path, err)
 
     def close(self) -> None:
         """Write what is queued and what the tap still holds (bounded by ``drain_s``), flush
@@ -293,10 +378,16 @@ class RunLogger:
         self._q.put(_STOP)
         self._thread.join(timeout=10.0 + self.drain_s)
         tap, self._bus, self._tap = self._bus, None, None
-        if self._writer is not None:
-            self._writer.stop()
-        self._cycles.close()
-        self._events_file.close()
+        for path, f in self._files():
+            if f is None:
+                continue
+            try:
+                if isinstance(f, can.Listener):
+                    f.stop()
+                else:
+                    f.close()  # type: ignore[attr-defined]
+            except OSError as err:  # the last buffer did not fit either
+                self._fail(path, err)
         if tap is not None:
             for name in ("rx_overruns", "rx_lost"):
                 value = getattr(tap, name, None)
@@ -305,4 +396,4 @@ class RunLogger:
             tap.shutdown()
 
 
-__all__ = ["FRAME_LOG_SUFFIXES", "RunLogger", "frame_log_name"]
+__all__ = ["FRAME_LOG_SUFFIXES", "RunLogger", "frame_log_name", "log_bytes"]

@@ -23,6 +23,18 @@ log = logging.getLogger(__name__)
 _EOL = "\r\n"  # the line end of Python's csv module, which wrote the earlier files
 
 
+VALUE_BYTES = 8
+"""Bytes per value of a row, its comma included, for the size estimate (:func:`row_bytes`):
+5.6 measured (118 bytes per 21-value row of a form-injection run over the bus); ``%.6g`` writes
+at most 13 (``-1.23457e+06``), which values in edge units do not reach."""
+
+
+def row_bytes(columns: Sequence[str]) -> int:
+    """Bytes of one row of ``cycles.csv`` with the record's ``columns``, for the free-space
+    check before a run (:data:`VALUE_BYTES` per value, the line end)."""
+    return len(csv_columns(columns)) * VALUE_BYTES + len(_EOL)
+
+
 class CyclesWriter:
     """Appends cycle rows to ``cycles.csv`` (opened and the header written at construction).
 
@@ -112,4 +124,4 @@ def read_cycles(path: Path) -> dict[str, np.ndarray]:
     return cols
 
 
-__all__ = ["CyclesWriter", "read_cycles", "write_cycles"]
+__all__ = ["VALUE_BYTES", "CyclesWriter", "read_cycles", "row_bytes", "write_cycles"]

@@ -170,7 +170,7 @@ class HilResult:
     ----------
     exit_status
         ``immhil run``'s exit status (0 done, 1 not completed, 2 usage or config error, 3 safe
-        stop, 4 bus or node not reachable, 130/143 interrupted).
+        stop, 4 bus or node not reachable, 5 output not writable, 130/143 interrupted).
     completed
         The injection cycle ran to its end (``metrics.json`` ``completed``).
     stop_reason

@@ -195,11 +195,8 @@ def test_the_cli_refuses_a_txt_frame_log_in_one_line(tmp_path):
         "a plain file name (no directory) ending in .log, .asc, .blf, e.g. --frame-log "
         "frames.asc"
     ]
-    r = subprocess.run(
-        [sys.executable, "-m", "immhil.cli", "run", "--frame-log", "x.log"],
-        capture_output=True, text=True, timeout=120, cwd=tmp_path,
-    )  # fmt: skip
-    assert r.returncode == 2 and "give --out too" in r.stderr and "Traceback" not in r.stderr
+    # without --out the frame log goes to the run's new directory
+    # (tests/hil/test_run_dirs.py::test_without_out_a_run_gets_a_new_directory_and_says_which)
 
 
 # -- the loop's error-frame path on its own ------------------------------------------------------
