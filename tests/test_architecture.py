@@ -329,3 +329,20 @@ def test_the_drive_is_stepped_by_sdo_in_two_modules_only():
     allowed = {"immhil/gateway/bringup.py", "immhil/gateway/session.py", "tools/bench_emulator.py"}
     assert places <= allowed, places
     assert "immhil/gateway/session.py" in places
+
+
+def test_run_directories_are_claimed_in_one_place():
+    """A command's run directory comes from ``immhil.cli.common.claim_out``
+    (:func:`immhil.record.rundir.claim_run_dir`: a new one per run, an earlier run never
+    overwritten, the free space checked first; issue 28): no other command module reads
+    ``args.out`` itself, except ``params upload`` (a YAML file) and ``report`` (it writes beside
+    the run it reads)."""
+    allowed = {"common.py", "params.py", "report.py"}
+    readers = sorted(
+        p.name
+        for p in (PKG / "cli").glob("*.py")
+        if p.name not in allowed and re.search(r"\bargs\.out\b", p.read_text())
+    )
+    assert not readers, f"read --out through claim_out: {readers}"
+    claims = [p.name for p in _modules() if "def claim_run_dir" in p.read_text()]
+    assert claims == ["rundir.py"], claims

@@ -258,7 +258,7 @@ def test_compare_writes_metrics_json(tmp_path, capsys):
     for c, row in zip(("mpc", "soa"), printed["runs"], strict=True):
         assert m["runs"][c]["pack"]["mean_abs_p_error_bar"] == row["pack.mean_abs_p_error_bar"]
     assert {p.name for p in out.iterdir()} == {
-        "compare.png", "cycles-mpc.csv", "cycles-soa.csv", "metrics.json",
+        ".immhil-run", "compare.png", "cycles-mpc.csv", "cycles-soa.csv", "metrics.json",
     }  # fmt: skip
     assert str(out / "metrics.json") in printed["files"]
     with pytest.raises(ConfigError, match="the output of immhil compare"):
