@@ -26,6 +26,7 @@ line and exits with status 5 (docs/faults.md).
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import logging
 import queue
@@ -157,6 +158,8 @@ class RunLogger:
         batch_s: float = 0.01,
         drain_s: float = 1.0,
     ) -> None:
+        self._writer: can.Listener | None = None
+        opened: list = []  # closed again if the constructor fails
         try:
             frame_log_name(frame_log)
             self.out_dir = Path(out_dir)
@@ -164,14 +167,21 @@ class RunLogger:
             self.frames_path = self.out_dir / frame_log if tap is not None else None
             self.csv_path = self.out_dir / "cycles.csv"
             self.events_path = self.out_dir / "events.csv"
-            self._writer = can.Logger(str(self.frames_path)) if tap is not None else None
+            if tap is not None:
+                self._writer = can.Logger(str(self.frames_path))
+                opened.append(self._writer.stop)
             self._cycles = CyclesWriter(self.csv_path, GATEWAY_COLUMNS)
+            opened.append(self._cycles.close)
             self._events_file = self.events_path.open("w", newline="")
+            opened.append(self._events_file.close)
             self._events = csv.writer(self._events_file)
             self._events.writerow(["cycle", "kind", "detail"])
         except BaseException as err:
             if tap is not None:
                 tap.shutdown()
+            for close in opened:
+                with contextlib.suppress(OSError):
+                    close()
             if isinstance(err, OSError):  # a read-only or full directory: one line
                 raise output_error(err.filename or self.out_dir, err) from None
             raise
@@ -233,7 +243,8 @@ class RunLogger:
         self._failed.add(path)
         if self.failure is None:
             self.failure = output_error(path, err)
-            log.error("%s: the cycle stops (ramp-down)", self.failure)
+            then = "the logs are incomplete" if self._closed else "the cycle stops (ramp-down)"
+            log.error("%s: %s", self.failure, then)
 
     # -- the writer thread ----------------------------------------------------------------------
     def _rows(self) -> None:

@@ -73,15 +73,18 @@ def test_a_full_disk_stops_cycles_csv_not_the_thread(tmp_path, monkeypatch, capl
     assert events[1] == "20,stop:write_failed,ramp-down"
 
 
-def test_a_failure_when_the_files_close_is_kept_too(tmp_path, monkeypatch):
+def test_a_failure_when_the_files_close_is_kept_too(tmp_path, monkeypatch, caplog):
     logger = RunLogger(tmp_path)
 
     def close():
         raise OSError(errno.EIO, "Input/output error")
 
     monkeypatch.setattr(logger._events_file, "close", close)
-    logger.close()
-    assert str(logger.failure) == f"writing {tmp_path / 'events.csv'} failed: Input/output error"
+    with caplog.at_level(logging.ERROR, logger="immhil.gateway.runlog"):
+        logger.close()
+    f = f"writing {tmp_path / 'events.csv'} failed: Input/output error"
+    assert str(logger.failure) == f
+    assert [r.getMessage() for r in caplog.records] == [f"{f}: the logs are incomplete"]
 
 
 def test_a_read_only_directory_is_one_output_error(tmp_path, monkeypatch):
