@@ -10,6 +10,8 @@ inverter's own entry (``python -m immhil.emulator.fake_inverter``) end with the 
 
 from __future__ import annotations
 
+import reprlib
+
 EXIT_OK = 0
 EXIT_FAILED = 1  # the command ran, but its verdict is negative (cycle incomplete, check failed)
 EXIT_USAGE = 2  # user mistake: bad arguments, bad config, missing file
@@ -41,7 +43,9 @@ class ConfigError(ImmHilError, ValueError):
     key
         The dotted key path of the offending value (``"pump.V_th_cm3"``), if any.
     value
-        The offending value, if any.
+        The offending value, if any. The message shows at most a short excerpt of it
+        (:func:`excerpt`): a value from a file may be a list of millions of items, or an alias
+        bomb whose full ``repr`` would be gigabytes.
     """
 
     def __init__(
@@ -60,11 +64,32 @@ class ConfigError(ImmHilError, ValueError):
         if file is not None:
             parts.append(str(file))
         if key is not None:
-            parts.append(f"key '{key}'")
+            parts.append(f"key '{_clip(str(key))}'")
         if value is not None:
-            parts.append(f"value {value!r}")
+            parts.append(f"value {excerpt(value)}")
         where = ": ".join([", ".join(parts)]) if parts else ""
         super().__init__(_one_line(f"{where}: {message}" if where else message))
+
+
+EXCERPT_CHARS = 80
+"""The most characters of a value (or a key) that an error message shows."""
+
+_REPR = reprlib.Repr()
+_REPR.maxlevel = 2
+_REPR.maxstring = _REPR.maxother = _REPR.maxlong = EXCERPT_CHARS
+for _attr in ("maxlist", "maxtuple", "maxdict", "maxset", "maxfrozenset", "maxdeque"):
+    setattr(_REPR, _attr, 8)
+
+
+def _clip(text: str, limit: int = EXCERPT_CHARS) -> str:
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def excerpt(value: object, limit: int = EXCERPT_CHARS) -> str:
+    """A short ``repr`` of ``value``: at most ``limit`` characters, built without the whole
+    ``repr`` (:mod:`reprlib` stops after a few items and levels), so a huge or deeply shared
+    value (a YAML alias bomb) costs no more than a small one."""
+    return _clip(_REPR.repr(value), limit)
 
 
 def _one_line(text: str) -> str:

@@ -33,9 +33,7 @@ from types import MappingProxyType
 from typing import Any
 
 import can
-import yaml
-
-from immhil.config import resolve_config, yaml_problem
+from immhil.config import read_yaml, resolve_config
 from immhil.endpoints import address_host, is_loopback_host
 from immhil.errors import BusError, ConfigError
 
@@ -207,14 +205,7 @@ def load_bus(name_or_path: str | Path) -> BusConfig:
     """
     path = resolve_config("bus", name_or_path)
     file = str(path)
-    try:
-        raw = yaml.safe_load(path.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError) as err:
-        raise ConfigError(f"cannot read: {err}", file=file) from err
-    except yaml.YAMLError as err:
-        raise ConfigError(f"invalid YAML: {yaml_problem(err)}", file=file) from err
-    except ValueError as err:  # PyYAML's timestamp constructor: "2020-13-45" is no date
-        raise ConfigError(f"invalid YAML value: {err}", file=file) from err
+    raw = read_yaml(path)  # the one bounded reading of a config file
     if not isinstance(raw, dict):
         kind = "null (empty file)" if raw is None else type(raw).__name__
         raise ConfigError(

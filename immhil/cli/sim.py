@@ -6,6 +6,7 @@ import argparse
 from typing import Any
 
 from immhil.cli.common import (
+    EXIT_FAILED,
     EXIT_OK,
     Out,
     add_command,
@@ -53,7 +54,7 @@ def cmd_sim(args: argparse.Namespace, out: Out) -> int:
         for f in write_run(res, Path(args.out), machine, title):
             out.text(f"  wrote {f}")
     out.result(res.metrics)
-    return EXIT_OK
+    return EXIT_OK if res.metrics.get("completed") else EXIT_FAILED
 
 
 def add_subparser(subparsers: Any) -> None:
@@ -65,7 +66,9 @@ def add_subparser(subparsers: Any) -> None:
         description="Run one injection cycle (filling and packing) of a scenario with the MPC "
         "or the industrial baseline against the complete plant model and the drive, on the "
         "cycle schedule of the HIL loop and through the frame codec. Prints the metrics of "
-        "the paper's Tab. I/II; with --out writes cycles.csv, metrics.json and run.png.",
+        "the paper's Tab. I/II; with --out writes cycles.csv, metrics.json and run.png. Exits "
+        "with 1 when the cycle did not complete (the mold never filled, the switch-over was "
+        "never reached).",
         epilog="Examples:\n  immhil sim --scenario form-injection --controller mpc --out runs/s1"
         "\n  immhil sim --scenario melt-cushion-soft --controller soa --json",
     )

@@ -12,7 +12,8 @@ Modules
 -------
 schema
     The one generic mechanism: field specs in the dataclass metadata, conversion and checks
-    of a YAML mapping, checks of directly built objects, strict YAML reading.
+    of a YAML mapping, checks of directly built objects, the one strict and bounded reading
+    of a YAML file (:func:`read_yaml`: size, aliases expanded, duplicate keys).
 files
     The one file lookup of every kind (:func:`resolve_config`, :func:`available_configs`),
     and the files shipped inside the package (docs/design.md section 4).
@@ -41,7 +42,9 @@ from immhil.config.controller import (
     SOAPressureTuning,
     SOAVelocityTuning,
     VelocityBoundPoint,
+    check_controller,
     load_controller,
+    max_horizon,
 )
 from immhil.config.faults import (
     FaultFrames,
@@ -65,12 +68,20 @@ from immhil.config.machine import (
 )
 from immhil.config.mold import MoldParams, load_mold
 from immhil.config.safety import SafetyParams, load_safety
-from immhil.config.scenario import ScenarioParams, Switchover, SwitchoverKind, load_scenario
-from immhil.config.schema import yaml_problem
+from immhil.config.scenario import (
+    ScenarioParams,
+    Switchover,
+    SwitchoverKind,
+    check_scenario,
+    load_scenario,
+)
+from immhil.config.schema import MAX_YAML_BYTES, MAX_YAML_NODES, read_yaml, yaml_problem
 
 __all__ = [
     "CONTROLLER_HELP",
     "KINDS",
+    "MAX_YAML_BYTES",
+    "MAX_YAML_NODES",
     "DriveParams",
     "EstimatorTuning",
     "FaultFrames",
@@ -102,12 +113,16 @@ __all__ = [
     "SwitchoverKind",
     "VelocityBoundPoint",
     "available_configs",
+    "check_controller",
+    "check_scenario",
     "load_controller",
     "load_machine",
     "load_faults",
     "load_mold",
     "load_safety",
     "load_scenario",
+    "max_horizon",
+    "read_yaml",
     "resolve_config",
     "yaml_problem",
 ]

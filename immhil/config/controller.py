@@ -7,11 +7,13 @@ from __future__ import annotations
 
 import dataclasses
 import enum
+import math
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
 from immhil.config.files import resolve_config
+from immhil.config.machine import MachineParams
 from immhil.config.schema import (
     _AT_LEAST_1,
     _MS,
@@ -47,7 +49,9 @@ __all__ = [
     "SOAPressureTuning",
     "SOAVelocityTuning",
     "VelocityBoundPoint",
+    "check_controller",
     "load_controller",
+    "max_horizon",
 ]
 
 
@@ -365,6 +369,50 @@ CONTROLLER_HELP = (  # the --controller option of the CLI
     "controller file in configs/controllers or a YAML path: mpc (immhil's tuning of the "
     "paper's MPC), mpc-paper (Tab. III/IV as printed), soa (industrial baseline)"
 )
+
+
+MPC_STEP_PER_STAGE_S = 5.0e-6
+"""What one prediction stage adds to the p99 of an MPC step [s], rounded up from the slowest
+measured sitting (docs/mpc.md, "Horizon": p99 232.9 us at N = 48, 4.85 us per stage; the
+fastest sitting 2.8 us)."""
+
+MPC_CYCLE_SHARE = 0.5
+"""The share of the cycle T_s the MPC step may take at its p99: the loop's control budget is
+at most 0.6 T_s (docs/realtime.md), and the loop's own work around the step (frames, the
+estimator, the record) takes about 0.1 ms of it at its p99."""
+
+
+def max_horizon(T_s: float) -> int:
+    """The longest horizon N the cycle time ``T_s`` [s] allows: the N whose measured step p99
+    (:data:`MPC_STEP_PER_STAGE_S` per stage) stays within :data:`MPC_CYCLE_SHARE` of T_s;
+    100 at T_s = 1 ms (the controller files use 6). A longer horizon misses every deadline:
+    N = 10000 tripped the drive's SYNC watchdog in cycle 1."""
+    return max(1, math.floor(MPC_CYCLE_SHARE * T_s / MPC_STEP_PER_STAGE_S + 1e-9))
+
+
+def check_controller(params: MPCParams | SOAParams, machine: MachineParams) -> None:
+    """Check a controller file against the machine it runs on: an MPC's horizon ``mpc.N`` at
+    most :func:`max_horizon` of the machine's cycle time ``drive.T_s_ms``. The SOA baseline
+    has no horizon.
+
+    Raises
+    ------
+    ConfigError
+        Naming the controller's file, ``mpc.N`` and its value.
+    """
+    if not isinstance(params, MPCParams):
+        return
+    n_max = max_horizon(machine.drive.T_s)
+    if params.mpc.N > n_max:
+        raise ConfigError(
+            f"the horizon is longer than the cycle time T_s = {machine.drive.T_s / _MS:.6g} ms "
+            f"of machine '{machine.name}' allows: N <= {n_max} (an MPC step grows by about "
+            f"{MPC_STEP_PER_STAGE_S * 1e6:.0f} us per stage at its p99 and may take "
+            f"{MPC_CYCLE_SHARE:.0%} of the cycle; docs/mpc.md, Horizon)",
+            file=params.source or None,
+            key="mpc.N",
+            value=params.mpc.N,
+        )
 
 
 def load_controller(

@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import Any
 
 from immhil.config.files import resolve_config
+from immhil.config.machine import MachineParams
 from immhil.config.schema import (
     _NONEMPTY,
     _NONNEG,
@@ -38,6 +39,7 @@ __all__ = [
     "ScenarioParams",
     "Switchover",
     "SwitchoverKind",
+    "check_scenario",
     "load_scenario",
 ]
 
@@ -193,6 +195,28 @@ class ScenarioParams:
                 key="switchover.pressure_bar",
                 value=sw.yaml_value,
             )
+
+
+def check_scenario(scenario: ScenarioParams, machine: MachineParams) -> None:
+    """Check a scenario against the machine it runs on: the shot starts inside the stroke,
+    ``0 < x_start <= x_max`` (``screw.x_max_mm``; the fake inverter refuses a start above it
+    by SDO, and the offline simulation would start the screw behind its stroke end).
+
+    Raises
+    ------
+    ConfigError
+        Naming the scenario's file, ``x_start_mm`` and its value.
+    """
+    x_max = machine.screw.x_max
+    if not scenario.x_start <= x_max:
+        raise ConfigError(
+            f"the start position must lie inside the stroke of machine '{machine.name}': "
+            f"0 < x_start_mm <= screw.x_max_mm = {x_max / MM:.6g}"
+            + (f" ({machine.source})" if machine.source else ""),
+            file=scenario.source or None,
+            key="x_start_mm",
+            value=scenario.x_start / MM,
+        )
 
 
 def load_scenario(

@@ -27,9 +27,9 @@ from typing import Any, TypeVar
 
 import yaml
 
-from immhil.errors import ConfigError
+from immhil.errors import ConfigError, excerpt
 
-__all__ = ["yaml_problem"]
+__all__ = ["MAX_YAML_BYTES", "MAX_YAML_NODES", "read_yaml", "yaml_problem"]
 
 _MS = 1.0e-3
 """s per ms (immhil.units has no time constant; this is the only place a time unit changes)."""
@@ -40,6 +40,19 @@ _T = TypeVar("_T")
 _FLOAT_STR = re.compile(r"^[+-]?(\d+\.?\d*|\.\d+)[eE][+-]?\d+$")
 
 _META = "immhil.config"
+
+_NAME_CHARS = 80
+"""The most characters of a name from a file (a key, a config name) a message shows."""
+
+MAX_YAML_BYTES = 256 * 1024
+"""The largest configuration file read [bytes]: 50 times the largest shipped one (the machine
+files, 5.2 kB). A file over it is refused before PyYAML reads it (a 5 MB list of numbers took
+27 s and 590 MB to compose)."""
+
+MAX_YAML_NODES = 100_000
+"""The most YAML nodes a file may hold with every alias expanded (its anchor's node counted
+again at each alias). The shipped files hold at most a few hundred; an alias bomb of 9 levels
+of 9 aliases expands to 9^9 = 387 million."""
 
 
 # --------------------------------------------------------------------------------------------
@@ -314,10 +327,19 @@ def _check_rule(rule: _Rule | None, si: object, raw: object, ctx: _Ctx) -> None:
 
 def _suggest(key: object, allowed: Iterable[str]) -> str:
     """``"; did you mean 'x'?"`` for the closest allowed name (case does not count), or ``""``."""
+    if not isinstance(key, str | int | float) or isinstance(key, bool):
+        return ""  # a list or a mapping is no misspelt name (and its str() may be huge)
+    key = str(key)[:_NAME_CHARS]
     allowed = list(allowed)
     by_lower = {a.lower(): a for a in allowed}
-    close = difflib.get_close_matches(str(key).lower(), list(by_lower), n=1)
+    close = difflib.get_close_matches(key.lower(), list(by_lower), n=1)
     return f"; did you mean '{by_lower[close[0]]}'?" if close else ""
+
+
+def _name(key: object) -> str:
+    """A key of a file as a message shows it: at most :data:`_NAME_CHARS` characters."""
+    text = str(key) if isinstance(key, str | int | float) else excerpt(key)
+    return text if len(text) <= _NAME_CHARS else text[: _NAME_CHARS - 3] + "..."
 
 
 def _convert(spec: _Spec, raw: object, ctx: _Ctx) -> Any:
@@ -389,7 +411,8 @@ def _build(cls: type[_T], raw: object, ctx: _Ctx, **extra: Any) -> _T:
     for key in raw:
         if key not in allowed:
             raise ctx.at(str(key)).error(
-                f"unknown key '{key}'{_suggest(key, allowed)}; allowed keys: {', '.join(allowed)}",
+                f"unknown key '{_name(key)}'{_suggest(key, allowed)}; allowed keys: "
+                f"{', '.join(allowed)}",
                 raw[key],
             )
     kwargs: dict[str, Any] = {}
@@ -421,8 +444,68 @@ def _build(cls: type[_T], raw: object, ctx: _Ctx, **extra: Any) -> _T:
         ) from err
 
 
+class _TooLarge(yaml.YAMLError):
+    """A YAML document over :data:`MAX_YAML_NODES` nodes with its aliases expanded."""
+
+
+def _expanded_size(root: yaml.Node, limit: int) -> int:
+    """The number of nodes of ``root`` with every alias expanded, counted on the composed
+    graph (an alias is the same node object as its anchor) with each distinct node's size
+    computed once, so a bomb costs no more than its text; stops above ``limit``.
+
+    Raises
+    ------
+    _TooLarge
+        Above ``limit``, or on an alias inside its own anchor (a recursive structure).
+    """
+    sizes: dict[int, int] = {}
+    open_: set[int] = set()
+
+    def size(node: yaml.Node) -> int:
+        known = sizes.get(id(node))
+        if known is not None:
+            return known
+        if id(node) in open_:
+            raise _TooLarge(f"an alias refers to its own anchor{_at(node)}: recursive structure")
+        open_.add(id(node))
+        n = 1
+        if isinstance(node, yaml.SequenceNode):
+            for child in node.value:
+                n += size(child)
+                if n > limit:
+                    break
+        elif isinstance(node, yaml.MappingNode):
+            for key, value in node.value:
+                n += size(key) + size(value)
+                if n > limit:
+                    break
+        open_.discard(id(node))
+        if n > limit:
+            raise _TooLarge(
+                f"the YAML nodes{_at(node)} expand to more than {limit} with their aliases "
+                f"(*name) resolved: a config needs a few hundred"
+            )
+        sizes[id(node)] = n
+        return n
+
+    return size(root)
+
+
+def _at(node: yaml.Node) -> str:
+    mark = node.start_mark
+    return f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
+
+
 class _StrictLoader(yaml.SafeLoader):
-    """yaml.SafeLoader that refuses duplicate keys (PyYAML silently keeps the last one)."""
+    """yaml.SafeLoader that refuses duplicate keys (PyYAML silently keeps the last one) and a
+    document of more than :data:`MAX_YAML_NODES` nodes with its aliases expanded (checked on
+    the composed nodes, before any Python object is built)."""
+
+    def compose_document(self) -> yaml.Node | None:
+        node = super().compose_document()
+        if node is not None:
+            _expanded_size(node, MAX_YAML_NODES)
+        return node
 
     def construct_mapping(self, node: yaml.MappingNode, deep: bool = False) -> dict[Any, Any]:
         seen: set[Any] = set()
@@ -456,18 +539,51 @@ def yaml_problem(err: yaml.YAMLError) -> str:
     return " ".join(str(err).split()) or type(err).__name__
 
 
-def _read_yaml(path: Path) -> dict[str, Any]:
-    """Read a YAML file whose top level must be a mapping."""
+def read_yaml(path: Path) -> Any:
+    """The one reading of a configuration file: its YAML document, bounded.
+
+    The file may hold at most :data:`MAX_YAML_BYTES` bytes (refused before parsing) and
+    :data:`MAX_YAML_NODES` nodes with its aliases expanded; duplicate keys are refused, and
+    only plain YAML (a ``yaml.SafeLoader``) is read. Every problem is one ConfigError that
+    names the file, never with more than an excerpt of a value.
+
+    Raises
+    ------
+    ConfigError
+        The file cannot be read, is too large, is no valid YAML or holds too many nodes.
+    """
+    file = str(path)
     try:
-        text = path.read_text(encoding="utf-8")
+        with open(path, "rb") as f:
+            blob = f.read(MAX_YAML_BYTES + 1)
+        if len(blob) > MAX_YAML_BYTES:
+            raise ConfigError(
+                f"the file is larger than {MAX_YAML_BYTES // 1024} KiB, the most a config "
+                f"may be (the shipped ones are below 6 kB)",
+                file=file,
+            )
+        text = blob.decode("utf-8")
     except (OSError, UnicodeDecodeError) as err:
-        raise ConfigError(f"cannot read the file: {err}", file=str(path)) from err
+        raise ConfigError(f"cannot read the file: {err}", file=file) from err
     try:
-        data = yaml.load(text, Loader=_StrictLoader)  # a SafeLoader subclass
+        return yaml.load(text, Loader=_StrictLoader)  # a SafeLoader subclass
+    except _TooLarge as err:
+        raise ConfigError(f"too large: {err}", file=file) from err
     except yaml.YAMLError as err:
-        raise ConfigError(f"YAML syntax error: {yaml_problem(err)}", file=str(path)) from err
+        raise ConfigError(f"YAML syntax error: {yaml_problem(err)}", file=file) from err
     except ValueError as err:  # PyYAML's timestamp constructor: "2020-13-45" is no date
-        raise ConfigError(f"invalid YAML value: {err}", file=str(path)) from err
+        raise ConfigError(f"invalid YAML value: {err}", file=file) from err
+    except RecursionError as err:  # PyYAML composes nested collections recursively
+        raise ConfigError("the YAML collections are nested too deeply", file=file) from err
+
+
+def _read_yaml(path: Path) -> dict[str, Any]:
+    """Read a YAML file whose top level must be a mapping.
+
+    At most :data:`MAX_YAML_BYTES` bytes and :data:`MAX_YAML_NODES` nodes with the aliases
+    expanded (:class:`_StrictLoader`); duplicate keys refused.
+    """
+    data = read_yaml(path)
     if not isinstance(data, dict):
         raise ConfigError(
             f"the file must hold a mapping of keys to values, got {_type_name(data)}",

@@ -22,14 +22,20 @@ def build_controller(
     ``"soa"`` (the industrial baseline). The file's ``type`` picks the class; ``params``
     (already loaded) replaces the file.
 
+    The scenario and the controller are checked against the machine first
+    (:func:`~immhil.config.check_scenario`: the start inside the stroke;
+    :func:`~immhil.config.check_controller`: the horizon within the cycle time).
+
     Raises
     ------
     ConfigError
-        The file does not load (it names file, key and value).
+        The file does not load, or does not fit the machine (it names file, key and value).
     """
-    from immhil.config import MPCParams, load_controller
+    from immhil.config import MPCParams, check_controller, check_scenario, load_controller
 
+    check_scenario(scenario, machine)
     params = params if params is not None else load_controller(name)
+    check_controller(params, machine)
     if isinstance(params, MPCParams):
         from immhil.control.mpc import MPCController
 

@@ -845,7 +845,7 @@ def test_unknown_bus_name_and_bad_yaml(tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match="no bus config") as info:
         load_bus("no-such-bus")
     assert info.value.value == "no-such-bus"
-    with pytest.raises(ConfigError, match="invalid YAML"):
+    with pytest.raises(ConfigError, match="YAML syntax error"):
         load_bus(_write(tmp_path, "name: [unclosed\n"))
     with pytest.raises(ConfigError, match="mapping"):
         load_bus(_write(tmp_path, "- 1\n- 2\n"))

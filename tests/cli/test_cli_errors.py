@@ -189,3 +189,78 @@ def test_every_subcommand_help_has_an_example():
 def test_a_misspelt_name_gets_a_did_you_mean_whatever_its_case(tmp_path):
     line = _error_line(_cli("sim", "--controller", "MPC", "--json", cwd=tmp_path))
     assert "did you mean 'mpc'?" in line
+
+
+def _bomb_machine(tmp_path: Path) -> Path:
+    """The default machine with ``m_s_kg`` an alias bomb of 9 levels (9^9 scalars)."""
+    items = ["&a0 [x, x, x, x, x, x, x, x, x]"]
+    items += [f"&a{i} [{', '.join([f'*a{i - 1}'] * 9)}]" for i in range(1, 9)]
+    text = resolve_config("machines", "default").read_text(encoding="utf-8")
+    path = tmp_path / "bomb.yaml"
+    path.write_text(text.replace("  m_s_kg: 194.0 ", f"  m_s_kg: [{', '.join(items)}] "))
+    return path
+
+
+def test_an_alias_bomb_is_one_short_line(tmp_path):
+    """Before: 2.3 GB, 35-50 s and a MemoryError traceback (the message printed the value)."""
+    path = _bomb_machine(tmp_path)
+    line = _error_line(_cli("params", "check", "--machine", str(path), cwd=tmp_path))
+    assert str(path) in line and "expand to more than 100000" in line and len(line) < 400
+
+
+def test_a_5_mb_config_is_one_short_line(tmp_path):
+    text = resolve_config("machines", "default").read_text(encoding="utf-8")
+    path = tmp_path / "big.yaml"
+    values = ", ".join(["1.0"] * 1_250_000)
+    path.write_text(text.replace("  m_s_kg: 194.0 ", f"  m_s_kg: [{values}] "))
+    line = _error_line(_cli("params", "check", "--machine", str(path), cwd=tmp_path))
+    assert "larger than 256 KiB" in line and len(line) < 400
+
+
+def _scenario_file(tmp_path: Path, name: str, **changes: object) -> Path:
+    import yaml
+
+    raw = yaml.safe_load(resolve_config("scenarios", "form-injection").read_text())
+    raw.update(changes)
+    path = tmp_path / f"{name}.yaml"
+    path.write_text(yaml.safe_dump(raw, sort_keys=False))
+    return path
+
+
+def test_sim_refuses_a_start_outside_the_stroke(tmp_path):
+    """``x_start_mm: 400`` with a 150 mm stroke: before, accepted, and exit 0."""
+    path = _scenario_file(tmp_path, "far", x_start_mm=400.0)
+    line = _error_line(_cli("sim", "--scenario", str(path), "--controller", "soa", cwd=tmp_path))
+    assert "key 'x_start_mm', value 400.0" in line and "screw.x_max_mm = 150" in line
+
+
+def test_run_refuses_a_horizon_the_cycle_time_does_not_allow(tmp_path):
+    """N = 10000 tripped the drive's watchdog at cycle 1; now refused before the bus opens."""
+    import yaml
+
+    raw = yaml.safe_load(resolve_config("controllers", "mpc").read_text())
+    raw["mpc"]["N"] = 10000
+    path = tmp_path / "long.yaml"
+    path.write_text(yaml.safe_dump(raw, sort_keys=False))
+    chan = tmp_path / "can"
+    chan.mkdir()
+    r = _cli("run", "--bus", "local", "--channel", str(chan), "--controller", str(path),
+             "--lockstep", "--node-timeout", "0.5", cwd=tmp_path)  # fmt: skip
+    line = _error_line(r)  # 2, not 4: the bus was never opened
+    assert "key 'mpc.N', value 10000" in line and "N <= 100" in line
+
+
+@pytest.mark.slow
+def test_sim_exits_1_when_the_cycle_does_not_complete(tmp_path):
+    """A screw told to stand still never reaches the switch-over: 10 s fill time-out."""
+    path = _scenario_file(
+        tmp_path, "stand", velocity_profile=[[120.0, 0.0], [0.0, 0.0]],
+        packing_profile=[[0.0, 30.0], [0.1, 30.0]],
+    )  # fmt: skip
+    r = _cli("-q", "sim", "--scenario", str(path), "--controller", "soa", "--no-noise",
+             "--json", cwd=tmp_path)  # fmt: skip
+    assert r.returncode == 1, r.stderr[-2000:]
+    assert "the cycle did not complete" in r.stderr
+    import json
+
+    assert json.loads(r.stdout)["completed"] is False

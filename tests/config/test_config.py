@@ -638,3 +638,140 @@ def test_bus_files_go_through_the_one_lookup(
     msg = str(info.value)
     assert info.value.value == "mien" and "searched" in msg and str(local / "mien.yaml") in msg
     assert "available bus: " in msg and "did you mean 'mine'?" in msg
+
+
+# --------------------------------------------------------------------------------------------
+# Bounded reading (issue 28): size, aliases, excerpts; the files against the machine
+# --------------------------------------------------------------------------------------------
+
+
+def _bomb(levels: int) -> str:
+    """A YAML flow list whose last item expands to 9^``levels`` scalars (9 aliases a level)."""
+    items = ["&a0 [x, x, x, x, x, x, x, x, x]"]
+    items += [f"&a{i} [{', '.join([f'*a{i - 1}'] * 9)}]" for i in range(1, levels)]
+    return "[" + ", ".join(items) + "]"
+
+
+def _machine_text(m_s_kg: str) -> str:
+    text = (CONFIGS / "machines" / "default.yaml").read_text(encoding="utf-8")
+    assert "  m_s_kg: 194.0 " in text
+    return text.replace("  m_s_kg: 194.0 ", f"  m_s_kg: {m_s_kg} ")
+
+
+def test_an_alias_bomb_under_a_real_key_is_refused_before_it_expands(tmp_path: Path) -> None:
+    """9 levels expand to 387 million nodes (2.3 GB and a MemoryError when the message printed
+    the value); 30 levels to 4e28, which no expansion survives: the refusal counts the nodes
+    of the composed graph, each distinct node once."""
+    for levels in (9, 30):
+        path = _write(tmp_path, _machine_text(_bomb(levels)), f"bomb{levels}.yaml")
+        with pytest.raises(ConfigError) as info:
+            load_machine(path)
+        msg = str(info.value)
+        assert info.value.file == str(path) and "\n" not in msg
+        assert "expand to more than 100000" in msg and "aliases" in msg
+        assert len(msg) < 300
+
+
+def test_a_small_alias_bomb_loads_to_its_error_with_an_excerpt_of_the_value(
+    tmp_path: Path,
+) -> None:
+    """5 levels (59049 scalars) stay under the node limit: the value is no number, and the
+    message shows an excerpt of it, not its 300 kB repr."""
+    path = _write(tmp_path, _machine_text(_bomb(5)))
+    with pytest.raises(ConfigError) as info:
+        load_machine(path)
+    msg = str(info.value)
+    assert info.value.key == "screw.m_s_kg" and "must be a number, got a list" in msg
+    assert "value [" in msg and "..." in msg and len(msg) < 300
+
+
+def test_an_alias_inside_its_own_anchor_is_refused(tmp_path: Path) -> None:
+    path = _write(tmp_path, _machine_text("&r [1.0, *r]"))
+    with pytest.raises(ConfigError, match="its own anchor.*recursive"):
+        load_machine(path)
+
+
+def test_a_file_over_the_size_limit_is_refused_unread(tmp_path: Path) -> None:
+    """A 5 MB list (27 s, 590 MB and a 3.3 MB error line before): refused on its size."""
+    from immhil.config import MAX_YAML_BYTES
+
+    path = _write(tmp_path, _machine_text("[" + ", ".join(["1.0"] * 1_250_000) + "]"))
+    assert path.stat().st_size > 5_000_000
+    with pytest.raises(ConfigError) as info:
+        load_machine(path)
+    msg = str(info.value)
+    assert info.value.file == str(path) and f"larger than {MAX_YAML_BYTES // 1024} KiB" in msg
+    assert len(msg) < 300
+    assert max(p.stat().st_size for p in CONFIGS.glob("*/*.yaml")) * 40 < MAX_YAML_BYTES
+
+
+def test_a_list_under_the_size_limit_shows_an_excerpt(tmp_path: Path) -> None:
+    path = _write(tmp_path, _machine_text("[" + ", ".join(["1.0"] * 40_000) + "]"))
+    with pytest.raises(ConfigError) as info:
+        load_machine(path)
+    assert "value [1.0, 1.0" in str(info.value) and len(str(info.value)) < 300
+
+
+def test_a_long_key_and_a_long_string_are_excerpted(tmp_path: Path) -> None:
+    raw = _raw("molds", "plate")
+    raw["k" * 5000] = 1.0
+    with pytest.raises(ConfigError, match="unknown key") as info:
+        load_mold(_write(tmp_path, raw))
+    assert len(str(info.value)) < 1000
+    with pytest.raises(ConfigError, match="must be one of") as info:
+        load_controller(_write(tmp_path, _variant(_raw("controllers", "mpc"), "mpc.jacobians",
+                                                  "e" * 100_000)))  # fmt: skip
+    assert len(str(info.value)) < 1000
+
+
+def test_bus_files_are_read_by_the_same_bounded_reader(tmp_path: Path) -> None:
+    from immhil.bus.busconfig import load_bus
+
+    with pytest.raises(ConfigError, match="expand to more than"):
+        load_bus(_write(tmp_path, f"name: x\ninterface: y\nchannel: {_bomb(9)}\n"))
+
+
+def test_x_start_outside_the_stroke_is_refused_for_the_machine(tmp_path: Path) -> None:
+    """``x_start_mm: 400`` with a 150 mm stroke: accepted before, and ``immhil sim`` ran."""
+    from immhil.config import check_scenario
+
+    machine = load_machine("default")
+    path = _write(tmp_path, _variant(_raw("scenarios", "form-injection"), "x_start_mm", 400.0))
+    scenario = load_scenario(path)  # a scenario alone knows no stroke
+    with pytest.raises(ConfigError) as info:
+        check_scenario(scenario, machine)
+    err = info.value
+    assert (err.file, err.key, err.value) == (str(path), "x_start_mm", 400.0)
+    assert "inside the stroke" in str(err) and "x_max_mm = 150" in str(err)
+    check_scenario(dataclasses.replace(scenario, x_start=machine.screw.x_max), machine)
+
+
+def test_the_horizon_is_bounded_by_the_cycle_time(tmp_path: Path) -> None:
+    from immhil.config import check_controller, max_horizon
+
+    machine = load_machine("default")
+    assert max_horizon(machine.drive.T_s) == 100 and max_horizon(2e-3) == 200
+    path = _write(tmp_path, _variant(_raw("controllers", "mpc"), "mpc.N", 10000))
+    params = load_controller(path)
+    with pytest.raises(ConfigError) as info:
+        check_controller(params, machine)
+    err = info.value
+    assert (err.file, err.key, err.value) == (str(path), "mpc.N", 10000)
+    assert "N <= 100" in str(err) and "docs/mpc.md" in str(err)
+    at_bound = dataclasses.replace(params, mpc=dataclasses.replace(params.mpc, N=100))
+    check_controller(at_bound, machine)
+    for name in ("mpc", "mpc-paper", "soa"):
+        check_controller(load_controller(name), machine)
+
+
+def test_the_controller_factory_checks_the_files_against_the_machine(tmp_path: Path) -> None:
+    from immhil.control.factory import build_controller
+
+    machine = load_machine("default")
+    far = load_scenario(_write(tmp_path, _variant(_raw("scenarios", "form-injection"),
+                                                  "x_start_mm", 400.0)))  # fmt: skip
+    with pytest.raises(ConfigError, match="x_start_mm"):
+        build_controller("soa", machine, far)
+    long = _write(tmp_path, _variant(_raw("controllers", "mpc"), "mpc.N", 10000), "n.yaml")
+    with pytest.raises(ConfigError, match="mpc.N"):
+        build_controller(str(long), machine, load_scenario("form-injection"))
