@@ -32,7 +32,7 @@ from immhil.cli import (
     sensors,
     sim,
 )
-from immhil.cli.common import EXIT_INTERRUPTED, Formatter, Out
+from immhil.cli.common import EXIT_INTERRUPTED, Formatter, Out, unrecognized_arguments
 from immhil.errors import ImmHilError, exit_status
 
 log = logging.getLogger("immhil")
@@ -89,7 +89,10 @@ def _setup_logging(verbose: int, quiet: int) -> None:
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``immhil`` console script; returns the exit status."""
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args, extras = parser.parse_known_args(argv)
+    if extras:  # the command's usage and a suggestion, not the top-level usage
+        command = getattr(args, "command_parser", parser)
+        command.error(unrecognized_arguments(command, extras))
     _setup_logging(args.verbose, args.quiet)
     out = Out(getattr(args, "json", False))
     func: Callable[[argparse.Namespace, Out], int] = args.func

@@ -6,7 +6,8 @@
   :mod:`immhil.errors` with :func:`immhil.errors.exit_status`, so that the fake inverter's
   own entry ends with the same ones);
 * :class:`Formatter` and :func:`add_command`, which every command module uses to register its
-  parser; the argument groups used by more than one command (``--json``, ``--bus`` /
+  parser, and :func:`unrecognized_arguments` (the command's own usage and a suggestion for a
+  mistyped option); the argument groups used by more than one command (``--json``, ``--bus`` /
   ``--channel``, ``--machine``, ``--mold``, ``--scenario``, ``--controller``, ``--seed`` /
   ``--no-noise``, the node ids, ``--out``), each written once;
 * :func:`print_metrics` (the metrics of one cycle, paper Tab. I/II), :func:`stop_on_signals`
@@ -77,7 +78,31 @@ def _json_default(o: object) -> object:
 
 
 class Formatter(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefaultsHelpFormatter):
-    """Help as written (examples on their own lines) with the defaults appended."""
+    """Help as written (examples on their own lines) with the defaults appended, except where
+    the help already says its default (``"(default: the scenario's mold)"``, which got a
+    second ``"(default: None)"``) or there is none to say (``None``)."""
+
+    def _get_help_string(self, action: argparse.Action) -> str | None:
+        text = action.help or ""
+        if action.default is None or "default" in text.lower():
+            return text
+        return super()._get_help_string(action)
+
+
+def unrecognized_arguments(parser: argparse.ArgumentParser, extras: list[str]) -> str:
+    """The message for arguments that ``parser`` (the command that was given) does not know:
+    ``"unrecognized arguments: --seeed 3; did you mean --seed?"`` for the closest option of
+    that command."""
+    import difflib
+
+    text = f"unrecognized arguments: {' '.join(extras)}"
+    options = [s for a in parser._actions for s in a.option_strings if s.startswith("--")]
+    for extra in extras:
+        if extra.startswith("--"):
+            close = difflib.get_close_matches(extra.split("=", 1)[0], options, n=1, cutoff=0.6)
+            if close:
+                return f"{text}; did you mean {close[0]}?"
+    return text
 
 
 def add_command(
@@ -87,9 +112,11 @@ def add_command(
     with the table of exit statuses (:data:`EXIT_STATUS_HELP`) unless it states them."""
     if "Exit status:" not in epilog:
         epilog = f"{epilog}\n{EXIT_STATUS_HELP}"
-    return subparsers.add_parser(
+    parser = subparsers.add_parser(
         name, help=help, description=description, epilog=epilog, formatter_class=Formatter
     )
+    parser.set_defaults(command_parser=parser)  # the innermost command's wins (main)
+    return parser
 
 
 def add_actions(parser: argparse.ArgumentParser, dest: str) -> Any:
@@ -272,4 +299,5 @@ __all__ = [
     "progress_enabled",
     "stop_on_signals",
     "target_of",
+    "unrecognized_arguments",
 ]

@@ -84,7 +84,9 @@ def simulate(
     fill_timeout
         Filling longer than this [s] ends the run (a mold that never fills).
     progress
-        Called as ``progress(k, k_max)`` every 100 cycles.
+        Called as ``progress(k, total)`` every 100 cycles (``total``:
+        :func:`~immhil.control.references.progress_total`), and once at the end as
+        ``progress(n, n)`` with the cycles that ran.
     """
     plant = plant or machine
     T_s = plant.drive.T_s
@@ -119,6 +121,8 @@ def simulate(
         if ph is Phase.DONE:
             break
     n = rec.n
+    if progress is not None:  # the last count: a bar closes at the cycles that ran
+        progress(n, n)
     cols = rec.columns()
     metrics = run_metrics(cols, machine, scenario, T_s)
     metrics.update(

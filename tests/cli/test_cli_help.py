@@ -51,3 +51,52 @@ def test_python_m_immhil_cli_help():
     )
     assert r.returncode == 0, r.stderr
     assert r.stdout.startswith("usage: immhil ") and "COMMAND" in r.stdout
+
+
+def _parser_of(command: tuple[str, ...]) -> argparse.ArgumentParser:
+    parser = build_parser()
+    for name in command:
+        sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+        parser = sub.choices[name]
+    return parser
+
+
+@pytest.mark.parametrize("command", COMMANDS, ids=lambda c: " ".join(c) or "immhil")
+def test_every_option_states_its_default_at_most_once(command):
+    """``(default: 1) (default: 1)`` and ``(default: the scenario's mold) (default: None)``
+    were in ``--help``: a help that says its default gets none appended, None is never
+    shown."""
+    parser = _parser_of(command)
+    formatter = parser._get_formatter()
+    for action in parser._actions:
+        if not action.help or action.help == argparse.SUPPRESS:
+            continue
+        text = formatter._expand_help(action)
+        assert "(default: None)" not in text, (action.dest, text)
+        assert text.count("(default") <= 1, (action.dest, text)
+
+
+@pytest.mark.parametrize(
+    ("args", "usage", "suggestion"),
+    [
+        (["sim", "--seeed", "3"], "usage: immhil sim ", "did you mean --seed?"),
+        (["run", "--lokstep"], "usage: immhil run ", "did you mean --lockstep?"),
+        (["params", "check", "--mashine", "x"], "usage: immhil params check ",
+         "did you mean --machine?"),
+        (["report", "a", "b"], "usage: immhil report ", None),
+    ],
+)  # fmt: skip
+def test_a_mistyped_option_gets_its_command_usage_and_a_suggestion(
+    args, usage, suggestion, capsys
+):
+    with pytest.raises(SystemExit) as exc:
+        main(args)
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert err.startswith(usage), err  # not the top-level usage, which names no option
+    (line,) = [ln for ln in err.splitlines() if "error:" in ln]
+    assert "unrecognized arguments: " in line
+    if suggestion:
+        assert line.endswith(suggestion)
+    else:
+        assert "did you mean" not in line

@@ -143,4 +143,5 @@ def test_progress_totals_are_the_nominal_cycles_until_a_run_takes_longer():
     n = res.metrics["cycles"]
     assert abs(n - expected) < 0.05 * expected and expected < k_max / 2
     assert all(total == expected for k, total in seen if k < expected)
-    assert all(k < total <= n + 1 for k, total in seen if k >= expected)  # no jump to k_max
+    assert all(k < total <= n + 1 for k, total in seen[:-1] if k >= expected)  # no jump
+    assert seen[-1] == (n, n)  # the bar closes at the cycles that ran (it said 2700/2700)
