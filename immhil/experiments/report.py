@@ -770,11 +770,11 @@ def console_lines(res: dict) -> list[str]:
         lines += [f"  {line}" for line in phase_lines(res["metrics"])]
     n = q["cycles"]
     if q["mode"] != "simulation" and n:
-        rt = (
-            f"  real time: deadline misses {_per_1e4(q['deadline_misses'], n)}, held cycles "
-            f"{_per_1e4(q['held_cycles'], n)}"
+        rt = (  # the mode as it was ("real time:" stood before a lockstep run's counts too)
+            f"  {q['mode'] or 'mode not recorded'}: deadline misses "
+            f"{_per_1e4(q['deadline_misses'], n)}, held cycles {_per_1e4(q['held_cycles'], n)}"
         )
-        if "rx_latency_p99_us" in q:
+        if "rx_latency_p99_us" in q and q["mode"] != "lockstep HIL":  # lockstep waits
             rt += f", receive latency p99 {_fmt_us(q['rx_latency_p99_us'])}"
         lines.append(rt)
     if q["events"]:

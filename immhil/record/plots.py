@@ -80,9 +80,17 @@ def run_title(
     mode: str | None = None,
 ) -> str:
     """``"form-injection / plate, MPC, lockstep HIL"``: what a run's plot title says; a
-    piece its logs do not hold is named as missing, not left out."""
+    piece its logs do not hold is named as missing, not left out. A gateway run (``mode``
+    ``... HIL``) without a mold is ``immhil run``'s: the mold is the plant's (the fake
+    inverter's, or the machine's), which the gateway cannot know, so the title says that,
+    not that a record lost it."""
     head = scenario or "scenario not recorded"
-    head += f" / {mold}" if mold else " (mold not recorded)"
+    if mold:
+        head += f" / {mold}"
+    elif mode is not None and mode.endswith("HIL"):
+        head += " (mold: the plant's, not known to the gateway)"
+    else:
+        head += " (mold not recorded)"
     parts = [head, controller_name(controller)]
     if mode:
         parts.append(mode)

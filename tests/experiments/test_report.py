@@ -163,6 +163,21 @@ def test_report_shows_mode_misses_held_cycles_and_latency(tmp_path):
     assert f"p99 {p99:.0f} us" in md and "setpoints_sha256" in md
     assert res["verdict"].startswith("COMPLETE") and res["outcome"] == "complete"
     assert res["title"] == "form-injection / plate, MPC, real-time HIL"
+    assert f"  real-time HIL: deadline misses 4 (200.0 per 10^4 cycles), held cycles 2 " \
+        f"(100.0 per 10^4 cycles), receive latency p99 {p99:.0f} us" in console_lines(res)
+
+
+def test_the_console_names_a_lockstep_run_lockstep(tmp_path):
+    """``real time: deadline misses 0 ..., receive latency p99 15704 us`` for a lockstep run:
+    the mode as it ran, and no receive latency (lockstep waits for every frame)."""
+    d = _run_dir(tmp_path, "ls", 100)
+    _metrics_json(d, cycles=100, mode="lockstep", mold=None, safety={"held_cycles": 0})
+    res = build_report(d, machine=MACHINE)
+    assert res["title"].startswith("form-injection (mold: the plant's, not known to the gateway)")
+    lines = console_lines(res)
+    quality = [ln for ln in lines if "deadline misses" in ln]
+    assert quality == ["  lockstep HIL: deadline misses 0 (0.0 per 10^4 cycles), held cycles 0 "
+                       "(0.0 per 10^4 cycles)"]  # fmt: skip
 
 
 def test_without_metrics_the_record_gives_mode_and_held_cycles(tmp_path):
@@ -235,6 +250,10 @@ def test_titles_and_legends_name_what_ran():
     )
     assert run_title(None, None, None) == (
         "scenario not recorded (mold not recorded), controller not recorded"
+    )
+    # immhil run: the gateway never knows the plant's mold ("mold not recorded" every time)
+    assert run_title("form-injection", None, "mpc", "lockstep HIL") == (
+        "form-injection (mold: the plant's, not known to the gateway), MPC, lockstep HIL"
     )
     assert any("state of the art" in g for g in _glossary("SOA: molds", ["a / b"]))
     assert _glossary("form injection", ["x / plate"]) == []
