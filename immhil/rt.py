@@ -131,6 +131,20 @@ class Placement:
             text += " -- " + "; ".join(self.notes)
         return text
 
+    def gateway_line(self) -> str:
+        """The one line of a command that runs the gateway alone (``immhil run``: the drive,
+        a fake inverter or a real one, is another process it did not start): where its loop
+        runs, the CPU it leaves to a fake inverter on this machine, and the notes about the
+        loop; nothing that says a fake inverter runs."""
+        text = f"real time: gateway loop {self.gateway.describe()}"
+        inv = self.inverter
+        if inv.poll and inv.cpu is not None and inv.cpu != self.gateway.cpu:
+            text += f"; CPU {inv.cpu} left to a fake inverter on this machine, if one runs"
+        notes = [n for n in self.notes if "fake inverter" not in n]
+        if notes:
+            text += " -- " + "; ".join(notes)
+        return text
+
 
 def cpu_or_any(value: str) -> int:
     """argparse type of a ``--cpu`` that may be ``any`` (:data:`ANY_CPU`: not pinned)."""

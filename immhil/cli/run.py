@@ -130,7 +130,7 @@ def gateway_placement(
         )
     except ValueError as err:
         raise ConfigError(str(err)) from None
-    out.text(placement.line())
+    out.text(placement.gateway_line())  # the drive's process is not this command's
     return placement
 
 

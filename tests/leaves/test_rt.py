@@ -209,7 +209,18 @@ def test_run_default_passes_the_decision_to_the_loop_thread():
     out = _Out()
     placement = gateway_placement(_run_args(), out, TWO)
     assert placement == decide(TWO)  # LoopOptions.placement: the loop's rt.realtime() applies it
-    assert out.lines == [decide(TWO).line()]
+    # immhil run starts no fake inverter: its line says none runs (issue 28)
+    assert out.lines == [
+        "real time: gateway loop on CPU 1 (SCHED_FIFO 50); CPU 0 left to a fake inverter on "
+        "this machine, if one runs"
+    ]
+
+
+def test_the_gateway_line_names_the_loop_and_its_own_notes_only():
+    assert decide(ONE).gateway_line() == "real time: gateway loop on CPU 3 (SCHED_FIFO 50)"
+    line = decide(TWO_NO_FIFO).gateway_line()
+    assert line.startswith("real time: gateway loop on CPU 1 (SCHED_OTHER, 1 ns timer slack)")
+    assert "gateway loop: SCHED_FIFO not permitted" in line and "fake inverter:" not in line
 
 
 def test_run_lockstep_and_no_realtime_place_nothing():
