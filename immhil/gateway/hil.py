@@ -7,6 +7,7 @@ it and makes sure it ends on every exit path.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import signal
@@ -27,6 +28,39 @@ if TYPE_CHECKING:
     from immhil.control.controller import Controller
 
 log = logging.getLogger(__name__)
+
+
+_PR_SET_PDEATHSIG = 1
+"""prctl(2) option: the signal a process gets when the thread that started it ends."""
+
+
+def _child_setup() -> Callable[[], None]:
+    """The ``preexec_fn`` of the fake inverter child: the default scheduling on every CPU
+    (:func:`immhil.rt.normal_scheduling`), and SIGTERM when its parent dies.
+
+    The child runs in a process group of its own, so that a terminal's Ctrl-C (SIGINT to the
+    foreground group) reaches the gateway alone: the gateway ramps the cycle down, switches
+    the drive's power stage off by SDO and then stops the child (:meth:`FakeInverterProcess.
+    stop`). In the gateway's group the child stopped on the same Ctrl-C while the gateway
+    still talked to it: ``could not switch the drive's power stage off ... No SDO response``
+    ended every interrupted demo, which reads as a real fault (issue 28). Out of the group a
+    terminal's SIGHUP or SIGQUIT no longer reaches it either; the parent-death signal (Linux
+    ``prctl(PR_SET_PDEATHSIG)``; the thread that starts the child must outlive it, as the main
+    thread of every command does) stops it when its parent dies, however it dies. libc is
+    looked up here, in the parent: after a fork only plain calls are safe."""
+    prctl = None
+    with contextlib.suppress(OSError, AttributeError):
+        import ctypes
+
+        prctl = ctypes.CDLL(None, use_errno=True).prctl
+    sigterm = int(signal.SIGTERM)
+
+    def setup() -> None:
+        normal_scheduling()
+        if prctl is not None:
+            prctl(_PR_SET_PDEATHSIG, sigterm, 0, 0, 0)
+
+    return setup
 
 
 class FakeInverterProcess:
@@ -106,7 +140,8 @@ class FakeInverterProcess:
     def __enter__(self) -> FakeInverterProcess:
         self.proc = subprocess.Popen(
             self.cmd,
-            preexec_fn=normal_scheduling,  # not the parent's SCHED_FIFO / CPU pinning
+            preexec_fn=_child_setup(),  # not the parent's scheduling; ends with the parent
+            process_group=0,  # a terminal's Ctrl-C reaches the gateway alone (_child_setup)
             stdin=subprocess.DEVNULL,
             stdout=subprocess.PIPE,
             stderr=subprocess.PIPE,

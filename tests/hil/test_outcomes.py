@@ -227,6 +227,65 @@ def test_an_interrupted_demo_says_its_results_are_partial(tmp_path, sigs, status
     assert "PARTIAL: the demo was interrupted" in (out / "report.md").read_text()
 
 
+def test_ctrl_c_in_a_terminal_reaches_the_demo_alone(tmp_path):
+    """A terminal's Ctrl-C signals the whole foreground process group: the fake inverter
+    child stopped too, while the demo still switched the drive off by SDO ("could not switch
+    the drive's power stage off ... No SDO response", a fault that was none). The child has a
+    group of its own: the demo ramps down, switches the drive off (ready to switch on), then
+    stops the child (SIGTERM, 143)."""
+    out = tmp_path / "demo"
+    p = subprocess.Popen(
+        [sys.executable, "-m", "immhil", "demo", "--out", str(out)],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
+    )  # fmt: skip
+    deadline = time.monotonic() + 180
+    csv = out / "form-injection" / "cycles.csv"
+    while time.monotonic() < deadline and p.poll() is None:
+        if csv.exists() and csv.read_text().count("\n") > 200:
+            break
+        time.sleep(0.05)
+    os.killpg(p.pid, signal.SIGINT)  # as the terminal sends it
+    stdout, stderr = p.communicate(timeout=120)
+    assert p.returncode == 130, stderr
+    assert "could not switch" not in stderr and "ERROR" not in stderr, stderr[-2000:]
+    m = json.loads((out / "form-injection" / "metrics.json").read_text())
+    assert m["stop_reason"] == "signal" and m["fake_inverter_exit"] == 143
+    from immhil.bus.cia402 import DriveState, state_from_statusword
+
+    last = (out / "form-injection" / "plant.csv").read_text().strip().splitlines()[-1]
+    assert last.endswith(",exit")
+    statusword = int(last.split(",")[4])  # cycle, k, t_s, sync_counter, statusword, ...
+    assert state_from_statusword(statusword) is DriveState.READY_TO_SWITCH_ON
+
+
+def test_the_fake_inverter_child_ends_with_its_parent(tmp_path):
+    """Out of the gateway's process group, the child still ends when its parent dies, even
+    by SIGKILL (the parent-death signal: SIGTERM)."""
+    code = (
+        "import sys, time\n"
+        "from immhil.gateway.hil import FakeInverterProcess\n"
+        f"f = FakeInverterProcess('local', 'default', 'plate', channel={str(tmp_path)!r})\n"
+        "f.__enter__(); print(f.proc.pid, flush=True); time.sleep(600)\n"
+    )
+    parent = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+    child = int(parent.stdout.readline())
+    assert os.getpgid(child) == child != os.getpgid(parent.pid)  # a group of its own
+    parent.kill()
+    parent.wait()
+    deadline = time.monotonic() + 60
+    alive = True
+    while alive and time.monotonic() < deadline:
+        try:
+            with open(f"/proc/{child}/stat") as f:
+                alive = f.read().split(")")[-1].split()[0] != "Z"  # a zombie has exited
+        except FileNotFoundError:
+            alive = False
+        time.sleep(0.1)
+    if alive:
+        os.kill(child, signal.SIGKILL)
+    assert not alive, "the fake inverter outlived its parent"
+
+
 def test_the_readmes_fault_example_gives_what_it_promises(tmp_path):
     """README: fake inverter with --faults tpdo-loss, lockstep run -> SAFE STOP in cycle 310."""
     readme = (Path(__file__).parents[2] / "README.md").read_text()
