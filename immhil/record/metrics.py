@@ -152,7 +152,11 @@ def compute_metrics(
         d = machine.drive
         dn = np.diff(n_p) / T_s
         extra["n_p_limit_violation_rpm"] = _pos(np.abs(n_p) - d.n_max) / RPM
-        extra["dn_p_limit_violation_rpm_s"] = max(_pos(dn - d.dn_max), _pos(d.dn_min - dn)) / RPM
+        # dn_min..dn_max bound the drive's ramped speed REFERENCE (servo.py, 0x2201), which the
+        # gateway does not see; the measured speed's rate is its speed loop's, which catches up
+        # its ramp faster than the ramp (docs/mpc.md, "The drive's ramp and the measured
+        # acceleration"): how far beyond, not a limit broken.
+        extra["dn_p_beyond_ramp_rpm_s"] = max(_pos(dn - d.dn_max), _pos(d.dn_min - dn)) / RPM
         if tau_el is not None:
             extra["tau_el_limit_violation_Nm"] = _pos(np.abs(tau_el) - d.tau_max)
     out["extra"] = extra
@@ -237,17 +241,28 @@ def phase_lines(m: dict) -> list[str]:
 
 def limit_line(extra: dict) -> str | None:
     """The drive limits the measured signals went beyond, in one line (None without the
-    limit checks): ``n_p`` over ``n_max``, ``dn_p/dt`` outside ``dn_min..dn_max`` (the
-    difference of the measured speed over one cycle), ``tau_el`` over ``tau_max``."""
+    limit checks): ``n_p`` over ``n_max``, ``tau_el`` over ``tau_max``; then how far the
+    measured acceleration (the difference of the measured speed over one cycle) went beyond
+    the drive's ramp ``dn_min..dn_max``, which bounds the drive's speed reference, not its
+    speed: the speed loop catching up its ramp, said as such (it was "dn_p/dt outside its
+    limits by 6760 rpm/s" on every clean run)."""
     keys = (
         ("n_p_limit_violation_rpm", "|n_p| over n_max by {:.0f} rpm"),
-        ("dn_p_limit_violation_rpm_s", "dn_p/dt outside its limits by {:.0f} rpm/s"),
         ("tau_el_limit_violation_Nm", "|tau_el| over tau_max by {:.1f} Nm"),
     )
     have = [(extra[k], text) for k, text in keys if extra.get(k) is not None]
     if not have:
         return None
     over = [text.format(v) for v, text in have if v > 0]
-    if not over:
-        return "drive limits: measured speed, acceleration and torque within them"
-    return "drive limits (measured): " + ", ".join(over)
+    line = (
+        "drive limits (measured): " + ", ".join(over)
+        if over
+        else "drive limits: measured speed and torque within them"
+    )
+    ramp = extra.get("dn_p_beyond_ramp_rpm_s")
+    if ramp:
+        line += (
+            f"; the speed loop accelerated the pump up to {ramp:.0f} rpm/s beyond the "
+            "drive's ramp, catching up its reference"
+        )
+    return line

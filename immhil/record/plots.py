@@ -13,8 +13,9 @@ How to read them (docs/results/README.md says the same):
   ``v_s^d(x_s)`` during filling, ``p_h^d(t)`` during packing, the setpoint ``n_p^d`` the
   gateway sent (steps); red dotted lines and red bands are limits: ``p_h^max`` during filling,
   ``v_s^d(x_s)`` during packing (the screw must not be faster than it: Tab. II's "max v_s <
-  v_s^d in packing"), the speed and torque limits; orange bands: the pump at its
-  acceleration limit;
+  v_s^d in packing"), the speed and torque limits; orange bands: the pump accelerating at
+  the drive's ramp rate ``dn_min``/``dn_max`` or beyond (the ramp bounds the drive's speed
+  reference; its speed loop catches up faster);
 * where the run has the plant's true states (the offline simulation, or the fake inverter's
   record of a HIL run) they are the solid line, "plant", and what the gateway received is
   the thin line;
@@ -382,7 +383,7 @@ def _pressure_panel(ax, cols, fill: np.ndarray, pack: np.ndarray) -> None:
 
 def _pump_panel(ax, cols: dict[str, np.ndarray], d: DriveParams) -> None:
     """Pump speed: the measured speed solid, the setpoint sent black dashed steps, the
-    speed limits as red bands and the cycles at the acceleration limit in orange."""
+    speed limits as red bands and the cycles at the ramp's rate or beyond in orange."""
     t = cols["t"]
     ax.plot(t, cols["n_p"] / RPM, color="C0", lw=1.3, label="n_p (measured by the drive)")
     if _has(cols, "n_p_d"):
@@ -397,7 +398,7 @@ def _pump_panel(ax, cols: dict[str, np.ndarray], d: DriveParams) -> None:
     if at_acc.any():
         ax.fill_between(
             t, -1.15 * lim, 1.15 * lim, where=at_acc, color="orange", alpha=0.25, lw=0,
-            label="at the acceleration limit",
+            label="accelerating at the drive's ramp rate or beyond",
         )  # fmt: skip
     ax.set_ylabel("pump speed [rpm]")
 

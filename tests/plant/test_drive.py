@@ -63,6 +63,31 @@ def test_reference_ramp_respects_asymmetric_slew_limits(machine):
     assert d.dn_max != -d.dn_min  # the default machine's limits are asymmetric
 
 
+def test_the_speed_loop_catches_up_its_ramp_faster_than_the_ramp(machine):
+    """dn_min..dn_max bound the ramped reference; the speed follows through the PI, lags at
+    the start of a ramp and then accelerates beyond the ramp's rate to catch up (6760 rpm/s
+    beyond it in the form-injection cycle, docs/mpc.md): the metrics report that as the
+    speed loop's, not as a drive limit broken (issue 28)."""
+    from immhil.record.metrics import compute_metrics, limit_line
+
+    d = machine.drive
+    u = unit(machine, mold="melt-cushion", delay_cycles=0)  # closed nozzle: the screw stays
+    out = run(u, [-1000 * RPM] * 60)
+    n_p, n_ref = out[:, 2], out[:, 4]
+    assert (np.diff(n_ref) / d.T_s).min() >= d.dn_min * (1 + 1e-9)  # the ramp keeps its limit
+    beyond = (d.dn_min - (np.diff(n_p) / d.T_s).min()) / RPM
+    assert beyond > 100.0  # the speed goes beyond it while it catches up
+    n = n_p.size
+    m = compute_metrics(
+        T_s=d.T_s, phase=np.zeros(n, int), x_s=out[:, 0], p_h=out[:, 1], v_d=np.zeros(n),
+        p_d=np.zeros(n), p_limit=1e9, n_p=n_p, tau_el=out[:, 3], machine=machine,
+    )  # fmt: skip
+    assert m["extra"]["dn_p_beyond_ramp_rpm_s"] == pytest.approx(beyond)
+    line = limit_line(m["extra"])
+    assert line.startswith("drive limits: measured speed and torque within them; the speed loop")
+    assert "outside its limits" not in line
+
+
 def test_speed_reference_clamped_to_n_max(machine):
     u = unit(machine, delay_cycles=0)
     out = run(u, [-3.0 * machine.drive.n_max] * 300)

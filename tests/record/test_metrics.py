@@ -122,7 +122,13 @@ def test_a_phase_that_never_ran_has_no_metrics_not_zeros():
 
 def test_limit_line_names_only_the_limits_that_were_exceeded():
     assert limit_line({}) is None
-    ok = {"n_p_limit_violation_rpm": 0.0, "dn_p_limit_violation_rpm_s": 0.0}
-    assert limit_line(ok) == "drive limits: measured speed, acceleration and torque within them"
-    bad = dict(ok, dn_p_limit_violation_rpm_s=6760.0, tau_el_limit_violation_Nm=0.0)
-    assert limit_line(bad) == "drive limits (measured): dn_p/dt outside its limits by 6760 rpm/s"
+    ok = {"n_p_limit_violation_rpm": 0.0, "dn_p_beyond_ramp_rpm_s": 0.0}
+    assert limit_line(ok) == "drive limits: measured speed and torque within them"
+    # the speed loop catching up its ramp (every clean run): said as such, no limit broken
+    ramp = dict(ok, dn_p_beyond_ramp_rpm_s=6760.0, tau_el_limit_violation_Nm=0.0)
+    assert limit_line(ramp) == (
+        "drive limits: measured speed and torque within them; the speed loop accelerated the "
+        "pump up to 6760 rpm/s beyond the drive's ramp, catching up its reference"
+    )
+    bad = dict(ok, n_p_limit_violation_rpm=12.0)
+    assert limit_line(bad) == "drive limits (measured): |n_p| over n_max by 12 rpm"
