@@ -20,8 +20,10 @@ How to read them (docs/results/README.md says the same):
   record of a HIL run) they are the solid line, "plant", and what the gateway received is
   the thin line;
 * purple ticks at the bottom of each panel are held cycles (no valid measurement arrived, the
-  last one was held and the controller predicted); a red line is the safe stop, a grey one the
-  end of a record that was cut.
+  last one was held and the controller predicted); the velocity from the received position
+  and the acceleration band interpolate over them, as the metrics do (differenced, a held
+  position made spikes that looked real); a red line is the safe stop, a grey one the end of
+  a record that was cut.
 """
 
 from __future__ import annotations
@@ -32,7 +34,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from immhil.record.metrics import screw_velocity
+from immhil.record.metrics import interpolate_held, screw_velocity
 from immhil.units import BAR, CM3, MM, RPM
 
 if TYPE_CHECKING:
@@ -341,16 +343,33 @@ def plot_run(
     return _save(plt, fig, path)
 
 
+def _held(cols: dict[str, np.ndarray]) -> np.ndarray:
+    """True for the held cycles of a record (``fresh == 0``), False for all without ``fresh``."""
+    fresh = cols.get("fresh")
+    n = cols["t"].size
+    return np.zeros(n, bool) if fresh is None or fresh.size != n else np.asarray(fresh) == 0
+
+
+def _received_velocity(cols: dict[str, np.ndarray], T_s: float) -> np.ndarray:
+    """The screw velocity from the received position with the held cycles interpolated
+    (:func:`~immhil.record.metrics.interpolate_held`, as the metrics do): a held position
+    repeated and then the jump to the next valid one differenced into spikes down to
+    -105 mm/s that looked real (issue 28). The held cycles are marked in every panel."""
+    return screw_velocity(interpolate_held(cols)["x_s"], T_s)
+
+
 def _velocity_panel(ax, cols, T_s: float, fill: np.ndarray, pack: np.ndarray) -> None:
-    """Screw velocity: plant truth solid, from the received position thin; v_s^d as the
-    reference in filling and as the speed limit in packing."""
+    """Screw velocity: plant truth solid, from the received position thin (held cycles
+    interpolated); v_s^d as the reference in filling and as the speed limit in packing."""
     t = cols["t"]
     truth = _has(cols, "v_s_true")
     if truth:  # over the noisy differentiated velocity, so that both show
         ax.plot(t, cols["v_s_true"] / MM, color="C0", lw=1.3, zorder=3, label="v_s (plant)")
+    label = "v_s (from the received x_s"
+    label += ", held cycles interpolated)" if _held(cols).any() else ")"
     ax.plot(
-        t, screw_velocity(cols["x_s"], T_s) / MM, color="C1" if truth else "C0",
-        lw=0.7 if truth else 1.0, alpha=0.85, label="v_s (from the received x_s)",
+        t, _received_velocity(cols, T_s) / MM, color="C1" if truth else "C0",
+        lw=0.7 if truth else 1.0, alpha=0.85, label=label,
     )  # fmt: skip
     if _has(cols, "v_d"):
         v_d = cols["v_d"] / MM
@@ -393,7 +412,8 @@ def _pump_panel(ax, cols: dict[str, np.ndarray], d: DriveParams) -> None:
     ax.axhspan(lim, 1.15 * lim, color=STOP_COLOR, alpha=0.12)
     ax.axhspan(-1.15 * lim, -lim, color=STOP_COLOR, alpha=0.12, label="beyond the speed limit")
     # np.gradient needs two samples: a record cut after its first cycle has no acceleration
-    dn = np.gradient(cols["n_p"], d.T_s) if t.size >= 2 else np.zeros(t.size)
+    n_p = interpolate_held(cols)["n_p"]  # a held speed and its jump are no acceleration
+    dn = np.gradient(n_p, d.T_s) if t.size >= 2 else np.zeros(t.size)
     at_acc = (dn <= 0.95 * d.dn_min) | (dn >= 0.95 * d.dn_max)
     if at_acc.any():
         ax.fill_between(
@@ -467,7 +487,7 @@ def plot_compare(
         t = c["t"]
         t_end = max(t_end, float(t[-1]))
         fill, pack = c["phase"] == 0, c["phase"] == 1
-        v = c["v_s_true"] if _has(c, "v_s_true") else screw_velocity(c["x_s"], machine.drive.T_s)
+        v = c["v_s_true"] if _has(c, "v_s_true") else _received_velocity(c, machine.drive.T_s)
         ax[0].plot(t, v / MM, color=color, label=label, lw=1.3)
         ax[0].plot(t, _only(fill, c["v_d"]) / MM, "--", color=rc, **ref)
         ax[0].plot(t, _only(pack, c["v_d"]) / MM, ":", color=rc, **ref)

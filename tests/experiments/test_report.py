@@ -282,3 +282,20 @@ def test_compare_writes_metrics_json(tmp_path, capsys):
     assert str(out / "metrics.json") in printed["files"]
     with pytest.raises(ConfigError, match="the output of immhil compare"):
         build_report(out, machine=MACHINE)
+
+
+def test_held_cycles_are_no_velocity_spikes_in_the_plots(tmp_path):
+    """A held position (the last valid one repeated) and the jump after it, differenced,
+    drew spikes (down to about -105 mm/s in real-time runs) that looked real: the plots
+    interpolate over held cycles as the metrics do, and mark them."""
+    from immhil.record.metrics import screw_velocity
+    from immhil.record.plots import _received_velocity, plot_run
+
+    cols = _record(80, held=(30, 31, 32, 33))
+    cols["x_s"][30:34] = cols["x_s"][29]  # what the gateway holds
+    raw = screw_velocity(cols["x_s"], T_S)
+    assert raw.min() < -80e-3  # the spike: the 50 mm/s screw seen at 100 mm/s
+    v = _received_velocity(cols, T_S)
+    assert v[2:-2] == pytest.approx(-50e-3)  # 5e-5 m per cycle, held cycles included
+    out = plot_run(cols, MACHINE, "held", tmp_path / "held.png")
+    assert out.stat().st_size > 0
