@@ -7,7 +7,9 @@ Usage::
 Runs the paper's validation families with both controllers (``immhil experiments``: Figs. 7-13
 in simulation) and the Monte-Carlo sensitivity study of Sec. IV-C (``immhil montecarlo``) for
 form injection (Tab. I) and both melt cushions (Tab. II), and writes ``README.md`` with the
-tables, the validation suite's ``results.md`` and the plots beside it into ``--out``.
+tables, the validation suite's ``results.md`` and the plots beside it into ``--out``. Then
+``python tools/readme_results.py`` writes the README's results table from them
+(``tests/tools/test_readme_results.py`` fails until it does).
 """
 
 from __future__ import annotations
