@@ -100,3 +100,37 @@ def test_a_mistyped_option_gets_its_command_usage_and_a_suggestion(
         assert line.endswith(suggestion)
     else:
         assert "did you mean" not in line
+
+
+def test_demo_realtime_says_its_placement_first(capsys, monkeypatch, tmp_path):
+    """The README promises the placement line for ``immhil demo --realtime``: it is the
+    first line, before any test runs (here the run itself is replaced by an error)."""
+    import immhil.experiments.demo as demo
+    from immhil.errors import ConfigError
+
+    def no_run(*args, **kwargs):
+        raise ConfigError("not run in this test")
+
+    monkeypatch.setattr(demo, "run_demo", no_run)
+    assert main(["demo", "--realtime", "--out", str(tmp_path / "d")]) == 2
+    first = capsys.readouterr().out.splitlines()[0]
+    assert first.startswith("real time: fake inverter ") and "; gateway loop " in first
+
+
+def test_the_docs_give_the_exit_statuses_of_the_table():
+    """docs/faults.md said ``immhil run`` returns 0 on SIGINT: its line of statuses, the
+    README's and the design's table are those of EXIT_STATUS_HELP (130/143 for signals)."""
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[2]
+    faults = " ".join((root / "docs" / "faults.md").read_text().split())
+    assert (
+        "Exit status of `immhil run`: 0 cycle done, 1 cycle not completed, 2 usage or "
+        "configuration error, 3 safe stop, 4 bus or node not reachable"
+    ) in faults
+    assert "130/143 interrupted by SIGINT/SIGTERM" in faults
+    assert "ready to switch on, 130 / 143" in faults  # the SIGINT / SIGTERM row of the table
+    readme = " ".join((root / "README.md").read_text().split())
+    assert "130/143 interrupted by SIGINT/SIGTERM" in readme
+    design = (root / "docs" / "design.md").read_text()
+    assert "| 130 / 143 | interrupted by SIGINT / SIGTERM" in design
