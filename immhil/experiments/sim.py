@@ -134,6 +134,10 @@ def simulate(
             "deadline_misses": 0,
             "setpoints_sha256": gw.setpoints_sha256,
             "completed": bool(cols["phase"][-1] == PHASE_CODE[Phase.DONE]),
+            # as the gateway's metrics say it (EndReason): None, or why the cycle ended early
+            "stop_reason": None if cols["phase"][-1] == PHASE_CODE[Phase.DONE] else (
+                "fill_timeout" if cols["phase"][-1] == PHASE_CODE[Phase.FILL] else "cycle_limit"
+            ),
         }
     )
     return SimResult(cols, metrics, list(drive.latched_cycles))

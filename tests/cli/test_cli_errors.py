@@ -260,7 +260,8 @@ def test_sim_exits_1_when_the_cycle_does_not_complete(tmp_path):
     r = _cli("-q", "sim", "--scenario", str(path), "--controller", "soa", "--no-noise",
              "--json", cwd=tmp_path)  # fmt: skip
     assert r.returncode == 1, r.stderr[-2000:]
-    assert "the cycle did not complete" in r.stderr
+    assert "note: the cycle did not complete (fill_timeout)" in r.stderr
     import json
 
-    assert json.loads(r.stdout)["completed"] is False
+    m = json.loads(r.stdout)
+    assert m["completed"] is False and m["stop_reason"] == "fill_timeout"
