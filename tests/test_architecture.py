@@ -6,6 +6,7 @@
 * At most 12 top-level modules in ``immhil/``.
 * No function over 120 lines outside the numba kernels and the argparse tree.
 * Nothing in the repository cites a file outside it.
+* Configuration files are read in one place (``immhil.config.read_yaml``).
 * The package never imports ``tools`` (the benchmarks are not shipped), and the tools compute
   their statistics in one module, ``tools/stats.py``.
 """
@@ -329,3 +330,21 @@ def test_the_drive_is_stepped_by_sdo_in_two_modules_only():
     allowed = {"immhil/gateway/bringup.py", "immhil/gateway/session.py", "tools/bench_emulator.py"}
     assert places <= allowed, places
     assert "immhil/gateway/session.py" in places
+
+
+def test_yaml_files_are_read_in_one_place():
+    """Every configuration file is read by ``immhil.config.read_yaml`` (bounded: size, aliases
+    expanded, duplicate keys; issue 28): no other module of the package calls PyYAML's
+    loaders (the bus files had a ``yaml.safe_load`` of their own)."""
+    loaders = {"load", "safe_load", "load_all", "safe_load_all", "full_load", "unsafe_load"}
+    wrong = []
+    for path in _modules():
+        if path.relative_to(PKG).as_posix() == "config/schema.py":
+            continue
+        for node in ast.walk(ast.parse(path.read_text())):
+            if (
+                isinstance(node, ast.Attribute) and node.attr in loaders
+                and isinstance(node.value, ast.Name) and node.value.id == "yaml"
+            ):  # fmt: skip
+                wrong.append(f"{path.relative_to(ROOT)}:{node.lineno} yaml.{node.attr}")
+    assert not wrong, "use immhil.config.read_yaml:\n" + "\n".join(wrong)
