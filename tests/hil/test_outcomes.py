@@ -15,6 +15,7 @@ channel, and are interrupted, starved of their drive or left alone:
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -238,14 +239,18 @@ def test_ctrl_c_in_a_terminal_reaches_the_demo_alone(tmp_path):
         [sys.executable, "-m", "immhil", "demo", "--out", str(out)],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
     )  # fmt: skip
-    deadline = time.monotonic() + 180
-    csv = out / "form-injection" / "cycles.csv"
-    while time.monotonic() < deadline and p.poll() is None:
-        if csv.exists() and csv.read_text().count("\n") > 200:
-            break
-        time.sleep(0.05)
-    os.killpg(p.pid, signal.SIGINT)  # as the terminal sends it
-    stdout, stderr = p.communicate(timeout=120)
+    try:
+        deadline = time.monotonic() + 180
+        csv = out / "form-injection" / "cycles.csv"
+        while time.monotonic() < deadline and p.poll() is None:
+            if csv.exists() and csv.read_text().count("\n") > 200:
+                break
+            time.sleep(0.05)
+        os.killpg(p.pid, signal.SIGINT)  # as the terminal sends it
+        stdout, stderr = p.communicate(timeout=120)
+    finally:  # nothing of the group outlives a failed test
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(p.pid, signal.SIGKILL)
     assert p.returncode == 130, stderr
     assert "could not switch" not in stderr and "ERROR" not in stderr, stderr[-2000:]
     m = json.loads((out / "form-injection" / "metrics.json").read_text())
@@ -269,20 +274,26 @@ def test_the_fake_inverter_child_ends_with_its_parent(tmp_path):
     )
     parent = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
     child = int(parent.stdout.readline())
-    assert os.getpgid(child) == child != os.getpgid(parent.pid)  # a group of its own
-    parent.kill()
-    parent.wait()
-    deadline = time.monotonic() + 60
     alive = True
-    while alive and time.monotonic() < deadline:
-        try:
-            with open(f"/proc/{child}/stat") as f:
-                alive = f.read().split(")")[-1].split()[0] != "Z"  # a zombie has exited
-        except FileNotFoundError:
-            alive = False
-        time.sleep(0.1)
-    if alive:
-        os.kill(child, signal.SIGKILL)
+    try:
+        assert os.getpgid(child) == child != os.getpgid(parent.pid)  # a group of its own
+        parent.kill()
+        parent.wait()
+        deadline = time.monotonic() + 60
+        while alive and time.monotonic() < deadline:
+            try:
+                with open(f"/proc/{child}/stat") as f:
+                    alive = f.read().split(")")[-1].split()[0] != "Z"  # a zombie has exited
+            except FileNotFoundError:
+                alive = False
+            time.sleep(0.1)
+    finally:  # whatever failed, neither process outlives the test
+        if parent.poll() is None:
+            parent.kill()
+            parent.wait()
+        if alive:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(child, signal.SIGKILL)
     assert not alive, "the fake inverter outlived its parent"
 
 
