@@ -84,7 +84,9 @@ def simulate(
     fill_timeout
         Filling longer than this [s] ends the run (a mold that never fills).
     progress
-        Called as ``progress(k, k_max)`` every 100 cycles.
+        Called as ``progress(k, total)`` every 100 cycles (``total``:
+        :func:`~immhil.control.references.progress_total`), and once at the end as
+        ``progress(n, n)`` with the cycles that ran.
     """
     plant = plant or machine
     T_s = plant.drive.T_s
@@ -119,6 +121,8 @@ def simulate(
         if ph is Phase.DONE:
             break
     n = rec.n
+    if progress is not None:  # the last count: a bar closes at the cycles that ran
+        progress(n, n)
     cols = rec.columns()
     metrics = run_metrics(cols, machine, scenario, T_s)
     metrics.update(
@@ -130,6 +134,10 @@ def simulate(
             "deadline_misses": 0,
             "setpoints_sha256": gw.setpoints_sha256,
             "completed": bool(cols["phase"][-1] == PHASE_CODE[Phase.DONE]),
+            # as the gateway's metrics say it (EndReason): None, or why the cycle ended early
+            "stop_reason": None if cols["phase"][-1] == PHASE_CODE[Phase.DONE] else (
+                "fill_timeout" if cols["phase"][-1] == PHASE_CODE[Phase.FILL] else "cycle_limit"
+            ),
         }
     )
     return SimResult(cols, metrics, list(drive.latched_cycles))

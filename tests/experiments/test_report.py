@@ -163,6 +163,21 @@ def test_report_shows_mode_misses_held_cycles_and_latency(tmp_path):
     assert f"p99 {p99:.0f} us" in md and "setpoints_sha256" in md
     assert res["verdict"].startswith("COMPLETE") and res["outcome"] == "complete"
     assert res["title"] == "form-injection / plate, MPC, real-time HIL"
+    assert f"  real-time HIL: deadline misses 4 (200.0 per 10^4 cycles), held cycles 2 " \
+        f"(100.0 per 10^4 cycles), receive latency p99 {p99:.0f} us" in console_lines(res)
+
+
+def test_the_console_names_a_lockstep_run_lockstep(tmp_path):
+    """``real time: deadline misses 0 ..., receive latency p99 15704 us`` for a lockstep run:
+    the mode as it ran, and no receive latency (lockstep waits for every frame)."""
+    d = _run_dir(tmp_path, "ls", 100)
+    _metrics_json(d, cycles=100, mode="lockstep", mold=None, safety={"held_cycles": 0})
+    res = build_report(d, machine=MACHINE)
+    assert res["title"].startswith("form-injection (mold: the plant's, not known to the gateway)")
+    lines = console_lines(res)
+    quality = [ln for ln in lines if "deadline misses" in ln]
+    assert quality == ["  lockstep HIL: deadline misses 0 (0.0 per 10^4 cycles), held cycles 0 "
+                       "(0.0 per 10^4 cycles)"]  # fmt: skip
 
 
 def test_without_metrics_the_record_gives_mode_and_held_cycles(tmp_path):
@@ -236,6 +251,10 @@ def test_titles_and_legends_name_what_ran():
     assert run_title(None, None, None) == (
         "scenario not recorded (mold not recorded), controller not recorded"
     )
+    # immhil run: the gateway never knows the plant's mold ("mold not recorded" every time)
+    assert run_title("form-injection", None, "mpc", "lockstep HIL") == (
+        "form-injection (mold: the plant's, not known to the gateway), MPC, lockstep HIL"
+    )
     assert any("state of the art" in g for g in _glossary("SOA: molds", ["a / b"]))
     assert _glossary("form injection", ["x / plate"]) == []
     a, b = _record(80), _record(80, pack_from=70)
@@ -263,3 +282,20 @@ def test_compare_writes_metrics_json(tmp_path, capsys):
     assert str(out / "metrics.json") in printed["files"]
     with pytest.raises(ConfigError, match="the output of immhil compare"):
         build_report(out, machine=MACHINE)
+
+
+def test_held_cycles_are_no_velocity_spikes_in_the_plots(tmp_path):
+    """A held position (the last valid one repeated) and the jump after it, differenced,
+    drew spikes (down to about -105 mm/s in real-time runs) that looked real: the plots
+    interpolate over held cycles as the metrics do, and mark them."""
+    from immhil.record.metrics import screw_velocity
+    from immhil.record.plots import _received_velocity, plot_run
+
+    cols = _record(80, held=(30, 31, 32, 33))
+    cols["x_s"][30:34] = cols["x_s"][29]  # what the gateway holds
+    raw = screw_velocity(cols["x_s"], T_S)
+    assert raw.min() < -80e-3  # the spike: the 50 mm/s screw seen at 100 mm/s
+    v = _received_velocity(cols, T_S)
+    assert v[2:-2] == pytest.approx(-50e-3)  # 5e-5 m per cycle, held cycles included
+    out = plot_run(cols, MACHINE, "held", tmp_path / "held.png")
+    assert out.stat().st_size > 0
