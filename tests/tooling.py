@@ -1,13 +1,17 @@
-"""What the tests start as a process: python-can's own logger. (The tools under tools/ are a
-package: the tests import them as ``tools.<name>``, the repository root being on the path by
-pyproject's ``pythonpath``.)"""
+"""What the tests start as a process: python-can's own logger; and a small tmpfs for a full
+disk. (The tools under tools/ are a package: the tests import them as ``tools.<name>``, the
+repository root being on the path by pyproject's ``pythonpath``.)"""
 
 from __future__ import annotations
 
+import contextlib
 import signal
 import subprocess
 import sys
+from collections.abc import Iterator
 from pathlib import Path
+
+import pytest
 
 
 def _interruptible() -> None:
@@ -31,3 +35,25 @@ def start_can_logger(channel: str, path: Path | str, *extra: str) -> subprocess.
         p.kill()
         raise AssertionError(f"can.logger did not start: {line}{p.stderr.read()}")
     return p
+
+
+@contextlib.contextmanager
+def tmpfs(path: Path, size: str, *options: str) -> Iterator[Path]:
+    """A tmpfs of ``size`` mounted on ``path`` (skips the test where mounting is not
+    allowed); unmounted after."""
+    path.mkdir(parents=True, exist_ok=True)
+    opts = ",".join((f"size={size}", *options))
+    try:
+        r = subprocess.run(
+            ["mount", "-t", "tmpfs", "-o", opts, "tmpfs", str(path)],
+            capture_output=True, text=True, timeout=30,
+        )  # fmt: skip
+    except OSError as err:
+        pytest.skip(f"no mount here: {err}")
+    if r.returncode != 0:
+        pytest.skip(f"mount -t tmpfs not allowed here: {r.stderr.strip()}")
+    try:
+        yield path
+    finally:
+        if subprocess.run(["umount", str(path)], capture_output=True).returncode != 0:
+            subprocess.run(["umount", "-l", str(path)], capture_output=True)

@@ -28,7 +28,6 @@ Decisions where the issue leaves a gap:
 
 from __future__ import annotations
 
-import csv
 import enum
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -41,6 +40,7 @@ from immhil.bus.codec import (
     FrameCodec,
 )
 from immhil.config import FaultFrames, FaultKind, FaultPlan, FaultSignal, FaultSpec
+from immhil.emulator.csvlog import CsvLog
 from immhil.errors import FrameError
 from immhil.units import BAR, MM
 
@@ -128,12 +128,11 @@ class FaultInjector:
         self._late: list[tuple[int, int, bytes]] = []  # (due SYNC index, cob id, data)
         self._prev: list[bytes | None] = [None, None, None]
         self._log = None
-        self._writer = None
-        if log_path is not None:
-            self._log = Path(log_path).open("w", newline="")  # noqa: SIM115 - closed in close()
-            self._writer = csv.writer(self._log)
-            self._writer.writerow(["cycle", "sync", "counter", "t_s", "kind", "frames", "detail"])
-            self._log.flush()
+        if log_path is not None:  # every row flushed: the log survives a kill of the process
+            self._log = CsvLog(
+                log_path, ("cycle", "sync", "counter", "t_s", "kind", "frames", "detail"),
+                what="fault log",
+            )  # fmt: skip
         self.start_cycle(0)
 
     def start_cycle(self, cycle: int) -> None:
@@ -262,9 +261,9 @@ class FaultInjector:
 
     def _count(self, spec: FaultSpec, i: int, t: float, detail: str) -> None:
         self.counts[spec.kind.value] += 1
-        if self._writer is not None:
-            self._writer.writerow(
-                [
+        if self._log is not None:
+            self._log.row(
+                (
                     self._cycle,
                     i,
                     self._echo,
@@ -272,9 +271,8 @@ class FaultInjector:
                     spec.kind.value,
                     spec.frames.value,
                     detail,
-                ]
+                )
             )
-            self._log.flush()  # type: ignore[union-attr]
 
     @property
     def injected(self) -> int:

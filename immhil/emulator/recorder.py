@@ -17,17 +17,17 @@ the cycle, 1-based, the numbering of ``DriveEmulation.latched_cycles``; ``immhil
 ``k`` is this ``k - 1``; the SYNCs so far in the rows without SYNC), ``t_s`` the plant time
 since the cycle start; ``latched`` is 1 at the SYNC at which a new setpoint was latched, with
 its value and its setpoint counter 0x2011. The file is flushed every 100 rows and closed by
-:meth:`Recorder.close`.
+:meth:`Recorder.close`; a write that fails (a full disk) ends it with one error line and
+the drive runs on.
 """
 
 from __future__ import annotations
 
-import csv
 from collections.abc import Sequence
 from pathlib import Path
 
+from immhil.emulator.csvlog import CsvLog
 from immhil.emulator.cycles import InjectionCycles
-from immhil.errors import ConfigError
 from immhil.units import BAR, CM3, MM, RPM
 
 __all__ = ["EVENT_EXIT", "EVENT_STEP", "EVENT_SYNC", "RECORD_COLUMNS", "Recorder"]
@@ -62,19 +62,18 @@ class Recorder:
     Raises
     ------
     ConfigError
-        If the file cannot be opened.
+        If the file cannot be created. A write that fails later (a full disk) ends the
+        record with one error line; the drive runs on (:class:`~immhil.emulator.csvlog.CsvLog`).
     """
 
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
-        try:
-            self.path.parent.mkdir(parents=True, exist_ok=True)
-            self._file = self.path.open("w", newline="", encoding="utf-8")
-        except OSError as err:
-            raise ConfigError(f"cannot open the record file: {err}", file=str(path)) from err
-        self._writer = csv.writer(self._file)
-        self._writer.writerow(RECORD_COLUMNS)
-        self._rows = 0
+        self._csv = CsvLog(self.path, RECORD_COLUMNS, what="record", flush_rows=_FLUSH_ROWS)
+
+    @property
+    def failed(self) -> OSError | None:
+        """The write error that ended the record (a full disk), None while it is written."""
+        return self._csv.failed
 
     def record(
         self,
@@ -146,17 +145,12 @@ class Recorder:
         )  # fmt: skip
 
     def _row(self, values: Sequence[object]) -> None:
-        self._writer.writerow(values)
-        self._rows += 1
-        if self._rows % _FLUSH_ROWS == 0:
-            self._file.flush()
+        self._csv.row(values)
 
     def flush(self) -> None:
         """Write the buffered rows to the file."""
-        self._file.flush()
+        self._csv.flush()
 
     def close(self) -> None:
         """Flush and close the file (idempotent)."""
-        if not self._file.closed:
-            self._file.flush()
-            self._file.close()
+        self._csv.close()

@@ -163,8 +163,10 @@ def test_report_shows_mode_misses_held_cycles_and_latency(tmp_path):
     assert f"p99 {p99:.0f} us" in md and "setpoints_sha256" in md
     assert res["verdict"].startswith("COMPLETE") and res["outcome"] == "complete"
     assert res["title"] == "form-injection / plate, MPC, real-time HIL"
-    assert f"  real-time HIL: deadline misses 4 (200.0 per 10^4 cycles), held cycles 2 " \
+    assert (
+        f"  real-time HIL: deadline misses 4 (200.0 per 10^4 cycles), held cycles 2 "
         f"(100.0 per 10^4 cycles), receive latency p99 {p99:.0f} us" in console_lines(res)
+    )
 
 
 def test_the_console_names_a_lockstep_run_lockstep(tmp_path):

@@ -17,7 +17,6 @@ allowed; the injected ENOSPC runs everywhere.
 
 from __future__ import annotations
 
-import contextlib
 import errno
 import hashlib
 import json
@@ -25,14 +24,14 @@ import os
 import subprocess
 import sys
 import time
-from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+from tooling import tmpfs
 
 from immhil.errors import EXIT_OUTPUT, EXIT_USAGE
 from immhil.record.cycles import CyclesWriter
-from immhil.testing.hil import run_gateway
+from immhil.testing.hil import run_gateway, start_fake_inverter
 
 SCENARIO = "form-injection"
 
@@ -59,28 +58,6 @@ def _error_line(r: subprocess.CompletedProcess, status: int) -> str:
     lines = [ln for ln in r.stderr.splitlines() if "error:" in ln]
     assert len(lines) == 1, r.stderr
     return lines[0]
-
-
-@contextlib.contextmanager
-def _tmpfs(path: Path, size: str, *options: str) -> Iterator[Path]:
-    """A tmpfs of ``size`` mounted on ``path`` (skips the test where mounting is not
-    allowed); unmounted after."""
-    path.mkdir(parents=True, exist_ok=True)
-    opts = ",".join((f"size={size}", *options))
-    try:
-        r = subprocess.run(
-            ["mount", "-t", "tmpfs", "-o", opts, "tmpfs", str(path)],
-            capture_output=True, text=True, timeout=30,
-        )  # fmt: skip
-    except OSError as err:
-        pytest.skip(f"no mount here: {err}")
-    if r.returncode != 0:
-        pytest.skip(f"mount -t tmpfs not allowed here: {r.stderr.strip()}")
-    try:
-        yield path
-    finally:
-        if subprocess.run(["umount", str(path)], capture_output=True).returncode != 0:
-            subprocess.run(["umount", "-l", str(path)], capture_output=True)
 
 
 @pytest.fixture(scope="module")
@@ -157,7 +134,7 @@ def test_without_out_a_run_gets_a_new_directory_and_says_which(tmp_path):
 
 
 def test_not_enough_space_is_refused_before_bring_up(tmp_path):
-    with _tmpfs(tmp_path / "small", "2m") as disk:
+    with tmpfs(tmp_path / "small", "2m") as disk:
         chan = tmp_path / "can"  # no drive: reaching the bus would give 4
         chan.mkdir()
         out = disk / "run"
@@ -170,7 +147,7 @@ def test_not_enough_space_is_refused_before_bring_up(tmp_path):
 
 
 def test_a_read_only_out_is_one_line(tmp_path):
-    with _tmpfs(tmp_path / "ro", "1m", "ro") as disk:
+    with tmpfs(tmp_path / "ro", "1m", "ro") as disk:
         r = _immhil("run", "--bus", "local", "--lockstep", "--out", str(disk / "run"),
                     cwd=tmp_path)  # fmt: skip
         line = _error_line(r, EXIT_OUTPUT)
@@ -193,7 +170,7 @@ def _fill(disk: Path) -> int:
 @pytest.mark.slow
 def test_a_disk_that_fills_up_mid_run_ramps_down_and_says_so(fake_inverter, tmp_path):
     chan = fake_inverter(seed=0).channel
-    with _tmpfs(tmp_path / "disk", "12m") as disk:
+    with tmpfs(tmp_path / "disk", "12m") as disk:
         earlier = disk / "earlier"
         earlier.mkdir()
         (earlier / "metrics.json").write_text('{"completed": true}\n')
@@ -254,3 +231,22 @@ def test_an_injected_enospc_in_the_log_writer_ramps_down(fake_inverter, tmp_path
     assert m["shut_down"] == {"ending": "done", "state": "ready to switch on"}
     assert [e["kind"] for e in r.events][-1] == "stop:write_failed"
     assert os.path.getsize(out / ".immhil-run") < 200  # the reserve went to metrics.json
+
+
+def test_a_full_disk_under_the_fake_inverters_record_leaves_the_drive_running(tmp_path):
+    """The fake inverter writes its record of the plant where ``immhil demo`` puts it, in the
+    run directory: a disk that fills up ends the record with one line, and the drive runs on
+    (the run completes) instead of dying of the write error into a safe stop."""
+    with tmpfs(tmp_path / "small", "64k") as disk:
+        fake = start_fake_inverter(disk, mold="plate")
+        try:
+            r = run_gateway(fake, tmp_path / "run", scenario="form-injection")
+        finally:
+            status = fake.stop()
+        assert r.exit_status == 0 and r.completed, r.describe()
+        err = fake.process.stderr_text
+        assert status == 143 and "stopped by SIGTERM" in err, err[-2000:]  # its normal end
+        line = [ln for ln in err.splitlines() if "could not be written" in ln]
+        assert len(line) == 1 and "plant.csv" in line[0] and "the drive runs on" in line[0], err
+        rows = (disk / "plant.csv").read_text().splitlines()
+        assert 50 < len(rows) < 2761  # the rows before the disk was full are there
