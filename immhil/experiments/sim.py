@@ -135,7 +135,9 @@ def simulate(
             "setpoints_sha256": gw.setpoints_sha256,
             "completed": bool(cols["phase"][-1] == PHASE_CODE[Phase.DONE]),
             # as the gateway's metrics say it (EndReason): None, or why the cycle ended early
-            "stop_reason": None if cols["phase"][-1] == PHASE_CODE[Phase.DONE] else (
+            "stop_reason": None
+            if cols["phase"][-1] == PHASE_CODE[Phase.DONE]
+            else (
                 "fill_timeout" if cols["phase"][-1] == PHASE_CODE[Phase.FILL] else "cycle_limit"
             ),
         }
