@@ -34,8 +34,9 @@ def cmd_sensors_check(args: argparse.Namespace, out: Out) -> int:
         timeout=args.timeout,
     )
     out.text(
-        f"sensors at rest on {target.where()}, machine "
-        f"'{machine.name}', {res['stats'].get('syncs', 0)} SYNCs"
+        f"sensors at rest on {target.where()}, machine '{machine.name}', "
+        f"{res['stats'].get('syncs', 0)} SYNCs; drive node {target.drive_node} "
+        f"({target.eds('drive')}), sensor node {target.sensor_node} ({target.eds('sensor')})"
     )
     for it in res["items"]:
         out.text(f"  [{it.verdict.upper():>4}] {it.node:<7} {it.item:<17} {it.detail}")

@@ -9,7 +9,9 @@ the configured bit rate. Every item gets a verdict: ``ok``, ``warn`` or ``fail``
 
 from __future__ import annotations
 
+import contextlib
 import logging
+from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
@@ -29,13 +31,6 @@ if TYPE_CHECKING:
 log = logging.getLogger(__name__)
 
 OK, WARN, FAIL = "ok", "warn", "fail"
-
-# PDO mapping objects per node that the cyclic frames use: (name, mapping index)
-_PDOS = {
-    "drive": (("RPDO1", 0x1600), ("TPDO1", 0x1A00), ("TPDO2", 0x1A01)),
-    "sensor": (("TPDO1", 0x1A00),),
-}
-
 
 @dataclass(frozen=True)
 class CheckItem:
@@ -66,15 +61,85 @@ def cyclic_bus_load(codec: FrameCodec, bitrate: int, period_s: float) -> float:
     return sum(frame_bits(d) for d in dlcs) / period_s / bitrate
 
 
-def _eds_default(node: canopen.RemoteNode, index: int, sub: int) -> int:
-    """The default value of ``index:sub`` in the EDS of ``node``."""
+def _eds_mapping(node: canopen.RemoteNode, index: int) -> list[int]:
+    """The default mapping entries of the mapping object ``index`` in the EDS of ``node``."""
     obj = node.object_dictionary[index]
     if isinstance(obj, canopen.objectdictionary.ODVariable):
         raise ConfigError(f"EDS object 0x{index:04X} has no subindices")
-    default = obj[sub].default
-    if default is None:
-        raise ConfigError(f"EDS object 0x{index:04X}:{sub} has no default value")
-    return int(default)
+    out = []
+    for sub in range(0, int(obj[0].default or 0) + 1):
+        default = obj[sub].default
+        if default is None:
+            raise ConfigError(f"EDS object 0x{index:04X}:{sub} has no default value")
+        out.append(int(default))
+    return out[1:]
+
+
+def _gateway_mappings(target: Target) -> tuple[FrameCodec | None, str]:
+    """The codec of the mapping a bring-up writes into ``target``, or None and what the
+    target's EDS files lack (:func:`~immhil.gateway.bringup.missing_objects`)."""
+    from immhil.gateway.bringup import gateway_codec, missing_objects
+
+    missing = missing_objects(target.devices_dir, target.drive_node, target.sensor_node)
+    if missing:
+        return None, "; ".join(missing)
+    return gateway_codec(target.devices_dir, target.drive_node, target.sensor_node), ""
+
+
+def _mapping_item(
+    target: Target, name: str, node: canopen.RemoteNode, pdo: str, gateway: list[int] | None
+) -> CheckItem:
+    """The mapping of ``pdo`` read from ``node``: ok if it is the EDS default or the one a
+    bring-up writes (immhil's frames), else each difference to the EDS default."""
+    index = (0x1600 if pdo.startswith("RPDO") else 0x1A00) + int(pdo[4:]) - 1
+    eds = target.eds(name)
+    count = sdo_read(node, index, 0)
+    got = [sdo_read(node, index, sub) for sub in range(1, count + 1)]
+    want = _eds_mapping(node, index)
+    if got == want:
+        return CheckItem(name, f"{pdo} mapping", OK, f"as the default of {eds}")
+    if gateway is not None and got == gateway:
+        return CheckItem(
+            name, f"{pdo} mapping", OK, f"immhil's frames (a bring-up wrote them), not the "
+            f"default of {eds}",
+        )  # fmt: skip
+    diffs = [f"{count} entries, EDS {len(want)}"] if count != len(want) else []
+    diffs += [
+        f"sub {sub}: 0x{g:08X}, EDS 0x{w:08X}"
+        for sub, (g, w) in enumerate(zip(got, want, strict=False), 1)
+        if g != w
+    ]
+    return CheckItem(name, f"{pdo} mapping", FAIL, "; ".join(diffs) + f" ({eds})")
+
+
+def _node_items(
+    target: Target, name: str, node: canopen.RemoteNode, codec: FrameCodec | None
+) -> list[CheckItem]:
+    """Identity, device type, error register and the mapping of the gateway's PDOs."""
+    from immhil.gateway.bringup import FRAME_PDOS
+
+    ident = [sdo_read(node, 0x1018, s) for s in (1, 2, 3, 4)]
+    dtype = sdo_read(node, 0x1000)
+    items = [
+        CheckItem(
+            name,
+            "identity",
+            OK,
+            f"vendor 0x{ident[0]:08X}, product 0x{ident[1]:08X}, revision "
+            f"0x{ident[2]:08X}, serial {ident[3]}, device type 0x{dtype:08X}",
+        )
+    ]
+    err = sdo_read(node, 0x1001)
+    items.append(
+        CheckItem(name, "error register", OK if err == 0 else FAIL, f"0x1001 = 0x{err:02X}")
+    )
+    for frame, device, pdo in FRAME_PDOS:
+        if device != name:
+            continue
+        layout = None if codec is None else codec.layouts[frame].pdo
+        gateway = None if layout is None else list(layout.mapping)
+        items.append(_mapping_item(target, name, node, pdo, gateway))
+    return items
 
 
 def bus_check(
@@ -85,18 +150,31 @@ def bus_check(
 ) -> list[CheckItem]:
     """Check the nodes of ``target`` on its bus; returns one :class:`CheckItem` per finding.
 
-    A diagnosis, not a session: a node that does not answer is an item, not an error, and
-    nothing is written to any node (so there is nothing to shut down)."""
+    Whether the EDS files describe a drive immhil can run (CiA 402 cyclic synchronous
+    velocity: what they lack, in one item), then per node: does it answer, identity, error
+    register, and the mapping of the PDOs of the gateway's frames (ok: the EDS default or
+    the mapping a bring-up writes); and the bus load of the cyclic frames. A diagnosis, not a
+    session: a node that does not answer is an item, not an error, and nothing is written to
+    any node (so there is nothing to shut down)."""
     cfg, nodes = target.bus, target.nodes
-    eds = {name: target.eds(name) for name in nodes}
-    ddir = eds["drive"].parent
-    items: list[CheckItem] = []
+    codec, lacks = _gateway_mappings(target)
+    where = f"{target.eds('drive').parent}"
+    items: list[CheckItem] = [
+        CheckItem(
+            "drive",
+            "supported",
+            OK if codec is not None else FAIL,
+            f"{where}: CiA 402 cyclic synchronous velocity, immhil's frames map"
+            if codec is not None
+            else f"not a drive immhil can run: {where} lacks {lacks}",
+        )
+    ]
     bus = target.open()
     net = canopen.Network(bus)
     net.connect()
     try:
         for name, node_id in nodes.items():
-            node = canopen.RemoteNode(node_id, str(eds.get(name, eds["drive"])))
+            node = canopen.RemoteNode(node_id, str(target.eds(name)))
             net.add_node(node)
             node.sdo.RESPONSE_TIMEOUT = 0.5
             try:
@@ -115,60 +193,41 @@ def bus_check(
                 CheckItem(name, "answers", OK, f"node {node_id}: heartbeat, NMT {node.nmt.state}")
             )
             try:
-                ident = [sdo_read(node, 0x1018, s) for s in (1, 2, 3, 4)]
-                dtype = sdo_read(node, 0x1000)
-                items.append(
-                    CheckItem(
-                        name,
-                        "identity",
-                        OK,
-                        f"vendor 0x{ident[0]:08X}, product 0x{ident[1]:08X}, revision "
-                        f"0x{ident[2]:08X}, serial {ident[3]}, device type 0x{dtype:08X}",
-                    )
-                )
-                err = sdo_read(node, 0x1001)
-                items.append(
-                    CheckItem(
-                        name, "error register", OK if err == 0 else FAIL, f"0x1001 = 0x{err:02X}"
-                    )
-                )
-                for pdo, index in _PDOS.get(name, ()):
-                    count = sdo_read(node, index, 0)
-                    want_count = _eds_default(node, index, 0)
-                    diffs = []
-                    if count != want_count:
-                        diffs.append(f"{count} entries, EDS {want_count}")
-                    for sub in range(1, min(count, want_count) + 1):
-                        got = sdo_read(node, index, sub)
-                        want = _eds_default(node, index, sub)
-                        if got != want:
-                            diffs.append(f"sub {sub}: 0x{got:08X}, EDS 0x{want:08X}")
-                    items.append(
-                        CheckItem(
-                            name,
-                            f"{pdo} mapping",
-                            OK if not diffs else FAIL,
-                            "as the EDS" if not diffs else "; ".join(diffs),
-                        )
-                    )
+                items += _node_items(target, name, node, codec)
             except Exception as err:  # SDO abort or timeout
                 items.append(CheckItem(name, "SDO", FAIL, str(err)))
-        codec = FrameCodec.from_devices(ddir)
-        load = cyclic_bus_load(codec, cfg.bitrate, period_s)
-        verdict = OK if load < 0.6 else (WARN if load < 0.8 else FAIL)
-        items.append(
-            CheckItem(
-                "bus",
-                "cyclic load",
-                verdict,
-                f"{load * 100:.0f} % of {cfg.bitrate / 1e3:g} kbit/s at "
-                f"{1 / period_s:g} Hz (SYNC, RPDO, 3 TPDOs, worst-case stuffing)",
+        if codec is not None:
+            load = cyclic_bus_load(codec, cfg.bitrate, period_s)
+            verdict = OK if load < 0.6 else (WARN if load < 0.8 else FAIL)
+            items.append(
+                CheckItem(
+                    "bus",
+                    "cyclic load",
+                    verdict,
+                    f"{load * 100:.0f} % of {cfg.bitrate / 1e3:g} kbit/s at "
+                    f"{1 / period_s:g} Hz (SYNC, RPDO, 3 TPDOs, worst-case stuffing)",
+                )
             )
-        )
     finally:
         net.disconnect()
         bus.shutdown()
     return items
+
+
+@contextlib.contextmanager
+def _quiet_sdo_timeout(quiet: bool) -> Iterator[None]:
+    """Without canopen's own ``ERROR canopen.sdo.client`` line for an SDO time-out (a drive
+    without a heartbeat is asked once: its silence is the command's one error line)."""
+    if not quiet:
+        yield
+        return
+    client = logging.getLogger("canopen.sdo.client")
+    drop = logging.Filter("no record passes this filter")  # a name no logger has
+    client.addFilter(drop)
+    try:
+        yield
+    finally:
+        client.removeFilter(drop)
 
 
 DRIVE_ACTIONS = ("state", "enable", "disable", "fault-reset")
@@ -215,7 +274,8 @@ def drive_command(
                 raise missing from err
             heartbeat = False  # a drive that lost its heartbeat may still answer SDO
         try:
-            before = sdo_read(session.drive, 0x6041)
+            with _quiet_sdo_timeout(not heartbeat):
+                before = sdo_read(session.drive, 0x6041)
         except DriveFault as err:
             if heartbeat:
                 raise
@@ -380,15 +440,13 @@ def _sample_at_rest(
     from immhil.bus.cia402 import DriveState, state_from_statusword
     from immhil.gateway.session import Session
 
+    from immhil.gateway.bringup import FRAME_PDOS, write_pdo, write_sync_parameters
+
     T_s = m.drive.T_s
     with Session(target, m, node_timeout=timeout) as session:
         remote, bus = session.nodes, session.cyclic
         drive = remote["drive"]
-        ctx_rated = sdo_read(drive, 0x6076) / 1000.0
-        codec = FrameCodec.from_devices(
-            target.devices_dir, target.drive_node, target.sensor_node,
-            rated_torque_Nm=ctx_rated or m.drive.tau_max,
-        )  # fmt: skip
+        codec = session.gateway.codec  # immhil's frames adapted to the target's EDS
         sw = sdo_read(drive, 0x6041)
         state = state_from_statusword(sw)
         on = state in (
@@ -408,6 +466,15 @@ def _sample_at_rest(
         )
         if on:
             return None
+        # the SYNC and the mapping of the gateway's frames, written and read back as the
+        # bring-up does (no controlword: the power stage stays off)
+        period_us = round(T_s * 1e6)
+        for node in remote.values():
+            write_sync_parameters(node, codec, period_us)
+        for frame, device, _ in FRAME_PDOS:
+            pdo = codec.layouts[frame].pdo
+            assert pdo is not None, "FRAME_PDOS names PDO frames only"
+            write_pdo(remote[device], pdo)
         before = {name: node.nmt.state for name, node in remote.items()}
         for node in remote.values():
             node.nmt.state = "OPERATIONAL"
@@ -420,7 +487,8 @@ def _sample_at_rest(
 
 
 def _tpdo_items(rx: dict, tol: SensorTolerances) -> list[CheckItem]:
-    """One item per node: TPDOs received and fresh (SYNC counter echoed) per SYNC sent."""
+    """One item per node: TPDOs received and fresh (SYNC counter echoed, or for a frame
+    without the echo the first TPDO after each SYNC) per SYNC sent."""
     n_sync = rx["syncs"]
     items = []
     for name, got, fresh in (
@@ -428,12 +496,17 @@ def _tpdo_items(rx: dict, tol: SensorTolerances) -> list[CheckItem]:
         ("drive", len(rx["n_p"]), rx["drive_fresh"]),
     ):
         frac = fresh / n_sync if n_sync else 0.0
+        how = (
+            "SYNC counter echoed"
+            if rx["echo"][name]
+            else "the first TPDO after each SYNC: the frame has no SYNC counter echo"
+        )
         items.append(
             CheckItem(
                 name,
                 "TPDO",
                 OK if frac >= tol.min_fraction else (WARN if fresh else FAIL),
-                f"{got} TPDOs for {n_sync} SYNCs, {fresh} fresh (SYNC counter echoed); "
+                f"{got} TPDOs for {n_sync} SYNCs, {fresh} fresh ({how}); "
                 f"SYNC at {rx['sync_rate_hz']:.0f} Hz ({rx['late']} of {n_sync} SYNCs held "
                 "back until the answer to the previous one was in: the check paces itself to "
                 "the nodes, it does not test their timing)",
@@ -563,16 +636,20 @@ def _sample(
     fresh = {"sensor": 0, "drive": 0}
     sync_id = codec.sync_id
     ids = {codec.sensor_tpdo_id: "sensor", codec.drive_tpdo1_id: "drive"}
+    echo = {name: codec.frames[i].has_echo for i, name in ids.items()}
     counter = 0
     recent: dict[int, int] = {}  # SYNC counter -> k, of the last 20 SYNCs sent
     last_echo: dict[str, int | None] = {"sensor": None, "drive": None}
     t0 = clock.now()
     k = 0
 
-    def is_fresh(name: str, echo: int) -> bool:
-        # a new sample that answers one of the recent SYNCs (not a repeat of the last one)
-        new = echo != last_echo[name] and echo in recent
-        last_echo[name] = echo
+    def is_fresh(name: str, echoed: int) -> bool:
+        # a new sample that answers one of the recent SYNCs (not a repeat of the last one);
+        # without the echo: the first TPDO since the last SYNC answers it
+        if not echo[name]:
+            echoed = counter
+        new = echoed != last_echo[name] and echoed in recent
+        last_echo[name] = echoed
         return new
 
     def take(msg: can.Message | None) -> None:
@@ -581,16 +658,16 @@ def _sample(
         data = bytes(msg.data)
         try:
             if ids[msg.arbitration_id] == "sensor":
-                x_s, p_h, status, echo = codec.decode_sensor(data)
+                x_s, p_h, status, echoed = codec.decode_sensor(data)
                 out["x_s"].append(x_s)
                 out["p_h"].append(p_h)
                 out["status"].append(status)
-                out["sensor_k"].append(recent.get(echo, k))
-                fresh["sensor"] += is_fresh("sensor", echo)
+                out["sensor_k"].append(recent.get(echoed, k) if echo["sensor"] else k)
+                fresh["sensor"] += is_fresh("sensor", echoed)
             else:
-                _, n_p, echo = codec.decode_drive_tpdo1(data)
+                _, n_p, echoed = codec.decode_drive_tpdo1(data)
                 out["n_p"].append(n_p)
-                fresh["drive"] += is_fresh("drive", echo)
+                fresh["drive"] += is_fresh("drive", echoed)
         except FrameError:
             log.warning("undecodable frame 0x%03X: %s", msg.arbitration_id, data.hex())
 
@@ -631,4 +708,5 @@ def _sample(
         "drive_fresh": fresh["drive"],
         "late": late,
         "sync_rate_hz": rate,
+        "echo": echo,
     }

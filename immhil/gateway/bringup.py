@@ -73,6 +73,66 @@ _COB_ID_INVALID = 0x80000000
 _COB_ID_NO_RTR = 0x40000000
 
 
+CSV_SDO_OBJECTS = {0x6040: "controlword", 0x6041: "statusword", 0x6060: "modes of operation",
+                   0x6061: "modes of operation display"}  # fmt: skip
+"""The CiA 402 objects the bring-up reads and writes by SDO (beyond the mapped ones): mode 9,
+cyclic synchronous velocity, and the state machine."""
+
+
+def missing_objects(
+    devices_dir: Path | None = None, drive_node: int = 1, sensor_node: int = 2
+) -> list[str]:
+    """What the target's EDS files lack for the gateway's frames, one phrase per object.
+
+    A drive immhil can run describes CiA 402 cyclic synchronous velocity: the objects of
+    immhil's own mapping (:data:`FRAME_PDOS`: target velocity 0x60FF and controlword in an
+    RPDO, statusword, velocity actual 0x606C, torque actual in TPDOs; the sensor's values in
+    its TPDO), each PDO-mappable in its direction (:data:`ECHO_OBJECTS` are optional), and
+    :data:`CSV_SDO_OBJECTS`. An empty list: the target is supported. ``"drive.eds: 0x60FF
+    target velocity (mappable into RPDO1)"``.
+
+    Raises
+    ------
+    ConfigError
+        If an EDS is missing or cannot be read.
+    """
+    from immhil.bus.eds import PdoMappingError, mapped_entry
+
+    own_dir = default_devices_dir()
+    target_dir = own_dir if devices_dir is None else Path(devices_dir)
+    missing: list[str] = []
+    devices = {}
+    for name, node in (("drive", drive_node), ("sensor", sensor_node)):
+        path = target_dir / f"{name}.eds"
+        if not path.is_file():
+            from immhil.errors import ConfigError
+
+            raise ConfigError("device description not found", file=str(path))
+        devices[name] = (load_device(own_dir / f"{name}.eds", node), load_device(path, node))
+    for _, device, pdo in FRAME_PDOS:
+        own, target = devices[device]
+        if not any(p.name == pdo for p in (*target.rpdos, *target.tpdos)):
+            missing.append(f"{device}.eds: a {pdo}")
+            continue
+        for entry in own.pdo(pdo).entries:
+            if entry.index in ECHO_OBJECTS:
+                continue
+            try:
+                mapped_entry(target.od, pdo[:4], entry.index << 16 | entry.subindex << 8
+                             | entry.bits)  # fmt: skip
+            except PdoMappingError:
+                missing.append(
+                    f"{device}.eds: 0x{entry.index:04X} {entry.name} (mappable into {pdo})"
+                )
+    drive_od = devices["drive"][1].od
+    missing += [
+        f"drive.eds: 0x{index:04X} {what}"
+        for index, what in CSV_SDO_OBJECTS.items()
+        if index not in drive_od
+    ]
+    return missing
+
+
 def gateway_codec(
     devices_dir: Path | None = None,
     drive_node: int = 1,
@@ -101,12 +161,21 @@ def gateway_codec(
     Raises
     ------
     ConfigError
-        If an EDS is missing or invalid, or the target cannot map an object a frame needs.
+        If an EDS is missing or invalid, or the target lacks an object a frame needs (all of
+    them named in one line: :func:`missing_objects`).
     """
     from immhil.errors import ConfigError
 
     own_dir = default_devices_dir()
     target_dir = own_dir if devices_dir is None else Path(devices_dir)
+    if target_dir != own_dir:
+        missing = missing_objects(target_dir, drive_node, sensor_node)
+        if missing:
+            raise ConfigError(
+                "not a drive immhil can run (CiA 402 cyclic synchronous velocity with "
+                "immhil's frames): lacks " + "; ".join(missing),
+                file=str(target_dir),
+            )
     own, target = {}, {}
     for name, node in (("drive", drive_node), ("sensor", sensor_node)):
         path = target_dir / f"{name}.eds"
@@ -441,11 +510,13 @@ class Gateway:
 
 
 __all__ = [
+    "CSV_SDO_OBJECTS",
     "ECHO_OBJECTS",
     "FRAME_PDOS",
     "PDO_TRANSMISSION_TYPE",
     "Gateway",
     "gateway_codec",
+    "missing_objects",
     "pdo_objects",
     "write_pdo",
     "write_sync_parameters",

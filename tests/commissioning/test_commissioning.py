@@ -115,6 +115,78 @@ def test_drive_not_answering_is_a_clear_error(tmp_path_factory):
     )
     assert r.returncode == 4  # node not reachable
     assert "immhil: error:" in r.stderr and "Traceback" not in r.stderr
+    # one error line: canopen's own SDO time-out line of the fallback read is not shown
+    assert "ERROR canopen" not in r.stderr, r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1, r.stderr
+
+
+def _without_target_velocity(tmp_path):
+    """The vendor EDS files with 0x60FF (target velocity) removed: not a CSV drive."""
+    import re
+    import shutil
+
+    from immhil.bus.eds import resolve_devices_dir
+
+    vendor = resolve_devices_dir("vendor")
+    for name in ("drive.eds", "sensor.eds"):
+        shutil.copy(vendor / name, tmp_path / name)
+    eds = tmp_path / "drive.eds"
+    text = re.sub(r"\n\[60FF\][^\[]*", "\n", eds.read_text())
+    eds.write_text(text.replace("DefaultValue=0x60FF0020", "DefaultValue=0x60400010"))
+    return tmp_path
+
+
+def test_an_unsupported_drive_gets_one_line_saying_what_is_missing(tmp_path):
+    from immhil.errors import ConfigError
+    from immhil.gateway.bringup import gateway_codec, missing_objects
+
+    assert missing_objects() == []
+    assert missing_objects(resolve_vendor(), 5, 6) == []
+    devices = _without_target_velocity(tmp_path)
+    assert missing_objects(devices, 5, 6) == [
+        "drive.eds: 0x60FF Target velocity (mappable into RPDO1)"
+    ]
+    with pytest.raises(ConfigError, match="lacks drive.eds: 0x60FF Target velocity") as err:
+        gateway_codec(devices, 5, 6)
+    assert "\n" not in str(err.value) and str(devices) in str(err.value)
+
+
+def resolve_vendor():
+    from immhil.bus.eds import resolve_devices_dir
+
+    return resolve_devices_dir("vendor")
+
+
+def test_bus_check_names_the_eds_and_what_an_unsupported_drive_lacks(fake_inverter, tmp_path):
+    h = fake_inverter(
+        seed=0, lockstep=False, record=False, devices="vendor", drive_node=5, sensor_node=6
+    )
+    nodes = ("--drive-node", "5", "--sensor-node", "6", "--timeout", "10")
+    vendor = _bus_check(h.channel, "--devices", "vendor", *nodes)
+    assert vendor.returncode == 0, vendor.stderr[-2000:]
+    got = {(i["node"], i["item"]): i for i in json.loads(vendor.stdout)["items"]}
+    eds = str(resolve_vendor() / "drive.eds")
+    for pdo in ("RPDO1", "TPDO1", "TPDO2"):
+        assert got[("drive", f"{pdo} mapping")]["verdict"] == "ok"
+        assert eds in got[("drive", f"{pdo} mapping")]["detail"]
+    assert got[("drive", "supported")]["verdict"] == "ok"
+    devices = _without_target_velocity(tmp_path)
+    bad = _bus_check(h.channel, "--devices", str(devices), *nodes)
+    assert bad.returncode == 1
+    items = json.loads(bad.stdout)["items"]
+    lacks = [i for i in items if i["item"] == "supported"]
+    assert lacks == [
+        {
+            "node": "drive",
+            "item": "supported",
+            "verdict": "fail",
+            "detail": f"not a drive immhil can run: {devices} lacks drive.eds: 0x60FF Target "
+            "velocity (mappable into RPDO1)",
+        }
+    ]
+    # its RPDO1 as the fake inverter has it (0x60FF) is not the EDS's: named with the file
+    rpdo = next(i for i in items if i["item"] == "RPDO1 mapping")
+    assert rpdo["verdict"] == "fail" and str(devices / "drive.eds") in rpdo["detail"]
 
 
 def _cli(*args, timeout=120):
