@@ -189,6 +189,8 @@ def _measure(bus, cycles: int, repeats: int, record: Path | None, feed: str) -> 
     setup(0x000, bytes([0x01, 0]))  # NMT start all
     for node in (1, 2):  # no heartbeats: check() (in serve's iterations) sends nothing
         sdo_write(node, 0x1017, 0, 0, 2)
+        sdo_write(node, 0x1006, 0, 0, 4)  # the SYNC counter, as the gateway's bring-up:
+        sdo_write(node, 0x1019, 0, 240, 1)  # 0x1019 (default 0) only while 0x1006 is 0
     for word in (0x06, 0x07, 0x0F):  # CiA 402 to OPERATION ENABLED
         sdo_write(1, 0x6040, 0, word, 2)
     codec = inv.codec

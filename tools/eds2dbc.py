@@ -62,6 +62,7 @@ REPO = Path(__file__).resolve().parent.parent
 if str(REPO) not in sys.path:  # run as a script from a checkout
     sys.path.insert(0, str(REPO))
 
+from immhil.bus.codec import GATEWAY_SYNC_OVERFLOW  # noqa: E402
 from immhil.bus.eds import DeviceDescription, PdoLayout, load_device  # noqa: E402
 from immhil.errors import ConfigError  # noqa: E402
 
@@ -135,11 +136,13 @@ def _sync_message(devices: Sequence[DeviceDescription]) -> Message | None:
     if not consumers:
         return None
     ids = {d.sync_cob_id for d in consumers}
-    overflows = {d.sync_overflow for d in consumers}
+    # immhil's SYNC: the counter the gateway writes into 0x1019 (the EDS default is 0)
+    counted = {d.name: GATEWAY_SYNC_OVERFLOW if 0x1019 in d.od else 0 for d in consumers}
+    overflows = set(counted.values())
     if len(ids) != 1 or len(overflows) != 1:
         raise ConfigError(
-            "devices disagree on COB-ID SYNC 0x1005 or counter overflow 0x1019",
-            value=", ".join(f"{d.name}: {d.sync_cob_id}/{d.sync_overflow}" for d in consumers),
+            "devices disagree on COB-ID SYNC 0x1005 or on having 0x1019",
+            value=", ".join(f"{d.name}: {d.sync_cob_id}/{counted[d.name]}" for d in consumers),
         )
     overflow = overflows.pop()
     signals = []

@@ -12,7 +12,9 @@ built from
 
 * :meth:`FrameCodec.from_devices`: the PDOs of ``drive.eds`` and ``sensor.eds`` with their EDS
   default mapping, or with the mappings a gateway chose and writes into the devices
-  (``mappings={"drive_tpdo1": (0x60410010, 0x606C0020)}``);
+  (``mappings={"drive_tpdo1": (0x60410010, 0x606C0020)}``), and immhil's SYNC (counter
+  1..:data:`GATEWAY_SYNC_OVERFLOW` if the drive has 0x1019, which the bring-up writes; the
+  EDS default of 0x1019 is 0);
 * :meth:`FrameCodec.from_layouts`: any four compiled PDOs (e.g.
   :meth:`~immhil.bus.eds.DeviceDescription.layout` of another drive's EDS with the mapping to
   write).
@@ -77,6 +79,7 @@ from immhil.units import BAR, MM, RPM, UM
 
 __all__ = [
     "FRAME_NAMES",
+    "GATEWAY_SYNC_OVERFLOW",
     "SENSOR_POSITION_ERROR",
     "SENSOR_POSITION_OVERRANGE",
     "SENSOR_PRESSURE_ERROR",
@@ -208,6 +211,10 @@ FRAME_NAMES = tuple(spec[0] for spec in _FRAME_SPECS)
 
 _NO_ECHO = (None,)
 _OWN_SYNC_CYCLE = 240  # the count of a SYNC without counter (a device's own count)
+GATEWAY_SYNC_OVERFLOW = 240
+"""The SYNC counter overflow (0x1019) of immhil's SYNC: the gateway writes it at bring-up into
+a node that has 0x1019 (counters 1..240, echoed by immhil's frames); the EDS files default to
+CiA 301's 0 (a SYNC without counter), as a typical drive does."""
 
 
 def _compile(
@@ -567,9 +574,8 @@ class FrameCodec:
             mapping = None if mappings is None else mappings.get(frame_name)
             layouts[frame_name] = device.layout(pdo_name, mapping)
             origins[frame_name] = (device.name, str(device.path))
-        codec = cls._build(
-            layouts, origins, drive.sync_cob_id, drive.sync_overflow, rated_torque_Nm
-        )
+        overflow = GATEWAY_SYNC_OVERFLOW if 0x1019 in drive.od else 0
+        codec = cls._build(layouts, origins, drive.sync_cob_id, overflow, rated_torque_Nm)
         logger.debug(
             "frame codec from %s: %s",
             directory,

@@ -14,7 +14,8 @@ EMCY code   meaning (error register 0x1001 = 0x11: generic + communication)
             mapping); event only, no fault, sent once until a good RPDO arrives
 0x8240      unexpected SYNC data length (not the one counter byte 1..0x1019, or data
             although 0x1019 = 0); event only, sent once until a good SYNC arrives
-0x0000      error reset (after a fault reset)
+0x0000      error reset (after a fault reset; and when the good frame after the last
+            event arrives, with no fault active)
 ==========  ==========================================================================
 
 Manufacturer-specific EMCY bytes 3..7: cause (0x01 SYNC timeout, 0x02 NMT left OPERATIONAL,

@@ -43,7 +43,8 @@ the plant is stepped by ``T_s`` with the quick stop reference until standstill (
 FAULT). A fault reset (rising edge of controlword bit 7) returns to SWITCH_ON_DISABLED (15),
 clears 0x1001/0x603F and sends the EMCY "error reset" (code 0x0000). A malformed SYNC or RPDO
 is an event, not a fault: one EMCY until a good frame arrives, and the statusword's warning
-bit 7 meanwhile.
+bit 7 meanwhile; the good frame that ends the last event sends the EMCY "error reset" (0x0000)
+unless a fault is active (its fault reset sends it).
 """
 
 from __future__ import annotations
@@ -295,12 +296,16 @@ class ServoDrive:
             self.enter(self.sm.command(Command.QUICK_STOP))
 
     def clear_warning(self, cause: EmcyCause) -> None:
-        """A good frame of the kind ``cause`` was about: the warning ends with the last one."""
+        """A good frame of the kind ``cause`` was about: the warning ends with the last one,
+        and then, if no fault is active either, the EMCY "error reset" (0x0000) says so (a
+        master's list of active errors, e.g. canopen's ``node.emcy.active``, empties)."""
         if cause in self._reported:
             self._reported.discard(cause)
             if not self._reported:
                 self.warning = False
                 self._update_statusword()
+                if not self.error_code:
+                    self.node.emcy(0x0000, self.node.error_register, bytes(5))
 
     def reset_application(self) -> None:
         """NMT reset of the application: errors, controlword, mode and option codes back to

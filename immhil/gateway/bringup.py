@@ -38,7 +38,7 @@ from immhil.bus.cia402 import (
     STATUSWORD_STATE_BITS,
     DriveState,
 )
-from immhil.bus.codec import FrameCodec
+from immhil.bus.codec import GATEWAY_SYNC_OVERFLOW, FrameCodec
 from immhil.bus.eds import PdoLayout, default_devices_dir, load_device
 from immhil.bus.sdo import sdo_read, sdo_write, sdo_write_verify
 from immhil.errors import DriveFault
@@ -193,7 +193,7 @@ def gateway_codec(
             pdo, mapping, transmission_type=PDO_TRANSMISSION_TYPE
         )
     drive = target["drive"]
-    overflow = own["drive"].sync_overflow if 0x1019 in drive.od else 0
+    overflow = GATEWAY_SYNC_OVERFLOW if 0x1019 in drive.od else 0
     sync_cob_id = own["drive"].sync_cob_id if drive.sync_cob_id is None else drive.sync_cob_id
     if sync_cob_id is None:
         raise ConfigError(

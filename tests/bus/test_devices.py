@@ -155,7 +155,7 @@ def test_drive_eds_values() -> None:
     od = canopen.import_od(str(DEVICES / "drive.eds"), 1)
     assert od[0x1000].default == 0x00020192  # CiA 402 servo drive
     assert od[0x6060].default == 9  # cyclic synchronous velocity
-    assert od[0x1019].default == 240
+    assert od[0x1019].default == 0  # CiA 301: SYNC without counter (the gateway writes 240)
     assert od[0x1005].default == 0x80
     assert (od[0x60C2][1].default, od[0x60C2][2].default) == (1, -3)  # 1 ms
     assert od[0x6076].default * od[0x6076].factor == pytest.approx(220.0)  # Nm

@@ -93,8 +93,18 @@ class Rig:
         self.counter = self.codec.next_sync_counter(self.counter)
         return self.frame(0x080, self.codec.encode_sync(self.counter))
 
+    def sync_counter(self) -> None:
+        """The SYNC counter the codec sends, written as a bring-up does (0x1019 defaults to
+        0 and is writable only while 0x1006 is 0): 0x1006 = 0, 0x1019, 0x1006 = 1000 us."""
+        writes = ((0x23, 0x1006, 0), (0x2F, 0x1019, self.codec.sync_overflow), (0x23, 0x1006, 1000))
+        for sdo_rx in (0x601, 0x602):
+            for command, index, value in writes:
+                self.frame(sdo_rx, struct.pack("<BHBI", command, index, 0, value))
+
     def bring_up(self) -> None:
-        """NMT start, the drive enabled by SDO, a few SYNCs and setpoints."""
+        """The SYNC counter, NMT start, the drive enabled by SDO, a few SYNCs and
+        setpoints."""
+        self.sync_counter()
         self.frame(0x000, bytes([0x01, 0x00]))
         for word in (0x06, 0x07, 0x0F):
             self.frame(0x601, bytes([0x2B, 0x40, 0x60, 0x00, word, 0, 0, 0]))
@@ -370,6 +380,7 @@ def test_any_frames_on_every_service(
         # and after the master's bring-up again: the SDO read, the plant steps on SYNC
         rig.frame(0x000, bytes([0x81, 0x00]))  # reset both nodes
         assert [data[:4] for _, data in rig.upload_1000()] == [bytes([0x43, 0x00, 0x10, 0x00])]
+        rig.sync_counter()
         rig.frame(0x000, bytes([0x01, 0x00]))
         k = rig.inv.drive.k
         assert {cob for cob, _ in rig.sync()} == {0x181, 0x281, 0x182}

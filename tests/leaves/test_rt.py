@@ -346,7 +346,8 @@ class _ScriptedBus(can.BusABC):
         if len(self.timeouts) >= self.calls:
             self.stop.set()
         if len(self.timeouts) == 1:
-            return can.Message(arbitration_id=0x080, is_extended_id=False, data=b"")
+            # a SYNC with a counter byte (0x1019 = 0 asks for none): malformed, no TPDO
+            return can.Message(arbitration_id=0x080, is_extended_id=False, data=b"\x01")
         return None
 
     def _recv_internal(self, timeout: float | None) -> tuple[None, bool]:
@@ -367,7 +368,7 @@ def test_serve_polls_for_the_window_after_a_frame_then_blocks(machine, mold, win
         inv.serve(stop)
     # the loop's 8 receives, then one that finds nothing received before the stop (the drain)
     assert bus.timeouts == [0.005] + [0.0] * polls + [0.005] * (7 - polls) + [0.0]
-    assert inv.counters.bad_syncs == 1  # the SYNC was handled (no counter byte: malformed)
+    assert inv.counters.bad_syncs == 1  # the SYNC was handled (a counter byte: malformed)
     assert math.isinf(inv.pdo.next_due)
 
 
