@@ -42,8 +42,8 @@ COB-ID  frame               DLC   content (object, type, resolution)
                                   0.01 bar absolute, 0x2102 status u8, 0x2103 SYNC echo u8
 ======  ==================  ====  ===========================================================
 
-Scaling comes from the EDS keys ``Factor`` and ``Unit`` (physical: raw times Factor in Unit; keys
-that python-canopen reads and writes, see ``tools/eds2dbc.py``), the field range from
+Scaling comes from the ``factor`` and ``unit`` of the object in the units file beside the EDS
+(physical: raw times factor in unit; :data:`immhil.bus.eds.UNITS_SUFFIX`), the field range from
 ``LowLimit``/``HighLimit`` or else from the data type. The codec converts to SI: position m,
 pressure Pa (absolute), speed rev/s, torque Nm (the EDS gives torque in % of the rated torque,
 so the codec needs ``rated_torque_Nm``).
@@ -265,7 +265,7 @@ def _compile(
             si_per_raw = entry.factor * unit_si
         elif entry.factor != 1.0 or entry.unit:
             raise ConfigError(
-                f"{where}: integer field 0x{index:04X} must not carry Factor/Unit",
+                f"{where}: integer field 0x{index:04X} must not carry a factor or unit",
                 file=file,
                 key=f"{index:04X}",
             )

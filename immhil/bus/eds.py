@@ -5,7 +5,7 @@ reads one EDS (with python-canopen, ``$NODEID`` resolved) into a :class:`DeviceD
 its RPDOs and TPDOs with the EDS default mapping, the SYNC, EMCY and heartbeat parameters and
 the object dictionary. A PDO is compiled once, from its mapping entries (``index << 16 |
 subindex << 8 | bits``) and the object metadata of the EDS (data type, access, ``PDOMapping``,
-``Factor``, ``Unit``, limits), into a :class:`PdoLayout`: one precompiled little-endian
+limits) and of its units file (``factor``, ``unit``, ``description``: :func:`read_od`), into a :class:`PdoLayout`: one precompiled little-endian
 :class:`struct.Struct` with ``pack`` and ``unpack`` of the raw values (:func:`compile_pdo`; its
 refusals carry the CiA 301 SDO abort code a device answers the same mapping with). This is the
 one PDO packer of immhil: the fake inverter compiles a PDO a master remaps with it, the DBC tool
@@ -48,7 +48,9 @@ __all__ = [
     "default_devices_dir",
     "load_device",
     "mapped_entry",
+    "read_od",
     "resolve_devices_dir",
+    "units_file",
 ]
 
 # CiA 301 data types that a PDO of this project may map: data type -> (struct code, bits).
@@ -143,15 +145,15 @@ class PdoEntry:
     signed
         True for INTEGERn types.
     factor
-        Physical value per raw count (EDS key ``Factor``, 1 if absent).
+        Physical value per raw count (``factor`` of the units file, 1 if absent).
     unit
-        Physical unit (EDS key ``Unit``, ``""`` if absent).
+        Physical unit (``unit`` of the units file, ``""`` if absent).
     raw_min, raw_max
         Raw field range: ``LowLimit``/``HighLimit`` if given, else the data type's range.
     limits_given
         True if the range came from ``LowLimit``/``HighLimit`` (a measuring range).
     description
-        EDS key ``Description`` (``""`` if absent).
+        ``description`` of the units file (``""`` if absent).
     """
 
     index: int
@@ -570,6 +572,66 @@ def _read_pdos(od: Any, kind: str, path: Path) -> tuple[PdoLayout, ...]:
     return tuple(pdos)
 
 
+UNITS_SUFFIX = ".units.yaml"
+"""The project's file beside an EDS (``drive.eds`` -> ``drive.units.yaml``) with what CiA 306
+has no EDS keys for: per object section (``"606C"``, ``"60C2sub1"``) the ``factor``
+(physical value = raw value * factor), ``unit`` and ``description``."""
+_UNIT_KEYS = frozenset({"factor", "unit", "description"})
+
+
+def units_file(eds: str | Path) -> Path:
+    """The units file of ``eds`` (:data:`UNITS_SUFFIX`; it need not exist)."""
+    eds = Path(eds)
+    return eds.with_name(eds.stem + UNITS_SUFFIX)
+
+
+def read_od(path: str | Path, node_id: int) -> Any:
+    """The canopen object dictionary of an EDS with the units file beside it applied
+    (:data:`UNITS_SUFFIX`: ``factor``, ``unit``, ``description`` of the objects).
+
+    Raises
+    ------
+    ConfigError
+        If the EDS cannot be read, or the units file names an object the EDS lacks or a key
+        other than those three.
+    """
+    import canopen  # deferred: canopen is only needed at start-up
+    import yaml
+
+    path = Path(path)
+    try:
+        od = canopen.import_od(str(path), node_id)
+    except Exception as err:  # canopen raises configparser, KeyError, ValueError, OSError ...
+        raise ConfigError(f"cannot read EDS: {err}", file=str(path)) from err
+    units = units_file(path)
+    if not units.is_file():
+        return od
+    try:
+        table = yaml.safe_load(units.read_text()) or {}
+    except (OSError, yaml.YAMLError) as err:
+        raise ConfigError(f"cannot read the units file: {err}", file=str(units)) from err
+    if not isinstance(table, dict):
+        raise ConfigError("a mapping of EDS object sections is expected", file=str(units))
+    for section, keys in table.items():
+        index, _, sub = str(section).upper().partition("SUB")
+        try:
+            obj = od[int(index, 16)]
+            if sub:
+                obj = obj[int(sub, 16)]
+        except (KeyError, ValueError) as err:
+            raise ConfigError(
+                "no such object in the EDS", file=str(units), key=str(section)
+            ) from err
+        if not isinstance(keys, dict) or not set(keys) <= _UNIT_KEYS:
+            raise ConfigError(
+                f"the keys of an object are {', '.join(sorted(_UNIT_KEYS))}",
+                file=str(units), key=str(section), value=keys,
+            )  # fmt: skip
+        for key, value in keys.items():
+            setattr(obj, key, float(value) if key == "factor" else str(value))
+    return od
+
+
 def load_device(path: str | Path, node_id: int) -> DeviceDescription:
     """Read an EDS into a :class:`DeviceDescription`.
 
@@ -589,15 +651,10 @@ def load_device(path: str | Path, node_id: int) -> DeviceDescription:
     ConfigError
         If the file cannot be read or parsed, or a PDO is inconsistent.
     """
-    import canopen  # deferred: canopen is only needed at start-up
-
     path = Path(path)
     if not 1 <= node_id <= 127:
         raise ConfigError("node id must be 1..127", file=str(path), key="node_id", value=node_id)
-    try:
-        od = canopen.import_od(str(path), node_id)
-    except Exception as err:  # canopen raises configparser, KeyError, ValueError, OSError ...
-        raise ConfigError(f"cannot read EDS: {err}", file=str(path)) from err
+    od = read_od(path, node_id)
     device_name = od.get_variable(0x1008)
     sync_var = od.get_variable(0x1005)
     sync_cob_id = None

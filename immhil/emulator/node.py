@@ -73,7 +73,7 @@ from immhil.bus.cia301 import (
     abort_frame,
     restricted_cob_id,
 )
-from immhil.bus.eds import PdoLayout, PdoMappingError, compile_pdo, mapped_entry
+from immhil.bus.eds import PdoLayout, PdoMappingError, compile_pdo, mapped_entry, read_od
 from immhil.emulator.aborts import abort
 from immhil.errors import ConfigError
 
@@ -370,7 +370,7 @@ class CanopenNode:
         self.name = name
         self.node_id = node_id
         try:
-            self.local = LocalNode(node_id, str(eds))
+            self.local = LocalNode(node_id, read_od(eds, node_id))
         except Exception as err:  # canopen raises plain exceptions for a broken EDS
             raise ConfigError(f"cannot load the object dictionary: {err}", file=str(eds)) from err
         network.add_node(self.local)

@@ -370,9 +370,14 @@ def test_codec_layouts_match_the_eds_pdo_mapping(canopen_pdos: dict[int, object]
         assert starts == sorted(o // 8 for _, _, o, _ in expected)
 
 
-def test_codec_follows_a_reordered_mapping(tmp_path: Path) -> None:
-    for name in ("drive.eds", "sensor.eds"):
+def _copy_devices(tmp_path: Path) -> None:
+    """The EDS files and their units files (immhil.bus.eds.UNITS_SUFFIX) into ``tmp_path``."""
+    for name in ("drive.eds", "sensor.eds", "drive.units.yaml", "sensor.units.yaml"):
         shutil.copy(DEVICES / name, tmp_path / name)
+
+
+def test_codec_follows_a_reordered_mapping(tmp_path: Path) -> None:
+    _copy_devices(tmp_path)
     sensor = tmp_path / "sensor.eds"
     text = sensor.read_text()
     text = text.replace("DefaultValue=0x21000020", "DefaultValue=PLACEHOLDER")
@@ -386,8 +391,7 @@ def test_codec_follows_a_reordered_mapping(tmp_path: Path) -> None:
 
 
 def _edit(tmp_path: Path, name: str, old: str, new: str) -> None:
-    for eds in ("drive.eds", "sensor.eds"):
-        shutil.copy(DEVICES / eds, tmp_path / eds)
+    _copy_devices(tmp_path)
     path = tmp_path / name
     text = path.read_text()
     assert old in text
@@ -403,7 +407,7 @@ def test_mapping_without_a_needed_object_is_a_config_error(tmp_path: Path) -> No
 
 
 def test_unknown_unit_is_a_config_error(tmp_path: Path) -> None:
-    _edit(tmp_path, "sensor.eds", "Unit=bar", "Unit=psi")
+    _edit(tmp_path, "sensor.units.yaml", "unit: bar", "unit: psi")
     with pytest.raises(ConfigError, match="psi"):
         FrameCodec.from_devices(tmp_path)
 

@@ -10,7 +10,7 @@ import pytest
 from canopen.objectdictionary import datatypes as dt
 
 from immhil.bus.codec import FrameCodec
-from immhil.bus.eds import default_devices_dir, load_device
+from immhil.bus.eds import default_devices_dir, load_device, read_od
 from immhil.errors import ConfigError
 from tools import eds2dbc
 
@@ -152,7 +152,7 @@ def test_canopen_imports_the_eds(name: str, node_id: int, objects: dict, records
 
 
 def test_drive_eds_values() -> None:
-    od = canopen.import_od(str(DEVICES / "drive.eds"), 1)
+    od = read_od(DEVICES / "drive.eds", 1)  # the EDS and its units file (CiA 306 has no keys)
     assert od[0x1000].default == 0x00020192  # CiA 402 servo drive
     assert od[0x6060].default == 9  # cyclic synchronous velocity
     assert od[0x1019].default == 0  # CiA 301: SYNC without counter (the gateway writes 240)
@@ -170,11 +170,46 @@ def test_drive_eds_values() -> None:
 
 
 def test_sensor_eds_values() -> None:
-    od = canopen.import_od(str(DEVICES / "sensor.eds"), 2)
+    od = read_od(DEVICES / "sensor.eds", 2)
     assert (od[0x2100].factor, od[0x2100].unit) == (1.0, "um")
     assert (od[0x2101].factor, od[0x2101].unit) == (0.01, "bar")
     assert (od[0x2104].factor, od[0x2104].unit) == (0.01, "bar")
     assert od[0x2104].access_type == "rw"
+
+
+EDS_FILES = sorted(
+    p.relative_to(DEVICES).as_posix() for p in DEVICES.rglob("*.eds")
+)  # fmt: skip
+
+
+@pytest.mark.parametrize("name", EDS_FILES)
+def test_every_eds_has_only_cia306_keys_and_its_units_beside_it(name: str) -> None:
+    """CiA 306 has no keys for units, scale factors or descriptions of objects (eds-validate
+    of eds-utils reports each as an error): they are in the units file beside the EDS."""
+    eds = DEVICES / name
+    section = ""
+    for line in eds.read_text().splitlines():
+        if line.startswith("["):
+            section = line.strip("[]")
+        key = line.split("=", 1)[0]
+        if section not in ("FileInfo", "Comments", "DeviceInfo"):
+            assert key not in ("Factor", "Unit", "Description"), f"{name} [{section}] {key}"
+    od = read_od(eds, 1)
+    units = [v for o in od.values() for v in ([o] if not hasattr(o, "subindices") else o.values())
+             if getattr(v, "unit", "")]  # fmt: skip
+    assert units, f"{name}: no unit came from {eds.stem}.units.yaml"
+
+
+def test_a_units_file_naming_an_unknown_object_is_a_config_error(tmp_path: Path) -> None:
+    import shutil
+
+    shutil.copy(DEVICES / "sensor.eds", tmp_path / "sensor.eds")
+    (tmp_path / "sensor.units.yaml").write_text("'2999':\n  unit: bar\n")
+    with pytest.raises(ConfigError, match="no such object"):
+        read_od(tmp_path / "sensor.eds", 2)
+    (tmp_path / "sensor.units.yaml").write_text("'2100':\n  scale: 2\n")
+    with pytest.raises(ConfigError, match="the keys of an object"):
+        read_od(tmp_path / "sensor.eds", 2)
 
 
 EXPECTED_PDOS = {
@@ -253,3 +288,17 @@ def test_drive_eds_option_codes() -> None:
         assert (var.data_type, var.access_type, var.default) == (dt.INTEGER16, "rw", default)
         assert (var.min, var.max, var.pdo_mappable) == (0, high, False)
     assert (od[0x1019].min, od[0x1019].max) == (0, 240)
+
+
+@pytest.mark.parametrize("name", EDS_FILES)
+def test_eds_validate_finds_no_error(name: str) -> None:
+    """``eds-validate`` of eds-utils (PyPI, not a dependency: skipped where it is not
+    installed) exits 0 on every shipped EDS."""
+    import shutil
+    import subprocess
+
+    tool = shutil.which("eds-validate")
+    if tool is None:
+        pytest.skip("eds-validate (pip install eds-utils) is not installed")
+    r = subprocess.run([tool, str(DEVICES / name)], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stdout + r.stderr

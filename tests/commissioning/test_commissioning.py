@@ -128,7 +128,7 @@ def _without_target_velocity(tmp_path):
     from immhil.bus.eds import resolve_devices_dir
 
     vendor = resolve_devices_dir("vendor")
-    for name in ("drive.eds", "sensor.eds"):
+    for name in ("drive.eds", "sensor.eds", "drive.units.yaml", "sensor.units.yaml"):
         shutil.copy(vendor / name, tmp_path / name)
     eds = tmp_path / "drive.eds"
     text = re.sub(r"\n\[60FF\][^\[]*", "\n", eds.read_text())
