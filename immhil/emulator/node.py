@@ -37,7 +37,9 @@ SDO requests reach canopen's SDO server only in a form it can parse
 (:meth:`CanopenNode.sdo_request`): 8 bytes, a command specifier of CiA 301, a segment only in
 a segmented transfer. Any other request is answered with abort 0x05040001 (command specifier
 not valid or unknown) where its multiplexer is known (bytes 1-3 of an initiate request, the
-transfer's for a segment), else dropped; an abort request is never answered.
+transfer's for a segment), else dropped; an abort request is never answered. A block upload
+gets a normal upload only if the client's protocol switch threshold allows it (CiA 301), else
+abort 0x05040001 (docs/canopen.md).
 """
 
 from __future__ import annotations
@@ -169,6 +171,7 @@ class LoopNetwork(Network):
 SDO_LENGTH = 8
 """Every SDO frame of CiA 301 has 8 data bytes."""
 _SDO_CCS_ABORT = 4
+_SDO_CCS_BLOCK_UPLOAD = 5
 _SDO_CCS_INVALID = 7
 _SDO_INITIATE = frozenset((1, 2, 5, 6, _SDO_CCS_INVALID))
 """Client command specifiers whose request carries the multiplexer: initiate download (1),
@@ -482,6 +485,12 @@ class CanopenNode:
             if n != SDO_LENGTH or ccs == _SDO_CCS_INVALID:
                 self._sdo_abort(data[1] | data[2] << 8, data[3], "not a request of CiA 301")
                 return False
+            if ccs == _SDO_CCS_BLOCK_UPLOAD and not self._may_switch_to_upload(data):
+                self._sdo_abort(
+                    data[1] | data[2] << 8, data[3], "block upload, and the client's protocol "
+                    "switch threshold does not allow a normal upload instead",
+                )  # fmt: skip
+                return True
         elif ccs == _SDO_CCS_ABORT:
             if n != SDO_LENGTH:
                 return False  # an abort is never answered
@@ -498,6 +507,22 @@ class CanopenNode:
             logger.info("%s node %d: SDO request %s not parsed", self.name, self.node_id, data)
             return False
         return True
+
+    def _may_switch_to_upload(self, data: bytes | bytearray) -> bool:
+        """CiA 301: a server without block transfer may answer a block upload initiate with a
+        normal upload only if the client's protocol switch threshold (byte 5) is > 0 and the
+        object is no larger; canopen's own client sends 0. Other block upload sub-commands and
+        an object that cannot be read go on to canopen's server (its abort)."""
+        if data[0] & 0x03:  # not the initiate
+            return True
+        pst = data[5]
+        if pst == 0:
+            return False
+        try:
+            size = len(self.local.get_data(data[1] | data[2] << 8, data[3], check_readable=True))
+        except Exception:  # canopen's server answers with its abort code
+            return True
+        return size <= pst
 
     def _sdo_abort(self, index: int, subindex: int, why: str) -> None:
         logger.info(

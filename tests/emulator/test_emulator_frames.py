@@ -152,6 +152,16 @@ def test_sdo_requests_too_short_or_long_or_unknown_are_aborted_or_dropped(rig: R
     assert rig.inv.counters.malformed == 8
 
 
+def test_a_block_upload_switches_to_a_normal_upload_only_if_the_client_allows(rig: Rig) -> None:
+    """CiA 301: the protocol switch threshold (byte 5 of the initiate) 0 forbids the switch
+    (canopen's client sends 0): abort 0x05040001; 8 allows it for the 4 bytes of 0x1000."""
+    block = bytes([0xA4, 0x00, 0x10, 0x00, 127, 0, 0, 0])  # ccs 5, CRC, initiate; blksize 127
+    _abort(rig.frame(0x601, block), 0x581, 0x1000, 0)
+    answers = rig.frame(0x601, block[:5] + bytes([8]) + block[6:])
+    assert [data[:4] for _, data in answers] == [bytes([0x43, 0x00, 0x10, 0x00])]
+    assert rig.inv.counters.malformed_frames == 0
+
+
 def test_a_segment_outside_a_transfer(rig: Rig) -> None:
     # no transfer ever: no multiplexer to answer with, dropped
     assert rig.frame(0x601, bytes([0x60, 0, 0, 0, 0, 0, 0, 0])) == []  # upload segment
