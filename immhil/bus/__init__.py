@@ -11,6 +11,9 @@ eds
     The EDS -> PDO compiler: :func:`~immhil.bus.eds.load_device` reads an EDS with canopen,
     :func:`~immhil.bus.eds.compile_pdo` compiles a PDO mapping into one
     :class:`~immhil.bus.eds.PdoLayout` (a precompiled struct); generic, no immhil frame in it.
+dbc
+    The DBC of any EDS set (``immhil devices dbc``, ``immhil log --decode``):
+    :func:`~immhil.bus.dbc.build_database` of :func:`~immhil.bus.dbc.load_devices`.
 codec
     :class:`~immhil.bus.codec.FrameCodec`: SI values <-> the bytes of immhil's cyclic frames
     (setpoint, drive and sensor TPDOs), built on the PDOs of ``devices/*.eds``.

@@ -5,11 +5,12 @@ reads one EDS (with python-canopen, ``$NODEID`` resolved) into a :class:`DeviceD
 its RPDOs and TPDOs with the EDS default mapping, the SYNC, EMCY and heartbeat parameters and
 the object dictionary. A PDO is compiled once, from its mapping entries (``index << 16 |
 subindex << 8 | bits``) and the object metadata of the EDS (data type, access, ``PDOMapping``,
-limits) and of its units file (``factor``, ``unit``, ``description``: :func:`read_od`), into a :class:`PdoLayout`: one precompiled little-endian
-:class:`struct.Struct` with ``pack`` and ``unpack`` of the raw values (:func:`compile_pdo`; its
-refusals carry the CiA 301 SDO abort code a device answers the same mapping with). This is the
+limits) and of its units file (``factor``, ``unit``, ``description``: :func:`read_od`), into a
+:class:`PdoLayout`: one precompiled little-endian :class:`struct.Struct` with ``pack`` and
+``unpack`` of the raw values (:func:`compile_pdo`; its refusals carry the CiA 301 SDO abort
+code a device answers the same mapping with). This is the
 one PDO packer of immhil: the fake inverter compiles a PDO a master remaps with it, the DBC tool
-(``tools/eds2dbc.py``) reads the EDS through it, and immhil's frame codec
+(:mod:`immhil.bus.dbc`, ``immhil devices dbc``) reads the EDS through it, and immhil's frame codec
 (:class:`immhil.bus.codec.FrameCodec`) builds its cyclic frames on it.
 
 Nothing here knows immhil's cyclic frames: any EDS with byte-aligned integer objects compiles.

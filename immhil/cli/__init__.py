@@ -21,6 +21,7 @@ from immhil.cli import (
     bus,
     compare,
     demo,
+    devices,
     drive,
     experiments,
     fake_inverter,
@@ -49,6 +50,7 @@ COMMANDS = (
     bus,  # log, bus check
     sensors,
     drive,
+    devices,
     report,
     demo,
 )

@@ -74,6 +74,29 @@ def _summary(n: int, errors: int, overruns: int, lost: object, file: str) -> str
     return f"logged {n} frames ({errors} error frames: {what}{lost_txt}) to {file}"
 
 
+def _decoder(target: Any, out: Out) -> Any:
+    """The DBC database of the target's EDS files at its node ids, with the PDO mapping a
+    bring-up writes (immhil's frames, :func:`~immhil.gateway.bringup.gateway_codec`) if the
+    drive can carry them, else its EDS default mapping."""
+    from immhil.bus.dbc import build_database
+    from immhil.bus.eds import load_device
+    from immhil.gateway.bringup import FRAME_PDOS, gateway_codec, missing_objects
+
+    devices = [load_device(target.eds(name), node) for name, node in target.nodes.items()]
+    pdos = {}
+    how = "their EDS default mapping (not a drive immhil runs)"
+    args = (target.devices_dir, target.drive_node, target.sensor_node)
+    if not missing_objects(*args):
+        codec = gateway_codec(*args)
+        pdos = {(device, pdo): codec.layouts[frame].pdo for frame, device, pdo in FRAME_PDOS}
+        how = "the mapping a bring-up writes"
+    out.text(
+        f"decoding with {target.eds('drive')} (node {target.drive_node}) and "
+        f"{target.eds('sensor')} (node {target.sensor_node}), {how}"
+    )
+    return build_database(devices, pdos)
+
+
 def cmd_log(args: argparse.Namespace, out: Out) -> int:
     """Record a bus like candump into a python-can log file, optionally printing decoded."""
     import time as _time
@@ -90,13 +113,7 @@ def cmd_log(args: argparse.Namespace, out: Out) -> int:
     if not args.file:
         raise ConfigError("give the output log file (e.g. bus.log), or --list")
     kw = {"channel": args.channel} if args.channel else {}
-    db = None
-    if args.decode:
-        import cantools
-
-        from immhil.bus.eds import default_devices_dir
-
-        db = cantools.database.load_file(str(default_devices_dir() / "immhil.dbc"))
+    db = _decoder(target_of(args), out) if args.decode else None
     # the handlers cover everything from the open to the summary: a signal at any point ends
     # the recording with the file complete and the summary printed
     with stop_on_signals() as stop:
@@ -176,7 +193,11 @@ def add_subparser(subparsers: Any) -> None:
         help="print the live channels of the configured interface and exit",
     )
     add_target_arguments(p_log)
-    p_log.add_argument("--decode", action="store_true", help="print frames decoded by the DBC")
+    p_log.add_argument(
+        "--decode", action="store_true",
+        help="print frames decoded by the DBC of the target's EDS files at its node ids "
+        "(immhil devices dbc), with the PDO mapping a bring-up writes",
+    )  # fmt: skip
     p_log.add_argument("--duration", type=float, default=None, help="stop after seconds")
     add_json_argument(p_log)
     p_log.set_defaults(func=cmd_log)

@@ -1,4 +1,5 @@
-"""Tests of the device descriptions (devices/*.eds, devices/immhil.dbc) and tools/eds2dbc.py."""
+"""Tests of the device descriptions (devices/*.eds, devices/immhil.dbc) and the DBC of an EDS set
+(immhil/bus/dbc.py, ``immhil devices dbc``)."""
 
 from __future__ import annotations
 
@@ -12,7 +13,8 @@ from canopen.objectdictionary import datatypes as dt
 from immhil.bus.codec import FrameCodec
 from immhil.bus.eds import default_devices_dir, load_device, read_od
 from immhil.errors import ConfigError
-from tools import eds2dbc
+from immhil.bus import dbc as eds2dbc
+from immhil.cli import main as immhil_main
 
 DEVICES = default_devices_dir()
 
@@ -33,12 +35,28 @@ def test_committed_dbc_equals_the_one_derived_from_the_eds(committed_dbc) -> Non
     assert sum(len(m.signals) for m in committed_dbc.messages) == 22
 
 
-def test_regenerated_dbc_text_round_trips_through_cantools(tmp_path: Path) -> None:
+def test_the_shipped_dbc_is_the_output_of_immhil_devices_dbc(tmp_path: Path) -> None:
     out = tmp_path / "out.dbc"
-    assert eds2dbc.main(["-o", str(out)]) == 0
+    eds = [f"{DEVICES / 'drive.eds'}:1", f"{DEVICES / 'sensor.eds'}:2"]
+    assert immhil_main(["devices", "dbc", *eds, "-o", str(out)]) == 0
+    assert out.read_text() == (DEVICES / "immhil.dbc").read_text()  # byte for byte
     again = cantools.database.load_file(str(out))
     assert eds2dbc.compare_databases(eds2dbc.build_database(eds2dbc.load_devices()), again) == []
-    assert eds2dbc.main(["--check", "-o", str(out)]) == 0
+    assert immhil_main(["devices", "dbc", "--check", "-o", str(DEVICES / "immhil.dbc")]) == 0
+
+
+def test_the_dbc_of_the_vendor_drive_at_its_node_ids(tmp_path: Path) -> None:
+    out = tmp_path / "vendor.dbc"
+    vendor = DEVICES / "vendor"
+    args = [f"{vendor / 'drive.eds'}:5", f"{vendor / 'sensor.eds'}:6", "-o", str(out)]
+    assert immhil_main(["devices", "dbc", *args]) == 0
+    db = cantools.database.load_file(str(out))
+    ids = {m.frame_id: m.name for m in db.messages}
+    assert (ids[0x205], ids[0x185], ids[0x186]) == ("DRIVE_RPDO1", "DRIVE_TPDO1", "SENSOR_TPDO1")
+    assert ids[0x705] == "DRIVE_HEARTBEAT" and ids[0x085] == "DRIVE_EMCY"
+    tpdo1 = db.get_message_by_frame_id(0x185)
+    assert [s.name for s in tpdo1.signals] == ["velocity_actual_value", "statusword"]
+    assert tpdo1.get_signal_by_name("velocity_actual_value").unit == "rpm"
 
 
 def test_comparison_detects_a_changed_signal(committed_dbc) -> None:
@@ -55,7 +73,7 @@ def test_comparison_detects_a_changed_signal(committed_dbc) -> None:
 def test_check_mode_reports_a_stale_dbc(tmp_path: Path) -> None:
     stale = tmp_path / "stale.dbc"
     stale.write_text((DEVICES / "immhil.dbc").read_text().replace('"rpm"', '"1/min"', 1))
-    assert eds2dbc.main(["--check", "-o", str(stale)]) == 1
+    assert immhil_main(["devices", "dbc", "--check", "-o", str(stale)]) == 1
 
 
 EXPECTED_MESSAGES = {

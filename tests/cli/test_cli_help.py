@@ -29,7 +29,9 @@ def test_the_commands_are_all_there():
     names = {" ".join(c) for c in COMMANDS}
     assert {"sim", "run", "demo", "fake-inverter", "log", "bus check", "montecarlo"} <= names
     assert {"identify", "params check", "params upload", "sensors check", "drive"} <= names
-    assert len(COMMANDS) == 21  # the top level, 14 commands, 6 actions of params/bus/sensors
+    assert "devices dbc" in names
+    # the top level, 15 commands, 7 actions of params/bus/sensors/devices
+    assert len(COMMANDS) == 23
 
 
 @pytest.mark.parametrize("command", COMMANDS, ids=lambda c: " ".join(c) or "immhil")

@@ -96,7 +96,8 @@ class Rig:
     def sync_counter(self) -> None:
         """The SYNC counter the codec sends, written as a bring-up does (0x1019 defaults to
         0 and is writable only while 0x1006 is 0): 0x1006 = 0, 0x1019, 0x1006 = 1000 us."""
-        writes = ((0x23, 0x1006, 0), (0x2F, 0x1019, self.codec.sync_overflow), (0x23, 0x1006, 1000))
+        overflow = self.codec.sync_overflow
+        writes = ((0x23, 0x1006, 0), (0x2F, 0x1019, overflow), (0x23, 0x1006, 1000))
         for sdo_rx in (0x601, 0x602):
             for command, index, value in writes:
                 self.frame(sdo_rx, struct.pack("<BHBI", command, index, 0, value))

@@ -1,18 +1,12 @@
-#!/usr/bin/env python3
-"""Derive ``devices/immhil.dbc`` from the EDS files: the EDS are the source, the DBC follows.
-
-Usage::
-
-    python tools/eds2dbc.py                      # rewrite devices/immhil.dbc
-    python tools/eds2dbc.py --check              # exit 1 if the committed DBC is stale
-    python tools/eds2dbc.py devices/drive.eds:1 devices/sensor.eds:2 -o out.dbc
-
-Each device is ``EDS[:NODE_ID]``; the default set is ``drive.eds:1 sensor.eds:2`` in
-``devices/``. The DBC describes the bus for those node ids (the COB-IDs depend on them).
+"""The DBC of a set of EDS files: every frame of the bus they describe, for cantools and log
+viewers (``immhil devices dbc``, ``immhil log --decode``; ``devices/immhil.dbc`` is its output
+for immhil's own drive and sensor at nodes 1 and 2).
 
 What goes into the DBC
 ----------------------
-- ``SYNC`` (0x1005 of the devices, sender ``GATEWAY``): the 1-byte SYNC counter, 1..0x1019.
+- ``SYNC`` (0x1005 of the devices, sender ``GATEWAY``): immhil's SYNC, the 1-byte counter
+  1..:data:`~immhil.bus.codec.GATEWAY_SYNC_OVERFLOW` that the bring-up writes into 0x1019 of a
+  device that has it (no data for devices without 0x1019).
 - one message per enabled PDO, named ``<DEVICE>_<TPDOn|RPDOn>`` (device = EDS file stem in
   upper case), with one little-endian signal per mapped object at its bit offset. The signal
   name is the object's ``ParameterName`` in snake case (``Velocity actual value`` ->
@@ -22,56 +16,46 @@ What goes into the DBC
   that log viewers can name every frame of the bus. SDO and NMT are left out: they are not
   signals.
 
-Scaling and units in the EDS
-----------------------------
-CiA 306 EDS files have no keys for scaling. python-canopen's EDS parser
-(``canopen.objectdictionary.eds.build_variable``) reads, and its ``export_eds`` writes, the
-non-standard keys ``Factor``, ``Unit`` and ``Description`` of an object section; other EDS
-tools ignore unknown keys. immhil therefore writes them the canopen way::
-
-    [606C]
-    ParameterName=Velocity actual value
-    DataType=0x0004
-    ...
-    Factor=0.01          ; physical value = raw * Factor
-    Unit=rpm
-
-Both this tool and the frame codec read the EDS through :func:`immhil.bus.eds.load_device`
-(canopen), so there is one parser. ``Factor`` becomes the DBC scale (offset is always 0),
-``Unit`` the DBC unit, ``LowLimit``/``HighLimit`` (raw) times ``Factor`` the signal's
-minimum/maximum (the codec saturates there), ``Description`` the signal comment. A ``%``
-unit on a torque object means percent of the motor rated torque 0x6076 (CiA 402 per mille
-with Factor 0.1).
+Scaling and units
+-----------------
+CiA 306 EDS files have no keys for scaling; immhil keeps ``factor``, ``unit`` and
+``description`` of the objects in the units file beside each EDS
+(:data:`immhil.bus.eds.UNITS_SUFFIX`), read with the EDS by :func:`immhil.bus.eds.load_device`,
+so this module and the frame codec have one parser. ``factor`` becomes the DBC scale (offset is
+always 0), ``unit`` the DBC unit, ``LowLimit``/``HighLimit`` (raw) times ``factor`` the
+signal's minimum/maximum (the codec saturates there), ``description`` the signal comment. A
+``%`` unit on a torque object means percent of the motor rated torque 0x6076 (CiA 402 per mille
+with factor 0.1).
 """
 
 from __future__ import annotations
 
-import argparse
-import difflib
-import logging
 import re
-import sys
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-import cantools
-from cantools.database.can import Database, Message, Node, Signal
-from cantools.database.conversion import BaseConversion
+from immhil.bus.codec import GATEWAY_SYNC_OVERFLOW
+from immhil.bus.eds import DeviceDescription, PdoLayout, default_devices_dir, load_device
+from immhil.errors import ConfigError
 
-REPO = Path(__file__).resolve().parent.parent
-if str(REPO) not in sys.path:  # run as a script from a checkout
-    sys.path.insert(0, str(REPO))
+if TYPE_CHECKING:
+    from cantools.database.can import Database, Message
 
-from immhil.bus.codec import GATEWAY_SYNC_OVERFLOW  # noqa: E402
-from immhil.bus.eds import DeviceDescription, PdoLayout, load_device  # noqa: E402
-from immhil.errors import ConfigError  # noqa: E402
+__all__ = [
+    "DEFAULT_DEVICES",
+    "MASTER",
+    "build_database",
+    "compare_databases",
+    "dbc_text",
+    "load_devices",
+    "snake",
+]
 
-logger = logging.getLogger("eds2dbc")
-
-DEVICES_DIR = REPO / "devices"
 DEFAULT_DEVICES: tuple[tuple[str, int], ...] = (("drive.eds", 1), ("sensor.eds", 2))
-DEFAULT_OUT = DEVICES_DIR / "immhil.dbc"
+"""immhil's own devices and their node ids: the EDS set of ``devices/immhil.dbc``."""
 MASTER = "GATEWAY"
+"""The DBC node of the master (NMT, SYNC, RPDOs)."""
 
 NMT_STATES = {0: "boot_up", 4: "stopped", 5: "operational", 127: "pre_operational"}
 
@@ -87,6 +71,9 @@ def _number(x: float) -> float | int:
 
 
 def _pdo_message(device: DeviceDescription, pdo: PdoLayout) -> Message:
+    from cantools.database.can import Message, Signal
+    from cantools.database.conversion import BaseConversion
+
     node = device.name.upper()
     signals = []
     for entry in pdo.entries:
@@ -132,6 +119,8 @@ def _pdo_message(device: DeviceDescription, pdo: PdoLayout) -> Message:
 
 
 def _sync_message(devices: Sequence[DeviceDescription]) -> Message | None:
+    from cantools.database.can import Message, Signal
+
     consumers = [d for d in devices if d.sync_cob_id is not None]
     if not consumers:
         return None
@@ -171,6 +160,8 @@ def _sync_message(devices: Sequence[DeviceDescription]) -> Message | None:
 
 
 def _emcy_message(device: DeviceDescription) -> Message:
+    from cantools.database.can import Message, Signal
+
     node = device.name.upper()
     return Message(
         frame_id=device.emcy_cob_id,
@@ -199,6 +190,9 @@ def _emcy_message(device: DeviceDescription) -> Message:
 
 
 def _heartbeat_message(device: DeviceDescription) -> Message:
+    from cantools.database.can import Message, Signal
+    from cantools.database.conversion import BaseConversion
+
     node = device.name.upper()
     return Message(
         frame_id=device.heartbeat_cob_id,
@@ -219,27 +213,35 @@ def _heartbeat_message(device: DeviceDescription) -> Message:
     )
 
 
-def build_database(devices: Sequence[DeviceDescription]) -> Database:
+def build_database(
+    devices: Sequence[DeviceDescription],
+    pdos: Mapping[tuple[str, str], PdoLayout] | None = None,
+) -> Database:
     """Build the DBC database for a set of devices.
 
     Parameters
     ----------
     devices
         The device descriptions (see :func:`immhil.bus.eds.load_device`).
+    pdos
+        PDOs that replace the EDS default of ``(device name, PDO name)``, e.g. the mapping a
+        gateway writes (``("drive", "TPDO1")``); default none.
 
     Returns
     -------
     cantools.database.can.Database
         Messages sorted by COB-ID.
     """
+    from cantools.database.can import Database, Node
+
     messages: list[Message] = []
     sync = _sync_message(devices)
     if sync is not None:
         messages.append(sync)
     for device in devices:
-        messages.extend(
-            _pdo_message(device, p) for p in (*device.rpdos, *device.tpdos) if p.enabled
-        )
+        own = (*device.rpdos, *device.tpdos)
+        chosen = [(pdos or {}).get((device.name, p.name), p) for p in own]
+        messages.extend(_pdo_message(device, p) for p in chosen if p.enabled)
         messages.append(_emcy_message(device))
         messages.append(_heartbeat_message(device))
     seen: dict[int, str] = {}
@@ -256,9 +258,16 @@ def build_database(devices: Sequence[DeviceDescription]) -> Database:
 
 
 def load_devices(specs: Sequence[str] | None = None) -> list[DeviceDescription]:
-    """Read ``EDS[:NODE]`` specs (default: the project's drive and sensor)."""
+    """Read ``EDS[:NODE]`` specs (default: immhil's own drive and sensor, nodes 1 and 2); a
+    ``drive.eds`` or ``sensor.eds`` without a node id gets 1 or 2.
+
+    Raises
+    ------
+    ConfigError
+        For a spec without a node id that needs one, or an EDS that does not load.
+    """
     if not specs:
-        return [load_device(DEVICES_DIR / name, node) for name, node in DEFAULT_DEVICES]
+        return [load_device(default_devices_dir() / name, node) for name, node in DEFAULT_DEVICES]
     devices = []
     for spec in specs:
         path, _, node = spec.rpartition(":") if ":" in spec else (spec, "", "")
@@ -326,45 +335,3 @@ def compare_databases(expected: Database, actual: Database) -> list[str]:
     return diffs
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    """Command line entry point; returns the exit status."""
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("devices", nargs="*", help="EDS[:NODE] (default: drive:1 sensor:2)")
-    parser.add_argument("-o", "--out", type=Path, default=DEFAULT_OUT, help="DBC file")
-    parser.add_argument(
-        "--check", action="store_true", help="do not write; exit 1 if the DBC file differs"
-    )
-    args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(name)s: %(message)s")
-    try:
-        db = build_database(load_devices(args.devices))
-    except ConfigError as err:
-        logger.error("%s", err)
-        return 2
-    text = dbc_text(db)
-    if args.check:
-        if not args.out.is_file():
-            logger.error("%s does not exist", args.out)
-            return 1
-        committed = cantools.database.load_file(str(args.out))
-        diffs = compare_databases(db, committed)
-        old = args.out.read_text(encoding="utf-8")
-        if diffs or old != text:
-            for line in diffs:
-                logger.error("%s", line)
-            sys.stderr.writelines(
-                difflib.unified_diff(
-                    old.splitlines(True), text.splitlines(True), str(args.out), "from EDS"
-                )
-            )
-            logger.error("%s is stale: run python tools/eds2dbc.py", args.out)
-            return 1
-        logger.info("%s agrees with the EDS files", args.out)
-        return 0
-    args.out.write_text(text, encoding="utf-8")
-    logger.info("wrote %s (%d messages)", args.out, len(db.messages))
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())
