@@ -8,8 +8,8 @@
 '1017':
   unit: ms
 '1019':
-  description: 'SYNC counter 1..240 that the TPDO echoes; 0: SYNC without counter (write while 0x1006
-    is 0; 1 is refused)'
+  description: '0 (default, CiA 301): SYNC without counter; 2..240: SYNC counter 1..N that the TPDO
+    echoes (the gateway writes 240 at bring-up; write while 0x1006 is 0; 1 is refused)'
 1800sub2:
   description: '1..240: every n-th SYNC; 0: on a SYNC if changed; 254, 255: event timer'
 1800sub3:

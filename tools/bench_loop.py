@@ -4,6 +4,7 @@ and in the same run a minimal probe of the same exchange for comparison (tools/l
 Usage::
 
     python tools/bench_loop.py [--seconds 60] [--bus local] [--json] [--skip-probe]
+        [--devices vendor --drive-node 5 --sensor-node 6]
 
 Example: ``python tools/bench_loop.py --seconds 20 --json`` prints one JSON object with the
 loop's figures, the probe's, their ratio and the lockstep rate.
@@ -53,7 +54,7 @@ import numpy as np
 
 from immhil import rt
 from immhil.bus.busconfig import load_bus, open_bus, vcan_available
-from immhil.bus.target import Target
+from immhil.bus.target import Target, add_target_arguments, device_options, target_of
 from immhil.config import SafetyParams, load_machine, load_scenario
 from immhil.control.factory import build_controller
 from immhil.gateway.hil import FakeInverterProcess
@@ -112,12 +113,19 @@ def transport_latency(cfg_name: str, channel: str | None, n: int = 3000) -> np.n
     return np.array(out[100:])
 
 
-def _session(cfg_name: str, channel: str | None, fake: FakeInverterProcess) -> Session:
-    """The gateway's session with the fake inverter on ``channel``."""
+def _target(cfg_name: str, channel: str | None, args: argparse.Namespace | None) -> Target:
+    """The target on bus ``cfg_name``: the drive of ``--devices``, ``--drive-node``,
+    ``--sensor-node`` (immhil's own at nodes 1 and 2 without ``args``)."""
+    if args is None:
+        return Target(load_bus(cfg_name), channel=channel)
+    return target_of(args, bus=cfg_name, channel=channel)
+
+
+def _session(target: Target, fake: FakeInverterProcess) -> Session:
+    """The gateway's session with the fake inverter on the target's channel."""
     return Session(
-        Target(load_bus(cfg_name), channel=channel), load_machine("default"),
-        node_timeout=20.0, check_alive=fake.check_alive,
-    )  # fmt: skip
+        target, load_machine("default"), node_timeout=20.0, check_alive=fake.check_alive
+    )
 
 
 # timing only: the TPDO supervision would cut cycles short on a starved machine (the fault
@@ -174,7 +182,7 @@ def loop_columns(rec: object, stale: list[tuple[int, str]], overflow: int, T_s: 
 
 def realtime_run(
     cfg_name: str, channel: str | None, seconds: float, fake_rt: bool = False, spin: bool = False,
-    inverter_args: list[str] | None = None,
+    inverter_args: list[str] | None = None, args: argparse.Namespace | None = None,
 ) -> dict:  # fmt: skip
     """Repeated real-time form-injection cycles for ``seconds``; the loop's timing figures
     and the placement observed (:class:`immhil.rt.Placement`, for the probe)."""
@@ -186,12 +194,14 @@ def realtime_run(
     poll = False if fake_rt else (True if spin else None)
     policy = "fifo" if fake_rt else None
     placement = rt.decide(rt.probe(), inverter_poll=poll, inverter_policy=policy)
+    target = _target(cfg_name, channel, args)
+    extra = [*(device_options(args) if args is not None else []), *(inverter_args or [])]
     with FakeInverterProcess(
         cfg_name, "default", "plate", channel=channel, seed=0, poll=poll, policy=policy,
-        extra=inverter_args,
+        extra=extra,
     ) as fake:  # fmt: skip
         pid = fake.proc.pid
-        with _session(cfg_name, channel, fake) as session:
+        with _session(target, fake) as session:
             gw = session.gateway
             ctrl = build_controller("mpc", machine, sc)
             ctrl.warm_up()
@@ -242,16 +252,19 @@ def realtime_run(
     }
 
 
-def lockstep_rate(cfg_name: str, channel: str | None) -> tuple[int, float]:
+def lockstep_rate(
+    cfg_name: str, channel: str | None, args: argparse.Namespace | None = None
+) -> tuple[int, float]:
     """Cycles and wall time of one lockstep form-injection cycle."""
     machine = load_machine("default")
     sc = load_scenario("form-injection")
     with (
         FakeInverterProcess(
-            cfg_name, "default", "plate", channel=channel, seed=0, sync_timeout_ms=10000
+            cfg_name, "default", "plate", channel=channel, seed=0, sync_timeout_ms=10000,
+            extra=device_options(args) if args is not None else None,
         ) as fake,
-        _session(cfg_name, channel, fake) as session,
-    ):
+        _session(_target(cfg_name, channel, args), fake) as session,
+    ):  # fmt: skip
         ctrl = build_controller("mpc", machine, sc)
         ctrl.warm_up()
         session.bring_up()
@@ -299,7 +312,7 @@ def bench_bus(name: str, channel: str | None, args: argparse.Namespace) -> dict:
             _stats("one-way frame latency", lat)
     if not (args.skip_realtime or args.probe_only):
         r = realtime_run(
-            name, channel, args.seconds, args.fake_realtime, args.spin, args.inverter_args
+            name, channel, args.seconds, args.fake_realtime, args.spin, args.inverter_args, args
         )
         for note in r["notes"]:
             say(f"  note: {note}")
@@ -338,7 +351,7 @@ def bench_bus(name: str, channel: str | None, args: argparse.Namespace) -> dict:
                 print(f"  note: {note}")
             loop_probe.print_figures(f"  probe, same placement: {probe['placement']}", probe)
     if not args.probe_only:
-        n, dt = lockstep_rate(name, channel)
+        n, dt = lockstep_rate(name, channel, args)
         out["lockstep_cycles_s"] = round(n / dt, 1)
         say(f"  lockstep: {n} cycles in {dt:.2f} s = {n / dt:.0f} cycles/s")
     out.update(compare(out["loop"], out["probe"], out["lockstep_cycles_s"]))
@@ -351,17 +364,25 @@ def bench_bus(name: str, channel: str | None, args: argparse.Namespace) -> dict:
     return out
 
 
-def main(argv: list[str] | None = None) -> int:
-    """The command (``--help``)."""
+BUSES = ("local", "vcan", "all")
+"""What ``--bus`` takes here: the socket transport, vcan0, or each one available."""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The benchmark's options: its own and the target's group (``--bus`` of :data:`BUSES`,
+    ``--channel``, ``--devices``, ``--drive-node``, ``--sensor-node``)."""
     ap = argparse.ArgumentParser(
         prog="bench_loop.py", description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )  # fmt: skip
-    ap.add_argument("--seconds", type=float, default=60.0, help="length of the real-time run")
-    ap.add_argument(
-        "--bus", choices=("local", "vcan", "all"), default=None,
-        help="the bus (default: every one available; with --json: local)",
+    add_target_arguments(
+        ap, bus_default=None,
+        bus_help="the bus: local, vcan or all (default: every one available; with --json: "
+        "local)",
+        devices_help="drive.eds and sensor.eds of the drive the benchmark's fake inverter "
+        "emulates (a shipped name such as 'vendor', or a path; default immhil's own)",
     )  # fmt: skip
+    ap.add_argument("--seconds", type=float, default=60.0, help="length of the real-time run")
     ap.add_argument("--skip-realtime", action="store_true", help="no real-time run, no probe")
     ap.add_argument("--skip-probe", action="store_true", help="no probe after the run")
     ap.add_argument(
@@ -378,7 +399,15 @@ def main(argv: list[str] | None = None) -> int:
         help="more options of the fake inverter, e.g. --inverter-args '--cpu 0 --poll'",
     )  # fmt: skip
     ap.add_argument("--json", action="store_true", help="print one JSON object")
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    """The command (``--help``)."""
+    ap = build_parser()
     args = ap.parse_args(argv)
+    if args.bus not in (None, *BUSES):
+        ap.error(f"--bus is one of {', '.join(BUSES)} here")
     if not args.seconds > 0:
         ap.error("--seconds must be positive")
     if args.probe_only and (args.skip_probe or args.skip_realtime):
@@ -392,7 +421,8 @@ def main(argv: list[str] | None = None) -> int:
     else:
         names = ["local"] + (["vcan"] if vcan_available() and not args.json else [])
     for name in names:
-        channel = tempfile.mkdtemp(prefix="bench-loop-") if name == "local" else None
+        private = tempfile.mkdtemp(prefix="bench-loop-") if name == "local" else None
+        channel = args.channel if args.channel and name == "local" else private
         out = bench_bus(name, channel, args)
         if args.json:
             print(json.dumps(out))

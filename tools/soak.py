@@ -3,6 +3,7 @@
 Usage::
 
     python tools/soak.py [--minutes 10] [--faults soak] [--out DIR]
+        [--bus local] [--channel C] [--devices vendor --drive-node 5 --sensor-node 6]
 
 The fake inverter runs as a separate process with the seeded fault plan ``--faults`` (default
 ``configs/faults/soak.yaml``: single lost, late, duplicated, stale, corrupted and cut TPDOs at
@@ -44,8 +45,7 @@ if not __package__:  # run as ``python tools/X.py``: import the tools as ``pytho
 
 import numpy as np
 
-from immhil.bus.busconfig import load_bus
-from immhil.bus.target import Target
+from immhil.bus.target import add_target_arguments, device_options, target_of
 from immhil.config import load_faults, load_machine, load_safety, load_scenario
 from immhil.control.factory import build_controller
 from immhil.gateway.hil import FakeInverterProcess
@@ -176,9 +176,16 @@ def _injected(
     return injected, expected_held, dups
 
 
-def main(argv: list[str] | None = None) -> int:
+def build_parser() -> argparse.ArgumentParser:
+    """The soak's options: its own, and the target's (``--bus``, ``--channel``,
+    ``--devices``, ``--drive-node``, ``--sensor-node``: the one group of the commands)."""
     ap = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+        prog="soak.py", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    add_target_arguments(
+        ap,
+        devices_help="drive.eds and sensor.eds of the drive the soak's fake inverter emulates "
+        "(a shipped name such as 'vendor', or a path; default immhil's own)",
     )
     ap.add_argument("--minutes", type=float, default=10.0, help="length of the soak")
     ap.add_argument("--faults", default="soak", help="fault plan name or YAML path")
@@ -187,18 +194,26 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--fake-realtime", action="store_true", help="fake inverter with SCHED_FIFO on CPU 0"
     )
-    args = ap.parse_args(argv)
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
 
     out = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="immhil-soak-"))
     out.mkdir(parents=True, exist_ok=True)
-    chan = tempfile.mkdtemp(prefix="soak-can-")
+    # a private channel of the socket transport unless --channel names one
+    chan = args.channel or (tempfile.mkdtemp(prefix="soak-can-") if args.bus == "local" else None)
+    target = target_of(args, channel=chan)
     plan = load_faults(args.faults)
     safety = load_safety(args.safety)
     machine = load_machine("default")
     sc = load_scenario("form-injection")
-    cfg = load_bus("local")
     fault_log = out / "faults.csv"
-    print(f"soak: {args.minutes:g} min real time, faults '{plan.name}', logs in {out}")
+    print(
+        f"soak: {args.minutes:g} min real time, faults '{plan.name}', logs in {out}; drive "
+        f"node {target.drive_node} ({target.eds('drive')}) on {target.where()}"
+    )
     tally = _Tally()
     t_start = time.monotonic()
     # decided once: with --fake-realtime the fake inverter blocks at SCHED_FIFO (no poller's
@@ -208,17 +223,17 @@ def main(argv: list[str] | None = None) -> int:
     placement = decide(probe(), **fifo)
     print(f"  {placement.line()}")
     with FakeInverterProcess(
-        "local", "default", "plate", channel=chan, seed=0,
+        args.bus, "default", "plate", channel=chan, seed=0,
         poll=False if args.fake_realtime else None, policy="fifo" if args.fake_realtime else None,
-        extra=["--faults", str(plan.source), "--fault-log", str(fault_log)],
+        extra=["--faults", str(plan.source), "--fault-log", str(fault_log),
+               *device_options(args)],
     ) as fake, off_the_inverter(placement) as away_notes:  # fmt: skip
         for note in away_notes:
             print(f"  note: {note}")
         mem = _MemorySampler(fake.proc.pid)
         session = Session(
-            Target(cfg, channel=chan), machine, node_timeout=30.0, log_dir=out,
-            check_alive=fake.check_alive,
-        )  # fmt: skip
+            target, machine, node_timeout=30.0, log_dir=out, check_alive=fake.check_alive
+        )
         try:
             with session:
                 cyclic = session.cyclic

@@ -20,7 +20,7 @@ import can
 from immhil.bus.busconfig import BusConfig, open_bus
 from immhil.errors import ConfigError
 
-__all__ = ["DEVICE_NAMES", "Target", "add_target_arguments", "target_of"]
+__all__ = ["DEVICE_NAMES", "Target", "add_target_arguments", "device_options", "target_of"]
 
 DEVICE_NAMES = ("drive", "sensor")
 """The two nodes of a target, by the names of their EDS files (``drive.eds``, ``sensor.eds``)."""
@@ -112,15 +112,21 @@ def _node_id(value: str) -> int:
 
 
 def add_target_arguments(
-    p: argparse.ArgumentParser, *, devices_help: str | None = None
+    p: argparse.ArgumentParser,
+    *,
+    devices_help: str | None = None,
+    bus_default: str | None = "local",
+    bus_help: str = BUS_HELP,
 ) -> argparse._ArgumentGroup:
     """The one argument group of every command that talks to a drive (and of the fake
     inverter, which is one): ``--bus``, ``--channel``, ``--devices DIR``, ``--drive-node N``,
-    ``--sensor-node N`` (:func:`target_of` makes the :class:`Target` of them)."""
+    ``--sensor-node N`` (:func:`target_of` makes the :class:`Target` of them). A tool that
+    runs on several buses (``tools/bench_loop.py``) gives its own ``bus_default`` and
+    ``bus_help``."""
     g = p.add_argument_group(
         "bus and drive", "where the drive is: the bus, its channel, its EDS files, its node ids"
     )
-    g.add_argument("--bus", default="local", help=BUS_HELP)
+    g.add_argument("--bus", default=bus_default, help=bus_help)
     g.add_argument("--channel", default=None, help=CHANNEL_HELP)
     g.add_argument(
         "--devices",
@@ -143,8 +149,11 @@ def add_target_arguments(
     return g
 
 
-def target_of(args: argparse.Namespace) -> Target:
-    """The :class:`Target` of :func:`add_target_arguments`.
+def target_of(
+    args: argparse.Namespace, *, bus: str | None = None, channel: str | None = None
+) -> Target:
+    """The :class:`Target` of :func:`add_target_arguments`; ``bus`` and ``channel`` replace
+    the options' (a tool that starts its own fake inverter on a private channel).
 
     Raises
     ------
@@ -155,9 +164,16 @@ def target_of(args: argparse.Namespace) -> Target:
     from immhil.bus.eds import resolve_devices_dir
 
     return Target(
-        load_bus(args.bus),
-        channel=args.channel,
+        load_bus(bus if bus is not None else args.bus),
+        channel=channel if channel is not None else args.channel,
         devices_dir=resolve_devices_dir(args.devices) if args.devices else None,
         drive_node=args.drive_node,
         sensor_node=args.sensor_node,
     )
+
+
+def device_options(args: argparse.Namespace) -> list[str]:
+    """The ``--devices``, ``--drive-node``, ``--sensor-node`` of :func:`add_target_arguments`
+    as options of a fake inverter that a tool starts for the same target."""
+    out = ["--drive-node", str(args.drive_node), "--sensor-node", str(args.sensor_node)]
+    return (["--devices", str(args.devices)] if args.devices else []) + out
