@@ -33,7 +33,7 @@ from __future__ import annotations
 import re
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from immhil.bus.codec import GATEWAY_SYNC_OVERFLOW
 from immhil.bus.eds import DeviceDescription, PdoLayout, default_devices_dir, load_device
@@ -148,8 +148,10 @@ def _sync_message(devices: Sequence[DeviceDescription]) -> Message | None:
             )
         )
     period_ms = max(d.cycle_period_us for d in consumers) // 1000
+    frame_id = ids.pop()
+    assert frame_id is not None, "the consumers have a 0x1005"
     return Message(
-        frame_id=ids.pop(),
+        frame_id=frame_id,
         name="SYNC",
         length=1 if overflow else 0,
         signals=signals,
@@ -189,6 +191,13 @@ def _emcy_message(device: DeviceDescription) -> Message:
     )
 
 
+def _nmt_choices() -> Any:
+    """:data:`NMT_STATES` as cantools' signal choices."""
+    from collections import OrderedDict
+
+    return OrderedDict(NMT_STATES)
+
+
 def _heartbeat_message(device: DeviceDescription) -> Message:
     from cantools.database.can import Message, Signal
     from cantools.database.conversion import BaseConversion
@@ -203,7 +212,7 @@ def _heartbeat_message(device: DeviceDescription) -> Message:
                 "nmt_state",
                 0,
                 7,
-                conversion=BaseConversion.factory(scale=1, offset=0, choices=dict(NMT_STATES)),
+                conversion=BaseConversion.factory(scale=1, offset=0, choices=_nmt_choices()),
                 comment="CiA 301 NMT state",
                 receivers=[MASTER],
             )

@@ -616,7 +616,7 @@ def read_od(path: str | Path, node_id: int) -> Any:
     for section, keys in table.items():
         index, _, sub = str(section).upper().partition("SUB")
         try:
-            obj = od[int(index, 16)]
+            obj: Any = od[int(index, 16)]
             if sub:
                 obj = obj[int(sub, 16)]
         except (KeyError, ValueError) as err:

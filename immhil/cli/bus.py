@@ -88,7 +88,11 @@ def _decoder(target: Any, out: Out) -> Any:
     args = (target.devices_dir, target.drive_node, target.sensor_node)
     if not missing_objects(*args):
         codec = gateway_codec(*args)
-        pdos = {(device, pdo): codec.layouts[frame].pdo for frame, device, pdo in FRAME_PDOS}
+        pdos = {
+            (device, name): pdo
+            for frame, device, name in FRAME_PDOS
+            if (pdo := codec.layouts[frame].pdo) is not None
+        }
         how = "the mapping a bring-up writes"
     out.text(
         f"decoding with {target.eds('drive')} (node {target.drive_node}) and "

@@ -37,9 +37,12 @@ def cmd_devices_dbc(args: argparse.Namespace, out: Out) -> int:
         if not path.is_file():
             raise ConfigError("no such DBC file to check", file=str(path))
         try:
-            diffs = compare_databases(db, cantools.database.load_file(str(path)))
+            other = cantools.database.load_file(str(path))
         except Exception as err:  # cantools raises its own parse errors
             raise ConfigError(f"cannot read the DBC: {err}", file=str(path)) from err
+        if not isinstance(other, cantools.database.can.Database):
+            raise ConfigError("not a CAN database", file=str(path))
+        diffs = compare_databases(db, other)
         same = not diffs and path.read_text(encoding="utf-8") == text
         for line in diffs:
             out.text(f"  {line}")
