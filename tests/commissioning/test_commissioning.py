@@ -133,6 +133,8 @@ def _without_target_velocity(tmp_path):
     eds = tmp_path / "drive.eds"
     text = re.sub(r"\n\[60FF\][^\[]*", "\n", eds.read_text())
     eds.write_text(text.replace("DefaultValue=0x60FF0020", "DefaultValue=0x60400010"))
+    units = tmp_path / "drive.units.yaml"  # and its units: the object is gone
+    units.write_text(re.sub(r"\n'?60FF'?:\n(  .*\n)+", "\n", units.read_text()))
     return tmp_path
 
 
