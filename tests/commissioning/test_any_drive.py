@@ -21,6 +21,8 @@ from pathlib import Path
 import pytest
 from standin import StandInDrive
 
+pytestmark = pytest.mark.slow  # processes on the bus, as tests/commissioning/test_commissioning.py
+
 TARGET = ["--bus", "local", "--devices", "vendor", "--drive-node", "5", "--sensor-node", "6"]
 
 # (command, arguments, exit status against the stand-in, against the fake inverter, what the
@@ -91,7 +93,6 @@ def test_every_command_against_the_vendor_fake_inverter(fake_inverter, tmp_path)
 IDENTIFY = ("identify", "--no-progress", "--out", "{tmp}/identify")
 
 
-@pytest.mark.slow
 def test_identify_against_both_stand_ins(standin, fake_inverter, tmp_path):
     """The identification: against the stand-in (no plant) its second experiment refuses the
     screw that did not move with the pressure (exit 2, 'is the nozzle closed?'); against the
