@@ -474,7 +474,7 @@ def _sample_at_rest(
         for frame, device, _ in FRAME_PDOS:
             pdo = codec.layouts[frame].pdo
             assert pdo is not None, "FRAME_PDOS names PDO frames only"
-            write_pdo(remote[device], pdo)
+            write_pdo(remote[device], pdo, target.eds(device))
         before = {name: node.nmt.state for name, node in remote.items()}
         for node in remote.values():
             node.nmt.state = "OPERATIONAL"

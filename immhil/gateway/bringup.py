@@ -215,8 +215,11 @@ def pdo_objects(pdo: PdoLayout) -> tuple[int, int]:
     return comm, comm + 0x200
 
 
-def write_pdo(node: RemoteNode, pdo: PdoLayout) -> dict[str, int | list[int]]:
-    """Write ``pdo`` into ``node`` by the CiA 301 procedure and read it back.
+def write_pdo(
+    node: RemoteNode, pdo: PdoLayout, eds: Path | None = None
+) -> dict[str, int | list[int]]:
+    """Write ``pdo`` into ``node`` by the CiA 301 procedure and read it back (``eds``: the
+    node's EDS, named in the error).
 
     COB-ID with bit 31 (not valid), transmission type, mapping count 0, the entries, the
     count, the COB-ID valid (bit 30, RTR, as the node had it). Returns what was read back
@@ -251,6 +254,7 @@ def write_pdo(node: RemoteNode, pdo: PdoLayout) -> dict[str, int | list[int]]:
         )
         raise DriveFault(
             f"node {node.id}: {pdo.name} (0x{comm:04X}/0x{mapi:04X}) reads back {diff}"
+            + ("" if eds is None else f" (immhil's frames mapped for {eds})")
         )
     return back
 
@@ -423,7 +427,7 @@ class Gateway:
         for frame, device, _ in FRAME_PDOS:
             pdo = self.codec.layouts[frame].pdo
             assert pdo is not None, "FRAME_PDOS names PDO frames only (not the SYNC)"
-            pdos[frame] = write_pdo(nodes[device], pdo)
+            pdos[frame] = write_pdo(nodes[device], pdo, self.target.eds(device))
         from immhil.bus import driveparams
 
         # limits and cycle time from the machine YAML, written and read back (one table)

@@ -9,6 +9,7 @@ cycle in lockstep without an echo in the drive's TPDOs.
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import can
@@ -16,7 +17,7 @@ import pytest
 
 from immhil.bus.busconfig import load_bus
 from immhil.bus.cia402 import DriveState, state_from_statusword
-from immhil.bus.eds import default_devices_dir, load_device
+from immhil.bus.eds import default_devices_dir, load_device, resolve_devices_dir
 from immhil.bus.target import Target
 from immhil.cli import main as cli_main
 from immhil.config import load_machine, load_scenario
@@ -267,6 +268,9 @@ def test_a_mapping_that_reads_back_otherwise_is_a_drive_fault():
     pdo = _codec().layouts["drive_tpdo1"].pdo
     with pytest.raises(DriveFault, match=r"TPDO1 \(0x1800/0x1A00\) reads back mapping"):
         write_pdo(node, pdo)
+    eds = resolve_devices_dir("vendor") / "drive.eds"
+    with pytest.raises(DriveFault, match=re.escape(f"(immhil's frames mapped for {eds})")):
+        write_pdo(_Node(), pdo, eds)  # the EDS it was mapped for, named
     ok = _Node()
     ok.sdo.download = lambda i, s, d: ok.sdo.od.__setitem__((i, s), int.from_bytes(d, "little"))
     back = write_pdo(ok, pdo)
