@@ -38,7 +38,7 @@ from immhil.bus.cia402 import (
     STATUSWORD_STATE_BITS,
     DriveState,
 )
-from immhil.bus.codec import FrameCodec
+from immhil.bus.codec import GATEWAY_SYNC_OVERFLOW, FrameCodec
 from immhil.bus.eds import PdoLayout, default_devices_dir, load_device
 from immhil.bus.sdo import sdo_read, sdo_write, sdo_write_verify
 from immhil.errors import DriveFault
@@ -73,6 +73,66 @@ _COB_ID_INVALID = 0x80000000
 _COB_ID_NO_RTR = 0x40000000
 
 
+CSV_SDO_OBJECTS = {0x6040: "controlword", 0x6041: "statusword", 0x6060: "modes of operation",
+                   0x6061: "modes of operation display"}  # fmt: skip
+"""The CiA 402 objects the bring-up reads and writes by SDO (beyond the mapped ones): mode 9,
+cyclic synchronous velocity, and the state machine."""
+
+
+def missing_objects(
+    devices_dir: Path | None = None, drive_node: int = 1, sensor_node: int = 2
+) -> list[str]:
+    """What the target's EDS files lack for the gateway's frames, one phrase per object.
+
+    A drive immhil can run describes CiA 402 cyclic synchronous velocity: the objects of
+    immhil's own mapping (:data:`FRAME_PDOS`: target velocity 0x60FF and controlword in an
+    RPDO, statusword, velocity actual 0x606C, torque actual in TPDOs; the sensor's values in
+    its TPDO), each PDO-mappable in its direction (:data:`ECHO_OBJECTS` are optional), and
+    :data:`CSV_SDO_OBJECTS`. An empty list: the target is supported. ``"drive.eds: 0x60FF
+    target velocity (mappable into RPDO1)"``.
+
+    Raises
+    ------
+    ConfigError
+        If an EDS is missing or cannot be read.
+    """
+    from immhil.bus.eds import PdoMappingError, mapped_entry
+
+    own_dir = default_devices_dir()
+    target_dir = own_dir if devices_dir is None else Path(devices_dir)
+    missing: list[str] = []
+    devices = {}
+    for name, node in (("drive", drive_node), ("sensor", sensor_node)):
+        path = target_dir / f"{name}.eds"
+        if not path.is_file():
+            from immhil.errors import ConfigError
+
+            raise ConfigError("device description not found", file=str(path))
+        devices[name] = (load_device(own_dir / f"{name}.eds", node), load_device(path, node))
+    for _, device, pdo in FRAME_PDOS:
+        own, target = devices[device]
+        if not any(p.name == pdo for p in (*target.rpdos, *target.tpdos)):
+            missing.append(f"{device}.eds: a {pdo}")
+            continue
+        for entry in own.pdo(pdo).entries:
+            if entry.index in ECHO_OBJECTS:
+                continue
+            try:
+                mapped_entry(target.od, pdo[:4], entry.index << 16 | entry.subindex << 8
+                             | entry.bits)  # fmt: skip
+            except PdoMappingError:
+                missing.append(
+                    f"{device}.eds: 0x{entry.index:04X} {entry.name} (mappable into {pdo})"
+                )
+    drive_od = devices["drive"][1].od
+    missing += [
+        f"drive.eds: 0x{index:04X} {what}"
+        for index, what in CSV_SDO_OBJECTS.items()
+        if index not in drive_od
+    ]
+    return missing
+
+
 def gateway_codec(
     devices_dir: Path | None = None,
     drive_node: int = 1,
@@ -101,12 +161,21 @@ def gateway_codec(
     Raises
     ------
     ConfigError
-        If an EDS is missing or invalid, or the target cannot map an object a frame needs.
+        If an EDS is missing or invalid, or the target lacks an object a frame needs (all of
+    them named in one line: :func:`missing_objects`).
     """
     from immhil.errors import ConfigError
 
     own_dir = default_devices_dir()
     target_dir = own_dir if devices_dir is None else Path(devices_dir)
+    if target_dir != own_dir:
+        missing = missing_objects(target_dir, drive_node, sensor_node)
+        if missing:
+            raise ConfigError(
+                "not a drive immhil can run (CiA 402 cyclic synchronous velocity with "
+                "immhil's frames): lacks " + "; ".join(missing),
+                file=str(target_dir),
+            )
     own, target = {}, {}
     for name, node in (("drive", drive_node), ("sensor", sensor_node)):
         path = target_dir / f"{name}.eds"
@@ -124,7 +193,7 @@ def gateway_codec(
             pdo, mapping, transmission_type=PDO_TRANSMISSION_TYPE
         )
     drive = target["drive"]
-    overflow = own["drive"].sync_overflow if 0x1019 in drive.od else 0
+    overflow = GATEWAY_SYNC_OVERFLOW if 0x1019 in drive.od else 0
     sync_cob_id = own["drive"].sync_cob_id if drive.sync_cob_id is None else drive.sync_cob_id
     if sync_cob_id is None:
         raise ConfigError(
@@ -146,8 +215,11 @@ def pdo_objects(pdo: PdoLayout) -> tuple[int, int]:
     return comm, comm + 0x200
 
 
-def write_pdo(node: RemoteNode, pdo: PdoLayout) -> dict[str, int | list[int]]:
-    """Write ``pdo`` into ``node`` by the CiA 301 procedure and read it back.
+def write_pdo(
+    node: RemoteNode, pdo: PdoLayout, eds: Path | None = None
+) -> dict[str, int | list[int]]:
+    """Write ``pdo`` into ``node`` by the CiA 301 procedure and read it back (``eds``: the
+    node's EDS, named in the error).
 
     COB-ID with bit 31 (not valid), transmission type, mapping count 0, the entries, the
     count, the COB-ID valid (bit 30, RTR, as the node had it). Returns what was read back
@@ -182,6 +254,7 @@ def write_pdo(node: RemoteNode, pdo: PdoLayout) -> dict[str, int | list[int]]:
         )
         raise DriveFault(
             f"node {node.id}: {pdo.name} (0x{comm:04X}/0x{mapi:04X}) reads back {diff}"
+            + ("" if eds is None else f" (immhil's frames mapped for {eds})")
         )
     return back
 
@@ -354,7 +427,7 @@ class Gateway:
         for frame, device, _ in FRAME_PDOS:
             pdo = self.codec.layouts[frame].pdo
             assert pdo is not None, "FRAME_PDOS names PDO frames only (not the SYNC)"
-            pdos[frame] = write_pdo(nodes[device], pdo)
+            pdos[frame] = write_pdo(nodes[device], pdo, self.target.eds(device))
         from immhil.bus import driveparams
 
         # limits and cycle time from the machine YAML, written and read back (one table)
@@ -441,11 +514,13 @@ class Gateway:
 
 
 __all__ = [
+    "CSV_SDO_OBJECTS",
     "ECHO_OBJECTS",
     "FRAME_PDOS",
     "PDO_TRANSMISSION_TYPE",
     "Gateway",
     "gateway_codec",
+    "missing_objects",
     "pdo_objects",
     "write_pdo",
     "write_sync_parameters",

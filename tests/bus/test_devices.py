@@ -1,4 +1,5 @@
-"""Tests of the device descriptions (devices/*.eds, devices/immhil.dbc) and tools/eds2dbc.py."""
+"""Tests of the device descriptions (devices/*.eds, devices/immhil.dbc) and the DBC of an EDS set
+(immhil/bus/dbc.py, ``immhil devices dbc``)."""
 
 from __future__ import annotations
 
@@ -10,9 +11,10 @@ import pytest
 from canopen.objectdictionary import datatypes as dt
 
 from immhil.bus.codec import FrameCodec
-from immhil.bus.eds import default_devices_dir, load_device
+from immhil.bus.eds import default_devices_dir, load_device, read_od
 from immhil.errors import ConfigError
-from tools import eds2dbc
+from immhil.bus import dbc as eds2dbc
+from immhil.cli import main as immhil_main
 
 DEVICES = default_devices_dir()
 
@@ -33,12 +35,28 @@ def test_committed_dbc_equals_the_one_derived_from_the_eds(committed_dbc) -> Non
     assert sum(len(m.signals) for m in committed_dbc.messages) == 22
 
 
-def test_regenerated_dbc_text_round_trips_through_cantools(tmp_path: Path) -> None:
+def test_the_shipped_dbc_is_the_output_of_immhil_devices_dbc(tmp_path: Path) -> None:
     out = tmp_path / "out.dbc"
-    assert eds2dbc.main(["-o", str(out)]) == 0
+    eds = [f"{DEVICES / 'drive.eds'}:1", f"{DEVICES / 'sensor.eds'}:2"]
+    assert immhil_main(["devices", "dbc", *eds, "-o", str(out)]) == 0
+    assert out.read_text() == (DEVICES / "immhil.dbc").read_text()  # byte for byte
     again = cantools.database.load_file(str(out))
     assert eds2dbc.compare_databases(eds2dbc.build_database(eds2dbc.load_devices()), again) == []
-    assert eds2dbc.main(["--check", "-o", str(out)]) == 0
+    assert immhil_main(["devices", "dbc", "--check", "-o", str(DEVICES / "immhil.dbc")]) == 0
+
+
+def test_the_dbc_of_the_vendor_drive_at_its_node_ids(tmp_path: Path) -> None:
+    out = tmp_path / "vendor.dbc"
+    vendor = DEVICES / "vendor"
+    args = [f"{vendor / 'drive.eds'}:5", f"{vendor / 'sensor.eds'}:6", "-o", str(out)]
+    assert immhil_main(["devices", "dbc", *args]) == 0
+    db = cantools.database.load_file(str(out))
+    ids = {m.frame_id: m.name for m in db.messages}
+    assert (ids[0x205], ids[0x185], ids[0x186]) == ("DRIVE_RPDO1", "DRIVE_TPDO1", "SENSOR_TPDO1")
+    assert ids[0x705] == "DRIVE_HEARTBEAT" and ids[0x085] == "DRIVE_EMCY"
+    tpdo1 = db.get_message_by_frame_id(0x185)
+    assert [s.name for s in tpdo1.signals] == ["velocity_actual_value", "statusword"]
+    assert tpdo1.get_signal_by_name("velocity_actual_value").unit == "rpm"
 
 
 def test_comparison_detects_a_changed_signal(committed_dbc) -> None:
@@ -55,7 +73,7 @@ def test_comparison_detects_a_changed_signal(committed_dbc) -> None:
 def test_check_mode_reports_a_stale_dbc(tmp_path: Path) -> None:
     stale = tmp_path / "stale.dbc"
     stale.write_text((DEVICES / "immhil.dbc").read_text().replace('"rpm"', '"1/min"', 1))
-    assert eds2dbc.main(["--check", "-o", str(stale)]) == 1
+    assert immhil_main(["devices", "dbc", "--check", "-o", str(stale)]) == 1
 
 
 EXPECTED_MESSAGES = {
@@ -152,10 +170,10 @@ def test_canopen_imports_the_eds(name: str, node_id: int, objects: dict, records
 
 
 def test_drive_eds_values() -> None:
-    od = canopen.import_od(str(DEVICES / "drive.eds"), 1)
+    od = read_od(DEVICES / "drive.eds", 1)  # the EDS and its units file (CiA 306 has no keys)
     assert od[0x1000].default == 0x00020192  # CiA 402 servo drive
     assert od[0x6060].default == 9  # cyclic synchronous velocity
-    assert od[0x1019].default == 240
+    assert od[0x1019].default == 0  # CiA 301: SYNC without counter (the gateway writes 240)
     assert od[0x1005].default == 0x80
     assert (od[0x60C2][1].default, od[0x60C2][2].default) == (1, -3)  # 1 ms
     assert od[0x6076].default * od[0x6076].factor == pytest.approx(220.0)  # Nm
@@ -170,11 +188,46 @@ def test_drive_eds_values() -> None:
 
 
 def test_sensor_eds_values() -> None:
-    od = canopen.import_od(str(DEVICES / "sensor.eds"), 2)
+    od = read_od(DEVICES / "sensor.eds", 2)
     assert (od[0x2100].factor, od[0x2100].unit) == (1.0, "um")
     assert (od[0x2101].factor, od[0x2101].unit) == (0.01, "bar")
     assert (od[0x2104].factor, od[0x2104].unit) == (0.01, "bar")
     assert od[0x2104].access_type == "rw"
+
+
+EDS_FILES = sorted(
+    p.relative_to(DEVICES).as_posix() for p in DEVICES.rglob("*.eds")
+)  # fmt: skip
+
+
+@pytest.mark.parametrize("name", EDS_FILES)
+def test_every_eds_has_only_cia306_keys_and_its_units_beside_it(name: str) -> None:
+    """CiA 306 has no keys for units, scale factors or descriptions of objects (eds-validate
+    of eds-utils reports each as an error): they are in the units file beside the EDS."""
+    eds = DEVICES / name
+    section = ""
+    for line in eds.read_text().splitlines():
+        if line.startswith("["):
+            section = line.strip("[]")
+        key = line.split("=", 1)[0]
+        if section not in ("FileInfo", "Comments", "DeviceInfo"):
+            assert key not in ("Factor", "Unit", "Description"), f"{name} [{section}] {key}"
+    od = read_od(eds, 1)
+    units = [v for o in od.values() for v in ([o] if not hasattr(o, "subindices") else o.values())
+             if getattr(v, "unit", "")]  # fmt: skip
+    assert units, f"{name}: no unit came from {eds.stem}.units.yaml"
+
+
+def test_a_units_file_naming_an_unknown_object_is_a_config_error(tmp_path: Path) -> None:
+    import shutil
+
+    shutil.copy(DEVICES / "sensor.eds", tmp_path / "sensor.eds")
+    (tmp_path / "sensor.units.yaml").write_text("'2999':\n  unit: bar\n")
+    with pytest.raises(ConfigError, match="no such object"):
+        read_od(tmp_path / "sensor.eds", 2)
+    (tmp_path / "sensor.units.yaml").write_text("'2100':\n  scale: 2\n")
+    with pytest.raises(ConfigError, match="the keys of an object"):
+        read_od(tmp_path / "sensor.eds", 2)
 
 
 EXPECTED_PDOS = {
@@ -253,3 +306,17 @@ def test_drive_eds_option_codes() -> None:
         assert (var.data_type, var.access_type, var.default) == (dt.INTEGER16, "rw", default)
         assert (var.min, var.max, var.pdo_mappable) == (0, high, False)
     assert (od[0x1019].min, od[0x1019].max) == (0, 240)
+
+
+@pytest.mark.parametrize("name", EDS_FILES)
+def test_eds_validate_finds_no_error(name: str) -> None:
+    """``eds-validate`` of eds-utils (PyPI, not a dependency: skipped where it is not
+    installed) exits 0 on every shipped EDS."""
+    import shutil
+    import subprocess
+
+    tool = shutil.which("eds-validate")
+    if tool is None:
+        pytest.skip("eds-validate (pip install eds-utils) is not installed")
+    r = subprocess.run([tool, str(DEVICES / name)], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stdout + r.stderr

@@ -93,8 +93,19 @@ class Rig:
         self.counter = self.codec.next_sync_counter(self.counter)
         return self.frame(0x080, self.codec.encode_sync(self.counter))
 
+    def sync_counter(self) -> None:
+        """The SYNC counter the codec sends, written as a bring-up does (0x1019 defaults to
+        0 and is writable only while 0x1006 is 0): 0x1006 = 0, 0x1019, 0x1006 = 1000 us."""
+        overflow = self.codec.sync_overflow
+        writes = ((0x23, 0x1006, 0), (0x2F, 0x1019, overflow), (0x23, 0x1006, 1000))
+        for sdo_rx in (0x601, 0x602):
+            for command, index, value in writes:
+                self.frame(sdo_rx, struct.pack("<BHBI", command, index, 0, value))
+
     def bring_up(self) -> None:
-        """NMT start, the drive enabled by SDO, a few SYNCs and setpoints."""
+        """The SYNC counter, NMT start, the drive enabled by SDO, a few SYNCs and
+        setpoints."""
+        self.sync_counter()
         self.frame(0x000, bytes([0x01, 0x00]))
         for word in (0x06, 0x07, 0x0F):
             self.frame(0x601, bytes([0x2B, 0x40, 0x60, 0x00, word, 0, 0, 0]))
@@ -140,6 +151,16 @@ def test_sdo_requests_too_short_or_long_or_unknown_are_aborted_or_dropped(rig: R
     _abort(rig.frame(0x601, bytes([0xE0, 0x41, 0x60, 0x02, 0, 0, 0, 0])), 0x581, 0x6041, 2)
     assert rig.inv.counters.malformed_frames == 8
     assert rig.inv.counters.malformed == 8
+
+
+def test_a_block_upload_switches_to_a_normal_upload_only_if_the_client_allows(rig: Rig) -> None:
+    """CiA 301: the protocol switch threshold (byte 5 of the initiate) 0 forbids the switch
+    (canopen's client sends 0): abort 0x05040001; 8 allows it for the 4 bytes of 0x1000."""
+    block = bytes([0xA4, 0x00, 0x10, 0x00, 127, 0, 0, 0])  # ccs 5, CRC, initiate; blksize 127
+    _abort(rig.frame(0x601, block), 0x581, 0x1000, 0)
+    answers = rig.frame(0x601, block[:5] + bytes([8]) + block[6:])
+    assert [data[:4] for _, data in answers] == [bytes([0x43, 0x00, 0x10, 0x00])]
+    assert rig.inv.counters.malformed_frames == 0
 
 
 def test_a_segment_outside_a_transfer(rig: Rig) -> None:
@@ -370,6 +391,7 @@ def test_any_frames_on_every_service(
         # and after the master's bring-up again: the SDO read, the plant steps on SYNC
         rig.frame(0x000, bytes([0x81, 0x00]))  # reset both nodes
         assert [data[:4] for _, data in rig.upload_1000()] == [bytes([0x43, 0x00, 0x10, 0x00])]
+        rig.sync_counter()
         rig.frame(0x000, bytes([0x01, 0x00]))
         k = rig.inv.drive.k
         assert {cob for cob, _ in rig.sync()} == {0x181, 0x281, 0x182}
