@@ -66,9 +66,7 @@ def render(results: Path = RESULTS) -> str:
         paper = {row["case"]: row for row in data["paper"]}
         for case, words in CASES.items():
             cells = [_cell(ours[case], paper[case], key) for _, key in COLUMNS]
-            lines.append(
-                f"| {name}, {words} (paper) | `{scenario}` | " + " | ".join(cells) + " |"
-            )
+            lines.append(f"| {name}, {words} (paper) | `{scenario}` | " + " | ".join(cells) + " |")
     lines.append(END)
     return "\n".join(lines)
 

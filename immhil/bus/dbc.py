@@ -342,5 +342,3 @@ def compare_databases(expected: Database, actual: Database) -> list[str]:
                 if vx != vy:
                     diffs.append(f"{where}.{name}: {attr} {vx!r} != {vy!r}")
     return diffs
-
-

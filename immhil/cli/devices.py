@@ -88,8 +88,6 @@ def add_subparser(subparsers: Any) -> None:
         "none: immhil's own drive and sensor)",
     )  # fmt: skip
     p_dbc.add_argument("-o", "--out", required=True, metavar="FILE", help="the DBC file")
-    p_dbc.add_argument(
-        "--check", action="store_true", help="do not write: exit 1 if FILE differs"
-    )
+    p_dbc.add_argument("--check", action="store_true", help="do not write: exit 1 if FILE differs")
     add_json_argument(p_dbc)
     p_dbc.set_defaults(func=cmd_devices_dbc)

@@ -32,6 +32,7 @@ log = logging.getLogger(__name__)
 
 OK, WARN, FAIL = "ok", "warn", "fail"
 
+
 @dataclass(frozen=True)
 class CheckItem:
     """One line of the check: what, the verdict, and the detail a user reads."""
@@ -438,9 +439,8 @@ def _sample_at_rest(
     """Connect, check that the power stage is off (an item), put the nodes OPERATIONAL and
     sample for ``duration``; ``None`` if the drive is not at rest (nothing is sampled)."""
     from immhil.bus.cia402 import DriveState, state_from_statusword
-    from immhil.gateway.session import Session
-
     from immhil.gateway.bringup import FRAME_PDOS, write_pdo, write_sync_parameters
+    from immhil.gateway.session import Session
 
     T_s = m.drive.T_s
     with Session(target, m, node_timeout=timeout) as session:

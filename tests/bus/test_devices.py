@@ -10,11 +10,11 @@ import cantools
 import pytest
 from canopen.objectdictionary import datatypes as dt
 
+from immhil.bus import dbc as eds2dbc
 from immhil.bus.codec import FrameCodec
 from immhil.bus.eds import default_devices_dir, load_device, read_od
-from immhil.errors import ConfigError
-from immhil.bus import dbc as eds2dbc
 from immhil.cli import main as immhil_main
+from immhil.errors import ConfigError
 
 DEVICES = default_devices_dir()
 

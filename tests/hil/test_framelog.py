@@ -221,8 +221,10 @@ def test_the_loop_skips_and_counts_an_error_frame_among_the_tpdos():
     sc = load_scenario(SCENARIO)
     counter = 7
 
-    def frame(aid: int, data: bytes) -> can.Message:
-        return can.Message(arbitration_id=aid, data=data, is_extended_id=False)
+    def frame(aid: int, data: bytes) -> can.Message:  # stamped as a bus stamps: now
+        return can.Message(
+            arbitration_id=aid, data=data, is_extended_id=False, timestamp=time.time()
+        )
 
     other = can.Message(
         arbitration_id=0x004, is_error_frame=True, dlc=8, data=bytes([0x10, 0, 0, 0, 0, 0, 0, 0])
