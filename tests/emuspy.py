@@ -30,6 +30,26 @@ WAIT = 3.0  # s: generous upper bound for any single frame to arrive
 TPDOS = (0x181, 0x281, 0x182)
 
 
+def write_sync_counter(nodes: Any, overflow: int) -> None:
+    """0x1019 by SDO as a gateway's bring-up writes it (the devices default to 0, CiA 301,
+    and it is writable only while 0x1006 is 0): 0x1006 = 0, 0x1019, 0x1006 = 1 ms."""
+    for node in nodes:
+        node.sdo[0x1006].raw = 0
+        node.sdo[0x1019].raw = overflow
+        node.sdo[0x1006].raw = 1000
+
+
+def counted(inv: FakeInverter, overflow: int = 240) -> FakeInverter:
+    """A fake inverter whose nodes take SYNC with immhil's counter, written into their object
+    dictionaries as an SDO download (:func:`write_sync_counter`) would; for the tests that
+    drive a :class:`FakeInverter` by ``handle`` without a master."""
+    for node in (inv.drive_node, inv.sensor_node):
+        for index, value in ((0x1006, 0), (0x1019, overflow), (0x1006, 1000)):
+            raw = node.od[index].encode_raw(value)
+            node.local.set_data(index, 0, raw, check_writable=True)
+    return inv
+
+
 class Master:
     """The CANopen master's view: python-canopen network on its own immhil_unix bus."""
 
@@ -91,6 +111,10 @@ class Master:
     def send(self, cob: int, data: bytes) -> None:
         self.network.send_message(cob, data)
 
+    def sync_counter(self, overflow: int) -> None:
+        """The SYNC counter on both nodes, as a bring-up writes it (:func:`write_sync_counter`)."""
+        write_sync_counter((self.drive, self.sensor), overflow)
+
     def sync(self, counter: int | None = None) -> int:
         if counter is None:
             counter = self.codec.next_sync_counter(self.counter)
@@ -137,16 +161,21 @@ def master(unix_channel: str, codec: FrameCodec) -> Iterator[Master]:
 def start_inverter(
     unix_channel: str, master: Master, machine: Any, mold: Any, codec: FrameCodec
 ) -> Iterator[Callable[..., FakeInverter]]:
-    """Start a fake inverter in a thread on the master's channel (after the master exists)."""
+    """Start a fake inverter in a thread on the master's channel (after the master exists);
+    with ``sync_counter`` (the default) the master then writes the codec's SYNC counter to
+    both nodes, as a bring-up does (``False``: the devices' own default, 0x1019 = 0)."""
     made: list[tuple[FakeInverter, can.BusABC]] = []
 
-    def start(**kwargs: Any) -> FakeInverter:
+    def start(sync_counter: bool = True, **kwargs: Any) -> FakeInverter:
         kwargs.setdefault("sync_timeout_ms", 10_000.0)
         kwargs.setdefault("codec", codec)
         bus = open_bus(load_bus("local"), channel=unix_channel)
         inverter = FakeInverter(bus, machine, mold, **kwargs)
         made.append((inverter, bus))
-        return inverter.start()
+        inverter.start()
+        if sync_counter:  # the master's SYNC has the codec's counter, as after a bring-up
+            master.sync_counter(codec.sync_overflow)
+        return inverter
 
     yield start
     for inverter, bus in made:

@@ -23,6 +23,7 @@ from canopen.objectdictionary import ODArray, ODRecord, ODVariable
 from canopen.objectdictionary import datatypes as dt
 from canopen.profiles.p402 import BaseNode402
 from canopen.sdo import SdoAbortedError
+from emuspy import write_sync_counter
 from hilspy import wait_until
 
 from immhil.bus.busconfig import load_bus, open_bus
@@ -120,7 +121,7 @@ def start_inverter(
 ) -> Iterator[Callable[..., FakeInverter]]:
     made: list[tuple[FakeInverter, Any]] = []
 
-    def start(**kwargs: Any) -> FakeInverter:
+    def start(sync_counter: bool = True, **kwargs: Any) -> FakeInverter:
         kwargs.setdefault("sync_timeout_ms", 10_000.0)
         kwargs.setdefault("codec", codec)
         bus = open_bus(load_bus("local"), channel=unix_channel)
@@ -128,6 +129,8 @@ def start_inverter(
         made.append((inverter, bus))
         inverter.start()
         assert wait_until(lambda: master.drive.nmt.state == "PRE-OPERATIONAL")
+        if sync_counter:  # immhil's SYNC counter, as its bring-up writes it
+            write_sync_counter((master.drive, master.sensor), 240)
         return inverter
 
     yield start
@@ -184,8 +187,9 @@ def _type_range(var: Any) -> tuple[int, int] | None:
 
 @pytest.mark.parametrize(("name", "node_id"), [("drive", 1), ("sensor", 2)])
 def test_eds_defaults_and_access_match_the_device(
-    master: Master, inverter: FakeInverter, name: str, node_id: int
+    master: Master, start_inverter: Callable[..., FakeInverter], name: str, node_id: int
 ) -> None:
+    start_inverter(sync_counter=False)  # the devices as they boot
     node = master.drive if name == "drive" else master.sensor
     od = canopen.import_od(str(DEVICES / f"{name}.eds"), node_id)
     variables = list(_variables(od))

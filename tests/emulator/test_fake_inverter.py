@@ -27,7 +27,7 @@ import can
 import canopen
 import pytest
 from canopen.sdo import SdoAbortedError, SdoCommunicationError
-from emuspy import Master, operational
+from emuspy import Master, counted, operational
 from hilspy import wait_until
 
 from immhil.bus.busconfig import load_bus, open_bus
@@ -633,7 +633,9 @@ def test_the_record_ends_with_the_drive_at_exit(
 def test_watchdog_with_injected_clock(machine: Any, mold: Any, codec: FrameCodec) -> None:
     bus, probe = _virtual_pair("fi")
     now = [100.0]
-    inv = FakeInverter(bus, machine, mold, codec=codec, sync_timeout_ms=50.0, clock=lambda: now[0])
+    inv = counted(
+        FakeInverter(bus, machine, mold, codec=codec, sync_timeout_ms=50.0, clock=lambda: now[0])
+    )
     try:
         inv.boot()
 
@@ -690,7 +692,9 @@ def test_pdo_transmission_types_with_injected_clock(
 ) -> None:
     bus, probe = _virtual_pair("fi-pdo")
     now = [10.0]
-    inv = FakeInverter(bus, machine, mold, codec=codec, sync_timeout_ms=None, clock=lambda: now[0])
+    inv = counted(
+        FakeInverter(bus, machine, mold, codec=codec, sync_timeout_ms=None, clock=lambda: now[0])
+    )
     drive, sensor = inv.drive_node, inv.sensor_node
 
     def frame(cob: int, data: bytes) -> None:
@@ -818,7 +822,9 @@ def _feed(
     ``handle_raw``: what it sent for each, and its state at the end."""
     bus, probe = _virtual_pair("fi-raw")
     now = [50.0]
-    inv = FakeInverter(bus, machine, mold, codec=codec, sync_timeout_ms=None, clock=lambda: now[0])
+    inv = counted(
+        FakeInverter(bus, machine, mold, codec=codec, sync_timeout_ms=None, clock=lambda: now[0])
+    )
     answers = {}
     try:
         inv.boot()
@@ -905,7 +911,7 @@ def test_serve_on_the_direct_path_answers_sync_rpdo_and_rtr(
         return rx
 
     bus.recv_raw = spy  # still the direct path: only send and recv replaced would leave it
-    inverter = FakeInverter(bus, machine, mold, codec=codec, sync_timeout_ms=10_000.0)
+    inverter = counted(FakeInverter(bus, machine, mold, codec=codec, sync_timeout_ms=10_000.0))
     try:
         assert direct_path(bus) is bus
         inverter.start()
@@ -930,7 +936,7 @@ def test_serve_through_python_can_answers_sync_and_rtr_and_ignores_error_frames(
     machine: Any, mold: Any, codec: FrameCodec
 ) -> None:
     bus, probe = _virtual_pair("fi-serve")
-    inverter = FakeInverter(bus, machine, mold, codec=codec, sync_timeout_ms=None)
+    inverter = counted(FakeInverter(bus, machine, mold, codec=codec, sync_timeout_ms=None))
 
     def answers(cob: int, n: int = 1) -> list[bytes]:
         out: list[bytes] = []
@@ -975,6 +981,7 @@ def test_subprocess_runs_and_exits_cleanly_on_sigterm(master: Master, unix_chann
     try:
         assert master.get(0x701, timeout=60.0) == b"\x00", "no boot-up from the subprocess"
         assert master.drive.sdo[0x1018][2].raw == 0x402
+        master.sync_counter(240)
         operational(master)
         counter, frames = master.sync_frames()
         assert all(frames[cob][-1] == counter for cob in TPDOS)
@@ -1083,7 +1090,7 @@ def test_serve_handles_the_frames_received_before_the_stop(
     """An NMT command that came just before the stop acts before the record's exit row."""
     bus, probe = _virtual_pair("fi-drain")
     path = tmp_path / "plant.csv"
-    inv = FakeInverter(bus, machine, mold, codec=codec, record_path=path)
+    inv = counted(FakeInverter(bus, machine, mold, codec=codec, record_path=path))
     try:
         probe.send(_std(0x000, bytes([0x01, 0x00])))  # start both nodes
         probe.send(_std(0x000, bytes([0x02, 0x01])))  # stop the drive
@@ -1101,7 +1108,7 @@ def test_serve_handles_the_frames_received_before_the_stop(
 def test_heartbeat_follows_the_injected_clock(machine: Any, mold: Any, codec: FrameCodec) -> None:
     bus, probe = _virtual_pair("fi-hb")
     now = [0.0]
-    inv = FakeInverter(bus, machine, mold, codec=codec, clock=lambda: now[0])
+    inv = counted(FakeInverter(bus, machine, mold, codec=codec, clock=lambda: now[0]))
     try:
         inv.boot()  # boot-up, then the first heartbeat at once
         for _ in range(100):  # 1 s of fake time in 10 ms steps: 10 more heartbeats
