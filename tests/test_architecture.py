@@ -350,9 +350,9 @@ def test_run_directories_are_claimed_in_one_place():
     """A command's run directory comes from ``immhil.cli.common.claim_out``
     (:func:`immhil.record.rundir.claim_run_dir`: a new one per run, an earlier run never
     overwritten, the free space checked first; issue 28): no other command module reads
-    ``args.out`` itself, except ``params upload`` (a YAML file) and ``report`` (it writes beside
-    the run it reads)."""
-    allowed = {"common.py", "params.py", "report.py"}
+    ``args.out`` itself, except ``params upload`` and ``devices dbc`` (a file each) and
+    ``report`` (it writes beside the run it reads)."""
+    allowed = {"common.py", "params.py", "report.py", "devices.py"}  # devices dbc -o: a file
     readers = sorted(
         p.name
         for p in (PKG / "cli").glob("*.py")

@@ -37,6 +37,7 @@ from immhil.bus.cia301 import (
     cob_emcy,
     cob_heartbeat,
 )
+from immhil.config import read_yaml
 from immhil.config.files import DEVICES_PACKAGE, shipped_dir
 from immhil.errors import ConfigError, FrameError
 
@@ -595,7 +596,6 @@ def read_od(path: str | Path, node_id: int) -> Any:
         other than those three.
     """
     import canopen  # deferred: canopen is only needed at start-up
-    import yaml
 
     path = Path(path)
     try:
@@ -605,10 +605,7 @@ def read_od(path: str | Path, node_id: int) -> Any:
     units = units_file(path)
     if not units.is_file():
         return od
-    try:
-        table = yaml.safe_load(units.read_text()) or {}
-    except (OSError, yaml.YAMLError) as err:
-        raise ConfigError(f"cannot read the units file: {err}", file=str(units)) from err
+    table = read_yaml(units) or {}  # bounded, one ConfigError naming the file
     if not isinstance(table, dict):
         raise ConfigError("a mapping of EDS object sections is expected", file=str(units))
     for section, keys in table.items():
