@@ -139,3 +139,30 @@ def long_scenario(tmp_path: Path, scenario: str = "form-injection") -> str:
     path = tmp_path / "long.yaml"
     path.write_text(yaml.safe_dump(sc))
     return str(path)
+
+
+class Wrapped:
+    """A controller that is ``inner`` but for its ``step`` (the tests' faulty controllers):
+    ``logic``, ``last``, ``phase``, ``warm_up`` and ``predicted_p_h`` are the inner one's."""
+
+    def __init__(self, inner: Any, name: str | None = None) -> None:
+        self.inner = inner
+        self.name = inner.name if name is None else name
+        self.logic = inner.logic
+
+    @property
+    def last(self) -> Any:
+        return self.inner.last
+
+    @property
+    def phase(self) -> Any:
+        return self.inner.phase
+
+    def warm_up(self) -> None:
+        self.inner.warm_up()
+
+    def predicted_p_h(self) -> float:
+        return self.inner.predicted_p_h()
+
+    def step(self, m: Any) -> float:
+        return self.inner.step(m)

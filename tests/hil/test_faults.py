@@ -22,6 +22,7 @@ from pathlib import Path
 import can
 import pytest
 import yaml
+from hilspy import Wrapped
 
 from immhil.bus.busconfig import load_bus
 from immhil.bus.cia402 import DriveState
@@ -355,27 +356,15 @@ def test_heartbeat_loss_stops_the_gateway(fake_inverter, tmp_path):
 # -- the controller ------------------------------------------------------------------------------
 
 
-class _Faulty:
+class _Faulty(Wrapped):
     """Wraps the MPC: from cycle ``k_bad`` it returns ``value`` or sleeps ``sleep_s``."""
 
     def __init__(self, inner, k_bad: int, value: float | None = None, sleep_s: float = 0.0):
-        self.inner = inner
+        super().__init__(inner, name="faulty")
         self.k_bad = k_bad
         self.value = value
         self.sleep_s = sleep_s
-        self.name = "faulty"
-        self.logic = inner.logic
         self.k = 0
-
-    @property
-    def phase(self):
-        return self.inner.phase
-
-    def warm_up(self) -> None:
-        self.inner.warm_up()
-
-    def predicted_p_h(self) -> float:
-        return self.inner.predicted_p_h()
 
     def step(self, m) -> float:
         import time

@@ -20,6 +20,7 @@ from pathlib import Path
 
 import pytest
 import yaml
+from hilspy import Wrapped
 
 from immhil.bus.busconfig import load_bus
 from immhil.bus.cia402 import state_from_statusword
@@ -66,26 +67,12 @@ def _final(record: Path) -> tuple[str, float]:
     return state_from_statusword(int(last["statusword"])).value, float(last["tau_el_Nm"])
 
 
-class _Faulty:
+class _Faulty(Wrapped):
     """A controller that does ``act()`` in the step of cycle ``k`` (a bug, a Ctrl-C)."""
 
     def __init__(self, inner, k: int, act: Callable[[], None]) -> None:
-        self.inner, self.k, self.act = inner, k, act
-        self.name, self.logic = inner.name, inner.logic
-
-    @property
-    def last(self):
-        return self.inner.last
-
-    @property
-    def phase(self):
-        return self.inner.phase
-
-    def warm_up(self) -> None:
-        self.inner.warm_up()
-
-    def predicted_p_h(self) -> float:
-        return self.inner.predicted_p_h()
+        super().__init__(inner)
+        self.k, self.act = k, act
 
     def step(self, m: Measurement) -> float:
         if m.k == self.k:
