@@ -25,7 +25,7 @@ import pytest
 ROOT = Path(__file__).resolve().parent.parent
 PKG = ROOT / "immhil"
 
-LEAVES = ("errors", "units", "rt", "endpoints", "progress", "signals", "unowned", "lazy")
+LEAVES = ("errors", "units", "rt", "endpoints", "progress", "signals", "unowned", "lazy", "jit")
 LEVELS: tuple[tuple[str, ...], ...] = (
     LEAVES,
     ("config", "plant"),
@@ -191,7 +191,7 @@ _INNER_RULES = (
     # (modules, the immhil modules they may import: prefixes)
     (("bus/eds.py",), ("immhil.bus.cia301", "immhil.config", "immhil.errors")),
     (("bus/unixcan",), ("immhil.bus.unixcan", "immhil.bus.errframes", "immhil.errors")),
-    (("control/layout.py",), ()),
+    (("control/layout.py",), ("immhil.jit",)),
 )
 
 
@@ -217,7 +217,25 @@ def test_at_most_twelve_top_level_modules():
 
 
 def _is_numba_kernel(fn: ast.FunctionDef) -> bool:
-    return any("jit" in ast.unparse(d) for d in fn.decorator_list)
+    return any(ast.unparse(d).split("(")[0] == "kernel" for d in fn.decorator_list)
+
+
+def test_every_kernel_is_declared_with_immhil_jit():
+    """No ``numba.njit``/``jit`` outside ``immhil/jit.py``: a kernel declared otherwise would
+    miss the cache key over all its sources and run stale machine code after an edit of a
+    module it inlines (issue 30). The tools' kernels too."""
+    wrong = []
+    for path in [*_modules(), *sorted((ROOT / "tools").glob("*.py"))]:
+        if path == PKG / "jit.py":
+            continue
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.ImportFrom) and node.module == "numba":
+                names = {a.name for a in node.names} & {"njit", "jit", "generated_jit"}
+                # a tool's uncached njit (a timing loop) compiles anew each run: no stale code
+                uncached_tool = path.parent == ROOT / "tools" and "cache=" not in path.read_text()
+                if names and not uncached_tool:
+                    wrong.append(f"{path.relative_to(ROOT)}:{node.lineno} imports {sorted(names)}")
+    assert not wrong, "\n".join(wrong)
 
 
 def _is_argparse_tree(path: Path, fn: ast.FunctionDef) -> bool:

@@ -47,7 +47,6 @@ if not __package__:  # run as ``python tools/X.py``: import the tools as ``pytho
     sys.path[0] = str(Path(__file__).resolve().parents[1])
 
 import numpy as np
-from numba import njit
 
 from immhil.bus.codec import FrameCodec
 from immhil.config import (
@@ -65,6 +64,7 @@ from immhil.control.riccati import RICCATI_OK, qp_cost, riccati_solve
 from immhil.emulator.sync import DriveEmulation
 from immhil.errors import ConfigError
 from immhil.gateway.decode import GatewayCodec
+from immhil.jit import kernel
 from tools.stats import Summary, summarize
 
 REF_TOL = 1e-10
@@ -123,7 +123,7 @@ def cost(ocp: OCP, T: np.ndarray) -> float:
     )  # fmt: skip
 
 
-@njit(cache=True)
+@kernel(error_model="python")
 def _reference_kernel(x0, z0, T, c_no, phase, XD, PD, P, W, vx, vv, WB, TB, tol, max_it, out):
     """Globalised Gauss-Newton on the single-shooting cost, in place on ``T``.
 
@@ -296,7 +296,7 @@ class GapRecorder:
         self.rows.append(row)
 
 
-@njit(cache=True)
+@kernel(error_model="python")
 def _riccati_calls(augmented, n, Phi, Gam, Om, g, b, R, d, C, r, ds, dtau, Pm, pv, K, kv) -> int:
     """``n`` calls of the controller's Riccati recursion in a numba loop (no Python between)."""
     status = 0

@@ -53,9 +53,9 @@ import math
 from typing import TYPE_CHECKING
 
 import numpy as np
-from numba import njit
 
 from immhil.errors import ConfigError
+from immhil.jit import kernel
 from immhil.plant.model import I_A_AC, I_A_CI, I_N_FLOW, I_P_0, estimator_phi, pack_machine
 from immhil.units import BAR
 
@@ -86,7 +86,7 @@ RK3_REAL_STABILITY_LIMIT = 2.5127453266183286
 """``|h lambda|`` at which Kutta's RK3 loses stability on the negative real axis [-]."""
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@kernel(inline="always")
 def gain_factor(v_s: float, v_sq1: float, f_min: float) -> float:
     """Gain schedule ``f(v_s) = min{1, (v_s / v_s,q1)^2 + f_min}`` [-], eq. (18).
 
@@ -104,7 +104,7 @@ def gain_factor(v_s: float, v_sq1: float, f_min: float) -> float:
     return 1.0 if f > 1.0 else f
 
 
-@njit(cache=True, error_model="numpy")
+@kernel
 def estimator_rk3(
     e: np.ndarray,
     x_s: float,
@@ -172,7 +172,7 @@ def estimator_rk3(
     return ep1
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@kernel(inline="always")
 def conductance_estimate(q_no_hat: float, p_h: float, dp_min: float, P: np.ndarray) -> float:
     """``c_no_hat = q_no_hat / max(p_ac - p_0, dp_min)^(1/n)``, eqs. (19) and (10).
 
@@ -195,7 +195,7 @@ def conductance_estimate(q_no_hat: float, p_h: float, dp_min: float, P: np.ndarr
     return q_no_hat / dp ** (1.0 / P[I_N_FLOW])  # eq. (19)
 
 
-@njit(cache=True, error_model="numpy")
+@kernel(inline="always")
 def estimator_update(
     S: np.ndarray, x_s: float, p_h: float, n_p: float, P: np.ndarray, G: np.ndarray
 ) -> None:

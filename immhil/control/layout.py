@@ -33,7 +33,8 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from numba import njit
+
+from immhil.jit import kernel
 
 __all__ = ["REST", "FlatLayout"]
 
@@ -174,7 +175,7 @@ class FlatLayout:
         """
         doc = f"``({', '.join(self.names)})``: the views of {doc}."
         fn = self._compiled(self.views_source(), self.name, module, doc)
-        return njit(cache=True, error_model="numpy", inline="always")(fn)
+        return kernel(fn, inline="always")
 
     def concatenate(self, parts: Sequence[np.ndarray]) -> np.ndarray:
         """The buffer from one array per entry (in table order), flattened.

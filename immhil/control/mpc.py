@@ -54,7 +54,6 @@ from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
-from numba import njit
 
 from immhil.config import (
     IterationScheme,
@@ -77,7 +76,8 @@ from immhil.control.estimator import (
 )
 from immhil.control.layout import REST, FlatLayout
 from immhil.control.references import DONE, FILL, Phase, PhaseLogic, References, interp_time
-from immhil.control.riccati import RICCATI_OK, riccati_solve
+from immhil.control.riccati import RICCATI_OK, riccati_solve_app, riccati_solve_augmented
+from immhil.jit import kernel
 from immhil.plant.model import (
     I_ETA_HM,
     I_P_0,
@@ -186,7 +186,7 @@ PHASE_FILL = 0
 PHASE_PACK = 1
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@kernel(inline="always")
 def _penalty(u: float, lo: float, hi: float, G: float, hm: int, bit: int):
     """Penalty of type (23): value, first and second derivative of ``G/2 (u - bound)^2``,
     and whether the bound is violated.
@@ -215,7 +215,7 @@ def _penalty(u: float, lo: float, hi: float, G: float, hm: int, bit: int):
     return v, d1, d2, out
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@kernel(inline="always")
 def _interp_slope(x: float, xk: np.ndarray, yk: np.ndarray):
     """Value and slope of a piecewise-linear table (constant beyond its ends)."""
     m = xk.shape[0]
@@ -230,7 +230,7 @@ def _interp_slope(x: float, xk: np.ndarray, yk: np.ndarray):
     return yk[i - 1] + s * (x - xk[i - 1]), s
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@kernel(inline="always")
 def _model_step(
     xt: np.ndarray,
     taut: float,
@@ -252,7 +252,7 @@ def _model_step(
     out[2] = xt[2] + h * dx[2] / W[W_NREF]
 
 
-@njit(cache=True, error_model="numpy")
+@kernel
 def _linearise(
     xt: np.ndarray,
     taut: float,
@@ -315,7 +315,7 @@ class StageWeights(NamedTuple):
     G_vs: float
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@kernel(inline="always")
 def _stage_weights(W: np.ndarray) -> StageWeights:
     """:class:`StageWeights` of the parameter vector ``W``."""
     Tp = W[W_TS] * W[W_NP]
@@ -327,7 +327,7 @@ def _stage_weights(W: np.ndarray) -> StageWeights:
     )  # fmt: skip
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@kernel(inline="always")
 def _stage(
     j: int,
     N: int,
@@ -465,7 +465,7 @@ def _stage(
     return J, d, R, active
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@kernel(inline="always")
 def _rollout(
     x0: np.ndarray,
     z0: float,
@@ -494,7 +494,7 @@ def _rollout(
         S[j + 1, IZ] = T[j]
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@kernel(inline="always")
 def _defects(
     S: np.ndarray,
     T: np.ndarray,
@@ -517,7 +517,7 @@ def _defects(
         C[j + 1, IZ] = S[j + 1, IZ] - T[j]
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@kernel
 def _stage_data(
     N: int,
     phase: int,
@@ -561,7 +561,7 @@ def _stage_data(
     return cost, active
 
 
-@njit(cache=True, error_model="numpy")
+@kernel
 def evaluate(
     x0: np.ndarray,
     z0: float,
@@ -589,7 +589,7 @@ def evaluate(
                      none)  # fmt: skip
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@kernel(inline="always")
 def _evaluate(x0, z0, T, c_no, phase, XD, PD, P, W, vx, vv, S, g, Om, b, R, d, tmp, HM, act):
     """:func:`evaluate` with the Hessian mask ``HM`` and the record ``act`` of
     :func:`_stage_data`."""
@@ -597,7 +597,64 @@ def _evaluate(x0, z0, T, c_no, phase, XD, PD, P, W, vx, vv, S, g, Om, b, R, d, t
     return _stage_data(T.shape[0], phase, S, T, XD, PD, W, vx, vv, g, Om, b, R, d, HM, act)
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@kernel(inline="always")
+def _ocp_solve(
+    x0: np.ndarray,
+    z0: float,
+    T: np.ndarray,
+    c_no: float,
+    phase: int,
+    XD: np.ndarray,
+    PD: np.ndarray,
+    P: np.ndarray,
+    W: np.ndarray,
+    vx: np.ndarray,
+    vv: np.ndarray,
+    S: np.ndarray,
+    Phi: np.ndarray,
+    Gam: np.ndarray,
+    Om: np.ndarray,
+    g: np.ndarray,
+    b: np.ndarray,
+    R: np.ndarray,
+    d: np.ndarray,
+    C: np.ndarray,
+    ds: np.ndarray,
+    dtau: np.ndarray,
+    Pm: np.ndarray,
+    pv: np.ndarray,
+    K: np.ndarray,
+    kv: np.ndarray,
+    tmp: np.ndarray,
+    aux: np.ndarray,
+    info: np.ndarray,
+    scheme: int,
+) -> None:
+    """:func:`ocp_solve` with the iteration ``scheme`` (``SCHEME_PAPER`` or
+    ``SCHEME_LINE_SEARCH``): a constant in the kernels of :func:`mpc_core`, so that numba
+    prunes the other iteration and compiles only the one the controller runs."""
+    N = T.shape[0]
+    t3 = tmp[1]
+    B3 = tmp[4]
+    A3 = tmp[5:8]
+    # 0) initialisation: the frozen linearisation at (x_0, tau_0), App. B step 0
+    _linearise(x0, T[0], c_no, P, W, Phi[0], Gam[0], t3, A3, B3)
+    for j in range(1, N):
+        for i in range(NS):
+            Gam[j, i] = Gam[0, i]
+            for m in range(NS):
+                Phi[j, i, m] = Phi[0, i, m]
+    # 1) forward integration with the warm start: a consistent trajectory (c = 0)
+    _rollout(x0, z0, T, c_no, P, W, S, tmp[0], t3, tmp[2])
+    if scheme == SCHEME_LINE_SEARCH:
+        _iterate_line_search(x0, z0, T, c_no, phase, XD, PD, P, W, vx, vv, S, Phi, Gam, Om, g,
+                             b, R, d, C, ds, dtau, Pm, pv, K, kv, tmp, aux, info)  # fmt: skip
+    else:
+        _iterate_paper(T, c_no, phase, XD, PD, P, W, vx, vv, S, Phi, Gam, Om, g, b, R, d, C,
+                       ds, dtau, Pm, pv, K, kv, tmp, info)  # fmt: skip
+
+
+@kernel
 def ocp_solve(
     x0: np.ndarray,
     z0: float,
@@ -632,7 +689,8 @@ def ocp_solve(
     """Solve the OCP (24) from ``x0`` (normalised, (3,)) by App. B; in place on ``T``, ``S``.
 
     ``W[W_SCHEME]`` selects the iteration: :func:`_iterate_paper` (App. B as printed) or
-    :func:`_iterate_line_search` (immhil's globalised scheme).
+    :func:`_iterate_line_search` (immhil's globalised scheme); at run time here, so both are
+    compiled (the controller's :func:`mpc_core` compiles only its own).
 
     Parameters
     ----------
@@ -655,28 +713,11 @@ def ocp_solve(
     tmp : (8, 3) scratch (row 3 is not touched); ``aux`` : (:func:`aux_size`,) scratch;
     ``info`` : (N_INFO,) output.
     """
-    N = T.shape[0]
-    t3 = tmp[1]
-    B3 = tmp[4]
-    A3 = tmp[5:8]
-    # 0) initialisation: the frozen linearisation at (x_0, tau_0), App. B step 0
-    _linearise(x0, T[0], c_no, P, W, Phi[0], Gam[0], t3, A3, B3)
-    for j in range(1, N):
-        for i in range(NS):
-            Gam[j, i] = Gam[0, i]
-            for m in range(NS):
-                Phi[j, i, m] = Phi[0, i, m]
-    # 1) forward integration with the warm start: a consistent trajectory (c = 0)
-    _rollout(x0, z0, T, c_no, P, W, S, tmp[0], t3, tmp[2])
-    if W[W_SCHEME] == SCHEME_LINE_SEARCH:
-        _iterate_line_search(x0, z0, T, c_no, phase, XD, PD, P, W, vx, vv, S, Phi, Gam, Om, g,
-                             b, R, d, C, ds, dtau, Pm, pv, K, kv, tmp, aux, info)  # fmt: skip
-    else:
-        _iterate_paper(T, c_no, phase, XD, PD, P, W, vx, vv, S, Phi, Gam, Om, g, b, R, d, C,
-                       ds, dtau, Pm, pv, K, kv, tmp, info)  # fmt: skip
+    _ocp_solve(x0, z0, T, c_no, phase, XD, PD, P, W, vx, vv, S, Phi, Gam, Om, g, b, R, d, C,
+               ds, dtau, Pm, pv, K, kv, tmp, aux, info, W[W_SCHEME])  # fmt: skip
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@kernel(inline="always")
 def _report(info, it, converged, cost, active, status, max_dt, evals=0) -> None:
     """The iteration's figures into ``info`` (F_ITER ... F_DTAU, F_EVALS)."""
     info[F_EVALS] = evals
@@ -688,7 +729,7 @@ def _report(info, it, converged, cost, active, status, max_dt, evals=0) -> None:
     info[F_DTAU] = max_dt
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@kernel
 def _iterate_paper(
     T, c_no, phase, XD, PD, P, W, vx, vv, S, Phi, Gam, Om, g, b, R, d, C, ds, dtau, Pm, pv, K,
     kv, tmp, info,
@@ -723,7 +764,7 @@ def _iterate_paper(
             for j in range(N):
                 _linearise(S[j, :NX], T[j], c_no, P, W, Phi[j], Gam[j], t3, A3, B3)
         # 3) backward and forward Riccati recursion
-        status = riccati_solve(Phi, Gam, Om, g, b, R, d, C, r_eig, ds, dtau, Pm, pv, K, kv)
+        status = riccati_solve_app(Phi, Gam, Om, g, b, R, d, C, r_eig, ds, dtau, Pm, pv, K, kv)
         if status != RICCATI_OK:
             break
         # 4) update of inputs and states
@@ -742,7 +783,7 @@ def _iterate_paper(
     _report(info, it, converged, cost, active, status, max_dt)
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@kernel
 def _adjoint_step_data(N, S, T, c_no, P, W, exact, Phi, Gam, g, d, JA, JB, cached, lam, grad,
                        tmp):  # fmt: skip
     """Exact gradient of the single-shooting cost and the QP data of the model step.
@@ -804,7 +845,7 @@ def _adjoint_step_data(N, S, T, c_no, P, W, exact, Phi, Gam, g, d, JA, JB, cache
             lam[j, i] = g[j, i]
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@kernel(inline="always")
 def _differ(a: np.ndarray, b: np.ndarray) -> bool:
     """Whether two per-stage active sets differ."""
     for j in range(a.shape[0]):  # noqa: SIM110 (numba compiles no generator in any())
@@ -813,7 +854,7 @@ def _differ(a: np.ndarray, b: np.ndarray) -> bool:
     return False
 
 
-@njit(cache=True, error_model="numpy")
+@kernel
 def _corrected_step(
     x0, z0, T, T0, c_no, phase, XD, PD, P, W, vx, vv, S, Phi, Gam, Om, g, b, R, d, C, ds, dtau,
     Pm, pv, K, kv, tmp, exact, S0, JA, JB, lam, gm, grad, hm, act,
@@ -846,7 +887,7 @@ def _corrected_step(
             S[j, i] = S0[j, i]
     _stage_data(N, phase, S, T, XD, PD, W, vx, vv, g, Om, b, R, d, hm, act)
     _adjoint_step_data(N, S, T, c_no, P, W, exact, Phi, Gam, g, d, JA, JB, True, lam, gm, tmp)
-    status = riccati_solve(Phi, Gam, Om, g, b, R, d, C, 1.0, ds, dtau, Pm, pv, K, kv, True)
+    status = riccati_solve_augmented(Phi, Gam, Om, g, b, R, d, C, 1.0, ds, dtau, Pm, pv, K, kv)
     slope = 0.0  # along the exact gradient, as Armijo's test
     step = 0.0
     for j in range(N):
@@ -856,7 +897,7 @@ def _corrected_step(
     return status == RICCATI_OK and slope < 0.0, slope, step
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@kernel
 def _iterate_line_search(
     x0, z0, T, c_no, phase, XD, PD, P, W, vx, vv, S, Phi, Gam, Om, g, b, R, d, C, ds, dtau, Pm,
     pv, K, kv, tmp, aux, info,
@@ -920,7 +961,7 @@ def _iterate_line_search(
         it += 1
         _adjoint_step_data(N, S, T, c_no, P, W, exact, Phi, Gam, g, d, JA, JB, False, lam, grad,
                            tmp)  # fmt: skip
-        status = riccati_solve(Phi, Gam, Om, g, b, R, d, C, 1.0, ds, dtau, Pm, pv, K, kv, True)
+        status = riccati_solve_augmented(Phi, Gam, Om, g, b, R, d, C, 1.0, ds, dtau, Pm, pv, K, kv)
         if status != RICCATI_OK:
             break
         slope = 0.0
@@ -1056,7 +1097,7 @@ def _iterate_line_search(
     _report(info, it, converged, cost, active, status, max_dt, evals)
 
 
-@njit(cache=True, error_model="numpy")
+@kernel
 def ocp_cost(
     x0: np.ndarray,
     z0: float,
@@ -1086,7 +1127,7 @@ def ocp_cost(
     return cost
 
 
-@njit(cache=True, error_model="numpy")
+@kernel(inline="always")
 def delay_compensation(
     x_s: float,
     p_h: float,
@@ -1224,7 +1265,7 @@ def refs_buffer(refs: References) -> np.ndarray:
     return np.concatenate([head, refs.vx, refs.vv, refs.pt, refs.pp, refs.xd_table])
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@kernel(inline="always")
 def refs_views(RB: np.ndarray):
     """``(vx, vv, pt, pp, XDT)`` as views of :func:`refs_buffer`."""
     nv = int(RB[0])
@@ -1242,7 +1283,7 @@ def refs_views(RB: np.ndarray):
     return vx, vv, pt, pp, RB[o : o + nx]
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@kernel(inline="always")
 def warm_start(T, x0, z0, phase, W, S, K, Phi, Gam, info) -> None:
     """The warm start of sample k in ``T`` from the last sample's solution ``T``: shifted by
     ``T_s`` (1/N_p of a stage) and, with the line search, corrected by the tangential
@@ -1298,8 +1339,8 @@ def warm_start(T, x0, z0, phase, W, S, K, Phi, Gam, info) -> None:
         T[j] = 1.0 if t > 1.0 else (-1.0 if t < -1.0 else t)
 
 
-@njit(cache=True, error_model="numpy")
-def mpc_core(
+@kernel(inline="always")
+def _mpc_core(
     x_s: float,
     p_h: float,
     n_p: float,
@@ -1309,6 +1350,7 @@ def mpc_core(
     zi: int,
     CB: np.ndarray,
     MB: np.ndarray,
+    scheme: int,
 ) -> float:
     """Steps 1 and 3-6 of one MPC sample: estimator, delay compensation, OCP, setpoint.
 
@@ -1374,37 +1416,8 @@ def mpc_core(
     info[F_PHASE] = phase + 1.0
     info[F_Z0] = z0
     # 4), 5) the OCP
-    ocp_solve(
-        x0,
-        z0,
-        T,
-        c_no,
-        phase,
-        XD,
-        PD,
-        P,
-        W,
-        vx,
-        vv,
-        S,
-        Phi,
-        Gam,
-        Om,
-        g,
-        b,
-        R,
-        d,
-        C,
-        ds,
-        dtau,
-        Pm,
-        pv,
-        K,
-        kv,
-        tmp,
-        aux,
-        info,
-    )
+    _ocp_solve(x0, z0, T, c_no, phase, XD, PD, P, W, vx, vv, S, Phi, Gam, Om, g, b, R, d, C,
+               ds, dtau, Pm, pv, K, kv, tmp, aux, info, scheme)  # fmt: skip
     # 6) n_p^d interpolated at t = T_s from the optimal n_p trajectory
     n_d = (S[0, 2] + (T_s / Tp) * (S[1, 2] - S[0, 2])) * W[W_NREF]
     ok = math.isfinite(n_d) and info[F_STATUS] == RICCATI_OK
@@ -1429,6 +1442,24 @@ def mpc_core(
     info[F_PH0] = S[0, 1] * W[W_PREF]
     info[F_TAU0] = T[0] * W[W_TAUREF]
     return n_d
+
+
+@kernel
+def mpc_core(x_s, p_h, n_p, phase, t_fill, t_pack, zi, CB, MB) -> float:
+    """One MPC sample (:func:`_mpc_core`) with ``iteration: line_search``."""
+    return _mpc_core(x_s, p_h, n_p, phase, t_fill, t_pack, zi, CB, MB, SCHEME_LINE_SEARCH)
+
+
+@kernel
+def mpc_core_paper(x_s, p_h, n_p, phase, t_fill, t_pack, zi, CB, MB) -> float:
+    """One MPC sample (:func:`_mpc_core`) with ``iteration: paper`` (App. B as printed)."""
+    return _mpc_core(x_s, p_h, n_p, phase, t_fill, t_pack, zi, CB, MB, SCHEME_PAPER)
+
+
+# The iteration is a constant of each kernel, not a run-time branch: numba prunes the other
+# one, so a controller compiles only the iteration it runs (docs/mpc.md, "Compile time").
+MPC_CORES = {IterationScheme.LINE_SEARCH: mpc_core, IterationScheme.PAPER: mpc_core_paper}
+"""The kernel of one MPC sample for each iteration scheme."""
 
 
 def controller_vector(machine: MachineParams, params: MPCParams, p_limit: float) -> np.ndarray:
@@ -1525,6 +1556,7 @@ class MPCController:
         self.estimator = est
         N, Np, Ntd = m.N, m.N_p, m.N_td
         self.N = N
+        self._core = MPC_CORES[m.iteration]  # the kernel of this iteration scheme only
         # the constants and the memory of mpc_core, each one buffer; the estimator's state and
         # gains, the controller state and the work arrays are views of them
         self.CB = const_buffer(
@@ -1533,13 +1565,15 @@ class MPCController:
             est.G,
             refs_buffer(self.refs),
         )
-        self.P, self.W, est.G, self.RB = const_views(self.CB)
+        # the views in Python by the views functions' own source (py_func): the same slices,
+        # and no compile of a kernel for a call the hot path never makes
+        self.P, self.W, est.G, self.RB = const_views.py_func(self.CB)
         self.MB = np.zeros(memory_size(N, Np, Ntd))
-        ES, self.info, self.SB, self.WB = memory_views(self.MB, N, Np, Ntd)
+        ES, self.info, self.SB, self.WB = memory_views.py_func(self.MB, N, Np, Ntd)
         ES[:] = est.S
         est.S = ES
         # tau~_{j|k}; tau~*_0 of the last N_p samples; n_p^d sent in the last N_td samples
-        self.T, self.ZH, self.NPH = state_views(self.SB, N, Np, Ntd)
+        self.T, self.ZH, self.NPH = state_views.py_func(self.SB, N, Np, Ntd)
         # work arrays (no allocation per step), views of the work buffer
         (
             self.S,
@@ -1561,7 +1595,7 @@ class MPCController:
             self.kv,
             self.tmp,
             self.aux,
-        ) = work_views(self.WB, N)
+        ) = work_views.py_func(self.WB, N)
         self.vx = self.refs.vx
         self.vv = self.refs.vv
         self._k: int | None = None
@@ -1633,7 +1667,7 @@ class MPCController:
             self.info[F_CONVERGED] = 1.0
             self._solve_us = (time.perf_counter_ns() - t0) / 1e3
             return 0.0
-        n_d = mpc_core(
+        n_d = self._core(
             m.x_s, m.p_h, m.n_p, PHASE_FILL if phase is FILL else PHASE_PACK, k * self.T_s,
             self.logic.t_pack(k), self._zi, self.CB, self.MB,
         )  # fmt: skip
@@ -1674,6 +1708,7 @@ __all__ = [
     "delay_compensation",
     "evaluate",
     "mpc_core",
+    "mpc_core_paper",
     "ocp_solve",
     "warm_start",
 ]

@@ -16,9 +16,9 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from numba import njit
 
 from immhil.config import ScenarioParams, SwitchoverKind
+from immhil.jit import kernel
 from immhil.plant.model import interp_table
 
 
@@ -38,7 +38,7 @@ PHASE_TRANSITIONS = frozenset({(Phase.FILL, Phase.PACK), (Phase.PACK, Phase.DONE
 FILL, PACK, DONE = Phase.FILL, Phase.PACK, Phase.DONE
 
 
-@njit(cache=True, error_model="numpy")
+@kernel
 def _integrate_xd(x0: float, vx: np.ndarray, vv: np.ndarray, T_s: float, n: int) -> np.ndarray:
     """RK4 solution of (20) at ``t = i T_s``, ``i = 0..n-1`` [m]."""
     out = np.empty(n)
@@ -91,7 +91,7 @@ class References:
         return float(interp_table(t_pack, self.pt, self.pp))
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@kernel(inline="always")
 def interp_time(t: float, T_s: float, table: np.ndarray) -> float:
     """Linear interpolation in a table sampled at ``i T_s`` (held beyond its ends)."""
     if t <= 0.0:

@@ -38,7 +38,8 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
+
+from immhil.jit import kernel
 
 __all__ = [
     "CURVATURE_RTOL",
@@ -48,6 +49,8 @@ __all__ = [
     "RiccatiWorkspace",
     "qp_cost",
     "riccati_solve",
+    "riccati_solve_app",
+    "riccati_solve_augmented",
 ]
 
 RICCATI_OK: int = 0
@@ -67,7 +70,7 @@ _NS_APP = 7
 """State dimension of the application (``s = [x(3), y(3), z]``), compiled as a constant."""
 
 
-@njit(cache=True, error_model="numpy")
+@kernel(inline="always")
 def _check_shapes(
     N: int,
     ns: int,
@@ -100,7 +103,7 @@ def _check_shapes(
         raise ValueError("c must have shape (N+1, ns)")
 
 
-@njit(cache=True, error_model="numpy")
+@kernel(inline="always")
 def _check_all(N, ns, Phi, Omega, g, b, R, d, c, r, ds, dtau, P, p, K, k) -> None:
     """:func:`_check_shapes` of the data, the outputs' shapes and ``0 < r <= 1``."""
     _check_shapes(N, ns, Phi, Omega, g, b, R, d, c)
@@ -114,7 +117,7 @@ def _check_all(N, ns, Phi, Omega, g, b, R, d, c, r, ds, dtau, P, p, K, k) -> Non
         raise ValueError("r must be in (0, 1]")
 
 
-@njit(cache=True, error_model="numpy")
+@kernel
 def _zero_step(ds: np.ndarray, dtau: np.ndarray) -> None:
     """Set the step to zero (the result handed back on failure)."""
     for j in range(ds.shape[0]):
@@ -124,7 +127,7 @@ def _zero_step(ds: np.ndarray, dtau: np.ndarray) -> None:
         dtau[j] = 0.0
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@kernel(inline="always")
 def _recursion(
     ns: int,
     r: float,
@@ -145,8 +148,9 @@ def _recursion(
 ) -> int:
     """Backward (App. B step 2) and forward (step 3) recursion; arguments as ``riccati_solve``.
 
-    Inlined into :func:`riccati_solve` at numba-IR level, once with ``ns`` a compile-time
-    constant (the application's 7, so LLVM unrolls the small loops) and once generic.
+    Inlined at numba-IR level into :func:`_solve_app`, with ``ns`` a compile-time
+    constant (the application's 7, so LLVM unrolls the small loops), and into
+    :func:`_solve_any`, generic.
     Returns ``RICCATI_OK`` or ``RICCATI_NONPOSITIVE_CURVATURE``.
     """
     N = Gam.shape[0]
@@ -279,7 +283,7 @@ def _recursion(
     return RICCATI_OK
 
 
-@njit(cache=True, error_model="numpy")
+@kernel
 def riccati_solve(
     Phi: np.ndarray,
     Gam: np.ndarray,
@@ -367,15 +371,67 @@ def riccati_solve(
     if augmented:
         if ns != _NS_APP:
             raise ValueError("the augmented model has ns = 7 states")
-        status = _recursion_augmented(r, Phi, Gam, Omega, g, b, R, d, c, ds, dtau, P, p, K, k)
-    elif ns == _NS_APP:  # ns a compile-time constant: unrolled loops, ~1.7x faster solve
-        status = _recursion(_NS_APP, r, Phi, Gam, Omega, g, b, R, d, c, ds, dtau, P, p, K, k)
-    else:
-        status = _recursion(ns, r, Phi, Gam, Omega, g, b, R, d, c, ds, dtau, P, p, K, k)
+        return _solve_augmented(r, Phi, Gam, Omega, g, b, R, d, c, ds, dtau, P, p, K, k)
+    if ns == _NS_APP:
+        return _solve_app(r, Phi, Gam, Omega, g, b, R, d, c, ds, dtau, P, p, K, k)
+    return _solve_any(ns, r, Phi, Gam, Omega, g, b, R, d, c, ds, dtau, P, p, K, k)
+
+
+# The three recursions are kernels of their own, each compiled once, whatever signature
+# riccati_solve is called with (an array of another layout, augmented given or not): inlined
+# into riccati_solve, every signature of it compiled all three again (docs/mpc.md, "Compile
+# time"). The MPC calls the one it needs (riccati_solve_app, riccati_solve_augmented: the
+# checks inlined, one call into the recursion's kernel), so it compiles no recursion it does
+# not run.
+
+
+@kernel(inline="always")
+def riccati_solve_app(Phi, Gam, Omega, g, b, R, d, c, r, ds, dtau, P, p, K, k) -> int:
+    """:func:`riccati_solve` for data with ``ns = 7`` (the application's augmented state),
+    general structure; ``ValueError`` for another ``ns``."""
+    N = Gam.shape[0]
+    ns = Gam.shape[1]
+    _check_all(N, ns, Phi, Omega, g, b, R, d, c, r, ds, dtau, P, p, K, k)
+    if ns != _NS_APP:
+        raise ValueError("riccati_solve_app needs ns = 7 states")
+    return _solve_app(r, Phi, Gam, Omega, g, b, R, d, c, ds, dtau, P, p, K, k)
+
+
+@kernel(inline="always")
+def riccati_solve_augmented(Phi, Gam, Omega, g, b, R, d, c, r, ds, dtau, P, p, K, k) -> int:
+    """:func:`riccati_solve` with ``augmented=True`` (the structure of (29), ``ns = 7``)."""
+    N = Gam.shape[0]
+    ns = Gam.shape[1]
+    _check_all(N, ns, Phi, Omega, g, b, R, d, c, r, ds, dtau, P, p, K, k)
+    if ns != _NS_APP:
+        raise ValueError("the augmented model has ns = 7 states")
+    return _solve_augmented(r, Phi, Gam, Omega, g, b, R, d, c, ds, dtau, P, p, K, k)
+
+
+@kernel(inline="always")
+def _solve_augmented(r, Phi, Gam, Omega, g, b, R, d, c, ds, dtau, P, p, K, k) -> int:
+    """:func:`_recursion_augmented` (a kernel: called, not inlined), checked
+    (:func:`_checked`)."""
+    status = _recursion_augmented(r, Phi, Gam, Omega, g, b, R, d, c, ds, dtau, P, p, K, k)
     return _checked(status, ds, dtau, K, k)
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@kernel
+def _solve_app(r, Phi, Gam, Omega, g, b, R, d, c, ds, dtau, P, p, K, k) -> int:
+    """:func:`_recursion` with ``ns`` the compile-time constant 7: unrolled loops, ~1.7x
+    faster than :func:`_solve_any`; checked."""
+    status = _recursion(_NS_APP, r, Phi, Gam, Omega, g, b, R, d, c, ds, dtau, P, p, K, k)
+    return _checked(status, ds, dtau, K, k)
+
+
+@kernel
+def _solve_any(ns, r, Phi, Gam, Omega, g, b, R, d, c, ds, dtau, P, p, K, k) -> int:
+    """:func:`_recursion` for any ``ns``; checked."""
+    status = _recursion(ns, r, Phi, Gam, Omega, g, b, R, d, c, ds, dtau, P, p, K, k)
+    return _checked(status, ds, dtau, K, k)
+
+
+@kernel(inline="always")
 def _checked(status: int, ds: np.ndarray, dtau: np.ndarray, K: np.ndarray, k: np.ndarray) -> int:
     """The status of a recursion, ``RICCATI_NONFINITE`` if a result is not finite; the step
     set to zero on failure."""
@@ -398,7 +454,7 @@ def _checked(status: int, ds: np.ndarray, dtau: np.ndarray, K: np.ndarray, k: np
     return RICCATI_OK
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@kernel
 def _recursion_augmented(
     r: float,
     Phi: np.ndarray,
@@ -547,7 +603,7 @@ def _recursion_augmented(
     return RICCATI_OK
 
 
-@njit(cache=True, error_model="numpy")
+@kernel
 def qp_cost(
     ds: np.ndarray,
     dtau: np.ndarray,

@@ -32,9 +32,9 @@ from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
-from numba import njit
 
 from immhil.errors import ConfigError
+from immhil.jit import kernel
 from immhil.plant.model import (
     TWO_PI,
     X_NP,
@@ -86,12 +86,12 @@ def pack_drive(machine: MachineLike) -> np.ndarray:
     return DP
 
 
-@njit(cache=True, inline="always")
+@kernel(inline="always", error_model="python")
 def _clip(v: float, lo: float, hi: float) -> float:
     return lo if v < lo else (hi if v > hi else v)
 
 
-@njit(cache=True)
+@kernel(error_model="python")
 def drive_pi(DS: np.ndarray, n_p: float, h: float, DP: np.ndarray) -> float:
     """One substep of reference ramp and speed PI; returns ``tau_el`` [Nm] for this substep.
 
@@ -131,7 +131,7 @@ def drive_pi(DS: np.ndarray, n_p: float, h: float, DP: np.ndarray) -> float:
     return tau
 
 
-@njit(cache=True)
+@kernel(error_model="python")
 def advance_cycle(
     X: np.ndarray,
     DS: np.ndarray,

@@ -39,9 +39,9 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
 
 from immhil.errors import ConfigError
+from immhil.jit import kernel
 from immhil.plant.params import MachineLike, MoldLike
 
 TWO_PI = 2.0 * math.pi
@@ -153,26 +153,26 @@ def pack_mold(mold: MoldLike) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 # --- constitutive laws, written once ---------------------------------------------------------
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@kernel(inline="always")
 def beta_ac(p_ac: float, P: np.ndarray) -> float:
     """Polymer bulk modulus ``beta_ac = beta_0 + beta_1 p_ac + beta_2 p_ac^2`` [Pa] (Sec. II)."""
     return P[I_BETA_0] + P[I_BETA_1] * p_ac + P[I_BETA_2] * p_ac * p_ac
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@kernel(inline="always")
 def dbeta_ac(p_ac: float, P: np.ndarray) -> float:
     """``d beta_ac / d p_ac`` [-]."""
     return P[I_BETA_1] + 2.0 * P[I_BETA_2] * p_ac
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@kernel(inline="always")
 def antechamber_stiffness(x_s: float, p_ac: float, P: np.ndarray) -> float:
     """``beta_ac / (x_0 + x_s + r_s (p_ac + beta_ac))`` [Pa/m], the factor of eq. (2)."""
     b = beta_ac(p_ac, P)
     return b / (P[I_X_0] + x_s + P[I_R_S] * (p_ac + b))
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@kernel(inline="always")
 def melt_flow(c_no: float, p_ac: float, P: np.ndarray) -> float:
     """Power-law nozzle flow ``q_no = c_no (p_ac - p_0)^(1/n)`` [m^3/s], eq. (3).
 
@@ -184,7 +184,7 @@ def melt_flow(c_no: float, p_ac: float, P: np.ndarray) -> float:
     return c_no * dp ** (1.0 / P[I_N_FLOW])
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@kernel(inline="always")
 def dmelt_flow(c_no: float, p_ac: float, P: np.ndarray) -> float:
     """``d q_no / d p_ac`` [m^3/(s Pa)] of eq. (3)."""
     dp = p_ac - P[I_P_0]
@@ -194,13 +194,13 @@ def dmelt_flow(c_no: float, p_ac: float, P: np.ndarray) -> float:
     return c_no * inv_n * dp ** (inv_n - 1.0)
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@kernel(inline="always")
 def oil_density(p_h: float, P: np.ndarray) -> float:
     """``rho_h(p_h) = rho_0 (1 + p_h / rho_K)`` [kg/m^3]."""
     return P[I_RHO_0] * (1.0 + p_h / P[I_RHO_K])
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@kernel(inline="always")
 def compliance_volume(x_s: float, P: np.ndarray) -> float:
     """``V_p / beta_p + 2 (V_ci0 - A_ci x_s) / beta_ci`` [m^3/Pa].
 
@@ -209,32 +209,32 @@ def compliance_volume(x_s: float, P: np.ndarray) -> float:
     return P[I_V_P] / P[I_BETA_P] + 2.0 * (P[I_V_CI0] - P[I_A_CI] * x_s) / P[I_BETA_CI]
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@kernel(inline="always")
 def eta_vol(p_h: float, P: np.ndarray) -> float:
     """Volumetric efficiency ``eta_vol(p_h) = 1 - c_vol p_h`` [-]."""
     return 1.0 - P[I_C_VOL] * p_h
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@kernel(inline="always")
 def pump_mass_flow(n_p: float, p_h: float, P: np.ndarray) -> float:
     """Pump mass flow ``m_p = -rho_h V_th n_p eta_vol`` [kg/s], eq. (5)."""
     return -oil_density(p_h, P) * P[I_V_TH] * n_p * eta_vol(p_h, P)
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@kernel(inline="always")
 def friction_torque(n_p: float, P: np.ndarray) -> float:
     """Pump and motor friction ``tau_fr`` [Nm]: smoothed Coulomb plus viscous."""
     return P[I_TAU_C] * math.tanh(n_p / P[I_N_EPS]) + P[I_B_P] * TWO_PI * n_p
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@kernel(inline="always")
 def dfriction_torque(n_p: float, P: np.ndarray) -> float:
     """``d tau_fr / d n_p`` [Nm s/rev]."""
     t = math.tanh(n_p / P[I_N_EPS])
     return P[I_TAU_C] * (1.0 - t * t) / P[I_N_EPS] + P[I_B_P] * TWO_PI
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@kernel(inline="always")
 def pump_speed_rhs(n_p: float, p_h: float, tau_el: float, P: np.ndarray) -> float:
     """``d n_p / dt`` [rev/s^2], eq. (6) (= (11c)).
 
@@ -244,7 +244,7 @@ def pump_speed_rhs(n_p: float, p_h: float, tau_el: float, P: np.ndarray) -> floa
     return (-tau_phm - friction_torque(n_p, P) + tau_el) / (TWO_PI * P[I_J_P])
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@kernel(inline="always")
 def interp_table(x: float, xk: np.ndarray, yk: np.ndarray) -> float:
     """Piecewise-linear interpolation in an ascending table, constant beyond its ends."""
     m = xk.shape[0]
@@ -259,7 +259,7 @@ def interp_table(x: float, xk: np.ndarray, yk: np.ndarray) -> float:
     return yk[i - 1] + w * (yk[i] - yk[i - 1])
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@kernel(inline="always")
 def mold_conductance(
     x_s: float, xk: np.ndarray, kk: np.ndarray, mold: np.ndarray, P: np.ndarray
 ) -> float:
@@ -271,7 +271,7 @@ def mold_conductance(
 # --- complete model (1)-(6) ------------------------------------------------------------------
 
 
-@njit(cache=True, error_model="numpy")
+@kernel
 def complete_rhs(
     X: np.ndarray,
     tau_el: float,
@@ -334,7 +334,7 @@ def complete_rhs(
     dX[X_NP] = pump_speed_rhs(n_p, p_h, tau_el, P)
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@kernel(inline="always")
 def project_complete(X: np.ndarray, P: np.ndarray) -> None:
     """Keep ``X`` physical after an integration step: end stops and non-negative pressures."""
     if X[X_XS] < 0.0:
@@ -351,7 +351,7 @@ def project_complete(X: np.ndarray, P: np.ndarray) -> None:
         X[X_PH] = 0.0
 
 
-@njit(cache=True, error_model="numpy")
+@kernel
 def complete_rk4(
     X: np.ndarray,
     tau_el: float,
@@ -389,7 +389,7 @@ def complete_rk4(
 # --- reduced model (9)-(12) ------------------------------------------------------------------
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@kernel(inline="always")
 def _reduced_terms(x_s: float, p_h: float, P: np.ndarray):
     """Intermediate quantities of the reduced model shared by (9), (11b), (13a), Jacobian.
 
@@ -407,7 +407,7 @@ def _reduced_terms(x_s: float, p_h: float, P: np.ndarray):
     return p_ac, K, Vc, M, eta_vol(p_h, P)
 
 
-@njit(cache=True, error_model="numpy")
+@kernel
 def reduced_rhs(x: np.ndarray, tau_el: float, c_no: float, P: np.ndarray, dx: np.ndarray) -> float:
     """Right-hand side ``f(x, tau_el, c_no)`` of the reduced model (11)/(12), into ``dx``.
 
@@ -447,7 +447,7 @@ def reduced_rhs(x: np.ndarray, tau_el: float, c_no: float, P: np.ndarray, dx: np
     return v_s
 
 
-@njit(cache=True, error_model="numpy")
+@kernel
 def estimator_phi(x_s: float, p_h: float, P: np.ndarray):
     """``Phi_q(x_s, p_h)`` and ``Phi_p(x_s, p_h)`` of eq. (13a).
 
@@ -465,7 +465,7 @@ def estimator_phi(x_s: float, p_h: float, P: np.ndarray):
     return Phi_q, Phi_p
 
 
-@njit(cache=True, error_model="numpy")
+@kernel
 def reduced_jacobian(
     x: np.ndarray, tau_el: float, c_no: float, P: np.ndarray, A: np.ndarray, B: np.ndarray
 ) -> None:
