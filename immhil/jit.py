@@ -150,6 +150,7 @@ def kernel(
     *,
     inline: str = "never",
     error_model: str = "numpy",
+    llvm_inline: bool = False,
 ) -> Any:
     """``numba.njit`` with the cache of this module (see the module docstring).
 
@@ -157,12 +158,18 @@ def kernel(
     it: for a few lines only (a helper of a loop body, a views function). A large function
     inlined into several callers multiplies numba's type inference and IR passes (docs/mpc.md,
     "Compile time"); a called kernel is compiled once and LLVM still inlines it where that
-    pays. ``error_model="numpy"`` (division by zero gives inf/nan, no exception) unless
-    ``"python"`` is asked for.
+    pays. ``llvm_inline=True`` (numba's ``forceinline``) marks the compiled function
+    ``alwaysinline`` for LLVM instead: numba compiles it once, as a kernel of its own, and LLVM
+    inlines its machine code into each caller, so a hot call costs no call (the ~70 ns of
+    passing some 15 arrays field by field; docs/mpc.md, "Compile time").
+    ``error_model="numpy"`` (division by zero gives inf/nan, no exception) unless ``"python"``
+    is asked for.
     """
 
     def wrap(f: F) -> F:
-        disp = njit(f, cache=False, inline=inline, error_model=error_model)
+        disp = njit(
+            f, cache=False, inline=inline, error_model=error_model, forceinline=llvm_inline
+        )
         disp._cache = KernelCache(disp.py_func)  # what njit(cache=True) sets, with our stamp
         return disp  # type: ignore[no-any-return]
 

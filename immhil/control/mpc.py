@@ -517,7 +517,7 @@ def _defects(
         C[j + 1, IZ] = S[j + 1, IZ] - T[j]
 
 
-@kernel
+@kernel(llvm_inline=True)
 def _stage_data(
     N: int,
     phase: int,
@@ -783,7 +783,7 @@ def _iterate_paper(
     _report(info, it, converged, cost, active, status, max_dt)
 
 
-@kernel
+@kernel(llvm_inline=True)
 def _adjoint_step_data(N, S, T, c_no, P, W, exact, Phi, Gam, g, d, JA, JB, cached, lam, grad,
                        tmp):  # fmt: skip
     """Exact gradient of the single-shooting cost and the QP data of the model step.
@@ -897,7 +897,7 @@ def _corrected_step(
     return status == RICCATI_OK and slope < 0.0, slope, step
 
 
-@kernel
+@kernel(llvm_inline=True)
 def _iterate_line_search(
     x0, z0, T, c_no, phase, XD, PD, P, W, vx, vv, S, Phi, Gam, Om, g, b, R, d, C, ds, dtau, Pm,
     pv, K, kv, tmp, aux, info,

@@ -454,7 +454,7 @@ def _checked(status: int, ds: np.ndarray, dtau: np.ndarray, K: np.ndarray, k: np
     return RICCATI_OK
 
 
-@kernel
+@kernel(llvm_inline=True)
 def _recursion_augmented(
     r: float,
     Phi: np.ndarray,
