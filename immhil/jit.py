@@ -25,6 +25,7 @@ from __future__ import annotations
 import ast
 import contextlib
 import hashlib
+import logging
 import time
 from collections.abc import Callable, Iterator
 from functools import cache
@@ -38,6 +39,9 @@ from numba.core.caching import CompileResultCacheImpl, FunctionCache
 __all__ = ["compile_report", "kernel", "sources_digest", "sources_of"]
 
 F = TypeVar("F", bound=Callable[..., Any])
+
+log = logging.getLogger(__name__)
+"""Where :func:`compile_report` says what it compiles (INFO; the CLI shows it unless ``-q``)."""
 
 _PACKAGE = Path(__file__).resolve().parent
 
@@ -177,11 +181,13 @@ def kernel(
 
 
 @contextlib.contextmanager
-def compile_report(say: Callable[[str], None], what: str) -> Iterator[list[tuple[str, float]]]:
-    """Say each kernel numba compiles inside the block (a line per kernel as it finishes,
-    indented under the kernel that called it, with the time so far), and the total at the
-    end; silent when everything comes from the cache. Yields the list of ``(kernel, seconds)``
-    compiled (a callee's seconds counted in its caller's too)."""
+def compile_report(
+    what: str, say: Callable[[str], None] = log.info
+) -> Iterator[list[tuple[str, float]]]:
+    """Say each of immhil's kernels numba compiles inside the block, a line as each one is
+    done (with its seconds, callees included, and the time so far), and the total at the
+    end; silent when everything comes from the cache. numba's own helpers it compiles on the
+    way are counted in their callers, not said. Yields the list of ``(kernel, seconds)``."""
     done: list[tuple[str, float]] = []
     starts: list[float] = []
     t0 = time.perf_counter()
@@ -189,17 +195,17 @@ def compile_report(say: Callable[[str], None], what: str) -> Iterator[list[tuple
     class _Listener(event.Listener):
         def on_start(self, ev: event.Event) -> None:
             if not starts and not done:
-                say(f"compiling {what} (first run after an install or an edit) ...")
+                say(f"compiling {what}: a first run after an install or an edit ...")
             starts.append(time.perf_counter())
 
         def on_end(self, ev: event.Event) -> None:
             dt = time.perf_counter() - starts.pop()
-            disp = ev.data["dispatcher"]
-            name = f"{disp.py_func.__module__.rsplit('.', 1)[-1]}.{disp.py_func.__qualname__}"
+            fn = ev.data["dispatcher"].py_func
+            if not fn.__module__.startswith("immhil."):
+                return
+            name = f"{fn.__module__.rsplit('.', 1)[-1]}.{fn.__qualname__}"
             done.append((name, dt))
-            # a callee is compiled within its caller: indented under it, said first
-            indent = "  " * (len(starts) + 1)
-            say(f"{indent}{name}: {dt:.1f} s ({time.perf_counter() - t0:.0f} s so far)")
+            say(f"  {name} {dt:.1f} s ({time.perf_counter() - t0:.0f} s so far)")
 
     with event.install_listener("numba:compile", _Listener()):
         yield done

@@ -86,6 +86,9 @@ def _setup_logging(verbose: int, quiet: int) -> None:
         format="%(levelname)s %(name)s: %(message)s",
         stream=sys.stderr,
     )
+    # what numba compiles on a first run (immhil.jit.compile_report), unless -q: a first run
+    # after an install compiles for half a minute, and says so as it goes
+    logging.getLogger("immhil.jit").setLevel(logging.INFO if quiet == 0 else level)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

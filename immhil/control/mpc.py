@@ -77,7 +77,7 @@ from immhil.control.estimator import (
 from immhil.control.layout import REST, FlatLayout
 from immhil.control.references import DONE, FILL, Phase, PhaseLogic, References, interp_time
 from immhil.control.riccati import RICCATI_OK, riccati_solve_app, riccati_solve_augmented
-from immhil.jit import kernel
+from immhil.jit import compile_report, kernel
 from immhil.plant.model import (
     I_ETA_HM,
     I_P_0,
@@ -1613,12 +1613,13 @@ class MPCController:
 
         Runs one step of a throw-away copy; the controller's own state is not touched.
         """
-        twin = MPCController(self.machine, self.scenario, self.params)
-        m0 = Measurement(0, float(self.scenario.x_start), self.machine.hydraulics.p_0, 0.0)
-        twin.step(m0)
-        # the step after packing (Phase.DONE) runs the estimator on its own, outside the
-        # kernel: load it now too, or the run's last cycle pays the cache load (~4 ms)
-        twin.estimator.update(m0.x_s, m0.p_h, m0.n_p)
+        with compile_report(f"the MPC ({self.params.mpc.iteration.value})"):
+            twin = MPCController(self.machine, self.scenario, self.params)
+            m0 = Measurement(0, float(self.scenario.x_start), self.machine.hydraulics.p_0, 0.0)
+            twin.step(m0)
+            # the step after packing (Phase.DONE) runs the estimator on its own, outside the
+            # kernel: load it now too, or the run's last cycle pays the cache load (~4 ms)
+            twin.estimator.update(m0.x_s, m0.p_h, m0.n_p)
 
     def _start(self, m: Measurement) -> None:
         """First sample: estimator and warm start from the machine at rest."""

@@ -18,7 +18,7 @@ from immhil.bus.codec import DriveFrames, FrameCodec
 from immhil.config import MachineParams, MoldParams
 from immhil.emulator.counters import InverterCounters
 from immhil.emulator.limits import DriveLimits
-from immhil.emulator.sync import DriveEmulation
+from immhil.emulator.sync import DriveEmulation, warm_up_plant
 
 __all__ = ["InjectionCycles"]
 
@@ -102,9 +102,7 @@ class InjectionCycles:
     def warm_up(self, x_start: float) -> None:
         """Load the compiled plant code now, not at the first SYNC (how long that takes:
         docs/realtime.md, "The default arrangement")."""
-        spare = DriveEmulation(self.machine, self.mold, self.codec, x_start)
-        spare.sync(1)
-        _ = spare.unit.q_no
+        warm_up_plant(self.machine, self.mold, self.codec, x_start)
 
     def set_limits(self, limits: DriveLimits) -> None:
         """New drive limits, applied to the running emulation at once."""

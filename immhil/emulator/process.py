@@ -304,6 +304,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         format="%(levelname)s %(name)s: %(message)s",
         stream=sys.stderr,
     )
+    logging.getLogger("immhil.jit").setLevel(logging.INFO)  # what a first run compiles
     try:
         return run_fake_inverter(args)
     except (ImmHilError, KeyboardInterrupt) as err:

@@ -21,6 +21,7 @@ from __future__ import annotations
 from immhil.bus.cia402 import STATUSWORD_OPERATION_ENABLED
 from immhil.bus.codec import DriveFrames, FrameCodec
 from immhil.config import MachineParams, MoldParams
+from immhil.jit import compile_report
 from immhil.plant.drive import InjectionUnit, Sample
 
 
@@ -111,3 +112,17 @@ class DriveEmulation:
         """A target velocity [rev/s] from an RPDO of another mapping than the codec's setpoint
         frame: latched at the next SYNC like :meth:`receive_setpoint`."""
         self._pending = float(n_d)
+
+
+def warm_up_plant(
+    machine: MachineParams, mold: MoldParams, codec: FrameCodec, x_start: float
+) -> None:
+    """Compile (or load from numba's cache) the plant and drive code a SYNC runs, on a spare
+    emulation: two SYNCs with a setpoint between them, so the drive's speed loop runs too.
+    Says what it compiles (:func:`immhil.jit.compile_report`)."""
+    with compile_report("the plant and drive (fake inverter)"):
+        spare = DriveEmulation(machine, mold, codec, x_start, seed=0)
+        spare.sync(1)
+        spare.receive_setpoint(codec.encode_setpoint(-1.0, 0x0F, 1))
+        spare.sync(2)
+        _ = spare.unit.q_no

@@ -91,14 +91,10 @@ def run_demo(
     # concurrently with the gateway
     say("preparing the compiled plant and controller code (the first run compiles them)")
     from immhil.bus.codec import FrameCodec
-    from immhil.emulator.sync import DriveEmulation
+    from immhil.emulator.sync import warm_up_plant
 
     codec = FrameCodec.from_devices(rated_torque_Nm=machine.drive.tau_max)
-    warm = DriveEmulation(machine, load_mold(DEMO_TESTS[0][1]), codec, 0.1, seed=0)
-    warm.sync(1)
-    warm.receive_setpoint(codec.encode_setpoint(-1.0, 0x0F, 1))
-    warm.sync(2)
-    _ = warm.unit.q_no
+    warm_up_plant(machine, load_mold(DEMO_TESTS[0][1]), codec, 0.1)
     build_controller("mpc", machine, load_scenario(DEMO_TESTS[0][0])).warm_up()
     chan_root = Path(tempfile.mkdtemp(prefix="immhil-demo-"))
     results: dict[str, dict] = {}
