@@ -30,7 +30,7 @@ import time
 from collections.abc import Callable, Iterator
 from functools import cache
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Any, Literal, TypeVar, cast
 
 from numba import njit
 from numba.core import event
@@ -139,7 +139,7 @@ def _stamped(locator: type) -> type:
 
 
 class _KernelCacheImpl(CompileResultCacheImpl):
-    _locator_classes = [_stamped(c) for c in CompileResultCacheImpl._locator_classes]
+    _locator_classes = [_stamped(c) for c in CompileResultCacheImpl._locator_classes]  # type: ignore[misc]
 
 
 class KernelCache(FunctionCache):
@@ -152,8 +152,8 @@ def kernel(
     fn: F | None = None,
     /,
     *,
-    inline: str = "never",
-    error_model: str = "numpy",
+    inline: Literal["never", "always"] = "never",
+    error_model: Literal["numpy", "python"] = "numpy",
     llvm_inline: bool = False,
 ) -> Any:
     """``numba.njit`` with the cache of this module (see the module docstring).
@@ -174,8 +174,9 @@ def kernel(
         disp = njit(
             f, cache=False, inline=inline, error_model=error_model, forceinline=llvm_inline
         )
-        disp._cache = KernelCache(disp.py_func)  # what njit(cache=True) sets, with our stamp
-        return disp  # type: ignore[no-any-return]
+        # what njit(cache=True) sets (Dispatcher.enable_caching), with the sources stamp
+        disp._cache = KernelCache(disp.py_func)  # type: ignore[attr-defined]
+        return cast(F, disp)  # a Dispatcher: called as the function, typed as it
 
     return wrap if fn is None else wrap(fn)
 

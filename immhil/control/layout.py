@@ -159,11 +159,12 @@ class FlatLayout:
             raise ValueError(f"{self.name} ends in REST: its length is the caller's")
         return self._compiled(self.size_source(name), name, module, doc)
 
-    def views_function(self, module: str, doc: str) -> Callable[..., tuple[np.ndarray, ...]]:
+    def views_function(self, module: str, doc: str) -> Any:
         """The numba function :attr:`name` ``(B, *args)``: the views of ``B`` in table order.
 
-        Compiled with ``cache=True, error_model="numpy", inline="always"`` (inlined into the
-        kernels that call it, as hand-written views functions were).
+        A kernel (:func:`immhil.jit.kernel`, ``inline="always"``: inlined into the kernels that
+        call it, as hand-written views functions were); its ``py_func`` is the same function in
+        Python (numpy views), for the Python side, which so compiles nothing.
 
         Parameters
         ----------

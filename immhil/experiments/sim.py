@@ -19,7 +19,7 @@ import numpy as np
 
 from immhil.bus.codec import FrameCodec
 from immhil.control.references import Phase, expected_cycles, max_cycles, progress_total
-from immhil.emulator.sync import DriveEmulation
+from immhil.emulator.sync import DriveEmulation, warm_up_plant
 from immhil.gateway.decode import GatewayCodec
 from immhil.record.cycles import write_cycles
 from immhil.record.metrics import run_metrics
@@ -99,7 +99,8 @@ def simulate(
     unit = drive.unit
     logic = controller.logic
     counter = 0
-    controller.warm_up()  # JIT / cache load outside the timed cycles
+    warm_up_plant(plant, mold, codec, scenario.x_start)  # JIT / cache load outside the
+    controller.warm_up()  # timed cycles, each said while it compiles
     for k in range(k_max):
         counter = codec.next_sync_counter(counter)
         frames = drive.sync(counter)
