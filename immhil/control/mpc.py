@@ -599,37 +599,9 @@ def _evaluate(x0, z0, T, c_no, phase, XD, PD, P, W, vx, vv, S, g, Om, b, R, d, t
 
 @kernel(inline="always")
 def _ocp_solve(
-    x0: np.ndarray,
-    z0: float,
-    T: np.ndarray,
-    c_no: float,
-    phase: int,
-    XD: np.ndarray,
-    PD: np.ndarray,
-    P: np.ndarray,
-    W: np.ndarray,
-    vx: np.ndarray,
-    vv: np.ndarray,
-    S: np.ndarray,
-    Phi: np.ndarray,
-    Gam: np.ndarray,
-    Om: np.ndarray,
-    g: np.ndarray,
-    b: np.ndarray,
-    R: np.ndarray,
-    d: np.ndarray,
-    C: np.ndarray,
-    ds: np.ndarray,
-    dtau: np.ndarray,
-    Pm: np.ndarray,
-    pv: np.ndarray,
-    K: np.ndarray,
-    kv: np.ndarray,
-    tmp: np.ndarray,
-    aux: np.ndarray,
-    info: np.ndarray,
-    scheme: int,
-) -> None:
+    x0, z0, T, c_no, phase, XD, PD, P, W, vx, vv, S, Phi, Gam, Om, g, b, R, d, C, ds, dtau, Pm,
+    pv, K, kv, tmp, aux, info, scheme: int,
+) -> None:  # fmt: skip
     """:func:`ocp_solve` with the iteration ``scheme`` (``SCHEME_PAPER`` or
     ``SCHEME_LINE_SEARCH``): a constant in the kernels of :func:`mpc_core`, so that numba
     prunes the other iteration and compiles only the one the controller runs."""

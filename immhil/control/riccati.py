@@ -365,15 +365,12 @@ def riccati_solve(
         If a shape does not match (36) or ``r`` is not in ``(0, 1]`` (or ``ns != 7`` with
         ``augmented``).
     """
-    N = Gam.shape[0]
-    ns = Gam.shape[1]
-    _check_all(N, ns, Phi, Omega, g, b, R, d, c, r, ds, dtau, P, p, K, k)
     if augmented:
-        if ns != _NS_APP:
-            raise ValueError("the augmented model has ns = 7 states")
-        return _solve_augmented(r, Phi, Gam, Omega, g, b, R, d, c, ds, dtau, P, p, K, k)
+        return riccati_solve_augmented(Phi, Gam, Omega, g, b, R, d, c, r, ds, dtau, P, p, K, k)
+    ns = Gam.shape[1]
     if ns == _NS_APP:
-        return _solve_app(r, Phi, Gam, Omega, g, b, R, d, c, ds, dtau, P, p, K, k)
+        return riccati_solve_app(Phi, Gam, Omega, g, b, R, d, c, r, ds, dtau, P, p, K, k)
+    _check_all(Gam.shape[0], ns, Phi, Omega, g, b, R, d, c, r, ds, dtau, P, p, K, k)
     return _solve_any(ns, r, Phi, Gam, Omega, g, b, R, d, c, ds, dtau, P, p, K, k)
 
 
@@ -386,25 +383,26 @@ def riccati_solve(
 
 
 @kernel(inline="always")
+def _check_app(Phi, Gam, Omega, g, b, R, d, c, r, ds, dtau, P, p, K, k) -> None:
+    """:func:`_check_all`, and ``ns = 7`` (the application's augmented state (29))."""
+    ns = Gam.shape[1]
+    _check_all(Gam.shape[0], ns, Phi, Omega, g, b, R, d, c, r, ds, dtau, P, p, K, k)
+    if ns != _NS_APP:
+        raise ValueError("the augmented model has ns = 7 states")
+
+
+@kernel(inline="always")
 def riccati_solve_app(Phi, Gam, Omega, g, b, R, d, c, r, ds, dtau, P, p, K, k) -> int:
     """:func:`riccati_solve` for data with ``ns = 7`` (the application's augmented state),
     general structure; ``ValueError`` for another ``ns``."""
-    N = Gam.shape[0]
-    ns = Gam.shape[1]
-    _check_all(N, ns, Phi, Omega, g, b, R, d, c, r, ds, dtau, P, p, K, k)
-    if ns != _NS_APP:
-        raise ValueError("riccati_solve_app needs ns = 7 states")
+    _check_app(Phi, Gam, Omega, g, b, R, d, c, r, ds, dtau, P, p, K, k)
     return _solve_app(r, Phi, Gam, Omega, g, b, R, d, c, ds, dtau, P, p, K, k)
 
 
 @kernel(inline="always")
 def riccati_solve_augmented(Phi, Gam, Omega, g, b, R, d, c, r, ds, dtau, P, p, K, k) -> int:
     """:func:`riccati_solve` with ``augmented=True`` (the structure of (29), ``ns = 7``)."""
-    N = Gam.shape[0]
-    ns = Gam.shape[1]
-    _check_all(N, ns, Phi, Omega, g, b, R, d, c, r, ds, dtau, P, p, K, k)
-    if ns != _NS_APP:
-        raise ValueError("the augmented model has ns = 7 states")
+    _check_app(Phi, Gam, Omega, g, b, R, d, c, r, ds, dtau, P, p, K, k)
     return _solve_augmented(r, Phi, Gam, Omega, g, b, R, d, c, ds, dtau, P, p, K, k)
 
 
