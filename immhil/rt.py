@@ -25,6 +25,7 @@ import argparse
 import contextlib
 import ctypes
 import ctypes.util
+import math
 import os
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -86,6 +87,10 @@ class Side:
         Busy-poll the bus instead of blocking in receive (the fake inverter only).
     timer_slack_ns
         Timer slack to set, or None (leave it).
+    pace
+        With ``poll``: sleep on a timer until shortly before the next SYNC expected and poll
+        only then (:class:`SyncPacer`), as ``policy`` (SCHED_FIFO) while the SYNCs are
+        regular, as SCHED_OTHER while they are not (lockstep).
     """
 
     cpu: int | None
@@ -93,6 +98,12 @@ class Side:
     priority: int = 0
     poll: bool = False
     timer_slack_ns: int | None = None
+    pace: bool = False
+
+    @property
+    def how(self) -> str:
+        """``paces``, ``polls`` or ``blocks``: how it waits for frames."""
+        return "paces" if self.pace and self.poll else ("polls" if self.poll else "blocks")
 
     def describe(self) -> str:
         """``SCHED_FIFO 50 on CPU 1`` and the like."""
@@ -122,9 +133,8 @@ class Placement:
     def line(self) -> str:
         """The one log line of the decision."""
         inv = self.inverter
-        how = "polls" if inv.poll else "blocks"
         text = (
-            f"real time: fake inverter {how} {inv.describe()}; gateway loop "
+            f"real time: fake inverter {inv.how} {inv.describe()}; gateway loop "
             f"{self.gateway.describe()}"
         )
         if self.notes:
@@ -194,6 +204,11 @@ def _policy(
     return OTHER, 0, TIMER_SLACK_NS
 
 
+PACE_BY_DEFAULT = False
+"""With two CPUs and SCHED_FIFO permitted, the fake inverter paces (:class:`SyncPacer`)
+unless told otherwise."""
+
+
 def decide(  # noqa: PLR0913
     facts: Facts,
     *,
@@ -202,6 +217,7 @@ def decide(  # noqa: PLR0913
     inverter_policy: str | None = None,
     gateway_cpu: int | None = None,
     gateway_policy: str | None = None,
+    inverter_pace: bool | None = None,
 ) -> Placement:
     """The placement of a HIL run from the facts of the machine and the overrides.
 
@@ -214,6 +230,9 @@ def decide(  # noqa: PLR0913
         not pin.
     inverter_poll
         Busy-poll (True) or block (False); None: poll with two CPUs or more, block with one.
+    inverter_pace
+        Pace (True: sleep until shortly before each SYNC, then poll, :class:`SyncPacer`);
+        False: not; None: decide (see :data:`PACE_BY_DEFAULT`).
     inverter_policy, gateway_policy
         :data:`FIFO` or :data:`OTHER`; None: decide (the fake inverter SCHED_OTHER when it
         polls; SCHED_FIFO otherwise, when permitted).
@@ -243,7 +262,20 @@ def decide(  # noqa: PLR0913
     inv_cpu = None if inv_cpu == ANY_CPU else inv_cpu
     gw_cpu = None if gateway_cpu == ANY_CPU else gateway_cpu
     shared = len(cpus) < 2 or (inv_cpu is not None and inv_cpu == gw_cpu)
-    poll = inverter_poll
+    pace = inverter_pace
+    if pace and inverter_poll is False:
+        raise ValueError("fake inverter: pacing polls (before each SYNC), it cannot block")
+    if pace is None:
+        pace = (
+            PACE_BY_DEFAULT and inverter_poll is None and not shared and facts.fifo
+            and inverter_policy != OTHER
+        )  # fmt: skip
+    if pace and shared:  # its poll before a SYNC would keep the loop that sends it waiting
+        where = "one CPU" if len(cpus) < 2 else f"the gateway loop's CPU {inv_cpu}"
+        raise ValueError(f"fake inverter: pacing needs a CPU of its own, not {where}")
+    if pace and inverter_policy is None:
+        inverter_policy = FIFO
+    poll = True if pace else inverter_poll
     if poll is None:
         poll = not shared
         if shared and cpus:
@@ -256,7 +288,9 @@ def decide(  # noqa: PLR0913
     inv_policy, inv_prio, inv_slack = _policy(
         inverter_policy, facts, INVERTER_PRIORITY, "fake inverter", notes
     )
-    if poll and inv_policy == FIFO:
+    if pace and inv_policy != FIFO:
+        notes.append("the fake inverter paces as SCHED_OTHER: ordinary load may delay it")
+    if poll and not pace and inv_policy == FIFO:
         notes.append(
             "SCHED_FIFO with a busy poll: the kernel throttles it ~50 ms a second and it "
             "starves the other threads of its CPU"
@@ -265,7 +299,7 @@ def decide(  # noqa: PLR0913
         gateway_policy, facts, GATEWAY_PRIORITY, "gateway loop", notes
     )
     return Placement(
-        Side(inv_cpu, inv_policy, inv_prio, poll, inv_slack),
+        Side(inv_cpu, inv_policy, inv_prio, poll, inv_slack, pace),
         Side(gw_cpu, gw_policy, gw_prio, False, gw_slack),
         tuple(notes),
     )
@@ -355,6 +389,20 @@ def try_realtime(cpu: int | None = GATEWAY_CPU, priority: int = GATEWAY_PRIORITY
     return apply(Side(cpu, FIFO, priority))
 
 
+def set_policy(policy: str, priority: int = 0) -> str | None:
+    """The calling thread's scheduling policy alone (:data:`FIFO` with ``priority``, or
+    :data:`OTHER`), its CPU and timer slack as they are: what a pacer switches between
+    (:class:`SyncPacer`); returns what failed, or None."""
+    try:
+        if policy == FIFO:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        else:
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    except (OSError, AttributeError) as err:
+        return f"scheduling policy {policy} not set ({err})"
+    return None
+
+
 @contextlib.contextmanager
 def placed(side: Side) -> Iterator[list[str]]:
     """``side`` for the calling thread for the duration of a ``with`` block (policy,
@@ -436,6 +484,131 @@ def off_the_inverter(placement: Placement) -> Iterator[list[str]]:
             os.sched_setaffinity(0, affinity)
 
 
+PACE_LEAD_S = 0.3e-3
+"""A pacing fake inverter (:attr:`Side.pace`) stops sleeping this long before the SYNC it
+expects and polls from then on: longer than the timer's wake-up on a virtual machine (the
+0.2-0.4 ms of a blocked receiver, docs/realtime.md) plus the SYNC's own jitter."""
+PACE_MIN_SLEEP_S = 0.2e-3
+"""A sleep shorter than this is not worth a timer: the pacer polls on (SYNCs faster than
+``PACE_LEAD_S + PACE_MIN_SLEEP_S`` apart, as in lockstep, are not paced)."""
+PACE_HISTORY = 8
+"""SYNC intervals the pacer looks at: their median is the period, the earliest of the SYNCs
+projected onto the last one's slot is the phase."""
+PACE_TOLERANCE = 0.25
+"""An interval within this share of the period is regular; the SYNCs are paced while at
+least 3 in 4 of the last :data:`PACE_HISTORY` intervals are."""
+PACE_GIVE_UP_PERIODS = 3.0
+"""No SYNC this many periods after the one expected: the SYNCs have stopped (the end of a
+run, a gateway that waits), the pacer stops polling for them."""
+
+
+class SyncPacer:
+    """When a process that answers SYNC sleeps and when it polls (:attr:`Side.pace`).
+
+    A poller answers a SYNC at once because it pays no wake-up, but it burns its CPU: as
+    SCHED_FIFO the kernel throttles it, as SCHED_OTHER any other process of its CPU takes
+    slices of milliseconds from it. A pacer sleeps on a timer until :data:`PACE_LEAD_S` before
+    the SYNC it expects, polls until the SYNC has come, and sleeps again: at 1 kHz it polls
+    about a third of the time, far below the kernel's real-time budget, so that it can poll as
+    SCHED_FIFO and no process of ordinary priority delays it.
+
+    The expectation comes from the SYNCs themselves (:meth:`sync`): the period is the median
+    of the last :data:`PACE_HISTORY` intervals, the phase the earliest of the last SYNCs
+    projected onto the slot of the last one (one SYNC sent late moves nothing). Only regular
+    SYNCs are paced (:attr:`paced`): a lockstep master that sends the next SYNC when it has
+    computed, faster than the lead plus :data:`PACE_MIN_SLEEP_S` or irregularly, is not, and
+    neither are SYNCs that stopped (:data:`PACE_GIVE_UP_PERIODS`); :meth:`wait` says None then
+    and the caller falls back to its own rule.
+
+    Counters: ``early`` -- SYNCs that came while it slept (the expectation was wrong: such a
+    SYNC paid the wake-up).
+    """
+
+    __slots__ = ("_n", "_t", "early", "give_up_periods", "history", "lead_s", "min_sleep_s",
+                 "_asleep", "_next", "_period")  # fmt: skip
+
+    def __init__(
+        self,
+        lead_s: float = PACE_LEAD_S,
+        min_sleep_s: float = PACE_MIN_SLEEP_S,
+        history: int = PACE_HISTORY,
+        give_up_periods: float = PACE_GIVE_UP_PERIODS,
+    ) -> None:
+        if not (lead_s >= 0 and min_sleep_s >= 0 and history >= 2 and give_up_periods > 0):
+            raise ValueError("lead_s, min_sleep_s >= 0, history >= 2, give_up_periods > 0")
+        self.lead_s = float(lead_s)
+        self.min_sleep_s = float(min_sleep_s)
+        self.history = int(history)
+        self.give_up_periods = float(give_up_periods)
+        self._t = [0.0] * (self.history + 1)  # the last SYNCs' times, a ring
+        self._n = 0  # SYNCs seen
+        self._period: float | None = None  # the period while paced, else None
+        self._next = math.inf  # the next SYNC expected (while paced)
+        self._asleep = False  # the last wait() said sleep
+        self.early = 0
+
+    @property
+    def paced(self) -> bool:
+        """The SYNCs came regularly and slowly enough to sleep between them."""
+        return self._period is not None
+
+    @property
+    def period_s(self) -> float | None:
+        """The SYNC period [s] while paced, else None."""
+        return self._period
+
+    @property
+    def next_sync(self) -> float:
+        """When the next SYNC is expected [s] (inf while not paced)."""
+        return self._next
+
+    def sync(self, t: float) -> None:
+        """A SYNC came at ``t`` (the receiver's clock) [s]."""
+        if self._asleep and self._period is not None:
+            self.early += 1
+        self._asleep = False
+        size = len(self._t)
+        self._t[self._n % size] = t
+        self._n += 1
+        self._expect()
+
+    def _expect(self) -> None:
+        """Period and next SYNC from the last :attr:`history` + 1 SYNCs (module docstring)."""
+        self._period, self._next = None, math.inf
+        size = len(self._t)
+        if self._n < size:
+            return
+        ts = sorted(self._t)  # oldest first (times only grow)
+        intervals = sorted(ts[i + 1] - ts[i] for i in range(size - 1))
+        period = intervals[len(intervals) // 2]
+        if not period >= self.lead_s + self.min_sleep_s:
+            return
+        tol = PACE_TOLERANCE * period
+        regular = sum(1 for d in intervals if abs(d - period) <= tol)
+        if 4 * regular < 3 * len(intervals):
+            return
+        t_last = ts[-1]
+        phase = min(t + round((t_last - t) / period) * period for t in ts)
+        self._period, self._next = period, phase + period
+
+    def wait(self, now: float) -> float | None:
+        """How long to sleep in receive from ``now`` [s] before polling: 0.0 poll now; None
+        the SYNCs are not paced (irregular, too fast, none yet, or stopped): the caller's
+        own rule."""
+        if self._period is None:
+            return None
+        wake = self._next - self.lead_s
+        if now < wake:
+            self._asleep = True
+            return wake - now
+        self._asleep = False
+        if now > self._next + self.give_up_periods * self._period:
+            self._period, self._next = None, math.inf  # stopped: until regular SYNCs again
+            self._n = 0
+            return None
+        return 0.0
+
+
 def normal_scheduling() -> None:
     """For child processes (``preexec_fn``): default policy on every CPU of the machine."""
     with contextlib.suppress(OSError, AttributeError):
@@ -453,6 +626,7 @@ __all__ = [
     "Facts",
     "Placement",
     "Side",
+    "SyncPacer",
     "apply",
     "decide",
     "normal_scheduling",
@@ -460,6 +634,7 @@ __all__ = [
     "placed",
     "probe",
     "realtime",
+    "set_policy",
     "set_timer_slack",
     "timer_slack_ns",
     "try_realtime",

@@ -36,11 +36,11 @@ a figure of another day.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import multiprocessing as mp
 import re
 import shlex
+import shutil
 import sys
 import tempfile
 import time
@@ -61,13 +61,11 @@ from immhil.gateway.hil import FakeInverterProcess
 from immhil.gateway.loop import LoopOptions
 from immhil.gateway.session import Session
 from immhil.rt import Placement, realtime
-from tools import loop_probe  # its counting and its probe
+from tools import load, loop_probe  # the load; the probe's counting and the probe
 from tools.stats import summarize
 
-POLL_SHARE = 0.5
 OWN_COUNTS = ("tpdo_timeouts", "tpdo_late", "rpdo_late", "sync_late")
 """The loop's own timing counts (``CycleStats``) besides ``deadline_misses``."""
-"""A fake inverter that used more than this CPU time per second of the run polled."""
 _STALE = re.compile(r"echoes SYNC (\d+), not (\d+)")
 
 
@@ -183,22 +181,38 @@ def loop_columns(rec: object, stale: list[tuple[int, str]], overflow: int, T_s: 
 def realtime_run(
     cfg_name: str, channel: str | None, seconds: float, fake_rt: bool = False, spin: bool = False,
     inverter_args: list[str] | None = None, args: argparse.Namespace | None = None,
+    probe: bool = True, pace: bool | None = None,
 ) -> dict:  # fmt: skip
-    """Repeated real-time form-injection cycles for ``seconds``; the loop's timing figures
-    and the placement observed (:class:`immhil.rt.Placement`, for the probe)."""
+    """Repeated real-time form-injection cycles for ``seconds``, each followed by a segment of
+    the probe (:func:`loop_probe.probe_columns`) as long as that cycle, with the same placement,
+    so that the loop and the probe see the same host; the loop's timing figures, the probe's
+    columns and the placement.
+
+    The fake inverter's placement is the child's own decision with the overrides
+    (``fake_rt``: it blocks at SCHED_FIFO; ``spin``: it polls; ``pace``: True paces, False
+    does not); ``placement`` in the result is that decision (:func:`immhil.rt.decide` with the
+    same facts and overrides), ``observed`` the policies seen while the loop ran.
+    """
     machine = load_machine("default")
     sc = load_scenario("form-injection")
     runs, sync, lat, rpdo, cycles, misses, timeouts, trips = [], [], [], [], 0, 0, 0, []
+    probes: list[dict] = []
+    probe_notes: list[str] = []
     own = dict.fromkeys(OWN_COUNTS, 0)
     # --fake-realtime: the fake inverter blocks at SCHED_FIFO; --spin: it polls
     poll = False if fake_rt else (True if spin else None)
     policy = "fifo" if fake_rt else None
-    placement = rt.decide(rt.probe(), inverter_poll=poll, inverter_policy=policy)
+    if poll is not None and pace is None:
+        pace = False
+    placement = rt.decide(
+        rt.probe(), inverter_poll=poll, inverter_policy=policy, inverter_pace=pace
+    )
     target = _target(cfg_name, channel, args)
     extra = [*(device_options(args) if args is not None else []), *(inverter_args or [])]
+    loop_cpu, loop_s = 0.0, 0.0  # the fake inverter's CPU time and the wall time of the loop
     with FakeInverterProcess(
         cfg_name, "default", "plate", channel=channel, seed=0, poll=poll, policy=policy,
-        extra=extra,
+        pace=pace, extra=extra,
     ) as fake:  # fmt: skip
         pid = fake.proc.pid
         with _session(target, fake) as session:
@@ -207,7 +221,6 @@ def realtime_run(
             ctrl.warm_up()
             session.bring_up()
             t_end = time.monotonic() + seconds
-            cpu0, t0 = loop_probe.cpu_seconds(pid), time.monotonic()
             with realtime(placement) as notes:
                 gateway_side = loop_probe.observe(0)
                 fake_side = loop_probe.observe(pid)
@@ -215,7 +228,10 @@ def realtime_run(
                     ctrl = build_controller("mpc", machine, sc)
                     ctrl.warm_up()
                     session.enable()  # power stage off between shots: no SYNC runs meanwhile
+                    cpu0, t0 = loop_probe.cpu_seconds(pid), time.monotonic()
                     res = session.run(sc, ctrl, LoopOptions(safety=TIMING_ONLY))
+                    loop_cpu += loop_probe.cpu_seconds(pid) - cpu0
+                    loop_s += time.monotonic() - t0
                     session.disable()
                     if res.safety["stop_reason"]:  # e.g. the drive's SYNC watchdog fired
                         trips.append(res.safety["stop_detail"])
@@ -234,8 +250,13 @@ def realtime_run(
                     timeouts += res.stats.rx_timeouts
                     for key in own:
                         own[key] += getattr(res.stats, key, 0)
-            share = (loop_probe.cpu_seconds(pid) - cpu0) / (time.monotonic() - t0)
-    fake_side = dataclasses.replace(fake_side, poll=share > POLL_SHARE)
+                    if probe:  # as many cycles of the probe, right after, on the same host
+                        cols, pn = loop_probe.probe_columns(
+                            res.stats.cycles * machine.drive.T_s, placement
+                        )
+                        probes.append(cols)
+                        probe_notes += [n for n in pn if n not in probe_notes]
+    share = loop_cpu / loop_s if loop_s else 0.0
     return {
         "sync_period_us": np.concatenate(sync),
         "latency_us": np.concatenate(lat),
@@ -246,7 +267,10 @@ def realtime_run(
         "own_counts": own,
         "trips": trips,
         "runs": runs,
-        "placement": Placement(fake_side, gateway_side),
+        "probes": probes,
+        "probe_notes": probe_notes,
+        "placement": placement,
+        "observed": Placement(fake_side, gateway_side),
         "inverter_cpu_share": share,
         "notes": notes,
     }
@@ -278,8 +302,17 @@ def _ratio(a: float | None, b: float | None) -> float | None:
     return None if a is None or not b else round(a / b, 2)
 
 
-def compare(loop: dict | None, probe: dict | None, lockstep: float | None) -> dict:
-    """Ratio loop / probe and the targets of issue 17 (None where a side is missing)."""
+P99_TARGET_US = 450.0
+"""SYNC -> RPDO p99 target on a quiet machine [us] (issue 17)."""
+P99_LOADED_TARGET_US = 600.0
+"""SYNC -> RPDO p99 target with ``--load`` (issue 31) [us]."""
+
+
+def compare(
+    loop: dict | None, probe: dict | None, lockstep: float | None, loaded: int = 0
+) -> dict:
+    """Ratio loop / probe and the targets of issues 17 and 31 (None where a side is missing;
+    the SYNC -> RPDO p99 target is :data:`P99_LOADED_TARGET_US` with a load)."""
     have = loop is not None and probe is not None
     ratio = None
     if have:
@@ -291,20 +324,34 @@ def compare(loop: dict | None, probe: dict | None, lockstep: float | None) -> di
             ),
         }
     p99 = loop["sync_to_rpdo_us"]["p99"] if loop is not None else None
+    p99_target = P99_LOADED_TARGET_US if loaded else P99_TARGET_US
     targets = {
         "misses": (loop["misses_per_1e4"] <= 2 * probe["misses_per_1e4"] + 5) if have else None,
-        "sync_to_rpdo_p99": None if p99 is None else p99 <= 450.0,
+        "sync_to_rpdo_p99": None if p99 is None else p99 <= p99_target,
         "lockstep": None if lockstep is None else lockstep >= 2500.0,
     }
-    return {"ratio": ratio, "targets": targets}
+    return {"ratio": ratio, "targets": targets, "sync_to_rpdo_p99_target_us": p99_target}
+
+
+def method(args: argparse.Namespace) -> dict:
+    """How the run was measured (the JSON's ``method``)."""
+    return {
+        "seconds": args.seconds,
+        "alternating": None if args.skip_probe or args.skip_realtime else (
+            "each real-time injection cycle of the loop is followed by a segment of the probe "
+            "with as many 1 ms cycles and the same placement"
+        ),
+        "load": load.describe(args.load) if args.load else None,
+        "pace": args.pace,
+    }  # fmt: skip
 
 
 def bench_bus(name: str, channel: str | None, args: argparse.Namespace) -> dict:
     """Everything for one bus; prints the human lines unless ``--json``; the JSON object."""
     say = (lambda *a, **k: None) if args.json else print
-    out: dict = {"bus": name, "loop": None, "probe": None, "lockstep_cycles_s": None}
+    out: dict = {"bus": name, "loop": None, "probe": None, "lockstep_cycles_s": None,
+                 "method": method(args)}  # fmt: skip
     say(f"bus '{name}'")
-    placement = None
     if not args.probe_only:
         lat = transport_latency(name, channel)
         out["transport_one_way_us"] = loop_probe.percentiles(lat)
@@ -312,8 +359,9 @@ def bench_bus(name: str, channel: str | None, args: argparse.Namespace) -> dict:
             _stats("one-way frame latency", lat)
     if not (args.skip_realtime or args.probe_only):
         r = realtime_run(
-            name, channel, args.seconds, args.fake_realtime, args.spin, args.inverter_args, args
-        )
+            name, channel, args.seconds, args.fake_realtime, args.spin, args.inverter_args, args,
+            probe=not args.skip_probe, pace=args.pace,
+        )  # fmt: skip
         for note in r["notes"]:
             say(f"  note: {note}")
         if not args.json:
@@ -333,28 +381,41 @@ def bench_bus(name: str, channel: str | None, args: argparse.Namespace) -> dict:
         loop = loop_probe.count_cycles(r["runs"], T_s=load_machine("default").drive.T_s)
         loop.update(
             placement=loop_probe.describe(placement), notes=r["notes"],
+            observed_at_start=loop_probe.describe(r["observed"]),
             immhil_deadline_misses_per_1e4=round(r["misses"] / max(r["cycles"], 1) * 1e4, 2),
             **{f"immhil_{k}_per_1e4": round(v / max(r["cycles"], 1) * 1e4, 2)
                for k, v in r["own_counts"].items()},  # fmt: skip
             drive_stops=len(r["trips"]), inverter_cpu_share=round(r["inverter_cpu_share"], 2),
+            segments=len(r["runs"]),
         )  # fmt: skip
         out["loop"] = loop
         if not args.json:
             loop_probe.print_figures(f"  loop, counted: {loop['placement']}", loop)
-    if not args.skip_probe and not args.skip_realtime:
-        if placement is None:  # --probe-only: a HIL run's default placement here
-            placement = loop_probe.preset("default")
-        probe = loop_probe.run_probe(args.seconds, placement)
+        if r["probes"]:
+            probe = loop_probe.count_cycles(r["probes"])
+            probe.update(
+                placement=loop_probe.describe(placement),
+                notes=list(placement.notes) + r["probe_notes"], segments=len(r["probes"]),
+            )  # fmt: skip
+            out["probe"] = probe
+            if not args.json:
+                for note in probe["notes"]:
+                    print(f"  note: {note}")
+                loop_probe.print_figures(
+                    f"  probe, same placement, alternating: {probe['placement']}", probe
+                )
+    elif args.probe_only:  # a HIL run's default placement here
+        probe = loop_probe.run_probe(args.seconds, loop_probe.preset("default"))
         out["probe"] = probe
         if not args.json:
             for note in probe["notes"]:
                 print(f"  note: {note}")
-            loop_probe.print_figures(f"  probe, same placement: {probe['placement']}", probe)
+            loop_probe.print_figures(f"  probe: {probe['placement']}", probe)
     if not args.probe_only:
         n, dt = lockstep_rate(name, channel, args)
         out["lockstep_cycles_s"] = round(n / dt, 1)
         say(f"  lockstep: {n} cycles in {dt:.2f} s = {n / dt:.0f} cycles/s")
-    out.update(compare(out["loop"], out["probe"], out["lockstep_cycles_s"]))
+    out.update(compare(out["loop"], out["probe"], out["lockstep_cycles_s"], args.load))
     if not args.json and out["ratio"] is not None:
         q = out["ratio"]
         print(
@@ -398,6 +459,19 @@ def build_parser() -> argparse.ArgumentParser:
         "--inverter-args", type=shlex.split, default=None, metavar="ARGS",
         help="more options of the fake inverter, e.g. --inverter-args '--cpu 0 --poll'",
     )  # fmt: skip
+    pace = ap.add_mutually_exclusive_group()
+    pace.add_argument(
+        "--pace", dest="pace", action="store_const", const=True, default=None,
+        help="the fake inverter paces (sleeps until shortly before each SYNC, then polls)",
+    )  # fmt: skip
+    pace.add_argument(
+        "--no-pace", dest="pace", action="store_const", const=False,
+        help="the fake inverter does not pace (it polls as SCHED_OTHER, as before issue 31)",
+    )  # fmt: skip
+    ap.add_argument(
+        "--load", type=int, default=0, metavar="N",
+        help="run N CPU-bound processes of ordinary priority for the whole run (tools/load.py)",
+    )  # fmt: skip
     ap.add_argument("--json", action="store_true", help="print one JSON object")
     return ap
 
@@ -420,12 +494,19 @@ def main(argv: list[str] | None = None) -> int:
         names = [args.bus]
     else:
         names = ["local"] + (["vcan"] if vcan_available() and not args.json else [])
-    for name in names:
-        private = tempfile.mkdtemp(prefix="bench-loop-") if name == "local" else None
-        channel = args.channel if args.channel and name == "local" else private
-        out = bench_bus(name, channel, args)
-        if args.json:
-            print(json.dumps(out))
+    if args.load < 0:
+        ap.error("--load is 0 or more processes")
+    with load.cpu_load(args.load):
+        for name in names:
+            private = tempfile.mkdtemp(prefix="bench-loop-") if name == "local" else None
+            channel = args.channel if args.channel and name == "local" else private
+            try:
+                out = bench_bus(name, channel, args)
+            finally:
+                if private is not None:  # the channel's directory, its sockets and ring
+                    shutil.rmtree(private, ignore_errors=True)
+            if args.json:
+                print(json.dumps(out))
     return 0
 
 

@@ -192,7 +192,8 @@ def preset(name: str, facts: object | None = None) -> object:
 PRESETS = {
     "default": {},
     "one-cpu": {"inverter_cpu": 1, "gateway_cpu": 1},
-    "poll": {"inverter_cpu": 0, "gateway_cpu": 1, "inverter_poll": True},
+    "poll": {"inverter_cpu": 0, "gateway_cpu": 1, "inverter_poll": True, "inverter_pace": False},
+    "pace": {"inverter_cpu": 0, "gateway_cpu": 1, "inverter_pace": True},
     "block": {"inverter_cpu": -1, "inverter_poll": False, "inverter_policy": "other"},
 }
 """Overrides of :func:`immhil.rt.decide` by name. ``default``: the default of a HIL run on
@@ -205,10 +206,7 @@ inverter's arrangement before issue 17)."""
 def describe(placement: object) -> str:
     """One line: how the slave and the master run."""
     inv = placement.inverter
-    return (
-        f"slave {'polls' if inv.poll else 'blocks'} {inv.describe()}; master "
-        f"{placement.gateway.describe()}"
-    )
+    return f"slave {inv.how} {inv.describe()}; master {placement.gateway.describe()}"
 
 
 def observe(pid: int = 0, poll: bool = False) -> object:
@@ -239,6 +237,7 @@ def cpu_seconds(pid: int) -> float:
 # -- the slave ----------------------------------------------------------------------------------
 def _slave(directory: str, side: object) -> None:
     """Answer every SYNC with three TPDOs echoing its counter until the stop frame."""
+    from immhil import rt
     from immhil.rt import apply
 
     sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
@@ -252,8 +251,18 @@ def _slave(directory: str, side: object) -> None:
     sock.send(bytearray(FRAME.pack(READY_ID, 0, bytes(8))))
     sock.setblocking(not side.poll)
     recv_into, send = sock.recv_into, sock.send
+    pacer = rt.SyncPacer() if side.pace else None
+    fifo = side.policy == rt.FIFO
+    pc = time.perf_counter
     gc.disable()
     while True:
+        if pacer is not None:  # as the fake inverter paces (FakeInverter.serve)
+            w = pacer.wait(pc())
+            if (w is not None) != fifo:  # SCHED_FIFO only while paced
+                fifo = w is not None
+                rt.set_policy(side.policy if fifo else rt.OTHER, side.priority)
+            if w and not select.select([sock], [], [], w)[0]:
+                continue
         try:
             recv_into(buf)
         except BlockingIOError:
@@ -265,6 +274,8 @@ def _slave(directory: str, side: object) -> None:
         send(t1)
         send(t2)
         send(t3)
+        if pacer is not None:
+            pacer.sync(pc())
     sock.close()
 
 
@@ -438,7 +449,8 @@ def placement_from(args: argparse.Namespace) -> object:
         if hasattr(args, opt):
             over[key] = getattr(args, opt)
     if hasattr(args, "slave_mode"):
-        over["inverter_poll"] = args.slave_mode == "poll"
+        over["inverter_poll"] = args.slave_mode != "block"
+        over["inverter_pace"] = args.slave_mode == "pace"
     placement = rt.decide(rt.probe(), **over)  # ValueError: a one-line message
     if hasattr(args, "slave_priority") and placement.inverter.policy == rt.FIFO:
         inv = dataclasses.replace(placement.inverter, priority=args.slave_priority)
@@ -472,8 +484,9 @@ def main(argv: list[str] | None = None) -> int:
         "--slave-priority", type=int, default=sup, help="SCHED_FIFO priority of a fifo slave"
     )
     ap.add_argument(
-        "--slave-mode", choices=("block", "poll"), default=sup,
-        help="block in recv or busy-poll (the fake inverter's --block / --poll)",
+        "--slave-mode", choices=("block", "poll", "pace"), default=sup,
+        help="block in recv, busy-poll, or sleep until shortly before each SYNC and poll then "
+        "(the fake inverter's --block / --poll / --pace)",
     )  # fmt: skip
     ap.add_argument("--json", action="store_true", help="print one JSON object")
     args = ap.parse_args(argv)

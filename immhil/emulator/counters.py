@@ -45,6 +45,11 @@ class InverterCounters:
     """Injection cycles started by 0x2200 writes."""
     fault_reaction_steps: int = 0
     """Plant steps taken on the drive's own clock during SYNC-less fault reactions."""
+    syncs_paced: int = 0
+    """SYNCs that came while it paced (:class:`immhil.rt.SyncPacer`): it expected them."""
+    syncs_early: int = 0
+    """Of those, SYNCs that came while it slept: earlier than expected, they paid the
+    wake-up."""
 
     @property
     def malformed(self) -> int:

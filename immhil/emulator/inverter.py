@@ -51,6 +51,7 @@ from immhil.emulator.servo import ServoDrive, StopRamp
 from immhil.emulator.sync import DriveEmulation
 from immhil.emulator.watchdog import SyncWatchdog, WatchdogAlarm
 from immhil.errors import BusError, ConfigError
+from immhil.rt import OTHER, Side, SyncPacer, set_policy
 from immhil.units import MM, UM
 
 __all__ = ["FakeInverter"]
@@ -151,6 +152,13 @@ class FakeInverter:
         wake-up of a blocked process (its cost on a virtual machine: docs/realtime.md, "The
         default arrangement"), and burns the CPU only then. Only with a CPU of its own
         (:func:`immhil.rt.decide`).
+    pace
+        The :class:`immhil.rt.Side` of a pacing fake inverter (``side.pace``), or None: while
+        the SYNCs come regularly, :meth:`serve` sleeps until shortly before the next one and
+        polls then (:class:`immhil.rt.SyncPacer`), as ``side.policy`` (SCHED_FIFO) with
+        ``side.priority``; while they do not (lockstep, none), it polls by ``poll_window_s``
+        as SCHED_OTHER. The process is placed by the caller; :meth:`serve` switches only the
+        policy of its thread.
     faults
         A :class:`immhil.config.FaultPlan` to inject (:mod:`immhil.emulator.faults`), or None.
     fault_log
@@ -183,6 +191,7 @@ class FakeInverter:
         poll_window_s: float = 0.0,
         faults: FaultPlan | None = None,
         fault_log: str | Path | None = None,
+        pace: Side | None = None,
     ) -> None:
         _check_arguments(
             drive_node,
@@ -214,6 +223,8 @@ class FakeInverter:
         self.seed = seed
         self.poll_s = float(poll_s)
         self.poll_window_s = float(poll_window_s)
+        self.pace = pace if pace is not None and pace.pace else None
+        self.pacer = SyncPacer() if self.pace is not None else None
         self.counters = InverterCounters()
         self._clock = clock
         self.network = LoopNetwork(bus, clock)
@@ -356,25 +367,42 @@ class FakeInverter:
         check = self.check
         poll_s = self.poll_s
         window = self.poll_window_s
+        pacer, side = self.pacer, self.pace
+        counters = self.counters
+        fifo = side is not None  # a pacer runs as side.policy while paced, else SCHED_OTHER
         now = clock()
         poll_until = -math.inf  # poll without blocking until then (a frame came lately)
         next_check = now  # while polling, check() at least every poll_s and when a TPDO is due
         while not stop.is_set():
-            if now < poll_until:
+            paced = None if pacer is None else pacer.wait(now)  # sleep [s], 0 poll, None not
+            if side is not None and (paced is not None) != fifo:
+                fifo = paced is not None
+                note = set_policy(side.policy if fifo else OTHER, side.priority)
+                if note:
+                    logger.warning("fake inverter: %s", note)
+            if paced is not None:
+                timeout = paced if paced < poll_s else poll_s
+            elif now < poll_until:
                 timeout = 0.0
             else:
                 timeout = poll_s
-                if pdo.next_due < now + poll_s:  # an event-driven TPDO is due before the poll
-                    timeout = max(0.0, pdo.next_due - now)
+            if timeout and pdo.next_due < now + timeout:  # an event-driven TPDO is due first
+                timeout = max(0.0, pdo.next_due - now)
             try:
                 rx = recv(timeout)
             except can.CanError as err:
                 raise BusError(f"fake inverter: receive failed: {err}") from err
-            now = clock()
+            t_rx = now = clock()
             if rx is not None:
                 can_id, _, data, timestamp = rx
                 handle_raw(can_id, data, timestamp, now)
                 poll_until = now + window
+                if pacer is not None and can_id == pdo.sync_id:  # after the answer is out
+                    if pacer.paced:
+                        counters.syncs_paced += 1
+                        counters.syncs_early += paced is not None and paced > 0.0
+                    pacer.sync(t_rx)
+                    now = clock()
             elif timeout == 0.0 and now < next_check:
                 continue  # an empty poll: nothing is due yet
             check(now)

@@ -127,6 +127,11 @@ def add_placement_arguments(parser: argparse.ArgumentParser) -> None:
         "--block", dest="poll", action="store_const", const=False,
         help="block in receive (default with one CPU)",
     )  # fmt: skip
+    poll.add_argument(
+        "--pace", dest="pace", action="store_const", const=True, default=None,
+        help="sleep until shortly before each SYNC expected, then poll as SCHED_FIFO (while "
+        "the SYNCs come regularly; else as --poll)",
+    )  # fmt: skip
     g.add_argument(
         "--policy", choices=("fifo", "other"), default=None,
         help="scheduling policy: other (default when polling) or fifo (SCHED_FIFO when "
@@ -152,6 +157,7 @@ def placement_of(args: argparse.Namespace, facts: Any = None) -> Any:
             inverter_cpu=getattr(args, "cpu", None),
             inverter_poll=getattr(args, "poll", None),
             inverter_policy=getattr(args, "policy", None),
+            inverter_pace=getattr(args, "pace", None),
         )
     except ValueError as err:
         raise ConfigError(str(err)) from None
@@ -239,6 +245,7 @@ def _serve(args, cfg, machine, mold, plan, timeout, overrides, stop, say) -> Non
             faults=plan,
             fault_log=getattr(args, "fault_log", None),
             poll_window_s=POLL_WINDOW_S if placement.inverter.poll else 0.0,
+            pace=placement.inverter if placement.inverter.pace else None,
         ) as inverter:
             say(f"fake inverter: {placement.line()}")
             for note in apply(placement.inverter):  # after the warm-up of the plant code

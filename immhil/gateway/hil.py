@@ -79,10 +79,10 @@ class FakeInverterProcess:
     sync_timeout_ms
         The drive's SYNC watchdog. Lockstep runs have no wall-clock guarantee between two
         SYNCs (virtual time), so they pass a generous value; real time keeps the default.
-    cpu, poll, policy
+    cpu, poll, policy, pace
         Overrides of the child's real-time placement (``--cpu N``, ``--poll``/``--block``,
-        ``--policy``); None each: the child decides (:func:`immhil.rt.decide`: with two CPUs
-        or more it busy-polls as SCHED_OTHER on the first one, with one CPU it blocks).
+        ``--policy``, ``--pace``); None each: the child decides (:func:`immhil.rt.decide`,
+        docs/realtime.md).
     extra
         Further command-line arguments of the fake inverter (``--faults``, ...).
     """
@@ -101,6 +101,7 @@ class FakeInverterProcess:
         cpu: int | None = None,
         poll: bool | None = None,
         policy: str | None = None,
+        pace: bool | None = None,
         extra: list[str] | None = None,
     ) -> None:
         cmd = [
@@ -126,7 +127,9 @@ class FakeInverterProcess:
             cmd += ["--sync-timeout-ms", str(sync_timeout_ms)]
         if cpu is not None:
             cmd += ["--cpu", "any" if cpu < 0 else str(cpu)]
-        if poll is not None:
+        if pace:
+            cmd += ["--pace"]
+        elif poll is not None:
             cmd += ["--poll" if poll else "--block"]
         if policy is not None:
             cmd += ["--policy", str(policy)]

@@ -417,3 +417,116 @@ def test_off_the_inverter_keeps_the_thread_and_its_new_threads_off_the_pollers_c
     assert not blocking.inverter.poll
     with rt.off_the_inverter(blocking):
         assert os.sched_getaffinity(0) == before
+
+
+# -- the pacer ----------------------------------------------------------------------------------
+
+
+def _fed(times, **kw):
+    p = rt.SyncPacer(**kw)
+    for t in times:
+        p.sync(t)
+    return p
+
+
+def test_the_pacer_sleeps_until_the_lead_before_the_next_sync_then_polls():
+    p = _fed([k * 1e-3 for k in range(10)])  # the SYNCs of slots 0..9
+    assert p.paced and p.period_s == pytest.approx(1e-3)
+    assert p.next_sync == pytest.approx(10e-3)
+    assert p.wait(9.1e-3) == pytest.approx(10e-3 - rt.PACE_LEAD_S - 9.1e-3)
+    assert p.wait(10e-3 - rt.PACE_LEAD_S + 1e-6) == 0.0  # from the lead on: poll
+    assert p.wait(11.5e-3) == 0.0  # a SYNC later than expected: still polling for it
+
+
+def test_one_late_sync_moves_neither_the_period_nor_the_phase():
+    times = [k * 1e-3 for k in range(10)]
+    times[8] += 0.45e-3  # sent late: the next one comes on its slot again
+    p = _fed(times)
+    assert p.period_s == pytest.approx(1e-3)
+    assert p.next_sync == pytest.approx(10e-3)
+
+
+def test_a_master_that_skipped_slots_keeps_the_grid():
+    times = [k * 1e-3 for k in range(6)] + [k * 1e-3 for k in range(8, 13)]  # slots 6, 7 lost
+    p = _fed(times)
+    assert p.paced and p.next_sync == pytest.approx(13e-3)
+
+
+def test_lockstep_syncs_faster_than_lead_plus_sleep_are_not_paced():
+    period = 0.8 * (rt.PACE_LEAD_S + rt.PACE_MIN_SLEEP_S)
+    p = _fed([k * period for k in range(20)])
+    assert not p.paced and p.wait(1.0) is None
+
+
+def test_irregular_syncs_are_not_paced():
+    gaps = [1e-3, 3e-3, 1.5e-3, 0.7e-3, 2.2e-3, 1e-3, 4e-3, 0.9e-3, 1.7e-3]
+    times = [sum(gaps[:i]) for i in range(len(gaps) + 1)]
+    assert not _fed(times).paced
+
+
+def test_the_pacer_stops_polling_when_the_syncs_stop_and_paces_again_after_a_history():
+    p = _fed([k * 1e-3 for k in range(10)])
+    last_poll = 10e-3 + rt.PACE_GIVE_UP_PERIODS * 1e-3
+    assert p.wait(last_poll - 1e-6) == 0.0
+    assert p.wait(last_poll + 1e-6) is None and not p.paced  # stopped: the caller's rule
+    times = [1.0 + k * 1e-3 for k in range(rt.PACE_HISTORY)]
+    for t in times:
+        p.sync(t)
+    assert not p.paced  # the old SYNCs are not part of the new history
+    p.sync(1.0 + rt.PACE_HISTORY * 1e-3)
+    assert p.paced
+
+
+def test_a_sync_that_came_while_the_pacer_slept_counts_as_early():
+    p = _fed([k * 1e-3 for k in range(10)])
+    assert p.wait(9.2e-3) > 0
+    p.sync(9.3e-3)  # a second producer, or a master that moved its grid
+    assert p.early == 1
+    p.wait(10.1e-3 - rt.PACE_LEAD_S)  # polling for the next one: what comes now is expected
+    p.sync(10.1e-3)
+    assert p.early == 1
+
+
+def test_pacer_arguments_are_checked():
+    with pytest.raises(ValueError, match="history"):
+        rt.SyncPacer(history=1)
+
+
+def test_pacing_is_decided_with_two_cpus_and_fifo_and_said_in_the_line():
+    p = decide(TWO, inverter_pace=True)
+    assert p.inverter == Side(0, FIFO, rt.INVERTER_PRIORITY, poll=True, pace=True)
+    assert p.inverter.how == "paces"
+    assert "fake inverter paces on CPU 0 (SCHED_FIFO 51)" in p.line()
+    assert p.notes == ()
+
+
+def test_pacing_without_fifo_says_that_load_may_delay_it():
+    p = decide(TWO_NO_FIFO, inverter_pace=True)
+    assert p.inverter.pace and p.inverter.policy == OTHER
+    assert "paces as SCHED_OTHER: ordinary load may delay it" in p.line()
+
+
+@pytest.mark.parametrize(
+    ("facts", "kw", "match"),
+    [
+        (ONE, {}, "a CPU of its own, not one CPU"),
+        (TWO, {"inverter_cpu": 1, "gateway_cpu": 1}, "not the gateway loop's CPU 1"),
+        (TWO, {"inverter_poll": False}, "cannot block"),
+    ],
+)
+def test_pacing_is_refused_where_it_cannot_work(facts, kw, match):
+    with pytest.raises(ValueError, match=match):
+        decide(facts, inverter_pace=True, **kw)
+
+
+def test_pace_option_of_the_fake_inverter():
+    from immhil.emulator.process import add_placement_arguments, placement_of
+
+    ap = argparse.ArgumentParser()
+    add_placement_arguments(ap)
+    args = ap.parse_args(["--pace"])
+    assert placement_of(args, TWO).inverter.pace
+    with pytest.raises(SystemExit):
+        ap.parse_args(["--pace", "--block"])
+    with pytest.raises(ConfigError, match="a CPU of its own"):
+        placement_of(args, ONE)
