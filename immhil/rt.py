@@ -25,6 +25,7 @@ import argparse
 import contextlib
 import ctypes
 import ctypes.util
+import enum
 import math
 import os
 from collections.abc import Iterator
@@ -204,9 +205,9 @@ def _policy(
     return OTHER, 0, TIMER_SLACK_NS
 
 
-PACE_BY_DEFAULT = False
+PACE_BY_DEFAULT = True
 """With two CPUs and SCHED_FIFO permitted, the fake inverter paces (:class:`SyncPacer`)
-unless told otherwise."""
+unless told otherwise (measured against polling, quiet and under load: docs/realtime.md)."""
 
 
 def decide(  # noqa: PLR0913
@@ -489,8 +490,8 @@ PACE_LEAD_S = 0.3e-3
 expects and polls from then on: longer than the timer's wake-up on a virtual machine (the
 0.2-0.4 ms of a blocked receiver, docs/realtime.md) plus the SYNC's own jitter."""
 PACE_MIN_SLEEP_S = 0.2e-3
-"""A sleep shorter than this is not worth a timer: the pacer polls on (SYNCs faster than
-``PACE_LEAD_S + PACE_MIN_SLEEP_S`` apart, as in lockstep, are not paced)."""
+"""A sleep shorter than this is not worth a timer: SYNCs faster than ``PACE_LEAD_S +
+PACE_MIN_SLEEP_S`` apart, as in lockstep, are not paced but polled for."""
 PACE_HISTORY = 8
 """SYNC intervals the pacer looks at: their median is the period, the earliest of the SYNCs
 projected onto the last one's slot is the phase."""
@@ -500,6 +501,23 @@ least 3 in 4 of the last :data:`PACE_HISTORY` intervals are."""
 PACE_GIVE_UP_PERIODS = 3.0
 """No SYNC this many periods after the one expected: the SYNCs have stopped (the end of a
 run, a gateway that waits), the pacer stops polling for them."""
+PACE_WAKE_S = 0.05
+"""While it learns the SYNCs' pace, a pacer blocks as SCHED_FIFO for at most this long after
+the last SYNC; then the SYNCs have stopped."""
+
+
+class PaceMode(enum.Enum):
+    """What a pacer (:class:`SyncPacer`) does until the next frame."""
+
+    PACED = "paced"
+    """Regular SYNCs: sleep until :data:`PACE_LEAD_S` before the next one, then poll; as
+    SCHED_FIFO."""
+    WAKE = "wake"
+    """SYNCs come, not yet (or no longer) regular: block until the next frame as SCHED_FIFO,
+    so that they are received on time (and become regular) whatever else runs."""
+    FREE = "free"
+    """No SYNC lately, or SYNCs faster than a sleep is worth (lockstep): the caller's own rule
+    (poll while frames come, then block) as SCHED_OTHER."""
 
 
 class SyncPacer:
@@ -514,18 +532,20 @@ class SyncPacer:
 
     The expectation comes from the SYNCs themselves (:meth:`sync`): the period is the median
     of the last :data:`PACE_HISTORY` intervals, the phase the earliest of the last SYNCs
-    projected onto the slot of the last one (one SYNC sent late moves nothing). Only regular
-    SYNCs are paced (:attr:`paced`): a lockstep master that sends the next SYNC when it has
-    computed, faster than the lead plus :data:`PACE_MIN_SLEEP_S` or irregularly, is not, and
-    neither are SYNCs that stopped (:data:`PACE_GIVE_UP_PERIODS`); :meth:`wait` says None then
-    and the caller falls back to its own rule.
+    projected onto the slot of the last one (one SYNC sent late moves nothing). :meth:`wait`
+    says what to do now (:class:`PaceMode`): paced while the SYNCs are regular; until then
+    (the first SYNCs of a run, or a master that changed its pace) it wakes on every frame as
+    SCHED_FIFO, so that the SYNCs are received on time even on a loaded CPU (received late
+    as SCHED_OTHER they would never look regular); SYNCs faster than the lead plus
+    :data:`PACE_MIN_SLEEP_S` (a lockstep master) and SYNCs that stopped
+    (:data:`PACE_GIVE_UP_PERIODS`, :data:`PACE_WAKE_S`) are left to the caller.
 
-    Counters: ``early`` -- SYNCs that came while it slept (the expectation was wrong: such a
-    SYNC paid the wake-up).
+    Counters: ``early`` -- SYNCs that came while it slept, paced (the expectation was wrong:
+    such a SYNC paid the wake-up).
     """
 
-    __slots__ = ("_n", "_t", "early", "give_up_periods", "history", "lead_s", "min_sleep_s",
-                 "_asleep", "_next", "_period")  # fmt: skip
+    __slots__ = ("_asleep", "_fast", "_n", "_next", "_period", "_t", "early",
+                 "give_up_periods", "history", "lead_s", "min_sleep_s", "wake_s")  # fmt: skip
 
     def __init__(
         self,
@@ -533,18 +553,24 @@ class SyncPacer:
         min_sleep_s: float = PACE_MIN_SLEEP_S,
         history: int = PACE_HISTORY,
         give_up_periods: float = PACE_GIVE_UP_PERIODS,
+        wake_s: float = PACE_WAKE_S,
     ) -> None:
-        if not (lead_s >= 0 and min_sleep_s >= 0 and history >= 2 and give_up_periods > 0):
-            raise ValueError("lead_s, min_sleep_s >= 0, history >= 2, give_up_periods > 0")
+        if not (lead_s >= 0 and min_sleep_s >= 0 and history >= 2 and give_up_periods > 0
+                and wake_s > 0):  # fmt: skip
+            raise ValueError(
+                "lead_s, min_sleep_s >= 0, history >= 2, give_up_periods and wake_s > 0"
+            )
         self.lead_s = float(lead_s)
         self.min_sleep_s = float(min_sleep_s)
         self.history = int(history)
         self.give_up_periods = float(give_up_periods)
+        self.wake_s = float(wake_s)
         self._t = [0.0] * (self.history + 1)  # the last SYNCs' times, a ring
-        self._n = 0  # SYNCs seen
+        self._n = 0  # SYNCs seen since the pacer last gave up
         self._period: float | None = None  # the period while paced, else None
         self._next = math.inf  # the next SYNC expected (while paced)
-        self._asleep = False  # the last wait() said sleep
+        self._fast = False  # the SYNCs come faster than a sleep is worth
+        self._asleep = False  # the last wait() said sleep, paced
         self.early = 0
 
     @property
@@ -564,24 +590,26 @@ class SyncPacer:
 
     def sync(self, t: float) -> None:
         """A SYNC came at ``t`` (the receiver's clock) [s]."""
-        if self._asleep and self._period is not None:
+        if self._asleep:
             self.early += 1
         self._asleep = False
-        size = len(self._t)
-        self._t[self._n % size] = t
+        self._t[self._n % len(self._t)] = t
         self._n += 1
         self._expect()
 
     def _expect(self) -> None:
-        """Period and next SYNC from the last :attr:`history` + 1 SYNCs (module docstring)."""
+        """Period and next SYNC from the last :attr:`history` + 1 SYNCs (class docstring)."""
         self._period, self._next = None, math.inf
         size = len(self._t)
-        if self._n < size:
+        n = min(self._n, size)
+        if n < 2:
+            self._fast = False
             return
-        ts = sorted(self._t)  # oldest first (times only grow)
-        intervals = sorted(ts[i + 1] - ts[i] for i in range(size - 1))
+        ts = sorted(self._t[:n])  # oldest first (the times only grow)
+        intervals = sorted(ts[i + 1] - ts[i] for i in range(n - 1))
         period = intervals[len(intervals) // 2]
-        if not period >= self.lead_s + self.min_sleep_s:
+        self._fast = not period >= self.lead_s + self.min_sleep_s
+        if self._fast or n < size:
             return
         tol = PACE_TOLERANCE * period
         regular = sum(1 for d in intervals if abs(d - period) <= tol)
@@ -591,21 +619,39 @@ class SyncPacer:
         phase = min(t + round((t_last - t) / period) * period for t in ts)
         self._period, self._next = period, phase + period
 
+    def mode(self, now: float) -> PaceMode:
+        """What to do at ``now`` until the next frame (:class:`PaceMode`); gives up on
+        SYNCs that stopped."""
+        if self._period is not None:
+            if now <= self._next + self.give_up_periods * self._period:
+                return PaceMode.PACED
+            self._give_up()
+        elif self._n:
+            last = max(self._t[: min(self._n, len(self._t))])
+            if now - last > self.wake_s:
+                self._give_up()
+            elif not self._fast:
+                return PaceMode.WAKE
+        return PaceMode.FREE
+
+    def _give_up(self) -> None:
+        """The SYNCs stopped: forget them (the next ones are learnt afresh)."""
+        self._period, self._next, self._fast, self._n = None, math.inf, False, 0
+
     def wait(self, now: float) -> float | None:
-        """How long to sleep in receive from ``now`` [s] before polling: 0.0 poll now; None
-        the SYNCs are not paced (irregular, too fast, none yet, or stopped): the caller's
-        own rule."""
-        if self._period is None:
+        """How long to wait for a frame from ``now`` [s], as SCHED_FIFO: 0.0 poll; a time to
+        sleep before polling (paced); inf block until a frame comes (learning the pace).
+        None: :attr:`PaceMode.FREE`, the caller's own rule as SCHED_OTHER."""
+        mode = self.mode(now)
+        self._asleep = False
+        if mode is PaceMode.FREE:
             return None
+        if mode is PaceMode.WAKE:
+            return math.inf
         wake = self._next - self.lead_s
         if now < wake:
             self._asleep = True
             return wake - now
-        self._asleep = False
-        if now > self._next + self.give_up_periods * self._period:
-            self._period, self._next = None, math.inf  # stopped: until regular SYNCs again
-            self._n = 0
-            return None
         return 0.0
 
 
@@ -623,6 +669,7 @@ __all__ = [
     "FIFO",
     "GATEWAY_CPU",
     "OTHER",
+    "PaceMode",
     "Facts",
     "Placement",
     "Side",

@@ -57,6 +57,7 @@ from immhil.bus.busconfig import load_bus, open_bus, vcan_available
 from immhil.bus.target import Target, add_target_arguments, device_options, target_of
 from immhil.config import SafetyParams, load_machine, load_scenario
 from immhil.control.factory import build_controller
+from immhil.emulator.process import POLL_WINDOW_S
 from immhil.gateway.hil import FakeInverterProcess
 from immhil.gateway.loop import LoopOptions
 from immhil.gateway.session import Session
@@ -251,6 +252,7 @@ def realtime_run(
                     for key in own:
                         own[key] += getattr(res.stats, key, 0)
                     if probe:  # as many cycles of the probe, right after, on the same host
+                        time.sleep(POLL_WINDOW_S + 0.1)  # the idle fake inverter stops polling
                         cols, pn = loop_probe.probe_columns(
                             res.stats.cycles * machine.drive.T_s, placement
                         )

@@ -45,6 +45,7 @@ import contextlib
 import dataclasses
 import gc
 import json
+import math
 import os
 import select
 import socket
@@ -261,14 +262,16 @@ def _slave(directory: str, side: object) -> None:
             if (w is not None) != fifo:  # SCHED_FIFO only while paced
                 fifo = w is not None
                 rt.set_policy(side.policy if fifo else rt.OTHER, side.priority)
-            if w and not select.select([sock], [], [], w)[0]:
+            if w and not select.select([sock], [], [], None if w == math.inf else w)[0]:
                 continue
         try:
             recv_into(buf)
         except BlockingIOError:
             continue
-        if buf[0] == 0xFF:  # STOP_ID 0x7FF: the low byte tells it from SYNC 0x080
-            break
+        if buf[0] != 0x80:  # the low byte of the id: SYNC 0x080, RPDO 0x201, STOP 0x7FF
+            if buf[0] == 0xFF:
+                break
+            continue  # the RPDO: taken, not answered (as the drive latches it)
         c = buf[_COUNTER]
         t1[_COUNTER] = t2[_COUNTER] = t3[_COUNTER] = c
         send(t1)
@@ -277,6 +280,8 @@ def _slave(directory: str, side: object) -> None:
         if pacer is not None:
             pacer.sync(pc())
     sock.close()
+    if pacer is not None:
+        print(f"slave: paced, {pacer.early} SYNCs came while it slept", flush=True)
 
 
 def _start_slave(directory: str, side: object) -> subprocess.Popen:

@@ -33,6 +33,7 @@ from __future__ import annotations
 import argparse
 import csv
 import resource
+import shutil
 import sys
 import tempfile
 import threading
@@ -52,6 +53,7 @@ from immhil.gateway.hil import FakeInverterProcess
 from immhil.gateway.loop import LoopOptions, LoopResult
 from immhil.gateway.session import Session
 from immhil.rt import decide, off_the_inverter, probe, realtime
+from tools import load
 from tools.stats import summarize
 
 DAMAGING = {"tpdo_loss", "tpdo_late", "stale", "corrupt", "wrong_dlc"}
@@ -194,16 +196,40 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument(
         "--fake-realtime", action="store_true", help="fake inverter with SCHED_FIFO on CPU 0"
     )
+    ap.add_argument(
+        "--load", type=int, default=0, metavar="N",
+        help="run N CPU-bound processes of ordinary priority for the whole soak (tools/load.py)",
+    )  # fmt: skip
     return ap
 
 
+TIMING_STOPS = {"tpdo_loss", "tpdo_rate", "controller_overrun", "emcy", "drive_fault"}
+"""Safe stops that say the timing failed (answers missing, the loop late, the drive's SYNC
+watchdog: EMCY 0x8700); under the soak's fault plan none is expected, since its faults are
+single and far apart."""
+
+
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    """The command (``--help``); exit status 0 when nothing was lost, every damaging fault
+    was detected and no safe stop came from timing (:data:`TIMING_STOPS`)."""
+    ap = build_parser()
+    args = ap.parse_args(argv)
+    if args.load < 0:
+        ap.error("--load is 0 or more processes")
+    # a private channel of the socket transport unless --channel names one; removed after
+    private = None if args.channel or args.bus != "local" else tempfile.mkdtemp(prefix="soak-can-")
+    try:
+        with load.cpu_load(args.load):
+            return _soak(args, args.channel or private)
+    finally:
+        if private is not None:
+            shutil.rmtree(private, ignore_errors=True)
+
+
+def _soak(args: argparse.Namespace, chan: str | None) -> int:
 
     out = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="immhil-soak-"))
     out.mkdir(parents=True, exist_ok=True)
-    # a private channel of the socket transport unless --channel names one
-    chan = args.channel or (tempfile.mkdtemp(prefix="soak-can-") if args.bus == "local" else None)
     target = target_of(args, channel=chan)
     plan = load_faults(args.faults)
     safety = load_safety(args.safety)
@@ -213,6 +239,7 @@ def main(argv: list[str] | None = None) -> int:
     print(
         f"soak: {args.minutes:g} min real time, faults '{plan.name}', logs in {out}; drive "
         f"node {target.drive_node} ({target.eds('drive')}) on {target.where()}"
+        + (f"; {args.load} CPU-bound processes beside" if args.load else "")
     )
     tally = _Tally()
     t_start = time.monotonic()
@@ -307,7 +334,9 @@ def main(argv: list[str] | None = None) -> int:
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
     print(f"  gateway peak RSS (getrusage) {peak:.1f} MB")
     print(f"  frames the cyclic bus could not deliver (receiver queue full): {tx_dropped}")
-    ok = complete and detected == expected_held
+    timing = {k: v for k, v in stops.items() if k in TIMING_STOPS}
+    print(f"  safe stops from timing: {sum(timing.values())} {dict(timing) or ''}".rstrip())
+    ok = complete and detected == expected_held and not timing
     return 0 if ok else 1
 
 

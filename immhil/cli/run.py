@@ -89,7 +89,8 @@ def add_placement_arguments(p: argparse.ArgumentParser) -> None:
         "real-time placement",
         "in real time the loop runs SCHED_FIFO 50 on the second CPU of the process's CPUs "
         "when permitted, else SCHED_OTHER with 1 ns timer slack (decided at start, one log "
-        "line; the fake inverter polls on the first CPU, docs/realtime.md). --cpu and --policy "
+        "line; a fake inverter on this machine paces on the first CPU, docs/realtime.md). "
+        "--cpu and --policy "
         "place the loop thread only (the log writer and the other threads stay where they "
         "are), e.g. --cpu 3 --policy other",
     )

@@ -156,8 +156,9 @@ class FakeInverter:
         The :class:`immhil.rt.Side` of a pacing fake inverter (``side.pace``), or None: while
         the SYNCs come regularly, :meth:`serve` sleeps until shortly before the next one and
         polls then (:class:`immhil.rt.SyncPacer`), as ``side.policy`` (SCHED_FIFO) with
-        ``side.priority``; while they do not (lockstep, none), it polls by ``poll_window_s``
-        as SCHED_OTHER. The process is placed by the caller; :meth:`serve` switches only the
+        ``side.priority``; while it learns their pace it blocks as that; while none come, or
+        faster than a sleep is worth (lockstep), it polls by ``poll_window_s`` as
+        SCHED_OTHER. The process is placed by the caller; :meth:`serve` switches only the
         policy of its thread.
     faults
         A :class:`immhil.config.FaultPlan` to inject (:mod:`immhil.emulator.faults`), or None.
@@ -374,7 +375,7 @@ class FakeInverter:
         poll_until = -math.inf  # poll without blocking until then (a frame came lately)
         next_check = now  # while polling, check() at least every poll_s and when a TPDO is due
         while not stop.is_set():
-            paced = None if pacer is None else pacer.wait(now)  # sleep [s], 0 poll, None not
+            paced = None if pacer is None else pacer.wait(now)  # [s] 0 poll, inf block; None
             if side is not None and (paced is not None) != fifo:
                 fifo = paced is not None
                 note = set_policy(side.policy if fifo else OTHER, side.priority)
@@ -398,10 +399,9 @@ class FakeInverter:
                 handle_raw(can_id, data, timestamp, now)
                 poll_until = now + window
                 if pacer is not None and can_id == pdo.sync_id:  # after the answer is out
-                    if pacer.paced:
-                        counters.syncs_paced += 1
-                        counters.syncs_early += paced is not None and paced > 0.0
+                    counters.syncs_paced += pacer.paced
                     pacer.sync(t_rx)
+                    counters.syncs_early = pacer.early
                     now = clock()
             elif timeout == 0.0 and now < next_check:
                 continue  # an empty poll: nothing is due yet

@@ -6,7 +6,7 @@ the same :func:`run_fake_inverter`, the same exit statuses)::
 
     python -m immhil.emulator.fake_inverter --bus local --machine default --mold plate \\
         [--channel C] [--delay-cycles 2] [--seed N | --no-noise] [--record FILE] \\
-        [--cpu N | --cpu any] [--poll | --block] [--policy other|fifo]
+        [--cpu N | --cpu any] [--pace | --poll | --block] [--policy other|fifo]
 
 runs until SIGINT or SIGTERM, shuts the bus down and exits with the status of the signal
 (130, 143); a bad option or configuration exits with 2, a bus that cannot be opened with 4
@@ -109,10 +109,11 @@ def add_placement_arguments(parser: argparse.ArgumentParser) -> None:
     g = parser.add_argument_group(
         "real-time placement",
         "decided at start from the CPUs and permissions the process has (one log line says "
-        "what and why): with two CPUs or more the fake inverter busy-polls the bus as "
-        "SCHED_OTHER on the first CPU (the gateway loop takes the second); with one CPU it "
-        "blocks in receive. These options override each part, e.g. --cpu 3 --block "
-        "--policy fifo (docs/realtime.md)",
+        "what and why): with two CPUs or more and SCHED_FIFO permitted the fake inverter "
+        "paces on the first CPU (sleeps until shortly before each SYNC, then polls, as "
+        "SCHED_FIFO; the gateway loop takes the second); without SCHED_FIFO it busy-polls as "
+        "SCHED_OTHER; with one CPU it blocks in receive. These options override each part, "
+        "e.g. --cpu 3 --block --policy fifo (docs/realtime.md)",
     )
     g.add_argument(
         "--cpu", type=cpu_or_any, default=None, metavar="N",
@@ -121,7 +122,8 @@ def add_placement_arguments(parser: argparse.ArgumentParser) -> None:
     poll = g.add_mutually_exclusive_group()
     poll.add_argument(
         "--poll", dest="poll", action="store_const", const=True, default=None,
-        help="busy-poll the bus while SYNCs come (default with two CPUs or more)",
+        help="busy-poll the bus while frames come (default with two CPUs or more and no "
+        "SCHED_FIFO)",
     )  # fmt: skip
     poll.add_argument(
         "--block", dest="poll", action="store_const", const=False,
@@ -129,8 +131,9 @@ def add_placement_arguments(parser: argparse.ArgumentParser) -> None:
     )  # fmt: skip
     poll.add_argument(
         "--pace", dest="pace", action="store_const", const=True, default=None,
-        help="sleep until shortly before each SYNC expected, then poll as SCHED_FIFO (while "
-        "the SYNCs come regularly; else as --poll)",
+        help="sleep until shortly before each SYNC expected, then poll, as SCHED_FIFO "
+        "(default with two CPUs or more and SCHED_FIFO permitted; while no SYNC comes, or in "
+        "lockstep, as --poll)",
     )  # fmt: skip
     g.add_argument(
         "--policy", choices=("fifo", "other"), default=None,
@@ -265,7 +268,9 @@ def stop_line(inverter: FakeInverter, stop: Any = None) -> str:
     """``stopped by SIGTERM after 812 SYNCs, 810 setpoints, 1 injection cycle, 0 drive
     faults, 25 faults injected``: the counters of the run (``injection cycle``: a 0x2200
     write, not a SYNC; ``drive faults``: the drive's own CiA 402 faults; ``faults injected``:
-    the lines of the fault log, only with ``--faults``), then, if there were any, ``malformed
+    the lines of the fault log, only with ``--faults``; ``N SYNCs paced (M of them early)``,
+    only when it paces: the SYNCs it expected, and those that came while it slept), then, if
+    there were any, ``malformed
     frames ignored: N`` (bad SYNCs, bad RPDOs, malformed NMT and SDO frames; an SDO request
     among them answered with an abort) and ``frames of another sender on its own CAN-IDs: N``
     (:class:`~immhil.emulator.counters.InverterCounters`)."""
@@ -277,6 +282,8 @@ def stop_line(inverter: FakeInverter, stop: Any = None) -> str:
     )
     if inverter.injector is not None:
         line += f", {_n(inverter.injector.injected, 'fault')} injected"
+    if inverter.pacer is not None:
+        line += f", {_n(c.syncs_paced, 'SYNC')} paced ({c.syncs_early} of them early)"
     if c.malformed:
         line += f", malformed frames ignored: {c.malformed}"
     if c.foreign_frames:

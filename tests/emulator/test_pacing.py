@@ -1,6 +1,7 @@
 """The pacing fake inverter (issue 31): ``FakeInverter.serve`` with a pacing side sleeps until
-shortly before each SYNC it expects, polls from then on, runs as SCHED_FIFO only while the
-SYNCs come regularly, and falls back to its poll window as SCHED_OTHER when they do not.
+shortly before each SYNC it expects and polls from then on, blocks until the next frame while
+it learns their pace, both as SCHED_FIFO, and falls back to its poll window as SCHED_OTHER when
+no SYNC comes or they come faster than a sleep is worth (lockstep).
 
 Deterministic: a scripted bus whose receive advances an injected clock (to the next frame, or
 by the timeout asked for; an empty poll costs 10 us), and the policy switches recorded instead
@@ -126,9 +127,11 @@ def test_lockstep_syncs_are_not_paced_and_poll_as_other(machine, mold, codec, po
     syncs = [10.01 + k * 0.3e-3 for k in range(40)]  # faster than lead + the shortest sleep
     inv, bus = _serve(machine, mold, codec, syncs)
     assert inv.counters.syncs_paced == 0
-    assert policies == [rt.OTHER]  # never SCHED_FIFO
+    # one SYNC tells no pace (it waits for the next as SCHED_FIFO); from the second on it
+    # polls as SCHED_OTHER
+    assert policies == [rt.OTHER, rt.FIFO, rt.OTHER]
     frames = [i for i, c in enumerate(bus.calls) if c[2] is not None]
-    between = bus.calls[frames[1] + 1 : frames[-1]]
+    between = bus.calls[frames[2] + 1 : frames[-1]]
     assert between and all(timeout == 0.0 for _, timeout, _ in between)  # its poll window
 
 
@@ -142,3 +145,16 @@ def test_when_the_syncs_stop_it_falls_back_to_other(machine, mold, codec, polici
 def test_without_a_pacing_side_nothing_is_switched(machine, mold, codec, policies):
     inv, _ = _serve(machine, mold, codec, [10.01 + k * T for k in range(20)], pace=None)
     assert policies == [] and inv.counters.syncs_paced == 0
+
+
+def test_the_stop_line_of_a_pacer_counts_the_paced_and_the_early_syncs(
+    machine, mold, codec, policies
+):
+    from immhil.emulator.process import stop_line
+
+    syncs = [10.01 + k * T for k in range(20)]
+    syncs[15] -= 0.5e-3
+    inv, _ = _serve(machine, mold, codec, syncs)
+    assert ", 11 SYNCs paced (1 of them early)" in stop_line(inv)
+    plain, _ = _serve(machine, mold, codec, syncs, pace=None)
+    assert "paced" not in stop_line(plain)

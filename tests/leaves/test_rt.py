@@ -31,15 +31,26 @@ linux = pytest.mark.skipif(
 # -- the decision -------------------------------------------------------------------------------
 
 
-def test_two_cpus_poller_on_the_first_gateway_fifo_on_the_second():
+def test_two_cpus_pacer_on_the_first_gateway_fifo_on_the_second():
     p = decide(TWO)
-    assert p.inverter == Side(0, OTHER, 0, poll=True, timer_slack_ns=1)
+    assert p.inverter == Side(0, FIFO, rt.INVERTER_PRIORITY, poll=True, pace=True)
     assert p.gateway == Side(1, FIFO, rt.GATEWAY_PRIORITY)
     assert p.notes == ()
     assert p.line() == (
-        "real time: fake inverter polls on CPU 0 (SCHED_OTHER, 1 ns timer slack); "
+        "real time: fake inverter paces on CPU 0 (SCHED_FIFO 51); "
         "gateway loop on CPU 1 (SCHED_FIFO 50)"
     )
+
+
+def test_two_cpus_poll_as_asked_on_the_first():
+    p = decide(TWO, inverter_poll=True)
+    assert p.inverter == Side(0, OTHER, 0, poll=True, timer_slack_ns=1)
+    assert "fake inverter polls on CPU 0 (SCHED_OTHER, 1 ns timer slack)" in p.line()
+
+
+def test_without_fifo_the_fake_inverter_polls_as_before_pacing():
+    p = decide(TWO_NO_FIFO)
+    assert p.inverter.how == "polls" and p.inverter.policy == OTHER
 
 
 def test_without_fifo_the_gateway_gets_other_with_timer_slack_and_the_line_says_why():
@@ -139,18 +150,21 @@ def _inverter_args(*argv: str) -> argparse.Namespace:
 
 
 @pytest.mark.parametrize(
-    ("argv", "poll", "policy"),
+    ("argv", "how", "policy"),
     [
-        ((), True, OTHER),
-        (("--block",), False, FIFO),
-        (("--poll", "--policy", "fifo"), True, FIFO),
+        ((), "paces", FIFO),
+        (("--poll",), "polls", OTHER),
+        (("--block",), "blocks", FIFO),
+        (("--poll", "--policy", "fifo"), "polls", FIFO),
+        (("--pace",), "paces", FIFO),
+        (("--policy", "other"), "polls", OTHER),
     ],
 )
-def test_fake_inverter_options(argv, poll, policy):
+def test_fake_inverter_options(argv, how, policy):
     from immhil.emulator.process import placement_of
 
     p = placement_of(_inverter_args(*argv), TWO)
-    assert (p.inverter.poll, p.inverter.policy) == (poll, policy)
+    assert (p.inverter.how, p.inverter.policy) == (how, policy)
 
 
 def test_fake_inverter_cpu_option():
@@ -530,3 +544,22 @@ def test_pace_option_of_the_fake_inverter():
         ap.parse_args(["--pace", "--block"])
     with pytest.raises(ConfigError, match="a CPU of its own"):
         placement_of(args, ONE)
+
+
+def test_until_the_syncs_are_regular_the_pacer_wakes_on_every_frame():
+    p = rt.SyncPacer()
+    assert p.mode(0.0) is rt.PaceMode.FREE  # no SYNC yet: the caller's rule
+    p.sync(0.0)
+    assert p.mode(0.5e-3) is rt.PaceMode.WAKE and p.wait(0.5e-3) == math.inf
+    for t in (1.3e-3, 1.9e-3, 3.4e-3):  # irregular, as received late on a loaded CPU
+        p.sync(t)
+    assert p.mode(3.5e-3) is rt.PaceMode.WAKE
+    assert p.mode(3.4e-3 + rt.PACE_WAKE_S + 1e-6) is rt.PaceMode.FREE  # they stopped
+
+
+def test_lockstep_syncs_are_left_to_the_caller_from_the_second_one_on():
+    p = rt.SyncPacer()
+    p.sync(0.0)
+    assert p.mode(0.1e-3) is rt.PaceMode.WAKE  # one SYNC tells no pace
+    p.sync(0.3e-3)
+    assert p.mode(0.4e-3) is rt.PaceMode.FREE
