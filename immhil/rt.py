@@ -26,8 +26,10 @@ import contextlib
 import ctypes
 import ctypes.util
 import enum
+import errno
 import math
 import os
+import threading
 from collections.abc import Iterator
 from dataclasses import dataclass
 
@@ -437,9 +439,68 @@ def realtime(placement: Placement) -> Iterator[list[str]]:
         The decision of the run (:func:`decide`, made once by the command: by default
         SCHED_FIFO 50 on the second CPU of the affinity set when permitted, else
         SCHED_OTHER with 1 ns timer slack).
+
+    With a SCHED_FIFO loop the process's other threads (the log writer, python-can's
+    notifier of the service bus, the progress display) run as SCHED_FIFO
+    :data:`BACKGROUND_PRIORITY` meanwhile (:func:`background_above_load`).
     """
     with placed(placement.gateway) as notes:
+        if placement.gateway.policy == FIFO:
+            with background_above_load() as more:
+                yield notes + more
+        else:
+            yield notes
+
+
+BACKGROUND_PRIORITY = 1
+"""SCHED_FIFO priority of the gateway's other threads while its loop runs as SCHED_FIFO
+(:func:`background_above_load`): the lowest, below the loop (50) and a fake inverter (51)."""
+
+
+def _threads() -> list[int]:
+    """The ids of the calling process's threads (Linux ``/proc/self/task``; empty elsewhere)."""
+    try:
+        return [int(t) for t in os.listdir("/proc/self/task")]
+    except OSError:  # pragma: no cover - not Linux
+        return []
+
+
+@contextlib.contextmanager
+def background_above_load() -> Iterator[list[str]]:
+    """The calling process's other threads of the default policy as SCHED_FIFO
+    :data:`BACKGROUND_PRIORITY` for the duration of a ``with`` block (SCHED_OTHER again
+    after; threads that ended meanwhile are skipped); yields what could not be done.
+
+    Why: the threads of one interpreter share its GIL. A thread of the default policy that
+    holds it when a process of ordinary priority takes its CPU keeps the loop waiting for the
+    GIL until the scheduler gives the CPU back, a slice of several milliseconds (with two
+    CPU-bound processes beside, runs of 4 and 5 cycles in a row held while the log writer
+    waited: docs/realtime.md, "Under load"). As SCHED_FIFO 1 such a thread runs whenever it
+    is ready and no higher priority wants its CPU: the loop (50) and a fake inverter (51)
+    still preempt it, ordinary load no longer does. The threads only wait between their bits
+    of work (a queue, a receive with a time-out, a sleep), so they never spin at this
+    priority. A thread the caller starts inside the block inherits the caller's placement.
+    """
+    me = threading.get_native_id()
+    raised, notes = [], []
+    for tid in _threads():
+        if tid == me:
+            continue
+        try:
+            if os.sched_getscheduler(tid) != os.SCHED_OTHER:
+                continue
+            os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(BACKGROUND_PRIORITY))
+        except OSError as err:
+            if err.errno != errno.ESRCH:  # ESRCH: the thread ended meanwhile
+                notes.append(f"thread {tid} not raised to SCHED_FIFO {BACKGROUND_PRIORITY}: {err}")
+            continue
+        raised.append(tid)
+    try:
         yield notes
+    finally:
+        for tid in raised:
+            with contextlib.suppress(OSError):
+                os.sched_setscheduler(tid, os.SCHED_OTHER, os.sched_param(0))
 
 
 @contextlib.contextmanager
@@ -536,9 +597,10 @@ class SyncPacer:
     says what to do now (:class:`PaceMode`): paced while the SYNCs are regular; until then
     (the first SYNCs of a run, or a master that changed its pace) it wakes on every frame as
     SCHED_FIFO, so that the SYNCs are received on time even on a loaded CPU (received late
-    as SCHED_OTHER they would never look regular); SYNCs faster than the lead plus
-    :data:`PACE_MIN_SLEEP_S` (a lockstep master) and SYNCs that stopped
-    (:data:`PACE_GIVE_UP_PERIODS`, :data:`PACE_WAKE_S`) are left to the caller.
+    as SCHED_OTHER they would never look regular), and so it does when a paced SYNC is later
+    than :data:`PACE_GIVE_UP_PERIODS` periods (a master held up); SYNCs faster than the lead
+    plus :data:`PACE_MIN_SLEEP_S` (a lockstep master) and SYNCs that stopped
+    (:data:`PACE_WAKE_S` after the last) are left to the caller.
 
     Counters: ``early`` -- SYNCs that came while it slept, paced (the expectation was wrong:
     such a SYNC paid the wake-up).
@@ -625,8 +687,11 @@ class SyncPacer:
         if self._period is not None:
             if now <= self._next + self.give_up_periods * self._period:
                 return PaceMode.PACED
-            self._give_up()
-        elif self._n:
+            # late beyond the give-up (a master held up): not paced, but SYNCs came lately:
+            # wake on the next frame as SCHED_FIFO, the history kept (it paces again as soon
+            # as the intervals are regular again)
+            self._period, self._next = None, math.inf
+        if self._n:
             last = max(self._t[: min(self._n, len(self._t))])
             if now - last > self.wake_s:
                 self._give_up()
@@ -674,7 +739,9 @@ __all__ = [
     "Placement",
     "Side",
     "SyncPacer",
+    "BACKGROUND_PRIORITY",
     "apply",
+    "background_above_load",
     "decide",
     "normal_scheduling",
     "off_the_inverter",

@@ -79,7 +79,7 @@ def one_run(root: Path, scenario: str, seed: int, realtime: bool) -> dict:
         "completed": res.completed,
         "stop_reason": res.stop_reason,
         "metrics": res.metrics,
-        "held": int(res.metrics.get("held_cycles", 0) or 0),
+        "held": int((res.metrics.get("safety") or {}).get("held_cycles", 0) or 0),
         "timing": res.timing,
     }
 

@@ -11,10 +11,12 @@ from __future__ import annotations
 import time
 
 import canopen
+import pytest
 
 from immhil.bus.eds import default_devices_dir
 
 
+@pytest.mark.realtime
 def test_a_stock_master_gets_tpdos_and_enables_the_drive(fake_inverter):
     # the drive's own SYNC watchdog (100 ms), as a user runs it
     handle = fake_inverter(seed=0, lockstep=False, record=False)

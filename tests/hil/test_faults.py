@@ -411,6 +411,7 @@ def test_non_finite_setpoints_are_never_sent(fake_inverter, tmp_path):
     assert state is DriveState.SWITCH_ON_DISABLED
 
 
+@pytest.mark.realtime
 def test_a_controller_that_overruns_its_deadline_is_stopped(fake_inverter, tmp_path):
     machine = load_machine("default")
     sc = load_scenario(SCENARIO)

@@ -110,6 +110,7 @@ def test_lockstep_hil_over_vcan_equals_offline_simulation(fake_inverter, tmp_pat
     _same_metrics(hil, _sim_metrics(seed=4))
 
 
+@pytest.mark.realtime
 def test_short_realtime_run_completes_and_shuts_down(fake_inverter, tmp_path_factory):
     """Real-time mode: bring-up, cycles, logs, drive disabled; checks behaviour, not timing."""
     out = tmp_path_factory.mktemp("rt")

@@ -111,6 +111,7 @@ signal, not about the machine's timing (the pressure trip too: a long held burst
 trips the blind worst case, the pump's flow into a blocked screw)."""
 
 
+@pytest.mark.realtime
 def test_an_interrupted_real_time_run_says_so(fake_inverter, tmp_path):
     safety = tmp_path / "tolerant.yaml"
     safety.write_text(TOLERANT)

@@ -478,15 +478,25 @@ def test_irregular_syncs_are_not_paced():
     assert not _fed(times).paced
 
 
-def test_the_pacer_stops_polling_when_the_syncs_stop_and_paces_again_after_a_history():
+def test_a_sync_late_beyond_the_give_up_makes_the_pacer_wake_on_the_next_frame():
     p = _fed([k * 1e-3 for k in range(10)])
     last_poll = 10e-3 + rt.PACE_GIVE_UP_PERIODS * 1e-3
     assert p.wait(last_poll - 1e-6) == 0.0
-    assert p.wait(last_poll + 1e-6) is None and not p.paced  # stopped: the caller's rule
+    assert p.wait(last_poll + 1e-6) == math.inf and not p.paced  # a master held up
+    p.sync(14e-3)  # it sends again on its grid (slots 10-13 skipped)
+    p.sync(15e-3)
+    assert p.paced and p.next_sync == pytest.approx(16e-3)  # the history was kept
+
+
+def test_the_pacer_stops_when_the_syncs_stop_and_paces_again_after_a_history():
+    p = _fed([k * 1e-3 for k in range(10)])
+    gone = 9e-3 + rt.PACE_WAKE_S + 1e-6
+    assert p.wait(gone) is None and not p.paced  # stopped: the caller's rule
     times = [1.0 + k * 1e-3 for k in range(rt.PACE_HISTORY)]
     for t in times:
         p.sync(t)
     assert not p.paced  # the old SYNCs are not part of the new history
+    assert p.mode(times[-1] + 0.5e-3) is rt.PaceMode.WAKE
     p.sync(1.0 + rt.PACE_HISTORY * 1e-3)
     assert p.paced
 
