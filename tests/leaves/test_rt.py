@@ -8,6 +8,7 @@ restores what it changed.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import math
 import os
 import threading
@@ -573,3 +574,48 @@ def test_lockstep_syncs_are_left_to_the_caller_from_the_second_one_on():
     assert p.mode(0.1e-3) is rt.PaceMode.WAKE  # one SYNC tells no pace
     p.sync(0.3e-3)
     assert p.mode(0.4e-3) is rt.PaceMode.FREE
+
+
+@linux
+@pytest.mark.skipif(not rt.probe().fifo, reason="SCHED_FIFO is not permitted here")
+def test_background_threads_run_above_ordinary_load_while_the_loop_is_placed():
+    ready, done = threading.Event(), threading.Event()
+    tid = []
+
+    def worker():
+        tid.append(threading.get_native_id())
+        ready.set()
+        done.wait(10)
+
+    th = threading.Thread(target=worker)
+    th.start()
+    try:
+        ready.wait(10)
+        assert os.sched_getscheduler(tid[0]) == os.SCHED_OTHER
+        with rt.background_above_load() as notes:
+            assert notes == []
+            assert os.sched_getscheduler(tid[0]) == os.SCHED_FIFO
+            assert os.sched_getparam(tid[0]).sched_priority == rt.BACKGROUND_PRIORITY
+            assert os.sched_getscheduler(0) == os.SCHED_OTHER  # not the caller itself
+        assert os.sched_getscheduler(tid[0]) == os.SCHED_OTHER
+    finally:
+        done.set()
+        th.join()
+
+
+def test_only_a_fifo_loop_raises_the_background_threads(monkeypatch):
+    raised = []
+
+    @contextlib.contextmanager
+    def spy():
+        raised.append(True)
+        yield []
+
+    monkeypatch.setattr(rt, "background_above_load", spy)
+    monkeypatch.setattr(rt, "apply", lambda side: [])
+    with rt.realtime(decide(TWO_NO_FIFO)):
+        pass
+    assert raised == []
+    with rt.realtime(decide(TWO)):
+        pass
+    assert raised == [True]
