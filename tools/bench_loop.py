@@ -184,9 +184,10 @@ def realtime_run(
     inverter_args: list[str] | None = None, args: argparse.Namespace | None = None,
     probe: bool = True, pace: bool | None = None,
 ) -> dict:  # fmt: skip
-    """Repeated real-time form-injection cycles for ``seconds``, each followed by a segment of
-    the probe (:func:`loop_probe.probe_columns`) as long as that cycle, with the same placement,
-    so that the loop and the probe see the same host; the loop's timing figures, the probe's
+    """Repeated real-time form-injection cycles until the loop has run ``seconds``, each
+    followed by a segment of the probe (:func:`loop_probe.probe_columns`) as long as that
+    cycle, with the same placement, so that the loop and the probe see the same host (each
+    gets ``seconds``: the run takes twice as long); the loop's timing figures, the probe's
     columns and the placement.
 
     The fake inverter's placement is the child's own decision with the overrides
@@ -221,11 +222,10 @@ def realtime_run(
             ctrl = build_controller("mpc", machine, sc)
             ctrl.warm_up()
             session.bring_up()
-            t_end = time.monotonic() + seconds
             with realtime(placement) as notes:
                 gateway_side = loop_probe.observe(0)
                 fake_side = loop_probe.observe(pid)
-                while time.monotonic() < t_end:
+                while loop_s < seconds:  # the loop's own time; the probe's segments apart
                     ctrl = build_controller("mpc", machine, sc)
                     ctrl.warm_up()
                     session.enable()  # power stage off between shots: no SYNC runs meanwhile

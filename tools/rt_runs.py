@@ -41,6 +41,8 @@ RESOLUTION = {"_mm_s": 0.01, "_bar": 0.01, "_s": 0.002}
 """The smallest difference that means anything, by the metric's unit suffix: 0.01 mm/s,
 0.01 bar, 2 cycles."""
 BLOCKS = ("fill", "pack")
+INTERRUPTED = (130, 143)
+"""``immhil run``'s exit statuses after SIGINT / SIGTERM: the series stops with that status."""
 
 
 def _resolution(key: str) -> float:
@@ -133,6 +135,9 @@ def main(argv: list[str] | None = None) -> int:
                     "worst_deviation_pct": None if worst is None else round(100 * dev[worst], 3),
                 }  # fmt: skip
                 rows.append(row)
+                if r["exit_status"] in INTERRUPTED:  # Ctrl-C or SIGTERM ended that run
+                    say(f"  run {i}: interrupted (exit {r['exit_status']}): no more runs")
+                    return r["exit_status"]
                 say(
                     f"  run {i}: exit {r['exit_status']}"
                     f"{' (' + str(r['stop_reason']) + ')' if r['stop_reason'] else ''}, "
