@@ -6,7 +6,7 @@ the same :func:`run_fake_inverter`, the same exit statuses)::
 
     python -m immhil.emulator.fake_inverter --bus local --machine default --mold plate \\
         [--channel C] [--delay-cycles 2] [--seed N | --no-noise] [--record FILE] \\
-        [--cpu N | --cpu any] [--pace | --poll | --block] [--policy other|fifo]
+        [--cpu N | --cpu any] [--poll | --block] [--pace | --no-pace] [--policy other|fifo]
 
 runs until SIGINT or SIGTERM, shuts the bus down and exits with the status of the signal
 (130, 143); a bad option or configuration exits with 2, a bus that cannot be opened with 4
@@ -129,11 +129,16 @@ def add_placement_arguments(parser: argparse.ArgumentParser) -> None:
         "--block", dest="poll", action="store_const", const=False,
         help="block in receive (default with one CPU)",
     )  # fmt: skip
-    poll.add_argument(
+    pace = g.add_mutually_exclusive_group()
+    pace.add_argument(
         "--pace", dest="pace", action="store_const", const=True, default=None,
         help="sleep until shortly before each SYNC expected, then poll, as SCHED_FIFO "
         "(default with two CPUs or more and SCHED_FIFO permitted; while no SYNC comes, or in "
         "lockstep, as --poll)",
+    )  # fmt: skip
+    pace.add_argument(
+        "--no-pace", dest="pace", action="store_const", const=False,
+        help="do not pace: poll or block as decided without it",
     )  # fmt: skip
     g.add_argument(
         "--policy", choices=("fifo", "other"), default=None,

@@ -81,7 +81,7 @@ class FakeInverterProcess:
         SYNCs (virtual time), so they pass a generous value; real time keeps the default.
     cpu, poll, policy, pace
         Overrides of the child's real-time placement (``--cpu N``, ``--poll``/``--block``,
-        ``--policy``, ``--pace``); None each: the child decides (:func:`immhil.rt.decide`,
+        ``--policy``, ``--pace``/``--no-pace``); None each: the child decides (:func:`immhil.rt.decide`,
         docs/realtime.md).
     extra
         Further command-line arguments of the fake inverter (``--faults``, ...).
@@ -127,10 +127,10 @@ class FakeInverterProcess:
             cmd += ["--sync-timeout-ms", str(sync_timeout_ms)]
         if cpu is not None:
             cmd += ["--cpu", "any" if cpu < 0 else str(cpu)]
-        if pace:
-            cmd += ["--pace"]
-        elif poll is not None:
+        if poll is not None:
             cmd += ["--poll" if poll else "--block"]
+        if pace is not None:
+            cmd += ["--pace" if pace else "--no-pace"]
         if policy is not None:
             cmd += ["--policy", str(policy)]
         self.cmd = cmd + list(extra or [])

@@ -551,10 +551,23 @@ def test_pace_option_of_the_fake_inverter():
     add_placement_arguments(ap)
     args = ap.parse_args(["--pace"])
     assert placement_of(args, TWO).inverter.pace
-    with pytest.raises(SystemExit):
-        ap.parse_args(["--pace", "--block"])
+    with pytest.raises(ConfigError, match="cannot block"):
+        placement_of(ap.parse_args(["--pace", "--block"]), TWO)
     with pytest.raises(ConfigError, match="a CPU of its own"):
         placement_of(args, ONE)
+    with pytest.raises(SystemExit):
+        ap.parse_args(["--pace", "--no-pace"])
+    assert placement_of(ap.parse_args(["--no-pace"]), TWO).inverter.how == "polls"
+    assert placement_of(ap.parse_args(["--no-pace"]), ONE).inverter.how == "blocks"
+
+
+def test_the_fake_inverter_process_passes_pace_on():
+    from immhil.gateway.hil import FakeInverterProcess
+
+    assert FakeInverterProcess("local", "d", "p", pace=False).cmd[-1] == "--no-pace"
+    assert FakeInverterProcess("local", "d", "p", pace=True).cmd[-1] == "--pace"
+    cmd = FakeInverterProcess("local", "d", "p").cmd
+    assert "--pace" not in cmd and "--no-pace" not in cmd
 
 
 def test_until_the_syncs_are_regular_the_pacer_wakes_on_every_frame():
