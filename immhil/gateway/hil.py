@@ -81,8 +81,8 @@ class FakeInverterProcess:
         SYNCs (virtual time), so they pass a generous value; real time keeps the default.
     cpu, poll, policy, pace
         Overrides of the child's real-time placement (``--cpu N``, ``--poll``/``--block``,
-        ``--policy``, ``--pace``/``--no-pace``); None each: the child decides (:func:`immhil.rt.decide`,
-        docs/realtime.md).
+        ``--policy``, ``--pace``/``--no-pace``); None each: the child decides
+        (:func:`immhil.rt.decide`, docs/realtime.md).
     extra
         Further command-line arguments of the fake inverter (``--faults``, ...).
     """
