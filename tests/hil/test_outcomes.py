@@ -69,7 +69,7 @@ def _signalled_run(
     out = tmp_path / "run"
     p = _immhil(
         "run", "--bus", "local", "--channel", chan, "--scenario", long_scenario(tmp_path),
-        "--controller", "mpc", "--out", str(out), "--no-realtime", *mode,
+        "--controller", "mpc", "--out", str(out), *mode,
     )  # fmt: skip
     _wait_for_cycles(out, p)
     _send(p, sigs)
