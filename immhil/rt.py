@@ -516,7 +516,9 @@ def off_the_inverter(placement: Placement) -> Iterator[list[str]]:
     fault (the soaks and the late answers: docs/realtime.md, "The default arrangement"). Off
     it they run on the gateway's CPU while its loop (SCHED_FIFO) waits for the next SYNC. Nothing
     changes when the fake inverter does not poll on a CPU of its own (one CPU, ``--block``,
-    no pinning) or the affinity set has no other CPU.
+    no pinning), when it paces (:attr:`Side.pace`: as SCHED_FIFO 51 it preempts them, and
+    they run on both CPUs, as SCHED_FIFO 1 while the loop runs, :func:`background_above_load`)
+    or the affinity set has no other CPU.
 
     Parameters
     ----------
@@ -530,7 +532,8 @@ def off_the_inverter(placement: Placement) -> Iterator[list[str]]:
     except (OSError, AttributeError):  # pragma: no cover - not Linux
         yield ["CPU affinity is not available on this platform"]
         return
-    rest = affinity - {inv.cpu} if inv.poll and inv.cpu is not None else affinity
+    polls = inv.poll and not inv.pace  # a SCHED_FIFO pacer: no thread of ours can delay it
+    rest = affinity - {inv.cpu} if polls and inv.cpu is not None else affinity
     if not rest or rest == affinity:
         yield []
         return

@@ -416,8 +416,8 @@ def test_off_the_inverter_keeps_the_thread_and_its_new_threads_off_the_pollers_c
     inverter that blocks or is not pinned changes nothing."""
     before = os.sched_getaffinity(0)
     cpus = tuple(sorted(before))
-    p = decide(Facts(cpus, True))
-    assert p.inverter.poll and p.inverter.cpu == cpus[0]
+    p = decide(Facts(cpus, True), inverter_pace=False)
+    assert p.inverter.how == "polls" and p.inverter.cpu == cpus[0]
     seen: list[set[int]] = []
     with rt.off_the_inverter(p) as notes:
         assert notes == []
@@ -431,6 +431,10 @@ def test_off_the_inverter_keeps_the_thread_and_its_new_threads_off_the_pollers_c
     blocking = decide(Facts(cpus, True), inverter_poll=False)
     assert not blocking.inverter.poll
     with rt.off_the_inverter(blocking):
+        assert os.sched_getaffinity(0) == before
+    pacing = decide(Facts(cpus, True))
+    assert pacing.inverter.how == "paces"
+    with rt.off_the_inverter(pacing):
         assert os.sched_getaffinity(0) == before
 
 
