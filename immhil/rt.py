@@ -566,8 +566,7 @@ PACE_GIVE_UP_PERIODS = 3.0
 """No SYNC this many periods after the one expected: the SYNCs have stopped (the end of a
 run, a gateway that waits), the pacer stops polling for them."""
 PACE_WAKE_S = 0.05
-"""While it learns the SYNCs' pace, a pacer blocks as SCHED_FIFO for at most this long after
-the last SYNC; then the SYNCs have stopped."""
+"""No SYNC for this long after the last: the SYNCs have stopped, the pacer forgets them."""
 
 
 class PaceMode(enum.Enum):
@@ -577,11 +576,12 @@ class PaceMode(enum.Enum):
     """Regular SYNCs: sleep until :data:`PACE_LEAD_S` before the next one, then poll; as
     SCHED_FIFO."""
     WAKE = "wake"
-    """SYNCs come, not yet (or no longer) regular: block until the next frame as SCHED_FIFO,
-    so that they are received on time (and become regular) whatever else runs."""
+    """No SYNC lately, or SYNCs not yet (or no longer) regular: block until the next frame as
+    SCHED_FIFO, so that the first SYNC of a run, the bring-up's SDO requests and the SYNCs
+    whose pace it learns are received on time whatever else runs."""
     FREE = "free"
-    """No SYNC lately, or SYNCs faster than a sleep is worth (lockstep): the caller's own rule
-    (poll while frames come, then block) as SCHED_OTHER."""
+    """SYNCs faster than a sleep is worth (lockstep): the caller's own rule (poll while frames
+    come, then block) as SCHED_OTHER."""
 
 
 class SyncPacer:
@@ -602,8 +602,10 @@ class SyncPacer:
     SCHED_FIFO, so that the SYNCs are received on time even on a loaded CPU (received late
     as SCHED_OTHER they would never look regular), and so it does when a paced SYNC is later
     than :data:`PACE_GIVE_UP_PERIODS` periods (a master held up); SYNCs faster than the lead
-    plus :data:`PACE_MIN_SLEEP_S` (a lockstep master) and SYNCs that stopped
-    (:data:`PACE_WAKE_S` after the last) are left to the caller.
+    plus :data:`PACE_MIN_SLEEP_S` (a lockstep master) are left to the caller. With no SYNC
+    for :data:`PACE_WAKE_S` it forgets them and blocks as SCHED_FIFO until the next frame: an
+    idle poll as SCHED_OTHER on a loaded CPU received the first SYNC of a run 10 ms late and
+    more (a soak's shot stopped on ``tpdo_loss`` after 11 cycles).
 
     Counters: ``early`` -- SYNCs that came while it slept, paced (the expectation was wrong:
     such a SYNC paid the wake-up).
@@ -696,11 +698,10 @@ class SyncPacer:
             self._period, self._next = None, math.inf
         if self._n:
             last = max(self._t[: min(self._n, len(self._t))])
-            if now - last > self.wake_s:
-                self._give_up()
-            elif not self._fast:
-                return PaceMode.WAKE
-        return PaceMode.FREE
+            if now - last <= self.wake_s:
+                return PaceMode.FREE if self._fast else PaceMode.WAKE
+            self._give_up()
+        return PaceMode.WAKE  # no SYNC lately: block until a frame comes, as SCHED_FIFO
 
     def _give_up(self) -> None:
         """The SYNCs stopped: forget them (the next ones are learnt afresh)."""
@@ -708,8 +709,9 @@ class SyncPacer:
 
     def wait(self, now: float) -> float | None:
         """How long to wait for a frame from ``now`` [s], as SCHED_FIFO: 0.0 poll; a time to
-        sleep before polling (paced); inf block until a frame comes (learning the pace).
-        None: :attr:`PaceMode.FREE`, the caller's own rule as SCHED_OTHER."""
+        sleep before polling (paced); inf block until a frame comes (no SYNC lately, or
+        learning the pace). None: :attr:`PaceMode.FREE`, the caller's own rule as
+        SCHED_OTHER."""
         mode = self.mode(now)
         self._asleep = False
         if mode is PaceMode.FREE:

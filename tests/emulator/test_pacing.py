@@ -1,7 +1,7 @@
 """The pacing fake inverter (issue 31): ``FakeInverter.serve`` with a pacing side sleeps until
 shortly before each SYNC it expects and polls from then on, blocks until the next frame while
-it learns their pace, both as SCHED_FIFO, and falls back to its poll window as SCHED_OTHER when
-no SYNC comes or they come faster than a sleep is worth (lockstep).
+it learns their pace and while no SYNC comes, all as SCHED_FIFO, and polls by its poll window
+as SCHED_OTHER only when they come faster than a sleep is worth (lockstep).
 
 Deterministic: a scripted bus whose receive advances an injected clock (to the next frame, or
 by the timeout asked for; an empty poll costs 10 us), and the policy switches recorded instead
@@ -104,7 +104,7 @@ def test_regular_syncs_are_paced_sleep_then_poll_from_the_lead(machine, mold, co
     assert c.syncs == 40
     assert c.syncs_paced == 40 - rt.PACE_HISTORY - 1  # from the 10th SYNC on it expects them
     assert c.syncs_early == 0
-    assert policies[:2] == [rt.OTHER, rt.FIFO]  # polls as OTHER until the SYNCs are regular
+    assert policies == []  # SCHED_FIFO throughout: blocking, learning their pace, pacing
     # before the last SYNC: one sleep up to the lead, then polls until it comes
     calls = _receives_before(bus, syncs[-1])
     sleeps = [c for c in calls if c[1]]
@@ -127,19 +127,22 @@ def test_lockstep_syncs_are_not_paced_and_poll_as_other(machine, mold, codec, po
     syncs = [10.01 + k * 0.3e-3 for k in range(40)]  # faster than lead + the shortest sleep
     inv, bus = _serve(machine, mold, codec, syncs)
     assert inv.counters.syncs_paced == 0
-    # one SYNC tells no pace (it waits for the next as SCHED_FIFO); from the second on it
-    # polls as SCHED_OTHER
-    assert policies == [rt.OTHER, rt.FIFO, rt.OTHER]
+    # idle and after one SYNC (which tells no pace) it blocks as SCHED_FIFO; from the second
+    # on it polls as SCHED_OTHER
+    assert policies == [rt.OTHER]
     frames = [i for i, c in enumerate(bus.calls) if c[2] is not None]
     between = bus.calls[frames[2] + 1 : frames[-1]]
     assert between and all(timeout == 0.0 for _, timeout, _ in between)  # its poll window
 
 
-def test_when_the_syncs_stop_it_falls_back_to_other(machine, mold, codec, policies):
+def test_when_the_syncs_stop_it_blocks_as_fifo(machine, mold, codec, policies):
     syncs = [10.01 + k * T for k in range(20)] + [10.5]  # a pause of ~480 periods
-    inv, _ = _serve(machine, mold, codec, syncs)
-    assert policies[:3] == [rt.OTHER, rt.FIFO, rt.OTHER]
+    inv, bus = _serve(machine, mold, codec, syncs)
+    assert policies == []  # never SCHED_OTHER: no poll as SCHED_OTHER when idle either
     assert inv.counters.syncs_paced == 20 - rt.PACE_HISTORY - 1
+    gone = syncs[19] + rt.PACE_WAKE_S + 1e-3
+    idle = [c for c in bus.calls if gone < c[0] < syncs[-1]]
+    assert idle and all(timeout == inv.poll_s for _, timeout, _ in idle)  # blocking receives
 
 
 def test_without_a_pacing_side_nothing_is_switched(machine, mold, codec, policies):

@@ -474,7 +474,7 @@ def test_a_master_that_skipped_slots_keeps_the_grid():
 def test_lockstep_syncs_faster_than_lead_plus_sleep_are_not_paced():
     period = 0.8 * (rt.PACE_LEAD_S + rt.PACE_MIN_SLEEP_S)
     p = _fed([k * period for k in range(20)])
-    assert not p.paced and p.wait(1.0) is None
+    assert not p.paced and p.wait(20 * period) is None
 
 
 def test_irregular_syncs_are_not_paced():
@@ -496,7 +496,7 @@ def test_a_sync_late_beyond_the_give_up_makes_the_pacer_wake_on_the_next_frame()
 def test_the_pacer_stops_when_the_syncs_stop_and_paces_again_after_a_history():
     p = _fed([k * 1e-3 for k in range(10)])
     gone = 9e-3 + rt.PACE_WAKE_S + 1e-6
-    assert p.wait(gone) is None and not p.paced  # stopped: the caller's rule
+    assert p.wait(gone) == math.inf and not p.paced  # stopped: it blocks until a frame
     times = [1.0 + k * 1e-3 for k in range(rt.PACE_HISTORY)]
     for t in times:
         p.sync(t)
@@ -576,13 +576,16 @@ def test_the_fake_inverter_process_passes_pace_on():
 
 def test_until_the_syncs_are_regular_the_pacer_wakes_on_every_frame():
     p = rt.SyncPacer()
-    assert p.mode(0.0) is rt.PaceMode.FREE  # no SYNC yet: the caller's rule
+    assert p.mode(0.0) is rt.PaceMode.WAKE  # no SYNC yet: it blocks as SCHED_FIFO
     p.sync(0.0)
     assert p.mode(0.5e-3) is rt.PaceMode.WAKE and p.wait(0.5e-3) == math.inf
     for t in (1.3e-3, 1.9e-3, 3.4e-3):  # irregular, as received late on a loaded CPU
         p.sync(t)
     assert p.mode(3.5e-3) is rt.PaceMode.WAKE
-    assert p.mode(3.4e-3 + rt.PACE_WAKE_S + 1e-6) is rt.PaceMode.FREE  # they stopped
+    assert p.mode(3.4e-3 + rt.PACE_WAKE_S + 1e-6) is rt.PaceMode.WAKE  # they stopped
+    p.sync(1.0)
+    p.sync(1.0003)  # fast again, and the old SYNCs forgotten: lockstep
+    assert p.mode(1.0004) is rt.PaceMode.FREE
 
 
 def test_lockstep_syncs_are_left_to_the_caller_from_the_second_one_on():
