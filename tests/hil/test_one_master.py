@@ -24,6 +24,7 @@ import time
 from pathlib import Path
 
 import pytest
+from hilspy import long_scenario
 
 from immhil.config import load_machine
 from immhil.testing.hil import run_gateway, start_fake_inverter
@@ -143,9 +144,12 @@ def test_a_bus_with_another_sync_producer_is_refused(tmp_path):
 def test_a_second_gateway_refuses_and_leaves_the_first_alone(tmp_path):
     fake = start_fake_inverter(tmp_path / "drive", mold="plate")
     out1 = tmp_path / "first"
+    # the first one long (21 000 cycles): a lockstep form-injection (2761 cycles, ~1 s) could
+    # end before the second one has started up and listens (it did, in a CI rehearsal)
     first = subprocess.Popen(
         [sys.executable, "-m", "immhil.cli", "-q", "run", "--bus", "local", "--channel",
-         fake.channel, "--scenario", "form-injection", "--lockstep", "--out", str(out1)],
+         fake.channel, "--scenario", long_scenario(tmp_path), "--lockstep", "--out",
+         str(out1)],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
     try:
@@ -174,4 +178,4 @@ def test_a_second_gateway_refuses_and_leaves_the_first_alone(tmp_path):
     m = json.loads((out1 / "metrics.json").read_text())
     assert m["completed"] and m["safety"]["stop_reason"] is None
     assert m["safety"]["foreign"] == {}  # the second one sent nothing: no master frame seen
-    assert m["cycles"] == 2761  # the nominal cycle, not cut or stretched
+    assert m["cycles"] > 20000  # the long cycle ran to its end, not cut
