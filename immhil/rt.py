@@ -93,7 +93,8 @@ class Side:
     pace
         With ``poll``: sleep on a timer until shortly before the next SYNC expected and poll
         only then (:class:`SyncPacer`), as ``policy`` (SCHED_FIFO) while the SYNCs are
-        regular, as SCHED_OTHER while they are not (lockstep).
+        regular, learning their pace or absent, as SCHED_OTHER while they come faster than a
+        sleep is worth (lockstep).
     """
 
     cpu: int | None
@@ -363,13 +364,9 @@ def apply(side: Side) -> list[str]:
             os.sched_setaffinity(0, {side.cpu})
         except (OSError, AttributeError) as err:
             notes.append(f"CPU {side.cpu} affinity not set ({err})")
-    try:
-        if side.policy == FIFO:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(side.priority))
-        else:
-            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
-    except (OSError, AttributeError) as err:
-        notes.append(f"SCHED_FIFO not permitted ({err}); running with the default scheduler")
+    failed = _set_policy(side.policy, side.priority)
+    if failed is not None:
+        notes.append(f"SCHED_FIFO not permitted ({failed}); running with the default scheduler")
     if side.timer_slack_ns is not None:
         note = set_timer_slack(side.timer_slack_ns)
         if note:
@@ -392,18 +389,25 @@ def try_realtime(cpu: int | None = GATEWAY_CPU, priority: int = GATEWAY_PRIORITY
     return apply(Side(cpu, FIFO, priority))
 
 
-def set_policy(policy: str, priority: int = 0) -> str | None:
-    """The calling thread's scheduling policy alone (:data:`FIFO` with ``priority``, or
-    :data:`OTHER`), its CPU and timer slack as they are: what a pacer switches between
-    (:class:`SyncPacer`); returns what failed, or None."""
+def _set_policy(policy: str, priority: int) -> Exception | None:
+    """The calling thread's policy (:data:`FIFO` with ``priority``, or :data:`OTHER`);
+    the error, or None."""
     try:
         if policy == FIFO:
             os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
         else:
             os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
     except (OSError, AttributeError) as err:
-        return f"scheduling policy {policy} not set ({err})"
+        return err
     return None
+
+
+def set_policy(policy: str, priority: int = 0) -> str | None:
+    """The calling thread's scheduling policy alone (:data:`FIFO` with ``priority``, or
+    :data:`OTHER`), its CPU and timer slack as they are: what a pacer switches between
+    (:class:`SyncPacer`); returns what failed, or None."""
+    err = _set_policy(policy, priority)
+    return None if err is None else f"scheduling policy {policy} not set ({err})"
 
 
 @contextlib.contextmanager
@@ -611,7 +615,7 @@ class SyncPacer:
     such a SYNC paid the wake-up).
     """
 
-    __slots__ = ("_asleep", "_fast", "_n", "_next", "_period", "_t", "early",
+    __slots__ = ("_asleep", "_fast", "_last", "_n", "_next", "_period", "_t", "early",
                  "give_up_periods", "history", "lead_s", "min_sleep_s", "wake_s")  # fmt: skip
 
     def __init__(
@@ -634,6 +638,7 @@ class SyncPacer:
         self.wake_s = float(wake_s)
         self._t = [0.0] * (self.history + 1)  # the last SYNCs' times, a ring
         self._n = 0  # SYNCs seen since the pacer last gave up
+        self._last = -math.inf  # the last SYNC's time
         self._period: float | None = None  # the period while paced, else None
         self._next = math.inf  # the next SYNC expected (while paced)
         self._fast = False  # the SYNCs come faster than a sleep is worth
@@ -662,6 +667,7 @@ class SyncPacer:
         self._asleep = False
         self._t[self._n % len(self._t)] = t
         self._n += 1
+        self._last = t
         self._expect()
 
     def _expect(self) -> None:
@@ -697,8 +703,7 @@ class SyncPacer:
             # as the intervals are regular again)
             self._period, self._next = None, math.inf
         if self._n:
-            last = max(self._t[: min(self._n, len(self._t))])
-            if now - last <= self.wake_s:
+            if now - self._last <= self.wake_s:
                 return PaceMode.FREE if self._fast else PaceMode.WAKE
             self._give_up()
         return PaceMode.WAKE  # no SYNC lately: block until a frame comes, as SCHED_FIFO
