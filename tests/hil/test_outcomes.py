@@ -5,7 +5,8 @@ channel, and are interrupted, starved of their drive or left alone:
 
 - SIGINT and SIGTERM of ``immhil run`` (lockstep and real time): 130 / 143, the last line says
   "interrupted", ``metrics.json`` has ``completed: false`` and ``stop_reason: "signal"``;
-- three signals within 10 ms end the run just the same (the handlers take no lock);
+- three signals within 10 ms end the run just the same (the handlers take no lock), with the
+  status of one of them and a last line that names it;
 - no drive on the bus: status 4 within the node timeout, one line, a metrics.json that says
   the run failed;
 - the drive killed mid-run: a safe stop (3) for the lost node, no traceback, and no SDO
@@ -48,6 +49,24 @@ def _send(p: subprocess.Popen, sigs: list[int]) -> None:
         time.sleep(0.003)
 
 
+def _statuses(sigs: list[int]) -> set[int]:
+    """The exit statuses a run may end with after ``sigs``: the first one's, and with more
+    than one signal any of them. Signals 3 ms apart reach a process that the host did not
+    schedule in between (a loaded CI machine) in no order it can observe: the kernel hands the
+    second to another thread, whose handler writes the wakeup fd first (CI: SIGINT, SIGTERM,
+    SIGINT ended a demo with 143). What must hold is that the status is one of them and the
+    last line names the same signal (docs/design.md section 5)."""
+    return {128 + s for s in sigs}
+
+
+def _named(last: str) -> int:
+    """The exit status the outcome line's ``interrupted by SIGxxx`` stands for."""
+    for s in (signal.SIGINT, signal.SIGTERM):
+        if f"interrupted by {s.name}" in last:
+            return 128 + s
+    raise AssertionError(f"no signal named in {last!r}")
+
+
 def _wait_for_cycles(out: Path, proc: subprocess.Popen, rows: int = 200) -> None:
     """Until cycles.csv has ``rows`` rows (the cycle is running)."""
     deadline = time.monotonic() + 120
@@ -88,10 +107,12 @@ def _signalled_run(
 )
 def test_an_interrupted_lockstep_run_says_so(fake_inverter, tmp_path, sigs, status):
     code, stdout, stderr, m = _signalled_run(fake_inverter, tmp_path, sigs, "--lockstep")
-    assert code == status, stderr
+    assert code in _statuses(sigs), stderr
+    assert len(sigs) > 1 or code == status, stderr
     assert "Traceback" not in stderr
     last = stdout.strip().splitlines()[-1]
     assert last.startswith("outcome: interrupted by SIG"), last
+    assert _named(last) == code, last
     assert m["completed"] is False and m["stop_reason"] == "signal"
     assert m["safety"]["stop_reason"] is None  # no trip: a controlled ramp-down
     assert 200 < m["cycles"] < 20000
@@ -224,10 +245,12 @@ def test_an_interrupted_demo_says_its_results_are_partial(tmp_path, sigs, status
         time.sleep(0.05)
     _send(p, sigs)
     stdout, stderr = p.communicate(timeout=120)
-    assert p.returncode == status, stderr
+    assert p.returncode in _statuses(sigs), stderr
+    assert len(sigs) > 1 or p.returncode == status, stderr
     assert "Traceback" not in stderr
     last = stdout.strip().splitlines()[-1]
-    assert last.startswith("partial results in") and "interrupted by SIGINT" in last
+    assert last.startswith("partial results in"), last
+    assert _named(last) == p.returncode, last
     assert "PARTIAL: the demo was interrupted" in (out / "report.md").read_text()
 
 
