@@ -571,6 +571,12 @@ PACE_GIVE_UP_PERIODS = 3.0
 run, a gateway that waits), the pacer stops polling for them."""
 PACE_WAKE_S = 0.05
 """No SYNC for this long after the last: the SYNCs have stopped, the pacer forgets them."""
+PACE_LEARN_SYNCS = 64
+"""SYNCs that may come without a pace before the pacer stops waking for them as SCHED_FIFO:
+a master that has not sent :data:`PACE_HISTORY` regular intervals in 64 SYNCs keeps no pace
+(a lockstep master slower than the lead, on a loaded machine: its SYNCs 0.5-3 ms apart, as
+they are computed), and its fake inverter's work as SCHED_FIFO 51 took 30-60 % of the CPU
+from a real-time run pacing beside it. A real-time master is paced after 9 SYNCs."""
 
 
 class PaceMode(enum.Enum):
@@ -584,8 +590,8 @@ class PaceMode(enum.Enum):
     SCHED_FIFO, so that the first SYNC of a run, the bring-up's SDO requests and the SYNCs
     whose pace it learns are received on time whatever else runs."""
     FREE = "free"
-    """SYNCs faster than a sleep is worth (lockstep): the caller's own rule (poll while frames
-    come, then block) as SCHED_OTHER."""
+    """SYNCs faster than a sleep is worth, or :data:`PACE_LEARN_SYNCS` of them without a pace
+    (lockstep): the caller's own rule (poll while frames come, then block) as SCHED_OTHER."""
 
 
 class SyncPacer:
@@ -606,7 +612,9 @@ class SyncPacer:
     SCHED_FIFO, so that the SYNCs are received on time even on a loaded CPU (received late
     as SCHED_OTHER they would never look regular), and so it does when a paced SYNC is later
     than :data:`PACE_GIVE_UP_PERIODS` periods (a master held up); SYNCs faster than the lead
-    plus :data:`PACE_MIN_SLEEP_S` (a lockstep master) are left to the caller. With no SYNC
+    plus :data:`PACE_MIN_SLEEP_S` (a lockstep master) are left to the caller, and so are SYNCs
+    that kept no pace for :data:`PACE_LEARN_SYNCS` SYNCs (a lockstep master slower than that,
+    on a loaded machine), until they are regular again or stop. With no SYNC
     for :data:`PACE_WAKE_S` it forgets them and blocks as SCHED_FIFO until the next frame: an
     idle poll as SCHED_OTHER on a loaded CPU received the first SYNC of a run 10 ms late and
     more (a soak's shot stopped on ``tpdo_loss`` after 11 cycles).
@@ -615,8 +623,9 @@ class SyncPacer:
     such a SYNC paid the wake-up).
     """
 
-    __slots__ = ("_asleep", "_fast", "_last", "_n", "_next", "_period", "_t", "early",
-                 "give_up_periods", "history", "lead_s", "min_sleep_s", "wake_s")  # fmt: skip
+    __slots__ = ("_asleep", "_fast", "_last", "_n", "_next", "_period", "_t", "_unpaced",
+                 "early", "give_up_periods", "history", "lead_s", "learn_syncs", "min_sleep_s",
+                 "wake_s")  # fmt: skip
 
     def __init__(
         self,
@@ -625,17 +634,21 @@ class SyncPacer:
         history: int = PACE_HISTORY,
         give_up_periods: float = PACE_GIVE_UP_PERIODS,
         wake_s: float = PACE_WAKE_S,
+        learn_syncs: int = PACE_LEARN_SYNCS,
     ) -> None:
         if not (lead_s >= 0 and min_sleep_s >= 0 and history >= 2 and give_up_periods > 0
-                and wake_s > 0):  # fmt: skip
+                and wake_s > 0 and learn_syncs > history):  # fmt: skip
             raise ValueError(
-                "lead_s, min_sleep_s >= 0, history >= 2, give_up_periods and wake_s > 0"
+                "lead_s, min_sleep_s >= 0, history >= 2, give_up_periods and wake_s > 0, "
+                "learn_syncs > history"
             )
         self.lead_s = float(lead_s)
         self.min_sleep_s = float(min_sleep_s)
         self.history = int(history)
         self.give_up_periods = float(give_up_periods)
         self.wake_s = float(wake_s)
+        self.learn_syncs = int(learn_syncs)
+        self._unpaced = 0  # SYNCs since the pacer was last paced (or gave up)
         self._t = [0.0] * (self.history + 1)  # the last SYNCs' times, a ring
         self._n = 0  # SYNCs seen since the pacer last gave up
         self._last = -math.inf  # the last SYNC's time
@@ -669,6 +682,7 @@ class SyncPacer:
         self._n += 1
         self._last = t
         self._expect()
+        self._unpaced = 0 if self._period is not None else self._unpaced + 1
 
     def _expect(self) -> None:
         """Period and next SYNC from the last :attr:`history` + 1 SYNCs (class docstring)."""
@@ -704,13 +718,15 @@ class SyncPacer:
             self._period, self._next = None, math.inf
         if self._n:
             if now - self._last <= self.wake_s:
-                return PaceMode.FREE if self._fast else PaceMode.WAKE
+                free = self._fast or self._unpaced >= self.learn_syncs
+                return PaceMode.FREE if free else PaceMode.WAKE
             self._give_up()
         return PaceMode.WAKE  # no SYNC lately: block until a frame comes, as SCHED_FIFO
 
     def _give_up(self) -> None:
         """The SYNCs stopped: forget them (the next ones are learnt afresh)."""
         self._period, self._next, self._fast, self._n = None, math.inf, False, 0
+        self._unpaced = 0
 
     def wait(self, now: float) -> float | None:
         """How long to wait for a frame from ``now`` [s], as SCHED_FIFO: 0.0 poll; a time to

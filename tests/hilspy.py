@@ -166,3 +166,13 @@ class Wrapped:
 
     def step(self, m: Any) -> float:
         return self.inner.step(m)
+
+
+def placement_of(lockstep: bool) -> Any:
+    """The placement ``immhil run`` decides for a real-time run (the loop thread SCHED_FIFO on
+    a CPU of its own where it can be, :func:`immhil.rt.decide`); None in lockstep. An
+    in-process real-time run without it ran its loop as SCHED_OTHER, and the rest of the
+    suite running beside it held the loop 1-10 ms in many cycles (safe stops)."""
+    from immhil.rt import decide, probe
+
+    return None if lockstep else decide(probe())

@@ -287,7 +287,7 @@ def lockstep_rate(
     with (
         FakeInverterProcess(
             cfg_name, "default", "plate", channel=channel, seed=0, sync_timeout_ms=10000,
-            extra=device_options(args) if args is not None else None,
+            pace=False, extra=device_options(args) if args is not None else None,
         ) as fake,
         _session(_target(cfg_name, channel, args), fake) as session,
     ):  # fmt: skip

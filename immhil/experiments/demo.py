@@ -119,6 +119,7 @@ def run_demo(
                 channel=channel,
                 seed=seed,
                 sync_timeout_ms=None if realtime else 10000.0,
+                pace=None if realtime else False,  # lockstep keeps no pace (docs/realtime.md)
                 record=test_dir / "plant.csv",
             ) as fake:
                 ctrl = build_controller("mpc", machine, sc)

@@ -135,7 +135,9 @@ def start_fake_inverter(
     it (``seed=3`` -> ``--seed 3``). ``channel``: a channel the caller made (listeners already
     on it), kept by :meth:`FakeInverterHandle.stop`; None: on ``bus="local"`` a private one
     removed by it, on other buses the bus file's. With ``lockstep`` (the default) the drive's
-    SYNC watchdog is :data:`LOCKSTEP_SYNC_TIMEOUT_MS` unless ``sync_timeout_ms`` is given.
+    SYNC watchdog is :data:`LOCKSTEP_SYNC_TIMEOUT_MS` unless ``sync_timeout_ms`` is given, and
+    it does not pace (``--no-pace``) unless ``pace`` is given: lockstep SYNCs keep no pace, and a
+    pacer runs as SCHED_FIFO on the CPU a real-time run beside it paces on.
     ``record=False`` writes no record: a CSV row per SYNC is time the fake inverter spends in
     its cycle, which a real-time run on a loaded machine may not have.
     """
@@ -151,10 +153,13 @@ def start_fake_inverter(
     if faults is not None:
         extra += ["--faults", str(faults), "--fault-log", str(fault_log)]
     sync_timeout = options.pop("sync_timeout_ms", LOCKSTEP_SYNC_TIMEOUT_MS if lockstep else None)
+    # lockstep SYNCs have no pace to keep: as SCHED_FIFO 51 a lockstep fake inverter took
+    # 30-60 % of the pacing CPU from the real-time runs beside it (docs/realtime.md)
+    pace = options.pop("pace", False if lockstep else None)
     extra += _options(options)
     proc = FakeInverterProcess(
         bus, machine, mold, channel=channel, seed=None, record=record_path,
-        sync_timeout_ms=sync_timeout, extra=extra,
+        sync_timeout_ms=sync_timeout, pace=pace, extra=extra,
     ).__enter__()  # fmt: skip
     from immhil.bus.busconfig import load_bus
 

@@ -42,8 +42,9 @@ def fake_inverter(tmp_path: Path) -> Iterator[Callable[..., FakeInverterHandle]]
     ``can.Bus(interface="immhil_unix", channel=...)``), ``bus`` (what ``--bus`` takes),
     ``record`` (None with ``record=False``), ``fault_log``, ``process`` (the raw process, for
     a test that signals it itself), ``stop() -> exit status``. Options are ``immhil
-    fake-inverter``'s (``seed=3``, ``sync_timeout_ms=100``); the SYNC watchdog is relaxed for
-    lockstep unless given (``lockstep=False`` keeps the drive's default). Every one still
+    fake-inverter``'s (``seed=3``, ``sync_timeout_ms=100``, ``pace=True``); for lockstep the
+    SYNC watchdog is relaxed and the fake inverter does not pace unless given
+    (``lockstep=False`` keeps the drive's default and the default placement). Every one still
     running is stopped at teardown; one that died on its own (not by its ``stop()``) fails the
     test.
     """

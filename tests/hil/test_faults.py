@@ -22,7 +22,7 @@ from pathlib import Path
 import can
 import pytest
 import yaml
-from hilspy import Wrapped
+from hilspy import Wrapped, placement_of
 
 from immhil.bus.busconfig import load_bus
 from immhil.bus.cia402 import DriveState
@@ -384,9 +384,12 @@ def _run_inproc(fake_inverter, tmp_path, controller, *, lockstep: bool, safety=N
     sc = load_scenario(SCENARIO)
     # the relaxed SYNC watchdog in real time too: the test is about the controller's faults;
     # no record (a CSV row per SYNC is time a real-time fake inverter may not have)
-    chan = fake_inverter(seed=0, lockstep=True, record=False).channel
+    # (it paces in real time, as a fake inverter started for a real-time run does)
+    pace = {} if lockstep else {"pace": None}
+    chan = fake_inverter(seed=0, lockstep=True, record=False, **pace).channel
     session = Session(Target(load_bus("local"), channel=chan), machine, log_dir=tmp_path / "run")
-    m = run_hil(session, sc, controller, LoopOptions(lockstep=lockstep, safety=safety))
+    options = LoopOptions(lockstep=lockstep, safety=safety, placement=placement_of(lockstep))
+    m = run_hil(session, sc, controller, options)
     state = _drive_state(chan)
     return m, state
 

@@ -13,7 +13,7 @@ from pathlib import Path
 import can
 import cantools
 import pytest
-from hilspy import long_scenario
+from hilspy import long_scenario, placement_of
 
 from immhil.bus.busconfig import load_bus, vcan_available
 from immhil.bus.eds import default_devices_dir
@@ -55,7 +55,10 @@ def _hil(fake: FakeInverterHandle, out_dir, lockstep: bool = True) -> dict:
             Target(load_bus(fake.bus), channel=fake.channel), machine, log_dir=out_dir,
             check_alive=fake.process.check_alive,
         )  # fmt: skip
-        options = LoopOptions(lockstep=lockstep, safety=None if lockstep else RELAXED)
+        options = LoopOptions(
+            lockstep=lockstep, safety=None if lockstep else RELAXED,
+            placement=placement_of(lockstep),
+        )  # fmt: skip
         return run_hil(session, sc, build_controller("mpc", machine, sc), options)
     finally:
         fake.stop()

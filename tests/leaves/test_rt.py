@@ -14,6 +14,7 @@ import os
 import threading
 
 import can
+import numpy as np
 import pytest
 
 from immhil import rt
@@ -519,6 +520,8 @@ def test_a_sync_that_came_while_the_pacer_slept_counts_as_early():
 def test_pacer_arguments_are_checked():
     with pytest.raises(ValueError, match="history"):
         rt.SyncPacer(history=1)
+    with pytest.raises(ValueError, match="learn_syncs"):
+        rt.SyncPacer(learn_syncs=rt.PACE_HISTORY)
 
 
 def test_pacing_is_decided_with_two_cpus_and_fifo_and_said_in_the_line():
@@ -586,6 +589,34 @@ def test_until_the_syncs_are_regular_the_pacer_wakes_on_every_frame():
     p.sync(1.0)
     p.sync(1.0003)  # fast again, and the old SYNCs forgotten: lockstep
     assert p.mode(1.0004) is rt.PaceMode.FREE
+
+
+def test_syncs_that_keep_no_pace_are_left_to_the_caller_after_the_learning_syncs():
+    """A lockstep master slower than the lead (a loaded machine: SYNCs 0.5-3 ms apart, as they
+    are computed) is not woken for as SCHED_FIFO for ever: its fake inverter's work as
+    SCHED_FIFO 51 took the pacing CPU from a real-time run beside it."""
+    spread = np.array([0.6, 1.4, 2.6, 0.9, 1.9, 3.0, 0.7, 1.2, 2.2]) * 1e-3  # no pace in any 8
+    times = np.cumsum(np.resize(spread, rt.PACE_LEARN_SYNCS + 5))
+    p = rt.SyncPacer()
+    modes = []
+    for t in times:
+        p.sync(float(t))
+        modes.append(p.mode(float(t) + 0.1e-3))
+    assert not p.paced
+    assert set(modes[: rt.PACE_LEARN_SYNCS - 1]) == {rt.PaceMode.WAKE}  # learning
+    assert set(modes[rt.PACE_LEARN_SYNCS - 1 :]) == {rt.PaceMode.FREE}
+    assert p.wait(float(times[-1]) + 0.1e-3) is None
+    t0 = float(times[-1])
+    for k in range(1, rt.PACE_HISTORY + 2):  # the master keeps a pace again: paced at once
+        p.sync(t0 + k * 1e-3)
+    assert p.paced and p.mode(t0 + (rt.PACE_HISTORY + 1) * 1e-3 + 0.1e-3) is rt.PaceMode.PACED
+    p2 = rt.SyncPacer()  # SYNCs that stop and start again are learnt afresh
+    for t in times:
+        p2.sync(float(t))
+    restart = float(times[-1]) + rt.PACE_WAKE_S + 1e-3
+    assert p2.mode(restart) is rt.PaceMode.WAKE
+    p2.sync(restart)
+    assert p2.mode(restart + 0.1e-3) is rt.PaceMode.WAKE
 
 
 def test_lockstep_syncs_are_left_to_the_caller_from_the_second_one_on():
