@@ -154,6 +154,14 @@ class MPCTuning:
         Where (26) evaluates ``v_s^d``; default ``stage_end``, the paper as printed.
     iteration : IterationScheme
         The iteration per sample; default ``paper``, App. B as printed.
+    vs_gain_T_s : float
+        Time constant of the velocity gain kappa_v of (26) [s] (YAML ``vs_gain_T_ms``); 0
+        (default, the paper): no gain, kappa_v = 1. immhil's addition, docs/mpc.md "The
+        velocity gain": the ratio of the measured screw velocity to the model's (9) at the
+        measured state, which scales the predicted velocity in (26) only.
+    vs_gain_max : float
+        Upper bound of kappa_v (>= 1; default 1.5). kappa_v is never below 1: the gain makes
+        the velocity bound stricter, never looser.
     """
 
     N_p: int = _int("N_p", _AT_LEAST_1)
@@ -178,6 +186,8 @@ class MPCTuning:
         "vs_bound_at", VelocityBoundPoint, default=VelocityBoundPoint.STAGE_END
     )
     iteration: IterationScheme = _enum("iteration", IterationScheme, default=IterationScheme.PAPER)
+    vs_gain_T_s: float = _num("vs_gain_T_ms", _MS, rule=_NONNEG, default=0.0)
+    vs_gain_max: float = _num("vs_gain_max", rule=_AT_LEAST_1, default=1.5)
 
     def __post_init__(self) -> None:
         _validate(self)

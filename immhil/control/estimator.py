@@ -70,7 +70,9 @@ E_XPREV = 3  # measured x_s of the previous update [m]
 E_CNO = 4  # c_no_hat of eq. (19) [m^3/(s Pa^(1/n))]
 E_EP = 5  # innovation e_p = p_h - p_h_hat of the last update [Pa]
 E_F = 6  # gain factor f(v_s_hat) of the last update, eq. (18) [-]
-N_EST_STATE = 7
+E_VM = 7  # the model's v_s (9) at the measured state, low-passed as v_s_hat [m/s] (MPC, immhil)
+E_GV = 8  # the velocity gain kappa_v of (26), v_s_hat / E_VM adapted [-] (MPC, immhil)
+N_EST_STATE = 9
 
 # --- indices into the estimator gain vector G ------------------------------------------------
 G_TS = 0  # sampling time T_s [s]
@@ -320,6 +322,7 @@ class LoadEstimator:
         S[E_XPREV] = x_s
         S[E_F] = min(1.0, self.f_min)
         S[E_CNO] = 0.0
+        S[E_GV] = 1.0
 
     def update(self, x_s: float, p_h: float, n_p: float) -> None:
         """Process one sample: measured ``x_s`` [m], ``p_h`` [Pa], ``n_p`` [rev/s]."""

@@ -66,9 +66,12 @@ from immhil.config import (
 from immhil.control.controller import Measurement
 from immhil.control.estimator import (
     E_CNO,
+    E_GV,
+    E_VM,
     E_PH,
     E_VS,
     E_XPREV,
+    G_AV,
     N_EST_GAINS,
     N_EST_STATE,
     LoadEstimator,
@@ -129,7 +132,14 @@ W_N = 29  # N
 W_VS_START = 30  # 1.0: (26) evaluates v_s^d at x_s,j-1 (stage start), 0.0: at x_s,j (printed)
 W_SCHEME = 31  # SCHEME_PAPER or SCHEME_LINE_SEARCH (config.IterationScheme)
 W_DECREASE = 32  # DECREASE_RTOL of the line search (0: end on dtau_max alone)
-N_W = 33
+W_VSG_T = 33  # time constant of the velocity gain kappa_v [s] (0: kappa_v = 1, the paper)
+W_VSG_MAX = 34  # upper bound of kappa_v
+W_VSG = 35  # kappa_v of this sample: the one entry of W the step writes (_velocity_gain)
+N_W = 36
+
+VSG_MIN_V = 0.1
+"""kappa_v adapts only while the model's low-passed velocity exceeds this share of v_ref: at
+rest the ratio of two small, noisy velocities says nothing."""
 
 SCHEME_PAPER = 0
 SCHEME_LINE_SEARCH = 1
@@ -308,11 +318,41 @@ class StageWeights(NamedTuple):
     G_dnp: float
     vs_stages: float
     c_vs: float
-    """``x_ref / (T_p v_ref)``: the velocity ``(x_s,j - x_s,j-1) / T_p`` in units of v_ref."""
+    """``kappa_v x_ref / (T_p v_ref)``: the velocity ``(x_s,j - x_s,j-1) / T_p`` in units of
+    v_ref, times the velocity gain kappa_v (1 without it, :func:`_velocity_gain`)."""
     vs_start: bool
     x_ref: float
     inv_v_ref: float
     G_vs: float
+
+
+@kernel(inline="always")
+def _velocity_gain(x_s, p_h, n_p, c_no, ES, P, W, a, xm, dx) -> None:
+    """The velocity gain kappa_v of (26) (immhil's addition, docs/mpc.md), into ``W[W_VSG]``.
+
+    The prediction's screw velocity is the quasi-stationary (9), whose split of the pump's
+    flow between the screw and the oil's compression rests on the model's bulk moduli. With
+    the oil 46 % softer in the model than in the plant (the Monte-Carlo run that set Tab.
+    II's worst case) the model's velocity at the measured state was 18 % below the measured
+    one all through a pressure step, and the screw ran 11 mm/s beyond v_s^d while the plan
+    held (26). kappa_v is the ratio of the measured velocity ``v_s_hat`` (the estimator's
+    low-pass) to the model's (9) at the measured state through the same low-pass, adapted
+    with the time constant ``W[W_VSG_T]`` while the model's velocity exceeds
+    :data:`VSG_MIN_V` v_ref, and kept in ``[1, W[W_VSG_MAX]]``; (26) then bounds kappa_v
+    times the predicted velocity. Nothing else of the OCP sees it.
+    """
+    xm[0] = x_s
+    xm[1] = p_h
+    xm[2] = n_p
+    vm = reduced_rhs(xm, 0.0, c_no, P, dx)
+    ES[E_VM] = a * ES[E_VM] + (1.0 - a) * vm
+    vmf = ES[E_VM]
+    if abs(vmf) > VSG_MIN_V * W[W_VREF]:
+        ratio = ES[E_VS] / vmf
+        hi = W[W_VSG_MAX]
+        ratio = 1.0 if ratio < 1.0 else (hi if ratio > hi else ratio)
+        ES[E_GV] += (W[W_TS] / W[W_VSG_T]) * (ratio - ES[E_GV])
+    W[W_VSG] = ES[E_GV]
 
 
 @kernel(inline="always")
@@ -322,7 +362,7 @@ def _stage_weights(W: np.ndarray) -> StageWeights:
     return StageWeights(
         W[W_R], W[W_GTAU], W[W_QXS], W[W_PHMAX], W[W_GPH], W[W_QPH], W[W_QPHN], W[W_NPMIN],
         W[W_NPMAX], W[W_GNP], W[W_NREF] / (Tp * W[W_DNREF]), W[W_DNPMIN], W[W_DNPMAX],
-        W[W_GDNP], W[W_VS_STAGES], W[W_XREF] / (Tp * W[W_VREF]), W[W_VS_START] > 0.5,
+        W[W_GDNP], W[W_VS_STAGES], W[W_VSG] * W[W_XREF] / (Tp * W[W_VREF]), W[W_VS_START] > 0.5,
         W[W_XREF], 1.0 / W[W_VREF], W[W_GVS],
     )  # fmt: skip
 
@@ -1353,6 +1393,8 @@ def _mpc_core(
     # feedback that explicit Euler over T_p turns into divergence). The estimate keeps its
     # sign (it reports leakage); the prediction uses c_no >= 0.
     c_no = ES[E_CNO] if ES[E_CNO] > 0.0 else 0.0
+    if W[W_VSG_T] > 0.0:
+        _velocity_gain(x_s, p_h, n_p, c_no, ES, P, W, EG[G_AV], tmp[0], tmp[1])
     T_s = W[W_TS]
     n_p_ = int(W[W_NP])
     Tp = T_s * n_p_
@@ -1473,6 +1515,9 @@ def controller_vector(machine: MachineParams, params: MPCParams, p_limit: float)
         SCHEME_LINE_SEARCH if m.iteration is IterationScheme.LINE_SEARCH else SCHEME_PAPER
     )
     W[W_DECREASE] = DECREASE_RTOL
+    W[W_VSG_T] = m.vs_gain_T_s
+    W[W_VSG_MAX] = m.vs_gain_max
+    W[W_VSG] = 1.0
     return W
 
 
