@@ -67,8 +67,8 @@ from immhil.control.controller import Measurement
 from immhil.control.estimator import (
     E_CNO,
     E_GV,
-    E_VM,
     E_PH,
+    E_VM,
     E_VS,
     E_XPREV,
     G_AV,
