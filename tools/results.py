@@ -135,12 +135,15 @@ plot as `immhil sim`, `immhil demo`'s `run.png` and `immhil report`'s `report.pn
   (drawn in steps, over the measured pump speed n_p in blue);
 - red dotted lines and red bands are limits: p_h^max during filling; v_s^d(x_s) during packing,
   where it is the speed the screw must not exceed (Tab. II's "max v_s < v_s^d in packing");
-  the drive's speed and torque limits; orange bands: the pump at its acceleration limit;
+  the drive's speed and torque limits; orange bands: the pump accelerating at the drive's
+  ramp rate or beyond (the ramp dn_min..dn_max bounds the drive's speed reference, and its
+  speed loop catches up faster: [mpc.md](../mpc.md#the-drives-ramp-and-the-measured-acceleration));
 - *plant* (solid) is the plant's true state, where the run has it (the simulation; the demo's
   fake inverter records it in `plant.csv`); *received* (thin) is what the gateway got, the
   velocity differentiated from the received position as the metrics do;
 - purple ticks at the bottom of a panel are held cycles (no valid measurement arrived, the last
-  one was held while the controller predicted); there are none in a simulation.
+  one was held while the controller predicted); the velocity from the received position
+  interpolates over them, as the metrics do; there are none in a simulation.
 
 Comparisons (`compare-form-injection.png`: Fig. 8; `pressure-limits-*.png`: Figs. 9/10;
 `molds-*.png`: Fig. 11; `melt-cushion-*.png`: Figs. 12/13): one colour per run, its

@@ -25,6 +25,13 @@
 #   to 4.8 Nm off); the line search ends within 1e-3 of it (tools/bench_mpc.py, docs/mpc.md).
 #   The weights were tuned with App. B; the converged controller overshoots 0.05-0.08 bar
 #   less and is 0.05-0.15 mm/s slower in the pressure-limited runs.
+# - vs_gain_T_ms: 5 (issue 32): the velocity gain kappa_v of (26) (docs/mpc.md, "The velocity
+#   gain"), off in Tab. IV. In the Monte-Carlo run with the model's oil 46 % softer than the
+#   plant's, the model's screw velocity (9) was 18 % low through the pressure steps and the
+#   screw ran 9.5 / 11.0 mm/s beyond v_s^d (Tab. II worst case, stiff / soft; the paper 7.1);
+#   with kappa_v 4.5 / 5.25 mm/s, and Tab. I's worst case 16.25 -> 8.0 mm/s. The nominal runs
+#   are unchanged to 0.01 (the model is right there, kappa_v stays near 1). Time constants 3,
+#   5, 10, 20, 40 ms gave 5.25, 5.25, 5.25, 6.25, 7.0 mm/s (soft); 5 ms the lowest everywhere.
 # Result (tools/results.py, docs/results): plate 4.90 mm/s (mpc-paper 5.35, SOA 4.95), less
 # pressure overshoot than the SOA in every run (at most 2.43 bar), the lower mean velocity
 # error in 11 of 12 runs (mpc-paper: 5 of 12).
@@ -57,3 +64,5 @@ mpc:                      # Tab. IV structure
   jacobians: exact        # frozen (paper) | exact (see iteration)
   iteration: line_search  # paper (App. B as printed) | line_search (immhil, docs/mpc.md)
   vs_bound_at: stage_start  # (26) at x_s,j-1, where the Euler step evaluates v_s (paper: stage_end)
+  vs_gain_T_ms: 5.0       # the velocity gain kappa_v of (26), its time constant (paper: none)
+  vs_gain_max: 1.5        # kappa_v <= this (>= 1: the bound only gets stricter)
