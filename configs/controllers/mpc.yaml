@@ -29,9 +29,9 @@
 #   gain"), off in Tab. IV. In the Monte-Carlo run with the model's oil 46 % softer than the
 #   plant's, the model's screw velocity (9) was 18 % low through the pressure steps and the
 #   screw ran 9.5 / 11.0 mm/s beyond v_s^d (Tab. II worst case, stiff / soft; the paper 7.1);
-#   with kappa_v 4.5 / 5.25 mm/s, and Tab. I's worst case 16.25 -> 8.0 mm/s. The nominal runs
-#   are unchanged to 0.01 (the model is right there, kappa_v stays near 1). Time constants 3,
-#   5, 10, 20, 40 ms gave 5.25, 5.25, 5.25, 6.25, 7.0 mm/s (soft); 5 ms the lowest everywhere.
+#   with kappa_v 4.75 / 5.5 mm/s, and Tab. I's worst case 16.25 -> 9.5 mm/s; every other cell
+#   of Tab. I/II and the run-by-run table as before (at most 0.001 bar apart). Time constants
+#   3-40 ms: 5 ms among the lowest everywhere (docs/mpc.md, "The velocity gain").
 # Result (tools/results.py, docs/results): plate 4.90 mm/s (mpc-paper 5.35, SOA 4.95), less
 # pressure overshoot than the SOA in every run (at most 2.43 bar), the lower mean velocity
 # error in 11 of 12 runs (mpc-paper: 5 of 12).

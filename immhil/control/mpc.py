@@ -137,6 +137,11 @@ W_VSG_MAX = 34  # upper bound of kappa_v
 W_VSG = 35  # kappa_v of this sample: the one entry of W the step writes (_velocity_gain)
 N_W = 36
 
+VSG_DEADBAND = 0.02
+"""kappa_v follows the measured ratio less this: with the model right (the nominal runs) the
+estimator's c_no_hat lags the mold in filling and the ratio exceeds 1 by a few per cent for a
+while; without the dead band that tightened the bound there and cost 0.01-0.02 in five cells
+of the run-by-run table (docs/mpc.md, "The velocity gain")."""
 VSG_MIN_V = 0.1
 """kappa_v adapts only while the model's low-passed velocity exceeds this share of v_ref: at
 rest the ratio of two small, noisy velocities says nothing."""
@@ -336,9 +341,10 @@ def _velocity_gain(x_s, p_h, n_p, c_no, ES, P, W, a, xm, dx) -> None:
     II's worst case) the model's velocity at the measured state was 18 % below the measured
     one all through a pressure step, and the screw ran 11 mm/s beyond v_s^d while the plan
     held (26). kappa_v is the ratio of the measured velocity ``v_s_hat`` (the estimator's
-    low-pass) to the model's (9) at the measured state through the same low-pass, adapted
-    with the time constant ``W[W_VSG_T]`` while the model's velocity exceeds
-    :data:`VSG_MIN_V` v_ref, and kept in ``[1, W[W_VSG_MAX]]``; (26) then bounds kappa_v
+    low-pass) to the model's (9) at the measured state through the same low-pass, less
+    :data:`VSG_DEADBAND`, adapted with the time constant ``W[W_VSG_T]`` while the model's
+    velocity exceeds :data:`VSG_MIN_V` v_ref, and kept in ``[1, W[W_VSG_MAX]]``; (26) then
+    bounds kappa_v
     times the predicted velocity. Nothing else of the OCP sees it.
     """
     xm[0] = x_s
@@ -348,7 +354,7 @@ def _velocity_gain(x_s, p_h, n_p, c_no, ES, P, W, a, xm, dx) -> None:
     ES[E_VM] = a * ES[E_VM] + (1.0 - a) * vm
     vmf = ES[E_VM]
     if abs(vmf) > VSG_MIN_V * W[W_VREF]:
-        ratio = ES[E_VS] / vmf
+        ratio = ES[E_VS] / vmf - VSG_DEADBAND
         hi = W[W_VSG_MAX]
         ratio = 1.0 if ratio < 1.0 else (hi if ratio > hi else ratio)
         ES[E_GV] += (W[W_TS] / W[W_VSG_T]) * (ratio - ES[E_GV])
