@@ -344,8 +344,7 @@ def _velocity_gain(x_s, p_h, n_p, c_no, ES, P, W, a, xm, dx) -> None:
     low-pass) to the model's (9) at the measured state through the same low-pass, less
     :data:`VSG_DEADBAND`, adapted with the time constant ``W[W_VSG_T]`` while the model's
     velocity exceeds :data:`VSG_MIN_V` v_ref, and kept in ``[1, W[W_VSG_MAX]]``; (26) then
-    bounds kappa_v
-    times the predicted velocity. Nothing else of the OCP sees it.
+    bounds kappa_v times the predicted velocity. Nothing else of the OCP sees it.
     """
     xm[0] = x_s
     xm[1] = p_h

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -617,3 +618,52 @@ def test_the_predictor_starts_the_line_search_nearer_the_solution(machine, param
     simulate(machine, mold, sc, ctrl, seed=1)
     plain, warm, _, _ = _warm_starts(ctrl)
     np.testing.assert_array_equal(warm, plain)
+
+
+def test_the_velocity_gain_keeps_a_model_with_soft_oil_within_v_s_d():
+    """The Monte-Carlo run that set Tab. II's worst case (seed 0, run 0: the model's beta_p,
+    beta_ci 0.54, 0.52 of the plant's): the model's velocity (9) is 18 % low in the pressure
+    steps, and with the bound alone the screw ran 11 mm/s beyond v_s^d. kappa_v scales the
+    predicted velocity in (26) by measured / model (docs/mpc.md, "The velocity gain"); with
+    the model right (nominal) it changes nothing that matters.
+    Measured: 11.0 -> 5.5 mm/s; nominal 2.75 -> 2.75 mm/s and 0.468 -> 0.468 bar."""
+    from immhil.experiments.montecarlo import draw_run, perturbed_machine
+
+    plant = load_machine("default")
+    sc = load_scenario("melt-cushion-soft")
+    mold = load_mold(sc.mold)
+    factors, noise = draw_run(0, 0, 0.5)
+    tuned = load_controller("mpc")
+    assert tuned.mpc.vs_gain_T_s > 0  # on in immhil's tuning
+    out = {}
+    for case, model in (("soft", perturbed_machine("default", factors)), ("nominal", plant)):
+        for gain in (False, True):
+            T = tuned.mpc.vs_gain_T_s if gain else 0.0
+            p = dataclasses.replace(tuned, mpc=dataclasses.replace(tuned.mpc, vs_gain_T_s=T))
+            m = simulate(model, mold, sc, mpc.MPCController(model, sc, p), plant=plant,
+                         seed=noise).metrics  # fmt: skip
+            v = max(m["fill"]["max_v_violation_mm_s"], m["pack"]["max_v_violation_mm_s"])
+            out[case, gain] = (v, m["pack"]["mean_abs_p_error_bar"])
+    assert out["soft", False][0] > 9.0  # the bound alone: the screw runs beyond v_s^d
+    assert out["soft", True][0] < 7.1  # the paper's worst case
+    assert out["nominal", True][0] <= out["nominal", False][0] + 0.25
+    assert out["nominal", True][1] == pytest.approx(out["nominal", False][1], abs=0.005)
+
+
+def test_the_velocity_gain_is_off_in_the_papers_tuning_and_checked_in_a_file(machine, tmp_path):
+    from immhil.errors import ConfigError
+
+    paper = load_controller("mpc-paper")
+    assert paper.mpc.vs_gain_T_s == 0.0  # Tab. IV has none
+    W = mpc.controller_vector(machine, paper, 80 * BAR)
+    assert W[mpc.W_VSG] == 1.0 and W[mpc.W_VSG_T] == 0.0
+    text = Path(load_controller("mpc").source).read_text()
+    for old, new, key in (
+        ("vs_gain_T_ms: 5.0", "vs_gain_T_ms: -1.0", "vs_gain_T_ms"),
+        ("vs_gain_max: 1.5", "vs_gain_max: 0.9", "vs_gain_max"),
+    ):
+        assert old in text
+        bad = tmp_path / f"{key}.yaml"
+        bad.write_text(text.replace(old, new))
+        with pytest.raises(ConfigError, match=key):
+            load_controller(bad)
