@@ -1357,6 +1357,56 @@ def warm_start(T, x0, z0, phase, W, S, K, Phi, Gam, info) -> None:
 
 
 @kernel(inline="always")
+def phase_start(x0, z0, T, c_no, phase, XD, PD, P, W, vx, vv, S, g, Om, b, R, d, tmp, B) -> int:
+    """The warm start at a phase change (the switch-over): the cheapest of four starts.
+
+    The shifted filling solution in ``T`` plans for the filling's cost, which packing no
+    longer has (the velocity tracking of (24a) gives way to the pressure tracking); what it
+    knows of packing is its first input. The starts: that solution, its first input held
+    over the horizon, and the torques that hold the initial pressure ``x0`` and the first
+    stage's ``p_h^d`` (the torque of :meth:`MPCController._start`), each projected on
+    ``|tau~| <= 1``. The one of the lowest cost (24a) is written to ``T``; ``B`` (N,) is
+    scratch; the stage data left in ``S, g, Om, b, R, d`` are the solve's to overwrite.
+    Returns the index of the start taken (0: the shifted solution).
+
+    Measured at the switch-over of the form-injection cycle with N = 48 (docs/mpc.md, "The
+    warm start at the switch-over"): from the shifted filling solution the line search
+    stopped at N_it = 10, 10.8 Nm off the optimum in tau_0 (it needed 40 iterations); from
+    the cheapest start it converged in 8. Over the switch-overs of five scenarios at
+    N = 6, 12, 24, 48 the cheapest start took at most 8 iterations, the shifted one 10.
+    """
+    N = T.shape[0]
+    none = B[:0]
+    best = 0
+    J, _ = _evaluate(x0, z0, T, c_no, phase, XD, PD, P, W, vx, vv, S, g, Om, b, R, d, tmp, none,
+                     none)  # fmt: skip
+    for j in range(N):
+        B[j] = T[j]
+    first = T[0]
+    k_tau = P[I_V_TH] / (TWO_PI * P[I_ETA_HM]) / W[W_TAUREF]
+    for c in range(1, 4):
+        if c == 1:
+            tc = first
+        elif c == 2:
+            tc = k_tau * (x0[1] * W[W_PREF] - P[I_P_0])
+        else:
+            tc = k_tau * (PD[1] * W[W_PREF] - P[I_P_0])
+        tc = 1.0 if tc > 1.0 else (-1.0 if tc < -1.0 else tc)
+        for j in range(N):
+            T[j] = tc
+        Jc, _ = _evaluate(x0, z0, T, c_no, phase, XD, PD, P, W, vx, vv, S, g, Om, b, R, d, tmp,
+                          none, none)  # fmt: skip
+        if Jc < J:
+            J = Jc
+            best = c
+            for j in range(N):
+                B[j] = tc
+    for j in range(N):
+        T[j] = B[j]
+    return best
+
+
+@kernel(inline="always")
 def _mpc_core(
     x_s: float,
     p_h: float,
@@ -1431,7 +1481,11 @@ def _mpc_core(
             pdv = pp[i - 1] + w * (pp[i] - pp[i - 1])
         PD[j] = pdv / W[W_PREF]
     z0 = ZH[zi]  # tau~*_{0|k-N_p}
+    changed = info[F_PHASE] > 0.0 and info[F_PHASE] != phase + 1.0
     warm_start(T, x0, z0, phase, W, S, K, Phi, Gam, info)
+    if scheme == SCHEME_LINE_SEARCH and changed:
+        # the switch-over: the cheapest of four starts (App. B as printed keeps the shift)
+        phase_start(x0, z0, T, c_no, phase, XD, PD, P, W, vx, vv, S, g, Om, b, R, d, tmp, dtau)
     info[F_PHASE] = phase + 1.0
     info[F_Z0] = z0
     # 4), 5) the OCP

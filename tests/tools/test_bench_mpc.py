@@ -132,3 +132,49 @@ def test_papers_iteration_stays_selectable_and_misses_the_optimum(
     g = json.loads(capsys.readouterr().out)["gap"]
     assert g["frac_cost_1e-3"] < 0.999
     assert g["tau0_nm_max"] > 1.0
+
+
+def test_the_switch_over_starts_from_the_cheapest_start_and_converges_at_n_48(
+    setup: tuple,
+) -> None:
+    """mpc.phase_start: at the switch-over the warm start is the cheapest of the shifted
+    filling solution, its first input held, and the torques that hold x_0's pressure and the
+    first stage's p_h^d. At N = 48 the line search stopped at N_it from the shifted solution,
+    10.8 Nm off the optimum in tau_0; from the cheapest start the step converges."""
+    machine, sc, mold, params = setup
+    params = dataclasses.replace(params, mpc=dataclasses.replace(params.mpc, N=48))
+    seen: list[tuple] = []
+    last: dict[str, np.ndarray] = {}
+
+    def check(ctrl: mpc.MPCController, k: int) -> None:
+        if ctrl.phase.name == "PACK" and "T" in last and not seen:
+            ocp = bench.controller_ocp(ctrl)
+            a = 1.0 / int(ocp.W[mpc.W_NP])
+            p = last["T"]
+            shifted = np.concatenate([p[:-1] + a * (p[1:] - p[:-1]), p[-1:]])
+            k_tau = ocp.P[mpc.I_V_TH] / (2 * np.pi * ocp.P[mpc.I_ETA_HM]) / ocp.W[mpc.W_TAUREF]
+            p_ref = ocp.W[mpc.W_PREF]
+            holds = [shifted[0], k_tau * (ocp.x0[1] * p_ref - ocp.P[mpc.I_P_0]),
+                     k_tau * (ocp.PD[1] * p_ref - ocp.P[mpc.I_P_0])]  # fmt: skip
+            starts = [shifted] + [np.full(48, np.clip(h, -1.0, 1.0)) for h in holds]
+            costs = [bench.cost(ocp, s) for s in starts]
+            T = shifted.copy()
+            views = mpc.work_views(np.zeros(mpc.work_size(48)), 48)
+            S, _, _, _, _, Om, g, b, R, d, _, _, dtau, _, _, _, _, tmp, _ = views
+            tmp[3] = ocp.x0
+            taken = mpc.phase_start(ocp.x0, ocp.z0, T, ocp.c_no, ocp.phase, ocp.XD, ocp.PD,
+                                    ocp.P, ocp.W, ocp.vx, ocp.vv, S, g, Om, b, R, d, tmp,
+                                    dtau)  # fmt: skip
+            ref = bench.reference_solve(ocp, [ctrl.T.copy(), shifted])
+            seen.append((taken, costs, T, ref, bench.gap(ocp, ctrl.T, ref), ctrl.info.copy()))
+        last["T"] = ctrl.T.copy()
+
+    bench.closed_loop(machine, sc, mold, params, seed=1, on_step=check, max_steps=1300)
+    assert len(seen) == 1, "no switch-over in the first 1300 steps"
+    taken, costs, T, ref, (dJ, J_opt, dtau0), info = seen[0]
+    assert taken == int(np.argmin(costs)) and taken != 0  # here the shift is not the cheapest
+    assert costs[taken] < 0.6 * costs[0]  # measured: 32.2 against 61.4
+    np.testing.assert_allclose(T, np.full(48, T[0]))
+    assert ref.converged
+    assert info[mpc.F_CONVERGED] == 1.0 and info[mpc.F_ITER] < params.mpc.N_it
+    assert dJ <= 1e-3 * abs(J_opt) and dtau0 <= 0.1
