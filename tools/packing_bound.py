@@ -42,15 +42,12 @@ from immhil.config import load_machine, load_mold, load_scenario
 from immhil.control.factory import build_controller
 from immhil.errors import ConfigError
 from immhil.experiments.sim import simulate
+from immhil.units import RPM
 
-RPM = 1.0 / 60.0  # rev/s per rpm
 
-
-def measured_plant(scenario: str, controller: str, seed: int = 0) -> dict:
+def measured_plant(machine: object, sc: object, controller: str, seed: int = 0) -> dict:
     """``k`` [bar/mm], ``g`` [mm/s per rpm], the switch-over state and the controller's errors
-    from the nominal simulation of ``scenario``."""
-    machine = load_machine("default")
-    sc = load_scenario(scenario)
+    from the nominal simulation of the scenario ``sc`` on ``machine``."""
     res = simulate(machine, load_mold(sc.mold), sc, build_controller(controller, machine, sc),
                    seed=seed)  # fmt: skip
     c = res.columns
@@ -61,7 +58,7 @@ def measured_plant(scenario: str, controller: str, seed: int = 0) -> dict:
     dp = np.gradient(p, c["t"][pk])
     fast = np.abs(v) >= 20.0
     if fast.sum() < 10:
-        raise ConfigError(f"{scenario}: the screw never moves at 20 mm/s in packing")
+        raise ConfigError(f"{sc.name}: the screw never moves at 20 mm/s in packing")
     return {
         "k_bar_per_mm": float(np.median(dp[fast] / -v[fast])),
         "g_mm_s_per_rpm": float(np.median(v[fast] / n[fast])),
@@ -113,13 +110,16 @@ def lp_bound(t: np.ndarray, p_d: np.ndarray, p0: float, v0: float, k: float, v_m
     return np.asarray(res.x[:NP])
 
 
-def windows(t_profile: Sequence[float]) -> list[tuple[str, float, float]]:
-    """The switch-over (the first 0.2 s) and each step of the profile (0.1 s before its
-    start to 0.2 s after its end); the rest is "steady"."""
+def windows(
+    t_profile: Sequence[float], p_profile: Sequence[float]
+) -> list[tuple[str, float, float]]:
+    """The switch-over (the first 0.2 s) and each change of the profile's pressure (0.1 s
+    before it starts to 0.2 s after it ends)."""
     out = [("switch-over", 0.0, 0.2)]
-    tp = list(t_profile)
-    for a, b in zip(tp[1:-1:2], tp[2::2], strict=False):
-        out.append((f"step at {a:g} s", a - 0.1, b + 0.2))
+    pts = list(zip(t_profile, p_profile, strict=True))
+    for (a, pa), (b, pb) in zip(pts, pts[1:], strict=False):
+        if pa != pb:
+            out.append((f"step at {a:g} s", a - 0.1, b + 0.2))
     return out
 
 
@@ -142,20 +142,20 @@ def main(argv: Sequence[str] | None = None) -> int:
                 f"{sc.name}: its mold {sc.mold!r} takes melt (conductance > 0); the bound holds "
                 "for a closed nozzle only (a melt-cushion scenario)"
             )
-        drive = load_machine("default").drive
-        m = measured_plant(args.scenario, args.controller)
+        machine = load_machine("default")
+        m = measured_plant(machine, sc, args.controller)
     except ConfigError as e:
         ap.error(str(e).splitlines()[0])
     g = m["g_mm_s_per_rpm"]
     # the screw's acceleration from the pump's ramp (g > 0: v_s and n_p share their sign)
+    drive = machine.drive
     a_lo, a_hi = sorted((drive.dn_min / RPM * g, drive.dn_max / RPM * g))
     v_min = min(sc.v_v) * 1e3 - args.v_margin
     t = m["t_pack"]
-    grid = np.arange(t.size) * 1e-3
     p_d = m["p_d"]
-    p_lp = lp_bound(grid, p_d, m["p0_bar"], m["v0_mm_s"], m["k_bar_per_mm"], v_min, a_lo, a_hi)
+    p_lp = lp_bound(t - t[0], p_d, m["p0_bar"], m["v0_mm_s"], m["k_bar_per_mm"], v_min, a_lo, a_hi)
     rows = {}
-    for name, a, b in windows(sc.pack_t):
+    for name, a, b in windows(sc.pack_t, sc.pack_p):
         w = (t >= a) & (t < b)
         rows[name] = {
             key: float(np.abs(p[w] - p_d[w]).sum() / t.size)
