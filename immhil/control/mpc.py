@@ -1357,6 +1357,14 @@ def warm_start(T, x0, z0, phase, W, S, K, Phi, Gam, info) -> None:
 
 
 @kernel(inline="always")
+def hold_torque(p_h: float, P: np.ndarray, W: np.ndarray) -> float:
+    """The torque that holds the pressure ``p_h`` [Pa] at rest, ``V_th (p_h - p_0) /
+    (2 pi eta_hm)``, normalised by tau_ref and not clipped: the warm start at start-up, after
+    a fallback and among the starts at the switch-over (:func:`phase_start`)."""
+    return P[I_V_TH] * (p_h - P[I_P_0]) / (TWO_PI * P[I_ETA_HM]) / W[W_TAUREF]
+
+
+@kernel(inline="always")
 def phase_start(x0, z0, T, c_no, phase, XD, PD, P, W, vx, vv, S, g, Om, b, R, d, tmp, B) -> int:
     """The warm start at a phase change (the switch-over): the cheapest of four starts.
 
@@ -1383,14 +1391,13 @@ def phase_start(x0, z0, T, c_no, phase, XD, PD, P, W, vx, vv, S, g, Om, b, R, d,
     for j in range(N):
         B[j] = T[j]
     first = T[0]
-    k_tau = P[I_V_TH] / (TWO_PI * P[I_ETA_HM]) / W[W_TAUREF]
     for c in range(1, 4):
         if c == 1:
             tc = first
         elif c == 2:
-            tc = k_tau * (x0[1] * W[W_PREF] - P[I_P_0])
+            tc = hold_torque(x0[1] * W[W_PREF], P, W)
         else:
-            tc = k_tau * (PD[1] * W[W_PREF] - P[I_P_0])
+            tc = hold_torque(PD[1] * W[W_PREF], P, W)
         tc = 1.0 if tc > 1.0 else (-1.0 if tc < -1.0 else tc)
         for j in range(N):
             T[j] = tc
@@ -1501,7 +1508,7 @@ def _mpc_core(
         # never send garbage: hold the last setpoint and restart the warm start from the
         # torque that holds the measured pressure
         n_d = NPH[n_td - 1] if n_td > 0 else 0.0
-        tau_hold = P[I_V_TH] * (p_h - P[I_P_0]) / (TWO_PI * P[I_ETA_HM]) / W[W_TAUREF]
+        tau_hold = hold_torque(p_h, P, W)
         for j in range(N):
             T[j] = tau_hold
         info[F_STATUS] = STATUS_FALLBACK
@@ -1701,9 +1708,7 @@ class MPCController:
         """First sample: estimator and warm start from the machine at rest."""
         self._k0 = m.k
         self.estimator.reset(m.x_s, m.p_h)
-        P = self.P
-        tau_hold = P[I_V_TH] * (m.p_h - P[I_P_0]) / (TWO_PI * P[I_ETA_HM])
-        self.T[:] = tau_hold / self.machine.drive.tau_max
+        self.T[:] = hold_torque.py_func(m.p_h, self.P, self.W)
         self.ZH[:] = self.T[0]
         self.NPH[:] = m.n_p
         self.info[F_PHASE] = 0.0  # no last solution to predict from
@@ -1784,8 +1789,10 @@ __all__ = [
     "aux_size",
     "delay_compensation",
     "evaluate",
+    "hold_torque",
     "mpc_core",
     "mpc_core_paper",
     "ocp_solve",
+    "phase_start",
     "warm_start",
 ]
